@@ -1,0 +1,324 @@
+"""Monte Carlo control (Sutton & Barto 5.3, 5.4 and 5.7).
+
+Three learners share one compiled kernel and one Python twin:
+
+* ``exploring starts`` (MC ES, 5.3): each episode starts in a uniformly drawn state with a uniformly drawn first
+  action, then follows the greedy policy; first-visit sample averages of ``G`` update ``Q(s, a)``.
+* ``on-policy`` (5.4): first-visit control of an epsilon-greedy policy, ``epsilon_k`` from an
+  :class:`~mcrl.EpsilonSchedule` (GLIE with the ``inverse`` schedule).
+* ``off-policy`` (5.7): the behaviour is epsilon-greedy in the current ``Q`` (its actual probability
+  ``b(A_t | S_t)`` is recorded at each step), the target is greedy, and ``Q`` is the weighted importance-sampling
+  average ``Q(s, a) = sum W G / sum W`` computed backwards with ``W <- W / b(A_t | S_t)``, stopping at the first
+  step whose action the greedy target would not take.
+
+Every learner's state is additive: ``Q = numerator / denominator`` with per-pair sums. That is what lets episodes
+run in parallel deterministically. A run is a sequence of rounds; in each round every stream block starts from the
+same snapshot of the sums, plays its share of episodes acting on ``snapshot + its own increments`` (so one block is
+exactly the textbook's algorithm), and the increments are added in block order. The result depends on the seed,
+``n_streams`` and ``round_size``, never on the thread count.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numba as nb
+import numpy as np
+
+from mcrl._errors import McrlInputError
+from mcrl._policies import TabularPolicy, deterministic_policy
+from mcrl._prediction import check_gamma
+from mcrl._rng import SeedLike, Stream, spawn_streams
+from mcrl._schedules import EpsilonSchedule, epsilon_at
+from mcrl._simulate import (
+    DEFAULT_STREAMS, check_episode_count, check_max_steps, resolve_backend, run_blocks, split_evenly,
+)
+from mcrl._spaces import StateSpace
+from mcrl.envs._base import Environment
+from mcrl.envs._kernel_api import env_exploring_start, env_observe, env_reset, env_step
+
+METHODS = ("es", "on-policy", "off-policy")
+EXPLORING_STARTS, ON_POLICY, OFF_POLICY = range(3)
+DEFAULT_ROUND_SIZE = 4096
+"""Episodes each stream block plays between two merges of the learners' sums."""
+
+
+@dataclass(frozen=True, eq=False)
+class ControlResult:
+    """What a control run learned.
+
+    Attributes:
+        q: float64 ``[n_states, n_actions]``, ``numerator / denominator``; 0 (the initial value) where never updated.
+        policy: the greedy policy of ``q`` (ties to the lowest action), defined on states that were updated.
+        visits: int64 ``[n_states, n_actions]``, how many returns updated each pair.
+        curve_episodes: int64, episodes played at the end of each round.
+        curve_return: float64, mean return ``G_0`` of the episodes of each round (as generated, i.e. of the
+            behaviour policy for off-policy control).
+        n_episodes, n_steps: the work done.
+        n_truncated: episodes cut at the step limit (their partial returns were still used).
+        method, gamma, settings: what was run (``settings`` holds every other option).
+        state_space: the observation space of the rows.
+        seconds: wall time.
+    """
+
+    q: np.ndarray
+    policy: TabularPolicy
+    visits: np.ndarray
+    curve_episodes: np.ndarray
+    curve_return: np.ndarray
+    n_episodes: int
+    n_steps: int
+    n_truncated: int
+    method: str
+    gamma: float
+    state_space: StateSpace
+    seconds: float
+    settings: dict = field(default_factory=dict)
+
+    @property
+    def episodes_per_second(self) -> float:
+        return self.n_episodes / self.seconds if self.seconds > 0 else float("inf")
+
+
+@nb.njit(cache=True, inline="always")
+def greedy_action(num, den, dnum, dden, obs, n_actions):
+    """``argmax_a Q(obs, a)`` with ``Q = (num + dnum) / (den + dden)`` (0 if never updated), lowest on ties."""
+    best = 0
+    best_q = -np.inf
+    for a in range(n_actions):
+        d = den[obs, a] + dden[obs, a]
+        q = (num[obs, a] + dnum[obs, a]) / d if d > 0.0 else 0.0
+        if q > best_q:
+            best_q = q
+            best = a
+    return best
+
+
+@nb.njit(cache=True)
+def _grow(array, capacity):
+    out = np.empty(capacity, array.dtype)
+    out[: len(array)] = array
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def control_block_kernel(params, algorithm, num, den, n_episodes, first_episode, schedule_kind, epsilon, scale,
+                         floor, gamma, max_steps, env_gen, policy_gen):
+    """Play ``n_episodes`` episodes of one stream block and return its increments to the learner's sums.
+
+    ``num``/``den`` (``[n_obs, n_actions]``) are the round's snapshot and are not modified; the block acts on
+    ``snapshot + increments``. Returns ``(dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated)``.
+    """
+    n_obs, n_actions = num.shape
+    dnum = np.zeros_like(num)
+    dden = np.zeros_like(den)
+    dvisits = np.zeros(num.shape, np.int64)
+    stamp = np.full(n_obs * n_actions, -1, np.int64)
+    capacity = min(max_steps, 64)
+    obs_t = np.empty(capacity, np.int64)
+    a_t = np.empty(capacity, np.int64)
+    r_t = np.empty(capacity, np.float64)
+    b_t = np.empty(capacity, np.float64)
+    first_t = np.empty(capacity, np.bool_)
+    sum_of_returns = 0.0
+    n_steps = 0
+    n_truncated = 0
+    for i in range(n_episodes):
+        eps = epsilon_at(schedule_kind, epsilon, scale, floor, first_episode + i)
+        if algorithm == 0:
+            s = env_exploring_start(params, env_gen)
+        else:
+            s = env_reset(params, env_gen)
+        length = 0
+        done = False
+        while length < max_steps:
+            if length == capacity:
+                capacity = min(2 * capacity, max_steps)
+                obs_t = _grow(obs_t, capacity)
+                a_t = _grow(a_t, capacity)
+                r_t = _grow(r_t, capacity)
+                b_t = _grow(b_t, capacity)
+                first_t = _grow(first_t, capacity)
+            obs = env_observe(params, s)
+            if algorithm == 0:
+                if length == 0:
+                    a = min(int(policy_gen.random() * n_actions), n_actions - 1)
+                else:
+                    a = greedy_action(num, den, dnum, dden, obs, n_actions)
+                b = 1.0
+            else:
+                greedy = greedy_action(num, den, dnum, dden, obs, n_actions)
+                u = policy_gen.random()
+                if u < eps:
+                    a = min(int(u / eps * n_actions), n_actions - 1)
+                else:
+                    a = greedy
+                b = eps / n_actions + (1.0 - eps if a == greedy else 0.0)
+            s, r, done = env_step(params, s, a, env_gen)
+            obs_t[length] = obs
+            a_t[length] = a
+            r_t[length] = r
+            b_t[length] = b
+            length += 1
+            if done:
+                break
+        n_truncated += not done
+        n_steps += length
+        g = 0.0
+        if algorithm == 2:
+            w = 1.0
+            for t in range(length - 1, -1, -1):
+                g = r_t[t] + gamma * g
+                if w > 0.0:
+                    dden[obs_t[t], a_t[t]] += w
+                    dnum[obs_t[t], a_t[t]] += w * g
+                    dvisits[obs_t[t], a_t[t]] += 1
+                    if a_t[t] != greedy_action(num, den, dnum, dden, obs_t[t], n_actions):
+                        w = 0.0
+                    else:
+                        w = w / b_t[t]
+        else:
+            for t in range(length):
+                key = obs_t[t] * n_actions + a_t[t]
+                first_t[t] = stamp[key] != i
+                stamp[key] = i
+            for t in range(length - 1, -1, -1):
+                g = r_t[t] + gamma * g
+                if first_t[t]:
+                    dnum[obs_t[t], a_t[t]] += g
+                    dden[obs_t[t], a_t[t]] += 1.0
+                    dvisits[obs_t[t], a_t[t]] += 1
+        sum_of_returns += g
+    return dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated
+
+
+@dataclass
+class _Sums:
+    """The additive state of a learner: ``Q = num / den`` and per-pair update counts."""
+
+    num: np.ndarray
+    den: np.ndarray
+    visits: np.ndarray
+
+    @classmethod
+    def zeros(cls, n_obs: int, n_actions: int) -> _Sums:
+        return cls(np.zeros((n_obs, n_actions)), np.zeros((n_obs, n_actions)), np.zeros((n_obs, n_actions), np.int64))
+
+    def q(self) -> np.ndarray:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.den > 0, self.num / self.den, 0.0)
+
+
+BlockRunner = Callable[[_Sums, Stream, int, int], tuple]
+"""``(snapshot, stream, n_episodes, first_episode) -> (dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated)``"""
+
+
+def compiled_block_runner(env: Environment, algorithm: int, schedule: EpsilonSchedule, gamma: float,
+                          max_steps: int) -> BlockRunner:
+    kind, epsilon, scale, floor = schedule.as_kernel_args()
+
+    def run(sums: _Sums, stream: Stream, n_episodes: int, first_episode: int) -> tuple:
+        return control_block_kernel(env.kernel_params, algorithm, sums.num, sums.den, n_episodes, first_episode,
+                                    kind, epsilon, scale, floor, gamma, max_steps, stream.env, stream.policy)
+
+    return run
+
+
+def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSchedule, seed: SeedLike,
+          gamma: float, max_steps: int | None, backend: str, n_streams: int, round_size: int,
+          threads: int | None, progress: Callable[[int], None] | None = None) -> ControlResult:
+    """Run a control method in rounds of stream blocks (see the module docstring)."""
+    if method not in METHODS:
+        raise McrlInputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    n_episodes = check_episode_count(n_episodes)
+    gamma = check_gamma(gamma)
+    max_steps = check_max_steps(max_steps, env)
+    if not isinstance(n_streams, int) or n_streams < 1:
+        raise McrlInputError(f"n_streams must be a positive integer, got {n_streams!r}")
+    if not isinstance(round_size, int) or round_size < 1:
+        raise McrlInputError(f"round_size must be a positive integer, got {round_size!r}")
+    algorithm = METHODS.index(method)
+    if resolve_backend(env, backend) == "compiled":
+        runner = compiled_block_runner(env, algorithm, schedule, gamma, max_steps)
+    else:
+        from mcrl._control_twin import gymnasium_block_runner
+
+        runner = gymnasium_block_runner(env, algorithm, schedule, gamma, max_steps)
+        threads = 1  # each block drives its own Gymnasium env through Python: no gain from threads
+    start = time.perf_counter()
+    sums = _Sums.zeros(env.state_space.n, env.n_actions)
+    streams = spawn_streams(seed, n_streams)
+    done, n_steps, n_truncated = 0, 0, 0
+    curve_episodes, curve_return = [], []
+    while done < n_episodes:
+        counts = split_evenly(min(n_streams * round_size, n_episodes - done), n_streams)
+        firsts = done + np.concatenate([[0], np.cumsum(counts)[:-1]])
+        snapshot = _Sums(sums.num.copy(), sums.den.copy(), sums.visits)
+        jobs = [(stream, count, int(first)) for stream, count, first in zip(streams, counts, firsts, strict=True)
+                if count > 0]
+        parts = run_blocks(lambda job: runner(snapshot, *job), jobs, threads)
+        round_return = 0.0
+        for dnum, dden, dvisits, sum_of_returns, steps, truncated in parts:
+            sums.num += dnum
+            sums.den += dden
+            sums.visits += dvisits
+            round_return += sum_of_returns
+            n_steps += steps
+            n_truncated += truncated
+        done += sum(counts)
+        curve_episodes.append(done)
+        curve_return.append(round_return / sum(counts))
+        if progress is not None:
+            progress(sum(counts))
+    q = sums.q()
+    updated = sums.visits.sum(axis=1) > 0
+    policy = deterministic_policy(env.state_space, np.argmax(q, axis=1), env.n_actions, f"{method} greedy",
+                                  defined=updated)
+    settings = {"epsilon": schedule.epsilon, "schedule": schedule.kind, "schedule_scale": schedule.scale,
+                "epsilon_floor": schedule.floor, "max_steps": max_steps, "n_streams": n_streams,
+                "round_size": round_size, "backend": resolve_backend(env, backend)}
+    return ControlResult(q, policy, sums.visits, np.asarray(curve_episodes, np.int64), np.asarray(curve_return),
+                         n_episodes, n_steps, n_truncated, method, gamma, env.state_space,
+                         time.perf_counter() - start, settings)
+
+
+def mc_exploring_starts(env: Environment, n_episodes: int, *, seed: SeedLike = 0, gamma: float = 1.0,
+                        max_steps: int | None = None, backend: str = "auto", n_streams: int = DEFAULT_STREAMS,
+                        round_size: int = DEFAULT_ROUND_SIZE, threads: int | None = None,
+                        progress: Callable[[int], None] | None = None) -> ControlResult:
+    """Monte Carlo ES (Sutton & Barto 5.3): exploring starts, greedy policy, first-visit sample averages.
+
+    The greedy policy of a deterministic env can loop forever; such episodes are cut at ``max_steps`` and counted
+    in ``n_truncated``.
+    """
+    return learn(env, "es", n_episodes, schedule=EpsilonSchedule("constant", 0.0), seed=seed, gamma=gamma,
+                 max_steps=max_steps, backend=backend, n_streams=n_streams, round_size=round_size, threads=threads,
+                 progress=progress)
+
+
+def mc_on_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedule | None = None, seed: SeedLike = 0,
+                 gamma: float = 1.0, max_steps: int | None = None, backend: str = "auto",
+                 n_streams: int = DEFAULT_STREAMS, round_size: int = DEFAULT_ROUND_SIZE, threads: int | None = None,
+                 progress: Callable[[int], None] | None = None) -> ControlResult:
+    """On-policy first-visit MC control of epsilon-soft policies (Sutton & Barto 5.4); default epsilon 0.1."""
+    return learn(env, "on-policy", n_episodes, schedule=schedule or EpsilonSchedule(), seed=seed, gamma=gamma,
+                 max_steps=max_steps, backend=backend, n_streams=n_streams, round_size=round_size, threads=threads,
+                 progress=progress)
+
+
+def mc_off_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedule | None = None,
+                  seed: SeedLike = 0, gamma: float = 1.0, max_steps: int | None = None, backend: str = "auto",
+                  n_streams: int = DEFAULT_STREAMS, round_size: int = DEFAULT_ROUND_SIZE, threads: int | None = None,
+                  progress: Callable[[int], None] | None = None) -> ControlResult:
+    """Off-policy MC control with weighted importance sampling (Sutton & Barto 5.7).
+
+    The behaviour policy is epsilon-greedy in the current ``Q`` with ``epsilon_k`` from ``schedule`` (default a
+    constant 0.1; ``EpsilonSchedule("constant", 1.0)`` is the uniform random behaviour); the target is greedy.
+    """
+    schedule = schedule or EpsilonSchedule()
+    if schedule(0) <= 0.0:
+        raise McrlInputError("off-policy control needs a soft behaviour policy: epsilon must be > 0")
+    return learn(env, "off-policy", n_episodes, schedule=schedule, seed=seed, gamma=gamma, max_steps=max_steps,
+                 backend=backend, n_streams=n_streams, round_size=round_size, threads=threads, progress=progress)

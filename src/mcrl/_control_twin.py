@@ -1,0 +1,157 @@
+"""Plain-Python control: the twin of :func:`mcrl._control.control_block_kernel`, and the generic Gymnasium path.
+
+:func:`python_block` is the kernel's algorithm line for line, over an environment given as Python callables.
+With a :class:`~mcrl.envs.TabularMDP`'s callables it draws the same random numbers as the compiled kernel, so the
+tests can require identical ``Q``; with a Gymnasium env it is how control runs on any Gymnasium environment.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mcrl._errors import McrlInputError
+from mcrl._rng import Stream
+from mcrl._schedules import EpsilonSchedule
+
+
+def _greedy(num, den, dnum, dden, obs, n_actions):
+    best, best_q = 0, -np.inf
+    for a in range(n_actions):
+        d = den[obs, a] + dden[obs, a]
+        q = (num[obs, a] + dnum[obs, a]) / d if d > 0.0 else 0.0
+        if q > best_q:
+            best, best_q = a, q
+    return best
+
+
+def python_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, algorithm: int,
+                 schedule: EpsilonSchedule, gamma: float, max_steps: int, reset, exploring_start, step):
+    """One stream block of control in Python. ``reset(gen) -> obs``, ``exploring_start(gen) -> obs``,
+    ``step(obs, a, gen) -> (obs', r, terminated)`` where ``gen`` is the block's environment generator."""
+    num, den = sums.num, sums.den
+    n_obs, n_actions = num.shape
+    dnum, dden = np.zeros_like(num), np.zeros_like(den)
+    dvisits = np.zeros(num.shape, np.int64)
+    sum_of_returns, n_steps, n_truncated = 0.0, 0, 0
+    for i in range(n_episodes):
+        eps = schedule(first_episode + i)
+        obs = exploring_start(stream.env) if algorithm == 0 else reset(stream.env)
+        episode, done = [], False
+        while len(episode) < max_steps:
+            if algorithm == 0:
+                a = (min(int(stream.policy.random() * n_actions), n_actions - 1) if not episode
+                     else _greedy(num, den, dnum, dden, obs, n_actions))
+                b = 1.0
+            else:
+                greedy = _greedy(num, den, dnum, dden, obs, n_actions)
+                u = stream.policy.random()
+                a = min(int(u / eps * n_actions), n_actions - 1) if u < eps else greedy
+                b = eps / n_actions + (1.0 - eps if a == greedy else 0.0)
+            next_obs, r, done = step(obs, a, stream.env)
+            episode.append((obs, a, r, b))
+            obs = next_obs
+            if done:
+                break
+        n_truncated += not done
+        n_steps += len(episode)
+        g, w = 0.0, 1.0
+        if algorithm == 2:
+            for s, a, r, b in reversed(episode):
+                g = r + gamma * g
+                if w > 0.0:
+                    dden[s, a] += w
+                    dnum[s, a] += w * g
+                    dvisits[s, a] += 1
+                    w = 0.0 if a != _greedy(num, den, dnum, dden, s, n_actions) else w / b
+        else:
+            first = {}
+            for t, (s, a, _, _) in enumerate(episode):
+                first.setdefault((s, a), t)
+            for t in range(len(episode) - 1, -1, -1):
+                s, a, r, _ = episode[t]
+                g = r + gamma * g
+                if first[(s, a)] == t:
+                    dnum[s, a] += g
+                    dden[s, a] += 1.0
+                    dvisits[s, a] += 1
+        sum_of_returns += g
+    return dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated
+
+
+def tabular_callables(params):
+    """``reset``, ``exploring_start`` and ``step`` of a TabularParams model, drawing as the compiled kernels do."""
+
+    def pick(cumprob, lo, hi, u):
+        k = lo
+        while k < hi - 1 and u >= cumprob[k]:
+            k += 1
+        return k
+
+    def reset(gen):
+        return int(params.initial_states[pick(params.initial_cumprob, 0, len(params.initial_cumprob), gen.random())])
+
+    def exploring_start(gen):
+        n = len(params.es_states)
+        return int(params.es_states[min(int(gen.random() * n), n - 1)])
+
+    def step(s, a, gen):
+        pair = s * params.n_actions + a
+        k = pick(params.cumprob, params.offsets[pair], params.offsets[pair + 1], gen.random())
+        return int(params.next_state[k]), float(params.reward[k]), bool(params.terminated[k])
+
+    return reset, exploring_start, step
+
+
+def tabular_block_runner_twin(params, algorithm: int, schedule: EpsilonSchedule, gamma: float, max_steps: int):
+    """A block runner over a tabular model (observation index == model state) in plain Python."""
+    if not np.array_equal(params.observation_index, np.arange(len(params.observation_index))):
+        raise ValueError("the Python twin needs a model whose states are its observations")
+    reset, exploring_start, step = tabular_callables(params)
+
+    def run(sums, stream, n_episodes, first_episode):
+        return python_block(sums, stream, n_episodes, first_episode, algorithm=algorithm, schedule=schedule,
+                            gamma=gamma, max_steps=max_steps, reset=reset, exploring_start=exploring_start, step=step)
+
+    return run
+
+
+def gymnasium_block_runner(env, algorithm: int, schedule: EpsilonSchedule, gamma: float, max_steps: int):
+    """A block runner that plays episodes on the real Gymnasium env (one env instance per stream)."""
+    if env.gymnasium_factory is None:
+        raise McrlInputError(f"{env.id} has no Gymnasium version; use --backend compiled")
+    instances: dict[int, object] = {}
+    space = env.state_space
+
+    def instance(gen):
+        key = id(gen)
+        if key not in instances:
+            instances[key] = [env.gymnasium_factory(), False]
+        return instances[key]
+
+    def reset(gen):
+        holder = instance(gen)
+        seed = None if holder[1] else int(gen.integers(2**63))
+        obs, _ = holder[0].reset(seed=seed)
+        holder[1] = True
+        return space.index(obs)
+
+    def exploring_start(gen):
+        holder = instance(gen)
+        unwrapped = holder[0].unwrapped
+        if not hasattr(unwrapped, "P") or env.model is None:
+            raise McrlInputError(f"{env.id}: exploring starts need a compiled simulator or a P table; "
+                                 "use --method on-policy or off-policy")
+        reset(gen)
+        states = env.exploring_start_states()
+        unwrapped.s = int(states[min(int(gen.random() * len(states)), len(states) - 1)])
+        return space.index(unwrapped.s)
+
+    def step(s, a, gen):
+        obs, r, terminated, truncated, _ = instance(gen)[0].step(a)
+        return space.index(obs), float(r), bool(terminated or truncated)
+
+    def run(sums, stream, n_episodes, first_episode):
+        return python_block(sums, stream, n_episodes, first_episode, algorithm=algorithm, schedule=schedule,
+                            gamma=gamma, max_steps=max_steps, reset=reset, exploring_start=exploring_start, step=step)
+
+    return run

@@ -1,0 +1,319 @@
+"""Monte Carlo prediction: estimate ``v_pi`` or ``q_pi`` by averaging observed returns (Sutton & Barto 5.1).
+
+First-visit MC averages ``G_t`` over the first visit of each state (or state-action pair) in each episode;
+every-visit MC over all visits. With a constant step size ``alpha`` the estimate is updated as
+``V(S_t) <- V(S_t) + alpha * (G_t - V(S_t))`` (eq. 6.1's constant-alpha MC), visiting steps from the last to
+the first as in the textbook's algorithm box.
+
+Standard errors treat the *episode* as the independent unit, since every-visit returns within one episode are
+correlated. For a key ``x`` let ``S_e`` be the sum of the returns counted in episode ``e`` and ``N_e`` their number;
+the estimate is the ratio ``v = sum_e S_e / sum_e N_e`` and its standard error (delta method, clustered by episode)
+
+    se(v) = sqrt(k / (k - 1) * sum_e (S_e - v N_e)^2) / sum_e N_e
+
+over the ``k`` episodes that visit ``x``. For first-visit MC (``N_e = 1``) this is the usual ``s / sqrt(k)``. For
+constant ``alpha`` it is the steady-state standard deviation of the exponentially weighted average,
+``sqrt(alpha / (2 - alpha)) * s``, with ``s`` the standard deviation of the counted returns.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from mcrl._episodes import EpisodeBatch
+from mcrl._errors import McrlInputError
+from mcrl._policies import TabularPolicy
+from mcrl._rng import SeedLike, Stream, spawn_streams
+from mcrl._simulate import (
+    DEFAULT_STREAMS,
+    check_episode_count,
+    check_max_steps,
+    check_policy_fits,
+    policy_tables,
+    resolve_backend,
+    run_blocks,
+    sample_action,
+    simulate,
+    split_evenly,
+)
+from mcrl._spaces import StateSpace
+from mcrl.envs._base import Environment
+from mcrl.envs._kernel_api import env_observe, env_reset, env_step
+
+METHODS = ("first-visit", "every-visit")
+TARGETS = ("v", "q")
+
+# Columns of the per-key accumulator: episodes visiting, sum S_e, sum N_e, sum S_e^2, sum N_e^2, sum S_e N_e,
+# and the sum of squared counted returns.
+K, S, N, SS, NN, SN, GG = range(7)
+N_ACCUMULATORS = 7
+
+
+@dataclass(frozen=True, eq=False)
+class PredictionResult:
+    """Monte Carlo estimates of ``v_pi`` (shape ``[n_states]``) or ``q_pi`` (``[n_states, n_actions]``).
+
+    Attributes:
+        values: the estimates; NaN where a state (pair) was never counted.
+        standard_error: per-entry standard error (see the module docstring); NaN with fewer than 2 episodes.
+        visits: how many returns were counted per entry.
+        episodes_visiting: how many episodes counted at least one return per entry.
+        n_episodes, n_steps: the size of the data.
+        n_truncated: episodes cut by the step limit (their returns are partial and still counted).
+        method, target, gamma, step_size: the settings (``step_size`` None for sample averages).
+        state_space: the observation space of the rows.
+        seconds: wall time of the estimation (including simulation when it was simulated).
+    """
+
+    values: np.ndarray
+    standard_error: np.ndarray
+    visits: np.ndarray
+    episodes_visiting: np.ndarray
+    n_episodes: int
+    n_steps: int
+    n_truncated: int
+    method: str
+    target: str
+    gamma: float
+    step_size: float | None
+    state_space: StateSpace
+    seconds: float = 0.0
+
+    def confidence_interval(self, confidence_level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+        """Normal-approximation interval ``values -/+ z * standard_error`` per entry."""
+        from scipy.stats import norm
+
+        if not 0.0 < confidence_level < 1.0:
+            raise McrlInputError(f"confidence level must be in (0, 1), got {confidence_level}")
+        z = norm.ppf(0.5 + confidence_level / 2.0)
+        return self.values - z * self.standard_error, self.values + z * self.standard_error
+
+
+@nb.njit(cache=True, inline="always")
+def accumulate_episode(key, reward, first_flag, lo, hi, gamma, first_visit, episode_no, stamp, s_e, n_e,
+                       touched, acc, v, alpha):
+    """Count the returns of the episode in rows ``lo:hi`` into the per-key accumulators ``acc`` (and ``v``)."""
+    n_touched = 0
+    for k in range(lo, hi):
+        x = key[k]
+        if stamp[x] != episode_no:
+            stamp[x] = episode_no
+            first_flag[k] = True
+            touched[n_touched] = x
+            n_touched += 1
+            s_e[x] = 0.0
+            n_e[x] = 0.0
+        else:
+            first_flag[k] = False
+    g = 0.0
+    for k in range(hi - 1, lo - 1, -1):
+        g = reward[k] + gamma * g
+        if first_visit and not first_flag[k]:
+            continue
+        x = key[k]
+        s_e[x] += g
+        n_e[x] += 1.0
+        acc[x, 6] += g * g
+        if alpha > 0.0:
+            v[x] += alpha * (g - v[x])
+    for j in range(n_touched):
+        x = touched[j]
+        acc[x, 0] += 1.0
+        acc[x, 1] += s_e[x]
+        acc[x, 2] += n_e[x]
+        acc[x, 3] += s_e[x] * s_e[x]
+        acc[x, 4] += n_e[x] * n_e[x]
+        acc[x, 5] += s_e[x] * n_e[x]
+
+
+@nb.njit(cache=True, nogil=True)
+def accumulate_batch_kernel(key, reward, offsets, n_keys, gamma, first_visit, alpha):
+    """Accumulators ``[n_keys, 7]`` and constant-step values ``[n_keys]`` over every episode of a batch."""
+    acc = np.zeros((n_keys, N_ACCUMULATORS), np.float64)
+    v = np.zeros(n_keys, np.float64)
+    stamp = np.full(n_keys, -1, np.int64)
+    s_e = np.zeros(n_keys, np.float64)
+    n_e = np.zeros(n_keys, np.float64)
+    touched = np.empty(n_keys, np.int64)
+    first_flag = np.empty(len(key), np.bool_)
+    for i in range(len(offsets) - 1):
+        accumulate_episode(key, reward, first_flag, offsets[i], offsets[i + 1], gamma, first_visit, i, stamp,
+                           s_e, n_e, touched, acc, v, alpha)
+    return acc, v
+
+
+@nb.njit(cache=True, nogil=True)
+def predict_env_kernel(params, cum_policy, deterministic_action, n_episodes, max_steps, gamma, first_visit,
+                       q_actions, env_gen, policy_gen):
+    """Simulate ``n_episodes`` of a policy on a compiled env and accumulate its returns without storing them.
+
+    Draws random numbers in exactly the order of :func:`mcrl._simulate.simulate_kernel`, so it gives the same
+    accumulators as simulating and then calling :func:`accumulate_batch_kernel`. ``q_actions`` is 0 for ``v``
+    (keys are states) or the number of actions for ``q`` (keys are ``s * n_actions + a``).
+    Returns ``(acc, n_steps, n_truncated)``.
+    """
+    n_obs = cum_policy.shape[0]
+    n_keys = n_obs if q_actions == 0 else n_obs * q_actions
+    acc = np.zeros((n_keys, N_ACCUMULATORS), np.float64)
+    v = np.zeros(n_keys, np.float64)
+    stamp = np.full(n_keys, -1, np.int64)
+    s_e = np.zeros(n_keys, np.float64)
+    n_e = np.zeros(n_keys, np.float64)
+    touched = np.empty(n_keys, np.int64)
+    capacity = min(max_steps, 64)
+    key = np.empty(capacity, np.int64)
+    reward = np.empty(capacity, np.float64)
+    first_flag = np.empty(capacity, np.bool_)
+    n_steps = 0
+    n_truncated = 0
+    for i in range(n_episodes):
+        s = env_reset(params, env_gen)
+        length = 0
+        done = False
+        while length < max_steps:
+            if length == capacity:
+                capacity = min(2 * capacity, max_steps)
+                key = _grow(key, capacity)
+                reward = _grow(reward, capacity)
+                first_flag = np.empty(capacity, np.bool_)
+            obs = env_observe(params, s)
+            a = sample_action(cum_policy, deterministic_action, obs, policy_gen)
+            s, r, done = env_step(params, s, a, env_gen)
+            key[length] = obs if q_actions == 0 else obs * q_actions + a
+            reward[length] = r
+            length += 1
+            if done:
+                break
+        n_truncated += not done
+        n_steps += length
+        accumulate_episode(key, reward, first_flag, 0, length, gamma, first_visit, i, stamp, s_e, n_e, touched,
+                           acc, v, 0.0)
+    return acc, n_steps, n_truncated
+
+
+@nb.njit(cache=True)
+def _grow(array, capacity):
+    out = np.empty(capacity, array.dtype)
+    out[: len(array)] = array
+    return out
+
+
+def check_prediction_options(method: str, target: str, gamma: float, step_size: float | None) -> None:
+    if method not in METHODS:
+        raise McrlInputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if target not in TARGETS:
+        raise McrlInputError(f"target must be 'v' or 'q', got {target!r}")
+    check_gamma(gamma)
+    if step_size is not None and not 0.0 < step_size <= 1.0:
+        raise McrlInputError(f"step size must be in (0, 1], got {step_size}")
+
+
+def check_gamma(gamma: float) -> float:
+    if isinstance(gamma, bool) or not isinstance(gamma, int | float) or not 0.0 <= gamma <= 1.0:
+        raise McrlInputError(f"gamma must be in [0, 1], got {gamma!r}")
+    return float(gamma)
+
+
+def result_from_accumulators(acc: np.ndarray, v_const: np.ndarray | None, shape: tuple[int, ...], *,
+                             n_episodes: int, n_steps: int, n_truncated: int, method: str, target: str,
+                             gamma: float, step_size: float | None, state_space: StateSpace,
+                             seconds: float) -> PredictionResult:
+    """Turn per-key sums into estimates and standard errors (equations in the module docstring)."""
+    k, sum_s, sum_n = acc[:, K], acc[:, S], acc[:, N]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = sum_s / sum_n
+        if step_size is None:
+            residual = np.maximum(acc[:, SS] - 2.0 * mean * acc[:, SN] + mean * mean * acc[:, NN], 0.0)
+            se = np.sqrt(k / (k - 1.0) * residual) / sum_n
+            values = mean
+        else:
+            variance = np.maximum(acc[:, GG] - sum_n * mean * mean, 0.0) / (sum_n - 1.0)
+            se = np.sqrt(step_size / (2.0 - step_size) * variance)
+            values = np.where(sum_n > 0, v_const, np.nan)
+    se = np.where(k >= 2, se, np.nan)
+    return PredictionResult(
+        values.reshape(shape), se.reshape(shape), sum_n.astype(np.int64).reshape(shape),
+        k.astype(np.int64).reshape(shape), n_episodes, n_steps, n_truncated, method, target, gamma, step_size,
+        state_space, seconds,
+    )
+
+
+def predict(batch: EpisodeBatch, *, method: str = "first-visit", target: str = "v", gamma: float = 1.0,
+            step_size: float | None = None) -> PredictionResult:
+    """Monte Carlo prediction from a batch of episodes (simulated or loaded from a log).
+
+    Args:
+        batch: the episodes, generated by the policy being evaluated (on-policy).
+        method: ``"first-visit"`` or ``"every-visit"``.
+        target: ``"v"`` for state values, ``"q"`` for action values.
+        gamma: discount in [0, 1] (1 is the textbook's episodic setting).
+        step_size: None for sample averages, or a constant ``alpha`` in (0, 1].
+    """
+    check_prediction_options(method, target, gamma, step_size)
+    start = time.perf_counter()
+    n_obs = batch.state_space.n
+    key = batch.state if target == "v" else batch.state * batch.n_actions + batch.action
+    n_keys = n_obs if target == "v" else n_obs * batch.n_actions
+    acc, v_const = accumulate_batch_kernel(key, batch.reward, batch.offsets, n_keys, float(gamma),
+                                           method == "first-visit", 0.0 if step_size is None else float(step_size))
+    shape = (n_obs,) if target == "v" else (n_obs, batch.n_actions)
+    return result_from_accumulators(
+        acc, v_const, shape, n_episodes=batch.n_episodes, n_steps=batch.n_steps, n_truncated=batch.n_truncated,
+        method=method, target=target, gamma=float(gamma), step_size=step_size, state_space=batch.state_space,
+        seconds=time.perf_counter() - start,
+    )
+
+
+def predict_policy(env: Environment, policy: TabularPolicy, n_episodes: int, *, method: str = "first-visit",
+                   target: str = "v", gamma: float = 1.0, step_size: float | None = None, seed: SeedLike = 0,
+                   max_steps: int | None = None, backend: str = "auto", n_streams: int = DEFAULT_STREAMS,
+                   threads: int | None = None) -> PredictionResult:
+    """Simulate ``n_episodes`` of ``policy`` on ``env`` and estimate its values.
+
+    On a compiled environment with sample averages, simulation and estimation are fused in one kernel per stream
+    block (nothing is stored). It draws the same random numbers as ``predict(simulate(...))`` with the same seed
+    and streams, so the two agree exactly with one stream and up to float summation order with several. A constant ``step_size`` depends on the order of all episodes, so it runs as one stream.
+    """
+    check_prediction_options(method, target, gamma, step_size)
+    n_episodes = check_episode_count(n_episodes)
+    max_steps = check_max_steps(max_steps, env)
+    check_policy_fits(policy, env)
+    if step_size is not None:
+        n_streams = 1
+    if resolve_backend(env, backend) != "compiled" or step_size is not None:
+        start = time.perf_counter()
+        batch = simulate(env, policy, n_episodes, seed=seed, max_steps=max_steps, backend=backend,
+                         n_streams=n_streams, threads=threads)
+        result = predict(batch, method=method, target=target, gamma=gamma, step_size=step_size)
+        return _with_seconds(result, time.perf_counter() - start)
+    start = time.perf_counter()
+    n_streams = max(1, min(n_streams, n_episodes))
+    cum_policy, deterministic_action = policy_tables(policy)
+    q_actions = 0 if target == "v" else env.n_actions
+
+    def block(job: tuple[Stream, int]):
+        stream, count = job
+        return predict_env_kernel(env.kernel_params, cum_policy, deterministic_action, count, max_steps,
+                                  float(gamma), method == "first-visit", q_actions, stream.env, stream.policy)
+
+    jobs = list(zip(spawn_streams(seed, n_streams), split_evenly(n_episodes, n_streams), strict=True))
+    parts = run_blocks(block, jobs, threads)
+    acc = parts[0][0].copy()
+    for part in parts[1:]:
+        acc += part[0]
+    shape = (env.state_space.n,) if target == "v" else (env.state_space.n, env.n_actions)
+    return result_from_accumulators(
+        acc, None, shape, n_episodes=n_episodes, n_steps=sum(p[1] for p in parts),
+        n_truncated=sum(p[2] for p in parts), method=method, target=target, gamma=float(gamma), step_size=None,
+        state_space=env.state_space, seconds=time.perf_counter() - start,
+    )
+
+
+def _with_seconds(result: PredictionResult, seconds: float) -> PredictionResult:
+    from dataclasses import replace
+
+    return replace(result, seconds=seconds)
