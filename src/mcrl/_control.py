@@ -50,8 +50,9 @@ class ControlResult:
     """What a control run learned.
 
     Attributes:
-        q: float64 ``[n_states, n_actions]``, ``numerator / denominator``; 0 (the initial value) where never updated.
-        policy: the greedy policy of ``q`` (ties to the lowest action), defined on states that were updated.
+        q: float64 ``[n_states, n_actions]``, ``numerator / denominator``; NaN where never updated.
+        policy: the greedy policy of ``q`` over the actions that were updated (ties to the lowest action),
+            defined on the states where any action was updated.
         visits: int64 ``[n_states, n_actions]``, how many returns updated each pair.
         curve_episodes: int64, episodes played at the end of each round.
         curve_return: float64, mean return ``G_0`` of the episodes of each round (as generated, i.e. of the
@@ -84,15 +85,21 @@ class ControlResult:
 
 @nb.njit(cache=True, inline="always")
 def greedy_action(num, den, dnum, dden, obs, n_actions):
-    """``argmax_a Q(obs, a)`` with ``Q = (num + dnum) / (den + dden)`` (0 if never updated), lowest on ties."""
+    """``argmax_a Q(obs, a)`` with ``Q = (num + dnum) / (den + dden)``, lowest action on ties.
+
+    Actions never updated in ``obs`` are never preferred to one that was (as if their ``Q`` were ``-inf``); if none
+    was, the choice is action 0. A zero initial ``Q`` would instead stall off-policy control whenever rewards are
+    negative: the greedy target would keep choosing an untried action and cut every trace short.
+    """
     best = 0
     best_q = -np.inf
     for a in range(n_actions):
         d = den[obs, a] + dden[obs, a]
-        q = (num[obs, a] + dnum[obs, a]) / d if d > 0.0 else 0.0
-        if q > best_q:
-            best_q = q
-            best = a
+        if d > 0.0:
+            q = (num[obs, a] + dnum[obs, a]) / d
+            if q > best_q:
+                best_q = q
+                best = a
     return best
 
 
@@ -208,7 +215,7 @@ class _Sums:
 
     def q(self) -> np.ndarray:
         with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(self.den > 0, self.num / self.den, 0.0)
+            return np.where(self.den > 0, self.num / self.den, np.nan)
 
 
 BlockRunner = Callable[[_Sums, Stream, int, int], tuple]
@@ -274,8 +281,8 @@ def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSc
             progress(sum(counts))
     q = sums.q()
     updated = sums.visits.sum(axis=1) > 0
-    policy = deterministic_policy(env.state_space, np.argmax(q, axis=1), env.n_actions, f"{method} greedy",
-                                  defined=updated)
+    policy = deterministic_policy(env.state_space, np.argmax(np.nan_to_num(q, nan=-np.inf), axis=1), env.n_actions,
+                                  f"{method} greedy", defined=updated)
     settings = {"epsilon": schedule.epsilon, "schedule": schedule.kind, "schedule_scale": schedule.scale,
                 "epsilon_floor": schedule.floor, "max_steps": max_steps, "n_streams": n_streams,
                 "round_size": round_size, "backend": resolve_backend(env, backend)}

@@ -18,9 +18,8 @@ def _greedy(num, den, dnum, dden, obs, n_actions):
     best, best_q = 0, -np.inf
     for a in range(n_actions):
         d = den[obs, a] + dden[obs, a]
-        q = (num[obs, a] + dnum[obs, a]) / d if d > 0.0 else 0.0
-        if q > best_q:
-            best, best_q = a, q
+        if d > 0.0 and (num[obs, a] + dnum[obs, a]) / d > best_q:
+            best, best_q = a, (num[obs, a] + dnum[obs, a]) / d
     return best
 
 

@@ -317,3 +317,29 @@ def _with_seconds(result: PredictionResult, seconds: float) -> PredictionResult:
     from dataclasses import replace
 
     return replace(result, seconds=seconds)
+
+
+def accumulate_batch_twin(key: np.ndarray, reward: np.ndarray, offsets: np.ndarray, n_keys: int, gamma: float,
+                          first_visit: bool, alpha: float) -> tuple[np.ndarray, np.ndarray]:
+    """Plain-Python twin of :func:`accumulate_batch_kernel` (used by the tests)."""
+    acc = np.zeros((n_keys, N_ACCUMULATORS))
+    v = np.zeros(n_keys)
+    for i in range(len(offsets) - 1):
+        rows = range(offsets[i], offsets[i + 1])
+        first_row = {}
+        for k in rows:
+            first_row.setdefault(int(key[k]), k)
+        s_e, n_e, g = {}, {}, 0.0
+        for k in reversed(rows):
+            g = reward[k] + gamma * g
+            x = int(key[k])
+            if first_visit and first_row[x] != k:
+                continue
+            s_e[x] = s_e.get(x, 0.0) + g
+            n_e[x] = n_e.get(x, 0.0) + 1.0
+            acc[x, GG] += g * g
+            if alpha > 0.0:
+                v[x] += alpha * (g - v[x])
+        for x in first_row:
+            acc[x] += [1.0, s_e[x], n_e[x], s_e[x] ** 2, n_e[x] ** 2, s_e[x] * n_e[x], 0.0]
+    return acc, v

@@ -1,0 +1,45 @@
+"""Small models shared by the tests, built inline so each test states its own ground truth."""
+
+import numpy as np
+import pytest
+
+from mcrl._spaces import StateSpace
+from mcrl.envs._base import Environment
+from mcrl.envs._tabular import TabularMDP
+
+
+def tabular_env(outcomes, initial_probs, env_id="test-mdp", max_steps=10_000) -> Environment:
+    model = TabularMDP.from_outcomes(outcomes, np.asarray(initial_probs, float))
+    return Environment(env_id, {}, StateSpace.discrete(model.n_states), model.n_actions, max_steps=max_steps,
+                       kernel_params=model.kernel_params(), model=model)
+
+
+@pytest.fixture
+def infinite_variance_env() -> Environment:
+    """Sutton & Barto Example 5.5: left (0) returns with p 0.9 (reward 0) or ends with +1; right (1) ends, 0."""
+    return tabular_env([[[(0.9, 0, 0.0, False), (0.1, 0, 1.0, True)], [(1.0, 0, 0.0, True)]]], [1.0])
+
+
+@pytest.fixture
+def random_walk_env() -> Environment:
+    """Example 6.2's five-state walk, one action: true values 1/6 .. 5/6."""
+    outcomes = []
+    for s in range(5):
+        left = (0.5, max(s - 1, 0), 0.0, s == 0)
+        right = (0.5, min(s + 1, 4), 1.0 if s == 4 else 0.0, s == 4)
+        outcomes.append([[left, right]])
+    return tabular_env(outcomes, [0, 0, 1, 0, 0])
+
+
+@pytest.fixture
+def corridor_env() -> Environment:
+    """A deterministic corridor of 4 states, actions left (0) / right (1), -1 per step, exit on the right of 3.
+
+    Moving left in state 0 stays in 0. Optimal: always right; v*(s) = -(4 - s); the start is state 0.
+    """
+    outcomes = []
+    for s in range(4):
+        left = [(1.0, max(s - 1, 0), -1.0, False)]
+        right = [(1.0, s + 1 if s < 3 else 3, -1.0, s == 3)]
+        outcomes.append([left, right])
+    return tabular_env(outcomes, [1, 0, 0, 0], max_steps=200)

@@ -1,0 +1,94 @@
+import numpy as np
+import pytest
+
+from mcrl._control import _Sums, control_block_kernel, mc_exploring_starts, mc_off_policy, mc_on_policy
+from mcrl._control_twin import tabular_block_runner_twin
+from mcrl._errors import McrlInputError
+from mcrl._rng import spawn_streams
+from mcrl._schedules import EpsilonSchedule
+
+OPTIMAL_CORRIDOR_V = np.array([-4.0, -3.0, -2.0, -1.0])
+
+
+@pytest.mark.parametrize("algorithm", [0, 1, 2])
+@pytest.mark.parametrize("fixture", ["corridor_env", "infinite_variance_env"])
+def test_kernel_matches_python_twin_bit_for_bit(algorithm, fixture, request):
+    env = request.getfixturevalue(fixture)
+    schedule = EpsilonSchedule("inverse", 0.5, 20.0)
+    sums = _Sums.zeros(env.state_space.n, env.n_actions)
+    sums.num[0, 0], sums.den[0, 0] = -3.0, 2.0  # a non-empty snapshot
+    compiled_stream, twin_stream = spawn_streams(9, 1)[0], spawn_streams(9, 1)[0]
+    compiled = control_block_kernel(env.kernel_params, algorithm, sums.num, sums.den, 300, 7,
+                                    *schedule.as_kernel_args(), 0.95, 60, compiled_stream.env, compiled_stream.policy)
+    twin = tabular_block_runner_twin(env.kernel_params, algorithm, schedule, 0.95, 60)(sums, twin_stream, 300, 7)
+    for a, b in zip(compiled, twin, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_exploring_starts_solves_the_corridor(corridor_env):
+    result = mc_exploring_starts(corridor_env, 4000, seed=1, round_size=100)
+    assert result.policy.greedy_actions().tolist() == [1, 1, 1, 1]
+    # Q averages returns of every policy on the way; the last step's return is always exactly -1.
+    assert result.q[3, 1] == -1.0
+
+
+def test_on_policy_glie_finds_the_optimal_policy(corridor_env):
+    schedule = EpsilonSchedule("inverse", 1.0, 50.0)
+    result = mc_on_policy(corridor_env, 5000, schedule=schedule, seed=2, round_size=100)
+    assert result.policy.greedy_actions().tolist() == [1, 1, 1, 1]
+    assert result.curve_return[-1] > result.curve_return[0]
+
+
+def test_off_policy_weighted_is_recovers_optimal_q(corridor_env):
+    result = mc_off_policy(corridor_env, 5000, schedule=EpsilonSchedule("constant", 0.3), seed=3, round_size=100)
+    assert result.policy.greedy_actions().tolist() == [1, 1, 1, 1]
+    # Returns counted while the greedy target was still wrong keep Q above |v*| near the start; the last two
+    # states are reached only through optimal tails once the target is right there.
+    assert result.q[3, 1] == -1.0
+    assert abs(result.q[2, 1] - OPTIMAL_CORRIDOR_V[2]) < 0.01
+
+
+def test_off_policy_learns_example_5_5(infinite_variance_env):
+    # Uniform behaviour; the greedy target settles on "left" (value 1). Returns of 0 counted while "right" was
+    # still greedy pull Q(s, left) below 1, and later returns (all 1) push it back up.
+    result = mc_off_policy(infinite_variance_env, 2000, schedule=EpsilonSchedule("constant", 1.0), seed=4,
+                           round_size=100)
+    assert result.policy.greedy_actions()[0] == 0
+    assert 0.9 < result.q[0, 0] <= 1.0 and result.q[0, 1] == 0.0
+
+
+@pytest.mark.parametrize("learner", [mc_exploring_starts, mc_on_policy, mc_off_policy])
+def test_same_q_with_one_or_two_threads(corridor_env, learner):
+    one = learner(corridor_env, 20_000, seed=8, threads=1, n_streams=4, round_size=500)
+    two = learner(corridor_env, 20_000, seed=8, threads=2, n_streams=4, round_size=500)
+    np.testing.assert_array_equal(one.q, two.q)
+    np.testing.assert_array_equal(one.visits, two.visits)
+    np.testing.assert_array_equal(one.curve_return, two.curve_return)
+
+
+def test_one_stream_is_the_textbook_algorithm(corridor_env):
+    # With one stream and one round the run is a single block from an empty table: the twin's result.
+    result = mc_on_policy(corridor_env, 300, seed=5, n_streams=1, round_size=300)
+    twin = tabular_block_runner_twin(corridor_env.kernel_params, 1, EpsilonSchedule(), 1.0, corridor_env.max_steps)(
+        _Sums.zeros(4, 2), spawn_streams(5, 1)[0], 300, 0)
+    with np.errstate(invalid="ignore"):
+        np.testing.assert_array_equal(result.q, np.where(twin[1] > 0, twin[0] / twin[1], np.nan))
+
+
+def test_schedules():
+    assert EpsilonSchedule("inverse", 0.5, 10.0)(10) == pytest.approx(0.25)
+    assert EpsilonSchedule("exponential", 1.0, 1.0, 0.05)(100) == 0.05
+    assert EpsilonSchedule("constant", 0.2)(10**9) == 0.2
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda env: mc_on_policy(env, 0), "episodes"),
+    (lambda env: mc_on_policy(env, 10, gamma=-0.1), "gamma"),
+    (lambda env: mc_on_policy(env, 10, schedule=EpsilonSchedule("constant", 1.5)), "epsilon"),
+    (lambda env: mc_on_policy(env, 10, schedule=EpsilonSchedule("sometimes", 0.1)), "schedule"),
+    (lambda env: mc_off_policy(env, 10, schedule=EpsilonSchedule("constant", 0.0)), "soft"),
+    (lambda env: mc_exploring_starts(env, 10, max_steps=0), "max_steps"),
+])
+def test_bad_options(corridor_env, call, message):
+    with pytest.raises(McrlInputError, match=message):
+        call(corridor_env)
