@@ -1,0 +1,90 @@
+"""mcrl: Monte Carlo reinforcement learning, from the textbook's chapter 5 to off-policy evaluation of logs.
+
+The public API is re-exported here and loaded on first use, so ``import mcrl`` (and the CLI) start quickly.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
+__version__ = "0.1.0"
+
+_EXPORTS = {
+    # environments
+    "make": "mcrl.envs._registry",
+    "list_environments": "mcrl.envs._registry",
+    "Environment": "mcrl.envs._base",
+    "TabularMDP": "mcrl.envs._tabular",
+    "StateSpace": "mcrl._spaces",
+    "blackjack_threshold_policy": "mcrl.envs._blackjack",
+    # episodes and logs
+    "EpisodeBatch": "mcrl._episodes",
+    "concatenate": "mcrl._episodes",
+    "simulate": "mcrl._simulate",
+    "read_episodes": "mcrl._logs",
+    "write_episodes": "mcrl._logs",
+    "discounted_returns": "mcrl._returns",
+    "first_visit_mask": "mcrl._returns",
+    # policies
+    "TabularPolicy": "mcrl._policies",
+    "uniform_policy": "mcrl._policies",
+    "deterministic_policy": "mcrl._policies",
+    "greedy_policy": "mcrl._policies",
+    "epsilon_greedy_policy": "mcrl._policies",
+    "load_policy": "mcrl._policy_files",
+    "save_policy": "mcrl._policy_files",
+    "policy_from_spec": "mcrl._policy_files",
+    # prediction and control
+    "predict": "mcrl._prediction",
+    "predict_policy": "mcrl._prediction",
+    "PredictionResult": "mcrl._prediction",
+    "mc_exploring_starts": "mcrl._control",
+    "mc_on_policy": "mcrl._control",
+    "mc_off_policy": "mcrl._control",
+    "ControlResult": "mcrl._control",
+    "EpsilonSchedule": "mcrl._schedules",
+    # exact answers
+    "evaluate_policy": "mcrl._exact",
+    "solve_optimal": "mcrl._exact",
+    "ExactSolution": "mcrl._exact",
+    # randomness and errors
+    "spawn_streams": "mcrl._rng",
+    "McrlInputError": "mcrl._errors",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'mcrl' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__
+
+
+if TYPE_CHECKING:  # pragma: no cover
+    from mcrl._control import ControlResult, mc_exploring_starts, mc_off_policy, mc_on_policy  # noqa: F401
+    from mcrl._episodes import EpisodeBatch, concatenate  # noqa: F401
+    from mcrl._errors import McrlInputError  # noqa: F401
+    from mcrl._exact import ExactSolution, evaluate_policy, solve_optimal  # noqa: F401
+    from mcrl._logs import read_episodes, write_episodes  # noqa: F401
+    from mcrl._policies import (  # noqa: F401
+        TabularPolicy, deterministic_policy, epsilon_greedy_policy, greedy_policy, uniform_policy,
+    )
+    from mcrl._policy_files import load_policy, policy_from_spec, save_policy  # noqa: F401
+    from mcrl._prediction import PredictionResult, predict, predict_policy  # noqa: F401
+    from mcrl._returns import discounted_returns, first_visit_mask  # noqa: F401
+    from mcrl._rng import spawn_streams  # noqa: F401
+    from mcrl._schedules import EpsilonSchedule  # noqa: F401
+    from mcrl._simulate import simulate  # noqa: F401
+    from mcrl._spaces import StateSpace  # noqa: F401
+    from mcrl.envs._base import Environment  # noqa: F401
+    from mcrl.envs._blackjack import blackjack_threshold_policy  # noqa: F401
+    from mcrl.envs._registry import list_environments, make  # noqa: F401
+    from mcrl.envs._tabular import TabularMDP  # noqa: F401

@@ -110,6 +110,43 @@ def _grow(array, capacity):
     return out
 
 
+@nb.njit(cache=True, inline="always")
+def play_segment(params, algorithm, s, length, capacity, eps, num, den, dnum, dden, obs_t, a_t, r_t, b_t, env_gen,
+                 policy_gen):
+    """Play on from state ``s`` at step ``length`` until the episode ends or the buffers (``capacity``) are full.
+
+    Records ``S_t, A_t, R_{t+1}`` and the behaviour probability ``b(A_t | S_t)`` (1 for exploring starts, whose
+    first action is uniform and whose later actions are greedy). Returns ``(s, length, done)``.
+    """
+    n_actions = num.shape[1]
+    done = False
+    while length < capacity:
+        obs = env_observe(params, s)
+        if algorithm == 0:
+            if length == 0:
+                a = min(int(policy_gen.random() * n_actions), n_actions - 1)
+            else:
+                a = greedy_action(num, den, dnum, dden, obs, n_actions)
+            b = 1.0
+        else:
+            greedy = greedy_action(num, den, dnum, dden, obs, n_actions)
+            u = policy_gen.random()
+            if u < eps:
+                a = min(int(u / eps * n_actions), n_actions - 1)
+            else:
+                a = greedy
+            b = eps / n_actions + (1.0 - eps if a == greedy else 0.0)
+        s, r, done = env_step(params, s, a, env_gen)
+        obs_t[length] = obs
+        a_t[length] = a
+        r_t[length] = r
+        b_t[length] = b
+        length += 1
+        if done:
+            break
+    return s, length, done
+
+
 @nb.njit(cache=True, nogil=True)
 def control_block_kernel(params, algorithm, num, den, n_episodes, first_episode, schedule_kind, epsilon, scale,
                          floor, gamma, max_steps, env_gen, policy_gen):
@@ -138,39 +175,17 @@ def control_block_kernel(params, algorithm, num, den, n_episodes, first_episode,
             s = env_exploring_start(params, env_gen)
         else:
             s = env_reset(params, env_gen)
-        length = 0
-        done = False
-        while length < max_steps:
-            if length == capacity:
-                capacity = min(2 * capacity, max_steps)
-                obs_t = _grow(obs_t, capacity)
-                a_t = _grow(a_t, capacity)
-                r_t = _grow(r_t, capacity)
-                b_t = _grow(b_t, capacity)
-                first_t = _grow(first_t, capacity)
-            obs = env_observe(params, s)
-            if algorithm == 0:
-                if length == 0:
-                    a = min(int(policy_gen.random() * n_actions), n_actions - 1)
-                else:
-                    a = greedy_action(num, den, dnum, dden, obs, n_actions)
-                b = 1.0
-            else:
-                greedy = greedy_action(num, den, dnum, dden, obs, n_actions)
-                u = policy_gen.random()
-                if u < eps:
-                    a = min(int(u / eps * n_actions), n_actions - 1)
-                else:
-                    a = greedy
-                b = eps / n_actions + (1.0 - eps if a == greedy else 0.0)
-            s, r, done = env_step(params, s, a, env_gen)
-            obs_t[length] = obs
-            a_t[length] = a
-            r_t[length] = r
-            b_t[length] = b
-            length += 1
-            if done:
-                break
+        s, length, done = play_segment(params, algorithm, s, 0, capacity, eps, num, den, dnum, dden, obs_t, a_t, r_t,
+                                       b_t, env_gen, policy_gen)
+        while not done and length < max_steps:  # a long episode: grow the buffers and play on
+            capacity = min(2 * capacity, max_steps)
+            obs_t = _grow(obs_t, capacity)
+            a_t = _grow(a_t, capacity)
+            r_t = _grow(r_t, capacity)
+            b_t = _grow(b_t, capacity)
+            first_t = _grow(first_t, capacity)
+            s, length, done = play_segment(params, algorithm, s, length, capacity, eps, num, den, dnum, dden, obs_t,
+                                           a_t, r_t, b_t, env_gen, policy_gen)
         n_truncated += not done
         n_steps += length
         g = 0.0

@@ -146,6 +146,27 @@ def accumulate_batch_kernel(key, reward, offsets, n_keys, gamma, first_visit, al
     return acc, v
 
 
+@nb.njit(cache=True, inline="always")
+def play_segment(params, s, length, capacity, cum_policy, deterministic_action, q_actions, key, reward, env_gen,
+                 policy_gen):
+    """Play on from state ``s`` at step ``length`` until the episode ends or the buffers (``capacity``) are full.
+
+    Writes each step's key and reward; returns ``(s, length, done)``. Growing the buffers outside this loop keeps
+    array reassignments (and their reference counting) out of the per-step path.
+    """
+    done = False
+    while length < capacity:
+        obs = env_observe(params, s)
+        a = sample_action(cum_policy, deterministic_action, obs, policy_gen)
+        s, r, done = env_step(params, s, a, env_gen)
+        key[length] = obs if q_actions == 0 else obs * q_actions + a
+        reward[length] = r
+        length += 1
+        if done:
+            break
+    return s, length, done
+
+
 @nb.njit(cache=True, nogil=True)
 def predict_env_kernel(params, cum_policy, deterministic_action, n_episodes, max_steps, gamma, first_visit,
                        q_actions, env_gen, policy_gen):
@@ -172,22 +193,15 @@ def predict_env_kernel(params, cum_policy, deterministic_action, n_episodes, max
     n_truncated = 0
     for i in range(n_episodes):
         s = env_reset(params, env_gen)
-        length = 0
-        done = False
-        while length < max_steps:
-            if length == capacity:
-                capacity = min(2 * capacity, max_steps)
-                key = _grow(key, capacity)
-                reward = _grow(reward, capacity)
-                first_flag = np.empty(capacity, np.bool_)
-            obs = env_observe(params, s)
-            a = sample_action(cum_policy, deterministic_action, obs, policy_gen)
-            s, r, done = env_step(params, s, a, env_gen)
-            key[length] = obs if q_actions == 0 else obs * q_actions + a
-            reward[length] = r
-            length += 1
-            if done:
-                break
+        s, length, done = play_segment(params, s, 0, capacity, cum_policy, deterministic_action, q_actions, key,
+                                       reward, env_gen, policy_gen)
+        while not done and length < max_steps:  # a long episode: grow the buffers and play on
+            capacity = min(2 * capacity, max_steps)
+            key = _grow(key, capacity)
+            reward = _grow(reward, capacity)
+            first_flag = np.empty(capacity, np.bool_)
+            s, length, done = play_segment(params, s, length, capacity, cum_policy, deterministic_action, q_actions,
+                                           key, reward, env_gen, policy_gen)
         n_truncated += not done
         n_steps += length
         accumulate_episode(key, reward, first_flag, 0, length, gamma, first_visit, i, stamp, s_e, n_e, touched,
