@@ -48,6 +48,7 @@ _EXPORTS = {
     "evaluate_policy": "mcrl._exact",
     "solve_optimal": "mcrl._exact",
     "ExactSolution": "mcrl._exact",
+    "expected_visits": "mcrl._exact",
     # randomness and errors
     "spawn_streams": "mcrl._rng",
     "McrlInputError": "mcrl._errors",
@@ -72,7 +73,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from mcrl._control import ControlResult, mc_exploring_starts, mc_off_policy, mc_on_policy  # noqa: F401
     from mcrl._episodes import EpisodeBatch, concatenate  # noqa: F401
     from mcrl._errors import McrlInputError  # noqa: F401
-    from mcrl._exact import ExactSolution, evaluate_policy, solve_optimal  # noqa: F401
+    from mcrl._exact import ExactSolution, evaluate_policy, expected_visits, solve_optimal  # noqa: F401
     from mcrl._logs import read_episodes, write_episodes  # noqa: F401
     from mcrl._policies import (  # noqa: F401
         TabularPolicy, deterministic_policy, epsilon_greedy_policy, greedy_policy, uniform_policy,
