@@ -26,7 +26,8 @@ def _greedy(num, den, dnum, dden, obs, n_actions):
 def python_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, algorithm: int,
                  schedule: EpsilonSchedule, gamma: float, max_steps: int, reset, exploring_start, step):
     """One stream block of control in Python. ``reset(gen) -> obs``, ``exploring_start(gen) -> obs``,
-    ``step(obs, a, gen) -> (obs', r, terminated)`` where ``gen`` is the block's environment generator."""
+    ``step(obs, a, gen) -> (obs', r, terminated, truncated)`` where ``gen`` is the block's environment generator
+    (``truncated``: the environment's own time limit cut the episode)."""
     num, den = sums.num, sums.den
     n_obs, n_actions = num.shape
     dnum, dden = np.zeros_like(num), np.zeros_like(den)
@@ -35,7 +36,7 @@ def python_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, a
     for i in range(n_episodes):
         eps = schedule(first_episode + i)
         obs = exploring_start(stream.env) if algorithm == 0 else reset(stream.env)
-        episode, done = [], False
+        episode, terminated = [], False
         while len(episode) < max_steps:
             if algorithm == 0:
                 a = (min(int(stream.policy.random() * n_actions), n_actions - 1) if not episode
@@ -46,12 +47,12 @@ def python_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, a
                 u = stream.policy.random()
                 a = min(int(u / eps * n_actions), n_actions - 1) if u < eps else greedy
                 b = eps / n_actions + (1.0 - eps if a == greedy else 0.0)
-            next_obs, r, done = step(obs, a, stream.env)
+            next_obs, r, terminated, truncated = step(obs, a, stream.env)
             episode.append((obs, a, r, b))
             obs = next_obs
-            if done:
+            if terminated or truncated:
                 break
-        n_truncated += not done
+        n_truncated += not terminated
         n_steps += len(episode)
         g, w = 0.0, 1.0
         if algorithm == 2:
@@ -96,7 +97,7 @@ def tabular_callables(params):
     def step(s, a, gen):
         pair = s * params.n_actions + a
         k = pick(params.cumprob, params.offsets[pair], params.offsets[pair + 1], gen.random())
-        return int(params.next_state[k]), float(params.reward[k]), bool(params.terminated[k])
+        return int(params.next_state[k]), float(params.reward[k]), bool(params.terminated[k]), False
 
     return reset, exploring_start, step
 
@@ -147,7 +148,7 @@ def gymnasium_block_runner(env, algorithm: int, schedule: EpsilonSchedule, gamma
 
     def step(s, a, gen):
         obs, r, terminated, truncated, _ = instance(gen)[0].step(a)
-        return space.index(obs), float(r), bool(terminated or truncated)
+        return space.index(obs), float(r), bool(terminated), bool(truncated)
 
     def run(sums, stream, n_episodes, first_episode):
         return python_block(sums, stream, n_episodes, first_episode, algorithm=algorithm, schedule=schedule,

@@ -132,10 +132,17 @@ def check_episode_count(n_episodes: int, name: str = "episodes") -> int:
 
 
 def check_max_steps(max_steps: int | None, env: Environment) -> int:
+    """The step limit to use: ``max_steps`` if given, else the env's.
+
+    A Gymnasium environment's own TimeLimit still cuts its episodes when ``max_steps`` is larger, so the limit is
+    capped at it on every backend and the compiled and Gymnasium backends give the same episodes.
+    """
     if max_steps is None:
         return env.max_steps
     if isinstance(max_steps, bool) or not isinstance(max_steps, int | np.integer) or max_steps <= 0:
         raise McrlInputError(f"max_steps must be a positive integer, got {max_steps!r}")
+    if env.gymnasium_factory is not None:
+        return min(int(max_steps), env.max_steps)
     return int(max_steps)
 
 

@@ -1,0 +1,168 @@
+"""``mcrl.make``: one entry point for mcrl's built-in environments and every finite Gymnasium env.
+
+Ids are resolved in this order:
+
+1. ``Blackjack-v1``: mcrl's compiled Blackjack (:func:`~mcrl.envs.make_blackjack`), which can still run on the
+   real Gymnasium env with ``backend="gymnasium"``;
+2. mcrl's built-ins (``mcrl/RandomWalk-v0`` and its aliases, ``mcrl/InfiniteVariance-v0``,
+   ``mcrl/Racetrack-v0``); the ``mcrl/`` prefix may be left out;
+3. anything else goes to Gymnasium through :func:`~mcrl.envs.make_gymnasium_env`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import inspect
+import json
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+from mcrl._errors import McrlInputError
+from mcrl.envs._base import Environment
+
+MCRL_PREFIX = "mcrl/"
+
+
+class BuiltinEnv(NamedTuple):
+    """A built-in id: the factory (``"module:function"``, imported on first use), options the id fixes, a summary."""
+
+    factory: str
+    fixed: dict[str, Any]
+    summary: str
+
+
+BUILTINS: dict[str, BuiltinEnv] = {
+    "Blackjack-v1": BuiltinEnv(
+        "mcrl.envs._blackjack:make_blackjack", {},
+        "Blackjack as in Sutton & Barto Example 5.1 (compiled; Gymnasium's rules with backend gymnasium)",
+    ),
+    "mcrl/RandomWalk-v0": BuiltinEnv(
+        "mcrl.envs._random_walk:make_random_walk", {},
+        "random walk of Examples 6.2/7.1 (n_states odd >= 3, default 5)",
+    ),
+    "mcrl/RandomWalk5-v0": BuiltinEnv(
+        "mcrl.envs._random_walk:make_random_walk", {"n_states": 5},
+        "5-state random walk, Example 6.2 (exits 0 / +1, values 1/6..5/6)",
+    ),
+    "mcrl/RandomWalk19-v0": BuiltinEnv(
+        "mcrl.envs._random_walk:make_random_walk", {"n_states": 19},
+        "19-state random walk, Example 7.1 (exits -1 / +1, values -0.9..0.9)",
+    ),
+    "mcrl/InfiniteVariance-v0": BuiltinEnv(
+        "mcrl.envs._infinite_variance:make_infinite_variance", {},
+        "one-state MDP of Example 5.5 (ordinary importance sampling has infinite variance)",
+    ),
+    "mcrl/Racetrack-v0": BuiltinEnv(
+        "mcrl.envs._racetrack:make_racetrack", {},
+        "racetrack of Exercise 5.12",
+    ),
+}
+
+
+def builtin_ids() -> list[str]:
+    """Every id mcrl builds itself (Gymnasium ids are found by Gymnasium)."""
+    return list(BUILTINS)
+
+
+def make(env_id: str, *, backend: str = "auto", **options) -> Environment:
+    """The environment ``env_id`` made with ``options``.
+
+    Args:
+        env_id: a built-in id (see :func:`list_environments`) or any Gymnasium id whose observations are
+            ``Discrete`` or a ``Tuple`` of ``Discrete`` and whose actions are ``Discrete``.
+        backend: ``"auto"``, ``"compiled"`` or ``"gymnasium"``; checked here so that asking for a backend the
+            env lacks fails at once. The Environment keeps both when it has both; ``simulate`` picks one.
+        options: keyword options of the built-in factory, or ``gymnasium.make`` kwargs (e.g.
+            ``is_slippery=False``, ``max_episode_steps=50``).
+
+    Raises:
+        McrlInputError: unknown id, unknown or bad option, unsupported spaces, or a backend the env lacks.
+    """
+    from mcrl._simulate import resolve_backend
+
+    if not isinstance(env_id, str) or not env_id:
+        raise McrlInputError(f"environment id must be a non-empty string, got {env_id!r}")
+    canonical = canonical_id(env_id)
+    if canonical in BUILTINS:
+        env = make_builtin(canonical, options)
+    else:
+        from mcrl.envs._gymnasium import make_gymnasium_env
+
+        env = make_gymnasium_env(env_id, **options)
+    resolve_backend(env, backend)
+    return env
+
+
+def canonical_id(env_id: str) -> str:
+    """``env_id`` with the ``mcrl/`` prefix added when it names a built-in without it."""
+    if env_id not in BUILTINS and MCRL_PREFIX + env_id in BUILTINS:
+        return MCRL_PREFIX + env_id
+    return env_id
+
+
+def make_builtin(env_id: str, options: dict[str, Any]) -> Environment:
+    """Call the factory of built-in ``env_id`` after checking ``options`` against its parameters."""
+    entry = BUILTINS[env_id]
+    factory = load_factory(entry.factory)
+    valid = [name for name in inspect.signature(factory).parameters if name not in entry.fixed]
+    for key in options:
+        if key not in valid:
+            listing = ", ".join(valid) if valid else "none"
+            raise McrlInputError(f"{env_id}: unknown option {key!r}; valid options: {listing}")
+    env = factory(**entry.fixed, **options)
+    return env if env.id == env_id else dataclasses.replace(env, id=env_id)
+
+
+def load_factory(path: str) -> Callable[..., Environment]:
+    """The function named by ``"module:function"`` (built-ins are imported only when made)."""
+    module_name, function_name = path.split(":")
+    return getattr(importlib.import_module(module_name), function_name)
+
+
+def parse_env_options(items: Sequence[str]) -> dict[str, Any]:
+    """``{"KEY": value}`` from the CLI's repeated ``--env-option KEY=VALUE``.
+
+    A value is read as a JSON literal when it is one (``true``, ``0.2``, ``[1, 0, 0]``, ``"4x4"``, ``null``),
+    also accepting Python's ``True``/``False``/``None``; anything else is kept as the string it is
+    (``map_name=8x8``).
+
+    Raises:
+        McrlInputError: an item without ``=``, an empty or non-identifier key, or a key given twice.
+    """
+    options: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep:
+            raise McrlInputError(f"env option {item!r} must be KEY=VALUE")
+        if not key.isidentifier():
+            raise McrlInputError(f"env option {item!r}: {key!r} is not a valid option name")
+        if key in options:
+            raise McrlInputError(f"env option {key!r} is given twice")
+        options[key] = option_value(text.strip())
+    return options
+
+
+PYTHON_LITERALS = {"True": True, "False": False, "None": None}
+
+
+def option_value(text: str) -> Any:
+    """The JSON (or Python ``True``/``False``/``None``) literal ``text`` denotes, else ``text`` itself."""
+    if text in PYTHON_LITERALS:
+        return PYTHON_LITERALS[text]
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def list_environments() -> list[tuple[str, str]]:
+    """``(id, summary)`` of every built-in, then the Gymnasium families the generic path handles (help text)."""
+    entries = [(env_id, entry.summary) for env_id, entry in BUILTINS.items()]
+    entries.append((
+        "FrozenLake-v1, FrozenLake8x8-v1, CliffWalking-v1, Taxi-v4, ...",
+        "any Gymnasium id with Discrete or Tuple-of-Discrete observations and Discrete actions "
+        "(compiled from the P table when the env has one)",
+    ))
+    return entries

@@ -1,0 +1,538 @@
+"""Episode logs on disk: the documented one-row-per-step Parquet format, exact round trips, every check."""
+
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from mcrl._episodes import EpisodeBatch
+from mcrl._errors import McrlInputError
+from mcrl._logs import (
+    EpisodeCarry,
+    StepChunk,
+    check_episode_order,
+    episode_table,
+    open_log,
+    read_episodes,
+    write_episodes,
+)
+from mcrl._rng import spawn_generators
+from mcrl._spaces import StateSpace
+
+BLACKJACK = StateSpace.tuple_of([32, 11, 2], ["player_sum", "dealer_card", "usable_ace"])
+COLUMNS = ["episode_id", "t", "player_sum", "dealer_card", "usable_ace", "action", "reward", "terminated",
+           "truncated", "behavior_prob", "behavior_logp"]
+ARRAYS = ("offsets", "state", "action", "reward", "terminated", "truncated", "behavior_logp", "episode_id")
+
+
+def tiny_batch() -> EpisodeBatch:
+    """Three Blackjack episodes (ids 3, 7, 9) of lengths 2, 1, 3; the last one is cut off (truncated)."""
+    obs = [(13, 2, 1), (20, 2, 1), (12, 10, 0), (4, 1, 0), (14, 1, 0), (21, 1, 1)]
+    state = [BLACKJACK.index(o) for o in obs]
+    return EpisodeBatch(
+        offsets=[0, 2, 3, 6], state=state, action=[1, 0, 0, 1, 1, 0],
+        reward=[0.0, -1.0, 1.0, 0.0, 0.0, 0.5],
+        terminated=[False, True, True, False, False, False],
+        truncated=[False, False, False, False, False, True],
+        behavior_logp=np.log([0.5, 0.25, 1.0, 0.3, 0.7, 0.1]), state_space=BLACKJACK, n_actions=2,
+        episode_id=[3, 7, 9],
+    )
+
+
+def random_batch(gen: np.random.Generator, state_space: StateSpace, n_actions: int, lengths,
+                 unknown_fraction: float = 0.0) -> EpisodeBatch:
+    """Episodes of random states, actions, rewards and log-probabilities; each ends terminated or cut off."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    n = int(lengths.sum())
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    last = offsets[1:] - 1
+    cut = gen.random(len(lengths)) < 0.3
+    terminated = np.zeros(n, bool)
+    truncated = np.zeros(n, bool)
+    terminated[last[~cut]] = True
+    truncated[last[cut]] = True
+    logp = np.log(gen.uniform(1e-3, 1.0, n))
+    logp[gen.random(n) < unknown_fraction] = np.nan
+    ids = np.cumsum(gen.integers(1, 5, len(lengths))) - 1
+    return EpisodeBatch(offsets, gen.integers(0, state_space.n, n), gen.integers(0, n_actions, n),
+                        gen.normal(0, 10, n), terminated, truncated, logp, state_space, n_actions, ids)
+
+
+def assert_identical(a: EpisodeBatch, b: EpisodeBatch) -> None:
+    """Every array equal bit for bit (NaN and -0.0 included), and the same spaces."""
+    assert a.state_space == b.state_space and a.n_actions == b.n_actions
+    for name in ARRAYS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        assert x.tobytes() == y.tobytes(), name
+
+
+def write_table(table: pa.Table, path: Path) -> Path:
+    pq.write_table(table, path)
+    return path
+
+
+def with_column(table: pa.Table, name: str, values, type_=None) -> pa.Table:
+    return table.set_column(table.schema.get_field_index(name), name, pa.array(values, type=type_))
+
+
+def error_of(path, **kwargs) -> str:
+    with pytest.raises(McrlInputError) as caught:
+        read_episodes(path, **kwargs)
+    message = str(caught.value)
+    assert "\n" not in message
+    return message
+
+
+# ------------------------------------------------------------------------------------------------ the format
+
+
+def test_written_file_has_the_documented_columns_types_and_metadata(tmp_path):
+    path = write_episodes(tiny_batch(), tmp_path / "log.parquet", env_id="Blackjack-v1",
+                          env_options={"natural": False, "sab": True})
+    table = pq.read_table(path)
+    assert table.column_names == COLUMNS
+    types = {name: str(table.schema.field(name).type) for name in COLUMNS}
+    assert types == {**{name: "int64" for name in COLUMNS[:6]}, "reward": "double", "terminated": "bool",
+                     "truncated": "bool", "behavior_prob": "double", "behavior_logp": "double"}
+    columns = table.to_pydict()
+    assert columns["episode_id"] == [3, 3, 7, 9, 9, 9]
+    assert columns["t"] == [0, 1, 0, 0, 1, 2]
+    assert columns["player_sum"] == [13, 20, 12, 4, 14, 21]
+    assert columns["dealer_card"] == [2, 2, 10, 1, 1, 1]
+    assert columns["usable_ace"] == [1, 1, 0, 0, 0, 1]
+    assert columns["terminated"] == [False, True, True, False, False, False]
+    assert columns["truncated"] == [False, False, False, False, False, True]
+    np.testing.assert_allclose(columns["behavior_prob"], [0.5, 0.25, 1.0, 0.3, 0.7, 0.1], rtol=1e-15)
+    metadata = json.loads(table.schema.metadata[b"mcrl"])
+    assert metadata == {
+        "format": "mcrl.episodes/1",
+        "state_space": {"sizes": [32, 11, 2], "starts": [0, 0, 0],
+                        "names": ["player_sum", "dealer_card", "usable_ace"], "is_tuple": True},
+        "n_actions": 2, "env_id": "Blackjack-v1", "env_options": {"natural": False, "sab": True},
+    }
+
+
+def test_the_documented_example_table_reads_as_documented(tmp_path):
+    half = float(np.log(0.5))
+    example = pa.table({
+        "episode_id": [0, 0, 1, 2, 2, 2], "t": [0, 1, 0, 0, 1, 2],
+        "player_sum": [13, 20, 12, 4, 14, 21], "dealer_card": [2, 2, 10, 1, 1, 1],
+        "usable_ace": [1, 1, 0, 0, 0, 0], "action": [1, 0, 0, 1, 1, 1],
+        "reward": [0.0, -1.0, 1.0, 0.0, 0.0, 0.0], "terminated": [False, True, True, False, False, False],
+        "truncated": [False, False, False, False, False, True],
+        "behavior_prob": [0.5] * 6, "behavior_logp": [half] * 6,
+    })
+    path = write_table(example, tmp_path / "example.parquet")
+    batch = read_episodes(path, state_space=BLACKJACK, n_actions=2)
+    assert batch.offsets.tolist() == [0, 2, 3, 6] and batch.episode_id.tolist() == [0, 1, 2]
+    assert batch.state.tolist() == [13 * 22 + 2 * 2 + 1, 20 * 22 + 2 * 2 + 1, 12 * 22 + 10 * 2,
+                                    4 * 22 + 1 * 2, 14 * 22 + 1 * 2, 21 * 22 + 1 * 2]
+    assert batch.n_truncated == 1 and batch.behavior_logp.tolist() == [half] * 6
+
+
+def test_round_trip_is_bit_identical_and_keeps_ids_and_env(tmp_path):
+    batch = tiny_batch()
+    path = write_episodes(batch, tmp_path / "log.parquet", env_id="Blackjack-v1", env_options={"sab": True})
+    assert_identical(read_episodes(path), batch)
+    log = open_log(path)
+    assert (log.env_id, log.env_options, log.n_actions, log.state_space) == ("Blackjack-v1", {"sab": True}, 2,
+                                                                               BLACKJACK)
+    assert read_episodes(path).n_truncated == 1
+
+
+def test_round_trip_of_a_discrete_space_with_a_start_and_unknown_probabilities(tmp_path):
+    space = StateSpace.discrete(5, start=-2)
+    gen = spawn_generators(11, 1)[0]
+    batch = random_batch(gen, space, 3, [1, 4, 2, 7, 1], unknown_fraction=0.4)
+    assert np.isnan(batch.behavior_logp).any()
+    path = write_episodes(batch, tmp_path / "walk.parquet")
+    table = pq.read_table(path)
+    assert table.column("state").to_pylist() == [int(v) for v in space.components(batch.state)[0]]
+    assert min(table.column("state").to_pylist()) >= -2
+    unknown = np.isnan(batch.behavior_logp)
+    assert np.array_equal(table.column("behavior_logp").is_null().to_numpy(zero_copy_only=False), unknown)
+    assert np.array_equal(table.column("behavior_prob").is_null().to_numpy(zero_copy_only=False), unknown)
+    assert_identical(read_episodes(path), batch)
+
+
+def test_episodes_straddling_row_groups_and_chunks_read_back_the_same(tmp_path):
+    gen = spawn_generators(5, 1)[0]
+    batch = random_batch(gen, BLACKJACK, 2, gen.integers(1, 9, 40))
+    path = write_episodes(batch, tmp_path / "log.parquet", row_group_size=7)
+    assert pq.ParquetFile(path).metadata.num_row_groups == -(-batch.n_steps // 7)
+    for chunk_rows in (1, 3, 7, 1000):
+        assert_identical(read_episodes(path, chunk_rows=chunk_rows), batch)
+    chunks = list(open_log(path).chunks(chunk_rows=5))
+    assert [len(c) for c in chunks[:-1]] == [5] * (len(chunks) - 1)
+    assert [c.first_row for c in chunks] == list(range(0, batch.n_steps, 5))
+    assert np.concatenate([c.state for c in chunks]).tobytes() == batch.state.tobytes()
+
+
+def test_a_folder_is_the_concatenation_of_its_parquet_files_in_name_order(tmp_path):
+    gen = spawn_generators(8, 1)[0]
+    whole = random_batch(gen, BLACKJACK, 2, gen.integers(1, 6, 12))
+    parts = [whole.select(np.arange(0, 5)), whole.select(np.arange(5, 6)), whole.select(np.arange(6, 12))]
+    names = ["part-00.parquet", "part-01.parquet", "part-02.parquet"]
+    for k in (2, 0, 1):
+        write_episodes(parts[k], tmp_path / names[k])
+    (tmp_path / "README.txt").write_text("not a log")
+    assert_identical(read_episodes(tmp_path), whole)
+    assert [f.name for f in open_log(tmp_path).files] == names
+
+
+def test_an_episode_may_continue_into_the_next_file_of_a_folder(tmp_path):
+    batch = tiny_batch()
+    table = episode_table(batch)
+    write_table(table.slice(0, 4), tmp_path / "a.parquet")  # episode 9 starts in a.parquet ...
+    write_table(table.slice(4), tmp_path / "b.parquet")  # ... and ends in b.parquet
+    assert_identical(read_episodes(tmp_path), batch)
+    write_table(table.slice(0, 4), tmp_path / "c.parquet")
+    message = error_of(tmp_path)
+    assert "c.parquet" in message and "episode 3 comes after episode 9" in message
+
+
+def test_files_of_a_folder_must_share_their_metadata(tmp_path):
+    batch = tiny_batch()
+    write_episodes(batch.select([0]), tmp_path / "a.parquet", env_id="Blackjack-v1")
+    write_episodes(batch.select([1]), tmp_path / "b.parquet", env_id="FrozenLake-v1")
+    message = error_of(tmp_path)
+    assert "b.parquet" in message and "env_id" in message and "FrozenLake-v1" in message
+
+
+def test_reader_prefers_logp_uses_prob_alone_and_checks_that_they_agree(tmp_path):
+    table = episode_table(tiny_batch())
+    logp = np.log([0.5, 0.25, 1.0, 0.3, 0.7, 0.1])
+    near = with_column(table, "behavior_prob", np.exp(logp) - 4e-7)
+    read = read_episodes(write_table(near, tmp_path / "near.parquet"))
+    assert read.behavior_logp.tobytes() == logp.tobytes()
+    prob_only = table.drop_columns(["behavior_logp"])
+    read = read_episodes(write_table(prob_only, tmp_path / "prob.parquet"))
+    assert read.behavior_logp.tobytes() == np.log(np.exp(logp)).tobytes()
+    far = with_column(table, "behavior_prob", [0.5, 0.25, 1.0, 0.3, 0.6, 0.1])
+    message = error_of(write_table(far, tmp_path / "far.parquet"))
+    assert "column 'behavior_prob', episode 9, row 4" in message and "disagrees" in message
+    logp_only = table.drop_columns(["behavior_prob"])
+    assert read_episodes(write_table(logp_only, tmp_path / "logp.parquet")).behavior_logp.tobytes() == \
+        logp.tobytes()
+
+
+def test_a_log_without_metadata_uses_the_callers_spaces_or_infers_them(tmp_path):
+    table = episode_table(tiny_batch()).replace_schema_metadata(None)
+    path = write_table(table, tmp_path / "plain.parquet")
+    assert_identical(read_episodes(path, state_space=BLACKJACK, n_actions=2), tiny_batch())
+    inferred = read_episodes(path)
+    # Largest values in tiny_batch: player_sum 21, dealer_card 10, usable_ace 1, action 1.
+    assert inferred.state_space == StateSpace.tuple_of([22, 11, 2], BLACKJACK.names)
+    assert inferred.n_actions == 2
+    assert [inferred.state_space.observation(s) for s in inferred.state] == \
+        [BLACKJACK.observation(s) for s in tiny_batch().state]
+    single = pa.table({
+        "episode_id": [0, 0, 1], "t": [0, 1, 0], "cell": pa.array([3, 5, 0], pa.int32()), "action": [2, 0, 1],
+        "reward": [1, 2, 3], "terminated": [False, True, True], "truncated": [False, False, False],
+        "behavior_prob": [0.5, 0.5, 0.25],
+    })
+    read = read_episodes(write_table(single, tmp_path / "single.parquet"))
+    assert read.state_space == StateSpace.discrete(6, name="cell") and read.n_actions == 3
+    assert read.state.tolist() == [3, 5, 0] and read.reward.tolist() == [1.0, 2.0, 3.0]
+    np.testing.assert_array_equal(read.behavior_logp, np.log([0.5, 0.5, 0.25]))
+
+
+def test_callers_spaces_must_match_the_metadata(tmp_path):
+    path = write_episodes(tiny_batch(), tmp_path / "log.parquet")
+    other = StateSpace.tuple_of([32, 11, 2], ["player_sum", "dealer_card", "usable_ace"], starts=[0, 1, 0])
+    assert "state space" in error_of(path, state_space=other)
+    assert "number of actions 2 differs from the expected 3" in error_of(path, n_actions=3)
+    assert_identical(read_episodes(path, state_space=BLACKJACK, n_actions=2), tiny_batch())
+
+
+def test_check_episode_order_carries_an_episode_across_chunks():
+    def chunk(first_row, ids, ts, ended):
+        n = len(ids)
+        zeros = np.zeros(n, np.int64)
+        return StepChunk(Path("log.parquet"), first_row, np.array(ids), np.array(ts), zeros, zeros,
+                         np.zeros(n), np.array(ended), np.zeros(n, bool), np.zeros(n))
+
+    carry = check_episode_order(chunk(0, [4, 4, 6], [0, 1, 0], [False, True, False]), EpisodeCarry())
+    assert carry == EpisodeCarry(last_id=6, last_t=0, last_ended=False, last_row=2)
+    assert check_episode_order(chunk(3, [6, 8], [1, 0], [True, True]), carry) == EpisodeCarry(8, 0, True, 4)
+    with pytest.raises(McrlInputError, match=r"column 't', episode 6, row 3: duplicate t=0"):
+        check_episode_order(chunk(3, [6], [0], [True]), carry)
+    unended = r"episode 7, row 3: episode 7 starts here, but the last step \(t=0\) of episode 6 has neither"
+    with pytest.raises(McrlInputError, match=unended):
+        check_episode_order(chunk(3, [7], [0], [True]), carry)
+
+
+# ----------------------------------------------------------------------------------------------- write errors
+
+
+def test_writing_rejects_what_cannot_be_read_back(tmp_path):
+    batch = tiny_batch()
+    with pytest.raises(McrlInputError, match="episode 3 follows episode 9"):
+        write_episodes(batch.select([2, 0]), tmp_path / "x.parquet")
+    empty = EpisodeBatch([0], [], [], [], [], [], [], BLACKJACK, 2)
+    with pytest.raises(McrlInputError, match="empty"):
+        write_episodes(empty, tmp_path / "x.parquet")
+    with pytest.raises(McrlInputError, match="env_options must be JSON"):
+        write_episodes(batch, tmp_path / "x.parquet", env_options={"f": object()})
+    with pytest.raises(McrlInputError, match="row_group_size"):
+        write_episodes(batch, tmp_path / "x.parquet", row_group_size=0)
+    clash = StateSpace.discrete(BLACKJACK.n, name="reward")
+    with pytest.raises(McrlInputError, match="'reward' has the name of another log column"):
+        write_episodes(EpisodeBatch(batch.offsets, batch.state, batch.action, batch.reward, batch.terminated,
+                                    batch.truncated, batch.behavior_logp, clash, 2), tmp_path / "x.parquet")
+    with pytest.raises(McrlInputError, match="cannot write"):
+        write_episodes(batch, tmp_path / "missing-folder" / "x.parquet")
+
+
+# ------------------------------------------------------------------------------------------------ read errors
+
+
+@pytest.fixture
+def table() -> pa.Table:
+    return episode_table(tiny_batch())
+
+
+@pytest.mark.parametrize("column", ["episode_id", "t", "player_sum", "usable_ace", "action", "reward",
+                                    "terminated", "truncated"])
+def test_missing_column(tmp_path, table, column):
+    message = error_of(write_table(table.drop_columns([column]), tmp_path / "log.parquet"))
+    assert f"missing column {column!r}" in message and "log.parquet" in message
+
+
+def test_missing_both_behavior_columns(tmp_path, table):
+    path = write_table(table.drop_columns(["behavior_prob", "behavior_logp"]), tmp_path / "log.parquet")
+    assert "missing column 'behavior_logp' (or 'behavior_prob')" in error_of(path)
+
+
+@pytest.mark.parametrize("column, values, type_, expected", [
+    ("t", [0.0, 1.0, 0.0, 0.0, 1.0, 2.0], pa.float64(), "integer"),
+    ("reward", ["0", "-1", "1", "0", "0", "0.5"], pa.string(), "floating-point or integer"),
+    ("terminated", [0, 1, 1, 0, 0, 0], pa.int8(), "bool"),
+    ("player_sum", [13.0, 20.0, 12.0, 4.0, 14.0, 21.0], pa.float32(), "integer or bool"),
+    ("behavior_prob", [1, 1, 1, 1, 1, 1], pa.int64(), "floating-point"),
+])
+def test_wrong_column_type(tmp_path, table, column, values, type_, expected):
+    path = write_table(with_column(table, column, values, type_), tmp_path / "log.parquet")
+    assert f"column {column!r} has type {type_}, expected {expected}" in error_of(path)
+
+
+@pytest.mark.parametrize("column, row, value, problem", [
+    ("behavior_prob", 1, 0.0, "probability 0.0 is not in (0, 1]"),
+    ("behavior_prob", 4, -0.5, "probability -0.5 is not in (0, 1]"),
+    ("behavior_prob", 4, 1.5, "probability 1.5 is not in (0, 1]"),
+    ("behavior_prob", 5, float("nan"), "probability nan is not in (0, 1]"),
+    ("behavior_logp", 2, 0.25, "log-probability 0.25 is not finite and <= 0"),
+    ("behavior_logp", 0, float("nan"), "log-probability nan is not finite and <= 0"),
+    ("behavior_logp", 3, -float("inf"), "log-probability -inf is not finite and <= 0"),
+    ("reward", 5, float("nan"), "reward nan is not finite"),
+    ("reward", 3, float("inf"), "reward inf is not finite"),
+    ("action", 2, 2, "action 2 is outside [0, 1]"),
+    ("action", 4, -1, "action -1 is outside [0, 1]"),
+    ("player_sum", 3, 32, "value 32 is outside [0, 31]"),
+    ("usable_ace", 0, -1, "value -1 is outside [0, 1]"),
+])
+def test_bad_value_names_column_episode_and_row(tmp_path, table, column, row, value, problem):
+    values = table.column(column).to_pylist()
+    values[row] = value
+    corrupted = with_column(table, column, values, table.schema.field(column).type)
+    path = write_table(corrupted, tmp_path / "log.parquet")
+    episode = [3, 3, 7, 9, 9, 9][row]
+    assert error_of(path) == f"{path}: column {column!r}, episode {episode}, row {row}: {problem}"
+
+
+def test_null_values(tmp_path, table):
+    rewards = table.column("reward").to_pylist()
+    rewards[2] = None
+    path = write_table(with_column(table, "reward", rewards, pa.float64()), tmp_path / "log.parquet")
+    assert error_of(path).endswith("column 'reward', episode 7, row 2: value is missing (null)")
+    ids = table.column("episode_id").to_pylist()
+    ids[1] = None
+    path = write_table(with_column(table, "episode_id", ids, pa.int64()), tmp_path / "ids.parquet")
+    assert error_of(path).endswith("column 'episode_id', row 1: value is missing (null)")
+
+
+@pytest.mark.parametrize("ts, problem", [
+    ([1, 2, 0, 0, 1, 2], "column 't', episode 3, row 0: the episode starts at t=1, expected t=0"),
+    ([0, 1, 0, 0, 2, 3], "column 't', episode 9, row 4: t=2 follows t=0, expected t=1"),
+    ([0, 1, 0, 0, 0, 1], "column 't', episode 9, row 4: duplicate t=0"),
+    ([0, 1, 0, 0, 1, 1], "column 't', episode 9, row 5: duplicate t=1"),
+    ([0, 1, 0, 0, 2, 1], "column 't', episode 9, row 4: t=2 follows t=0, expected t=1"),
+])
+def test_bad_time_steps(tmp_path, table, ts, problem):
+    path = write_table(with_column(table, "t", ts, pa.int64()), tmp_path / "log.parquet")
+    assert error_of(path) == f"{path}: {problem}"
+
+
+def test_rows_of_an_episode_must_be_contiguous(tmp_path, table):
+    again = with_column(table, "episode_id", [3, 3, 7, 3, 3, 3], pa.int64())  # episode 3, 7, then 3 again
+    message = error_of(write_table(again, tmp_path / "again.parquet"))
+    assert message.endswith("column 'episode_id', episode 3, row 3: episode 3 comes after episode 7; the "
+                            "rows of each episode must be contiguous and episode ids must increase down the "
+                            "log")
+    interleaved = table.take([0, 2, 1, 3, 4, 5])  # episode 7's row sits inside episode 3
+    message = error_of(write_table(interleaved, tmp_path / "interleaved.parquet"))
+    assert "episode 7, row 1: episode 7 starts here, but the last step (t=0) of episode 3" in message
+    ids = with_column(table, "episode_id", [3, 3, 2, 9, 9, 9], pa.int64())
+    assert "column 'episode_id', episode 2, row 2: episode 2 comes after episode 3" in \
+        error_of(write_table(ids, tmp_path / "ids.parquet"))
+
+
+def test_episode_end_flags(tmp_path, table):
+    unended = with_column(table, "terminated", [False, False, True, False, False, False], pa.bool_())
+    message = error_of(write_table(unended, tmp_path / "a.parquet"))
+    assert "columns 'terminated'/'truncated', episode 7, row 2" in message
+    assert "the last step (t=1) of episode 3 has neither flag set" in message
+    early = with_column(table, "truncated", [True, False, False, False, False, True], pa.bool_())
+    message = error_of(write_table(early, tmp_path / "b.parquet"))
+    assert "columns 'terminated'/'truncated', episode 3, row 1: the episode goes on at t=1 after a step " \
+        "with a flag set" in message
+    last = with_column(table, "truncated", [False] * 6, pa.bool_())
+    message = error_of(write_table(last, tmp_path / "c.parquet"))
+    assert message.endswith("columns 'terminated'/'truncated', episode 9, row 5: the log ends, but the "
+                            "episode's last step (t=2) has neither flag set")
+
+
+def test_empty_corrupt_and_missing_files(tmp_path, table):
+    empty = write_table(table.slice(0, 0), tmp_path / "empty.parquet")
+    assert error_of(empty) == f"{empty}: the episode log is empty (no rows)"
+    text = tmp_path / "text.parquet"
+    text.write_text("episode_id,t\n0,0\n")
+    assert error_of(text).startswith(f"{text}: not a readable Parquet file (")
+    good = write_table(table, tmp_path / "good.parquet").read_bytes()
+    cut = tmp_path / "cut.parquet"
+    cut.write_bytes(good[: len(good) // 2])
+    assert error_of(cut).startswith(f"{cut}: not a readable Parquet file (")
+    assert "no such file or folder" in error_of(tmp_path / "nowhere.parquet")
+    (tmp_path / "folder").mkdir()
+    assert "holds no .parquet files" in error_of(tmp_path / "folder")
+
+
+def test_damaged_data_pages_give_one_line(tmp_path, table):
+    good = write_table(table, tmp_path / "good.parquet").read_bytes()
+    damaged = bytearray(good)
+    for k in range(8, len(good) // 3):
+        damaged[k] ^= 0x5A  # scramble the first column chunks but keep the footer
+    path = tmp_path / "damaged.parquet"
+    path.write_bytes(bytes(damaged))
+    message = error_of(path)
+    assert message.startswith(f"{path}: ")
+
+
+def test_bad_metadata(tmp_path, table):
+    def with_metadata(value: bytes, name: str) -> Path:
+        return write_table(table.replace_schema_metadata({b"mcrl": value}), tmp_path / name)
+
+    assert "not valid JSON" in error_of(with_metadata(b"{nope", "a.parquet"))
+    future = json.dumps({"format": "mcrl.episodes/9"}).encode()
+    assert "unsupported episode log format 'mcrl.episodes/9'" in error_of(with_metadata(future, "b.parquet"))
+    document = json.loads(table.schema.metadata[b"mcrl"])
+    document["state_space"]["sizes"] = [32, "eleven", 2]
+    malformed = with_metadata(json.dumps(document).encode(), "c.parquet")
+    assert "malformed 'mcrl' schema metadata" in error_of(malformed)
+
+
+# --------------------------------------------------------------------------------------- property-based tests
+
+SPACES = st.one_of(
+    st.builds(StateSpace.discrete, st.integers(1, 9), st.integers(-3, 3)),
+    st.builds(lambda sizes, starts: StateSpace.tuple_of(sizes, [f"c{k}" for k in range(len(sizes))],
+                                                       starts[: len(sizes)]),
+              st.lists(st.integers(1, 5), min_size=1, max_size=3), st.lists(st.integers(-2, 2), min_size=3,
+                                                                             max_size=3)),
+)
+SLOW = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@st.composite
+def batches(draw) -> EpisodeBatch:
+    seed = draw(st.integers(0, 2**32 - 1))
+    space = draw(SPACES)
+    lengths = draw(st.lists(st.integers(1, 6), min_size=1, max_size=8))
+    unknown = draw(st.sampled_from([0.0, 0.3, 1.0]))
+    return random_batch(spawn_generators(seed, 1)[0], space, draw(st.integers(1, 4)), lengths, unknown)
+
+
+@SLOW
+@given(batch=batches(), row_group_size=st.integers(1, 20), chunk_rows=st.integers(1, 20))
+def test_random_batches_round_trip_bit_identically(batch, row_group_size, chunk_rows):
+    with tempfile.TemporaryDirectory() as folder:
+        path = write_episodes(batch, Path(folder) / "log.parquet", row_group_size=row_group_size)
+        assert_identical(read_episodes(path, chunk_rows=chunk_rows), batch)
+
+
+def read_corrupted(table: pa.Table, chunk_rows: int = 4) -> str:
+    """The one-line message McrlInputError gives for ``table`` (no other exception type may escape)."""
+    with tempfile.TemporaryDirectory() as folder:
+        path = write_table(table, Path(folder) / "log.parquet")
+        with pytest.raises(McrlInputError) as caught:
+            read_episodes(path, chunk_rows=chunk_rows)
+    assert "\n" not in str(caught.value)
+    return str(caught.value)
+
+
+def _rows_with_a_predecessor(batch: EpisodeBatch) -> np.ndarray:
+    return np.flatnonzero(batch.t > 0)
+
+
+@SLOW
+@given(batch=batches(), data=st.data())
+def test_dropping_a_required_column_always_fails(batch, data):
+    table = episode_table(batch)
+    column = data.draw(st.sampled_from(["episode_id", "t", *batch.state_space.names, "action", "reward",
+                                        "terminated", "truncated"]))
+    assert f"missing column {column!r}" in read_corrupted(table.drop_columns([column]))
+
+
+@SLOW
+@given(batch=batches(), data=st.data())
+def test_a_bad_behavior_value_always_fails(batch, data):
+    table = episode_table(batch)
+    row = data.draw(st.integers(0, batch.n_steps - 1))
+    column, value = data.draw(st.sampled_from([
+        ("behavior_prob", 0.0), ("behavior_prob", float("nan")), ("behavior_prob", 1.25),
+        ("behavior_logp", float("nan")), ("behavior_logp", 1e-9),
+    ]))
+    values = table.column(column).to_pylist()  # keeps the nulls of unknown probabilities
+    values[row] = value
+    message = read_corrupted(with_column(table, column, values, pa.float64()))
+    assert f"column {column!r}, episode {batch.episode_id[batch.step_episode[row]]}, row {row}:" in message
+
+
+@SLOW
+@given(batch=batches(), data=st.data())
+def test_a_repeated_or_shifted_time_step_always_fails(batch, data):
+    table = episode_table(batch)
+    t = batch.t.copy()
+    row = data.draw(st.integers(0, batch.n_steps - 1))
+    rows_after_first = _rows_with_a_predecessor(batch)
+    if rows_after_first.size and data.draw(st.booleans()):
+        row = data.draw(st.sampled_from(rows_after_first.tolist()))
+        t[row] = t[row - 1]  # duplicate the previous step's t
+    else:
+        t[row] += data.draw(st.sampled_from([-1, 1, 5]))
+    message = read_corrupted(with_column(table, "t", t, pa.int64()))
+    assert "column 't'" in message
+
+
+@SLOW
+@given(batch=batches(), data=st.data())
+def test_shuffled_rows_fail_unless_the_order_is_unchanged(batch, data):
+    table = episode_table(batch)
+    order = np.array(data.draw(st.permutations(range(batch.n_steps))), dtype=np.int64)
+    shuffled = table.take(order)
+    if np.array_equal(order, np.arange(batch.n_steps)):
+        assert_identical(read_episodes_from(shuffled), batch)
+    else:
+        read_corrupted(shuffled, chunk_rows=data.draw(st.integers(1, 10)))
+
+
+def read_episodes_from(table: pa.Table) -> EpisodeBatch:
+    with tempfile.TemporaryDirectory() as folder:
+        return read_episodes(write_table(table, Path(folder) / "log.parquet"))
