@@ -1,5 +1,7 @@
 """The generic Gymnasium path: spaces, P-table compilation, rollouts, episode source, errors."""
 
+import dataclasses
+
 import gymnasium
 import numpy as np
 import pytest
@@ -233,7 +235,8 @@ def test_frozen_lake_compiled_matches_gymnasium_with_truncations(frozen_lake_goo
 def test_the_comparison_detects_a_missing_time_limit(frozen_lake_good):
     """Power check: the same comparison fails against a compiled run without FrozenLake's 100-step limit."""
     env, good, real = frozen_lake_good
-    unlimited = simulate(env, good, 2500, seed=101, backend="compiled", max_steps=10_000)
+    without_limit = dataclasses.replace(env, max_steps=10_000, gymnasium_factory=None)
+    unlimited = simulate(without_limit, good, 2500, seed=101, backend="compiled")
     with pytest.raises(AssertionError):
         assert_compiled_matches(unlimited, real, "unlimited")
     assert abs(z_score(episode_returns(unlimited), episode_returns(real))) > K_SE
@@ -377,3 +380,11 @@ def test_a_non_positive_max_episode_steps_removes_the_time_limit_as_in_gymnasium
 def test_generic_env_without_a_table_refuses_the_compiled_backend():
     assert "has no compiled simulator" in one_line_error(make, "Taxi-v4", backend="compiled",
                                                          fickle_passenger=True)
+
+
+def test_max_steps_above_the_time_limit_is_capped_on_both_backends():
+    env = make("FrozenLake-v1")
+    policy = uniform_policy(env.state_space, env.n_actions)
+    for backend in ("compiled", "gymnasium"):
+        batch = simulate(env, policy, 200, seed=1, backend=backend, max_steps=10_000)
+        assert batch.lengths.max() <= env.max_steps == 100
