@@ -123,3 +123,14 @@ def test_bad_episode_counts(random_walk_env):
     for n in (0, -3, 2.5, True):
         with pytest.raises(McrlInputError, match="episodes"):
             predict_policy(random_walk_env, policy, n)
+
+
+def test_a_policy_that_does_not_cover_a_visited_state_is_refused(random_walk_env):
+    from mcrl._policies import TabularPolicy
+
+    defined = np.array([True, True, True, False, True])
+    policy = TabularPolicy(np.ones((5, 1)), defined, random_walk_env.state_space, "partial")
+    with pytest.raises(McrlInputError, match="does not define state 3"):
+        predict_policy(random_walk_env, policy, 100, seed=0)
+    with pytest.raises(McrlInputError, match="does not define state 3"):
+        simulate(random_walk_env, policy, 100, seed=0)

@@ -320,6 +320,9 @@ def predict_policy(env: Environment, policy: TabularPolicy, n_episodes: int, *, 
     for part in parts[1:]:
         acc += part[0]
     shape = (env.state_space.n,) if target == "v" else (env.state_space.n, env.n_actions)
+    visited = (acc[:, K] > 0).reshape(shape)
+    policy.require_defined(np.flatnonzero(visited if target == "v" else visited.any(axis=1)),
+                           f" (visited while simulating {env.id})")
     return result_from_accumulators(
         acc, None, shape, n_episodes=n_episodes, n_steps=sum(p[1] for p in parts),
         n_truncated=sum(p[2] for p in parts), method=method, target=target, gamma=float(gamma), step_size=None,

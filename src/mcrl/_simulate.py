@@ -193,7 +193,9 @@ def simulate(
                                       stream.env, stream.policy)
             return EpisodeBatch(*columns, state_space=env.state_space, n_actions=env.n_actions)
 
-        return concatenate(run_blocks(block, list(zip(streams, counts, strict=True)), threads))
+        batch = concatenate(run_blocks(block, list(zip(streams, counts, strict=True)), threads))
+        policy.require_defined(batch.state, f" (visited while simulating {env.id})")
+        return batch
     from mcrl.envs._gymnasium import rollout_gymnasium
 
     return concatenate([

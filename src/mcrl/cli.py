@@ -1,0 +1,568 @@
+"""The ``mcrl`` command line: Monte Carlo control, prediction, exact answers, simulation and a textbook demo.
+
+Each command makes its environment with :func:`mcrl.envs._registry.make` and calls the library; what is
+printed is built in :mod:`mcrl._cli_output`. ``--json`` prints exactly one JSON document on stdout; progress,
+warnings and errors go to stderr. Bad input (:class:`~mcrl.McrlInputError`, or a usage error) prints one line
+``error: ...`` on stderr and exits with status 2. Heavy modules (numba kernels, scipy, pyarrow, matplotlib,
+gymnasium) are imported inside the commands, so ``mcrl --help`` starts fast. See docs/cli.md.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+import warnings
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+
+from mcrl import _cli_output as out
+from mcrl._errors import McrlInputError
+
+INPUT_ERROR_STATUS = 2
+INTERRUPTED_STATUS = 130
+DEFAULT_EPSILON = 0.1
+DEMO_CONTROL_EPISODES = 1_000_000
+DEMO_PREDICTION_EPISODES = 500_000
+DEMO_POLICY = "stick20"
+
+app = typer.Typer(
+    name="mcrl",
+    help="Tabular Monte Carlo reinforcement learning (Sutton & Barto, chapter 5).",
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+stderr = Console(stderr=True)
+
+
+class ControlMethod(StrEnum):
+    es = "es"
+    on_policy = "on-policy"
+    off_policy = "off-policy"
+
+
+class PredictionMethod(StrEnum):
+    first_visit = "first-visit"
+    every_visit = "every-visit"
+
+
+class Schedule(StrEnum):
+    constant = "constant"
+    inverse = "inverse"
+    exponential = "exponential"
+
+
+class Backend(StrEnum):
+    auto = "auto"
+    compiled = "compiled"
+    gymnasium = "gymnasium"
+
+
+class Target(StrEnum):
+    v = "v"
+    q = "q"
+
+
+# Options shared by several commands.
+EnvArgument = Annotated[str, typer.Argument(metavar="ENV", help="Environment id (see `mcrl envs`).")]
+EnvOptions = Annotated[list[str] | None, typer.Option(
+    "--env-option", metavar="KEY=VALUE",
+    help="Environment option (repeatable); VALUE is read as JSON when it is JSON, else as a string.")]
+BackendOption = Annotated[Backend, typer.Option(
+    help="Simulator: the compiled kernel, the real Gymnasium env, or auto (compiled when there is one).")]
+MaxSteps = Annotated[int | None, typer.Option(
+    min=1, help="Cut episodes after this many steps (flagged truncated, counted in n_truncated).")]
+Streams = Annotated[int | None, typer.Option(
+    min=1, help="Independent random streams (blocks of episodes); results depend on it. Default 8.")]
+Seed = Annotated[int, typer.Option(min=0, help="Seed of every random stream.")]
+Gamma = Annotated[float, typer.Option(min=0.0, max=1.0, help="Discount factor in [0, 1].")]
+JsonFlag = Annotated[bool, typer.Option(
+    "--json", help="Print one JSON document on stdout instead of tables.")]
+PlotDir = Annotated[Path | None, typer.Option(metavar="DIR", help="Write PNG figures into this folder.")]
+PolicyOption = Annotated[str, typer.Option(
+    "--policy", metavar="P",
+    help="A built-in policy (uniform, random, stick12..stick21) or a .json/.parquet policy file.")]
+
+
+# ------------------------------------------------------------------------------------------------- helpers
+
+
+def make_env(env_id: str, env_option: list[str] | None, backend: Backend = Backend.auto):
+    from mcrl.envs._registry import make, parse_env_options
+
+    return make(env_id, backend=backend.value, **parse_env_options(env_option or []))
+
+
+def streams_argument(streams: int | None) -> dict[str, int]:
+    return {} if streams is None else {"n_streams": streams}
+
+
+def say(console: Console, text: str) -> None:
+    """Print a line of plain text (no markup, no highlighting, no wrapping)."""
+    console.print(text, markup=False, highlight=False, soft_wrap=True)
+
+
+class CliWarning(UserWarning):
+    """A note for the user; :func:`main` prints it as a ``warning:`` line on stderr when the command ends."""
+
+
+def warn(message: str) -> None:
+    warnings.warn(message, CliWarning, stacklevel=2)
+
+
+def emit_json(document: dict[str, Any]) -> None:
+    sys.stdout.write(out.json_text(document) + "\n")
+    sys.stdout.flush()
+
+
+@contextmanager
+def episode_progress(description: str, total: int) -> Iterator[Callable[[int], None] | None]:
+    """A rich progress bar on stderr (only on a terminal); yields the callback taking episodes just done."""
+    if not stderr.is_terminal:
+        yield None
+        return
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=stderr, transient=True) as progress:
+        task = progress.add_task(description, total=total)
+        yield lambda n: progress.advance(task, n)
+
+
+@contextmanager
+def spinner(description: str) -> Iterator[None]:
+    """A spinner on stderr (only on a terminal) for work without a progress callback."""
+    if not stderr.is_terminal:
+        yield
+        return
+    with stderr.status(description):
+        yield
+
+
+def exact_or_warning(compute: Callable[[], Any], what: str):
+    """``compute()``, or None with a warning when the exact model cannot answer (e.g. an improper policy)."""
+    try:
+        return compute()
+    except McrlInputError as error:
+        warn(f"no exact {what}: {error}")
+        return None
+
+
+def require_visited_defined(policy, visits) -> None:
+    """McrlInputError naming a state the episodes visited but the policy does not define."""
+    policy.require_defined(out.updated_states(visits), " (the simulated episodes visited it)")
+
+
+def epsilon_schedule(method: ControlMethod, schedule: Schedule, epsilon: float | None, scale: float,
+                     floor: float | None):
+    """The exploration schedule of ``method``; McrlInputError if epsilon options are given to ``es``."""
+    from mcrl._schedules import EpsilonSchedule
+
+    if method is ControlMethod.es:
+        if epsilon is not None or floor is not None or schedule is not Schedule.constant:
+            raise McrlInputError("--epsilon, --schedule and --epsilon-floor apply to on-policy and "
+                                 "off-policy, not es (exploring starts acts greedily)")
+        return None
+    return EpsilonSchedule(schedule.value, DEFAULT_EPSILON if epsilon is None else epsilon, scale,
+                           0.0 if floor is None else floor)
+
+
+def run_control(env, method: ControlMethod, episodes: int, *, seed: int, gamma: float, schedule, max_steps,
+                backend: Backend, streams: int | None, progress_label: str):
+    from mcrl._control import mc_exploring_starts, mc_off_policy, mc_on_policy
+
+    options = dict(seed=seed, gamma=gamma, max_steps=max_steps, backend=backend.value,
+                   **streams_argument(streams))
+    with episode_progress(progress_label, episodes) as progress:
+        if method is ControlMethod.es:
+            return mc_exploring_starts(env, episodes, progress=progress, **options)
+        learner = mc_on_policy if method is ControlMethod.on_policy else mc_off_policy
+        return learner(env, episodes, schedule=schedule, progress=progress, **options)
+
+
+def control_exact(env, result, gamma: float, enabled: bool):
+    """``(optimal solution, exact summary)`` of a control run, or ``(None, None)`` without a usable model."""
+    if not enabled or env.model is None:
+        return None, None
+    from mcrl._exact import evaluate_policy, solve_optimal
+
+    with spinner("solving the exact model"):
+        optimal = exact_or_warning(lambda: solve_optimal(env.model, gamma), "optimal policy")
+        if optimal is None:
+            return None, None
+        try:
+            learned = evaluate_policy(env.model, result.policy.probs, gamma)
+        except McrlInputError:
+            learned = None  # a greedy policy may loop forever with gamma = 1: it has no value
+    return optimal, out.control_exact_summary(env, result, optimal, learned)
+
+
+def write_figures(kind: str, env, result, directory: Path, exact) -> list[Path]:
+    from mcrl import _plots
+
+    directory.mkdir(parents=True, exist_ok=True)
+    writer = _plots.write_control_figures if kind == "control" else _plots.write_prediction_figures
+    return [Path(p) for p in writer(env, result, directory, exact=exact)]
+
+
+def print_figures(console: Console, paths: list[Path]) -> None:
+    for path in paths:
+        say(console, f"wrote {path}")
+
+
+def print_rows(console: Console, table_and_left_out: tuple[Any, int]) -> None:
+    table, left_out = table_and_left_out
+    console.print(table)
+    if left_out:
+        say(console, f"... {left_out} more rows; use --json for all of them")
+
+
+def rate_text(n_episodes: int, seconds: float) -> str:
+    rate = f"{n_episodes / seconds:,.0f}" if seconds > 0 else "inf"
+    return f"{n_episodes:,} episodes in {seconds:.2f} s ({rate} episodes/s)"
+
+
+def print_control(console: Console, env, result, optimal, exact: dict[str, Any] | None) -> None:
+    say(console, f"{result.method} on {env.id}: {rate_text(result.n_episodes, result.seconds)}, "
+                 f"{result.n_truncated:,} truncated")
+    if out.is_blackjack(env):
+        defined = result.visits.sum(axis=1) > 0
+        for row in out.blackjack_policy_tables(result.policy.greedy_actions(), defined, optimal):
+            console.print(row)
+        say(console, "S stick, H hit; * not an optimal action; . never updated")
+    else:
+        print_rows(console, out.control_table(env, result, optimal))
+    if exact is not None:
+        say(console, f"agrees with the optimal policy in {exact['states_agreeing']} of "
+                     f"{exact['states_compared']} exploring-start states")
+        learned = exact["learned_start_value"]
+        learned_text = "undefined (it may never end an episode)" if learned is None else f"{learned:+.4f}"
+        exploring = exact["start_distribution"] == "exploring-starts"
+        starts = "the exploring starts" if exploring else "the start states"
+        say(console, f"exact expected return from {starts}: learned policy {learned_text}, "
+                     f"optimal {exact['optimal_start_value']:+.4f}")
+
+
+def print_prediction(console: Console, env, result, exact_values, errors: dict[str, Any] | None) -> None:
+    say(console, f"{result.method} prediction of {result.target} on {env.id}: "
+                 f"{rate_text(result.n_episodes, result.seconds)}, {result.n_truncated:,} truncated")
+    if out.is_blackjack(env) and result.target == "v":
+        for row in out.blackjack_value_tables(result.values, exact_values):
+            console.print(row)
+    else:
+        print_rows(console, out.prediction_table(env, result, exact_values))
+    if errors is not None and errors["max_abs_error"] is not None:
+        within = errors["within_3se_fraction"]
+        within_text = "" if within is None else f", {100 * within:.1f}% within 3 standard errors"
+        say(console, f"vs exact over {errors['states_compared']} entries: max |error| "
+                     f"{errors['max_abs_error']:.4f}, rmse {errors['rmse']:.4f}{within_text}")
+
+
+def prediction_exact(env, policy, result, gamma: float, enabled: bool):
+    """``(exact solution, exact values shaped like the estimate, error summary)``; Nones without a model."""
+    if not enabled or env.model is None:
+        return None, None, None
+    from mcrl._exact import evaluate_policy
+
+    with spinner("evaluating the policy exactly"):
+        solution = exact_or_warning(lambda: evaluate_policy(env.model, policy, gamma), "values of the policy")
+    if solution is None:
+        return None, None, None
+    exact_values = solution.v if result.target == "v" else solution.q
+    return solution, exact_values, out.prediction_errors(result.values, result.standard_error, exact_values)
+
+
+# ------------------------------------------------------------------------------------------------ commands
+
+
+@app.command()
+def control(
+    env_id: EnvArgument,
+    method: Annotated[ControlMethod, typer.Option(
+        help="es: exploring starts (S&B 5.3); on-policy: epsilon-soft (5.4); off-policy: weighted importance "
+             "sampling (5.7).")] = ControlMethod.es,
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes to learn from.")] = 100_000,
+    seed: Seed = 0,
+    gamma: Gamma = 1.0,
+    epsilon: Annotated[float | None, typer.Option(
+        min=0.0, max=1.0, help="Exploration rate epsilon_0 of on-policy and of the off-policy behaviour. "
+                               "Default 0.1.")] = None,
+    schedule: Annotated[Schedule, typer.Option(
+        help="How epsilon_k changes with the episode number k.")] = Schedule.constant,
+    schedule_scale: Annotated[float, typer.Option(help="The schedule's scale in episodes, > 0.")] = 1.0,
+    epsilon_floor: Annotated[float | None, typer.Option(
+        min=0.0, max=1.0, help="Lower bound of the exponential schedule. Default 0.")] = None,
+    env_option: EnvOptions = None,
+    backend: BackendOption = Backend.auto,
+    max_steps: MaxSteps = None,
+    streams: Streams = None,
+    save_policy: Annotated[Path | None, typer.Option(
+        metavar="FILE", help="Save the greedy policy (.json or .parquet).")] = None,
+    plot: PlotDir = None,
+    exact: Annotated[bool, typer.Option(
+        help="Compare with the exact optimal policy when the env has a model.")] = True,
+    json_output: JsonFlag = False,
+) -> None:
+    """Learn a policy by Monte Carlo control and compare it with the exact optimum."""
+    env = make_env(env_id, env_option, backend)
+    schedule_used = epsilon_schedule(method, schedule, epsilon, schedule_scale, epsilon_floor)
+    result = run_control(env, method, episodes, seed=seed, gamma=gamma, schedule=schedule_used,
+                         max_steps=max_steps, backend=backend, streams=streams,
+                         progress_label=f"{method.value} on {env.id}")
+    optimal, summary = control_exact(env, result, gamma, exact)
+    document = out.control_document(env, result, seed, summary)
+    if save_policy is not None:
+        from mcrl._policy_files import save_policy as write_policy
+
+        document["policy_file"] = write_policy(result.policy, save_policy, env_id=env.id)
+    if plot is not None:
+        document["figures"] = write_figures("control", env, result, plot, optimal)
+    if json_output:
+        emit_json(document)
+        return
+    console = Console()
+    print_control(console, env, result, optimal, summary)
+    if save_policy is not None:
+        say(console, f"saved the policy to {document['policy_file']}")
+    print_figures(console, document.get("figures", []))
+
+
+@app.command()
+def predict(
+    env_id: EnvArgument,
+    policy: PolicyOption,
+    method: Annotated[PredictionMethod, typer.Option(help="Average the first or every visit's return.")]
+    = PredictionMethod.first_visit,
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes to simulate.")] = 100_000,
+    seed: Seed = 0,
+    gamma: Gamma = 1.0,
+    target: Annotated[Target, typer.Option(help="Estimate state values v or action values q.")] = Target.v,
+    step_size: Annotated[float | None, typer.Option(
+        help="A constant step size alpha in (0, 1] instead of sample averages.")] = None,
+    env_option: EnvOptions = None,
+    backend: BackendOption = Backend.auto,
+    max_steps: MaxSteps = None,
+    streams: Streams = None,
+    plot: PlotDir = None,
+    exact: Annotated[bool, typer.Option(
+        help="Compare with the policy's exact values when the env has a model.")] = True,
+    json_output: JsonFlag = False,
+) -> None:
+    """Estimate a policy's values by Monte Carlo prediction and compare them with the exact values."""
+    from mcrl._policy_files import policy_from_spec
+    from mcrl._prediction import predict_policy
+
+    env = make_env(env_id, env_option, backend)
+    pi = policy_from_spec(policy, env)
+    with spinner(f"{method.value} prediction on {env.id}"):
+        result = predict_policy(env, pi, episodes, method=method.value, target=target.value, gamma=gamma,
+                                step_size=step_size, seed=seed, max_steps=max_steps, backend=backend.value,
+                                **streams_argument(streams))
+    require_visited_defined(pi, result.visits)
+    solution, exact_values, errors = prediction_exact(env, pi, result, gamma, exact)
+    document = out.prediction_document(env, policy, seed, result, errors)
+    if plot is not None:
+        document["figures"] = write_figures("prediction", env, result, plot, solution)
+    if json_output:
+        emit_json(document)
+        return
+    console = Console()
+    print_prediction(console, env, result, exact_values, errors)
+    print_figures(console, document.get("figures", []))
+
+
+@app.command("exact")
+def exact_command(
+    env_id: EnvArgument,
+    policy: Annotated[str | None, typer.Option(
+        metavar="P", help="Evaluate this policy instead of solving for the optimal one.")] = None,
+    gamma: Gamma = 1.0,
+    env_option: EnvOptions = None,
+    json_output: JsonFlag = False,
+) -> None:
+    """Exact values by dynamic programming: the optimal policy, or the values of --policy."""
+    env = make_env(env_id, env_option)
+    if env.model is None:
+        raise McrlInputError(f"{env.id} has no exact model, so its values cannot be computed exactly")
+    from mcrl._exact import evaluate_policy, solve_optimal
+
+    with spinner("solving the exact model"):
+        if policy is None:
+            solution = solve_optimal(env.model, gamma)
+        else:
+            from mcrl._policy_files import policy_from_spec
+
+            solution = evaluate_policy(env.model, policy_from_spec(policy, env), gamma)
+        states = out.reachable_observations(env.model)
+    document = out.exact_document(env, solution, states, policy)
+    if json_output:
+        emit_json(document)
+        return
+    console = Console()
+    what = "optimal policy" if policy is None else f"policy {policy}"
+    say(console, f"{env.id}, {what}, gamma {gamma:g}: expected return from the start states "
+                 f"{solution.start_value:+.6f}")
+    if out.is_blackjack(env):
+        for row in out.blackjack_exact_tables(solution):
+            console.print(row)
+        for row in out.blackjack_value_tables(solution.v, None):
+            console.print(row)
+    else:
+        print_rows(console, out.exact_table(env, solution, states))
+
+
+@app.command()
+def simulate(
+    env_id: EnvArgument,
+    policy: PolicyOption,
+    out_path: Annotated[Path, typer.Option("--out", metavar="FILE.parquet", help="Episode log to write.")],
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes to simulate.")] = 1000,
+    seed: Seed = 0,
+    env_option: EnvOptions = None,
+    backend: BackendOption = Backend.auto,
+    max_steps: MaxSteps = None,
+    streams: Streams = None,
+    json_output: JsonFlag = False,
+) -> None:
+    """Simulate a policy and write the episodes as a Parquet log (docs/log-format.md)."""
+    from mcrl._logs import write_episodes
+    from mcrl._policy_files import policy_from_spec
+    from mcrl._simulate import simulate as simulate_episodes
+
+    env = make_env(env_id, env_option, backend)
+    pi = policy_from_spec(policy, env)
+    with spinner(f"simulating {policy} on {env.id}"):
+        batch = simulate_episodes(env, pi, episodes, seed=seed, max_steps=max_steps, backend=backend.value,
+                                  **streams_argument(streams))
+    pi.require_defined(batch.state, " (the simulated episodes visited it)")
+    path = write_episodes(batch, out_path, env_id=env.id, env_options=env.options)
+    document = {"episodes": batch.n_episodes, "steps": batch.n_steps, "path": str(path),
+                "n_truncated": batch.n_truncated}
+    if json_output:
+        emit_json(document)
+        return
+    say(Console(), f"wrote {batch.n_episodes:,} episodes ({batch.n_steps:,} steps, {batch.n_truncated:,} "
+                   f"truncated) to {path}")
+
+
+@app.command()
+def demo(
+    out_dir: Annotated[Path, typer.Option("--out", metavar="DIR", help="Folder for the figures.")]
+    = Path("mcrl-output"),
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes of MC exploring starts.")]
+    = DEMO_CONTROL_EPISODES,
+    prediction_episodes: Annotated[int, typer.Option(min=1, help="Episodes of first-visit prediction.")]
+    = DEMO_PREDICTION_EPISODES,
+    seed: Seed = 0,
+    json_output: JsonFlag = False,
+) -> None:
+    """Sutton & Barto ch. 5 on Blackjack-v1: MC ES (Figure 5.2) and first-visit prediction (Figure 5.1)."""
+    from mcrl._policy_files import policy_from_spec
+    from mcrl._prediction import predict_policy
+
+    env = make_env(out.BLACKJACK_ID, [])
+    console = Console(stderr=json_output)
+    result = run_control(env, ControlMethod.es, episodes, seed=seed, gamma=1.0, schedule=None,
+                         max_steps=None, backend=Backend.auto, streams=None,
+                         progress_label="MC exploring starts on Blackjack-v1")
+    optimal, summary = control_exact(env, result, 1.0, True)
+    if not json_output:
+        console.rule("Monte Carlo ES (Sutton & Barto Figure 5.2)")
+        print_control(console, env, result, optimal, summary)
+    pi = policy_from_spec(DEMO_POLICY, env)
+    with spinner(f"first-visit prediction of {DEMO_POLICY}"):
+        prediction = predict_policy(env, pi, prediction_episodes, seed=seed)
+    policy_values, exact_values, errors = prediction_exact(env, pi, prediction, 1.0, True)
+    if not json_output:
+        console.rule(f"first-visit prediction of {DEMO_POLICY} (Sutton & Barto Figure 5.1)")
+        print_prediction(console, env, prediction, exact_values, errors)
+    figures = write_figures("control", env, result, out_dir, optimal)
+    figures += write_figures("prediction", env, prediction, out_dir, policy_values)
+    if json_output:
+        emit_json({
+            "control": out.control_document(env, result, seed, summary),
+            "prediction": out.prediction_document(env, DEMO_POLICY, seed, prediction, errors),
+            "figures": figures,
+        })
+        return
+    print_figures(console, figures)
+
+
+@app.command()
+def envs(json_output: JsonFlag = False) -> None:
+    """List the environments mcrl knows (any finite Gymnasium env works too)."""
+    from mcrl.envs._registry import list_environments
+
+    entries = list_environments()
+    if json_output:
+        emit_json({"environments": [{"id": env_id, "summary": summary} for env_id, summary in entries]})
+        return
+    Console().print(out.environment_table(entries))
+
+
+# --------------------------------------------------------------------------------------------------- entry
+
+
+def one_line(text: str) -> str:
+    """``text`` on one line: its lines joined by spaces, terminal colour codes removed."""
+    plain = re.sub(r"\x1b\[[0-9;]*m", "", str(text))
+    return " ".join(part.strip() for part in plain.splitlines() if part.strip())
+
+
+def fail(message: str) -> None:
+    """Print ``error: <message>`` as one line on stderr and exit with status 2."""
+    sys.stderr.write(f"error: {one_line(message)}\n")
+    sys.stderr.flush()
+    raise SystemExit(INPUT_ERROR_STATUS)
+
+
+def run(argv: list[str] | None) -> int:
+    """Run one command; its exit status, or SystemExit(2) after the ``error:`` line for bad input."""
+    command = typer.main.get_command(app)
+    try:
+        status = command.main(args=argv, prog_name="mcrl", standalone_mode=False)
+    except McrlInputError as error:
+        fail(str(error))
+    except typer.TyperException as error:  # click's usage errors (typer vendors click)
+        if type(error).__name__ == "NoArgsIsHelpError":  # the help was printed already
+            raise SystemExit(INPUT_ERROR_STATUS) from None
+        fail(error.format_message())
+    except typer.Abort:
+        sys.stderr.write("aborted\n")
+        raise SystemExit(INTERRUPTED_STATUS) from None
+    return status if isinstance(status, int) else 0
+
+
+def main(argv: list[str] | None = None) -> None:
+    """The ``mcrl`` program: bad input exits with status 2 and one ``error:`` line; bugs keep their traceback.
+
+    Python warnings raised by the libraries (Gymnasium's deprecation notices, ...) are held back and printed
+    as ``warning:`` lines at the end, except after bad input, whose output is the ``error:`` line alone.
+    """
+    with warnings.catch_warnings(record=True) as caught:
+        try:
+            status = run(argv)
+        except SystemExit as exit_request:
+            if exit_request.code != INPUT_ERROR_STATUS:
+                show_warnings(caught)
+            raise
+        except BaseException:
+            show_warnings(caught)
+            raise
+    show_warnings(caught)
+    raise SystemExit(status)
+
+
+def show_warnings(caught: list[warnings.WarningMessage]) -> None:
+    for message in caught:
+        say(stderr, f"warning: {one_line(str(message.message))}")
+
+
+if __name__ == "__main__":
+    main()

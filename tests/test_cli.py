@@ -1,0 +1,350 @@
+"""The ``mcrl`` command line, run as a subprocess the way users run it.
+
+Ground truths are stated here, not taken from the CLI: Figure 5.2's optimal Blackjack policy, the random
+walks' closed-form values ``v(k) = L + (1 - L)(k + 1)/(n + 1)``, step limits no FrozenLake episode can finish
+within, and the library's exact dynamic programming for the statistical checks (k standard errors, fixed
+seeds).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mcrl import _cli_output as out
+
+TEXTBOOK_STATES = [[p, d, u] for p in range(12, 22) for d in range(1, 11) for u in (0, 1)]
+STICK, HIT = 0, 1
+
+
+def run_cli(*args, module: str = "mcrl.cli") -> subprocess.CompletedProcess:
+    environment = {**os.environ, "COLUMNS": "120"}  # the width rich lays human tables out in
+    return subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True, text=True,
+                          timeout=300, env=environment)
+
+
+def not_json(constant: str):
+    raise AssertionError(f"{constant} is not JSON; NaN and infinities must be written as null")
+
+
+def run_json(*args, module: str = "mcrl.cli") -> dict:
+    proc = run_cli(*args, "--json", module=module)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    return json.loads(proc.stdout, parse_constant=not_json)  # exactly one strict JSON document
+
+
+def textbook_optimal_action(player_sum: int, dealer_card: int, usable_ace: int) -> int:
+    """Sutton & Barto Figure 5.2, pi*: the optimal Blackjack policy for player sums 12..21."""
+    if usable_ace:
+        stick = player_sum >= 19 or (player_sum == 18 and 2 <= dealer_card <= 8)
+    else:
+        stick = player_sum >= 17 or (13 <= player_sum <= 16 and 2 <= dealer_card <= 6) or \
+            (player_sum == 12 and 4 <= dealer_card <= 6)
+    return STICK if stick else HIT
+
+
+def without_timing(document: dict) -> dict:
+    return {k: v for k, v in document.items() if k not in ("seconds", "episodes_per_second", "policy_file")}
+
+
+# ------------------------------------------------------------------------------------------------- control
+
+
+def test_es_on_blackjack_learns_figure_5_2():
+    doc = run_json("control", "Blackjack-v1", "--method", "es", "--episodes", 200_000, "--seed", 1)
+    assert doc["env"] == "Blackjack-v1" and doc["method"] == "es"
+    assert doc["episodes"] == 200_000 and doc["seed"] == 1 and doc["n_truncated"] == 0
+    assert doc["seconds"] > 0 and doc["episodes_per_second"] > 0
+    assert doc["settings"]["gamma"] == 1.0
+    assert doc["settings"]["env_options"] == {"natural": False, "sab": True}
+    # exploring starts begin in the 200 textbook states and hitting never leaves them
+    states = [entry["state"] for entry in doc["policy"]]
+    assert sorted(states) == sorted(TEXTBOOK_STATES)
+    assert [e["state"] for e in doc["q"]] == states == [e["state"] for e in doc["visits"]]
+    for policy, q, visits in zip(doc["policy"], doc["q"], doc["visits"], strict=True):
+        assert policy["action"] == int(np.argmax(q["values"]))
+        assert all(-1.0 <= v <= 1.0 for v in q["values"])
+        assert sum(visits["counts"]) > 0
+    agree_with_book = sum(e["action"] == textbook_optimal_action(*e["state"]) for e in doc["policy"])
+    exact = doc["exact"]
+    assert exact["states_compared"] == 200
+    assert exact["states_agreeing"] >= 180
+    assert agree_with_book <= exact["states_agreeing"]  # the book's pi* is optimal; ties could add more
+    assert exact["start_distribution"] == "exploring-starts"
+    assert exact["learned_start_value"] <= exact["optimal_start_value"] + 1e-12
+
+
+def test_control_agreement_is_counted_against_the_exact_optimal_actions():
+    from mcrl._exact import solve_optimal
+    from mcrl.envs._registry import make
+
+    doc = run_json("control", "Blackjack-v1", "--method", "off-policy", "--epsilon", 0.3,
+                   "--episodes", 30_000, "--seed", 5, "--streams", 2)
+    env = make("Blackjack-v1")
+    optimal = solve_optimal(env.model).optimal_actions
+    textbook = {tuple(s) for s in TEXTBOOK_STATES}
+    agreeing = sum(bool(optimal[env.state_space.from_json(e["state"]), e["action"]]) for e in doc["policy"]
+                   if tuple(e["state"]) in textbook)
+    assert doc["exact"]["states_compared"] == 200
+    assert doc["exact"]["states_agreeing"] == agreeing
+    assert doc["exact"]["start_distribution"] == "environment"
+    assert doc["settings"]["n_streams"] == 2 and doc["settings"]["epsilon"] == 0.3
+
+
+def test_control_is_deterministic_and_saves_its_policy(tmp_path):
+    from mcrl._policy_files import load_policy
+    from mcrl.envs._registry import make
+
+    args = ("control", "Blackjack-v1", "--method", "on-policy", "--episodes", 20_000, "--seed", 3,
+            "--schedule", "inverse", "--schedule-scale", 1000)
+    first = run_json(*args, "--save-policy", tmp_path / "policy.json")
+    second = run_json(*args)
+    assert without_timing(first) == without_timing(second)
+    other_seed = run_json(*args[:-4], "--seed", 4)
+    assert other_seed["q"] != first["q"]
+    env = make("Blackjack-v1")
+    saved = load_policy(first["policy_file"], env.state_space, env.n_actions, env_id="Blackjack-v1")
+    assert int(saved.defined.sum()) == len(first["policy"])
+    for entry in first["policy"]:
+        assert saved.greedy_actions()[env.state_space.from_json(entry["state"])] == entry["action"]
+
+
+def test_control_max_steps_truncates_every_episode_that_cannot_end():
+    # FrozenLake starts in cell 0; the nearest hole (5) is two moves away, so no episode ends in one step.
+    doc = run_json("control", "FrozenLake-v1", "--method", "on-policy", "--episodes", 3000, "--max-steps", 1)
+    assert doc["n_truncated"] == 3000 and doc["n_steps"] == 3000
+    assert doc["settings"]["max_steps"] == 1
+
+
+def test_control_human_output_shows_the_textbook_tables():
+    proc = run_cli("control", "Blackjack-v1", "--episodes", 50_000)
+    assert proc.returncode == 0, proc.stderr
+    text = proc.stdout
+    for policy in ("learned", "optimal"):
+        assert f"{policy}, usable ace" in text and f"{policy}, no usable ace" in text
+    assert "of 200 exploring-start states" in text and "episodes/s" in text
+    # the four tables' rows for a player sum of 21 (two tables share a line when the terminal is wide enough)
+    cells = [token for line in text.splitlines() if line.split()[:1] == ["21"] for token in line.split()]
+    assert cells.count("21") == 4 and sorted(set(cells)) == ["21", "S"] and len(cells) == 44
+
+
+# ---------------------------------------------------------------------------------------------- prediction
+
+
+def test_predict_stick20_matches_the_exact_values():
+    from mcrl._exact import evaluate_policy
+    from mcrl.envs._blackjack import blackjack_threshold_policy
+    from mcrl.envs._registry import make
+
+    doc = run_json("predict", "Blackjack-v1", "--policy", "stick20", "--method", "first-visit",
+                   "--episodes", 100_000, "--seed", 2)
+    assert doc["env"] == "Blackjack-v1" and doc["policy"] == "stick20" and doc["method"] == "first-visit"
+    assert doc["episodes"] == 100_000 and doc["n_truncated"] == 0
+    env = make("Blackjack-v1")
+    v = evaluate_policy(env.model, blackjack_threshold_policy(20)).v
+    errors, ses = [], []
+    for entry in doc["values"]:
+        assert entry["visits"] > 0
+        exact = v[env.state_space.from_json(entry["state"])]
+        errors.append(abs(entry["value"] - exact))
+        if entry["visits"] >= 1000:
+            assert errors[-1] <= 5 * entry["standard_error"], entry
+        ses.append(entry["standard_error"])
+    # dealt hands: sums 4..21 without a usable ace, 12..21 with one, against dealer cards A..10
+    assert len(doc["values"]) == 180 + 100
+    assert doc["exact"]["max_abs_error"] == pytest.approx(max(errors), abs=1e-12)
+    assert doc["exact"]["rmse"] == pytest.approx(float(np.sqrt(np.mean(np.square(errors)))), abs=1e-12)
+    assert doc["exact"]["within_3se_fraction"] >= 0.95
+
+
+def test_predict_random_walk_against_closed_form_values():
+    # Example 6.2: v(k) = (k + 1) / 6 for the five states A..E; every-visit MC of v, then q (one action).
+    doc = run_json("predict", "mcrl/RandomWalk5-v0", "--policy", "uniform", "--method", "every-visit",
+                   "--episodes", 20_000, "--seed", 7)
+    assert [e["state"] for e in doc["values"]] == [0, 1, 2, 3, 4]
+    for entry in doc["values"]:
+        assert abs(entry["value"] - (entry["state"] + 1) / 6) <= 4 * entry["standard_error"]
+    assert doc["exact"]["states_compared"] == 5
+    q_doc = run_json("predict", "mcrl/RandomWalk5-v0", "--policy", "uniform", "--target", "q",
+                     "--episodes", 5000, "--seed", 7)
+    assert [(e["state"], e["action"]) for e in q_doc["values"]] == [(k, 0) for k in range(5)]
+
+
+def test_predict_of_a_policy_that_never_ends_warns_and_skips_the_exact_values(tmp_path):
+    # On the non-slippery lake "always left" stays in cell 0 forever: every episode is cut, every return is 0,
+    # and with gamma = 1 the policy has no exact value.
+    path = tmp_path / "left.json"
+    path.write_text(json.dumps({"format": "mcrl.policy/1", "env": "FrozenLake-v1", "n_actions": 4,
+                                "states": [{"state": s, "action": 0} for s in range(16)]}))
+    proc = run_cli("predict", "FrozenLake-v1", "--env-option", "is_slippery=false", "--policy", path,
+                   "--episodes", 50, "--max-steps", 5, "--json")
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout, parse_constant=not_json)
+    assert doc["n_truncated"] == 50 and doc["n_steps"] == 250
+    assert doc["values"] == [{"state": 0, "value": 0.0, "standard_error": 0.0, "visits": 50}]
+    assert "exact" not in doc
+    assert proc.stderr.startswith("warning: no exact values of the policy:")
+    assert "Traceback" not in proc.stderr
+
+
+def test_predict_max_steps_counts_truncated_episodes():
+    doc = run_json("predict", "FrozenLake-v1", "--policy", "uniform", "--episodes", 500, "--max-steps", 1)
+    assert doc["n_truncated"] == 500 and doc["n_steps"] == 500
+    assert [e["state"] for e in doc["values"]] == [0]
+
+
+# ------------------------------------------------------------------------------------------ exact, simulate
+
+
+def test_exact_blackjack_is_figure_5_2():
+    doc = run_json("exact", "Blackjack-v1")
+    assert doc["env"] == "Blackjack-v1" and doc["gamma"] == 1.0
+    listed = {tuple(e["state"]) for e in doc["values"]}
+    expected = {(p, d, 0) for p in range(4, 22) for d in range(1, 11)} | {(p, d, 1) for p in range(12, 22)
+                                                                         for d in range(1, 11)}
+    assert listed == expected
+    for entry in doc["policy"]:
+        player_sum, dealer_card, usable = entry["state"]
+        if player_sum >= 12:
+            assert entry["action"] == textbook_optimal_action(player_sum, dealer_card, usable), entry
+        else:
+            assert entry["action"] == HIT  # a hand of 11 or less cannot go bust
+        assert entry["action"] in entry["optimal_actions"]
+    assert all(-1.0 <= e["value"] <= 1.0 for e in doc["values"])
+    assert -1.0 < doc["start_value"] < 0.0  # the house keeps its edge against the best policy
+
+
+def test_exact_policy_values_of_the_19_state_walk():
+    # Example 7.1: v(k) = -1 + 2 (k + 1) / 20, so the centre state (the start) is worth 0.
+    doc = run_json("exact", "mcrl/RandomWalk19-v0", "--policy", "uniform")
+    assert [e["state"] for e in doc["values"]] == list(range(19))
+    for entry in doc["values"]:
+        assert entry["value"] == pytest.approx(-1 + 2 * (entry["state"] + 1) / 20, abs=1e-12)
+    assert doc["start_value"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_simulate_writes_the_log_it_reports(tmp_path):
+    from mcrl._logs import read_episodes
+
+    path = tmp_path / "frozen.parquet"
+    doc = run_json("simulate", "FrozenLake-v1", "--policy", "uniform", "--episodes", 400, "--seed", 9,
+                   "--max-steps", 2, "--out", path)
+    batch = read_episodes(path)
+    assert doc == {"episodes": 400, "steps": batch.n_steps, "path": str(path),
+                   "n_truncated": batch.n_truncated}
+    assert batch.n_episodes == 400 and batch.lengths.max() <= 2
+    # an episode either falls into a hole (5) on its second step or is cut off
+    ended = batch.offsets[1:] - 1
+    assert np.array_equal(batch.truncated[ended], ~batch.terminated[ended])
+    assert 0 < doc["n_truncated"] < 400
+
+
+def test_demo_writes_its_figures(tmp_path):
+    doc = run_json("demo", "--episodes", 20_000, "--prediction-episodes", 20_000,
+                   "--out", tmp_path / "figures")
+    assert doc["control"]["exact"]["states_compared"] == 200
+    assert doc["prediction"]["policy"] == "stick20" and doc["prediction"]["exact"]["max_abs_error"] < 1.0
+    assert doc["figures"]
+    for figure in map(Path, doc["figures"]):
+        assert figure.parent == tmp_path / "figures"
+        assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_envs_lists_blackjack_through_python_dash_m_mcrl():
+    doc = run_json("envs", module="mcrl")
+    assert "Blackjack-v1" in [e["id"] for e in doc["environments"]]
+
+
+def test_importing_the_cli_loads_no_heavy_library():
+    heavy = ("numba", "scipy", "matplotlib", "pyarrow", "gymnasium")
+    code = f"import sys, mcrl.cli; print(' '.join(m for m in {heavy!r} if m in sys.modules))"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert proc.stdout.strip() == ""
+
+
+# ------------------------------------------------------------------------------------------------- errors
+
+
+def bad_policy_files(directory: Path) -> dict[str, Path]:
+    header = {"format": "mcrl.policy/1", "env": "Blackjack-v1", "n_actions": 2,
+              "state_names": ["player_sum", "dealer_card", "usable_ace"]}
+    files = {
+        "malformed": "{not json",
+        "probabilities": json.dumps({**header, "states": [{"state": [20, 10, 0], "probs": [0.5, 0.4]}]}),
+        "unknown_state": json.dumps({**header, "states": [{"state": [40, 10, 0], "action": 0}]}),
+    }
+    paths = {"out": directory / "never-written.parquet"}
+    for name, text in files.items():
+        paths[name] = directory / f"{name}.json"
+        paths[name].write_text(text)
+    return paths
+
+
+ERROR_CASES = {
+    "unknown env": ["control", "NoSuchEnv-v0"],
+    "deprecated env version": ["control", "Taxi-v3"],
+    "unsupported space": ["control", "CartPole-v1"],
+    "zero episodes": ["control", "Blackjack-v1", "--episodes", "0"],
+    "negative episodes": ["predict", "Blackjack-v1", "--policy", "stick20", "--episodes", "-5"],
+    "gamma above 1": ["control", "Blackjack-v1", "--gamma", "1.5"],
+    "gamma below 0": ["exact", "Blackjack-v1", "--gamma", "-0.1"],
+    "epsilon above 1": ["control", "Blackjack-v1", "--method", "on-policy", "--epsilon", "1.5"],
+    "epsilon with es": ["control", "Blackjack-v1", "--epsilon", "0.2"],
+    "env option without =": ["control", "Blackjack-v1", "--env-option", "natural"],
+    "unknown env option": ["control", "Blackjack-v1", "--env-option", "colour=red"],
+    "bad env option value": ["exact", "Blackjack-v1", "--env-option", "sab=maybe"],
+    "unknown control method": ["control", "Blackjack-v1", "--method", "sarsa"],
+    "unknown prediction method": ["predict", "Blackjack-v1", "--policy", "stick20", "--method", "third"],
+    "unknown policy": ["predict", "Blackjack-v1", "--policy", "stick99"],
+    "malformed policy file": ["predict", "Blackjack-v1", "--policy", "{malformed}"],
+    "probabilities not summing to 1": ["exact", "Blackjack-v1", "--policy", "{probabilities}"],
+    "unknown state in policy": ["simulate", "Blackjack-v1", "--policy", "{unknown_state}", "--out", "{out}"],
+    "missing option": ["simulate", "Blackjack-v1", "--policy", "stick20"],
+}
+
+
+@pytest.mark.parametrize("case", list(ERROR_CASES))
+def test_bad_input_is_one_error_line_and_status_2(case, tmp_path):
+    files = bad_policy_files(tmp_path)
+    args = [a.format(**files) if a.startswith("{") else a for a in ERROR_CASES[case]]
+    proc = run_cli(*args, "--json")
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    assert proc.stdout == ""
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and len(lines[0]) > len("error: "), proc.stderr
+
+
+# ------------------------------------------------------------------------------ output helpers, in process
+
+
+def test_json_text_turns_non_finite_numbers_into_null():
+    document = {"a": np.float64("nan"), "b": [np.inf, 1.5, np.int64(3)], "c": np.array([True, False]),
+                "d": (Path("x") / "y",)}
+    assert json.loads(out.json_text(document)) == {"a": None, "b": [None, 1.5, 3], "c": [True, False],
+                                                   "d": ["x/y"]}
+
+
+def test_prediction_errors_by_hand():
+    estimate = np.array([1.0, 2.0, np.nan, 0.0])
+    standard_error = np.array([0.5, np.nan, 1.0, 0.1])
+    exact = np.array([2.0, 2.5, 0.0, np.nan])
+    errors = out.prediction_errors(estimate, standard_error, exact)
+    # compared: entries 0 and 1 (errors 1.0 and 0.5); only entry 0 has a standard error, and 1.0 <= 3 * 0.5
+    assert errors == {"max_abs_error": 1.0, "rmse": pytest.approx(np.sqrt((1.0 + 0.25) / 2)),
+                      "within_3se_fraction": 1.0, "states_compared": 2}
+    assert out.prediction_errors(estimate, standard_error * 0.1, exact)["within_3se_fraction"] == 0.0
+
+
+def test_states_agreeing_counts_ties_as_agreement():
+    learned = np.array([0, 1, 1, 0])
+    optimal = np.array([[True, False], [True, True], [True, False], [False, True]])
+    assert out.states_agreeing(learned, optimal, np.array([0, 1, 2, 3])) == 2
+    assert out.states_agreeing(learned, optimal, np.array([2, 3])) == 0
