@@ -20,7 +20,8 @@ from scipy.stats import chi2_contingency, chisquare
 
 from mcrl._errors import McrlInputError
 from mcrl._policies import TabularPolicy
-from mcrl._simulate import policy_tables, simulate, simulate_kernel
+from mcrl._rng import Stream
+from mcrl._simulate import simulate, simulate_block
 from mcrl._spaces import StateSpace
 from mcrl.envs._blackjack import (
     BLACKJACK_STATE_SPACE,
@@ -375,9 +376,9 @@ def test_deal_and_exploring_start_equal_python_twin():
 def test_compiled_episodes_equal_python_twin(natural, sab):
     env = make_blackjack(natural, sab)
     for policy in (blackjack_threshold_policy(20), stochastic_policy()):
-        cum, deterministic = policy_tables(policy)
-        offsets, state, action, reward, terminated, truncated, _ = simulate_kernel(
-            env.kernel_params, cum, deterministic, 3000, 100, rng(21), rng(22))
+        batch = simulate_block(env, policy, 3000, Stream(rng(21), rng(22)), 100)
+        offsets, state, action, reward = batch.offsets, batch.state, batch.action, batch.reward
+        terminated, truncated = batch.terminated, batch.truncated
         twin = python_twin_episodes(3000, policy.probs, natural, sab, rng(21), rng(22))
         np.testing.assert_array_equal(state, twin[0])
         np.testing.assert_array_equal(action, twin[1])

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from mcrl._control import _Sums, control_block_kernel, mc_exploring_starts, mc_off_policy, mc_on_policy
+from mcrl._control import _Sums, compiled_block_runner, mc_exploring_starts, mc_off_policy, mc_on_policy
 from mcrl._control_twin import tabular_block_runner_twin
 from mcrl._errors import McrlInputError
 from mcrl._rng import spawn_streams
@@ -12,15 +12,17 @@ OPTIMAL_CORRIDOR_V = np.array([-4.0, -3.0, -2.0, -1.0])
 
 @pytest.mark.parametrize("algorithm", [0, 1, 2])
 @pytest.mark.parametrize("fixture", ["corridor_env", "infinite_variance_env"])
-def test_kernel_matches_python_twin_bit_for_bit(algorithm, fixture, request):
+@pytest.mark.parametrize("max_steps", [60, 300])  # 300: long episodes outgrow the kernel's 64-step buffers
+def test_kernel_matches_python_twin_bit_for_bit(algorithm, fixture, max_steps, request):
     env = request.getfixturevalue(fixture)
     schedule = EpsilonSchedule("inverse", 0.5, 20.0)
     sums = _Sums.zeros(env.state_space.n, env.n_actions)
-    sums.num[0, 0], sums.den[0, 0] = -3.0, 2.0  # a non-empty snapshot
+    sums.num[:, 1], sums.den[:, :] = -20.0, 1.0  # a snapshot preferring "left": corridor episodes loop
     compiled_stream, twin_stream = spawn_streams(9, 1)[0], spawn_streams(9, 1)[0]
-    compiled = control_block_kernel(env.kernel_params, algorithm, sums.num, sums.den, 300, 7,
-                                    *schedule.as_kernel_args(), 0.95, 60, compiled_stream.env, compiled_stream.policy)
-    twin = tabular_block_runner_twin(env.kernel_params, algorithm, schedule, 0.95, 60)(sums, twin_stream, 300, 7)
+    compiled = compiled_block_runner(env, algorithm, schedule, 0.95, max_steps)(sums, compiled_stream, 300, 7)
+    twin = tabular_block_runner_twin(env.kernel_params, algorithm, schedule, 0.95, max_steps)(sums, twin_stream, 300, 7)
+    if fixture == "corridor_env" and max_steps == 300:
+        assert compiled[5] > 0  # some episodes ran to 300 steps, past the first buffer
     for a, b in zip(compiled, twin, strict=True):
         np.testing.assert_array_equal(a, b)
 

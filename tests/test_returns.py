@@ -2,7 +2,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mcrl._returns import discounted_returns, first_visit_mask, first_visit_mask_twin, discounted_returns_twin
+from mcrl._returns import discounted_returns, discounted_returns_twin, first_visit_mask, first_visit_mask_twin
 
 
 def test_returns_by_hand():

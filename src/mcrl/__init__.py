@@ -76,7 +76,11 @@ if TYPE_CHECKING:  # pragma: no cover
     from mcrl._exact import ExactSolution, evaluate_policy, expected_visits, solve_optimal  # noqa: F401
     from mcrl._logs import read_episodes, write_episodes  # noqa: F401
     from mcrl._policies import (  # noqa: F401
-        TabularPolicy, deterministic_policy, epsilon_greedy_policy, greedy_policy, uniform_policy,
+        TabularPolicy,
+        deterministic_policy,
+        epsilon_greedy_policy,
+        greedy_policy,
+        uniform_policy,
     )
     from mcrl._policy_files import load_policy, policy_from_spec, save_policy  # noqa: F401
     from mcrl._prediction import PredictionResult, predict, predict_policy  # noqa: F401

@@ -21,11 +21,13 @@ exactly the textbook's algorithm), and the increments are added in block order. 
 from __future__ import annotations
 
 import time
+from collections import namedtuple
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numba as nb
 import numpy as np
+from numba.extending import overload
 
 from mcrl._errors import McrlInputError
 from mcrl._policies import TabularPolicy, deterministic_policy
@@ -33,16 +35,41 @@ from mcrl._prediction import check_gamma
 from mcrl._rng import SeedLike, Stream, spawn_streams
 from mcrl._schedules import EpsilonSchedule, epsilon_at
 from mcrl._simulate import (
-    DEFAULT_STREAMS, check_episode_count, check_max_steps, resolve_backend, run_blocks, split_evenly,
+    DEFAULT_STREAMS,
+    N_STEPS,
+    N_TRUNCATED,
+    NEXT_EPISODE,
+    PENDING_LENGTH,
+    PENDING_STATE,
+    check_episode_count,
+    check_max_steps,
+    resolve_backend,
+    run_blocks,
+    run_growing,
+    split_evenly,
 )
 from mcrl._spaces import StateSpace
 from mcrl.envs._base import Environment
-from mcrl.envs._kernel_api import env_exploring_start, env_observe, env_reset, env_step
+from mcrl.envs._kernel_api import env_exploring_start, env_observe, env_reset, env_step, is_params_of
 
 METHODS = ("es", "on-policy", "off-policy")
 EXPLORING_STARTS, ON_POLICY, OFF_POLICY = range(3)
-DEFAULT_ROUND_SIZE = 4096
-"""Episodes each stream block plays between two merges of the learners' sums."""
+MIN_ROUND_SIZE, MAX_ROUND_SIZE = 4096, 65536
+PENDING_ACTION = 5  # progress[5]: the action chosen for the state of an episode that outgrew the buffers
+SUM_OF_RETURNS, PENDING_PROBABILITY = 0, 1  # totals[0], totals[1]
+FIRST_BUFFER = 4096
+"""Steps the per-episode buffers hold before they grow. Large enough that two threads' hot buffers never share a
+cache line (small arrays come from a shared allocator cache and may sit side by side)."""
+
+
+def default_round_size(n_episodes: int, n_streams: int) -> int:
+    """Episodes each stream block plays between two merges: about 16 rounds per run, within [4096, 65536].
+
+    It depends only on the run's size, so results stay independent of the thread count. Short rounds cost
+    thread hand-offs (below ~4096 episodes a round takes longer to schedule than to play); long rounds let the
+    blocks drift apart between merges.
+    """
+    return max(MIN_ROUND_SIZE, min(MAX_ROUND_SIZE, n_episodes // (16 * n_streams)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,117 +130,157 @@ def greedy_action(num, den, dnum, dden, obs, n_actions):
     return best
 
 
-@nb.njit(cache=True)
-def _grow(array, capacity):
-    out = np.empty(capacity, array.dtype)
-    out[: len(array)] = array
-    return out
+ExploringStarts = namedtuple("ExploringStarts", ["code"])
+OnPolicy = namedtuple("OnPolicy", ["code"])
+OffPolicy = namedtuple("OffPolicy", ["code"])
+"""The method a control kernel runs. The kernel is compiled once per type, so the choice costs nothing per step."""
+METHOD_TYPES = (ExploringStarts(0), OnPolicy(1), OffPolicy(2))
 
 
-@nb.njit(cache=True, inline="always")
-def play_segment(params, algorithm, s, length, capacity, eps, num, den, dnum, dden, obs_t, a_t, r_t, b_t, env_gen,
-                 policy_gen):
-    """Play on from state ``s`` at step ``length`` until the episode ends or the buffers (``capacity``) are full.
-
-    Records ``S_t, A_t, R_{t+1}`` and the behaviour probability ``b(A_t | S_t)`` (1 for exploring starts, whose
-    first action is uniform and whose later actions are greedy). Returns ``(s, length, done)``.
-    """
-    n_actions = num.shape[1]
-    done = False
-    while length < capacity:
-        obs = env_observe(params, s)
-        if algorithm == 0:
-            if length == 0:
-                a = min(int(policy_gen.random() * n_actions), n_actions - 1)
-            else:
-                a = greedy_action(num, den, dnum, dden, obs, n_actions)
-            b = 1.0
-        else:
-            greedy = greedy_action(num, den, dnum, dden, obs, n_actions)
-            u = policy_gen.random()
-            if u < eps:
-                a = min(int(u / eps * n_actions), n_actions - 1)
-            else:
-                a = greedy
-            b = eps / n_actions + (1.0 - eps if a == greedy else 0.0)
-        s, r, done = env_step(params, s, a, env_gen)
-        obs_t[length] = obs
-        a_t[length] = a
-        r_t[length] = r
-        b_t[length] = b
-        length += 1
-        if done:
-            break
-    return s, length, done
+def first_state_and_action(method, params, num, den, dnum, dden, eps, env_gen, policy_gen):  # pragma: no cover
+    raise NotImplementedError  # numba overloads replace it, as the next two
 
 
-@nb.njit(cache=True, nogil=True)
-def control_block_kernel(params, algorithm, num, den, n_episodes, first_episode, schedule_kind, epsilon, scale,
-                         floor, gamma, max_steps, env_gen, policy_gen):
-    """Play ``n_episodes`` episodes of one stream block and return its increments to the learner's sums.
+def choose_action(method, num, den, dnum, dden, obs, eps, gen):  # pragma: no cover
+    raise NotImplementedError
 
-    ``num``/``den`` (``[n_obs, n_actions]``) are the round's snapshot and are not modified; the block acts on
-    ``snapshot + increments``. Returns ``(dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated)``.
-    """
-    n_obs, n_actions = num.shape
-    dnum = np.zeros_like(num)
-    dden = np.zeros_like(den)
-    dvisits = np.zeros(num.shape, np.int64)
-    stamp = np.full(n_obs * n_actions, -1, np.int64)
-    capacity = min(max_steps, 64)
-    obs_t = np.empty(capacity, np.int64)
-    a_t = np.empty(capacity, np.int64)
-    r_t = np.empty(capacity, np.float64)
-    b_t = np.empty(capacity, np.float64)
-    first_t = np.empty(capacity, np.bool_)
-    sum_of_returns = 0.0
-    n_steps = 0
-    n_truncated = 0
-    for i in range(n_episodes):
-        eps = epsilon_at(schedule_kind, epsilon, scale, floor, first_episode + i)
-        if algorithm == 0:
+
+def update_from_episode(method, num, den, dnum, dden, dvisits, obs_t, a_t, r_t, b_t, first_t, length, gamma,
+                        stamp, episode_no):  # pragma: no cover
+    raise NotImplementedError
+
+
+@overload(first_state_and_action, inline="always")
+def _first_state_and_action(method, params, num, den, dnum, dden, eps, env_gen, policy_gen):
+    """``(S_0, A_0, b(A_0 | S_0))``. An exploring start draws the state and a uniform first action (b = 1), so that
+    the step loop only ever acts greedily; the other methods start as the environment deals and act as in the loop."""
+    if is_params_of(method, ExploringStarts):
+        def exploring_start(method, params, num, den, dnum, dden, eps, env_gen, policy_gen):
             s = env_exploring_start(params, env_gen)
-        else:
-            s = env_reset(params, env_gen)
-        s, length, done = play_segment(params, algorithm, s, 0, capacity, eps, num, den, dnum, dden, obs_t, a_t, r_t,
-                                       b_t, env_gen, policy_gen)
-        while not done and length < max_steps:  # a long episode: grow the buffers and play on
-            capacity = min(2 * capacity, max_steps)
-            obs_t = _grow(obs_t, capacity)
-            a_t = _grow(a_t, capacity)
-            r_t = _grow(r_t, capacity)
-            b_t = _grow(b_t, capacity)
-            first_t = _grow(first_t, capacity)
-            s, length, done = play_segment(params, algorithm, s, length, capacity, eps, num, den, dnum, dden, obs_t,
-                                           a_t, r_t, b_t, env_gen, policy_gen)
-        n_truncated += not done
-        n_steps += length
-        g = 0.0
-        if algorithm == 2:
+            n_actions = num.shape[1]
+            return s, min(int(policy_gen.random() * n_actions), n_actions - 1), 1.0
+        return exploring_start
+
+    def environment_start(method, params, num, den, dnum, dden, eps, env_gen, policy_gen):
+        s = env_reset(params, env_gen)
+        a, b = choose_action(method, num, den, dnum, dden, env_observe(params, s), eps, policy_gen)
+        return s, a, b
+    return environment_start
+
+
+@overload(choose_action, inline="always")
+def _choose_action(method, num, den, dnum, dden, obs, eps, gen):
+    """``(A_t, b(A_t | S_t))``: greedy for exploring starts (after the first step, b = 1), epsilon-greedy in the
+    current Q for the other methods."""
+    if is_params_of(method, ExploringStarts):
+        return lambda method, num, den, dnum, dden, obs, eps, gen: (
+            greedy_action(num, den, dnum, dden, obs, num.shape[1]), 1.0)
+
+    def epsilon_greedy(method, num, den, dnum, dden, obs, eps, gen):
+        n_actions = num.shape[1]
+        greedy = greedy_action(num, den, dnum, dden, obs, n_actions)
+        u = gen.random()
+        a = min(int(u / eps * n_actions), n_actions - 1) if u < eps else greedy
+        return a, eps / n_actions + (1.0 - eps if a == greedy else 0.0)
+    return epsilon_greedy
+
+
+@overload(update_from_episode, inline="always")
+def _update_from_episode(method, num, den, dnum, dden, dvisits, obs_t, a_t, r_t, b_t, first_t, length, gamma,
+                         stamp, episode_no):
+    """Add one episode's returns to the increments; returns ``G_0``."""
+    if is_params_of(method, OffPolicy):
+        def weighted_importance_sampling(method, num, den, dnum, dden, dvisits, obs_t, a_t, r_t, b_t, first_t,
+                                         length, gamma, stamp, episode_no):
+            n_actions = num.shape[1]
+            g = 0.0
             w = 1.0
             for t in range(length - 1, -1, -1):
                 g = r_t[t] + gamma * g
                 if w > 0.0:
-                    dden[obs_t[t], a_t[t]] += w
-                    dnum[obs_t[t], a_t[t]] += w * g
-                    dvisits[obs_t[t], a_t[t]] += 1
-                    if a_t[t] != greedy_action(num, den, dnum, dden, obs_t[t], n_actions):
-                        w = 0.0
-                    else:
-                        w = w / b_t[t]
+                    s, a = obs_t[t], a_t[t]
+                    dden[s, a] += w
+                    dnum[s, a] += w * g
+                    dvisits[s, a] += 1
+                    w = 0.0 if a != greedy_action(num, den, dnum, dden, s, n_actions) else w / b_t[t]
+            return g
+        return weighted_importance_sampling
+
+    def first_visit_averages(method, num, den, dnum, dden, dvisits, obs_t, a_t, r_t, b_t, first_t, length, gamma,
+                             stamp, episode_no):
+        n_actions = num.shape[1]
+        for t in range(length):
+            key = obs_t[t] * n_actions + a_t[t]
+            first_t[t] = stamp[key] != episode_no
+            stamp[key] = episode_no
+        g = 0.0
+        for t in range(length - 1, -1, -1):
+            g = r_t[t] + gamma * g
+            if first_t[t]:
+                dnum[obs_t[t], a_t[t]] += g
+                dden[obs_t[t], a_t[t]] += 1.0
+                dvisits[obs_t[t], a_t[t]] += 1
+        return g
+    return first_visit_averages
+
+
+@nb.njit(cache=True, nogil=True)
+def control_block_kernel(params, method, num, den, n_episodes, first_episode, schedule_kind, epsilon, scale, floor,
+                         gamma, max_steps, env_gen, policy_gen, dnum, dden, dvisits, stamp, obs_t, a_t, r_t, b_t,
+                         first_t, progress, totals):
+    """Play episodes ``progress[NEXT_EPISODE]..n_episodes - 1`` of one stream block, adding to its increments.
+
+    ``num``/``den`` (``[n_obs, n_actions]``) are the round's snapshot and are not modified; the block acts on
+    ``snapshot + (dnum, dden)``. ``obs_t, a_t, r_t, b_t, first_t`` hold the current episode; returns False when an
+    episode outgrew them (call again with larger buffers holding the same contents, see
+    :func:`mcrl._simulate.run_growing`), True when done. ``totals[SUM_OF_RETURNS]`` sums the returns ``G_0``.
+    """
+    capacity = len(obs_t)
+    n_steps = 0
+    n_truncated = 0
+    sum_of_returns = 0.0
+    for i in range(progress[NEXT_EPISODE], n_episodes):
+        eps = epsilon_at(schedule_kind, epsilon, scale, floor, first_episode + i)
+        if progress[PENDING_LENGTH] > 0:
+            s = progress[PENDING_STATE]
+            length = progress[PENDING_LENGTH]
+            a = progress[PENDING_ACTION]
+            b = totals[PENDING_PROBABILITY]
+            progress[PENDING_LENGTH] = 0
         else:
-            for t in range(length):
-                key = obs_t[t] * n_actions + a_t[t]
-                first_t[t] = stamp[key] != i
-                stamp[key] = i
-            for t in range(length - 1, -1, -1):
-                g = r_t[t] + gamma * g
-                if first_t[t]:
-                    dnum[obs_t[t], a_t[t]] += g
-                    dden[obs_t[t], a_t[t]] += 1.0
-                    dvisits[obs_t[t], a_t[t]] += 1
-        sum_of_returns += g
-    return dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated
+            s, a, b = first_state_and_action(method, params, num, den, dnum, dden, eps, env_gen, policy_gen)
+            length = 0
+        # One way out of the step loop (a second one halves the speed of the compiled loop): full buffers return.
+        # The next action is chosen at the end of each step, so the loop steps the environment in one place only.
+        while True:
+            if length == capacity:
+                progress[NEXT_EPISODE] = i
+                progress[PENDING_STATE] = s
+                progress[PENDING_LENGTH] = length
+                progress[PENDING_ACTION] = a
+                totals[PENDING_PROBABILITY] = b
+                progress[N_STEPS] += n_steps
+                progress[N_TRUNCATED] += n_truncated
+                totals[SUM_OF_RETURNS] += sum_of_returns
+                return False
+            obs_t[length] = env_observe(params, s)
+            s, r, done = env_step(params, s, a, env_gen)
+            a_t[length] = a
+            r_t[length] = r
+            b_t[length] = b
+            length += 1
+            if done or length == max_steps:
+                break
+            a, b = choose_action(method, num, den, dnum, dden, env_observe(params, s), eps, policy_gen)
+        n_truncated += not done
+        n_steps += length
+        sum_of_returns += update_from_episode(method, num, den, dnum, dden, dvisits, obs_t, a_t, r_t, b_t, first_t,
+                                              length, gamma, stamp, i)
+    progress[NEXT_EPISODE] = n_episodes
+    progress[N_STEPS] += n_steps
+    progress[N_TRUNCATED] += n_truncated
+    totals[SUM_OF_RETURNS] += sum_of_returns
+    return True
 
 
 @dataclass
@@ -240,16 +307,28 @@ BlockRunner = Callable[[_Sums, Stream, int, int], tuple]
 def compiled_block_runner(env: Environment, algorithm: int, schedule: EpsilonSchedule, gamma: float,
                           max_steps: int) -> BlockRunner:
     kind, epsilon, scale, floor = schedule.as_kernel_args()
+    method = METHOD_TYPES[algorithm]
+    n_obs, n_actions = env.state_space.n, env.n_actions
 
     def run(sums: _Sums, stream: Stream, n_episodes: int, first_episode: int) -> tuple:
-        return control_block_kernel(env.kernel_params, algorithm, sums.num, sums.den, n_episodes, first_episode,
-                                    kind, epsilon, scale, floor, gamma, max_steps, stream.env, stream.policy)
+        shape = (n_obs, n_actions)
+        increments = (np.zeros(shape), np.zeros(shape), np.zeros(shape, np.int64))
+        stamp, progress, totals = np.full(n_obs * n_actions, -1, np.int64), np.zeros(8, np.int64), np.zeros(8)
+        buffers = [np.zeros(FIRST_BUFFER, dtype) for dtype in (np.int64, np.int64, np.float64, np.float64, np.bool_)]
+        # Each block gets its own copy of the snapshot: blocks sharing one array contend for its reference count.
+        num, den = sums.num.copy(), sums.den.copy()
+        run_growing(
+            lambda b: control_block_kernel(env.kernel_params, method, num, den, n_episodes, first_episode,
+                                           kind, epsilon, scale, floor, gamma, max_steps, stream.env, stream.policy,
+                                           *increments, stamp, *b, progress, totals),
+            buffers, max_steps)
+        return (*increments, totals[SUM_OF_RETURNS], progress[N_STEPS], progress[N_TRUNCATED])
 
     return run
 
 
 def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSchedule, seed: SeedLike,
-          gamma: float, max_steps: int | None, backend: str, n_streams: int, round_size: int,
+          gamma: float, max_steps: int | None, backend: str, n_streams: int, round_size: int | None,
           threads: int | None, progress: Callable[[int], None] | None = None) -> ControlResult:
     """Run a control method in rounds of stream blocks (see the module docstring)."""
     if method not in METHODS:
@@ -259,6 +338,8 @@ def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSc
     max_steps = check_max_steps(max_steps, env)
     if not isinstance(n_streams, int) or n_streams < 1:
         raise McrlInputError(f"n_streams must be a positive integer, got {n_streams!r}")
+    if round_size is None:
+        round_size = default_round_size(n_episodes, n_streams)
     if not isinstance(round_size, int) or round_size < 1:
         raise McrlInputError(f"round_size must be a positive integer, got {round_size!r}")
     algorithm = METHODS.index(method)
@@ -280,7 +361,7 @@ def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSc
         snapshot = _Sums(sums.num.copy(), sums.den.copy(), sums.visits)
         jobs = [(stream, count, int(first)) for stream, count, first in zip(streams, counts, firsts, strict=True)
                 if count > 0]
-        parts = run_blocks(lambda job: runner(snapshot, *job), jobs, threads)
+        parts = run_blocks(lambda job, snapshot=snapshot: runner(snapshot, *job), jobs, threads)
         round_return = 0.0
         for dnum, dden, dvisits, sum_of_returns, steps, truncated in parts:
             sums.num += dnum
@@ -308,7 +389,7 @@ def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSc
 
 def mc_exploring_starts(env: Environment, n_episodes: int, *, seed: SeedLike = 0, gamma: float = 1.0,
                         max_steps: int | None = None, backend: str = "auto", n_streams: int = DEFAULT_STREAMS,
-                        round_size: int = DEFAULT_ROUND_SIZE, threads: int | None = None,
+                        round_size: int | None = None, threads: int | None = None,
                         progress: Callable[[int], None] | None = None) -> ControlResult:
     """Monte Carlo ES (Sutton & Barto 5.3): exploring starts, greedy policy, first-visit sample averages.
 
@@ -322,7 +403,7 @@ def mc_exploring_starts(env: Environment, n_episodes: int, *, seed: SeedLike = 0
 
 def mc_on_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedule | None = None, seed: SeedLike = 0,
                  gamma: float = 1.0, max_steps: int | None = None, backend: str = "auto",
-                 n_streams: int = DEFAULT_STREAMS, round_size: int = DEFAULT_ROUND_SIZE, threads: int | None = None,
+                 n_streams: int = DEFAULT_STREAMS, round_size: int | None = None, threads: int | None = None,
                  progress: Callable[[int], None] | None = None) -> ControlResult:
     """On-policy first-visit MC control of epsilon-soft policies (Sutton & Barto 5.4); default epsilon 0.1."""
     return learn(env, "on-policy", n_episodes, schedule=schedule or EpsilonSchedule(), seed=seed, gamma=gamma,
@@ -332,7 +413,7 @@ def mc_on_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedule
 
 def mc_off_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedule | None = None,
                   seed: SeedLike = 0, gamma: float = 1.0, max_steps: int | None = None, backend: str = "auto",
-                  n_streams: int = DEFAULT_STREAMS, round_size: int = DEFAULT_ROUND_SIZE, threads: int | None = None,
+                  n_streams: int = DEFAULT_STREAMS, round_size: int | None = None, threads: int | None = None,
                   progress: Callable[[int], None] | None = None) -> ControlResult:
     """Off-policy MC control with weighted importance sampling (Sutton & Barto 5.7).
 

@@ -19,10 +19,12 @@ constant ``alpha`` it is the steady-state standard deviation of the exponentiall
 from __future__ import annotations
 
 import time
+from collections import namedtuple
 from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
+from numba.extending import overload
 
 from mcrl._episodes import EpisodeBatch
 from mcrl._errors import McrlInputError
@@ -30,21 +32,30 @@ from mcrl._policies import TabularPolicy
 from mcrl._rng import SeedLike, Stream, spawn_streams
 from mcrl._simulate import (
     DEFAULT_STREAMS,
+    N_STEPS,
+    N_TRUNCATED,
+    NEXT_EPISODE,
+    PENDING_LENGTH,
+    PENDING_STATE,
     check_episode_count,
     check_max_steps,
     check_policy_fits,
+    inverse_cdf_action,
+    new_progress,
     policy_tables,
     resolve_backend,
     run_blocks,
-    sample_action,
+    run_growing,
     simulate,
     split_evenly,
 )
 from mcrl._spaces import StateSpace
 from mcrl.envs._base import Environment
-from mcrl.envs._kernel_api import env_observe, env_reset, env_step
+from mcrl.envs._kernel_api import env_observe, env_reset, env_step, is_params_of
 
 METHODS = ("first-visit", "every-visit")
+FIRST_BUFFER = 4096
+"""Steps the episode buffers hold before they grow (large, so two threads' buffers never share a cache line)."""
 TARGETS = ("v", "q")
 
 # Columns of the per-key accumulator: episodes visiting, sum S_e, sum N_e, sum S_e^2, sum N_e^2, sum S_e N_e,
@@ -130,6 +141,28 @@ def accumulate_episode(key, reward, first_flag, lo, hi, gamma, first_visit, epis
         acc[x, 5] += s_e[x] * n_e[x]
 
 
+@nb.njit(cache=True, inline="always")
+def accumulate_first_visits(key, reward, first_flag, lo, hi, gamma, episode_no, stamp, acc):
+    """:func:`accumulate_episode` for first-visit sample averages: one return per key and episode, so the
+    per-episode sums are the return itself (``S_e = G``, ``N_e = 1``)."""
+    for k in range(lo, hi):
+        x = key[k]
+        first_flag[k] = stamp[x] != episode_no
+        stamp[x] = episode_no
+    g = 0.0
+    for k in range(hi - 1, lo - 1, -1):
+        g = reward[k] + gamma * g
+        if first_flag[k]:
+            x = key[k]
+            acc[x, 0] += 1.0
+            acc[x, 1] += g
+            acc[x, 2] += 1.0
+            acc[x, 3] += g * g
+            acc[x, 4] += 1.0
+            acc[x, 5] += g
+            acc[x, 6] += g * g
+
+
 @nb.njit(cache=True, nogil=True)
 def accumulate_batch_kernel(key, reward, offsets, n_keys, gamma, first_visit, alpha):
     """Accumulators ``[n_keys, 7]`` and constant-step values ``[n_keys]`` over every episode of a batch."""
@@ -146,74 +179,82 @@ def accumulate_batch_kernel(key, reward, offsets, n_keys, gamma, first_visit, al
     return acc, v
 
 
-@nb.njit(cache=True, inline="always")
-def play_segment(params, s, length, capacity, cum_policy, deterministic_action, q_actions, key, reward, env_gen,
-                 policy_gen):
-    """Play on from state ``s`` at step ``length`` until the episode ends or the buffers (``capacity``) are full.
+FirstVisits = namedtuple("FirstVisits", ["first_visit"])
+EveryVisit = namedtuple("EveryVisit", ["first_visit"])
+"""How a fused kernel counts returns. The kernel is compiled once per type, so the choice costs nothing per step."""
 
-    Writes each step's key and reward; returns ``(s, length, done)``. Growing the buffers outside this loop keeps
-    array reassignments (and their reference counting) out of the per-step path.
-    """
-    done = False
-    while length < capacity:
-        obs = env_observe(params, s)
-        a = sample_action(cum_policy, deterministic_action, obs, policy_gen)
-        s, r, done = env_step(params, s, a, env_gen)
-        key[length] = obs if q_actions == 0 else obs * q_actions + a
-        reward[length] = r
-        length += 1
-        if done:
-            break
-    return s, length, done
+
+def count_returns(counting, key, reward, first_flag, length, gamma, episode_no, stamp, s_e, n_e, touched, acc,
+                  v):  # pragma: no cover - numba overloads replace it
+    raise NotImplementedError("count_returns is only callable from numba kernels")
+
+
+@overload(count_returns, inline="always")
+def _count_returns(counting, key, reward, first_flag, length, gamma, episode_no, stamp, s_e, n_e, touched, acc, v):
+    if is_params_of(counting, FirstVisits):
+        def first_visits(counting, key, reward, first_flag, length, gamma, episode_no, stamp, s_e, n_e, touched,
+                         acc, v):
+            accumulate_first_visits(key, reward, first_flag, 0, length, gamma, episode_no, stamp, acc)
+        return first_visits
+    if is_params_of(counting, EveryVisit):
+        def every_visit(counting, key, reward, first_flag, length, gamma, episode_no, stamp, s_e, n_e, touched,
+                        acc, v):
+            accumulate_episode(key, reward, first_flag, 0, length, gamma, False, episode_no, stamp, s_e, n_e,
+                               touched, acc, v, 0.0)
+        return every_visit
 
 
 @nb.njit(cache=True, nogil=True)
-def predict_env_kernel(params, cum_policy, deterministic_action, n_episodes, max_steps, gamma, first_visit,
-                       q_actions, env_gen, policy_gen):
-    """Simulate ``n_episodes`` of a policy on a compiled env and accumulate its returns without storing them.
+def predict_env_kernel(params, cum_policy, deterministic_action, n_episodes, max_steps, gamma, counting,
+                       q_actions, env_gen, policy_gen, acc, stamp, s_e, n_e, touched, key, reward, first_flag,
+                       progress):
+    """Simulate episodes of a policy on a compiled env and add their returns to ``acc`` without storing them.
 
     Draws random numbers in exactly the order of :func:`mcrl._simulate.simulate_kernel`, so it gives the same
     accumulators as simulating and then calling :func:`accumulate_batch_kernel`. ``q_actions`` is 0 for ``v``
-    (keys are states) or the number of actions for ``q`` (keys are ``s * n_actions + a``).
-    Returns ``(acc, n_steps, n_truncated)``.
+    (keys are states) or the number of actions for ``q`` (keys are ``s * n_actions + a``). ``key``, ``reward``
+    and ``first_flag`` hold the current episode; returns False when an episode outgrew them (call again with
+    larger buffers holding the same contents, see :func:`mcrl._simulate.run_growing`), True when done.
     """
-    n_obs = cum_policy.shape[0]
-    n_keys = n_obs if q_actions == 0 else n_obs * q_actions
-    acc = np.zeros((n_keys, N_ACCUMULATORS), np.float64)
-    v = np.zeros(n_keys, np.float64)
-    stamp = np.full(n_keys, -1, np.int64)
-    s_e = np.zeros(n_keys, np.float64)
-    n_e = np.zeros(n_keys, np.float64)
-    touched = np.empty(n_keys, np.int64)
-    capacity = min(max_steps, 64)
-    key = np.empty(capacity, np.int64)
-    reward = np.empty(capacity, np.float64)
-    first_flag = np.empty(capacity, np.bool_)
+    capacity = len(key)
+    no_constant_step = np.zeros(0)
     n_steps = 0
     n_truncated = 0
-    for i in range(n_episodes):
-        s = env_reset(params, env_gen)
-        s, length, done = play_segment(params, s, 0, capacity, cum_policy, deterministic_action, q_actions, key,
-                                       reward, env_gen, policy_gen)
-        while not done and length < max_steps:  # a long episode: grow the buffers and play on
-            capacity = min(2 * capacity, max_steps)
-            key = _grow(key, capacity)
-            reward = _grow(reward, capacity)
-            first_flag = np.empty(capacity, np.bool_)
-            s, length, done = play_segment(params, s, length, capacity, cum_policy, deterministic_action, q_actions,
-                                           key, reward, env_gen, policy_gen)
+    for i in range(progress[NEXT_EPISODE], n_episodes):
+        if progress[PENDING_LENGTH] > 0:
+            s = progress[PENDING_STATE]
+            length = progress[PENDING_LENGTH]
+            progress[PENDING_LENGTH] = 0
+        else:
+            s = env_reset(params, env_gen)
+            length = 0
+        # One way out of the step loop (a second one halves the speed of the compiled loop): a full buffer returns.
+        while True:
+            if length == capacity:
+                progress[NEXT_EPISODE] = i
+                progress[PENDING_STATE] = s
+                progress[PENDING_LENGTH] = length
+                progress[N_STEPS] += n_steps
+                progress[N_TRUNCATED] += n_truncated
+                return False
+            obs = env_observe(params, s)
+            a = deterministic_action[obs]  # one-hot rows draw nothing from the policy stream
+            if a < 0:
+                a = inverse_cdf_action(cum_policy, obs, policy_gen.random())
+            s, r, done = env_step(params, s, a, env_gen)
+            key[length] = obs if q_actions == 0 else obs * q_actions + a
+            reward[length] = r
+            length += 1
+            if done or length == max_steps:
+                break
         n_truncated += not done
         n_steps += length
-        accumulate_episode(key, reward, first_flag, 0, length, gamma, first_visit, i, stamp, s_e, n_e, touched,
-                           acc, v, 0.0)
-    return acc, n_steps, n_truncated
-
-
-@nb.njit(cache=True)
-def _grow(array, capacity):
-    out = np.empty(capacity, array.dtype)
-    out[: len(array)] = array
-    return out
+        count_returns(counting, key, reward, first_flag, length, gamma, i, stamp, s_e, n_e, touched, acc,
+                      no_constant_step)
+    progress[NEXT_EPISODE] = n_episodes
+    progress[N_STEPS] += n_steps
+    progress[N_TRUNCATED] += n_truncated
+    return True
 
 
 def check_prediction_options(method: str, target: str, gamma: float, step_size: float | None) -> None:
@@ -309,10 +350,18 @@ def predict_policy(env: Environment, policy: TabularPolicy, n_episodes: int, *, 
     cum_policy, deterministic_action = policy_tables(policy)
     q_actions = 0 if target == "v" else env.n_actions
 
+    n_keys = env.state_space.n * (1 if target == "v" else env.n_actions)
+
     def block(job: tuple[Stream, int]):
         stream, count = job
-        return predict_env_kernel(env.kernel_params, cum_policy, deterministic_action, count, max_steps,
-                                  float(gamma), method == "first-visit", q_actions, stream.env, stream.policy)
+        acc, progress = np.zeros((n_keys, N_ACCUMULATORS)), new_progress()
+        scratch = (np.full(n_keys, -1, np.int64), np.zeros(n_keys), np.zeros(n_keys), np.zeros(n_keys, np.int64))
+        run_growing(
+            lambda buffers: predict_env_kernel(
+                env.kernel_params, cum_policy, deterministic_action, count, max_steps, float(gamma),
+                FirstVisits(True) if method == "first-visit" else EveryVisit(False), q_actions, stream.env, stream.policy, acc, *scratch, *buffers, progress),
+            [np.zeros(FIRST_BUFFER, np.int64), np.zeros(FIRST_BUFFER), np.zeros(FIRST_BUFFER, np.bool_)], max_steps)
+        return acc, progress[N_STEPS], progress[N_TRUNCATED]
 
     jobs = list(zip(spawn_streams(seed, n_streams), split_evenly(n_episodes, n_streams), strict=True))
     parts = run_blocks(block, jobs, threads)

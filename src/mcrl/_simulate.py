@@ -40,22 +40,26 @@ def split_evenly(total: int, parts: int) -> list[int]:
     return [base + (i < extra) for i in range(parts)]
 
 
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
 def run_blocks(function, blocks: list, threads: int | None = None) -> list:
-    """``[function(b) for b in blocks]`` on a thread pool (the kernels release the GIL), results in block order."""
+    """``[function(b) for b in blocks]`` on a thread pool (the kernels release the GIL), results in block order.
+
+    Pools live as long as the process: a kernel's first call on a new thread costs milliseconds, which a pool per
+    call would pay again in every round of a control run.
+    """
     threads = min(default_threads() if threads is None else threads, len(blocks))
     if threads <= 1:
         return [function(b) for b in blocks]
-    with ThreadPoolExecutor(threads) as pool:
-        return list(pool.map(function, blocks))
+    if threads not in _POOLS:
+        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="mcrl")
+    return list(_POOLS[threads].map(function, blocks))
 
 
 @nb.njit(cache=True, inline="always")
-def sample_action(cum_policy, deterministic_action, obs, gen):
-    """``A ~ pi(. | obs)`` by inverse CDF over the row's cumulative probabilities; no draw if the row is one-hot."""
-    a = deterministic_action[obs]
-    if a >= 0:
-        return a
-    u = gen.random()
+def inverse_cdf_action(cum_policy, obs, u):
+    """The first action whose cumulative probability in row ``obs`` exceeds the uniform ``u``."""
     n_actions = cum_policy.shape[1]
     a = 0
     while a < n_actions - 1 and u >= cum_policy[obs, a]:
@@ -63,59 +67,80 @@ def sample_action(cum_policy, deterministic_action, obs, gen):
     return a
 
 
-@nb.njit(cache=True, nogil=True)
-def simulate_kernel(params, cum_policy, deterministic_action, n_episodes, max_steps, env_gen, policy_gen):
-    """Run ``n_episodes`` episodes of a policy on a compiled environment.
+# Progress of a resumable kernel, kept in an int64 array between calls: the next episode to play, the state and
+# length of an episode that outgrew the buffers (0 if none), and running counts.
+NEXT_EPISODE, PENDING_STATE, PENDING_LENGTH, N_STEPS, N_TRUNCATED = range(5)
 
-    Returns ``(offsets, state, action, reward, terminated, truncated, logp)`` as in :class:`~mcrl.EpisodeBatch`;
-    ``logp`` is ``log pi(A_t | S_t)`` of the acting policy. An episode still running after ``max_steps`` steps is
-    cut there and flagged truncated.
+
+def new_progress() -> np.ndarray:
+    return np.zeros(5, np.int64)
+
+
+def run_growing(call, buffers: list[np.ndarray], limit: int) -> list[np.ndarray]:
+    """Call a resumable kernel until it finishes, doubling its buffers (keeping their contents) when it asks.
+
+    ``call(buffers)`` returns True when done, False when an episode outgrew the buffers. Buffers never grow inside
+    the kernels: an array reassigned in a numba loop costs reference counting on every step.
     """
-    capacity = max(16, 4 * n_episodes)
-    state = np.empty(capacity, np.int64)
-    action = np.empty(capacity, np.int64)
-    reward = np.empty(capacity, np.float64)
-    terminated = np.zeros(capacity, np.bool_)
-    truncated = np.zeros(capacity, np.bool_)
-    offsets = np.empty(n_episodes + 1, np.int64)
-    offsets[0] = 0
-    n = 0
-    for i in range(n_episodes):
-        s = env_reset(params, env_gen)
-        for t in range(max_steps):
+    while not call(buffers):
+        capacity = min(2 * len(buffers[0]), max(limit, len(buffers[0]) + 1))
+        grown = []
+        for buffer in buffers:
+            bigger = np.zeros(capacity, buffer.dtype)
+            bigger[: len(buffer)] = buffer
+            grown.append(bigger)
+        buffers = grown
+    return buffers
+
+
+@nb.njit(cache=True, nogil=True)
+def simulate_kernel(params, cum_policy, deterministic_action, n_episodes, max_steps, env_gen, policy_gen, offsets,
+                    state, action, reward, terminated, truncated, progress):
+    """Play episodes ``progress[NEXT_EPISODE]..n_episodes - 1`` of a policy on a compiled environment.
+
+    Writes rows into ``state, action, reward, terminated, truncated`` (as in :class:`~mcrl.EpisodeBatch`) and
+    ``offsets[i + 1]`` after episode ``i``. Returns True when all episodes are done, or False when the step arrays are
+    full (call again with larger arrays holding the same contents). An episode still running after ``max_steps``
+    steps is cut there and flagged truncated.
+    """
+    capacity = len(state)
+    n = progress[N_STEPS]
+    for i in range(progress[NEXT_EPISODE], n_episodes):
+        if progress[PENDING_LENGTH] > 0:
+            s = progress[PENDING_STATE]
+            t = progress[PENDING_LENGTH]
+            progress[PENDING_LENGTH] = 0
+        else:
+            s = env_reset(params, env_gen)
+            t = 0
+        # One way out of the step loop (a second one halves the speed of the compiled loop): full arrays return.
+        while True:
             if n == capacity:
-                capacity *= 2
-                state = _grown(state, capacity)
-                action = _grown(action, capacity)
-                reward = _grown(reward, capacity)
-                terminated = _grown(terminated, capacity)
-                truncated = _grown(truncated, capacity)
+                progress[NEXT_EPISODE] = i
+                progress[PENDING_STATE] = s
+                progress[PENDING_LENGTH] = t
+                progress[N_STEPS] = n
+                return False
             obs = env_observe(params, s)
-            a = sample_action(cum_policy, deterministic_action, obs, policy_gen)
-            s2, r, done = env_step(params, s, a, env_gen)
+            a = deterministic_action[obs]  # one-hot rows draw nothing from the policy stream
+            if a < 0:
+                a = inverse_cdf_action(cum_policy, obs, policy_gen.random())
+            s, r, done = env_step(params, s, a, env_gen)
             state[n] = obs
             action[n] = a
             reward[n] = r
             terminated[n] = done
-            truncated[n] = (not done) and t == max_steps - 1
+            t += 1
             n += 1
-            if done:
+            if done or t == max_steps:
                 break
-            s = s2
+        if not done:
+            truncated[n - 1] = True
+            progress[N_TRUNCATED] += 1
         offsets[i + 1] = n
-    logp = np.empty(n, np.float64)
-    for k in range(n):
-        p = cum_policy[state[k], action[k]] - (cum_policy[state[k], action[k] - 1] if action[k] > 0 else 0.0)
-        logp[k] = np.log(p)
-    return offsets, state[:n].copy(), action[:n].copy(), reward[:n].copy(), terminated[:n].copy(), \
-        truncated[:n].copy(), logp
-
-
-@nb.njit(cache=True)
-def _grown(array, capacity):
-    out = np.zeros(capacity, array.dtype)
-    out[: len(array)] = array
-    return out
+    progress[NEXT_EPISODE] = n_episodes
+    progress[N_STEPS] = n
+    return True
 
 
 def policy_tables(policy: TabularPolicy) -> tuple[np.ndarray, np.ndarray]:
@@ -123,6 +148,25 @@ def policy_tables(policy: TabularPolicy) -> tuple[np.ndarray, np.ndarray]:
     one_hot = policy.probs.max(axis=1) == 1.0
     deterministic_action = np.where(one_hot, policy.greedy_actions(), -1).astype(np.int64)
     return policy.cumulative(), deterministic_action
+
+
+def simulate_block(env: Environment, policy: TabularPolicy, n_episodes: int, stream: Stream, max_steps: int,
+                   cum_policy: np.ndarray | None = None, deterministic_action: np.ndarray | None = None
+                   ) -> EpisodeBatch:
+    """One stream block of :func:`simulate` on the compiled backend (``policy_tables`` may be passed precomputed)."""
+    if cum_policy is None or deterministic_action is None:
+        cum_policy, deterministic_action = policy_tables(policy)
+    offsets, progress = np.zeros(n_episodes + 1, np.int64), new_progress()
+    capacity = 4 * n_episodes + 16
+    columns = [np.zeros(capacity, dtype) for dtype in (np.int64, np.int64, np.float64, np.bool_, np.bool_)]
+    columns = run_growing(
+        lambda c: simulate_kernel(env.kernel_params, cum_policy, deterministic_action, n_episodes, max_steps,
+                                  stream.env, stream.policy, offsets, *c, progress),
+        columns, np.iinfo(np.int64).max)
+    n = progress[N_STEPS]
+    state, action, reward, terminated, truncated = (c[:n] for c in columns)
+    return EpisodeBatch(offsets, state, action, reward, terminated, truncated, policy.log_prob(state, action),
+                        env.state_space, env.n_actions)
 
 
 def check_episode_count(n_episodes: int, name: str = "episodes") -> int:
@@ -188,10 +232,7 @@ def simulate(
         cum_policy, deterministic_action = policy_tables(policy)
 
         def block(job: tuple[Stream, int]) -> EpisodeBatch:
-            stream, count = job
-            columns = simulate_kernel(env.kernel_params, cum_policy, deterministic_action, count, max_steps,
-                                      stream.env, stream.policy)
-            return EpisodeBatch(*columns, state_space=env.state_space, n_actions=env.n_actions)
+            return simulate_block(env, policy, job[1], job[0], max_steps, cum_policy, deterministic_action)
 
         batch = concatenate(run_blocks(block, list(zip(streams, counts, strict=True)), threads))
         policy.require_defined(batch.state, f" (visited while simulating {env.id})")

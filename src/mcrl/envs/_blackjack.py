@@ -284,7 +284,7 @@ def blackjack_step(params, state, action, gen):
     return obs + 22 * (new_sum - player_sum) + (new_usable - usable), -1.0 if bust else 0.0, bust
 
 
-@overload(env_reset)
+@overload(env_reset, inline="always")
 def _blackjack_reset(params, gen):
     if is_params_of(params, BlackjackParams):
         def impl(params, gen):
@@ -292,7 +292,7 @@ def _blackjack_reset(params, gen):
         return impl
 
 
-@overload(env_exploring_start)
+@overload(env_exploring_start, inline="always")
 def _blackjack_exploring_start(params, gen):
     if is_params_of(params, BlackjackParams):
         def impl(params, gen):
@@ -300,13 +300,13 @@ def _blackjack_exploring_start(params, gen):
         return impl
 
 
-@overload(env_step)
+@overload(env_step, inline="always")
 def _blackjack_step(params, state, action, gen):
     if is_params_of(params, BlackjackParams):
         return blackjack_step
 
 
-@overload(env_observe)
+@overload(env_observe, inline="always")
 def _blackjack_observe(params, state):
     if is_params_of(params, BlackjackParams):
         def impl(params, state):

@@ -166,7 +166,7 @@ def sample_index(cumprob, lo, hi, u):
     return k
 
 
-@overload(env_reset)
+@overload(env_reset, inline="always")
 def _tabular_reset(params, gen):
     if is_params_of(params, TabularParams):
         def impl(params, gen):
@@ -175,7 +175,7 @@ def _tabular_reset(params, gen):
         return impl
 
 
-@overload(env_exploring_start)
+@overload(env_exploring_start, inline="always")
 def _tabular_exploring_start(params, gen):
     if is_params_of(params, TabularParams):
         def impl(params, gen):
@@ -184,7 +184,7 @@ def _tabular_exploring_start(params, gen):
         return impl
 
 
-@overload(env_step)
+@overload(env_step, inline="always")
 def _tabular_step(params, state, action, gen):
     if is_params_of(params, TabularParams):
         def impl(params, state, action, gen):
@@ -194,7 +194,7 @@ def _tabular_step(params, state, action, gen):
         return impl
 
 
-@overload(env_observe)
+@overload(env_observe, inline="always")
 def _tabular_observe(params, state):
     if is_params_of(params, TabularParams):
         def impl(params, state):
