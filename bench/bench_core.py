@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 import mcrl
-from mcrl._control import mc_exploring_starts
+from mcrl._control import mc_exploring_starts, mc_off_policy, mc_on_policy
 from mcrl._prediction import predict_policy
 from mcrl._simulate import simulate
 from mcrl.envs._blackjack import blackjack_threshold_policy
@@ -34,8 +34,17 @@ def best_of(repeats, function):
     return min(times)
 
 
+def interleaved_best(repeats, run):
+    """Best wall time of ``run(1)`` and of ``run(2)`` (threads), alternating so both see the same machine."""
+    one, two = [], []
+    for _ in range(repeats):
+        one.append(best_of(1, lambda: run(1)))
+        two.append(best_of(1, lambda: run(2)))
+    return min(one), min(two)
+
+
 def tutorial_control(n_episodes: int, seed: int) -> dict:
-    """The tutorial-style baseline: dict Q-table, gymnasium env.step, np.random.choice, epsilon-greedy MC."""
+    """The tutorial-style baseline: dict Q-table, gymnasium env.step, random choice, epsilon-greedy (0.1) MC."""
     import gymnasium
 
     env = gymnasium.make("Blackjack-v1")
@@ -49,7 +58,7 @@ def tutorial_control(n_episodes: int, seed: int) -> dict:
             values = q.get(state, [0.0, 0.0])
             probs = np.full(2, 0.05)
             probs[int(np.argmax(values))] += 0.9
-            action = int(np.random.choice(2, p=probs)) if rng is not None else 0
+            action = int(rng.choice(2, p=probs))
             next_state, reward, terminated, truncated, _ = env.step(action)
             episode.append((state, action, reward))
             state, done = next_state, terminated or truncated
@@ -92,30 +101,29 @@ def main() -> None:
     rows = {}
 
     # Warm up every kernel (compilation is cached on disk after the first run).
-    mc_exploring_starts(env, 10_000, threads=1)
-    predict_policy(env, stick20, 10_000, threads=1)
+    for threads in (1, 2):
+        for learner in (mc_exploring_starts, mc_on_policy, mc_off_policy):
+            learner(env, 10_000, threads=threads)
+        predict_policy(env, stick20, 10_000, threads=threads)
 
     n_control = int(20_000_000 * scale)
-    one = best_of(3, lambda: mc_exploring_starts(env, n_control, seed=1, threads=1))
-    two = best_of(3, lambda: mc_exploring_starts(env, n_control, seed=1, threads=2))
-    rows["control_es_blackjack_1_thread_eps"] = n_control / one
-    rows["control_es_blackjack_2_threads_eps"] = n_control / two
-    rows["control_2_thread_speedup"] = one / two
+    for name, learner in (("es", mc_exploring_starts), ("on_policy", mc_on_policy), ("off_policy", mc_off_policy)):
+        one, two = interleaved_best(3, lambda th: learner(env, n_control, seed=1, threads=th))  # noqa: B023
+        rows[f"control_{name}_blackjack_1_thread_eps"] = n_control / one
+        rows[f"control_{name}_blackjack_2_threads_eps"] = n_control / two
+        rows[f"control_{name}_2_thread_speedup"] = one / two
 
     n_predict = int(50_000_000 * scale)
-    one = best_of(3, lambda: predict_policy(env, stick20, n_predict, seed=1, threads=1))
-    two = best_of(3, lambda: predict_policy(env, stick20, n_predict, seed=1, threads=2))
+    one, two = interleaved_best(3, lambda th: predict_policy(env, stick20, n_predict, seed=1, threads=th))
     rows["predict_first_visit_blackjack_1_thread_eps"] = n_predict / one
     rows["predict_first_visit_blackjack_2_threads_eps"] = n_predict / two
 
-    from mcrl._control import mc_on_policy
-
     n_tutorial = int(100_000 * scale)
     tutorial = best_of(1, lambda: tutorial_control(n_tutorial, 1))
-    ours = best_of(3, lambda: mc_on_policy(env, n_control, seed=1, threads=1))
     rows["tutorial_on_policy_eps"] = n_tutorial / tutorial
-    rows["mcrl_on_policy_1_thread_eps"] = n_control / ours
-    rows["speedup_vs_tutorial"] = (n_control / ours) / (n_tutorial / tutorial)
+    for threads in ("1_thread", "2_threads"):
+        ours = rows[f"control_on_policy_blackjack_{threads}_eps"]
+        rows[f"speedup_vs_tutorial_{threads}"] = ours / rows["tutorial_on_policy_eps"]
 
     for env_id in ("FrozenLake-v1", "Blackjack-v1"):
         generic = mcrl.make(env_id)

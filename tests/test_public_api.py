@@ -13,7 +13,8 @@ def test_import_is_light():
     import subprocess
     import sys
 
-    code = "import sys, mcrl; print(' '.join(m for m in ('numba', 'scipy', 'matplotlib', 'pyarrow', 'gymnasium') if m in sys.modules))"
+    heavy = ("numba", "scipy", "matplotlib", "pyarrow", "gymnasium")
+    code = f"import sys, mcrl; print(' '.join(m for m in {heavy!r} if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == ""
     assert importlib.import_module("mcrl").__version__

@@ -54,7 +54,7 @@ from mcrl.envs._kernel_api import env_exploring_start, env_observe, env_reset, e
 
 METHODS = ("es", "on-policy", "off-policy")
 EXPLORING_STARTS, ON_POLICY, OFF_POLICY = range(3)
-MIN_ROUND_SIZE, MAX_ROUND_SIZE = 4096, 65536
+MIN_ROUND_SIZE, MAX_ROUND_SIZE = 4096, 262144
 PENDING_ACTION = 5  # progress[5]: the action chosen for the state of an episode that outgrew the buffers
 SUM_OF_RETURNS, PENDING_PROBABILITY = 0, 1  # totals[0], totals[1]
 FIRST_BUFFER = 4096
@@ -63,7 +63,7 @@ cache line (small arrays come from a shared allocator cache and may sit side by 
 
 
 def default_round_size(n_episodes: int, n_streams: int) -> int:
-    """Episodes each stream block plays between two merges: about 16 rounds per run, within [4096, 65536].
+    """Episodes each stream block plays between two merges: about 16 rounds per run, within [4096, 262144].
 
     It depends only on the run's size, so results stay independent of the thread count. Short rounds cost
     thread hand-offs (below ~4096 episodes a round takes longer to schedule than to play); long rounds let the
@@ -110,9 +110,13 @@ class ControlResult:
         return self.n_episodes / self.seconds if self.seconds > 0 else float("inf")
 
 
+NUM, DEN, DNUM, DDEN = range(4)
+"""The last axis of a control kernel's table: the round's snapshot ``num``, ``den`` and the block's increments."""
+
+
 @nb.njit(cache=True, inline="always")
-def greedy_action(num, den, dnum, dden, obs, n_actions):
-    """``argmax_a Q(obs, a)`` with ``Q = (num + dnum) / (den + dden)``, lowest action on ties.
+def greedy_action(table, obs, n_actions):
+    """``argmax_a Q(obs, a)`` with ``Q = (num + dnum) / (den + dden)`` from ``table[obs, a]``, lowest on ties.
 
     Actions never updated in ``obs`` are never preferred to one that was (as if their ``Q`` were ``-inf``); if none
     was, the choice is action 0. A zero initial ``Q`` would instead stall off-policy control whenever rewards are
@@ -121,9 +125,9 @@ def greedy_action(num, den, dnum, dden, obs, n_actions):
     best = 0
     best_q = -np.inf
     for a in range(n_actions):
-        d = den[obs, a] + dden[obs, a]
+        d = table[obs, a, DEN] + table[obs, a, DDEN]
         if d > 0.0:
-            q = (num[obs, a] + dnum[obs, a]) / d
+            q = (table[obs, a, NUM] + table[obs, a, DNUM]) / d
             if q > best_q:
                 best_q = q
                 best = a
@@ -137,48 +141,48 @@ OffPolicy = namedtuple("OffPolicy", ["code"])
 METHOD_TYPES = (ExploringStarts(0), OnPolicy(1), OffPolicy(2))
 
 
-def first_state_and_action(method, params, num, den, dnum, dden, eps, env_gen, policy_gen):  # pragma: no cover
+def first_state_and_action(method, params, table, eps, env_gen, policy_gen):  # pragma: no cover
     raise NotImplementedError  # numba overloads replace it, as the next two
 
 
-def choose_action(method, num, den, dnum, dden, obs, eps, gen):  # pragma: no cover
+def choose_action(method, table, obs, eps, gen):  # pragma: no cover
     raise NotImplementedError
 
 
-def update_from_episode(method, num, den, dnum, dden, dvisits, obs_t, a_t, r_t, b_t, first_t, length, gamma,
+def update_from_episode(method, table, dvisits, obs_t, a_t, r_t, b_t, first_t, length, gamma,
                         stamp, episode_no):  # pragma: no cover
     raise NotImplementedError
 
 
 @overload(first_state_and_action, inline="always")
-def _first_state_and_action(method, params, num, den, dnum, dden, eps, env_gen, policy_gen):
+def _first_state_and_action(method, params, table, eps, env_gen, policy_gen):
     """``(S_0, A_0, b(A_0 | S_0))``. An exploring start draws the state and a uniform first action (b = 1), so that
     the step loop only ever acts greedily; the other methods start as the environment deals and act as in the loop."""
     if is_params_of(method, ExploringStarts):
-        def exploring_start(method, params, num, den, dnum, dden, eps, env_gen, policy_gen):
+        def exploring_start(method, params, table, eps, env_gen, policy_gen):
             s = env_exploring_start(params, env_gen)
-            n_actions = num.shape[1]
+            n_actions = table.shape[1]
             return s, min(int(policy_gen.random() * n_actions), n_actions - 1), 1.0
         return exploring_start
 
-    def environment_start(method, params, num, den, dnum, dden, eps, env_gen, policy_gen):
+    def environment_start(method, params, table, eps, env_gen, policy_gen):
         s = env_reset(params, env_gen)
-        a, b = choose_action(method, num, den, dnum, dden, env_observe(params, s), eps, policy_gen)
+        a, b = choose_action(method, table, env_observe(params, s), eps, policy_gen)
         return s, a, b
     return environment_start
 
 
 @overload(choose_action, inline="always")
-def _choose_action(method, num, den, dnum, dden, obs, eps, gen):
+def _choose_action(method, table, obs, eps, gen):
     """``(A_t, b(A_t | S_t))``: greedy for exploring starts (after the first step, b = 1), epsilon-greedy in the
     current Q for the other methods."""
     if is_params_of(method, ExploringStarts):
-        return lambda method, num, den, dnum, dden, obs, eps, gen: (
-            greedy_action(num, den, dnum, dden, obs, num.shape[1]), 1.0)
+        return lambda method, table, obs, eps, gen: (
+            greedy_action(table, obs, table.shape[1]), 1.0)
 
-    def epsilon_greedy(method, num, den, dnum, dden, obs, eps, gen):
-        n_actions = num.shape[1]
-        greedy = greedy_action(num, den, dnum, dden, obs, n_actions)
+    def epsilon_greedy(method, table, obs, eps, gen):
+        n_actions = table.shape[1]
+        greedy = greedy_action(table, obs, n_actions)
         u = gen.random()
         a = min(int(u / eps * n_actions), n_actions - 1) if u < eps else greedy
         return a, eps / n_actions + (1.0 - eps if a == greedy else 0.0)
@@ -186,29 +190,29 @@ def _choose_action(method, num, den, dnum, dden, obs, eps, gen):
 
 
 @overload(update_from_episode, inline="always")
-def _update_from_episode(method, num, den, dnum, dden, dvisits, obs_t, a_t, r_t, b_t, first_t, length, gamma,
+def _update_from_episode(method, table, dvisits, obs_t, a_t, r_t, b_t, first_t, length, gamma,
                          stamp, episode_no):
     """Add one episode's returns to the increments; returns ``G_0``."""
     if is_params_of(method, OffPolicy):
-        def weighted_importance_sampling(method, num, den, dnum, dden, dvisits, obs_t, a_t, r_t, b_t, first_t,
+        def weighted_importance_sampling(method, table, dvisits, obs_t, a_t, r_t, b_t, first_t,
                                          length, gamma, stamp, episode_no):
-            n_actions = num.shape[1]
+            n_actions = table.shape[1]
             g = 0.0
             w = 1.0
             for t in range(length - 1, -1, -1):
                 g = r_t[t] + gamma * g
                 if w > 0.0:
                     s, a = obs_t[t], a_t[t]
-                    dden[s, a] += w
-                    dnum[s, a] += w * g
+                    table[s, a, DDEN] += w
+                    table[s, a, DNUM] += w * g
                     dvisits[s, a] += 1
-                    w = 0.0 if a != greedy_action(num, den, dnum, dden, s, n_actions) else w / b_t[t]
+                    w = 0.0 if a != greedy_action(table, s, n_actions) else w / b_t[t]
             return g
         return weighted_importance_sampling
 
-    def first_visit_averages(method, num, den, dnum, dden, dvisits, obs_t, a_t, r_t, b_t, first_t, length, gamma,
+    def first_visit_averages(method, table, dvisits, obs_t, a_t, r_t, b_t, first_t, length, gamma,
                              stamp, episode_no):
-        n_actions = num.shape[1]
+        n_actions = table.shape[1]
         for t in range(length):
             key = obs_t[t] * n_actions + a_t[t]
             first_t[t] = stamp[key] != episode_no
@@ -217,21 +221,23 @@ def _update_from_episode(method, num, den, dnum, dden, dvisits, obs_t, a_t, r_t,
         for t in range(length - 1, -1, -1):
             g = r_t[t] + gamma * g
             if first_t[t]:
-                dnum[obs_t[t], a_t[t]] += g
-                dden[obs_t[t], a_t[t]] += 1.0
+                table[obs_t[t], a_t[t], DNUM] += g
+                table[obs_t[t], a_t[t], DDEN] += 1.0
                 dvisits[obs_t[t], a_t[t]] += 1
         return g
     return first_visit_averages
 
 
 @nb.njit(cache=True, nogil=True)
-def control_block_kernel(params, method, num, den, n_episodes, first_episode, schedule_kind, epsilon, scale, floor,
-                         gamma, max_steps, env_gen, policy_gen, dnum, dden, dvisits, stamp, obs_t, a_t, r_t, b_t,
-                         first_t, progress, totals):
+def control_block_kernel(params, method, table, n_episodes, first_episode, schedule_kind, epsilon, scale, floor,
+                         gamma, max_steps, env_gen, policy_gen, dvisits, stamp, obs_t, a_t, r_t, b_t, first_t, progress,
+                         totals):
     """Play episodes ``progress[NEXT_EPISODE]..n_episodes - 1`` of one stream block, adding to its increments.
 
-    ``num``/``den`` (``[n_obs, n_actions]``) are the round's snapshot and are not modified; the block acts on
-    ``snapshot + (dnum, dden)``. ``obs_t, a_t, r_t, b_t, first_t`` hold the current episode; returns False when an
+    ``table[s, a]`` (``[n_obs, n_actions, 4]``) holds the round's snapshot ``num, den`` (not modified) and the
+    block's increments ``dnum, dden`` side by side, so choosing the greedy action reads one cache line per state;
+    the block acts on ``snapshot + increments``. ``obs_t, a_t, r_t, b_t, first_t`` hold the current episode; returns
+    False when an
     episode outgrew them (call again with larger buffers holding the same contents, see
     :func:`mcrl._simulate.run_growing`), True when done. ``totals[SUM_OF_RETURNS]`` sums the returns ``G_0``.
     """
@@ -248,7 +254,7 @@ def control_block_kernel(params, method, num, den, n_episodes, first_episode, sc
             b = totals[PENDING_PROBABILITY]
             progress[PENDING_LENGTH] = 0
         else:
-            s, a, b = first_state_and_action(method, params, num, den, dnum, dden, eps, env_gen, policy_gen)
+            s, a, b = first_state_and_action(method, params, table, eps, env_gen, policy_gen)
             length = 0
         # One way out of the step loop (a second one halves the speed of the compiled loop): full buffers return.
         # The next action is chosen at the end of each step, so the loop steps the environment in one place only.
@@ -271,10 +277,10 @@ def control_block_kernel(params, method, num, den, n_episodes, first_episode, sc
             length += 1
             if done or length == max_steps:
                 break
-            a, b = choose_action(method, num, den, dnum, dden, env_observe(params, s), eps, policy_gen)
+            a, b = choose_action(method, table, env_observe(params, s), eps, policy_gen)
         n_truncated += not done
         n_steps += length
-        sum_of_returns += update_from_episode(method, num, den, dnum, dden, dvisits, obs_t, a_t, r_t, b_t, first_t,
+        sum_of_returns += update_from_episode(method, table, dvisits, obs_t, a_t, r_t, b_t, first_t,
                                               length, gamma, stamp, i)
     progress[NEXT_EPISODE] = n_episodes
     progress[N_STEPS] += n_steps
@@ -310,19 +316,26 @@ def compiled_block_runner(env: Environment, algorithm: int, schedule: EpsilonSch
     method = METHOD_TYPES[algorithm]
     n_obs, n_actions = env.state_space.n, env.n_actions
 
+    workspaces: dict[int, list] = {}  # per stream, reused across rounds
+
     def run(sums: _Sums, stream: Stream, n_episodes: int, first_episode: int) -> tuple:
-        shape = (n_obs, n_actions)
-        increments = (np.zeros(shape), np.zeros(shape), np.zeros(shape, np.int64))
-        stamp, progress, totals = np.full(n_obs * n_actions, -1, np.int64), np.zeros(8, np.int64), np.zeros(8)
-        buffers = [np.zeros(FIRST_BUFFER, dtype) for dtype in (np.int64, np.int64, np.float64, np.float64, np.bool_)]
-        # Each block gets its own copy of the snapshot: blocks sharing one array contend for its reference count.
-        num, den = sums.num.copy(), sums.den.copy()
-        run_growing(
-            lambda b: control_block_kernel(env.kernel_params, method, num, den, n_episodes, first_episode,
-                                           kind, epsilon, scale, floor, gamma, max_steps, stream.env, stream.policy,
-                                           *increments, stamp, *b, progress, totals),
-            buffers, max_steps)
-        return (*increments, totals[SUM_OF_RETURNS], progress[N_STEPS], progress[N_TRUNCATED])
+        if id(stream) not in workspaces:
+            workspaces[id(stream)] = [
+                np.zeros((n_obs, n_actions, 4)), np.full(n_obs * n_actions, -1, np.int64),
+                [np.zeros(FIRST_BUFFER, dtype) for dtype in (np.int64, np.int64, np.float64, np.float64, np.bool_)],
+            ]
+        workspace = workspaces[id(stream)]
+        table, stamp = workspace[0], workspace[1]
+        table[:, :, NUM], table[:, :, DEN], table[:, :, DNUM:] = sums.num, sums.den, 0.0
+        stamp[:] = -1
+        dvisits, progress, totals = np.zeros((n_obs, n_actions), np.int64), np.zeros(8, np.int64), np.zeros(8)
+        workspace[2] = run_growing(
+            lambda b: control_block_kernel(env.kernel_params, method, table, n_episodes, first_episode, kind, epsilon,
+                                           scale, floor, gamma, max_steps, stream.env, stream.policy, dvisits, stamp,
+                                           *b, progress, totals),
+            workspace[2], max_steps)
+        return (table[:, :, DNUM].copy(), table[:, :, DDEN].copy(), dvisits, totals[SUM_OF_RETURNS],
+                progress[N_STEPS], progress[N_TRUNCATED])
 
     return run
 

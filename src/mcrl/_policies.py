@@ -44,7 +44,8 @@ class TabularPolicy:
         bad = np.flatnonzero(defined & ~(np.isfinite(probs).all(axis=1) & (probs >= 0).all(axis=1)))
         if bad.size:
             raise McrlInputError(
-                f"policy {self.name}: state {self.state_space.to_json(int(bad[0]))} has a negative or non-finite probability"
+                f"policy {self.name}: state {self.state_space.to_json(int(bad[0]))} "
+                "has a negative or non-finite probability"
             )
         sums = probs.sum(axis=1)
         bad = np.flatnonzero(defined & (np.abs(sums - 1.0) > PROBABILITY_TOLERANCE))

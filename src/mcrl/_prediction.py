@@ -331,7 +331,8 @@ def predict_policy(env: Environment, policy: TabularPolicy, n_episodes: int, *, 
 
     On a compiled environment with sample averages, simulation and estimation are fused in one kernel per stream
     block (nothing is stored). It draws the same random numbers as ``predict(simulate(...))`` with the same seed
-    and streams, so the two agree exactly with one stream and up to float summation order with several. A constant ``step_size`` depends on the order of all episodes, so it runs as one stream.
+    and streams, so the two agree exactly with one stream and up to float summation order with several.
+    A constant ``step_size`` depends on the order of all episodes, so it runs as one stream.
     """
     check_prediction_options(method, target, gamma, step_size)
     n_episodes = check_episode_count(n_episodes)
@@ -359,7 +360,8 @@ def predict_policy(env: Environment, policy: TabularPolicy, n_episodes: int, *, 
         run_growing(
             lambda buffers: predict_env_kernel(
                 env.kernel_params, cum_policy, deterministic_action, count, max_steps, float(gamma),
-                FirstVisits(True) if method == "first-visit" else EveryVisit(False), q_actions, stream.env, stream.policy, acc, *scratch, *buffers, progress),
+                FirstVisits(True) if method == "first-visit" else EveryVisit(False), q_actions, stream.env,
+                stream.policy, acc, *scratch, *buffers, progress),
             [np.zeros(FIRST_BUFFER, np.int64), np.zeros(FIRST_BUFFER), np.zeros(FIRST_BUFFER, np.bool_)], max_steps)
         return acc, progress[N_STEPS], progress[N_TRUNCATED]
 

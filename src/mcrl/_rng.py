@@ -39,7 +39,8 @@ def spawn_streams(seed: SeedLike, n_streams: int) -> list[Stream]:
     streams = []
     for block in blocks:
         env_seq, policy_seq = block.spawn(2)
-        streams.append(Stream(np.random.Generator(np.random.PCG64(env_seq)), np.random.Generator(np.random.PCG64(policy_seq))))
+        streams.append(Stream(np.random.Generator(np.random.PCG64(env_seq)),
+                              np.random.Generator(np.random.PCG64(policy_seq))))
     return streams
 
 
