@@ -144,7 +144,8 @@ def accumulate_episode(key, reward, first_flag, lo, hi, gamma, first_visit, epis
 @nb.njit(cache=True, inline="always")
 def accumulate_first_visits(key, reward, first_flag, lo, hi, gamma, episode_no, stamp, acc):
     """:func:`accumulate_episode` for first-visit sample averages: one return per key and episode, so the
-    per-episode sums are the return itself (``S_e = G``, ``N_e = 1``)."""
+    per-episode sums are the return itself (``S_e = G``, ``N_e = 1``). Only the columns K, S and SS are summed;
+    :func:`complete_first_visit_sums` fills in the others (N = NN = K, SN = S, GG = SS)."""
     for k in range(lo, hi):
         x = key[k]
         first_flag[k] = stamp[x] != episode_no
@@ -156,11 +157,7 @@ def accumulate_first_visits(key, reward, first_flag, lo, hi, gamma, episode_no, 
             x = key[k]
             acc[x, 0] += 1.0
             acc[x, 1] += g
-            acc[x, 2] += 1.0
             acc[x, 3] += g * g
-            acc[x, 4] += 1.0
-            acc[x, 5] += g
-            acc[x, 6] += g * g
 
 
 @nb.njit(cache=True, nogil=True)
@@ -255,6 +252,12 @@ def predict_env_kernel(params, cum_policy, deterministic_action, n_episodes, max
     progress[N_STEPS] += n_steps
     progress[N_TRUNCATED] += n_truncated
     return True
+
+
+def complete_first_visit_sums(acc: np.ndarray) -> np.ndarray:
+    """The full accumulator columns from the K, S and SS that :func:`accumulate_first_visits` sums."""
+    acc[:, N], acc[:, NN], acc[:, SN], acc[:, GG] = acc[:, K], acc[:, K], acc[:, S], acc[:, SS]
+    return acc
 
 
 def check_prediction_options(method: str, target: str, gamma: float, step_size: float | None) -> None:
@@ -370,6 +373,8 @@ def predict_policy(env: Environment, policy: TabularPolicy, n_episodes: int, *, 
     acc = parts[0][0].copy()
     for part in parts[1:]:
         acc += part[0]
+    if method == "first-visit":
+        complete_first_visit_sums(acc)
     shape = (env.state_space.n,) if target == "v" else (env.state_space.n, env.n_actions)
     visited = (acc[:, K] > 0).reshape(shape)
     policy.require_defined(np.flatnonzero(visited if target == "v" else visited.any(axis=1)),
