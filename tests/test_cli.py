@@ -348,3 +348,12 @@ def test_states_agreeing_counts_ties_as_agreement():
     optimal = np.array([[True, False], [True, True], [True, False], [False, True]])
     assert out.states_agreeing(learned, optimal, np.array([0, 1, 2, 3])) == 2
     assert out.states_agreeing(learned, optimal, np.array([2, 3])) == 0
+
+
+def test_predict_warns_when_truncated_episodes_are_compared_with_exact_values():
+    completed = run_cli("predict", "FrozenLake-v1", "--policy", "uniform", "--episodes", "500", "--max-steps", "3",
+                        "--json")
+    assert completed.returncode == 0
+    document = json.loads(completed.stdout)
+    assert document["n_truncated"] > 0
+    assert "cut at the step limit" in completed.stderr and completed.stderr.startswith("warning:")

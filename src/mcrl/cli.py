@@ -275,6 +275,10 @@ def prediction_exact(env, policy, result, gamma: float, enabled: bool):
     if solution is None:
         return None, None, None
     exact_values = solution.v if result.target == "v" else solution.q
+    if result.n_truncated:
+        warn(f"{result.n_truncated:,} of {result.n_episodes:,} episodes were cut at the step limit: their returns are "
+             "partial, while the exact values assume episodes run to the end (raise --max-steps or the env's "
+             "max_episode_steps to compare)")
     return solution, exact_values, out.prediction_errors(result.values, result.standard_error, exact_values)
 
 
@@ -463,11 +467,17 @@ def demo(
     json_output: JsonFlag = False,
 ) -> None:
     """Sutton & Barto ch. 5 on Blackjack-v1: MC ES (Figure 5.2) and first-visit prediction (Figure 5.1)."""
+    from mcrl._control import mc_exploring_starts
     from mcrl._policy_files import policy_from_spec
     from mcrl._prediction import predict_policy
 
     env = make_env(out.BLACKJACK_ID, [])
     console = Console(stderr=json_output)
+    pi = policy_from_spec(DEMO_POLICY, env)
+    # Compile (or load from numba's cache) before the timed runs, so episodes/s measures the runs themselves.
+    with spinner("compiling kernels (cached on disk after the first run)"):
+        mc_exploring_starts(env, 1000, seed=seed)
+        predict_policy(env, pi, 1000, seed=seed)
     result = run_control(env, ControlMethod.es, episodes, seed=seed, gamma=1.0, schedule=None,
                          max_steps=None, backend=Backend.auto, streams=None,
                          progress_label="MC exploring starts on Blackjack-v1")
@@ -475,7 +485,6 @@ def demo(
     if not json_output:
         console.rule("Monte Carlo ES (Sutton & Barto Figure 5.2)")
         print_control(console, env, result, optimal, summary)
-    pi = policy_from_spec(DEMO_POLICY, env)
     with spinner(f"first-visit prediction of {DEMO_POLICY}"):
         prediction = predict_policy(env, pi, prediction_episodes, seed=seed)
     policy_values, exact_values, errors = prediction_exact(env, pi, prediction, 1.0, True)
