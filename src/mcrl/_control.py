@@ -23,6 +23,7 @@ from __future__ import annotations
 import time
 from collections import namedtuple
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 import numba as nb
@@ -43,10 +44,11 @@ from mcrl._simulate import (
     PENDING_STATE,
     check_episode_count,
     check_max_steps,
+    default_threads,
     resolve_backend,
-    run_blocks,
     run_growing,
     split_evenly,
+    thread_pool,
 )
 from mcrl._spaces import StateSpace
 from mcrl.envs._base import Environment
@@ -340,6 +342,67 @@ def compiled_block_runner(env: Environment, algorithm: int, schedule: EpsilonSch
     return run
 
 
+def round_plan(n_episodes: int, n_streams: int, round_size: int) -> list[tuple[list[int], list[int]]]:
+    """For each round, the episodes of each stream block and the global number of each block's first episode."""
+    rounds, done = [], 0
+    while done < n_episodes:
+        counts = split_evenly(min(n_streams * round_size, n_episodes - done), n_streams)
+        firsts = (done + np.concatenate([[0], np.cumsum(counts)[:-1]])).astype(int).tolist()
+        rounds.append((counts, firsts))
+        done += sum(counts)
+    return rounds
+
+
+def play_rounds(runner: BlockRunner, sums: _Sums, streams: list[Stream], rounds: list, threads: int | None):
+    """Yield ``(counts, parts)`` round by round, each block's increments in block order.
+
+    Round ``k`` acts on a snapshot of the sums after rounds ``0..k-2`` (the caller merges each round before the
+    next is asked for), so two rounds are in flight at once and the threads never wait at a merge; a stream's
+    block waits for the same stream's block of the round before, whose generator it continues. The schedule is the
+    same for any thread count, so the results are too.
+    """
+    threads = default_threads() if threads is None else threads
+
+    def snapshot() -> _Sums:
+        return _Sums(sums.num.copy(), sums.den.copy(), sums.visits)
+
+    if threads <= 1:
+        previous = snapshot()
+        for counts, firsts in rounds:
+            current = snapshot()  # the sums after the rounds before the one just played
+            yield counts, [runner(previous, stream, count, first)
+                           for stream, count, first in zip(streams, counts, firsts, strict=True) if count]
+            previous = current
+        return
+    pool = thread_pool(threads)
+    last: dict[int, Future] = {}
+
+    def submit(k: int, view: _Sums) -> list[Future | None]:
+        counts, firsts = rounds[k]
+        futures = []
+        for j, (stream, count, first) in enumerate(zip(streams, counts, firsts, strict=True)):
+            if count:
+                last[j] = pool.submit(after, last.get(j), runner, view, stream, count, first)
+            futures.append(last[j] if count else None)
+        return futures
+
+    in_flight = [submit(0, snapshot())]
+    if len(rounds) > 1:
+        in_flight.append(submit(1, snapshot()))
+    for k, (counts, _) in enumerate(rounds):
+        parts = [f.result() for f in in_flight.pop(0) if f is not None]
+        yield counts, parts
+        if k + 2 < len(rounds):
+            in_flight.append(submit(k + 2, snapshot()))
+
+
+def after(previous: Future | None, runner: BlockRunner, view: _Sums, stream: Stream, count: int, first: int):
+    """Run one block once the same stream's previous block is done."""
+    if previous is not None:
+        previous.result()
+    return runner(view, stream, count, first)
+
+
 def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSchedule, seed: SeedLike,
           gamma: float, max_steps: int | None, backend: str, n_streams: int, round_size: int | None,
           threads: int | None, progress: Callable[[int], None] | None = None) -> ControlResult:
@@ -366,15 +429,10 @@ def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSc
     start = time.perf_counter()
     sums = _Sums.zeros(env.state_space.n, env.n_actions)
     streams = spawn_streams(seed, n_streams)
-    done, n_steps, n_truncated = 0, 0, 0
+    rounds = round_plan(n_episodes, n_streams, round_size)
+    n_steps, n_truncated = 0, 0
     curve_episodes, curve_return = [], []
-    while done < n_episodes:
-        counts = split_evenly(min(n_streams * round_size, n_episodes - done), n_streams)
-        firsts = done + np.concatenate([[0], np.cumsum(counts)[:-1]])
-        snapshot = _Sums(sums.num.copy(), sums.den.copy(), sums.visits)
-        jobs = [(stream, count, int(first)) for stream, count, first in zip(streams, counts, firsts, strict=True)
-                if count > 0]
-        parts = run_blocks(lambda job, snapshot=snapshot: runner(snapshot, *job), jobs, threads)
+    for counts, parts in play_rounds(runner, sums, streams, rounds, threads):
         round_return = 0.0
         for dnum, dden, dvisits, sum_of_returns, steps, truncated in parts:
             sums.num += dnum
@@ -383,8 +441,7 @@ def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSc
             round_return += sum_of_returns
             n_steps += steps
             n_truncated += truncated
-        done += sum(counts)
-        curve_episodes.append(done)
+        curve_episodes.append(sum(counts) + (curve_episodes[-1] if curve_episodes else 0))
         curve_return.append(round_return / sum(counts))
         if progress is not None:
             progress(sum(counts))

@@ -52,9 +52,14 @@ def run_blocks(function, blocks: list, threads: int | None = None) -> list:
     threads = min(default_threads() if threads is None else threads, len(blocks))
     if threads <= 1:
         return [function(b) for b in blocks]
+    return list(thread_pool(threads).map(function, blocks))
+
+
+def thread_pool(threads: int) -> ThreadPoolExecutor:
+    """The process-wide pool of ``threads`` worker threads."""
     if threads not in _POOLS:
         _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="mcrl")
-    return list(_POOLS[threads].map(function, blocks))
+    return _POOLS[threads]
 
 
 @nb.njit(cache=True, inline="always")
