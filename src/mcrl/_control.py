@@ -12,10 +12,11 @@ Three learners share one compiled kernel and one Python twin:
   step whose action the greedy target would not take.
 
 Every learner's state is additive: ``Q = numerator / denominator`` with per-pair sums. That is what lets episodes
-run in parallel deterministically. A run is a sequence of rounds; in each round every stream block starts from the
-same snapshot of the sums, plays its share of episodes acting on ``snapshot + its own increments`` (so one block is
-exactly the textbook's algorithm), and the increments are added in block order. The result depends on the seed,
-``n_streams`` and ``round_size``, never on the thread count.
+run in parallel deterministically. A run is a sequence of rounds; in round ``k`` every stream block starts from the
+same snapshot, the sums after rounds ``0..k-2`` (so two rounds are in flight at once), plays its share of episodes
+acting on ``snapshot + its own increments`` (so one block is exactly the textbook's algorithm), and the increments
+are added in block order. The result depends on the seed, ``n_streams`` and ``round_size``, never on the thread
+count.
 """
 
 from __future__ import annotations

@@ -424,7 +424,11 @@ def exact_command(
 @app.command()
 def simulate(
     env_id: EnvArgument,
-    policy: PolicyOption,
+    policy: Annotated[str, typer.Option(
+        "--behavior", "--policy", metavar="P",
+        help="The behaviour policy that acts and whose action probabilities are logged (behavior_prob): a "
+             "built-in (uniform, random, stick12..stick21) or a .json/.parquet policy file. --policy is an "
+             "alias.")],
     out_path: Annotated[Path, typer.Option("--out", metavar="FILE.parquet", help="Episode log to write.")],
     episodes: Annotated[int, typer.Option(min=1, help="Episodes to simulate.")] = 1000,
     seed: Seed = 0,
@@ -434,7 +438,7 @@ def simulate(
     streams: Streams = None,
     json_output: JsonFlag = False,
 ) -> None:
-    """Simulate a policy and write the episodes as a Parquet log (docs/log-format.md)."""
+    """Simulate a behaviour policy and write the episodes as a Parquet log (docs/log-format.md)."""
     from mcrl._logs import write_episodes
     from mcrl._policy_files import policy_from_spec
     from mcrl._simulate import simulate as simulate_episodes
