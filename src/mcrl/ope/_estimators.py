@@ -1,0 +1,801 @@
+"""Off-policy estimators of a target policy's value from logged episodes, computed in log space.
+
+Notation (episode ``i`` of length ``T_i``, steps ``t = 0..T_i - 1``, ``N = sum_i c_i`` with episode multiplicities
+``c_i``, all 1 unless a bootstrap resample sets them):
+
+* per-step ratio ``rho_t = pi(A_t | S_t) / b(A_t | S_t)``, clipped to ``min(rho_t, clip)`` when ``clip`` is set;
+* per-decision weight ``w_t = min(rho_0 ... rho_t, truncate)`` (the cap ``truncate`` on the cumulative weight
+  applies at every ``t``); episode weight ``w = w_{T-1}``; return ``G = sum_t gamma^t R_{t+1}``;
+* a Q model ``Q(s, a)`` and ``V(s) = sum_a pi(a | s) Q(s, a)``; ``delta_t = R_{t+1} - Q(S_t, A_t) +
+  gamma V(S_{t+1})`` with ``V(S_T) = 0`` at the last logged step.
+
+The estimators (Precup, Sutton & Singh 2000; Sutton & Barto 2018 sections 5.5 and 5.9; Jiang & Li 2016;
+Thomas & Brunskill 2016)::
+
+    on-policy  (1/N) sum_i c_i G_i                           (target == behaviour only)
+    ois        (1/N) sum_i c_i w_i G_i                       (ordinary importance sampling, eq. 5.5)
+    wis        sum_i c_i w_i G_i / sum_i c_i w_i             (weighted importance sampling, eq. 5.6)
+    pdis       (1/N) sum_i c_i sum_t gamma^t w_it R_it       (per-decision IS)
+    wpdis      sum_t sum_i c_i w_it gamma^t R_it / D_t       (weighted per-decision IS)
+    dr         (1/N) sum_i c_i [V(S_i0) + sum_t gamma^t w_it delta_it]
+    wdr        (1/N) sum_i c_i V(S_i0) + sum_t sum_i c_i w_it gamma^t delta_it / D_t
+
+``dr`` is Jiang & Li's recursion ``V_DR = V(S_t) + rho_t (R_{t+1} + gamma V_DR' - Q(S_t, A_t))`` unrolled, and
+``wdr`` is Thomas & Brunskill's ``sum_t gamma^t sum_i [wbar_it (R_it - Q_it) + wbar_i,t-1 V_it]`` with
+``wbar_it = w_it / D_t`` and ``wbar_i,-1 = 1/N``, regrouped the same way. The per-step normaliser ``D_t`` sums
+``c_i w_i,min(t, T_i - 1)`` over *all* episodes: an episode that has ended keeps its final weight, as if it sat in an
+absorbing state with reward 0 and ratio 1 (Thomas 2015, ch. 3, pads every episode to the horizon). With episodes of
+one length this is the textbook's form; with one step it makes ``wpdis == wis``; and it keeps the estimate
+consistent when the target makes episodes longer or shorter than the behaviour does.
+
+Log space: a 10,000-step episode with ratio 2 per step has weight ``2^10000``, far beyond float64. The kernels
+carry ``log w_t``; every sum over episodes at a time step ``t`` is kept as ``exp(M_t) * S_t`` with a running
+maximum ``M_t`` of the log weights added so far (rescaling ``S_t`` when the maximum grows), so only ratios of weights
+are ever exponentiated. Estimates leave log space at the very end: self-normalised ones are always finite;
+``ois``, ``pdis`` and ``dr`` are ``inf`` only when the value itself exceeds float64.
+
+Every estimator takes episode multiplicities ``counts`` (``c_i``), so a bootstrap resample is the same pass with other
+counts, and the self-normalisers are recomputed in every resample. Episodes with ``c_i = 0`` are skipped entirely.
+Truncated episodes (cut by a step limit) count as if they ended at the cut: the estimate is then of the return up
+to the cut.
+
+See docs/ope-estimators.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from mcrl._errors import McrlInputError
+from mcrl._policies import PROBABILITY_TOLERANCE
+from mcrl._prediction import check_gamma
+from mcrl._rng import spawn_generators
+from mcrl.ope._data import OffPolicyBatch
+
+ESTIMATORS = ("on-policy", "ois", "wis", "pdis", "wpdis", "dr", "wdr")
+ON_POLICY, OIS, WIS, PDIS, WPDIS, DR, WDR = range(len(ESTIMATORS))
+UNBIASED = ("on-policy", "ois", "pdis", "dr")
+"""Estimators whose value is the mean of independent per-episode terms (unbiased under coverage)."""
+SELF_NORMALISED = ("wis", "wpdis", "wdr")
+DOUBLY_ROBUST = ("dr", "wdr")
+
+# Columns of the per-time-step table of a kernel pass. Row t holds sums over episodes at step t, each a multiple of
+# exp(SHIFT): WEIGHT = sum c w_t, REWARD = sum c w_t gamma^t R, DELTA = sum c w_t gamma^t delta_t; over the episodes
+# whose last step is t: END_WEIGHT = sum c w, END_WEIGHTED_RETURN = sum c w G; and, not scaled, END_RETURN = sum c G,
+# END_COUNT = sum c. Eight float64 columns: one cache line per step.
+SHIFT, WEIGHT, REWARD, DELTA, END_WEIGHT, END_WEIGHTED_RETURN, END_RETURN, END_COUNT = range(8)
+N_COLUMNS = 8
+NO_WEIGHT = -1e300
+"""The shift of a row no weight has reached yet: below any log weight, yet ``x - NO_WEIGHT`` stays finite."""
+
+V_START = 0
+"""``totals[V_START] = sum_i c_i V(S_i0)``."""
+
+ON_POLICY_TOLERANCE = PROBABILITY_TOLERANCE
+"""The on-policy estimator refuses logs where some ``|log rho_t|`` exceeds this (target != behaviour)."""
+
+_LN2_HI = 6.93147180369123816490e-01
+_LN2_LO = 1.90821492927058770002e-10
+_LOG2E = 1.4426950408889634
+_LOG_MAX = math.log(np.finfo(np.float64).max)
+_POW2 = np.array([2.0 ** n if n >= -1074 else 0.0 for n in range(-1100, 1)])
+"""``_POW2[n + 1100] = 2^n`` for ``n`` in ``[-1100, 0]`` (0 below the smallest subnormal)."""
+
+
+@nb.njit(cache=True, inline="always", fastmath={"contract"})
+def exp_nonpositive(x):
+    """``exp(x)`` for ``x <= 0`` (``-inf`` included) within 3 ulp, about 3x faster than the libm call.
+
+    ``x = n ln 2 + r`` with ``|r| <= ln 2 / 2`` (Cody-Waite reduction), ``exp(r)`` by its Taylor polynomial to degree
+    12 (truncation error below 1.1e-16), times ``2^n`` from a table.
+    """
+    x = max(x, -746.0)
+    n = np.floor(x * _LOG2E + 0.5)
+    r = (x - n * _LN2_HI) - n * _LN2_LO
+    p = 1.0 / 479001600.0
+    p = p * r + 1.0 / 39916800.0
+    p = p * r + 1.0 / 3628800.0
+    p = p * r + 1.0 / 362880.0
+    p = p * r + 1.0 / 40320.0
+    p = p * r + 1.0 / 5040.0
+    p = p * r + 1.0 / 720.0
+    p = p * r + 1.0 / 120.0
+    p = p * r + 1.0 / 24.0
+    p = p * r + 1.0 / 6.0
+    p = p * r + 0.5
+    p = p * r + 1.0
+    p = p * r + 1.0
+    return p * _POW2[np.int64(n) + 1100]
+
+
+@nb.njit(cache=True, inline="always")
+def exp_any(x):
+    """``exp(x)`` for any ``x`` (``inf`` beyond float64) through :func:`exp_nonpositive`."""
+    if x <= 0.0:
+        return exp_nonpositive(x)
+    return 1.0 / exp_nonpositive(-x) if x < _LOG_MAX else np.inf
+
+
+@nb.njit(cache=True, inline="always")
+def raise_shift(table, t, log_w):
+    """Make ``log_w`` the shift of row ``t``, rescaling the row's weighted sums."""
+    scale = exp_nonpositive(table[t, SHIFT] - log_w)
+    for j in range(WEIGHT, END_RETURN):
+        table[t, j] *= scale
+    table[t, SHIFT] = log_w
+
+
+@nb.njit(cache=True, nogil=True, fastmath={"contract"})
+def weighted_sums_kernel(log_ratio, reward, delta, v_start, offsets, counts, gamma, log_clip, log_cap, with_dr,
+                         table, totals):
+    """One pass over the steps: fill ``table`` (``[max_length, 8]``, columns above) and ``totals[V_START]``.
+
+    ``log_ratio``, ``reward``: ``[n_steps]``; ``offsets``: ``[n_episodes + 1]``; ``counts``: float64
+    ``[n_episodes]``; ``log_clip = log(clip)``, ``log_cap = log(truncate)`` (``inf`` for none); ``delta``
+    (``[n_steps]``, ``delta_t`` of the Q model) and ``v_start`` (``[n_episodes]``, ``V(S_0)``) are read only when
+    ``with_dr`` (see :func:`dr_corrections`).
+    """
+    table[:, SHIFT] = NO_WEIGHT
+    table[:, WEIGHT:] = 0.0
+    totals[:] = 0.0
+    v_start_sum = 0.0
+    for i in range(len(offsets) - 1):
+        c = counts[i]
+        if c == 0.0:
+            continue
+        lo, hi = offsets[i], offsets[i + 1]
+        log_w = 0.0
+        log_w_t = 0.0
+        w = 0.0
+        discount = 1.0
+        g = 0.0
+        for k in range(lo, hi):
+            t = k - lo
+            log_w += min(log_ratio[k], log_clip)
+            log_w_t = min(log_w, log_cap)
+            if log_w_t > table[t, SHIFT]:
+                raise_shift(table, t, log_w_t)
+            w = c * exp_nonpositive(log_w_t - table[t, SHIFT])
+            r = reward[k]
+            table[t, WEIGHT] += w
+            table[t, REWARD] += w * discount * r
+            if with_dr:
+                table[t, DELTA] += w * discount * delta[k]
+            g += discount * r
+            discount *= gamma
+        t = hi - 1 - lo
+        table[t, END_WEIGHT] += w
+        table[t, END_WEIGHTED_RETURN] += w * g
+        table[t, END_RETURN] += c * g
+        table[t, END_COUNT] += c
+        if with_dr:
+            v_start_sum += c * v_start[i]
+    totals[V_START] = v_start_sum
+
+
+@nb.njit(cache=True, inline="always")
+def log_add(a, b):
+    """``log(exp(a) + exp(b))``."""
+    if a < b:
+        a, b = b, a
+    if b == -np.inf:
+        return a
+    return a + np.log1p(np.exp(b - a))
+
+
+@nb.njit(cache=True)
+def step_normalisers(table, log_d, theta, beta):
+    """Fill ``log_d[t] = log D_t`` (running and ended episodes' weights), ``theta[t]`` (the wpdis term of step
+    ``t``, ``sum_i c w_it gamma^t R_it / D_t``) and ``beta[t]`` (the wdr term, with ``delta``); return the log of
+    the total final weight ``sum_i c_i w_i`` (``-inf`` if every episode has weight 0)."""
+    ended = -np.inf
+    for t in range(len(table)):
+        m = table[t, SHIFT]
+        running = m + np.log(table[t, WEIGHT]) if table[t, WEIGHT] > 0.0 else -np.inf
+        log_d[t] = log_add(running, ended)
+        if table[t, WEIGHT] > 0.0:
+            d_relative = table[t, WEIGHT] + (np.exp(ended - m) if ended > -np.inf else 0.0)  # D_t / exp(M_t)
+            theta[t] = table[t, REWARD] / d_relative
+            beta[t] = table[t, DELTA] / d_relative
+        else:  # no running episode has weight, so the step's sums are 0
+            theta[t] = 0.0
+            beta[t] = 0.0
+        if table[t, END_WEIGHT] > 0.0:
+            ended = log_add(ended, m + np.log(table[t, END_WEIGHT]))
+    return ended
+
+
+@nb.njit(cache=True)
+def scaled_total(shift, x, log_n):
+    """``sum_t exp(shift_t) x_t / exp(log_n)`` without forming any ``exp(shift_t)``: ``inf`` only if the result
+    itself overflows."""
+    top = -np.inf
+    for t in range(len(x)):
+        if x[t] != 0.0 and shift[t] > top:
+            top = shift[t]
+    if top == -np.inf:
+        return 0.0
+    s = 0.0
+    for t in range(len(x)):
+        if x[t] != 0.0:
+            s += np.exp(shift[t] - top) * x[t]
+    if s == 0.0:
+        return 0.0
+    return np.sign(s) * np.exp(top + np.log(abs(s)) - log_n)
+
+
+@nb.njit(cache=True)
+def values_kernel(table, totals, log_d, theta, beta, out):
+    """The seven estimates (in ``ESTIMATORS`` order) from one pass's ``table`` and ``totals`` into ``out``.
+
+    ``log_d``, ``theta``, ``beta`` are work arrays of ``len(table)``. NaN for every estimator if ``N = 0``; NaN for the
+    self-normalised ones when every episode has weight 0 (the data say nothing about the target).
+    """
+    n = table[:, END_COUNT].sum()
+    if n == 0.0:
+        out[:] = np.nan
+        return
+    log_n = np.log(n)
+    log_final = step_normalisers(table, log_d, theta, beta)
+    shift = table[:, SHIFT]
+    out[ON_POLICY] = table[:, END_RETURN].sum() / n
+    out[OIS] = scaled_total(shift, table[:, END_WEIGHTED_RETURN], log_n)
+    out[PDIS] = scaled_total(shift, table[:, REWARD], log_n)
+    out[DR] = totals[V_START] / n + scaled_total(shift, table[:, DELTA], log_n)
+    if log_final == -np.inf:
+        out[WIS] = np.nan
+        out[WPDIS] = np.nan
+        out[WDR] = np.nan
+        return
+    top = -np.inf
+    for t in range(len(table)):
+        if table[t, END_WEIGHT] > 0.0 and shift[t] > top:
+            top = shift[t]
+    numerator, denominator = 0.0, 0.0
+    for t in range(len(table)):
+        if table[t, END_WEIGHT] > 0.0:
+            numerator += np.exp(shift[t] - top) * table[t, END_WEIGHTED_RETURN]
+            denominator += np.exp(shift[t] - top) * table[t, END_WEIGHT]
+    out[WIS] = numerator / denominator
+    out[WPDIS] = theta.sum()
+    out[WDR] = totals[V_START] / n + beta.sum()
+
+
+@nb.njit(cache=True, nogil=True)
+def resampled_values_kernel(log_ratio, reward, delta, v_start, offsets, counts, gamma, log_clip, log_cap, with_dr,
+                            max_length, out):
+    """``out[b]`` = the seven estimates with episode multiplicities ``counts[b]`` (``[n_resamples, n_episodes]``)."""
+    table = np.empty((max_length, N_COLUMNS))
+    totals = np.zeros(1)
+    log_d = np.empty(max_length)
+    theta = np.empty(max_length)
+    beta = np.empty(max_length)
+    for b in range(counts.shape[0]):
+        weighted_sums_kernel(log_ratio, reward, delta, v_start, offsets, counts[b], gamma, log_clip, log_cap,
+                             with_dr, table, totals)
+        values_kernel(table, totals, log_d, theta, beta, out[b])
+
+
+@nb.njit(cache=True)
+def ended_suffixes(log_d, theta, beta):
+    """For each length ``T``: ``rho[T] = max_{t >= T} -log D_t`` and ``sum_{t >= T} theta_t exp(-log D_t - rho[T])``
+    (and the same with ``beta``): the sums an episode that ended at ``T`` adds to its influence with its frozen
+    weight. Arrays of ``len(log_d) + 1``; steps without weight (``D_t = 0``) are left out."""
+    n = len(log_d)
+    rho = np.full(n + 1, -np.inf)
+    s_theta = np.zeros(n + 1)
+    s_beta = np.zeros(n + 1)
+    for t in range(n - 1, -1, -1):
+        rho[t], s_theta[t], s_beta[t] = rho[t + 1], s_theta[t + 1], s_beta[t + 1]
+        if log_d[t] == -np.inf:
+            continue
+        x = -log_d[t]
+        if x > rho[t]:
+            scale = np.exp(rho[t] - x)
+            s_theta[t] *= scale
+            s_beta[t] *= scale
+            rho[t] = x
+        s_theta[t] += theta[t] * np.exp(x - rho[t])
+        s_beta[t] += beta[t] * np.exp(x - rho[t])
+    return rho, s_theta, s_beta
+
+
+@nb.njit(cache=True, nogil=True)
+def episode_terms_kernel(log_ratio, reward, delta, v_start, offsets, gamma, log_clip, log_cap, with_dr, log_d,
+                         theta, beta, log_final, values, terms, diagnostics):
+    """Per-episode terms of every estimator (all ``c_i = 1``) into ``terms`` (``[n_episodes, 7]``).
+
+    For the unbiased estimators the term of episode ``i`` is its contribution (``w_i G_i`` for ois); the estimate is
+    their mean. For the self-normalised ones it is the pseudo-value ``estimate + IF_i`` with the empirical influence
+    ``IF_i = N d estimate / d c_i`` (delta method), e.g. ``IF_i = N w_i (G_i - wis) / sum_j w_j`` for wis; wpdis::
+
+        IF_i = N sum_t w_i,min(t, T_i - 1) (gamma^t R_it [t < T_i] - theta_t) / D_t
+
+    and wdr likewise with ``delta`` and ``beta`` plus ``V(S_i0) - mean V(S_0)``. Their mean is the estimate and their
+    variance the delta-method variance. ``log_d``, ``theta``, ``beta``, ``log_final`` come from
+    :func:`step_normalisers` and ``values`` from :func:`values_kernel` on the same episodes with unit counts.
+
+    ``diagnostics[i]`` = (log of the unclipped episode weight, steps whose ratio was clipped, 1 if the cumulative
+    weight was truncated at some step, log of the episode weight used).
+    """
+    n = len(offsets) - 1
+    rho, s_theta, s_beta = ended_suffixes(log_d, theta, beta)
+    v_start_mean = v_start.mean() if with_dr else 0.0
+    for i in range(n):
+        lo, hi = offsets[i], offsets[i + 1]
+        log_w = 0.0
+        log_w_raw = 0.0
+        log_w_t = 0.0
+        discount = 1.0
+        g = 0.0
+        pdis = 0.0
+        dr = 0.0
+        wpdis = 0.0
+        wdr = 0.0
+        n_clipped = 0.0
+        capped = 0.0
+        for k in range(lo, hi):
+            t = k - lo
+            log_w_raw += log_ratio[k]
+            if log_ratio[k] > log_clip:
+                n_clipped += 1.0
+            log_w += min(log_ratio[k], log_clip)
+            if log_w > log_cap:
+                capped = 1.0
+            log_w_t = min(log_w, log_cap)
+            r = reward[k]
+            relative = exp_nonpositive(log_w_t - log_d[t]) if log_w_t > -np.inf else 0.0
+            if r != 0.0 and discount != 0.0:
+                pdis += discount * exp_any(log_w_t) * r
+            wpdis += relative * (discount * r - theta[t])
+            if with_dr:
+                if delta[k] != 0.0 and discount != 0.0:
+                    dr += discount * exp_any(log_w_t) * delta[k]
+                wdr += relative * (discount * delta[k] - beta[t])
+            g += discount * r
+            discount *= gamma
+        length = hi - lo
+        frozen = exp_nonpositive(log_w_t + rho[length]) if log_w_t > -np.inf and rho[length] > -np.inf else 0.0
+        wpdis -= frozen * s_theta[length]
+        wdr -= frozen * s_beta[length]
+        w_share = exp_nonpositive(log_w_t - log_final) if log_w_t > -np.inf else 0.0
+        v_0 = v_start[i] if with_dr else 0.0
+        terms[i, ON_POLICY] = g
+        terms[i, OIS] = exp_any(log_w_t) * g if g != 0.0 else 0.0
+        terms[i, WIS] = values[WIS] + n * w_share * (g - values[WIS])
+        terms[i, PDIS] = pdis
+        terms[i, WPDIS] = values[WPDIS] + n * wpdis
+        terms[i, DR] = v_0 + dr
+        terms[i, WDR] = values[WDR] + (v_0 - v_start_mean) + n * wdr
+        diagnostics[i, 0] = log_w_raw
+        diagnostics[i, 1] = n_clipped
+        diagnostics[i, 2] = capped
+        diagnostics[i, 3] = log_w_t
+
+
+@nb.njit(cache=True, nogil=True)
+def fit_q_kernel(log_ratio, reward, state, action, offsets, counts, gamma, q_num, q_den, shift):
+    """Every-visit weighted importance sampling of ``q_pi`` (Sutton & Barto section 5.6, for action values).
+
+    Each visit of ``(S_t, A_t)`` adds its return ``G_t`` with weight ``c_i W_t``, ``W_t = prod_{k > t} rho_k``
+    (unclipped: the action at ``t`` is given, only the rest of the episode is reweighted), walking each episode
+    backwards as the textbook's algorithm box does. ``q_num``, ``q_den``: ``[n_states, n_actions]`` sums, each a
+    multiple of ``exp(shift)`` (log space, as in :func:`weighted_sums_kernel`).
+    """
+    q_num[:] = 0.0
+    q_den[:] = 0.0
+    shift[:] = NO_WEIGHT
+    for i in range(len(offsets) - 1):
+        c = counts[i]
+        if c == 0.0:
+            continue
+        g = 0.0
+        log_w = 0.0
+        for k in range(offsets[i + 1] - 1, offsets[i] - 1, -1):
+            g = reward[k] + gamma * g
+            s, a = state[k], action[k]
+            if log_w > shift[s, a]:
+                scale = exp_nonpositive(shift[s, a] - log_w)
+                q_num[s, a] *= scale
+                q_den[s, a] *= scale
+                shift[s, a] = log_w
+            w = c * exp_nonpositive(log_w - shift[s, a])
+            q_num[s, a] += w * g
+            q_den[s, a] += w
+            log_w += log_ratio[k]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Python side: checked options, the arrays a pass reads, and the public functions
+# ---------------------------------------------------------------------------------------------------------------
+
+def check_estimators(estimators) -> tuple[str, ...]:
+    if isinstance(estimators, str):
+        estimators = (estimators,)
+    estimators = tuple(estimators)
+    if not estimators:
+        raise McrlInputError("no estimators requested")
+    for name in estimators:
+        if name not in ESTIMATORS:
+            raise McrlInputError(f"unknown estimator {name!r}; choose from {', '.join(ESTIMATORS)}")
+    if len(set(estimators)) != len(estimators):
+        raise McrlInputError(f"estimator listed twice in {', '.join(estimators)}")
+    return estimators
+
+
+def check_threshold(value: float | None, name: str) -> float:
+    """``log(value)`` of a clipping threshold (``inf`` for None); McrlInputError unless it is a number > 0."""
+    if value is None:
+        return math.inf
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer) or not value > 0:
+        raise McrlInputError(f"{name} must be a number > 0, got {value!r}")
+    return math.log(float(value))
+
+
+def check_counts(counts, n_episodes: int) -> np.ndarray:
+    if counts is None:
+        return np.ones(n_episodes)
+    counts = np.ascontiguousarray(counts, dtype=np.float64)
+    if counts.shape != (n_episodes,):
+        raise McrlInputError(f"counts need one value per episode ({n_episodes}), got shape {counts.shape}")
+    if not np.isfinite(counts).all() or (counts < 0).any():
+        raise McrlInputError("counts must be finite and >= 0")
+    if counts.sum() == 0:
+        raise McrlInputError("counts are all 0: no episode to estimate from")
+    return counts
+
+
+def subset(data: OffPolicyBatch, episodes: np.ndarray) -> OffPolicyBatch:
+    """The off-policy batch of the given episodes (positions in ``data``), in that order."""
+    batch = data.episodes
+    episodes = np.asarray(episodes, dtype=np.int64)
+    lengths = batch.lengths[episodes]
+    rows = np.repeat(batch.offsets[episodes] - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+    rows = rows + np.arange(int(lengths.sum()))
+    return OffPolicyBatch(batch.select(episodes), data.target_logp[rows], data.target_probs, data.target_name)
+
+
+def dr_corrections(data: OffPolicyBatch, q: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(delta [n_steps], v_start [n_episodes])`` of a Q model: ``delta_t = R_{t+1} - Q(S_t, A_t) + gamma V(S_{t+1})``
+    with ``V(S_T) = 0`` after the last logged step, and ``V(S_0)`` of each episode."""
+    e = data.episodes
+    v = (data.target_probs * q).sum(axis=1)
+    v_next = np.zeros(e.n_steps)
+    v_next[:-1] = v[e.state[1:]]
+    v_next[e.offsets[1:] - 1] = 0.0
+    return e.reward - q[e.state, e.action] + gamma * v_next, v[e.state[e.offsets[:-1]]]
+
+
+@dataclass(frozen=True, eq=False)
+class KernelInputs:
+    """The arrays one kernel pass reads for a set of episodes, and the settings it runs with.
+
+    Attributes:
+        log_ratio, reward: ``[n_steps]``; offsets: ``[n_episodes + 1]``.
+        delta, v_start: the Q model's ``delta_t`` ``[n_steps]`` and ``V(S_0)`` ``[n_episodes]`` (see
+            :func:`dr_corrections`; empty without a Q model).
+        gamma, log_clip, log_cap: the discount and ``log`` of the clipping thresholds (``inf`` for none).
+        with_dr: whether a Q model is used (the DELTA column is filled).
+        max_length: the longest episode.
+    """
+
+    log_ratio: np.ndarray
+    reward: np.ndarray
+    delta: np.ndarray
+    v_start: np.ndarray
+    offsets: np.ndarray
+    gamma: float
+    log_clip: float
+    log_cap: float
+    with_dr: bool
+    max_length: int
+
+    @classmethod
+    def of(cls, data: OffPolicyBatch, gamma: float, log_clip: float, log_cap: float,
+           q_model: np.ndarray | None) -> KernelInputs:
+        e = data.episodes
+        if q_model is None:
+            delta, v_start = np.zeros(0), np.zeros(0)
+        else:
+            delta, v_start = dr_corrections(data, np.asarray(q_model, dtype=np.float64), gamma)
+        return cls(data.log_ratio, e.reward, delta, v_start, e.offsets, gamma, log_clip, log_cap,
+                   q_model is not None, int(e.lengths.max()))
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.offsets) - 1
+
+    def pass_args(self) -> tuple:
+        return (self.log_ratio, self.reward, self.delta, self.v_start, self.offsets)
+
+    def sums(self, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The table and totals of one pass with multiplicities ``counts``."""
+        table, totals = np.empty((self.max_length, N_COLUMNS)), np.zeros(1)
+        weighted_sums_kernel(*self.pass_args(), counts, self.gamma, self.log_clip, self.log_cap, self.with_dr,
+                             table, totals)
+        return table, totals
+
+    def values(self, counts: np.ndarray) -> np.ndarray:
+        """float64 ``[7]``: every estimate (``ESTIMATORS`` order) with multiplicities ``counts``."""
+        table, totals = self.sums(counts)
+        out = np.empty(len(ESTIMATORS))
+        values_kernel(table, totals, *(np.empty(self.max_length) for _ in range(3)), out)
+        return out
+
+    def resampled_values(self, counts: np.ndarray) -> np.ndarray:
+        """float64 ``[n_resamples, 7]`` for a matrix of multiplicities ``[n_resamples, n_episodes]``."""
+        out = np.empty((counts.shape[0], len(ESTIMATORS)))
+        resampled_values_kernel(*self.pass_args(), np.ascontiguousarray(counts, dtype=np.float64), self.gamma,
+                                self.log_clip, self.log_cap, self.with_dr, self.max_length, out)
+        return out
+
+    def terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(values [7], terms [n_episodes, 7], diagnostics [n_episodes, 4])`` with unit counts (see
+        :func:`episode_terms_kernel`)."""
+        table, totals = self.sums(np.ones(self.n_episodes))
+        log_d, theta, beta = (np.empty(self.max_length) for _ in range(3))
+        values = np.empty(len(ESTIMATORS))
+        values_kernel(table, totals, log_d, theta, beta, values)
+        log_final = step_normalisers(table, log_d, theta, beta)
+        terms, diagnostics = np.empty((self.n_episodes, len(ESTIMATORS))), np.empty((self.n_episodes, 4))
+        episode_terms_kernel(*self.pass_args(), self.gamma, self.log_clip, self.log_cap, self.with_dr, log_d,
+                             theta, beta, log_final, values, terms, diagnostics)
+        return values, terms, diagnostics
+
+
+def fit_q_model(data: OffPolicyBatch, *, gamma: float = 1.0, counts: np.ndarray | None = None) -> np.ndarray:
+    """``Q(s, a)`` of the target policy by every-visit weighted importance sampling (see :func:`fit_q_kernel`).
+
+    float64 ``[n_states, n_actions]``; 0 for pairs the logs never visit or visit only with weight 0 (a doubly robust
+    estimate stays unbiased for any fixed Q; a poor one only costs variance). With target == behaviour every weight
+    is 1 and this is every-visit Monte Carlo prediction of ``q``.
+    """
+    return weighted_is_q(data, check_gamma(gamma), check_counts(counts, data.episodes.n_episodes))
+
+
+def weighted_is_q(data: OffPolicyBatch, gamma: float, counts: np.ndarray) -> np.ndarray:
+    """:func:`fit_q_model` with checked options (``counts`` may be all 0: then Q is 0)."""
+    e = data.episodes
+    shape = (e.state_space.n, e.n_actions)
+    q_num, q_den, shift = np.empty(shape), np.empty(shape), np.empty(shape)
+    fit_q_kernel(data.log_ratio, e.reward, e.state, e.action, e.offsets, counts, gamma, q_num, q_den, shift)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(q_den > 0, q_num / q_den, 0.0)
+
+
+def check_q_model(q_model, data: OffPolicyBatch) -> np.ndarray:
+    shape = (data.episodes.state_space.n, data.episodes.n_actions)
+    q = np.asarray(q_model, dtype=np.float64)
+    if q.shape != shape:
+        raise McrlInputError(f"q_model must have shape [n_states, n_actions] = {list(shape)}, got {list(q.shape)}")
+    if not np.isfinite(q).all():
+        raise McrlInputError("q_model has NaN or infinite entries (set unknown pairs to 0)")
+    return q
+
+
+def check_on_policy(data: OffPolicyBatch) -> None:
+    off = np.flatnonzero(~(np.abs(data.log_ratio) <= ON_POLICY_TOLERANCE))
+    if off.size:
+        row = int(off[0])
+        raise McrlInputError(
+            f"on-policy estimator needs target == behaviour, but row {row} has pi/b = {np.exp(data.log_ratio[row]):.6g}"
+        )
+
+
+def random_halves(n_episodes: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``(fit, evaluate)``: a random half of the episode positions (``n // 2``) and the rest, each sorted."""
+    if n_episodes < 2:
+        raise McrlInputError("fitting a Q model on half of the episodes needs at least 2 episodes")
+    order = rng.permutation(n_episodes)
+    return np.sort(order[: n_episodes // 2]), np.sort(order[n_episodes // 2:])
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedEstimators:
+    """Estimators set up on one off-policy batch: what a bootstrap resamples and intervals read.
+
+    Attributes:
+        estimators: the requested names.
+        n_episodes: episodes of the batch (the bootstrap's sample size).
+        main: the kernel inputs over all episodes (every estimator, doubly robust ones too when Q was given).
+        dr: kernel inputs over the evaluation half when Q was fitted on the other half, else None.
+        dr_episodes: the positions of the evaluation half in the batch (None when Q was given).
+        q_model: the Q model the doubly robust estimators use, or None.
+        q_source: ``"given"``, ``"fitted on N episodes (every-visit weighted IS)"`` or ``""``.
+    """
+
+    estimators: tuple[str, ...]
+    n_episodes: int
+    main: KernelInputs
+    dr: KernelInputs | None
+    dr_episodes: np.ndarray | None
+    q_model: np.ndarray | None
+    q_source: str
+
+    def episodes_used(self, estimator: str) -> int:
+        return len(self.dr_episodes) if estimator in DOUBLY_ROBUST and self.dr is not None else self.n_episodes
+
+    def resampled_values(self, counts: np.ndarray) -> np.ndarray:
+        """float64 ``[len(estimators), n_resamples]``: the estimates for each row of ``counts``
+        (``[n_resamples, n_episodes]``); the doubly robust ones read the evaluation half's columns."""
+        out = self.main.resampled_values(counts)
+        if self.dr is not None and any(name in DOUBLY_ROBUST for name in self.estimators):
+            out[:, [DR, WDR]] = self.dr.resampled_values(counts[:, self.dr_episodes])[:, [DR, WDR]]
+        return out[:, [ESTIMATORS.index(name) for name in self.estimators]].T
+
+    def values(self, counts: np.ndarray | None = None) -> dict[str, float]:
+        counts = np.ones((1, self.n_episodes)) if counts is None else np.asarray(counts, np.float64)[None, :]
+        return dict(zip(self.estimators, self.resampled_values(counts)[:, 0].tolist(), strict=True))
+
+    def terms(self) -> EpisodeTerms:
+        """Per-episode terms of each estimator (see :func:`episode_terms_kernel`), with the main pass's diagnostics
+        and returns. The doubly robust terms are those of the evaluation half when Q was fitted."""
+        _, main_terms, diagnostics = self.main.terms()
+        dr_terms = self.dr.terms()[1] if self.dr is not None and set(self.estimators) & set(DOUBLY_ROBUST) else None
+        by_estimator = {}
+        for name in self.estimators:
+            source = dr_terms if name in DOUBLY_ROBUST and dr_terms is not None else main_terms
+            by_estimator[name] = source[:, ESTIMATORS.index(name)].copy()
+        return EpisodeTerms(by_estimator, diagnostics, main_terms[:, ON_POLICY].copy())
+
+
+@dataclass(frozen=True, eq=False)
+class EpisodeTerms:
+    """Per-episode quantities of a :class:`PreparedEstimators`.
+
+    Attributes:
+        by_estimator: name -> float64 terms whose mean is the estimate (see :func:`episode_terms_kernel`).
+        diagnostics: float64 ``[n_episodes, 4]`` of all episodes (see :func:`episode_terms_kernel`).
+        returns: float64 ``[n_episodes]``, ``G_i`` of all episodes.
+    """
+
+    by_estimator: dict[str, np.ndarray]
+    diagnostics: np.ndarray
+    returns: np.ndarray
+
+    @property
+    def used_weights(self) -> np.ndarray:
+        """The episode weights as used (after clipping and truncation)."""
+        return np.exp(self.diagnostics[:, 3])
+
+
+def prepare_estimators(data: OffPolicyBatch, estimators=ESTIMATORS[1:], *, gamma: float = 1.0,
+                       clip: float | None = None, truncate: float | None = None, q_model: np.ndarray | None = None,
+                       rng: np.random.Generator | None = None, split: tuple[np.ndarray, np.ndarray] | None = None,
+                       fit_counts: np.ndarray | None = None) -> PreparedEstimators:
+    """Check the options and set up the kernel inputs of ``estimators`` on ``data``.
+
+    Without ``q_model``, the doubly robust estimators fit Q on a random half of the episodes (``split``, or drawn
+    with ``rng``; default seed 0) and estimate on the other half (``fit_counts`` weight the fit).
+    """
+    estimators = check_estimators(estimators)
+    gamma = check_gamma(gamma)
+    log_clip, log_cap = check_threshold(clip, "clip"), check_threshold(truncate, "truncate")
+    if "on-policy" in estimators:
+        check_on_policy(data)
+    n = data.episodes.n_episodes
+    wants_dr = any(name in DOUBLY_ROBUST for name in estimators)
+    if wants_dr and data.target_probs is None:
+        raise McrlInputError("dr and wdr need the target policy's probabilities (a policy table), "
+                             "not only logged target log-probabilities")
+    if q_model is not None or not wants_dr:
+        q = check_q_model(q_model, data) if q_model is not None and wants_dr else None
+        main = KernelInputs.of(data, gamma, log_clip, log_cap, q)
+        return PreparedEstimators(estimators, n, main, None, None, q, "given" if q is not None else "")
+    if split is None:
+        split = random_halves(n, spawn_generators(0, 1)[0] if rng is None else rng)
+    fit, evaluate = split
+    fit_weights = np.ones(len(fit)) if fit_counts is None else check_counts(fit_counts, n)[fit]
+    q = weighted_is_q(subset(data, fit), gamma, fit_weights)
+    main = KernelInputs.of(data, gamma, log_clip, log_cap, None)
+    dr = KernelInputs.of(subset(data, evaluate), gamma, log_clip, log_cap, q)
+    return PreparedEstimators(estimators, n, main, dr, evaluate, q,
+                              f"fitted on {len(fit)} episodes (every-visit weighted IS)")
+
+
+def estimate(data: OffPolicyBatch, estimator: str, *, gamma: float = 1.0, clip: float | None = None,
+             truncate: float | None = None, q_model: np.ndarray | None = None, counts: np.ndarray | None = None,
+             rng: np.random.Generator | None = None) -> float:
+    """The value of ``data``'s target policy by one estimator (see the module docstring for the equations).
+
+    Args:
+        data: logged episodes and the target's log-probabilities.
+        estimator: one of ``ESTIMATORS``.
+        gamma: discount in ``[0, 1]``.
+        clip: per-step ratio cap ``c``: ``rho_t <- min(rho_t, c)`` (None: no clipping).
+        truncate: cap on the cumulative weights ``w_t`` (and so on the episode weight) (None: none).
+        q_model: ``Q[s, a]`` for dr / wdr; None fits it on a random half of the episodes (drawn with ``rng``,
+            default seed 0) and estimates on the other half.
+        counts: episode multiplicities (float64 ``[n_episodes]``, default all 1); with a fitted Q they weight the
+            fit half's Q fit and the evaluation half's estimate.
+
+    Returns NaN for a self-normalised estimator when every episode has weight 0.
+    """
+    counts = check_counts(counts, data.episodes.n_episodes)
+    prepared = prepare_estimators(data, (estimator,), gamma=gamma, clip=clip, truncate=truncate, q_model=q_model,
+                                  rng=rng, fit_counts=counts)
+    return prepared.values(counts)[estimator]
+
+
+def episode_contributions(data: OffPolicyBatch, estimator: str, *, gamma: float = 1.0, clip: float | None = None,
+                          truncate: float | None = None, q_model: np.ndarray | None = None,
+                          rng: np.random.Generator | None = None) -> np.ndarray:
+    """Per-episode terms whose mean is the estimate (float64, one per episode the estimate uses).
+
+    For on-policy, ois, pdis and dr these are the independent contributions (``w_i G_i`` for ois). For wis, wpdis
+    and wdr they are delta-method pseudo-values ``estimate + IF_i`` (see :func:`episode_terms_kernel`): their mean
+    is the estimate and their variance / n its large-sample variance, but they depend on the whole sample. With a
+    fitted Q (dr, wdr without ``q_model``) only the evaluation half contributes.
+    """
+    prepared = prepare_estimators(data, (estimator,), gamma=gamma, clip=clip, truncate=truncate, q_model=q_model,
+                                  rng=rng)
+    return prepared.terms().by_estimator[estimator]
+
+
+@dataclass(frozen=True)
+class ClippingReport:
+    """How much weight clipping and truncation removed, and the bias it can cause.
+
+    Attributes:
+        clip: the per-step ratio cap (``rho_t <- min(rho_t, clip)``), or None.
+        truncate: the cap on the cumulative weights ``w_t``, or None.
+        steps_clipped: share of the steps whose ratio exceeded ``clip``.
+        episodes_affected: share of the episodes with a clipped step or a truncated weight.
+        removed_weight_share: ``sum_i (w_i - w~_i) / sum_i w_i``, the share of the total episode weight removed
+            (``w`` unclipped, ``w~`` as used).
+        mean_removed_weight: ``(1/n) sum_i (w_i - w~_i)``, an estimate of ``E[w - w~]``.
+        ois_bias_bound: ``mean_removed_weight * max_i |G_i|``, a plug-in estimate of the bound
+            ``|E[(w - w~) G]| <= E[w - w~] max |G|`` on the bias of ois.
+        bias: the same in words.
+    """
+
+    clip: float | None
+    truncate: float | None
+    steps_clipped: float
+    episodes_affected: float
+    removed_weight_share: float
+    mean_removed_weight: float
+    ois_bias_bound: float
+    bias: str
+
+    @property
+    def active(self) -> bool:
+        return self.clip is not None or self.truncate is not None
+
+
+def log_sum_exp(x: np.ndarray) -> float:
+    top = np.max(x) if len(x) else -np.inf
+    if not np.isfinite(top):
+        return float(top)
+    return float(top + np.log(np.sum(np.exp(x - top))))
+
+
+def clipping_report(clip: float | None, truncate: float | None, diagnostics: np.ndarray, returns: np.ndarray,
+                    n_steps: int) -> ClippingReport:
+    """The :class:`ClippingReport` of a pass's diagnostics (see :func:`episode_terms_kernel`) and returns ``G_i``."""
+    if clip is None and truncate is None:
+        return ClippingReport(None, None, 0.0, 0.0, 0.0, 0.0, 0.0, "no clipping or truncation: no bias from it")
+    log_raw, log_used = diagnostics[:, 0], diagnostics[:, 3]
+    n = len(log_raw)
+    affected = (diagnostics[:, 1] > 0) | (diagnostics[:, 2] > 0)
+    removed = np.full(n, -np.inf)
+    lower = affected & (log_raw > -np.inf)
+    with np.errstate(divide="ignore"):
+        removed[lower] = log_raw[lower] + np.log(-np.expm1(np.minimum(log_used[lower] - log_raw[lower], 0.0)))
+    log_removed, log_total = log_sum_exp(removed), log_sum_exp(log_raw)
+    share = float(np.exp(log_removed - log_total)) if log_total > -np.inf else 0.0
+    mean_removed = float(np.exp(log_removed - np.log(n)))
+    bound = mean_removed * float(np.max(np.abs(returns)))
+    steps = float(diagnostics[:, 1].sum() / n_steps)
+    bias = (
+        f"clipping lowers importance weights, so the estimates are biased: with non-negative rewards ois and pdis "
+        f"are biased downward, ois by at most E[w - w_clipped] max|G| (estimated {bound:.3g}); self-normalised and "
+        f"doubly robust estimates move toward the behaviour policy's value. {share:.3%} of the episode weight was "
+        f"removed ({affected.mean():.2%} of the episodes, {steps:.2%} of the steps clipped)"
+    )
+    return ClippingReport(None if clip is None else float(clip), None if truncate is None else float(truncate),
+                          steps, float(affected.mean()), share, mean_removed, bound, bias)

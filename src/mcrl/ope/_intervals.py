@@ -1,0 +1,564 @@
+"""Standard errors, confidence intervals and bounds for off-policy estimates, and comparisons of two targets.
+
+Five methods, each stating what it rests on in the result (``Estimate.assumptions``):
+
+* ``bootstrap-percentile`` and ``bootstrap-bca``: the episode-level bootstrap through :func:`scipy.stats.bootstrap`.
+  A resample draws episodes with replacement; the estimator runs again with those multiplicities as ``counts``, so
+  every self-normaliser (wis, wpdis per step, wdr per step) is recomputed in every resample. BCa (Efron 1987) needs
+  the acceleration ``a = sum U_i^3 / (6 (sum U_i^2)^{3/2})``; scipy computes ``U`` by the jackknife, ``n`` more passes
+  over the data. Up to ``JACKKNIFE_MAX_EPISODES`` episodes and ``JACKKNIFE_MAX_WORK`` episode-steps that is what
+  runs; above, ``U`` are the empirical influence values (the delta-method terms of
+  :func:`mcrl.ope._estimators.episode_terms_kernel`, what the jackknife approximates; Efron & Tibshirani 1993,
+  ch. 14 and 22) and the BCa percentiles are applied to scipy's bootstrap distribution.
+* ``t``: Student t on the per-episode terms (contributions of the unbiased estimators, delta-method pseudo-values of
+  the self-normalised ones): ``value -/+ t_{n-1} s / sqrt(n)``.
+* ``bernstein``: the empirical Bernstein bound of Maurer & Pontil (2009, Theorem 4): for i.i.d. ``X`` in
+  ``[0, b]``, with probability at least ``1 - delta``, ``E X >= mean - sqrt(2 V ln(2/delta) / n) -
+  7 b ln(2/delta) / (3 (n - 1))`` (``V`` the sample variance). Applied to ``G - g_lo`` and ``g_hi - G`` (on-policy)
+  or to ``w~ (G - g_lo)`` and ``w~ (g_hi - G)`` (ois, ``w~`` the clipped weight, which needs ``clip`` or
+  ``truncate`` so that ``b`` is finite), one side each at ``delta = (1 - confidence) / 2``. Clipping only lowers
+  these non-negative terms, and ``E[w] = 1`` under coverage, so both sides bound the value itself.
+* ``hcope``: a one-sided lower bound in the style of Thomas, Theocharous & Ghavamzadeh (2015): the terms
+  ``X = w~ (G - g_lo) >= 0`` are truncated at ``c``, ``c`` chosen to maximise the bound predicted from a random
+  ``HCOPE_PRE_FRACTION`` of the episodes, and the bound above (``b = c``, ``delta = 1 - confidence``) applied to
+  ``min(X, c)`` on the other episodes; then ``v >= g_lo + bound``.
+
+``g_lo``, ``g_hi`` are the bounds of an episode's return: ``return_range`` if given, else the smallest and largest
+return in the logs (then the bound holds only if no episode can return more or less; the result says so).
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.stats
+from scipy.special import ndtr, ndtri
+
+from mcrl._errors import McrlInputError
+from mcrl._rng import spawn_generators
+from mcrl.ope._data import OffPolicyBatch
+from mcrl.ope._estimators import (
+    DOUBLY_ROBUST,
+    ClippingReport,
+    PreparedEstimators,
+    check_estimators,
+    clipping_report,
+    prepare_estimators,
+    random_halves,
+)
+
+CI_METHODS = ("bootstrap-bca", "bootstrap-percentile", "t", "bernstein", "hcope")
+BOOTSTRAP_METHODS = ("bootstrap-bca", "bootstrap-percentile")
+DEFAULT_ESTIMATORS = ("ois", "wis", "pdis", "wpdis", "dr", "wdr")
+BOUNDED_ESTIMATORS = ("on-policy", "ois")
+"""The estimators whose per-episode terms have a known range, for ``bernstein`` and ``hcope``."""
+DEFAULT_RESAMPLES = 2000
+JACKKNIFE_MAX_EPISODES = 2000
+JACKKNIFE_MAX_WORK = 50_000_000
+"""BCa uses scipy's jackknife when ``n_episodes <= JACKKNIFE_MAX_EPISODES`` and ``n_episodes * n_steps <=
+JACKKNIFE_MAX_WORK`` (the jackknife is ``n`` passes over the steps); above, the influence-value acceleration."""
+HCOPE_PRE_FRACTION = 1 / 20
+"""Share of the episodes (at least 2) that chooses the HCOPE truncation threshold; the bound uses the rest."""
+RESAMPLE_BATCH_CELLS = 4_000_000
+"""Resamples are evaluated in batches of about this many (resample, episode) multiplicities."""
+
+ESTIMATOR_ASSUMPTIONS = {
+    "on-policy": "the logs come from the target policy itself (checked: every ratio is 1)",
+    "ois": "unbiased if the behaviour gives positive probability to every action the target can take (coverage)",
+    "wis": "consistent under coverage, biased for finite n (bias O(1/n)); undefined if every episode has weight 0",
+    "pdis": "unbiased under coverage; each reward is weighted by the ratios up to its own step",
+    "wpdis": ("consistent under coverage; an ended episode keeps its final weight in the normalisers of later steps "
+              "(absorbing-state padding)"),
+    "dr": "unbiased under coverage for any Q fixed independently of the episodes it is applied to",
+    "wdr": "consistent under coverage for a fixed Q; an ended episode keeps its final weight in later normalisers",
+}
+SHARED_ASSUMPTION = ("episodes are independent draws of the logging process, and the logged behaviour "
+                     "probabilities are those the actions were drawn with")
+
+CI_ASSUMPTIONS = {
+    "bootstrap-percentile": (
+        "episode-level bootstrap, percentile interval: approximate; needs enough episodes that resampling them "
+        "reproduces the spread of the weights, and fails when a few episodes hold most of the weight"),
+    "bootstrap-bca": (
+        "episode-level bootstrap, bias-corrected and accelerated (BCa, Efron 1987): approximate, second-order "
+        "accurate for smooth estimators; fails when a few episodes hold most of the weight"),
+    "t": (
+        "Student t on the per-episode terms (delta-method pseudo-values for self-normalised estimators): needs a "
+        "finite variance and enough episodes for the central limit theorem; not valid under infinite variance"),
+    "bernstein": (
+        "empirical Bernstein bound (Maurer & Pontil 2009, Thm 4), one side each at (1 - confidence)/2: "
+        "finite-sample and distribution-free given independent episodes, coverage (E[w] = 1) and returns within "
+        "the stated range"),
+    "hcope": (
+        "one-sided lower bound (Thomas et al. 2015): truncated importance-weighted returns w (G - g_lo), threshold "
+        "chosen on a held-out share of the episodes, empirical Bernstein on the rest; holds at the stated "
+        "confidence given independent episodes, coverage and returns >= g_lo"),
+}
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One estimator's value with its uncertainty.
+
+    Attributes:
+        estimator: the estimator's name.
+        value: the estimate.
+        standard_error: its standard error (the bootstrap's for bootstrap methods, else ``s / sqrt(n)`` of the
+            per-episode terms).
+        ci: ``(low, high)``; ``high = inf`` for the one-sided ``hcope``; NaN where undefined.
+        ci_method: one of ``CI_METHODS``.
+        confidence: the level of ``ci``.
+        n_episodes: the episodes the estimate uses (the evaluation half for a fitted Q).
+        gamma: the discount.
+        assumptions: what the estimate and its interval rest on.
+        clipping: what clipping and truncation removed, and the bias it can cause.
+        notes: facts about this run that qualify the interval (data-derived ranges, undefined resamples, ...).
+    """
+
+    estimator: str
+    value: float
+    standard_error: float
+    ci: tuple[float, float]
+    ci_method: str
+    confidence: float
+    n_episodes: int
+    gamma: float
+    assumptions: tuple[str, ...]
+    clipping: ClippingReport
+    notes: tuple[str, ...] = ()
+
+    def confidence_interval(self) -> tuple[float, float]:
+        return self.ci
+
+    def to_dict(self) -> dict:
+        """JSON-ready: non-finite numbers become None."""
+        return {
+            "estimator": self.estimator, "value": finite_or_none(self.value),
+            "standard_error": finite_or_none(self.standard_error), "ci": [finite_or_none(x) for x in self.ci],
+            "ci_method": self.ci_method, "confidence": self.confidence, "n_episodes": self.n_episodes,
+            "gamma": self.gamma, "assumptions": list(self.assumptions), "notes": list(self.notes),
+            "clipping": {key: finite_or_none(value) if isinstance(value, float) else value
+                         for key, value in vars(self.clipping).items()},
+        }
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Two target policies evaluated on the same logs, and their difference ``a.value - b.value``.
+
+    Attributes:
+        estimator: the estimator used for both.
+        a, b: each target's estimate with its own interval.
+        difference: ``a.value - b.value``.
+        standard_error, ci, ci_method, confidence: of the difference, from the paired resampling (the same episodes
+            in every resample for both targets) or the paired per-episode terms.
+        n_episodes: the episodes both estimates use.
+        assumptions: what the paired interval rests on.
+    """
+
+    estimator: str
+    a: Estimate
+    b: Estimate
+    difference: float
+    standard_error: float
+    ci: tuple[float, float]
+    ci_method: str
+    confidence: float
+    n_episodes: int
+    assumptions: tuple[str, ...] = field(default=())
+
+    def confidence_interval(self) -> tuple[float, float]:
+        return self.ci
+
+    def to_dict(self) -> dict:
+        return {
+            "estimator": self.estimator, "a": self.a.to_dict(), "b": self.b.to_dict(),
+            "difference": finite_or_none(self.difference), "standard_error": finite_or_none(self.standard_error),
+            "ci": [finite_or_none(x) for x in self.ci], "ci_method": self.ci_method, "confidence": self.confidence,
+            "n_episodes": self.n_episodes, "assumptions": list(self.assumptions),
+        }
+
+
+def finite_or_none(x):
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Intervals from per-episode terms
+# ---------------------------------------------------------------------------------------------------------------
+
+def t_interval(terms: np.ndarray, confidence: float) -> tuple[float, float, float]:
+    """``(low, high, standard_error)``: ``mean -/+ t_{n-1, (1 + confidence)/2} s / sqrt(n)``; NaN for n < 2 or
+    non-finite terms."""
+    n = len(terms)
+    if n < 2 or not np.isfinite(terms).all():
+        return math.nan, math.nan, math.nan
+    mean, se = float(np.mean(terms)), float(np.std(terms, ddof=1) / math.sqrt(n))
+    half = float(scipy.stats.t.ppf(0.5 + confidence / 2.0, n - 1)) * se
+    return mean - half, mean + half, se
+
+
+def bernstein_lower_bound(x: np.ndarray, b: float, delta: float) -> float:
+    """Maurer & Pontil (2009, Thm 4): ``E X >= mean - sqrt(2 V ln(2/delta) / n) - 7 b ln(2/delta) / (3 (n - 1))``
+    with probability at least ``1 - delta``, for i.i.d. ``X`` in ``[0, b]`` (``V``: sample variance, ddof 1)."""
+    n = len(x)
+    log_term = math.log(2.0 / delta)
+    variance = float(np.var(x, ddof=1))
+    return float(np.mean(x)) - math.sqrt(2.0 * variance * log_term / n) - 7.0 * b * log_term / (3.0 * (n - 1))
+
+
+def bernstein_interval(upper_terms: np.ndarray, lower_terms: np.ndarray, b: float, g_lo: float, g_hi: float,
+                       confidence: float) -> tuple[float, float]:
+    """``(g_lo + LB(upper_terms), g_hi - LB(lower_terms))``, each one-sided bound at ``(1 - confidence) / 2``, for
+    terms in ``[0, b]`` with ``E[upper_terms] <= v - g_lo`` and ``E[lower_terms] <= g_hi - v``; clamped to
+    ``[g_lo, g_hi]``."""
+    delta = (1.0 - confidence) / 2.0
+    low = g_lo + bernstein_lower_bound(upper_terms, b, delta)
+    high = g_hi - bernstein_lower_bound(lower_terms, b, delta)
+    return max(low, g_lo), min(high, g_hi)
+
+
+def predicted_bounds(x_pre: np.ndarray, thresholds: np.ndarray, n_post: int, delta: float) -> np.ndarray:
+    """The HCOPE bound each threshold ``c`` would give on ``n_post`` episodes if ``min(X, c)`` had the mean and
+    variance it has on ``x_pre`` (sorted prefix sums: ``O(m log m)`` for ``m`` thresholds)."""
+    x = np.sort(x_pre)
+    m = len(x)
+    prefix, prefix_sq = np.concatenate([[0.0], np.cumsum(x)]), np.concatenate([[0.0], np.cumsum(x * x)])
+    below = np.searchsorted(x, thresholds, side="left")
+    above = m - below
+    mean = (prefix[below] + thresholds * above) / m
+    second = (prefix_sq[below] + thresholds ** 2 * above) / m
+    variance = np.maximum(second - mean ** 2, 0.0) * m / max(m - 1, 1)
+    log_term = math.log(2.0 / delta)
+    return mean - np.sqrt(2.0 * variance * log_term / n_post) - 7.0 * thresholds * log_term / (3.0 * (n_post - 1))
+
+
+def hcope_lower_bound(x: np.ndarray, confidence: float, rng: np.random.Generator,
+                      pre_fraction: float = HCOPE_PRE_FRACTION) -> tuple[float, float, int, int]:
+    """``(bound, c, n_pre, n_post)``: with probability at least ``confidence``, ``E X >= bound`` for i.i.d.
+    ``X >= 0`` (Thomas et al. 2015's Theorem 1 with one threshold ``c`` chosen on a random ``pre_fraction``)."""
+    n = len(x)
+    n_pre = max(2, int(round(pre_fraction * n)))
+    if n - n_pre < 2:
+        raise McrlInputError(f"hcope needs at least {n_pre + 2} episodes, got {n}")
+    order = rng.permutation(n)
+    x_pre, x_post = x[order[:n_pre]], x[order[n_pre:]]
+    delta = 1.0 - confidence
+    candidates = np.unique(x_pre[x_pre > 0])
+    if candidates.size == 0:
+        candidates = np.array([1.0])  # every held-out term is 0: any c gives the same (trivial) bound
+    c = float(candidates[np.argmax(predicted_bounds(x_pre, candidates, len(x_post), delta))])
+    return bernstein_lower_bound(np.minimum(x_post, c), c, delta), c, n_pre, len(x_post)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The episode-level bootstrap
+# ---------------------------------------------------------------------------------------------------------------
+
+def counts_from_indices(indices: np.ndarray, n: int) -> np.ndarray:
+    """float64 ``[n_rows, n]``: how often each episode appears in each row of resampled indices ``[n_rows, m]``."""
+    rows = indices.shape[0]
+    flat = (indices + n * np.arange(rows)[:, None]).ravel()
+    return np.bincount(flat, minlength=rows * n).reshape(rows, n).astype(np.float64)
+
+
+def scipy_rng_argument(rng: np.random.Generator) -> dict:
+    """``rng=`` for scipy >= 1.15, ``random_state=`` before."""
+    name = "rng" if "rng" in inspect.signature(scipy.stats.bootstrap).parameters else "random_state"
+    return {name: rng}
+
+
+@dataclass(frozen=True)
+class BootstrapIntervals:
+    """Per statistic: ``low``, ``high``, ``standard_error`` (float64 ``[k]``), the distribution ``[k, n_resamples]``
+    and how the BCa acceleration was obtained (``"jackknife"``, ``"influence values"`` or ``""``)."""
+
+    low: np.ndarray
+    high: np.ndarray
+    standard_error: np.ndarray
+    distribution: np.ndarray
+    acceleration: str
+
+
+def bca_from_influence(distribution: np.ndarray, theta: np.ndarray, influence: list[np.ndarray],
+                       confidence: float) -> tuple[np.ndarray, np.ndarray]:
+    """BCa percentiles (Efron & Tibshirani 1993, eq. 14.10) from a bootstrap distribution ``[k, B]``, the estimates
+    ``theta`` ``[k]`` and, per statistic, influence values ``U`` (acceleration ``sum U^3 / (6 (sum U^2)^{3/2})``)."""
+    low, high = np.full(len(theta), np.nan), np.full(len(theta), np.nan)
+    z = float(ndtri((1.0 - confidence) / 2.0))
+    for j, u in enumerate(influence):
+        row = distribution[j]
+        if not np.isfinite(row).all() or not np.isfinite(theta[j]) or not np.isfinite(u).all():
+            continue
+        z0 = ndtri(((row < theta[j]).sum() + (row <= theta[j]).sum()) / (2.0 * len(row)))
+        scale = float(np.sum(u ** 2)) ** 1.5
+        a = float(np.sum(u ** 3)) / (6.0 * scale) if scale > 0 else 0.0
+        alpha_1 = ndtr(z0 + (z0 + z) / (1.0 - a * (z0 + z)))
+        alpha_2 = ndtr(z0 + (z0 - z) / (1.0 - a * (z0 - z)))
+        if np.isfinite(alpha_1) and np.isfinite(alpha_2):
+            low[j], high[j] = np.quantile(row, [alpha_1, alpha_2])
+    return low, high
+
+
+def bootstrap_intervals(statistic, n: int, theta: np.ndarray, influence: list[np.ndarray], *, method: str,
+                        confidence: float, n_resamples: int, rng: np.random.Generator,
+                        steps: int) -> BootstrapIntervals:
+    """Percentile or BCa intervals of the statistics ``statistic(counts [B, n]) -> [k, B]`` under resampling of
+    the ``n`` episodes (see the module docstring for the BCa strategy; ``steps`` is the data's size)."""
+    def indexed(indices, axis=-1):
+        indices = np.asarray(indices)
+        rows = indices.reshape(-1, indices.shape[-1])
+        values = statistic(counts_from_indices(rows, n))
+        return values.reshape((values.shape[0],) + indices.shape[:-1])
+
+    jackknife = n <= JACKKNIFE_MAX_EPISODES and n * steps <= JACKKNIFE_MAX_WORK
+    bca = method == "bootstrap-bca"
+    if n < 2:  # nothing to resample
+        nothing = np.full(len(theta), np.nan)
+        return BootstrapIntervals(nothing, nothing.copy(), nothing.copy(), np.full((len(theta), 1), np.nan), "")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # degenerate rows become NaN and are reported by the caller
+        result = scipy.stats.bootstrap(
+            (np.arange(n),), indexed, vectorized=True, n_resamples=n_resamples,
+            batch=max(1, RESAMPLE_BATCH_CELLS // n), method="BCa" if bca and jackknife else "percentile",
+            confidence_level=confidence, **scipy_rng_argument(rng))
+    distribution = np.atleast_2d(result.bootstrap_distribution)
+    low = np.atleast_1d(np.asarray(result.confidence_interval.low, dtype=float)).copy()
+    high = np.atleast_1d(np.asarray(result.confidence_interval.high, dtype=float)).copy()
+    if bca and not jackknife:
+        low, high = bca_from_influence(distribution, theta, influence, confidence)
+    constant = (distribution == theta[:, None]).all(axis=1)  # no resample moves the estimate (BCa gives NaN)
+    low[constant], high[constant] = theta[constant], theta[constant]
+    undefined = ~np.isfinite(distribution).all(axis=1) | ~np.isfinite(theta)
+    low[undefined], high[undefined] = np.nan, np.nan
+    se = np.where(undefined, np.nan, np.std(distribution, axis=1, ddof=1))
+    acceleration = ("jackknife" if jackknife else "influence values") if bca else ""
+    return BootstrapIntervals(low, high, se, distribution, acceleration)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Top level
+# ---------------------------------------------------------------------------------------------------------------
+
+def check_confidence(confidence: float) -> float:
+    if isinstance(confidence, bool) or not isinstance(confidence, int | float) or not 0.0 < confidence < 1.0:
+        raise McrlInputError(f"confidence must be in (0, 1), got {confidence!r}")
+    return float(confidence)
+
+
+def check_ci(ci: str, allowed: tuple[str, ...] = CI_METHODS) -> str:
+    if ci not in allowed:
+        raise McrlInputError(f"unknown interval method {ci!r}; choose from {', '.join(allowed)}")
+    return ci
+
+
+def check_resamples(n_resamples: int) -> int:
+    if isinstance(n_resamples, bool) or not isinstance(n_resamples, int | np.integer) or n_resamples < 100:
+        raise McrlInputError(f"n_resamples must be an integer >= 100, got {n_resamples!r}")
+    return int(n_resamples)
+
+
+def return_bounds(return_range, returns: np.ndarray) -> tuple[float, float, str]:
+    """``(g_lo, g_hi, note)``: the given range (checked against the logs) or the logs' smallest and largest return."""
+    if return_range is None:
+        g_lo, g_hi = float(returns.min()), float(returns.max())
+        return g_lo, g_hi, (f"return range [{g_lo:.6g}, {g_hi:.6g}] taken from the logs: the bound holds only if "
+                            "no episode can return less or more")
+    try:
+        g_lo, g_hi = (float(x) for x in return_range)
+    except (TypeError, ValueError):
+        raise McrlInputError(f"return_range must be two numbers (low, high), got {return_range!r}") from None
+    if not (math.isfinite(g_lo) and math.isfinite(g_hi) and g_lo < g_hi):
+        raise McrlInputError(f"return_range must be finite with low < high, got {return_range!r}")
+    if returns.min() < g_lo or returns.max() > g_hi:
+        raise McrlInputError(f"a logged return ({returns.min():.6g} .. {returns.max():.6g}) lies outside "
+                             f"return_range [{g_lo:.6g}, {g_hi:.6g}]")
+    return g_lo, g_hi, f"return range [{g_lo:.6g}, {g_hi:.6g}] (given)"
+
+
+def weight_bound(estimator: str, clip: float | None, truncate: float | None, max_length: int) -> float:
+    """The largest weight an episode can carry: 1 on-policy; ``min(truncate, max(clip, clip^T_max))`` for ois."""
+    if estimator == "on-policy":
+        return 1.0
+    if clip is None and truncate is None:
+        raise McrlInputError(f"{estimator} terms are unbounded without clip or truncate; set one for "
+                             "bernstein (or use hcope, which truncates by itself)")
+    by_clip = math.inf if clip is None else max(clip, clip ** max_length)
+    return min(by_clip, math.inf if truncate is None else truncate)
+
+
+def estimator_assumptions(name: str, prepared: PreparedEstimators, data: OffPolicyBatch,
+                          clipping: ClippingReport) -> list[str]:
+    out = [ESTIMATOR_ASSUMPTIONS[name], SHARED_ASSUMPTION]
+    if name in DOUBLY_ROBUST:
+        if prepared.dr is not None:
+            out.append(f"Q {prepared.q_source}, a random half; the estimate uses the other "
+                       f"{len(prepared.dr_episodes)} episodes and its interval is conditional on that Q")
+        else:
+            out.append("Q given; it must not have been fitted on these episodes for the unbiasedness to hold")
+    truncated = data.episodes.n_truncated
+    if truncated:
+        out.append(f"{truncated} episodes were cut by a step limit: they count as ending at the cut, so this "
+                   "estimates the return up to the cut")
+    if clipping.active:
+        out.append(clipping.bias)
+    return out
+
+
+def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, ci: str = "bootstrap-bca",
+                        confidence: float = 0.95, gamma: float = 1.0, clip: float | None = None,
+                        truncate: float | None = None, q_model: np.ndarray | None = None,
+                        return_range: tuple[float, float] | None = None, n_resamples: int = DEFAULT_RESAMPLES,
+                        rng: np.random.Generator | None = None) -> dict[str, Estimate]:
+    """Every requested estimate with its standard error and interval.
+
+    Args:
+        data: logged episodes and the target's log-probabilities.
+        estimators: names from :data:`mcrl.ope._estimators.ESTIMATORS`.
+        ci: one of ``CI_METHODS`` (``bernstein`` and ``hcope`` only for on-policy and ois).
+        confidence: the interval's level in (0, 1).
+        gamma, clip, truncate, q_model: as for :func:`mcrl.ope._estimators.estimate`.
+        return_range: ``(g_lo, g_hi)`` bounds of an episode's return for ``bernstein`` and ``hcope`` (default: the
+            logs' extremes, flagged in the notes).
+        n_resamples: bootstrap resamples.
+        rng: a generator (e.g. from :func:`mcrl._rng.spawn_generators`); its own stream draws the Q split (the
+            same split :func:`~mcrl.ope._estimators.estimate` draws with it), its spawned children the HCOPE split
+            and the bootstrap; default seed 0.
+    """
+    estimators = check_estimators(estimators)
+    ci, confidence, n_resamples = check_ci(ci), check_confidence(confidence), check_resamples(n_resamples)
+    if ci in ("bernstein", "hcope"):
+        for name in estimators:
+            if name not in BOUNDED_ESTIMATORS:
+                raise McrlInputError(f"{ci} needs per-episode terms of known range: it applies to "
+                                     f"{' and '.join(BOUNDED_ESTIMATORS)}, not {name}")
+    rng = spawn_generators(0, 1)[0] if rng is None else rng
+    hcope_rng, bootstrap_rng = rng.spawn(2)  # spawning leaves rng's own stream, which draws the Q split, as it is
+    prepared = prepare_estimators(data, estimators, gamma=gamma, clip=clip, truncate=truncate, q_model=q_model,
+                                  rng=rng)
+    values = prepared.values()
+    episode_terms = prepared.terms()
+    terms, returns = episode_terms.by_estimator, episode_terms.returns
+    clipping = clipping_report(clip, truncate, episode_terms.diagnostics, returns, data.episodes.n_steps)
+    theta = np.array([values[name] for name in estimators])
+    influence = [terms[name] - values[name] for name in estimators]
+    results: dict[str, Estimate] = {}
+    if ci in BOOTSTRAP_METHODS:
+        boot = bootstrap_intervals(prepared.resampled_values, prepared.n_episodes, theta, influence, method=ci,
+                                   confidence=confidence, n_resamples=n_resamples, rng=bootstrap_rng,
+                                   steps=data.episodes.n_steps)
+        for j, name in enumerate(estimators):
+            notes = [f"{n_resamples} resamples"]
+            if boot.acceleration:
+                notes.append(f"BCa acceleration from the {boot.acceleration}")
+            if prepared.episodes_used(name) < 2:
+                notes.append("fewer than 2 episodes: nothing to resample, interval undefined")
+            elif not np.isfinite(boot.distribution[j]).all():
+                bad = int((~np.isfinite(boot.distribution[j])).sum())
+                notes.append(f"{bad} of {n_resamples} resamples gave no estimate (no episode with positive weight"
+                             f"{', or none of the evaluation half' if name in DOUBLY_ROBUST else ''}): "
+                             "interval undefined")
+            results[name] = make_estimate(name, values[name], boot.standard_error[j], (boot.low[j], boot.high[j]),
+                                          ci, confidence, prepared, data, clipping, notes, gamma)
+        return results
+    for name in estimators:
+        low, high, se = t_interval(terms[name], confidence)
+        notes = []
+        if ci == "t" and not np.isfinite(terms[name]).all():
+            notes.append("a per-episode term is not finite: interval undefined")
+        if ci in ("bernstein", "hcope"):
+            g_lo, g_hi, note = return_bounds(return_range, returns)
+            notes.append(note)
+            weight = episode_terms.used_weights if name == "ois" else np.ones(len(returns))
+            if ci == "bernstein":
+                b = weight_bound(name, clip, truncate, prepared.main.max_length) * (g_hi - g_lo)
+                notes.append(f"terms in [0, {b:.6g}]")
+                low, high = bernstein_interval(weight * (returns - g_lo), weight * (g_hi - returns), b, g_lo, g_hi,
+                                               confidence)
+            else:
+                bound, c, n_pre, n_post = hcope_lower_bound(weight * (returns - g_lo), confidence, hcope_rng)
+                notes.append(f"truncation threshold c = {c:.6g} chosen on {n_pre} episodes, bound on {n_post}")
+                low, high = max(g_lo + bound, g_lo), math.inf
+        results[name] = make_estimate(name, values[name], se, (low, high), ci, confidence, prepared, data, clipping,
+                                      notes, gamma)
+    return results
+
+
+def make_estimate(name: str, value: float, se: float, interval: tuple[float, float], ci: str, confidence: float,
+                  prepared: PreparedEstimators, data: OffPolicyBatch, clipping: ClippingReport, notes: list[str],
+                  gamma: float) -> Estimate:
+    assumptions = estimator_assumptions(name, prepared, data, clipping) + [CI_ASSUMPTIONS[ci]]
+    return Estimate(name, float(value), float(se), (float(interval[0]), float(interval[1])), ci, confidence,
+                    prepared.episodes_used(name), float(gamma), tuple(assumptions), clipping, tuple(notes))
+
+
+def evaluate(data: OffPolicyBatch, estimator: str = "wis", **options) -> Estimate:
+    """:func:`evaluate_estimators` for one estimator."""
+    return evaluate_estimators(data, (estimator,), **options)[estimator]
+
+
+def same_logs(a: OffPolicyBatch, b: OffPolicyBatch) -> bool:
+    if a.episodes is b.episodes:
+        return True
+    names = ("offsets", "state", "action", "reward", "behavior_logp")
+    return all(np.array_equal(getattr(a.episodes, name), getattr(b.episodes, name)) for name in names)
+
+
+def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: str = "wis", *,
+                    ci: str = "bootstrap-bca", confidence: float = 0.95, gamma: float = 1.0,
+                    clip: float | None = None, truncate: float | None = None, q_model_a: np.ndarray | None = None,
+                    q_model_b: np.ndarray | None = None, n_resamples: int = DEFAULT_RESAMPLES,
+                    rng: np.random.Generator | None = None) -> Comparison:
+    """Two targets scored on the same logs: both estimates and a paired interval for ``a - b``.
+
+    The paired bootstrap applies the same resampled episodes to both targets (``ci`` a bootstrap method); ``t`` uses
+    the differences of the per-episode terms. With fitted Q models both use the same random half for the fit.
+    """
+    (estimator,) = check_estimators((estimator,))
+    ci, confidence = check_ci(ci, (*BOOTSTRAP_METHODS, "t")), check_confidence(confidence)
+    n_resamples = check_resamples(n_resamples)
+    if not same_logs(data_a, data_b):
+        raise McrlInputError("compare_targets needs both targets scored on the same logs")
+    rng = spawn_generators(0, 1)[0] if rng is None else rng
+    (bootstrap_rng,) = rng.spawn(1)
+    n = data_a.episodes.n_episodes
+    if (q_model_a is None) != (q_model_b is None):
+        raise McrlInputError("compare_targets needs a Q model for both targets or for neither")
+    split = random_halves(n, rng) if estimator in DOUBLY_ROBUST and q_model_a is None else None
+    pair = [prepare_estimators(data, (estimator,), gamma=gamma, clip=clip, truncate=truncate, q_model=q,
+                               split=split if q is None else None)
+            for data, q in ((data_a, q_model_a), (data_b, q_model_b))]
+    values = [p.values()[estimator] for p in pair]
+    term_sets = [p.terms() for p in pair]
+    terms = [t.by_estimator[estimator] for t in term_sets]
+    clippings = [clipping_report(clip, truncate, t.diagnostics, t.returns, data_a.episodes.n_steps)
+                 for t in term_sets]
+    used = pair[0].episodes_used(estimator)
+    if ci == "t":
+        singles = [t_interval(x, confidence) for x in terms]
+        low, high, se = t_interval(terms[0] - terms[1], confidence)
+        estimates = [make_estimate(estimator, v, s[2], s[:2], ci, confidence, p, d, c, [], gamma)
+                     for v, s, p, d, c in zip(values, singles, pair, (data_a, data_b), clippings, strict=True)]
+        assumptions = (CI_ASSUMPTIONS["t"] + "; paired: the per-episode differences of the two targets' terms",)
+        return Comparison(estimator, *estimates, values[0] - values[1], se, (low, high), ci, confidence, used,
+                          assumptions)
+
+    def statistic(counts: np.ndarray) -> np.ndarray:
+        a, b = (p.resampled_values(counts)[0] for p in pair)
+        return np.stack([a, b, a - b])
+
+    theta = np.array([values[0], values[1], values[0] - values[1]])
+    influence = [terms[0] - values[0], terms[1] - values[1], (terms[0] - values[0]) - (terms[1] - values[1])]
+    boot = bootstrap_intervals(statistic, n, theta, influence, method=ci, confidence=confidence,
+                               n_resamples=n_resamples, rng=bootstrap_rng, steps=data_a.episodes.n_steps)
+    notes = [f"{n_resamples} paired resamples"] + ([f"BCa acceleration from the {boot.acceleration}"]
+                                                   if boot.acceleration else [])
+    estimates = [make_estimate(estimator, values[j], boot.standard_error[j], (boot.low[j], boot.high[j]), ci,
+                               confidence, pair[j], (data_a, data_b)[j], clippings[j], notes, gamma) for j in (0, 1)]
+    assumptions = (CI_ASSUMPTIONS[ci] + "; paired: every resample applies the same episodes to both targets",)
+    return Comparison(estimator, *estimates, values[0] - values[1], float(boot.standard_error[2]),
+                      (float(boot.low[2]), float(boot.high[2])), ci, confidence, used, assumptions)
