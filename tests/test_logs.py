@@ -13,15 +13,7 @@ from hypothesis import strategies as st
 
 from mcrl._episodes import EpisodeBatch
 from mcrl._errors import McrlInputError
-from mcrl._logs import (
-    EpisodeCarry,
-    StepChunk,
-    check_episode_order,
-    episode_table,
-    open_log,
-    read_episodes,
-    write_episodes,
-)
+from mcrl._logs import episode_table, open_log, read_episodes, write_episodes
 from mcrl._rng import spawn_generators
 from mcrl._spaces import StateSpace
 
@@ -169,10 +161,14 @@ def test_episodes_straddling_row_groups_and_chunks_read_back_the_same(tmp_path):
     assert pq.ParquetFile(path).metadata.num_row_groups == -(-batch.n_steps // 7)
     for chunk_rows in (1, 3, 7, 1000):
         assert_identical(read_episodes(path, chunk_rows=chunk_rows), batch)
-    chunks = list(open_log(path).chunks(chunk_rows=5))
-    assert [len(c) for c in chunks[:-1]] == [5] * (len(chunks) - 1)
-    assert [c.first_row for c in chunks] == list(range(0, batch.n_steps, 5))
-    assert np.concatenate([c.state for c in chunks]).tobytes() == batch.state.tobytes()
+    blocks = list(open_log(path).blocks(chunk_rows=5))
+    assert len(blocks) > 1
+    for block in blocks:  # whole episodes only: every run ends on a flagged step
+        last = block.run_offsets[1:] - 1
+        assert (block.columns["terminated"] | block.columns["truncated"])[last].all()
+        assert len(block) < 5 + 5 + batch.lengths.max()
+    assert np.concatenate([block.run_ids for block in blocks]).tolist() == batch.episode_id.tolist()
+    assert np.concatenate([block.columns["state"] for block in blocks]).tobytes() == batch.state.tobytes()
 
 
 def test_a_folder_is_the_concatenation_of_its_parquet_files_in_name_order(tmp_path):
@@ -196,6 +192,21 @@ def test_an_episode_may_continue_into_the_next_file_of_a_folder(tmp_path):
     write_table(table.slice(0, 4), tmp_path / "c.parquet")
     message = error_of(tmp_path)
     assert "c.parquet" in message and "episode 3 comes after episode 9" in message
+
+
+@pytest.mark.parametrize("chunk_rows", [1, 2, 3, 100])
+def test_a_problem_in_an_episode_that_straddles_files_names_the_right_file_and_row(tmp_path, chunk_rows):
+    table = with_column(episode_table(tiny_batch()), "t", [0, 1, 0, 0, 1, 1], pa.int64())
+    write_table(table.slice(0, 4), tmp_path / "a.parquet")  # episode 9: row 3 of a.parquet ...
+    write_table(table.slice(4), tmp_path / "b.parquet")  # ... and rows 0, 1 of b.parquet
+    assert error_of(tmp_path, chunk_rows=chunk_rows) == \
+        f"{tmp_path / 'b.parquet'}: column 't', episode 9, row 1: duplicate t=1"
+    flags = with_column(episode_table(tiny_batch()), "truncated", [False] * 6, pa.bool_())
+    write_table(flags.slice(0, 5), tmp_path / "a.parquet")
+    write_table(flags.slice(5), tmp_path / "b.parquet")
+    assert error_of(tmp_path, chunk_rows=chunk_rows) == (
+        f"{tmp_path / 'b.parquet'}: columns 'terminated'/'truncated', episode 9, row 0: the log ends, but the "
+        f"episode's last step (t=2) has neither flag set")
 
 
 def test_files_of_a_folder_must_share_their_metadata(tmp_path):
@@ -252,21 +263,17 @@ def test_callers_spaces_must_match_the_metadata(tmp_path):
     assert_identical(read_episodes(path, state_space=BLACKJACK, n_actions=2), tiny_batch())
 
 
-def test_check_episode_order_carries_an_episode_across_chunks():
-    def chunk(first_row, ids, ts, ended):
-        n = len(ids)
-        zeros = np.zeros(n, np.int64)
-        return StepChunk(Path("log.parquet"), first_row, np.array(ids), np.array(ts), zeros, zeros,
-                         np.zeros(n), np.array(ended), np.zeros(n, bool), np.zeros(n))
-
-    carry = check_episode_order(chunk(0, [4, 4, 6], [0, 1, 0], [False, True, False]), EpisodeCarry())
-    assert carry == EpisodeCarry(last_id=6, last_t=0, last_ended=False, last_row=2)
-    assert check_episode_order(chunk(3, [6, 8], [1, 0], [True, True]), carry) == EpisodeCarry(8, 0, True, 4)
-    with pytest.raises(McrlInputError, match=r"column 't', episode 6, row 3: duplicate t=0"):
-        check_episode_order(chunk(3, [6], [0], [True]), carry)
-    unended = r"episode 7, row 3: episode 7 starts here, but the last step \(t=0\) of episode 6 has neither"
-    with pytest.raises(McrlInputError, match=unended):
-        check_episode_order(chunk(3, [7], [0], [True]), carry)
+@pytest.mark.parametrize("chunk_rows", [1, 2, 3, 4])
+def test_episode_checks_see_across_record_batches(tmp_path, chunk_rows):
+    table = episode_table(tiny_batch())
+    duplicate = write_table(with_column(table, "t", [0, 1, 0, 0, 1, 1], pa.int64()), tmp_path / "dup.parquet")
+    message = error_of(duplicate, chunk_rows=chunk_rows)
+    assert message == f"{duplicate}: column 't', episode 9, row 5: duplicate t=1"
+    unended = with_column(table, "terminated", [False, False, True, False, False, False], pa.bool_())
+    path = write_table(unended, tmp_path / "unended.parquet")
+    assert error_of(path, chunk_rows=chunk_rows) == (
+        f"{path}: columns 'terminated'/'truncated', episode 3, row 1: the episode's last step (t=1) has neither "
+        f"flag set, and episode 7 starts at the next row")
 
 
 # ----------------------------------------------------------------------------------------------- write errors
@@ -355,7 +362,8 @@ def test_null_values(tmp_path, table):
     ids = table.column("episode_id").to_pylist()
     ids[1] = None
     path = write_table(with_column(table, "episode_id", ids, pa.int64()), tmp_path / "ids.parquet")
-    assert error_of(path).endswith("column 'episode_id', row 1: value is missing (null)")
+    assert error_of(path) == f"{path}: column 'episode_id', row 1: value is missing (null); every row needs the " \
+        f"id of its episode"
 
 
 @pytest.mark.parametrize("ts, problem", [
@@ -378,7 +386,7 @@ def test_rows_of_an_episode_must_be_contiguous(tmp_path, table):
                             "log")
     interleaved = table.take([0, 2, 1, 3, 4, 5])  # episode 7's row sits inside episode 3
     message = error_of(write_table(interleaved, tmp_path / "interleaved.parquet"))
-    assert "episode 7, row 1: episode 7 starts here, but the last step (t=0) of episode 3" in message
+    assert "episode 3, row 0: the episode's last step (t=0) has neither flag set, and episode 7 starts" in message
     ids = with_column(table, "episode_id", [3, 3, 2, 9, 9, 9], pa.int64())
     assert "column 'episode_id', episode 2, row 2: episode 2 comes after episode 3" in \
         error_of(write_table(ids, tmp_path / "ids.parquet"))
@@ -387,12 +395,12 @@ def test_rows_of_an_episode_must_be_contiguous(tmp_path, table):
 def test_episode_end_flags(tmp_path, table):
     unended = with_column(table, "terminated", [False, False, True, False, False, False], pa.bool_())
     message = error_of(write_table(unended, tmp_path / "a.parquet"))
-    assert "columns 'terminated'/'truncated', episode 7, row 2" in message
-    assert "the last step (t=1) of episode 3 has neither flag set" in message
+    assert "columns 'terminated'/'truncated', episode 3, row 1: the episode's last step (t=1) has neither flag " \
+        "set, and episode 7 starts at the next row" in message
     early = with_column(table, "truncated", [True, False, False, False, False, True], pa.bool_())
     message = error_of(write_table(early, tmp_path / "b.parquet"))
     assert "columns 'terminated'/'truncated', episode 3, row 1: the episode goes on at t=1 after a step " \
-        "with a flag set" in message
+        "with a flag set; only an episode's last step may set one" in message
     last = with_column(table, "truncated", [False] * 6, pa.bool_())
     message = error_of(write_table(last, tmp_path / "c.parquet"))
     assert message.endswith("columns 'terminated'/'truncated', episode 9, row 5: the log ends, but the "

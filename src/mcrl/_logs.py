@@ -16,23 +16,32 @@ and the Arrow schema metadata key ``mcrl`` holds JSON with the format tag, the s
 the environment's id and options. :func:`write_episodes` writes both behaviour columns; a reader needs one of
 them and prefers ``behavior_logp`` (so logs written by mcrl restore bit-identical log-probabilities).
 
-Reading is built for logs larger than memory: :func:`open_log` checks the files' schemas and metadata, and
-:meth:`EpisodeLog.chunks` yields validated :class:`StepChunk` s one Arrow record batch at a time, carrying an
-:class:`EpisodeCarry` (the last row's episode, ``t`` and end flag) across batch and file boundaries, so
-episodes may straddle row groups and files. :func:`read_episodes` composes the chunks into one batch.
+Reading is built for logs larger than memory and is shared with the off-policy loader (``mcrl.ope._loading``),
+which adds CSV, JSON Lines, renamed columns and setting bad episodes aside. It goes in three stages:
+
+1. a :class:`Piece` is one record batch of a file with every column converted to the type of its kind
+   (:data:`ARROW_TYPES`), null where the file's value is missing or unreadable;
+2. :func:`decode_rows` turns a piece into :class:`StepRows`: NumPy columns plus, for every row, the first
+   :class:`Check` it fails (value checks: nulls, ranges, probabilities);
+3. :func:`complete_episode_blocks` groups rows into blocks of whole episodes (runs of rows with one
+   ``episode_id``), carrying the unfinished last episode into the next block, and :class:`EpisodeBlock` adds the
+   episode checks (``t``, end flags, id order). Memory is bounded by the chunk size plus the longest episode.
+
+:func:`read_episodes` raises the first problem of a block and composes the blocks into one batch.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from mcrl._episodes import EpisodeBatch
@@ -52,8 +61,6 @@ INTEGER_COLUMNS = ("episode_id", "t", "action")
 FLAG_COLUMNS = ("terminated", "truncated")
 BEHAVIOR_COLUMNS = ("behavior_prob", "behavior_logp")
 RESERVED_COLUMNS = (*INTEGER_COLUMNS, "reward", *FLAG_COLUMNS, *BEHAVIOR_COLUMNS)
-FLAGS = "columns 'terminated'/'truncated'"
-
 
 # ---------------------------------------------------------------------------------------------------- writing
 
@@ -141,44 +148,90 @@ def check_column_names(state_space: StateSpace) -> None:
         raise McrlInputError(f"observation component names {list(names)} are not distinct")
 
 
-# ---------------------------------------------------------------------------------------------------- reading
+
+# ---------------------------------------------------------------------------------------------- column kinds
+
+INTEGER, OBSERVATION, NUMBER, FLAG, PROBABILITY, LABEL = (
+    "integer", "observation", "number", "flag", "probability", "label"
+)
+"""What a column holds; the kind fixes which input types are accepted and the type the column is read as."""
+
+ARROW_TYPES = {
+    INTEGER: pa.int64(), OBSERVATION: pa.int64(), NUMBER: pa.float64(), FLAG: pa.bool_(),
+    PROBABILITY: pa.float64(), LABEL: pa.string(),
+}
 
 
-@dataclass(frozen=True, eq=False)
-class StepChunk:
-    """Validated steps of one record batch of a log, as EpisodeBatch columns (all ``[n_rows]``).
+def _is_integer_or_bool(arrow_type: pa.DataType) -> bool:
+    return pa.types.is_integer(arrow_type) or pa.types.is_boolean(arrow_type)
 
-    ``first_row`` is the position of the chunk's first row in ``file``. ``behavior_logp`` is NaN where the
-    log gives no behaviour probability (null). The chunk's first episode may have begun in an earlier chunk
-    and its last may go on in the next.
-    """
 
-    file: Path
-    first_row: int
-    episode_id: np.ndarray
-    t: np.ndarray
-    state: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    behavior_logp: np.ndarray
+def _is_number(arrow_type: pa.DataType) -> bool:
+    return pa.types.is_floating(arrow_type) or pa.types.is_integer(arrow_type)
 
-    def __len__(self) -> int:
-        return len(self.t)
+
+def _is_label(arrow_type: pa.DataType) -> bool:
+    if pa.types.is_dictionary(arrow_type):
+        arrow_type = arrow_type.value_type
+    return pa.types.is_string(arrow_type) or pa.types.is_large_string(arrow_type) or pa.types.is_integer(arrow_type)
+
+
+PARQUET_TYPES = {
+    INTEGER: ("integer", pa.types.is_integer),
+    OBSERVATION: ("integer or bool", _is_integer_or_bool),
+    NUMBER: ("floating-point or integer", _is_number),
+    FLAG: ("bool", pa.types.is_boolean),
+    PROBABILITY: ("floating-point", pa.types.is_floating),
+    LABEL: ("string or integer", _is_label),
+}
+"""The Parquet types accepted for each kind, and how an error describes them."""
 
 
 @dataclass(frozen=True)
-class EpisodeCarry:
-    """What the order checks need from the rows before a chunk: the last row's episode, ``t`` and end flag.
+class LogColumns:
+    """The columns a reader takes from a log: the kind of each, and its name in the files.
 
-    ``last_id`` is None before the first row of a log.
+    Columns are known by canonical names (``episode_id``, ``t``, the state space's observation names, ``action``,
+    ...). ``names`` maps each to the files' column (the identity unless the caller renames columns). Columns in
+    ``optional`` may be absent from a file and are then read as null; the behaviour columns are optional one by
+    one, but a file needs at least one of them.
     """
 
-    last_id: int | None = None
-    last_t: int = -1
-    last_ended: bool = True
-    last_row: int = -1
+    kinds: dict[str, str]
+    names: dict[str, str]
+    observations: tuple[str, ...]
+    optional: frozenset[str] = frozenset(BEHAVIOR_COLUMNS)
+
+    @classmethod
+    def of(cls, observations: Sequence[str], behavior: Sequence[str] = BEHAVIOR_COLUMNS,
+           names: dict[str, str] | None = None, extra: dict[str, str] | None = None) -> LogColumns:
+        """The standard columns with the given observation and behaviour columns, plus ``extra`` (name -> kind)."""
+        kinds = {"episode_id": INTEGER, "t": INTEGER, **{name: OBSERVATION for name in observations},
+                 "action": INTEGER, "reward": NUMBER, "terminated": FLAG, "truncated": FLAG}
+        kinds |= {name: PROBABILITY for name in BEHAVIOR_COLUMNS if name in behavior}
+        kinds |= extra or {}
+        names = names or {}
+        return cls(kinds, {column: names.get(column, column) for column in kinds}, tuple(observations))
+
+    def subset(self, columns: Sequence[str]) -> LogColumns:
+        """The same names restricted to ``columns`` (for a pass that needs only some of them)."""
+        return replace(self, kinds={column: self.kinds[column] for column in columns})
+
+    @property
+    def behavior(self) -> list[str]:
+        return [name for name in BEHAVIOR_COLUMNS if name in self.kinds]
+
+    def label(self, *columns: str) -> str:
+        """How a message names columns: ``column 'reward'``, ``column 'r' (reward)``, ``columns 'a'/'b'``."""
+        shown = [self.names.get(column, column) for column in columns]
+        word = "column" if len(columns) == 1 else "columns"
+        quoted = "/".join(repr(name) for name in shown)
+        if shown == list(columns):
+            return f"{word} {quoted}"
+        return f"{word} {quoted} ({'/'.join(columns)})"
+
+
+# ---------------------------------------------------------------------------------------------------- reading
 
 
 @dataclass(frozen=True, eq=False)
@@ -191,6 +244,7 @@ class EpisodeLog:
         n_actions: the number of actions.
         env_id: the environment id recorded in the metadata, or None.
         env_options: the environment options recorded in the metadata, or None.
+        columns: the columns read.
     """
 
     files: tuple[Path, ...]
@@ -198,25 +252,23 @@ class EpisodeLog:
     n_actions: int
     env_id: str | None = None
     env_options: dict[str, Any] | None = None
+    columns: LogColumns = field(default=None)  # type: ignore[assignment]
 
-    def chunks(self, chunk_rows: int = DEFAULT_CHUNK_ROWS) -> Iterator[StepChunk]:
-        """Validated chunks of at most ``chunk_rows`` steps, in file order; raises McrlInputError at the first
-        bad row, including a log whose last episode never ends."""
-        if isinstance(chunk_rows, bool) or not isinstance(chunk_rows, int) or chunk_rows < 1:
-            raise McrlInputError(f"chunk_rows must be a positive integer, got {chunk_rows!r}")
-        carry = EpisodeCarry()
-        for file in self.files:
-            parquet = _parquet_file(file)
-            columns = [*log_columns(self.state_space.names), *behavior_columns_of(parquet.schema_arrow, file)]
-            first_row = 0
-            for record_batch in _record_batches(parquet, file, columns, chunk_rows):
-                if record_batch.num_rows == 0:
-                    continue
-                chunk = decode_chunk(record_batch, self.state_space, self.n_actions, file, first_row)
-                carry = check_episode_order(chunk, carry)
-                first_row += len(chunk)
-                yield chunk
-        check_log_end(carry, self.files[-1])
+    def blocks(self, chunk_rows: int = DEFAULT_CHUNK_ROWS) -> Iterator[EpisodeBlock]:
+        """Blocks of whole episodes of about ``chunk_rows`` rows (more when an episode is longer), each checked
+        completely; raises McrlInputError at the first bad row of the log."""
+        largest_id = None
+        pieces = parquet_pieces(self.files, self.columns, check_chunk_rows(chunk_rows))
+        for piece, next_id in complete_episode_blocks(pieces, self.columns, chunk_rows):
+            rows = decode_rows(piece, self.columns, self.state_space, self.n_actions)
+            block = EpisodeBlock(rows, self.columns, largest_id, next_id)
+            error = block.first_error()
+            if error is not None:
+                raise error
+            largest_id = block.largest_id
+            del piece, rows
+            yield block
+            del block
 
 
 def read_episodes(path: str | Path, *, state_space: StateSpace | None = None, n_actions: int | None = None,
@@ -229,47 +281,42 @@ def read_episodes(path: str | Path, *, state_space: StateSpace | None = None, n_
     naming the file, column, episode and row.
     """
     log = open_log(path, state_space=state_space, n_actions=n_actions)
-    chunks = list(log.chunks(chunk_rows))
+    blocks = list(log.blocks(chunk_rows))
 
     def column(name: str) -> np.ndarray:
-        return np.concatenate([getattr(chunk, name) for chunk in chunks])
+        return _concatenated([block.columns[name] for block in blocks])
 
-    episode_id = column("episode_id")
-    starts = np.flatnonzero(np.concatenate([[True], episode_id[1:] != episode_id[:-1]]))
-    offsets = np.append(starts, len(episode_id)).astype(np.int64)
+    lengths = _concatenated([np.diff(block.run_offsets) for block in blocks])
     return EpisodeBatch(
-        offsets, column("state"), column("action"), column("reward"), column("terminated"),
-        column("truncated"), column("behavior_logp"), log.state_space, log.n_actions, episode_id[starts],
+        np.concatenate([[0], np.cumsum(lengths)]), column("state"), column("action"), column("reward"),
+        column("terminated"), column("truncated"), column("behavior_logp"), log.state_space, log.n_actions,
+        _concatenated([block.run_ids for block in blocks]),
     )
 
 
 def open_log(path: str | Path, *, state_space: StateSpace | None = None,
              n_actions: int | None = None) -> EpisodeLog:
     """Check the files' schemas and metadata and settle the state space and number of actions (see
-    :func:`read_episodes`); the rows are checked as :meth:`EpisodeLog.chunks` reads them."""
+    :func:`read_episodes`); the rows are checked as :meth:`EpisodeLog.blocks` reads them."""
     files = log_files(Path(path))
-    parquets = [_parquet_file(file) for file in files]
-    for file, parquet in zip(files, parquets, strict=True):
-        if parquet.metadata.num_rows == 0:
-            raise McrlInputError(f"{file}: the episode log is empty (no rows)")
-    schemas = [parquet.schema_arrow for parquet in parquets]
+    schemas = parquet_schemas(files)
     recorded = recorded_layout(files, schemas)
     state_space = _agreed(state_space, recorded.get("state_space"), files[0], "state space")
     n_actions = _agreed(n_actions, recorded.get("n_actions"), files[0], "number of actions")
-    if n_actions is not None and (isinstance(n_actions, bool) or not isinstance(n_actions, int)
-                                  or n_actions < 1):
-        raise McrlInputError(f"n_actions must be a positive integer, got {n_actions!r}")
+    check_n_actions(n_actions)
     names = observation_names(schemas[0], files[0]) if state_space is None else state_space.names
+    columns = LogColumns.of(names, behavior_columns_present(files, schemas))
     for file, schema in zip(files, schemas, strict=True):
-        check_schema(schema, names, file)
-    if state_space is None:
-        state_space = inferred_state_space(files, names)
+        check_schema(schema, columns, file)
+    if state_space is None or n_actions is None:
+        needed = ["episode_id", *names, "action"]
+        largest = observed_maxima(parquet_pieces(files, columns.subset(needed), DEFAULT_CHUNK_ROWS), columns,
+                                  [*names, "action"])
+        state_space = state_space or inferred_state_space(names, [largest[name] for name in names])
+        n_actions = n_actions or largest["action"] + 1
     check_column_names(state_space)
-    if n_actions is None:
-        n_actions = inferred_n_actions(files)
-    return EpisodeLog(
-        tuple(files), state_space, n_actions, recorded.get("env_id"), recorded.get("env_options")
-    )
+    return EpisodeLog(tuple(files), state_space, n_actions, recorded.get("env_id"), recorded.get("env_options"),
+                      columns)
 
 
 def log_files(path: Path) -> list[Path]:
@@ -284,20 +331,52 @@ def log_files(path: Path) -> list[Path]:
     return [path]
 
 
+def parquet_schemas(files: Sequence[Path]) -> list[pa.Schema]:
+    """The Arrow schema of each file; McrlInputError for an unreadable or empty file."""
+    schemas = []
+    for file in files:
+        parquet = _parquet_file(file)
+        try:
+            n_rows, schema = parquet.metadata.num_rows, parquet.schema_arrow
+            schema.names  # noqa: B018 (decodes the names: a damaged footer fails here)
+        except (OSError, pa.ArrowException, UnicodeDecodeError) as error:
+            raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
+        if n_rows == 0:
+            raise McrlInputError(f"{file}: the episode log is empty (no rows)")
+        schemas.append(schema)
+    return schemas
+
+
 def log_columns(observation_names: Sequence[str]) -> list[str]:
     """The columns every log must have, in the order mcrl writes them."""
     return ["episode_id", "t", *observation_names, "action", "reward", *FLAG_COLUMNS]
 
 
-def behavior_columns_of(schema: pa.Schema, file: Path) -> list[str]:
-    """The behaviour columns a file has; McrlInputError if it has neither."""
-    present = [name for name in BEHAVIOR_COLUMNS if name in schema.names]
-    if not present:
-        raise McrlInputError(
-            f"{file}: missing column 'behavior_logp' (or 'behavior_prob'), the behaviour policy's "
-            f"probability of each action (null where unknown)"
-        )
-    return present
+def behavior_columns_present(files: Sequence[Path], schemas: Sequence[pa.Schema],
+                             names: dict[str, str] | None = None) -> list[str]:
+    """The behaviour columns found in any file (:func:`check_schema` requires one in each)."""
+    names = names or {}
+    return [column for column in BEHAVIOR_COLUMNS
+            if any(names.get(column, column) in schema.names for schema in schemas)]
+
+
+def missing_behavior_error(file: Path, names: dict[str, str]) -> McrlInputError:
+    logp, prob = (names.get(column, column) for column in ("behavior_logp", "behavior_prob"))
+    return McrlInputError(
+        f"{file}: missing column {logp!r} (or {prob!r}), the behaviour policy's probability of each action "
+        f"(null where unknown)"
+    )
+
+
+def check_n_actions(n_actions) -> None:
+    if n_actions is not None and (isinstance(n_actions, bool) or not isinstance(n_actions, int) or n_actions < 1):
+        raise McrlInputError(f"n_actions must be a positive integer, got {n_actions!r}")
+
+
+def check_chunk_rows(chunk_rows) -> int:
+    if isinstance(chunk_rows, bool) or not isinstance(chunk_rows, int) or chunk_rows < 1:
+        raise McrlInputError(f"chunk_rows must be a positive integer, got {chunk_rows!r}")
+    return chunk_rows
 
 
 # --------------------------------------------------------------------------------- metadata and schema checks
@@ -349,21 +428,23 @@ def parsed_metadata(schema: pa.Schema, file: Path) -> dict[str, Any] | None:
     return {"state_space": state_space, "n_actions": n_actions, "env_id": env_id, "env_options": env_options}
 
 
-def check_schema(schema: pa.Schema, observation_names: Sequence[str], file: Path) -> None:
-    """McrlInputError naming the first missing column or column of the wrong type."""
-    expected = {name: ("integer", pa.types.is_integer) for name in INTEGER_COLUMNS}
-    expected |= {name: ("integer or bool", _is_integer_or_bool) for name in observation_names}
-    expected |= {"reward": ("floating-point or integer", _is_number)}
-    expected |= {name: ("bool", pa.types.is_boolean) for name in FLAG_COLUMNS}
-    expected |= {name: ("floating-point", pa.types.is_floating) for name in BEHAVIOR_COLUMNS}
-    for name in log_columns(observation_names):
-        if name not in schema.names:
-            raise McrlInputError(f"{file}: missing column {name!r} (the file has {', '.join(schema.names)})")
-    behavior_columns_of(schema, file)
-    for name, (kind, accepts) in expected.items():
+def check_schema(schema: pa.Schema, columns: LogColumns, file: Path) -> None:
+    """McrlInputError naming the first missing column or column of a type its kind does not accept."""
+    for column in columns.kinds:
+        if column not in columns.optional and columns.names[column] not in schema.names:
+            raise missing_column_error(file, columns.label(column), schema.names)
+    if not any(columns.names.get(column, column) in schema.names for column in BEHAVIOR_COLUMNS):
+        raise missing_behavior_error(file, columns.names)
+    for column, kind in columns.kinds.items():
+        name = columns.names[column]
+        expected, accepts = PARQUET_TYPES[kind]
         if name in schema.names and not accepts(schema.field(name).type):
             found = schema.field(name).type
-            raise McrlInputError(f"{file}: column {name!r} has type {found}, expected {kind}")
+            raise McrlInputError(f"{file}: {columns.label(column)} has type {found}, expected {expected}")
+
+
+def missing_column_error(file: Path, label: str, present: Sequence[str]) -> McrlInputError:
+    return McrlInputError(f"{file}: missing {label} (the file has {', '.join(present) or 'no columns'})")
 
 
 def observation_names(schema: pa.Schema, file: Path) -> list[str]:
@@ -374,174 +455,487 @@ def observation_names(schema: pa.Schema, file: Path) -> list[str]:
     return names
 
 
-def inferred_state_space(files: Sequence[Path], names: list[str]) -> StateSpace:
-    """Components with start 0 and size ``max + 1`` over all files (a Discrete space if there is one)."""
-    sizes = [int(_column_max(files, name)) + 1 for name in names]
+def inferred_state_space(names: Sequence[str], largest: Sequence[int]) -> StateSpace:
+    """Components with start 0 and size ``largest + 1`` (a Discrete space if there is one component)."""
+    sizes = [value + 1 for value in largest]
     if len(names) == 1:
         return StateSpace.discrete(sizes[0], name=names[0])
     return StateSpace.tuple_of(sizes, names)
 
 
-def inferred_n_actions(files: Sequence[Path]) -> int:
-    return int(_column_max(files, "action")) + 1
+def observed_maxima(pieces: Iterable[Piece], columns: LogColumns, names: Sequence[str]) -> dict[str, int]:
+    """The largest value of each integer column ``names`` (0 if it has none); McrlInputError at a negative value.
 
-
-def _column_max(files: Sequence[Path], name: str) -> int:
-    """The largest value of an integer or bool column over all files; McrlInputError at a negative value."""
-    largest = 0
-    for file in files:
-        parquet = _parquet_file(file)
-        names = parquet.schema_arrow.names
-        if name not in names:
-            raise McrlInputError(f"{file}: missing column {name!r} (the file has {', '.join(names)})")
-        field_type = parquet.schema_arrow.field(name).type
-        if not _is_integer_or_bool(field_type):
-            raise McrlInputError(f"{file}: column {name!r} has type {field_type}, expected integer or bool")
-        first_row = 0
-        for record_batch in _record_batches(parquet, file, ["episode_id", name], DEFAULT_CHUNK_ROWS):
-            values = _valid(record_batch.column(1).cast(pa.int64()))
+    Missing and unreadable values are left out: the row checks report them.
+    """
+    largest = dict.fromkeys(names, 0)
+    for piece in pieces:
+        for name in names:
+            column = piece.table.column(name)
+            values = column.fill_null(0).to_numpy()
             negative = np.flatnonzero(values < 0)
             if negative.size:
                 row = int(negative[0])
+                episode = piece.table.column("episode_id")[row].as_py()
                 raise _row_error(
-                    file, f"column {name!r}", record_batch.column(0)[row].as_py(), first_row + row,
+                    piece.file, columns.label(name), episode, piece.first_row + row,
                     f"value {values[row]} is negative; pass the state space and n_actions to read this log",
                 )
-            largest = max(largest, int(values.max(initial=0)))
-            first_row += record_batch.num_rows
+            largest[name] = max(largest[name], int(values.max(initial=0)))
     return largest
 
 
-# ------------------------------------------------------------------------------------------- per-chunk checks
+# --------------------------------------------------------------------------------------- pieces and row checks
 
 
-def decode_chunk(record_batch: pa.RecordBatch, state_space: StateSpace, n_actions: int, file: Path,
-                 first_row: int) -> StepChunk:
-    """The validated columns of one record batch whose schema passed :func:`check_schema`.
+@dataclass(frozen=True, eq=False)
+class Check:
+    """One rule over the rows of a piece or block: which rows break it and how to describe a broken row.
 
-    Checks: no nulls (except in behaviour columns, where null means unknown), observations inside the state
-    space, actions in ``[0, n_actions)``, finite rewards, ``behavior_prob`` in ``(0, 1]``, ``behavior_logp``
-    finite and ``<= 0``, and, where both are given, ``|exp(behavior_logp) - behavior_prob| <= 1e-6``.
+    Attributes:
+        columns: how the message names the columns at fault (``column 'reward'``).
+        failed: bool ``[n]``, the rows that break the rule.
+        problem: ``problem(i)`` describes row ``i`` (``"reward nan is not finite"``).
     """
-    episode_id = None
 
-    def fail(column: str, row: int, problem: str) -> McrlInputError:
-        episode = None if episode_id is None else episode_id[row]
-        return _row_error(file, f"column {column!r}", episode, first_row + row, problem)
+    columns: str
+    failed: np.ndarray
+    problem: Callable[[int], str]
 
-    def required(name: str, arrow_type: pa.DataType) -> np.ndarray:
-        array = record_batch.column(name)
-        if array.null_count:
-            row = int(np.flatnonzero(array.is_null().to_numpy(zero_copy_only=False))[0])
-            raise fail(name, row, "value is missing (null)")
-        return _cast(array, arrow_type, lambda row, problem: fail(name, row, problem))
-
-    episode_id = required("episode_id", pa.int64())
-    t = required("t", pa.int64())
-    state = np.zeros(record_batch.num_rows, np.int64)
-    for name, size, start in zip(state_space.names, state_space.sizes, state_space.starts, strict=True):
-        component = required(name, pa.int64())
-        outside = np.flatnonzero((component < start) | (component >= start + size))
-        if outside.size:
-            row = int(outside[0])
-            raise fail(name, row, f"value {component[row]} is outside [{start}, {start + size - 1}]")
-        state = state * size + (component - start)
-    action = required("action", pa.int64())
-    outside = np.flatnonzero((action < 0) | (action >= n_actions))
-    if outside.size:
-        row = int(outside[0])
-        raise fail("action", row, f"action {action[row]} is outside [0, {n_actions - 1}]")
-    reward = required("reward", pa.float64())
-    not_finite = np.flatnonzero(~np.isfinite(reward))
-    if not_finite.size:
-        row = int(not_finite[0])
-        raise fail("reward", row, f"reward {reward[row]} is not finite")
-    terminated = required("terminated", pa.bool_())
-    truncated = required("truncated", pa.bool_())
-    behavior_logp = behavior_log_probabilities(record_batch, fail)
-    return StepChunk(
-        file, first_row, episode_id, t, state, action, reward, terminated, truncated, behavior_logp
-    )
+    def slice(self, lo: int, hi: int) -> Check:
+        return Check(self.columns, self.failed[lo:hi], lambda i: self.problem(i + lo))
 
 
-def behavior_log_probabilities(record_batch: pa.RecordBatch, fail) -> np.ndarray:
-    """float64 ``[n_rows]``: ``behavior_logp`` where given, else ``log(behavior_prob)``, else NaN (unknown).
+def first_failed(checks: Sequence[Check], n: int) -> np.ndarray:
+    """int16 ``[n]``: the index of the first check each row fails, -1 where it passes them all."""
+    code = np.full(n, -1, np.int16)
+    for k in range(len(checks) - 1, -1, -1):
+        code[checks[k].failed] = k
+    return code
 
-    ``fail(column, row, problem)`` makes the error for a bad value.
+
+@dataclass(frozen=True)
+class Origin:
+    """Rows of a piece from one file: from piece row ``start`` on, they are the file's rows ``first_row``, ..."""
+
+    start: int
+    file: Path
+    first_row: int
+
+
+@dataclass(frozen=True, eq=False)
+class Piece:
+    """Rows of a log as read, before the row checks.
+
+    A reader yields one piece per record batch of a file; :func:`complete_episode_blocks` slices and joins them
+    into pieces of whole episodes, which may span files.
+
+    Attributes:
+        origins: where the rows come from (one entry per file, by increasing ``start``).
+        table: one column per canonical name of the :class:`LogColumns`, in the type of its kind; null where the
+            file's value is missing or unreadable, or the (optional) column is absent from the file.
+        unreadable: canonical name -> the check that reports the values that could not be read as the kind.
+        ids: int64 ``[n]`` episode ids, once :func:`episode_ids` has checked them; else None.
     """
+
+    origins: tuple[Origin, ...]
+    table: pa.Table
+    unreadable: dict[str, Check]
+    ids: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, file: Path, first_row: int, table: pa.Table, unreadable: dict[str, Check] | None = None) -> Piece:
+        return cls((Origin(0, file, first_row),), table, unreadable or {})
+
+    def __len__(self) -> int:
+        return self.table.num_rows
+
+    def where(self, i: int) -> tuple[Path, int]:
+        """The file and the row in it of piece row ``i``."""
+        return _where(self.origins, i)
+
+    def slice(self, lo: int, hi: int, copy: bool = False) -> Piece:
+        """Rows ``lo:hi``; with ``copy``, in buffers of their own (a slice keeps the whole piece's buffers alive)."""
+        origins = tuple(
+            Origin(max(o.start - lo, 0), o.file, o.first_row + max(lo - o.start, 0))
+            for o, end in zip(self.origins, [*(o.start for o in self.origins[1:]), len(self)], strict=True)
+            if o.start < hi and end > lo
+        )
+        unreadable = {column: check.slice(lo, hi) for column, check in self.unreadable.items()}
+        ids = None if self.ids is None else self.ids[lo:hi]
+        table = self.table.slice(lo, hi - lo)
+        if copy:
+            table = table.take(pa.array(np.arange(hi - lo)))
+            ids = None if ids is None else ids.copy()
+            unreadable = {column: replace(check, failed=check.failed.copy()) for column, check in unreadable.items()}
+        return Piece(origins, table, unreadable, ids)
+
+    @staticmethod
+    def joined(pieces: Sequence[Piece]) -> Piece:
+        """One piece holding ``pieces`` in order (the Arrow columns are not copied)."""
+        if len(pieces) == 1:
+            return pieces[0]
+        starts = np.cumsum([0, *(len(piece) for piece in pieces)])
+        origins = []
+        for piece, start in zip(pieces, starts[:-1], strict=True):
+            for o in piece.origins:
+                if origins and origins[-1].file == o.file and \
+                        origins[-1].first_row + (start + o.start - origins[-1].start) == o.first_row:
+                    continue  # the same file goes on
+                origins.append(Origin(int(start + o.start), o.file, o.first_row))
+        unreadable = {}
+        for column in dict.fromkeys(column for piece in pieces for column in piece.unreadable):
+            unreadable[column] = _joined_check(pieces, starts, column)
+        ids = None if any(piece.ids is None for piece in pieces) else np.concatenate([p.ids for p in pieces])
+        return Piece(tuple(origins), pa.concat_tables([piece.table for piece in pieces]), unreadable, ids)
+
+
+def _joined_check(pieces: Sequence[Piece], starts: np.ndarray, column: str) -> Check:
+    """The unreadable-value check of ``column`` over joined pieces (some pieces may have none)."""
+    parts = [piece.unreadable.get(column) for piece in pieces]
+    failed = np.concatenate([np.zeros(len(piece), bool) if part is None else part.failed
+                             for piece, part in zip(pieces, parts, strict=True)])
+
+    def problem(i: int) -> str:
+        k = int(np.searchsorted(starts, i, side="right")) - 1
+        return parts[k].problem(i - int(starts[k]))
+
+    return Check(next(part for part in parts if part is not None).columns, failed, problem)
+
+
+def _where(origins: Sequence[Origin], i: int) -> tuple[Path, int]:
+    k = int(np.searchsorted([o.start for o in origins], i, side="right")) - 1
+    return origins[k].file, origins[k].first_row + i - origins[k].start
+
+
+def parquet_pieces(files: Sequence[Path], columns: LogColumns, chunk_rows: int) -> Iterator[Piece]:
+    """The pieces of Parquet files, one record batch of at most ``chunk_rows`` rows at a time."""
+    for file in files:
+        parquet = _parquet_file(file)
+        available = set(parquet.schema_arrow.names)
+        wanted = list(dict.fromkeys(name for name in columns.names.values() if name in available))
+        first_row = 0
+        for record_batch in _record_batches(parquet, file, wanted, chunk_rows):
+            if record_batch.num_rows:
+                yield parquet_piece(record_batch, columns, file, first_row)
+            first_row += record_batch.num_rows
+
+
+def parquet_piece(record_batch: pa.RecordBatch, columns: LogColumns, file: Path, first_row: int) -> Piece:
+    """A Parquet record batch (types already accepted by :func:`check_schema`) as a :class:`Piece`."""
     n = record_batch.num_rows
+    arrays, unreadable = {}, {}
+    for column, kind in columns.kinds.items():
+        name = columns.names[column]
+        if name not in record_batch.schema.names:
+            arrays[column] = pa.nulls(n, ARROW_TYPES[kind])
+            continue
+        arrays[column], check = converted(record_batch.column(name), kind, columns.label(column))
+        if check is not None:
+            unreadable[column] = check
+    return Piece.of(file, first_row, pa.table(arrays), unreadable)
+
+
+def converted(array: pa.Array, kind: str, label: str) -> tuple[pa.Array, Check | None]:
+    """An array of a type its kind accepts, as the kind's type; uint64 values beyond int64 become null, with the
+    check that reports them (None if there are none)."""
+    check = None
+    if pa.types.is_uint64(array.type) and kind in (INTEGER, OBSERVATION):
+        too_large = pc.fill_null(pc.greater(array, pa.scalar(np.iinfo(np.int64).max, pa.uint64())), False)
+        mask = too_large.to_numpy(zero_copy_only=False)
+        if mask.any():
+            values = array.to_numpy(zero_copy_only=False)
+            check = Check(label, mask, lambda i: f"value {values[i]} does not fit in int64")
+            array = pc.if_else(too_large, pa.scalar(None, array.type), array)
+    # Large integers become the nearest float64 (a safe cast would refuse them).
+    return array.cast(ARROW_TYPES[kind], safe=kind not in (NUMBER, PROBABILITY)), check
+
+
+def episode_ids(piece: Piece, columns: LogColumns) -> np.ndarray:
+    """int64 ``[n]``; McrlInputError at a missing or unreadable id (such a row belongs to no episode)."""
+    if piece.ids is not None:
+        return piece.ids
+    column = piece.table.column("episode_id")
+    missing = _nulls(column)
+    if missing.any():
+        row = int(np.argmax(missing))
+        unreadable = piece.unreadable.get("episode_id")
+        problem = unreadable.problem(row) if unreadable is not None and unreadable.failed[row] else \
+            "value is missing (null)"
+        file, file_row = piece.where(row)
+        raise _row_error(file, columns.label("episode_id"), None, file_row,
+                         f"{problem}; every row needs the id of its episode")
+    return column.to_numpy()
+
+
+@dataclass(frozen=True, eq=False)
+class StepRows:
+    """Decoded rows, each with the first check it fails.
+
+    Attributes:
+        origins: where the rows come from (see :class:`Piece`).
+        columns: canonical name -> NumPy ``[n]``: ``episode_id``, ``t``, ``state`` (flat index, 0 where an
+            observation is bad), ``action`` (0 where bad), ``reward``, ``terminated``, ``truncated``,
+            ``behavior_logp`` (NaN where unknown); callers may add their own.
+        table: the rows as read (the piece's Arrow table, canonical columns and types).
+        checks: the row checks.
+        failed: int16 ``[n]``: the index in ``checks`` of the row's first failed check, -1 if it passes them all.
+    """
+
+    origins: tuple[Origin, ...]
+    columns: dict[str, np.ndarray]
+    table: pa.Table
+    checks: tuple[Check, ...]
+    failed: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.failed)
+
+    def where(self, i: int) -> tuple[Path, int]:
+        return _where(self.origins, i)
+
+    def message(self, i: int) -> str:
+        """The one-line message for row ``i``'s first failed check."""
+        check = self.checks[self.failed[i]]
+        file, row = self.where(i)
+        return _row_error(file, check.columns, self.columns["episode_id"][i], row, check.problem(i)).args[0]
+
+    def with_checks(self, checks: Sequence[Check], **columns: np.ndarray) -> StepRows:
+        """These rows with more checks (a row that fails an earlier check keeps it as its first) and columns."""
+        added = first_failed(checks, len(self))
+        base = len(self.checks)
+        failed = np.where(self.failed >= 0, self.failed, np.where(added >= 0, added + base, -1)).astype(np.int16)
+        return replace(self, columns=self.columns | columns, checks=(*self.checks, *checks), failed=failed)
+
+
+def decode_rows(piece: Piece, columns: LogColumns, state_space: StateSpace, n_actions: int) -> StepRows:
+    """The rows of a piece with their value checks.
+
+    Every row needs a readable ``episode_id`` (else McrlInputError: a row that belongs to no episode cannot be
+    checked as part of one). Checks, in the order a row reports them: unreadable values, missing (null) values,
+    observations inside the state space, actions in ``[0, n_actions)``, finite rewards, ``behavior_prob`` in
+    ``(0, 1]``, ``behavior_logp`` finite and ``<= 0``, and, where both are given,
+    ``|exp(behavior_logp) - behavior_prob| <= 1e-6``.
+    """
+    table, n = piece.table, len(piece)
+    episode_id = episode_ids(piece, columns)
+    checks = [check for column, check in piece.unreadable.items() if column != "episode_id"]
+    required = [column for column in columns.kinds if column in log_columns(columns.observations)]
+    for column in required[1:]:
+        checks.append(Check(columns.label(column), _nulls(table.column(column)), lambda i: "value is missing (null)"))
+
+    t = _ints(table.column("t"))
+    state, state_ok = np.zeros(n, np.int64), np.ones(n, bool)
+    for name, size, start in zip(state_space.names, state_space.sizes, state_space.starts, strict=True):
+        component = _ints(table.column(name))
+        outside = ~_nulls(table.column(name)) & ((component < start) | (component >= start + size))
+        checks.append(Check(columns.label(name), outside, lambda i, v=component, lo=start, hi=start + size - 1:
+                            f"value {v[i]} is outside [{lo}, {hi}]"))
+        state_ok &= ~outside
+        state = state * size + (component - start)
+    action = _ints(table.column("action"))
+    outside = (action < 0) | (action >= n_actions)
+    checks.append(Check(columns.label("action"), outside & ~_nulls(table.column("action")),
+                        lambda i: f"action {action[i]} is outside [0, {n_actions - 1}]"))
+    reward = table.column("reward").to_numpy()
+    checks.append(Check(columns.label("reward"), ~np.isfinite(reward) & ~_nulls(table.column("reward")),
+                        lambda i: f"reward {reward[i]} is not finite"))
+    behavior_logp, behavior_checks = behavior_log_probabilities(table, columns)
+    checks += behavior_checks
+    decoded = {
+        "episode_id": episode_id, "t": t, "state": np.where(state_ok, state, 0),
+        "action": np.where(outside, 0, action), "reward": reward, "terminated": _flags(table.column("terminated")),
+        "truncated": _flags(table.column("truncated")), "behavior_logp": behavior_logp,
+    }
+    return StepRows(piece.origins, decoded, table, tuple(checks), first_failed(checks, n))
+
+
+def behavior_log_probabilities(table: pa.Table, columns: LogColumns) -> tuple[np.ndarray, list[Check]]:
+    """float64 ``[n]``: ``behavior_logp`` where given, else ``log(behavior_prob)``, else NaN (unknown); and the
+    checks on the behaviour columns."""
+    n = table.num_rows
     logp, logp_given = np.full(n, np.nan), np.zeros(n, bool)
     prob, prob_given = np.full(n, np.nan), np.zeros(n, bool)
-    names = record_batch.schema.names
-    if "behavior_prob" in names:
-        prob, prob_given = _nullable_float(record_batch.column("behavior_prob"))
-        bad = np.flatnonzero(prob_given & ~((prob > 0) & (prob <= 1)))
-        if bad.size:
-            row = int(bad[0])
-            raise fail("behavior_prob", row, f"probability {prob[row]} is not in (0, 1]")
-    if "behavior_logp" in names:
-        logp, logp_given = _nullable_float(record_batch.column("behavior_logp"))
-        bad = np.flatnonzero(logp_given & ~(np.isfinite(logp) & (logp <= 0)))
-        if bad.size:
-            row = int(bad[0])
-            raise fail("behavior_logp", row, f"log-probability {logp[row]} is not finite and <= 0")
-    disagree = np.flatnonzero(logp_given & prob_given & (np.abs(np.exp(logp) - prob) > PROBABILITY_TOLERANCE))
-    if disagree.size:
-        row = int(disagree[0])
-        raise fail("behavior_prob", row, f"probability {prob[row]} disagrees with behavior_logp {logp[row]} "
-                                         f"(exp = {math.exp(logp[row])})")
-    return np.where(logp_given, logp, np.log(prob))
+    checks = []
+    if "behavior_prob" in columns.kinds:
+        prob, prob_given = table.column("behavior_prob").to_numpy(), ~_nulls(table.column("behavior_prob"))
+        checks.append(Check(columns.label("behavior_prob"), prob_given & ~((prob > 0) & (prob <= 1)),
+                            lambda i: f"probability {prob[i]} is not in (0, 1]"))
+    if "behavior_logp" in columns.kinds:
+        logp, logp_given = table.column("behavior_logp").to_numpy(), ~_nulls(table.column("behavior_logp"))
+        checks.append(Check(columns.label("behavior_logp"), logp_given & ~(np.isfinite(logp) & (logp <= 0)),
+                            lambda i: f"log-probability {logp[i]} is not finite and <= 0"))
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        if "behavior_prob" in columns.kinds and "behavior_logp" in columns.kinds:
+            disagree = logp_given & prob_given & (np.abs(np.exp(logp) - prob) > PROBABILITY_TOLERANCE)
+            checks.append(Check(columns.label("behavior_prob"), disagree, lambda i: (
+                f"probability {prob[i]} disagrees with behavior_logp {logp[i]} (exp = {math.exp(logp[i])})")))
+        if "behavior_prob" not in columns.kinds or logp_given.all():
+            return logp, checks
+        return np.where(logp_given, logp, np.log(prob)), checks
 
 
-def check_episode_order(chunk: StepChunk, carry: EpisodeCarry) -> EpisodeCarry:
-    """Check the episode structure of a chunk given the rows before it; returns the carry for the next chunk.
+# ---------------------------------------------------------------------------------------------- episode blocks
 
-    Each episode is a contiguous block of rows with ``t = 0, 1, ..., len - 1``; episode ids strictly increase
-    down the log; ``terminated`` or ``truncated`` is set on an episode's last step and on no other.
+
+def complete_episode_blocks(pieces: Iterable[Piece], columns: LogColumns, chunk_rows: int
+                            ) -> Iterator[tuple[Piece, int | None]]:
+    """Group pieces into pieces of whole episodes: ``(block, next_id)`` pairs.
+
+    A block is cut once at least ``chunk_rows`` rows are waiting, just before the start of the last run of rows
+    with one ``episode_id``; that run (which may go on in the next piece or file) waits for the next block. So a
+    block holds fewer than ``chunk_rows`` rows plus one piece plus the longest episode. ``next_id`` is the
+    episode id of the row after the block, None after the last block. Raises McrlInputError at a row without a
+    readable episode id.
     """
-    n = len(chunk)
-    episode, t = chunk.episode_id, chunk.t
-    ended = chunk.terminated | chunk.truncated
-    has_previous = carry.last_id is not None
-    previous_episode = np.concatenate([[carry.last_id if has_previous else -1], episode[:-1]])
-    previous_t = np.concatenate([[carry.last_t], t[:-1]])
-    previous_ended = np.concatenate([[carry.last_ended], ended[:-1]])
-    first_of_log = np.zeros(n, bool)
-    first_of_log[0] = not has_previous
-    starts = first_of_log | (episode != previous_episode)
-    follows = starts & ~first_of_log
-    checks = [
-        (follows & (episode < previous_episode), "column 'episode_id'", lambda i: (
-            f"episode {episode[i]} comes after episode {previous_episode[i]}; the rows of each episode must "
-            f"be contiguous and episode ids must increase down the log")),
-        (follows & ~previous_ended, FLAGS, lambda i: (
-            f"episode {episode[i]} starts here, but the last step (t={previous_t[i]}) of episode "
-            f"{previous_episode[i]} has neither flag set")),
-        (~starts & previous_ended, FLAGS, lambda i: (
-            f"the episode goes on at t={t[i]} after a step with a flag set; only an episode's last step may "
-            f"set 'terminated' or 'truncated'")),
-        (starts & (t != 0), "column 't'", lambda i: f"the episode starts at t={t[i]}, expected t=0"),
-        (~starts & (t == previous_t), "column 't'", lambda i: f"duplicate t={t[i]}"),
-        (~starts & (t != previous_t + 1), "column 't'", lambda i: (
+    pending: list[Piece] = []
+    waiting = 0
+    for piece in pieces:
+        if not len(piece):
+            continue
+        pending.append(replace(piece, ids=episode_ids(piece, columns)))
+        waiting += len(piece)
+        if waiting < chunk_rows:
+            continue
+        cut = last_run_start([waiting_piece.ids for waiting_piece in pending])
+        if cut is None:
+            continue  # one episode so far: wait for its end
+        p, i = cut
+        block = pending[:p] + ([pending[p].slice(0, i)] if i else [])
+        pending = [pending[p].slice(i, len(pending[p]), copy=p == len(pending) - 1), *pending[p + 1:]]
+        waiting = sum(len(waiting_piece) for waiting_piece in pending)
+        block = Piece.joined(block)
+        del piece  # hold no reference to the block while the next piece is read
+        yield block, int(pending[0].ids[0])
+        del block
+    if pending:
+        yield Piece.joined(pending), None
+
+
+def last_run_start(ids: Sequence[np.ndarray]) -> tuple[int, int] | None:
+    """``(piece, row)`` where the last run of one episode id starts, None if the pieces' ``ids`` are one run."""
+    for p in range(len(ids) - 1, -1, -1):
+        changes = np.flatnonzero(ids[p][1:] != ids[p][:-1])
+        if changes.size:
+            return p, int(changes[-1]) + 1
+        if p > 0 and ids[p][0] != ids[p - 1][-1]:
+            return p, 0
+    return None
+
+
+class EpisodeBlock:
+    """Whole episodes, as runs of consecutive rows with one ``episode_id``, with every row's first problem.
+
+    On top of the rows' value checks it checks the episodes: ids strictly increase from one run to the next
+    (over the whole log: ``largest_before`` is the largest id of all earlier blocks), so the rows of an episode
+    are contiguous; ``t`` runs 0, 1, ...; ``terminated`` or ``truncated`` is set on a run's last row and on no
+    other. ``extra_checks(block)`` may add the caller's own episode checks.
+
+    Attributes:
+        rows: the decoded rows.
+        columns: ``rows.columns``.
+        run_start: bool ``[n]``: rows that start a run.
+        run_offsets: int64 ``[n_runs + 1]``: run ``r`` is rows ``run_offsets[r]:run_offsets[r + 1]``.
+        run_ids: int64 ``[n_runs]``: the episode id of each run.
+        failed: bool ``[n]``: rows that fail any check.
+        largest_id: the largest episode id up to the end of this block.
+    """
+
+    def __init__(self, rows: StepRows, columns: LogColumns, largest_before: int | None, next_id: int | None,
+                 extra_checks: Callable[[EpisodeBlock], list[Check]] | None = None):
+        self.rows = rows
+        self.columns = rows.columns
+        episode = self.columns["episode_id"]
+        self.run_start = np.concatenate([[True], episode[1:] != episode[:-1]])
+        self.run_offsets = np.append(np.flatnonzero(self.run_start), len(episode)).astype(np.int64)
+        self.run_ids = episode[self.run_offsets[:-1]]
+        self.largest_id = int(self.run_ids.max()) if largest_before is None else \
+            max(largest_before, int(self.run_ids.max()))
+        self.checks = episode_checks(self, columns, largest_before, next_id)
+        self.checks += extra_checks(self) if extra_checks is not None else []
+        self._episode_failed = first_failed(self.checks, len(episode))
+        self.failed = (rows.failed >= 0) | (self._episode_failed >= 0) if self.checks else rows.failed >= 0
+
+    def __len__(self) -> int:
+        return len(self.failed)
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.run_ids)
+
+    def message(self, row: int) -> str:
+        """The one-line message for the first problem of block row ``row`` (which must have one)."""
+        if self.rows.failed[row] >= 0:
+            return self.rows.message(row)
+        check = self.checks[self._episode_failed[row]]
+        file, file_row = self.rows.where(row)
+        return _row_error(file, check.columns, self.columns["episode_id"][row], file_row, check.problem(row)).args[0]
+
+    def first_error(self) -> McrlInputError | None:
+        """The error for the block's first bad row, or None if every row passes."""
+        if not self.failed.any():
+            return None
+        return McrlInputError(self.message(int(np.argmax(self.failed))))
+
+    def first_failed_rows(self) -> np.ndarray:
+        """int64 ``[n_runs]``: the first bad row of each run, -1 for a run whose rows all pass."""
+        if not self.failed.any():
+            return np.full(self.n_runs, -1, np.int64)
+        rows = np.where(self.failed, np.arange(len(self)), len(self))
+        first = np.minimum.reduceat(rows, self.run_offsets[:-1])
+        return np.where(first < self.run_offsets[1:], first, -1)
+
+
+def episode_checks(block: EpisodeBlock, columns: LogColumns, largest_before: int | None,
+                   next_id: int | None) -> list[Check]:
+    """The episode rules over a block of whole runs (see :class:`EpisodeBlock`); ``[]`` if every row keeps them.
+
+    A block keeps them exactly when run ids increase, ``t`` equals each row's position in its run, and the rows
+    with a flag set are the runs' last rows; only otherwise are the six checks built one by one.
+    """
+    episode, t = block.columns["episode_id"], block.columns["t"]
+    ended = block.columns["terminated"] | block.columns["truncated"]
+    n = len(t)
+    start, run_first = block.run_start, block.run_offsets[:-1]
+    last = np.append(start[1:], True)
+    earlier = np.concatenate([[np.iinfo(np.int64).min if largest_before is None else largest_before],
+                              np.maximum.accumulate(block.run_ids)[:-1]])
+    has_earlier = np.ones(block.n_runs, bool)
+    has_earlier[0] = largest_before is not None
+    run_out_of_order = has_earlier & (block.run_ids <= earlier)
+    position = np.arange(n, dtype=np.int64) - np.repeat(run_first, np.diff(block.run_offsets))
+    if not run_out_of_order.any() and np.array_equal(t, position) and np.array_equal(ended, last):
+        return []
+    out_of_order = np.zeros(n, bool)
+    out_of_order[run_first] = run_out_of_order
+    previous_t = np.concatenate([[-1], t[:-1]])
+    previous_ended = np.concatenate([[True], ended[:-1]])
+    within = ~start
+    flags = columns.label(*FLAG_COLUMNS)
+
+    def largest_earlier(i: int) -> int:
+        return int(earlier[np.searchsorted(run_first, i, side="right") - 1])
+
+    def unended(i: int) -> str:
+        if i == n - 1 and next_id is None:
+            return f"the log ends, but the episode's last step (t={t[i]}) has neither flag set"
+        following = episode[i + 1] if i + 1 < n else next_id
+        return f"the episode's last step (t={t[i]}) has neither flag set, and episode {following} starts at " \
+               f"the next row"
+
+    return [
+        Check(columns.label("episode_id"), out_of_order, lambda i: (
+            f"episode {episode[i]} comes after episode {largest_earlier(i)}; the rows of each episode must be "
+            f"contiguous and episode ids must increase down the log")),
+        Check(columns.label("t"), start & (t != 0), lambda i: f"the episode starts at t={t[i]}, expected t=0"),
+        Check(flags, within & previous_ended, lambda i: (
+            f"the episode goes on at t={t[i]} after a step with a flag set; only an episode's last step may set "
+            f"one")),
+        Check(columns.label("t"), within & (t == previous_t), lambda i: f"duplicate t={t[i]}"),
+        Check(columns.label("t"), within & (t != previous_t + 1), lambda i: (
             f"t={t[i]} follows t={previous_t[i]}, expected t={previous_t[i] + 1}")),
+        Check(flags, last & ~ended, unended),
     ]
-    failures = [(int(np.argmax(mask)), k) for k, (mask, _, _) in enumerate(checks) if mask.any()]
-    if failures:
-        i, k = min(failures)
-        _, columns, problem = checks[k]
-        raise _row_error(chunk.file, columns, episode[i], chunk.first_row + i, problem(i))
-    return EpisodeCarry(int(episode[-1]), int(t[-1]), bool(ended[-1]), chunk.first_row + n - 1)
-
-
-def check_log_end(carry: EpisodeCarry, last_file: Path) -> None:
-    """McrlInputError if the log has no rows or its last episode has neither flag set on its last step."""
-    if carry.last_id is None:
-        raise McrlInputError(f"{last_file}: the episode log is empty (no rows)")
-    if not carry.last_ended:
-        raise _row_error(
-            last_file, FLAGS, carry.last_id, carry.last_row,
-            f"the log ends, but the episode's last step (t={carry.last_t}) has neither flag set",
-        )
 
 
 # ---------------------------------------------------------------------------------------------------- helpers
@@ -573,33 +967,24 @@ def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chu
         yield record_batch
 
 
-def _cast(array: pa.Array, arrow_type: pa.DataType, fail) -> np.ndarray:
-    """A null-free array as a NumPy array of ``arrow_type``; ``fail(row, problem)`` for a value too large."""
-    if pa.types.is_uint64(array.type) and arrow_type == pa.int64():
-        too_large = np.flatnonzero(array.to_numpy() > np.iinfo(np.int64).max)
-        if too_large.size:
-            raise fail(int(too_large[0]), "value does not fit in int64")
-    return array.cast(arrow_type).to_numpy(zero_copy_only=False)
+def _concatenated(arrays: Sequence[np.ndarray]) -> np.ndarray:
+    return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
 
 
-def _nullable_float(array: pa.Array) -> tuple[np.ndarray, np.ndarray]:
-    """``(values, given)``: the values as float64 (NaN where null) and the mask of non-null rows."""
-    values = array.cast(pa.float64()).to_numpy(zero_copy_only=False)
-    given = ~array.is_null().to_numpy(zero_copy_only=False) if array.null_count else np.ones(len(array), bool)
-    return values, given
+def _nulls(column) -> np.ndarray:
+    """bool ``[n]``: the null rows of an Arrow array."""
+    if not column.null_count:
+        return np.zeros(len(column), bool)
+    return column.is_null().to_numpy(zero_copy_only=False)
 
 
-def _valid(array: pa.Array) -> np.ndarray:
-    """The non-null values of an int64 array (nulls become 0; :func:`decode_chunk` reports them later)."""
-    return array.fill_null(0).to_numpy(zero_copy_only=False)
+def _ints(column) -> np.ndarray:
+    """An int64 Arrow array as NumPy, 0 where null (the null check reports those rows)."""
+    return (column.fill_null(0) if column.null_count else column).to_numpy()
 
 
-def _is_integer_or_bool(arrow_type: pa.DataType) -> bool:
-    return pa.types.is_integer(arrow_type) or pa.types.is_boolean(arrow_type)
-
-
-def _is_number(arrow_type: pa.DataType) -> bool:
-    return pa.types.is_floating(arrow_type) or pa.types.is_integer(arrow_type)
+def _flags(column) -> np.ndarray:
+    return (column.fill_null(False) if column.null_count else column).to_numpy(zero_copy_only=False)
 
 
 def _agreed(given, recorded, file: Path, what: str):
