@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from mcrl._errors import McrlInputError
+
 BLACKJACK_ID = "Blackjack-v1"
 BLACKJACK_NAMES = ("player_sum", "dealer_card", "usable_ace")
 BLACKJACK_SUMS = tuple(range(21, 11, -1))
@@ -430,4 +432,225 @@ def environment_table(entries: Sequence[tuple[str, str]]):
     table.add_column("description")
     for env_id, summary in entries:
         table.add_row(env_id, summary)
+    return table
+
+
+# ------------------------------------------------------------------------------------------ off-policy evaluation
+
+
+DEFAULT_OPE_ESTIMATORS = ("ois", "wis", "pdis", "wpdis", "dr", "wdr")
+COLUMN_TARGET_ESTIMATORS = ("ois", "wis", "pdis", "wpdis")
+"""Without a policy table there is no ``V(s) = sum_a pi(a | s) Q(s, a)``, so no doubly robust estimate."""
+BOUND_ESTIMATORS = ("ois",)
+"""The default of ``--ci bernstein`` and ``hcope``, which need per-episode terms of known range."""
+TARGET_COLUMNS = ("target_prob", "target_logp")
+
+
+def column_mapping(items: Sequence[str]) -> dict[str, str]:
+    """``{"episode_id": "session"}`` from repeated ``--column CANON=NAME``; McrlInputError for a malformed item."""
+    mapping: dict[str, str] = {}
+    for item in items:
+        canonical, sep, name = (part.strip() for part in item.partition("="))
+        if not sep or not canonical or not name:
+            raise McrlInputError(f"--column {item!r} must be CANON=NAME, e.g. episode_id=session")
+        if canonical in mapping:
+            raise McrlInputError(f"--column {canonical} is given twice")
+        mapping[canonical] = name
+    return mapping
+
+
+def chosen_estimators(listing: str | None, column_target: bool, ci: str) -> tuple[str, ...]:
+    """The estimators of ``--estimators a,b,c`` (the default depends on the target and the interval)."""
+    if listing is None:
+        if ci in ("bernstein", "hcope"):
+            return BOUND_ESTIMATORS
+        return COLUMN_TARGET_ESTIMATORS if column_target else DEFAULT_OPE_ESTIMATORS
+    names = tuple(name.strip() for name in listing.split(","))
+    if not all(names):
+        raise McrlInputError(f"--estimators {listing!r}: a comma-separated list such as ois,wis,pdis")
+    return names
+
+
+def parsed_return_range(text: str | None) -> tuple[float, float] | None:
+    """``(low, high)`` of ``--return-range LOW,HIGH``."""
+    if text is None:
+        return None
+    parts = text.split(",")
+    try:
+        low, high = (float(part) for part in parts)
+    except ValueError:
+        raise McrlInputError(f"--return-range {text!r} must be two numbers LOW,HIGH, e.g. -1,1") from None
+    return low, high
+
+
+def target_column_spec(column: str) -> dict[str, str]:
+    """The loader's column target of ``--target-column``."""
+    if column not in TARGET_COLUMNS:
+        raise McrlInputError(f"--target-column is target_prob or target_logp, not {column!r} (for a column of "
+                             f"another name add --column target_prob={column} or --column target_logp={column})")
+    return {"column": column}
+
+
+def recorded_environment(logs: Path) -> tuple[str | None, dict[str, Any] | None]:
+    """``(env_id, env_options)`` recorded in the ``mcrl`` metadata of a Parquet log; Nones for other logs."""
+    from mcrl._logs import log_files, parquet_schemas, recorded_layout
+    from mcrl.ope._loading import log_format
+
+    if log_format(logs) != "parquet":
+        return None, None
+    files = log_files(logs)
+    layout = recorded_layout(files, parquet_schemas(files))
+    return layout.get("env_id"), layout.get("env_options")
+
+
+def log_stem(logs: Path) -> str:
+    """The name of a log without its format and compression suffixes (``sessions.csv.gz`` -> ``sessions``)."""
+    name = logs.name
+    for suffix in (".gz", ".bz2", ".zst"):
+        name = name.removesuffix(suffix)
+    for suffix in (".parquet", ".csv", ".jsonl", ".ndjson", ".json"):
+        name = name.removesuffix(suffix)
+    return name or "logs"
+
+
+def skipped_record(loaded) -> dict[str, Any]:
+    """The ``"skipped"`` block: episodes and rows set aside, why (the first ones), and the quarantine file."""
+    skipped = loaded.skipped
+    return {
+        "n_episodes": skipped.n_episodes,
+        "n_rows": skipped.n_rows,
+        "episodes": [{"episode_id": episode_id, "reason": reason} for episode_id, reason in skipped.episodes],
+        "quarantine": None if loaded.quarantine_path is None else str(loaded.quarantine_path),
+    }
+
+
+def skipped_warning(skipped: dict[str, Any]) -> list[dict[str, Any]]:
+    """A warning when episodes were set aside (nothing is dropped silently)."""
+    if not skipped["n_episodes"]:
+        return []
+    first = skipped["episodes"][0] if skipped["episodes"] else None
+    example = f"; the first, episode {first['episode_id']}: {first['reason']}" if first else ""
+    message = (f"{skipped['n_episodes']:,} episodes ({skipped['n_rows']:,} rows) failed a check and were set aside "
+               f"in {skipped['quarantine']}{example}")
+    return [{"code": "skipped_episodes", "message": message, "value": skipped["n_episodes"], "threshold": 0}]
+
+
+def comparison_record(comparison, name_a: str, name_b: str) -> dict[str, Any]:
+    """``Comparison.to_dict()`` with each side's target named."""
+    record = comparison.to_dict()
+    record["a"]["target"], record["b"]["target"] = name_a, name_b
+    return record
+
+
+def evaluation_document(logs: Path, env, loaded, estimates, comparison, diagnostics, seconds: float,
+                        timings: dict[str, float], settings: dict[str, Any], compare: str | None) -> dict[str, Any]:
+    """The JSON document of ``mcrl evaluate`` (schema in docs/ope-cli.md)."""
+    data = loaded.data
+    diagnostics_record = diagnostics.to_dict()
+    diagnostic_warnings = diagnostics_record.pop("warnings")
+    skipped = skipped_record(loaded)
+    document = {
+        "logs": str(logs),
+        "format": loaded.format,
+        "files": [str(f) for f in loaded.files],
+        "env": None if env is None else env.id,
+        "target": data.target_name,
+        "n_episodes": data.episodes.n_episodes,
+        "n_steps": data.episodes.n_steps,
+        "n_rows": loaded.n_rows,
+        "n_episodes_read": loaded.n_episodes_read,
+        "seconds": seconds,
+        "steps_per_second": loaded.n_rows / seconds if seconds > 0 else None,
+        "timings": timings,
+        "estimates": {name: estimate.to_dict() for name, estimate in estimates.items()},
+        "diagnostics": diagnostics_record,
+        "warnings": [*diagnostic_warnings, *skipped_warning(skipped)],
+        "skipped": skipped,
+        "behavior_policy_ids": loaded.behavior_policy_ids,
+        "settings": settings,
+    }
+    if comparison is not None:
+        document["comparison"] = comparison_record(comparison, data.target_name, compare)
+    return json_ready(document)
+
+
+def evaluation_headline(document: dict[str, Any]) -> str:
+    rate = document["steps_per_second"]
+    rate_text = "" if rate is None else f", {rate:,.0f} steps/s"
+    return (f"{document['target']} on {document['n_episodes']:,} episodes ({document['n_steps']:,} steps) of "
+            f"{document['logs']}: {document['seconds']:.2f} s{rate_text}")
+
+
+def interval_text(ci: Sequence[float | None]) -> str:
+    low, high = ci
+    return f"[{format_number(low)}, {'inf' if high is None else format_number(high)}]"
+
+
+def estimates_table(estimates: dict[str, dict[str, Any]]):
+    """Each estimate with its standard error and interval (rich)."""
+    from rich.table import Table
+
+    any_estimate = next(iter(estimates.values()))
+    level = f"{100 * any_estimate['confidence']:g}%"
+    table = Table(title=f"estimates of the target's expected return ({level} {any_estimate['ci_method']} intervals)")
+    table.add_column("estimator", style="bold")
+    table.add_column("value", justify="right")
+    table.add_column("std. error", justify="right")
+    table.add_column(f"{level} interval", justify="right", no_wrap=True)
+    table.add_column("episodes used", justify="right")
+    for name, e in estimates.items():
+        table.add_row(name, format_number(e["value"]), format_number(e["standard_error"]), interval_text(e["ci"]),
+                      f"{e['n_episodes']:,}")
+    return table
+
+
+def comparison_table(comparison: dict[str, Any]):
+    """Both targets' values and the paired difference (rich)."""
+    from rich.table import Table
+
+    level = f"{100 * comparison['confidence']:g}%"
+    table = Table(title=f"comparison by {comparison['estimator']} ({comparison['ci_method']}, paired)")
+    table.add_column("")
+    table.add_column("value", justify="right")
+    table.add_column("std. error", justify="right")
+    table.add_column(f"{level} interval", justify="right", no_wrap=True)
+    for side in ("a", "b"):
+        entry = comparison[side]
+        table.add_row(str(entry["target"]), format_number(entry["value"]), format_number(entry["standard_error"]),
+                      interval_text(entry["ci"]))
+    label = f"{comparison['a']['target']} - {comparison['b']['target']}"
+    table.add_row(f"[bold]{label}[/]", format_number(comparison["difference"]),
+                  format_number(comparison["standard_error"]), interval_text(comparison["ci"]))
+    return table
+
+
+def diagnostics_table(d: dict[str, Any]):
+    """The main diagnostics (rich); ``--json`` and the report have all of them."""
+    from rich.table import Table
+
+    def share(x: float | None) -> str:
+        return "-" if x is None else f"{100 * x:.3g}%"
+
+    table = Table(title="diagnostics", show_header=False)
+    table.add_column("diagnostic")
+    table.add_column("value", justify="right")
+    rows = [
+        ("Kish effective sample size", f"{format_number(d['ess'], 1)} ({share(d['ess_fraction'])} of "
+                                       f"{d['n_episodes']:,} episodes)"),
+        ("heaviest episode's share of the weight", share(d["max_weight"])),
+        ("episodes of weight 0", f"{d['zero_weight_episodes']:,} ({share(d['zero_weight_share'])})"),
+        ("episode lengths (min / mean / max)", f"{d['length_min']} / {d['length_mean']:.3g} / {d['length_max']}"),
+        ("terminated / truncated", f"{d['n_terminated']:,} / {d['n_truncated']:,}"),
+    ]
+    if d.get("clip") is not None:
+        rows.append(("steps clipped", f"{d['clipped_steps']:,}"))
+    if d.get("truncate") is not None:
+        rows.append(("episodes whose weight was capped", f"{d['capped_episodes']:,}"))
+    if d["ess_t_collapse_step"] is not None:
+        rows.append(("per-decision ESS collapses at step", str(d["ess_t_collapse_step"])))
+    if d["support_checked"]:
+        rows.append(("states outside the behaviour's support", str(d["support_violation_states"])))
+    rows.append(("smallest behaviour probability", format_number(d["min_behavior_prob"])))
+    for label, value in rows:
+        table.add_row(label, value)
     return table

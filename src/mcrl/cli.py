@@ -69,6 +69,19 @@ class Target(StrEnum):
     q = "q"
 
 
+class IntervalMethod(StrEnum):
+    bootstrap_bca = "bootstrap-bca"
+    bootstrap_percentile = "bootstrap-percentile"
+    t = "t"
+    bernstein = "bernstein"
+    hcope = "hcope"
+
+
+class BadEpisode(StrEnum):
+    error = "error"
+    skip = "skip"
+
+
 # Options shared by several commands.
 EnvArgument = Annotated[str, typer.Argument(metavar="ENV", help="Environment id (see `mcrl envs`).")]
 EnvOptions = Annotated[list[str] | None, typer.Option(
@@ -457,6 +470,224 @@ def simulate(
         return
     say(Console(), f"wrote {batch.n_episodes:,} episodes ({batch.n_steps:,} steps, {batch.n_truncated:,} "
                    f"truncated) to {path}")
+
+
+@app.command()
+def evaluate(
+    logs: Annotated[Path, typer.Argument(
+        metavar="LOGS", help="Logged episodes: a .parquet file or a folder of them, a .csv, or JSON Lines (.jsonl); "
+                             "CSV and JSON Lines may be compressed (.gz, .bz2, .zst).")],
+    target: Annotated[str | None, typer.Option(
+        metavar="P", help="The target policy: a built-in (uniform, random, stick12..stick21) or a .json/.parquet "
+                          "policy file, over the env of --env or of the logs' metadata.")] = None,
+    target_column: Annotated[str | None, typer.Option(
+        metavar="COL", help="Instead of --target: the logs' precomputed target probabilities (target_prob) or "
+                            "log-probabilities (target_logp) of the logged actions; rename a column with "
+                            "--column target_prob=NAME.")] = None,
+    env_id: Annotated[str | None, typer.Option(
+        "--env", metavar="ENV", help="The environment of the logs (default: the one their metadata records).")]
+    = None,
+    env_option: EnvOptions = None,
+    column: Annotated[list[str] | None, typer.Option(
+        metavar="CANON=NAME", help="The logs' name of a standard column (repeatable): --column episode_id=session "
+                                   "--column behavior_prob=propensity.")] = None,
+    estimators: Annotated[str | None, typer.Option(
+        metavar="LIST", help="Comma-separated estimators: on-policy, ois, wis, pdis, wpdis, dr, wdr. Default: "
+                             "ois,wis,pdis,wpdis,dr,wdr with a policy, without dr,wdr with --target-column, ois with "
+                             "--ci bernstein or hcope.")] = None,
+    ci: Annotated[IntervalMethod, typer.Option(
+        "--ci", help="Confidence interval: episode bootstrap (BCa or percentile), Student t, empirical Bernstein, "
+                     "or the one-sided high-confidence lower bound (hcope).")] = IntervalMethod.bootstrap_bca,
+    confidence: Annotated[float, typer.Option(help="Level of the intervals, in (0, 1).")] = 0.95,
+    gamma: Gamma = 1.0,
+    clip: Annotated[float | None, typer.Option(
+        metavar="C", help="Clip every per-step ratio pi/b at C > 0 (lowers variance, adds a bias that the output "
+                          "states).")] = None,
+    truncate: Annotated[float | None, typer.Option(
+        metavar="W", help="Cap the cumulative importance weights at W > 0 (bias stated in the output).")] = None,
+    return_range: Annotated[str | None, typer.Option(
+        metavar="LOW,HIGH", help="Bounds of an episode's return for --ci bernstein / hcope (default: the logs' "
+                                 "smallest and largest return).")] = None,
+    resamples: Annotated[int, typer.Option(min=100, help="Bootstrap resamples.")] = 2000,
+    compare: Annotated[str | None, typer.Option(
+        metavar="P2", help="A second target policy: both values and a paired interval of target - P2.")] = None,
+    compare_estimator: Annotated[str, typer.Option(
+        metavar="E", help="The estimator of the comparison.")] = "wis",
+    on_bad_episode: Annotated[BadEpisode, typer.Option(
+        help="error: stop at the first bad row; skip: set bad episodes aside in a quarantine file and count "
+             "them.")] = BadEpisode.error,
+    quarantine: Annotated[Path | None, typer.Option(
+        metavar="FILE.parquet", help="Quarantine file of --on-bad-episode skip (default: quarantine.parquet in the "
+                                     "--report folder, else LOGS.quarantine.parquet beside the logs).")] = None,
+    report: Annotated[Path | None, typer.Option(
+        metavar="DIR", help="Write PNG plots and an index.html report into this folder.")] = None,
+    seed: Seed = 0,
+    json_output: JsonFlag = False,
+) -> None:
+    """Off-policy evaluation: estimate a target policy's value from logged episodes, with intervals and
+    diagnostics."""
+    import time
+
+    from mcrl.ope._loading import load_for_evaluation
+
+    started = time.perf_counter()
+    if (target is None) == (target_column is None):
+        raise McrlInputError("give the target policy: either --target P or --target-column COL")
+    names = out.column_mapping(column or [])
+    chosen = out.chosen_estimators(estimators, target_column is not None, ci.value)
+    bounds = out.parsed_return_range(return_range)
+    check_evaluation_options(chosen, ci, confidence, clip, truncate, target_column is not None,
+                             compare_estimator if compare is not None else None)
+    if compare is not None and target is None:
+        raise McrlInputError("--compare needs --target (a policy), not --target-column")
+    env = evaluation_env(logs, env_id, env_option, needed=target is not None)
+    quarantine_path = quarantine_file(logs, quarantine, report) if on_bad_episode is BadEpisode.skip else None
+    policies = {}
+    if target is not None:
+        from mcrl._policy_files import policy_from_spec
+
+        policies = {"target": policy_from_spec(target, env)}
+        if compare is not None:
+            policies["compare"] = policy_from_spec(compare, env)
+    scored_by = policies["target"] if target is not None else out.target_column_spec(target_column)
+    with spinner(f"reading {logs}"):
+        loaded = load_for_evaluation(logs, scored_by, columns=names or None, on_bad_episode=on_bad_episode.value,
+                                     quarantine_path=quarantine_path, env=env)
+    timings = {"load": time.perf_counter() - started}
+    options = dict(ci=ci.value, confidence=confidence, gamma=gamma, clip=clip, truncate=truncate,
+                   n_resamples=resamples)
+    estimates, comparison, diagnostics = run_evaluation(loaded.data, chosen, options, bounds, policies, seed,
+                                                        compare_estimator, timings)
+    seconds = time.perf_counter() - started
+    settings = {"estimators": list(chosen), **options, "return_range": bounds, "seed": seed,
+                "on_bad_episode": on_bad_episode.value, "columns": names,
+                "compare_estimator": compare_estimator if compare is not None else None}
+    document = out.evaluation_document(logs, env, loaded, estimates, comparison, diagnostics, seconds, timings,
+                                       settings, compare)
+    if report is not None:
+        start = time.perf_counter()
+        document["report"] = write_evaluation_report(report, document, loaded.data, clip, truncate)
+        document["timings"]["report"] = time.perf_counter() - start
+    if json_output:
+        for item in document["warnings"]:
+            say(stderr, f"warning: {item['message']}")
+        emit_json(document)
+        return
+    print_evaluation(Console(), document)
+
+
+def check_evaluation_options(chosen: tuple[str, ...], ci: IntervalMethod, confidence: float, clip: float | None,
+                             truncate: float | None, column_target: bool, compare_estimator: str | None) -> None:
+    """McrlInputError for options the estimators would refuse, before a possibly large log is read."""
+    from mcrl.ope._estimators import DOUBLY_ROBUST, check_estimators, check_threshold
+    from mcrl.ope._intervals import BOUNDED_ESTIMATORS, check_confidence
+
+    check_estimators(chosen)
+    check_confidence(confidence)
+    check_threshold(clip, "--clip")
+    check_threshold(truncate, "--truncate")
+    if ci in (IntervalMethod.bernstein, IntervalMethod.hcope):
+        unbounded = [name for name in chosen if name not in BOUNDED_ESTIMATORS]
+        if unbounded:
+            raise McrlInputError(f"--ci {ci.value} needs per-episode terms of known range: it applies to "
+                                 f"{' and '.join(BOUNDED_ESTIMATORS)}, not {', '.join(unbounded)}")
+    if column_target and any(name in DOUBLY_ROBUST for name in chosen):
+        raise McrlInputError("dr and wdr need the target policy's probabilities in every state (--target P), not "
+                             "only those of the logged actions (--target-column)")
+    if compare_estimator is not None:
+        check_estimators((compare_estimator,))
+        if ci in (IntervalMethod.bernstein, IntervalMethod.hcope):
+            raise McrlInputError(f"--compare gives paired bootstrap or t intervals, not --ci {ci.value}")
+
+
+def run_evaluation(data, chosen, options, bounds, policies, seed, compare_estimator, timings):
+    """``(estimates, comparison or None, diagnostics)`` of the loaded logs; adds the stages' seconds to ``timings``."""
+    import time
+
+    from mcrl._rng import spawn_generators
+    from mcrl.ope._data import OffPolicyBatch
+    from mcrl.ope._diagnostics import diagnose
+    from mcrl.ope._intervals import compare_targets, evaluate_estimators
+
+    estimates_rng, compare_rng = spawn_generators(seed, 2)
+    start = time.perf_counter()
+    with spinner(f"estimating {', '.join(chosen)} with {options['ci']} intervals"):
+        estimates = evaluate_estimators(data, chosen, return_range=bounds, rng=estimates_rng, **options)
+    timings["estimates"] = time.perf_counter() - start
+    comparison = None
+    if "compare" in policies:
+        start = time.perf_counter()
+        with spinner(f"comparing {policies['target'].name} with {policies['compare'].name}"):
+            other = OffPolicyBatch.from_policy(data.episodes, policies["compare"])
+            comparison = compare_targets(data, other, compare_estimator, rng=compare_rng, **options)
+        timings["comparison"] = time.perf_counter() - start
+    start = time.perf_counter()
+    with spinner("diagnostics"):
+        diagnostics = diagnose(data, gamma=options["gamma"], clip=options["clip"], truncate=options["truncate"])
+    timings["diagnostics"] = time.perf_counter() - start
+    return estimates, comparison, diagnostics
+
+
+def evaluation_env(logs: Path, env_id: str | None, env_option: list[str] | None, needed: bool):
+    """The env of ``--env``, else (when a policy needs one) the env the logs' metadata records, else None."""
+    if env_id is not None:
+        return make_env(env_id, env_option)
+    if env_option:
+        raise McrlInputError("--env-option needs --env")
+    if not needed:
+        return None
+    recorded_id, recorded_options = out.recorded_environment(logs)
+    if recorded_id is None:
+        raise McrlInputError(f"{logs}: the logs record no environment; name it with --env to read a target policy")
+    from mcrl.envs._registry import make
+
+    return make(recorded_id, **(recorded_options or {}))
+
+
+def quarantine_file(logs: Path, given: Path | None, report: Path | None) -> Path:
+    """Where skipped episodes go: ``given``, else ``quarantine.parquet`` in the report folder, else beside the logs."""
+    if given is not None:
+        return given
+    if report is not None:
+        try:
+            report.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise McrlInputError(f"report folder {report}: {error.strerror or error}") from None
+        return report / "quarantine.parquet"
+    return logs.parent / f"{out.log_stem(logs)}.quarantine.parquet"
+
+
+def write_evaluation_report(report: Path, document: dict[str, Any], data, clip, truncate) -> dict[str, Any]:
+    """Write the report folder; its files for the ``"report"`` entry of the document."""
+    import shlex
+
+    from mcrl.ope._report import episode_log_weights, write_report
+
+    with spinner(f"writing the report to {report}"):
+        log_w = episode_log_weights(data, clip=clip, truncate=truncate)
+        paths = write_report(report, document, log_w,
+                             command=shlex.join(["mcrl", *sys.argv[1:]]))
+    return {"index": str(paths["index"]), "figures": [str(p) for key, p in paths.items() if key != "index"]}
+
+
+def print_evaluation(console: Console, document: dict[str, Any]) -> None:
+    say(console, out.evaluation_headline(document))
+    console.print(out.estimates_table(document["estimates"]))
+    if document.get("comparison"):
+        console.print(out.comparison_table(document["comparison"]))
+    console.print(out.diagnostics_table(document["diagnostics"]))
+    for item in document["warnings"]:
+        console.print(f"[bold yellow]warning[/] [dim]{item['code']}[/]: ", end="")
+        say(console, item["message"])
+    if document["behavior_policy_ids"]:
+        counts = ", ".join(f"{name} ({n:,})" for name, n in document["behavior_policy_ids"].items())
+        say(console, f"episodes per behaviour policy: {counts}")
+    skipped = document["skipped"]
+    if skipped["n_episodes"]:
+        say(console, f"set aside {skipped['n_episodes']:,} episodes ({skipped['n_rows']:,} rows) in "
+                     f"{skipped['quarantine']}")
+    if "report" in document:
+        say(console, f"wrote the report {document['report']['index']}")
 
 
 @app.command()

@@ -1,0 +1,353 @@
+"""``mcrl simulate --behavior`` and ``mcrl evaluate``, run as subprocesses the way users run them.
+
+Ground truths are stated here, not taken from the CLI: the uniform behaviour's probability 1/2 of each Blackjack
+action, the stick-on-20 target written out as a rule (stick, action 0, iff the player's sum is 20 or 21), the
+textbook's importance sampling formulas (Sutton & Barto eqs. 5.5 and 5.6) and Kish's effective sample size computed
+with NumPy from the log itself, and the exact start value of each target from the core's dynamic programming
+(``evaluate_policy(env.model, policy).start_value``). Interval checks use a 99.9% level and fixed seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.csv as pa_csv
+import pyarrow.parquet as pq
+import pytest
+
+N_EPISODES = 20_000
+SEED = 11
+STICK = 0
+LEVEL = 0.999
+
+
+def run_cli(*args) -> subprocess.CompletedProcess:
+    environment = {**os.environ, "COLUMNS": "120"}
+    return subprocess.run([sys.executable, "-m", "mcrl.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=300, env=environment)
+
+
+def not_json(constant: str):
+    raise AssertionError(f"{constant} is not JSON; NaN and infinities must be written as null")
+
+
+def run_json(*args) -> dict:
+    proc = run_cli(*args, "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    return json.loads(proc.stdout, parse_constant=not_json)
+
+
+def stick20_probability(player_sum: np.ndarray, action: np.ndarray) -> np.ndarray:
+    """pi(a | s) of "stick on 20 or 21, else hit" (Sutton & Barto example 5.1), written out."""
+    sticks = player_sum >= 20
+    return np.where(sticks == (action == STICK), 1.0, 0.0)
+
+
+def exact_start_value(policy_name: str) -> float:
+    from mcrl._exact import evaluate_policy
+    from mcrl._policy_files import policy_from_spec
+    from mcrl.envs._registry import make
+
+    env = make("Blackjack-v1")
+    return float(evaluate_policy(env.model, policy_from_spec(policy_name, env)).start_value)
+
+
+def episode_sums(table: pa.Table, values: np.ndarray) -> np.ndarray:
+    """Per-episode sums of a per-row array (the log's episodes are contiguous)."""
+    episode_id = table.column("episode_id").to_numpy()
+    starts = np.flatnonzero(np.r_[True, episode_id[1:] != episode_id[:-1]])
+    return np.add.reduceat(values, starts)
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("logs") / "blackjack.parquet"
+    doc = run_json("simulate", "Blackjack-v1", "--behavior", "uniform", "--episodes", N_EPISODES, "--seed", SEED,
+                   "--out", path)
+    assert doc["episodes"] == N_EPISODES and doc["path"] == str(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def evaluation(logs, tmp_path_factory) -> dict:
+    report = tmp_path_factory.mktemp("report") / "stick20"
+    return run_json("evaluate", logs, "--target", "stick20", "--compare", "stick17", "--confidence", LEVEL,
+                    "--seed", 5, "--report", report)
+
+
+# ------------------------------------------------------------------------------------------------- simulate
+
+
+def test_simulate_logs_the_behaviour_probability_of_every_step(logs, tmp_path):
+    table = pq.read_table(logs)
+    assert table.num_rows > N_EPISODES  # some hands hit more than once
+    np.testing.assert_array_equal(table.column("behavior_prob").to_numpy(), 0.5)  # uniform over stick / hit
+    assert table.column("behavior_prob").null_count == 0
+    assert json.loads(table.schema.metadata[b"mcrl"])["env_id"] == "Blackjack-v1"
+    # --policy is the same option under its older name
+    alias = tmp_path / "alias.parquet"
+    run_json("simulate", "Blackjack-v1", "--policy", "uniform", "--episodes", N_EPISODES, "--seed", SEED,
+             "--out", alias)
+    assert pq.read_table(alias).equals(table)
+
+
+# ----------------------------------------------------------------------------------------- the round trip
+
+
+def test_every_interval_contains_the_exact_value(evaluation):
+    exact = exact_start_value("stick20")
+    estimates = evaluation["estimates"]
+    assert list(estimates) == ["ois", "wis", "pdis", "wpdis", "dr", "wdr"]
+    for name, e in estimates.items():
+        low, high = e["ci"]
+        assert low < e["value"] < high, name
+        assert low <= exact <= high, (name, e, exact)
+        assert abs(e["value"] - exact) <= 4.0 * e["standard_error"], (name, e, exact)
+        assert e["ci_method"] == "bootstrap-bca" and e["confidence"] == LEVEL
+        assert e["assumptions"] and all(isinstance(text, str) for text in e["assumptions"])
+    assert estimates["dr"]["n_episodes"] == N_EPISODES // 2  # Q is fitted on the other half
+
+
+def test_estimates_and_diagnostics_are_the_textbook_formulas_on_the_log(logs, evaluation):
+    table = pq.read_table(logs)
+    rho = stick20_probability(table.column("player_sum").to_numpy(), table.column("action").to_numpy()) / 0.5
+    with np.errstate(divide="ignore"):
+        w = np.exp(episode_sums(table, np.log(rho)))
+    g = episode_sums(table, table.column("reward").to_numpy())
+    assert len(w) == evaluation["n_episodes"] == evaluation["n_episodes_read"] == N_EPISODES
+    assert evaluation["n_steps"] == evaluation["n_rows"] == table.num_rows
+    estimates, d = evaluation["estimates"], evaluation["diagnostics"]
+    assert estimates["ois"]["value"] == pytest.approx(np.mean(w * g), abs=1e-12)  # eq. 5.5
+    assert estimates["wis"]["value"] == pytest.approx(np.sum(w * g) / np.sum(w), abs=1e-12)  # eq. 5.6
+    assert d["ess"] == pytest.approx(np.sum(w) ** 2 / np.sum(w**2), rel=1e-10)
+    assert d["ess_fraction"] == pytest.approx(d["ess"] / N_EPISODES, rel=1e-12)
+    assert d["max_weight"] == pytest.approx(w.max() / w.sum(), rel=1e-10)
+    assert d["zero_weight_episodes"] == int(np.sum(w == 0))
+    assert d["length_max"] == int(np.bincount(table.column("episode_id").to_numpy()).max())
+    assert evaluation["target"] == "stick20" and evaluation["env"] == "Blackjack-v1"
+    assert evaluation["seconds"] > 0
+    assert evaluation["steps_per_second"] == pytest.approx(table.num_rows / evaluation["seconds"], rel=1e-9)
+    assert evaluation["skipped"] == {"n_episodes": 0, "n_rows": 0, "episodes": [], "quarantine": None}
+    # two thirds of the hands take an action stick20 never takes: the diagnostics say so
+    assert "many_zero_weights" in [w["code"] for w in evaluation["warnings"]]
+    assert set(evaluation["warnings"][0]) == {"code", "message", "value", "threshold"}
+
+
+def test_compare_gives_a_paired_interval_of_the_difference(evaluation):
+    comparison = evaluation["comparison"]
+    a, b = comparison["a"], comparison["b"]
+    assert (a["target"], b["target"], comparison["estimator"]) == ("stick20", "stick17", "wis")
+    assert a["value"] == pytest.approx(evaluation["estimates"]["wis"]["value"], abs=1e-12)
+    assert comparison["difference"] == pytest.approx(a["value"] - b["value"], abs=1e-12)
+    exact_a, exact_b = exact_start_value("stick20"), exact_start_value("stick17")
+    for entry, exact in ((a, exact_a), (b, exact_b), (comparison, exact_a - exact_b)):
+        low, high = entry["ci"]
+        assert low <= exact <= high, (entry, exact)
+    low, high = comparison["ci"]
+    assert high < 0  # sticking on 17 is better than on 20, and the paired interval is sure of it
+    assert comparison["confidence"] == LEVEL and "paired" in " ".join(comparison["assumptions"])
+
+
+def test_report_files_are_written_and_listed(evaluation):
+    report = evaluation["report"]
+    index = Path(report["index"])
+    assert index.name == "index.html" and index.is_file()
+    names = sorted(Path(f).name for f in report["figures"])
+    assert names == ["comparison.png", "ess_over_time.png", "estimates.png", "weights.png"]
+    for figure in map(Path, report["figures"]):
+        assert figure.parent == index.parent and figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    page = index.read_text()
+    for name in names:
+        assert f'src="{name}"' in page
+    for e in evaluation["estimates"].values():
+        assert f"{e['value']:,.4f}" in page and f"{e['ci'][0]:,.4f}" in page
+
+
+def test_the_seed_fixes_the_bootstrap(logs):
+    def run(seed: int) -> dict:
+        doc = run_json("evaluate", logs, "--target", "stick20", "--estimators", "wis,dr", "--resamples", 200,
+                       "--seed", seed)
+        return {k: v for k, v in doc.items() if k not in ("seconds", "steps_per_second", "timings")}
+
+    first, again, other = run(1), run(1), run(2)
+    assert first == again
+    assert first["estimates"]["wis"]["value"] == other["estimates"]["wis"]["value"]  # the data decide the value
+    assert first["estimates"]["wis"]["ci"] != other["estimates"]["wis"]["ci"]  # the resamples decide the interval
+    assert first["estimates"]["dr"]["value"] != other["estimates"]["dr"]["value"]  # and the half Q is fitted on
+
+
+def test_human_output_shows_the_estimates_and_the_warnings(logs):
+    proc = run_cli("evaluate", logs, "--target", "stick20", "--estimators", "wis", "--ci", "t")
+    assert proc.returncode == 0, proc.stderr
+    assert "wis" in proc.stdout and "Kish effective sample size" in proc.stdout
+    assert "many_zero_weights" in proc.stdout
+    assert "Traceback" not in proc.stderr
+
+
+# ---------------------------------------------------------------------------------- other ways to give input
+
+
+def with_target_columns(logs: Path, directory: Path) -> tuple[Path, Path]:
+    """The log with the target's probabilities in a renamed column (``score``), and as CSV without metadata with
+    ``target_logp`` and the episode id under another name."""
+    table = pq.read_table(logs)
+    probability = stick20_probability(table.column("player_sum").to_numpy(), table.column("action").to_numpy())
+    scored = table.append_column("score", pa.array(probability))
+    scored_path = directory / "scored.parquet"
+    pq.write_table(scored.replace_schema_metadata(table.schema.metadata), scored_path)
+    with np.errstate(divide="ignore"):
+        log_probability = np.log(probability)
+    text = table.drop_columns(["behavior_logp"])
+    text = text.rename_columns(["session" if name == "episode_id" else name for name in text.column_names])
+    csv_path = directory / "scored.csv"
+    pa_csv.write_csv(text.append_column("target_logp", pa.array(log_probability)).replace_schema_metadata(None),
+                     csv_path)
+    return scored_path, csv_path
+
+
+def test_target_column_gives_the_policy_path_estimates(logs, tmp_path):
+    scored, csv = with_target_columns(logs, tmp_path)
+    common = ("--estimators", "ois,wis,pdis,wpdis", "--ci", "t")
+    by_policy = run_json("evaluate", logs, "--target", "stick20", *common)
+    by_probability = run_json("evaluate", scored, "--target-column", "target_prob", "--column",
+                              "target_prob=score", *common)
+    by_log_probability = run_json("evaluate", csv, "--target-column", "target_logp", "--column",
+                                  "episode_id=session", *common)
+    for other in (by_probability, by_log_probability):
+        assert other["n_episodes"] == N_EPISODES and other["n_steps"] == by_policy["n_steps"]
+        for name, e in by_policy["estimates"].items():
+            assert other["estimates"][name]["value"] == pytest.approx(e["value"], abs=1e-12), name
+            assert other["estimates"][name]["ci"] == pytest.approx(e["ci"], abs=1e-12), name
+        assert other["diagnostics"]["ess"] == pytest.approx(by_policy["diagnostics"]["ess"], rel=1e-12)
+    assert by_log_probability["format"] == "csv" and by_log_probability["env"] is None
+    assert by_probability["diagnostics"]["support_checked"] is False  # no policy table to check support with
+
+
+def test_csv_logs_need_the_env_for_a_policy_target(logs, tmp_path):
+    _, csv = with_target_columns(logs, tmp_path)
+    common = ("--estimators", "wis", "--ci", "t", "--column", "episode_id=session")
+    proc = run_cli("evaluate", csv, "--target", "stick20", *common, "--json")
+    assert proc.returncode == 2 and "--env" in proc.stderr and proc.stdout == ""
+    from_csv = run_json("evaluate", csv, "--target", "stick20", "--env", "Blackjack-v1", *common)
+    from_parquet = run_json("evaluate", logs, "--target", "stick20", "--estimators", "wis", "--ci", "t")
+    assert from_csv["estimates"]["wis"]["value"] == pytest.approx(from_parquet["estimates"]["wis"]["value"],
+                                                                   abs=1e-12)
+
+
+# --------------------------------------------------------------------------------------- skip and quarantine
+
+
+def corrupted_log(logs: Path, directory: Path, n_episodes: int = 300) -> tuple[Path, dict[int, int]]:
+    """The first ``n_episodes`` of the log with a behaviour probability of 1.5 in episode 5 and a NaN reward in
+    episode 9; returns the path and the rows of the two bad episodes."""
+    table = pq.read_table(logs)
+    table = table.filter(pc.less(table.column("episode_id"), n_episodes)).drop_columns(["behavior_logp"])
+    episode_id = table.column("episode_id").to_numpy()
+    behavior = table.column("behavior_prob").to_numpy().copy()
+    reward = table.column("reward").to_numpy().copy()
+    behavior[np.flatnonzero(episode_id == 5)[0]] = 1.5
+    reward[np.flatnonzero(episode_id == 9)[-1]] = math.nan
+    table = table.set_column(table.column_names.index("behavior_prob"), "behavior_prob", pa.array(behavior))
+    table = table.set_column(table.column_names.index("reward"), "reward", pa.array(reward))
+    path = directory / "corrupted.parquet"
+    pq.write_table(table.replace_schema_metadata(pq.read_schema(logs).metadata), path)
+    return path, {5: int(np.sum(episode_id == 5)), 9: int(np.sum(episode_id == 9))}
+
+
+def test_skip_mode_quarantines_bad_episodes_beside_the_report(logs, tmp_path):
+    path, bad_rows = corrupted_log(logs, tmp_path)
+    report = tmp_path / "report"
+    doc = run_json("evaluate", path, "--target", "stick20", "--on-bad-episode", "skip", "--report", report,
+                   "--estimators", "ois,wis", "--ci", "t")
+    skipped = doc["skipped"]
+    assert skipped["n_episodes"] == 2 and skipped["n_rows"] == sum(bad_rows.values())
+    assert [e["episode_id"] for e in skipped["episodes"]] == [5, 9]
+    assert "behavior_prob" in skipped["episodes"][0]["reason"] and "reward" in skipped["episodes"][1]["reason"]
+    assert skipped["quarantine"] == str(report / "quarantine.parquet")
+    quarantined = pq.read_table(skipped["quarantine"])
+    assert sorted(set(quarantined.column("episode_id").to_pylist())) == [5, 9]
+    assert quarantined.num_rows == skipped["n_rows"] and "quarantine_reason" in quarantined.column_names
+    assert doc["n_episodes"] == 298 and doc["n_episodes_read"] == 300
+    assert doc["n_rows"] == doc["n_steps"] + skipped["n_rows"] == pq.read_metadata(path).num_rows
+    assert "skipped_episodes" in [w["code"] for w in doc["warnings"]]
+    page = (report / "index.html").read_text()
+    assert 'href="quarantine.parquet"' in page and "episodes (" in page
+
+
+def test_skip_mode_without_a_report_writes_the_quarantine_beside_the_logs(logs, tmp_path):
+    path, bad_rows = corrupted_log(logs, tmp_path)
+    doc = run_json("evaluate", path, "--target", "stick20", "--on-bad-episode", "skip", "--estimators", "wis",
+                   "--ci", "t")
+    assert doc["skipped"]["quarantine"] == str(tmp_path / "corrupted.quarantine.parquet")
+    assert pq.read_metadata(tmp_path / "corrupted.quarantine.parquet").num_rows == sum(bad_rows.values())
+    chosen = tmp_path / "elsewhere.parquet"
+    doc = run_json("evaluate", path, "--target", "stick20", "--on-bad-episode", "skip", "--quarantine", chosen,
+                   "--estimators", "wis", "--ci", "t")
+    assert doc["skipped"]["quarantine"] == str(chosen) and chosen.is_file()
+
+
+# ---------------------------------------------------------------------------------------------- bad input
+
+
+def bad_inputs(logs: Path, directory: Path) -> dict[str, Path]:
+    garbage = directory / "garbage.parquet"
+    garbage.write_bytes(b"PAR1 this is not a parquet file")
+    empty = directory / "empty.csv"
+    empty.write_text("")
+    corrupted, _ = corrupted_log(logs, directory, n_episodes=20)
+    return {"logs": logs, "garbage": garbage, "empty": empty, "corrupted": corrupted,
+            "missing": directory / "no-such-log.parquet", "out": directory / "out"}
+
+
+EVALUATE_ERRORS = {
+    "no target": ["{logs}"],
+    "target and target column": ["{logs}", "--target", "stick20", "--target-column", "target_prob"],
+    "unknown policy": ["{logs}", "--target", "stick99"],
+    "unknown estimator": ["{logs}", "--target", "stick20", "--estimators", "wis,magic"],
+    "empty estimator list": ["{logs}", "--target", "stick20", "--estimators", "wis,,ois"],
+    "confidence above 1": ["{logs}", "--target", "stick20", "--confidence", "1.5"],
+    "clip not positive": ["{logs}", "--target", "stick20", "--clip", "0"],
+    "unknown interval": ["{logs}", "--target", "stick20", "--ci", "jackknife"],
+    "bernstein for wis": ["{logs}", "--target", "stick20", "--ci", "bernstein", "--estimators", "wis"],
+    "compare with hcope": ["{logs}", "--target", "stick20", "--compare", "stick17", "--ci", "hcope"],
+    "compare without a policy": ["{logs}", "--target-column", "target_prob", "--compare", "stick17"],
+    "bad target column": ["{logs}", "--target-column", "score"],
+    "target column not in the logs": ["{logs}", "--target-column", "target_prob"],
+    "doubly robust without a policy table": ["{logs}", "--target-column", "target_prob", "--estimators", "dr"],
+    "malformed column mapping": ["{logs}", "--target", "stick20", "--column", "episode_id"],
+    "unknown canonical column": ["{logs}", "--target", "stick20", "--column", "session=episode_id"],
+    "env option without env": ["{logs}", "--target", "stick20", "--env-option", "sab=false"],
+    "env that does not fit the logs": ["{logs}", "--target", "uniform", "--env", "FrozenLake-v1"],
+    "bad return range": ["{logs}", "--target", "stick20", "--ci", "hcope", "--return-range", "low,high"],
+    "missing log": ["{missing}", "--target", "stick20"],
+    "corrupted parquet": ["{garbage}", "--target", "stick20"],
+    "empty csv": ["{empty}", "--target-column", "target_prob"],
+    "bad row in error mode": ["{corrupted}", "--target", "stick20"],
+    "simulate without --behavior": None,
+}
+
+
+@pytest.mark.parametrize("case", list(EVALUATE_ERRORS))
+def test_bad_input_is_one_error_line_and_status_2(case, logs, tmp_path):
+    files = bad_inputs(logs, tmp_path)
+    if EVALUATE_ERRORS[case] is None:
+        args = ["simulate", "Blackjack-v1", "--out", files["out"]]
+    else:
+        args = ["evaluate", *(a.format(**files) if a.startswith("{") else a for a in EVALUATE_ERRORS[case])]
+    proc = run_cli(*args, "--json")
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    assert proc.stdout == ""
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and len(lines[0]) > len("error: "), proc.stderr
+    if case == "bad row in error mode":
+        assert "behavior_prob" in lines[0] and "episode 5" in lines[0]
