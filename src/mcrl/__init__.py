@@ -49,6 +49,16 @@ _EXPORTS = {
     "solve_optimal": "mcrl._exact",
     "ExactSolution": "mcrl._exact",
     "expected_visits": "mcrl._exact",
+    # off-policy evaluation
+    "OffPolicyBatch": "mcrl.ope._data",
+    "load_for_evaluation": "mcrl.ope._loading",
+    "evaluate_estimators": "mcrl.ope._intervals",
+    "compare_targets": "mcrl.ope._intervals",
+    "Estimate": "mcrl.ope._intervals",
+    "Comparison": "mcrl.ope._intervals",
+    "diagnose": "mcrl.ope._diagnostics",
+    "Diagnostics": "mcrl.ope._diagnostics",
+    "write_report": "mcrl.ope._report",
     # randomness and errors
     "spawn_streams": "mcrl._rng",
     "McrlInputError": "mcrl._errors",
@@ -93,3 +103,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from mcrl.envs._blackjack import blackjack_threshold_policy  # noqa: F401
     from mcrl.envs._registry import list_environments, make  # noqa: F401
     from mcrl.envs._tabular import TabularMDP  # noqa: F401
+    from mcrl.ope._data import OffPolicyBatch  # noqa: F401
+    from mcrl.ope._diagnostics import Diagnostics, diagnose  # noqa: F401
+    from mcrl.ope._intervals import Comparison, Estimate, compare_targets, evaluate_estimators  # noqa: F401
+    from mcrl.ope._loading import load_for_evaluation  # noqa: F401
+    from mcrl.ope._report import write_report  # noqa: F401
