@@ -462,6 +462,10 @@ def simulate(
         batch = simulate_episodes(env, pi, episodes, seed=seed, max_steps=max_steps, backend=backend.value,
                                   **streams_argument(streams))
     pi.require_defined(batch.state, " (the simulated episodes visited it)")
+    try:
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise McrlInputError(f"--out {out_path}: cannot create its folder ({error.strerror})") from None
     path = write_episodes(batch, out_path, env_id=env.id, env_options=env.options)
     document = {"episodes": batch.n_episodes, "steps": batch.n_steps, "path": str(path),
                 "n_truncated": batch.n_truncated}
