@@ -27,6 +27,7 @@ from mcrl.ope._intervals import (
     bootstrap_intervals,
     compare_targets,
     counts_from_indices,
+    counts_from_indices_twin,
     evaluate,
     evaluate_estimators,
     hcope_lower_bound,
@@ -95,6 +96,11 @@ def blackjack_logs(n_episodes, seed, target=None):
     env = mcrl.make("Blackjack-v1")
     episodes = mcrl.simulate(env, mcrl.uniform_policy(env.state_space, 2), n_episodes, seed=seed)
     return OffPolicyBatch.from_policy(episodes, target or mcrl.blackjack_threshold_policy(18))
+
+
+def test_counts_kernel_matches_twin():
+    indices = np.random.default_rng(3).integers(0, 50, size=(40, 50))
+    np.testing.assert_array_equal(counts_from_indices(indices, 50), counts_from_indices_twin(indices, 50))
 
 
 def test_counts_from_indices():

@@ -527,10 +527,24 @@ class KernelInputs:
         return out
 
     def resampled_values(self, counts: np.ndarray) -> np.ndarray:
-        """float64 ``[n_resamples, 7]`` for a matrix of multiplicities ``[n_resamples, n_episodes]``."""
+        """float64 ``[n_resamples, 7]`` for a matrix of multiplicities ``[n_resamples, n_episodes]``.
+
+        Resamples are independent rows, so they are split over the thread pool (same values for any thread count).
+        """
+        from mcrl._simulate import default_threads, run_blocks, split_evenly
+
+        counts = counts if counts.dtype == np.float64 and counts.flags.c_contiguous else \
+            np.ascontiguousarray(counts, dtype=np.float64)
         out = np.empty((counts.shape[0], len(ESTIMATORS)))
-        resampled_values_kernel(*self.pass_args(), np.ascontiguousarray(counts, dtype=np.float64), self.gamma,
-                                self.log_clip, self.log_cap, self.with_dr, self.max_length, out)
+        sizes = split_evenly(counts.shape[0], max(1, min(default_threads(), counts.shape[0])))
+        starts = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+
+        def rows(block: tuple[int, int]) -> None:
+            lo, hi = block
+            resampled_values_kernel(*self.pass_args(), counts[lo:hi], self.gamma, self.log_clip, self.log_cap,
+                                    self.with_dr, self.max_length, out[lo:hi])
+
+        run_blocks(rows, list(zip(starts[:-1], starts[1:], strict=True)))
         return out
 
     def terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -34,6 +34,7 @@ import math
 import warnings
 from dataclasses import dataclass, field
 
+import numba as nb
 import numpy as np
 import scipy.stats
 from scipy.special import ndtr, ndtri
@@ -261,9 +262,24 @@ def hcope_lower_bound(x: np.ndarray, confidence: float, rng: np.random.Generator
 
 def counts_from_indices(indices: np.ndarray, n: int) -> np.ndarray:
     """float64 ``[n_rows, n]``: how often each episode appears in each row of resampled indices ``[n_rows, m]``."""
+    return counts_from_indices_kernel(np.ascontiguousarray(indices, dtype=np.int64), n)
+
+
+def counts_from_indices_twin(indices: np.ndarray, n: int) -> np.ndarray:
+    """NumPy twin of :func:`counts_from_indices_kernel`."""
     rows = indices.shape[0]
     flat = (indices + n * np.arange(rows)[:, None]).ravel()
     return np.bincount(flat, minlength=rows * n).reshape(rows, n).astype(np.float64)
+
+
+@nb.njit(cache=True, nogil=True)
+def counts_from_indices_kernel(indices, n):
+    """``counts[r, e]`` = how often episode ``e`` appears in row ``r`` of the resampled indices."""
+    counts = np.zeros((indices.shape[0], n), np.float64)
+    for r in range(indices.shape[0]):
+        for j in range(indices.shape[1]):
+            counts[r, indices[r, j]] += 1.0
+    return counts
 
 
 def scipy_rng_argument(rng: np.random.Generator) -> dict:
