@@ -2,6 +2,7 @@
 
 import json
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,33 @@ from hypothesis import strategies as st
 
 from mcrl._episodes import EpisodeBatch
 from mcrl._errors import McrlInputError
-from mcrl._logs import episode_table, open_log, read_episodes, write_episodes
+from mcrl._log_checks import (
+    AFTER_END,
+    DISAGREE,
+    DUPLICATE_T,
+    LOGP,
+    N_CHECKS,
+    ORDER,
+    PROB,
+    START_T,
+    T_STEP,
+    UNDEFINED,
+    UNENDED,
+    last_run_start_kernel,
+)
+from mcrl._logs import (
+    EpisodeBlock,
+    clean_block,
+    complete_episode_blocks,
+    decode_rows,
+    episode_table,
+    log_columns,
+    open_log,
+    parquet_pieces,
+    read_episodes,
+    scanned_block,
+    write_episodes,
+)
 from mcrl._rng import spawn_generators
 from mcrl._spaces import StateSpace
 
@@ -544,3 +571,107 @@ def test_shuffled_rows_fail_unless_the_order_is_unchanged(batch, data):
 def read_episodes_from(table: pa.Table) -> EpisodeBatch:
     with tempfile.TemporaryDirectory() as folder:
         return read_episodes(write_table(table, Path(folder) / "log.parquet"))
+
+
+# --------------------------------------------------------------------------- the kernel against the NumPy checks
+
+BAD_INTEGERS = [-1, 0, 1, 2, 5, 31, 32, 10**12, -(2**62)]
+BAD_FLOATS = [float("nan"), float("inf"), -float("inf"), 0.0, -0.0, 1.0, 1.25, -0.5, 1e-9, -1e-300]
+
+
+def corrupted_table(batch: EpisodeBatch, data) -> pa.Table:
+    """``episode_table(batch)`` with up to 6 cells replaced by values that break (or keep) some rule, possibly
+    without one of the behaviour columns, and possibly with two rows swapped; no nulls (unknown probabilities are
+    written as log(0.5))."""
+    table = episode_table(replace(batch, behavior_logp=np.where(np.isnan(batch.behavior_logp), np.log(0.5),
+                                                                batch.behavior_logp)))
+    for _ in range(data.draw(st.integers(0, 6))):
+        column = data.draw(st.sampled_from(table.column_names))
+        values = table.column(column).to_numpy(zero_copy_only=False).copy()
+        row = data.draw(st.integers(0, len(values) - 1))
+        if values.dtype == bool:
+            values[row] = not values[row]
+        elif values.dtype == np.int64:
+            values[row] = data.draw(st.sampled_from([*BAD_INTEGERS, values[row] + 1, values[row] - 1,
+                                                     values[row - 1]]))
+        else:
+            values[row] = data.draw(st.sampled_from(BAD_FLOATS))
+        table = with_column(table, column, values)
+    if table.num_rows > 1 and data.draw(st.booleans()):
+        i = data.draw(st.integers(0, table.num_rows - 2))
+        order = np.arange(table.num_rows)
+        order[[i, i + 1]] = order[[i + 1, i]]
+        table = table.take(order)
+    dropped = data.draw(st.sampled_from([[], ["behavior_prob"], ["behavior_logp"]]))
+    return table.drop_columns(dropped)
+
+
+def twin_first_failures(block: EpisodeBlock, columns, state_space: StateSpace, defined) -> np.ndarray:
+    """The NumPy checks' first failing row of each kernel slot (see ``mcrl._log_checks``), -1 if none, for a block
+    without nulls: the value checks of ``decode_rows`` after its null checks, the target policy's defined states
+    (as ``PolicyTarget.score``), and the six episode checks (none if the block keeps every episode rule)."""
+    def first_row(failed: np.ndarray) -> int:
+        return int(np.argmax(failed)) if failed.any() else -1
+
+    m = len(state_space.names)
+    checks = list(block.rows.checks)
+    n_null_checks = len(log_columns(state_space.names)) - 1
+    assert not any(check.failed.any() for check in checks[:n_null_checks])
+    value_checks = checks[n_null_checks:]
+    first = np.full(m + N_CHECKS, -1, np.int64)
+    for k in range(m + 2):  # the observations, action, reward
+        first[k] = first_row(value_checks[k].failed)
+    behavior_slots = [slot for slot, name in ((PROB, "behavior_prob"), (LOGP, "behavior_logp"))
+                      if name in columns.behavior]
+    if len(behavior_slots) == 2:
+        behavior_slots.append(DISAGREE)
+    for slot, check in zip(behavior_slots, value_checks[m + 2:], strict=True):
+        first[m + slot] = first_row(check.failed)
+    first[m + UNDEFINED] = first_row(~defined[block.columns["state"]])
+    if block.checks:
+        for slot, check in zip((ORDER, START_T, AFTER_END, DUPLICATE_T, T_STEP, UNENDED), block.checks, strict=True):
+            first[m + slot] = first_row(check.failed)
+    return first
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(batch=batches(), data=st.data(), row_group_size=st.integers(1, 7), chunk_rows=st.integers(1, 9))
+def test_the_kernel_finds_the_first_failure_of_every_check_that_the_numpy_checks_find(batch, data, row_group_size,
+                                                                                       chunk_rows):
+    table = corrupted_table(batch, data)
+    state_space, n_actions = batch.state_space, batch.n_actions
+    gen = spawn_generators(data.draw(st.integers(0, 2**32 - 1)), 1)[0]
+    defined = gen.random(state_space.n) < 0.9
+    log_probs = np.log(gen.dirichlet(np.ones(n_actions), state_space.n))
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "log.parquet"
+        pq.write_table(table, path, row_group_size=row_group_size)
+        log = open_log(path, state_space=state_space, n_actions=n_actions)
+        largest = None
+        for piece, next_id in complete_episode_blocks(parquet_pieces(log.files, log.columns, chunk_rows),
+                                                      log.columns, chunk_rows):
+            first, decoded, run_offsets, largest_id = scanned_block(piece, log.columns, state_space, n_actions,
+                                                                    largest, (defined, log_probs))
+            slow = EpisodeBlock(decode_rows(piece, log.columns, state_space, n_actions), log.columns, largest,
+                                next_id)
+            np.testing.assert_array_equal(first, twin_first_failures(slow, log.columns, state_space, defined))
+            assert largest_id == slow.largest_id
+            np.testing.assert_array_equal(run_offsets, slow.run_offsets)
+            clean = clean_block(piece, log.columns, state_space, n_actions, largest)
+            assert (clean is None) == bool(slow.failed.any())
+            if clean is not None:
+                for name in ("state", "action", "reward", "terminated", "truncated", "behavior_logp", "episode_id"):
+                    assert clean.columns[name].tobytes() == slow.columns[name].tobytes(), name
+                np.testing.assert_array_equal(clean.run_ids, slow.run_ids)
+            no_undefined = np.delete(first, len(state_space.names) + UNDEFINED)
+            assert (clean is None) == bool((no_undefined >= 0).any())
+            target_logp = log_probs[slow.columns["state"], slow.columns["action"]]
+            assert decoded["target_logp"].tobytes() == target_logp.tobytes()
+            largest = slow.largest_id
+
+
+@given(st.lists(st.integers(0, 3), min_size=1, max_size=30))
+def test_the_last_run_start_kernel_is_where_the_last_run_of_equal_ids_starts(values):
+    ids = np.array(values, np.int64)
+    changes = np.flatnonzero(ids[1:] != ids[:-1])
+    assert last_run_start_kernel(ids) == (int(changes[-1]) + 1 if changes.size else 0)

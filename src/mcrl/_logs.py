@@ -35,6 +35,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,7 @@ import pyarrow.parquet as pq
 
 from mcrl._episodes import EpisodeBatch
 from mcrl._errors import McrlInputError
+from mcrl._log_checks import LARGEST, N_CHECKS, N_RUNS, UNENDED, last_run_start_kernel, new_carry, scan_rows
 from mcrl._policies import PROBABILITY_TOLERANCE
 from mcrl._spaces import StateSpace
 
@@ -56,6 +58,13 @@ METADATA_KEY = b"mcrl"
 
 DEFAULT_CHUNK_ROWS = 1 << 20
 """Rows per record batch when reading: memory use is proportional to this, not to the size of the log."""
+
+
+def parquet_encodings(names: Sequence[str]) -> dict[str, Any]:
+    """Writer options: ``episode_id`` delta-encoded (ids rise by small steps: a third of the decoding time and
+    a tenth of the bytes of the dictionary encoding that overflows into plain values), the rest dictionary."""
+    return {"use_dictionary": [name for name in names if name != "episode_id"],
+            "column_encoding": {"episode_id": "DELTA_BINARY_PACKED"}}
 
 INTEGER_COLUMNS = ("episode_id", "t", "action")
 FLAG_COLUMNS = ("terminated", "truncated")
@@ -78,7 +87,7 @@ def write_episodes(batch: EpisodeBatch, path: str | Path, *, env_id: str | None 
     table = episode_table(batch, env_id=env_id, env_options=env_options)
     path = Path(path)
     try:
-        pq.write_table(table, path, row_group_size=row_group_size)
+        pq.write_table(table, path, row_group_size=row_group_size, **parquet_encodings(table.column_names))
     except (OSError, pa.ArrowException) as error:
         raise McrlInputError(f"{path}: cannot write the episode log ({_first_line(error)})") from None
     return path
@@ -254,19 +263,22 @@ class EpisodeLog:
     env_options: dict[str, Any] | None = None
     columns: LogColumns = field(default=None)  # type: ignore[assignment]
 
-    def blocks(self, chunk_rows: int = DEFAULT_CHUNK_ROWS) -> Iterator[EpisodeBlock]:
+    def blocks(self, chunk_rows: int = DEFAULT_CHUNK_ROWS) -> Iterator[EpisodeBlock | CleanBlock]:
         """Blocks of whole episodes of about ``chunk_rows`` rows (more when an episode is longer), each checked
         completely; raises McrlInputError at the first bad row of the log."""
         largest_id = None
         pieces = parquet_pieces(self.files, self.columns, check_chunk_rows(chunk_rows))
         for piece, next_id in complete_episode_blocks(pieces, self.columns, chunk_rows):
-            rows = decode_rows(piece, self.columns, self.state_space, self.n_actions)
-            block = EpisodeBlock(rows, self.columns, largest_id, next_id)
-            error = block.first_error()
-            if error is not None:
-                raise error
+            block = clean_block(piece, self.columns, self.state_space, self.n_actions, largest_id)
+            if block is None:
+                rows = decode_rows(piece, self.columns, self.state_space, self.n_actions)
+                block = EpisodeBlock(rows, self.columns, largest_id, next_id)
+                error = block.first_error()
+                if error is not None:
+                    raise error
+                del rows
             largest_id = block.largest_id
-            del piece, rows
+            del piece
             yield block
             del block
 
@@ -815,9 +827,9 @@ def complete_episode_blocks(pieces: Iterable[Piece], columns: LogColumns, chunk_
 def last_run_start(ids: Sequence[np.ndarray]) -> tuple[int, int] | None:
     """``(piece, row)`` where the last run of one episode id starts, None if the pieces' ``ids`` are one run."""
     for p in range(len(ids) - 1, -1, -1):
-        changes = np.flatnonzero(ids[p][1:] != ids[p][:-1])
-        if changes.size:
-            return p, int(changes[-1]) + 1
+        start = last_run_start_kernel(ids[p])
+        if start > 0:
+            return p, start
         if p > 0 and ids[p][0] != ids[p - 1][-1]:
             return p, 0
     return None
@@ -884,6 +896,112 @@ class EpisodeBlock:
         rows = np.where(self.failed, np.arange(len(self)), len(self))
         first = np.minimum.reduceat(rows, self.run_offsets[:-1])
         return np.where(first < self.run_offsets[1:], first, -1)
+
+
+class CleanBlock:
+    """Whole episodes whose rows pass every check, decoded in one pass by :func:`mcrl._log_checks.scan_rows`;
+    the same attributes as an :class:`EpisodeBlock` that found no problem.
+
+    Attributes:
+        columns: canonical name -> NumPy ``[n]``: ``episode_id``, ``state``, ``action``, ``reward``, ``terminated``,
+            ``truncated``, ``behavior_logp`` and, with a target policy, ``target_logp`` (``log pi(A_t | S_t)``).
+        run_offsets: int64 ``[n_runs + 1]``; run_ids: int64 ``[n_runs]``; largest_id: as in EpisodeBlock.
+    """
+
+    def __init__(self, columns: dict[str, np.ndarray], run_offsets: np.ndarray, largest_id: int):
+        self.columns = columns
+        self.run_offsets = run_offsets
+        self.run_ids = columns["episode_id"][run_offsets[:-1]]
+        self.largest_id = largest_id
+
+    def __len__(self) -> int:
+        return len(self.columns["episode_id"])
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.run_ids)
+
+    @property
+    def failed(self) -> np.ndarray:
+        return np.zeros(len(self), bool)
+
+    def first_error(self) -> None:
+        return None
+
+    def first_failed_rows(self) -> np.ndarray:
+        return np.full(self.n_runs, -1, np.int64)
+
+
+STANDARD_KINDS = {"episode_id": INTEGER, "t": INTEGER, "action": INTEGER, "reward": NUMBER, "terminated": FLAG,
+                  "truncated": FLAG, "behavior_prob": PROBABILITY, "behavior_logp": PROBABILITY}
+
+
+def clean_block(piece: Piece, columns: LogColumns, state_space: StateSpace, n_actions: int,
+                largest_before: int | None, policy_tables: tuple[np.ndarray, np.ndarray] | None = None
+                ) -> CleanBlock | None:
+    """The block of a piece of whole episodes if every row passes every check, else None (then the NumPy checks
+    of :func:`decode_rows` and :class:`EpisodeBlock` find and describe the problem).
+
+    Only blocks of the standard columns without a null or unreadable value take this path. ``policy_tables`` is
+    ``(defined, log_probs)`` of a target policy (bool ``[n_states]``, float64 ``[n_states, n_actions]``): its
+    states must be defined, and the block gets ``target_logp``.
+    """
+    scanned = scanned_block(piece, columns, state_space, n_actions, largest_before, policy_tables)
+    if scanned is None:
+        return None
+    first, decoded, run_offsets, largest_id = scanned
+    if (first >= 0).any():
+        return None
+    if "behavior_logp" not in columns.behavior:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            np.log(decoded["behavior_logp"], out=decoded["behavior_logp"])
+    return CleanBlock(decoded, run_offsets, largest_id)
+
+
+def scanned_block(piece: Piece, columns: LogColumns, state_space: StateSpace, n_actions: int,
+                  largest_before: int | None, policy_tables: tuple[np.ndarray, np.ndarray] | None = None
+                  ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray, int] | None:
+    """One :func:`~mcrl._log_checks.scan_rows` pass over a piece of whole episodes, record batch by record batch:
+    ``(first, columns, run_offsets, largest_id)``, where ``first`` (int64 ``[m + N_CHECKS]``) holds each check's
+    first failing row (-1 if none; slots as in ``mcrl._log_checks``) and ``columns`` the decoded rows (with
+    ``behavior_prob``, not its log, where ``behavior_logp`` is absent). None if the piece has columns besides the
+    standard ones or a null or unreadable value."""
+    table = piece.table
+    kinds = STANDARD_KINDS | dict.fromkeys(state_space.names, OBSERVATION)
+    standard = all(kinds.get(column) == kind for column, kind in columns.kinds.items())
+    if piece.unreadable or piece.ids is None or not standard \
+            or any(table.column(column).null_count for column in columns.kinds):
+        return None
+    n, m = len(piece), len(state_space.names)
+    behavior = columns.behavior
+    sizes, starts = np.array(state_space.sizes, np.int64), np.array(state_space.starts, np.int64)
+    defined, log_probs = policy_tables if policy_tables is not None else (np.zeros(0, bool), np.zeros((0, 1)))
+    out = {"state": np.empty(n, np.int64), "action": np.empty(n, np.int64), "reward": np.empty(n),
+           "terminated": np.empty(n, bool), "truncated": np.empty(n, bool), "behavior_logp": np.empty(n),
+           "target_logp": np.empty(n if policy_tables is not None else 0)}
+    run_first = np.empty(n + 1, np.int64)
+    carry, first = new_carry(largest_before), np.full(m + N_CHECKS, -1, np.int64)
+    offset, absent = 0, np.zeros(0)
+    for segment in table.to_batches():
+        def array(name: str, segment=segment) -> np.ndarray:
+            return segment.column(name).to_numpy(zero_copy_only=False)
+
+        components = tuple(array(name) for name in state_space.names)
+        scan_rows(array("episode_id"), array("t"), components, sizes, starts, array("action"), n_actions,
+                  array("reward"), array("terminated"), array("truncated"),
+                  array("behavior_prob") if "behavior_prob" in behavior else absent,
+                  array("behavior_logp") if "behavior_logp" in behavior else absent, defined, log_probs, offset,
+                  out["state"], out["action"], out["reward"], out["terminated"], out["truncated"],
+                  out["behavior_logp"], out["target_logp"], run_first, carry, first)
+        offset += segment.num_rows
+    if not (out["terminated"][-1] or out["truncated"][-1]) and first[m + UNENDED] < 0:
+        first[m + UNENDED] = n - 1
+    if policy_tables is None:
+        del out["target_logp"]
+    out["episode_id"] = piece.ids
+    n_runs = int(carry[N_RUNS])
+    run_first[n_runs] = n
+    return first, out, run_first[:n_runs + 1].copy(), int(carry[LARGEST])
 
 
 def episode_checks(block: EpisodeBlock, columns: LogColumns, largest_before: int | None,
@@ -955,16 +1073,21 @@ def _parquet_file(file: Path) -> pq.ParquetFile:
 
 def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chunk_rows: int
                     ) -> Iterator[pa.RecordBatch]:
-    """The file's record batches, turning pyarrow's errors on a damaged file into one McrlInputError."""
-    batches = parquet.iter_batches(batch_size=chunk_rows, columns=columns)
-    while True:
-        try:
-            record_batch = next(batches)
-        except StopIteration:
-            return
-        except (OSError, pa.ArrowException) as error:
-            raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
-        yield record_batch
+    """The file's record batches, turning pyarrow's errors on a damaged file into one McrlInputError.
+
+    The next batch is decoded (by pyarrow, threaded and without the GIL) while the caller checks this one."""
+    batches = parquet.iter_batches(batch_size=chunk_rows, columns=columns, use_threads=True)
+    with ThreadPoolExecutor(1) as reader:
+        pending = reader.submit(next, batches, None)
+        while True:
+            try:
+                record_batch = pending.result()
+            except (OSError, pa.ArrowException) as error:
+                raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
+            if record_batch is None:
+                return
+            pending = reader.submit(next, batches, None)
+            yield record_batch
 
 
 def _concatenated(arrays: Sequence[np.ndarray]) -> np.ndarray:

@@ -53,6 +53,7 @@ from mcrl._logs import (
     PROBABILITY,
     RESERVED_COLUMNS,
     Check,
+    CleanBlock,
     EpisodeBlock,
     LogColumns,
     Piece,
@@ -62,6 +63,7 @@ from mcrl._logs import (
     check_column_names,
     check_n_actions,
     check_schema,
+    clean_block,
     complete_episode_blocks,
     converted,
     decode_rows,
@@ -277,17 +279,23 @@ class EvaluationChunks:
         if quarantine is not None:
             quarantine.commit()
 
-    def _checked_blocks(self) -> Iterator[EpisodeBlock]:
+    def _checked_blocks(self) -> Iterator[EpisodeBlock | CleanBlock]:
         """The log's blocks of whole episodes with every check done, counted as read."""
         largest_id = None
         pieces = self._source.pieces(self.columns, self.chunk_rows)
+        policy_tables = (self._target.policy.defined, self._target.log_probs) \
+            if isinstance(self._target, PolicyTarget) and not self.has_policy_ids else None
         for piece, next_id in complete_episode_blocks(pieces, self.columns, self.chunk_rows):
-            rows = self._scored(decode_rows(piece, self.columns, self.state_space, self.n_actions))
-            block = EpisodeBlock(rows, self.columns, largest_id, next_id, self._episode_checks)
+            block = None if policy_tables is None else \
+                clean_block(piece, self.columns, self.state_space, self.n_actions, largest_id, policy_tables)
+            if block is None:
+                rows = self._scored(decode_rows(piece, self.columns, self.state_space, self.n_actions))
+                block = EpisodeBlock(rows, self.columns, largest_id, next_id, self._episode_checks)
+                del rows
             largest_id = block.largest_id
             self.n_rows += len(block)
             self.n_episodes_read += block.n_runs
-            del piece, rows
+            del piece
             yield block
             del block
 
