@@ -35,7 +35,6 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -1073,21 +1072,21 @@ def _parquet_file(file: Path) -> pq.ParquetFile:
 
 def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chunk_rows: int
                     ) -> Iterator[pa.RecordBatch]:
-    """The file's record batches, turning pyarrow's errors on a damaged file into one McrlInputError.
+    """The file's record batches (decoded by pyarrow's threads), pyarrow's errors on a damaged file as one
+    McrlInputError.
 
-    The next batch is decoded (by pyarrow, threaded and without the GIL) while the caller checks this one."""
+    A read-ahead thread here deadlocked when a caller abandoned the generator mid-file (an error in a later check):
+    reading stays in the caller's thread.
+    """
     batches = parquet.iter_batches(batch_size=chunk_rows, columns=columns, use_threads=True)
-    with ThreadPoolExecutor(1) as reader:
-        pending = reader.submit(next, batches, None)
-        while True:
-            try:
-                record_batch = pending.result()
-            except (OSError, pa.ArrowException) as error:
-                raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
-            if record_batch is None:
-                return
-            pending = reader.submit(next, batches, None)
-            yield record_batch
+    while True:
+        try:
+            record_batch = next(batches, None)
+        except (OSError, pa.ArrowException) as error:
+            raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
+        if record_batch is None:
+            return
+        yield record_batch
 
 
 def _concatenated(arrays: Sequence[np.ndarray]) -> np.ndarray:
