@@ -267,6 +267,8 @@ def test_a_one_shot_iterator_is_spilled_once_and_the_spill_is_deleted(tmp_path):
         assert from_generator[name].ci == pytest.approx(from_list[name].ci, rel=RTOL)
     assert any("spill" in note for note in from_generator["wdr"].notes)
     assert list(tmp_path.iterdir()) == []
+    with pytest.raises(McrlInputError, match="cannot make a folder for the spill"):
+        evaluate_stream((chunk for chunk in chunks), ALL, spill_dir=tmp_path / "missing")
 
 
 def test_chunks_that_change_between_passes_are_refused():
@@ -419,6 +421,15 @@ def test_evaluate_log_equals_the_in_memory_path_on_the_same_file(logged_file):
     assert given.diagnostics.ess == pytest.approx(diagnose(loaded).ess, rel=RTOL)
     report = given.to_dict()
     assert report["n_steps"] == loaded.episodes.n_steps and set(report["estimates"]) == set(memory)
+
+
+def test_an_error_of_the_estimators_mid_file_stops_the_reader(tmp_path, logged_file):
+    path, policy, _ = logged_file
+    quarantine = tmp_path / "quarantine.parquet"
+    before = threading.active_count()
+    with pytest.raises(McrlInputError, match="on-policy estimator needs target == behaviour"):
+        evaluate_log(path, policy, ("on-policy",), chunk_rows=64, on_bad_episode="skip", quarantine_path=quarantine)
+    assert threading.active_count() == before and not quarantine.exists()
 
 
 def test_evaluate_log_sets_bad_episodes_aside_and_counts_them(tmp_path, logged_file):

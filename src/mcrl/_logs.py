@@ -1065,7 +1065,7 @@ def _row_error(file: Path, columns: str, episode_id, row: int, problem: str) -> 
 
 def _parquet_file(file: Path) -> pq.ParquetFile:
     try:
-        return pq.ParquetFile(file)
+        return pq.ParquetFile(file, pre_buffer=False)  # pre-buffering holds every row group: memory grows with the file
     except (OSError, pa.ArrowException) as error:
         raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
 

@@ -852,8 +852,11 @@ class Spill:
     Later passes read these instead of the source, so a one-shot iterator needs no second look and a log is read
     and checked once. Per step: ``log rho_t`` and ``R_{t+1}`` (float64), ``S_t`` and ``A_t`` (the smallest integer
     types that hold the spaces); per episode its length; per chunk its numbers of episodes and steps: 19 bytes per
-    step for 1,000 states and 4 actions. The folder is deleted by :meth:`close`.
+    step for 1,000 states and 4 actions. A writer thread puts the chunks on disk (at most ``SPILL_QUEUE`` waiting),
+    so the first pass does not wait for the disk. The folder is deleted by :meth:`close`.
     """
+
+    SPILL_QUEUE = 4
 
     def __init__(self, directory: str | Path, n_states: int, n_actions: int):
         try:
@@ -866,7 +869,11 @@ class Spill:
                        "action": np.min_scalar_type(max(n_actions - 1, 0)), "lengths": np.dtype(np.int64),
                        "chunks": np.dtype(np.int64)}
         self._paths = {name: Path(self._folder.name) / f"{name}.bin" for name in self.dtypes}
-        self._writing = {name: open(path, "wb") for name, path in self._paths.items()}
+        self._files = {name: open(path, "wb") for name, path in self._paths.items()}
+        self._queue: queue.Queue = queue.Queue(maxsize=self.SPILL_QUEUE)
+        self._error: McrlInputError | None = None
+        self._writer = threading.Thread(target=self._drain, name="mcrl-spill", daemon=True)
+        self._writer.start()
 
     @property
     def nbytes(self) -> int:
@@ -874,18 +881,40 @@ class Spill:
         return sum(path.stat().st_size for path in self._paths.values() if path.exists())
 
     def write(self, columns: ChunkColumns) -> None:
+        """Queue a chunk for the writer thread (McrlInputError if an earlier write failed)."""
+        if self._error is not None:
+            raise self._error
         parts = {"log_ratio": columns.log_ratio, "reward": columns.reward, "state": columns.state,
                  "action": columns.action, "lengths": np.diff(columns.offsets),
                  "chunks": np.array([columns.n_episodes, columns.n_steps])}
-        try:
-            for name, values in parts.items():
-                np.asarray(values, dtype=self.dtypes[name]).tofile(self._writing[name])
-        except OSError as error:
-            raise McrlInputError(f"{self._folder.name}: cannot write the spill of the first pass ({error})") from None
+        self._queue.put({name: np.asarray(values, dtype=self.dtypes[name]) for name, values in parts.items()})
+
+    def _drain(self) -> None:
+        while True:
+            parts = self._queue.get()
+            if parts is None:
+                return
+            if self._error is not None:
+                continue  # keep taking chunks, so that write() never waits on a dead writer
+            try:
+                for name, values in parts.items():
+                    values.tofile(self._files[name])
+            except OSError as error:
+                self._error = McrlInputError(f"{self._folder.name}: cannot write the spill of the first pass "
+                                             f"({error})")
+
+    def _stop_writer(self) -> None:
+        if self._writer.is_alive():
+            self._queue.put(None)
+            self._writer.join()
+        for file in self._files.values():
+            file.close()
 
     def finish_writing(self) -> None:
-        for file in self._writing.values():
-            file.close()
+        """Wait for the writer; McrlInputError if a write failed."""
+        self._stop_writer()
+        if self._error is not None:
+            raise self._error
 
     def __iter__(self):
         files = {name: open(path, "rb") for name, path in self._paths.items()}
@@ -905,7 +934,8 @@ class Spill:
                 file.close()
 
     def close(self) -> None:
-        self.finish_writing()
+        """Stop the writer and delete the folder (never raises for a failed write: :meth:`finish_writing` does)."""
+        self._stop_writer()
         self._folder.cleanup()
 
 
@@ -929,14 +959,19 @@ def prefetched(chunks: Iterable, depth: int = 1) -> Iterator:
         return False
 
     def produce() -> None:
+        iterator = iter(chunks)
         try:
-            for chunk in chunks:
+            for chunk in iterator:
                 if not put((chunk, None)):
                     return
                 del chunk
             put((_END, None))
         except BaseException as error:  # handed to the consumer, which raises it
             put((None, error))
+        finally:
+            close = getattr(iterator, "close", None)
+            if close is not None:
+                close()  # an abandoned reader cleans up (its quarantine file) in this thread, now
 
     worker = threading.Thread(target=produce, name="mcrl-prefetch", daemon=True)
     worker.start()
@@ -1042,7 +1077,11 @@ def first_pass(source, stats: StreamStatistics, wants_dr: bool, fit_q: bool,
         raise
     stats.passes += 1
     if spill is not None:
-        spill.finish_writing()
+        try:
+            spill.finish_writing()
+        except BaseException:
+            spill.close()
+            raise
     if stats.n_episodes == 0:
         raise EmptyStream("the stream has no episodes to evaluate")
     stats.n_dr_episodes = stats.n_episodes // 2 if fit_q else stats.n_episodes
