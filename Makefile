@@ -22,7 +22,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check src tests bench examples
 
 bench: $(STAMP)
-	$(BIN)/python bench/run_all.py
+	for script in bench/bench_*.py; do $(BIN)/python $$script || exit 1; done
 
 # numba's cache is keyed on each kernel's own file only: clear it after editing a function a kernel calls.
 clean-cache:
