@@ -20,8 +20,11 @@ numpy, pyarrow, scipy and numba, about 270 MiB before any log is read):
   intervals: 3 passes, the later two over the spill);
 * ``reader only``: iterating :func:`mcrl.ope._loading.iter_evaluation_chunks` and nothing else;
 * ``pyarrow decode only``: ``ParquetFile.iter_batches`` and ``to_numpy`` of every column (no checks);
-* the first four again with Parquet files opened with ``pre_buffer=False`` (:func:`without_pre_buffer`, a patch
-  applied only inside the measured process), the fix proposed for the reader;
+* ``pyarrow decode only (read_row_group)``: ``ParquetFile.read_row_group`` (columns decoded in parallel) and
+  ``to_numpy`` of every column, the baseline the end-to-end figures are given as ratios of (the reader reads
+  every column of this log: both behaviour columns, whose agreement it checks);
+* with ``--pre-buffer-rows``, jobs with ``pre_buffer=False`` patched in (:func:`without_pre_buffer`; the reader
+  has opened files so since commit d7b2af5);
 * ``in memory``: :func:`~mcrl.ope._loading.load_for_evaluation`, :func:`~mcrl.ope._intervals.evaluate_estimators`
   (``ci="t"``) and :func:`~mcrl.ope._diagnostics.diagnose`, on the smaller log, with the streaming and compute-only
   figures on the same log.
@@ -235,6 +238,16 @@ def child(job: str, path: str, seed: int, chunk_rows: int, warmup: str) -> dict:
                 column.to_numpy(zero_copy_only=False)
             n += batch.num_rows
         out["n_steps"] = n
+    elif job == "decode-rg":
+        import pyarrow.parquet as pq
+
+        parquet, n = pq.ParquetFile(path, pre_buffer=False), 0
+        for k in range(parquet.metadata.num_row_groups):
+            table = parquet.read_row_group(k, use_threads=True)
+            for column in table.columns:
+                column.to_numpy()
+            n += table.num_rows
+        out["n_steps"] = n
     elif job == "memory":
         out |= in_memory(path, target, chunk_rows, start)
     out["seconds"] = time.perf_counter() - start
@@ -317,6 +330,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=2024)
     parser.add_argument("--repeats", type=int, default=3, help="runs of each job; the fastest is reported")
     parser.add_argument("--out", help="write the figures to this JSON file")
+    parser.add_argument("--pre-buffer-rows", action="store_true",
+                        help="also run the jobs with pre_buffer=False patched in (the reader has it since d7b2af5)")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     parser.add_argument("--log", help=argparse.SUPPRESS)
     parser.add_argument("--warmup", help=argparse.SUPPRESS)
@@ -338,9 +353,10 @@ def main() -> None:
           f"{f', written in {big_write:.0f} s' if big_write else ', cached'}), {small_path.name}")
 
     jobs = [("stream-1", big_path), ("stream-all", big_path), ("read", big_path), ("decode", big_path),
-            ("stream-1+nopre", big_path), ("stream-all+nopre", big_path), ("read+nopre", big_path),
-            ("decode+nopre", big_path), ("memory", small_path), ("stream-1-small", small_path),
+            ("decode-rg", big_path), ("memory", small_path), ("stream-1-small", small_path),
             ("stream-all-small", small_path)]
+    if args.pre_buffer_rows:
+        jobs[4:4] = [("stream-1+nopre", big_path), ("read+nopre", big_path), ("decode+nopre", big_path)]
     runs: dict[str, list[dict]] = {job: [] for job, _ in jobs}
     for repeat in range(args.repeats):  # the jobs interleaved, so a busy spell of the machine hits all of them
         for job, path in jobs:
@@ -353,12 +369,16 @@ def main() -> None:
     print(table_row("stream, ois/wis/pdis (evaluate_log)", big, rows["stream-1"]))
     print(table_row("stream, all 6 with fitted Q", big, rows["stream-all"]))
     print(table_row("reader only (iter_evaluation_chunks)", big, rows["read"]))
-    print(table_row("pyarrow decode only", big, rows["decode"]))
-    print("with pre_buffer=False in the reader (the proposed fix, patched in the measured process):")
-    print(table_row("stream, ois/wis/pdis (evaluate_log)", big, rows["stream-1+nopre"]))
-    print(table_row("stream, all 6 with fitted Q", big, rows["stream-all+nopre"]))
-    print(table_row("reader only (iter_evaluation_chunks)", big, rows["read+nopre"]))
-    print(table_row("pyarrow decode only", big, rows["decode+nopre"]))
+    print(table_row("pyarrow decode only (iter_batches)", big, rows["decode"]))
+    print(table_row("pyarrow decode only (read_row_group)", big, rows["decode-rg"]))
+    if args.pre_buffer_rows:
+        print("with pre_buffer=False patched in the measured process:")
+        for job in ("stream-1+nopre", "read+nopre", "decode+nopre"):
+            print(table_row(job, big, rows[job]))
+    base = rows["decode-rg"]["steps_per_second"]
+    print("ratios to pyarrow's read_row_group decode of the same columns: "
+          + ", ".join(f"{job} {rows[job]['steps_per_second'] / base:.2f}" for job in ("stream-1", "stream-all",
+                                                                                      "read", "decode")))
     print("in memory, and streaming on the same smaller log:")
     print(table_row("in memory: load + t + diagnose", small, rows["memory"]))
     print(table_row("stream, ois/wis/pdis", small, rows["stream-1-small"]))

@@ -295,6 +295,104 @@ def test_skip_mode_without_a_report_writes_the_quarantine_beside_the_logs(logs, 
     assert doc["skipped"]["quarantine"] == str(chosen) and chosen.is_file()
 
 
+# ------------------------------------------------------------------------------------------------- --stream
+
+
+def assert_close(a, b, where: str = "") -> None:
+    """Equal JSON data, numbers to 1e-9 relative."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), where
+        for key in a:
+            assert_close(a[key], b[key], f"{where}.{key}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), where
+        for k, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_close(x, y, f"{where}[{k}]")
+    elif isinstance(a, float) and not isinstance(b, bool):
+        assert b == pytest.approx(a, rel=1e-9, abs=1e-12), where
+    else:
+        assert a == b, where
+
+
+def without_run_facts(document: dict) -> dict:
+    return {k: v for k, v in document.items() if k not in ("seconds", "steps_per_second", "timings", "passes",
+                                                              "settings")}
+
+
+@pytest.mark.parametrize("options", [(), ("--gamma", "0.9", "--clip", "1.5", "--confidence", "0.9")])
+def test_stream_gives_the_in_memory_t_document(logs, options):
+    common = ("evaluate", logs, "--target", "stick20", "--estimators", "ois,wis,pdis,wpdis", *options)
+    in_memory = run_json(*common, "--ci", "t")
+    streamed = run_json(*common, "--stream")
+    assert set(in_memory) <= set(streamed) and streamed["settings"]["stream"] is True
+    assert set(streamed["settings"]) == set(in_memory["settings"])
+    assert streamed["passes"] == 2  # wpdis's interval takes a pass over the spill
+    a, b = without_run_facts(in_memory), without_run_facts(streamed)
+    for name, e in a["estimates"].items():
+        s = b["estimates"][name]
+        assert s["value"] == pytest.approx(e["value"], rel=1e-9, abs=1e-12), name
+        assert s["standard_error"] == pytest.approx(e["standard_error"], rel=1e-9), name
+        assert s["ci"] == pytest.approx(e["ci"], rel=1e-9), name
+        assert (s["ci_method"], s["confidence"], s["n_episodes"]) == (e["ci_method"], e["confidence"],
+                                                                      e["n_episodes"])
+    d_memory, d_stream = a.pop("diagnostics"), b.pop("diagnostics")
+    assert set(d_memory) == set(d_stream)
+    assert all(q is None for q in d_stream.pop("weight_quantiles").values())  # they need every weight
+    d_memory.pop("weight_quantiles")
+    assert_close(d_memory, d_stream, "diagnostics")
+    for doc in (a, b):
+        doc.pop("estimates")
+    assert a == b  # counts, files, target, warnings, skipped: the same
+
+
+def test_stream_fits_q_on_even_positions_and_covers_the_exact_value(logs):
+    doc = run_json("evaluate", logs, "--target", "stick20", "--stream", "--estimators", "dr,wdr", "--confidence",
+                   LEVEL)
+    exact = exact_start_value("stick20")
+    for name, e in doc["estimates"].items():
+        assert e["n_episodes"] == N_EPISODES // 2, name
+        assert e["ci"][0] <= exact <= e["ci"][1], (name, e, exact)
+        assert "even positions" in " ".join(e["assumptions"])
+
+
+def test_stream_sets_bad_episodes_aside_like_the_in_memory_path(logs, tmp_path):
+    path, bad_rows = corrupted_log(logs, tmp_path)
+    common = ("evaluate", path, "--target", "stick20", "--on-bad-episode", "skip", "--estimators", "ois,wis")
+    streamed = run_json(*common, "--stream", "--quarantine", tmp_path / "streamed.parquet")
+    in_memory = run_json(*common, "--ci", "t", "--quarantine", tmp_path / "memory.parquet")
+    assert streamed["skipped"]["n_episodes"] == 2 and streamed["skipped"]["n_rows"] == sum(bad_rows.values())
+    assert streamed["skipped"]["episodes"] == in_memory["skipped"]["episodes"]
+    assert (streamed["n_episodes"], streamed["n_rows"]) == (in_memory["n_episodes"], in_memory["n_rows"]) == (
+        298, pq.read_metadata(path).num_rows)
+    quarantined = [pq.read_table(tmp_path / name) for name in ("streamed.parquet", "memory.parquet")]
+    assert quarantined[0].column_names == quarantined[1].column_names
+    for name in quarantined[0].column_names:  # NaN rewards included
+        np.testing.assert_array_equal(*(q.column(name).to_numpy(zero_copy_only=False) for q in quarantined))
+    assert streamed["estimates"]["wis"]["value"] == pytest.approx(in_memory["estimates"]["wis"]["value"],
+                                                                  rel=1e-12)
+
+
+STREAM_REFUSALS = {
+    "bootstrap-bca": (["--ci", "bootstrap-bca"], "--ci bootstrap-bca"),
+    "bootstrap-percentile": (["--ci", "bootstrap-percentile"], "--ci bootstrap-percentile"),
+    "bernstein": (["--ci", "bernstein", "--estimators", "ois"], "--ci bernstein"),
+    "hcope": (["--ci", "hcope", "--estimators", "ois"], "--ci hcope"),
+    "compare": (["--compare", "stick17"], "--compare"),
+    "report": (["--report", "{out}"], "--report"),
+}
+
+
+@pytest.mark.parametrize("case", list(STREAM_REFUSALS))
+def test_stream_refuses_what_it_cannot_do_in_one_line_naming_the_option(case, logs, tmp_path):
+    extra, named = STREAM_REFUSALS[case]
+    extra = [a.format(out=tmp_path / "report") for a in extra]
+    proc = run_cli("evaluate", logs, "--target", "stick20", "--stream", *extra, "--json")
+    assert proc.returncode == 2 and proc.stdout == "" and "Traceback" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and named in lines[0] and "--stream" in lines[0]
+    assert not (tmp_path / "report").exists()  # refused before anything is read or written
+
+
 # ---------------------------------------------------------------------------------------------- bad input
 
 
@@ -332,6 +430,12 @@ EVALUATE_ERRORS = {
     "corrupted parquet": ["{garbage}", "--target", "stick20"],
     "empty csv": ["{empty}", "--target-column", "target_prob"],
     "bad row in error mode": ["{corrupted}", "--target", "stick20"],
+    "bad row in error mode, streaming": ["{corrupted}", "--target", "stick20", "--stream"],
+    "corrupted parquet, streaming": ["{garbage}", "--target", "stick20", "--stream"],
+    "empty csv, streaming": ["{empty}", "--target-column", "target_prob", "--stream"],
+    "missing log, streaming": ["{missing}", "--target", "stick20", "--stream"],
+    "doubly robust without a policy table, streaming": ["{logs}", "--target-column", "target_prob", "--estimators",
+                                                        "dr", "--stream"],
     "simulate without --behavior": None,
 }
 
@@ -349,5 +453,5 @@ def test_bad_input_is_one_error_line_and_status_2(case, logs, tmp_path):
     assert "Traceback" not in proc.stderr
     lines = proc.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and len(lines[0]) > len("error: "), proc.stderr
-    if case == "bad row in error mode":
+    if case.startswith("bad row in error mode"):
         assert "behavior_prob" in lines[0] and "episode 5" in lines[0]

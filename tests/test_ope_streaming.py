@@ -219,6 +219,55 @@ def test_without_a_further_pass_wpdis_and_wdr_have_no_interval_and_say_why():
     assert all(math.isfinite(results[name].standard_error) for name in ("ois", "wis", "pdis", "dr"))
 
 
+# ------------------------------------------------------------------------------------- merging partial statistics
+
+
+@pytest.mark.parametrize("options", [{}, {"gamma": 0.9, "clip": 1.3, "truncate": 5.0}])
+def test_merged_statistics_of_parts_equal_one_pass_over_the_whole(options):
+    data, q = random_logs(21, 400, long_episodes=(70,))
+    chunks = chunked(data, 9)
+    parts = [chunks[:3], chunks[3:4], chunks[4:]]  # the long episode is in one part only
+    whole = stream_statistics(chunks, ALL, q_model=q, **options)
+    partial = [stream_statistics(part, ALL, q_model=q, self_normalised_intervals=False, **options) for part in parts]
+    merged = partial[0] + partial[1] + partial[2]
+    assert (merged.n_episodes, merged.n_steps) == (whole.n_episodes, whole.n_steps)
+    assert merged.main.table.shape == whole.main.table.shape
+    before = merged.estimates()
+    for name in ("wpdis", "wdr"):  # their influence values need the merged normalisers: a further pass per part
+        assert math.isnan(before[name].standard_error)
+    merged = merged.with_influence_moments(*(merged.influence_moments(part) for part in parts))
+    expected, got = whole.estimates(0.9), merged.estimates(0.9)
+    for name in ALL:
+        assert got[name].value == pytest.approx(expected[name].value, rel=RTOL), name
+        assert got[name].standard_error == pytest.approx(expected[name].standard_error, rel=1e-10), name
+        np.testing.assert_allclose(got[name].ci, expected[name].ci, rtol=1e-10, err_msg=name)
+    d_whole, d_merged = whole.diagnostics(), merged.diagnostics()
+    for name, value in vars(d_whole).items():
+        if isinstance(value, np.ndarray):
+            np.testing.assert_allclose(getattr(d_merged, name), value, rtol=1e-12, err_msg=name)
+        elif isinstance(value, float):
+            assert getattr(d_merged, name) == pytest.approx(value, rel=1e-12, nan_ok=True), name
+        elif name not in ("warnings", "weight_quantiles"):
+            assert getattr(d_merged, name) == value, name
+    assert [w["code"] for w in d_merged.warnings] == [w["code"] for w in d_whole.warnings]
+
+
+def test_merging_refuses_statistics_that_do_not_add_up():
+    data, q = random_logs(22, 60)
+    a, b = chunked(data, 2)
+    base = stream_statistics([a], ("ois", "wis"))
+    for other, what in ((stream_statistics([b], ("ois",)), "estimators"),
+                        (stream_statistics([b], ("ois", "wis"), gamma=0.5), "gamma"),
+                        (stream_statistics([b], ("ois", "wis"), clip=2.0), "clip")):
+        with pytest.raises(McrlInputError, match=what):
+            base + other
+    fitted = stream_statistics([a], ("dr",))
+    with pytest.raises(McrlInputError, match="Q fitted on each part"):
+        fitted + stream_statistics([b], ("dr",))
+    with pytest.raises(McrlInputError, match="q_model"):
+        stream_statistics([a], ("dr",), q_model=q) + stream_statistics([b], ("dr",), q_model=q + 1.0)
+
+
 # ----------------------------------------------------------------------------------------- diagnostics, memory
 
 
@@ -492,3 +541,12 @@ def test_prefetching_keeps_the_order_raises_the_readers_errors_and_stops_when_le
     assert next(ahead) == 0
     ahead.close()
     assert threading.active_count() == before and len(reads) <= 3
+
+
+def test_the_streaming_api_is_exported_from_mcrl_and_mcrl_ope():
+    import mcrl.ope
+    from mcrl.ope import _streaming
+
+    for name in ("evaluate_log", "evaluate_stream", "stream_statistics", "LogEvaluation", "StreamStatistics"):
+        assert name in mcrl.__all__ and name in mcrl.ope.__all__, name
+        assert getattr(mcrl, name) is getattr(mcrl.ope, name) is getattr(_streaming, name), name

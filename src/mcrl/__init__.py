@@ -44,6 +44,11 @@ _EXPORTS = {
     "mc_off_policy": "mcrl._control",
     "ControlResult": "mcrl._control",
     "EpsilonSchedule": "mcrl._schedules",
+    # drift and scale of rewards
+    "run_adaptive_control": "mcrl._adaptive",
+    "AdaptiveControlResult": "mcrl._adaptive",
+    "plot_optimal_action_fraction": "mcrl._adaptive",
+    "make_drifting_bandit": "mcrl.envs._drifting",
     # exact answers
     "evaluate_policy": "mcrl._exact",
     "solve_optimal": "mcrl._exact",
@@ -59,6 +64,43 @@ _EXPORTS = {
     "diagnose": "mcrl.ope._diagnostics",
     "Diagnostics": "mcrl.ope._diagnostics",
     "write_report": "mcrl.ope._report",
+    "evaluate_log": "mcrl.ope._streaming",
+    "evaluate_stream": "mcrl.ope._streaming",
+    "stream_statistics": "mcrl.ope._streaming",
+    "LogEvaluation": "mcrl.ope._streaming",
+    "StreamStatistics": "mcrl.ope._streaming",
+    # convergence diagnostics
+    "geweke_z": "mcrl._convergence",
+    "batch_means_standard_error": "mcrl._convergence",
+    "effective_sample_size": "mcrl._convergence",
+    "monte_carlo_standard_error": "mcrl._convergence",
+    "return_variance_over_time": "mcrl._convergence",
+    "state_action_coverage": "mcrl._convergence",
+    "episode_length_summary": "mcrl._convergence",
+    "convergence_report": "mcrl._convergence",
+    "control_diagnostics": "mcrl._convergence",
+    "prediction_diagnostics": "mcrl._convergence",
+    "ConvergenceReport": "mcrl._convergence",
+    # variance reduction
+    "predict_variance_reduced": "mcrl.variance._prediction",
+    "VarianceReducedPrediction": "mcrl.variance._prediction",
+    "compare_policies": "mcrl.variance._crn",
+    "PolicyComparison": "mcrl.variance._crn",
+    # scaling out: executors, multi-seed runs, partitioned evaluation
+    "LocalExecutor": "mcrl._executors",
+    "RayExecutor": "mcrl._executors",
+    "simulate_parallel": "mcrl._executors",
+    "run_seeds": "mcrl._multiseed",
+    "predict_seeds": "mcrl._multiseed",
+    "control_seeds": "mcrl._multiseed",
+    "evaluate_seeds": "mcrl._multiseed",
+    "MultiSeedResult": "mcrl._multiseed",
+    "evaluate_partitioned": "mcrl.ope._partitioned",
+    "PartitionedEvaluation": "mcrl.ope._partitioned",
+    # run records and checkpoints
+    "resume_control": "mcrl._run_records",
+    "write_run_figures": "mcrl._run_records",
+    "CheckpointError": "mcrl._checkpoints",
     # randomness and errors
     "spawn_streams": "mcrl._rng",
     "McrlInputError": "mcrl._errors",
@@ -80,11 +122,34 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:  # pragma: no cover
+    from mcrl._adaptive import AdaptiveControlResult, plot_optimal_action_fraction, run_adaptive_control  # noqa: F401
+    from mcrl._checkpoints import CheckpointError  # noqa: F401
     from mcrl._control import ControlResult, mc_exploring_starts, mc_off_policy, mc_on_policy  # noqa: F401
+    from mcrl._convergence import (  # noqa: F401
+        ConvergenceReport,
+        batch_means_standard_error,
+        control_diagnostics,
+        convergence_report,
+        effective_sample_size,
+        episode_length_summary,
+        geweke_z,
+        monte_carlo_standard_error,
+        prediction_diagnostics,
+        return_variance_over_time,
+        state_action_coverage,
+    )
     from mcrl._episodes import EpisodeBatch, concatenate  # noqa: F401
     from mcrl._errors import McrlInputError  # noqa: F401
     from mcrl._exact import ExactSolution, evaluate_policy, expected_visits, solve_optimal  # noqa: F401
+    from mcrl._executors import LocalExecutor, RayExecutor, simulate_parallel  # noqa: F401
     from mcrl._logs import read_episodes, write_episodes  # noqa: F401
+    from mcrl._multiseed import (  # noqa: F401
+        MultiSeedResult,
+        control_seeds,
+        evaluate_seeds,
+        predict_seeds,
+        run_seeds,
+    )
     from mcrl._policies import (  # noqa: F401
         TabularPolicy,
         deterministic_policy,
@@ -96,15 +161,27 @@ if TYPE_CHECKING:  # pragma: no cover
     from mcrl._prediction import PredictionResult, predict, predict_policy  # noqa: F401
     from mcrl._returns import discounted_returns, first_visit_mask  # noqa: F401
     from mcrl._rng import spawn_streams  # noqa: F401
+    from mcrl._run_records import resume_control, write_run_figures  # noqa: F401
     from mcrl._schedules import EpsilonSchedule  # noqa: F401
     from mcrl._simulate import simulate  # noqa: F401
     from mcrl._spaces import StateSpace  # noqa: F401
     from mcrl.envs._base import Environment  # noqa: F401
     from mcrl.envs._blackjack import blackjack_threshold_policy  # noqa: F401
+    from mcrl.envs._drifting import make_drifting_bandit  # noqa: F401
     from mcrl.envs._registry import list_environments, make  # noqa: F401
     from mcrl.envs._tabular import TabularMDP  # noqa: F401
     from mcrl.ope._data import OffPolicyBatch  # noqa: F401
     from mcrl.ope._diagnostics import Diagnostics, diagnose  # noqa: F401
     from mcrl.ope._intervals import Comparison, Estimate, compare_targets, evaluate_estimators  # noqa: F401
     from mcrl.ope._loading import load_for_evaluation  # noqa: F401
+    from mcrl.ope._partitioned import PartitionedEvaluation, evaluate_partitioned  # noqa: F401
     from mcrl.ope._report import write_report  # noqa: F401
+    from mcrl.ope._streaming import (  # noqa: F401
+        LogEvaluation,
+        StreamStatistics,
+        evaluate_log,
+        evaluate_stream,
+        stream_statistics,
+    )
+    from mcrl.variance._crn import PolicyComparison, compare_policies  # noqa: F401
+    from mcrl.variance._prediction import VarianceReducedPrediction, predict_variance_reduced  # noqa: F401

@@ -58,6 +58,19 @@ class EpisodeBatch:
             object.__setattr__(self, "episode_id", np.ascontiguousarray(self.episode_id, dtype=np.int64))
         self._check()
 
+    @classmethod
+    def trusted(cls, offsets: np.ndarray, state: np.ndarray, action: np.ndarray, reward: np.ndarray,
+                terminated: np.ndarray, truncated: np.ndarray, behavior_logp: np.ndarray, state_space: StateSpace,
+                n_actions: int, episode_id: np.ndarray) -> EpisodeBatch:
+        """A batch of arrays that already have the dtypes of the attributes, are contiguous and were checked (by
+        the log reader's compiled scan, ``mcrl._log_checks.scan_rows``): no copy and no check."""
+        batch = object.__new__(cls)
+        for name, value in (("offsets", offsets), ("state", state), ("action", action), ("reward", reward),
+                            ("terminated", terminated), ("truncated", truncated), ("behavior_logp", behavior_logp),
+                            ("state_space", state_space), ("n_actions", n_actions), ("episode_id", episode_id)):
+            object.__setattr__(batch, name, value)
+        return batch
+
     def _check(self) -> None:
         n_steps = len(self.state)
         if self.offsets.ndim != 1 or len(self.offsets) < 1 or self.offsets[0] != 0 or self.offsets[-1] != n_steps:

@@ -30,6 +30,9 @@ ACTION, REWARD, PROB, LOGP, DISAGREE, UNDEFINED, ORDER, START_T, AFTER_END, DUPL
 """Slots after the ``m`` observation slots: check ``c`` is slot ``m + c``."""
 N_CHECKS = 12
 
+AGREED_SLOTS = 1 << 16
+"""Largest table of (log-probability, probability) pairs :func:`scan_rows` remembers as agreeing."""
+
 N_RUNS, HAS_PREVIOUS, PREVIOUS_ID, PREVIOUS_T, PREVIOUS_ENDED, HAS_LARGEST, LARGEST = range(7)
 """Entries of the ``carry`` array: what the scan of one segment leaves for the next."""
 
@@ -67,10 +70,19 @@ def scan_rows(episode, t, components, sizes, starts, action, n_actions, reward, 
     n = len(episode)
     m = len(sizes)
     has_prob, has_logp, has_policy = len(prob) > 0, len(logp) > 0, len(defined) > 0
+    # (logp, prob) pairs found to agree, by (S_t, A_t) (hashed into AGREED_SLOTS for large spaces): a behaviour
+    # policy logs the same probability of a pair again and again, so exp is computed about once per pair.
+    slots = 1
+    if has_prob and has_logp:
+        n_pairs = n_actions
+        for k in range(m):
+            n_pairs = min(n_pairs * sizes[k], AGREED_SLOTS)
+        while slots < n_pairs:
+            slots *= 2
+    agreed_logp, agreed_prob = np.full(slots, np.nan), np.full(slots, np.nan)
     n_runs, has_previous, previous_id, previous_t = carry[N_RUNS], carry[HAS_PREVIOUS], carry[PREVIOUS_ID], \
         carry[PREVIOUS_T]
     previous_ended, has_largest, largest = carry[PREVIOUS_ENDED], carry[HAS_LARGEST], carry[LARGEST]
-    checked_logp, checked_prob, agree = np.nan, np.nan, True  # the last pair whose agreement was computed
     # Every test is computed without a branch and recorded in one branch taken only by a failing row: episodes
     # of one or two steps would make a branch per run start a coin flip for the processor.
     for j in range(n):
@@ -95,10 +107,11 @@ def scan_rows(episode, t, components, sizes, starts, action, n_actions, reward, 
             lp = logp[j]
             bad_logp = not (np.isfinite(lp) & (lp <= 0))
             if has_prob:
-                if lp != checked_logp or b != checked_prob:  # logs repeat a few probabilities: one exp for each
-                    checked_logp, checked_prob = lp, b
-                    agree = not (np.abs(np.exp(lp) - b) > PROBABILITY_TOLERANCE)
-                disagree = not agree
+                slot = (s * n_actions + a) & (slots - 1)
+                if not (agreed_logp[slot] == lp and agreed_prob[slot] == b):
+                    disagree = np.abs(np.exp(lp) - b) > PROBABILITY_TOLERANCE
+                    if not disagree:
+                        agreed_logp[slot], agreed_prob[slot] = lp, b
             b = lp
         undefined = False
         if has_policy:

@@ -1070,23 +1070,62 @@ def _parquet_file(file: Path) -> pq.ParquetFile:
         raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
 
 
+WHOLE_ROW_GROUP_CHUNKS = 4
+"""A row group of at most this many chunks of rows is decoded whole (its columns in parallel), else in batches."""
+
+
 def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chunk_rows: int
                     ) -> Iterator[pa.RecordBatch]:
-    """The file's record batches (decoded by pyarrow's threads), pyarrow's errors on a damaged file as one
-    McrlInputError.
+    """The file's record batches of at most ``chunk_rows`` rows (decoded by pyarrow's threads), pyarrow's errors on
+    a damaged file as one McrlInputError.
 
-    A read-ahead thread here deadlocked when a caller abandoned the generator mid-file (an error in a later check):
-    reading stays in the caller's thread.
+    A row group of at most ``WHOLE_ROW_GROUP_CHUNKS * chunk_rows`` rows is read whole with ``read_row_group``,
+    which decodes its columns in parallel (1.3-1.6 times ``iter_batches`` here, docs/ope-scale.md), then sliced;
+    the next such row group is read meanwhile by a worker of ``mcrl._simulate.thread_pool(1)``, so decoding
+    overlaps the caller's checks. A larger row group is read in batches, so memory stays bounded by ``chunk_rows``.
+    (A read-ahead thread feeding a queue deadlocked when a caller abandoned the generator mid-file: a future cannot
+    block on its consumer, and an abandoned generator waits for the one read in flight.)
     """
-    batches = parquet.iter_batches(batch_size=chunk_rows, columns=columns, use_threads=True)
-    while True:
-        try:
-            record_batch = next(batches, None)
-        except (OSError, pa.ArrowException) as error:
-            raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
-        if record_batch is None:
-            return
-        yield record_batch
+    from mcrl._simulate import thread_pool
+
+    try:
+        groups = [parquet.metadata.row_group(k).num_rows for k in range(parquet.metadata.num_row_groups)]
+    except (OSError, pa.ArrowException) as error:
+        raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
+
+    def whole(k: int) -> bool:
+        return k < len(groups) and groups[k] <= WHOLE_ROW_GROUP_CHUNKS * chunk_rows
+
+    def read(k: int) -> pa.Table:
+        return parquet.read_row_group(k, columns=columns, use_threads=True)
+
+    pool = thread_pool(1)
+    ahead = pool.submit(read, 0) if whole(0) else None
+    try:
+        for k in range(len(groups)):
+            try:
+                if whole(k):
+                    table, ahead = ahead.result(), pool.submit(read, k + 1) if whole(k + 1) else None
+                    batches = iter(table.to_batches(chunk_rows))
+                    del table
+                else:
+                    batches = parquet.iter_batches(batch_size=chunk_rows, row_groups=[k], columns=columns,
+                                                   use_threads=True)
+            except (OSError, pa.ArrowException) as error:
+                raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
+            while True:
+                try:
+                    record_batch = next(batches, None)
+                except (OSError, pa.ArrowException) as error:
+                    raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
+                if record_batch is None:
+                    break
+                yield record_batch
+            if whole(k + 1) and ahead is None:
+                ahead = pool.submit(read, k + 1)  # after a row group read in batches
+    finally:
+        if ahead is not None:
+            ahead.cancel() or ahead.exception()  # wait for a read in flight: the file is not read after this
 
 
 def _concatenated(arrays: Sequence[np.ndarray]) -> np.ndarray:

@@ -22,6 +22,7 @@ import typer
 from rich.console import Console
 
 from mcrl import _cli_output as out
+from mcrl._cli_diagnose import diagnose_command
 from mcrl._errors import McrlInputError
 
 INPUT_ERROR_STATUS = 2
@@ -82,6 +83,18 @@ class BadEpisode(StrEnum):
     skip = "skip"
 
 
+class ReturnNormalisation(StrEnum):
+    none = "none"
+    mean_std = "mean-std"
+    median_iqr = "median-iqr"
+
+
+class Exploration(StrEnum):
+    epsilon = "epsilon"
+    ucb = "ucb"
+    variance = "variance"
+
+
 # Options shared by several commands.
 EnvArgument = Annotated[str, typer.Argument(metavar="ENV", help="Environment id (see `mcrl envs`).")]
 EnvOptions = Annotated[list[str] | None, typer.Option(
@@ -101,6 +114,22 @@ PlotDir = Annotated[Path | None, typer.Option(metavar="DIR", help="Write PNG fig
 PolicyOption = Annotated[str, typer.Option(
     "--policy", metavar="P",
     help="A built-in policy (uniform, random, stick12..stick21) or a .json/.parquet policy file.")]
+SeedsOption = Annotated[int, typer.Option(
+    "--seeds", min=1, metavar="K", help="Run K independent seeds (children of --seed) in parallel; report the mean "
+                                        "and a Student t interval across seeds (docs/scaling.md).")]
+
+
+class ExecutorName(StrEnum):
+    local = "local"
+    ray = "ray"
+
+
+ExecutorOption = Annotated[ExecutorName | None, typer.Option(
+    "--executor", help="Where parallel work runs: local (this machine's cores: threads for compiled envs, processes "
+                       "for Gymnasium envs) or ray (pip install 'mcrl[ray]'). Default: local.")]
+RayAddress = Annotated[str | None, typer.Option(
+    "--ray-address", metavar="ADDRESS", help="A running Ray cluster (host:port, ray://host:10001, auto); without it "
+                                             "--executor ray starts a local Ray instance.")]
 
 
 # ------------------------------------------------------------------------------------------------- helpers
@@ -187,11 +216,18 @@ def epsilon_schedule(method: ControlMethod, schedule: Schedule, epsilon: float |
 
 
 def run_control(env, method: ControlMethod, episodes: int, *, seed: int, gamma: float, schedule, max_steps,
-                backend: Backend, streams: int | None, progress_label: str):
+                backend: Backend, streams: int | None, progress_label: str, run_dir: Path | None = None,
+                checkpoint_every: int | None = None, resume: Path | None = None):
     from mcrl._control import mc_exploring_starts, mc_off_policy, mc_on_policy
 
+    if resume is not None:
+        from mcrl._run_records import resume_for_cli
+
+        return resume_for_cli(resume, episodes, lambda total: episode_progress(progress_label, total))
     options = dict(seed=seed, gamma=gamma, max_steps=max_steps, backend=backend.value,
                    **streams_argument(streams))
+    if run_dir is not None:
+        options |= {"run_dir": run_dir, "checkpoint_every": checkpoint_every}
     with episode_progress(progress_label, episodes) as progress:
         if method is ControlMethod.es:
             return mc_exploring_starts(env, episodes, progress=progress, **options)
@@ -300,7 +336,9 @@ def prediction_exact(env, policy, result, gamma: float, enabled: bool):
 
 @app.command()
 def control(
-    env_id: EnvArgument,
+    ctx: typer.Context,
+    env_id: Annotated[str | None, typer.Argument(
+        metavar="ENV", help="Environment id (see `mcrl envs`); left out with --resume.")] = None,
     method: Annotated[ControlMethod, typer.Option(
         help="es: exploring starts (S&B 5.3); on-policy: epsilon-soft (5.4); off-policy: weighted importance "
              "sampling (5.7).")] = ControlMethod.es,
@@ -324,22 +362,78 @@ def control(
     plot: PlotDir = None,
     exact: Annotated[bool, typer.Option(
         help="Compare with the exact optimal policy when the env has a model.")] = True,
+    run_dir: Annotated[Path | None, typer.Option(
+        metavar="DIR", help="Record the run in this new folder: config.json, metrics.parquet, result.npz, figures, "
+                            "diagnostics and checkpoints (docs/run-records.md).")] = None,
+    checkpoint_every: Annotated[int | None, typer.Option(
+        min=1, metavar="N", help="With --run-dir: a checkpoint at the first round boundary after every N "
+                                 "episodes (the last two are kept).")] = None,
+    resume: Annotated[Path | None, typer.Option(
+        metavar="DIR", help="Continue the run recorded in DIR from its last checkpoint, with its recorded "
+                            "configuration (--episodes N may extend it).")] = None,
     json_output: JsonFlag = False,
+    seeds: SeedsOption = 1,
+    executor: ExecutorOption = None,
+    ray_address: RayAddress = None,
+    step_size: Annotated[float | None, typer.Option(
+        "--step-size", metavar="ALPHA", help="Adaptive learner: constant step size in (0, 1] (exponential recency "
+        "weights; docs/nonstationary.md).")] = None,
+    window: Annotated[int | None, typer.Option(
+        metavar="N", help="Adaptive learner: average the returns of the last N episodes only.")] = None,
+    normalise_returns: Annotated[ReturnNormalisation | None, typer.Option(
+        help="Adaptive learner: normalise each return by running mean/std or median/IQR. Default none.")] = None,
+    exploration: Annotated[Exploration | None, typer.Option(
+        help="Adaptive learner: epsilon-greedy, UCB or variance-based (Thompson-like). Default epsilon.")] = None,
+    ucb_c: Annotated[float | None, typer.Option(
+        "--ucb-c", metavar="C", help="Adaptive learner: the UCB constant c > 0. Default 2.")] = None,
 ) -> None:
     """Learn a policy by Monte Carlo control and compare it with the exact optimum."""
+    from mcrl import _run_records  # --run-dir, --checkpoint-every, --resume: docs/run-records.md
+
+    _run_records.check_run_options(env_id, run_dir, checkpoint_every, resume, seeds > 1 or executor is not None)
+    if resume is not None:
+        env_id, env_option, method, seed, gamma, episodes = _run_records.resumed_cli_options(ctx, resume, env_id)
+        method = ControlMethod(method)
     env = make_env(env_id, env_option, backend)
     schedule_used = epsilon_schedule(method, schedule, epsilon, schedule_scale, epsilon_floor)
-    result = run_control(env, method, episodes, seed=seed, gamma=gamma, schedule=schedule_used,
-                         max_steps=max_steps, backend=backend, streams=streams,
-                         progress_label=f"{method.value} on {env.id}")
+    from mcrl import _adaptive  # --step-size, --window, ... and drifting envs: docs/nonstationary.md
+
+    adaptive = {"step_size": step_size, "window": window, "normalise_returns": normalise_returns,
+                "exploration": exploration, "ucb_c": ucb_c}
+    if _adaptive.adaptive_requested(env, adaptive):
+        with episode_progress(f"adaptive on-policy on {env.id}", episodes) as progress:
+            result = _adaptive.control_from_cli(
+                env, method.value, episodes, adaptive, schedule=schedule_used, seeds=seeds, executor=executor,
+                epsilon_given=epsilon is not None or epsilon_floor is not None or schedule is not Schedule.constant,
+                streams=streams, backend=backend.value, seed=seed, gamma=gamma, max_steps=max_steps,
+                recorded=run_dir is not None or resume is not None, progress=progress)
+    elif seeds > 1 or executor is not None:  # multi-seed runs and executors: mcrl._multiseed (docs/scaling.md)
+        from mcrl._multiseed import scaled_control
+
+        learner_options = {} if schedule_used is None else {"schedule": schedule_used}
+        result = scaled_control(env, method.value, episodes, seeds=seeds, executor=executor, ray_address=ray_address,
+                                json_output=json_output, exact=exact, plot=plot, save_policy=save_policy, seed=seed,
+                                gamma=gamma, max_steps=max_steps, backend=backend.value, **learner_options,
+                                **streams_argument(streams))
+        if result is None:
+            return
+    else:
+        result = run_control(env, method, episodes, seed=seed, gamma=gamma, schedule=schedule_used,
+                             max_steps=max_steps, backend=backend, streams=streams,
+                             progress_label=f"{method.value} on {env.id}", run_dir=run_dir,
+                             checkpoint_every=checkpoint_every, resume=resume)
     optimal, summary = control_exact(env, result, gamma, exact)
     document = out.control_document(env, result, seed, summary)
+    if run_dir is not None or resume is not None:  # the record's figures; its diagnostics' warnings on stderr
+        document["run_dir"] = _run_records.finish_cli_record(resume or run_dir, env, result, optimal, warn)
     if save_policy is not None:
         from mcrl._policy_files import save_policy as write_policy
 
         document["policy_file"] = write_policy(result.policy, save_policy, env_id=env.id)
     if plot is not None:
         document["figures"] = write_figures("control", env, result, plot, optimal)
+    if isinstance(result, _adaptive.AdaptiveControlResult):
+        _adaptive.extend_control_document(document, env, result, plot)
     if json_output:
         emit_json(document)
         return
@@ -370,6 +464,17 @@ def predict(
     exact: Annotated[bool, typer.Option(
         help="Compare with the policy's exact values when the env has a model.")] = True,
     json_output: JsonFlag = False,
+    seeds: SeedsOption = 1,
+    executor: ExecutorOption = None,
+    ray_address: RayAddress = None,
+    run_dir: Annotated[Path | None, typer.Option(
+        metavar="DIR", help="Record the run in this new folder: config.json, result.npz, figures, diagnostics "
+                            "(docs/run-records.md).")] = None,
+    variance_reduction: Annotated[str, typer.Option(
+        metavar="{none,antithetic,qmc,baseline,td}", help="Estimate the start value and first-visit v with a "
+        "variance-reduction method and report its VRF against plain MC (docs/variance-reduction.md).")] = "none",
+    replications: Annotated[int, typer.Option(
+        min=2, help="With --variance-reduction qmc: independent Sobol scramblings.")] = 32,
 ) -> None:
     """Estimate a policy's values by Monte Carlo prediction and compare them with the exact values."""
     from mcrl._policy_files import policy_from_spec
@@ -377,13 +482,36 @@ def predict(
 
     env = make_env(env_id, env_option, backend)
     pi = policy_from_spec(policy, env)
-    with spinner(f"{method.value} prediction on {env.id}"):
-        result = predict_policy(env, pi, episodes, method=method.value, target=target.value, gamma=gamma,
-                                step_size=step_size, seed=seed, max_steps=max_steps, backend=backend.value,
-                                **streams_argument(streams))
+    if run_dir is not None:  # mcrl._run_records (docs/run-records.md)
+        from mcrl._run_records import check_prediction_record
+
+        check_prediction_record(run_dir, seeds > 1 or executor is not None or variance_reduction != "none")
+    if variance_reduction != "none":  # mcrl._cli_variance (docs/variance-reduction.md)
+        from mcrl._cli_variance import run_variance_reduced_prediction
+
+        return run_variance_reduced_prediction(env, pi, policy, variance_reduction, episodes, seed=seed, gamma=gamma,
+                                               max_steps=max_steps, streams=streams_argument(streams),
+                                               replications=replications, exact=exact, json_output=json_output)
+    options = dict(method=method.value, target=target.value, gamma=gamma, step_size=step_size, max_steps=max_steps,
+                   backend=backend.value, **streams_argument(streams))
+    if seeds > 1 or executor is not None:  # multi-seed runs and executors: mcrl._multiseed (docs/scaling.md)
+        from mcrl._multiseed import scaled_predict
+
+        result = scaled_predict(env, pi, policy, episodes, seeds=seeds, executor=executor, ray_address=ray_address,
+                                json_output=json_output, exact=exact, plot=plot, seed=seed, **options)
+        if result is None:
+            return
+    else:
+        with spinner(f"{method.value} prediction on {env.id}"):
+            result = predict_policy(env, pi, episodes, seed=seed, **options)
     require_visited_defined(pi, result.visits)
     solution, exact_values, errors = prediction_exact(env, pi, result, gamma, exact)
     document = out.prediction_document(env, policy, seed, result, errors)
+    if run_dir is not None:
+        from mcrl._run_records import record_prediction
+
+        document["run_dir"] = record_prediction(run_dir, env, policy, pi, result, solution, seed=seed,
+                                                n_episodes=episodes, options=options, warn=warn)
     if plot is not None:
         document["figures"] = write_figures("prediction", env, result, plot, solution)
     if json_output:
@@ -392,6 +520,27 @@ def predict(
     console = Console()
     print_prediction(console, env, result, exact_values, errors)
     print_figures(console, document.get("figures", []))
+
+
+@app.command()
+def compare(
+    env_id: EnvArgument,
+    policies: Annotated[str, typer.Option(metavar="A,B", help="Two policies, e.g. stick20,stick17.")],
+    episodes: Annotated[int, typer.Option(min=2, help="Episodes per policy.")] = 100_000,
+    crn: Annotated[bool, typer.Option(help="Common random numbers (paired episodes) or independent streams.")] = True,
+    seed: Seed = 0,
+    gamma: Gamma = 1.0,
+    env_option: EnvOptions = None,
+    max_steps: MaxSteps = None,
+    streams: Streams = None,
+    exact: Annotated[bool, typer.Option(help="Show the exact difference when the env has a model.")] = True,
+    json_output: JsonFlag = False,
+) -> None:
+    """Compare two policies' start values: the paired difference on common random numbers, with its VRF."""
+    from mcrl._cli_variance import run_comparison
+
+    run_comparison(make_env(env_id, env_option), policies, episodes, crn=crn, seed=seed, gamma=gamma,
+                   max_steps=max_steps, streams=streams_argument(streams), exact=exact, json_output=json_output)
 
 
 @app.command("exact")
@@ -499,9 +648,10 @@ def evaluate(
         metavar="LIST", help="Comma-separated estimators: on-policy, ois, wis, pdis, wpdis, dr, wdr. Default: "
                              "ois,wis,pdis,wpdis,dr,wdr with a policy, without dr,wdr with --target-column, ois with "
                              "--ci bernstein or hcope.")] = None,
-    ci: Annotated[IntervalMethod, typer.Option(
+    ci: Annotated[IntervalMethod | None, typer.Option(
         "--ci", help="Confidence interval: episode bootstrap (BCa or percentile), Student t, empirical Bernstein, "
-                     "or the one-sided high-confidence lower bound (hcope).")] = IntervalMethod.bootstrap_bca,
+                     "or the one-sided high-confidence lower bound (hcope). Default bootstrap-bca; t with --stream "
+                     "(its only method).")] = None,
     confidence: Annotated[float, typer.Option(help="Level of the intervals, in (0, 1).")] = 0.95,
     gamma: Gamma = 1.0,
     clip: Annotated[float | None, typer.Option(
@@ -525,8 +675,16 @@ def evaluate(
                                      "--report folder, else LOGS.quarantine.parquet beside the logs).")] = None,
     report: Annotated[Path | None, typer.Option(
         metavar="DIR", help="Write PNG plots and an index.html report into this folder.")] = None,
+    stream: Annotated[bool, typer.Option(
+        "--stream", help="Evaluate in one pass over the log's row groups and files, in memory that does not grow "
+                         "with the log: t intervals only, no --compare or --report (docs/ope-scale.md).")] = False,
     seed: Seed = 0,
     json_output: JsonFlag = False,
+    seeds: SeedsOption = 1,
+    executor: Annotated[ExecutorName | None, typer.Option(
+        "--executor", help="Evaluate the files of a Parquet folder as partitions on local (this machine's cores) or "
+                           "ray (pip install 'mcrl[ray]'); with --seeds, where the seeds run.")] = None,
+    ray_address: RayAddress = None,
 ) -> None:
     """Off-policy evaluation: estimate a target policy's value from logged episodes, with intervals and
     diagnostics."""
@@ -538,6 +696,19 @@ def evaluate(
     if (target is None) == (target_column is None):
         raise McrlInputError("give the target policy: either --target P or --target-column COL")
     names = out.column_mapping(column or [])
+    if seeds > 1 or executor is not None:  # multi-seed runs and partitioned evaluation: docs/scaling.md
+        from mcrl.ope._partitioned import scaled_evaluate
+
+        unsupported = {"--compare": compare, "--report": report, "--quarantine": quarantine, "--stream": stream,
+                       "--on-bad-episode skip": on_bad_episode is BadEpisode.skip}
+        return scaled_evaluate(logs, target=target, target_column=target_column, env_id=env_id, env_option=env_option,
+                               names=names, estimators=estimators, ci=ci, confidence=confidence, gamma=gamma,
+                               clip=clip, truncate=truncate, return_range=return_range, resamples=resamples,
+                               seed=seed, seeds=seeds, executor=executor, ray_address=ray_address,
+                               json_output=json_output, unsupported=unsupported)
+    if stream:
+        check_streaming_options(ci, compare, report)
+    ci = ci or (IntervalMethod.t if stream else IntervalMethod.bootstrap_bca)
     chosen = out.chosen_estimators(estimators, target_column is not None, ci.value)
     bounds = out.parsed_return_range(return_range)
     check_evaluation_options(chosen, ci, confidence, clip, truncate, target_column is not None,
@@ -554,6 +725,12 @@ def evaluate(
         if compare is not None:
             policies["compare"] = policy_from_spec(compare, env)
     scored_by = policies["target"] if target is not None else out.target_column_spec(target_column)
+    if stream:
+        document = stream_evaluation(logs, scored_by, chosen, env, started, names=names, quarantine=quarantine_path,
+                                     on_bad_episode=on_bad_episode, confidence=confidence, gamma=gamma, clip=clip,
+                                     truncate=truncate, seed=seed)
+        print_or_emit_evaluation(document, json_output)
+        return
     with spinner(f"reading {logs}"):
         loaded = load_for_evaluation(logs, scored_by, columns=names or None, on_bad_episode=on_bad_episode.value,
                                      quarantine_path=quarantine_path, env=env)
@@ -565,19 +742,73 @@ def evaluate(
     seconds = time.perf_counter() - started
     settings = {"estimators": list(chosen), **options, "return_range": bounds, "seed": seed,
                 "on_bad_episode": on_bad_episode.value, "columns": names,
-                "compare_estimator": compare_estimator if compare is not None else None}
+                "compare_estimator": compare_estimator if compare is not None else None, "stream": False}
     document = out.evaluation_document(logs, env, loaded, estimates, comparison, diagnostics, seconds, timings,
                                        settings, compare)
     if report is not None:
         start = time.perf_counter()
         document["report"] = write_evaluation_report(report, document, loaded.data, clip, truncate)
         document["timings"]["report"] = time.perf_counter() - start
+    print_or_emit_evaluation(document, json_output)
+
+
+def print_or_emit_evaluation(document: dict[str, Any], json_output: bool) -> None:
+    """The JSON document on stdout (warnings on stderr), or the tables."""
     if json_output:
         for item in document["warnings"]:
             say(stderr, f"warning: {item['message']}")
         emit_json(document)
         return
     print_evaluation(Console(), document)
+
+
+STREAMING_REFUSALS = {
+    "ci": "--stream gives Student t intervals only (from sums of fixed size); --ci {ci} needs every episode in "
+          "memory: use --ci t, or drop --stream",
+    "compare": "--compare is not available with --stream: its paired interval needs both targets' terms for every "
+               "episode in memory; drop --stream",
+    "report": "--report is not available with --stream: its weight figure needs every episode's importance weight, "
+              "which streaming does not keep; drop --stream",
+}
+
+
+def check_streaming_options(ci: IntervalMethod | None, compare: str | None, report: Path | None) -> None:
+    """McrlInputError naming the first option ``--stream`` cannot honour (docs/ope-scale.md)."""
+    if ci is not None and ci is not IntervalMethod.t:
+        raise McrlInputError(STREAMING_REFUSALS["ci"].format(ci=ci.value))
+    if compare is not None:
+        raise McrlInputError(STREAMING_REFUSALS["compare"])
+    if report is not None:
+        raise McrlInputError(STREAMING_REFUSALS["report"])
+
+
+def stream_evaluation(logs: Path, scored_by, chosen: tuple[str, ...], env, started: float, *, names, quarantine,
+                      on_bad_episode: BadEpisode, confidence: float, gamma: float, clip: float | None,
+                      truncate: float | None, seed: int) -> dict[str, Any]:
+    """The document of ``mcrl evaluate --stream`` (the keys of the in-memory path) from
+    :func:`mcrl.ope._streaming.evaluate_log`."""
+    import time
+    from types import SimpleNamespace
+
+    from mcrl.ope._streaming import evaluate_log
+
+    with spinner(f"streaming {logs}"):
+        result = evaluate_log(logs, scored_by, chosen, columns=names or None, on_bad_episode=on_bad_episode.value,
+                              quarantine_path=quarantine, env=env, gamma=gamma, clip=clip, truncate=truncate,
+                              confidence=confidence)
+    seconds = time.perf_counter() - started
+    episodes = SimpleNamespace(n_episodes=result.n_episodes, n_steps=result.n_steps)
+    loaded = SimpleNamespace(data=SimpleNamespace(target_name=result.target_name, episodes=episodes),
+                             **{key: getattr(result, key) for key in ("format", "files", "n_rows", "n_episodes_read",
+                                                                      "skipped", "quarantine_path",
+                                                                      "behavior_policy_ids")})
+    settings = {"estimators": list(chosen), "ci": "t", "confidence": confidence, "gamma": gamma, "clip": clip,
+                "truncate": truncate, "n_resamples": None, "return_range": None, "seed": seed,
+                "on_bad_episode": on_bad_episode.value, "columns": names, "compare_estimator": None, "stream": True}
+    document = out.evaluation_document(logs, env, loaded, result.estimates, None, result.diagnostics, seconds,
+                                       {"stream": result.seconds}, settings, None)
+    document["passes"] = result.passes
+    return document
 
 
 def check_evaluation_options(chosen: tuple[str, ...], ci: IntervalMethod, confidence: float, clip: float | None,
@@ -743,6 +974,24 @@ def demo(
 
 
 @app.command()
+def reproduce(
+    name: Annotated[str, typer.Argument(metavar="NAME", help="fig5.1, fig5.2, fig5.3, fig5.4, racetrack or all.")],
+    out_dir: Annotated[Path, typer.Option("--out", metavar="DIR", help="Folder for the PNG and JSON files.")]
+    = Path("mcrl-reproductions"),
+    runs: Annotated[int | None, typer.Option(min=1, help="Independent runs of fig5.3 (default 100) and fig5.4 "
+                                                         "(default 10).")] = None,
+    episodes: Annotated[int | None, typer.Option(min=1, help="Episode budget (per run; racetrack: per track).")]
+    = None,
+    seed: Seed = 0,
+    json_output: JsonFlag = False,
+) -> None:
+    """Reproduce a figure of Sutton & Barto chapter 5 and compare it with the published result."""
+    from mcrl._cli_reproduce import run_reproduce
+
+    run_reproduce(name, out_dir, runs, episodes, seed, json_output)
+
+
+@app.command()
 def envs(json_output: JsonFlag = False) -> None:
     """List the environments mcrl knows (any finite Gymnasium env works too)."""
     from mcrl.envs._registry import list_environments
@@ -752,6 +1001,9 @@ def envs(json_output: JsonFlag = False) -> None:
         emit_json({"environments": [{"id": env_id, "summary": summary} for env_id, summary in entries]})
         return
     Console().print(out.environment_table(entries))
+
+
+app.command("diagnose")(diagnose_command)  # mcrl diagnose RUN_DIR: convergence diagnostics (mcrl._cli_diagnose)
 
 
 # --------------------------------------------------------------------------------------------------- entry

@@ -17,7 +17,9 @@ where ``p * 22 + d * 2 + u`` is the observation's flat index in ``Tuple(Discrete
 Discrete(2))``. For speed the simulator draws exactly the distributions Gymnasium's card-by-card play gives,
 with fewer uniforms: the deal takes one uniform (its first three base-13 digits are the three cards), a hit
 one uniform (one card), a stick one uniform (the dealer's final hand, face-down card included, by inverse CDF
-over its exact distribution).
+over its exact distribution). The rules take their uniforms through ``draw_uniform(gen)`` (cards, deal) and
+``draw_uniform_from(gen, DEALER_STREAM)`` (the dealer): a ``numpy.random.Generator`` or a given vector of uniforms
+(:class:`~mcrl.envs._kernel_api.UniformSource`, for variance reduction).
 """
 
 from __future__ import annotations
@@ -34,7 +36,15 @@ from mcrl._errors import McrlInputError
 from mcrl._policies import TabularPolicy, deterministic_policy
 from mcrl._spaces import StateSpace
 from mcrl.envs._base import Environment
-from mcrl.envs._kernel_api import env_exploring_start, env_observe, env_reset, env_step, is_params_of
+from mcrl.envs._kernel_api import (
+    draw_uniform,
+    draw_uniform_from,
+    env_exploring_start,
+    env_observe,
+    env_reset,
+    env_step,
+    is_params_of,
+)
 from mcrl.envs._tabular import TabularMDP
 
 BlackjackParams = namedtuple("BlackjackParams", ["natural", "sab"])
@@ -67,7 +77,7 @@ BLACKJACK_STATE_SPACE = StateSpace.tuple_of([N_PLAYER_SUMS, N_DEALER_CARDS, 2],
 @nb.njit(cache=True)
 def draw_card(gen):
     """A card from the infinite deck with one uniform draw: ``min(floor(13 u) + 1, 10)``, so P(10) = 4/13."""
-    return min(int(gen.random() * 13.0) + 1, 10)
+    return min(int(draw_uniform(gen) * 13.0) + 1, 10)
 
 
 @nb.njit(cache=True)
@@ -157,6 +167,8 @@ DEALER_SCORES = (0, 17, 18, 19, 20, 21, 21)
 """The dealer's final outcomes in sampling order: bust (score 0), 17..21 without a natural, then the natural."""
 DEALER_NATURAL = 6
 """The index of the natural in ``DEALER_SCORES``."""
+DEALER_STREAM = 1
+"""The stream of a :class:`~mcrl.envs._kernel_api.UniformSource` the dealer's hand is drawn from (cards: stream 0)."""
 
 
 @cache
@@ -238,16 +250,18 @@ def deal(gen):
     Gymnasium also deals the dealer's face-down card here; with an infinite deck it is independent of everything
     the player sees, so it is drawn with the rest of the dealer's hand when the player sticks.
     """
-    return np.int64(DEAL_STATES[min(int(gen.random() * 2197.0), 2196)])
+    return np.int64(DEAL_STATES[min(int(draw_uniform(gen) * 2197.0), 2196)])
 
 
 @nb.njit(cache=True)
 def draw_dealer_outcome(dealer_card, gen):
     """An index into ``DEALER_SCORES``, drawn from the exact distribution of the dealer's final hand (one draw).
 
-    Inverse CDF without branches: the number of cumulative probabilities the uniform reaches.
+    Inverse CDF without branches: the number of cumulative probabilities the uniform reaches. The uniform comes
+    from ``DEALER_STREAM`` (the same ``gen.random()`` for a Generator; its own slice of a given vector, see
+    :class:`~mcrl.envs._kernel_api.UniformSource`).
     """
-    u = gen.random()
+    u = draw_uniform_from(gen, DEALER_STREAM)
     k = 0
     for j in range(DEALER_NATURAL):
         k += u >= DEALER_CDF[dealer_card, j]
@@ -257,7 +271,7 @@ def draw_dealer_outcome(dealer_card, gen):
 @nb.njit(cache=True)
 def exploring_start(gen):
     """A state uniform over the 200 exploring starts, never a natural (one draw)."""
-    k = min(int(gen.random() * N_EXPLORING_STARTS), N_EXPLORING_STARTS - 1)
+    k = min(int(draw_uniform(gen) * N_EXPLORING_STARTS), N_EXPLORING_STARTS - 1)
     return observation_index(ES_PLAYER_SUMS[0] + k // 20, 1 + (k // 2) % 10, k % 2)
 
 

@@ -5,7 +5,7 @@ Ids are resolved in this order:
 1. ``Blackjack-v1``: mcrl's compiled Blackjack (:func:`~mcrl.envs.make_blackjack`), which can still run on the
    real Gymnasium env with ``backend="gymnasium"``;
 2. mcrl's built-ins (``mcrl/RandomWalk-v0`` and its aliases, ``mcrl/InfiniteVariance-v0``,
-   ``mcrl/Racetrack-v0``); the ``mcrl/`` prefix may be left out;
+   ``mcrl/Racetrack-v0``, ``mcrl/DriftingBandit-v0``); the ``mcrl/`` prefix may be left out;
 3. anything else goes to Gymnasium through :func:`~mcrl.envs.make_gymnasium_env`.
 """
 
@@ -56,6 +56,10 @@ BUILTINS: dict[str, BuiltinEnv] = {
     "mcrl/Racetrack-v0": BuiltinEnv(
         "mcrl.envs._racetrack:make_racetrack", {},
         "racetrack of Exercise 5.12",
+    ),
+    "mcrl/DriftingBandit-v0": BuiltinEnv(
+        "mcrl.envs._drifting:make_drifting_bandit", {},
+        "Bernoulli bandit whose best arm changes at episode switch_at (default 1000); non-stationary",
     ),
 }
 

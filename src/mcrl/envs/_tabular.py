@@ -21,7 +21,14 @@ import numpy as np
 from numba.extending import overload
 
 from mcrl._errors import McrlInputError
-from mcrl.envs._kernel_api import env_exploring_start, env_observe, env_reset, env_step, is_params_of
+from mcrl.envs._kernel_api import (
+    draw_uniform,
+    env_exploring_start,
+    env_observe,
+    env_reset,
+    env_step,
+    is_params_of,
+)
 
 TabularParams = namedtuple(
     "TabularParams",
@@ -170,7 +177,7 @@ def sample_index(cumprob, lo, hi, u):
 def _tabular_reset(params, gen):
     if is_params_of(params, TabularParams):
         def impl(params, gen):
-            k = sample_index(params.initial_cumprob, 0, len(params.initial_cumprob), gen.random())
+            k = sample_index(params.initial_cumprob, 0, len(params.initial_cumprob), draw_uniform(gen))
             return params.initial_states[k]
         return impl
 
@@ -180,7 +187,7 @@ def _tabular_exploring_start(params, gen):
     if is_params_of(params, TabularParams):
         def impl(params, gen):
             n = len(params.es_states)
-            return params.es_states[min(int(gen.random() * n), n - 1)]
+            return params.es_states[min(int(draw_uniform(gen) * n), n - 1)]
         return impl
 
 
@@ -189,7 +196,7 @@ def _tabular_step(params, state, action, gen):
     if is_params_of(params, TabularParams):
         def impl(params, state, action, gen):
             pair = state * params.n_actions + action
-            k = sample_index(params.cumprob, params.offsets[pair], params.offsets[pair + 1], gen.random())
+            k = sample_index(params.cumprob, params.offsets[pair], params.offsets[pair + 1], draw_uniform(gen))
             return params.next_state[k], params.reward[k], params.terminated[k]
         return impl
 

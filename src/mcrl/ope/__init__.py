@@ -9,7 +9,9 @@ name that needs them is used)::
     estimates = evaluate_estimators(loaded.data, ("wis", "wdr"), ci="bootstrap-bca")
     diagnostics = diagnose(loaded.data)
 
-See docs/ope-cli.md for the command line (``mcrl evaluate``).
+    result = evaluate_log("big.parquet", target_policy, ("wis", "wdr"))  # any size, t intervals, flat memory
+
+See docs/ope-cli.md for the command line (``mcrl evaluate``) and docs/ope-scale.md for streaming.
 """
 
 from __future__ import annotations
@@ -42,6 +44,12 @@ _EXPORTS = {
     "DiagnosticThresholds": "mcrl.ope._diagnostics",
     "write_report": "mcrl.ope._report",
     "episode_log_weights": "mcrl.ope._report",
+    # logs larger than memory
+    "evaluate_log": "mcrl.ope._streaming",
+    "evaluate_stream": "mcrl.ope._streaming",
+    "stream_statistics": "mcrl.ope._streaming",
+    "LogEvaluation": "mcrl.ope._streaming",
+    "StreamStatistics": "mcrl.ope._streaming",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -72,3 +80,10 @@ if TYPE_CHECKING:  # pragma: no cover
     from mcrl.ope._intervals import CI_METHODS, Comparison, Estimate, compare_targets, evaluate_estimators  # noqa: F401
     from mcrl.ope._loading import LoadedLogs, Skipped, iter_evaluation_chunks, load_for_evaluation  # noqa: F401
     from mcrl.ope._report import episode_log_weights, write_report  # noqa: F401
+    from mcrl.ope._streaming import (  # noqa: F401
+        LogEvaluation,
+        StreamStatistics,
+        evaluate_log,
+        evaluate_stream,
+        stream_statistics,
+    )

@@ -53,6 +53,17 @@ class OffPolicyBatch:
         object.__setattr__(self, "log_ratio", target_logp - behavior)
 
     @classmethod
+    def trusted(cls, episodes: EpisodeBatch, target_logp: np.ndarray, target_probs: np.ndarray | None,
+                target_name: str) -> OffPolicyBatch:
+        """A batch of already checked arrays (contiguous float64 ``target_logp`` in ``[-inf, 0]``, finite
+        ``behavior_logp``: the log reader's compiled scan checked them): only ``log_ratio`` is computed."""
+        batch = object.__new__(cls)
+        for name, value in (("episodes", episodes), ("target_logp", target_logp), ("target_probs", target_probs),
+                            ("target_name", target_name), ("log_ratio", target_logp - episodes.behavior_logp)):
+            object.__setattr__(batch, name, value)
+        return batch
+
+    @classmethod
     def from_policy(cls, episodes: EpisodeBatch, target: TabularPolicy) -> OffPolicyBatch:
         """Score the logs with a target policy table (refusing states the policy does not define)."""
         if target.state_space != episodes.state_space or target.n_actions != episodes.n_actions:

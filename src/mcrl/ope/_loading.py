@@ -357,12 +357,15 @@ class EvaluationChunks:
         columns = block.columns
         lengths = np.diff(block.run_offsets)
         rows = slice(None) if keep.all() else np.repeat(keep, lengths)
-        episodes = EpisodeBatch(
-            np.concatenate([[0], np.cumsum(lengths[keep])]), columns["state"][rows], columns["action"][rows],
-            columns["reward"][rows], columns["terminated"][rows], columns["truncated"][rows],
-            columns["behavior_logp"][rows], self.state_space, self.n_actions, block.run_ids[keep],
-        )
-        batch = OffPolicyBatch(episodes, columns["target_logp"][rows], self._target.probs, self.target_name)
+        parts = (np.concatenate([[0], np.cumsum(lengths[keep])]), columns["state"][rows], columns["action"][rows],
+                 columns["reward"][rows], columns["terminated"][rows], columns["truncated"][rows],
+                 columns["behavior_logp"][rows], self.state_space, self.n_actions, block.run_ids[keep])
+        if isinstance(block, CleanBlock) and self._target.log_probs_in_range:  # every value passed the scan
+            batch = OffPolicyBatch.trusted(EpisodeBatch.trusted(*parts), columns["target_logp"], self._target.probs,
+                                           self.target_name)
+        else:
+            batch = OffPolicyBatch(EpisodeBatch(*parts), columns["target_logp"][rows], self._target.probs,
+                                   self.target_name)
         if not self.has_policy_ids:
             return batch, None
         codes = columns["behavior_policy"][block.run_offsets[:-1][keep]]
@@ -423,6 +426,11 @@ class PolicyTarget:
         """float64 ``[n_states, n_actions]``: ``log pi(a | s)`` (the values of ``TabularPolicy.log_prob``)."""
         with np.errstate(divide="ignore"):
             return np.log(self.policy.probs)
+
+    @functools.cached_property
+    def log_probs_in_range(self) -> bool:
+        """Whether every ``log pi(a | s)`` is in ``[-inf, 0]`` (what OffPolicyBatch checks row by row)."""
+        return not (np.isnan(self.log_probs) | (self.log_probs > 1e-12)).any()
 
 
 @dataclass(frozen=True, eq=False)

@@ -55,6 +55,7 @@ in memory. See docs/ope-scale.md.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import queue
 import tempfile
@@ -508,6 +509,44 @@ def merged_q_sums(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> tuple
     return a[0] * scale_a + b[0] * scale_b, a[1] * scale_a + b[1] * scale_b, shift
 
 
+def merged_moments(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Moments rows (``[k, 4]``, columns ``TERM_*``) of the terms of both: Chan, Golub and LeVeque's (1979) pairwise
+    update ``n = n_a + n_b``, ``mean = mean_a + d n_b / n``, ``M2 = M2_a + M2_b + d^2 n_a n_b / n`` (``d = mean_b -
+    mean_a``), on values rescaled to the larger shift."""
+    out = np.empty_like(a)
+    for k in range(len(a)):
+        ra, rb = a[k], b[k]
+        if rb[TERM_COUNT] == 0 or ra[TERM_COUNT] == 0:
+            out[k] = ra if rb[TERM_COUNT] == 0 else rb
+            continue
+        shift = max(ra[TERM_SHIFT], rb[TERM_SHIFT])
+        sa, sb = math.exp(ra[TERM_SHIFT] - shift), math.exp(rb[TERM_SHIFT] - shift)
+        na, nb = ra[TERM_COUNT], rb[TERM_COUNT]
+        n = na + nb
+        d = rb[TERM_MEAN] * sb - ra[TERM_MEAN] * sa
+        out[k] = (n, shift, ra[TERM_MEAN] * sa + d * nb / n,
+                  ra[TERM_M2] * sa * sa + rb[TERM_M2] * sb * sb + d * d * na * nb / n)
+    return out
+
+
+def merged_weighted(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The wis sums (columns ``W_*``) of both: West's weighted form of the pairwise update, weights ``w^2``."""
+    shift = max(a[W_SHIFT], b[W_SHIFT])
+    sa, sb = math.exp(a[W_SHIFT] - shift), math.exp(b[W_SHIFT] - shift)
+    ua, ub = a[W2_SUM] * sa * sa, b[W2_SUM] * sb * sb
+    u = ua + ub
+    d = b[W2_MEAN] - a[W2_MEAN]
+    mean = a[W2_MEAN] + d * ub / u if u > 0.0 else 0.0
+    m2 = a[W2_M2] * sa * sa + b[W2_M2] * sb * sb + (d * d * ua * ub / u if u > 0.0 else 0.0)
+    return np.array([shift, a[W_SUM] * sa + b[W_SUM] * sb, u, mean, m2])
+
+
+def merged_log_sum(a_shift: float, a_sum: float, b_shift: float, b_sum: float) -> tuple[float, float]:
+    """``(shift, scaled sum)`` of ``exp(a_shift) a_sum + exp(b_shift) b_sum``."""
+    shift = max(a_shift, b_shift)
+    return shift, a_sum * math.exp(a_shift - shift) + b_sum * math.exp(b_shift - shift)
+
+
 @dataclass(eq=False)
 class Sums:
     """The statistics one :func:`stream_kernel` pass accumulates (arrays as documented there)."""
@@ -536,6 +575,33 @@ class Sums:
         stream_kernel(columns.log_ratio, columns.reward, delta, v_start, terminated, truncated, columns.offsets,
                       counts, gamma, log_clip, log_cap, with_dr, self.table, self.totals, self.square_t,
                       self.length_counts, self.episode_counts, self.moments, self.weighted, self.clipping)
+
+    def merged(self, other: Sums) -> Sums:
+        """The sums of this stream followed by ``other``'s: what one :func:`stream_kernel` pass over both gives (up
+        to the order of additions). Per-step rows are added at the larger shift ``S = S_a exp(M_a - M) + S_b
+        exp(M_b - M)``, counts added, extremes taken, moments merged pairwise (:func:`merged_moments`)."""
+        rows = max(len(self.table), len(other.table))
+        fill = (NO_WEIGHT,) + (0.0,) * (N_COLUMNS - 1)
+        ta, tb = grown(self.table, rows, fill), grown(other.table, rows, fill)
+        qa, qb = grown(self.square_t, rows, 0.0), grown(other.square_t, rows, 0.0)
+        shift = np.maximum(ta[:, SHIFT], tb[:, SHIFT])
+        sa, sb = np.exp(ta[:, SHIFT] - shift)[:, None], np.exp(tb[:, SHIFT] - shift)[:, None]
+        table = np.empty_like(ta)
+        table[:, SHIFT] = shift
+        table[:, WEIGHT:END_RETURN] = ta[:, WEIGHT:END_RETURN] * sa + tb[:, WEIGHT:END_RETURN] * sb
+        table[:, END_RETURN:] = ta[:, END_RETURN:] + tb[:, END_RETURN:]
+        n_lengths = max(len(self.length_counts), len(other.length_counts))
+        counts = np.concatenate([self.episode_counts[:MAX_LOG_W] + other.episode_counts[:MAX_LOG_W],
+                                 np.maximum(self.episode_counts[MAX_LOG_W:], other.episode_counts[MAX_LOG_W:])])
+        a, b = self.clipping, other.clipping
+        clipping = np.array([a[CLIPPED_STEPS] + b[CLIPPED_STEPS], a[AFFECTED] + b[AFFECTED],
+                             *merged_log_sum(a[REMOVED_SHIFT], a[REMOVED_SUM], b[REMOVED_SHIFT], b[REMOVED_SUM]),
+                             *merged_log_sum(a[RAW_SHIFT], a[RAW_SUM], b[RAW_SHIFT], b[RAW_SUM]),
+                             max(a[MAX_ABS_RETURN], b[MAX_ABS_RETURN])])
+        return Sums(table, self.totals + other.totals, qa * sa[:, 0] ** 2 + qb * sb[:, 0] ** 2,
+                    grown(self.length_counts, n_lengths, 0) + grown(other.length_counts, n_lengths, 0), counts,
+                    merged_moments(self.moments, other.moments), merged_weighted(self.weighted, other.weighted),
+                    clipping)
 
     def values(self) -> np.ndarray:
         """float64 ``[7]``: :func:`values_kernel` of the table."""
@@ -574,6 +640,15 @@ class PairSums:
         self.n_small += int(n_small)
         self.n_small_target_positive += int(n_small_positive)
         self.min_logp_target_positive = min(self.min_logp_target_positive, float(min_logp_positive))
+
+    def merged(self, other: PairSums) -> PairSums:
+        """The pair sums of both streams (visits added, extremes taken)."""
+        if self.log_small != other.log_small:
+            raise McrlInputError("statistics counted small behaviour probabilities with different thresholds")
+        return PairSums(self.log_small, self.count + other.count, np.minimum(self.logp_min, other.logp_min),
+                        np.maximum(self.logp_max, other.logp_max), self.n_small + other.n_small,
+                        self.n_small_target_positive + other.n_small_target_positive,
+                        min(self.min_logp_target_positive, other.min_logp_target_positive))
 
 
 @dataclass(eq=False)
@@ -694,6 +769,73 @@ class StreamStatistics:
             out.append(clipping.bias)
         out.append(CI_ASSUMPTIONS["t"])
         return out
+
+    def merged(self, other: StreamStatistics) -> StreamStatistics:
+        """The statistics of this stream followed by ``other`` (e.g. two partitions of a log evaluated apart):
+        equal, up to the order of additions, to :func:`stream_statistics` over the chunks of both in that order.
+
+        Both must have the same estimators, gamma, clip, truncate, spaces, target and Q model (given, or none: a Q
+        fitted on one part is not the Q of the whole, so statistics with a fitted Q are refused). Point estimates,
+        the intervals of on-policy, ois, wis, pdis and dr, and the diagnostics are then complete; the wpdis / wdr
+        influence moments need the merged normalisers, so they are dropped: compute them with
+        :meth:`influence_moments` on each part and add them with :meth:`with_influence_moments`.
+        ``a + b`` is ``a.merged(b)``.
+        """
+        if not isinstance(other, StreamStatistics):
+            return NotImplemented
+        for attribute in ("estimators", "gamma", "clip", "truncate", "state_space", "n_actions"):
+            if getattr(self, attribute) != getattr(other, attribute):
+                raise McrlInputError(f"cannot merge stream statistics with different {attribute}: "
+                                     f"{getattr(self, attribute)!r} and {getattr(other, attribute)!r}")
+        if self.fitted_q or other.fitted_q:
+            raise McrlInputError("cannot merge stream statistics with a Q fitted on each part: fit Q first (or give "
+                                 "it) and pass it as q_model to every part")
+        for attribute in ("target_probs", "q_model"):
+            a, b = getattr(self, attribute), getattr(other, attribute)
+            if (a is None) != (b is None) or (a is not None and not np.array_equal(a, b)):
+                raise McrlInputError(f"cannot merge stream statistics with different {attribute}")
+        main = self.main.merged(other.main)
+        main.moments[[TERM_ROWS["wpdis"], TERM_ROWS["wdr"]]] = new_moments()[:2]
+        return StreamStatistics(
+            self.estimators, self.gamma, self.clip, self.truncate, self.log_clip, self.log_cap,
+            self.pairs.merged(other.pairs), self.q_model, self.q_source, self.state_space, self.n_actions,
+            self.target_probs, self.n_episodes + other.n_episodes, self.n_steps + other.n_steps,
+            self.n_dr_episodes + other.n_dr_episodes, max(self.passes, other.passes),
+            self.spill_nbytes + other.spill_nbytes, main, None, set(),
+            list(dict.fromkeys([*self.notes, *other.notes, "merged from statistics of parts of the stream"])))
+
+    __add__ = merged
+
+    def influence_moments(self, chunks: Iterable) -> np.ndarray:
+        """Moments rows (``[6, 4]``; rows ``wpdis`` and ``wdr`` filled) of the wpdis / wdr influence values of the
+        episodes of ``chunks`` (OffPolicyBatch or ChunkColumns; a part of the stream) with these (finished,
+        merged) statistics' per-step normalisers: one more pass over that part."""
+        with_dr = "wdr" in self.estimators
+        normalisers = finished_normalisers(self.main, self.n_episodes)
+        v = (self.target_probs * self.q_model).sum(axis=1) if with_dr else None
+        moments = new_moments()
+        for chunk in chunks:
+            columns = chunk if isinstance(chunk, ChunkColumns) else ChunkColumns.of(chunk)
+            if columns.n_episodes == 0:
+                continue
+            delta, v_start = columns.corrections(self.q_model if with_dr else None, v, self.gamma)
+            influence_moments_kernel(columns.log_ratio, columns.reward, delta, v_start, columns.offsets,
+                                     np.ones(columns.n_episodes, bool), self.gamma, self.log_clip, self.log_cap,
+                                     with_dr, *normalisers, moments)
+        return moments
+
+    def with_influence_moments(self, *parts: np.ndarray) -> StreamStatistics:
+        """These statistics with the influence moments of :meth:`influence_moments` of every part added; wpdis
+        (and wdr) get their interval once the parts cover every episode."""
+        rows = [TERM_ROWS["wpdis"], TERM_ROWS["wdr"]]
+        moments = self.main.moments[rows]
+        for part in parts:
+            moments = merged_moments(moments, part[rows])
+        main = dataclasses.replace(self.main, moments=self.main.moments.copy())
+        main.moments[rows] = moments
+        done = {name for name, row in (("wpdis", moments[0]), ("wdr", moments[1]))
+                if name in self.estimators and row[TERM_COUNT] == self.n_episodes}
+        return dataclasses.replace(self, main=main, influence_done=self.influence_done | done)
 
     def diagnostics(self, thresholds: DiagnosticThresholds = DEFAULT_THRESHOLDS) -> Diagnostics:
         """:func:`~mcrl.ope._diagnostics.diagnose` of the whole stream; ``weight_quantiles`` are NaN (they need

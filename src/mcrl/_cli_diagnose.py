@@ -1,0 +1,250 @@
+"""``mcrl diagnose RUN_DIR``: recompute a run's convergence diagnostics from its records, print and draw them.
+
+A run directory (written by ``--run-dir``) holds ``config.json`` (the run's configuration), ``metrics.parquet``
+(one row per round: ``episodes`` cumulative, ``seconds``, ``mean_return``, ``return_variance``, ``mean_length``,
+``n_truncated``, ``epsilon``), ``result.npz`` (``q``, ``visits``, optionally a ``valid_pairs`` bool mask and a
+``length_histogram``), ``diagnostics.json`` and ``figures/``. The report is recomputed from ``metrics.parquet`` and
+``result.npz``, so it works on a run killed mid-way. ``config.json`` is optional here (it gives the step limit and
+the title). A missing or unreadable file is one ``error:`` line naming it (exit status 2). See docs/convergence.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+
+from mcrl._convergence import ConvergenceReport, convergence_report, episode_length_summary, length_summary_from_rounds
+from mcrl._errors import McrlInputError
+
+CONFIG, METRICS, RESULT = "config.json", "metrics.parquet", "result.npz"
+REQUIRED_COLUMNS = ("episodes", "mean_return")
+OPTIONAL_COLUMNS = ("return_variance", "mean_length", "n_truncated")
+STEP_LIMIT_KEYS = ("max_steps", "step_limit")
+
+
+@dataclass(frozen=True, eq=False)
+class RunRecords:
+    """What ``mcrl diagnose`` reads from a run directory (columns absent from the metrics are None)."""
+
+    config: dict[str, Any]
+    columns: dict[str, np.ndarray | None]
+    visits: np.ndarray
+    valid_pairs: np.ndarray | None
+    length_histogram: np.ndarray | None
+
+
+def read_config(path: Path) -> dict[str, Any]:
+    """The run's configuration, ``{}`` if the file is absent."""
+    if not path.exists():
+        return {}
+    try:
+        config = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise McrlInputError(f"{path}: cannot read the run configuration ({error})") from None
+    if not isinstance(config, dict):
+        raise McrlInputError(f"{path}: the run configuration must be a JSON object")
+    return config
+
+
+def read_metrics(path: Path) -> dict[str, np.ndarray | None]:
+    """The per-round columns of ``metrics.parquet`` as float64 arrays, in round order."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if not path.is_file():
+        raise McrlInputError(f"{path}: missing (the run's per-round metrics)")
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowException) as error:
+        raise McrlInputError(f"{path}: cannot read the metrics ({error})") from None
+    columns: dict[str, np.ndarray | None] = {}
+    for name in REQUIRED_COLUMNS + OPTIONAL_COLUMNS:
+        if name not in table.column_names:
+            if name in REQUIRED_COLUMNS:
+                raise McrlInputError(f"{path}: no column {name!r}")
+            columns[name] = None
+            continue
+        try:
+            values = table.column(name).to_numpy().astype(np.float64)
+        except (pa.ArrowException, TypeError, ValueError):
+            raise McrlInputError(f"{path}: column {name!r} is not numeric") from None
+        # return_variance is NaN for a round of one episode; convergence_report checks it against the round sizes.
+        if name != "return_variance" and not np.isfinite(values).all():
+            raise McrlInputError(f"{path}: column {name!r} has a missing or non-finite value in row "
+                                 f"{int(np.flatnonzero(~np.isfinite(values))[0])}")
+        columns[name] = values
+    if (np.diff(columns["episodes"], prepend=0.0) <= 0).any():
+        raise McrlInputError(f"{path}: column 'episodes' must be increasing cumulative counts")
+    return columns
+
+
+def read_result(path: Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """``(visits, valid_pairs or None, length_histogram or None)`` from ``result.npz`` (no pickles)."""
+    if not path.is_file():
+        raise McrlInputError(f"{path}: missing (the run's tables)")
+    try:
+        with np.load(path, allow_pickle=False) as arrays:
+            contents = {name: arrays[name] for name in arrays.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
+        raise McrlInputError(f"{path}: cannot read the run's tables ({error})") from None
+    visits = contents.get("visits")
+    if visits is None:
+        raise McrlInputError(f"{path}: no array 'visits'")
+    if visits.ndim not in (1, 2) or not np.issubdtype(visits.dtype, np.integer) or (visits < 0).any():
+        raise McrlInputError(f"{path}: 'visits' must be counts >= 0 of shape [n_states, n_actions], got "
+                             f"{visits.dtype} {visits.shape}")
+    valid = contents.get("valid_pairs")
+    if valid is not None and (valid.dtype != np.bool_ or valid.shape != visits.shape):
+        raise McrlInputError(f"{path}: 'valid_pairs' must be a bool mask of shape {visits.shape}, got "
+                             f"{valid.dtype} {valid.shape}")
+    histogram = contents.get("length_histogram")
+    if histogram is not None and (histogram.ndim != 1 or not np.issubdtype(histogram.dtype, np.integer)
+                                  or (histogram < 0).any()):
+        raise McrlInputError(f"{path}: 'length_histogram' must be 1-D counts >= 0")
+    return visits, valid, histogram
+
+
+def read_run(run_dir: Path) -> RunRecords:
+    if not run_dir.is_dir():
+        raise McrlInputError(f"{run_dir}: not a run directory")
+    config = read_config(run_dir / CONFIG)
+    columns = read_metrics(run_dir / METRICS)
+    visits, valid, histogram = read_result(run_dir / RESULT)
+    return RunRecords(config, columns, visits, valid, histogram)
+
+
+def recorded_step_limit(config: dict[str, Any]) -> int | None:
+    """The step limit the configuration records (top level, or one level down, e.g. under hyperparameters)."""
+    places = [config] + [value for value in config.values() if isinstance(value, dict)]
+    for place in places:
+        for key in STEP_LIMIT_KEYS:
+            value = place.get(key)
+            if isinstance(value, int) and not isinstance(value, bool) and value > 0:
+                return value
+    return None
+
+
+def run_report(records: RunRecords) -> ConvergenceReport:
+    """The :class:`ConvergenceReport` of a run's records."""
+    c = records.columns
+    step_limit = recorded_step_limit(records.config)
+    lengths = None
+    sizes = np.diff(c["episodes"], prepend=0.0)
+    n_truncated = c["n_truncated"] if c["n_truncated"] is not None else None
+    if records.length_histogram is not None and records.length_histogram.sum() > 0:
+        total = None if n_truncated is None else int(round(float(n_truncated.sum())))
+        lengths = episode_length_summary(histogram=records.length_histogram, step_limit=step_limit,
+                                         n_truncated=total)
+    elif len(sizes) and c["mean_length"] is not None:
+        lengths = length_summary_from_rounds(c["mean_length"], sizes,
+                                             n_truncated if n_truncated is not None else np.zeros_like(sizes))
+    return convergence_report(c["mean_return"], curve_episodes=c["episodes"], return_variance=c["return_variance"],
+                              visits=records.visits, valid_pairs=records.valid_pairs, lengths=lengths,
+                              step_limit=step_limit)
+
+
+def run_title(run_dir: Path, config: dict[str, Any]) -> str:
+    """``"ENV_ID METHOD, SEED s"`` from the configuration, else the folder's name."""
+    parts = [config[key] for key in ("env_id", "method") if isinstance(config.get(key), str)]
+    if parts and isinstance(config.get("seed"), int):
+        parts[-1] += f", seed {config['seed']}"
+    return " ".join(parts) or run_dir.name
+
+
+def diagnose_run(run_dir: Path, out_dir: Path | None = None) -> dict[str, Any]:
+    """Read ``run_dir``, recompute its report and write its figures; the ``--json`` document."""
+    from mcrl._convergence_plots import write_diagnostic_figures
+
+    records = read_run(run_dir)
+    try:
+        report = run_report(records)
+    except McrlInputError as error:  # the tables were checked on reading: what is left is in the metrics
+        raise McrlInputError(f"{run_dir / METRICS}: {error}") from None
+    c = records.columns
+    figures = write_diagnostic_figures(out_dir if out_dir is not None else run_dir / "figures", report,
+                                       curve_episodes=c["episodes"], curve_return=c["mean_return"],
+                                       return_variance=c["return_variance"], visits=records.visits,
+                                       valid_pairs=records.valid_pairs, length_histogram=records.length_histogram,
+                                       title=run_title(run_dir, records.config))
+    return {"run_dir": str(run_dir), "diagnostics": report.to_dict(), "figures": [str(p) for p in figures]}
+
+
+def number(x: float | None, digits: int = 4) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}g}"
+
+
+def summary_table(d: dict[str, Any]):
+    """The report's numbers as a rich table."""
+    from rich.table import Table
+
+    table = Table(title="convergence diagnostics", show_header=False)
+    table.add_column("quantity")
+    table.add_column("value", justify="right")
+    low, high = d["confidence_interval"]
+    table.add_row("episodes / rounds", f"{d['n_episodes']:,} / {d['n_rounds']}")
+    table.add_row("mean return (95% CI, batch means)",
+                  f"{number(d['mean_return'])} [{number(low)}, {number(high)}]")
+    table.add_row("Monte Carlo standard error", number(d["mean_return_se"], 3))
+    table.add_row("effective sample size (episodes)", number(d["ess"], 4))
+    table.add_row("Geweke z (first 10% vs last 50%)", number(d["geweke_z"], 3))
+    if d["coverage"] is not None:
+        cov = d["coverage"]
+        table.add_row("valid pairs never / rarely tried",
+                      f"{cov['n_never']} / {cov['n_rare']} of {cov['n_valid']} (< {cov['rare_visits']} visits)")
+    if d["lengths"] is not None:
+        lengths = d["lengths"]
+        quantiles = ", ".join(f"{k} {v}" for k, v in lengths["quantiles"].items())
+        table.add_row("episode length mean" + (" (quantiles, max)" if quantiles else ""),
+                      number(lengths["mean"]) + (f" ({quantiles}, max {lengths['max']})" if quantiles else ""))
+        share = 100 * lengths["share_at_limit"]
+        table.add_row("episodes at the step limit", f"{lengths['n_at_limit']:,} ({share:.2f}%)")
+    return table
+
+
+def warnings_table(lines: list[str]):
+    from rich.table import Table
+
+    table = Table(title="warnings")
+    table.add_column("diagnostic", style="bold yellow")
+    table.add_column("what crossed its threshold")
+    for line in lines:
+        name, _, text = line.partition(": ")
+        table.add_row(name, text)
+    return table
+
+
+def print_diagnosis(console, document: dict[str, Any]) -> None:
+    d = document["diagnostics"]
+    console.print(summary_table(d))
+    if d["warnings"]:
+        console.print(warnings_table(d["warnings"]))
+    else:
+        console.print("no warnings: every diagnostic is within its threshold", markup=False, highlight=False)
+    for path in document["figures"]:
+        console.print(f"wrote {path}", markup=False, highlight=False, soft_wrap=True)
+
+
+def diagnose_command(
+    run_dir: Annotated[Path, typer.Argument(metavar="RUN_DIR", help="A run directory written by --run-dir.")],
+    out_dir: Annotated[Path | None, typer.Option(
+        "--out", metavar="DIR", help="Write the figures here instead of RUN_DIR/figures.")] = None,
+    json_output: Annotated[bool, typer.Option(
+        "--json", help="Print one JSON document on stdout instead of tables.")] = False,
+) -> None:
+    """Recompute a run's convergence diagnostics, print its warnings and draw the figures."""
+    from rich.console import Console
+
+    from mcrl._cli_output import json_text
+
+    document = diagnose_run(run_dir, out_dir)
+    if json_output:
+        print(json_text(document), flush=True)
+        return
+    print_diagnosis(Console(), document)

@@ -1,0 +1,189 @@
+"""Comparing two policies on common random numbers: the paired difference of their start values.
+
+Episode ``i`` of policy A and episode ``i`` of policy B are driven by the same environment uniforms (row ``i`` of one
+matrix; see :mod:`mcrl.variance._episodes`) and, past the row, by identically seeded generators: the same deal, the
+same next card while the two play alike. The difference ``D_i = G_i^A - G_i^B`` has variance
+``Var G^A + Var G^B - 2 Cov(G^A, G^B)``, smaller than with independent streams whenever the returns are positively
+correlated (Glasserman 2004, section 4.2; Law 2015, section 11.2). Each episode is still a plain one of its policy, so
+the difference of means is unbiased; its standard error is ``sd(D) / sqrt(n)``. Synchronisation is by draw number:
+once the two policies act differently, their later draws serve different purposes and the coupling loosens.
+
+The variance reduction factor compares with independent streams on the same budget (``n`` episodes per policy):
+``VRF = (se_A^2 + se_B^2) / se_D^2``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mcrl._errors import McrlInputError
+from mcrl._policies import TabularPolicy
+from mcrl._prediction import check_gamma
+from mcrl._rng import SeedLike, as_seed_sequence
+from mcrl._simulate import (
+    DEFAULT_STREAMS,
+    check_episode_count,
+    check_max_steps,
+    check_policy_fits,
+    run_blocks,
+    split_evenly,
+)
+from mcrl.envs._base import Environment
+from mcrl.variance._episodes import check_uniform_env, simulate_uniform
+from mcrl.variance._estimates import z_value
+from mcrl.variance._prediction import check_positive, default_dimension, finite
+from mcrl.variance._uniforms import independent_uniforms
+
+
+@dataclass(frozen=True, eq=False)
+class PolicyComparison:
+    """``v_A - v_B`` from the start distribution, with common random numbers or independent streams.
+
+    Attributes:
+        policies: the two names (A, B).
+        crn: whether the reported difference used common random numbers.
+        value_a, value_b, standard_error_a, standard_error_b: each policy's start value and standard error.
+        difference, standard_error: ``v_A - v_B`` and its standard error (paired with CRN).
+        correlation: the correlation of the paired returns (0 without CRN).
+        independent_difference, independent_standard_error: the same budget on independent streams (None when
+            not measured).
+        variance_reduction, variance_reduction_interval: ``independent se^2 / CRN se^2`` and its interval (None
+            without CRN).
+        n_episodes: episodes per policy; gamma, dimension: discount and uniforms given per episode.
+        seconds: wall time.
+    """
+
+    policies: tuple[str, str]
+    crn: bool
+    value_a: float
+    value_b: float
+    standard_error_a: float
+    standard_error_b: float
+    difference: float
+    standard_error: float
+    correlation: float
+    independent_difference: float | None
+    independent_standard_error: float | None
+    variance_reduction: float | None
+    variance_reduction_interval: tuple[float, float] | None
+    n_episodes: int
+    gamma: float
+    dimension: int
+    seconds: float
+    confidence_level: float = 0.95
+
+    def confidence_interval(self, confidence_level: float = 0.95) -> tuple[float, float]:
+        """Normal interval of the difference ``v_A - v_B``."""
+        z = z_value(confidence_level)
+        return self.difference - z * self.standard_error, self.difference + z * self.standard_error
+
+    def to_dict(self) -> dict:
+        low, high = self.confidence_interval(self.confidence_level)
+        return {
+            "policies": list(self.policies), "crn": self.crn, "value_a": self.value_a, "value_b": self.value_b,
+            "standard_error_a": self.standard_error_a, "standard_error_b": self.standard_error_b,
+            "difference": self.difference, "standard_error": self.standard_error,
+            "difference_interval": [low, high], "confidence_level": self.confidence_level,
+            "correlation": finite(self.correlation),
+            "independent_difference": self.independent_difference,
+            "independent_standard_error": self.independent_standard_error,
+            "variance_reduction": finite(self.variance_reduction),
+            "variance_reduction_interval": None if self.variance_reduction_interval is None else
+            [finite(x) for x in self.variance_reduction_interval],
+            "variance_reduction_interval_method": "delta method on log(se_independent^2 / se_crn^2)",
+            "n_episodes": self.n_episodes, "gamma": self.gamma, "dimension": self.dimension, "seconds": self.seconds,
+        }
+
+
+def start_returns_of(env, policy, seqs, counts, d_env, max_steps, gamma, threads) -> np.ndarray:
+    """float64 ``[n]``: ``G_0`` of episodes of ``policy``, block ``b`` driven by uniforms and generators from
+    ``seqs[b]`` (so two policies given the same ``seqs`` share their random numbers)."""
+    d_policy = 0 if policy.is_deterministic else d_env
+
+    def block(job):
+        seq, count = job
+        uniform_seq, env_seq, policy_seq = as_seed_sequence(seq).spawn(3)  # fresh: both policies draw alike
+        u = independent_uniforms(np.random.Generator(np.random.PCG64(uniform_seq)), count, d_env + d_policy)
+        episodes = simulate_uniform(env, policy, u[:, :d_env], u[:, d_env:], np.random.Generator(np.random.PCG64(
+            env_seq)), np.random.Generator(np.random.PCG64(policy_seq)), max_steps)
+        return episodes.start_returns(gamma)
+
+    return np.concatenate(run_blocks(block, [(s, c) for s, c in zip(seqs, counts, strict=True) if c > 0], threads))
+
+
+def paired_terms_interval(a: np.ndarray, b: np.ndarray, d: np.ndarray, confidence_level: float
+                          ) -> tuple[float, float, float]:
+    """``(VRF, low, high)`` of ``(se_a^2 + se_b^2) / se_d^2`` (independent samples ``a``, ``b``; the CRN
+    differences ``d``), by the delta method on the log with each sample's ``Var(s^2)`` from its fourth moment."""
+    z = z_value(confidence_level)
+    n_a, n_b, n_d = len(a), len(b), len(d)
+    va, vb, vd = np.var(a, ddof=1), np.var(b, ddof=1), np.var(d, ddof=1)
+    numerator, denominator = va / n_a + vb / n_b, vd / n_d
+    if denominator == 0.0:
+        return float("inf"), float("inf"), float("inf")
+    vrf = float(numerator / denominator)
+    var_of = [np.var((x - x.mean()) ** 2, ddof=1) / len(x) for x in (a, b, d)]  # Var(s^2) per sample
+    var_log = (var_of[0] / n_a ** 2 + var_of[1] / n_b ** 2) / numerator ** 2 + var_of[2] / vd ** 2
+    half = z * float(np.sqrt(var_log))
+    return vrf, float(vrf * np.exp(-half)), float(vrf * np.exp(half))
+
+
+def compare_policies(env: Environment, policy_a: TabularPolicy, policy_b: TabularPolicy, n_episodes: int, *,
+                     crn: bool = True, measure_reduction: bool = True, gamma: float = 1.0, seed: SeedLike = 0,
+                     max_steps: int | None = None, dimension: int | None = None, n_streams: int = DEFAULT_STREAMS,
+                     threads: int | None = None, confidence_level: float = 0.95) -> PolicyComparison:
+    """Estimate ``v_A - v_B`` (start values) from ``n_episodes`` of each policy.
+
+    With ``crn`` both policies share their random numbers episode by episode (module docstring); with
+    ``measure_reduction`` an independent-streams comparison on the same budget is run too and the VRF reported.
+    ``dimension``: uniforms per episode shared by row (default as for prediction); ``seed``: the run's seed.
+    """
+    n_episodes = check_episode_count(n_episodes)
+    gamma = check_gamma(gamma)
+    for policy in (policy_a, policy_b):
+        check_policy_fits(policy, env)
+    check_uniform_env(env)
+    max_steps = check_max_steps(max_steps, env)
+    d_env = default_dimension(env) if dimension is None else check_positive(dimension, "dimension")
+    if n_episodes < 2:
+        raise McrlInputError("comparing policies needs at least 2 episodes per policy")
+    start = time.perf_counter()
+    shared_seq, a_seq, b_seq = as_seed_sequence(seed).spawn(3)
+    n_blocks = max(1, min(n_streams, n_episodes))
+    counts = split_evenly(n_episodes, n_blocks)
+
+    shared_blocks, a_blocks, b_blocks = (seq.spawn(n_blocks) for seq in (shared_seq, a_seq, b_seq))
+
+    def run(policy: TabularPolicy, blocks: list[np.random.SeedSequence]) -> np.ndarray:
+        return start_returns_of(env, policy, blocks, counts, d_env, max_steps, gamma, threads)
+
+    independent = None
+    if not crn or measure_reduction:
+        independent = (run(policy_a, a_blocks), run(policy_b, b_blocks))
+    if crn:
+        g_a, g_b = run(policy_a, shared_blocks), run(policy_b, shared_blocks)
+    else:
+        g_a, g_b = independent
+    se_a, se_b = (float(np.std(g, ddof=1) / np.sqrt(n_episodes)) for g in (g_a, g_b))
+    if crn:
+        d = g_a - g_b
+        se = float(np.std(d, ddof=1) / np.sqrt(n_episodes))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            correlation = float(np.corrcoef(g_a, g_b)[0, 1]) if se_a > 0 and se_b > 0 else float("nan")
+    else:
+        se, correlation = float(np.hypot(se_a, se_b)), 0.0
+    ind_diff = ind_se = vrf = interval = None
+    if independent is not None:
+        ia, ib = independent
+        ind_diff = float(ia.mean() - ib.mean())
+        ind_se = float(np.hypot(np.std(ia, ddof=1), np.std(ib, ddof=1)) / np.sqrt(n_episodes))
+        if crn:
+            vrf, low, high = paired_terms_interval(ia, ib, g_a - g_b, confidence_level)
+            interval = (low, high)
+    return PolicyComparison(
+        (policy_a.name, policy_b.name), crn, float(g_a.mean()), float(g_b.mean()), se_a, se_b,
+        float(g_a.mean() - g_b.mean()), se, correlation, ind_diff, ind_se, vrf, interval, n_episodes, gamma, d_env,
+        time.perf_counter() - start, confidence_level)

@@ -1,0 +1,321 @@
+"""Monte Carlo prediction with variance reduction, measured against plain Monte Carlo on the same episode budget.
+
+Methods (see docs/variance-reduction.md):
+
+* ``none``: plain first-visit Monte Carlo (episodes from the generators, as :func:`mcrl.simulate` plays them);
+* ``antithetic``: episode pairs driven by ``u`` and ``1 - u`` (:mod:`mcrl.variance._uniforms`);
+* ``qmc``: ``R`` independent scramblings of a Sobol sequence, ``n / R`` episodes each (randomised QMC);
+* ``baseline``: the start-state baseline with its known mean and a cross-fitted optimal coefficient;
+* ``td``: the TD-error (martingale) control variate with ``V`` learned on the other half (or given)
+  (:mod:`mcrl.variance._control_variates`).
+
+The VRF of antithetic and QMC compares with a plain run on independent streams of the same seed; the control
+variates post-process plain episodes, so they compare with the plain estimate of the *same* episodes (paired).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mcrl._errors import McrlInputError
+from mcrl._policies import TabularPolicy
+from mcrl._prediction import check_gamma
+from mcrl._rng import SeedLike, as_seed_sequence
+from mcrl._simulate import (
+    DEFAULT_STREAMS,
+    check_episode_count,
+    check_max_steps,
+    check_policy_fits,
+    run_blocks,
+    split_evenly,
+)
+from mcrl._spaces import StateSpace
+from mcrl.envs._base import Environment
+from mcrl.envs._blackjack import BlackjackParams
+from mcrl.variance import _control_variates as cv
+from mcrl.variance._episodes import UniformEpisodes, check_uniform_env, concatenate_episodes, simulate_uniform
+from mcrl.variance._estimates import (
+    clustered_ratio,
+    mean_and_standard_error,
+    median_ratio,
+    unit_means,
+    variance_reduction_factor,
+    z_value,
+)
+from mcrl.variance._uniforms import antithetic_uniforms, independent_uniforms, sobol_uniforms
+
+METHODS = ("none", "antithetic", "qmc", "baseline", "td")
+DEFAULT_REPLICATIONS = 32
+"""Scramblings of randomised QMC: its standard error has ``R - 1`` degrees of freedom."""
+BLACKJACK_DIMENSION = 12
+"""Uniforms per Blackjack episode: the deal, at most 10 hits (a hand of 4 reaches 21 in fewer), the dealer."""
+TABULAR_DIMENSION = 32
+UNBIASED_BY = {
+    "none": "plain Monte Carlo",
+    "antithetic": "each episode of a pair is driven by uniforms (u or 1 - u), so it is distributed as a plain one",
+    "qmc": "each scrambled Sobol point is uniform on [0, 1)^d, so each episode is distributed as a plain one",
+    "baseline": "control b(S_0) with its exact mean under the start distribution; baseline and coefficient fitted on "
+                "the other half of the episodes (2-fold cross-fitting)",
+    "td": "martingale differences R + gamma V(S') - E[R + gamma V(S') | S, A] have mean 0 for any fixed V; V learned "
+          "on the other half of the episodes (2-fold cross-fitting) or given",
+}
+
+
+@dataclass(frozen=True, eq=False)
+class VarianceReducedPrediction:
+    """A variance-reduced estimate of ``v_pi`` and how much it reduced the variance of plain Monte Carlo.
+
+    Attributes:
+        method: one of ``METHODS``.
+        start_value, start_standard_error: the estimate of the expected return from the start distribution.
+        values, standard_error, visits: first-visit per-state estimates over observations (``[n_states]``, NaN
+            where never visited) and their standard errors clustered by unit.
+        plain_start_value, plain_start_standard_error, plain_values, plain_standard_error: plain Monte Carlo on
+            the same budget (the same episodes when ``paired``).
+        variance_reduction: ``VRF = plain se^2 / method se^2`` of the start value (None for ``none``).
+        variance_reduction_interval: its ``(low, high)`` at ``confidence_level`` (delta method on log VRF).
+        per_state_variance_reduction: the median over states of the per-state VRF (None if undefined).
+        n_episodes: episodes of the method (and of the plain run); n_units: independent units; unit: their kind.
+        paired: the plain comparison used the same episodes.
+        gamma, dimension: discount; uniforms given per episode (past them episodes use generators).
+        unbiased_by: why the estimate is unbiased.
+        n_steps, n_truncated: of the method's episodes; seconds, plain_seconds: wall times.
+        state_space: the observation space.
+    """
+
+    method: str
+    start_value: float
+    start_standard_error: float
+    values: np.ndarray
+    standard_error: np.ndarray
+    visits: np.ndarray
+    plain_start_value: float
+    plain_start_standard_error: float
+    plain_values: np.ndarray
+    plain_standard_error: np.ndarray
+    variance_reduction: float | None
+    variance_reduction_interval: tuple[float, float] | None
+    per_state_variance_reduction: float | None
+    n_episodes: int
+    n_units: int
+    unit: str
+    paired: bool
+    gamma: float
+    dimension: int
+    unbiased_by: str
+    n_steps: int
+    n_truncated: int
+    seconds: float
+    plain_seconds: float
+    state_space: StateSpace
+    confidence_level: float = 0.95
+
+    def confidence_interval(self, confidence_level: float = 0.95) -> tuple[float, float]:
+        """Normal interval of the start value, ``start_value -/+ z * start_standard_error``."""
+        z = z_value(confidence_level)
+        return self.start_value - z * self.start_standard_error, self.start_value + z * self.start_standard_error
+
+    def state_confidence_interval(self, confidence_level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+        """Normal intervals of the per-state values."""
+        z = z_value(confidence_level)
+        return self.values - z * self.standard_error, self.values + z * self.standard_error
+
+    def to_dict(self) -> dict:
+        """A JSON-ready summary (per-state arrays as lists, non-finite numbers as None)."""
+        low, high = self.confidence_interval(self.confidence_level)
+        return {
+            "method": self.method, "start_value": finite(self.start_value),
+            "start_standard_error": finite(self.start_standard_error),
+            "start_interval": [finite(low), finite(high)],
+            "plain_start_value": finite(self.plain_start_value),
+            "plain_start_standard_error": finite(self.plain_start_standard_error),
+            "variance_reduction": finite(self.variance_reduction),
+            "variance_reduction_interval": None if self.variance_reduction_interval is None else
+            [finite(x) for x in self.variance_reduction_interval],
+            "variance_reduction_interval_method": "delta method on log(se_plain^2 / se_method^2)",
+            "confidence_level": self.confidence_level,
+            "per_state_variance_reduction_median": finite(self.per_state_variance_reduction),
+            "n_episodes": self.n_episodes, "n_units": self.n_units, "unit": self.unit, "paired": self.paired,
+            "gamma": self.gamma, "dimension": self.dimension, "unbiased_by": self.unbiased_by,
+            "n_steps": self.n_steps, "n_truncated": self.n_truncated, "seconds": self.seconds,
+            "plain_seconds": self.plain_seconds,
+            "values": [finite(x) for x in self.values], "standard_error": [finite(x) for x in self.standard_error],
+            "plain_values": [finite(x) for x in self.plain_values],
+        }
+
+
+def finite(x) -> float | None:
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def default_dimension(env: Environment) -> int:
+    """Uniforms given per episode: ``BLACKJACK_DIMENSION`` for Blackjack, ``TABULAR_DIMENSION`` otherwise."""
+    return BLACKJACK_DIMENSION if isinstance(env.kernel_params, BlackjackParams) else TABULAR_DIMENSION
+
+
+def check_method(method: str) -> str:
+    if method not in METHODS:
+        raise McrlInputError(f"variance reduction must be one of {', '.join(METHODS)}, got {method!r}")
+    return method
+
+
+def check_positive(value, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise McrlInputError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Blocks of episodes: each with its own SeedSequence child (uniforms, environment fallback, policy fallback)
+# ---------------------------------------------------------------------------------------------------------------
+
+def block_generators(seq: np.random.SeedSequence) -> tuple[np.random.SeedSequence, np.random.Generator,
+                                                            np.random.Generator]:
+    uniform_seq, env_seq, policy_seq = as_seed_sequence(seq).spawn(3)
+    return uniform_seq, np.random.Generator(np.random.PCG64(env_seq)), np.random.Generator(np.random.PCG64(policy_seq))
+
+
+def block_uniforms(kind: str, uniform_seq: np.random.SeedSequence, count: int, d: int) -> np.ndarray:
+    """float64 ``[count, d]`` for a block of ``kind`` (``plain``: no given uniforms, all from the generators)."""
+    if kind == "plain":
+        return np.zeros((count, 0))
+    if kind == "antithetic":
+        return antithetic_uniforms(np.random.Generator(np.random.PCG64(uniform_seq)), count // 2, d)
+    if kind == "qmc":
+        return sobol_uniforms(uniform_seq, count, d)
+    return independent_uniforms(np.random.Generator(np.random.PCG64(uniform_seq)), count, d)
+
+
+def run_episode_blocks(env: Environment, policy: TabularPolicy, kind: str, seqs: list[np.random.SeedSequence],
+                       counts: list[int], d_env: int, d_policy: int, max_steps: int, threads: int | None
+                       ) -> UniformEpisodes:
+    """The episodes of every block, in block order (the same for any thread count)."""
+
+    def block(job: tuple[np.random.SeedSequence, int]) -> UniformEpisodes:
+        seq, count = job
+        uniform_seq, env_gen, policy_gen = block_generators(seq)
+        u = block_uniforms(kind, uniform_seq, count, d_env + d_policy if kind != "plain" else 0)
+        return simulate_uniform(env, policy, u[:, :d_env] if kind != "plain" else u, u[:, d_env:],
+                                env_gen, policy_gen, max_steps)
+
+    jobs = [(s, c) for s, c in zip(seqs, counts, strict=True) if c > 0]
+    return concatenate_episodes(run_blocks(block, jobs, threads))
+
+
+def plain_episodes(env, policy, seq, n_episodes, n_streams, max_steps, threads) -> UniformEpisodes:
+    n_streams = max(1, min(n_streams, n_episodes))
+    return run_episode_blocks(env, policy, "plain", seq.spawn(n_streams), split_evenly(n_episodes, n_streams), 0, 0,
+                              max_steps, threads)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Estimates from episodes
+# ---------------------------------------------------------------------------------------------------------------
+
+def per_state(episodes: UniformEpisodes, reward: np.ndarray, gamma: float, n_obs: int, unit_size: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """First-visit ``(values, standard_error, visits)`` over observations of the discounted returns of ``reward``,
+    clustered by units of ``unit_size`` consecutive episodes."""
+    episode, key, g = cv.first_visit_returns(episodes, episodes.obs, reward, gamma, n_obs)
+    return clustered_ratio(episode // unit_size, key, g, n_obs)
+
+
+def predict_variance_reduced(env: Environment, policy: TabularPolicy, n_episodes: int, *, method: str = "antithetic",
+                             gamma: float = 1.0, seed: SeedLike = 0, max_steps: int | None = None,
+                             dimension: int | None = None, replications: int = DEFAULT_REPLICATIONS,
+                             value: np.ndarray | None = None, baseline: np.ndarray | None = None,
+                             n_streams: int = DEFAULT_STREAMS, threads: int | None = None,
+                             confidence_level: float = 0.95) -> VarianceReducedPrediction:
+    """Estimate ``v_pi`` (start value and per state) with a variance-reduction ``method`` and measure its VRF.
+
+    Args:
+        env: Blackjack or a tabular environment (compiled); ``baseline`` and ``td`` also need its model.
+        policy: the policy evaluated (episodes are on-policy).
+        n_episodes: the budget; antithetic uses ``2 * (n // 2)`` episodes, QMC ``R * (n // R)``.
+        method: one of ``METHODS``.
+        gamma: discount in [0, 1].
+        seed: the run's seed; the method, the plain comparison and the folds use separate children of it.
+        max_steps: step limit (default the env's).
+        dimension: uniforms given per episode for antithetic / QMC (default :func:`default_dimension`); a
+            stochastic policy gets as many again for its own draws.
+        replications: ``R``, the independent scramblings of QMC (>= 2).
+        value: for ``td``, a fixed ``V`` over model states or observations (e.g. exact); None learns it.
+        baseline: for ``baseline``, a fixed ``b`` over model states or observations; None learns ``V``.
+        n_streams: blocks of plain / antithetic episodes (the result depends on it, not on ``threads``).
+        threads: worker threads.
+        confidence_level: of the VRF interval.
+    """
+    method = check_method(method)
+    n_episodes = check_episode_count(n_episodes)
+    gamma = check_gamma(gamma)
+    check_policy_fits(policy, env)
+    check_uniform_env(env)
+    max_steps = check_max_steps(max_steps, env)
+    d_env = default_dimension(env) if dimension is None else check_positive(dimension, "dimension")
+    d_policy = 0 if policy.is_deterministic else d_env
+    z_value(confidence_level)
+    method_seq, plain_seq, fold_seq = as_seed_sequence(seed).spawn(3)
+    n_obs = env.state_space.n
+    start = time.perf_counter()
+    if method in ("none", "baseline", "td"):
+        model = None if method == "none" else cv.require_model(env, method)
+        episodes = plain_episodes(env, policy, method_seq, n_episodes, n_streams, max_steps, threads)
+        plain_seconds = time.perf_counter() - start
+        plain_terms = episodes.start_returns(gamma)
+        plain_state = per_state(episodes, episodes.reward, gamma, n_obs, 1)
+        fold = None if method == "none" else cv.random_folds(episodes.n_episodes,
+                                                             np.random.Generator(np.random.PCG64(fold_seq)))
+        reward = episodes.reward
+        if method == "baseline":
+            terms, _ = cv.baseline_terms(episodes, model, fold, gamma, baseline)
+        elif method == "td":
+            reward, terms = cv.td_terms(episodes, model, fold, gamma, value)
+        else:
+            terms = plain_terms
+        method_state = plain_state if method != "td" else per_state(episodes, reward, gamma, n_obs, 1)
+        unit_terms, unit_size, paired, unit = terms, 1, True, "episode"
+        seconds = time.perf_counter() - start
+    else:
+        if method == "antithetic":
+            n_pairs = n_episodes // 2
+            if n_pairs < 2:
+                raise McrlInputError("antithetic variates need at least 4 episodes (2 pairs)")
+            n_blocks = max(1, min(n_streams, n_pairs))
+            seqs, counts = method_seq.spawn(n_blocks), [2 * c for c in split_evenly(n_pairs, n_blocks)]
+            unit_size, unit = 2, "antithetic pair"
+        else:
+            replications = check_positive(replications, "replications")
+            if replications < 2 or n_episodes // replications < 1:
+                raise McrlInputError(f"QMC needs at least 2 replications of at least 1 episode; got {replications} "
+                                     f"replications for {n_episodes} episodes")
+            unit_size = n_episodes // replications
+            seqs, counts, unit = method_seq.spawn(replications), [unit_size] * replications, "QMC replication"
+        episodes = run_episode_blocks(env, policy, method, seqs, counts, d_env, d_policy, max_steps, threads)
+        seconds = time.perf_counter() - start
+        terms = episodes.start_returns(gamma)
+        unit_terms = unit_means(terms, unit_size)
+        method_state = per_state(episodes, episodes.reward, gamma, n_obs, unit_size)
+        plain_start = time.perf_counter()
+        plain = plain_episodes(env, policy, plain_seq, episodes.n_episodes, n_streams, max_steps, threads)
+        plain_seconds = time.perf_counter() - plain_start
+        plain_terms = plain.start_returns(gamma)
+        plain_state = per_state(plain, plain.reward, gamma, n_obs, 1)
+        paired = False
+    value_mean, value_se = mean_and_standard_error(unit_terms)
+    plain_mean, plain_se = mean_and_standard_error(plain_terms)
+    if method == "none":
+        vrf, interval, per_state_vrf = None, None, None
+    else:
+        vrf, low, high = variance_reduction_factor(plain_terms, unit_terms, paired=paired,
+                                                   confidence_level=confidence_level)
+        interval = (low, high)
+        per_state_vrf = median_ratio(plain_state[1] ** 2, method_state[1] ** 2)
+    return VarianceReducedPrediction(
+        method, value_mean, value_se, method_state[0], method_state[1], method_state[2], plain_mean, plain_se,
+        plain_state[0], plain_state[1], vrf, interval, per_state_vrf, episodes.n_episodes, len(unit_terms), unit,
+        paired, gamma, d_env if method in ("antithetic", "qmc") else 0, UNBIASED_BY[method], episodes.n_steps,
+        episodes.n_truncated, seconds, plain_seconds, env.state_space, confidence_level)
+

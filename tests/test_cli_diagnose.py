@@ -1,0 +1,207 @@
+"""``mcrl diagnose RUN_DIR``: a run directory built here by hand (config.json, metrics.parquet, result.npz), the report
+recomputed from it, the figures, and one ``error:`` line with exit status 2 for each missing or corrupt file."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from mcrl.cli import main
+
+ROUNDS, ROUND_SIZE = 12, 500
+
+
+def write_run_dir(path, *, mean_return=None, n_truncated=None, visits=None, valid_pairs=None, length_histogram=None,
+                  config=None):
+    """A run directory as ``--run-dir`` writes it; ``mean_return`` defaults to a stationary curve near 0.5."""
+    path.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    if mean_return is None:
+        mean_return = 0.5 + rng.normal(0.0, 1.0 / math.sqrt(ROUND_SIZE), ROUNDS)
+    rounds = len(mean_return)
+    pq.write_table(pa.table({
+        "episodes": np.arange(1, rounds + 1, dtype=np.int64) * ROUND_SIZE,
+        "seconds": np.arange(1, rounds + 1) * 0.5,
+        "mean_return": np.asarray(mean_return, float),
+        "return_variance": np.ones(rounds),
+        "mean_length": np.full(rounds, 4.0),
+        "n_truncated": np.zeros(rounds, np.int64) if n_truncated is None else np.asarray(n_truncated, np.int64),
+        "epsilon": np.full(rounds, 0.1),
+    }), path / "metrics.parquet")
+    visits = np.full((6, 2), 40, np.int64) if visits is None else visits
+    arrays = {"q": np.zeros(visits.shape), "visits": visits}
+    if valid_pairs is not None:
+        arrays["valid_pairs"] = valid_pairs
+    if length_histogram is not None:
+        arrays["length_histogram"] = length_histogram
+    np.savez(path / "result.npz", **arrays)
+    config = {"command": "control", "env_id": "test-mdp", "method": "on-policy",
+              "hyperparameters": {"max_steps": 20}, "seed": 0} if config is None else config
+    (path / "config.json").write_text(json.dumps(config))
+    return path
+
+
+def diagnose(capsys, *args) -> tuple[int, str, str]:
+    with pytest.raises(SystemExit) as exit_request:
+        main(["diagnose", *map(str, args)])
+    captured = capsys.readouterr()
+    return exit_request.value.code, captured.out, captured.err
+
+
+def diagnose_json(capsys, *args) -> dict:
+    status, out, err = diagnose(capsys, *args, "--json")
+    assert status == 0, err
+    return json.loads(out)
+
+
+def assert_png(path):
+    import matplotlib.image
+
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    image = matplotlib.image.imread(path)
+    assert image.shape[0] >= 200 and image.shape[1] >= 300 and image[..., :3].var() > 1e-3
+
+
+def test_a_settled_run_has_no_warnings_and_its_figures(tmp_path, capsys):
+    run = write_run_dir(tmp_path / "run", length_histogram=np.bincount([1, 3, 3, 4, 8]))
+    document = diagnose_json(capsys, run)
+    d = document["diagnostics"]
+    assert d["warnings"] == []
+    assert d["n_rounds"] == ROUNDS and d["n_episodes"] == ROUNDS * ROUND_SIZE and d["step_limit"] == 20
+    curve = pq.read_table(run / "metrics.parquet").column("mean_return").to_numpy()
+    assert d["mean_return"] == pytest.approx(curve.mean())
+    assert d["mean_return_se"] == pytest.approx(curve.std(ddof=1) / math.sqrt(ROUNDS))
+    assert d["lengths"]["quantiles"] == {"50%": 3, "90%": 8, "99%": 8} and d["lengths"]["max"] == 8
+    names = sorted(p.rsplit("/", 1)[-1] for p in document["figures"])
+    assert names == ["coverage.png", "episode_lengths.png", "learning_curve.png"]
+    for figure in document["figures"]:
+        assert figure.startswith(str(run / "figures"))
+        assert_png(Path(figure))
+
+
+def test_every_threshold_crossed_is_a_warning(tmp_path, capsys):
+    visits = np.full((6, 2), 40, np.int64)
+    visits[1, 0], visits[2, 1] = 0, 3
+    shifted = np.r_[np.full(2, -1.0), np.full(ROUNDS - 2, 0.5)]
+    run = write_run_dir(tmp_path / "run", mean_return=shifted, n_truncated=[0] * (ROUNDS - 1) + [7], visits=visits)
+    d = diagnose_json(capsys, run)["diagnostics"]
+    assert [w.split(":")[0] for w in d["warnings"]] == ["geweke", "ess", "coverage", "coverage", "step limit"]
+    assert d["coverage"]["n_never"] == 1 and d["coverage"]["n_rare"] == 1
+    assert d["lengths"]["n_at_limit"] == 7
+
+
+def test_the_valid_mask_decides_which_pairs_count(tmp_path, capsys):
+    visits = np.full((4, 2), 40, np.int64)
+    visits[3] = 0
+    valid = np.ones((4, 2), bool)
+    d = diagnose_json(capsys, write_run_dir(tmp_path / "a", visits=visits))["diagnostics"]
+    assert d["coverage"]["n_valid"] == 6 and d["coverage"]["n_never"] == 0
+    d = diagnose_json(capsys, write_run_dir(tmp_path / "b", visits=visits, valid_pairs=valid))["diagnostics"]
+    assert d["coverage"]["n_valid"] == 8 and d["coverage"]["n_never"] == 2
+
+
+def test_tables_and_out_folder(tmp_path, capsys):
+    visits = np.full((6, 2), 40, np.int64)
+    visits[0, 0] = 0
+    run = write_run_dir(tmp_path / "run", visits=visits)
+    status, out, err = diagnose(capsys, run, "--out", tmp_path / "figs")
+    assert status == 0, err
+    assert "convergence diagnostics" in out and "1 of 12 valid pairs never tried" in out
+    assert (tmp_path / "figs" / "coverage.png").is_file() and not (run / "figures").exists()
+
+
+def test_a_run_killed_after_one_round_still_diagnoses(tmp_path, capsys):
+    run = write_run_dir(tmp_path / "run", mean_return=[0.25])
+    d = diagnose_json(capsys, run)["diagnostics"]
+    assert d["n_rounds"] == 1 and d["mean_return"] == 0.25
+    assert d["mean_return_se"] is None and d["geweke_z"] is None and d["warnings"] == []
+
+
+@pytest.mark.parametrize("damage, named", [
+    (lambda run: (run / "metrics.parquet").unlink(), "metrics.parquet"),
+    (lambda run: (run / "metrics.parquet").write_bytes(b"not parquet"), "metrics.parquet"),
+    (lambda run: pq.write_table(pa.table({"episodes": [1, 2]}), run / "metrics.parquet"), "metrics.parquet"),
+    (lambda run: (run / "result.npz").unlink(), "result.npz"),
+    (lambda run: (run / "result.npz").write_bytes(b"PK\x03\x04broken"), "result.npz"),
+    (lambda run: np.savez(run / "result.npz", visits=np.array([{"a": 1}], dtype=object)), "result.npz"),
+    (lambda run: np.savez(run / "result.npz", q=np.zeros(3)), "result.npz"),
+    (lambda run: (run / "config.json").write_text("{not json"), "config.json"),
+])
+def test_missing_or_corrupt_files_are_one_error_line(tmp_path, capsys, damage, named):
+    run = write_run_dir(tmp_path / "run")
+    damage(run)
+    status, out, err = diagnose(capsys, run)
+    assert status == 2 and out == ""
+    assert err.startswith("error: ") and err.count("\n") == 1 and named in err
+
+
+def test_the_command_line_program(tmp_path):
+    run = write_run_dir(tmp_path / "run")
+    done = subprocess.run([sys.executable, "-m", "mcrl.cli", "diagnose", str(run), "--json"], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["diagnostics"]["n_rounds"] == ROUNDS
+    done = subprocess.run([sys.executable, "-m", "mcrl.cli", "diagnose", str(tmp_path / "nothing")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and done.stderr == f"error: {tmp_path / 'nothing'}: not a run directory\n"
+
+
+def test_return_variance_may_be_missing_only_for_rounds_of_one_episode(tmp_path, capsys):
+    run = tmp_path / "run"
+    pq.write_table(pa.table({"episodes": [1, 2, 502], "mean_return": [0.0, 1.0, 0.5],
+                             "return_variance": [None, None, 1.0]}), write_run_dir(run) / "metrics.parquet")
+    d = diagnose_json(capsys, run)["diagnostics"]
+    assert d["n_episodes"] == 502 and d["lengths"] is None
+    pq.write_table(pa.table({"episodes": [1, 501], "mean_return": [0.0, 0.5], "return_variance": [1.0, None]}),
+                   run / "metrics.parquet")
+    status, _, err = diagnose(capsys, run)
+    assert status == 2 and err == f"error: {run / 'metrics.parquet'}: return_variance: value 1 is not a finite " \
+                                  f"number >= 0\n"
+
+
+def test_coverage_grid_of_a_hand_made_table():
+    from mcrl._convergence_plots import coverage_grid
+
+    logged, never, valid = coverage_grid(np.array([[0, 5], [12, 0], [0, 0]]))
+    assert logged.shape == never.shape == valid.shape == (2, 3)  # actions x states
+    np.testing.assert_array_equal(never, [[True, False, False], [False, True, False]])
+    np.testing.assert_array_equal(valid, [[True, True, False], [True, True, False]])
+    assert logged[1, 0] == pytest.approx(math.log10(5)) and logged[0, 1] == pytest.approx(math.log10(12))
+    assert np.isnan(logged[0, 0]) and np.isnan(logged[:, 2]).all()
+
+
+def test_coverage_grid_of_many_states_shows_each_blocks_fewest_visits():
+    from mcrl._convergence_plots import MAX_HEATMAP_STATES, coverage_grid
+
+    n = 2 * MAX_HEATMAP_STATES + 1  # blocks of 3 states
+    visits = np.full((n, 1), 100, np.int64)
+    visits[4, 0] = 7
+    visits[9, 0] = 0
+    logged, never, valid = coverage_grid(visits, np.ones((n, 1), bool))
+    assert logged.shape == (1, -(-n // 3))
+    assert logged[0, 1] == pytest.approx(math.log10(7)) and never[0, 3] and never.sum() == 1 and valid.all()
+
+
+def test_learning_curve_bands():
+    from matplotlib.figure import Figure
+
+    from mcrl._convergence import convergence_report
+    from mcrl._convergence_plots import Z_95, plot_curve_with_bands
+
+    episodes, returns, variances = [100, 200, 300, 400], [0.0, 1.0, 0.5, 0.5], [4.0, 4.0, 1.0, 1.0]
+    report = convergence_report(returns, curve_episodes=episodes, return_variance=variances)
+    ax = Figure().add_subplot(1, 1, 1)
+    plot_curve_with_bands(ax, episodes, returns, report, variances)
+    band = next(c for c in ax.collections if c.get_gid() == "round-band")
+    top = band.get_paths()[0].vertices[:, 1].max()
+    assert top == pytest.approx(1.0 + Z_95 * math.sqrt(4.0 / 100))
+    span = next(p for p in ax.patches if p.get_gid() == "batch-means-band")  # y in data coordinates
+    se = math.sqrt(sum(100 * (y - 0.5) ** 2 for y in returns) / (3 * 400))
+    assert span.get_y() == pytest.approx(0.5 - Z_95 * se)
+    assert span.get_y() + span.get_height() == pytest.approx(0.5 + Z_95 * se)

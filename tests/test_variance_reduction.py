@@ -1,0 +1,251 @@
+"""Variance reduction: each method unbiased (exact values), reducing variance where it claims to; twins; determinism."""
+
+import json
+
+import numpy as np
+import pytest
+
+import mcrl
+from conftest import tabular_env
+from mcrl._exact import evaluate_policy
+from mcrl._policies import deterministic_policy, uniform_policy
+from mcrl._rng import spawn_streams
+from mcrl.cli import main
+from mcrl.variance import _control_variates as cv
+from mcrl.variance._crn import compare_policies
+from mcrl.variance._episodes import simulate_uniform, simulate_uniform_twin
+from mcrl.variance._estimates import clustered_ratio, clustered_ratio_twin, variance_reduction_factor
+from mcrl.variance._prediction import plain_episodes, predict_variance_reduced
+from mcrl.variance._uniforms import antithetic_uniforms
+
+K_SE = 4.0
+COLUMNS = ("offsets", "obs", "state", "action", "reward", "end_state", "terminated")
+
+
+@pytest.fixture(scope="module")
+def blackjack():
+    return mcrl.make("Blackjack-v1")
+
+
+@pytest.fixture(scope="module")
+def stick20():
+    return mcrl.blackjack_threshold_policy(20)
+
+
+@pytest.fixture(scope="module")
+def stick20_exact(blackjack, stick20):
+    return evaluate_policy(blackjack.model, stick20)
+
+
+def one_step_env(rewards):
+    """One state, one action, one step: reward ``rewards[k]`` with probability ``1 / len(rewards)``, then the end."""
+    p = 1.0 / len(rewards)
+    return tabular_env([[[(p, 0, float(r), True) for r in rewards]]], [1.0])
+
+
+def single_action(env):
+    return deterministic_policy(env.state_space, np.zeros(env.state_space.n, np.int64), env.n_actions, "only")
+
+
+def walk5():
+    """Example 6.2's five-state walk from the centre, one action; v = (1..5) / 6."""
+    outcomes = [[[(0.5, max(s - 1, 0), 0.0, s == 0), (0.5, min(s + 1, 4), 1.0 if s == 4 else 0.0, s == 4)]]
+                for s in range(5)]
+    return tabular_env(outcomes, [0, 0, 1, 0, 0])
+
+
+def assert_same_episodes(a, b):
+    for name in COLUMNS:
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+# ------------------------------------------------------------------------------------------ the uniform-driven kernel
+
+def test_kernel_matches_twin_on_blackjack_with_fallback_past_the_rows(blackjack, stick20):
+    u = np.random.default_rng(1).random((400, 3))  # 3 columns: long hands run past them onto the generator
+    args = (u, np.zeros((400, 0)))
+    a = simulate_uniform(blackjack, stick20, *args, np.random.default_rng(5), np.random.default_rng(6), 100)
+    b = simulate_uniform_twin(blackjack, stick20, *args, np.random.default_rng(5), np.random.default_rng(6), 100)
+    assert_same_episodes(a, b)
+    assert np.diff(a.offsets).max() > 2
+
+
+def test_kernel_matches_twin_with_a_stochastic_policy_and_step_limit():
+    env = mcrl.make("FrozenLake-v1")
+    pi = uniform_policy(env.state_space, env.n_actions)
+    rng = np.random.default_rng(2)
+    env_u, policy_u = rng.random((150, 6)), rng.random((150, 5))
+    a = simulate_uniform(env, pi, env_u, policy_u, np.random.default_rng(7), np.random.default_rng(8), 12)
+    b = simulate_uniform_twin(env, pi, env_u, policy_u, np.random.default_rng(7), np.random.default_rng(8), 12)
+    assert_same_episodes(a, b)
+    assert (~a.terminated).any() and a.terminated.any()
+
+
+def test_empty_rows_draw_exactly_what_simulate_draws(blackjack, stick20):
+    batch = mcrl.simulate(blackjack, stick20, 2000, seed=3, n_streams=1)
+    stream = spawn_streams(3, 1)[0]
+    episodes = simulate_uniform(blackjack, stick20, np.zeros((2000, 0)), np.zeros((2000, 0)), stream.env,
+                                stream.policy, blackjack.max_steps)
+    np.testing.assert_array_equal(batch.offsets, episodes.offsets)
+    np.testing.assert_array_equal(batch.state, episodes.obs)
+    np.testing.assert_array_equal(batch.reward, episodes.reward)
+
+
+def test_blackjack_dealer_reads_the_last_column(blackjack):
+    """Stick at once; the dealer's uniform is the row's last column whatever the row's width."""
+    stick = mcrl.blackjack_threshold_policy(0)
+    rows = np.array([[0.5, 0.2, 0.2, 0.0], [0.5, 0.9, 0.9, BELOW]])
+    episodes = simulate_uniform(blackjack, stick, rows, np.zeros((2, 0)), np.random.default_rng(0),
+                                np.random.default_rng(0), 10)
+    # the deal u = 0.5 is rank triple 1098: dealer 7, player 7 + 7. Dealer u = 0 is the first outcome (bust: the
+    # player wins); u just below 1 the last possible one behind a 7 (21: the player's 14 loses)
+    assert episodes.reward.tolist() == [1.0, -1.0]
+
+
+BELOW = float(np.nextafter(1.0, 0.0))
+
+
+# ------------------------------------------------------------------------------------------ hand-computed cases
+
+def test_antithetic_pairs_cancel_exactly_on_a_two_outcome_step():
+    env = one_step_env([0.0, 1.0])  # G(u) = [u >= 1/2], G(1 - u) = 1 - G(u)
+    result = predict_variance_reduced(env, single_action(env), 400, method="antithetic", seed=4)
+    assert result.start_value == 0.5 and result.start_standard_error == 0.0
+    assert result.variance_reduction == np.inf
+
+
+def test_antithetic_uniforms_are_mirrored_pairs():
+    u = antithetic_uniforms(np.random.default_rng(0), 3, 2)
+    np.testing.assert_allclose(u[0::2] + u[1::2], 1.0)
+
+
+def test_td_control_variate_with_exact_values_has_zero_variance():
+    env = walk5()
+    pi = single_action(env)
+    exact = evaluate_policy(env.model, pi)
+    result = predict_variance_reduced(env, pi, 2000, method="td", seed=5, value=exact.v_model)
+    assert abs(result.start_value - 0.5) < 1e-12 and result.start_standard_error < 1e-12
+    visited = np.isfinite(result.values)
+    np.testing.assert_allclose(result.values[visited], exact.v[visited], atol=1e-12)
+    assert result.plain_start_standard_error > 0.01
+
+
+def test_sampled_td_errors_telescope_to_the_return(blackjack, stick20, stick20_exact):
+    """``V(S_0) + sum_t gamma^t delta_t`` with sampled deltas is ``G_0``: only the expected delta reduces variance."""
+    episodes = plain_episodes(blackjack, stick20, np.random.SeedSequence(6), 500, 2, 100, 1)
+    v = stick20_exact.v_model
+    next_v = np.append(v[episodes.state[1:]], 0.0)
+    next_v[episodes.offsets[1:] - 1] = 0.0
+    delta = episodes.reward + next_v - v[episodes.state]
+    sampled = v[episodes.state[episodes.offsets[:-1]]] + np.add.reduceat(delta, episodes.offsets[:-1])
+    np.testing.assert_allclose(sampled, episodes.start_returns(1.0), atol=1e-12)
+
+
+def test_td_corrected_rewards_match_their_twin(blackjack, stick20, stick20_exact):
+    episodes = plain_episodes(blackjack, stick20, np.random.SeedSequence(7), 300, 2, 100, 1)
+    v = np.random.default_rng(0).normal(size=blackjack.model.n_states)
+    fast = cv.td_corrected_rewards(episodes, blackjack.model, v[None, :], 0.9, np.zeros(episodes.n_steps, np.int64))
+    np.testing.assert_allclose(fast, cv.td_corrected_rewards_twin(episodes, blackjack.model, v, 0.9), atol=1e-12)
+
+
+def test_clustered_ratio_matches_its_twin():
+    rng = np.random.default_rng(3)
+    unit, key, y = rng.integers(0, 30, 500), rng.integers(0, 7, 500), rng.normal(size=500)
+    for fast, slow in zip(clustered_ratio(unit, key, y, 9), clustered_ratio_twin(unit, key, y, 9), strict=True):
+        np.testing.assert_allclose(fast, slow, atol=1e-12)
+
+
+def test_variance_reduction_factor_by_hand():
+    plain = np.array([0.0, 1.0, 3.0, 4.0, 7.0])  # mean 3, squared deviations 9 4 0 1 16: variance 30 / 4
+    method = np.array([1.0, 2.0, 2.5])  # mean 11/6, squared deviations 25/36 1/36 16/36: variance 7/12
+    vrf, low, high = variance_reduction_factor(plain, method)
+    assert vrf == pytest.approx((7.5 / 5) / (7 / 12 / 3))
+    assert low < vrf < high
+    assert variance_reduction_factor(plain, plain, paired=True) == (1.0, 1.0, 1.0)
+
+
+# ------------------------------------------------------------------------------------------ unbiased, and reducing
+
+@pytest.mark.parametrize("method", ["none", "antithetic", "qmc", "baseline", "td"])
+def test_each_method_agrees_with_the_exact_start_value(blackjack, stick20, stick20_exact, method):
+    result = predict_variance_reduced(blackjack, stick20, 40_000, method=method, seed=11)
+    assert abs(result.start_value - stick20_exact.start_value) < K_SE * result.start_standard_error
+    seen = result.visits >= 500
+    error = np.abs(result.values[seen] - stick20_exact.v[seen])
+    assert np.mean(error < 3.0 * result.standard_error[seen] + 1e-12) > 0.95  # td: states that stick have se ~ 0
+
+
+@pytest.mark.parametrize("method", ["baseline", "td"])
+def test_control_variates_reduce_variance_on_blackjack(blackjack, stick20, method):
+    result = predict_variance_reduced(blackjack, stick20, 40_000, method=method, seed=12)
+    low, _ = result.variance_reduction_interval
+    assert low > (1.2 if method == "baseline" else 20.0)
+
+
+def test_antithetic_reduces_variance_on_the_random_walk():
+    env = walk5()  # the mirrored walk exits on the other side: pairs sum to 1 unless a walk outlives its row
+    result = predict_variance_reduced(env, single_action(env), 4000, method="antithetic", seed=13)
+    assert result.variance_reduction_interval[0] > 5.0
+    assert abs(result.start_value - 0.5) < K_SE * result.start_standard_error
+
+
+def test_qmc_reduces_variance_on_a_smooth_one_step_integrand():
+    env = one_step_env(np.arange(64) / 63.0)
+    result = predict_variance_reduced(env, single_action(env), 32 * 256, method="qmc", seed=14)
+    assert abs(result.start_value - 0.5) < K_SE * result.start_standard_error
+    assert result.variance_reduction_interval[0] > 10.0
+
+
+def test_common_random_numbers_unbiased_and_reducing(blackjack, stick20, stick20_exact):
+    stick17 = mcrl.blackjack_threshold_policy(17)
+    exact = stick20_exact.start_value - evaluate_policy(blackjack.model, stick17).start_value
+    result = compare_policies(blackjack, stick20, stick17, 40_000, seed=15)
+    assert abs(result.difference - exact) < K_SE * result.standard_error
+    assert abs(result.independent_difference - exact) < K_SE * result.independent_standard_error
+    assert result.variance_reduction_interval[0] > 1.5 and result.correlation > 0.3
+    low, high = result.confidence_interval()
+    assert low < result.difference < high
+
+
+# ------------------------------------------------------------------------------------------ determinism, CLI
+
+@pytest.mark.parametrize("method", ["antithetic", "qmc", "td"])
+def test_same_seed_same_bits_for_any_thread_count(blackjack, stick20, method):
+    one = predict_variance_reduced(blackjack, stick20, 6000, method=method, seed=21, threads=1)
+    two = predict_variance_reduced(blackjack, stick20, 6000, method=method, seed=21, threads=2)
+    assert one.start_value == two.start_value and one.variance_reduction == two.variance_reduction
+    np.testing.assert_array_equal(one.values, two.values)
+    other = predict_variance_reduced(blackjack, stick20, 6000, method=method, seed=22, threads=1)
+    assert other.start_value != one.start_value
+
+
+def test_crn_is_deterministic(blackjack, stick20):
+    stick17 = mcrl.blackjack_threshold_policy(17)
+    one = compare_policies(blackjack, stick20, stick17, 3000, seed=3, threads=1)
+    two = compare_policies(blackjack, stick20, stick17, 3000, seed=3, threads=2)
+    assert one.to_dict()["difference"] == two.to_dict()["difference"]
+
+
+def test_bad_input_is_one_line():
+    with pytest.raises(mcrl.McrlInputError, match="variance reduction must be one of"):
+        predict_variance_reduced(mcrl.make("Blackjack-v1"), mcrl.blackjack_threshold_policy(20), 10, method="x")
+
+
+def run_cli(capsys, *argv):
+    with pytest.raises(SystemExit) as exit_info:
+        main(list(argv))
+    captured = capsys.readouterr()
+    return exit_info.value.code, captured.out, captured.err
+
+
+def test_cli_predict_and_compare(capsys):
+    code, stdout, _ = run_cli(capsys, "predict", "Blackjack-v1", "--policy", "stick20", "--episodes", "4000",
+                              "--variance-reduction", "baseline", "--json")
+    assert code == 0
+    document = json.loads(stdout)["variance_reduction"]
+    assert document["method"] == "baseline" and document["variance_reduction"] > 1.0
+    code, stdout, _ = run_cli(capsys, "compare", "Blackjack-v1", "--policies", "stick20,stick17", "--episodes",
+                              "4000", "--json")
+    assert code == 0 and json.loads(stdout)["comparison"]["crn"] is True
+    code, stdout, _ = run_cli(capsys, "compare", "Blackjack-v1", "--policies", "stick20", "--episodes", "10")
+    assert code == 2 and stdout == ""
