@@ -30,6 +30,7 @@ from mcrl._adaptive_twin import python_adaptive, tabular_phase_callables
 from mcrl._errors import McrlInputError
 from mcrl._exact import solve_optimal
 from mcrl._policies import uniform_policy
+from mcrl._prediction import predict_policy
 from mcrl._rng import spawn_streams
 from mcrl._schedules import EpsilonSchedule
 from mcrl._simulate import simulate
@@ -287,3 +288,12 @@ def test_cli_runs_the_adaptive_learner_and_draws_its_curve(tmp_path):
     assert document["policy"] == [{"state": 0, "action": NEW_BEST}]
     assert len(document["learning_curve"]["optimal_action_fraction"]) == 200
     assert (tmp_path / "optimal_action_fraction.png").stat().st_size > 10_000
+
+
+def test_episode_counting_free_entry_points_refuse_a_drifting_env():
+    env = make("mcrl/DriftingBandit-v0")
+    policy = uniform_policy(env.state_space, env.n_actions)
+    with pytest.raises(McrlInputError, match="changes with the episode number, so simulate"):
+        simulate(env, policy, 10)
+    with pytest.raises(McrlInputError, match="changes with the episode number, so prediction"):
+        predict_policy(env, policy, 10)

@@ -337,6 +337,7 @@ def predict_policy(env: Environment, policy: TabularPolicy, n_episodes: int, *, 
     and streams, so the two agree exactly with one stream and up to float summation order with several.
     A constant ``step_size`` depends on the order of all episodes, so it runs as one stream.
     """
+    env.require_stationary("prediction")
     check_prediction_options(method, target, gamma, step_size)
     n_episodes = check_episode_count(n_episodes)
     max_steps = check_max_steps(max_steps, env)

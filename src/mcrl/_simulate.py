@@ -226,6 +226,7 @@ def simulate(
         n_streams: blocks of episodes with their own random streams (the result depends on it).
         threads: worker threads (default: all cores); never changes the result.
     """
+    env.require_stationary("simulate")
     n_episodes = check_episode_count(n_episodes)
     max_steps = check_max_steps(max_steps, env)
     check_policy_fits(policy, env)

@@ -28,6 +28,8 @@ class Environment:
         model: the exact tabular model (:class:`~mcrl.envs.TabularMDP`) if one is known, else None.
         gymnasium_factory: makes the real Gymnasium env (for ``backend="gymnasium"``), or None.
         action_names: a label per action, for tables and plots.
+        stationary: False when the dynamics change with the episode number (``mcrl/DriftingBandit-v0``); only
+            the adaptive control learner, which counts episodes, plays such an environment.
     """
 
     id: str
@@ -39,10 +41,19 @@ class Environment:
     model: Any = None
     gymnasium_factory: Any = None
     action_names: tuple[str, ...] = field(default=())
+    stationary: bool = True
 
     @property
     def has_compiled(self) -> bool:
         return self.kernel_params is not None
+
+    def require_stationary(self, what: str) -> None:
+        """McrlInputError unless the env's dynamics are the same in every episode (``what`` names the caller)."""
+        if not self.stationary:
+            from mcrl._errors import McrlInputError
+
+            raise McrlInputError(f"{self.id} changes with the episode number, so {what} cannot play it (it would "
+                                 "only ever see the first phase); use adaptive control: docs/nonstationary.md")
 
     def exploring_start_states(self) -> np.ndarray:
         """Observation indices exploring starts draw from (the model's, if any)."""

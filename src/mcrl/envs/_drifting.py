@@ -8,8 +8,9 @@ costs nothing); for :class:`DriftingParams` it is phase 0 and the model before t
 phase 1 and the model after it from then on.
 
 Kernels that do not count episodes (simulation, prediction, the additive control learners of
-:mod:`mcrl._control`, whose parallel blocks cannot share an episode counter) play a :class:`DriftingParams` as its
-phase 0; the adaptive learner (:mod:`mcrl._adaptive`) is the one that passes the episode number.
+:mod:`mcrl._control`, whose parallel blocks cannot share an episode counter) would play a :class:`DriftingParams`
+as its phase 0, so their entry points refuse an environment with ``stationary=False``; the adaptive learner
+(:mod:`mcrl._adaptive`) is the one that passes the episode number.
 """
 
 from __future__ import annotations
@@ -125,6 +126,7 @@ def make_drifting_bandit(switch_at: int = DEFAULT_SWITCH_AT, p_before: Sequence[
         model=None,
         gymnasium_factory=None,
         action_names=tuple(f"arm {a}" for a in range(before.n_actions)),
+        stationary=False,
     )
 
 
