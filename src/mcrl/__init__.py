@@ -86,6 +86,8 @@ _EXPORTS = {
     "VarianceReducedPrediction": "mcrl.variance._prediction",
     "compare_policies": "mcrl.variance._crn",
     "PolicyComparison": "mcrl.variance._crn",
+    "expected_per_decision": "mcrl.ope._expected",
+    "ExpectedPerDecision": "mcrl.ope._expected",
     # scaling out: executors, multi-seed runs, partitioned evaluation
     "LocalExecutor": "mcrl._executors",
     "RayExecutor": "mcrl._executors",
@@ -172,6 +174,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from mcrl.envs._tabular import TabularMDP  # noqa: F401
     from mcrl.ope._data import OffPolicyBatch  # noqa: F401
     from mcrl.ope._diagnostics import Diagnostics, diagnose  # noqa: F401
+    from mcrl.ope._expected import ExpectedPerDecision, expected_per_decision  # noqa: F401
     from mcrl.ope._intervals import Comparison, Estimate, compare_targets, evaluate_estimators  # noqa: F401
     from mcrl.ope._loading import load_for_evaluation  # noqa: F401
     from mcrl.ope._partitioned import PartitionedEvaluation, evaluate_partitioned  # noqa: F401

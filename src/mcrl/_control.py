@@ -16,11 +16,14 @@ run in parallel deterministically. A run is a sequence of rounds; in round ``k``
 same snapshot, the sums after rounds ``0..k-2`` (so two rounds are in flight at once), plays its share of episodes
 acting on ``snapshot + its own increments`` (so one block is exactly the textbook's algorithm), and the increments
 are added in block order. The result depends on the seed, ``n_streams`` and ``round_size``, never on the thread
-count.
+count. Between rounds a run is a :class:`RunState` (the sums, the sums before the last merge, each stream's generator
+states, the curve and counters): :mod:`mcrl._checkpoints` saves it and :func:`continue_control` carries on from it
+bit for bit (docs/run-records.md).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import namedtuple
 from collections.abc import Callable
@@ -59,7 +62,7 @@ METHODS = ("es", "on-policy", "off-policy")
 EXPLORING_STARTS, ON_POLICY, OFF_POLICY = range(3)
 MIN_ROUND_SIZE, MAX_ROUND_SIZE = 4096, 262144
 PENDING_ACTION = 5  # progress[5]: the action chosen for the state of an episode that outgrew the buffers
-SUM_OF_RETURNS, PENDING_PROBABILITY = 0, 1  # totals[0], totals[1]
+SUM_OF_RETURNS, PENDING_PROBABILITY, SUM_OF_SQUARES = 0, 1, 2  # totals[0..2]
 FIRST_BUFFER = 4096
 """Steps the per-episode buffers hold before they grow. Large enough that two threads' hot buffers never share a
 cache line (small arrays come from a shared allocator cache and may sit side by side)."""
@@ -92,6 +95,7 @@ class ControlResult:
         method, gamma, settings: what was run (``settings`` holds every other option).
         state_space: the observation space of the rows.
         seconds: wall time.
+        curve_return_variance: float64, the sample variance of ``G_0`` over the episodes of each round.
     """
 
     q: np.ndarray
@@ -107,6 +111,7 @@ class ControlResult:
     state_space: StateSpace
     seconds: float
     settings: dict = field(default_factory=dict)
+    curve_return_variance: np.ndarray | None = None
 
     @property
     def episodes_per_second(self) -> float:
@@ -242,12 +247,14 @@ def control_block_kernel(params, method, table, n_episodes, first_episode, sched
     the block acts on ``snapshot + increments``. ``obs_t, a_t, r_t, b_t, first_t`` hold the current episode; returns
     False when an
     episode outgrew them (call again with larger buffers holding the same contents, see
-    :func:`mcrl._simulate.run_growing`), True when done. ``totals[SUM_OF_RETURNS]`` sums the returns ``G_0``.
+    :func:`mcrl._simulate.run_growing`), True when done. ``totals[SUM_OF_RETURNS]`` sums the returns ``G_0`` and
+    ``totals[SUM_OF_SQUARES]`` their squares ``G_0^2``.
     """
     capacity = len(obs_t)
     n_steps = 0
     n_truncated = 0
     sum_of_returns = 0.0
+    sum_of_squares = 0.0
     for i in range(progress[NEXT_EPISODE], n_episodes):
         eps = epsilon_at(schedule_kind, epsilon, scale, floor, first_episode + i)
         if progress[PENDING_LENGTH] > 0:
@@ -271,6 +278,7 @@ def control_block_kernel(params, method, table, n_episodes, first_episode, sched
                 progress[N_STEPS] += n_steps
                 progress[N_TRUNCATED] += n_truncated
                 totals[SUM_OF_RETURNS] += sum_of_returns
+                totals[SUM_OF_SQUARES] += sum_of_squares
                 return False
             obs_t[length] = env_observe(params, s)
             s, r, done = env_step(params, s, a, env_gen)
@@ -283,12 +291,14 @@ def control_block_kernel(params, method, table, n_episodes, first_episode, sched
             a, b = choose_action(method, table, env_observe(params, s), eps, policy_gen)
         n_truncated += not done
         n_steps += length
-        sum_of_returns += update_from_episode(method, table, dvisits, obs_t, a_t, r_t, b_t, first_t,
-                                              length, gamma, stamp, i)
+        g = update_from_episode(method, table, dvisits, obs_t, a_t, r_t, b_t, first_t, length, gamma, stamp, i)
+        sum_of_returns += g
+        sum_of_squares += g * g
     progress[NEXT_EPISODE] = n_episodes
     progress[N_STEPS] += n_steps
     progress[N_TRUNCATED] += n_truncated
     totals[SUM_OF_RETURNS] += sum_of_returns
+    totals[SUM_OF_SQUARES] += sum_of_squares
     return True
 
 
@@ -310,7 +320,8 @@ class _Sums:
 
 
 BlockRunner = Callable[[_Sums, Stream, int, int], tuple]
-"""``(snapshot, stream, n_episodes, first_episode) -> (dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated)``"""
+"""``(snapshot, stream, n_episodes, first_episode) ->
+(dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated, sum_of_squares)``"""
 
 
 def compiled_block_runner(env: Environment, algorithm: int, schedule: EpsilonSchedule, gamma: float,
@@ -338,7 +349,7 @@ def compiled_block_runner(env: Environment, algorithm: int, schedule: EpsilonSch
                                            *b, progress, totals),
             workspace[2], max_steps)
         return (table[:, :, DNUM].copy(), table[:, :, DDEN].copy(), dvisits, totals[SUM_OF_RETURNS],
-                progress[N_STEPS], progress[N_TRUNCATED])
+                progress[N_STEPS], progress[N_TRUNCATED], totals[SUM_OF_SQUARES])
 
     return run
 
@@ -354,21 +365,26 @@ def round_plan(n_episodes: int, n_streams: int, round_size: int) -> list[tuple[l
     return rounds
 
 
-def play_rounds(runner: BlockRunner, sums: _Sums, streams: list[Stream], rounds: list, threads: int | None):
+def play_rounds(runner: BlockRunner, sums: _Sums, streams: list[Stream], rounds: list, threads: int | None,
+                previous: _Sums | None = None):
     """Yield ``(counts, parts)`` round by round, each block's increments in block order.
 
     Round ``k`` acts on a snapshot of the sums after rounds ``0..k-2`` (the caller merges each round before the
     next is asked for), so two rounds are in flight at once and the threads never wait at a merge; a stream's
     block waits for the same stream's block of the round before, whose generator it continues. The schedule is the
-    same for any thread count, so the results are too.
+    same for any thread count, so the results are too. ``previous`` is the snapshot the first of ``rounds`` acts
+    on (default: ``sums``, right for a run's round 0); a resumed run passes the sums before its last merge.
     """
+    if not rounds:
+        return
     threads = default_threads() if threads is None else threads
 
     def snapshot() -> _Sums:
         return _Sums(sums.num.copy(), sums.den.copy(), sums.visits)
 
+    first_view = snapshot() if previous is None else _Sums(previous.num.copy(), previous.den.copy(), sums.visits)
     if threads <= 1:
-        previous = snapshot()
+        previous = first_view
         for counts, firsts in rounds:
             current = snapshot()  # the sums after the rounds before the one just played
             yield counts, [runner(previous, stream, count, first)
@@ -387,7 +403,7 @@ def play_rounds(runner: BlockRunner, sums: _Sums, streams: list[Stream], rounds:
             futures.append(last[j] if count else None)
         return futures
 
-    in_flight = [submit(0, snapshot())]
+    in_flight = [submit(0, first_view)]
     if len(rounds) > 1:
         in_flight.append(submit(1, snapshot()))
     for k, (counts, _) in enumerate(rounds):
@@ -404,10 +420,48 @@ def after(previous: Future | None, runner: BlockRunner, view: _Sums, stream: Str
     return runner(view, stream, count, first)
 
 
-def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSchedule, seed: SeedLike,
-          gamma: float, max_steps: int | None, backend: str, n_streams: int, round_size: int | None,
-          threads: int | None, progress: Callable[[int], None] | None = None) -> ControlResult:
-    """Run a control method in rounds of stream blocks (see the module docstring)."""
+@dataclass(frozen=True)
+class ControlConfig:
+    """Everything a control run's result depends on (the thread count is not among it).
+
+    ``seed`` is what :func:`mcrl._rng.spawn_streams` takes; ``max_steps``, ``backend`` and ``round_size`` are
+    resolved (never None or ``"auto"``).
+    """
+
+    env_id: str
+    env_options: dict
+    method: str
+    n_episodes: int
+    seed: SeedLike
+    gamma: float
+    schedule: EpsilonSchedule
+    max_steps: int
+    backend: str
+    n_streams: int
+    round_size: int
+
+    def to_dict(self) -> dict:
+        schedule = {"kind": self.schedule.kind, "epsilon": self.schedule.epsilon, "scale": self.schedule.scale,
+                    "floor": self.schedule.floor}
+        return {"env_id": self.env_id, "env_options": dict(self.env_options), "method": self.method,
+                "n_episodes": self.n_episodes, "seed": self.seed, "gamma": self.gamma, "schedule": schedule,
+                "max_steps": self.max_steps, "backend": self.backend, "n_streams": self.n_streams,
+                "round_size": self.round_size}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ControlConfig:
+        return cls(d["env_id"], dict(d["env_options"]), d["method"], int(d["n_episodes"]), d["seed"],
+                   float(d["gamma"]), EpsilonSchedule(**d["schedule"]), int(d["max_steps"]), d["backend"],
+                   int(d["n_streams"]), int(d["round_size"]))
+
+    def rounds(self) -> list[tuple[list[int], list[int]]]:
+        return round_plan(self.n_episodes, self.n_streams, self.round_size)
+
+
+def control_config(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSchedule, seed: SeedLike,
+                   gamma: float, max_steps: int | None, backend: str, n_streams: int,
+                   round_size: int | None) -> ControlConfig:
+    """The checked, resolved configuration of a run; McrlInputError naming the first bad option."""
     if method not in METHODS:
         raise McrlInputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     n_episodes = check_episode_count(n_episodes)
@@ -419,80 +473,222 @@ def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSc
         round_size = default_round_size(n_episodes, n_streams)
     if not isinstance(round_size, int) or round_size < 1:
         raise McrlInputError(f"round_size must be a positive integer, got {round_size!r}")
-    algorithm = METHODS.index(method)
-    if resolve_backend(env, backend) == "compiled":
-        runner = compiled_block_runner(env, algorithm, schedule, gamma, max_steps)
+    return ControlConfig(env.id, dict(env.options), method, n_episodes, seed, gamma, schedule, max_steps,
+                         resolve_backend(env, backend), n_streams, round_size)
+
+
+@dataclass
+class RunState:
+    """What a control run carries from one round boundary to the next: enough to continue it bit for bit.
+
+    Attributes:
+        sums: the sums after rounds ``0..next_round - 1``.
+        previous: ``num, den`` after rounds ``0..next_round - 2``, the snapshot round ``next_round`` acts on (two
+            rounds are in flight, see :func:`play_rounds`); its ``visits`` are unused.
+        generator_states: per stream, ``[env, policy]`` ``bit_generator.state`` after the stream's last block.
+        next_round, n_episodes_done, n_steps, n_truncated: progress and counters.
+        curve_episodes, curve_return, curve_return_variance: the learning curve so far, one entry per round.
+        seconds: wall time spent in rounds so far (over every resumed segment).
+    """
+
+    sums: _Sums
+    previous: _Sums
+    generator_states: list[list[dict]]
+    next_round: int = 0
+    n_episodes_done: int = 0
+    n_steps: int = 0
+    n_truncated: int = 0
+    curve_episodes: list[int] = field(default_factory=list)
+    curve_return: list[float] = field(default_factory=list)
+    curve_return_variance: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @classmethod
+    def fresh(cls, n_obs: int, n_actions: int, streams: list[Stream]) -> RunState:
+        return cls(_Sums.zeros(n_obs, n_actions), _Sums.zeros(n_obs, n_actions), generator_states(streams))
+
+
+def generator_states(streams: list[Stream]) -> list[list[dict]]:
+    """Each stream's ``[env, policy]`` generator state (JSON-able dicts)."""
+    return [[s.env.bit_generator.state, s.policy.bit_generator.state] for s in streams]
+
+
+@dataclass(frozen=True)
+class RoundMetrics:
+    """What one round did: ``episodes`` and ``seconds`` are cumulative, the rest are of the round's episodes.
+
+    ``return_variance`` is the sample variance (``ddof=1``) of ``G_0``; ``epsilon`` is ``epsilon_k`` at the
+    round's last episode (0 for exploring starts).
+    """
+
+    round: int
+    episodes: int
+    seconds: float
+    mean_return: float
+    return_variance: float
+    mean_length: float
+    n_truncated: int
+    epsilon: float
+
+
+RoundHook = Callable[[RoundMetrics, RunState], None]
+"""Called after each round is merged, between rounds (the next round may already be running on other threads)."""
+
+
+def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSchedule, seed: SeedLike,
+          gamma: float, max_steps: int | None, backend: str, n_streams: int, round_size: int | None,
+          threads: int | None, progress: Callable[[int], None] | None = None, run_dir=None,
+          checkpoint_every: int | None = None, on_round: RoundHook | None = None,
+          command: str | None = None, tensorboard: bool = False) -> ControlResult:
+    """Run a control method in rounds of stream blocks (see the module docstring).
+
+    With ``run_dir`` the run is recorded there (:mod:`mcrl._run_records`: configuration, metrics per round,
+    final tables, diagnostics) with a checkpoint at the first round boundary after every ``checkpoint_every``
+    episodes and one at the end; :func:`mcrl._run_records.resume_control` continues it. ``tensorboard`` adds
+    TensorBoard event files of the per-round metrics to the record.
+    """
+    config = control_config(env, method, n_episodes, schedule=schedule, seed=seed, gamma=gamma,
+                            max_steps=max_steps, backend=backend, n_streams=n_streams, round_size=round_size)
+    if run_dir is None:
+        if checkpoint_every is not None or tensorboard:
+            raise McrlInputError("checkpoint_every and tensorboard need run_dir (where the record goes)")
+        return continue_control(env, config, None, threads=threads, progress=progress, on_round=on_round)
+    from mcrl._run_records import record_new_run
+
+    return record_new_run(env, config, run_dir, checkpoint_every=checkpoint_every, threads=threads,
+                          progress=progress, on_round=on_round, command=command, tensorboard=tensorboard)
+
+
+def continue_control(env: Environment, config: ControlConfig, state: RunState | None, *, threads: int | None,
+                     progress: Callable[[int], None] | None = None,
+                     on_round: RoundHook | None = None) -> ControlResult:
+    """Play the rounds of ``config`` from ``state`` (None: from the start) to the end; the run's result.
+
+    ``state`` is updated in place round by round, so ``on_round`` sees (and may save) the state at each boundary.
+    """
+    algorithm = METHODS.index(config.method)
+    if config.backend == "compiled":
+        runner = compiled_block_runner(env, algorithm, config.schedule, config.gamma, config.max_steps)
     else:
         from mcrl._control_twin import gymnasium_block_runner
 
-        runner = gymnasium_block_runner(env, algorithm, schedule, gamma, max_steps)
+        runner = gymnasium_block_runner(env, algorithm, config.schedule, config.gamma, config.max_steps)
         threads = 1  # each block drives its own Gymnasium env through Python: no gain from threads
-    start = time.perf_counter()
-    sums = _Sums.zeros(env.state_space.n, env.n_actions)
-    streams = spawn_streams(seed, n_streams)
-    rounds = round_plan(n_episodes, n_streams, round_size)
-    n_steps, n_truncated = 0, 0
-    curve_episodes, curve_return = [], []
-    for counts, parts in play_rounds(runner, sums, streams, rounds, threads):
-        round_return = 0.0
-        for dnum, dden, dvisits, sum_of_returns, steps, truncated in parts:
-            sums.num += dnum
-            sums.den += dden
-            sums.visits += dvisits
-            round_return += sum_of_returns
-            n_steps += steps
-            n_truncated += truncated
-        curve_episodes.append(sum(counts) + (curve_episodes[-1] if curve_episodes else 0))
-        curve_return.append(round_return / sum(counts))
+    streams = spawn_streams(config.seed, config.n_streams)
+    if state is None:
+        state = RunState.fresh(env.state_space.n, env.n_actions, streams)
+    for stream, (env_state, policy_state) in zip(streams, state.generator_states, strict=True):
+        stream.env.bit_generator.state = env_state
+        stream.policy.bit_generator.state = policy_state
+    rounds = config.rounds()[state.next_round:]
+    segment_start, seconds_before = time.perf_counter(), state.seconds
+    for counts, parts in play_rounds(recording_generator_states(runner), state.sums, streams, rounds, threads,
+                                     state.previous):
+        metrics = merge_round(state, counts, parts, config.schedule)
+        state.seconds = seconds_before + time.perf_counter() - segment_start
+        if on_round is not None:
+            on_round(dataclasses.replace(metrics, seconds=state.seconds), state)
         if progress is not None:
             progress(sum(counts))
-    q = sums.q()
-    updated = sums.visits.sum(axis=1) > 0
+    return control_result(env, config, state)
+
+
+def recording_generator_states(runner: BlockRunner) -> BlockRunner:
+    """``runner`` returning ``(part, [env state, policy state])``: the stream's generators right after its block
+    (a stream's next block waits for this one, so nothing draws from them in between)."""
+    def run(sums: _Sums, stream: Stream, n_episodes: int, first_episode: int) -> tuple:
+        part = runner(sums, stream, n_episodes, first_episode)
+        return part, [stream.env.bit_generator.state, stream.policy.bit_generator.state]
+
+    return run
+
+
+def merge_round(state: RunState, counts: list[int], parts: list, schedule: EpsilonSchedule) -> RoundMetrics:
+    """Add one round's increments to ``state`` in block order; the round's metrics (seconds left at 0)."""
+    state.previous = _Sums(state.sums.num.copy(), state.sums.den.copy(), state.sums.visits)
+    played = [j for j, count in enumerate(counts) if count]
+    n, sum_g, sum_g2, steps, truncated = sum(counts), 0.0, 0.0, 0, 0
+    for j, ((dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated, sum_of_squares), states) in zip(
+            played, parts, strict=True):
+        state.sums.num += dnum
+        state.sums.den += dden
+        state.sums.visits += dvisits
+        state.generator_states[j] = states
+        sum_g += float(sum_of_returns)
+        sum_g2 += float(sum_of_squares)
+        steps += int(n_steps)
+        truncated += int(n_truncated)
+    state.next_round += 1
+    state.n_episodes_done += n
+    state.n_steps += steps
+    state.n_truncated += truncated
+    state.curve_episodes.append(state.n_episodes_done)
+    state.curve_return.append(sum_g / n)
+    variance = max(sum_g2 - sum_g * sum_g / n, 0.0) / (n - 1) if n > 1 else float("nan")
+    state.curve_return_variance.append(variance)
+    return RoundMetrics(state.next_round - 1, state.n_episodes_done, 0.0, sum_g / n, variance, steps / n,
+                        truncated, float(schedule(state.n_episodes_done - 1)))
+
+
+def control_result(env: Environment, config: ControlConfig, state: RunState) -> ControlResult:
+    """The :class:`ControlResult` of a run whose rounds are all merged into ``state``."""
+    q = state.sums.q()
+    updated = state.sums.visits.sum(axis=1) > 0
     policy = deterministic_policy(env.state_space, np.argmax(np.nan_to_num(q, nan=-np.inf), axis=1), env.n_actions,
-                                  f"{method} greedy", defined=updated)
+                                  f"{config.method} greedy", defined=updated)
+    schedule = config.schedule
     settings = {"epsilon": schedule.epsilon, "schedule": schedule.kind, "schedule_scale": schedule.scale,
-                "epsilon_floor": schedule.floor, "max_steps": max_steps, "n_streams": n_streams,
-                "round_size": round_size, "backend": resolve_backend(env, backend)}
-    return ControlResult(q, policy, sums.visits, np.asarray(curve_episodes, np.int64), np.asarray(curve_return),
-                         n_episodes, n_steps, n_truncated, method, gamma, env.state_space,
-                         time.perf_counter() - start, settings)
+                "epsilon_floor": schedule.floor, "max_steps": config.max_steps, "n_streams": config.n_streams,
+                "round_size": config.round_size, "backend": config.backend}
+    return ControlResult(q, policy, state.sums.visits, np.asarray(state.curve_episodes, np.int64),
+                         np.asarray(state.curve_return, np.float64), state.n_episodes_done, state.n_steps,
+                         state.n_truncated, config.method, config.gamma, env.state_space, state.seconds, settings,
+                         np.asarray(state.curve_return_variance, np.float64))
 
 
 def mc_exploring_starts(env: Environment, n_episodes: int, *, seed: SeedLike = 0, gamma: float = 1.0,
                         max_steps: int | None = None, backend: str = "auto", n_streams: int = DEFAULT_STREAMS,
                         round_size: int | None = None, threads: int | None = None,
-                        progress: Callable[[int], None] | None = None) -> ControlResult:
+                        progress: Callable[[int], None] | None = None, run_dir=None,
+                        checkpoint_every: int | None = None, tensorboard: bool = False) -> ControlResult:
     """Monte Carlo ES (Sutton & Barto 5.3): exploring starts, greedy policy, first-visit sample averages.
 
     The greedy policy of a deterministic env can loop forever; such episodes are cut at ``max_steps`` and counted
-    in ``n_truncated``.
+    in ``n_truncated``. ``run_dir``, ``checkpoint_every``, ``tensorboard``: see :func:`learn`.
     """
     return learn(env, "es", n_episodes, schedule=EpsilonSchedule("constant", 0.0), seed=seed, gamma=gamma,
                  max_steps=max_steps, backend=backend, n_streams=n_streams, round_size=round_size, threads=threads,
-                 progress=progress)
+                 progress=progress, run_dir=run_dir, checkpoint_every=checkpoint_every, tensorboard=tensorboard)
 
 
 def mc_on_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedule | None = None, seed: SeedLike = 0,
                  gamma: float = 1.0, max_steps: int | None = None, backend: str = "auto",
                  n_streams: int = DEFAULT_STREAMS, round_size: int | None = None, threads: int | None = None,
-                 progress: Callable[[int], None] | None = None) -> ControlResult:
-    """On-policy first-visit MC control of epsilon-soft policies (Sutton & Barto 5.4); default epsilon 0.1."""
+                 progress: Callable[[int], None] | None = None, run_dir=None,
+                 checkpoint_every: int | None = None, tensorboard: bool = False) -> ControlResult:
+    """On-policy first-visit MC control of epsilon-soft policies (Sutton & Barto 5.4); default epsilon 0.1.
+
+    ``run_dir``, ``checkpoint_every``, ``tensorboard``: see :func:`learn`.
+    """
     return learn(env, "on-policy", n_episodes, schedule=schedule or EpsilonSchedule(), seed=seed, gamma=gamma,
                  max_steps=max_steps, backend=backend, n_streams=n_streams, round_size=round_size, threads=threads,
-                 progress=progress)
+                 progress=progress, run_dir=run_dir, checkpoint_every=checkpoint_every, tensorboard=tensorboard)
 
 
 def mc_off_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedule | None = None,
                   seed: SeedLike = 0, gamma: float = 1.0, max_steps: int | None = None, backend: str = "auto",
                   n_streams: int = DEFAULT_STREAMS, round_size: int | None = None, threads: int | None = None,
-                  progress: Callable[[int], None] | None = None) -> ControlResult:
+                  progress: Callable[[int], None] | None = None, run_dir=None,
+                  checkpoint_every: int | None = None, tensorboard: bool = False) -> ControlResult:
     """Off-policy MC control with weighted importance sampling (Sutton & Barto 5.7).
 
     The behaviour policy is epsilon-greedy in the current ``Q`` with ``epsilon_k`` from ``schedule`` (default a
     constant 0.1; ``EpsilonSchedule("constant", 1.0)`` is the uniform random behaviour); the target is greedy.
+    ``run_dir``, ``checkpoint_every``, ``tensorboard``: see :func:`learn`.
     """
     schedule = schedule or EpsilonSchedule()
     if schedule(0) <= 0.0:
         raise McrlInputError("off-policy control needs a soft behaviour policy: epsilon must be > 0")
     return learn(env, "off-policy", n_episodes, schedule=schedule, seed=seed, gamma=gamma, max_steps=max_steps,
-                 backend=backend, n_streams=n_streams, round_size=round_size, threads=threads, progress=progress)
+                 backend=backend, n_streams=n_streams, round_size=round_size, threads=threads, progress=progress,
+                 run_dir=run_dir, checkpoint_every=checkpoint_every, tensorboard=tensorboard)

@@ -32,7 +32,7 @@ def python_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, a
     n_obs, n_actions = num.shape
     dnum, dden = np.zeros_like(num), np.zeros_like(den)
     dvisits = np.zeros(num.shape, np.int64)
-    sum_of_returns, n_steps, n_truncated = 0.0, 0, 0
+    sum_of_returns, sum_of_squares, n_steps, n_truncated = 0.0, 0.0, 0, 0
     for i in range(n_episodes):
         eps = schedule(first_episode + i)
         obs = exploring_start(stream.env) if algorithm == 0 else reset(stream.env)
@@ -75,7 +75,8 @@ def python_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, a
                     dden[s, a] += 1.0
                     dvisits[s, a] += 1
         sum_of_returns += g
-    return dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated
+        sum_of_squares += g * g
+    return dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated, sum_of_squares
 
 
 def tabular_callables(params):

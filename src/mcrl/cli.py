@@ -217,7 +217,7 @@ def epsilon_schedule(method: ControlMethod, schedule: Schedule, epsilon: float |
 
 def run_control(env, method: ControlMethod, episodes: int, *, seed: int, gamma: float, schedule, max_steps,
                 backend: Backend, streams: int | None, progress_label: str, run_dir: Path | None = None,
-                checkpoint_every: int | None = None, resume: Path | None = None):
+                checkpoint_every: int | None = None, resume: Path | None = None, tensorboard: bool = False):
     from mcrl._control import mc_exploring_starts, mc_off_policy, mc_on_policy
 
     if resume is not None:
@@ -227,7 +227,7 @@ def run_control(env, method: ControlMethod, episodes: int, *, seed: int, gamma: 
     options = dict(seed=seed, gamma=gamma, max_steps=max_steps, backend=backend.value,
                    **streams_argument(streams))
     if run_dir is not None:
-        options |= {"run_dir": run_dir, "checkpoint_every": checkpoint_every}
+        options |= {"run_dir": run_dir, "checkpoint_every": checkpoint_every, "tensorboard": tensorboard}
     with episode_progress(progress_label, episodes) as progress:
         if method is ControlMethod.es:
             return mc_exploring_starts(env, episodes, progress=progress, **options)
@@ -371,6 +371,9 @@ def control(
     resume: Annotated[Path | None, typer.Option(
         metavar="DIR", help="Continue the run recorded in DIR from its last checkpoint, with its recorded "
                             "configuration (--episodes N may extend it).")] = None,
+    tensorboard: Annotated[bool, typer.Option(
+        "--tensorboard", help="With --run-dir: also write TensorBoard event files of the per-round metrics "
+                              "into DIR/tensorboard.")] = False,
     json_output: JsonFlag = False,
     seeds: SeedsOption = 1,
     executor: ExecutorOption = None,
@@ -390,7 +393,8 @@ def control(
     """Learn a policy by Monte Carlo control and compare it with the exact optimum."""
     from mcrl import _run_records  # --run-dir, --checkpoint-every, --resume: docs/run-records.md
 
-    _run_records.check_run_options(env_id, run_dir, checkpoint_every, resume, seeds > 1 or executor is not None)
+    _run_records.check_run_options(env_id, run_dir, checkpoint_every, resume, seeds > 1 or executor is not None,
+                                   tensorboard)
     if resume is not None:
         env_id, env_option, method, seed, gamma, episodes = _run_records.resumed_cli_options(ctx, resume, env_id)
         method = ControlMethod(method)
@@ -421,7 +425,7 @@ def control(
         result = run_control(env, method, episodes, seed=seed, gamma=gamma, schedule=schedule_used,
                              max_steps=max_steps, backend=backend, streams=streams,
                              progress_label=f"{method.value} on {env.id}", run_dir=run_dir,
-                             checkpoint_every=checkpoint_every, resume=resume)
+                             checkpoint_every=checkpoint_every, resume=resume, tensorboard=tensorboard)
     optimal, summary = control_exact(env, result, gamma, exact)
     document = out.control_document(env, result, seed, summary)
     if run_dir is not None or resume is not None:  # the record's figures; its diagnostics' warnings on stderr

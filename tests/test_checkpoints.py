@@ -1,0 +1,338 @@
+"""Checkpoints of control runs: a run killed with SIGKILL and resumed ends with the same Q, bit for bit; corrupted
+or mismatched checkpoints are refused, never loaded; a failed write leaves nothing behind."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mcrl._checkpoints import checkpoints, load_checkpoint, read_manifest, save_checkpoint
+from mcrl._control import learn, mc_exploring_starts, mc_off_policy, mc_on_policy
+from mcrl._errors import McrlInputError
+from mcrl._run_records import plan_resume, read_recorded_config, resume_control
+from mcrl._schedules import EpsilonSchedule
+from mcrl.envs._registry import make
+
+MCRL = [sys.executable, "-m", "mcrl"]
+
+
+class Killed(Exception):
+    """Raised from a round hook to stop a run mid-way, as a crash would (nothing after it runs)."""
+
+
+def kill_after(n_rounds: int):
+    def on_round(metrics, state):
+        if metrics.round + 1 == n_rounds:
+            raise Killed
+    return on_round
+
+
+def mcrl(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([*MCRL, *args], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, **(env or {})})
+
+
+def assert_same_run(a, b) -> None:
+    np.testing.assert_array_equal(a.q, b.q)  # NaN where never updated, in both
+    np.testing.assert_array_equal(a.visits, b.visits)
+    np.testing.assert_array_equal(a.curve_episodes, b.curve_episodes)
+    np.testing.assert_array_equal(a.curve_return, b.curve_return)
+    np.testing.assert_array_equal(a.curve_return_variance, b.curve_return_variance)
+    assert (a.n_episodes, a.n_steps, a.n_truncated) == (b.n_episodes, b.n_steps, b.n_truncated)
+
+
+# ------------------------------------------------------------------------------------------------ THE test
+
+
+def test_sigkill_then_resume_ends_with_the_q_of_an_uninterrupted_run(tmp_path):
+    run_dir = tmp_path / "run"
+    episodes, every = 8_000_000, 500_000  # 16 rounds of 8 x 62,500: a checkpoint after every round
+    env = {"MCRL_THREADS": "1"}  # slower, so the kill lands mid-run; the result does not depend on threads
+    process = subprocess.Popen([*MCRL, "control", "Blackjack-v1", "--episodes", str(episodes), "--seed", "11",
+                                "--run-dir", str(run_dir), "--checkpoint-every", str(every), "--no-exact", "--json"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, **env})
+    deadline = time.monotonic() + 240
+    while not list(run_dir.glob("checkpoint-*.json")):
+        assert process.poll() is None, process.stderr.read().decode()
+        assert time.monotonic() < deadline, "no checkpoint appeared"
+        time.sleep(0.005)
+    os.kill(process.pid, signal.SIGKILL)
+    assert process.wait(timeout=60) == -signal.SIGKILL
+    assert not (run_dir / "result.npz").exists()  # it died mid-run
+    done = read_manifest(checkpoints(run_dir)[-1])["body"]["n_episodes_done"]
+    assert 0 < done < episodes
+
+    resumed = mcrl("control", "--resume", str(run_dir), "--no-exact", "--json")
+    assert resumed.returncode == 0, resumed.stderr
+    assert json.loads(resumed.stdout)["episodes"] == episodes
+    with np.load(run_dir / "result.npz", allow_pickle=False) as record:
+        q = record["q"]
+    uninterrupted = mc_exploring_starts(make("Blackjack-v1"), episodes, seed=11, threads=2)
+    np.testing.assert_array_equal(q, uninterrupted.q)
+    assert read_recorded_config(run_dir)["resumed"][0]["from_episodes"] == done
+
+
+# ------------------------------------------------------------------------------------------------ resuming
+
+
+@pytest.mark.parametrize("learner", [mc_exploring_starts, mc_on_policy, mc_off_policy])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_resume_after_a_crash_repeats_the_run(corridor_env, tmp_path, learner, threads):
+    options = dict(seed=5, n_streams=3, round_size=40, threads=threads)
+    uninterrupted = learner(corridor_env, 3000, **options)
+    with pytest.raises(Killed):
+        learn_with_hook(learner, corridor_env, 3000, tmp_path / "run", kill_after(7), checkpoint_every=300, **options)
+    # rounds of 3 x 40 episodes: checkpoints after 360 and 600 episodes; killed after 840, so 2 rounds are replayed
+    assert [read_manifest(p)["body"]["n_episodes_done"] for p in checkpoints(tmp_path / "run")] == [360, 600]
+    resumed = resume_from_tabular(tmp_path / "run", corridor_env, threads)
+    assert_same_run(resumed, uninterrupted)
+
+
+def learn_with_hook(learner, env, n, run_dir, hook, **options):
+    method = {mc_exploring_starts: "es", mc_on_policy: "on-policy", mc_off_policy: "off-policy"}[learner]
+    schedule = EpsilonSchedule("constant", 0.0) if method == "es" else EpsilonSchedule()
+    return learn(env, method, n, schedule=schedule, gamma=1.0, max_steps=None, backend="auto", on_round=hook,
+                 run_dir=run_dir, **options)
+
+
+def resume_from_tabular(run_dir: Path, env, threads: int):
+    """resume_control for a test env that the registry cannot make: the plan with the env swapped in."""
+    from mcrl._run_records import run_resume
+
+    plan = plan_resume_with_env(run_dir, env)
+    return run_resume(plan, threads=threads)
+
+
+def plan_resume_with_env(run_dir: Path, env, n_episodes=None):
+    import mcrl.envs._registry as registry
+
+    original = registry.make
+    registry.make = lambda env_id, backend="auto", **options: env
+    try:
+        return plan_resume(run_dir, n_episodes)
+    finally:
+        registry.make = original
+
+
+def test_resume_without_a_checkpoint_starts_over(corridor_env, tmp_path):
+    options = dict(seed=2, n_streams=2, round_size=50, threads=1)
+    uninterrupted = mc_on_policy(corridor_env, 1000, **options)
+    with pytest.raises(Killed):
+        learn_with_hook(mc_on_policy, corridor_env, 1000, tmp_path / "run", kill_after(3), **options)
+    assert checkpoints(tmp_path / "run") == []
+    assert_same_run(resume_from_tabular(tmp_path / "run", corridor_env, 1), uninterrupted)
+
+
+def test_resume_of_an_ended_run_changes_nothing(tmp_path):
+    env = make("Blackjack-v1")
+    run_dir = tmp_path / "run"
+    ended = mc_on_policy(env, 50_000, seed=3, run_dir=run_dir, checkpoint_every=20_000)
+    before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in run_dir.iterdir() if p.is_file()}
+    again = resume_control(run_dir)
+    assert_same_run(again, ended)
+    assert again.seconds == ended.seconds
+    assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in run_dir.iterdir() if p.is_file()} == before
+
+
+def test_extending_a_run_equals_the_longer_run(tmp_path):
+    env = make("Blackjack-v1")
+    options = dict(seed=8, n_streams=2, round_size=4096)
+    mc_exploring_starts(env, 8 * 8192, run_dir=tmp_path / "run", **options)  # 8 full rounds
+    extended = resume_control(tmp_path / "run", n_episodes=12 * 8192)
+    assert_same_run(extended, mc_exploring_starts(env, 12 * 8192, **options))
+    assert read_recorded_config(tmp_path / "run")["n_episodes"] == 12 * 8192
+
+
+def test_extending_a_run_whose_last_round_was_partial_is_refused(tmp_path):
+    env = make("Blackjack-v1")
+    mc_exploring_starts(env, 10_000, seed=8, n_streams=2, round_size=4096, run_dir=tmp_path / "run")
+    with pytest.raises(McrlInputError, match="cannot extend .* deterministically: its last round held 1,808"):
+        plan_resume(tmp_path / "run", 20_000)
+    with pytest.raises(McrlInputError, match="extended, not shortened"):
+        plan_resume(tmp_path / "run", 5_000)
+
+
+# ------------------------------------------------------------------------------------------------ refusals
+
+
+@pytest.fixture
+def ended_run(tmp_path) -> Path:
+    mc_on_policy(make("Blackjack-v1"), 30_000, seed=1, n_streams=2, round_size=2500, run_dir=tmp_path / "run",
+                 checkpoint_every=10_000)
+    return tmp_path / "run"
+
+
+def newest(run_dir: Path) -> tuple[Path, Path]:
+    manifest = checkpoints(run_dir)[-1]
+    return manifest, manifest.with_suffix(".npz")
+
+
+def flip_byte(path: Path, offset: int) -> None:
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def rewrite_manifest(path: Path, change) -> None:
+    manifest = json.loads(path.read_text())
+    change(manifest)
+    path.write_text(json.dumps(manifest))
+
+
+CORRUPTIONS = {
+    "flipped bit in the arrays": (lambda m, a: flip_byte(a, len(a.read_bytes()) // 2), "SHA-256 mismatch"),
+    "truncated arrays": (lambda m, a: a.write_bytes(a.read_bytes()[:100]), "corrupted or truncated"),
+    "missing arrays": (lambda m, a: a.unlink(), "cannot read its arrays"),
+    "truncated manifest": (lambda m, a: m.write_bytes(m.read_bytes()[:40]), "not valid JSON"),
+    "edited body": (lambda m, a: rewrite_manifest(m, lambda d: d["body"].update(n_steps=1)),
+                    "SHA-256 mismatch of its body"),
+    "another format version": (lambda m, a: rewrite_manifest(m, lambda d: d.update(version=2)),
+                               "format version 2 .* reads version 1"),
+    "not a checkpoint": (lambda m, a: m.write_text('{"format": "something else"}'), "not an mcrl control checkpoint"),
+}
+
+
+@pytest.mark.parametrize("corruption", CORRUPTIONS)
+def test_a_corrupted_checkpoint_is_refused(ended_run, corruption):
+    damage, message = CORRUPTIONS[corruption]
+    manifest, arrays = newest(ended_run)
+    damage(manifest, arrays)
+    with pytest.raises(McrlInputError, match=message) as refused:
+        plan_resume(ended_run)
+    assert str(manifest.name) in str(refused.value) or str(arrays.name) in str(refused.value)
+
+
+def test_the_cli_refuses_a_corrupted_checkpoint_with_one_line(ended_run):
+    manifest, arrays = newest(ended_run)
+    flip_byte(arrays, 200)
+    refused = mcrl("control", "--resume", str(ended_run))
+    assert refused.returncode == 2
+    assert refused.stdout == ""
+    lines = refused.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: checkpoint ") and arrays.name in lines[0]
+    assert "SHA-256 mismatch" in lines[0]
+
+
+@pytest.mark.parametrize("key, value", [("seed", 2), ("env_id", "FrozenLake-v1"), ("method", "off-policy"),
+                                        ("round_size", 999)])
+def test_a_checkpoint_of_another_run_is_refused(ended_run, key, value):
+    config = json.loads((ended_run / "config.json").read_text())
+    config[key] = value
+    if key == "env_id":
+        config["env_options"] = {}
+    (ended_run / "config.json").write_text(json.dumps(config))
+    manifest, _ = newest(ended_run)
+    with pytest.raises(McrlInputError, match=f"{manifest.name} is of another run: {key} "):
+        plan_resume(ended_run)
+
+
+def test_a_checkpoint_copied_from_another_run_is_refused(ended_run, tmp_path):
+    mc_on_policy(make("Blackjack-v1"), 40_000, seed=9, n_streams=2, round_size=2500, run_dir=tmp_path / "other")
+    manifest, arrays = newest(tmp_path / "other")
+    (ended_run / manifest.name).write_bytes(manifest.read_bytes())  # newer than the run's own checkpoints
+    (ended_run / arrays.name).write_bytes(arrays.read_bytes())
+    with pytest.raises(McrlInputError, match=f"{manifest.name} is of another run: seed 9, but the run records 1"):
+        plan_resume(ended_run)
+
+
+def test_arrays_of_another_shape_are_refused(ended_run):
+    manifest, _ = newest(ended_run)
+    recorded = read_recorded_config(ended_run)
+    with pytest.raises(McrlInputError, match="num has shape"):
+        load_checkpoint(manifest, recorded, (5, 2))
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--seed", "5"], "--seed 5 contradicts the run's recorded 1"),
+    (["--method", "es"], "--method es contradicts"),
+    (["--epsilon", "0.3"], "--epsilon 0.3 contradicts the run's recorded 0.1"),
+    (["--env-option", "sab=false"], "--env-option"),
+    (["FrozenLake-v1"], "ENV FrozenLake-v1 contradicts the run's recorded Blackjack-v1"),
+    (["--seeds", "3"], "record one run"),
+    (["--episodes", "1000"], "extended, not shortened"),
+])
+def test_the_cli_refuses_options_that_contradict_the_record(ended_run, capsys, args, message):
+    status, stdout, stderr = mcrl_in_process(capsys, "control", "--resume", str(ended_run), *args)
+    assert status == 2 and stdout == ""
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], stderr
+
+
+def test_the_cli_accepts_options_that_agree_with_the_record(ended_run, capsys):
+    status, stdout, stderr = mcrl_in_process(capsys, "control", "--resume", str(ended_run), "--seed", "1",
+                                             "--method", "on-policy", "--no-exact", "--json")
+    assert status == 0, stderr
+    assert json.loads(stdout)["episodes"] == 30_000
+
+
+def mcrl_in_process(capsys, *args: str) -> tuple[int, str, str]:
+    """``(exit status, stdout, stderr)`` of ``mcrl ARGS`` run by :func:`mcrl.cli.main` in this process."""
+    from mcrl.cli import main
+
+    with pytest.raises(SystemExit) as exit_request:
+        main(list(args))
+    captured = capsys.readouterr()
+    return exit_request.value.code, captured.out, captured.err
+
+
+# ------------------------------------------------------------------------------------------------ atomic writes
+
+
+class DiskFull(OSError):
+    pass
+
+
+@pytest.mark.parametrize("failing", ["arrays", "manifest"])
+def test_a_failed_write_leaves_no_partial_file(ended_run, monkeypatch, failing):
+    import mcrl._checkpoints as module
+
+    files_before = sorted(p.name for p in ended_run.iterdir())
+    manifest, _ = newest(ended_run)
+    state = load_checkpoint(manifest, read_recorded_config(ended_run), (704, 2))
+    state.n_episodes_done += 1  # a new name, so the write would add files
+    original = module.write_atomically
+
+    def write_then_fail(path, write):
+        if (failing == "arrays") == path.name.endswith(".npz"):
+            def half_then_raise(f):
+                f.write(b"PK\x03\x04 half a zip file")
+                raise DiskFull("no space left on device")
+            return original(path, half_then_raise)
+        return original(path, write)
+
+    monkeypatch.setattr(module, "write_atomically", write_then_fail)
+    plan = plan_resume(ended_run)
+    with pytest.raises(DiskFull):
+        save_checkpoint(ended_run, state, plan.config)
+    assert sorted(p.name for p in ended_run.iterdir()) == files_before
+    plan_resume(ended_run)  # the previous checkpoints are intact
+
+
+def test_only_the_last_two_checkpoints_are_kept(ended_run):
+    names = [p.name for p in checkpoints(ended_run)]
+    assert names == ["checkpoint-000000000020000.json", "checkpoint-000000000030000.json"]
+    assert all((ended_run / n).with_suffix(".npz").exists() for n in names)
+
+
+def test_checkpoints_need_a_run_dir_and_the_compiled_backend(corridor_env, tmp_path):
+    with pytest.raises(McrlInputError, match="checkpoint_every and tensorboard need run_dir"):
+        mc_on_policy(corridor_env, 100, checkpoint_every=10)
+    with pytest.raises(McrlInputError, match="checkpoints need the compiled backend"):
+        mc_on_policy(make("FrozenLake-v1"), 100, backend="gymnasium", run_dir=tmp_path / "g", checkpoint_every=10)
+
+
+def test_leftovers_of_a_killed_write_are_removed_on_resume(ended_run):
+    manifest, arrays = newest(ended_run)
+    (ended_run / f"{manifest.name}.tmp-12345").write_bytes(b'{"format": "mcrl-contr')  # killed mid-write
+    (ended_run / "checkpoint-000000000040000.npz").write_bytes(arrays.read_bytes())  # killed before its manifest
+    plan = plan_resume(ended_run)
+    assert plan.checkpoint == manifest and plan.finished
+    assert sorted(p.name for p in ended_run.glob("checkpoint-*")) == [
+        "checkpoint-000000000020000.json", "checkpoint-000000000020000.npz",
+        "checkpoint-000000000030000.json", "checkpoint-000000000030000.npz"]
