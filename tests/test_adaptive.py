@@ -27,6 +27,7 @@ from mcrl._adaptive import (
 )
 from mcrl._adaptive_twin import p2_add as p2_add_twin
 from mcrl._adaptive_twin import python_adaptive, tabular_phase_callables
+from mcrl._control import mc_on_policy
 from mcrl._errors import McrlInputError
 from mcrl._exact import solve_optimal
 from mcrl._policies import uniform_policy
@@ -297,3 +298,5 @@ def test_episode_counting_free_entry_points_refuse_a_drifting_env():
         simulate(env, policy, 10)
     with pytest.raises(McrlInputError, match="changes with the episode number, so prediction"):
         predict_policy(env, policy, 10)
+    with pytest.raises(McrlInputError, match="changes with the episode number, so the additive control"):
+        mc_on_policy(env, 10)

@@ -547,6 +547,7 @@ def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSc
     episodes and one at the end; :func:`mcrl._run_records.resume_control` continues it. ``tensorboard`` adds
     TensorBoard event files of the per-round metrics to the record.
     """
+    env.require_stationary("the additive control learners")
     config = control_config(env, method, n_episodes, schedule=schedule, seed=seed, gamma=gamma,
                             max_steps=max_steps, backend=backend, n_streams=n_streams, round_size=round_size)
     if run_dir is None:
