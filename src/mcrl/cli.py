@@ -491,8 +491,13 @@ def predict(
 
         check_prediction_record(run_dir, seeds > 1 or executor is not None or variance_reduction != "none")
     if variance_reduction != "none":  # mcrl._cli_variance (docs/variance-reduction.md)
-        from mcrl._cli_variance import run_variance_reduced_prediction
+        from mcrl._cli_variance import refuse_unsupported_options, run_variance_reduced_prediction
 
+        refuse_unsupported_options(variance_reduction, {
+            "--method every-visit": method is not PredictionMethod.first_visit, "--target q": target is not Target.v,
+            "--step-size": step_size is not None, "--plot": plot is not None,
+            "--backend gymnasium": backend is Backend.gymnasium, "--seeds": seeds > 1,
+            "--executor": executor is not None})
         return run_variance_reduced_prediction(env, pi, policy, variance_reduction, episodes, seed=seed, gamma=gamma,
                                                max_steps=max_steps, streams=streams_argument(streams),
                                                replications=replications, exact=exact, json_output=json_output)
