@@ -249,3 +249,15 @@ def test_cli_predict_and_compare(capsys):
     assert code == 0 and json.loads(stdout)["comparison"]["crn"] is True
     code, stdout, _ = run_cli(capsys, "compare", "Blackjack-v1", "--policies", "stick20", "--episodes", "10")
     assert code == 2 and stdout == ""
+
+
+@pytest.mark.parametrize("extra, named", [
+    (("--method", "every-visit"), "--method every-visit"), (("--target", "q"), "--target q"),
+    (("--step-size", "0.1"), "--step-size"), (("--seeds", "2"), "--seeds"),
+    (("--backend", "gymnasium"), "--backend gymnasium"),
+])
+def test_cli_refuses_options_variance_reduction_cannot_honour(capsys, extra, named):
+    code, stdout, stderr = run_cli(capsys, "predict", "Blackjack-v1", "--policy", "stick20", "--episodes", "100",
+                                   "--variance-reduction", "antithetic", *extra)
+    assert code == 2 and stdout == ""
+    assert stderr.count("\n") == 1 and named in stderr and "cannot be combined" in stderr

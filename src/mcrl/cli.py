@@ -126,7 +126,8 @@ class ExecutorName(StrEnum):
 
 ExecutorOption = Annotated[ExecutorName | None, typer.Option(
     "--executor", help="Where parallel work runs: local (this machine's cores: threads for compiled envs, processes "
-                       "for Gymnasium envs) or ray (pip install 'mcrl[ray]'). Default: local.")]
+                       "for Gymnasium envs) or ray (pip install 'mcrl\\[ray]'). Default: this process; local with "
+                       "--seeds.")]
 RayAddress = Annotated[str | None, typer.Option(
     "--ray-address", metavar="ADDRESS", help="A running Ray cluster (host:port, ray://host:10001, auto); without it "
                                              "--executor ray starts a local Ray instance.")]
@@ -692,7 +693,7 @@ def evaluate(
     seeds: SeedsOption = 1,
     executor: Annotated[ExecutorName | None, typer.Option(
         "--executor", help="Evaluate the files of a Parquet folder as partitions on local (this machine's cores) or "
-                           "ray (pip install 'mcrl[ray]'); with --seeds, where the seeds run.")] = None,
+                           "ray (pip install 'mcrl\\[ray]'); with --seeds, where the seeds run.")] = None,
     ray_address: RayAddress = None,
 ) -> None:
     """Off-policy evaluation: estimate a target policy's value from logged episodes, with intervals and

@@ -32,6 +32,8 @@ _EXPORTS = {
     "episode_contributions": "mcrl.ope._estimators",
     "fit_q_model": "mcrl.ope._estimators",
     "ClippingReport": "mcrl.ope._estimators",
+    "expected_per_decision": "mcrl.ope._expected",
+    "ExpectedPerDecision": "mcrl.ope._expected",
     # intervals and comparisons
     "CI_METHODS": "mcrl.ope._intervals",
     "evaluate_estimators": "mcrl.ope._intervals",
@@ -77,6 +79,7 @@ if TYPE_CHECKING:  # pragma: no cover
         estimate,
         fit_q_model,
     )
+    from mcrl.ope._expected import ExpectedPerDecision, expected_per_decision  # noqa: F401
     from mcrl.ope._intervals import CI_METHODS, Comparison, Estimate, compare_targets, evaluate_estimators  # noqa: F401
     from mcrl.ope._loading import LoadedLogs, Skipped, iter_evaluation_chunks, load_for_evaluation  # noqa: F401
     from mcrl.ope._report import episode_log_weights, write_report  # noqa: F401

@@ -1,0 +1,227 @@
+"""Where independent pieces of work run: this machine's cores (:class:`LocalExecutor`) or a Ray cluster
+(:class:`RayExecutor`), behind one method, ``map(function, tasks) -> list`` in task order.
+
+A task is everything one piece of work needs (an env, a policy, a child :class:`~numpy.random.SeedSequence`, a
+Parquet file name); ``function(task)`` returns its result. Nothing random is decided by the executor: every task
+carries its own seed, spawned from the run's seed before any task starts, and results are combined in task order.
+So the result of a job is the same on any executor and any number of workers (docs/scaling.md).
+
+Local threads or processes? The compiled kernels release the GIL (``nogil=True``), so threads run them in
+parallel at no cost: no process start-up, no copying of arrays. The generic Gymnasium path steps a Python env and
+holds the GIL, so threads would take turns on one core; that work goes to a pool of processes (``spawn`` start
+method: a fresh interpreter, safe with the thread pools and numba state of the parent). The caller says which kind
+of work it is with ``holds_gil``; a Ray task is always a worker process.
+
+Functions and tasks cross process boundaries by Python's own serialisation (``multiprocessing``'s, or Ray's
+cloudpickle): functions must be importable top-level functions (or ``functools.partial`` of one) and tasks plain
+data. Nothing read from a user's file is ever unpickled.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any, Protocol
+
+from mcrl._errors import McrlInputError
+
+EXECUTORS = ("local", "ray")
+
+
+class Executor(Protocol):
+    """What mcrl's parallel jobs need from an executor."""
+
+    name: str
+    workers: int
+
+    def map(self, function: Callable[[Any], Any], tasks: Sequence[Any], *, holds_gil: bool = False) -> list:
+        """``[function(t) for t in tasks]``, run in parallel, results in task order."""
+        ...
+
+    def close(self) -> None: ...
+
+
+def check_workers(workers: int | None, name: str = "workers") -> int | None:
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise McrlInputError(f"{name} must be a positive integer, got {workers!r}")
+    return workers
+
+
+_PROCESS_POOLS: dict[int, ProcessPoolExecutor] = {}
+_TASK_THREAD_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def task_thread_pool(workers: int) -> ThreadPoolExecutor:
+    """The process-wide pool of ``workers`` threads for executor tasks.
+
+    It is not :func:`mcrl._simulate.thread_pool`, which the tasks themselves use for their stream blocks and
+    bootstrap resamples: a task waiting on work queued behind it in its own pool would wait forever.
+    """
+    if workers not in _TASK_THREAD_POOLS:
+        _TASK_THREAD_POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix="mcrl-task")
+    return _TASK_THREAD_POOLS[workers]
+
+
+def process_pool(workers: int) -> ProcessPoolExecutor:
+    """The process-wide pool of ``workers`` spawned processes (kept: a spawned worker takes ~1 s to import mcrl)."""
+    if workers not in _PROCESS_POOLS:
+        _PROCESS_POOLS[workers] = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    return _PROCESS_POOLS[workers]
+
+
+def shutdown_process_pools() -> None:
+    """Stop the spawned worker processes (they are also stopped when the interpreter exits)."""
+    while _PROCESS_POOLS:
+        _, pool = _PROCESS_POOLS.popitem()
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+class LocalExecutor:
+    """This machine's cores: threads for compiled work, spawned processes for work that holds the GIL.
+
+    Args:
+        workers: parallel tasks at most (default ``MCRL_THREADS`` or the machine's cores); 1 runs every task in the
+            calling thread, in order.
+    """
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None) -> None:
+        from mcrl._simulate import default_threads
+
+        self.workers = check_workers(workers) or default_threads()
+
+    def map(self, function: Callable[[Any], Any], tasks: Sequence[Any], *, holds_gil: bool = False) -> list:
+        tasks = list(tasks)
+        workers = min(self.workers, len(tasks))
+        if workers <= 1:
+            return [function(task) for task in tasks]
+        if not holds_gil:
+            return list(task_thread_pool(workers).map(function, tasks))
+        try:
+            return list(process_pool(workers).map(function, tasks))
+        except BrokenProcessPool:
+            _PROCESS_POOLS.pop(workers, None)  # a worker died: the next job starts a fresh pool
+            raise
+
+    def close(self) -> None:
+        """Nothing to release: the thread and process pools are shared by the process and kept for reuse."""
+
+    def __enter__(self) -> LocalExecutor:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"LocalExecutor(workers={self.workers})"
+
+
+class RayExecutor:
+    """Tasks on a Ray cluster, each a Ray task of one CPU, retried by Ray when its worker dies.
+
+    Args:
+        address: a running cluster's address (``"ray://host:10001"``, ``"host:6379"``, ``"auto"``); None starts a
+            local Ray instance with ``workers`` CPUs (or uses the one this process already started).
+        workers: tasks in flight at most (default: the cluster's CPUs).
+        max_retries: how many times Ray reruns a task whose worker process died (a task that raises is not
+            retried: bad input fails at once).
+
+    Raises:
+        McrlInputError: Ray is not installed (``pip install 'mcrl[ray]'``), or the cluster cannot be reached.
+    """
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, workers: int | None = None, *, max_retries: int = 3) -> None:
+        from mcrl._ray import cluster_cpus, connect
+
+        check_workers(workers)
+        self.address = address
+        self.max_retries = int(max_retries)
+        self._started = connect(address, workers)
+        self.workers = workers or cluster_cpus()
+
+    def map(self, function: Callable[[Any], Any], tasks: Sequence[Any], *, holds_gil: bool = False) -> list:
+        from mcrl._ray import run_tasks
+
+        return run_tasks(function, list(tasks), self.workers, self.max_retries)
+
+    def close(self) -> None:
+        """Shut down the local Ray instance if this executor started it (a cluster it joined keeps running)."""
+        from mcrl._ray import disconnect
+
+        if self._started:
+            disconnect()
+            self._started = False
+
+    def __enter__(self) -> RayExecutor:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"RayExecutor(address={self.address!r}, workers={self.workers})"
+
+
+def make_executor(name: str | None, address: str | None = None, workers: int | None = None) -> Executor:
+    """The executor the CLI's ``--executor NAME --ray-address ADDRESS`` ask for (None: local)."""
+    name = "local" if name is None else str(name)
+    if name not in EXECUTORS:
+        raise McrlInputError(f"executor must be local or ray, got {name!r}")
+    if name == "local":
+        if address is not None:
+            raise McrlInputError("--ray-address needs --executor ray")
+        return LocalExecutor(workers)
+    return RayExecutor(address, workers)
+
+
+def cores() -> int:
+    return os.cpu_count() or 1
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Episodes of a Gymnasium environment on many workers
+
+
+def _rollout_block(job) -> Any:
+    from mcrl.envs._gymnasium import rollout_gymnasium
+
+    env, policy, count, stream, max_steps = job
+    return rollout_gymnasium(env, policy, count, stream, max_steps)
+
+
+def simulate_parallel(env, policy, n_episodes: int, executor: Executor, *, seed=0, max_steps: int | None = None,
+                      n_streams: int | None = None):
+    """``simulate(env, policy, n_episodes, seed=seed, backend="gymnasium", ...)`` with the stream blocks on
+    ``executor``: the same batch, bit for bit.
+
+    Each worker makes its own copy of the env (``gymnasium.make`` through ``env.gymnasium_factory``), seeds it
+    from its block's stream and plays its block; the blocks are concatenated in block order. What is sent per
+    block: the Environment (id, options, spaces), the policy table, the episode count and the block's two
+    generators; what comes back: the block's columns.
+    """
+    from mcrl._episodes import concatenate
+    from mcrl._rng import spawn_streams
+    from mcrl._simulate import (
+        DEFAULT_STREAMS,
+        check_episode_count,
+        check_max_steps,
+        check_policy_fits,
+        resolve_backend,
+        split_evenly,
+    )
+
+    n_episodes = check_episode_count(n_episodes)
+    max_steps = check_max_steps(max_steps, env)
+    check_policy_fits(policy, env)
+    resolve_backend(env, "gymnasium")
+    n_streams = max(1, min(DEFAULT_STREAMS if n_streams is None else n_streams, n_episodes))
+    streams = spawn_streams(seed, n_streams)
+    counts = split_evenly(n_episodes, n_streams)
+    jobs = [(env, policy, count, stream, max_steps) for stream, count in zip(streams, counts, strict=True)]
+    return concatenate(executor.map(_rollout_block, jobs, holds_gil=True))

@@ -1,0 +1,209 @@
+"""Executors: results in task order, threads or processes by the kind of work, the same batch on any worker count,
+and the one-line errors of the CLI options (Ray itself is tested in test_ray.py)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+
+from mcrl._errors import McrlInputError
+from mcrl._executors import LocalExecutor, make_executor, simulate_parallel
+from mcrl._policies import TabularPolicy
+from mcrl._simulate import simulate
+from mcrl.envs import make
+
+BATCH_FIELDS = ("offsets", "state", "action", "reward", "terminated", "truncated", "behavior_logp")
+
+
+def square(x: int) -> int:
+    return x * x
+
+
+def process_id(_: int) -> int:
+    return os.getpid()
+
+
+def test_local_map_keeps_task_order_on_threads_and_processes():
+    tasks = [5, 3, 9, 1, 7, 2]
+    for workers in (1, 2):
+        executor = LocalExecutor(workers)
+        assert executor.map(square, tasks) == [25, 9, 81, 1, 49, 4]
+        assert executor.map(square, tasks, holds_gil=True) == [25, 9, 81, 1, 49, 4]
+
+
+def test_local_python_bound_work_runs_in_other_processes_compiled_work_in_this_one():
+    executor = LocalExecutor(2)
+    assert set(executor.map(process_id, range(4))) == {os.getpid()}  # threads
+    assert os.getpid() not in set(executor.map(process_id, range(4), holds_gil=True))  # spawned processes
+    assert set(LocalExecutor(1).map(process_id, range(3), holds_gil=True)) == {os.getpid()}  # 1 worker: inline
+
+
+def uniform(env) -> TabularPolicy:
+    from mcrl._policies import uniform_policy
+
+    return uniform_policy(env.state_space, env.n_actions)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_parallel_gymnasium_rollouts_equal_the_local_batch_bit_for_bit(workers):
+    env = make("FrozenLake-v1", backend="gymnasium")
+    policy = uniform(env)
+    expected = simulate(env, policy, 600, seed=11, backend="gymnasium", n_streams=5)
+    batch = simulate_parallel(env, policy, 600, LocalExecutor(workers), seed=11, n_streams=5)
+    for name in BATCH_FIELDS:
+        assert np.array_equal(getattr(batch, name), getattr(expected, name)), name
+    assert batch.n_episodes == 600
+
+
+def test_parallel_rollouts_refuse_an_env_without_a_gymnasium_version():
+    env = make("RandomWalk5-v0")
+    with pytest.raises(McrlInputError, match="no Gymnasium version"):
+        simulate_parallel(env, uniform(env), 10, LocalExecutor(1))
+
+
+def test_make_executor_checks_its_options():
+    assert make_executor(None).name == "local"
+    assert make_executor("local", workers=3).workers == 3
+    with pytest.raises(McrlInputError, match="local or ray"):
+        make_executor("dask")
+    with pytest.raises(McrlInputError, match="--ray-address needs --executor ray"):
+        make_executor("local", "localhost:6379")
+    with pytest.raises(McrlInputError, match="workers must be a positive integer"):
+        LocalExecutor(0)
+
+
+def run_cli(capsys, *args) -> tuple[int, str, str]:
+    from mcrl.cli import run
+
+    try:
+        status = run([str(a) for a in args])
+    except SystemExit as exit_request:
+        status = exit_request.code
+    captured = capsys.readouterr()
+    return status, captured.out, captured.err
+
+
+def test_executor_ray_without_ray_installed_is_one_line_with_the_install_hint(capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    status, stdout, stderr = run_cli(capsys, "predict", "RandomWalk5-v0", "--policy", "uniform", "--episodes", 10,
+                                     "--executor", "ray")
+    assert status == 2
+    assert stdout == ""
+    assert stderr.count("\n") == 1 and stderr.startswith("error: ")
+    assert "pip install 'mcrl[ray]'" in stderr
+
+
+def test_predict_with_the_local_executor_equals_the_plain_run(capsys):
+    args = ("predict", "FrozenLake-v1", "--policy", "uniform", "--backend", "gymnasium", "--episodes", 300,
+            "--streams", 3, "--json")
+    plain = json.loads(run_cli(capsys, *args)[1])
+    local = json.loads(run_cli(capsys, *args, "--executor", "local")[1])
+    assert plain["values"] == local["values"]
+    assert plain["n_steps"] == local["n_steps"]
+
+
+def test_ray_address_needs_the_ray_executor(capsys):
+    status, _, stderr = run_cli(capsys, "control", "RandomWalk5-v0", "--episodes", 10, "--executor", "local",
+                                "--ray-address", "auto")
+    assert status == 2
+    assert stderr == "error: --ray-address needs --executor ray\n"
+
+
+# ------------------------------------------------------------------------------------- partitioned evaluation
+
+
+def write_partitions(folder, cuts, n_episodes=1200, seed=1, rows_past_cut=0):
+    """A FrozenLake log of a uniform behaviour in files ``part-i.parquet``, a new file starting at each episode
+    number in ``cuts`` (``rows_past_cut`` rows later, which cuts that episode in two); the target and the table."""
+    import pyarrow.parquet as pq
+
+    from mcrl._logs import write_episodes
+
+    env = make("FrozenLake-v1", is_slippery=False)
+    probs = np.full((env.state_space.n, env.n_actions), 0.1)
+    probs[:, 1] = probs[:, 2] = 0.4
+    target = TabularPolicy(probs, np.ones(env.state_space.n, bool), env.state_space, "right-down")
+    whole = folder / "whole.parquet.tmp"
+    write_episodes(simulate(env, uniform(env), n_episodes, seed=seed), whole, env_id=env.id, env_options=env.options)
+    table = pq.read_table(whole)
+    whole.unlink()
+    ids = table.column("episode_id").to_numpy()
+    rows = [0, *[int(np.searchsorted(ids, c)) + rows_past_cut for c in cuts], len(ids)]
+    for i, (lo, hi) in enumerate(zip(rows[:-1], rows[1:], strict=True)):
+        pq.write_table(table.slice(lo, hi - lo), folder / f"part-{i}.parquet", row_group_size=500)
+    return target, table
+
+
+ESTIMATORS = ("ois", "wis", "pdis", "wpdis")
+
+
+def test_partitioned_evaluation_equals_the_single_machine_stream(tmp_path):
+    from mcrl.ope._partitioned import evaluate_partitioned
+    from mcrl.ope._streaming import evaluate_log
+
+    target, _ = write_partitions(tmp_path, [300, 310, 900])
+    single = evaluate_log(tmp_path, target, ESTIMATORS)
+    one = evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(1))
+    two = evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(2))
+    assert one.episodes_per_file == (300, 10, 590, 300) and one.n_episodes == single.n_episodes == 1200
+    assert one.passes == 2  # wpdis's interval takes the influence pass
+    for name in ESTIMATORS:
+        a, b, s = one.estimates[name], two.estimates[name], single.estimates[name]
+        assert (a.value, a.standard_error, a.ci) == (b.value, b.standard_error, b.ci)  # any worker count: bitwise
+        assert a.value == pytest.approx(s.value, rel=1e-12)
+        assert a.standard_error == pytest.approx(s.standard_error, rel=1e-9)
+        np.testing.assert_allclose(a.ci, s.ci, rtol=1e-9)
+    assert one.diagnostics.to_dict(with_arrays=False)["ess"] == pytest.approx(
+        single.diagnostics.to_dict(with_arrays=False)["ess"], rel=1e-12)
+
+
+def test_an_episode_straddling_two_files_is_refused_naming_both(tmp_path):
+    from mcrl.ope._partitioned import evaluate_partitioned
+
+    target, _ = write_partitions(tmp_path, [500], rows_past_cut=2)  # episode 500 has 2 rows in part-0
+    with pytest.raises(McrlInputError, match=r"^episode 500 straddles partitions part-0.parquet and part-1.parquet"):
+        evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(1))
+
+
+def test_partitioned_doubly_robust_needs_a_given_q(tmp_path):
+    from mcrl.ope._partitioned import evaluate_partitioned
+    from mcrl.ope._streaming import evaluate_log
+
+    target, _ = write_partitions(tmp_path, [600])
+    with pytest.raises(McrlInputError, match="dr and wdr with a Q fitted on half"):
+        evaluate_partitioned(tmp_path, target, ("wis", "dr", "wdr"), executor=LocalExecutor(1))
+    q = np.linspace(0.0, 1.0, 16 * 4).reshape(16, 4)
+    parts = evaluate_partitioned(tmp_path, target, ("dr", "wdr"), executor=LocalExecutor(2), q_model=q)
+    single = evaluate_log(tmp_path, target, ("dr", "wdr"), q_model=q)
+    for name in ("dr", "wdr"):
+        assert parts.estimates[name].value == pytest.approx(single.estimates[name].value, rel=1e-12)
+        np.testing.assert_allclose(parts.estimates[name].ci, single.estimates[name].ci, rtol=1e-9)
+
+
+def test_cli_evaluate_partitions_and_seeds(capsys, tmp_path):
+    _, table = write_partitions(tmp_path, [400, 800])
+    status, stdout, _ = run_cli(capsys, "evaluate", tmp_path, "--target", "uniform", "--executor", "local", "--json")
+    assert status == 0
+    document = json.loads(stdout)
+    assert [p["episodes"] for p in document["partitions"]] == [400, 400, 400]
+    assert set(document["estimates"]) == {"ois", "wis", "pdis", "wpdis"}  # the defaults without a fitted Q
+    assert document["estimates"]["ois"]["value"] == pytest.approx(
+        float(np.mean(_episode_returns(table))), rel=1e-12)  # the target is the behaviour: ois = mean return
+    status, _, stderr = run_cli(capsys, "evaluate", tmp_path, "--target", "uniform", "--executor", "local",
+                                "--ci", "bootstrap-bca")
+    assert status == 2 and "Student t intervals only" in stderr and stderr.count("\n") == 1
+    status, stdout, _ = run_cli(capsys, "evaluate", tmp_path, "--target", "uniform", "--seeds", 3,
+                                "--estimators", "wis,dr", "--ci", "t", "--json")
+    assert status == 0
+    records = {r["estimator"]: r for r in json.loads(stdout)["estimates"]}
+    assert records["wis"]["std"] == 0.0 and records["dr"]["std"] > 0.0
+
+
+def _episode_returns(table) -> np.ndarray:
+    ids = table.column("episode_id").to_numpy()
+    reward = table.column("reward").to_numpy()
+    return np.bincount(ids - ids.min(), weights=reward)
