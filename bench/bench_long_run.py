@@ -15,6 +15,8 @@ the resident memory before the run, the largest sample during it and VmHWM (the 
 Every job runs ``--repeats`` times (default 3, interleaved); the fastest time and the largest peak are reported.
 Memory is flat when the peak during a 100M-episode run is the peak during a 1M-episode run (within a few MiB: the
 learning curve is one entry per round, ``ceil(n / (8 x 262,144))`` rounds past 33M episodes, i.e. 48 at 100M).
+The per-pair return moments are kept at round boundaries, at most 64 snapshots (thinned by 2 when full, and within
+64 MiB), and the episode-length histogram has ``min(max_steps, 4096) + 2`` bins, so neither grows with the run.
 """
 
 from __future__ import annotations
@@ -66,6 +68,8 @@ print(json.dumps({"episodes": n, "job": kind, "seconds": seconds, "episodes_per_
                   "rss_before_mib": before, "rss_peak_during_mib": max(samples, default=before),
                   "vm_hwm_mib": status("VmHWM"), "rss_samples": len(samples),
                   "curve_length": int(len(result.curve_return)), "metrics_rows": rows,
+                  "moment_snapshots": int(len(result.checkpoint_episodes)),
+                  "length_histogram_bins": int(len(result.length_histogram)),
                   "round_size": result.settings["round_size"]}))
 """
 

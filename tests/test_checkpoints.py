@@ -44,6 +44,11 @@ def assert_same_run(a, b) -> None:
     np.testing.assert_array_equal(a.curve_episodes, b.curve_episodes)
     np.testing.assert_array_equal(a.curve_return, b.curve_return)
     np.testing.assert_array_equal(a.curve_return_variance, b.curve_return_variance)
+    np.testing.assert_array_equal(a.length_histogram, b.length_histogram)
+    np.testing.assert_array_equal(a.pair_return_moments, b.pair_return_moments)
+    np.testing.assert_array_equal(a.checkpoint_episodes, b.checkpoint_episodes)
+    np.testing.assert_array_equal(a.q_standard_error, b.q_standard_error)
+    assert a.max_length == b.max_length
     assert (a.n_episodes, a.n_steps, a.n_truncated) == (b.n_episodes, b.n_steps, b.n_truncated)
 
 
@@ -72,9 +77,14 @@ def test_sigkill_then_resume_ends_with_the_q_of_an_uninterrupted_run(tmp_path):
     assert resumed.returncode == 0, resumed.stderr
     assert json.loads(resumed.stdout)["episodes"] == episodes
     with np.load(run_dir / "result.npz", allow_pickle=False) as record:
-        q = record["q"]
+        recorded = {name: record[name] for name in record.files}
     uninterrupted = mc_exploring_starts(make("Blackjack-v1"), episodes, seed=11, threads=2)
-    np.testing.assert_array_equal(q, uninterrupted.q)
+    np.testing.assert_array_equal(recorded["q"], uninterrupted.q)
+    # the episode lengths and the per-pair moments over time went through the checkpoint too
+    np.testing.assert_array_equal(recorded["length_histogram"], uninterrupted.length_histogram)
+    assert recorded["max_length"] == uninterrupted.max_length
+    np.testing.assert_array_equal(recorded["pair_return_moments"], uninterrupted.pair_return_moments)
+    np.testing.assert_array_equal(recorded["checkpoint_episodes"], uninterrupted.checkpoint_episodes)
     assert read_recorded_config(run_dir)["resumed"][0]["from_episodes"] == done
 
 
@@ -192,8 +202,8 @@ CORRUPTIONS = {
     "truncated manifest": (lambda m, a: m.write_bytes(m.read_bytes()[:40]), "not valid JSON"),
     "edited body": (lambda m, a: rewrite_manifest(m, lambda d: d["body"].update(n_steps=1)),
                     "SHA-256 mismatch of its body"),
-    "another format version": (lambda m, a: rewrite_manifest(m, lambda d: d.update(version=2)),
-                               "format version 2 .* reads version 1"),
+    "another format version": (lambda m, a: rewrite_manifest(m, lambda d: d.update(version=1)),
+                               "format version 1 .* reads version 2"),
     "not a checkpoint": (lambda m, a: m.write_text('{"format": "something else"}'), "not an mcrl control checkpoint"),
 }
 

@@ -79,16 +79,47 @@ def test_a_settled_run_has_no_warnings_and_its_figures(tmp_path, capsys):
     assert d["mean_return_se"] == pytest.approx(curve.std(ddof=1) / math.sqrt(ROUNDS))
     assert d["lengths"]["quantiles"] == {"50%": 3, "90%": 8, "99%": 8} and d["lengths"]["max"] == 8
     names = sorted(p.rsplit("/", 1)[-1] for p in document["figures"])
-    assert names == ["coverage.png", "episode_lengths.png", "learning_curve.png"]
+    assert names == ["convergence_curve.png", "coverage.png", "episode_lengths.png"]
     for figure in document["figures"]:
         assert figure.startswith(str(run / "figures"))
         assert_png(Path(figure))
 
 
+def test_a_recorded_control_run_is_diagnosed_with_its_lengths_and_return_variance(tmp_path, capsys):
+    from mcrl._control import mc_on_policy
+    from mcrl.envs._registry import make
+
+    run = tmp_path / "run"
+    (run / "figures").mkdir(parents=True)
+    (run / "figures" / "learning_curve.png").write_bytes(b"the control command's own figure")
+    result = mc_on_policy(make("Blackjack-v1"), 40_000, seed=3, n_streams=2, round_size=2000, run_dir=run)
+    document = diagnose_json(capsys, run)
+    d = document["diagnostics"]
+    assert d["lengths"]["max"] == result.max_length and d["lengths"]["n_episodes"] == 40_000
+    assert d["lengths"]["mean"] == pytest.approx(result.n_steps / 40_000)
+    assert d["return_variance"]["n_snapshots"] == 10 and d["return_variance"]["last_episodes"] == 40_000
+    assert d["burn_in_rounds"] == 5 and d["post_burn_in_mean_return_se"] > 0
+    names = sorted(p.rsplit("/", 1)[-1] for p in document["figures"])
+    assert names == ["convergence_curve.png", "coverage.png", "episode_lengths.png", "return_variance.png"]
+    for figure in document["figures"]:
+        assert_png(Path(figure))
+    assert (run / "figures" / "learning_curve.png").read_bytes() == b"the control command's own figure"
+    status, out, _ = diagnose(capsys, run)
+    assert status == 0 and "mean return after the burn-in" in out and "return variance" in out
+
+
+def test_a_nan_mean_return_is_a_warning(tmp_path, capsys):
+    run = write_run_dir(tmp_path / "run", mean_return=[0.5] * 5 + [math.nan] + [0.5] * 6)
+    d = diagnose_json(capsys, run)["diagnostics"]
+    assert d["warnings"][0].startswith("returns: non-finite returns in rounds 5 (1 rounds)")
+    assert d["mean_return"] is None and d["coverage"]["n_never"] == 0
+
+
 def test_every_threshold_crossed_is_a_warning(tmp_path, capsys):
     visits = np.full((6, 2), 40, np.int64)
     visits[1, 0], visits[2, 1] = 0, 3
-    shifted = np.r_[np.full(2, -1.0), np.full(ROUNDS - 2, 0.5)]
+    # rounds 0..5 are burn-in; the shift in round 6, the first after it, is what Geweke sees
+    shifted = np.r_[np.full(6, 0.5), -1.0, np.full(ROUNDS - 7, 0.5)]
     run = write_run_dir(tmp_path / "run", mean_return=shifted, n_truncated=[0] * (ROUNDS - 1) + [7], visits=visits)
     d = diagnose_json(capsys, run)["diagnostics"]
     assert [w.split(":")[0] for w in d["warnings"]] == ["geweke", "ess", "coverage", "coverage", "step limit"]
@@ -120,7 +151,10 @@ def test_a_run_killed_after_one_round_still_diagnoses(tmp_path, capsys):
     run = write_run_dir(tmp_path / "run", mean_return=[0.25])
     d = diagnose_json(capsys, run)["diagnostics"]
     assert d["n_rounds"] == 1 and d["mean_return"] == 0.25
-    assert d["mean_return_se"] is None and d["geweke_z"] is None and d["warnings"] == []
+    # one round: no batch means; the standard error comes from the round's own variance (1.0 over 500 episodes)
+    assert d["mean_return_se"] == pytest.approx(math.sqrt(1.0 / ROUND_SIZE))
+    assert d["post_burn_in_mean_return"] == 0.25 and d["burn_in_rounds"] == 0
+    assert d["geweke_z"] is None and d["warnings"] == []
 
 
 @pytest.mark.parametrize("damage, named", [

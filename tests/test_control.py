@@ -1,7 +1,14 @@
 import numpy as np
 import pytest
 
-from mcrl._control import _Sums, compiled_block_runner, mc_exploring_starts, mc_off_policy, mc_on_policy
+from mcrl._control import (
+    _Sums,
+    compiled_block_runner,
+    length_bins,
+    mc_exploring_starts,
+    mc_off_policy,
+    mc_on_policy,
+)
 from mcrl._control_twin import tabular_block_runner_twin
 from mcrl._errors import McrlInputError
 from mcrl._rng import spawn_streams
@@ -66,6 +73,9 @@ def test_same_q_with_one_or_two_threads(corridor_env, learner):
     np.testing.assert_array_equal(one.q, two.q)
     np.testing.assert_array_equal(one.visits, two.visits)
     np.testing.assert_array_equal(one.curve_return, two.curve_return)
+    np.testing.assert_array_equal(one.length_histogram, two.length_histogram)
+    np.testing.assert_array_equal(one.pair_return_moments, two.pair_return_moments)
+    np.testing.assert_array_equal(one.q_standard_error, two.q_standard_error)
 
 
 def test_one_stream_is_the_textbook_algorithm(corridor_env):
@@ -94,3 +104,69 @@ def test_schedules():
 def test_bad_options(corridor_env, call, message):
     with pytest.raises(McrlInputError, match=message):
         call(corridor_env)
+
+
+# ------------------------------------------------------------------------------ episode lengths and return moments
+
+
+@pytest.mark.parametrize("algorithm", [0, 1, 2])
+def test_long_episodes_fall_in_the_overflow_bin_in_kernel_and_twin(corridor_env, algorithm):
+    # A snapshot preferring "left" in every state: greedy episodes loop in state 0 until the 5000-step limit.
+    sums = _Sums.zeros(4, 2)
+    sums.num[:, 1], sums.den[:, :] = -1e6, 1.0
+    schedule = EpsilonSchedule("constant", 0.05)
+    compiled = compiled_block_runner(corridor_env, algorithm, schedule, 1.0, 5000)(sums, spawn_streams(4, 1)[0], 12, 0)
+    twin = tabular_block_runner_twin(corridor_env.kernel_params, algorithm, schedule, 1.0, 5000)(
+        sums, spawn_streams(4, 1)[0], 12, 0)
+    for a, b in zip(compiled, twin, strict=True):
+        np.testing.assert_array_equal(a, b)
+    lengths, longest_overflow = compiled[8], compiled[9]
+    assert len(lengths) == length_bins(5000) == 4098 and lengths.sum() == 12 and lengths[0] == 0
+    assert lengths[-1] > 0 and longest_overflow > 4096  # some episodes ran past 4096 steps
+    assert compiled[5] == 0 or longest_overflow == 5000  # a truncated episode is 5000 steps long
+
+
+def test_length_histogram_counts_every_episode(corridor_env):
+    result = mc_on_policy(corridor_env, 3000, seed=6, round_size=100, n_streams=2, max_steps=12)
+    h = result.length_histogram
+    assert len(h) == 14 and h.sum() == 3000 and h[-1] == 0  # 12 < 4096 steps: no overflow bin in use
+    assert np.arange(14) @ h == result.n_steps
+    assert h[12] == result.n_truncated  # an episode of 12 steps here cannot have ended: the corridor needs 4
+    assert result.max_length == int(np.flatnonzero(h)[-1]) and h[:4].sum() == 0  # shortest: 4 steps
+
+
+@pytest.mark.parametrize("learner", [mc_exploring_starts, mc_on_policy, mc_off_policy])
+def test_moment_snapshots_are_the_sums_of_the_shorter_run(corridor_env, learner):
+    # 130 rounds of 2 x 10 episodes on a [4, 2] table: thinned from 64 to 32 snapshots at round 64, stride 2,
+    # then to 32 again at round 128 (stride 4); the run's end is added as the last snapshot.
+    result = learner(corridor_env, 2600, seed=7, n_streams=2, round_size=10)
+    episodes = result.checkpoint_episodes
+    assert episodes.tolist() == [80 * k for k in range(1, 33)] + [2600]
+    assert result.pair_return_moments.shape == (33, 4, 2, 3)
+    final = result.pair_return_moments[-1]
+    with np.errstate(invalid="ignore"):
+        np.testing.assert_array_equal(np.where(final[..., 0] > 0, final[..., 1] / final[..., 0], np.nan), result.q)
+    if learner is not mc_off_policy:
+        np.testing.assert_array_equal(final[..., 0], result.visits)
+    # Rounds are a prefix of any longer run's: the snapshot after 1280 episodes is the end of a 1280-episode run.
+    shorter = learner(corridor_env, 1280, seed=7, n_streams=2, round_size=10)
+    np.testing.assert_array_equal(result.pair_return_moments[15], shorter.pair_return_moments[-1])
+
+
+def test_q_standard_error_by_hand(infinite_variance_env):
+    # Example 5.5 with ES (first visit): Q(s, right) is always 0; Q(s, left) averages returns of 0 and 1.
+    result = mc_exploring_starts(infinite_variance_env, 4000, seed=3, round_size=500, n_streams=2)
+    count, total, squares = result.pair_return_moments[-1, 0, 0]
+    variance = (squares - total**2 / count) / (count - 1)
+    assert result.q_standard_error[0, 0] == pytest.approx(np.sqrt(variance / count), rel=1e-12)
+    assert squares == total  # every return is 0 or 1
+    assert result.q_standard_error[0, 1] == 0.0
+
+
+def test_weighted_q_standard_error_by_hand():
+    # Two returns 1 and 3 with weights 1 and 3: Q = 10 / 4, sigma_w^2 = 28 / 4 - 2.5^2 = 0.75, sum W^2 = 10.
+    sums = _Sums(np.array([[10.0]]), np.array([[4.0]]), np.array([[2]]), np.array([[[28.0, 10.0]]]))
+    assert sums.q_standard_error(weighted=True)[0, 0] == pytest.approx(np.sqrt(0.75 * 10.0) / 4.0)
+    # The same returns unweighted (n = 2, sum 4, sum of squares 10): s^2 = 2, SE = 1.
+    sums = _Sums(np.array([[4.0]]), np.array([[2.0]]), np.array([[2]]), np.array([[[10.0, 0.0]]]))
+    assert sums.q_standard_error(weighted=False)[0, 0] == pytest.approx(1.0)

@@ -15,7 +15,7 @@ import pytest
 from scipy import stats
 from scipy.signal import lfilter
 
-from mcrl._control import mc_on_policy
+from mcrl._control import mc_exploring_starts, mc_on_policy
 from mcrl._convergence import (
     ESS_MIN,
     GEWEKE_Z_MAX,
@@ -38,11 +38,14 @@ from mcrl._convergence import (
     merge_moments,
     moments_of,
     monte_carlo_standard_error,
+    most_visited_pairs,
     prediction_diagnostics,
     report_warnings,
     return_variance_over_time,
+    return_variance_trend,
     standard_error_from_batch_means,
     state_action_coverage,
+    variance_from_moments,
 )
 from mcrl._errors import McrlInputError
 from mcrl._policies import uniform_policy
@@ -354,8 +357,15 @@ def test_report_of_a_settled_run_has_no_warnings_and_a_shifted_one_warns():
     assert abs(report.geweke_z) < 2
     # ESS in episodes: s^2 / SE^2, near 20000 for independent episodes (SE^2 has 19 degrees of freedom).
     assert 20_000 / 3 < report.ess < 20_000 * 3
-    shifted = means - np.where(np.arange(20) < 2, 1.0, 0.0)
-    report = convergence_report(shifted, curve_episodes=episodes, return_variance=variances, visits=visits)
+    # A shift in the first 2 rounds is burn-in (rounds 0..9 of 20): the full-run z sees it, no warning.
+    early = means - np.where(np.arange(20) < 2, 1.0, 0.0)
+    report = convergence_report(early, curve_episodes=episodes, return_variance=variances, visits=visits)
+    assert report.burn_in_rounds == 10 and report.geweke_z_full_run < -GEWEKE_Z_MAX
+    assert abs(report.geweke_z) < GEWEKE_Z_MAX and report.warnings == ()
+    assert report.post_burn_in_mean_return == pytest.approx(returns[10:].mean())
+    # A shift in round 10, the first after the burn-in, warns.
+    late = means - np.where(np.arange(20) == 10, 1.0, 0.0)
+    report = convergence_report(late, curve_episodes=episodes, return_variance=variances, visits=visits)
     assert report.geweke_z < -GEWEKE_Z_MAX and report.warnings[0].startswith("geweke:")
 
 
@@ -394,8 +404,6 @@ def test_report_refuses_mismatched_curves():
         convergence_report([1.0, 2.0, 3.0], curve_episodes=[1, 2, 3, 4])
     with pytest.raises(McrlInputError, match="increasing"):
         convergence_report([1.0, 2.0], curve_episodes=[5, 5])
-    with pytest.raises(McrlInputError, match="not finite"):
-        convergence_report([1.0, np.nan])
     with pytest.raises(McrlInputError, match="return_variance: value 1"):
         convergence_report([1.0, 2.0], curve_episodes=[3, 6], return_variance=[1.0, np.nan])
 
@@ -418,3 +426,100 @@ def test_prediction_diagnostics_of_a_real_run(random_walk_env):
     assert report.n_rounds == 0 and report.n_episodes == 2000
     assert report.coverage == state_action_coverage(result.visits)
     assert report.warnings == ()
+
+
+# ------------------------------------------------------------------------------ return moments over time
+
+
+def test_variance_from_moments_by_hand():
+    returns = np.array([1.0, 2.0, 4.0])
+    moments = np.array([[3.0, returns.sum(), (returns**2).sum()], [1.0, 5.0, 25.0], [0.0, 0.0, 0.0]])
+    v = variance_from_moments(moments)
+    assert v[0] == pytest.approx(returns.var(ddof=1)) and np.isnan(v[1]) and np.isnan(v[2])
+    # weighted: returns 1 and 3 with weights 1 and 3: mean 2.5, sum W (G - 2.5)^2 / sum W = (2.25 + 0.75) / 4
+    w = variance_from_moments(np.array([4.0, 10.0, 28.0]), weighted=True)
+    assert w == pytest.approx(0.75)
+    with pytest.raises(McrlInputError, match="last axis"):
+        variance_from_moments(np.zeros((2, 2)))
+
+
+def test_return_variance_trend_by_hand():
+    # 5 snapshots of 2 pairs; the last is compared with snapshot 5 - 1 - max(1, floor(0.25 * 4)) = 3.
+    rng = np.random.default_rng(21)
+    stable, growing = rng.normal(0, 1, 400), np.r_[rng.normal(0, 1, 300), rng.normal(0, 10, 100)]
+    cuts = [80, 160, 240, 300, 400]
+
+    def moments(x):
+        return np.array([[len(x[:c]), x[:c].sum(), (x[:c] ** 2).sum()] for c in cuts])
+
+    snapshots = np.stack([moments(stable), moments(growing)], axis=1)  # [5, 2, 3]
+    trend = return_variance_trend(snapshots, np.array(cuts))
+    assert (trend.n_snapshots, trend.reference_episodes, trend.last_episodes) == (5, 300, 400)
+    change = [abs(x[:400].var(ddof=1) - x[:300].var(ddof=1)) / max(x[:400].var(ddof=1), x[:300].var(ddof=1))
+              for x in (stable, growing)]
+    assert trend.n_pairs_compared == 2 and trend.median_relative_change == pytest.approx(np.median(change))
+    assert trend.n_changing == sum(c > 0.1 for c in change) == 1
+    assert return_variance_trend(snapshots[:1], np.array(cuts[:1])).n_pairs_compared == 0
+
+
+def test_most_visited_pairs():
+    counts = np.array([[5, 0], [9, 5], [0, 0]])
+    assert most_visited_pairs(counts, 3).tolist() == [[1, 0], [0, 0], [1, 1]]
+    assert most_visited_pairs(counts, 10).shape == (3, 2)
+
+
+def test_report_of_a_real_run_has_lengths_and_variance_trend(corridor_env):
+    result = mc_exploring_starts(corridor_env, 6000, seed=2, round_size=100, n_streams=2)
+    report = control_diagnostics(result)
+    assert report.lengths.max == result.max_length and report.lengths.n_episodes == 6000
+    assert report.lengths.mean == pytest.approx(result.n_steps / 6000)
+    assert report.return_variance.n_snapshots == len(result.checkpoint_episodes) == 30
+    assert report.return_variance.last_episodes == 6000
+    assert json.loads(json.dumps(report.to_dict(), allow_nan=False))["return_variance"]["n_snapshots"] == 30
+
+
+def test_length_summary_with_an_overflow_bin():
+    histogram = np.array([0, 2, 1, 0, 3])  # lengths 1, 1, 2 and three episodes longer than 3
+    summary = episode_length_summary(histogram=histogram, overflow=True, max_length=9000, mean=3000.0,
+                                     n_truncated=1)
+    assert summary.quantiles == {"50%": 2, "90%": 4, "99%": 4}  # the 3rd of 6 is 2; 4 reads "at least 4"
+    assert summary.max == 9000 and summary.mean == 3000.0 and summary.n_at_limit == 1
+
+
+# ------------------------------------------------------------------------------ NaN returns and burn-in
+
+
+def test_nan_returns_warn_instead_of_raising(coverage_env_with_nan_reward):
+    result = mc_on_policy(coverage_env_with_nan_reward, 2000, seed=0, round_size=100, n_streams=2)
+    assert np.isnan(result.curve_return).all()
+    report = control_diagnostics(result)
+    assert report.warnings[0].startswith("returns: non-finite returns in rounds 0, 1, 2, 3, 4, 5, 6, 7, 8, 9 ")
+    assert report.nonfinite_rounds == tuple(range(10)) and math.isnan(report.mean_return) and report.geweke_z is None
+    assert report.coverage.n_valid == 2 and report.lengths.n_episodes == 2000  # the rest is still computed
+    json.dumps(report.to_dict(), allow_nan=False)
+    partial = convergence_report([0.5, np.inf, 0.5], curve_episodes=[10, 20, 30], return_variance=[1, np.nan, 1])
+    assert partial.nonfinite_rounds == (1,) and partial.warnings[0].startswith("returns: non-finite returns in "
+                                                                             "rounds 1 (1 rounds)")
+
+
+@pytest.fixture
+def coverage_env_with_nan_reward():
+    from conftest import tabular_env
+
+    return tabular_env([[[(1.0, 0, float("nan"), True)], [(1.0, 0, -1.0, True)]]], [1.0])
+
+
+def test_geweke_after_burn_in_on_blackjack():
+    from mcrl._schedules import EpsilonSchedule
+    from mcrl.envs._registry import make
+
+    env = make("Blackjack-v1")
+    # ES settles within ~10^4 episodes: after the burn-in a 2M-episode run is stationary, while the whole-run z
+    # still sees the early rounds.
+    settled = control_diagnostics(mc_exploring_starts(env, 2_000_000, seed=0, threads=1))
+    assert not any(w.startswith("geweke") for w in settled.warnings)
+    assert abs(settled.geweke_z) < GEWEKE_Z_MAX < abs(settled.geweke_z_full_run)
+    # On-policy with epsilon still decaying (exp(-k / 10^5)) keeps improving in the second half: it warns.
+    decaying = EpsilonSchedule("exponential", 1.0, 100_000.0)
+    unsettled = control_diagnostics(mc_on_policy(env, 200_000, schedule=decaying, seed=0, threads=1))
+    assert unsettled.geweke_z < -GEWEKE_Z_MAX and unsettled.warnings[0].startswith("geweke:")

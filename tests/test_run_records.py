@@ -113,11 +113,22 @@ def test_result_npz_holds_the_final_tables(tmp_path):
         np.testing.assert_array_equal(record["q"], result.q)
         np.testing.assert_array_equal(record["visits"], result.visits)
         np.testing.assert_array_equal(record["policy"], result.policy.probs)
+        np.testing.assert_array_equal(record["q_standard_error"], result.q_standard_error)
+        np.testing.assert_array_equal(record["length_histogram"], result.length_histogram)
+        np.testing.assert_array_equal(record["pair_return_moments"], result.pair_return_moments)
+        np.testing.assert_array_equal(record["checkpoint_episodes"], result.checkpoint_episodes)
+        assert record["max_length"] == result.max_length
+        assert record["length_histogram"].sum() == 50_000 and len(record["length_histogram"]) == 4096 + 2
+        assert record["pair_return_moments"].shape == (2, space_size(env), 2, 3)  # one snapshot per round
         valid = record["valid_pairs"]
     # Exploring starts reach the 200 states of Figure 5.2 (player 12..21 x dealer 1..10 x usable ace), both actions
     space = env.state_space
     assert valid.sum() == 2 * 200
     assert valid[space.index((12, 1, 0))].all() and not valid[space.index((4, 1, 0))].any()
+
+
+def space_size(env) -> int:
+    return env.state_space.n
 
 
 def test_diagnostics_json_is_the_convergence_report(tmp_path):

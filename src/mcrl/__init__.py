@@ -75,6 +75,9 @@ _EXPORTS = {
     "effective_sample_size": "mcrl._convergence",
     "monte_carlo_standard_error": "mcrl._convergence",
     "return_variance_over_time": "mcrl._convergence",
+    "return_variance_trend": "mcrl._convergence",
+    "variance_from_moments": "mcrl._convergence",
+    "ReturnVarianceTrend": "mcrl._convergence",
     "state_action_coverage": "mcrl._convergence",
     "episode_length_summary": "mcrl._convergence",
     "convergence_report": "mcrl._convergence",
@@ -129,6 +132,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from mcrl._control import ControlResult, mc_exploring_starts, mc_off_policy, mc_on_policy  # noqa: F401
     from mcrl._convergence import (  # noqa: F401
         ConvergenceReport,
+        ReturnVarianceTrend,
         batch_means_standard_error,
         control_diagnostics,
         convergence_report,
@@ -138,7 +142,9 @@ if TYPE_CHECKING:  # pragma: no cover
         monte_carlo_standard_error,
         prediction_diagnostics,
         return_variance_over_time,
+        return_variance_trend,
         state_action_coverage,
+        variance_from_moments,
     )
     from mcrl._episodes import EpisodeBatch, concatenate  # noqa: F401
     from mcrl._errors import McrlInputError  # noqa: F401

@@ -5,9 +5,12 @@ done (``checkpoint-000000000400000``):
 
 * ``.npz`` (``numpy.savez``, read with ``allow_pickle=False``): the arrays ``num``, ``den``, ``visits`` (the sums
   after the rounds done), ``previous_num``, ``previous_den`` (the sums before the last merge: the snapshot the next
-  round acts on, since two rounds are in flight), ``curve_episodes``, ``curve_return``, ``curve_return_variance``.
+  round acts on, since two rounds are in flight), ``curve_episodes``, ``curve_return``, ``curve_return_variance``,
+  ``sq`` (the per-pair squares), ``length_histogram`` and the per-pair moment snapshots ``pair_return_moments``
+  ``[C, n_obs, n_actions, 3]`` with their ``checkpoint_episodes`` ``[C]``.
 * ``.json``, the manifest: the format name and version, the SHA-256 of the ``.npz`` file, and a ``body`` (the run's
-  configuration, the round index, counters, seconds and each stream's generator states ``bit_generator.state``)
+  configuration, the round index, counters, the longest episode of the overflow bin, the snapshot stride, seconds
+  and each stream's generator states ``bit_generator.state``)
   with the SHA-256 of its canonical JSON text.
 
 Each file is written atomically (:func:`write_atomically`: a temporary file in the same folder, flush, fsync,
@@ -33,13 +36,14 @@ from mcrl._control import ControlConfig, RunState, _Sums
 from mcrl._errors import McrlInputError
 
 FORMAT = "mcrl-control-checkpoint"
-VERSION = 1
+VERSION = 2
+"""Version 2 added the squares, the episode-length histogram and the moment snapshots."""
 KEEP = 2
 """Checkpoints kept in a run folder (the newest ones)."""
 NAME = re.compile(r"^checkpoint-(\d{15})\.json$")
 TEMPORARY = ".tmp-"
 ARRAYS = ("num", "den", "visits", "previous_num", "previous_den", "curve_episodes", "curve_return",
-          "curve_return_variance")
+          "curve_return_variance", "sq", "length_histogram", "pair_return_moments", "checkpoint_episodes")
 IDENTITY = ("env_id", "env_options", "method", "seed", "gamma", "schedule", "max_steps", "backend", "n_streams",
             "round_size")
 """The configuration entries a checkpoint must share with the run it continues (``n_episodes`` may grow)."""
@@ -122,13 +126,18 @@ def state_arrays(state: RunState) -> dict[str, np.ndarray]:
             "previous_num": state.previous.num, "previous_den": state.previous.den,
             "curve_episodes": np.asarray(state.curve_episodes, np.int64),
             "curve_return": np.asarray(state.curve_return, np.float64),
-            "curve_return_variance": np.asarray(state.curve_return_variance, np.float64)}
+            "curve_return_variance": np.asarray(state.curve_return_variance, np.float64),
+            "sq": state.sums.sq, "length_histogram": np.asarray(state.length_histogram, np.int64),
+            "pair_return_moments": (np.stack(state.moment_snapshots) if state.moment_snapshots
+                                    else np.zeros((0, *state.sums.num.shape, 3))),
+            "checkpoint_episodes": np.asarray(state.snapshot_episodes, np.int64)}
 
 
 def state_body(state: RunState, config: ControlConfig) -> dict:
     return {"config": config.to_dict(), "next_round": int(state.next_round),
             "n_episodes_done": int(state.n_episodes_done), "n_steps": int(state.n_steps),
             "n_truncated": int(state.n_truncated), "seconds": float(state.seconds),
+            "longest_overflow": int(state.longest_overflow), "snapshot_stride": int(state.snapshot_stride),
             "generator_states": state.generator_states}
 
 
@@ -199,11 +208,14 @@ def load_checkpoint(path: Path, recorded: dict, shape: tuple[int, int]) -> RunSt
     arrays = read_arrays(arrays_path, data, shape)
     try:
         return RunState(
-            _Sums(arrays["num"], arrays["den"], arrays["visits"]),
+            _Sums(arrays["num"], arrays["den"], arrays["visits"], arrays["sq"]),
             _Sums(arrays["previous_num"], arrays["previous_den"], arrays["visits"]),
             [list(pair) for pair in body["generator_states"]], int(body["next_round"]), int(body["n_episodes_done"]),
             int(body["n_steps"]), int(body["n_truncated"]), arrays["curve_episodes"].tolist(),
-            arrays["curve_return"].tolist(), arrays["curve_return_variance"].tolist(), float(body["seconds"]))
+            arrays["curve_return"].tolist(), arrays["curve_return_variance"].tolist(), float(body["seconds"]),
+            length_histogram=arrays["length_histogram"], longest_overflow=int(body["longest_overflow"]),
+            moment_snapshots=list(arrays["pair_return_moments"]),
+            snapshot_episodes=arrays["checkpoint_episodes"].tolist(), snapshot_stride=int(body["snapshot_stride"]))
     except (KeyError, TypeError, ValueError) as error:
         raise CheckpointError(f"checkpoint {path}: malformed body ({error}); not loaded") from None
 
@@ -257,6 +269,12 @@ def read_arrays(path: Path, data: bytes, shape: tuple[int, int]) -> dict[str, np
         if arrays[name].shape != shape:
             raise CheckpointError(f"checkpoint {path}: {name} has shape {arrays[name].shape}, the environment "
                                   f"{shape}; not loaded")
-    if arrays["visits"].dtype != np.int64 or any(arrays[n].dtype != np.float64 for n in ("num", "den")):
+    moments = arrays["pair_return_moments"]
+    if arrays["sq"].shape != (*shape, 2) or moments.shape[1:] != (*shape, 3) \
+            or len(arrays["checkpoint_episodes"]) != len(moments):
+        raise CheckpointError(f"checkpoint {path}: sq {arrays['sq'].shape} or pair_return_moments {moments.shape} "
+                              f"do not fit the environment's {shape}; not loaded")
+    if arrays["visits"].dtype != np.int64 or arrays["length_histogram"].dtype != np.int64 \
+            or any(arrays[n].dtype != np.float64 for n in ("num", "den", "sq", "pair_return_moments")):
         raise CheckpointError(f"checkpoint {path}: arrays of the wrong type; not loaded")
     return arrays

@@ -2,8 +2,10 @@
 
 A run directory (written by ``--run-dir``) holds ``config.json`` (the run's configuration), ``metrics.parquet``
 (one row per round: ``episodes`` cumulative, ``seconds``, ``mean_return``, ``return_variance``, ``mean_length``,
-``n_truncated``, ``epsilon``), ``result.npz`` (``q``, ``visits``, optionally a ``valid_pairs`` bool mask and a
-``length_histogram``), ``diagnostics.json`` and ``figures/``. The report is recomputed from ``metrics.parquet`` and
+``n_truncated``, ``epsilon``), ``result.npz`` (``q``, ``visits``, optionally a ``valid_pairs`` bool mask, a
+``length_histogram`` with ``max_length`` (a control run's: its last bin counts the longer episodes), and the
+per-pair return moments ``pair_return_moments`` with ``checkpoint_episodes``), ``diagnostics.json`` and
+``figures/``. The report is recomputed from ``metrics.parquet`` and
 ``result.npz``, so it works on a run killed mid-way. ``config.json`` is optional here (it gives the step limit and
 the title). A missing or unreadable file is one ``error:`` line naming it (exit status 2). See docs/convergence.md.
 """
@@ -20,7 +22,13 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from mcrl._convergence import ConvergenceReport, convergence_report, episode_length_summary, length_summary_from_rounds
+from mcrl._convergence import (
+    ConvergenceReport,
+    convergence_report,
+    episode_length_summary,
+    length_summary_from_rounds,
+    return_variance_trend,
+)
 from mcrl._errors import McrlInputError
 
 CONFIG, METRICS, RESULT = "config.json", "metrics.parquet", "result.npz"
@@ -38,6 +46,14 @@ class RunRecords:
     visits: np.ndarray
     valid_pairs: np.ndarray | None
     length_histogram: np.ndarray | None
+    max_length: int | None = None
+    pair_return_moments: np.ndarray | None = None
+    checkpoint_episodes: np.ndarray | None = None
+
+    @property
+    def weighted(self) -> bool:
+        """Whether the moments are importance-weighted (off-policy control)."""
+        return self.config.get("method") == "off-policy"
 
 
 def read_config(path: Path) -> dict[str, Any]:
@@ -76,7 +92,10 @@ def read_metrics(path: Path) -> dict[str, np.ndarray | None]:
         except (pa.ArrowException, TypeError, ValueError):
             raise McrlInputError(f"{path}: column {name!r} is not numeric") from None
         # return_variance is NaN for a round of one episode; convergence_report checks it against the round sizes.
-        if name != "return_variance" and not np.isfinite(values).all():
+        # A NaN mean return (a NaN reward) is a finding that convergence_report warns about, not a broken file.
+        if name == "mean_return" and table.column(name).null_count:
+            raise McrlInputError(f"{path}: column 'mean_return' has a missing value")
+        if name not in ("return_variance", "mean_return") and not np.isfinite(values).all():
             raise McrlInputError(f"{path}: column {name!r} has a missing or non-finite value in row "
                                  f"{int(np.flatnonzero(~np.isfinite(values))[0])}")
         columns[name] = values
@@ -85,8 +104,9 @@ def read_metrics(path: Path) -> dict[str, np.ndarray | None]:
     return columns
 
 
-def read_result(path: Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """``(visits, valid_pairs or None, length_histogram or None)`` from ``result.npz`` (no pickles)."""
+def read_result(path: Path) -> dict[str, Any]:
+    """``visits`` and the optional ``valid_pairs``, ``length_histogram``, ``max_length``, ``pair_return_moments``,
+    ``checkpoint_episodes`` (None when absent) from ``result.npz`` (no pickles), their shapes checked."""
     if not path.is_file():
         raise McrlInputError(f"{path}: missing (the run's tables)")
     try:
@@ -108,7 +128,21 @@ def read_result(path: Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray |
     if histogram is not None and (histogram.ndim != 1 or not np.issubdtype(histogram.dtype, np.integer)
                                   or (histogram < 0).any()):
         raise McrlInputError(f"{path}: 'length_histogram' must be 1-D counts >= 0")
-    return visits, valid, histogram
+    max_length = contents.get("max_length")
+    if max_length is not None and (max_length.shape != () or not np.issubdtype(max_length.dtype, np.integer)):
+        raise McrlInputError(f"{path}: 'max_length' must be one integer")
+    moments, episodes = contents.get("pair_return_moments"), contents.get("checkpoint_episodes")
+    if (moments is None) != (episodes is None):
+        raise McrlInputError(f"{path}: 'pair_return_moments' and 'checkpoint_episodes' go together")
+    if moments is not None and (moments.ndim != 4 or moments.shape[1:] != (*visits.shape, 3)
+                                or episodes.shape != moments.shape[:1]
+                                or not np.issubdtype(moments.dtype, np.floating)):
+        shape = ", ".join(map(str, visits.shape))
+        raise McrlInputError(f"{path}: 'pair_return_moments' must be floats of shape [C, {shape}, 3] with C "
+                             f"'checkpoint_episodes', got {moments.shape} and {episodes.shape}")
+    return {"visits": visits, "valid_pairs": valid, "length_histogram": histogram,
+            "max_length": None if max_length is None else int(max_length), "pair_return_moments": moments,
+            "checkpoint_episodes": episodes}
 
 
 def read_run(run_dir: Path) -> RunRecords:
@@ -116,8 +150,7 @@ def read_run(run_dir: Path) -> RunRecords:
         raise McrlInputError(f"{run_dir}: not a run directory")
     config = read_config(run_dir / CONFIG)
     columns = read_metrics(run_dir / METRICS)
-    visits, valid, histogram = read_result(run_dir / RESULT)
-    return RunRecords(config, columns, visits, valid, histogram)
+    return RunRecords(config, columns, **read_result(run_dir / RESULT))
 
 
 def recorded_step_limit(config: dict[str, Any]) -> int | None:
@@ -140,14 +173,23 @@ def run_report(records: RunRecords) -> ConvergenceReport:
     n_truncated = c["n_truncated"] if c["n_truncated"] is not None else None
     if records.length_histogram is not None and records.length_histogram.sum() > 0:
         total = None if n_truncated is None else int(round(float(n_truncated.sum())))
+        overflow = records.max_length is not None  # a control run's histogram: its last bin is the overflow
+        mean = None
+        if overflow and c["mean_length"] is not None and len(sizes):
+            mean = float(sizes @ c["mean_length"]) / float(sizes.sum())
         lengths = episode_length_summary(histogram=records.length_histogram, step_limit=step_limit,
-                                         n_truncated=total)
+                                         n_truncated=total, overflow=overflow, max_length=records.max_length,
+                                         mean=mean)
     elif len(sizes) and c["mean_length"] is not None:
         lengths = length_summary_from_rounds(c["mean_length"], sizes,
                                              n_truncated if n_truncated is not None else np.zeros_like(sizes))
+    trend = None
+    if records.pair_return_moments is not None:
+        trend = return_variance_trend(records.pair_return_moments, records.checkpoint_episodes,
+                                      weighted=records.weighted)
     return convergence_report(c["mean_return"], curve_episodes=c["episodes"], return_variance=c["return_variance"],
                               visits=records.visits, valid_pairs=records.valid_pairs, lengths=lengths,
-                              step_limit=step_limit)
+                              step_limit=step_limit, return_variance_trend=trend)
 
 
 def run_title(run_dir: Path, config: dict[str, Any]) -> str:
@@ -172,6 +214,8 @@ def diagnose_run(run_dir: Path, out_dir: Path | None = None) -> dict[str, Any]:
                                        curve_episodes=c["episodes"], curve_return=c["mean_return"],
                                        return_variance=c["return_variance"], visits=records.visits,
                                        valid_pairs=records.valid_pairs, length_histogram=records.length_histogram,
+                                       pair_return_moments=records.pair_return_moments,
+                                       checkpoint_episodes=records.checkpoint_episodes, weighted=records.weighted,
                                        title=run_title(run_dir, records.config))
     return {"run_dir": str(run_dir), "diagnostics": report.to_dict(), "figures": [str(p) for p in figures]}
 
@@ -192,8 +236,13 @@ def summary_table(d: dict[str, Any]):
     table.add_row("mean return (95% CI, batch means)",
                   f"{number(d['mean_return'])} [{number(low)}, {number(high)}]")
     table.add_row("Monte Carlo standard error", number(d["mean_return_se"], 3))
+    low, high = d["post_burn_in_confidence_interval"]
+    table.add_row(f"mean return after the burn-in ({d['burn_in_rounds']} rounds), 95% CI",
+                  f"{number(d['post_burn_in_mean_return'])} [{number(low)}, {number(high)}]")
+    table.add_row("its Monte Carlo standard error", number(d["post_burn_in_mean_return_se"], 3))
     table.add_row("effective sample size (episodes)", number(d["ess"], 4))
-    table.add_row("Geweke z (first 10% vs last 50%)", number(d["geweke_z"], 3))
+    table.add_row("Geweke z after the burn-in (first 10% vs last 50%)", number(d["geweke_z"], 3))
+    table.add_row("Geweke z of the whole run (information)", number(d["geweke_z_full_run"], 3))
     if d["coverage"] is not None:
         cov = d["coverage"]
         table.add_row("valid pairs never / rarely tried",
@@ -205,6 +254,11 @@ def summary_table(d: dict[str, Any]):
                       number(lengths["mean"]) + (f" ({quantiles}, max {lengths['max']})" if quantiles else ""))
         share = 100 * lengths["share_at_limit"]
         table.add_row("episodes at the step limit", f"{lengths['n_at_limit']:,} ({share:.2f}%)")
+    trend = d.get("return_variance")
+    if trend is not None and trend["n_pairs_compared"]:
+        table.add_row(f"return variance, episodes {trend['reference_episodes']:,} to {trend['last_episodes']:,}",
+                      f"median change {100 * trend['median_relative_change']:.1f}%, {trend['n_changing']} of "
+                      f"{trend['n_pairs_compared']} pairs moved > {100 * d['thresholds']['variance_change']:g}%")
     return table
 
 

@@ -175,10 +175,43 @@ def control_document(env, result, seed: int, exact: dict[str, Any] | None) -> di
         "n_steps": result.n_steps,
         "n_truncated": result.n_truncated,
         "settings": {"gamma": result.gamma, "env_options": env.options, **result.settings},
+        "mean_return": mean_return_record(result),
     }
+    if getattr(result, "q_standard_error", None) is not None:
+        document["q_standard_error"] = row_records(space, result.q_standard_error, states, "standard_errors")
     if exact is not None:
         document["exact"] = exact
     return document
+
+
+def standard_error_text(se: float | None) -> str:
+    return "-" if se is None or not math.isfinite(se) else f"{se:.2g}"
+
+
+def mean_return_text(record: dict[str, Any]) -> str:
+    """One line: the post-burn-in mean return with its standard error and interval."""
+    first, last = record["rounds"]
+    low, high = record["confidence_interval"]
+    return (f"mean return of rounds {first + 1}-{last} ({record['episodes']:,} episodes, after the burn-in): "
+            f"{format_number(record['mean'])} ± {standard_error_text(record['standard_error'])} (Monte Carlo standard "
+            f"error; 95% CI [{format_number(low)}, {format_number(high)}])")
+
+
+def mean_return_record(result) -> dict[str, Any]:
+    """The mean return ``G_0`` of a control run's episodes with its Monte Carlo standard error (batch means, one
+    batch per round; :mod:`mcrl._convergence`): after the burn-in (the first half of the rounds), which is what
+    the run settled at, and over all rounds."""
+    from mcrl._convergence import control_diagnostics
+
+    report = control_diagnostics(result)
+    sizes = np.diff(np.asarray(result.curve_episodes), prepend=0)
+    return {
+        "mean": report.post_burn_in_mean_return, "standard_error": report.post_burn_in_mean_return_se,
+        "confidence_interval": list(report.post_burn_in_confidence_interval()),
+        "rounds": [report.burn_in_rounds, report.n_rounds], "episodes": int(sizes[report.burn_in_rounds:].sum()),
+        "all_rounds": {"mean": report.mean_return, "standard_error": report.mean_return_se,
+                       "confidence_interval": list(report.confidence_interval())},
+    }
 
 
 def value_records(result) -> list[dict[str, Any]]:
@@ -364,12 +397,17 @@ def control_table(env, result, optimal) -> tuple[Any, int]:
     table.add_column("action")
     for a in range(env.n_actions):
         table.add_column(f"Q({action_label(env, a)})", justify="right")
+    q_se = getattr(result, "q_standard_error", None)
+    if q_se is not None:
+        table.add_column("SE", justify="right")  # the Monte Carlo standard error of Q(s, action)
     table.add_column("visits", justify="right")
     if optimal is not None:
         table.add_column("optimal", no_wrap=True)
     for s in states:
         row = [observation_text(env.state_space, s), action_label(env, greedy[s])]
         row += [format_number(result.q[s, a]) for a in range(env.n_actions)]
+        if q_se is not None:
+            row.append(format_number(q_se[s, greedy[s]]))
         row.append(str(int(result.visits[s].sum())))
         if optimal is not None:
             best = ", ".join(action_label(env, a) for a in np.flatnonzero(optimal.optimal_actions[s]))
@@ -444,6 +482,16 @@ COLUMN_TARGET_ESTIMATORS = ("ois", "wis", "pdis", "wpdis")
 BOUND_ESTIMATORS = ("ois",)
 """The default of ``--ci bernstein`` and ``hcope``, which need per-episode terms of known range."""
 TARGET_COLUMNS = ("target_prob", "target_logp")
+EXPECTED_ESTIMATORS = ("epdis", "wepdis")
+"""The expected (Rao-Blackwellised) per-decision estimators of :mod:`mcrl.ope._expected`: never a default, since they
+need ``pi(a | s)`` of every action (``--target P``) and all episodes in memory."""
+REWARD_MODELS = ("auto", "env", "fitted")
+EXPECTED_INTERVAL = (
+    "normal interval value -/+ z se on the per-episode terms (with a fitted table each term includes the episode's "
+    "influence through the table it helped fit; delta-method pseudo-values for wepdis): needs a finite variance and "
+    "enough episodes for the central limit theorem; not valid under infinite variance")
+EXPECTED_COVERAGE = ("under coverage (the behaviour gives positive probability to every action the target can take) "
+                     "each step's term is replaced by its conditional expectation given the history")
 
 
 def column_mapping(items: Sequence[str]) -> dict[str, str]:
@@ -469,6 +517,64 @@ def chosen_estimators(listing: str | None, column_target: bool, ci: str) -> tupl
     if not all(names):
         raise McrlInputError(f"--estimators {listing!r}: a comma-separated list such as ois,wis,pdis")
     return names
+
+
+def split_estimators(chosen: Sequence[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """``(those of mcrl.ope._intervals, the expected per-decision ones)`` of ``chosen``, each in the order asked;
+    McrlInputError for an unknown name or a name listed twice."""
+    from mcrl.ope._estimators import ESTIMATORS
+
+    for name in chosen:
+        if name not in ESTIMATORS and name not in EXPECTED_ESTIMATORS:
+            raise McrlInputError(f"unknown estimator {name!r}; choose from "
+                                 f"{', '.join((*ESTIMATORS, *EXPECTED_ESTIMATORS))}")
+    if len(set(chosen)) != len(chosen):
+        raise McrlInputError(f"estimator listed twice in {', '.join(chosen)}")
+    return (tuple(n for n in chosen if n not in EXPECTED_ESTIMATORS),
+            tuple(n for n in chosen if n in EXPECTED_ESTIMATORS))
+
+
+def check_expected_options(listing: str | None, *, column_target: bool, stream: bool, scaled: bool,
+                           compare_estimator: str, reward_model: str | None, clip: float | None,
+                           truncate: float | None) -> tuple[str, ...]:
+    """The expected per-decision estimators of ``--estimators`` (docs/ope-cli.md); McrlInputError naming the first
+    option they cannot honour, before anything is read."""
+    if compare_estimator in EXPECTED_ESTIMATORS:
+        raise McrlInputError(f"--compare-estimator {compare_estimator} is not available: the paired comparison of two "
+                             "targets has no expected per-decision form; use pdis or wpdis")
+    names = tuple(n.strip() for n in (listing or "").split(",") if n.strip() in EXPECTED_ESTIMATORS)
+    if not names:
+        if reward_model is not None:
+            raise McrlInputError(f"--reward-model applies to {' and '.join(EXPECTED_ESTIMATORS)}; add one to "
+                                 "--estimators")
+        return names
+    what = " and ".join(names)
+    needs, is_, does = ("need", "are", "do") if len(names) > 1 else ("needs", "is", "does")
+    if column_target:
+        raise McrlInputError(f"{what} {needs} the target's probabilities of every action in every state (--target P), "
+                             "not only those of the logged actions (--target-column)")
+    if stream:
+        raise McrlInputError(f"{what} {is_} not available with --stream: the cross-fitted reward table and the paired "
+                             "variance reduction need every episode in memory; drop --stream")
+    if scaled:
+        raise McrlInputError(f"{what} {is_} not available with --seeds or --executor: partitioned evaluation merges "
+                             "sums over files, and the cross-fitted reward table needs every episode at once")
+    if clip is not None or truncate is not None:
+        raise McrlInputError(f"{what} {does} not clip or truncate the importance weights: drop --clip and --truncate, "
+                             f"or evaluate {what} separately")
+    return names
+
+
+def expected_reward_env(reward_model: str | None, env):
+    """The environment whose model gives ``rbar`` for ``--reward-model`` (None: fit the table on the logs)."""
+    model = getattr(env, "model", None)
+    if reward_model == "env" and model is None:
+        name = "the logs record no environment" if env is None else f"{env.id} has no exact model"
+        raise McrlInputError(f"--reward-model env needs an environment with an exact model, and {name}: use "
+                             "--reward-model fitted (or auto)")
+    if reward_model == "fitted" or model is None:
+        return None
+    return env
 
 
 def parsed_return_range(text: str | None) -> tuple[float, float] | None:
@@ -542,6 +648,72 @@ def comparison_record(comparison, name_a: str, name_b: str) -> dict[str, Any]:
     return record
 
 
+def expected_interval_note(estimator: str, ci: str, n_episodes: int, confidence: float) -> str:
+    """What the normal interval of an expected per-decision estimate stands in for, given ``--ci``."""
+    if ci != "t":
+        return (f"--ci {ci} is not implemented for {estimator}: this is its normal interval, from the standard error "
+                "of its per-episode terms")
+    from scipy.stats import norm, t
+
+    ratio = t.ppf(0.5 + confidence / 2, n_episodes - 1) / norm.ppf(0.5 + confidence / 2)
+    return f"normal quantile z, not Student t's: with {n_episodes:,} episodes t_(n-1) / z = {ratio:.5f}"
+
+
+def expected_record(result, *, requested: str, ci: str, seed: dict[str, Any] | None, n_truncated: int
+                    ) -> dict[str, Any]:
+    """The ``estimates`` entry of an :class:`~mcrl.ope._expected.ExpectedPerDecision`: the keys of the other
+    estimates plus ``variance_reduction`` (against pdis, or wpdis for wepdis, paired on the same episodes),
+    ``variance_reduction_whole_episode`` (against ois or wis) and ``reward_model``."""
+    from mcrl.ope._estimators import clipping_report
+    from mcrl.ope._intervals import SHARED_ASSUMPTION
+
+    low, high = result.confidence_interval()
+    assumptions = [f"{EXPECTED_COVERAGE}: {result.unbiased_by}", SHARED_ASSUMPTION]
+    if n_truncated:
+        assumptions.append(f"{n_truncated} episodes were cut by a step limit: they count as ending at the cut, so "
+                           "this estimates the return up to the cut")
+    assumptions.append(EXPECTED_INTERVAL)
+    notes = [expected_interval_note(result.estimator, ci, result.n_episodes, result.confidence_level)]
+    coverage = result.coverage
+    if coverage.unseen_pairs:
+        notes.append(f"{coverage.unseen_pairs:,} table entries the target can take were never seen by the fit half: "
+                     f"{coverage.sampled_steps:,} steps keep their sampled per-decision term")
+    per_decision, whole_episode = (vr.to_dict() for vr in result.variance_reduction)
+    per_decision["interval_method"] = "delta method on log(se_baseline^2 / se^2), paired episode terms"
+    no_clipping = clipping_report(None, None, np.empty((0, 4)), np.empty(0), 0)
+    return json_ready({
+        "estimator": result.estimator, "value": result.value, "standard_error": result.standard_error,
+        "ci": [low, high], "ci_method": "normal", "confidence": result.confidence_level,
+        "n_episodes": result.n_episodes, "gamma": result.gamma, "assumptions": assumptions, "notes": notes,
+        "clipping": vars(no_clipping),
+        "variance_reduction": per_decision, "variance_reduction_whole_episode": whole_episode,
+        "reward_model": {"requested": requested, "source": "env" if result.reward_model == "model" else "fitted",
+                         "detail": result.reward_model_detail if seed is None else (
+                             "mean reward per (first step or later, state, action), 2-fold cross-fitted on halves "
+                             f"drawn with SeedSequence({seed['entropy']}).spawn(3)[2]"),
+                         "seed": seed, "coverage": vars(coverage),
+                         "aliased_observations": result.aliased_observations},
+    })
+
+
+def expected_lines(estimates: dict[str, dict[str, Any]]) -> list[str]:
+    """One line per expected per-decision estimate: its variance reduction and where its reward table came from."""
+    lines = []
+    for name, e in estimates.items():
+        if name not in EXPECTED_ESTIMATORS:
+            continue
+        vr = e["variance_reduction"]
+        factor = "undefined" if vr["factor"] is None else f"{vr['factor']:.3g}"
+        interval = ""
+        if vr["interval"] is not None:
+            low, high = vr["interval"]
+            interval = f" ({100 * e['confidence']:g}% interval {low:.3g} to {high:.3g})"
+        lines.append(f"{name}: variance reduction against {vr['baseline']} {factor}{interval}, paired on the same "
+                     f"episodes; reward model {e['reward_model']['source']}: {e['reward_model']['detail']}; "
+                     f"{e['notes'][0]}")
+    return lines
+
+
 def evaluation_document(logs: Path, env, loaded, estimates, comparison, diagnostics, seconds: float,
                         timings: dict[str, float], settings: dict[str, Any], compare: str | None) -> dict[str, Any]:
     """The JSON document of ``mcrl evaluate`` (schema in docs/ope-cli.md)."""
@@ -562,7 +734,8 @@ def evaluation_document(logs: Path, env, loaded, estimates, comparison, diagnost
         "seconds": seconds,
         "steps_per_second": loaded.n_rows / seconds if seconds > 0 else None,
         "timings": timings,
-        "estimates": {name: estimate.to_dict() for name, estimate in estimates.items()},
+        "estimates": {name: estimate if isinstance(estimate, dict) else estimate.to_dict()
+                      for name, estimate in estimates.items()},
         "diagnostics": diagnostics_record,
         "warnings": [*diagnostic_warnings, *skipped_warning(skipped)],
         "skipped": skipped,
@@ -592,15 +765,19 @@ def estimates_table(estimates: dict[str, dict[str, Any]]):
 
     any_estimate = next(iter(estimates.values()))
     level = f"{100 * any_estimate['confidence']:g}%"
-    table = Table(title=f"estimates of the target's expected return ({level} {any_estimate['ci_method']} intervals)")
+    methods = list(dict.fromkeys(e["ci_method"] for e in estimates.values()))
+    table = Table(title=f"estimates of the target's expected return ({level} {' / '.join(methods)} intervals)")
     table.add_column("estimator", style="bold")
     table.add_column("value", justify="right")
     table.add_column("std. error", justify="right")
     table.add_column(f"{level} interval", justify="right", no_wrap=True)
+    if len(methods) > 1:
+        table.add_column("interval method")
     table.add_column("episodes used", justify="right")
     for name, e in estimates.items():
+        method = [e["ci_method"]] if len(methods) > 1 else []
         table.add_row(name, format_number(e["value"]), format_number(e["standard_error"]), interval_text(e["ci"]),
-                      f"{e['n_episodes']:,}")
+                      *method, f"{e['n_episodes']:,}")
     return table
 
 

@@ -62,7 +62,16 @@ METHODS = ("es", "on-policy", "off-policy")
 EXPLORING_STARTS, ON_POLICY, OFF_POLICY = range(3)
 MIN_ROUND_SIZE, MAX_ROUND_SIZE = 4096, 262144
 PENDING_ACTION = 5  # progress[5]: the action chosen for the state of an episode that outgrew the buffers
+MAX_LENGTH = 6  # progress[6]: the longest episode of the block in the overflow bin
 SUM_OF_RETURNS, PENDING_PROBABILITY, SUM_OF_SQUARES = 0, 1, 2  # totals[0..2]
+EXACT_LENGTHS = 4096
+"""Episode lengths counted exactly, one bin each, up to ``min(max_steps, 4096)``; longer ones share one overflow bin."""
+SQUARES, SQUARED_WEIGHTS = 0, 1
+"""The last axis of the per-pair squares ``sq``: ``sum G^2`` (``sum W G^2`` off-policy) and ``sum W^2`` (off-policy
+only; the count for the first-visit learners)."""
+MAX_SNAPSHOTS, SNAPSHOT_BUDGET = 64, 64 * 2**20
+"""Per-pair return moments are kept at round boundaries: at most 64 snapshots and 64 MiB (fewer snapshots for large
+tables, at least 4); when full every other one is dropped and the interval between snapshots doubles."""
 FIRST_BUFFER = 4096
 """Steps the per-episode buffers hold before they grow. Large enough that two threads' hot buffers never share a
 cache line (small arrays come from a shared allocator cache and may sit side by side)."""
@@ -76,6 +85,29 @@ def default_round_size(n_episodes: int, n_streams: int) -> int:
     blocks drift apart between merges.
     """
     return max(MIN_ROUND_SIZE, min(MAX_ROUND_SIZE, n_episodes // (16 * n_streams)))
+
+
+def length_bins(max_steps: int) -> int:
+    """Bins of the episode-length histogram ``counts[L]``: ``L = 0..H`` exactly with ``H = min(max_steps, 4096)``
+    (``counts[0]`` stays 0: an episode has at least one step), and ``counts[H + 1]`` for every length above ``H``
+    (only when ``max_steps > 4096``)."""
+    return min(max_steps, EXACT_LENGTHS) + 2
+
+
+def longest(lengths: np.ndarray, longest_overflow: int) -> int:
+    """The longest episode of a length histogram (:func:`length_bins`): ``longest_overflow`` (kept by the kernel)
+    when the overflow bin is used, else the last non-empty exact bin (0 for no episodes)."""
+    if lengths[-1]:
+        return longest_overflow
+    used = np.flatnonzero(lengths)
+    return int(used[-1]) if len(used) else 0
+
+
+def snapshot_capacity(n_obs: int, n_actions: int) -> int:
+    """How many per-pair moment snapshots ``[n_obs, n_actions, 3]`` a run keeps: at most :data:`MAX_SNAPSHOTS`
+    and :data:`SNAPSHOT_BUDGET` bytes, an even number and at least 4."""
+    fit = SNAPSHOT_BUDGET // (24 * n_obs * n_actions)
+    return max(4, min(MAX_SNAPSHOTS, fit - fit % 2))
 
 
 @dataclass(frozen=True, eq=False)
@@ -96,6 +128,17 @@ class ControlResult:
         state_space: the observation space of the rows.
         seconds: wall time.
         curve_return_variance: float64, the sample variance of ``G_0`` over the episodes of each round.
+        length_histogram: int64 ``[min(max_steps, 4096) + 2]``, episodes of each length (:func:`length_bins`; the
+            last bin counts the longer ones); max_length: the longest episode.
+        pair_return_moments: float64 ``[C, n_obs, n_actions, 3]``, per pair ``(count, sum G, sum G^2)`` of the
+            first-visit returns averaged into ``Q`` (off-policy: ``(sum W, sum W G, sum W G^2)``) after the rounds
+            ending at ``checkpoint_episodes`` (int64 ``[C]``), the last one the run's end (see
+            :func:`keep_moment_snapshot` for which rounds are kept).
+        q_standard_error: float64 ``[n_obs, n_actions]``, the standard error of each ``Q(s, a)`` as a mean of
+            returns: ``sqrt(s^2 / n)`` with ``s^2`` the sample variance of its returns; off-policy
+            ``sqrt(sigma_w^2 sum W^2) / sum W`` with ``sigma_w^2`` their weighted variance (the Kish effective
+            sample size ``(sum W)^2 / sum W^2``). NaN with fewer than 2 returns. Returns of a policy still changing
+            are not identically distributed, so it measures noise, not distance to ``q*``.
     """
 
     q: np.ndarray
@@ -112,6 +155,11 @@ class ControlResult:
     seconds: float
     settings: dict = field(default_factory=dict)
     curve_return_variance: np.ndarray | None = None
+    length_histogram: np.ndarray | None = None
+    max_length: int | None = None
+    pair_return_moments: np.ndarray | None = None
+    checkpoint_episodes: np.ndarray | None = None
+    q_standard_error: np.ndarray | None = None
 
     @property
     def episodes_per_second(self) -> float:
@@ -157,7 +205,7 @@ def choose_action(method, table, obs, eps, gen):  # pragma: no cover
     raise NotImplementedError
 
 
-def update_from_episode(method, table, dvisits, obs_t, a_t, r_t, b_t, first_t, length, gamma,
+def update_from_episode(method, table, dvisits, dsq, obs_t, a_t, r_t, b_t, first_t, length, gamma,
                         stamp, episode_no):  # pragma: no cover
     raise NotImplementedError
 
@@ -198,11 +246,12 @@ def _choose_action(method, table, obs, eps, gen):
 
 
 @overload(update_from_episode, inline="always")
-def _update_from_episode(method, table, dvisits, obs_t, a_t, r_t, b_t, first_t, length, gamma,
+def _update_from_episode(method, table, dvisits, dsq, obs_t, a_t, r_t, b_t, first_t, length, gamma,
                          stamp, episode_no):
-    """Add one episode's returns to the increments; returns ``G_0``."""
+    """Add one episode's returns to the increments (``dsq[s, a]``: ``G^2``, or ``W G^2`` and ``W^2``); returns
+    ``G_0``."""
     if is_params_of(method, OffPolicy):
-        def weighted_importance_sampling(method, table, dvisits, obs_t, a_t, r_t, b_t, first_t,
+        def weighted_importance_sampling(method, table, dvisits, dsq, obs_t, a_t, r_t, b_t, first_t,
                                          length, gamma, stamp, episode_no):
             n_actions = table.shape[1]
             g = 0.0
@@ -213,12 +262,14 @@ def _update_from_episode(method, table, dvisits, obs_t, a_t, r_t, b_t, first_t, 
                     s, a = obs_t[t], a_t[t]
                     table[s, a, DDEN] += w
                     table[s, a, DNUM] += w * g
+                    dsq[s, a, SQUARES] += w * g * g
+                    dsq[s, a, SQUARED_WEIGHTS] += w * w
                     dvisits[s, a] += 1
                     w = 0.0 if a != greedy_action(table, s, n_actions) else w / b_t[t]
             return g
         return weighted_importance_sampling
 
-    def first_visit_averages(method, table, dvisits, obs_t, a_t, r_t, b_t, first_t, length, gamma,
+    def first_visit_averages(method, table, dvisits, dsq, obs_t, a_t, r_t, b_t, first_t, length, gamma,
                              stamp, episode_no):
         n_actions = table.shape[1]
         for t in range(length):
@@ -229,17 +280,19 @@ def _update_from_episode(method, table, dvisits, obs_t, a_t, r_t, b_t, first_t, 
         for t in range(length - 1, -1, -1):
             g = r_t[t] + gamma * g
             if first_t[t]:
-                table[obs_t[t], a_t[t], DNUM] += g
-                table[obs_t[t], a_t[t], DDEN] += 1.0
-                dvisits[obs_t[t], a_t[t]] += 1
+                s, a = obs_t[t], a_t[t]
+                table[s, a, DNUM] += g
+                table[s, a, DDEN] += 1.0
+                dsq[s, a, SQUARES] += g * g
+                dvisits[s, a] += 1
         return g
     return first_visit_averages
 
 
 @nb.njit(cache=True, nogil=True)
 def control_block_kernel(params, method, table, n_episodes, first_episode, schedule_kind, epsilon, scale, floor,
-                         gamma, max_steps, env_gen, policy_gen, dvisits, stamp, obs_t, a_t, r_t, b_t, first_t, progress,
-                         totals):
+                         gamma, max_steps, env_gen, policy_gen, dvisits, dsq, lengths, stamp, obs_t, a_t, r_t, b_t,
+                         first_t, progress, totals):
     """Play episodes ``progress[NEXT_EPISODE]..n_episodes - 1`` of one stream block, adding to its increments.
 
     ``table[s, a]`` (``[n_obs, n_actions, 4]``) holds the round's snapshot ``num, den`` (not modified) and the
@@ -248,9 +301,13 @@ def control_block_kernel(params, method, table, n_episodes, first_episode, sched
     False when an
     episode outgrew them (call again with larger buffers holding the same contents, see
     :func:`mcrl._simulate.run_growing`), True when done. ``totals[SUM_OF_RETURNS]`` sums the returns ``G_0`` and
-    ``totals[SUM_OF_SQUARES]`` their squares ``G_0^2``.
+    ``totals[SUM_OF_SQUARES]`` their squares ``G_0^2``. ``dsq`` (``[n_obs, n_actions, 2]``, apart from ``table``
+    so that choosing actions reads no more memory) adds the squares of the returns averaged into ``Q``;
+    ``lengths[min(L, len(lengths) - 1)]`` counts the episodes of length ``L`` (:func:`length_bins`) and
+    ``progress[MAX_LENGTH]`` keeps the longest of those in the overflow bin (:func:`longest`).
     """
     capacity = len(obs_t)
+    overflow = len(lengths) - 1
     n_steps = 0
     n_truncated = 0
     sum_of_returns = 0.0
@@ -291,7 +348,13 @@ def control_block_kernel(params, method, table, n_episodes, first_episode, sched
             a, b = choose_action(method, table, env_observe(params, s), eps, policy_gen)
         n_truncated += not done
         n_steps += length
-        g = update_from_episode(method, table, dvisits, obs_t, a_t, r_t, b_t, first_t, length, gamma, stamp, i)
+        if length < overflow:
+            lengths[length] += 1
+        else:  # rare: the longest episode is read off the exact bins unless one overflowed
+            lengths[overflow] += 1
+            progress[MAX_LENGTH] = max(progress[MAX_LENGTH], length)
+        g = update_from_episode(method, table, dvisits, dsq, obs_t, a_t, r_t, b_t, first_t, length, gamma, stamp,
+                                i)
         sum_of_returns += g
         sum_of_squares += g * g
     progress[NEXT_EPISODE] = n_episodes
@@ -304,24 +367,46 @@ def control_block_kernel(params, method, table, n_episodes, first_episode, sched
 
 @dataclass
 class _Sums:
-    """The additive state of a learner: ``Q = num / den`` and per-pair update counts."""
+    """The additive state of a learner: ``Q = num / den``, per-pair update counts and, in ``sq``
+    (``[n_obs, n_actions, 2]``, None in the snapshots blocks act on), the squares (:data:`SQUARES`,
+    :data:`SQUARED_WEIGHTS`)."""
 
     num: np.ndarray
     den: np.ndarray
     visits: np.ndarray
+    sq: np.ndarray | None = None
 
     @classmethod
     def zeros(cls, n_obs: int, n_actions: int) -> _Sums:
-        return cls(np.zeros((n_obs, n_actions)), np.zeros((n_obs, n_actions)), np.zeros((n_obs, n_actions), np.int64))
+        return cls(np.zeros((n_obs, n_actions)), np.zeros((n_obs, n_actions)), np.zeros((n_obs, n_actions), np.int64),
+                   np.zeros((n_obs, n_actions, 2)))
 
     def q(self) -> np.ndarray:
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(self.den > 0, self.num / self.den, np.nan)
 
+    def moments(self) -> np.ndarray:
+        """float64 ``[n_obs, n_actions, 3]``: ``(den, num, sum of squares)``, i.e. ``(n, sum G, sum G^2)`` or
+        ``(sum W, sum W G, sum W G^2)``."""
+        return np.stack([self.den, self.num, self.sq[:, :, SQUARES]], axis=-1)
+
+    def q_standard_error(self, weighted: bool) -> np.ndarray:
+        """float64 ``[n_obs, n_actions]``: see :attr:`ControlResult.q_standard_error`."""
+        n, total, squares = self.den, self.num, self.sq[:, :, SQUARES]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            if weighted:
+                variance = np.maximum(squares / n - (total / n) ** 2, 0.0)
+                se = np.sqrt(variance * self.sq[:, :, SQUARED_WEIGHTS]) / n
+            else:
+                se = np.sqrt(np.maximum(squares - total * total / n, 0.0) / (n - 1) / n)
+        return np.where(self.visits >= 2, se, np.nan)
+
 
 BlockRunner = Callable[[_Sums, Stream, int, int], tuple]
 """``(snapshot, stream, n_episodes, first_episode) ->
-(dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated, sum_of_squares)``"""
+(dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated, sum_of_squares, dsq, lengths, longest_overflow)``:
+the block's increments of ``num``, ``den``, ``visits`` and ``sq``, its return and step totals, its episode-length
+histogram (:func:`length_bins`) and the longest of its episodes in the overflow bin (0 if none)."""
 
 
 def compiled_block_runner(env: Environment, algorithm: int, schedule: EpsilonSchedule, gamma: float,
@@ -343,13 +428,15 @@ def compiled_block_runner(env: Environment, algorithm: int, schedule: EpsilonSch
         table[:, :, NUM], table[:, :, DEN], table[:, :, DNUM:] = sums.num, sums.den, 0.0
         stamp[:] = -1
         dvisits, progress, totals = np.zeros((n_obs, n_actions), np.int64), np.zeros(8, np.int64), np.zeros(8)
+        dsq, lengths = np.zeros((n_obs, n_actions, 2)), np.zeros(length_bins(max_steps), np.int64)
         workspace[2] = run_growing(
             lambda b: control_block_kernel(env.kernel_params, method, table, n_episodes, first_episode, kind, epsilon,
-                                           scale, floor, gamma, max_steps, stream.env, stream.policy, dvisits, stamp,
-                                           *b, progress, totals),
+                                           scale, floor, gamma, max_steps, stream.env, stream.policy, dvisits, dsq,
+                                           lengths, stamp, *b, progress, totals),
             workspace[2], max_steps)
         return (table[:, :, DNUM].copy(), table[:, :, DDEN].copy(), dvisits, totals[SUM_OF_RETURNS],
-                progress[N_STEPS], progress[N_TRUNCATED], totals[SUM_OF_SQUARES])
+                progress[N_STEPS], progress[N_TRUNCATED], totals[SUM_OF_SQUARES], dsq, lengths,
+                int(progress[MAX_LENGTH]))
 
     return run
 
@@ -489,6 +576,10 @@ class RunState:
         next_round, n_episodes_done, n_steps, n_truncated: progress and counters.
         curve_episodes, curve_return, curve_return_variance: the learning curve so far, one entry per round.
         seconds: wall time spent in rounds so far (over every resumed segment).
+        length_histogram, longest_overflow: the episode lengths so far (:func:`length_bins`; empty before round
+            0) and the longest episode in its overflow bin (0 if none).
+        moment_snapshots, snapshot_episodes, snapshot_stride: the per-pair moments ``sums.moments()`` after the
+            rounds kept (every ``snapshot_stride``-th, see :func:`keep_moment_snapshot`) and the episodes then.
     """
 
     sums: _Sums
@@ -502,6 +593,11 @@ class RunState:
     curve_return: list[float] = field(default_factory=list)
     curve_return_variance: list[float] = field(default_factory=list)
     seconds: float = 0.0
+    length_histogram: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    longest_overflow: int = 0
+    moment_snapshots: list[np.ndarray] = field(default_factory=list)
+    snapshot_episodes: list[int] = field(default_factory=list)
+    snapshot_stride: int = 1
 
     @classmethod
     def fresh(cls, n_obs: int, n_actions: int, streams: list[Stream]) -> RunState:
@@ -609,11 +705,16 @@ def merge_round(state: RunState, counts: list[int], parts: list, schedule: Epsil
     state.previous = _Sums(state.sums.num.copy(), state.sums.den.copy(), state.sums.visits)
     played = [j for j, count in enumerate(counts) if count]
     n, sum_g, sum_g2, steps, truncated = sum(counts), 0.0, 0.0, 0, 0
-    for j, ((dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated, sum_of_squares), states) in zip(
-            played, parts, strict=True):
+    for j, ((dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated, sum_of_squares, dsq, lengths,
+             longest_overflow), states) in zip(played, parts, strict=True):
         state.sums.num += dnum
         state.sums.den += dden
         state.sums.visits += dvisits
+        state.sums.sq += dsq
+        if len(state.length_histogram) == 0:
+            state.length_histogram = np.zeros(len(lengths), np.int64)
+        state.length_histogram += lengths
+        state.longest_overflow = max(state.longest_overflow, int(longest_overflow))
         state.generator_states[j] = states
         sum_g += float(sum_of_returns)
         sum_g2 += float(sum_of_squares)
@@ -627,8 +728,34 @@ def merge_round(state: RunState, counts: list[int], parts: list, schedule: Epsil
     state.curve_return.append(sum_g / n)
     variance = max(sum_g2 - sum_g * sum_g / n, 0.0) / (n - 1) if n > 1 else float("nan")
     state.curve_return_variance.append(variance)
+    keep_moment_snapshot(state)
     return RoundMetrics(state.next_round - 1, state.n_episodes_done, 0.0, sum_g / n, variance, steps / n,
                         truncated, float(schedule(state.n_episodes_done - 1)))
+
+
+def keep_moment_snapshot(state: RunState) -> None:
+    """After round ``k = state.next_round`` (rounds counted from 1), keep ``state.sums.moments()`` when ``k`` is a
+    multiple of the stride; when :func:`snapshot_capacity` snapshots are kept, drop every other one (those at odd
+    multiples of the stride) and double the stride. So the snapshots stay evenly spaced over the rounds done,
+    between half the capacity and the capacity of them, whatever the run's length."""
+    if state.next_round % state.snapshot_stride:
+        return
+    state.moment_snapshots.append(state.sums.moments())
+    state.snapshot_episodes.append(state.n_episodes_done)
+    if len(state.moment_snapshots) >= snapshot_capacity(*state.sums.num.shape):
+        state.moment_snapshots = state.moment_snapshots[1::2]
+        state.snapshot_episodes = state.snapshot_episodes[1::2]
+        state.snapshot_stride *= 2
+
+
+def moments_over_time(state: RunState) -> tuple[np.ndarray, np.ndarray]:
+    """``(pair_return_moments [C, n_obs, n_actions, 3], checkpoint_episodes [C])``: the kept snapshots, and the
+    moments at the end of the run when the last snapshot is older."""
+    snapshots, episodes = list(state.moment_snapshots), list(state.snapshot_episodes)
+    if not episodes or episodes[-1] != state.n_episodes_done:
+        snapshots.append(state.sums.moments())
+        episodes.append(state.n_episodes_done)
+    return np.stack(snapshots), np.asarray(episodes, np.int64)
 
 
 def control_result(env: Environment, config: ControlConfig, state: RunState) -> ControlResult:
@@ -644,7 +771,9 @@ def control_result(env: Environment, config: ControlConfig, state: RunState) -> 
     return ControlResult(q, policy, state.sums.visits, np.asarray(state.curve_episodes, np.int64),
                          np.asarray(state.curve_return, np.float64), state.n_episodes_done, state.n_steps,
                          state.n_truncated, config.method, config.gamma, env.state_space, state.seconds, settings,
-                         np.asarray(state.curve_return_variance, np.float64))
+                         np.asarray(state.curve_return_variance, np.float64), state.length_histogram.copy(),
+                         longest(state.length_histogram, state.longest_overflow), *moments_over_time(state),
+                         state.sums.q_standard_error(weighted=config.method == "off-policy"))
 
 
 def mc_exploring_starts(env: Environment, n_episodes: int, *, seed: SeedLike = 0, gamma: float = 1.0,

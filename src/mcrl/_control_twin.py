@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mcrl._control import length_bins
 from mcrl._errors import McrlInputError
 from mcrl._rng import Stream
 from mcrl._schedules import EpsilonSchedule
@@ -32,7 +33,8 @@ def python_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, a
     n_obs, n_actions = num.shape
     dnum, dden = np.zeros_like(num), np.zeros_like(den)
     dvisits = np.zeros(num.shape, np.int64)
-    sum_of_returns, sum_of_squares, n_steps, n_truncated = 0.0, 0.0, 0, 0
+    dsq, lengths = np.zeros((n_obs, n_actions, 2)), np.zeros(length_bins(max_steps), np.int64)
+    sum_of_returns, sum_of_squares, n_steps, n_truncated, longest_overflow = 0.0, 0.0, 0, 0, 0
     for i in range(n_episodes):
         eps = schedule(first_episode + i)
         obs = exploring_start(stream.env) if algorithm == 0 else reset(stream.env)
@@ -54,6 +56,9 @@ def python_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, a
                 break
         n_truncated += not terminated
         n_steps += len(episode)
+        lengths[min(len(episode), len(lengths) - 1)] += 1
+        if len(episode) >= len(lengths) - 1:
+            longest_overflow = max(longest_overflow, len(episode))
         g, w = 0.0, 1.0
         if algorithm == 2:
             for s, a, r, b in reversed(episode):
@@ -61,6 +66,8 @@ def python_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, a
                 if w > 0.0:
                     dden[s, a] += w
                     dnum[s, a] += w * g
+                    dsq[s, a, 0] += w * g * g
+                    dsq[s, a, 1] += w * w
                     dvisits[s, a] += 1
                     w = 0.0 if a != _greedy(num, den, dnum, dden, s, n_actions) else w / b
         else:
@@ -73,10 +80,11 @@ def python_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, a
                 if first[(s, a)] == t:
                     dnum[s, a] += g
                     dden[s, a] += 1.0
+                    dsq[s, a, 0] += g * g
                     dvisits[s, a] += 1
         sum_of_returns += g
         sum_of_squares += g * g
-    return dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated, sum_of_squares
+    return (dnum, dden, dvisits, sum_of_returns, n_steps, n_truncated, sum_of_squares, dsq, lengths, longest_overflow)
 
 
 def tabular_callables(params):

@@ -45,6 +45,14 @@ GEWEKE_MIN_SEGMENT = 5
 LENGTH_QUANTILES = (0.5, 0.9, 0.99)
 """Levels of the reported quantiles of the episode lengths."""
 CONFIDENCE_LEVEL = 0.95
+BURN_IN_SHARE = 0.5
+"""The first ``floor(0.5 K)`` of ``K`` rounds are burn-in: the rounds played before the learner settled. The Geweke
+warning and the post-burn-in mean are computed on the rounds after them."""
+VARIANCE_WINDOW_SHARE = 0.25
+"""The return variance of a pair is compared between the last snapshot and the one about a quarter of the
+snapshots before it."""
+VARIANCE_CHANGE = 0.1
+"""A pair's return variance is *still changing* when it moved by more than 10% over that window."""
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -336,6 +344,104 @@ def return_variance_over_time(keys, returns, n_keys: int, checkpoints) -> np.nda
     return out
 
 
+def variance_from_moments(moments, weighted: bool = False) -> np.ndarray:
+    """float64 ``[...]``: the return variance of each pair from its moments ``[..., 3]``.
+
+    First-visit returns, moments ``(n, S1, S2) = (count, sum G, sum G^2)``: the sample variance
+    ``s^2 = (S2 - S1^2 / n) / (n - 1)``, NaN for ``n < 2``. Weighted returns (off-policy control), moments
+    ``(W, S1, S2) = (sum W, sum W G, sum W G^2)``: ``sigma_w^2 = S2 / W - (S1 / W)^2``, the variance of the returns
+    under the importance-weighted empirical distribution, i.e. an estimate of the variance of the return the
+    greedy target policy would see from the pair (not the variance of the estimate); NaN for ``W = 0``.
+    Rounding below 0 is clipped to 0.
+    """
+    moments = np.asarray(moments, dtype=np.float64)
+    if moments.ndim < 1 or moments.shape[-1] != 3:
+        raise McrlInputError(f"return moments: the last axis must hold (count, sum, sum of squares), got shape "
+                             f"{moments.shape}")
+    n, s1, s2 = moments[..., 0], moments[..., 1], moments[..., 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if weighted:
+            variance = np.where(n > 0, s2 / n - (s1 / n) ** 2, np.nan)
+        else:
+            variance = np.where(n >= 2, (s2 - s1 * s1 / n) / (n - 1), np.nan)
+    return np.where(np.isnan(variance), np.nan, np.maximum(variance, 0.0))
+
+
+@dataclass(frozen=True)
+class ReturnVarianceTrend:
+    """How the per-pair return variances moved between two snapshots of a run's moments.
+
+    Attributes:
+        n_snapshots: snapshots recorded.
+        reference_episodes, last_episodes: episodes played at the two snapshots compared (the last one and the one
+            ``max(1, floor(0.25 (C - 1)))`` snapshots before it).
+        n_pairs_compared: pairs with a variance at both (first-visit: at least ``min_count`` returns at the
+            reference snapshot; weighted: a positive weight).
+        n_changing: of those, the pairs whose variance moved by more than :data:`VARIANCE_CHANGE`.
+        median_relative_change: the median over the pairs compared of ``|v_last - v_ref| / max(v_last, v_ref)``
+            (0 when both are 0); NaN when no pair is compared.
+        weighted: whether the moments are importance-weighted (see :func:`variance_from_moments`).
+    """
+
+    n_snapshots: int
+    reference_episodes: int | None
+    last_episodes: int | None
+    n_pairs_compared: int
+    n_changing: int
+    median_relative_change: float
+    weighted: bool = False
+
+
+def relative_change(before, after) -> np.ndarray:
+    """``|after - before| / max(|after|, |before|)``, 0 where both are 0."""
+    before, after = np.asarray(before, np.float64), np.asarray(after, np.float64)
+    scale = np.maximum(np.abs(after), np.abs(before))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(scale > 0, np.abs(after - before) / np.where(scale > 0, scale, 1.0), 0.0)
+
+
+def return_variance_trend(moments, episodes, *, weighted: bool = False,
+                          min_count: int = RARE_VISITS) -> ReturnVarianceTrend:
+    """The :class:`ReturnVarianceTrend` of per-pair moments recorded over a run.
+
+    Args:
+        moments: float ``[C, n_obs, n_actions, 3]`` (any number of pair axes), oldest first
+            (``pair_return_moments`` of a control run).
+        episodes: int ``[C]``, the episodes played at each snapshot (``checkpoint_episodes``).
+        weighted: moments of importance-weighted returns (off-policy control).
+        min_count: first-visit pairs need this many returns at the reference snapshot to be compared.
+    """
+    moments = np.asarray(moments, dtype=np.float64)
+    episodes = np.asarray(episodes)
+    if moments.ndim < 2 or moments.shape[-1] != 3 or episodes.shape != moments.shape[:1]:
+        raise McrlInputError(f"return moments: expected [C, ..., 3] with C episode counts, got {moments.shape} and "
+                             f"{episodes.shape}")
+    n = len(moments)
+    if n < 2:
+        return ReturnVarianceTrend(n, None, int(episodes[-1]) if n else None, 0, 0, math.nan, weighted)
+    k = n - 1 - max(1, int(VARIANCE_WINDOW_SHARE * (n - 1)))
+    before = variance_from_moments(moments[k], weighted)
+    after = variance_from_moments(moments[-1], weighted)
+    enough = moments[k, ..., 0] > 0 if weighted else moments[k, ..., 0] >= max(min_count, 2)
+    compared = enough & np.isfinite(before) & np.isfinite(after)
+    change = relative_change(before[compared], after[compared])
+    median = float(np.median(change)) if change.size else math.nan
+    return ReturnVarianceTrend(n, int(episodes[k]), int(episodes[-1]), int(compared.sum()),
+                               int((change > VARIANCE_CHANGE).sum()), median, weighted)
+
+
+def most_visited_pairs(counts, k: int = 6) -> np.ndarray:
+    """int ``[min(k, pairs with count > 0), 2]``: the ``(state, action)`` pairs with the largest counts, most first
+    (ties to the lowest flat index)."""
+    counts = np.asarray(counts, dtype=np.float64)
+    if counts.ndim != 2:
+        raise McrlInputError(f"most visited pairs: expected [n_obs, n_actions] counts, got shape {counts.shape}")
+    flat = counts.ravel()
+    order = np.argsort(-flat, kind="stable")[:k]
+    order = order[flat[order] > 0]
+    return np.stack(np.unravel_index(order, counts.shape), axis=1)
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Coverage and episode lengths
 
@@ -427,15 +533,20 @@ def quantile_label(q: float) -> str:
 
 
 def episode_length_summary(lengths=None, *, histogram=None, step_limit: int | None = None,
-                           n_truncated: int | None = None) -> LengthSummary:
+                           n_truncated: int | None = None, overflow: bool = False, max_length: int | None = None,
+                           mean: float | None = None) -> LengthSummary:
     """Quantiles, mean, max and the share at the step limit of episode lengths, from the lengths or their histogram.
 
     Args:
         lengths: int ``[n_episodes]``; or
-        histogram: int ``[max_length + 1]``, ``histogram[L]`` episodes of length ``L``.
+        histogram: int ``[H + 1]``, ``histogram[L]`` episodes of length ``L``; with ``overflow`` its last bin
+            ``histogram[H]`` counts every episode longer than ``H - 1`` (a control run's ``length_histogram``),
+            and a quantile falling in it is reported as ``H``, read "at least ``H``".
         step_limit: episodes of exactly this length count as cut at the limit (when ``n_truncated`` is not given).
         n_truncated: the number of truncated episodes, when the run counted them (authoritative: an episode that
             ends at the limit by terminating is not truncated).
+        max_length, mean: the longest episode and the mean length when known exactly (needed with an overflow bin
+            in use; otherwise computed from the histogram).
     """
     if (lengths is None) == (histogram is None):
         raise McrlInputError("episode lengths: give either lengths or a histogram")
@@ -454,9 +565,11 @@ def episode_length_summary(lengths=None, *, histogram=None, step_limit: int | No
     cdf = np.cumsum(histogram)
     quantiles = {quantile_label(q): int(np.searchsorted(cdf, q * n - 1e-9 * n)) for q in LENGTH_QUANTILES}
     if n_truncated is None:
-        n_truncated = int(histogram[step_limit]) if step_limit is not None and step_limit < len(histogram) else 0
-    return LengthSummary(n, float(steps @ histogram) / n, quantiles, int(np.flatnonzero(histogram)[-1]),
-                         int(n_truncated), n_truncated / n)
+        in_bins = step_limit is not None and step_limit < len(histogram) - (1 if overflow else 0)
+        n_truncated = int(histogram[step_limit]) if in_bins else 0
+    longest = int(np.flatnonzero(histogram)[-1]) if max_length is None else int(max_length)
+    average = float(steps @ histogram) / n if mean is None else float(mean)
+    return LengthSummary(n, average, quantiles, longest, int(n_truncated), n_truncated / n)
 
 
 def length_summary_from_rounds(mean_length, counts, n_truncated) -> LengthSummary:
@@ -485,15 +598,25 @@ class ConvergenceReport:
         n_rounds: points of the learning curve (0: no curve, e.g. prediction).
         mean_return: the mean return ``G_0`` over all rounds' episodes (NaN without a curve).
         mean_return_se: its Monte Carlo standard error by batch means, one batch per round
-            (:func:`standard_error_from_batch_means`; NaN with fewer than 2 rounds).
+            (:func:`standard_error_from_batch_means`); for a run of one round, from the variance within it
+            (:func:`within_round_standard_error`; NaN without it).
         ess: the effective sample size of the mean return in episodes, ``s^2 / SE^2`` with ``s^2`` the sample
             variance of single episodes' returns (:func:`episode_return_variance`; None unless per-round return
             variances are known).
-        geweke_z: Geweke's z of the learning curve (:func:`geweke_z_of_batches`), None if it cannot be computed.
+        geweke_z: Geweke's z (:func:`geweke_z_of_batches`) of the learning curve after its burn-in (the first
+            ``burn_in_rounds`` rounds left out), the one that warns; None if it cannot be computed.
         coverage: :class:`Coverage` of the visits, or None.
         lengths: :class:`LengthSummary`, or None.
         step_limit: the run's step limit, if known.
         warnings: one line per crossed threshold.
+        burn_in_rounds: ``floor(BURN_IN_SHARE K)`` of the ``K`` rounds.
+        geweke_z_full_run: Geweke's z of the whole curve, burn-in included (information: for a learner it says
+            that the early rounds were worse, which is expected); None if it cannot be computed.
+        post_burn_in_mean_return, post_burn_in_mean_return_se: the mean return of the rounds after the burn-in
+            and its batch-means standard error (one round: from its within-round variance): what the run settled
+            at.
+        nonfinite_rounds: rounds whose mean return is NaN or infinite; the curve's statistics are then NaN/None.
+        return_variance: :class:`ReturnVarianceTrend` of the per-pair return moments over time, or None.
     """
 
     n_episodes: int
@@ -506,6 +629,12 @@ class ConvergenceReport:
     lengths: LengthSummary | None
     step_limit: int | None
     warnings: tuple[str, ...] = ()
+    burn_in_rounds: int = 0
+    geweke_z_full_run: float | None = None
+    post_burn_in_mean_return: float = math.nan
+    post_burn_in_mean_return_se: float = math.nan
+    nonfinite_rounds: tuple[int, ...] = ()
+    return_variance: ReturnVarianceTrend | None = None
 
     def confidence_interval(self, confidence_level: float = CONFIDENCE_LEVEL) -> tuple[float, float]:
         """Normal interval ``mean_return -/+ z * mean_return_se`` (NaN when the standard error is unknown)."""
@@ -516,12 +645,25 @@ class ConvergenceReport:
         z = float(norm.ppf(0.5 + confidence_level / 2.0))
         return self.mean_return - z * self.mean_return_se, self.mean_return + z * self.mean_return_se
 
+    def post_burn_in_confidence_interval(self, confidence_level: float = CONFIDENCE_LEVEL) -> tuple[float, float]:
+        """Normal interval of ``post_burn_in_mean_return`` from its batch-means standard error."""
+        from scipy.stats import norm
+
+        if not 0.0 < confidence_level < 1.0:
+            raise McrlInputError(f"confidence level must be in (0, 1), got {confidence_level}")
+        z = float(norm.ppf(0.5 + confidence_level / 2.0))
+        mean, se = self.post_burn_in_mean_return, self.post_burn_in_mean_return_se
+        return mean - z * se, mean + z * se
+
     def to_dict(self) -> dict:
         """Plain JSON data: NaN and infinities become None, the thresholds are included."""
         out = asdict(self)
         out["warnings"] = list(self.warnings)
+        out["nonfinite_rounds"] = list(self.nonfinite_rounds)
         out["confidence_interval"] = list(self.confidence_interval())
-        out["thresholds"] = {"geweke_z_max": GEWEKE_Z_MAX, "ess_min": ESS_MIN, "rare_visits": RARE_VISITS}
+        out["post_burn_in_confidence_interval"] = list(self.post_burn_in_confidence_interval())
+        out["thresholds"] = {"geweke_z_max": GEWEKE_Z_MAX, "ess_min": ESS_MIN, "rare_visits": RARE_VISITS,
+                             "burn_in_share": BURN_IN_SHARE, "variance_change": VARIANCE_CHANGE}
         return _json_ready(out)
 
 
@@ -540,13 +682,18 @@ def _json_ready(value):
 
 
 def report_warnings(*, geweke: float | None, ess: float | None, coverage: Coverage | None,
-                    lengths: LengthSummary | None) -> tuple[str, ...]:
-    """One line per threshold crossed: ``|z| > GEWEKE_Z_MAX``, ``ESS < ESS_MIN``, valid pairs never or rarely
-    tried, episodes cut at the step limit."""
+                    lengths: LengthSummary | None, nonfinite_rounds=()) -> tuple[str, ...]:
+    """One line per threshold crossed: non-finite returns, ``|z| > GEWEKE_Z_MAX`` (``geweke``: the post-burn-in
+    z), ``ESS < ESS_MIN``, valid pairs never or rarely tried, episodes cut at the step limit."""
     lines = []
+    if len(nonfinite_rounds):
+        shown = ", ".join(str(k) for k in nonfinite_rounds[:10]) + (", ..." if len(nonfinite_rounds) > 10 else "")
+        lines.append(f"returns: non-finite returns in rounds {shown} ({len(nonfinite_rounds)} rounds): a reward was "
+                     f"NaN or infinite; the learning curve's mean, standard error, ESS and Geweke z are not computed")
     if geweke is not None and abs(geweke) > GEWEKE_Z_MAX:
-        lines.append(f"geweke: |z| = {abs(geweke):.2f} > {GEWEKE_Z_MAX:g}: the first 10% and last 50% of the "
-                     f"learning curve differ in mean; the run has not settled")
+        lines.append(f"geweke: |z| = {abs(geweke):.2f} > {GEWEKE_Z_MAX:g}: after the burn-in (the first half of "
+                     f"the rounds), the first 10% and last 50% of the learning curve differ in mean; the run has "
+                     f"not settled")
     if ess is not None and ess < ESS_MIN:
         lines.append(f"ess: the mean return rests on {ess:.1f} effective episodes (< {ESS_MIN:g})")
     if coverage is not None and coverage.n_never:
@@ -592,64 +739,142 @@ def round_variances(return_variance, sizes) -> np.ndarray:
     return variances
 
 
+def burn_in_rounds(n_rounds: int) -> int:
+    """``floor(BURN_IN_SHARE K)``: the rounds left out of the post-burn-in statistics."""
+    return int(math.floor(BURN_IN_SHARE * n_rounds))
+
+
+@dataclass(frozen=True)
+class _CurveStatistics:
+    n_episodes: int = 0
+    mean: float = math.nan
+    se: float = math.nan
+    ess: float | None = None
+    z: float | None = None
+    z_full_run: float | None = None
+    post_mean: float = math.nan
+    post_se: float = math.nan
+
+
+def curve_statistics(means: np.ndarray, sizes: np.ndarray, variances: np.ndarray | None) -> _CurveStatistics:
+    """The learning curve's mean, batch-means SE, ESS and Geweke z (whole run and after the burn-in)."""
+    n_rounds = len(means)
+    if not n_rounds:
+        return _CurveStatistics()
+    n_episodes = int(round(float(sizes.sum())))
+    mean = float(sizes @ means) / sizes.sum()
+    if n_rounds < 2:
+        se = within_round_standard_error(sizes, variances)
+        return _CurveStatistics(n_episodes, mean, se, post_mean=mean, post_se=se)
+    se = standard_error_from_batch_means(means, sizes)
+    ess = None
+    if variances is not None:
+        s2 = episode_return_variance(means, sizes, variances)
+        ess = float(n_episodes) if se == 0.0 else s2 / se ** 2
+    late = slice(burn_in_rounds(n_rounds), n_rounds)
+    late_variances = None if variances is None else variances[late]
+    post_mean = float(sizes[late] @ means[late]) / sizes[late].sum()
+    post_se = (standard_error_from_batch_means(means[late], sizes[late]) if n_rounds - late.start >= 2
+               else within_round_standard_error(sizes[late], late_variances))
+    return _CurveStatistics(n_episodes, mean, se, ess, _finite_or_none(geweke_z_of_batches(
+        means[late], sizes[late], late_variances)), _finite_or_none(geweke_z_of_batches(means, sizes, variances)),
+        post_mean, post_se)
+
+
+def within_round_standard_error(sizes: np.ndarray, variances: np.ndarray | None) -> float:
+    """``sqrt(sum_k n_k s_k^2) / N``: the standard error of the mean of rounds too few for batch means (one), from
+    the variances within them (episodes of a round taken as independent); NaN without variances or episodes."""
+    if variances is None or sizes.sum() <= 1:
+        return math.nan
+    return math.sqrt(float(sizes @ variances)) / float(sizes.sum())
+
+
+def _finite_or_none(z: float) -> float | None:
+    return None if math.isnan(z) else z
+
+
 def convergence_report(curve_return=None, *, curve_episodes=None, return_variance=None, visits=None,
                        valid_pairs=None, lengths: LengthSummary | None = None, step_limit: int | None = None,
-                       rare_visits: int = RARE_VISITS) -> ConvergenceReport:
+                       rare_visits: int = RARE_VISITS,
+                       return_variance_trend: ReturnVarianceTrend | None = None) -> ConvergenceReport:
     """Every diagnostic a run's records allow, and the warnings they raise.
+
+    A learning curve with non-finite rounds (a NaN reward) gives a warning naming them and NaN/None curve
+    statistics; coverage and lengths are still computed, so a diagnostics pass never fails a run that produced a
+    result.
 
     Args:
         curve_return: float ``[K]``, the mean return of each round (a batch-means series), or None.
         curve_episodes: int ``[K]``, cumulative episodes at the end of each round (None: rounds of equal size 1).
         return_variance: float ``[K]``, the sample variance (``ddof=1``) of the returns within each round (NaN
-            allowed for a round of one episode), or None.
+            allowed for a round of one episode, or of a non-finite mean), or None.
         visits: ``[n_states, n_actions]`` (or ``[n_states]``) visit counts, or None.
         valid_pairs: bool mask like ``visits``, or None (see :func:`state_action_coverage`).
         lengths: the :class:`LengthSummary` of the episodes, or None.
         step_limit: the run's step limit, recorded in the report.
         rare_visits: the rarely-tried threshold.
+        return_variance_trend: :func:`return_variance_trend` of the run's per-pair moments, or None.
     """
-    n_episodes, n_rounds, mean, se, ess, z = 0, 0, math.nan, math.nan, None, None
+    n_rounds, statistics, nonfinite, burn_in = 0, _CurveStatistics(), (), 0
     if curve_return is not None:
-        means = as_series(curve_return, "learning curve")
+        means = np.asarray(curve_return, dtype=np.float64)
+        if means.ndim != 1:
+            raise McrlInputError(f"learning curve: expected a 1-D array, got shape {means.shape}")
         n_rounds = len(means)
         sizes = np.ones(n_rounds) if curve_episodes is None else round_sizes(curve_episodes)
         if sizes.shape != means.shape:
             raise McrlInputError(f"learning curve: {len(sizes)} episode counts for {n_rounds} rounds")
-        variances = None if return_variance is None else round_variances(return_variance, sizes)
-        if n_rounds:
-            n_episodes = int(round(float(sizes.sum())))
-            mean = float(sizes @ means) / sizes.sum()
-        if n_rounds >= 2:
-            se = standard_error_from_batch_means(means, sizes)
-            z_value = geweke_z_of_batches(means, sizes, variances)
-            z = None if math.isnan(z_value) else z_value
-            if variances is not None:
-                s2 = episode_return_variance(means, sizes, variances)
-                ess = float(n_episodes) if se == 0.0 else s2 / se ** 2
+        burn_in = burn_in_rounds(n_rounds)
+        nonfinite = tuple(int(k) for k in np.flatnonzero(~np.isfinite(means)))
+        if nonfinite:
+            statistics = _CurveStatistics(int(round(float(sizes.sum()))))
+        else:
+            variances = None if return_variance is None else round_variances(return_variance, sizes)
+            statistics = curve_statistics(means, sizes, variances)
+    n_episodes = statistics.n_episodes
     if not n_rounds and lengths is not None:
         n_episodes = lengths.n_episodes
     coverage = None if visits is None else state_action_coverage(visits, valid_pairs, rare_visits)
-    warnings = report_warnings(geweke=z, ess=ess, coverage=coverage, lengths=lengths)
-    return ConvergenceReport(n_episodes, n_rounds, mean, se, ess, z, coverage, lengths,
-                             None if step_limit is None else int(step_limit), warnings)
+    warnings = report_warnings(geweke=statistics.z, ess=statistics.ess, coverage=coverage, lengths=lengths,
+                               nonfinite_rounds=nonfinite)
+    return ConvergenceReport(n_episodes, n_rounds, statistics.mean, statistics.se, statistics.ess, statistics.z,
+                             coverage, lengths, None if step_limit is None else int(step_limit), warnings, burn_in,
+                             statistics.z_full_run, statistics.post_mean, statistics.post_se, nonfinite,
+                             return_variance_trend)
+
+
+def control_lengths(result) -> LengthSummary | None:
+    """The :class:`LengthSummary` of a control result: quantiles and max from its ``length_histogram`` when it
+    carries one, else the mean and the truncated count only."""
+    if not result.n_episodes:
+        return None
+    mean = result.n_steps / result.n_episodes
+    histogram = getattr(result, "length_histogram", None)
+    if histogram is None or int(np.sum(histogram)) != result.n_episodes:
+        return LengthSummary(int(result.n_episodes), mean, {}, None, int(result.n_truncated),
+                             result.n_truncated / result.n_episodes)
+    return episode_length_summary(histogram=np.asarray(histogram, np.int64), n_truncated=int(result.n_truncated),
+                                  overflow=True, max_length=getattr(result, "max_length", None), mean=mean)
 
 
 def control_diagnostics(result, *, step_limit: int | None = None, valid_pairs=None) -> ConvergenceReport:
     """The :class:`ConvergenceReport` of a :class:`~mcrl.ControlResult`.
 
-    Uses ``curve_return`` / ``curve_episodes`` (one batch per round), ``visits``, ``n_truncated``, ``n_steps`` and
-    the step limit (``step_limit``, else ``settings["max_steps"]``). Per-round return variances, when the result
-    carries ``curve_return_variance``, give the ESS and a Geweke z with within-round variances.
+    Uses ``curve_return`` / ``curve_episodes`` (one batch per round), ``visits``, ``n_truncated``, the episode
+    lengths (:func:`control_lengths`), the per-pair return moments over time (``pair_return_moments``) and the step
+    limit (``step_limit``, else ``settings["max_steps"]``). Per-round return variances, when the result carries
+    ``curve_return_variance``, give the ESS and a Geweke z with within-round variances.
     """
     if step_limit is None:
         step_limit = result.settings.get("max_steps")
-    lengths = None
-    if result.n_episodes:
-        lengths = LengthSummary(int(result.n_episodes), result.n_steps / result.n_episodes, {}, None,
-                                int(result.n_truncated), result.n_truncated / result.n_episodes)
+    trend = None
+    moments = getattr(result, "pair_return_moments", None)
+    if moments is not None and getattr(result, "checkpoint_episodes", None) is not None:
+        trend = return_variance_trend(moments, result.checkpoint_episodes, weighted=result.method == "off-policy")
     return convergence_report(result.curve_return, curve_episodes=result.curve_episodes,
                               return_variance=getattr(result, "curve_return_variance", None), visits=result.visits,
-                              valid_pairs=valid_pairs, lengths=lengths, step_limit=step_limit)
+                              valid_pairs=valid_pairs, lengths=control_lengths(result), step_limit=step_limit,
+                              return_variance_trend=trend)
 
 
 def prediction_diagnostics(result, *, step_limit: int | None = None, valid_pairs=None) -> ConvergenceReport:

@@ -1,10 +1,13 @@
 """Figures of the convergence diagnostics (:mod:`mcrl._convergence`), written as PNG files by ``mcrl diagnose``.
 
-* ``learning_curve.png``: the mean return of each round with its 95% band ``+-1.96 sqrt(s_k^2 / n_k)`` (when the
-  per-round return variances are recorded), and the overall mean with its batch-means 95% band;
+* ``convergence_curve.png``: the mean return of each round with its 95% band ``+-1.96 sqrt(s_k^2 / n_k)`` (when
+  the per-round return variances are recorded), and the overall mean with its batch-means 95% band (named apart
+  from the control command's own ``learning_curve.png`` in the same folder);
 * ``coverage.png``: the visit counts of each state-action pair on a log scale, valid pairs never tried marked
   white with a red cross, pairs outside the valid mask grey;
-* ``episode_lengths.png``: the histogram of episode lengths (when they are recorded), the step limit drawn.
+* ``episode_lengths.png``: the histogram of episode lengths (when they are recorded), the step limit drawn;
+* ``return_variance.png``: the return variance of the most visited pairs at each snapshot of the per-pair moments
+  (when they are recorded).
 
 Figures are drawn on :class:`matplotlib.figure.Figure` objects (Agg canvas), as in :mod:`mcrl._plots`.
 """
@@ -15,13 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
-from mcrl._convergence import ConvergenceReport, round_sizes
+from mcrl._convergence import ConvergenceReport, most_visited_pairs, round_sizes, variance_from_moments
 from mcrl._plots import DISAGREE_COLOR, MISSING_COLOR, _figure, _output_dir, _save
 
 Z_95 = 1.959963984540054
 CURVE_COLOR = "#2171b5"
 MEAN_COLOR = "#d94801"
 NEVER_COLOR = "white"
+VARIANCE_PAIRS = 6
+"""Pairs drawn in ``return_variance.png``: the most visited at the end of the run."""
 MAX_HEATMAP_STATES = 2000
 """Coverage heatmaps with more states than this show the states in blocks (the fewest visits of each block)."""
 
@@ -54,7 +59,7 @@ def plot_curve_with_bands(ax, curve_episodes, curve_return, report: ConvergenceR
     ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
     ax.legend(fontsize=8, loc="best")
     z = "n/a" if report.geweke_z is None else f"{report.geweke_z:.2f}"
-    ax.set_title(f"learning curve ({report.n_rounds} rounds, Geweke z = {z})", fontsize=10)
+    ax.set_title(f"learning curve ({report.n_rounds} rounds, Geweke z after burn-in = {z})", fontsize=10)
 
 
 def coverage_grid(visits, valid_pairs=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -134,8 +139,35 @@ def length_histogram_figure(histogram, step_limit: int | None = None):
     return fig
 
 
+def return_variance_figure(moments, episodes, *, weighted: bool = False, n_pairs: int = VARIANCE_PAIRS):
+    """Lines of the return variance (:func:`~mcrl._convergence.variance_from_moments`) of the ``n_pairs`` most
+    visited pairs (the largest count at the last snapshot; off-policy, the largest sum of weights) against the
+    episodes played, one point per snapshot.
+
+    Args:
+        moments: float ``[C, n_obs, n_actions, 3]``; episodes: int ``[C]``.
+    """
+    moments = np.asarray(moments, dtype=np.float64)
+    variance = variance_from_moments(moments, weighted)
+    fig = _figure(7.2, 4.0)
+    ax = fig.add_subplot(1, 1, 1)
+    for s, a in most_visited_pairs(moments[-1, ..., 0], n_pairs):
+        ax.plot(episodes, variance[:, s, a], marker="o" if len(episodes) <= 30 else None, markersize=3,
+                linewidth=1.3, label=f"state {s}, action {a}", gid="pair-variance")
+    ax.set_xlabel("episodes")
+    ax.set_ylabel("weighted return variance" if weighted else "return variance")
+    ax.grid(alpha=0.3)
+    ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
+    if ax.lines:
+        ax.legend(fontsize=8, loc="best")
+    ax.set_title(f"return variance of the {len(ax.lines)} most visited pairs ({len(episodes)} snapshots)",
+                 fontsize=10)
+    return fig
+
+
 def write_diagnostic_figures(out_dir, report: ConvergenceReport, *, curve_episodes=None, curve_return=None,
                              return_variance=None, visits=None, valid_pairs=None, length_histogram=None,
+                             pair_return_moments=None, checkpoint_episodes=None, weighted: bool = False,
                              title: str = "") -> list[Path]:
     """Write the figures the records allow (see the module docstring); returns the paths written."""
     out = _output_dir(out_dir)
@@ -145,9 +177,12 @@ def write_diagnostic_figures(out_dir, report: ConvergenceReport, *, curve_episod
         plot_curve_with_bands(fig.add_subplot(1, 1, 1), curve_episodes, curve_return, report, return_variance)
         if title:
             fig.suptitle(title, fontsize=11)
-        paths.append(_save(fig, out / "learning_curve.png"))
+        paths.append(_save(fig, out / "convergence_curve.png"))
     if visits is not None:
         paths.append(_save(coverage_figure(visits, valid_pairs, title or "coverage"), out / "coverage.png"))
     if length_histogram is not None and np.sum(length_histogram) > 0:
         paths.append(_save(length_histogram_figure(length_histogram, report.step_limit), out / "episode_lengths.png"))
+    if pair_return_moments is not None and len(pair_return_moments):
+        fig = return_variance_figure(pair_return_moments, checkpoint_episodes, weighted=weighted)
+        paths.append(_save(fig, out / "return_variance.png"))
     return paths

@@ -4,7 +4,8 @@ Layout of a run folder (docs/run-records.md)::
 
     config.json          the configuration (every hyperparameter, seed, streams, round size, versions, start time)
     metrics.parquet      one row per round (written at the end; meanwhile rows go to metrics/ in parts)
-    result.npz           q, visits, policy probabilities, valid_pairs (when the env has a model)
+    result.npz           q, q_standard_error, visits, policy probabilities, valid_pairs (when the env has a model),
+                         length_histogram, max_length, pair_return_moments, checkpoint_episodes
     diagnostics.json     the convergence report (mcrl._convergence), when that module is installed
     figures/             the control figures (written by the CLI, or :func:`write_run_figures`)
     checkpoint-*.json/.npz  the last two checkpoints (mcrl._checkpoints)
@@ -243,7 +244,13 @@ def valid_pairs(env, method: str) -> np.ndarray | None:
 
 
 def write_result(path: Path, result: ControlResult, pairs: np.ndarray | None) -> Path:
+    """``result.npz``: the tables, the episode-length histogram and the per-pair return moments over time."""
     arrays = {"q": result.q, "visits": result.visits, "policy": result.policy.probs}
+    extras = {"q_standard_error": result.q_standard_error, "length_histogram": result.length_histogram,
+              "pair_return_moments": result.pair_return_moments, "checkpoint_episodes": result.checkpoint_episodes}
+    arrays |= {name: value for name, value in extras.items() if value is not None}
+    if result.max_length is not None:
+        arrays["max_length"] = np.int64(result.max_length)
     if pairs is not None:
         arrays["valid_pairs"] = pairs
     buffer = io.BytesIO()

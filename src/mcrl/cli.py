@@ -281,6 +281,7 @@ def rate_text(n_episodes: int, seconds: float) -> str:
 def print_control(console: Console, env, result, optimal, exact: dict[str, Any] | None) -> None:
     say(console, f"{result.method} on {env.id}: {rate_text(result.n_episodes, result.seconds)}, "
                  f"{result.n_truncated:,} truncated")
+    say(console, out.mean_return_text(out.mean_return_record(result)))
     if out.is_blackjack(env):
         defined = result.visits.sum(axis=1) > 0
         for row in out.blackjack_policy_tables(result.policy.greedy_actions(), defined, optimal):
@@ -635,6 +636,12 @@ def simulate(
                    f"truncated) to {path}")
 
 
+class RewardModel(StrEnum):
+    auto = "auto"
+    env = "env"
+    fitted = "fitted"
+
+
 @app.command()
 def evaluate(
     logs: Annotated[Path, typer.Argument(
@@ -655,9 +662,14 @@ def evaluate(
         metavar="CANON=NAME", help="The logs' name of a standard column (repeatable): --column episode_id=session "
                                    "--column behavior_prob=propensity.")] = None,
     estimators: Annotated[str | None, typer.Option(
-        metavar="LIST", help="Comma-separated estimators: on-policy, ois, wis, pdis, wpdis, dr, wdr. Default: "
+        metavar="LIST", help="Comma-separated estimators: on-policy, ois, wis, pdis, wpdis, dr, wdr, and the "
+                             "expected per-decision epdis, wepdis (--target only; normal intervals). Default: "
                              "ois,wis,pdis,wpdis,dr,wdr with a policy, without dr,wdr with --target-column, ois with "
                              "--ci bernstein or hcope.")] = None,
+    reward_model: Annotated[RewardModel | None, typer.Option(
+        help="Expected rewards of epdis / wepdis: env (the environment's exact model), fitted (mean rewards "
+             "cross-fitted on the logs with --seed), auto (env when it has a model, else fitted). Default auto.")]
+    = None,
     ci: Annotated[IntervalMethod | None, typer.Option(
         "--ci", help="Confidence interval: episode bootstrap (BCa or percentile), Student t, empirical Bernstein, "
                      "or the one-sided high-confidence lower bound (hcope). Default bootstrap-bca; t with --stream "
@@ -706,6 +718,11 @@ def evaluate(
     if (target is None) == (target_column is None):
         raise McrlInputError("give the target policy: either --target P or --target-column COL")
     names = out.column_mapping(column or [])
+    expected = out.check_expected_options(estimators, column_target=target_column is not None, stream=stream,
+                                          scaled=seeds > 1 or executor is not None,
+                                          compare_estimator=compare_estimator,
+                                          reward_model=reward_model and reward_model.value, clip=clip,
+                                          truncate=truncate)
     if seeds > 1 or executor is not None:  # multi-seed runs and partitioned evaluation: docs/scaling.md
         from mcrl.ope._partitioned import scaled_evaluate
 
@@ -726,6 +743,8 @@ def evaluate(
     if compare is not None and target is None:
         raise McrlInputError("--compare needs --target (a policy), not --target-column")
     env = evaluation_env(logs, env_id, env_option, needed=target is not None)
+    requested = (reward_model or RewardModel.auto).value if expected else None
+    reward_env = out.expected_reward_env(requested, env) if expected else None
     quarantine_path = quarantine_file(logs, quarantine, report) if on_bad_episode is BadEpisode.skip else None
     policies = {}
     if target is not None:
@@ -748,11 +767,12 @@ def evaluate(
     options = dict(ci=ci.value, confidence=confidence, gamma=gamma, clip=clip, truncate=truncate,
                    n_resamples=resamples)
     estimates, comparison, diagnostics = run_evaluation(loaded.data, chosen, options, bounds, policies, seed,
-                                                        compare_estimator, timings)
+                                                        compare_estimator, timings, (requested, reward_env))
     seconds = time.perf_counter() - started
     settings = {"estimators": list(chosen), **options, "return_range": bounds, "seed": seed,
                 "on_bad_episode": on_bad_episode.value, "columns": names,
-                "compare_estimator": compare_estimator if compare is not None else None, "stream": False}
+                "compare_estimator": compare_estimator if compare is not None else None, "stream": False,
+                "reward_model": requested}
     document = out.evaluation_document(logs, env, loaded, estimates, comparison, diagnostics, seconds, timings,
                                        settings, compare)
     if report is not None:
@@ -814,7 +834,8 @@ def stream_evaluation(logs: Path, scored_by, chosen: tuple[str, ...], env, start
                                                                       "behavior_policy_ids")})
     settings = {"estimators": list(chosen), "ci": "t", "confidence": confidence, "gamma": gamma, "clip": clip,
                 "truncate": truncate, "n_resamples": None, "return_range": None, "seed": seed,
-                "on_bad_episode": on_bad_episode.value, "columns": names, "compare_estimator": None, "stream": True}
+                "on_bad_episode": on_bad_episode.value, "columns": names, "compare_estimator": None, "stream": True,
+                "reward_model": None}
     document = out.evaluation_document(logs, env, loaded, result.estimates, None, result.diagnostics, seconds,
                                        {"stream": result.seconds}, settings, None)
     document["passes"] = result.passes
@@ -827,7 +848,9 @@ def check_evaluation_options(chosen: tuple[str, ...], ci: IntervalMethod, confid
     from mcrl.ope._estimators import DOUBLY_ROBUST, check_estimators, check_threshold
     from mcrl.ope._intervals import BOUNDED_ESTIMATORS, check_confidence
 
-    check_estimators(chosen)
+    standard, _ = out.split_estimators(chosen)
+    if standard:
+        check_estimators(standard)
     check_confidence(confidence)
     check_threshold(clip, "--clip")
     check_threshold(truncate, "--truncate")
@@ -845,8 +868,10 @@ def check_evaluation_options(chosen: tuple[str, ...], ci: IntervalMethod, confid
             raise McrlInputError(f"--compare gives paired bootstrap or t intervals, not --ci {ci.value}")
 
 
-def run_evaluation(data, chosen, options, bounds, policies, seed, compare_estimator, timings):
-    """``(estimates, comparison or None, diagnostics)`` of the loaded logs; adds the stages' seconds to ``timings``."""
+def run_evaluation(data, chosen, options, bounds, policies, seed, compare_estimator, timings,
+                   reward_model=(None, None)):
+    """``(estimates, comparison or None, diagnostics)`` of the loaded logs; adds the stages' seconds to ``timings``.
+    ``reward_model``: ``(--reward-model, the env whose model gives rbar or None)`` of the expected estimators."""
     import time
 
     from mcrl._rng import spawn_generators
@@ -855,9 +880,15 @@ def run_evaluation(data, chosen, options, bounds, policies, seed, compare_estima
     from mcrl.ope._intervals import compare_targets, evaluate_estimators
 
     estimates_rng, compare_rng = spawn_generators(seed, 2)
+    standard, expected = out.split_estimators(chosen)
     start = time.perf_counter()
-    with spinner(f"estimating {', '.join(chosen)} with {options['ci']} intervals"):
-        estimates = evaluate_estimators(data, chosen, return_range=bounds, rng=estimates_rng, **options)
+    estimates = {}
+    if standard:
+        with spinner(f"estimating {', '.join(standard)} with {options['ci']} intervals"):
+            estimates = evaluate_estimators(data, standard, return_range=bounds, rng=estimates_rng, **options)
+    if expected:
+        estimates |= expected_estimates(data, expected, options, seed, *reward_model)
+    estimates = {name: estimates[name] for name in chosen}
     timings["estimates"] = time.perf_counter() - start
     comparison = None
     if "compare" in policies:
@@ -871,6 +902,27 @@ def run_evaluation(data, chosen, options, bounds, policies, seed, compare_estima
         diagnostics = diagnose(data, gamma=options["gamma"], clip=options["clip"], truncate=options["truncate"])
     timings["diagnostics"] = time.perf_counter() - start
     return estimates, comparison, diagnostics
+
+
+def expected_estimates(data, names: tuple[str, ...], options: dict[str, Any], seed: int, requested: str,
+                       reward_env) -> dict[str, dict[str, Any]]:
+    """The ``estimates`` entries of epdis / wepdis (:func:`mcrl.ope._expected.expected_per_decision`); a fitted
+    table is cross-fitted on halves drawn with ``SeedSequence(seed).spawn(3)[2]``, a stream of its own."""
+    import numpy as np
+
+    from mcrl.ope._expected import expected_per_decision
+
+    halves_seed = None if reward_env is not None else np.random.SeedSequence(seed).spawn(3)[2]
+    seed_record = None if halves_seed is None else {"entropy": seed, "spawn_key": list(halves_seed.spawn_key)}
+    source = "the env's model" if reward_env is not None else "a cross-fitted table"
+    records = {}
+    with spinner(f"estimating {', '.join(names)} with {source}"):
+        for name in names:
+            result = expected_per_decision(data, weighted=name == "wepdis", gamma=options["gamma"], env=reward_env,
+                                           seed=halves_seed, confidence_level=options["confidence"])
+            records[name] = out.expected_record(result, requested=requested, ci=options["ci"], seed=seed_record,
+                                                n_truncated=data.episodes.n_truncated)
+    return records
 
 
 def evaluation_env(logs: Path, env_id: str | None, env_option: list[str] | None, needed: bool):
@@ -918,6 +970,8 @@ def write_evaluation_report(report: Path, document: dict[str, Any], data, clip, 
 def print_evaluation(console: Console, document: dict[str, Any]) -> None:
     say(console, out.evaluation_headline(document))
     console.print(out.estimates_table(document["estimates"]))
+    for line in out.expected_lines(document["estimates"]):
+        say(console, line)
     if document.get("comparison"):
         console.print(out.comparison_table(document["comparison"]))
     console.print(out.diagnostics_table(document["diagnostics"]))
