@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from mcrl._errors import McrlInputError
+from mcrl._json import json_ready
 
 GEWEKE_Z_MAX = 2.0
 """Warn when ``|z| > 2``: the first and last parts of the learning curve have different means."""
@@ -664,21 +665,7 @@ class ConvergenceReport:
         out["post_burn_in_confidence_interval"] = list(self.post_burn_in_confidence_interval())
         out["thresholds"] = {"geweke_z_max": GEWEKE_Z_MAX, "ess_min": ESS_MIN, "rare_visits": RARE_VISITS,
                              "burn_in_share": BURN_IN_SHARE, "variance_change": VARIANCE_CHANGE}
-        return _json_ready(out)
-
-
-def _json_ready(value):
-    if isinstance(value, dict):
-        return {str(k): _json_ready(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, bool | np.bool_):
-        return bool(value)
-    if isinstance(value, int | np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        return float(value) if math.isfinite(value) else None
-    return value
+        return json_ready(out)
 
 
 def report_warnings(*, geweke: float | None, ess: float | None, coverage: Coverage | None,
