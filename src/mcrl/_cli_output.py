@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from mcrl._errors import McrlInputError
+from mcrl._json import json_ready
 
 BLACKJACK_ID = "Blackjack-v1"
 BLACKJACK_NAMES = ("player_sum", "dealer_card", "usable_ace")
@@ -43,25 +44,6 @@ MAX_TABLE_ROWS = 40
 
 
 # ---------------------------------------------------------------------------------------------------- JSON
-
-
-def json_ready(value: Any) -> Any:
-    """``value`` as plain JSON data: numpy scalars and arrays unpacked, NaN and infinities None, paths str."""
-    if isinstance(value, dict):
-        return {str(k): json_ready(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_ready(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return json_ready(value.tolist())
-    if isinstance(value, bool | np.bool_):
-        return bool(value)
-    if isinstance(value, int | np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, Path):
-        return str(value)
-    return value
 
 
 def json_text(document: dict[str, Any]) -> str:
