@@ -136,7 +136,7 @@ def test_fig5_4(tmp_path):
 
 
 def test_racetrack_reports_laps_against_the_exact_optimum(tmp_path):
-    result = rep.reproduce_racetrack(tmp_path, episodes=50_000, seed=0, tracks=("a",))
+    result = rep.reproduce_racetrack(tmp_path, episodes=300_000, seed=0, tracks=("a",))
     check_files(result, tmp_path)
     track = result.numbers["track_a"]
     for method in ("off_policy", "on_policy_reference"):
@@ -147,9 +147,47 @@ def test_racetrack_reports_laps_against_the_exact_optimum(tmp_path):
         for learned, best in zip(summary["learned_laps"], summary["optimal_laps"], strict=True):
             assert best is not None and 8 <= best <= 20
             assert learned is None or learned >= best - 2  # a crash restart may land on a closer start cell
+    # The on-policy reference finishes everywhere; every start cell off-policy control misses is one where its greedy
+    # policy stands still (the failure docs/reproductions.md explains).
+    assert track["on_policy_reference"]["starts_finishing"] == 6
+    off = track["off_policy"]
+    missed = [cell for cell, lap in zip(off["start_cells"], off["learned_laps"], strict=True) if lap is None]
+    assert missed == off["standing_starts"]
     claim, = result.claims
-    assert claim.holds == (track["off_policy"]["starts_finishing"] == 6)
-    assert -13.0 < track["off_policy"]["optimal_start_value"] < -11.0
+    assert claim.holds == (off["starts_finishing"] == 6)
+    assert claim.holds or f"stands still on {len(missed)} start cell(s)" in claim.measured
+    assert -13.0 < off["optimal_start_value"] < -11.0
+    assert result.settings["n_streams"] == 1 and result.settings["epsilon"] == rep.RACETRACK_EPSILON
+
+
+def test_standing_starts_are_the_actions_that_keep_the_velocity_zero():
+    from mcrl.envs._racetrack import make_racetrack
+
+    env = make_racetrack("a")
+    n_obs = env.state_space.n
+    # From (0, 0) the increments (-1, -1), (-1, 0), (0, -1) clip to (0, 0) and (0, 0) stays: actions 0, 1, 3, 4.
+    all_starts = [[31, c] for c in range(3, 9)]
+    for action in (0, 1, 3, 4):
+        assert rep.standing_starts(env, np.full(n_obs, action)) == all_starts
+    for action in (2, 5, 6, 7, 8):
+        assert rep.standing_starts(env, np.full(n_obs, action)) == []
+    mixed = np.full(n_obs, 7)
+    mixed[env.state_space.index((31, 5, 0, 0))] = 3
+    assert rep.standing_starts(env, mixed) == [[31, 5]]
+
+
+def test_standing_still_costs_exactly_one_step_at_every_start():
+    # Why standing still is the failure: q*(s, stand) = -1 + v*(s), one step behind the best move, on every start cell
+    # (noise or not, a standing car stays where it is).
+    from mcrl._exact import solve_optimal
+    from mcrl.envs._racetrack import make_racetrack, start_cells, track_grid
+
+    env = make_racetrack("a")
+    optimal = solve_optimal(env.model)
+    for cell in start_cells(track_grid("a")):
+        s = env.state_space.index((*cell, 0, 0))
+        v = optimal.q[s].max()
+        np.testing.assert_allclose(optimal.q[s, [0, 1, 3, 4]], v - 1.0, rtol=0, atol=1e-9)
 
 
 def check_files(result, folder) -> None:

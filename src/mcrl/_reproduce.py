@@ -531,8 +531,17 @@ def reproduce_fig5_4(out_dir, *, runs: int = FIG5_4_RUNS, episodes: int = FIG5_4
 # Exercise 5.12: the racetrack
 # ------------------------------------------------------------------------------------------------------------------
 
-RACETRACK_EPISODES = 1_000_000
-RACETRACK_EPSILON = 0.1
+RACETRACK_EPISODES = 3_000_000
+RACETRACK_EPSILON = 0.02
+"""The off-policy behaviour: epsilon-greedy in the current ``Q``. Smaller than the 0.1 of the on-policy reference
+because every greedy step multiplies the importance weight by ``1 / (1 - epsilon + epsilon / 9)``: 1.02 at 0.02
+against 1.10 at 0.1, so the weights of a tail of 10-30 steps stay near 1 (docs/reproductions.md)."""
+RACETRACK_STREAMS, RACETRACK_ROUND_SIZE = 1, 4096
+"""Off-policy control runs as one stream in short rounds: each round acts on the sums of two rounds before, and
+with 8 streams or long rounds the stale snapshots let many more pairs be tried "for the first time" and become
+greedy at once (measured in docs/reproductions.md); one stream in rounds of 4,096 is close to the textbook's
+sequential algorithm and still draws a learning curve."""
+RACETRACK_REFERENCE_EPSILON = 0.1
 
 
 LAP_LIMIT = 1000
@@ -562,9 +571,22 @@ def start_values(env: Environment, probs: np.ndarray) -> list[float | None]:
             for r, c in start_cells(track_grid(env.options["track"]))]
 
 
+def standing_starts(env: Environment, actions: np.ndarray) -> list[list[int]]:
+    """The start cells where the deterministic policy ``actions`` keeps the car standing: its action in
+    ``(row, col, 0, 0)`` leaves the velocity at ``(0, 0)``, which only the start line allows, so it never leaves."""
+    from mcrl.envs._racetrack import INCREMENTS, next_velocity, start_cells, track_grid
+
+    standing = []
+    for r, c in start_cells(track_grid(env.options["track"])):
+        d_row, d_col = INCREMENTS[actions[env.state_space.index((r, c, 0, 0))]]
+        if tuple(int(v) for v in next_velocity(0, 0, d_row, d_col, True)) == (0, 0):
+            standing.append([r, c])
+    return standing
+
+
 def track_summary(env: Environment, result, optimal) -> dict[str, Any]:
     """Per start cell: the noise-free lap of the learned greedy policy and of the exact optimal one, and both
-    policies' exact expected returns with the noise on."""
+    policies' exact expected returns with the noise on; the start cells where the learned policy stands still."""
     from mcrl.envs._racetrack import start_cells, track_grid
 
     cells = start_cells(track_grid(env.options["track"]))
@@ -574,6 +596,7 @@ def track_summary(env: Environment, result, optimal) -> dict[str, Any]:
     return {"start_cells": [list(c) for c in cells], "learned_laps": laps,
             "optimal_laps": [greedy_lap(env, best, cell) for cell in cells],
             "starts_finishing": sum(lap is not None for lap in laps), "n_starts": len(cells),
+            "standing_starts": standing_starts(env, learned),
             "learned_expected_return": start_values(env, result.policy.probs),
             "optimal_expected_return": start_values(env, optimal.policy),
             "optimal_start_value": rounded(optimal.start_value, 3), "n_truncated": result.n_truncated,
@@ -583,13 +606,17 @@ def track_summary(env: Environment, result, optimal) -> dict[str, Any]:
 def reproduce_racetrack(out_dir, *, episodes: int = RACETRACK_EPISODES, seed: SeedLike = 0,
                         tracks: tuple[str, ...] = ("a", "b")) -> Reproduction:
     """Exercise 5.12: off-policy MC control (weighted importance sampling, epsilon-greedy behaviour in the current
-    ``Q``, epsilon 0.1) on both tracks of Figure 5.5, ``episodes`` per track; the greedy policy's noise-free laps
-    from every start cell against the exact optimal policy of :func:`mcrl.solve_optimal`.
+    ``Q`` with epsilon :data:`RACETRACK_EPSILON`, greedy target) on both tracks of Figure 5.5, ``episodes`` per
+    track, one stream in rounds of :data:`RACETRACK_ROUND_SIZE`; the greedy policy's noise-free laps from every
+    start cell against the exact optimal policy of :func:`mcrl.solve_optimal`.
 
-    On-policy first-visit MC control with the same budget runs beside it as a reference: with the book's
-    epsilon-soft behaviour, off-policy control learns only from the tails of episodes after the last exploratory
-    action, and the weights ``W = prod 1 / b`` of the long early episodes dominate the weighted averages, so it
-    learns slowly; the output says how far each method gets.
+    On-policy first-visit MC control (epsilon 0.1, default streams) with the same budget runs beside it as a
+    reference. Off-policy control usually misses a few start cells, where its greedy policy stands still
+    (``standing_starts``): standing costs exactly one step more than the best move (``q*(s, stand) = v*(s) - 1``),
+    the first return of a standing action is a single sample of ``-1 + G`` that beats the weighted averages of the
+    moving actions whenever ``G`` is more than one step luckier than them, and those averages rest on a handful of
+    returns (the weights ``W`` span many orders of magnitude), so once standing is greedy the estimates that could
+    correct it are hardly ever updated. docs/reproductions.md has the measurements.
     """
     from mcrl._control import mc_off_policy, mc_on_policy
     from mcrl._exact import solve_optimal
@@ -600,15 +627,17 @@ def reproduce_racetrack(out_dir, *, episodes: int = RACETRACK_EPISODES, seed: Se
     started = time.perf_counter()
     episodes = check_positive(episodes, "episodes")
     out = output_dir(out_dir)
-    schedule = EpsilonSchedule("constant", RACETRACK_EPSILON)
+    behaviour = EpsilonSchedule("constant", RACETRACK_EPSILON)
+    reference_schedule = EpsilonSchedule("constant", RACETRACK_REFERENCE_EPSILON)
     numbers: dict[str, Any] = {}
     figures, off_results, on_results, optimal_values, claims = [], {}, {}, {}, []
     for track, child in zip(tracks, np.random.SeedSequence(seed).spawn(len(tracks)), strict=True):
         env = make_racetrack(track)
         optimal = solve_optimal(env.model)
         off_seed, on_seed = child.spawn(2)
-        off = mc_off_policy(env, episodes, schedule=schedule, seed=off_seed)
-        on = mc_on_policy(env, episodes, schedule=schedule, seed=on_seed)
+        off = mc_off_policy(env, episodes, schedule=behaviour, seed=off_seed, n_streams=RACETRACK_STREAMS,
+                            round_size=RACETRACK_ROUND_SIZE)
+        on = mc_on_policy(env, episodes, schedule=reference_schedule, seed=on_seed)
         numbers[f"track_{track}"] = {"off_policy": track_summary(env, off, optimal),
                                      "on_policy_reference": track_summary(env, on, optimal)}
         off_results[track], on_results[track], optimal_values[track] = off, on, optimal.start_value
@@ -618,22 +647,30 @@ def reproduce_racetrack(out_dir, *, episodes: int = RACETRACK_EPISODES, seed: Se
                      f"{summary['starts_finishing']} of {summary['n_starts']} starts finish when a crash restarts")
             figures.append(racetrack_trajectories_figure(
                 env, result.policy, title, out / f"racetrack_{track}_{name.replace('-', '_')}.png"))
-        off_summary = numbers[f"track_{track}"]["off_policy"]
-        on_summary = numbers[f"track_{track}"]["on_policy_reference"]
-        claims.append(Claim(
-            f"Track {track}: off-policy MC control finds a policy that finishes from every start (noise off)",
-            "Exercise 5.12 asks for the optimal policy by off-policy MC control",
-            f"{off_summary['starts_finishing']} of {off_summary['n_starts']} start cells finish, laps "
-            f"{off_summary['learned_laps']} vs optimal {off_summary['optimal_laps']} after {episodes:,} episodes"
-            + ("" if off_summary["starts_finishing"] == off_summary["n_starts"] else
-               f"; not within this budget (on-policy MC control with the same budget: "
-               f"{on_summary['starts_finishing']} of {on_summary['n_starts']}, laps {on_summary['learned_laps']})"),
-            off_summary["starts_finishing"] == off_summary["n_starts"]))
-    figures.append(racetrack_learning_figure(off_results, on_results, optimal_values, out / "racetrack_learning.png"))
+        claims.append(racetrack_claim(track, episodes, numbers[f"track_{track}"]))
+    figures.append(racetrack_learning_figure(
+        off_results, on_results, optimal_values, out / "racetrack_learning.png",
+        f"off-policy epsilon = {RACETRACK_EPSILON}, on-policy epsilon = {RACETRACK_REFERENCE_EPSILON}"))
     return finished("racetrack", "Exercise 5.12: off-policy MC control on the racetracks of Figure 5.5", numbers,
                     claims, tuple(figures), out,
-                    {"episodes": episodes, "epsilon": RACETRACK_EPSILON, "seed": seed, "tracks": list(tracks)},
+                    {"episodes": episodes, "epsilon": RACETRACK_EPSILON, "n_streams": RACETRACK_STREAMS,
+                     "round_size": RACETRACK_ROUND_SIZE, "reference_epsilon": RACETRACK_REFERENCE_EPSILON,
+                     "seed": seed, "tracks": list(tracks)},
                     started)
+
+
+def racetrack_claim(track: str, episodes: int, summaries: dict[str, Any]) -> Claim:
+    """Exercise 5.12's claim for one track: off-policy control's greedy policy finishes from every start cell."""
+    off, on = summaries["off_policy"], summaries["on_policy_reference"]
+    measured = (f"{off['starts_finishing']} of {off['n_starts']} start cells finish, laps {off['learned_laps']} vs "
+                f"optimal {off['optimal_laps']} after {episodes:,} episodes")
+    if off["starts_finishing"] < off["n_starts"]:
+        measured += (f"; the greedy policy stands still on {len(off['standing_starts'])} start cell(s) "
+                     f"{off['standing_starts']} (on-policy MC control with the same budget: "
+                     f"{on['starts_finishing']} of {on['n_starts']}, laps {on['learned_laps']})")
+    return Claim(f"Track {track}: off-policy MC control finds a policy that finishes from every start (noise off)",
+                 "Exercise 5.12 asks for the optimal policy by off-policy MC control", measured,
+                 off["starts_finishing"] == off["n_starts"])
 
 
 # ------------------------------------------------------------------------------------------------------------------

@@ -85,10 +85,11 @@ def racetrack_trajectories_figure(env, policy, title: str, path: Path) -> Path:
     return _plots._save(_plots.racetrack_figure(env, policy, title), path)
 
 
-def racetrack_learning_figure(results: dict, references: dict, optimal_values: dict, path: Path) -> Path:
+def racetrack_learning_figure(results: dict, references: dict, optimal_values: dict, path: Path,
+                              settings: str) -> Path:
     """The learning curves of each track (mean return per round of the episodes played) of off-policy control
     (``results``) and of the on-policy reference (``references``), with the exact ``v*`` of the start line; all
-    three dicts keyed by track name."""
+    three dicts keyed by track name. ``settings`` (e.g. the epsilons) goes into the title."""
     fig = _plots._figure(6.4 * len(results), 4.0)
     for k, (track, result) in enumerate(results.items()):
         ax = fig.add_subplot(1, len(results), k + 1)
@@ -99,5 +100,5 @@ def racetrack_learning_figure(results: dict, references: dict, optimal_values: d
                 label="on-policy MC control (reference)")
         ax.lines[0].set_label("off-policy MC control (behaviour episodes)")
         ax.legend(fontsize=8, loc="lower right")
-    fig.suptitle("Exercise 5.12: learning curves (epsilon = 0.1)", fontsize=11)
+    fig.suptitle(f"Exercise 5.12: learning curves ({settings})", fontsize=11)
     return _plots._save(fig, path)
