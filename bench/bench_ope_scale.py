@@ -27,7 +27,15 @@ numpy, pyarrow, scipy and numba, about 270 MiB before any log is read):
   has opened files so since commit d7b2af5);
 * ``in memory``: :func:`~mcrl.ope._loading.load_for_evaluation`, :func:`~mcrl.ope._intervals.evaluate_estimators`
   (``ci="t"``) and :func:`~mcrl.ope._diagnostics.diagnose`, on the smaller log, with the streaming and compute-only
-  figures on the same log.
+  figures on the same log;
+* on the smaller log, side by side: ``evaluate_log`` (its fused first pass, ``scan_stream_kernel``) against the
+  same statistics through the separate kernels (:func:`separate_kernels`: the reader's chunks, then
+  ``stream_kernel`` and ``behavior_pairs_kernel``), for one pass and for all six estimators; the same log without
+  ``behavior_prob`` (:func:`logp_only_log`: one behaviour column, no agreement check) with its own decode
+  baseline; and the writer settings of :func:`encoding_variants` (bytes per row, decode CPU and wall ns per row).
+
+Every job also reports its CPU time per step (``time.process_time``, all threads): on a shared machine the wall
+times move with the other jobs' load, the CPU time much less.
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import math
 import os
 import platform
 import resource
@@ -158,6 +167,28 @@ def write_log(path: Path, n_steps: int, seed: int, tag: str) -> None:
     partial.replace(path)
 
 
+def logp_only_log(path: Path) -> Path:
+    """The log at ``path`` without its ``behavior_prob`` column (so with one behaviour column, no agreement check),
+    beside it, written once per version of ``path`` (same row groups and encodings)."""
+    import pyarrow.parquet as pq
+
+    from mcrl._logs import parquet_encodings
+
+    target = path.with_name(path.stem + "_logp.parquet")
+    tag = (pq.read_schema(path).metadata or {}).get(b"mcrl-bench", b"")
+    if target.exists() and (pq.read_schema(target).metadata or {}).get(b"mcrl-bench", b"") == tag:
+        return target
+    source = pq.ParquetFile(path, pre_buffer=False)
+    names = [name for name in source.schema_arrow.names if name != "behavior_prob"]
+    partial = target.with_suffix(".partial")
+    with pq.ParquetWriter(partial, source.schema_arrow.remove(source.schema_arrow.get_field_index("behavior_prob")),
+                          **parquet_encodings(names)) as writer:
+        for k in range(source.num_row_groups):
+            writer.write_table(source.read_row_group(k, columns=names), row_group_size=ROW_GROUP_ROWS)
+    partial.replace(target)
+    return target
+
+
 def first_steps(e, n_steps: int):
     """The episodes of ``e`` within its first ``n_steps`` steps, the last one cut (flagged truncated) to fit."""
     from mcrl._episodes import EpisodeBatch
@@ -213,7 +244,7 @@ def child(job: str, path: str, seed: int, chunk_rows: int, warmup: str) -> dict:
 
     _, _, target = bench_mdp(seed)
     evaluate_log(warmup, target, ALL_ESTIMATORS, chunk_rows=chunk_rows)  # numba's cached kernels are loaded here
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     out: dict = {}
     if job.startswith("stream"):
         estimators = ONE_PASS_ESTIMATORS if job == "stream-1" else ALL_ESTIMATORS
@@ -222,6 +253,11 @@ def child(job: str, path: str, seed: int, chunk_rows: int, warmup: str) -> dict:
                 "statistics_bytes": result.statistics_nbytes, "ess": result.diagnostics.ess,
                 "estimates": {name: {"value": e.value, "standard_error": e.standard_error, "ci": list(e.ci)}
                               for name, e in result.estimates.items()}}
+    elif job.startswith("separate"):
+        out |= separate_kernels(path, target, ONE_PASS_ESTIMATORS if job == "separate-1" else ALL_ESTIMATORS,
+                                chunk_rows)
+    elif job == "encodings":
+        out |= encodings(path)
     elif job == "read":
         from mcrl.ope._loading import iter_evaluation_chunks
 
@@ -251,8 +287,80 @@ def child(job: str, path: str, seed: int, chunk_rows: int, warmup: str) -> dict:
     elif job == "memory":
         out |= in_memory(path, target, chunk_rows, start)
     out["seconds"] = time.perf_counter() - start
+    out["cpu_seconds"] = time.process_time() - cpu_start
     out["peak_rss_mib"] = peak_rss_mib()
     return out
+
+
+def separate_kernels(path: str, target, estimators, chunk_rows: int) -> dict:
+    """``evaluate_log``'s first pass as it was before the fused kernel: the reader's chunks (scan, decoded columns,
+    ``log_ratio``) read ahead in a thread, then ``stream_kernel`` and ``behavior_pairs_kernel`` on each."""
+    import tempfile
+
+    from mcrl.ope._loading import iter_evaluation_chunks
+    from mcrl.ope._streaming import prefetched, stream_statistics
+
+    stats = stream_statistics(prefetched(iter_evaluation_chunks(path, target, chunk_rows=chunk_rows)), estimators,
+                              spill_dir=tempfile.gettempdir())
+    return {"n_steps": stats.n_steps, "passes": stats.passes,
+            "estimates": {name: {"value": e.value, "standard_error": e.standard_error, "ci": list(e.ci)}
+                          for name, e in stats.estimates().items()}}
+
+
+def encoding_variants(names: list[str]) -> dict[str, dict]:
+    """Writer settings compared by :func:`encodings`: mcrl's (:func:`mcrl._logs.parquet_encodings`), the one before
+    it (``t`` dictionary-encoded), other codecs, no dictionary for the floats, and narrower integer types."""
+    from mcrl._logs import parquet_encodings
+
+    ours = parquet_encodings(names)
+    dictionary_t = {"use_dictionary": [n for n in names if n != "episode_id"],
+                    "column_encoding": {"episode_id": "DELTA_BINARY_PACKED"}, "compression": "snappy"}
+    plain_floats = {**ours, "use_dictionary": [n for n in ours["use_dictionary"] if n in ("state", "action")]}
+    return {"mcrl (snappy, episode_id and t delta, rest dictionary)": ours,
+            "t dictionary-encoded (the writer before)": dictionary_t,
+            "codec none": {**ours, "compression": "none"}, "codec lz4": {**ours, "compression": "lz4"},
+            "codec zstd": {**ours, "compression": "zstd"},
+            "floats without dictionary": plain_floats,
+            "int32 t, int16 state, int8 action (cast to int64 on reading)": {**ours, "narrow": True}}
+
+
+def encodings(path: str, row_groups: int = 4, repeats: int = 5) -> dict:
+    """Per writer setting (:func:`encoding_variants`): bytes per row and the decode time per row (CPU and wall, the
+    best of ``repeats``) of ``read_row_group`` + ``to_numpy`` of every column, on the first ``row_groups`` row
+    groups of the log rewritten with that setting; narrow types are cast to int64 as the reader does."""
+    import tempfile
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    source = pq.ParquetFile(path, pre_buffer=False)
+    table = pa.concat_tables([source.read_row_group(k) for k in range(min(row_groups, source.num_row_groups))])
+    narrow_types = {"t": pa.int32(), "state": pa.int16(), "action": pa.int8()}
+    narrow = pa.table({name: table.column(name).cast(narrow_types.get(name, table.schema.field(name).type))
+                       for name in table.column_names})
+    out = {}
+    with tempfile.TemporaryDirectory() as folder:
+        files = {}
+        for label, options in encoding_variants(table.column_names).items():
+            options = dict(options)
+            written = narrow if options.pop("narrow", False) else table
+            files[label] = Path(folder) / f"{len(files)}.parquet"
+            pq.write_table(written, files[label], row_group_size=ROW_GROUP_ROWS, **options)
+        best = {label: (math.inf, math.inf) for label in files}
+        for _ in range(repeats):  # interleaved
+            for label, file in files.items():
+                wall, cpu = time.perf_counter(), time.process_time()
+                parquet = pq.ParquetFile(file, pre_buffer=False)
+                for k in range(parquet.num_row_groups):
+                    for column in parquet.read_row_group(k, use_threads=True).columns:
+                        (column.cast(pa.int64()) if pa.types.is_integer(column.type) else column).to_numpy()
+                wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+                best[label] = (min(best[label][0], cpu), min(best[label][1], wall))
+        for label, file in files.items():
+            out[label] = {"bytes_per_row": file.stat().st_size / table.num_rows,
+                          "cpu_ns_per_row": best[label][0] / table.num_rows * 1e9,
+                          "wall_ns_per_row": best[label][1] / table.num_rows * 1e9}
+    return {"n_steps": table.num_rows, "encodings": out}
 
 
 def in_memory(path: str, target, chunk_rows: int, start: float) -> dict:
@@ -302,6 +410,7 @@ def fastest(runs: list[dict]) -> dict:
     best["all_seconds"] = [r["seconds"] for r in runs]
     best["peak_rss_mib"] = max(r["peak_rss_mib"] for r in runs)
     best["steps_per_second"] = best["n_steps"] / best["seconds"]
+    best["cpu_ns_per_step"] = min(r["cpu_seconds"] for r in runs) / best["n_steps"] * 1e9
     return best
 
 
@@ -315,9 +424,10 @@ def exact_value(seed: int) -> float:
     return float(mcrl.evaluate_policy(env.model, target).start_value)
 
 
-def table_row(label: str, steps: int, r: dict) -> str:
-    return (f"{label:<34} {steps / 1e6:>6.0f}M {r.get('passes', ''):>6} {r['seconds']:>8.1f} "
-            f"{r['steps_per_second'] / 1e6:>9.1f} {r['peak_rss_mib']:>9.0f}")
+def table_row(label: str, steps: int, r: dict, base: dict | None = None) -> str:
+    ratio = f"{r['steps_per_second'] / base['steps_per_second']:>6.2f}" if base else ""
+    return (f"{label:<44} {steps / 1e6:>6.0f}M {r.get('passes', ''):>6} {r['seconds']:>8.1f} "
+            f"{r['steps_per_second'] / 1e6:>9.1f} {r['cpu_ns_per_step']:>8.1f} {r['peak_rss_mib']:>9.0f} {ratio}")
 
 
 def main() -> None:
@@ -352,37 +462,49 @@ def main() -> None:
     print(f"logs in {folder}: {big_path.name} ({big_path.stat().st_size / 2**30:.2f} GiB"
           f"{f', written in {big_write:.0f} s' if big_write else ', cached'}), {small_path.name}")
 
+    logp_path = logp_only_log(small_path)
     jobs = [("stream-1", big_path), ("stream-all", big_path), ("read", big_path), ("decode", big_path),
             ("decode-rg", big_path), ("memory", small_path), ("stream-1-small", small_path),
-            ("stream-all-small", small_path)]
+            ("stream-all-small", small_path), ("separate-1-small", small_path), ("separate-all-small", small_path),
+            ("decode-rg-small", small_path), ("stream-1-logp-small", logp_path), ("decode-rg-logp-small", logp_path),
+            ("encodings-small", small_path)]
     if args.pre_buffer_rows:
         jobs[4:4] = [("stream-1+nopre", big_path), ("read+nopre", big_path), ("decode+nopre", big_path)]
     runs: dict[str, list[dict]] = {job: [] for job, _ in jobs}
     for repeat in range(args.repeats):  # the jobs interleaved, so a busy spell of the machine hits all of them
         for job, path in jobs:
-            runs[job].append(run_child(job.replace("-small", ""), path, args))
+            runs[job].append(run_child(job.replace("-small", "").replace("-logp", ""), path, args))
             print(f"  run {repeat + 1}, {job}: {runs[job][-1]['seconds']:.1f} s", flush=True)
     rows = {job: fastest(job_runs) for job, job_runs in runs.items()}
     truth = exact_value(args.seed)
 
-    print(f"\n{'':<34} {'steps':>7} {'passes':>6} {'seconds':>8} {'M steps/s':>9} {'peak MiB':>9}")
-    print(table_row("stream, ois/wis/pdis (evaluate_log)", big, rows["stream-1"]))
-    print(table_row("stream, all 6 with fitted Q", big, rows["stream-all"]))
-    print(table_row("reader only (iter_evaluation_chunks)", big, rows["read"]))
-    print(table_row("pyarrow decode only (iter_batches)", big, rows["decode"]))
-    print(table_row("pyarrow decode only (read_row_group)", big, rows["decode-rg"]))
+    base = rows["decode-rg"]
+    print(f"\n{'':<44} {'steps':>7} {'passes':>6} {'seconds':>8} {'M steps/s':>9} {'CPU ns':>8} {'peak MiB':>9} "
+          f"{'ratio to read_row_group decode':>6}")
+    print(table_row("stream, ois/wis/pdis (evaluate_log)", big, rows["stream-1"], base))
+    print(table_row("stream, all 6 with fitted Q", big, rows["stream-all"], base))
+    print(table_row("reader only (iter_evaluation_chunks)", big, rows["read"], base))
+    print(table_row("pyarrow decode only (iter_batches)", big, rows["decode"], base))
+    print(table_row("pyarrow decode only (read_row_group)", big, rows["decode-rg"], base))
     if args.pre_buffer_rows:
         print("with pre_buffer=False patched in the measured process:")
         for job in ("stream-1+nopre", "read+nopre", "decode+nopre"):
-            print(table_row(job, big, rows[job]))
-    base = rows["decode-rg"]["steps_per_second"]
-    print("ratios to pyarrow's read_row_group decode of the same columns: "
-          + ", ".join(f"{job} {rows[job]['steps_per_second'] / base:.2f}" for job in ("stream-1", "stream-all",
-                                                                                      "read", "decode")))
-    print("in memory, and streaming on the same smaller log:")
-    print(table_row("in memory: load + t + diagnose", small, rows["memory"]))
-    print(table_row("stream, ois/wis/pdis", small, rows["stream-1-small"]))
-    print(table_row("stream, all 6 with fitted Q", small, rows["stream-all-small"]))
+            print(table_row(job, big, rows[job], base))
+    small_base, logp_base = rows["decode-rg-small"], rows["decode-rg-logp-small"]
+    print(f"on the {small / 1e6:.0f}M-step log: the fused first pass against the separate kernels, and a log with "
+          "only behavior_logp (ratios to the decode of its own columns):")
+    print(table_row("pyarrow decode only (read_row_group)", small, small_base, small_base))
+    print(table_row("stream, ois/wis/pdis (fused first pass)", small, rows["stream-1-small"], small_base))
+    print(table_row("stream, ois/wis/pdis (separate kernels)", small, rows["separate-1-small"], small_base))
+    print(table_row("stream, all 6 (fused first pass)", small, rows["stream-all-small"], small_base))
+    print(table_row("stream, all 6 (separate kernels)", small, rows["separate-all-small"], small_base))
+    print(table_row("behavior_logp only: decode (read_row_group)", small, logp_base, logp_base))
+    print(table_row("behavior_logp only: stream, ois/wis/pdis", small, rows["stream-1-logp-small"], logp_base))
+    print(table_row("in memory: load + t + diagnose", small, rows["memory"], small_base))
+    print("writer settings, on the first 4 row groups of the smaller log (decode = read_row_group + to_numpy):")
+    for label, e in rows["encodings-small"]["encodings"].items():
+        print(f"  {label:<62} {e['bytes_per_row']:5.2f} bytes/row  {e['cpu_ns_per_row']:5.1f} CPU ns/row  "
+              f"{e['wall_ns_per_row']:5.1f} wall ns/row")
     memory = rows["memory"]
     print(f"  in memory on {small / 1e6:.0f}M steps: load {memory['load_seconds']:.1f} s, estimates + diagnostics "
           f"{memory['estimate_seconds']:.1f} s; streaming statistics alone on the loaded chunks: "

@@ -27,6 +27,7 @@ from mcrl._log_checks import (
     UNDEFINED,
     UNENDED,
     last_run_start_kernel,
+    longest_run_kernel,
 )
 from mcrl._logs import (
     EpisodeBlock,
@@ -110,6 +111,38 @@ def error_of(path, **kwargs) -> str:
 
 
 # ------------------------------------------------------------------------------------------------ the format
+
+
+def test_the_writer_delta_encodes_ids_and_t_and_dictionary_encodes_the_rest_with_snappy(tmp_path):
+    path = write_episodes(tiny_batch(), tmp_path / "log.parquet")
+    group = pq.ParquetFile(path).metadata.row_group(0)
+    chunks = {group.column(k).path_in_schema: group.column(k) for k in range(group.num_columns)}
+    for name, chunk in chunks.items():
+        assert chunk.compression == "SNAPPY", name
+        if name in ("episode_id", "t"):
+            assert "DELTA_BINARY_PACKED" in chunk.encodings and "RLE_DICTIONARY" not in chunk.encodings, name
+        elif chunk.physical_type != "BOOLEAN":
+            assert "RLE_DICTIONARY" in chunk.encodings, name
+
+
+@pytest.mark.parametrize("codec", ["none", "snappy", "lz4", "zstd", "gzip", "brotli"])
+@pytest.mark.parametrize("widths", [(pa.int8(), pa.int16(), pa.int32()), (pa.uint8(), pa.uint16(), pa.uint32()),
+                                    (pa.int32(), pa.int8(), pa.int64())])
+def test_any_integer_width_and_any_codec_read_back_the_same_batch(tmp_path, codec, widths):
+    batch = tiny_batch()
+    table = episode_table(batch)
+    small, medium, large = widths
+    narrow = {"t": small, "player_sum": medium, "dealer_card": small, "usable_ace": small, "action": small,
+              "episode_id": large}
+    for name, type_ in narrow.items():
+        table = table.set_column(table.schema.get_field_index(name), name, table.column(name).cast(type_))
+    path = tmp_path / "log.parquet"
+    pq.write_table(table, path, compression=codec, use_dictionary=codec != "gzip")
+    back = read_episodes(path)
+    for name in ARRAYS:
+        np.testing.assert_array_equal(getattr(back, name), getattr(batch, name), err_msg=name)
+
+
 
 
 def test_written_file_has_the_documented_columns_types_and_metadata(tmp_path):
@@ -634,6 +667,20 @@ def twin_first_failures(block: EpisodeBlock, columns, state_space: StateSpace, d
     return first
 
 
+def fused_first_failures(piece, columns, state_space: StateSpace, n_actions: int, largest: int | None,
+                         policy_tables) -> np.ndarray:
+    """The first failures the off-policy evaluator's fused kernel (``mcrl.ope._streaming.scan_stream_kernel``,
+    checks and statistics in one pass) records for a block: they must be ``scan_rows``'s, so that no bad block
+    reaches the statistics."""
+    from mcrl.ope._streaming import FusedScan, PairSums, StreamStatistics
+
+    stats = StreamStatistics(("ois",), 1.0, None, None, np.inf, np.inf, PairSums(np.log(0.01)))
+    fused = FusedScan(stats, state_space, n_actions, policy_tables, None)
+    segments, longest = fused.prepared(piece, columns)
+    fused._grow(longest)
+    return fused.scanned(segments, len(piece), largest)[0]
+
+
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(batch=batches(), data=st.data(), row_group_size=st.integers(1, 7), chunk_rows=st.integers(1, 9))
 def test_the_kernel_finds_the_first_failure_of_every_check_that_the_numpy_checks_find(batch, data, row_group_size,
@@ -655,6 +702,8 @@ def test_the_kernel_finds_the_first_failure_of_every_check_that_the_numpy_checks
             slow = EpisodeBlock(decode_rows(piece, log.columns, state_space, n_actions), log.columns, largest,
                                 next_id)
             np.testing.assert_array_equal(first, twin_first_failures(slow, log.columns, state_space, defined))
+            np.testing.assert_array_equal(fused_first_failures(piece, log.columns, state_space, n_actions, largest,
+                                                               (defined, log_probs)), first)
             assert largest_id == slow.largest_id
             np.testing.assert_array_equal(run_offsets, slow.run_offsets)
             clean = clean_block(piece, log.columns, state_space, n_actions, largest)
@@ -668,6 +717,13 @@ def test_the_kernel_finds_the_first_failure_of_every_check_that_the_numpy_checks
             target_logp = log_probs[slow.columns["state"], slow.columns["action"]]
             assert decoded["target_logp"].tobytes() == target_logp.tobytes()
             largest = slow.largest_id
+
+
+@given(st.lists(st.integers(0, 3), max_size=30))
+def test_the_longest_run_kernel_is_the_longest_run_of_equal_ids(values):
+    ids = np.array(values, np.int64)
+    starts = np.concatenate([[0], np.flatnonzero(ids[1:] != ids[:-1]) + 1, [len(ids)]]) if len(ids) else [0]
+    assert longest_run_kernel(ids) == int(np.diff(starts).max(initial=0))
 
 
 @given(st.lists(st.integers(0, 3), min_size=1, max_size=30))

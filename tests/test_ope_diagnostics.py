@@ -103,18 +103,36 @@ def test_support_violations_by_hand():
     d = diagnose(data)
     assert d.support_checked
     assert d.support_violation_states == 2 and d.support_violation_states_certain == 1
+    assert d.support_violation_states_uncertain == 1
     assert d.support_violation_mass == pytest.approx((1 * 0.3 + 2 * 0.5) / 5)
     first, second = d.support_violation_examples  # the most visited first
     assert (first["state"], first["visits"], first["unlogged_actions"], first["certain"]) == (1, 2, [1], False)
     assert first["target_mass"] == pytest.approx(0.5) and first["logged_behavior_mass"] == pytest.approx(0.5)
     assert (second["state"], second["visits"], second["certain"]) == (0, 1, True)
     assert second["target_mass"] == pytest.approx(0.3)
-    assert "support_violation" in codes(d)
+    (warned,) = [w for w in d.warnings if w["code"] == "support_violation"]
+    assert warned["value"] == 1 and warned["threshold"] == 0  # state 0 only: state 1's action may not be drawn yet
+    assert warned["message"].startswith("in 1 visited states") and "1 more states" in warned["message"]
+    relaxed = diagnose(data, thresholds=DiagnosticThresholds(support_violations_max=1))
+    assert "support_violation" not in codes(relaxed) and relaxed.support_violation_states_certain == 1
+
+
+def test_unlogged_actions_that_may_not_have_been_drawn_yet_are_counted_but_not_warned_about():
+    # states 0 and 1: only action 0 logged, with b = 0.6 and 0.5: action 1 may have b > 0 and not have come up
+    target = [[0.5, 0.5], [0.2, 0.8], [0.5, 0.5], [0.5, 0.5]]
+    data = off_policy_log([[(0, 0, 0.6, None), (1, 0, 0.5, None)], [(0, 0, 0.6, None)]], target=target)
+    d = diagnose(data)
+    assert (d.support_violation_states, d.support_violation_states_certain, d.support_violation_states_uncertain) \
+        == (2, 0, 2)
+    assert d.support_violation_mass == pytest.approx((2 * 0.5 + 1 * 0.8) / 3)
+    assert not any(example["certain"] for example in d.support_violation_examples)
+    assert "support_violation" not in codes(d)
 
 
 def test_no_support_check_without_a_target_table():
     d = diagnose(off_policy_log([[(0, 0, 1.0, 0.7)]]))
     assert not d.support_checked and d.support_violation_states is None
+    assert d.support_violation_states_uncertain is None
     assert "support_violation" not in codes(d)
 
 

@@ -6,13 +6,18 @@ Agreement with the in-memory path is to 1e-12 relative (the merged sums differ o
 kernels against their twins to 1e-10 (the twins form the weights in linear space).
 """
 
+import json
 import math
+import tempfile
 import threading
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as hypothesis_strategies
 
 import mcrl
 from mcrl._episodes import EpisodeBatch
@@ -21,6 +26,7 @@ from mcrl._logs import write_episodes
 from mcrl._policies import TabularPolicy, uniform_policy
 from mcrl._rng import spawn_generators
 from mcrl._spaces import StateSpace
+from mcrl.ope import _streaming as streaming
 from mcrl.ope._data import OffPolicyBatch
 from mcrl.ope._diagnostics import diagnose
 from mcrl.ope._estimators import (
@@ -33,7 +39,7 @@ from mcrl.ope._estimators import (
     subset,
 )
 from mcrl.ope._intervals import evaluate_estimators, t_interval
-from mcrl.ope._loading import load_for_evaluation
+from mcrl.ope._loading import iter_evaluation_chunks, load_for_evaluation
 from mcrl.ope._streaming import (
     MAX_ABS_RETURN,
     N_CAPPED,
@@ -60,6 +66,7 @@ from mcrl.ope._streaming import (
     stream_statistics,
     stream_twin,
 )
+from test_logs import batches, corrupted_table
 
 RTOL = 1e-12
 N_STATES, N_ACTIONS = 6, 3
@@ -519,6 +526,165 @@ def test_evaluate_log_of_simulated_blackjack_agrees_with_the_exact_value(tmp_pat
         estimate = result.estimates[name]
         assert abs(estimate.value - truth) < 4 * estimate.standard_error, name
     assert result.diagnostics.n_episodes == 40_000
+
+
+def separate_kernels(path, policy, estimators, **options):
+    """The statistics of the chunks of the reader through the separate kernels (scan, then ``stream_kernel`` and
+    ``behavior_pairs_kernel``): what ``evaluate_log`` computed before the fused first pass."""
+    reader_options = {key: options.pop(key) for key in ("on_bad_episode", "quarantine_path", "chunk_rows",
+                                                         "state_space", "n_actions") if key in options}
+    chunks = iter_evaluation_chunks(path, policy, **reader_options)
+    return stream_statistics(prefetched(chunks), estimators, spill_dir=tempfile.gettempdir(), **options)
+
+
+def same_results(fused, separate, estimators, exact=True):
+    """The estimates, intervals, diagnostics and clipping notes of ``evaluate_log`` and of
+    :func:`separate_kernels`: the same bits (``exact``), else to 1e-12."""
+    estimates = separate.estimates()
+    for name in estimators:
+        a, b = fused.estimates[name], estimates[name]
+        if exact:
+            assert (a.value, a.standard_error, a.ci) == (b.value, b.standard_error, b.ci), name
+            assert a.notes == b.notes, name
+        else:
+            assert a.value == pytest.approx(b.value, rel=RTOL), name
+            np.testing.assert_allclose(a.ci, b.ci, rtol=1e-10)
+    a, b = fused.diagnostics.to_dict(), separate.diagnostics().to_dict()
+    if exact:
+        assert json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
+    assert a["warnings"] == b["warnings"]
+    assert (fused.n_episodes, fused.n_steps, fused.passes) == (separate.n_episodes, separate.n_steps, separate.passes)
+
+
+@pytest.fixture(scope="module")
+def long_file(tmp_path_factory):
+    """Logs with episodes of 1 to 400 steps (the per-step rows grow mid-stream) and weights up to about e^20."""
+    data, q = random_logs(29, 300, mean_length=4.0, long_episodes=(40, 150, 400), log_ratio_scale=3.0)
+    path = tmp_path_factory.mktemp("long") / "logs.parquet"
+    write_episodes(data.episodes, path, row_group_size=211)
+    policy = TabularPolicy(data.target_probs, np.ones(N_STATES, bool), data.episodes.state_space, "random")
+    return path, policy, q
+
+
+@pytest.mark.parametrize("estimators", [("ois", "wis", "pdis"), ("wis",)])
+@pytest.mark.parametrize("options", [{}, {"gamma": 0.9}, {"clip": 1.5, "truncate": 4.0}])
+def test_the_fused_first_pass_gives_the_bits_of_the_separate_kernels(long_file, monkeypatch, estimators, options):
+    path, policy, _ = long_file
+    rows = []
+    kernel = streaming.scan_stream_kernel
+
+    def counted(*args):
+        rows.append(len(args[0]))
+        return kernel(*args)
+
+    monkeypatch.setattr(streaming, "scan_stream_kernel", counted)
+    fused = evaluate_log(path, policy, estimators, chunk_rows=100, **options)
+    assert sum(rows) == fused.n_steps  # every block went through the fused kernel, once
+    same_results(fused, separate_kernels(path, policy, estimators, chunk_rows=100, **options), estimators)
+
+
+def test_the_fused_first_pass_hands_bad_blocks_to_the_numpy_checks_with_the_statistics_untouched(tmp_path,
+                                                                                                 long_file):
+    path, policy, _ = long_file
+    table = pq.read_table(path)
+    reward, t = table.column("reward").to_numpy().copy(), table.column("t").to_numpy().copy()
+    reward[[5, 900]], t[[1500]] = np.nan, 7  # a bad value in two blocks, a gap in t in a third
+    bad = tmp_path / "bad.parquet"
+    table = table.set_column(table.schema.get_field_index("reward"), "reward", pa.chunked_array([reward]))
+    table = table.set_column(table.schema.get_field_index("t"), "t", pa.chunked_array([t]))
+    pq.write_table(table, bad, row_group_size=211)
+    with pytest.raises(McrlInputError, match="row 5: reward nan is not finite"):
+        evaluate_log(bad, policy, ("wis",), chunk_rows=100)
+    for estimators in (("ois", "wis", "pdis"), ALL):
+        options = {"on_bad_episode": "skip", "chunk_rows": 100}
+        fused = evaluate_log(bad, policy, estimators, quarantine_path=tmp_path / "q1.parquet", **options)
+        separate = separate_kernels(bad, policy, estimators, quarantine_path=tmp_path / "q2.parquet", **options)
+        assert fused.skipped.n_episodes == 3
+        same_results(fused, separate, estimators)
+        set_aside = [pq.read_table(tmp_path / name) for name in ("q1.parquet", "q2.parquet")]
+        assert set_aside[0].drop_columns(["reward"]).equals(set_aside[1].drop_columns(["reward"]))
+        np.testing.assert_array_equal(*(table.column("reward").to_numpy() for table in set_aside))  # NaN == NaN
+
+
+@pytest.mark.parametrize("dropped", ["behavior_prob", "behavior_logp"])
+def test_the_fused_first_pass_with_one_behaviour_column(tmp_path, long_file, dropped):
+    path, policy, _ = long_file
+    one = tmp_path / "one.parquet"
+    pq.write_table(pq.read_table(path).drop_columns([dropped]), one, row_group_size=211)
+    estimators = ("ois", "wis", "pdis")
+    fused = evaluate_log(one, policy, estimators, chunk_rows=100)
+    # log(behavior_prob) is numba's log in the fused kernel and NumPy's in the separate path: equal to rounding.
+    same_results(fused, separate_kernels(one, policy, estimators, chunk_rows=100), estimators,
+                 exact=dropped == "behavior_prob")
+
+
+def test_where_the_fused_first_pass_does_not_apply_evaluate_log_takes_the_chunks(long_file, monkeypatch):
+    path, policy, q = long_file
+    calls = []
+    monkeypatch.setattr(streaming, "scan_stream_kernel", lambda *args: calls.append(1))
+    given_q = evaluate_log(path, policy, ("wis", "dr"), q_model=q, chunk_rows=100)  # dr's corrections need S_{t+1}
+    more_passes = evaluate_log(path, policy, ALL, chunk_rows=100)  # the spill and the Q fit: separate kernels
+    monkeypatch.undo()
+    assert calls == []
+    same_results(given_q, separate_kernels(path, policy, ("wis", "dr"), q_model=q, chunk_rows=100), ("wis", "dr"))
+    same_results(more_passes, separate_kernels(path, policy, ALL, chunk_rows=100), ALL)
+
+
+def test_an_abandoned_fused_reader_stops_its_worker(long_file):
+    path, policy, _ = long_file
+    before = threading.active_count()
+    reader = iter_evaluation_chunks(path, policy, chunk_rows=50)
+    stats = streaming.StreamStatistics(("wis",), 1.0, None, None, np.inf, np.inf, streaming.PairSums(math.log(0.01)))
+    scan = streaming.fused_scan(reader, stats, one_pass=True)
+    chunks = reader.fused_chunks(scan)
+    done = threading.Event()
+
+    def abandon():
+        assert next(chunks).n_episodes > 0
+        chunks.close()
+        done.set()
+
+    worker = threading.Thread(target=abandon, daemon=True)
+    worker.start()
+    worker.join(timeout=30)
+    assert done.is_set(), "closing the fused reader hung"
+    assert threading.active_count() == before
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(batch=batches(), data=hypothesis_strategies.data(), row_group_size=hypothesis_strategies.integers(1, 7),
+       chunk_rows=hypothesis_strategies.integers(1, 9))
+def test_on_corrupted_logs_the_fused_first_pass_gives_the_errors_and_results_of_the_separate_kernels(
+        batch, data, row_group_size, chunk_rows):
+    table = corrupted_table(batch, data)
+    gen = spawn_generators(data.draw(hypothesis_strategies.integers(0, 2**32 - 1)), 1)[0]
+    space, n_actions = batch.state_space, batch.n_actions
+    policy = TabularPolicy(gen.dirichlet(np.ones(n_actions), space.n), gen.random(space.n) < 0.95, space, "random")
+    estimators = ("ois", "wis", "pdis")
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "log.parquet"
+        pq.write_table(table, path, row_group_size=row_group_size)
+        for skip in (False, True):
+            options = {"chunk_rows": chunk_rows, "state_space": space, "n_actions": n_actions}
+            if skip:
+                options["on_bad_episode"] = "skip"
+            outcomes = []
+            for run in ("fused", "separate"):
+                if skip:
+                    options["quarantine_path"] = Path(folder) / f"{run}.parquet"
+                try:
+                    outcomes.append(evaluate_log(path, policy, estimators, **options) if run == "fused" else
+                                    separate_kernels(path, policy, estimators, **options))
+                except streaming.EmptyStream:  # evaluate_log says so in its own words
+                    outcomes.append("no episode is left to evaluate")
+                except McrlInputError as error:
+                    outcomes.append(str(error))
+            fused, separate = outcomes
+            if isinstance(separate, str):
+                assert fused == separate or (separate == "no episode is left to evaluate" and separate in fused)
+            else:
+                assert not isinstance(fused, str), fused
+                same_results(fused, separate, estimators)
 
 
 def test_prefetching_keeps_the_order_raises_the_readers_errors_and_stops_when_left():

@@ -51,13 +51,92 @@ def _record(first, slot, i):
         first[slot] = i
 
 
+@nb.njit(cache=True)
+def agreed_slots(has_prob, has_logp, sizes, n_actions):
+    """Size of the table of agreeing ``(logp, prob)`` pairs: a power of 2 >= the number of ``(s, a)`` pairs (at
+    most :data:`AGREED_SLOTS`), 1 unless both behaviour columns are read."""
+    slots = 1
+    if has_prob and has_logp:
+        n_pairs = n_actions
+        for k in range(len(sizes)):
+            n_pairs = min(n_pairs * sizes[k], AGREED_SLOTS)
+        while slots < n_pairs:
+            slots *= 2
+    return slots
+
+
+@nb.njit(cache=True, inline="always")
+def flat_state(components, sizes, starts, j):
+    """``(S_t, outside)``: the flat index of row ``j``'s observation (0 if a component is outside its range)."""
+    s = 0
+    outside = False
+    for k in range(len(sizes)):
+        c = components[k][j]
+        outside |= (c < starts[k]) | (c >= starts[k] + sizes[k])
+        s = s * sizes[k] + (c - starts[k])
+    return (0 if outside else s), outside
+
+
+@nb.njit(cache=True, inline="always")
+def episode_flags(e, t_i, ended, scan):
+    """The episode checks of a row with id ``e``, time ``t_i`` and end flag ``ended``: ``(start, unended,
+    out_of_order, bad_start, after_end, duplicate, bad_step, scan)``, ``scan`` the tuple ``(n_runs, has_previous,
+    previous_id, previous_t, previous_ended, has_largest, largest)`` (the ``carry`` entries) before the row, and
+    after it in the result."""
+    n_runs, has_previous, previous_id, previous_t, previous_ended, has_largest, largest = scan
+    start = (has_previous == 0) | (e != previous_id)
+    within = not start
+    unended = start & (has_previous == 1) & (previous_ended == 0)
+    out_of_order = start & (has_largest == 1) & (e <= largest)
+    largest = max(largest, e) if has_largest == 1 else e
+    bad_start = start & (t_i != 0)
+    after_end = within & (previous_ended == 1)
+    duplicate = within & (t_i == previous_t)
+    bad_step = within & (t_i != previous_t + 1)
+    scan = (np.int64(n_runs + start), np.int64(1), np.int64(e), np.int64(t_i), np.int64(ended), np.int64(1),
+            np.int64(largest))
+    return start, unended, out_of_order, bad_start, after_end, duplicate, bad_step, scan
+
+
+@nb.njit(cache=True)
+def record_failures(first, i, components, sizes, starts, j, failed):
+    """Record block row ``i`` (segment row ``j``) in the slots of ``first`` whose checks it fails: the observation
+    components outside their range, and ``failed``, the flags of the other checks in slot order (``ACTION`` ..
+    ``T_STEP``, then ``UNENDED``, recorded at the row before)."""
+    m = len(sizes)
+    for k in range(m):
+        c = components[k][j]
+        if c < starts[k] or c >= starts[k] + sizes[k]:
+            _record(first, k, i)
+    for slot in range(UNENDED):
+        if failed[slot]:
+            _record(first, m + slot, i)
+    if failed[UNENDED]:
+        _record(first, m + UNENDED, i - 1)
+
+
+@nb.njit(cache=True, inline="always")
+def loaded_scan(carry):
+    """The scan tuple of :func:`checked_row` from the ``carry`` array."""
+    return (carry[N_RUNS], carry[HAS_PREVIOUS], carry[PREVIOUS_ID], carry[PREVIOUS_T], carry[PREVIOUS_ENDED],
+            carry[HAS_LARGEST], carry[LARGEST])
+
+
+@nb.njit(cache=True, inline="always")
+def stored_scan(carry, scan):
+    """Write the scan tuple of :func:`checked_row` back to ``carry``."""
+    carry[N_RUNS], carry[HAS_PREVIOUS], carry[PREVIOUS_ID], carry[PREVIOUS_T] = scan[0], scan[1], scan[2], scan[3]
+    carry[PREVIOUS_ENDED], carry[HAS_LARGEST], carry[LARGEST] = scan[4], scan[5], scan[6]
+
+
 @nb.njit(cache=True, nogil=True)
 def scan_rows(episode, t, components, sizes, starts, action, n_actions, reward, terminated, truncated, prob, logp,
               defined, log_probs, offset, state_out, action_out, reward_out, terminated_out, truncated_out,
               behavior_out, target_out, run_first, carry, first):
     """Check and decode one segment of a block: its rows are block rows ``offset .. offset + n - 1``.
 
-    Inputs are ``[n]`` arrays (``components`` a tuple of ``m`` int64 arrays); ``prob`` / ``logp`` have length 0
+    Inputs are ``[n]`` arrays of any integer (``episode``, ``t``, ``action``, the ``m`` arrays of the tuple
+    ``components``) or float type; ``prob`` / ``logp`` have length 0
     when the column is absent, ``defined`` length 0 without a target policy (``log_probs`` is float64
     ``[n_states, n_actions]``, ``log pi(a | s)``). Writes block rows of the outputs: ``state_out`` (the flat
     index, 0 where a component is outside), ``action_out`` (0 where outside), copies of reward and flags,
@@ -67,32 +146,17 @@ def scan_rows(episode, t, components, sizes, starts, action, n_actions, reward, 
     ``first[slot]`` becomes the first block row failing the slot's check (see the module docstring); a run's
     last row is known only at the next run's start, so the caller checks the block's last row itself.
     """
-    n = len(episode)
-    m = len(sizes)
     has_prob, has_logp, has_policy = len(prob) > 0, len(logp) > 0, len(defined) > 0
     # (logp, prob) pairs found to agree, by (S_t, A_t) (hashed into AGREED_SLOTS for large spaces): a behaviour
     # policy logs the same probability of a pair again and again, so exp is computed about once per pair.
-    slots = 1
-    if has_prob and has_logp:
-        n_pairs = n_actions
-        for k in range(m):
-            n_pairs = min(n_pairs * sizes[k], AGREED_SLOTS)
-        while slots < n_pairs:
-            slots *= 2
+    slots = agreed_slots(has_prob, has_logp, sizes, n_actions)
     agreed_logp, agreed_prob = np.full(slots, np.nan), np.full(slots, np.nan)
-    n_runs, has_previous, previous_id, previous_t = carry[N_RUNS], carry[HAS_PREVIOUS], carry[PREVIOUS_ID], \
-        carry[PREVIOUS_T]
-    previous_ended, has_largest, largest = carry[PREVIOUS_ENDED], carry[HAS_LARGEST], carry[LARGEST]
+    scan = loaded_scan(carry)
     # Every test is computed without a branch and recorded in one branch taken only by a failing row: episodes
     # of one or two steps would make a branch per run start a coin flip for the processor.
-    for j in range(n):
-        s = 0
-        outside = False
-        for k in range(m):
-            c = components[k][j]
-            outside |= (c < starts[k]) | (c >= starts[k] + sizes[k])
-            s = s * sizes[k] + (c - starts[k])
-        s = 0 if outside else s
+    for j in range(len(episode)):
+        i = offset + j
+        s, outside = flat_state(components, sizes, starts, j)
         a = action[j]
         bad_action = (a < 0) | (a >= n_actions)
         a = 0 if bad_action else a
@@ -116,49 +180,22 @@ def scan_rows(episode, t, components, sizes, starts, action, n_actions, reward, 
         undefined = False
         if has_policy:
             undefined = not defined[s]
-            target_out[offset + j] = log_probs[s, a]
-
-        e, t_i = episode[j], t[j]
-        ended = terminated[j] | truncated[j]
-        start = (has_previous == 0) | (e != previous_id)
-        within = not start
-        unended = start & (has_previous == 1) & (previous_ended == 0)
-        out_of_order = start & (has_largest == 1) & (e <= largest)
-        largest = max(largest, e) if has_largest == 1 else e
-        has_largest = 1
-        bad_start = start & (t_i != 0)
-        after_end = within & (previous_ended == 1)
-        duplicate = within & (t_i == previous_t)
-        bad_step = within & (t_i != previous_t + 1)
-        run_first[n_runs] = offset + j
-        n_runs += start
-        has_previous, previous_id, previous_t, previous_ended = 1, e, t_i, ended
-
+            target_out[i] = log_probs[s, a]
+        run_first[scan[0]] = i
+        start, unended, out_of_order, bad_start, after_end, duplicate, bad_step, scan = episode_flags(
+            episode[j], t[j], terminated[j] | truncated[j], scan)
         if outside | bad_action | bad_reward | bad_prob | bad_logp | disagree | undefined | unended | out_of_order \
                 | bad_start | after_end | duplicate | bad_step:
-            i = offset + j
-            for k in range(m):
-                c = components[k][j]
-                if c < starts[k] or c >= starts[k] + sizes[k]:
-                    _record(first, k, i)
-            for slot, failed in ((ACTION, bad_action), (REWARD, bad_reward), (PROB, bad_prob), (LOGP, bad_logp),
-                                 (DISAGREE, disagree), (UNDEFINED, undefined), (ORDER, out_of_order),
-                                 (START_T, bad_start), (AFTER_END, after_end), (DUPLICATE_T, duplicate),
-                                 (T_STEP, bad_step)):
-                if failed:
-                    _record(first, m + slot, i)
-            if unended:
-                _record(first, m + UNENDED, i - 1)
-
-        state_out[offset + j] = s
-        action_out[offset + j] = a
-        reward_out[offset + j] = r
-        terminated_out[offset + j] = terminated[j]
-        truncated_out[offset + j] = truncated[j]
-        behavior_out[offset + j] = b
-    carry[N_RUNS], carry[HAS_PREVIOUS], carry[PREVIOUS_ID], carry[PREVIOUS_T] = n_runs, has_previous, previous_id, \
-        previous_t
-    carry[PREVIOUS_ENDED], carry[HAS_LARGEST], carry[LARGEST] = previous_ended, has_largest, largest
+            record_failures(first, i, components, sizes, starts, j, (
+                bad_action, bad_reward, bad_prob, bad_logp, disagree, undefined, out_of_order, bad_start, after_end,
+                duplicate, bad_step, unended))
+        state_out[i] = s
+        action_out[i] = a
+        reward_out[i] = r
+        terminated_out[i] = terminated[j]
+        truncated_out[i] = truncated[j]
+        behavior_out[i] = b
+    stored_scan(carry, scan)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -169,3 +206,15 @@ def last_run_start_kernel(ids):
     while i > 0 and ids[i - 1] == ids[i]:
         i -= 1
     return i
+
+
+@nb.njit(cache=True, nogil=True)
+def longest_run_kernel(ids):
+    """The length of the longest run of equal consecutive values of int64 ``ids`` (0 if empty). Twin:
+    ``numpy.diff`` of the run starts in the tests."""
+    longest = 0
+    length = 0
+    for i in range(len(ids)):
+        length = length + 1 if i > 0 and ids[i] == ids[i - 1] else 1
+        longest = max(longest, length)
+    return longest

@@ -59,11 +59,18 @@ DEFAULT_CHUNK_ROWS = 1 << 20
 """Rows per record batch when reading: memory use is proportional to this, not to the size of the log."""
 
 
+DELTA_COLUMNS = ("episode_id", "t")
+"""Columns the writer delta-encodes (docs/ope-scale.md, Measured: the writer's encodings)."""
+
+
 def parquet_encodings(names: Sequence[str]) -> dict[str, Any]:
-    """Writer options: ``episode_id`` delta-encoded (ids rise by small steps: a third of the decoding time and
-    a tenth of the bytes of the dictionary encoding that overflows into plain values), the rest dictionary."""
-    return {"use_dictionary": [name for name in names if name != "episode_id"],
-            "column_encoding": {"episode_id": "DELTA_BINARY_PACKED"}}
+    """Writer options: snappy (pyarrow's default codec); ``episode_id`` and ``t`` delta-encoded (ids rise by small
+    steps and ``t`` by 1: for ids a third of the decoding time and a tenth of the bytes of the dictionary encoding,
+    which overflows into plain values; for ``t`` about 3 ns less per row to decode and 2 % fewer bytes on the
+    benchmark log), the rest dictionary-encoded. Measured in docs/ope-scale.md."""
+    return {"use_dictionary": [name for name in names if name not in DELTA_COLUMNS],
+            "column_encoding": {name: "DELTA_BINARY_PACKED" for name in DELTA_COLUMNS if name in names},
+            "compression": "snappy"}
 
 INTEGER_COLUMNS = ("episode_id", "t", "action")
 FLAG_COLUMNS = ("terminated", "truncated")
@@ -619,14 +626,16 @@ def _where(origins: Sequence[Origin], i: int) -> tuple[Path, int]:
     return origins[k].file, origins[k].first_row + i - origins[k].start
 
 
-def parquet_pieces(files: Sequence[Path], columns: LogColumns, chunk_rows: int) -> Iterator[Piece]:
-    """The pieces of Parquet files, one record batch of at most ``chunk_rows`` rows at a time."""
+def parquet_pieces(files: Sequence[Path], columns: LogColumns, chunk_rows: int,
+                   parallel_decode: bool = True) -> Iterator[Piece]:
+    """The pieces of Parquet files, one record batch of at most ``chunk_rows`` rows at a time (``parallel_decode``:
+    see :func:`_record_batches`)."""
     for file in files:
         parquet = _parquet_file(file)
         available = set(parquet.schema_arrow.names)
         wanted = list(dict.fromkeys(name for name in columns.names.values() if name in available))
         first_row = 0
-        for record_batch in _record_batches(parquet, file, wanted, chunk_rows):
+        for record_batch in _record_batches(parquet, file, wanted, chunk_rows, parallel_decode):
             if record_batch.num_rows:
                 yield parquet_piece(record_batch, columns, file, first_row)
             first_row += record_batch.num_rows
@@ -965,14 +974,10 @@ def scanned_block(piece: Piece, columns: LogColumns, state_space: StateSpace, n_
     first failing row (-1 if none; slots as in ``mcrl._log_checks``) and ``columns`` the decoded rows (with
     ``behavior_prob``, not its log, where ``behavior_logp`` is absent). None if the piece has columns besides the
     standard ones or a null or unreadable value."""
-    table = piece.table
-    kinds = STANDARD_KINDS | dict.fromkeys(state_space.names, OBSERVATION)
-    standard = all(kinds.get(column) == kind for column, kind in columns.kinds.items())
-    if piece.unreadable or piece.ids is None or not standard \
-            or any(table.column(column).null_count for column in columns.kinds):
+    segments = scan_segments(piece, columns, state_space)
+    if segments is None:
         return None
     n, m = len(piece), len(state_space.names)
-    behavior = columns.behavior
     sizes, starts = np.array(state_space.sizes, np.int64), np.array(state_space.starts, np.int64)
     defined, log_probs = policy_tables if policy_tables is not None else (np.zeros(0, bool), np.zeros((0, 1)))
     out = {"state": np.empty(n, np.int64), "action": np.empty(n, np.int64), "reward": np.empty(n),
@@ -980,19 +985,12 @@ def scanned_block(piece: Piece, columns: LogColumns, state_space: StateSpace, n_
            "target_logp": np.empty(n if policy_tables is not None else 0)}
     run_first = np.empty(n + 1, np.int64)
     carry, first = new_carry(largest_before), np.full(m + N_CHECKS, -1, np.int64)
-    offset, absent = 0, np.zeros(0)
-    for segment in table.to_batches():
-        def array(name: str, segment=segment) -> np.ndarray:
-            return segment.column(name).to_numpy(zero_copy_only=False)
-
-        components = tuple(array(name) for name in state_space.names)
-        scan_rows(array("episode_id"), array("t"), components, sizes, starts, array("action"), n_actions,
-                  array("reward"), array("terminated"), array("truncated"),
-                  array("behavior_prob") if "behavior_prob" in behavior else absent,
-                  array("behavior_logp") if "behavior_logp" in behavior else absent, defined, log_probs, offset,
+    offset = 0
+    for segment in segments:
+        scan_rows(*segment[:3], sizes, starts, segment[3], n_actions, *segment[4:], defined, log_probs, offset,
                   out["state"], out["action"], out["reward"], out["terminated"], out["truncated"],
                   out["behavior_logp"], out["target_logp"], run_first, carry, first)
-        offset += segment.num_rows
+        offset += len(segment[0])
     if not (out["terminated"][-1] or out["truncated"][-1]) and first[m + UNENDED] < 0:
         first[m + UNENDED] = n - 1
     if policy_tables is None:
@@ -1001,6 +999,31 @@ def scanned_block(piece: Piece, columns: LogColumns, state_space: StateSpace, n_
     n_runs = int(carry[N_RUNS])
     run_first[n_runs] = n
     return first, out, run_first[:n_runs + 1].copy(), int(carry[LARGEST])
+
+
+def scan_segments(piece: Piece, columns: LogColumns, state_space: StateSpace) -> list[tuple] | None:
+    """The arguments of :func:`~mcrl._log_checks.scan_rows` that come from the rows, one tuple per record batch
+    of the piece: ``(episode_id, t, components, action, reward, terminated, truncated, prob, logp)`` as NumPy
+    arrays in the file's types (``prob`` / ``logp`` of length 0 when absent). None if the piece has columns besides
+    the standard ones, or a null or unreadable value (those take the NumPy checks)."""
+    table = piece.table
+    kinds = STANDARD_KINDS | dict.fromkeys(state_space.names, OBSERVATION)
+    standard = all(kinds.get(column) == kind for column, kind in columns.kinds.items())
+    if piece.unreadable or piece.ids is None or not standard \
+            or any(table.column(column).null_count for column in columns.kinds):
+        return None
+    behavior, absent = columns.behavior, np.zeros(0)
+    absent.flags.writeable = False  # as the columns read without a copy: one compiled signature fewer
+    segments = []
+    for segment in table.to_batches():
+        def array(name: str, segment=segment) -> np.ndarray:
+            return segment.column(name).to_numpy(zero_copy_only=False)
+
+        segments.append((array("episode_id"), array("t"), tuple(array(name) for name in state_space.names),
+                         array("action"), array("reward"), array("terminated"), array("truncated"),
+                         array("behavior_prob") if "behavior_prob" in behavior else absent,
+                         array("behavior_logp") if "behavior_logp" in behavior else absent))
+    return segments
 
 
 def episode_checks(block: EpisodeBlock, columns: LogColumns, largest_before: int | None,
@@ -1074,8 +1097,8 @@ WHOLE_ROW_GROUP_CHUNKS = 4
 """A row group of at most this many chunks of rows is decoded whole (its columns in parallel), else in batches."""
 
 
-def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chunk_rows: int
-                    ) -> Iterator[pa.RecordBatch]:
+def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chunk_rows: int,
+                    parallel_decode: bool = True) -> Iterator[pa.RecordBatch]:
     """The file's record batches of at most ``chunk_rows`` rows (decoded by pyarrow's threads), pyarrow's errors on
     a damaged file as one McrlInputError.
 
@@ -1083,6 +1106,9 @@ def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chu
     which decodes its columns in parallel (1.3-1.6 times ``iter_batches`` here, docs/ope-scale.md), then sliced;
     the next such row group is read meanwhile by a worker of ``mcrl._simulate.thread_pool(1)``, so decoding
     overlaps the caller's checks. A larger row group is read in batches, so memory stays bounded by ``chunk_rows``.
+    With ``parallel_decode=False`` the worker decodes a row group's columns one after the other, in its own thread
+    only: faster when the caller keeps the other core busy with a compiled kernel (the fused first pass of
+    ``mcrl.ope._streaming``: 10-20 % more steps per second, docs/ope-scale.md), slower for the other readers.
     (A read-ahead thread feeding a queue deadlocked when a caller abandoned the generator mid-file: a future cannot
     block on its consumer, and an abandoned generator waits for the one read in flight.)
     """
@@ -1097,7 +1123,7 @@ def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chu
         return k < len(groups) and groups[k] <= WHOLE_ROW_GROUP_CHUNKS * chunk_rows
 
     def read(k: int) -> pa.Table:
-        return parquet.read_row_group(k, columns=columns, use_threads=True)
+        return parquet.read_row_group(k, columns=columns, use_threads=parallel_decode)
 
     pool = thread_pool(1)
     ahead = pool.submit(read, 0) if whole(0) else None

@@ -51,7 +51,9 @@ class DiagnosticThresholds:
         ess_fraction_min: warn if ``ESS / n_episodes`` is below this.
         max_weight_share: warn if one episode holds more than this share of the total weight.
         zero_weight_share: warn if more than this share of the episodes has weight 0.
-        support_violations_max: warn if more visited states than this have target mass on never-logged actions.
+        support_violations_max: warn if more visited states than this certainly have target mass outside the
+            behaviour's support (target mass on never-logged actions, and the logged probabilities already sum to
+            1); states where the unlogged actions may just not have been drawn yet are counted, not warned about.
         ess_t_fraction_min: warn at the first step ``t`` where ``ESS_t / n_episodes`` is below this ...
         ess_t_relevance_min: ... among the steps with ``gamma^t S_t`` at least this (steps the value depends on).
         small_behavior_prob: warn if a behaviour probability below this meets a positive target probability.
@@ -97,8 +99,10 @@ class Diagnostics:
 
     Support (only with a target policy table, else None): ``support_violation_states`` (visited states where the
     target puts mass on actions never logged there), ``support_violation_states_certain`` (those whose logged
-    behaviour probabilities already sum to 1, so the unlogged actions have ``b = 0``), ``support_violation_mass``
-    (the target's mass on unlogged actions, averaged over logged steps), ``support_violation_examples``.
+    behaviour probabilities already sum to 1, so the unlogged actions have ``b = 0``: the ``support_violation``
+    warning counts these), ``support_violation_states_uncertain`` (the others, where the actions may only not have
+    been drawn yet: information), ``support_violation_mass`` (the target's mass on unlogged actions, averaged over
+    logged steps), ``support_violation_examples``.
 
     Logged probabilities: ``n_logged_pairs``, ``min_behavior_prob``, ``small_behavior_prob_steps`` (``b`` below
     the threshold), ``small_behavior_prob_steps_target_positive`` (of those, where ``pi > 0``),
@@ -138,6 +142,7 @@ class Diagnostics:
     support_checked: bool
     support_violation_states: int | None
     support_violation_states_certain: int | None
+    support_violation_states_uncertain: int | None
     support_violation_mass: float | None
     support_violation_examples: tuple[dict, ...]
     n_logged_pairs: int
@@ -468,7 +473,8 @@ def support_summary(target_probs: np.ndarray | None, count: np.ndarray, logp_min
     """
     if target_probs is None:
         return {"support_checked": False, "support_violation_states": None, "support_violation_states_certain": None,
-                "support_violation_mass": None, "support_violation_examples": ()}
+                "support_violation_states_uncertain": None, "support_violation_mass": None,
+                "support_violation_examples": ()}
     logged = count > 0
     visits = count.sum(axis=1)
     unlogged_mass = np.where(logged, 0.0, target_probs).sum(axis=1)
@@ -485,6 +491,7 @@ def support_summary(target_probs: np.ndarray | None, count: np.ndarray, logp_min
     return {
         "support_checked": True, "support_violation_states": int(violating.sum()),
         "support_violation_states_certain": int(certain.sum()),
+        "support_violation_states_uncertain": int((violating & ~certain).sum()),
         "support_violation_mass": float((visits * np.where(violating, unlogged_mass, 0.0)).sum() / visits.sum()),
         "support_violation_examples": examples,
     }
@@ -571,11 +578,15 @@ def warnings_of(d: dict, t: DiagnosticThresholds) -> tuple[dict, ...]:
         message = (f"at step t={step} (gamma^t S_t = {exp_text(relevance)}) the per-decision ESS "
                    f"{d['ess_t'][step]:.3g} is below {100 * t.ess_t_fraction_min:g}% of the {n} episodes")
         out.append(warning("ess_t_collapse", message, d["ess_t"][step] / n, t.ess_t_fraction_min))
-    if d["support_checked"] and d["support_violation_states"] > t.support_violations_max:
-        message = (f"in {d['support_violation_states']} visited states the target puts probability on actions never "
-                   f"logged there ({d['support_violation_states_certain']} certainly outside the behaviour's support; "
-                   f"{100 * d['support_violation_mass']:.3g}% of the target's mass per logged step)")
-        out.append(warning("support_violation", message, d["support_violation_states"], t.support_violations_max))
+    if d["support_checked"] and d["support_violation_states_certain"] > t.support_violations_max:
+        message = (f"in {d['support_violation_states_certain']} visited states the target puts probability on "
+                   f"actions outside the behaviour's support (never logged there, and the logged actions' "
+                   f"probabilities sum to 1; {d['support_violation_states_uncertain']} more states have unlogged "
+                   f"actions that may only not have been drawn yet; "
+                   f"{100 * d['support_violation_mass']:.3g}% of the target's mass per logged step is on unlogged "
+                   "actions)")
+        out.append(warning("support_violation", message, d["support_violation_states_certain"],
+                           t.support_violations_max))
     if d["min_behavior_prob_target_positive"] < t.small_behavior_prob:
         message = (f"{d['small_behavior_prob_steps_target_positive']} steps have a behaviour probability below "
                    f"{t.small_behavior_prob:g} for an action the target takes (per-step ratios up to "

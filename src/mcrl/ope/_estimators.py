@@ -129,6 +129,36 @@ def raise_shift(table, t, log_w):
     table[t, SHIFT] = log_w
 
 
+@nb.njit(cache=True, inline="always")
+def add_step(table, t, log_w_t, c, discount, r):
+    """Add a step of weight ``c exp(log_w_t)``, discount ``gamma^t`` and reward ``r`` to row ``t`` of the per-step
+    table, raising the row's shift to ``log_w_t`` first if it is larger; returns ``(w, scale)``: the step's weight
+    at the row's shift and the factor the row's sums were rescaled by (1.0 if the shift stayed). The caller adds
+    ``w gamma^t delta_t`` to the ``DELTA`` column (a branch on a run-time flag in here would keep numba from
+    pruning the table's reference counting, 5 times slower). Shared by :func:`weighted_sums_kernel` and the
+    streaming kernels."""
+    scale = 1.0
+    if log_w_t > table[t, SHIFT]:
+        scale = exp_nonpositive(table[t, SHIFT] - log_w_t)
+        for j in range(WEIGHT, END_RETURN):
+            table[t, j] *= scale
+        table[t, SHIFT] = log_w_t
+    w = c * exp_nonpositive(log_w_t - table[t, SHIFT])
+    table[t, WEIGHT] += w
+    table[t, REWARD] += w * discount * r
+    return w, scale
+
+
+@nb.njit(cache=True, inline="always")
+def add_episode_end(table, t, w, g, c):
+    """Add an episode whose last step is ``t`` (final weight ``w`` at the row's shift, return ``g``, count ``c``)
+    to the table's end columns."""
+    table[t, END_WEIGHT] += w
+    table[t, END_WEIGHTED_RETURN] += w * g
+    table[t, END_RETURN] += c * g
+    table[t, END_COUNT] += c
+
+
 @nb.njit(cache=True, nogil=True, fastmath={"contract"})
 def weighted_sums_kernel(log_ratio, reward, delta, v_start, offsets, counts, gamma, log_clip, log_cap, with_dr,
                          table, totals):
@@ -154,24 +184,15 @@ def weighted_sums_kernel(log_ratio, reward, delta, v_start, offsets, counts, gam
         discount = 1.0
         g = 0.0
         for k in range(lo, hi):
-            t = k - lo
             log_w += min(log_ratio[k], log_clip)
             log_w_t = min(log_w, log_cap)
-            if log_w_t > table[t, SHIFT]:
-                raise_shift(table, t, log_w_t)
-            w = c * exp_nonpositive(log_w_t - table[t, SHIFT])
             r = reward[k]
-            table[t, WEIGHT] += w
-            table[t, REWARD] += w * discount * r
+            w, _ = add_step(table, k - lo, log_w_t, c, discount, r)
             if with_dr:
-                table[t, DELTA] += w * discount * delta[k]
+                table[k - lo, DELTA] += w * discount * delta[k]
             g += discount * r
             discount *= gamma
-        t = hi - 1 - lo
-        table[t, END_WEIGHT] += w
-        table[t, END_WEIGHTED_RETURN] += w * g
-        table[t, END_RETURN] += c * g
-        table[t, END_COUNT] += c
+        add_episode_end(table, hi - 1 - lo, w, g, c)
         if with_dr:
             v_start_sum += c * v_start[i]
     totals[V_START] = v_start_sum
@@ -805,11 +826,18 @@ def clipping_report(clip: float | None, truncate: float | None, diagnostics: np.
     mean_removed = float(np.exp(log_removed - np.log(n)))
     bound = mean_removed * float(np.max(np.abs(returns)))
     steps = float(diagnostics[:, 1].sum() / n_steps)
+    return clipping_summary(clip, truncate, steps, float(affected.mean()), share, mean_removed, bound)
+
+
+def clipping_summary(clip: float | None, truncate: float | None, steps: float, affected: float, share: float,
+                     mean_removed: float, bound: float) -> ClippingReport:
+    """The :class:`ClippingReport` of clipped weights (its fields, see there) with its sentence on the bias; shared
+    by :func:`clipping_report` and the streaming one."""
     bias = (
         f"clipping lowers importance weights, so the estimates are biased: with non-negative rewards ois and pdis "
         f"are biased downward, ois by at most E[w - w_clipped] max|G| (estimated {bound:.3g}); self-normalised and "
         f"doubly robust estimates move toward the behaviour policy's value. {share:.3%} of the episode weight was "
-        f"removed ({affected.mean():.2%} of the episodes, {steps:.2%} of the steps clipped)"
+        f"removed ({affected:.2%} of the episodes, {steps:.2%} of the steps clipped)"
     )
     return ClippingReport(None if clip is None else float(clip), None if truncate is None else float(truncate),
-                          steps, float(affected.mean()), share, mean_removed, bound, bias)
+                          float(steps), float(affected), float(share), float(mean_removed), float(bound), bias)

@@ -253,13 +253,39 @@ class EvaluationChunks:
         for batch, _ in self.batches_with_policy_codes():
             yield batch
 
-    def batches_with_policy_codes(self) -> Iterator[tuple[OffPolicyBatch, np.ndarray | None]]:
+    @property
+    def policy_tables(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(defined, log pi)`` of a target policy table whose clean blocks the compiled scan may take whole (a
+        Parquet source, no behaviour policy ids, every ``log pi`` in ``[-inf, 0]``), else None."""
+        if self.format != "parquet" or self.has_policy_ids or not isinstance(self._target, PolicyTarget) \
+                or not self._target.log_probs_in_range:
+            return None
+        return self._target.policy.defined, self._target.log_probs
+
+    @property
+    def target_probs(self) -> np.ndarray | None:
+        return self._target.probs
+
+    def fused_chunks(self, scan) -> Iterator:
+        """The chunks of an iteration, where each block of whole episodes that ``scan(piece, columns,
+        largest_before, scan.prepared(piece, columns))`` takes (a clean block, whose statistics it added while
+        checking it) is yielded as what it returns, with ``n_episodes``, ``n_steps`` and ``largest_id``; the other
+        blocks are checked and yielded as OffPolicyBatch chunks as usual. The blocks are read, and ``prepared``,
+        one ahead in a worker thread (:func:`~mcrl.ope._streaming.prefetched`), so ``scan`` (a compiled kernel
+        that releases the GIL) overlaps the reading. Needs :attr:`policy_tables`."""
+        for batch, _ in self.batches_with_policy_codes(scan):
+            yield batch
+
+    def batches_with_policy_codes(self, scan=None) -> Iterator[tuple[OffPolicyBatch, np.ndarray | None]]:
         """Each chunk with its episodes' behaviour policy codes (indices into ``policy_names``; None without the
-        column). The counts restart with every iteration."""
+        column). The counts restart with every iteration. ``scan``: see :meth:`fused_chunks`."""
         self._restart()
         quarantine = Quarantine(self.quarantine_path, self.columns) if self.on_bad_episode == "skip" else None
         try:
-            for block in self._checked_blocks():
+            for block in self._checked_blocks(scan):
+                if not isinstance(block, EpisodeBlock | CleanBlock):
+                    yield block, None
+                    continue
                 first_bad = block.first_failed_rows()
                 bad = first_bad >= 0
                 if bad.any():
@@ -279,14 +305,33 @@ class EvaluationChunks:
         if quarantine is not None:
             quarantine.commit()
 
-    def _checked_blocks(self) -> Iterator[EpisodeBlock | CleanBlock]:
-        """The log's blocks of whole episodes with every check done, counted as read."""
+    def _checked_blocks(self, scan=None) -> Iterator:
+        """The log's blocks of whole episodes with every check done, counted as read (and the results of
+        ``scan``, see :meth:`fused_chunks`)."""
         largest_id = None
-        pieces = self._source.pieces(self.columns, self.chunk_rows)
+        if scan is not None and not scan.parallel_decode:
+            pieces = self._source.pieces(self.columns, self.chunk_rows, parallel_decode=False)
+        else:
+            pieces = self._source.pieces(self.columns, self.chunk_rows)
         policy_tables = (self._target.policy.defined, self._target.log_probs) \
             if isinstance(self._target, PolicyTarget) and not self.has_policy_ids else None
-        for piece, next_id in complete_episode_blocks(pieces, self.columns, self.chunk_rows):
-            block = None if policy_tables is None else \
+        blocks = ((piece, next_id, None) for piece, next_id in
+                  complete_episode_blocks(pieces, self.columns, self.chunk_rows))
+        if scan is not None:  # a worker thread reads and prepares the next block while ``scan`` takes this one
+            from mcrl.ope._streaming import prefetched
+
+            blocks = prefetched((piece, next_id, scan.prepared(piece, self.columns)) for piece, next_id, _ in blocks)
+        for piece, next_id, prepared in blocks:
+            scanned = None if scan is None else scan(piece, self.columns, largest_id, prepared)
+            if scanned is not None:
+                largest_id = scanned.largest_id
+                self.n_rows += scanned.n_steps
+                self.n_episodes_read += scanned.n_episodes
+                del piece, prepared  # hold no reference to the block while the next one is read
+                yield scanned
+                del scanned
+                continue
+            block = None if policy_tables is None or scan is not None else \
                 clean_block(piece, self.columns, self.state_space, self.n_actions, largest_id, policy_tables)
             if block is None:
                 rows = self._scored(decode_rows(piece, self.columns, self.state_space, self.n_actions))
@@ -295,7 +340,7 @@ class EvaluationChunks:
             largest_id = block.largest_id
             self.n_rows += len(block)
             self.n_episodes_read += block.n_runs
-            del piece
+            del piece, prepared
             yield block
             del block
 
@@ -781,8 +826,8 @@ class ParquetSource:
         for file, schema in zip(self.files, self.schemas, strict=True):
             check_schema(schema, columns, file)
 
-    def pieces(self, columns: LogColumns, chunk_rows: int) -> Iterator[Piece]:
-        return parquet_pieces(self.files, columns, chunk_rows)
+    def pieces(self, columns: LogColumns, chunk_rows: int, parallel_decode: bool = True) -> Iterator[Piece]:
+        return parquet_pieces(self.files, columns, chunk_rows, parallel_decode)
 
 
 class TextSource:

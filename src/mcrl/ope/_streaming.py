@@ -71,6 +71,16 @@ import numpy as np
 import scipy.stats
 
 from mcrl._errors import McrlInputError
+from mcrl._log_checks import LARGEST as LARGEST_ID
+from mcrl._log_checks import (
+    agreed_slots,
+    episode_flags,
+    flat_state,
+    loaded_scan,
+    record_failures,
+    stored_scan,
+)
+from mcrl._policies import PROBABILITY_TOLERANCE
 from mcrl._prediction import check_gamma
 from mcrl._spaces import StateSpace
 from mcrl.ope._data import OffPolicyBatch
@@ -93,10 +103,8 @@ from mcrl.ope._estimators import (
     DELTA,
     DOUBLY_ROBUST,
     DR,
-    END_COUNT,
     END_RETURN,
     END_WEIGHT,
-    END_WEIGHTED_RETURN,
     ESTIMATORS,
     N_COLUMNS,
     NO_WEIGHT,
@@ -107,9 +115,12 @@ from mcrl.ope._estimators import (
     WDR,
     WEIGHT,
     ClippingReport,
+    add_episode_end,
+    add_step,
     check_estimators,
     check_q_model,
     check_threshold,
+    clipping_summary,
     ended_suffixes,
     exp_any,
     exp_nonpositive,
@@ -213,6 +224,85 @@ def weighted_push(weighted, log_w, g):
         weighted[W2_M2] += u * d * (g - weighted[W2_MEAN])
 
 
+NEW_EPISODE = (0.0, 0.0, 0.0, 0.0, 1.0, 0.0, NO_WEIGHT, 0.0, 0.0, 0, False)
+"""The running sums of an episode before its first step (see :func:`clipped_step`)."""
+LOG_W_T, DISCOUNT = 2, 4
+"""Positions of ``log w_t`` and ``gamma^t`` in the running sums."""
+
+
+@nb.njit(cache=True, inline="always")
+def clipped_step(x, log_clip, log_cap, running):
+    """The running sums after the weight part of a step with ``x = log rho_t``: ``log w`` (clipped ratios), ``log w``
+    unclipped, ``log w_t`` (truncated), steps clipped, capped.
+
+    ``running`` is ``(log w, log w unclipped, log w_t, w_t at the table row's shift, gamma^t, G so far, shift,
+    pdis, dr, steps clipped, capped)`` (:data:`NEW_EPISODE` before the first step); pdis and dr are multiples of
+    ``exp(shift)``, the episode's largest ``log w_t`` so far. A step is ``clipped_step``, then the table row's
+    sums (in each kernel: they touch arrays), then :func:`returns_step`.
+    """
+    log_w, log_raw, _, w, discount, g, shift, pdis, dr, n_clipped, capped = running
+    log_raw += x
+    if x > log_clip:
+        x = log_clip
+        n_clipped += 1
+    log_w += x
+    log_w_t = log_w
+    if log_w_t > log_cap:
+        log_w_t = log_cap
+        capped = True
+    return log_w, log_raw, log_w_t, w, discount, g, shift, pdis, dr, n_clipped, capped
+
+
+@nb.njit(cache=True, inline="always")
+def returns_step(w, r, d, gamma, with_dr, running):
+    """The running sums after the return part of a step (``w`` its weight at the table row's shift, ``r = R_{t+1}``,
+    ``d = delta_t``): pdis and dr at the episode's shift, ``G``, ``gamma^{t+1}``."""
+    log_w, log_raw, log_w_t, _, discount, g, shift, pdis, dr, n_clipped, capped = running
+    if log_w_t > -np.inf:
+        if log_w_t > shift:
+            scale = exp_nonpositive(shift - log_w_t)
+            pdis *= scale
+            dr *= scale
+            shift = log_w_t
+        u = discount * exp_nonpositive(log_w_t - shift)
+        pdis += u * r
+        if with_dr:
+            dr += u * d
+    g += discount * r
+    return log_w, log_raw, log_w_t, w, discount * gamma, g, shift, pdis, dr, n_clipped, capped
+
+
+@nb.njit(cache=True, inline="always")
+def episode_push(table, length_counts, episode_counts, moments, weighted, clipping, length, c, with_dr, v_0,
+                 running):
+    """Add an episode of ``length`` steps, whose last step returned ``running``, to the per-episode
+    statistics (the end rows of the table, the moments, the wis and clipping sums, the counts but the flags')."""
+    _, log_raw, log_w_t, w, _, g, shift, pdis, dr, n_clipped, capped = running
+    add_episode_end(table, length - 1, w, g, c)
+    length_counts[length] += 1
+    episode_counts[N_CAPPED] += capped
+    if log_w_t == -np.inf:
+        episode_counts[N_ZERO_WEIGHT] += 1.0
+    episode_counts[MAX_LOG_W] = max(episode_counts[MAX_LOG_W], log_w_t)
+    welford_push(moments, 0, 0.0, g)
+    welford_push(moments, 1, log_w_t, g if log_w_t > -np.inf else 0.0)
+    welford_push(moments, 2, shift, pdis)
+    if with_dr:
+        if shift > 0.0:
+            welford_push(moments, 3, shift, dr + v_0 * exp_nonpositive(-shift))
+        else:
+            welford_push(moments, 3, 0.0, v_0 + dr * exp_nonpositive(shift))
+    weighted_push(weighted, log_w_t, g)
+    clipping[CLIPPED_STEPS] += n_clipped
+    if n_clipped > 0 or capped:
+        clipping[AFFECTED] += 1.0
+        if log_raw > -np.inf:
+            log_sum_push(clipping, REMOVED_SHIFT, REMOVED_SUM,
+                         log_raw + np.log(-np.expm1(min(log_w_t - log_raw, 0.0))))
+    log_sum_push(clipping, RAW_SHIFT, RAW_SUM, log_raw)
+    clipping[MAX_ABS_RETURN] = max(clipping[MAX_ABS_RETURN], abs(g))
+
+
 @nb.njit(cache=True, nogil=True, fastmath={"contract"})
 def stream_kernel(log_ratio, reward, delta, v_start, terminated, truncated, offsets, counts, gamma, log_clip,
                   log_cap, with_dr, table, totals, square_t, length_counts, episode_counts, moments, weighted,
@@ -237,94 +327,34 @@ def stream_kernel(log_ratio, reward, delta, v_start, terminated, truncated, offs
     """
     with_flags = len(terminated) > 0
     v_start_sum = 0.0
+    max_log_rho = episode_counts[MAX_LOG_RHO]
     for i in range(len(offsets) - 1):
         c = counts[i]
         if c == 0.0:
             continue
         lo, hi = offsets[i], offsets[i + 1]
-        log_w = 0.0
-        log_raw = 0.0
-        log_w_t = 0.0
-        w = 0.0
-        discount = 1.0
-        g = 0.0
-        shift = NO_WEIGHT  # the episode's pdis and dr sums are multiples of exp(shift)
-        pdis = 0.0
-        dr = 0.0
-        n_clipped = 0
-        capped = False
+        running = NEW_EPISODE
         for k in range(lo, hi):
             t = k - lo
             x = log_ratio[k]
-            log_raw += x
-            if x > episode_counts[MAX_LOG_RHO]:
-                episode_counts[MAX_LOG_RHO] = x
-            if x > log_clip:
-                x = log_clip
-                n_clipped += 1
-            log_w += x
-            log_w_t = log_w
-            if log_w_t > log_cap:
-                log_w_t = log_cap
-                capped = True
-            if log_w_t > table[t, SHIFT]:
-                scale = exp_nonpositive(table[t, SHIFT] - log_w_t)
-                for j in range(WEIGHT, END_RETURN):
-                    table[t, j] *= scale
-                square_t[t] *= scale * scale
-                table[t, SHIFT] = log_w_t
-            w = c * exp_nonpositive(log_w_t - table[t, SHIFT])
-            r = reward[k]
-            table[t, WEIGHT] += w
-            table[t, REWARD] += w * discount * r
-            square_t[t] += w * w
-            if log_w_t > -np.inf:
-                if log_w_t > shift:
-                    scale = exp_nonpositive(shift - log_w_t)
-                    pdis *= scale
-                    dr *= scale
-                    shift = log_w_t
-                u = discount * exp_nonpositive(log_w_t - shift)
-                pdis += u * r
-                if with_dr:
-                    dr += u * delta[k]
+            max_log_rho = max(max_log_rho, x)
+            running = clipped_step(x, log_clip, log_cap, running)
+            r, d = reward[k], delta[k] if with_dr else 0.0
+            w, scale = add_step(table, t, running[LOG_W_T], c, running[DISCOUNT], r)
             if with_dr:
-                table[t, DELTA] += w * discount * delta[k]
-            g += discount * r
-            discount *= gamma
-        length = hi - lo
-        t = length - 1
-        table[t, END_WEIGHT] += w
-        table[t, END_WEIGHTED_RETURN] += w * g
-        table[t, END_RETURN] += c * g
-        table[t, END_COUNT] += c
-        length_counts[length] += 1
+                table[t, DELTA] += w * running[DISCOUNT] * d
+            if scale != 1.0:
+                square_t[t] *= scale * scale
+            square_t[t] += w * w
+            running = returns_step(w, r, d, gamma, with_dr, running)
+        v_0 = v_start[i] if with_dr else 0.0
+        v_start_sum += c * v_0
+        episode_push(table, length_counts, episode_counts, moments, weighted, clipping, hi - lo, c, with_dr, v_0,
+                     running)
         if with_flags:
             episode_counts[N_TERMINATED] += terminated[hi - 1]
             episode_counts[N_TRUNCATED] += truncated[hi - 1]
-        episode_counts[N_CAPPED] += capped
-        if log_w_t == -np.inf:
-            episode_counts[N_ZERO_WEIGHT] += 1.0
-        episode_counts[MAX_LOG_W] = max(episode_counts[MAX_LOG_W], log_w_t)
-        welford_push(moments, 0, 0.0, g)
-        welford_push(moments, 1, log_w_t, g if log_w_t > -np.inf else 0.0)
-        welford_push(moments, 2, shift, pdis)
-        if with_dr:
-            v_0 = v_start[i]
-            v_start_sum += c * v_0
-            if shift > 0.0:
-                welford_push(moments, 3, shift, dr + v_0 * exp_nonpositive(-shift))
-            else:
-                welford_push(moments, 3, 0.0, v_0 + dr * exp_nonpositive(shift))
-        weighted_push(weighted, log_w_t, g)
-        clipping[CLIPPED_STEPS] += n_clipped
-        if n_clipped > 0 or capped:
-            clipping[AFFECTED] += 1.0
-            if log_raw > -np.inf:
-                log_sum_push(clipping, REMOVED_SHIFT, REMOVED_SUM,
-                             log_raw + np.log(-np.expm1(min(log_w_t - log_raw, 0.0))))
-        log_sum_push(clipping, RAW_SHIFT, RAW_SUM, log_raw)
-        clipping[MAX_ABS_RETURN] = max(clipping[MAX_ABS_RETURN], abs(g))
+    episode_counts[MAX_LOG_RHO] = max_log_rho
     totals[V_START] += v_start_sum
 
 
@@ -388,6 +418,143 @@ def stream_twin(log_ratio, reward, delta, v_start, terminated, truncated, offset
         "clipping": (n_clipped, int(affected.sum()), float(np.sum((raw - w)[affected])), float(raw.sum()),
                      float(np.abs(g).max())),
     }
+
+
+# The entries of the ``running`` array of scan_stream_kernel: the episode's running sums (the tuple of clipped_step),
+# then its steps so far, the flags of the last row seen, and the longest episode of the block (its steps).
+RUNNING_SUMS, POSITION, LAST_TERMINATED, LAST_TRUNCATED, LONGEST = 0, 11, 12, 13, 14
+N_RUNNING = 15
+# The entries of ``pair_small``: steps with log b < log_small, those of them with pi > 0, the smallest log b of a
+# step with pi > 0.
+N_SMALL, N_SMALL_TARGET_POSITIVE, MIN_LOGP_TARGET_POSITIVE = range(3)
+
+
+def new_running() -> np.ndarray:
+    """float64 ``[N_RUNNING]``: the ``running`` array of :func:`scan_stream_kernel` at the start of a block."""
+    running = np.zeros(N_RUNNING)
+    running[:POSITION] = NEW_EPISODE
+    return running
+
+
+@nb.njit(cache=True, inline="always")
+def loaded_running(running):
+    """The :func:`clipped_step` tuple held in ``running[:POSITION]``."""
+    return (running[0], running[1], running[2], running[3], running[4], running[5], running[6], running[7],
+            running[8], np.int64(running[9]), running[10] != 0.0)
+
+
+@nb.njit(cache=True, nogil=True, fastmath={"contract"})
+def scan_stream_kernel(episode, t, components, sizes, starts, action, n_actions, reward, terminated, truncated, prob,
+                       logp, defined, log_probs, offset, last, gamma, log_clip, log_cap, log_small, carry, first,
+                       running, table, square_t, length_counts, episode_counts, moments, weighted, clipping,
+                       pair_count, pair_min, pair_max, pair_small):
+    """:func:`~mcrl._log_checks.scan_rows`, the per-step log ratio and :func:`stream_kernel` (without a Q model,
+    every count 1) and :func:`~mcrl.ope._diagnostics.behavior_pairs_kernel` in one pass over one segment of a block
+    of whole episodes (block rows ``offset ..``), with no decoded column written in between.
+
+    The arguments up to ``log_probs`` and ``carry``, ``first`` are those of ``scan_rows`` (a target policy is
+    required); ``log rho_t = log pi(A_t | S_t) - log b(A_t | S_t)``, with ``log b = log(prob)`` when ``logp`` is
+    absent. The statistics arrays are those of ``stream_kernel`` (``table`` and ``square_t`` with rows for the
+    block's longest episode: a longer episode leaves them unfinished, and ``running[LONGEST]`` says how many rows
+    the block needs) and of ``behavior_pairs_kernel`` (``pair_*``, ``pair_small``). ``running`` (``new_running()``
+    at the block's start) carries the episode in progress from one segment to the next; the block's last segment
+    (``last``) adds its last episode.
+
+    The statistics are those of the clean block only if ``first`` records no failure: the caller keeps a copy.
+    """
+    has_prob, has_logp = len(prob) > 0, len(logp) > 0
+    slots = agreed_slots(has_prob, has_logp, sizes, n_actions)
+    agreed_logp, agreed_prob = np.full(slots, np.nan), np.full(slots, np.nan)
+    n_rows = len(square_t)
+    scan = loaded_scan(carry)
+    episode_sums = loaded_running(running)
+    position, longest = np.int64(running[POSITION]), np.int64(running[LONGEST])
+    last_terminated, last_truncated = running[LAST_TERMINATED], running[LAST_TRUNCATED]
+    max_log_rho = episode_counts[MAX_LOG_RHO]
+    n_small, n_small_positive = pair_small[N_SMALL], pair_small[N_SMALL_TARGET_POSITIVE]
+    min_logp_positive = pair_small[MIN_LOGP_TARGET_POSITIVE]
+    for j in range(len(episode)):
+        i = offset + j
+        # The checks of scan_rows, in the same order (see there).
+        s, outside = flat_state(components, sizes, starts, j)
+        a = action[j]
+        bad_action = (a < 0) | (a >= n_actions)
+        a = 0 if bad_action else a
+        r = reward[j]
+        bad_reward = not np.isfinite(r)
+        b = np.nan
+        bad_prob = bad_logp = disagree = False
+        if has_prob:
+            b = prob[j]
+            bad_prob = not ((b > 0) & (b <= 1))
+        if has_logp:
+            lp = logp[j]
+            bad_logp = not (np.isfinite(lp) & (lp <= 0))
+            if has_prob:
+                slot = (s * n_actions + a) & (slots - 1)
+                if not (agreed_logp[slot] == lp and agreed_prob[slot] == b):
+                    disagree = np.abs(np.exp(lp) - b) > PROBABILITY_TOLERANCE
+                    if not disagree:
+                        agreed_logp[slot], agreed_prob[slot] = lp, b
+            b = lp
+        undefined = not defined[s]
+        start, unended, out_of_order, bad_start, after_end, duplicate, bad_step, scan = episode_flags(
+            episode[j], t[j], terminated[j] | truncated[j], scan)
+        if outside | bad_action | bad_reward | bad_prob | bad_logp | disagree | undefined | unended | out_of_order \
+                | bad_start | after_end | duplicate | bad_step:
+            record_failures(first, i, components, sizes, starts, j, (
+                bad_action, bad_reward, bad_prob, bad_logp, disagree, undefined, out_of_order, bad_start, after_end,
+                duplicate, bad_step, unended))
+
+        log_b = b if has_logp else np.log(b)
+        log_pi = log_probs[s, a]
+        x = log_pi - log_b
+        if start and position > 0:
+            if position <= n_rows:
+                episode_push(table, length_counts, episode_counts, moments, weighted, clipping, position, 1.0,
+                             False, 0.0, episode_sums)
+            episode_counts[N_TERMINATED] += last_terminated
+            episode_counts[N_TRUNCATED] += last_truncated
+            episode_sums = NEW_EPISODE
+            position = 0
+        if position < n_rows:  # the statistics of stream_kernel's step, with c = 1 and no Q model (see there)
+            t_k = position
+            max_log_rho = max(max_log_rho, x)
+            episode_sums = clipped_step(x, log_clip, log_cap, episode_sums)
+            w, scale = add_step(table, t_k, episode_sums[LOG_W_T], 1.0, episode_sums[DISCOUNT], r)
+            if scale != 1.0:
+                square_t[t_k] *= scale * scale
+            square_t[t_k] += w * w
+            episode_sums = returns_step(w, r, 0.0, gamma, False, episode_sums)
+        position += 1
+        longest = max(longest, position)
+        last_terminated, last_truncated = terminated[j], truncated[j]
+        pair = s * n_actions + a
+        pair_count[pair] += 1
+        if log_b < pair_min[pair]:
+            pair_min[pair] = log_b
+        if log_b > pair_max[pair]:
+            pair_max[pair] = log_b
+        if log_b < log_small:
+            n_small += 1.0
+            if x > -np.inf:
+                n_small_positive += 1.0
+        if log_b < min_logp_positive and x > -np.inf:
+            min_logp_positive = log_b
+    if last and position > 0:
+        if position <= n_rows:
+            episode_push(table, length_counts, episode_counts, moments, weighted, clipping, position, 1.0, False,
+                         0.0, episode_sums)
+        episode_counts[N_TERMINATED] += last_terminated
+        episode_counts[N_TRUNCATED] += last_truncated
+    episode_counts[MAX_LOG_RHO] = max_log_rho
+    pair_small[N_SMALL], pair_small[N_SMALL_TARGET_POSITIVE] = n_small, n_small_positive
+    pair_small[MIN_LOGP_TARGET_POSITIVE] = min_logp_positive
+    stored_scan(carry, scan)
+    (running[0], running[1], running[2], running[3], running[4], running[5], running[6], running[7], running[8],
+     running[9], running[10]) = episode_sums
+    running[POSITION], running[LONGEST] = position, longest
+    running[LAST_TERMINATED], running[LAST_TRUNCATED] = last_terminated, last_truncated
 
 
 @nb.njit(cache=True, nogil=True, fastmath={"contract"})
@@ -892,16 +1059,8 @@ def streamed_clipping_report(clip: float | None, truncate: float | None, sums: n
     share = math.exp(log_removed - log_total) if log_total > -math.inf else 0.0
     mean_removed = math.exp(log_removed - math.log(n_episodes))
     bound = mean_removed * sums[MAX_ABS_RETURN]
-    steps = sums[CLIPPED_STEPS] / n_steps
-    affected = sums[AFFECTED] / n_episodes
-    bias = (
-        f"clipping lowers importance weights, so the estimates are biased: with non-negative rewards ois and pdis "
-        f"are biased downward, ois by at most E[w - w_clipped] max|G| (estimated {bound:.3g}); self-normalised and "
-        f"doubly robust estimates move toward the behaviour policy's value. {share:.3%} of the episode weight was "
-        f"removed ({affected:.2%} of the episodes, {steps:.2%} of the steps clipped)"
-    )
-    return ClippingReport(None if clip is None else float(clip), None if truncate is None else float(truncate),
-                          float(steps), float(affected), float(share), float(mean_removed), float(bound), bias)
+    return clipping_summary(clip, truncate, sums[CLIPPED_STEPS] / n_steps, sums[AFFECTED] / n_episodes, share,
+                            mean_removed, bound)
 
 
 def streamed_diagnostics(stats: StreamStatistics, thresholds: DiagnosticThresholds) -> Diagnostics:
@@ -1131,6 +1290,113 @@ def prefetched(chunks: Iterable, depth: int = 1) -> Iterator:
         worker.join()
 
 
+@dataclass(frozen=True, eq=False)
+class ScannedChunk:
+    """A clean block whose statistics :class:`FusedScan` added while checking it (nothing else to add): its
+    counts, and the reader's largest episode id after it."""
+
+    n_episodes: int
+    n_steps: int
+    largest_id: int
+
+
+class FusedScan:
+    """The first pass over clean Parquet blocks in one compiled pass (:func:`scan_stream_kernel`): the reader's
+    checks, ``log rho_t`` and the statistics of :func:`stream_kernel` and of the logged-probability checks, with no
+    decoded column in between.
+
+    Called by :meth:`~mcrl.ope._loading.EvaluationChunks.fused_chunks` with each block of whole episodes: returns
+    a :class:`ScannedChunk`, or None when the block is not a clean block of the standard columns (nulls, extra
+    columns, or a failed check): the statistics are then as before the block, and the reader's NumPy checks take
+    it (an error, or the episodes set aside and the rest yielded as an OffPolicyBatch). For evaluations of one
+    pass only (see :func:`fused_scan`).
+    """
+
+    def __init__(self, stats: StreamStatistics, state_space: StateSpace, n_actions: int,
+                 policy_tables: tuple[np.ndarray, np.ndarray], target_probs: np.ndarray | None):
+        self.stats, self.state_space, self.n_actions = stats, state_space, n_actions
+        self.defined, self.log_probs = policy_tables
+        self.target_probs = np.exp(self.log_probs) if target_probs is None else target_probs
+        # The main thread is busy with this kernel and the reader's thread with the decode: pyarrow's parallel
+        # decode would only compete with the kernel (10-20 % fewer steps per second, docs/ope-scale.md).
+        self.parallel_decode = False
+        self.sizes = np.array(state_space.sizes, np.int64)
+        self.starts = np.array(state_space.starts, np.int64)
+        pairs = stats.pairs
+        if pairs.count is None:
+            n_pairs = state_space.n * n_actions
+            pairs.count, pairs.logp_min, pairs.logp_max = (np.zeros(n_pairs, np.int64), np.full(n_pairs, np.inf),
+                                                           np.full(n_pairs, -np.inf))
+
+    def _grow(self, rows: int) -> None:
+        """Rows of the per-step statistics for episodes of ``rows`` steps."""
+        main = self.stats.main
+        main.table = grown(main.table, rows, (NO_WEIGHT,) + (0.0,) * (N_COLUMNS - 1))
+        main.square_t = grown(main.square_t, rows, 0.0)
+        main.length_counts = grown(main.length_counts, rows + 1, 0)
+
+    def _arrays(self) -> list[np.ndarray]:
+        main, pairs = self.stats.main, self.stats.pairs
+        return [main.table, main.square_t, main.length_counts, main.episode_counts, main.moments, main.weighted,
+                main.clipping, pairs.count, pairs.logp_min, pairs.logp_max]
+
+    def prepared(self, piece, columns) -> tuple[list[tuple], int] | None:
+        """The block's record batches as NumPy arguments of the kernel (:func:`mcrl._logs.scan_segments`) and its
+        longest run of one episode id (the table rows it needs), or None if it is not a block of the standard
+        columns without nulls. Run by the reader's worker thread."""
+        from mcrl._log_checks import longest_run_kernel
+        from mcrl._logs import scan_segments
+
+        segments = scan_segments(piece, columns, self.state_space)
+        return None if segments is None else (segments, int(longest_run_kernel(piece.ids)))
+
+    def __call__(self, piece, columns, largest_before: int | None, prepared: tuple[list[tuple], int] | None
+                 ) -> ScannedChunk | None:
+        from mcrl._log_checks import N_RUNS
+
+        if prepared is None:
+            return None
+        segments, longest = prepared
+        n, main = len(piece), self.stats.main
+        rows_before = (main.table, main.square_t, main.length_counts)  # not written when _grow makes new ones
+        self._grow(longest)
+        saved = [x.copy() for x in self._arrays()]
+        first, carry, running, pair_small = self.scanned(segments, n, largest_before)
+        if (first >= 0).any() or running[LONGEST] > len(main.table):
+            for x, copy in zip(self._arrays(), saved, strict=True):
+                np.copyto(x, copy)
+            main.table, main.square_t, main.length_counts = rows_before  # sized by the kept episodes only
+            return None
+        pairs = self.stats.pairs
+        pairs.n_small += int(pair_small[N_SMALL])
+        pairs.n_small_target_positive += int(pair_small[N_SMALL_TARGET_POSITIVE])
+        pairs.min_logp_target_positive = min(pairs.min_logp_target_positive,
+                                             float(pair_small[MIN_LOGP_TARGET_POSITIVE]))
+        return ScannedChunk(int(carry[N_RUNS]), n, int(carry[LARGEST_ID]))
+
+    def scanned(self, segments: list[tuple], n: int, largest_before: int | None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One :func:`scan_stream_kernel` pass over a block's ``segments`` (``n`` rows) into the statistics:
+        ``(first, carry, running, pair_small)`` as the kernel leaves them, the block's last row checked for an end
+        flag (as :func:`mcrl._logs.scanned_block` does)."""
+        from mcrl._log_checks import N_CHECKS, UNENDED, new_carry
+
+        m, main, pairs = len(self.state_space.names), self.stats.main, self.stats.pairs
+        carry, first = new_carry(largest_before), np.full(m + N_CHECKS, -1, np.int64)
+        running, pair_small = new_running(), np.array([0.0, 0.0, np.inf])
+        offset = 0
+        for k, segment in enumerate(segments):
+            scan_stream_kernel(*segment[:3], self.sizes, self.starts, segment[3], self.n_actions, *segment[4:],
+                               self.defined, self.log_probs, offset, k == len(segments) - 1, self.stats.gamma,
+                               self.stats.log_clip, self.stats.log_cap, pairs.log_small, carry, first, running,
+                               main.table, main.square_t, main.length_counts, main.episode_counts, main.moments,
+                               main.weighted, main.clipping, pairs.count, pairs.logp_min, pairs.logp_max, pair_small)
+            offset += len(segment[0])
+        if not (running[LAST_TERMINATED] or running[LAST_TRUNCATED]) and first[m + UNENDED] < 0:
+            first[m + UNENDED] = n - 1
+        return first, carry, running, pair_small
+
+
 class EmptyStream(McrlInputError):
     """The stream yielded no episode."""
 
@@ -1178,14 +1444,33 @@ def later_chunks(source, stats: StreamStatistics):
                              f"and {rows} steps, the first {stats.n_episodes} and {stats.n_steps}")
 
 
-def first_pass(source, stats: StreamStatistics, wants_dr: bool, fit_q: bool,
-               spill_dir: str | Path | None) -> tuple[tuple[np.ndarray, ...] | None, Spill | None]:
+def fitted_q_sums(columns: ChunkColumns, stats: StreamStatistics, q_sums: tuple[np.ndarray, ...] | None
+                  ) -> tuple[np.ndarray, ...]:
+    """The Q fit's sums (:func:`~mcrl.ope._estimators.fit_q_kernel`) over the episodes at even positions so far,
+    this chunk's added (its first episode is at position ``stats.n_episodes``)."""
+    even, _ = parities(stats.n_episodes, columns.n_episodes)
+    sums = tuple(np.empty((stats.state_space.n, stats.n_actions)) for _ in range(3))
+    fit_q_kernel(columns.log_ratio, columns.reward, columns.state, columns.action, columns.offsets,
+                 even.astype(np.float64), stats.gamma, *sums)
+    return sums if q_sums is None else merged_q_sums(q_sums, sums)
+
+
+def first_pass(source, stats: StreamStatistics, wants_dr: bool, fit_q: bool, spill_dir: str | Path | None,
+               fused: FusedScan | None = None) -> tuple[tuple[np.ndarray, ...] | None, Spill | None]:
     """The main and pair sums of every episode, the Q fit's sums over the even positions, and (with
-    ``spill_dir``) the spill of the columns for the later passes."""
+    ``spill_dir``) the spill of the columns for the later passes. ``source`` yields OffPolicyBatch chunks, and
+    :class:`ScannedChunk` s from ``fused`` (which added their main and pair sums already; one pass only)."""
     q_sums, spill, v = None, None, None
     with_dr = stats.q_model is not None
     try:
         for data in source:
+            if isinstance(data, ScannedChunk):
+                if stats.state_space is None:
+                    stats.state_space, stats.n_actions = fused.state_space, fused.n_actions
+                    stats.target_probs = fused.target_probs
+                stats.n_episodes += data.n_episodes
+                stats.n_steps += data.n_steps
+                continue
             data = checked_chunk(data, stats, wants_dr)
             e = data.episodes
             if e.n_episodes == 0:
@@ -1205,11 +1490,7 @@ def first_pass(source, stats: StreamStatistics, wants_dr: bool, fit_q: bool,
                            stats.log_clip, stats.log_cap, with_dr)
             stats.pairs.add(data)
             if fit_q:
-                even, _ = parities(stats.n_episodes, e.n_episodes)
-                sums = tuple(np.empty((e.state_space.n, e.n_actions)) for _ in range(3))
-                fit_q_kernel(data.log_ratio, e.reward, e.state, e.action, e.offsets, even.astype(np.float64),
-                             stats.gamma, *sums)
-                q_sums = sums if q_sums is None else merged_q_sums(q_sums, sums)
+                q_sums = fitted_q_sums(columns, stats, q_sums)
             stats.n_episodes += e.n_episodes
             stats.n_steps += e.n_steps
             del data, e, columns, delta, v_start  # hold no chunk while the next one is read
@@ -1278,6 +1559,28 @@ def finished_normalisers(sums: Sums, n: int) -> tuple:
     return log_d, theta, beta, float(n), float(sums.totals[V_START] / n)
 
 
+FUSED_PAIRS_PER_CHUNK_ROW = 1 / 16
+FUSED_PAIRS = 1 << 12
+"""The fused first pass copies the pair statistics (``3 n_states n_actions`` numbers) before each block, so it is
+used while there are at most ``FUSED_PAIRS`` pairs or ``FUSED_PAIRS_PER_CHUNK_ROW`` per row of a chunk; larger
+spaces take the separate kernels."""
+
+
+def fused_scan(reader, stats: StreamStatistics, one_pass: bool) -> FusedScan | None:
+    """The :class:`FusedScan` of a reader's first pass, or None where it does not apply: evaluations of more than
+    one pass (``one_pass`` False: the spill and the Q fit would run in the kernel's thread, and the separate kernels,
+    spread over two threads, were 15-20 % faster there, docs/ope-scale.md), a source other than Parquet, a target
+    given as a column or with behaviour policy ids, log-probabilities of the target outside ``[-inf, 0]``, the
+    on-policy estimator (its check of every ratio), a Q model given for dr / wdr (their corrections need the next
+    step's state), or a pair table too large to copy per block."""
+    tables = reader.policy_tables
+    n_pairs = reader.state_space.n * reader.n_actions
+    if not one_pass or tables is None or "on-policy" in stats.estimators or stats.q_model is not None \
+            or n_pairs > max(FUSED_PAIRS, FUSED_PAIRS_PER_CHUNK_ROW * reader.chunk_rows):
+        return None
+    return FusedScan(stats, reader.state_space, reader.n_actions, tables, reader.target_probs)
+
+
 def stream_statistics(chunks: Iterable[OffPolicyBatch], estimators=DEFAULT_ESTIMATORS, *, gamma: float = 1.0,
                       clip: float | None = None, truncate: float | None = None, q_model: np.ndarray | None = None,
                       self_normalised_intervals: bool = True, spill_dir: str | Path | None = None,
@@ -1289,6 +1592,17 @@ def stream_statistics(chunks: Iterable[OffPolicyBatch], estimators=DEFAULT_ESTIM
     re-iterable, e.g. a list) they iterate ``chunks`` again, which must then yield the same episodes.
     ``thresholds.small_behavior_prob`` sets what the logged-probability checks count as small.
     """
+    return streamed_statistics(chunks, estimators, gamma=gamma, clip=clip, truncate=truncate, q_model=q_model,
+                               self_normalised_intervals=self_normalised_intervals, spill_dir=spill_dir,
+                               thresholds=thresholds)
+
+
+def streamed_statistics(chunks, estimators, *, gamma: float, clip: float | None, truncate: float | None,
+                        q_model: np.ndarray | None, self_normalised_intervals: bool, spill_dir: str | Path | None,
+                        thresholds: DiagnosticThresholds, reader=None) -> StreamStatistics:
+    """:func:`stream_statistics`; with ``reader`` (an :class:`~mcrl.ope._loading.EvaluationChunks` over Parquet
+    files, ``chunks`` ignored) the first pass takes its clean blocks through :class:`FusedScan` when it can (see
+    :func:`fused_scan`), the others as chunks."""
     estimators = check_estimators(estimators)
     gamma = check_gamma(gamma)
     log_clip, log_cap = check_threshold(clip, "clip"), check_threshold(truncate, "truncate")
@@ -1301,7 +1615,13 @@ def stream_statistics(chunks: Iterable[OffPolicyBatch], estimators=DEFAULT_ESTIM
     stats = StreamStatistics(estimators, gamma, clip, truncate, log_clip, log_cap,
                              PairSums(math.log(small) if small > 0 else -math.inf),
                              q_model=q_model if wants_dr else None, q_source="given" if wants_dr and not fit_q else "")
-    q_sums, spill = first_pass(chunks, stats, wants_dr, fit_q, spill_dir if fit_q or influence else None)
+    spill_dir = spill_dir if fit_q or influence else None
+    fused = None if reader is None else fused_scan(reader, stats, one_pass=spill_dir is None)
+    if fused is not None:
+        chunks = reader.fused_chunks(fused)
+    elif reader is not None:
+        chunks = prefetched(reader)
+    q_sums, spill = first_pass(chunks, stats, wants_dr, fit_q, spill_dir, fused)
     later = chunks if spill is None else spill
     try:
         if fit_q:
@@ -1426,10 +1746,10 @@ def evaluate_log(path: str | Path, target, estimators=DEFAULT_ESTIMATORS, *, col
                                     quarantine_path=quarantine_path, state_space=state_space, n_actions=n_actions,
                                     env=env, chunk_rows=chunk_rows)
     try:
-        stats = stream_statistics(prefetched(chunks), estimators, gamma=gamma, clip=clip, truncate=truncate,
-                                  q_model=q_model, self_normalised_intervals=self_normalised_intervals,
-                                  spill_dir=tempfile.gettempdir() if spill_dir is None else spill_dir,
-                                  thresholds=thresholds)
+        stats = streamed_statistics(chunks, estimators, gamma=gamma, clip=clip, truncate=truncate,
+                                    q_model=q_model, self_normalised_intervals=self_normalised_intervals,
+                                    spill_dir=tempfile.gettempdir() if spill_dir is None else spill_dir,
+                                    thresholds=thresholds, reader=chunks)
     except EmptyStream:
         raise McrlInputError(f"{chunks.path}: no episode is left to evaluate: all {chunks.n_episodes_read} "
                              f"episodes were set aside (see {chunks.quarantine_path})") from None
