@@ -75,7 +75,9 @@ def main() -> None:
     parser.add_argument("--no-ray", action="store_true", help="skip the Ray figures")
     args = parser.parse_args()
     load_before = os.getloadavg()[0]
-    seed_episodes = 20_000 if args.quick else 4_000_000
+    # ~1 s per seed: long enough that the scaling figure measures the work, not Ray's fixed per-task cost (the
+    # small-job rows below measure that cost on its own).
+    seed_episodes = 20_000 if args.quick else 16_000_000
     rollout_episodes = 2_000 if args.quick else 40_000
     k, repeats = 4, 1 if args.quick else 3
     rows, results = [], {}
@@ -104,6 +106,8 @@ def main() -> None:
                                                   logging_level="ERROR"))
         ray_one, ray_two = RayExecutor(workers=1), RayExecutor(workers=2)
         ray_two.map(square, range(4))  # start the workers
+        for _ in range(2):  # and load the compiled kernels in both (the first call in a process loads the cache)
+            seeds_job(ray_two, 1000, 4)
         t1, t2, r1, r2 = alternating_best(repeats, lambda: seeds_job(ray_one, seed_episodes, k),
                                           lambda: seeds_job(ray_two, seed_episodes, k))
         assert np.array_equal(r1.samples["q"], r2.samples["q"], equal_nan=True)
