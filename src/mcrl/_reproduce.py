@@ -531,7 +531,12 @@ def reproduce_fig5_4(out_dir, *, runs: int = FIG5_4_RUNS, episodes: int = FIG5_4
 # Exercise 5.12: the racetrack
 # ------------------------------------------------------------------------------------------------------------------
 
-RACETRACK_EPISODES = 3_000_000
+RACETRACK_EPISODES = 8_000_000
+RACETRACK_STEP_LIMIT = 300
+"""Off-policy episodes are cut (truncated) after this many steps. Without a limit a greedy policy that stands still on
+a start cell is never corrected: the standing action is updated only by a tail of greedy steps that reaches the end
+of the episode, and standing greedily never ends one. With the limit, an episode that stands until it is cut gives
+the standing action a tail of very negative returns, which unfreezes it (docs/reproductions.md)."""
 RACETRACK_EPSILON = 0.02
 """The off-policy behaviour: epsilon-greedy in the current ``Q``. Smaller than the 0.1 of the on-policy reference
 because every greedy step multiplies the importance weight by ``1 / (1 - epsilon + epsilon / 9)``: 1.02 at 0.02
@@ -636,7 +641,7 @@ def reproduce_racetrack(out_dir, *, episodes: int = RACETRACK_EPISODES, seed: Se
         optimal = solve_optimal(env.model)
         off_seed, on_seed = child.spawn(2)
         off = mc_off_policy(env, episodes, schedule=behaviour, seed=off_seed, n_streams=RACETRACK_STREAMS,
-                            round_size=RACETRACK_ROUND_SIZE)
+                            round_size=RACETRACK_ROUND_SIZE, max_steps=RACETRACK_STEP_LIMIT)
         on = mc_on_policy(env, episodes, schedule=reference_schedule, seed=on_seed)
         numbers[f"track_{track}"] = {"off_policy": track_summary(env, off, optimal),
                                      "on_policy_reference": track_summary(env, on, optimal)}
@@ -654,8 +659,8 @@ def reproduce_racetrack(out_dir, *, episodes: int = RACETRACK_EPISODES, seed: Se
     return finished("racetrack", "Exercise 5.12: off-policy MC control on the racetracks of Figure 5.5", numbers,
                     claims, tuple(figures), out,
                     {"episodes": episodes, "epsilon": RACETRACK_EPSILON, "n_streams": RACETRACK_STREAMS,
-                     "round_size": RACETRACK_ROUND_SIZE, "reference_epsilon": RACETRACK_REFERENCE_EPSILON,
-                     "seed": seed, "tracks": list(tracks)},
+                     "round_size": RACETRACK_ROUND_SIZE, "max_steps": RACETRACK_STEP_LIMIT,
+                     "reference_epsilon": RACETRACK_REFERENCE_EPSILON, "seed": seed, "tracks": list(tracks)},
                     started)
 
 
