@@ -808,7 +808,8 @@ def diagnostics_table(d: dict[str, Any]):
     if d["ess_t_collapse_step"] is not None:
         rows.append(("per-decision ESS collapses at step", str(d["ess_t_collapse_step"])))
     if d["support_checked"]:
-        rows.append(("states outside the behaviour's support", str(d["support_violation_states"])))
+        rows.append(("states outside the behaviour's support", str(d["support_violation_states_certain"])))
+        rows.append(("... other states, target actions unlogged", str(d["support_violation_states_uncertain"])))
     rows.append(("smallest behaviour probability", format_number(d["min_behavior_prob"])))
     for label, value in rows:
         table.add_row(label, value)
