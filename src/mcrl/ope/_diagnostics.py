@@ -29,6 +29,7 @@ import numba as nb
 import numpy as np
 
 from mcrl._errors import McrlInputError
+from mcrl._json import json_ready
 from mcrl._spaces import StateSpace
 from mcrl.ope._data import OffPolicyBatch
 
@@ -168,21 +169,6 @@ class Diagnostics:
                 continue
             out[item.name] = asdict(value) if isinstance(value, DiagnosticThresholds) else value
         return json_ready(out)
-
-
-def json_ready(value):
-    """``value`` with NumPy scalars and arrays turned into Python numbers and lists, NaN and +-inf into None."""
-    if isinstance(value, dict):
-        return {str(key): json_ready(item) for key, item in value.items()}
-    if isinstance(value, list | tuple | np.ndarray):
-        return [json_ready(item) for item in (value.tolist() if isinstance(value, np.ndarray) else value)]
-    if isinstance(value, bool | np.bool_):
-        return bool(value)
-    if isinstance(value, int | np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        return float(value) if math.isfinite(value) else None
-    return value
 
 
 # ---------------------------------------------------------------------------------------------------------------
