@@ -154,6 +154,8 @@ def scan_rows(episode, t, components, sizes, starts, action, n_actions, reward, 
     scan = loaded_scan(carry)
     # Every test is computed without a branch and recorded in one branch taken only by a failing row: episodes
     # of one or two steps would make a branch per run start a coin flip for the processor.
+    # scan_stream_kernel (mcrl.ope._streaming) repeats the row checks below line for line: an inlined helper
+    # returning them as one tuple, called by both, measured twice the nanoseconds per row (bench_ope_scale.py).
     for j in range(len(episode)):
         i = offset + j
         s, outside = flat_state(components, sizes, starts, j)

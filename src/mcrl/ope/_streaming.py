@@ -475,7 +475,7 @@ def scan_stream_kernel(episode, t, components, sizes, starts, action, n_actions,
     min_logp_positive = pair_small[MIN_LOGP_TARGET_POSITIVE]
     for j in range(len(episode)):
         i = offset + j
-        # The checks of scan_rows, in the same order (see there).
+        # The checks of scan_rows, in the same order and kept as a copy (see there for why).
         s, outside = flat_state(components, sizes, starts, j)
         a = action[j]
         bad_action = (a < 0) | (a >= n_actions)
