@@ -95,7 +95,7 @@ def write_episodes(batch: EpisodeBatch, path: str | Path, *, env_id: str | None 
     try:
         pq.write_table(table, path, row_group_size=row_group_size, **parquet_encodings(table.column_names))
     except (OSError, pa.ArrowException) as error:
-        raise McrlInputError(f"{path}: cannot write the episode log ({_first_line(error)})") from None
+        raise McrlInputError(f"{path}: cannot write the episode log ({error_first_line(error)})") from None
     return path
 
 
@@ -358,7 +358,7 @@ def parquet_schemas(files: Sequence[Path]) -> list[pa.Schema]:
             n_rows, schema = parquet.metadata.num_rows, parquet.schema_arrow
             schema.names  # noqa: B018 (decodes the names: a damaged footer fails here)
         except (OSError, pa.ArrowException, UnicodeDecodeError) as error:
-            raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
+            raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
         if n_rows == 0:
             raise McrlInputError(f"{file}: the episode log is empty (no rows)")
         schemas.append(schema)
@@ -411,8 +411,8 @@ def recorded_layout(files: Sequence[Path], schemas: Sequence[pa.Schema]) -> dict
         for key in ("state_space", "n_actions", "env_id", "env_options"):
             if layout[key] != first[key]:
                 raise McrlInputError(
-                    f"{file}: metadata {key} {_describe(layout[key])} differs from {first_file}'s "
-                    f"{_describe(first[key])}"
+                    f"{file}: metadata {key} {describe_value(layout[key])} differs from {first_file}'s "
+                    f"{describe_value(first[key])}"
                 )
     return first
 
@@ -442,7 +442,7 @@ def parsed_metadata(schema: pa.Schema, file: Path) -> dict[str, Any] | None:
                 or not isinstance(env_options, dict | None):
             raise ValueError("a size, n_actions, env_id or env_options has an impossible value")
     except (KeyError, TypeError, ValueError) as error:
-        raise McrlInputError(f"{file}: malformed 'mcrl' schema metadata ({_first_line(error)})") from None
+        raise McrlInputError(f"{file}: malformed 'mcrl' schema metadata ({error_first_line(error)})") from None
     return {"state_space": state_space, "n_actions": n_actions, "env_id": env_id, "env_options": env_options}
 
 
@@ -1090,7 +1090,7 @@ def _parquet_file(file: Path) -> pq.ParquetFile:
     try:
         return pq.ParquetFile(file, pre_buffer=False)  # pre-buffering holds every row group: memory grows with the file
     except (OSError, pa.ArrowException) as error:
-        raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
+        raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
 
 
 WHOLE_ROW_GROUP_CHUNKS = 4
@@ -1117,7 +1117,7 @@ def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chu
     try:
         groups = [parquet.metadata.row_group(k).num_rows for k in range(parquet.metadata.num_row_groups)]
     except (OSError, pa.ArrowException) as error:
-        raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
+        raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
 
     def whole(k: int) -> bool:
         return k < len(groups) and groups[k] <= WHOLE_ROW_GROUP_CHUNKS * chunk_rows
@@ -1138,12 +1138,12 @@ def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chu
                     batches = parquet.iter_batches(batch_size=chunk_rows, row_groups=[k], columns=columns,
                                                    use_threads=True)
             except (OSError, pa.ArrowException) as error:
-                raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
+                raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
             while True:
                 try:
                     record_batch = next(batches, None)
                 except (OSError, pa.ArrowException) as error:
-                    raise McrlInputError(f"{file}: not a readable Parquet file ({_first_line(error)})") from None
+                    raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
                 if record_batch is None:
                     break
                 yield record_batch
@@ -1178,18 +1178,20 @@ def _agreed(given, recorded, file: Path, what: str):
     """The caller's value, or the recorded one; McrlInputError if both are given and differ."""
     if given is not None and recorded is not None and given != recorded:
         raise McrlInputError(
-            f"{file}: the log's {what} {_describe(recorded)} differs from the expected {_describe(given)}"
+            f"{file}: the log's {what} {describe_value(recorded)} differs from the expected {describe_value(given)}"
         )
     return recorded if given is None else given
 
 
-def _describe(value) -> str:
+def describe_value(value) -> str:
+    """A value for an error message (a StateSpace by its sizes, starts and names)."""
     if isinstance(value, StateSpace):
         return f"(sizes {value.sizes}, starts {value.starts}, names {value.names})"
     return repr(value)
 
 
-def _first_line(error: BaseException) -> str:
+def error_first_line(error: BaseException) -> str:
+    """The first line of an exception's message (its type's name if empty), for a one-line error."""
     text = str(error).strip()
     return text.splitlines()[0] if text else type(error).__name__
 

@@ -67,6 +67,8 @@ from mcrl._logs import (
     complete_episode_blocks,
     converted,
     decode_rows,
+    describe_value,
+    error_first_line,
     inferred_state_space,
     log_files,
     missing_behavior_error,
@@ -624,8 +626,8 @@ def settled(what: str, candidates: Sequence[Candidate]) -> Any:
     for other in given[1:]:
         if other.value != given[0].value:
             raise McrlInputError(
-                f"{other.source} has {what} {_describe(other.value)}, but {given[0].source} has "
-                f"{_describe(given[0].value)}"
+                f"{other.source} has {what} {describe_value(other.value)}, but {given[0].source} has "
+                f"{describe_value(given[0].value)}"
             )
     return given[0].value if given else None
 
@@ -866,7 +868,7 @@ class TextSource:
         try:
             return pa.input_stream(self.file, compression="detect")
         except (OSError, pa.ArrowException) as error:
-            raise McrlInputError(f"{self.file}: cannot read the file ({_first_line(error)})") from None
+            raise McrlInputError(f"{self.file}: cannot read the file ({error_first_line(error)})") from None
 
 
 # ------------------------------------------------------------------------------------------------------- CSV
@@ -907,7 +909,7 @@ class CsvSource(TextSource):
         try:
             return pa_csv.open_csv(self.input_stream(), convert_options=convert)
         except (OSError, pa.ArrowException) as error:
-            raise McrlInputError(f"{self.file}: not a readable CSV file ({_first_line(error)})") from None
+            raise McrlInputError(f"{self.file}: not a readable CSV file ({error_first_line(error)})") from None
 
     def pieces(self, columns: LogColumns, chunk_rows: int) -> Iterator[Piece]:
         wanted = list(dict.fromkeys(name for name in columns.names.values() if name in self.names))
@@ -919,7 +921,7 @@ class CsvSource(TextSource):
             except StopIteration:
                 return
             except (OSError, pa.ArrowException) as error:
-                raise McrlInputError(f"{self.file}: not a readable CSV file ({_first_line(error)})") from None
+                raise McrlInputError(f"{self.file}: not a readable CSV file ({error_first_line(error)})") from None
             for lo in range(0, record_batch.num_rows, chunk_rows):
                 part = record_batch.slice(lo, chunk_rows)
                 yield text_piece(part, columns, self.file, first_row + lo, csv_column)
@@ -995,7 +997,7 @@ class JsonLinesSource(TextSource):
             try:
                 data = stream.read(JSON_BLOCK_BYTES)
             except (OSError, pa.ArrowException) as error:
-                raise McrlInputError(f"{self.file}: cannot read the file ({_first_line(error)})") from None
+                raise McrlInputError(f"{self.file}: cannot read the file ({error_first_line(error)})") from None
             at_end = not data
             buffer = rest + data
             cut = len(buffer) if at_end else buffer.rfind(b"\n") + 1  # 0: a line longer than the block
@@ -1160,14 +1162,3 @@ def _nulls(column) -> np.ndarray:
     if not column.null_count:
         return np.zeros(len(column), bool)
     return column.is_null().to_numpy(zero_copy_only=False)
-
-
-def _describe(value) -> str:
-    if isinstance(value, StateSpace):
-        return f"(sizes {value.sizes}, starts {value.starts}, names {value.names})"
-    return repr(value)
-
-
-def _first_line(error: BaseException) -> str:
-    text = str(error).strip()
-    return text.splitlines()[0] if text else type(error).__name__
