@@ -29,7 +29,7 @@ TUTORIAL = [
 ]
 REPRODUCTIONS = {"fig5_1.png": "fig5_1.png", "fig5_2.png": "fig5_2.png", "fig5_3.png": "fig5_3.png",
                  "fig5_4.png": "fig5_4.png", "racetrack_a_off_policy.png": "racetrack_a_off_policy.png",
-                 "racetrack_b_on_policy.png": "racetrack_b_on_policy.png",
+                 "racetrack_b_off_policy.png": "racetrack_b_off_policy.png",
                  "racetrack_learning.png": "racetrack_learning.png"}
 
 

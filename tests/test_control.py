@@ -9,9 +9,9 @@ from mcrl._control import (
     mc_off_policy,
     mc_on_policy,
 )
-from mcrl._control_twin import tabular_block_runner_twin
+from mcrl._control_twin import python_block, tabular_block_runner_twin
 from mcrl._errors import McrlInputError
-from mcrl._rng import spawn_streams
+from mcrl._rng import Stream, spawn_streams
 from mcrl._schedules import EpsilonSchedule
 
 OPTIMAL_CORRIDOR_V = np.array([-4.0, -3.0, -2.0, -1.0])
@@ -55,6 +55,38 @@ def test_off_policy_weighted_is_recovers_optimal_q(corridor_env):
     # states are reached only through optimal tails once the target is right there.
     assert result.q[3, 1] == -1.0
     assert abs(result.q[2, 1] - OPTIMAL_CORRIDOR_V[2]) < 0.01
+
+
+class ScriptedDraws:
+    """A generator stand-in whose ``random()`` returns the given numbers in order."""
+
+    def __init__(self, *values):
+        self.values = list(values)
+
+    def random(self):
+        return self.values.pop(0)
+
+
+@pytest.mark.parametrize("second_action, expected_w0", [(0, 1.0 / 0.75), (1, 0.0)])
+def test_off_policy_trace_follows_the_greedy_policy_the_episode_was_played_with(second_action, expected_w0):
+    # Two states, two actions, epsilon 0.5 (b = 0.75 for the greedy action, 0.25 for the other). The snapshot has
+    # Q(0, 0) = -5, Q(1, 0) = -10 and action 1 untried in both. The episode takes the greedy action 0 in state 0,
+    # then in state 1 action `second_action` with reward 0, and ends. Going backwards, (1, a) gets W = 1. If a = 0
+    # (greedy when played) W becomes 1 / 0.75 for (0, 0). If a = 1 (exploratory) the trace stops, although its own
+    # return of 0 has just made action 1 greedy in state 1: the book's box would go on with W = 1 / 0.25 = 4.
+    sums = _Sums.zeros(2, 2)
+    sums.num[0, 0], sums.num[1, 0], sums.den[:, 0] = -5.0, -10.0, 1.0
+    draws = ScriptedDraws(0.9, 0.9 if second_action == 0 else 0.4)  # u < eps explores: a = int(u / eps * 2)
+
+    def step(obs, a, gen):
+        return (1, -1.0, False, False) if obs == 0 else (0, 0.0, True, False)
+
+    dnum, dden, dvisits, *_ = python_block(
+        sums, Stream(None, draws), 1, 0, algorithm=2, schedule=EpsilonSchedule("constant", 0.5), gamma=1.0,
+        max_steps=10, reset=lambda gen: 0, exploring_start=None, step=step)
+    assert dden[1, second_action] == 1.0 and dnum[1, second_action] == 0.0
+    assert dden[0, 0] == expected_w0 and dnum[0, 0] == -expected_w0
+    assert dvisits.sum() == (2 if second_action == 0 else 1)
 
 
 def test_off_policy_learns_example_5_5(infinite_variance_env):

@@ -147,17 +147,15 @@ def test_racetrack_reports_laps_against_the_exact_optimum(tmp_path):
         for learned, best in zip(summary["learned_laps"], summary["optimal_laps"], strict=True):
             assert best is not None and 8 <= best <= 20
             assert learned is None or learned >= best - 2  # a crash restart may land on a closer start cell
-    # The on-policy reference finishes everywhere; every start cell off-policy control misses is one where its greedy
-    # policy stands still (the failure docs/reproductions.md explains).
-    assert track["on_policy_reference"]["starts_finishing"] == 6
+    # Both finish from every start (seed 0; docs/reproductions.md has 12 seeds of the default budget). A start cell
+    # missed would be one where the greedy policy stands still, and the claim would say so.
     off = track["off_policy"]
-    missed = [cell for cell, lap in zip(off["start_cells"], off["learned_laps"], strict=True) if lap is None]
-    assert missed == off["standing_starts"]
+    assert off["starts_finishing"] == track["on_policy_reference"]["starts_finishing"] == 6
+    assert off["standing_starts"] == [] and off["n_truncated"] > 0  # the step limit cut some behaviour episodes
     claim, = result.claims
-    assert claim.holds == (off["starts_finishing"] == 6)
-    assert claim.holds or f"stands still on {len(missed)} start cell(s)" in claim.measured
+    assert claim.holds and "6 of 6 start cells finish" in claim.measured
     assert -13.0 < off["optimal_start_value"] < -11.0
-    assert result.settings["n_streams"] == 1 and result.settings["epsilon"] == rep.RACETRACK_EPSILON
+    assert result.settings["epsilon"] == rep.RACETRACK_EPSILON and result.settings["max_steps"] == 300
 
 
 def test_standing_starts_are_the_actions_that_keep_the_velocity_zero():

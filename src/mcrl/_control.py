@@ -6,10 +6,14 @@ Three learners share one compiled kernel and one Python twin:
   action, then follows the greedy policy; first-visit sample averages of ``G`` update ``Q(s, a)``.
 * ``on-policy`` (5.4): first-visit control of an epsilon-greedy policy, ``epsilon_k`` from an
   :class:`~mcrl.EpsilonSchedule` (GLIE with the ``inverse`` schedule).
-* ``off-policy`` (5.7): the behaviour is epsilon-greedy in the current ``Q`` (its actual probability
-  ``b(A_t | S_t)`` is recorded at each step), the target is greedy, and ``Q`` is the weighted importance-sampling
-  average ``Q(s, a) = sum W G / sum W`` computed backwards with ``W <- W / b(A_t | S_t)``, stopping at the first
-  step whose action the greedy target would not take.
+* ``off-policy`` (5.7): the behaviour is epsilon-greedy in the current ``Q``, the target is the greedy policy of
+  the ``Q`` the behaviour acted on, and ``Q`` is the weighted importance-sampling average
+  ``Q(s, a) = sum W G / sum W`` computed backwards with ``W <- W rho_t``,
+  ``rho_t = pi(A_t | S_t) / b(A_t | S_t)`` (recorded when the action is chosen: ``1 / b`` for the greedy action,
+  0 for any other), so the trace stops at the first step, going backwards, that was not greedy when it was played.
+  The book's box instead re-takes ``argmax Q(S_t, .)`` after each update, so an exploratory action whose own
+  return just made it greedy carries the trace on with ``W / b = W n_actions / epsilon``: the target then depends on the
+  return being weighted, and those jumps let a few lucky returns outweigh everything else (docs/control.md).
 
 Every learner's state is additive: ``Q = numerator / denominator`` with per-pair sums. That is what lets episodes
 run in parallel deterministically. A run is a sequence of rounds; in round ``k`` every stream block starts from the
@@ -63,7 +67,7 @@ EXPLORING_STARTS, ON_POLICY, OFF_POLICY = range(3)
 MIN_ROUND_SIZE, MAX_ROUND_SIZE = 4096, 262144
 PENDING_ACTION = 5  # progress[5]: the action chosen for the state of an episode that outgrew the buffers
 MAX_LENGTH = 6  # progress[6]: the longest episode of the block in the overflow bin
-SUM_OF_RETURNS, PENDING_PROBABILITY, SUM_OF_SQUARES = 0, 1, 2  # totals[0..2]
+SUM_OF_RETURNS, PENDING_RATIO, SUM_OF_SQUARES = 0, 1, 2  # totals[0..2]
 EXACT_LENGTHS = 4096
 """Episode lengths counted exactly, one bin each, up to ``min(max_steps, 4096)``; longer ones share one overflow bin."""
 SQUARES, SQUARED_WEIGHTS = 0, 1
@@ -205,15 +209,16 @@ def choose_action(method, table, obs, eps, gen):  # pragma: no cover
     raise NotImplementedError
 
 
-def update_from_episode(method, table, dvisits, dsq, obs_t, a_t, r_t, b_t, first_t, length, gamma,
+def update_from_episode(method, table, dvisits, dsq, obs_t, a_t, r_t, rho_t, first_t, length, gamma,
                         stamp, episode_no):  # pragma: no cover
     raise NotImplementedError
 
 
 @overload(first_state_and_action, inline="always")
 def _first_state_and_action(method, params, table, eps, env_gen, policy_gen):
-    """``(S_0, A_0, b(A_0 | S_0))``. An exploring start draws the state and a uniform first action (b = 1), so that
-    the step loop only ever acts greedily; the other methods start as the environment deals and act as in the loop."""
+    """``(S_0, A_0, rho_0)``. An exploring start draws the state and a uniform first action (``rho_0`` unused), so
+    that the step loop only ever acts greedily; the other methods start as the environment deals and act as in the
+    loop."""
     if is_params_of(method, ExploringStarts):
         def exploring_start(method, params, table, eps, env_gen, policy_gen):
             s = env_exploring_start(params, env_gen)
@@ -223,15 +228,16 @@ def _first_state_and_action(method, params, table, eps, env_gen, policy_gen):
 
     def environment_start(method, params, table, eps, env_gen, policy_gen):
         s = env_reset(params, env_gen)
-        a, b = choose_action(method, table, env_observe(params, s), eps, policy_gen)
-        return s, a, b
+        a, rho = choose_action(method, table, env_observe(params, s), eps, policy_gen)
+        return s, a, rho
     return environment_start
 
 
 @overload(choose_action, inline="always")
 def _choose_action(method, table, obs, eps, gen):
-    """``(A_t, b(A_t | S_t))``: greedy for exploring starts (after the first step, b = 1), epsilon-greedy in the
-    current Q for the other methods."""
+    """``(A_t, rho_t)``: greedy for exploring starts (after the first step; ``rho_t = 1``), epsilon-greedy in the
+    current Q for the other methods, with ``rho_t = pi(A_t | S_t) / b(A_t | S_t)`` for the greedy target ``pi`` of
+    that Q: ``1 / (1 - eps + eps / n_actions)`` for the greedy action, 0 for the others."""
     if is_params_of(method, ExploringStarts):
         return lambda method, table, obs, eps, gen: (
             greedy_action(table, obs, table.shape[1]), 1.0)
@@ -241,19 +247,18 @@ def _choose_action(method, table, obs, eps, gen):
         greedy = greedy_action(table, obs, n_actions)
         u = gen.random()
         a = min(int(u / eps * n_actions), n_actions - 1) if u < eps else greedy
-        return a, eps / n_actions + (1.0 - eps if a == greedy else 0.0)
+        return a, 1.0 / (1.0 - eps + eps / n_actions) if a == greedy else 0.0
     return epsilon_greedy
 
 
 @overload(update_from_episode, inline="always")
-def _update_from_episode(method, table, dvisits, dsq, obs_t, a_t, r_t, b_t, first_t, length, gamma,
+def _update_from_episode(method, table, dvisits, dsq, obs_t, a_t, r_t, rho_t, first_t, length, gamma,
                          stamp, episode_no):
     """Add one episode's returns to the increments (``dsq[s, a]``: ``G^2``, or ``W G^2`` and ``W^2``); returns
     ``G_0``."""
     if is_params_of(method, OffPolicy):
-        def weighted_importance_sampling(method, table, dvisits, dsq, obs_t, a_t, r_t, b_t, first_t,
+        def weighted_importance_sampling(method, table, dvisits, dsq, obs_t, a_t, r_t, rho_t, first_t,
                                          length, gamma, stamp, episode_no):
-            n_actions = table.shape[1]
             g = 0.0
             w = 1.0
             for t in range(length - 1, -1, -1):
@@ -265,11 +270,11 @@ def _update_from_episode(method, table, dvisits, dsq, obs_t, a_t, r_t, b_t, firs
                     dsq[s, a, SQUARES] += w * g * g
                     dsq[s, a, SQUARED_WEIGHTS] += w * w
                     dvisits[s, a] += 1
-                    w = 0.0 if a != greedy_action(table, s, n_actions) else w / b_t[t]
+                    w *= rho_t[t]
             return g
         return weighted_importance_sampling
 
-    def first_visit_averages(method, table, dvisits, dsq, obs_t, a_t, r_t, b_t, first_t, length, gamma,
+    def first_visit_averages(method, table, dvisits, dsq, obs_t, a_t, r_t, rho_t, first_t, length, gamma,
                              stamp, episode_no):
         n_actions = table.shape[1]
         for t in range(length):
@@ -291,13 +296,13 @@ def _update_from_episode(method, table, dvisits, dsq, obs_t, a_t, r_t, b_t, firs
 
 @nb.njit(cache=True, nogil=True)
 def control_block_kernel(params, method, table, n_episodes, first_episode, schedule_kind, epsilon, scale, floor,
-                         gamma, max_steps, env_gen, policy_gen, dvisits, dsq, lengths, stamp, obs_t, a_t, r_t, b_t,
+                         gamma, max_steps, env_gen, policy_gen, dvisits, dsq, lengths, stamp, obs_t, a_t, r_t, rho_t,
                          first_t, progress, totals):
     """Play episodes ``progress[NEXT_EPISODE]..n_episodes - 1`` of one stream block, adding to its increments.
 
     ``table[s, a]`` (``[n_obs, n_actions, 4]``) holds the round's snapshot ``num, den`` (not modified) and the
     block's increments ``dnum, dden`` side by side, so choosing the greedy action reads one cache line per state;
-    the block acts on ``snapshot + increments``. ``obs_t, a_t, r_t, b_t, first_t`` hold the current episode; returns
+    the block acts on ``snapshot + increments``. ``obs_t, a_t, r_t, rho_t, first_t`` hold the current episode; returns
     False when an
     episode outgrew them (call again with larger buffers holding the same contents, see
     :func:`mcrl._simulate.run_growing`), True when done. ``totals[SUM_OF_RETURNS]`` sums the returns ``G_0`` and
@@ -318,10 +323,10 @@ def control_block_kernel(params, method, table, n_episodes, first_episode, sched
             s = progress[PENDING_STATE]
             length = progress[PENDING_LENGTH]
             a = progress[PENDING_ACTION]
-            b = totals[PENDING_PROBABILITY]
+            rho = totals[PENDING_RATIO]
             progress[PENDING_LENGTH] = 0
         else:
-            s, a, b = first_state_and_action(method, params, table, eps, env_gen, policy_gen)
+            s, a, rho = first_state_and_action(method, params, table, eps, env_gen, policy_gen)
             length = 0
         # One way out of the step loop (a second one halves the speed of the compiled loop): full buffers return.
         # The next action is chosen at the end of each step, so the loop steps the environment in one place only.
@@ -331,7 +336,7 @@ def control_block_kernel(params, method, table, n_episodes, first_episode, sched
                 progress[PENDING_STATE] = s
                 progress[PENDING_LENGTH] = length
                 progress[PENDING_ACTION] = a
-                totals[PENDING_PROBABILITY] = b
+                totals[PENDING_RATIO] = rho
                 progress[N_STEPS] += n_steps
                 progress[N_TRUNCATED] += n_truncated
                 totals[SUM_OF_RETURNS] += sum_of_returns
@@ -341,11 +346,11 @@ def control_block_kernel(params, method, table, n_episodes, first_episode, sched
             s, r, done = env_step(params, s, a, env_gen)
             a_t[length] = a
             r_t[length] = r
-            b_t[length] = b
+            rho_t[length] = rho
             length += 1
             if done or length == max_steps:
                 break
-            a, b = choose_action(method, table, env_observe(params, s), eps, policy_gen)
+            a, rho = choose_action(method, table, env_observe(params, s), eps, policy_gen)
         n_truncated += not done
         n_steps += length
         if length < overflow:
@@ -353,7 +358,7 @@ def control_block_kernel(params, method, table, n_episodes, first_episode, sched
         else:  # rare: the longest episode is read off the exact bins unless one overflowed
             lengths[overflow] += 1
             progress[MAX_LENGTH] = max(progress[MAX_LENGTH], length)
-        g = update_from_episode(method, table, dvisits, dsq, obs_t, a_t, r_t, b_t, first_t, length, gamma, stamp,
+        g = update_from_episode(method, table, dvisits, dsq, obs_t, a_t, r_t, rho_t, first_t, length, gamma, stamp,
                                 i)
         sum_of_returns += g
         sum_of_squares += g * g

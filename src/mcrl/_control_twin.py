@@ -43,14 +43,14 @@ def python_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, a
             if algorithm == 0:
                 a = (min(int(stream.policy.random() * n_actions), n_actions - 1) if not episode
                      else _greedy(num, den, dnum, dden, obs, n_actions))
-                b = 1.0
+                rho = 1.0
             else:
                 greedy = _greedy(num, den, dnum, dden, obs, n_actions)
                 u = stream.policy.random()
                 a = min(int(u / eps * n_actions), n_actions - 1) if u < eps else greedy
-                b = eps / n_actions + (1.0 - eps if a == greedy else 0.0)
+                rho = 1.0 / (1.0 - eps + eps / n_actions) if a == greedy else 0.0  # pi(a | obs) / b(a | obs)
             next_obs, r, terminated, truncated = step(obs, a, stream.env)
-            episode.append((obs, a, r, b))
+            episode.append((obs, a, r, rho))
             obs = next_obs
             if terminated or truncated:
                 break
@@ -61,7 +61,7 @@ def python_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, a
             longest_overflow = max(longest_overflow, len(episode))
         g, w = 0.0, 1.0
         if algorithm == 2:
-            for s, a, r, b in reversed(episode):
+            for s, a, r, rho in reversed(episode):
                 g = r + gamma * g
                 if w > 0.0:
                     dden[s, a] += w
@@ -69,7 +69,7 @@ def python_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, a
                     dsq[s, a, 0] += w * g * g
                     dsq[s, a, 1] += w * w
                     dvisits[s, a] += 1
-                    w = 0.0 if a != _greedy(num, den, dnum, dden, s, n_actions) else w / b
+                    w *= rho
         else:
             first = {}
             for t, (s, a, _, _) in enumerate(episode):

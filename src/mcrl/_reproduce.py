@@ -531,21 +531,17 @@ def reproduce_fig5_4(out_dir, *, runs: int = FIG5_4_RUNS, episodes: int = FIG5_4
 # Exercise 5.12: the racetrack
 # ------------------------------------------------------------------------------------------------------------------
 
-RACETRACK_EPISODES = 8_000_000
+RACETRACK_EPISODES = 3_000_000
 RACETRACK_STEP_LIMIT = 300
-"""Off-policy episodes are cut (truncated) after this many steps. Without a limit a greedy policy that stands still on
-a start cell is never corrected: the standing action is updated only by a tail of greedy steps that reaches the end
-of the episode, and standing greedily never ends one. With the limit, an episode that stands until it is cut gives
-the standing action a tail of very negative returns, which unfreezes it (docs/reproductions.md)."""
-RACETRACK_EPSILON = 0.02
-"""The off-policy behaviour: epsilon-greedy in the current ``Q``. Smaller than the 0.1 of the on-policy reference
-because every greedy step multiplies the importance weight by ``1 / (1 - epsilon + epsilon / 9)``: 1.02 at 0.02
-against 1.10 at 0.1, so the weights of a tail of 10-30 steps stay near 1 (docs/reproductions.md)."""
-RACETRACK_STREAMS, RACETRACK_ROUND_SIZE = 1, 4096
-"""Off-policy control runs as one stream in short rounds: each round acts on the sums of two rounds before, and
-with 8 streams or long rounds the stale snapshots let many more pairs be tried "for the first time" and become
-greedy at once (measured in docs/reproductions.md); one stream in rounds of 4,096 is close to the textbook's
-sequential algorithm and still draws a learning curve."""
+"""Off-policy episodes are cut (truncated) after this many steps. A greedy policy that stands still on a start
+cell never ends an episode, and its standing action is updated only by a greedy tail that does; with the limit, an
+episode that stands until it is cut gives the standing action returns near -300 and frees it (docs/reproductions.md:
+at 1M episodes without the limit, 17-22 of the 23 starts of track b finish)."""
+RACETRACK_EPSILON = 0.05
+"""The off-policy behaviour: epsilon-greedy in the current ``Q``. Every greedy step multiplies the importance weight
+by ``1 / (1 - epsilon + epsilon / 9)``, 1.05 at 0.05 against 1.10 at 0.1, so the weights of a tail of 10-30 steps
+stay within a factor of a few of each other; 0.05 gave the shortest laps of 0.02, 0.05 and 0.1
+(docs/reproductions.md)."""
 RACETRACK_REFERENCE_EPSILON = 0.1
 
 
@@ -611,17 +607,14 @@ def track_summary(env: Environment, result, optimal) -> dict[str, Any]:
 def reproduce_racetrack(out_dir, *, episodes: int = RACETRACK_EPISODES, seed: SeedLike = 0,
                         tracks: tuple[str, ...] = ("a", "b")) -> Reproduction:
     """Exercise 5.12: off-policy MC control (weighted importance sampling, epsilon-greedy behaviour in the current
-    ``Q`` with epsilon :data:`RACETRACK_EPSILON`, greedy target) on both tracks of Figure 5.5, ``episodes`` per
-    track, one stream in rounds of :data:`RACETRACK_ROUND_SIZE`; the greedy policy's noise-free laps from every
+    ``Q`` with epsilon :data:`RACETRACK_EPSILON`, greedy target, episodes cut at :data:`RACETRACK_STEP_LIMIT`
+    steps) on both tracks of Figure 5.5, ``episodes`` per track; the greedy policy's noise-free laps from every
     start cell against the exact optimal policy of :func:`mcrl.solve_optimal`.
 
-    On-policy first-visit MC control (epsilon 0.1, default streams) with the same budget runs beside it as a
-    reference. Off-policy control usually misses a few start cells, where its greedy policy stands still
-    (``standing_starts``): standing costs exactly one step more than the best move (``q*(s, stand) = v*(s) - 1``),
-    the first return of a standing action is a single sample of ``-1 + G`` that beats the weighted averages of the
-    moving actions whenever ``G`` is more than one step luckier than them, and those averages rest on a handful of
-    returns (the weights ``W`` span many orders of magnitude), so once standing is greedy the estimates that could
-    correct it are hardly ever updated. docs/reproductions.md has the measurements.
+    On-policy first-visit MC control (epsilon 0.1) with the same budget runs beside it as a reference. The JSON
+    lists the start cells where a learned policy stands still (``standing_starts``: standing costs exactly one step
+    more than the best move, ``q*(s, stand) = v*(s) - 1``, and is the way off-policy control used to fail here;
+    docs/reproductions.md has the measurements).
     """
     from mcrl._control import mc_off_policy, mc_on_policy
     from mcrl._exact import solve_optimal
@@ -640,8 +633,7 @@ def reproduce_racetrack(out_dir, *, episodes: int = RACETRACK_EPISODES, seed: Se
         env = make_racetrack(track)
         optimal = solve_optimal(env.model)
         off_seed, on_seed = child.spawn(2)
-        off = mc_off_policy(env, episodes, schedule=behaviour, seed=off_seed, n_streams=RACETRACK_STREAMS,
-                            round_size=RACETRACK_ROUND_SIZE, max_steps=RACETRACK_STEP_LIMIT)
+        off = mc_off_policy(env, episodes, schedule=behaviour, seed=off_seed, max_steps=RACETRACK_STEP_LIMIT)
         on = mc_on_policy(env, episodes, schedule=reference_schedule, seed=on_seed)
         numbers[f"track_{track}"] = {"off_policy": track_summary(env, off, optimal),
                                      "on_policy_reference": track_summary(env, on, optimal)}
@@ -658,8 +650,8 @@ def reproduce_racetrack(out_dir, *, episodes: int = RACETRACK_EPISODES, seed: Se
         f"off-policy epsilon = {RACETRACK_EPSILON}, on-policy epsilon = {RACETRACK_REFERENCE_EPSILON}"))
     return finished("racetrack", "Exercise 5.12: off-policy MC control on the racetracks of Figure 5.5", numbers,
                     claims, tuple(figures), out,
-                    {"episodes": episodes, "epsilon": RACETRACK_EPSILON, "n_streams": RACETRACK_STREAMS,
-                     "round_size": RACETRACK_ROUND_SIZE, "max_steps": RACETRACK_STEP_LIMIT,
+                    {"episodes": episodes, "epsilon": RACETRACK_EPSILON, "n_streams": off.settings["n_streams"],
+                     "round_size": off.settings["round_size"], "max_steps": RACETRACK_STEP_LIMIT,
                      "reference_epsilon": RACETRACK_REFERENCE_EPSILON, "seed": seed, "tracks": list(tracks)},
                     started)
 
