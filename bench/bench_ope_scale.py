@@ -58,7 +58,7 @@ N_STATES, N_ACTIONS = 1000, 4
 END_PROBABILITY = 0.01
 ROW_GROUP_ROWS = 1 << 20
 GENERATION_BLOCK_EPISODES = 40_000
-LOG_VERSION = "ope-scale/1"
+LOG_VERSION = "ope-scale/2"  # 2: columns without nulls written as required
 """Part of the cache tag of the logs: change it when the MDP or the behaviour policy changes."""
 ALL_ESTIMATORS = ("ois", "wis", "pdis", "wpdis", "dr", "wdr")
 ONE_PASS_ESTIMATORS = ("ois", "wis", "pdis")
@@ -243,7 +243,14 @@ def child(job: str, path: str, seed: int, chunk_rows: int, warmup: str) -> dict:
         without_pre_buffer()
 
     _, _, target = bench_mdp(seed)
-    evaluate_log(warmup, target, ALL_ESTIMATORS, chunk_rows=chunk_rows)  # numba's cached kernels are loaded here
+    # numba's cached kernels are loaded here, for both paths (the fused first pass serves one-pass evaluations
+    # only) and for the measured log's behaviour columns (a log without behavior_prob is another specialisation).
+    import pyarrow.parquet as pq
+
+    if "behavior_prob" not in pq.read_schema(path).names:
+        warmup = str(logp_only_log(Path(warmup)))
+    for estimators in (ONE_PASS_ESTIMATORS, ALL_ESTIMATORS):
+        evaluate_log(warmup, target, estimators, chunk_rows=chunk_rows)
     start, cpu_start = time.perf_counter(), time.process_time()
     out: dict = {}
     if job.startswith("stream"):
@@ -308,16 +315,18 @@ def separate_kernels(path: str, target, estimators, chunk_rows: int) -> dict:
 
 
 def encoding_variants(names: list[str]) -> dict[str, dict]:
-    """Writer settings compared by :func:`encodings`: mcrl's (:func:`mcrl._logs.parquet_encodings`), the one before
-    it (``t`` dictionary-encoded), other codecs, no dictionary for the floats, and narrower integer types."""
+    """Writer settings compared by :func:`encodings`: mcrl's (:func:`mcrl._logs.parquet_encodings`, columns without
+    nulls required), the ones before it (every column nullable; ``t`` dictionary-encoded), other codecs, no
+    dictionary for the floats, and narrower integer types."""
     from mcrl._logs import parquet_encodings
 
     ours = parquet_encodings(names)
-    dictionary_t = {"use_dictionary": [n for n in names if n != "episode_id"],
+    dictionary_t = {"nullable": True, "use_dictionary": [n for n in names if n != "episode_id"],
                     "column_encoding": {"episode_id": "DELTA_BINARY_PACKED"}, "compression": "snappy"}
     plain_floats = {**ours, "use_dictionary": [n for n in ours["use_dictionary"] if n in ("state", "action")]}
-    return {"mcrl (snappy, episode_id and t delta, rest dictionary)": ours,
-            "t dictionary-encoded (the writer before)": dictionary_t,
+    return {"mcrl (required columns, snappy, episode_id and t delta, rest dictionary)": ours,
+            "every column nullable (the writer before)": {**ours, "nullable": True},
+            "t dictionary-encoded (the writer before that)": dictionary_t,
             "codec none": {**ours, "compression": "none"}, "codec lz4": {**ours, "compression": "lz4"},
             "codec zstd": {**ours, "compression": "zstd"},
             "floats without dictionary": plain_floats,
@@ -344,6 +353,8 @@ def encodings(path: str, row_groups: int = 4, repeats: int = 5) -> dict:
         for label, options in encoding_variants(table.column_names).items():
             options = dict(options)
             written = narrow if options.pop("narrow", False) else table
+            if options.pop("nullable", False):
+                written = written.cast(pa.schema([field.with_nullable(True) for field in written.schema]))
             files[label] = Path(folder) / f"{len(files)}.parquet"
             pq.write_table(written, files[label], row_group_size=ROW_GROUP_ROWS, **options)
         best = {label: (math.inf, math.inf) for label in files}

@@ -214,6 +214,24 @@ def test_round_trip_of_a_discrete_space_with_a_start_and_unknown_probabilities(t
     assert_identical(read_episodes(path), batch)
 
 
+def test_columns_without_nulls_are_written_required_and_nullable_files_read_the_same(tmp_path):
+    gen = spawn_generators(12, 1)[0]
+    space = StateSpace.discrete(5)
+    known = random_batch(gen, space, 3, [3, 2, 4])
+    unknown = random_batch(gen, space, 3, [3, 2, 4], unknown_fraction=0.5)
+    schema = pq.read_schema(write_episodes(known, tmp_path / "known.parquet"))
+    assert not any(field.nullable for field in schema)
+    schema = pq.read_schema(write_episodes(unknown, tmp_path / "unknown.parquet"))
+    assert [field.name for field in schema if field.nullable] == ["behavior_prob", "behavior_logp"]
+    # The same rows with every column nullable (as other writers make them) read back identically.
+    table = pq.read_table(tmp_path / "known.parquet")
+    nullable = table.cast(pa.schema([field.with_nullable(True) for field in table.schema],
+                                    metadata=table.schema.metadata))
+    pq.write_table(nullable, tmp_path / "nullable.parquet")
+    assert all(field.nullable for field in pq.read_schema(tmp_path / "nullable.parquet"))
+    assert_identical(read_episodes(tmp_path / "nullable.parquet"), read_episodes(tmp_path / "known.parquet"))
+
+
 def test_episodes_straddling_row_groups_and_chunks_read_back_the_same(tmp_path):
     gen = spawn_generators(5, 1)[0]
     batch = random_batch(gen, BLACKJACK, 2, gen.integers(1, 9, 40))
