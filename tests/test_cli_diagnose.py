@@ -239,3 +239,20 @@ def test_learning_curve_bands():
     se = math.sqrt(sum(100 * (y - 0.5) ** 2 for y in returns) / (3 * 400))
     assert span.get_y() == pytest.approx(0.5 - Z_95 * se)
     assert span.get_y() + span.get_height() == pytest.approx(0.5 + Z_95 * se)
+
+
+def test_the_return_variance_legend_names_states_as_the_recorded_environment_does():
+    from mcrl._cli_diagnose import recorded_observation
+    from mcrl._convergence_plots import return_variance_figure
+
+    from mcrl.envs._registry import make
+
+    observation = recorded_observation({"env_id": "Blackjack-v1", "env_options": {}})
+    assert observation(make("Blackjack-v1").state_space.index((13, 2, 1))) == (13, 2, 1)
+    assert recorded_observation({"env_id": "test-mdp"}) is None  # unknown here: flat indices instead
+    moments = np.zeros((2, 3, 2, 3))
+    moments[:, 2, 1] = [[4.0, 2.0, 3.0], [8.0, 4.0, 6.0]]  # the most visited pair: state 2, action 1
+    labels = [line.get_label() for line in
+              return_variance_figure(moments, np.array([10, 20]), observation=lambda s: ("cell", s)).axes[0].lines]
+    assert labels[0] == "state ('cell', 2), action 1"
+    assert return_variance_figure(moments, np.array([10, 20])).axes[0].lines[0].get_label() == "state 2, action 1"

@@ -200,6 +200,20 @@ def run_title(run_dir: Path, config: dict[str, Any]) -> str:
     return " ".join(parts) or run_dir.name
 
 
+def recorded_observation(config: dict[str, Any]):
+    """``StateSpace.observation`` of the recorded environment (``env_id``, ``env_options``), so the figures name
+    states as the environment does; None when the record names none or it cannot be made here."""
+    from mcrl.envs._registry import make
+
+    env_id, options = config.get("env_id"), config.get("env_options") or {}
+    if not isinstance(env_id, str) or not isinstance(options, dict):
+        return None
+    try:
+        return make(env_id, **options).state_space.observation
+    except McrlInputError:
+        return None
+
+
 def diagnose_run(run_dir: Path, out_dir: Path | None = None) -> dict[str, Any]:
     """Read ``run_dir``, recompute its report and write its figures; the ``--json`` document."""
     from mcrl._convergence_plots import write_diagnostic_figures
@@ -216,7 +230,8 @@ def diagnose_run(run_dir: Path, out_dir: Path | None = None) -> dict[str, Any]:
                                        valid_pairs=records.valid_pairs, length_histogram=records.length_histogram,
                                        pair_return_moments=records.pair_return_moments,
                                        checkpoint_episodes=records.checkpoint_episodes, weighted=records.weighted,
-                                       title=run_title(run_dir, records.config))
+                                       title=run_title(run_dir, records.config),
+                                       observation=recorded_observation(records.config))
     return {"run_dir": str(run_dir), "diagnostics": report.to_dict(), "figures": [str(p) for p in figures]}
 
 

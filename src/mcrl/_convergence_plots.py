@@ -139,13 +139,16 @@ def length_histogram_figure(histogram, step_limit: int | None = None):
     return fig
 
 
-def return_variance_figure(moments, episodes, *, weighted: bool = False, n_pairs: int = VARIANCE_PAIRS):
+def return_variance_figure(moments, episodes, *, weighted: bool = False, n_pairs: int = VARIANCE_PAIRS,
+                           observation=None):
     """Lines of the return variance (:func:`~mcrl._convergence.variance_from_moments`) of the ``n_pairs`` most
     visited pairs (the largest count at the last snapshot; off-policy, the largest sum of weights) against the
     episodes played, one point per snapshot.
 
     Args:
         moments: float ``[C, n_obs, n_actions, 3]``; episodes: int ``[C]``.
+        observation: ``flat index -> observation`` (e.g. ``StateSpace.observation``) for the legend; None labels
+            states by their flat index.
     """
     moments = np.asarray(moments, dtype=np.float64)
     variance = variance_from_moments(moments, weighted)
@@ -153,7 +156,8 @@ def return_variance_figure(moments, episodes, *, weighted: bool = False, n_pairs
     ax = fig.add_subplot(1, 1, 1)
     for s, a in most_visited_pairs(moments[-1, ..., 0], n_pairs):
         ax.plot(episodes, variance[:, s, a], marker="o" if len(episodes) <= 30 else None, markersize=3,
-                linewidth=1.3, label=f"state {s}, action {a}", gid="pair-variance")
+                linewidth=1.3, label=f"state {s if observation is None else observation(int(s))}, action {a}",
+                gid="pair-variance")
     ax.set_xlabel("episodes")
     ax.set_ylabel("weighted return variance" if weighted else "return variance")
     ax.grid(alpha=0.3)
@@ -168,8 +172,9 @@ def return_variance_figure(moments, episodes, *, weighted: bool = False, n_pairs
 def write_diagnostic_figures(out_dir, report: ConvergenceReport, *, curve_episodes=None, curve_return=None,
                              return_variance=None, visits=None, valid_pairs=None, length_histogram=None,
                              pair_return_moments=None, checkpoint_episodes=None, weighted: bool = False,
-                             title: str = "") -> list[Path]:
-    """Write the figures the records allow (see the module docstring); returns the paths written."""
+                             title: str = "", observation=None) -> list[Path]:
+    """Write the figures the records allow (see the module docstring); returns the paths written.
+    ``observation``: see :func:`return_variance_figure`."""
     out = _output_dir(out_dir)
     paths = []
     if curve_return is not None and len(curve_return):
@@ -183,6 +188,7 @@ def write_diagnostic_figures(out_dir, report: ConvergenceReport, *, curve_episod
     if length_histogram is not None and np.sum(length_histogram) > 0:
         paths.append(_save(length_histogram_figure(length_histogram, report.step_limit), out / "episode_lengths.png"))
     if pair_return_moments is not None and len(pair_return_moments):
-        fig = return_variance_figure(pair_return_moments, checkpoint_episodes, weighted=weighted)
+        fig = return_variance_figure(pair_return_moments, checkpoint_episodes, weighted=weighted,
+                                     observation=observation)
         paths.append(_save(fig, out / "return_variance.png"))
     return paths
