@@ -3,9 +3,12 @@ and the one-line errors of the CLI options (Ray itself is tested in test_ray.py)
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -40,6 +43,43 @@ def test_local_python_bound_work_runs_in_other_processes_compiled_work_in_this_o
     assert set(executor.map(process_id, range(4))) == {os.getpid()}  # threads
     assert os.getpid() not in set(executor.map(process_id, range(4), holds_gil=True))  # spawned processes
     assert set(LocalExecutor(1).map(process_id, range(3), holds_gil=True)) == {os.getpid()}  # 1 worker: inline
+
+
+def square_or_die(folder: str, deaths: int, x: int) -> int:
+    """``x * x``; the task of ``x = 3`` kills its worker process on its first ``deaths`` attempts."""
+    log = Path(folder) / "attempts.log"
+    with open(log, "a") as f:
+        f.write(f"{x}\n")
+    if x == 3 and log.read_text().split().count("3") <= deaths:
+        os._exit(1)  # the worker process dies mid-job, as if killed
+    return x * x
+
+
+def raises_for_two(x: int) -> int:
+    if x == 2:
+        raise McrlInputError("state 2 is not in the policy")
+    return x
+
+
+def test_a_killed_worker_process_is_replaced_and_its_tasks_rerun(tmp_path):
+    result = LocalExecutor(2).map(functools.partial(square_or_die, str(tmp_path), 1), range(6), holds_gil=True)
+    assert result == [0, 1, 4, 9, 16, 25]  # one result per task, in task order
+    attempts = (tmp_path / "attempts.log").read_text().split()
+    assert attempts.count("3") == 2  # killed once, rerun once (a task in flight in the other worker may rerun too)
+    assert set(attempts) == {str(x) for x in range(6)}
+    # A task that kills its worker in every attempt fails the job, saying so; here one retry is allowed.
+    (tmp_path / "always").mkdir()
+    with pytest.raises(BrokenProcessPool, match="died in each of 2 attempts"):
+        LocalExecutor(2, max_retries=1).map(functools.partial(square_or_die, str(tmp_path / "always"), 99),
+                                            range(6), holds_gil=True)
+    assert LocalExecutor(2).map(square, range(4), holds_gil=True) == [0, 1, 4, 9]  # the next job: a fresh pool
+
+
+def test_a_task_that_raises_in_a_process_is_not_retried():
+    with pytest.raises(McrlInputError, match=r"^state 2 is not in the policy$"):
+        LocalExecutor(2).map(raises_for_two, [1, 2, 3], holds_gil=True)
+    with pytest.raises(McrlInputError, match="max_retries"):
+        LocalExecutor(2, max_retries=-1)
 
 
 def uniform(env) -> TabularPolicy:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Protocol
 
@@ -79,20 +79,53 @@ def shutdown_process_pools() -> None:
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+def run_in_processes(function: Callable[[Any], Any], tasks: list, workers: int, max_retries: int) -> list:
+    """``[function(task) for task in tasks]`` on the pool of ``workers`` processes. When a worker process dies
+    (killed, out of memory) the pool is replaced and the tasks without a result are run again, up to
+    ``max_retries`` times: each task carries its seed, so a rerun returns what the lost attempt would have, and
+    each task's result is kept once. A task that raises is not rerun: the first such error in task order is raised.
+    """
+    results: dict[int, Any] = {}
+    for _ in range(max_retries + 1):
+        pool = process_pool(workers)
+        futures = {i: pool.submit(function, tasks[i]) for i in range(len(tasks)) if i not in results}
+        wait(futures.values())
+        died = False
+        for i, future in futures.items():
+            error = future.exception()
+            if isinstance(error, BrokenProcessPool):
+                died = True
+            elif error is not None:
+                raise error
+            else:
+                results[i] = future.result()
+        if not died:
+            return [results[i] for i in range(len(tasks))]
+        _PROCESS_POOLS.pop(workers, None)  # a worker died: the pool is broken, the next attempt starts a fresh one
+        pool.shutdown(wait=False, cancel_futures=True)
+    raise BrokenProcessPool(f"a worker process died in each of {max_retries + 1} attempts at "
+                            f"{len(tasks) - len(results)} of {len(tasks)} tasks")
+
+
 class LocalExecutor:
     """This machine's cores: threads for compiled work, spawned processes for work that holds the GIL.
 
     Args:
         workers: parallel tasks at most (default ``MCRL_THREADS`` or the machine's cores); 1 runs every task in the
             calling thread, in order.
+        max_retries: how many times the tasks of a worker process that died are rerun in a fresh pool (processes
+            only; a task that raises is not retried: bad input fails at once).
     """
 
     name = "local"
 
-    def __init__(self, workers: int | None = None) -> None:
+    def __init__(self, workers: int | None = None, *, max_retries: int = 3) -> None:
         from mcrl._simulate import default_threads
 
         self.workers = check_workers(workers) or default_threads()
+        if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
+            raise McrlInputError(f"max_retries must be an integer >= 0, got {max_retries!r}")
+        self.max_retries = max_retries
 
     def map(self, function: Callable[[Any], Any], tasks: Sequence[Any], *, holds_gil: bool = False) -> list:
         tasks = list(tasks)
@@ -101,11 +134,7 @@ class LocalExecutor:
             return [function(task) for task in tasks]
         if not holds_gil:
             return list(task_thread_pool(workers).map(function, tasks))
-        try:
-            return list(process_pool(workers).map(function, tasks))
-        except BrokenProcessPool:
-            _PROCESS_POOLS.pop(workers, None)  # a worker died: the next job starts a fresh pool
-            raise
+        return run_in_processes(function, tasks, workers, self.max_retries)
 
     def close(self) -> None:
         """Nothing to release: the thread and process pools are shared by the process and kept for reuse."""
@@ -117,7 +146,7 @@ class LocalExecutor:
         self.close()
 
     def __repr__(self) -> str:
-        return f"LocalExecutor(workers={self.workers})"
+        return f"LocalExecutor(workers={self.workers}, max_retries={self.max_retries})"
 
 
 class RayExecutor:
