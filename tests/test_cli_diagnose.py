@@ -244,7 +244,6 @@ def test_learning_curve_bands():
 def test_the_return_variance_legend_names_states_as_the_recorded_environment_does():
     from mcrl._cli_diagnose import recorded_observation
     from mcrl._convergence_plots import return_variance_figure
-
     from mcrl.envs._registry import make
 
     observation = recorded_observation({"env_id": "Blackjack-v1", "env_options": {}})

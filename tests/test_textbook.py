@@ -63,6 +63,7 @@ def test_exploring_starts_recovers_the_optimal_policy(blackjack):
 @pytest.mark.parametrize("learner, kwargs", [
     (mcrl.mc_on_policy, {"schedule": mcrl.EpsilonSchedule("constant", 0.1)}),
     (mcrl.mc_off_policy, {"schedule": mcrl.EpsilonSchedule("constant", 1.0)}),
+    (mcrl.mc_off_policy, {"schedule": mcrl.EpsilonSchedule("constant", 0.1)}),  # greedy tails: the trace rule matters
 ])
 def test_soft_control_recovers_the_optimal_policy(blackjack, learner, kwargs):
     env, exact = blackjack

@@ -818,8 +818,10 @@ def mc_off_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedul
     """Off-policy MC control with weighted importance sampling (Sutton & Barto 5.7).
 
     The behaviour policy is epsilon-greedy in the current ``Q`` with ``epsilon_k`` from ``schedule`` (default a
-    constant 0.1; ``EpsilonSchedule("constant", 1.0)`` is the uniform random behaviour); the target is greedy.
-    ``run_dir``, ``checkpoint_every``, ``tensorboard``: see :func:`learn`.
+    constant 0.1; ``EpsilonSchedule("constant", 1.0)`` is the uniform random behaviour); the target is greedy in
+    the ``Q`` each step was played with, so each backward trace stops at the first step that was not greedy when
+    played (the module docstring says how this differs from the book's box). ``run_dir``, ``checkpoint_every``,
+    ``tensorboard``: see :func:`learn`.
     """
     schedule = schedule or EpsilonSchedule()
     if schedule(0) <= 0.0:
