@@ -291,6 +291,22 @@ def test_cli_runs_the_adaptive_learner_and_draws_its_curve(tmp_path):
     assert (tmp_path / "optimal_action_fraction.png").stat().st_size > 10_000
 
 
+def test_cli_runs_the_adaptive_learner_over_seeds_with_the_bits_of_each_child_seed():
+    proc = run_cli("control", "mcrl/DriftingBandit-v0", "--method", "on-policy", "--episodes", 2000,
+                   "--window", 100, "--seeds", 3, "--seed", 4, "--json")
+    assert proc.returncode == 0, proc.stderr
+    document = json.loads(proc.stdout)
+    assert document["method"] == "adaptive" and document["seeds"] == 3
+    env = make("mcrl/DriftingBandit-v0")
+    children = np.random.SeedSequence(4).spawn(3)
+    runs = [run_adaptive_control(env, 2000, window=100, seed=child) for child in children]
+    curves = np.array([run.curve_return for run in runs])
+    np.testing.assert_array_equal(document["curve"]["mean"], curves.mean(axis=0))
+    fractions = np.array([run.curve_optimal_fraction for run in runs])
+    np.testing.assert_array_equal(document["curve"]["optimal_action_fraction"]["mean"], fractions.mean(axis=0))
+    assert document["states"][0]["modal_action"] == NEW_BEST  # every seed ends on the arm that is best after the switch
+
+
 def test_episode_counting_free_entry_points_refuse_a_drifting_env():
     env = make("mcrl/DriftingBandit-v0")
     policy = uniform_policy(env.state_space, env.n_actions)

@@ -725,19 +725,18 @@ def adaptive_requested(env: Environment, options: dict) -> bool:
     return any(value is not None for value in options.values()) or is_drifting(env)
 
 
-def control_from_cli(env: Environment, method: str, n_episodes: int, options: dict, *, schedule: EpsilonSchedule,
-                     epsilon_given: bool, seeds: int, executor, streams: int | None, backend: str, seed: int,
-                     gamma: float, max_steps: int | None, recorded: bool = False,
-                     progress: Callable[[int], None] | None = None) -> AdaptiveControlResult:
-    """``mcrl control`` with ``--step-size``, ``--window``, ``--normalise-returns``, ``--exploration`` or
-    ``--ucb-c`` (``options``), or on a drifting env; McrlInputError naming the options that do not go together
-    (``recorded``: ``--run-dir`` or ``--resume`` was given)."""
+def options_from_cli(env: Environment, method: str, options: dict, *, schedule: EpsilonSchedule,
+                     epsilon_given: bool, streams: int | None, backend: str, gamma: float, max_steps: int | None,
+                     recorded: bool = False) -> dict:
+    """The keyword arguments of :func:`run_adaptive_control` (but the seed) for ``mcrl control`` with
+    ``--step-size``, ``--window``, ``--normalise-returns``, ``--exploration`` or ``--ucb-c`` (``options``), or on a
+    drifting env; McrlInputError naming the options that do not go together (``recorded``: ``--run-dir`` or
+    ``--resume`` was given). ``--seeds`` and ``--executor`` run the learner once per seed
+    (:func:`mcrl._multiseed.control_seeds` with method ``"adaptive"``)."""
     given = [f"--{name.replace('_', '-')}" for name, value in options.items() if value is not None]
     named = ", ".join(given) if given else f"{env.id} (it drifts with the episode number)"
     if method != "on-policy":
         raise McrlInputError(f"{named} needs --method on-policy (the adaptive learner), got --method {method}")
-    if seeds > 1 or executor is not None:
-        raise McrlInputError(f"{named}: --seeds and --executor do not apply to the adaptive learner")
     if recorded:
         raise McrlInputError(f"{named}: --run-dir, --checkpoint-every and --resume do not apply to the adaptive "
                              "learner (it has no checkpoints)")
@@ -750,10 +749,9 @@ def control_from_cli(env: Environment, method: str, n_episodes: int, options: di
     if epsilon_given and exploration != "epsilon":
         raise McrlInputError(f"--epsilon, --schedule and --epsilon-floor apply to --exploration epsilon, not "
                              f"--exploration {exploration}")
-    return run_adaptive_control(env, n_episodes, step_size=options.get("step_size"), window=options.get("window"),
-                                normalise_returns=options.get("normalise_returns") or "none", exploration=exploration,
-                                schedule=schedule, ucb_c=options.get("ucb_c"), seed=seed, gamma=gamma,
-                                max_steps=max_steps, progress=progress)
+    return {"step_size": options.get("step_size"), "window": options.get("window"),
+            "normalise_returns": options.get("normalise_returns") or "none", "exploration": exploration,
+            "schedule": schedule, "ucb_c": options.get("ucb_c"), "gamma": gamma, "max_steps": max_steps}
 
 
 def extend_control_document(document: dict, env: Environment, result: AdaptiveControlResult, plot_dir) -> None:

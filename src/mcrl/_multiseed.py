@@ -264,9 +264,16 @@ def predict_seeds(env, policy, n_episodes: int, *, seeds: int, seed: SeedLike = 
 
 
 CONTROL_LEARNERS = {"es": "mc_exploring_starts", "on-policy": "mc_on_policy", "off-policy": "mc_off_policy"}
+ADAPTIVE = "adaptive"
+"""The method name of :func:`mcrl._adaptive.run_adaptive_control` here (on-policy control with an adaptive update
+rule, normalisation or exploration; its options are that function's)."""
 
 
 def _control_run(env, method: str, n_episodes: int, options: dict, child):
+    if method == ADAPTIVE:
+        from mcrl._adaptive import run_adaptive_control
+
+        return run_adaptive_control(env, n_episodes, seed=child, **options)
     import mcrl._control as control
 
     return getattr(control, CONTROL_LEARNERS[method])(env, n_episodes, seed=child, **options)
@@ -274,26 +281,34 @@ def _control_run(env, method: str, n_episodes: int, options: dict, child):
 
 def control_summary(result) -> dict[str, np.ndarray]:
     """The run-level values of a control run: ``Q`` ``[n_states, n_actions]``, the greedy action per state
-    (NaN where the state was never updated) and the learning curve (mean return per round)."""
+    (NaN where the state was never updated), the learning curve (mean return per round, or per curve point of
+    the adaptive learner) and, for the adaptive learner, the fraction of optimal actions per curve point."""
     defined = result.visits.sum(axis=1) > 0
     greedy = np.where(defined, result.policy.greedy_actions().astype(np.float64), np.nan)
-    return {"q": result.q, "greedy_action": greedy, "curve_return": result.curve_return}
+    values = {"q": result.q, "greedy_action": greedy, "curve_return": result.curve_return}
+    fraction = getattr(result, "curve_optimal_fraction", None)
+    if fraction is not None and len(fraction):
+        values["curve_optimal_fraction"] = fraction
+    return values
 
 
 def control_seeds(env, method: str, n_episodes: int, *, seeds: int, seed: SeedLike = 0, executor=None,
                   **options) -> MultiSeedResult:
-    """A control method (``"es"``, ``"on-policy"``, ``"off-policy"``) with each of the K children of ``seed``.
+    """A control method (``"es"``, ``"on-policy"``, ``"off-policy"``, or ``"adaptive"``:
+    :func:`~mcrl._adaptive.run_adaptive_control`) with each of the K children of ``seed``.
 
     ``samples``: ``"q"`` ``[K, n_states, n_actions]``, ``"greedy_action"`` ``[K, n_states]`` (see
     :func:`policy_agreement`) and ``"curve_return"`` ``[K, n_rounds]`` (every run has the same rounds: they
-    depend on the episodes and streams only). ``options`` go to the learner (``schedule``, ``gamma``, ...).
+    depend on the episodes and streams only); adaptive: also ``"curve_optimal_fraction"`` ``[K, n_points]`` when
+    the env has exact models. ``options`` go to the learner (``schedule``, ``gamma``, ...).
     """
     from mcrl._simulate import resolve_backend
 
-    if method not in CONTROL_LEARNERS:
-        raise McrlInputError(f"method must be one of {', '.join(CONTROL_LEARNERS)}, got {method!r}")
+    if method not in CONTROL_LEARNERS and method != ADAPTIVE:
+        raise McrlInputError(f"method must be one of {', '.join([*CONTROL_LEARNERS, ADAPTIVE])}, got {method!r}")
     seeds = check_seed_count(seeds)
-    options = {**options, "threads": options.get("threads") or threads_per_run(executor, seeds)}
+    if method != ADAPTIVE:  # the adaptive learner plays one ordered stream in one thread
+        options = {**options, "threads": options.get("threads") or threads_per_run(executor, seeds)}
     run = functools.partial(_control_run, env, method, n_episodes, options)
     gymnasium = resolve_backend(env, options.get("backend", "auto")) == "gymnasium"
     return run_seeds(run, seed, seeds, executor=executor, summarize=control_summary, holds_gil=gymnasium)
@@ -528,8 +543,12 @@ def control_records(env, result: MultiSeedResult, confidence: float, optimal) ->
 def curve_record(result: MultiSeedResult, confidence: float) -> dict[str, Any]:
     """The learning curve's mean return per round with its band across seeds."""
     curve = result.summary("curve_return", confidence)
-    return {"episodes": result.runs[0].curve_episodes, "mean": curve["mean"], "low": curve["low"],
-            "high": curve["high"], "std": curve["std"]}
+    record = {"episodes": result.runs[0].curve_episodes, "mean": curve["mean"], "low": curve["low"],
+              "high": curve["high"], "std": curve["std"]}
+    if "curve_optimal_fraction" in result.samples:
+        fraction = result.summary("curve_optimal_fraction", confidence)
+        record["optimal_action_fraction"] = {name: fraction[name] for name in ("mean", "low", "high", "std")}
+    return record
 
 
 def control_command(env, method: str, n_episodes: int, *, seeds: int, executor, seed: int, json_output: bool,
@@ -571,6 +590,11 @@ def control_command(env, method: str, n_episodes: int, *, seeds: int, executor, 
         say(console, f"the modal greedy action is optimal in {document['exact']['modal_optimal']} of "
                      f"{document['exact']['states_compared']} states")
     console.print(curve_table(document["curve"], confidence))
+    fraction = document["curve"].get("optimal_action_fraction")
+    if fraction is not None and np.isfinite(fraction["mean"][-1]):
+        low, high = (100 * min(max(fraction[end][-1], 0.0), 1.0) for end in ("low", "high"))
+        say(console, f"optimal actions in the last curve point: {100 * fraction['mean'][-1]:.1f}% (t interval "
+                     f"across seeds, within [0, 100] %: {low:.1f}-{high:.1f}%)")
     for path in document.get("figures", []):
         say(console, f"wrote {path}")
 

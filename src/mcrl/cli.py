@@ -407,12 +407,23 @@ def control(
     adaptive = {"step_size": step_size, "window": window, "normalise_returns": normalise_returns,
                 "exploration": exploration, "ucb_c": ucb_c}
     if _adaptive.adaptive_requested(env, adaptive):
-        with episode_progress(f"adaptive on-policy on {env.id}", episodes) as progress:
-            result = _adaptive.control_from_cli(
-                env, method.value, episodes, adaptive, schedule=schedule_used, seeds=seeds, executor=executor,
-                epsilon_given=epsilon is not None or epsilon_floor is not None or schedule is not Schedule.constant,
-                streams=streams, backend=backend.value, seed=seed, gamma=gamma, max_steps=max_steps,
-                recorded=run_dir is not None or resume is not None, progress=progress)
+        adaptive_options = _adaptive.options_from_cli(
+            env, method.value, adaptive, schedule=schedule_used,
+            epsilon_given=epsilon is not None or epsilon_floor is not None or schedule is not Schedule.constant,
+            streams=streams, backend=backend.value, gamma=gamma, max_steps=max_steps,
+            recorded=run_dir is not None or resume is not None)
+        if seeds > 1 or executor is not None:
+            from mcrl._multiseed import ADAPTIVE, scaled_control
+
+            result = scaled_control(env, ADAPTIVE, episodes, seeds=seeds, executor=executor, ray_address=ray_address,
+                                    json_output=json_output, exact=exact, plot=plot, save_policy=save_policy,
+                                    seed=seed, **adaptive_options)
+            if result is None:
+                return
+        else:
+            with episode_progress(f"adaptive on-policy on {env.id}", episodes) as progress:
+                result = _adaptive.run_adaptive_control(env, episodes, seed=seed, progress=progress,
+                                                        **adaptive_options)
     elif seeds > 1 or executor is not None:  # multi-seed runs and executors: mcrl._multiseed (docs/scaling.md)
         from mcrl._multiseed import scaled_control
 
