@@ -158,6 +158,22 @@ def test_racetrack_reports_laps_against_the_exact_optimum(tmp_path):
     assert result.settings["epsilon"] == rep.RACETRACK_EPSILON and result.settings["max_steps"] == 300
 
 
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_off_policy_control_finishes_from_every_start_of_track_b(seed):
+    # The trace rule of mcrl's off-policy control (the target is the greedy policy each step was played with):
+    # with the book's box, one of the 23 start cells stood still in about half of the seeds (docs/reproductions.md).
+    from mcrl._control import mc_off_policy
+    from mcrl.envs._racetrack import make_racetrack
+
+    env = make_racetrack("b")
+    result = mc_off_policy(env, 1_000_000, schedule=mcrl.EpsilonSchedule("constant", rep.RACETRACK_EPSILON),
+                           seed=seed, max_steps=rep.RACETRACK_STEP_LIMIT)
+    summary = rep.track_summary(env, result, mcrl.solve_optimal(env.model))
+    assert summary["starts_finishing"] == 23 and summary["standing_starts"] == []
+    for learned, best in zip(summary["learned_laps"], summary["optimal_laps"], strict=True):
+        assert best <= learned + 2 and learned <= best + 4  # a crash restart may land on a closer start cell
+
+
 def test_standing_starts_are_the_actions_that_keep_the_velocity_zero():
     from mcrl.envs._racetrack import make_racetrack
 
