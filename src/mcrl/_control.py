@@ -13,7 +13,7 @@ Three learners share one compiled kernel and one Python twin:
   0 for any other), so the trace stops at the first step, going backwards, that was not greedy when it was played.
   The book's box instead re-takes ``argmax Q(S_t, .)`` after each update, so an exploratory action whose own
   return just made it greedy carries the trace on with ``W / b = W n_actions / epsilon``: the target then depends on the
-  return being weighted, and those jumps let a few lucky returns outweigh everything else (docs/control.md).
+  return being weighted, and those jumps let a few lucky returns outweigh everything else (docs/algorithms.md).
 
 Every learner's state is additive: ``Q = numerator / denominator`` with per-pair sums. That is what lets episodes
 run in parallel deterministically. A run is a sequence of rounds; in round ``k`` every stream block starts from the
