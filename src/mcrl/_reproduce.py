@@ -535,8 +535,9 @@ RACETRACK_EPISODES = 3_000_000
 RACETRACK_STEP_LIMIT = 300
 """Off-policy episodes are cut (truncated) after this many steps. A greedy policy that stands still on a start
 cell never ends an episode, and its standing action is updated only by a greedy tail that does; with the limit, an
-episode that stands until it is cut gives the standing action returns near -300 and frees it (docs/reproductions.md:
-at 1M episodes without the limit, 17-22 of the 23 starts of track b finish)."""
+episode that stands until it is cut gives the standing action returns near -300 and frees it. Measured
+(docs/reproductions.md): the library's runs at epsilon 0.05 finished everywhere with or without it; a sequential
+implementation at epsilon 0.02 without it missed 1 to 6 of the 23 starts of track b at 1M episodes, none with it."""
 RACETRACK_EPSILON = 0.05
 """The off-policy behaviour: epsilon-greedy in the current ``Q``. Every greedy step multiplies the importance weight
 by ``1 / (1 - epsilon + epsilon / 9)``, 1.05 at 0.05 against 1.10 at 0.1, so the weights of a tail of 10-30 steps
