@@ -291,9 +291,9 @@ def test_cli_runs_the_adaptive_learner_and_draws_its_curve(tmp_path):
     assert (tmp_path / "optimal_action_fraction.png").stat().st_size > 10_000
 
 
-def test_cli_runs_the_adaptive_learner_over_seeds_with_the_bits_of_each_child_seed():
+def test_cli_runs_the_adaptive_learner_over_seeds_with_the_bits_of_each_child_seed(tmp_path):
     proc = run_cli("control", "mcrl/DriftingBandit-v0", "--method", "on-policy", "--episodes", 2000,
-                   "--window", 100, "--seeds", 3, "--seed", 4, "--json")
+                   "--window", 100, "--seeds", 3, "--seed", 4, "--plot", tmp_path, "--json")
     assert proc.returncode == 0, proc.stderr
     document = json.loads(proc.stdout)
     assert document["method"] == "adaptive" and document["seeds"] == 3
@@ -305,6 +305,8 @@ def test_cli_runs_the_adaptive_learner_over_seeds_with_the_bits_of_each_child_se
     fractions = np.array([run.curve_optimal_fraction for run in runs])
     np.testing.assert_array_equal(document["curve"]["optimal_action_fraction"]["mean"], fractions.mean(axis=0))
     assert document["states"][0]["modal_action"] == NEW_BEST  # every seed ends on the arm that is best after the switch
+    assert document["figures"] == [str(tmp_path / "learning_curve_seeds.png")]
+    assert (tmp_path / "learning_curve_seeds.png").stat().st_size > 20_000  # two panels: return, optimal actions
 
 
 def test_episode_counting_free_entry_points_refuse_a_drifting_env():

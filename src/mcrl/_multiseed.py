@@ -640,7 +640,8 @@ def curve_table(curve: dict[str, Any], confidence: float, rows: int = 16):
 
 
 def write_curve_band(result: MultiSeedResult, directory, confidence: float, title: str):
-    """``learning_curve_seeds.png``: the mean return per round across seeds and its band."""
+    """``learning_curve_seeds.png``: the mean return per round across seeds and its band; for the adaptive learner
+    a second panel with the fraction of optimal actions (its band clipped to [0, 1])."""
     from pathlib import Path
 
     import matplotlib
@@ -651,14 +652,26 @@ def write_curve_band(result: MultiSeedResult, directory, confidence: float, titl
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     curve = curve_record(result, confidence)
-    figure, axes = plt.subplots(figsize=(6, 4))
-    axes.plot(curve["episodes"], curve["mean"], label=f"mean of {result.n_seeds} seeds")
-    axes.fill_between(curve["episodes"], curve["low"], curve["high"], alpha=0.3,
+    fraction = curve.get("optimal_action_fraction")
+    panels = 1 if fraction is None else 2
+    figure, axes = plt.subplots(1, panels, figsize=(6 * panels, 4), squeeze=False)
+    left = axes[0, 0]
+    left.plot(curve["episodes"], curve["mean"], label=f"mean of {result.n_seeds} seeds")
+    left.fill_between(curve["episodes"], curve["low"], curve["high"], alpha=0.3,
                       label=f"{100 * confidence:g}% interval")
-    axes.set_xlabel("episodes")
-    axes.set_ylabel("mean return of the round")
-    axes.set_title(title)
-    axes.legend()
+    left.set_xlabel("episodes")
+    left.set_ylabel("mean return of the round")
+    left.set_title(title)
+    left.legend()
+    if fraction is not None:
+        right = axes[0, 1]
+        right.plot(curve["episodes"], fraction["mean"], label=f"mean of {result.n_seeds} seeds")
+        right.fill_between(curve["episodes"], np.clip(fraction["low"], 0.0, 1.0), np.clip(fraction["high"], 0.0, 1.0),
+                           alpha=0.3, label=f"{100 * confidence:g}% interval, within [0, 1]")
+        right.set_ylim(0.0, 1.02)
+        right.set_xlabel("episodes")
+        right.set_ylabel("fraction of optimal actions")
+        right.legend()
     path = directory / "learning_curve_seeds.png"
     figure.savefig(path, dpi=100, bbox_inches="tight")
     plt.close(figure)
