@@ -128,8 +128,8 @@ def episode_table(batch: EpisodeBatch, *, env_id: str | None = None,
         "behavior_logp": pa.array(batch.behavior_logp, mask=unknown),
     }
     metadata = log_metadata(batch.state_space, batch.n_actions, env_id, env_options)
-    # A column without nulls is written as required: no definition levels to decode, about 12 ns less per row
-    # for the nine columns of the benchmark log (docs/ope-scale.md, Measured: the writer's encodings).
+    # A column without nulls is written as required: no definition levels to decode, 29-30 % (9-10 ns) less CPU
+    # per row for the nine columns of the benchmark log (docs/ope-scale.md, Measured, third session).
     schema = pa.schema([pa.field(name, array.type, nullable=array.null_count > 0) for name, array in columns.items()],
                        metadata={METADATA_KEY: metadata})
     return pa.Table.from_arrays(list(columns.values()), schema=schema)
