@@ -354,6 +354,23 @@ def test_episode_checks_see_across_record_batches(tmp_path, chunk_rows):
         f"flag set, and episode 7 starts at the next row")
 
 
+@pytest.mark.parametrize("row_group_size", [5, 40, 1000])
+def test_pieces_read_in_batches_equal_those_of_whole_row_groups(tmp_path, row_group_size, monkeypatch):
+    """The fused first pass reads without parallel decode, each row group in batches (never a whole row group:
+    the allocator's pages would be handed back and zeroed again for every one, docs/ope-scale.md); the pieces
+    are the same rows in the same order, at most ``chunk_rows`` at a time."""
+    batch = random_batch(spawn_generators(3, 1)[0], BLACKJACK, 2, np.arange(1, 40) % 7 + 1)
+    path = write_episodes(batch, tmp_path / "log.parquet", row_group_size=row_group_size)
+    log = open_log(path)
+    chunk_rows = 8
+    whole = list(parquet_pieces(log.files, log.columns, chunk_rows))
+    monkeypatch.setattr(pq.ParquetFile, "read_row_group", None)  # would raise if called
+    batched = list(parquet_pieces(log.files, log.columns, chunk_rows, parallel_decode=False))
+    assert all(len(piece) <= chunk_rows for piece in batched)
+    assert pa.concat_tables([p.table for p in batched]).equals(pa.concat_tables([p.table for p in whole]))
+    assert [p.origins[0].first_row for p in batched] == list(np.cumsum([0] + [len(p) for p in batched])[:-1])
+
+
 # ----------------------------------------------------------------------------------------------- write errors
 
 

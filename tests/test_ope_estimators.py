@@ -159,13 +159,17 @@ def test_doubly_robust_is_jiang_and_li_recursion(logs, gamma):
         reference_dr_recursive(batch, q, gamma), rel=RTOL, abs=1e-12)
 
 
-def test_fast_exponential_is_accurate_to_a_few_ulp():
-    x = -np.concatenate([np.geomspace(1e-300, 700, 20_000), np.linspace(0, 745, 20_001)])
-    got = np.array([exp_nonpositive(v) for v in x[::7]])
-    want = np.exp(x[::7])
+def test_fast_exponential_is_accurate_to_two_ulp():
+    x = -np.concatenate([np.geomspace(1e-300, 700, 20_000), np.linspace(0, 745, 20_001),
+                         spawn_generators(5, 1)[0].uniform(0, 708, 20_000)])
+    got = np.array([exp_nonpositive(v) for v in x[::3]])
+    want = np.exp(x[::3].astype(np.longdouble))  # libm's float64 exp is itself off by up to 0.5 ulp
     normal = want > np.finfo(float).tiny
-    assert np.max(np.abs(got[normal] - want[normal]) / want[normal]) < 4 * np.finfo(float).eps
+    ulp = np.spacing(want[normal].astype(float))
+    extended = np.finfo(np.longdouble).eps < np.finfo(float).eps  # not on every platform
+    assert np.max(np.abs(got[normal] - want[normal]) / ulp) <= (2.0 if extended else 2.5)
     assert exp_nonpositive(0.0) == 1.0 and exp_nonpositive(-np.inf) == 0.0 and exp_nonpositive(-800.0) == 0.0
+    assert np.isnan(exp_nonpositive(np.nan))  # the kernels meet NaN in rows that fail a check
 
 
 # ---------------------------------------------------------------------------------------------------------------

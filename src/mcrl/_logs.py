@@ -1103,18 +1103,24 @@ WHOLE_ROW_GROUP_CHUNKS = 4
 
 def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chunk_rows: int,
                     parallel_decode: bool = True) -> Iterator[pa.RecordBatch]:
-    """The file's record batches of at most ``chunk_rows`` rows (decoded by pyarrow's threads), pyarrow's errors on
-    a damaged file as one McrlInputError.
+    """The file's record batches of at most ``chunk_rows`` rows, pyarrow's errors on a damaged file as one
+    McrlInputError.
 
-    A row group of at most ``WHOLE_ROW_GROUP_CHUNKS * chunk_rows`` rows is read whole with ``read_row_group``,
-    which decodes its columns in parallel (1.3-1.6 times ``iter_batches`` here, docs/ope-scale.md), then sliced;
-    the next such row group is read meanwhile by a worker of ``mcrl._simulate.thread_pool(1)``, so decoding
-    overlaps the caller's checks. A larger row group is read in batches, so memory stays bounded by ``chunk_rows``.
-    With ``parallel_decode=False`` the worker decodes a row group's columns one after the other, in its own thread
-    only: faster when the caller keeps the other core busy with a compiled kernel (the fused first pass of
-    ``mcrl.ope._streaming``: 10-20 % more steps per second, docs/ope-scale.md), slower for the other readers.
-    (A read-ahead thread feeding a queue deadlocked when a caller abandoned the generator mid-file: a future cannot
-    block on its consumer, and an abandoned generator waits for the one read in flight.)
+    With ``parallel_decode`` (the readers whose checks run in NumPy), a row group of at most
+    ``WHOLE_ROW_GROUP_CHUNKS * chunk_rows`` rows is read whole with ``read_row_group``, which decodes its columns in
+    parallel (1.3-1.6 times ``iter_batches`` here, docs/ope-scale.md), then sliced; the next such row group is read
+    meanwhile by a worker of ``mcrl._simulate.thread_pool(1)``, so decoding overlaps the caller's checks. A larger
+    row group is read in batches, so memory stays bounded by ``chunk_rows``. (A read-ahead thread feeding a queue
+    deadlocked when a caller abandoned the generator mid-file: a future cannot block on its consumer, and an
+    abandoned generator waits for the one read in flight.)
+
+    Without (the fused first pass of ``mcrl.ope._streaming``, whose compiled kernel keeps the other core busy and
+    which reads in a thread of its own), every row group is read in batches of ``chunk_rows`` rows, in the calling
+    thread, one column after the other: three whole row groups were alive at a time (the one read ahead, the one
+    sliced, the one in the kernel), and the allocator handed each one's pages back to the system before the next
+    was decoded, to be zeroed again on first touch (9-12 ns of system time per step on the benchmark log, against
+    2-4 ns in batches); in batches the one-pass evaluation is 15-20 % faster and its peak memory 140 MiB smaller
+    (docs/ope-scale.md).
     """
     from mcrl._simulate import thread_pool
 
@@ -1124,10 +1130,10 @@ def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chu
         raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
 
     def whole(k: int) -> bool:
-        return k < len(groups) and groups[k] <= WHOLE_ROW_GROUP_CHUNKS * chunk_rows
+        return parallel_decode and k < len(groups) and groups[k] <= WHOLE_ROW_GROUP_CHUNKS * chunk_rows
 
     def read(k: int) -> pa.Table:
-        return parquet.read_row_group(k, columns=columns, use_threads=parallel_decode)
+        return parquet.read_row_group(k, columns=columns, use_threads=True)
 
     pool = thread_pool(1)
     ahead = pool.submit(read, 0) if whole(0) else None
@@ -1140,7 +1146,7 @@ def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chu
                     del table
                 else:
                     batches = parquet.iter_batches(batch_size=chunk_rows, row_groups=[k], columns=columns,
-                                                   use_threads=True)
+                                                   use_threads=parallel_decode)
             except (OSError, pa.ArrowException) as error:
                 raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
             while True:

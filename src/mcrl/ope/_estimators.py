@@ -84,32 +84,32 @@ _LOG2E = 1.4426950408889634
 _LOG_MAX = math.log(np.finfo(np.float64).max)
 _POW2 = np.array([2.0 ** n if n >= -1074 else 0.0 for n in range(-1100, 1)])
 """``_POW2[n + 1100] = 2^n`` for ``n`` in ``[-1100, 0]`` (0 below the smallest subnormal)."""
+_POW2_SIXTYFOURTHS = np.array([2.0 ** (j / 64) for j in range(64)])
+"""``2^(j / 64)`` for ``j`` in ``0 .. 63``."""
 
 
 @nb.njit(cache=True, inline="always", fastmath={"contract"})
 def exp_nonpositive(x):
-    """``exp(x)`` for ``x <= 0`` (``-inf`` included) within 3 ulp, about 3x faster than the libm call.
+    """``exp(x)`` for ``x <= 0`` (``-inf`` included) within 2 ulp; 4.9 ns in a compiled loop against 7.3 for the
+    libm call (and 6.6 for the degree-12 polynomial without a table it replaced: 3 ns less per step in the fused
+    streaming kernel, docs/ope-scale.md).
 
-    ``x = n ln 2 + r`` with ``|r| <= ln 2 / 2`` (Cody-Waite reduction), ``exp(r)`` by its Taylor polynomial to degree
-    12 (truncation error below 1.1e-16), times ``2^n`` from a table.
+    ``x = (64 n + j) ln 2 / 64 + r`` with ``0 <= j < 64`` and ``|r| <= ln 2 / 128`` (Cody-Waite reduction), so
+    ``exp(x) = 2^n 2^(j / 64) exp(r)``: ``exp(r)`` by its Taylor polynomial to degree 6 (truncation error below
+    1e-17), the powers of 2 from tables (Tang 1989, "Table-driven implementation of the exponential function").
     """
     x = max(x, -746.0)
-    n = np.floor(x * _LOG2E + 0.5)
-    r = (x - n * _LN2_HI) - n * _LN2_LO
-    p = 1.0 / 479001600.0
-    p = p * r + 1.0 / 39916800.0
-    p = p * r + 1.0 / 3628800.0
-    p = p * r + 1.0 / 362880.0
-    p = p * r + 1.0 / 40320.0
-    p = p * r + 1.0 / 5040.0
-    p = p * r + 1.0 / 720.0
+    k = np.floor(x * (64.0 * _LOG2E) + 0.5)
+    r = (x - k * (_LN2_HI / 64.0)) - k * (_LN2_LO / 64.0)
+    p = 1.0 / 720.0
     p = p * r + 1.0 / 120.0
     p = p * r + 1.0 / 24.0
     p = p * r + 1.0 / 6.0
     p = p * r + 0.5
     p = p * r + 1.0
     p = p * r + 1.0
-    return p * _POW2[np.int64(n) + 1100]
+    k_int = np.int64(k)  # NaN becomes the smallest int64: the clamp keeps the table lookup in bounds
+    return p * _POW2_SIXTYFOURTHS[k_int & 63] * _POW2[min(max(k_int >> 6, -1100), 0) + 1100]
 
 
 @nb.njit(cache=True, inline="always")
