@@ -14,6 +14,7 @@ import sys
 
 import numpy as np
 import pytest
+import scipy.stats
 
 from mcrl._adaptive import (
     FIRST_BUFFER,
@@ -303,7 +304,11 @@ def test_cli_runs_the_adaptive_learner_over_seeds_with_the_bits_of_each_child_se
     curves = np.array([run.curve_return for run in runs])
     np.testing.assert_array_equal(document["curve"]["mean"], curves.mean(axis=0))
     fractions = np.array([run.curve_optimal_fraction for run in runs])
-    np.testing.assert_array_equal(document["curve"]["optimal_action_fraction"]["mean"], fractions.mean(axis=0))
+    band = document["curve"]["optimal_action_fraction"]
+    np.testing.assert_array_equal(band["mean"], fractions.mean(axis=0))
+    half = scipy.stats.t.ppf(0.975, 2) * fractions.std(axis=0, ddof=1) / np.sqrt(3)  # its t interval, within [0, 1]
+    np.testing.assert_allclose(band["low"], np.clip(fractions.mean(axis=0) - half, 0.0, 1.0), rtol=1e-12)
+    np.testing.assert_allclose(band["high"], np.clip(fractions.mean(axis=0) + half, 0.0, 1.0), rtol=1e-12)
     assert document["states"][0]["modal_action"] == NEW_BEST  # every seed ends on the arm that is best after the switch
     assert document["figures"] == [str(tmp_path / "learning_curve_seeds.png")]
     assert (tmp_path / "learning_curve_seeds.png").stat().st_size > 20_000  # two panels: return, optimal actions

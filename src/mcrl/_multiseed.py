@@ -541,13 +541,16 @@ def control_records(env, result: MultiSeedResult, confidence: float, optimal) ->
 
 
 def curve_record(result: MultiSeedResult, confidence: float) -> dict[str, Any]:
-    """The learning curve's mean return per round with its band across seeds."""
+    """The learning curve's mean return per round with its band across seeds; for the adaptive learner also the
+    fraction of optimal actions, its t interval intersected with [0, 1]."""
     curve = result.summary("curve_return", confidence)
     record = {"episodes": result.runs[0].curve_episodes, "mean": curve["mean"], "low": curve["low"],
               "high": curve["high"], "std": curve["std"]}
     if "curve_optimal_fraction" in result.samples:
         fraction = result.summary("curve_optimal_fraction", confidence)
-        record["optimal_action_fraction"] = {name: fraction[name] for name in ("mean", "low", "high", "std")}
+        # A fraction lies in [0, 1]: the t interval is intersected with it (which keeps its coverage).
+        record["optimal_action_fraction"] = {"mean": fraction["mean"], "low": np.clip(fraction["low"], 0.0, 1.0),
+                                             "high": np.clip(fraction["high"], 0.0, 1.0), "std": fraction["std"]}
     return record
 
 
@@ -592,7 +595,7 @@ def control_command(env, method: str, n_episodes: int, *, seeds: int, executor, 
     console.print(curve_table(document["curve"], confidence))
     fraction = document["curve"].get("optimal_action_fraction")
     if fraction is not None and np.isfinite(fraction["mean"][-1]):
-        low, high = (100 * min(max(fraction[end][-1], 0.0), 1.0) for end in ("low", "high"))
+        low, high = (100 * fraction[end][-1] for end in ("low", "high"))
         say(console, f"optimal actions in the last curve point: {100 * fraction['mean'][-1]:.1f}% (t interval "
                      f"across seeds, within [0, 100] %: {low:.1f}-{high:.1f}%)")
     for path in document.get("figures", []):
@@ -641,7 +644,7 @@ def curve_table(curve: dict[str, Any], confidence: float, rows: int = 16):
 
 def write_curve_band(result: MultiSeedResult, directory, confidence: float, title: str):
     """``learning_curve_seeds.png``: the mean return per round across seeds and its band; for the adaptive learner
-    a second panel with the fraction of optimal actions (its band clipped to [0, 1])."""
+    a second panel with the fraction of optimal actions (its band within [0, 1], see :func:`curve_record`)."""
     from pathlib import Path
 
     import matplotlib
@@ -666,8 +669,8 @@ def write_curve_band(result: MultiSeedResult, directory, confidence: float, titl
     if fraction is not None:
         right = axes[0, 1]
         right.plot(curve["episodes"], fraction["mean"], label=f"mean of {result.n_seeds} seeds")
-        right.fill_between(curve["episodes"], np.clip(fraction["low"], 0.0, 1.0), np.clip(fraction["high"], 0.0, 1.0),
-                           alpha=0.3, label=f"{100 * confidence:g}% interval, within [0, 1]")
+        right.fill_between(curve["episodes"], fraction["low"], fraction["high"], alpha=0.3,
+                           label=f"{100 * confidence:g}% interval, within [0, 1]")
         right.set_ylim(0.0, 1.02)
         right.set_xlabel("episodes")
         right.set_ylabel("fraction of optimal actions")
