@@ -243,6 +243,45 @@ def test_csv_logs_need_the_env_for_a_policy_target(logs, tmp_path):
                                                                    abs=1e-12)
 
 
+def with_recorded_env(logs: Path, directory: Path, env_id: str | None) -> Path:
+    """The log with another environment id (or none) in its ``mcrl`` metadata; the same spaces and rows."""
+    table = pq.read_table(logs)
+    metadata = dict(table.schema.metadata)
+    document = json.loads(metadata[b"mcrl"])
+    document["env_id"], document["env_options"] = env_id, None
+    metadata[b"mcrl"] = json.dumps(document).encode()
+    path = directory / f"{env_id or 'no-env'}.parquet".replace("/", "-")
+    pq.write_table(table.replace_schema_metadata(metadata), path)
+    return path
+
+
+@pytest.mark.parametrize("env_id", ["acme/Checkout-v3", None])
+@pytest.mark.parametrize("stream", [False, True])
+def test_a_policy_file_is_read_over_the_spaces_the_logs_record_when_their_env_is_unknown(logs, tmp_path, env_id,
+                                                                                          stream):
+    """Logs of a system this machine cannot build (a production service) still take a policy file: it is read over
+    the state space and actions their metadata records, and gives what the same policy gives on the env's logs."""
+    from mcrl._policy_files import policy_from_spec, save_policy
+    from mcrl.envs._registry import make
+
+    policy_file = save_policy(policy_from_spec("stick20", make("Blackjack-v1")), tmp_path / "stick20.json")
+    foreign = with_recorded_env(logs, tmp_path, env_id)
+    options = ("--estimators", "ois,wis", "--ci", "t", *(("--stream",) if stream else ()))
+    got = run_json("evaluate", foreign, "--target", policy_file, *options)
+    want = run_json("evaluate", logs, "--target", "stick20", *options)
+    for name in ("ois", "wis"):
+        assert got["estimates"][name]["value"] == pytest.approx(want["estimates"][name]["value"], rel=1e-12)
+    builtin = run_cli("evaluate", foreign, "--target", "stick20", *options)  # stick20 is for Blackjack only
+    assert builtin.returncode == 2 and builtin.stdout == "" and "Traceback" not in builtin.stderr
+    assert builtin.stderr.strip().splitlines()[-1].endswith("policy stick20 is for Blackjack, not "
+                                                           f"{env_id or 'an environment the logs do not name'}")
+    if env_id is not None:  # a file naming another environment than the logs is refused, as with a known env
+        named = save_policy(policy_from_spec("stick20", make("Blackjack-v1")), tmp_path / "named.json",
+                            env_id="Blackjack-v1")
+        refused = run_cli("evaluate", foreign, "--target", named, *options)
+        assert refused.returncode == 2 and f"the policy is for Blackjack-v1, not {env_id}" in refused.stderr
+
+
 # --------------------------------------------------------------------------------------- skip and quarantine
 
 

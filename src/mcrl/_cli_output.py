@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +29,7 @@ import numpy as np
 
 from mcrl._errors import McrlInputError
 from mcrl._json import json_ready
+from mcrl._spaces import StateSpace
 
 BLACKJACK_ID = "Blackjack-v1"
 BLACKJACK_NAMES = ("player_sum", "dealer_card", "usable_ace")
@@ -589,6 +591,30 @@ def recorded_environment(logs: Path) -> tuple[str | None, dict[str, Any] | None]
     files = log_files(logs)
     layout = recorded_layout(files, parquet_schemas(files))
     return layout.get("env_id"), layout.get("env_options")
+
+
+@dataclass(frozen=True)
+class RecordedSpaces:
+    """The state space and actions a log's metadata records, with its environment id (None if none): what a
+    policy file is read over when the environment itself cannot be made."""
+
+    state_space: StateSpace
+    n_actions: int
+    id: str | None
+
+
+def recorded_spaces(logs: Path) -> RecordedSpaces | None:
+    """The :class:`RecordedSpaces` of a Parquet log with ``mcrl`` metadata, else None."""
+    from mcrl._logs import log_files, parquet_schemas, recorded_layout
+    from mcrl.ope._loading import log_format
+
+    if log_format(logs) != "parquet":
+        return None
+    files = log_files(logs)
+    layout = recorded_layout(files, parquet_schemas(files))
+    if layout.get("state_space") is None or layout.get("n_actions") is None:
+        return None
+    return RecordedSpaces(layout["state_space"], int(layout["n_actions"]), layout.get("env_id"))
 
 
 def log_stem(logs: Path) -> str:

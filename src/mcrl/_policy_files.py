@@ -410,8 +410,9 @@ def policy_from_spec(spec: str, env) -> TabularPolicy:
 
 def stick_policy(threshold: int, env) -> TabularPolicy:
     """Blackjack's "stick on ``threshold`` or more, else hit" (Sutton & Barto example 5.1 uses 20)."""
-    if not env.id.startswith("Blackjack"):
-        raise McrlInputError(f"policy stick{threshold} is for Blackjack, not {env.id}")
+    if env.id is None or not env.id.startswith("Blackjack"):
+        raise McrlInputError(f"policy stick{threshold} is for Blackjack, not "
+                             f"{env.id or 'an environment the logs do not name'}")
     if threshold not in STICK_THRESHOLDS:
         raise McrlInputError(
             f"policy stick{threshold}: the threshold must be in "

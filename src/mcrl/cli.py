@@ -761,9 +761,10 @@ def evaluate(
     if target is not None:
         from mcrl._policy_files import policy_from_spec
 
-        policies = {"target": policy_from_spec(target, env)}
+        over = policy_spaces(logs, env)
+        policies = {"target": policy_from_spec(target, over)}
         if compare is not None:
-            policies["compare"] = policy_from_spec(compare, env)
+            policies["compare"] = policy_from_spec(compare, over)
     scored_by = policies["target"] if target is not None else out.target_column_spec(target_column)
     if stream:
         document = stream_evaluation(logs, scored_by, chosen, env, started, names=names, quarantine=quarantine_path,
@@ -937,19 +938,33 @@ def expected_estimates(data, names: tuple[str, ...], options: dict[str, Any], se
 
 
 def evaluation_env(logs: Path, env_id: str | None, env_option: list[str] | None, needed: bool):
-    """The env of ``--env``, else (when a policy needs one) the env the logs' metadata records, else None."""
+    """The env of ``--env``, else (when a policy needs one) the env the logs' metadata records if this machine
+    knows it, else None (the policies are then read over the spaces the logs record: :func:`policy_spaces`)."""
     if env_id is not None:
         return make_env(env_id, env_option)
     if env_option:
         raise McrlInputError("--env-option needs --env")
     if not needed:
         return None
-    recorded_id, recorded_options = out.recorded_environment(logs)
-    if recorded_id is None:
-        raise McrlInputError(f"{logs}: the logs record no environment; name it with --env to read a target policy")
-    from mcrl.envs._registry import make
+    from mcrl.envs._registry import is_known_environment, make
 
-    return make(recorded_id, **(recorded_options or {}))
+    recorded_id, recorded_options = out.recorded_environment(logs)
+    spaces = out.recorded_spaces(logs)
+    if recorded_id is not None:
+        try:
+            return make(recorded_id, **(recorded_options or {}))
+        except McrlInputError:
+            if spaces is None or is_known_environment(recorded_id):
+                raise  # a known env with bad options, or nothing else to read a policy over
+    elif spaces is None:
+        raise McrlInputError(f"{logs}: the logs record no environment; name it with --env to read a target policy")
+    return None
+
+
+def policy_spaces(logs: Path, env):
+    """What a policy is read over (its ``state_space``, ``n_actions`` and ``id``): ``env``, else the spaces the
+    logs' metadata records (logs of an environment this machine does not know, such as a production system's)."""
+    return env if env is not None else out.recorded_spaces(logs)
 
 
 def quarantine_file(logs: Path, given: Path | None, report: Path | None) -> Path:

@@ -98,6 +98,13 @@ def make(env_id: str, *, backend: str = "auto", **options) -> Environment:
     return env
 
 
+def is_known_environment(env_id: str) -> bool:
+    """Whether :func:`make` knows ``env_id``: a built-in or a registered Gymnasium id."""
+    import gymnasium
+
+    return canonical_id(env_id) in BUILTINS or env_id in gymnasium.registry
+
+
 def canonical_id(env_id: str) -> str:
     """``env_id`` with the ``mcrl/`` prefix added when it names a built-in without it."""
     if env_id not in BUILTINS and MCRL_PREFIX + env_id in BUILTINS:
