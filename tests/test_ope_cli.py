@@ -243,6 +243,30 @@ def test_csv_logs_need_the_env_for_a_policy_target(logs, tmp_path):
                                                                    abs=1e-12)
 
 
+def test_csv_logs_take_a_policy_file_that_records_its_state_space(logs, tmp_path):
+    """A policy file from mcrl.save_policy records its state space, so logs without metadata (a production
+    system's CSV) need no --env for it; a file that records none still needs one, and says so."""
+    from mcrl._policy_files import policy_from_spec, save_policy
+    from mcrl.envs._registry import make
+
+    _, csv = with_target_columns(logs, tmp_path)
+    common = ("--estimators", "ois,wis", "--ci", "t", "--column", "episode_id=session")
+    want = run_json("evaluate", logs, "--target", "stick20", "--estimators", "ois,wis", "--ci", "t")
+    for suffix in (".json", ".parquet"):
+        policy_file = save_policy(policy_from_spec("stick20", make("Blackjack-v1")), tmp_path / f"stick20{suffix}")
+        for stream in ((), ("--stream",)):
+            got = run_json("evaluate", csv, "--target", policy_file, *common, *stream)
+            for name in ("ois", "wis"):
+                assert got["estimates"][name]["value"] == pytest.approx(want["estimates"][name]["value"], rel=1e-12)
+    bare = tmp_path / "bare.json"
+    document = json.loads((tmp_path / "stick20.json").read_text())
+    del document["state_space"]
+    bare.write_text(json.dumps(document))
+    proc = run_cli("evaluate", csv, "--target", bare, *common, "--json")
+    assert proc.returncode == 2 and proc.stdout == "" and "Traceback" not in proc.stderr
+    assert "--env" in proc.stderr and "records its state space" in proc.stderr
+
+
 def with_recorded_env(logs: Path, directory: Path, env_id: str | None) -> Path:
     """The log with another environment id (or none) in its ``mcrl`` metadata; the same spaces and rows."""
     table = pq.read_table(logs)

@@ -52,7 +52,9 @@ def test_json_file_has_the_documented_layout(tmp_path):
     assert len(path.read_text().splitlines()) == 6  # header, '"states": [', one line per state, ']}'
     document = json.loads(path.read_text())
     # States in flat-index order: (4, 1, 0) = 90, (13, 2, 1) = 291, (20, 10, 0) = 460.
-    assert document == header(states=[
+    blackjack = {"sizes": [32, 11, 2], "starts": [0, 0, 0], "names": ["player_sum", "dealer_card", "usable_ace"],
+                 "is_tuple": True}
+    assert document == header(state_space=blackjack, states=[
         {"state": [4, 1, 0], "probs": [0.1, 0.9]},
         {"state": [13, 2, 1], "probs": [0.25, 0.75]},
         {"state": [20, 10, 0], "action": 0},
@@ -145,6 +147,12 @@ def test_unreadable_and_malformed_json(tmp_path):
     ({"n_actions": None}, "'n_actions' is None, but the environment has 2 actions"),
     ({"state_names": ["a", "b", "c"]}, "'state_names' is [\"a\", \"b\", \"c\"]"),
     ({"states": {"state": [13, 2, 1]}}, "'states' must be a list"),
+    ({"state_space": {"sizes": [32, 11, 2], "starts": [0, 1, 0], "names": ["player_sum", "dealer_card",
+                                                                         "usable_ace"], "is_tuple": True}},
+     "the policy's state space (sizes [32, 11, 2], starts [0, 1, 0]) is not the environment's (sizes [32, 11, 2], "
+     "starts [0, 0, 0])"),
+    ({"state_space": {"sizes": [32, 0, 2]}}, "'state_space' must hold \"sizes\" (positive integers)"),
+    ({"state_space": [32, 11, 2]}, "'state_space' must hold"),
 ])
 def test_bad_header(tmp_path, changes, expected):
     assert expected in load_error(write_json(tmp_path / "p.json", header(**{"states": [], **changes})))

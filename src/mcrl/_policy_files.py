@@ -99,10 +99,57 @@ def policy_table(policy: TabularPolicy, env_id: str | None = None) -> pa.Table:
 
 
 def policy_header(policy: TabularPolicy, env_id: str | None) -> dict[str, Any]:
+    space = policy.state_space
     return {
-        "format": FORMAT, "env": env_id, "n_actions": policy.n_actions,
-        "state_names": list(policy.state_space.names),
+        "format": FORMAT, "env": env_id, "n_actions": policy.n_actions, "state_names": list(space.names),
+        "state_space": {"sizes": list(space.sizes), "starts": list(space.starts), "names": list(space.names),
+                        "is_tuple": space.is_tuple},
     }
+
+
+def header_state_space(header: dict[str, Any], path: Path) -> StateSpace | None:
+    """The state space a policy file's header records (``"state_space"``, optional), None if it records none."""
+    space = header.get("state_space")
+    if space is None:
+        return None
+    try:
+        sizes, starts, names, is_tuple = space["sizes"], space["starts"], space["names"], space["is_tuple"]
+        if not (all(map(_is_int, [*sizes, *starts])) and all(isinstance(n, str) for n in names)
+                and isinstance(is_tuple, bool) and min(sizes) >= 1):
+            raise ValueError
+        return StateSpace(tuple(sizes), tuple(starts), tuple(names), is_tuple)
+    except (KeyError, TypeError, ValueError):
+        raise McrlInputError(f"{path}: 'state_space' must hold \"sizes\" (positive integers), \"starts\" "
+                             f"(integers), \"names\" (strings) and \"is_tuple\", one per component") from None
+
+
+def recorded_policy_spaces(spec: str) -> tuple[StateSpace, int, str | None] | None:
+    """``(state space, n_actions, env)`` a policy file's header records, None for a built-in policy or a file that
+    records no state space (McrlInputError for an unreadable file or a malformed header)."""
+    path = Path(spec.strip()) if isinstance(spec, str) else None
+    if path is None or path.suffix.lower() not in (".json", ".parquet"):
+        return None
+    if path.suffix.lower() == ".json":
+        header = json_document(path)
+    else:
+        if not path.exists():
+            raise McrlInputError(f"{path}: cannot read the policy file (no such file)")
+        try:
+            raw = (pq.read_schema(path).metadata or {}).get(METADATA_KEY)
+        except (OSError, pa.ArrowException) as error:
+            raise McrlInputError(f"{path}: not a readable Parquet file ({str(error).strip().splitlines()[0]})") \
+                from None
+        try:
+            header = json.loads(raw) if raw is not None else {}
+        except (ValueError, UnicodeDecodeError):
+            raise McrlInputError(f"{path}: the 'mcrl' schema metadata is not valid JSON") from None
+    if not isinstance(header, dict):
+        return None
+    space, n_actions = header_state_space(header, path), header.get("n_actions")
+    if space is None or not _is_int(n_actions) or n_actions < 1:
+        return None
+    env = header.get("env")
+    return space, int(n_actions), env if isinstance(env, str) else None
 
 
 def one_hot_rows(probs: np.ndarray) -> np.ndarray:
@@ -196,6 +243,12 @@ def check_header(header: dict[str, Any], path: Path, state_space: StateSpace, n_
         raise McrlInputError(f"{path}: 'env' must be an environment id or null, found {file_env!r}")
     if file_env is not None and env_id is not None and file_env != env_id:
         raise McrlInputError(f"{path}: the policy is for {file_env}, not {env_id}")
+    recorded = header_state_space(header, path)
+    if recorded is not None and (recorded.sizes, recorded.starts, recorded.is_tuple) != \
+            (state_space.sizes, state_space.starts, state_space.is_tuple):
+        raise McrlInputError(
+            f"{path}: the policy's state space (sizes {list(recorded.sizes)}, starts {list(recorded.starts)}) is "
+            f"not the environment's (sizes {list(state_space.sizes)}, starts {list(state_space.starts)})")
     names = header.get("state_names")
     if names is not None and names != list(state_space.names):
         raise McrlInputError(

@@ -761,10 +761,9 @@ def evaluate(
     if target is not None:
         from mcrl._policy_files import policy_from_spec
 
-        over = policy_spaces(logs, env)
-        policies = {"target": policy_from_spec(target, over)}
+        policies = {"target": policy_from_spec(target, policy_spaces(logs, env, target))}
         if compare is not None:
-            policies["compare"] = policy_from_spec(compare, over)
+            policies["compare"] = policy_from_spec(compare, policy_spaces(logs, env, compare))
     scored_by = policies["target"] if target is not None else out.target_column_spec(target_column)
     if stream:
         document = stream_evaluation(logs, scored_by, chosen, env, started, names=names, quarantine=quarantine_path,
@@ -949,22 +948,31 @@ def evaluation_env(logs: Path, env_id: str | None, env_option: list[str] | None,
     from mcrl.envs._registry import is_known_environment, make
 
     recorded_id, recorded_options = out.recorded_environment(logs)
-    spaces = out.recorded_spaces(logs)
     if recorded_id is not None:
         try:
             return make(recorded_id, **(recorded_options or {}))
         except McrlInputError:
-            if spaces is None or is_known_environment(recorded_id):
-                raise  # a known env with bad options, or nothing else to read a policy over
-    elif spaces is None:
-        raise McrlInputError(f"{logs}: the logs record no environment; name it with --env to read a target policy")
+            if out.recorded_spaces(logs) is None or is_known_environment(recorded_id):
+                raise  # a known env with bad options, or no recorded spaces to read a policy over
     return None
 
 
-def policy_spaces(logs: Path, env):
-    """What a policy is read over (its ``state_space``, ``n_actions`` and ``id``): ``env``, else the spaces the
-    logs' metadata records (logs of an environment this machine does not know, such as a production system's)."""
-    return env if env is not None else out.recorded_spaces(logs)
+def policy_spaces(logs: Path, env, spec: str):
+    """What the policy ``spec`` is read over (a ``state_space``, ``n_actions`` and ``id``): ``env``, else the spaces
+    the logs' metadata records (logs of an environment this machine does not know, such as a production
+    system's), else those the policy file records (logs without metadata: CSV, JSON Lines)."""
+    from mcrl._policy_files import recorded_policy_spaces
+
+    if env is not None:
+        return env
+    recorded = out.recorded_spaces(logs)
+    if recorded is not None:
+        return recorded
+    own = recorded_policy_spaces(spec)
+    if own is not None:
+        return out.RecordedSpaces(*own)
+    raise McrlInputError(f"{logs}: the logs record no environment; name it with --env to read the target policy "
+                         f"{spec!r} (or give a policy file that records its state space, as mcrl.save_policy writes)")
 
 
 def quarantine_file(logs: Path, given: Path | None, report: Path | None) -> Path:
