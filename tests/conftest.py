@@ -1,11 +1,20 @@
 """Small models shared by the tests, built inline so each test states its own ground truth."""
 
+import os
+
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from mcrl._spaces import StateSpace
 from mcrl.envs._base import Environment
 from mcrl.envs._tabular import TabularMDP
+
+# Property tests draw the same examples on every run, so the suite never fails by chance; HYPOTHESIS_PROFILE=explore
+# draws new ones (hypothesis's database keeps any failure found that way for the next runs).
+settings.register_profile("repeatable", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
 
 
 def tabular_env(outcomes, initial_probs, env_id="test-mdp", max_steps=10_000) -> Environment:

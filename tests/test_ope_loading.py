@@ -801,6 +801,21 @@ def test_random_damage_never_escapes_as_another_exception(seed, space, lengths, 
             assert pq.read_table(quarantine).num_rows == loaded.skipped.n_rows
 
 
+def test_a_footer_whose_column_names_do_not_decode_is_one_error_line(tmp_path):
+    """Found by the test above: a byte flipped in a column name of the footer made pyarrow raise
+    UnicodeDecodeError while opening the file, which escaped as a traceback."""
+    path = write_log(table_of(random_batch(0, StateSpace.discrete(3), 2, [1, 2])), tmp_path / "log", "parquet")
+    data = bytearray(path.read_bytes())
+    footer = len(data) - 8 - int.from_bytes(data[-8:-4], "little")  # the footer ends with its length and b"PAR1"
+    at = data.index(b"episode_id", footer)  # the name in the footer's schema
+    data[at] = 0x80  # not a UTF-8 start byte
+    path.write_bytes(bytes(data))
+    with pytest.raises(McrlInputError) as caught:
+        load_for_evaluation(path, uniform_policy(StateSpace.discrete(3), 2), state_space=StateSpace.discrete(3),
+                            n_actions=2)
+    assert str(caught.value).startswith(f"{path}: not a readable Parquet file") and "\n" not in str(caught.value)
+
+
 @given(st.text(alphabet="0123456789+-.eEinfaINFAtyx ", max_size=12))
 def test_the_csv_number_grammar_accepts_only_what_arrow_parses(text):
     for pattern, type_ in ((INTEGER_PATTERN, pa.int64()), (FLOAT_PATTERN, pa.float64())):

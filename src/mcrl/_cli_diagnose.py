@@ -78,7 +78,7 @@ def read_metrics(path: Path) -> dict[str, np.ndarray | None]:
         raise McrlInputError(f"{path}: missing (the run's per-round metrics)")
     try:
         table = pq.read_table(path)
-    except (OSError, pa.ArrowException) as error:
+    except (OSError, pa.ArrowException, UnicodeDecodeError) as error:
         raise McrlInputError(f"{path}: cannot read the metrics ({error})") from None
     columns: dict[str, np.ndarray | None] = {}
     for name in REQUIRED_COLUMNS + OPTIONAL_COLUMNS:

@@ -1093,7 +1093,7 @@ def _row_error(file: Path, columns: str, episode_id, row: int, problem: str) -> 
 def _parquet_file(file: Path) -> pq.ParquetFile:
     try:
         return pq.ParquetFile(file, pre_buffer=False)  # pre-buffering holds every row group: memory grows with the file
-    except (OSError, pa.ArrowException) as error:
+    except (OSError, pa.ArrowException, UnicodeDecodeError) as error:  # a damaged footer's names may not decode
         raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
 
 

@@ -136,7 +136,7 @@ def recorded_policy_spaces(spec: str) -> tuple[StateSpace, int, str | None] | No
             raise McrlInputError(f"{path}: cannot read the policy file (no such file)")
         try:
             raw = (pq.read_schema(path).metadata or {}).get(METADATA_KEY)
-        except (OSError, pa.ArrowException) as error:
+        except (OSError, pa.ArrowException, UnicodeDecodeError) as error:
             raise McrlInputError(f"{path}: not a readable Parquet file ({str(error).strip().splitlines()[0]})") \
                 from None
         try:
@@ -328,7 +328,7 @@ def parquet_policy_rows(path: Path, state_space: StateSpace, n_actions: int, env
         raise McrlInputError(f"{path}: cannot read the policy file (no such file)")
     try:
         table = pq.read_table(path)
-    except (OSError, pa.ArrowException) as error:
+    except (OSError, pa.ArrowException, UnicodeDecodeError) as error:
         raise McrlInputError(f"{path}: not a readable Parquet file ({str(error).strip().splitlines()[0]})") \
             from None
     raw = (table.schema.metadata or {}).get(METADATA_KEY)

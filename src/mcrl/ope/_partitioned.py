@@ -121,16 +121,21 @@ class PartitionedEvaluation:
 def first_and_last_id(file: Path, column: str) -> tuple[int, int] | None:
     """The first and last ``episode_id`` of a Parquet file (None if it has no rows), reading one column of its
     first and last non-empty row groups."""
-    import pyarrow.parquet as pq
+    import pyarrow as pa
 
-    reader = pq.ParquetFile(file)
-    if column not in reader.schema_arrow.names:
-        raise McrlInputError(f"{file}: no {column!r} column")
-    groups = [g for g in range(reader.num_row_groups) if reader.metadata.row_group(g).num_rows > 0]
-    if not groups:
-        return None
-    first = reader.read_row_group(groups[0], columns=[column]).column(0)
-    last = first if groups[-1] == groups[0] else reader.read_row_group(groups[-1], columns=[column]).column(0)
+    from mcrl._logs import _parquet_file, error_first_line
+
+    reader = _parquet_file(file)
+    try:
+        if column not in reader.schema_arrow.names:
+            raise McrlInputError(f"{file}: no {column!r} column")
+        groups = [g for g in range(reader.num_row_groups) if reader.metadata.row_group(g).num_rows > 0]
+        if not groups:
+            return None
+        first = reader.read_row_group(groups[0], columns=[column]).column(0)
+        last = first if groups[-1] == groups[0] else reader.read_row_group(groups[-1], columns=[column]).column(0)
+    except (OSError, pa.ArrowException, UnicodeDecodeError) as error:
+        raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
     return int(first[0].as_py()), int(last[len(last) - 1].as_py())
 
 
