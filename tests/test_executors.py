@@ -224,6 +224,32 @@ def test_partitioned_doubly_robust_needs_a_given_q(tmp_path):
         np.testing.assert_allclose(parts.estimates[name].ci, single.estimates[name].ci, rtol=1e-9)
 
 
+def test_cli_evaluate_partitions_of_an_unknown_env_with_a_policy_file(capsys, tmp_path):
+    """Partitions whose metadata names an environment this machine cannot build take a policy file, read over the
+    spaces the metadata records, as the single-machine path does."""
+    import pyarrow.parquet as pq
+
+    from mcrl._policy_files import save_policy
+    from mcrl.ope._streaming import evaluate_log
+
+    target, _ = write_partitions(tmp_path, [400])
+    for part in sorted(tmp_path.glob("part-*.parquet")):
+        table = pq.read_table(part)
+        metadata = dict(table.schema.metadata)
+        document = json.loads(metadata[b"mcrl"])
+        document["env_id"], document["env_options"] = "acme/Checkout-v3", None
+        metadata[b"mcrl"] = json.dumps(document).encode()
+        pq.write_table(table.replace_schema_metadata(metadata), part, row_group_size=500)
+    policy_file = save_policy(target, tmp_path.parent / f"{tmp_path.name}-target.json")
+    status, stdout, stderr = run_cli(capsys, "evaluate", tmp_path, "--target", policy_file, "--executor", "local",
+                                     "--estimators", "ois,wis", "--json")
+    assert status == 0, stderr
+    document = json.loads(stdout)
+    single = evaluate_log(tmp_path, target, ("ois", "wis"))
+    for name in ("ois", "wis"):
+        assert document["estimates"][name]["value"] == pytest.approx(single.estimates[name].value, rel=1e-12)
+
+
 def test_cli_evaluate_partitions_and_seeds(capsys, tmp_path):
     _, table = write_partitions(tmp_path, [400, 800])
     status, stdout, _ = run_cli(capsys, "evaluate", tmp_path, "--target", "uniform", "--executor", "local", "--json")

@@ -581,26 +581,15 @@ def target_column_spec(column: str) -> dict[str, str]:
     return {"column": column}
 
 
-def recorded_environment(logs: Path) -> tuple[str | None, dict[str, Any] | None]:
-    """``(env_id, env_options)`` recorded in the ``mcrl`` metadata of a Parquet log; Nones for other logs."""
-    from mcrl._logs import log_files, parquet_schemas, recorded_layout
-    from mcrl.ope._loading import log_format
-
-    if log_format(logs) != "parquet":
-        return None, None
-    files = log_files(logs)
-    layout = recorded_layout(files, parquet_schemas(files))
-    return layout.get("env_id"), layout.get("env_options")
-
-
 @dataclass(frozen=True)
 class RecordedSpaces:
-    """The state space and actions a log's metadata records, with its environment id (None if none): what a
-    policy file is read over when the environment itself cannot be made."""
+    """The state space and actions a log's metadata records, with its environment id and options (None if none):
+    what a policy file is read over when the environment itself cannot be made."""
 
     state_space: StateSpace
     n_actions: int
     id: str | None
+    options: dict[str, Any] | None = None
 
 
 def recorded_spaces(logs: Path) -> RecordedSpaces | None:
@@ -614,7 +603,8 @@ def recorded_spaces(logs: Path) -> RecordedSpaces | None:
     layout = recorded_layout(files, parquet_schemas(files))
     if layout.get("state_space") is None or layout.get("n_actions") is None:
         return None
-    return RecordedSpaces(layout["state_space"], int(layout["n_actions"]), layout.get("env_id"))
+    return RecordedSpaces(layout["state_space"], int(layout["n_actions"]), layout.get("env_id"),
+                          layout.get("env_options"))
 
 
 def log_stem(logs: Path) -> str:

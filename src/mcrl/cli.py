@@ -753,7 +753,7 @@ def evaluate(
                              compare_estimator if compare is not None else None)
     if compare is not None and target is None:
         raise McrlInputError("--compare needs --target (a policy), not --target-column")
-    env = evaluation_env(logs, env_id, env_option, needed=target is not None)
+    env, recorded = evaluation_env(logs, env_id, env_option, needed=target is not None)
     requested = (reward_model or RewardModel.auto).value if expected else None
     reward_env = out.expected_reward_env(requested, env) if expected else None
     quarantine_path = quarantine_file(logs, quarantine, report) if on_bad_episode is BadEpisode.skip else None
@@ -761,9 +761,9 @@ def evaluate(
     if target is not None:
         from mcrl._policy_files import policy_from_spec
 
-        policies = {"target": policy_from_spec(target, policy_spaces(logs, env, target))}
+        policies = {"target": policy_from_spec(target, policy_spaces(logs, env, recorded, target))}
         if compare is not None:
-            policies["compare"] = policy_from_spec(compare, policy_spaces(logs, env, compare))
+            policies["compare"] = policy_from_spec(compare, policy_spaces(logs, env, recorded, compare))
     scored_by = policies["target"] if target is not None else out.target_column_spec(target_column)
     if stream:
         document = stream_evaluation(logs, scored_by, chosen, env, started, names=names, quarantine=quarantine_path,
@@ -937,35 +937,35 @@ def expected_estimates(data, names: tuple[str, ...], options: dict[str, Any], se
 
 
 def evaluation_env(logs: Path, env_id: str | None, env_option: list[str] | None, needed: bool):
-    """The env of ``--env``, else (when a policy needs one) the env the logs' metadata records if this machine
-    knows it, else None (the policies are then read over the spaces the logs record: :func:`policy_spaces`)."""
+    """``(env, recorded)``: the env of ``--env``, else (when a policy needs one) the env the logs' metadata records
+    if this machine knows it, else None; and the spaces that metadata records (None without it), which a policy is
+    read over when there is no env (:func:`policy_spaces`)."""
     if env_id is not None:
-        return make_env(env_id, env_option)
+        return make_env(env_id, env_option), None
     if env_option:
         raise McrlInputError("--env-option needs --env")
     if not needed:
-        return None
+        return None, None
     from mcrl.envs._registry import is_known_environment, make
 
-    recorded_id, recorded_options = out.recorded_environment(logs)
-    if recorded_id is not None:
+    recorded = out.recorded_spaces(logs)
+    if recorded is not None and recorded.id is not None:
         try:
-            return make(recorded_id, **(recorded_options or {}))
+            return make(recorded.id, **(recorded.options or {})), recorded
         except McrlInputError:
-            if out.recorded_spaces(logs) is None or is_known_environment(recorded_id):
-                raise  # a known env with bad options, or no recorded spaces to read a policy over
-    return None
+            if is_known_environment(recorded.id):
+                raise  # a known env with bad options
+    return None, recorded
 
 
-def policy_spaces(logs: Path, env, spec: str):
+def policy_spaces(logs: Path, env, recorded, spec: str):
     """What the policy ``spec`` is read over (a ``state_space``, ``n_actions`` and ``id``): ``env``, else the spaces
-    the logs' metadata records (logs of an environment this machine does not know, such as a production
-    system's), else those the policy file records (logs without metadata: CSV, JSON Lines)."""
+    the logs' metadata records (``recorded``: logs of an environment this machine does not know, such as a
+    production system's), else those the policy file records (logs without metadata: CSV, JSON Lines)."""
     from mcrl._policy_files import recorded_policy_spaces
 
     if env is not None:
         return env
-    recorded = out.recorded_spaces(logs)
     if recorded is not None:
         return recorded
     own = recorded_policy_spaces(spec)

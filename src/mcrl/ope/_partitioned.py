@@ -285,11 +285,11 @@ def scaled_evaluate(logs: Path, *, target: str | None, target_column: str | None
     for option, value in unsupported.items():
         if value:
             raise McrlInputError(f"{option} is not available with --seeds or --executor (docs/scaling.md)")
-    env = cli.evaluation_env(logs, env_id, env_option, needed=target is not None)
+    env, recorded = cli.evaluation_env(logs, env_id, env_option, needed=target is not None)
     if target is not None:
         from mcrl._policy_files import policy_from_spec
 
-        scored_by = policy_from_spec(target, env)
+        scored_by = policy_from_spec(target, cli.policy_spaces(logs, env, recorded, target))
     else:
         scored_by = out.target_column_spec(target_column)
     ci_name = None if ci is None else str(ci.value if hasattr(ci, "value") else ci)
