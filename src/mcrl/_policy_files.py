@@ -132,19 +132,7 @@ def recorded_policy_spaces(spec: str) -> tuple[StateSpace, int, str | None] | No
     if path.suffix.lower() == ".json":
         header = json_document(path)
     else:
-        if not path.exists():
-            raise McrlInputError(f"{path}: cannot read the policy file (no such file)")
-        try:
-            raw = (pq.read_schema(path).metadata or {}).get(METADATA_KEY)
-        except (OSError, pa.ArrowException, UnicodeDecodeError) as error:
-            raise McrlInputError(f"{path}: not a readable Parquet file ({str(error).strip().splitlines()[0]})") \
-                from None
-        try:
-            header = json.loads(raw) if raw is not None else {}
-        except (ValueError, UnicodeDecodeError):
-            raise McrlInputError(f"{path}: the 'mcrl' schema metadata is not valid JSON") from None
-    if not isinstance(header, dict):
-        return None
+        header = parquet_header(path, read_parquet_policy(path, pq.read_schema)) or {}
     space, n_actions = header_state_space(header, path), header.get("n_actions")
     if space is None or not _is_int(n_actions) or n_actions < 1:
         return None
@@ -321,24 +309,37 @@ def check_probability_rows(probs: np.ndarray, where: Callable[[int], str]) -> No
     raise McrlInputError(f"{where(i)}: {problem}")
 
 
-def parquet_policy_rows(path: Path, state_space: StateSpace, n_actions: int, env_id: str | None
-                        ) -> tuple[np.ndarray, np.ndarray]:
-    """``(probs [n_states, n_actions], defined [n_states])`` from a Parquet policy file (a row per state)."""
+def read_parquet_policy(path: Path, read: Callable):
+    """``read(path)`` (``pq.read_table`` or ``pq.read_schema``) of a Parquet policy file, its failures as one line."""
     if not path.exists():
         raise McrlInputError(f"{path}: cannot read the policy file (no such file)")
     try:
-        table = pq.read_table(path)
+        return read(path)
     except (OSError, pa.ArrowException, UnicodeDecodeError) as error:
         raise McrlInputError(f"{path}: not a readable Parquet file ({str(error).strip().splitlines()[0]})") \
             from None
-    raw = (table.schema.metadata or {}).get(METADATA_KEY)
-    if raw is not None:
-        try:
-            header = json.loads(raw)
-        except (ValueError, UnicodeDecodeError):
-            raise McrlInputError(f"{path}: the 'mcrl' schema metadata is not valid JSON") from None
-        if not isinstance(header, dict):
-            raise McrlInputError(f"{path}: the 'mcrl' schema metadata must be a JSON object")
+
+
+def parquet_header(path: Path, schema: pa.Schema) -> dict[str, Any] | None:
+    """The header in a Parquet policy file's ``mcrl`` schema metadata (None without it)."""
+    raw = (schema.metadata or {}).get(METADATA_KEY)
+    if raw is None:
+        return None
+    try:
+        header = json.loads(raw)
+    except (ValueError, UnicodeDecodeError):
+        raise McrlInputError(f"{path}: the 'mcrl' schema metadata is not valid JSON") from None
+    if not isinstance(header, dict):
+        raise McrlInputError(f"{path}: the 'mcrl' schema metadata must be a JSON object")
+    return header
+
+
+def parquet_policy_rows(path: Path, state_space: StateSpace, n_actions: int, env_id: str | None
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """``(probs [n_states, n_actions], defined [n_states])`` from a Parquet policy file (a row per state)."""
+    table = read_parquet_policy(path, pq.read_table)
+    header = parquet_header(path, table.schema)
+    if header is not None:
         check_header(header, path, state_space, n_actions, env_id, required=False)
     states = parquet_state_indices(table, state_space, path)
     first = np.unique(states, return_index=True)[1]
