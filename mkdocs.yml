@@ -80,4 +80,5 @@ nav:
   - Reference:
       - Command line: cli.md
       - Python API: api.md
+      - Architecture: architecture.md
       - Benchmarks: benchmarks.md

@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 
 import mcrl
-from mcrl._control import mc_exploring_starts, mc_off_policy, mc_on_policy
-from mcrl._prediction import predict_policy
-from mcrl._simulate import simulate
 from mcrl.envs._blackjack import blackjack_threshold_policy
+from mcrl.envs._rollouts import simulate
+from mcrl.prediction._tabular import predict_policy
+from mcrl.runs._learners import mc_exploring_starts, mc_off_policy, mc_on_policy
 
 
 def best_of(repeats, function):

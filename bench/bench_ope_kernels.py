@@ -9,7 +9,7 @@ For random in-memory logs of several episode lengths it times, on one core:
   :func:`~mcrl.ope._estimators.values_kernel` (the seven estimates from the sums);
 * ``per-episode terms``: :func:`~mcrl.ope._estimators.episode_terms_kernel` (contributions and pseudo-values, for
   t / Bernstein / HCOPE intervals);
-* the naive reference (:func:`mcrl.ope._reference.reference_estimates`, all seven estimators) on the first
+* the naive reference (:func:`twins.ope_reference.estimates_reference`, all seven estimators) on the first
   episodes of the same arrays, with the compiled pass on exactly those episodes for the ratio.
 
 Each timing is the best of a few repeats (the machine is shared and noisy).
@@ -25,11 +25,12 @@ import time
 
 import numpy as np
 
-from mcrl._episodes import EpisodeBatch
-from mcrl._spaces import StateSpace
+from mcrl._core.spaces import StateSpace
+from mcrl.episodes._batch import EpisodeBatch
 from mcrl.ope._data import OffPolicyBatch
-from mcrl.ope._estimators import ESTIMATORS, KernelInputs, values_kernel, weighted_sums_kernel
-from mcrl.ope._reference import reference_estimates
+from mcrl.ope._estimators import KernelInputs, values_kernel, weighted_sums_kernel
+from mcrl.ope._names import ESTIMATORS
+from twins.ope_reference import estimates_reference
 
 N_STATES, N_ACTIONS = 1000, 4
 MEAN_LENGTHS = (1.5, 10.0, 100.0)
@@ -99,7 +100,7 @@ def run(n_steps: int, reference_steps: int, repeats: int) -> list[dict]:
         small = first_episodes(data, reference_steps)
         small_inputs = KernelInputs.of(small, 1.0, np.inf, np.inf, q)
         small_seconds = compiled_seconds(small_inputs, repeats)
-        reference_seconds = best_of(1, lambda small=small, q=q: reference_estimates(small, q_model=q))
+        reference_seconds = best_of(1, lambda small=small, q=q: estimates_reference(small, q_model=q))
         row = {
             "mean_length": mean_length,
             "n_steps": data.episodes.n_steps,

@@ -5,7 +5,7 @@ Run: .venv/bin/python bench/bench_ope_scale.py [--quick] [--steps N] [--memory-s
 
 The logs come from :func:`mcrl.simulate` on a synthetic tabular MDP (:func:`bench_mdp`: 1,000 states, 4 actions,
 each step ends the episode with probability 1/100, so episodes last 100 steps on average) under a random
-behaviour policy, written with mcrl's own Parquet layout (:func:`mcrl._logs.episode_table` and the writer's
+behaviour policy, written with mcrl's own Parquet layout (:func:`mcrl.logs._parquet.episode_table` and the writer's
 encodings) in row groups of 2^20 rows. They are cached under ``--dir`` (default /tmp/mcrl-bench-ope-scale) and
 regenerated only when missing or written with other settings. The target is another random policy close to the
 behaviour, and its exact value (:func:`mcrl.evaluate_policy`) is printed beside the estimates.
@@ -75,7 +75,7 @@ def bench_mdp_arrays(seed: int) -> dict[str, np.ndarray]:
     (every probability at least 0.05); target ``pi = 0.95 b + 0.05 Dirichlet(1)``, close enough that the weights
     of 100-step episodes stay usable.
     """
-    from mcrl._rng import spawn_generators
+    from mcrl._core.rng import spawn_generators
 
     g_next, g_reward, g_behavior, g_target = spawn_generators(seed, 4)
     behavior = 0.8 * g_behavior.dirichlet(np.full(N_ACTIONS, 2.0), N_STATES) + 0.2 / N_ACTIONS
@@ -88,7 +88,7 @@ def bench_mdp_arrays(seed: int) -> dict[str, np.ndarray]:
 def bench_mdp(seed: int):
     """``(env, behaviour policy, target policy)`` of :func:`bench_mdp_arrays`, starting uniformly over states."""
     from mcrl import TabularPolicy
-    from mcrl._spaces import StateSpace
+    from mcrl._core.spaces import StateSpace
     from mcrl.envs._base import Environment
     from mcrl.envs._tabular import TabularMDP
 
@@ -105,8 +105,8 @@ def bench_mdp(seed: int):
 
 
 def writer_options() -> dict:
-    """The Parquet encodings of mcrl's writer (:func:`mcrl._logs.parquet_encodings`) for the log's columns."""
-    from mcrl._logs import parquet_encodings
+    """The Parquet encodings of mcrl's writer (:func:`mcrl.logs._parquet.parquet_encodings`) for the log's columns."""
+    from mcrl.logs._parquet import parquet_encodings
 
     names = ["episode_id", "t", "state", "action", "reward", "terminated", "truncated", "behavior_prob",
              "behavior_logp"]
@@ -137,8 +137,8 @@ def write_log(path: Path, n_steps: int, seed: int, tag: str) -> None:
     import pyarrow.parquet as pq
 
     from mcrl import simulate
-    from mcrl._episodes import EpisodeBatch
-    from mcrl._logs import episode_table
+    from mcrl.episodes._batch import EpisodeBatch
+    from mcrl.logs._parquet import episode_table
 
     env, behavior, _ = bench_mdp(seed)
     root = np.random.SeedSequence(seed)
@@ -172,7 +172,7 @@ def logp_only_log(path: Path) -> Path:
     beside it, written once per version of ``path`` (same row groups and encodings)."""
     import pyarrow.parquet as pq
 
-    from mcrl._logs import parquet_encodings
+    from mcrl.logs._parquet import parquet_encodings
 
     target = path.with_name(path.stem + "_logp.parquet")
     tag = (pq.read_schema(path).metadata or {}).get(b"mcrl-bench", b"")
@@ -191,7 +191,7 @@ def logp_only_log(path: Path) -> Path:
 
 def first_steps(e, n_steps: int):
     """The episodes of ``e`` within its first ``n_steps`` steps, the last one cut (flagged truncated) to fit."""
-    from mcrl._episodes import EpisodeBatch
+    from mcrl.episodes._batch import EpisodeBatch
 
     if e.n_steps <= n_steps:
         return e
@@ -222,15 +222,15 @@ def without_pre_buffer() -> None:
     ``iter_batches`` will read, so its memory grows with the file."""
     import pyarrow.parquet as pq
 
-    import mcrl._logs
+    import mcrl.logs._parquet
 
-    opened = mcrl._logs._parquet_file
+    opened = mcrl.logs._parquet._parquet_file
 
     def patched(file):
         opened(file)  # the reader's own checks and errors
         return pq.ParquetFile(file, pre_buffer=False)
 
-    mcrl._logs._parquet_file = patched
+    mcrl.logs._parquet._parquet_file = patched
 
 
 def child(job: str, path: str, seed: int, chunk_rows: int, warmup: str) -> dict:
@@ -304,8 +304,9 @@ def separate_kernels(path: str, target, estimators, chunk_rows: int) -> dict:
     ``log_ratio``) read ahead in a thread, then ``stream_kernel`` and ``behavior_pairs_kernel`` on each."""
     import tempfile
 
+    from mcrl._core.threads import prefetched
     from mcrl.ope._loading import iter_evaluation_chunks
-    from mcrl.ope._streaming import prefetched, stream_statistics
+    from mcrl.ope._streaming import stream_statistics
 
     stats = stream_statistics(prefetched(iter_evaluation_chunks(path, target, chunk_rows=chunk_rows)), estimators,
                               spill_dir=tempfile.gettempdir())
@@ -315,10 +316,10 @@ def separate_kernels(path: str, target, estimators, chunk_rows: int) -> dict:
 
 
 def encoding_variants(names: list[str]) -> dict[str, dict]:
-    """Writer settings compared by :func:`encodings`: mcrl's (:func:`mcrl._logs.parquet_encodings`, columns without
-    nulls required), the ones before it (every column nullable; ``t`` dictionary-encoded), other codecs, no
+    """Writer settings compared by :func:`encodings`: mcrl's (:func:`mcrl.logs._parquet.parquet_encodings`, columns
+    without nulls required), the ones before it (every column nullable; ``t`` dictionary-encoded), other codecs, no
     dictionary for the floats, and narrower integer types."""
-    from mcrl._logs import parquet_encodings
+    from mcrl.logs._parquet import parquet_encodings
 
     ours = parquet_encodings(names)
     dictionary_t = {"nullable": True, "use_dictionary": [n for n in names if n != "episode_id"],

@@ -24,11 +24,11 @@ from pathlib import Path
 import numpy as np
 
 import mcrl
-from mcrl._executors import LocalExecutor, simulate_parallel
-from mcrl._multiseed import control_seeds
-from mcrl._policies import uniform_policy
-from mcrl._simulate import simulate
+from mcrl._core.executors import LocalExecutor
 from mcrl.envs import make
+from mcrl.envs._rollouts import simulate, simulate_parallel
+from mcrl.policies._tabular import uniform_policy
+from mcrl.runs._multiseed import control_seeds
 
 
 def timed(function):
@@ -100,7 +100,7 @@ def main() -> None:
     if not args.no_ray:
         import ray
 
-        from mcrl._executors import RayExecutor
+        from mcrl._core.executors import RayExecutor
 
         start_seconds, _ = timed(lambda: ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
                                                   logging_level="ERROR"))

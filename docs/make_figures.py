@@ -34,7 +34,7 @@ REPRODUCTIONS = {"fig5_1.png": "fig5_1.png", "fig5_2.png": "fig5_2.png", "fig5_3
 
 
 def run(args: list[str]) -> None:
-    from mcrl.cli import main
+    from mcrl.cli._app import main
 
     print("mcrl", " ".join(args), flush=True)
     try:

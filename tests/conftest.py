@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import settings
 
-from mcrl._spaces import StateSpace
+from mcrl._core.spaces import StateSpace
 from mcrl.envs._base import Environment
 from mcrl.envs._tabular import TabularMDP
 

@@ -16,7 +16,10 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from mcrl._adaptive import (
+from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import spawn_streams
+from mcrl._core.spaces import StateSpace
+from mcrl.control._adaptive import (
     FIRST_BUFFER,
     AdaptiveSettings,
     new_state,
@@ -26,21 +29,18 @@ from mcrl._adaptive import (
     run_adaptive_control,
     run_kernel,
 )
-from mcrl._adaptive_twin import p2_add as p2_add_twin
-from mcrl._adaptive_twin import python_adaptive, tabular_phase_callables
-from mcrl._control import mc_on_policy
-from mcrl._errors import McrlInputError
-from mcrl._exact import solve_optimal
-from mcrl._policies import uniform_policy
-from mcrl._prediction import predict_policy
-from mcrl._rng import spawn_streams
-from mcrl._schedules import EpsilonSchedule
-from mcrl._simulate import simulate
-from mcrl._spaces import StateSpace
+from mcrl.control._schedules import EpsilonSchedule
 from mcrl.envs._base import Environment
 from mcrl.envs._drifting import DriftingParams, drifting_bandit_models, phase_models
 from mcrl.envs._registry import make
+from mcrl.envs._rollouts import simulate
 from mcrl.envs._tabular import TabularMDP
+from mcrl.exact._solvers import solve_optimal
+from mcrl.policies._tabular import uniform_policy
+from mcrl.prediction._tabular import predict_policy
+from mcrl.runs._learners import mc_on_policy
+from twins.adaptive import adaptive_reference, tabular_phase_callables
+from twins.adaptive import p2_add as p2_add_twin
 
 OLD_BEST, NEW_BEST = 0, 1
 SWITCH = 1000
@@ -137,8 +137,8 @@ def play_both(env, settings: AdaptiveSettings, n_episodes: int, max_steps: int, 
     optimal = optimal_action_table(env, gamma)
     states = [new_state(n_obs, n_actions, settings, n_episodes, max_steps, optimal, curve_points=7) for _ in "ab"]
     run_kernel(env, settings, states[0], spawn_streams(9, 1)[0], n_episodes, gamma, max_steps)
-    python_adaptive(states[1], settings, n_episodes, gamma, max_steps, spawn_streams(9, 1)[0],
-                    tabular_phase_callables(env.kernel_params))
+    adaptive_reference(states[1], settings, n_episodes, gamma, max_steps, spawn_streams(9, 1)[0],
+                       tabular_phase_callables(env.kernel_params))
     return states
 
 

@@ -18,11 +18,9 @@ import pytest
 from gymnasium.envs.toy_text import blackjack as gym_bj
 from scipy.stats import chi2_contingency, chisquare
 
-from mcrl._errors import McrlInputError
-from mcrl._policies import TabularPolicy
-from mcrl._rng import Stream
-from mcrl._simulate import simulate, simulate_block
-from mcrl._spaces import StateSpace
+from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import Stream
+from mcrl._core.spaces import StateSpace
 from mcrl.envs._blackjack import (
     BLACKJACK_STATE_SPACE,
     DEALER_NATURAL,
@@ -48,6 +46,8 @@ from mcrl.envs._blackjack import (
     usable_ace,
 )
 from mcrl.envs._kernel_api import env_exploring_start, env_observe, env_reset
+from mcrl.envs._rollouts import simulate, simulate_block
+from mcrl.policies._tabular import TabularPolicy
 
 LEVEL = 0.001
 """Significance level of every chi-square test here (fixed seeds, so each test is deterministic)."""
@@ -128,7 +128,7 @@ def playable_states() -> list[tuple[int, int, int]]:
     return [(p, d, u) for d in range(1, 11) for u in (0, 1) for p in range(12 if u else 4, 22)]
 
 
-def python_twin_episodes(n: int, probs: np.ndarray, natural: bool, sab: bool, env_gen, policy_gen):
+def blackjack_episodes_reference(n: int, probs: np.ndarray, natural: bool, sab: bool, env_gen, policy_gen):
     """Episodes by Gymnasium's list rules, drawing uniforms in the compiled simulator's documented order.
 
     Deal: one uniform whose base-13 digits ``floor(2197 u) = 169 r_dealer + 13 r_first + r_second`` are the
@@ -379,7 +379,7 @@ def test_compiled_episodes_equal_python_twin(natural, sab):
         batch = simulate_block(env, policy, 3000, Stream(rng(21), rng(22)), 100)
         offsets, state, action, reward = batch.offsets, batch.state, batch.action, batch.reward
         terminated, truncated = batch.terminated, batch.truncated
-        twin = python_twin_episodes(3000, policy.probs, natural, sab, rng(21), rng(22))
+        twin = blackjack_episodes_reference(3000, policy.probs, natural, sab, rng(21), rng(22))
         np.testing.assert_array_equal(state, twin[0])
         np.testing.assert_array_equal(action, twin[1])
         np.testing.assert_array_equal(reward, twin[2])

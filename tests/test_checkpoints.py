@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mcrl._checkpoints import checkpoints, load_checkpoint, read_manifest, save_checkpoint
-from mcrl._control import learn, mc_exploring_starts, mc_off_policy, mc_on_policy
-from mcrl._errors import McrlInputError
-from mcrl._run_records import plan_resume, read_recorded_config, resume_control
-from mcrl._schedules import EpsilonSchedule
+from mcrl._core.errors import McrlInputError
+from mcrl.control._schedules import EpsilonSchedule
 from mcrl.envs._registry import make
+from mcrl.runs._checkpoints import checkpoints, load_checkpoint, read_manifest, save_checkpoint
+from mcrl.runs._learners import learn, mc_exploring_starts, mc_off_policy, mc_on_policy
+from mcrl.runs._records import plan_resume, read_recorded_config, resume_control
 
 MCRL = [sys.executable, "-m", "mcrl"]
 
@@ -113,7 +113,7 @@ def learn_with_hook(learner, env, n, run_dir, hook, **options):
 
 def resume_from_tabular(run_dir: Path, env, threads: int):
     """resume_control for a test env that the registry cannot make: the plan with the env swapped in."""
-    from mcrl._run_records import run_resume
+    from mcrl.runs._records import run_resume
 
     plan = plan_resume_with_env(run_dir, env)
     return run_resume(plan, threads=threads)
@@ -300,7 +300,7 @@ class DiskFull(OSError):
 
 @pytest.mark.parametrize("failing", ["arrays", "manifest"])
 def test_a_failed_write_leaves_no_partial_file(ended_run, monkeypatch, failing):
-    import mcrl._checkpoints as module
+    import mcrl._core.files as module
 
     files_before = sorted(p.name for p in ended_run.iterdir())
     manifest, _ = newest(ended_run)

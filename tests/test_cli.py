@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mcrl import _cli_output as out
+from mcrl.cli import _render as out
 
 TEXTBOOK_STATES = [[p, d, u] for p in range(12, 22) for d in range(1, 11) for u in (0, 1)]
 STICK, HIT = 0, 1
@@ -82,8 +82,8 @@ def test_es_on_blackjack_learns_figure_5_2():
 
 
 def test_control_agreement_is_counted_against_the_exact_optimal_actions():
-    from mcrl._exact import solve_optimal
     from mcrl.envs._registry import make
+    from mcrl.exact._solvers import solve_optimal
 
     doc = run_json("control", "Blackjack-v1", "--method", "off-policy", "--epsilon", 0.3,
                    "--episodes", 30_000, "--seed", 5, "--streams", 2)
@@ -99,8 +99,8 @@ def test_control_agreement_is_counted_against_the_exact_optimal_actions():
 
 
 def test_control_is_deterministic_and_saves_its_policy(tmp_path):
-    from mcrl._policy_files import load_policy
     from mcrl.envs._registry import make
+    from mcrl.policies._files import load_policy
 
     args = ("control", "Blackjack-v1", "--method", "on-policy", "--episodes", 20_000, "--seed", 3,
             "--schedule", "inverse", "--schedule-scale", 1000)
@@ -139,9 +139,9 @@ def test_control_human_output_shows_the_textbook_tables():
 
 
 def test_predict_stick20_matches_the_exact_values():
-    from mcrl._exact import evaluate_policy
     from mcrl.envs._blackjack import blackjack_threshold_policy
     from mcrl.envs._registry import make
+    from mcrl.exact._solvers import evaluate_policy
 
     doc = run_json("predict", "Blackjack-v1", "--policy", "stick20", "--method", "first-visit",
                    "--episodes", 100_000, "--seed", 2)
@@ -231,7 +231,7 @@ def test_exact_policy_values_of_the_19_state_walk():
 
 
 def test_simulate_writes_the_log_it_reports(tmp_path):
-    from mcrl._logs import read_episodes
+    from mcrl.logs._parquet import read_episodes
 
     path = tmp_path / "frozen.parquet"
     doc = run_json("simulate", "FrozenLake-v1", "--policy", "uniform", "--episodes", 400, "--seed", 9,

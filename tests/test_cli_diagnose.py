@@ -86,8 +86,8 @@ def test_a_settled_run_has_no_warnings_and_its_figures(tmp_path, capsys):
 
 
 def test_a_recorded_control_run_is_diagnosed_with_its_lengths_and_return_variance(tmp_path, capsys):
-    from mcrl._control import mc_on_policy
     from mcrl.envs._registry import make
+    from mcrl.runs._learners import mc_on_policy
 
     run = tmp_path / "run"
     (run / "figures").mkdir(parents=True)
@@ -200,7 +200,7 @@ def test_return_variance_may_be_missing_only_for_rounds_of_one_episode(tmp_path,
 
 
 def test_coverage_grid_of_a_hand_made_table():
-    from mcrl._convergence_plots import coverage_grid
+    from mcrl.plots._convergence import coverage_grid
 
     logged, never, valid = coverage_grid(np.array([[0, 5], [12, 0], [0, 0]]))
     assert logged.shape == never.shape == valid.shape == (2, 3)  # actions x states
@@ -211,7 +211,7 @@ def test_coverage_grid_of_a_hand_made_table():
 
 
 def test_coverage_grid_of_many_states_shows_each_blocks_fewest_visits():
-    from mcrl._convergence_plots import MAX_HEATMAP_STATES, coverage_grid
+    from mcrl.plots._convergence import MAX_HEATMAP_STATES, coverage_grid
 
     n = 2 * MAX_HEATMAP_STATES + 1  # blocks of 3 states
     visits = np.full((n, 1), 100, np.int64)
@@ -225,8 +225,8 @@ def test_coverage_grid_of_many_states_shows_each_blocks_fewest_visits():
 def test_learning_curve_bands():
     from matplotlib.figure import Figure
 
-    from mcrl._convergence import convergence_report
-    from mcrl._convergence_plots import Z_95, plot_curve_with_bands
+    from mcrl.diagnostics._convergence import convergence_report
+    from mcrl.plots._convergence import Z_95, plot_curve_with_bands
 
     episodes, returns, variances = [100, 200, 300, 400], [0.0, 1.0, 0.5, 0.5], [4.0, 4.0, 1.0, 1.0]
     report = convergence_report(returns, curve_episodes=episodes, return_variance=variances)
@@ -242,9 +242,9 @@ def test_learning_curve_bands():
 
 
 def test_the_return_variance_legend_names_states_as_the_recorded_environment_does():
-    from mcrl._cli_diagnose import recorded_observation
-    from mcrl._convergence_plots import return_variance_figure
     from mcrl.envs._registry import make
+    from mcrl.plots._convergence import return_variance_figure
+    from mcrl.runs._diagnose import recorded_observation
 
     observation = recorded_observation({"env_id": "Blackjack-v1", "env_options": {}})
     assert observation(make("Blackjack-v1").state_space.index((13, 2, 1))) == (13, 2, 1)

@@ -1,18 +1,14 @@
 import numpy as np
 import pytest
 
-from mcrl._control import (
-    _Sums,
-    compiled_block_runner,
-    length_bins,
-    mc_exploring_starts,
-    mc_off_policy,
-    mc_on_policy,
-)
-from mcrl._control_twin import python_block, tabular_block_runner_twin
-from mcrl._errors import McrlInputError
-from mcrl._rng import Stream, spawn_streams
-from mcrl._schedules import EpsilonSchedule
+from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import Stream, spawn_streams
+from mcrl.control._gymnasium import play_block
+from mcrl.control._schedules import EpsilonSchedule
+from mcrl.control._tabular import ReturnSums as _Sums
+from mcrl.control._tabular import compiled_block_runner, length_bins
+from mcrl.runs._learners import mc_exploring_starts, mc_off_policy, mc_on_policy
+from twins.control import tabular_block_runner_reference
 
 OPTIMAL_CORRIDOR_V = np.array([-4.0, -3.0, -2.0, -1.0])
 
@@ -27,7 +23,8 @@ def test_kernel_matches_python_twin_bit_for_bit(algorithm, fixture, max_steps, r
     sums.num[:, 1], sums.den[:, :] = -20.0, 1.0  # a snapshot preferring "left": corridor episodes loop
     compiled_stream, twin_stream = spawn_streams(9, 1)[0], spawn_streams(9, 1)[0]
     compiled = compiled_block_runner(env, algorithm, schedule, 0.95, max_steps)(sums, compiled_stream, 300, 7)
-    twin = tabular_block_runner_twin(env.kernel_params, algorithm, schedule, 0.95, max_steps)(sums, twin_stream, 300, 7)
+    twin = tabular_block_runner_reference(env.kernel_params, algorithm, schedule, 0.95, max_steps)(sums, twin_stream,
+                                                                                                  300, 7)
     if fixture == "corridor_env" and max_steps == 300:
         assert compiled[5] > 0  # some episodes ran to 300 steps, past the first buffer
     for a, b in zip(compiled, twin, strict=True):
@@ -81,7 +78,7 @@ def test_off_policy_trace_follows_the_greedy_policy_the_episode_was_played_with(
     def step(obs, a, gen):
         return (1, -1.0, False, False) if obs == 0 else (0, 0.0, True, False)
 
-    dnum, dden, dvisits, *_ = python_block(
+    dnum, dden, dvisits, *_ = play_block(
         sums, Stream(None, draws), 1, 0, algorithm=2, schedule=EpsilonSchedule("constant", 0.5), gamma=1.0,
         max_steps=10, reset=lambda gen: 0, exploring_start=None, step=step)
     assert dden[1, second_action] == 1.0 and dnum[1, second_action] == 0.0
@@ -113,8 +110,9 @@ def test_same_q_with_one_or_two_threads(corridor_env, learner):
 def test_one_stream_is_the_textbook_algorithm(corridor_env):
     # With one stream and one round the run is a single block from an empty table: the twin's result.
     result = mc_on_policy(corridor_env, 300, seed=5, n_streams=1, round_size=300)
-    twin = tabular_block_runner_twin(corridor_env.kernel_params, 1, EpsilonSchedule(), 1.0, corridor_env.max_steps)(
-        _Sums.zeros(4, 2), spawn_streams(5, 1)[0], 300, 0)
+    runner = tabular_block_runner_reference(corridor_env.kernel_params, 1, EpsilonSchedule(), 1.0,
+                                            corridor_env.max_steps)
+    twin = runner(_Sums.zeros(4, 2), spawn_streams(5, 1)[0], 300, 0)
     with np.errstate(invalid="ignore"):
         np.testing.assert_array_equal(result.q, np.where(twin[1] > 0, twin[0] / twin[1], np.nan))
 
@@ -148,7 +146,7 @@ def test_long_episodes_fall_in_the_overflow_bin_in_kernel_and_twin(corridor_env,
     sums.num[:, 1], sums.den[:, :] = -1e6, 1.0
     schedule = EpsilonSchedule("constant", 0.05)
     compiled = compiled_block_runner(corridor_env, algorithm, schedule, 1.0, 5000)(sums, spawn_streams(4, 1)[0], 12, 0)
-    twin = tabular_block_runner_twin(corridor_env.kernel_params, algorithm, schedule, 1.0, 5000)(
+    twin = tabular_block_runner_reference(corridor_env.kernel_params, algorithm, schedule, 1.0, 5000)(
         sums, spawn_streams(4, 1)[0], 12, 0)
     for a, b in zip(compiled, twin, strict=True):
         np.testing.assert_array_equal(a, b)

@@ -15,8 +15,8 @@ import pytest
 from scipy import stats
 from scipy.signal import lfilter
 
-from mcrl._control import mc_exploring_starts, mc_on_policy
-from mcrl._convergence import (
+from mcrl._core.errors import McrlInputError
+from mcrl.diagnostics._convergence import (
     ESS_MIN,
     GEWEKE_Z_MAX,
     RARE_VISITS,
@@ -47,9 +47,9 @@ from mcrl._convergence import (
     state_action_coverage,
     variance_from_moments,
 )
-from mcrl._errors import McrlInputError
-from mcrl._policies import uniform_policy
-from mcrl._prediction import predict_policy
+from mcrl.policies._tabular import uniform_policy
+from mcrl.prediction._tabular import predict_policy
+from mcrl.runs._learners import mc_exploring_starts, mc_on_policy
 
 PHI, N, REPLICATIONS = 0.5, 10_000, 200
 
@@ -510,7 +510,7 @@ def coverage_env_with_nan_reward():
 
 
 def test_geweke_after_burn_in_on_blackjack():
-    from mcrl._schedules import EpsilonSchedule
+    from mcrl.control._schedules import EpsilonSchedule
     from mcrl.envs._registry import make
 
     env = make("Blackjack-v1")

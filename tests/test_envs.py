@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from mcrl._errors import McrlInputError
-from mcrl._policies import deterministic_policy, uniform_policy
-from mcrl._simulate import simulate
+from mcrl._core.errors import McrlInputError
 from mcrl.envs import list_environments, make, make_infinite_variance, make_random_walk, parse_env_options
+from mcrl.envs._rollouts import simulate
+from mcrl.policies._tabular import deterministic_policy, uniform_policy
 
 K_SE = 4.0
 """Statistical tolerance of every Monte Carlo comparison: 4 standard errors (two-sided level ~6e-5)."""
@@ -35,8 +35,8 @@ def every_visit_values(batch, n_states):
 
 
 def test_every_visit_helper_on_a_hand_made_batch():
-    from mcrl._episodes import EpisodeBatch
-    from mcrl._spaces import StateSpace
+    from mcrl._core.spaces import StateSpace
+    from mcrl.episodes._batch import EpisodeBatch
 
     # episode 0: states 0, 1, 0 with rewards 0, 0, 1 -> returns 1, 1, 1; episode 1: state 1, reward 0 -> return 0
     batch = EpisodeBatch([0, 3, 4], [0, 1, 0, 1], [0, 0, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1], [0, 0, 0, 0],

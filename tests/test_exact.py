@@ -8,11 +8,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from mcrl._errors import McrlInputError
-from mcrl._exact import evaluate_policy, expected_visits, solve_optimal
-from mcrl._policies import TabularPolicy, uniform_policy
-from mcrl._spaces import StateSpace
+from mcrl._core.errors import McrlInputError
+from mcrl._core.spaces import StateSpace
 from mcrl.envs._tabular import TabularMDP
+from mcrl.exact._solvers import evaluate_policy, expected_visits, solve_optimal
+from mcrl.policies._tabular import TabularPolicy, uniform_policy
 
 # ---------------------------------------------------------------- twins: plain loops over P[s][a] outcome lists
 

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mcrl._errors import McrlInputError
-from mcrl._executors import LocalExecutor, make_executor, simulate_parallel
-from mcrl._policies import TabularPolicy
-from mcrl._simulate import simulate
+from mcrl._core.errors import McrlInputError
+from mcrl._core.executors import LocalExecutor, make_executor
 from mcrl.envs import make
+from mcrl.envs._rollouts import simulate, simulate_parallel
+from mcrl.policies._tabular import TabularPolicy
 
 BATCH_FIELDS = ("offsets", "state", "action", "reward", "terminated", "truncated", "behavior_logp")
 
@@ -83,7 +83,7 @@ def test_a_task_that_raises_in_a_process_is_not_retried():
 
 
 def uniform(env) -> TabularPolicy:
-    from mcrl._policies import uniform_policy
+    from mcrl.policies._tabular import uniform_policy
 
     return uniform_policy(env.state_space, env.n_actions)
 
@@ -117,7 +117,7 @@ def test_make_executor_checks_its_options():
 
 
 def run_cli(capsys, *args) -> tuple[int, str, str]:
-    from mcrl.cli import run
+    from mcrl.cli._app import run
 
     try:
         status = run([str(a) for a in args])
@@ -161,7 +161,7 @@ def write_partitions(folder, cuts, n_episodes=1200, seed=1, rows_past_cut=0):
     number in ``cuts`` (``rows_past_cut`` rows later, which cuts that episode in two); the target and the table."""
     import pyarrow.parquet as pq
 
-    from mcrl._logs import write_episodes
+    from mcrl.logs._parquet import write_episodes
 
     env = make("FrozenLake-v1", is_slippery=False)
     probs = np.full((env.state_space.n, env.n_actions), 0.1)
@@ -229,8 +229,8 @@ def test_cli_evaluate_partitions_of_an_unknown_env_with_a_policy_file(capsys, tm
     spaces the metadata records, as the single-machine path does."""
     import pyarrow.parquet as pq
 
-    from mcrl._policy_files import save_policy
     from mcrl.ope._streaming import evaluate_log
+    from mcrl.policies._files import save_policy
 
     target, _ = write_partitions(tmp_path, [400])
     for part in sorted(tmp_path.glob("part-*.parquet")):

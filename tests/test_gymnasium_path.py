@@ -8,10 +8,8 @@ import pytest
 from gymnasium import spaces
 from scipy import stats
 
-from mcrl._errors import McrlInputError
-from mcrl._policies import TabularPolicy, deterministic_policy, uniform_policy
-from mcrl._rng import spawn_streams
-from mcrl._simulate import simulate
+from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import spawn_streams
 from mcrl.envs import make
 from mcrl.envs._base import DEFAULT_MAX_STEPS
 from mcrl.envs._gymnasium import (
@@ -20,6 +18,8 @@ from mcrl.envs._gymnasium import (
     make_gymnasium_env,
     rollout_gymnasium,
 )
+from mcrl.envs._rollouts import simulate
+from mcrl.policies._tabular import TabularPolicy, deterministic_policy, uniform_policy
 
 K_SE = 4.0
 """Mean comparisons pass when |z| < 4 (two-sided level ~6e-5)."""

@@ -12,9 +12,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mcrl._episodes import EpisodeBatch
-from mcrl._errors import McrlInputError
-from mcrl._log_checks import (
+from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import spawn_generators
+from mcrl._core.spaces import StateSpace
+from mcrl.episodes._batch import EpisodeBatch
+from mcrl.logs._checks import (
     AFTER_END,
     DISAGREE,
     DUPLICATE_T,
@@ -29,7 +31,7 @@ from mcrl._log_checks import (
     last_run_start_kernel,
     longest_run_kernel,
 )
-from mcrl._logs import (
+from mcrl.logs._parquet import (
     EpisodeBlock,
     clean_block,
     complete_episode_blocks,
@@ -42,8 +44,6 @@ from mcrl._logs import (
     scanned_block,
     write_episodes,
 )
-from mcrl._rng import spawn_generators
-from mcrl._spaces import StateSpace
 
 BLACKJACK = StateSpace.tuple_of([32, 11, 2], ["player_sum", "dealer_card", "usable_ace"])
 COLUMNS = ["episode_id", "t", "player_sum", "dealer_card", "usable_ace", "action", "reward", "terminated",
@@ -674,8 +674,8 @@ def corrupted_table(batch: EpisodeBatch, data) -> pa.Table:
     return table.drop_columns(dropped)
 
 
-def twin_first_failures(block: EpisodeBlock, columns, state_space: StateSpace, defined) -> np.ndarray:
-    """The NumPy checks' first failing row of each kernel slot (see ``mcrl._log_checks``), -1 if none, for a block
+def first_failures_reference(block: EpisodeBlock, columns, state_space: StateSpace, defined) -> np.ndarray:
+    """The NumPy checks' first failing row of each kernel slot (see ``mcrl.logs._checks``), -1 if none, for a block
     without nulls: the value checks of ``decode_rows`` after its null checks, the target policy's defined states
     (as ``PolicyTarget.score``), and the six episode checks (none if the block keeps every episode rule)."""
     def first_row(failed: np.ndarray) -> int:
@@ -704,10 +704,11 @@ def twin_first_failures(block: EpisodeBlock, columns, state_space: StateSpace, d
 
 def fused_first_failures(piece, columns, state_space: StateSpace, n_actions: int, largest: int | None,
                          policy_tables) -> np.ndarray:
-    """The first failures the off-policy evaluator's fused kernel (``mcrl.ope._streaming.scan_stream_kernel``,
+    """The first failures the off-policy evaluator's fused kernel (``mcrl.ope._stream_kernels.scan_stream_kernel``,
     checks and statistics in one pass) records for a block: they must be ``scan_rows``'s, so that no bad block
     reaches the statistics."""
-    from mcrl.ope._streaming import FusedScan, PairSums, StreamStatistics
+    from mcrl.ope._stream_statistics import PairSums, StreamStatistics
+    from mcrl.ope._streaming import FusedScan
 
     stats = StreamStatistics(("ois",), 1.0, None, None, np.inf, np.inf, PairSums(np.log(0.01)))
     fused = FusedScan(stats, state_space, n_actions, policy_tables, None)
@@ -736,7 +737,7 @@ def test_the_kernel_finds_the_first_failure_of_every_check_that_the_numpy_checks
                                                                     largest, (defined, log_probs))
             slow = EpisodeBlock(decode_rows(piece, log.columns, state_space, n_actions), log.columns, largest,
                                 next_id)
-            np.testing.assert_array_equal(first, twin_first_failures(slow, log.columns, state_space, defined))
+            np.testing.assert_array_equal(first, first_failures_reference(slow, log.columns, state_space, defined))
             np.testing.assert_array_equal(fused_first_failures(piece, log.columns, state_space, n_actions, largest,
                                                                (defined, log_probs)), first)
             assert largest_id == slow.largest_id

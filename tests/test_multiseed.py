@@ -9,9 +9,11 @@ import json
 import numpy as np
 import pytest
 
-from mcrl._errors import McrlInputError
-from mcrl._executors import LocalExecutor
-from mcrl._multiseed import (
+from mcrl._core.errors import McrlInputError
+from mcrl._core.executors import LocalExecutor
+from mcrl.envs import make
+from mcrl.policies._tabular import uniform_policy
+from mcrl.runs._multiseed import (
     MultiSeedResult,
     control_seeds,
     evaluate_seeds,
@@ -20,8 +22,6 @@ from mcrl._multiseed import (
     run_seeds,
     t_intervals,
 )
-from mcrl._policies import uniform_policy
-from mcrl.envs import make
 
 T_975_DF3 = 3.182446305284263  # Student t quantile 0.975 with 3 degrees of freedom (statistical tables)
 T_975_DF9 = 2.262157162740992
@@ -93,7 +93,7 @@ def test_predict_seeds_same_result_on_1_and_2_workers(random_walk_env):
     two = predict_seeds(random_walk_env, policy, 500, seeds=3, seed=5, executor=LocalExecutor(2))
     assert np.array_equal(one.samples["values"], two.samples["values"], equal_nan=True)
     # run i is predict_policy with the i-th child seed
-    from mcrl._prediction import predict_policy
+    from mcrl.prediction._tabular import predict_policy
 
     child = np.random.SeedSequence(5).spawn(3)[2]
     alone = predict_policy(random_walk_env, policy, 500, seed=child)
@@ -123,7 +123,7 @@ def test_control_seeds_same_on_1_and_2_workers_with_curves(corridor_env):
 
 
 def logged_batch(n_episodes: int = 400):
-    from mcrl._simulate import simulate
+    from mcrl.envs._rollouts import simulate
     from mcrl.ope._data import OffPolicyBatch
 
     env = make("FrozenLake-v1", is_slippery=False)
@@ -131,7 +131,7 @@ def logged_batch(n_episodes: int = 400):
     target_probs = np.full((env.state_space.n, env.n_actions), 0.1)
     target_probs[:, 2] = 0.4
     target_probs[:, 1] = 0.4
-    from mcrl._policies import TabularPolicy
+    from mcrl.policies._tabular import TabularPolicy
 
     target = TabularPolicy(target_probs, np.ones(env.state_space.n, bool), env.state_space, "right-down")
     return OffPolicyBatch.from_policy(simulate(env, behavior, n_episodes, seed=4), target)

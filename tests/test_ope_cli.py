@@ -53,9 +53,9 @@ def stick20_probability(player_sum: np.ndarray, action: np.ndarray) -> np.ndarra
 
 
 def exact_start_value(policy_name: str) -> float:
-    from mcrl._exact import evaluate_policy
-    from mcrl._policy_files import policy_from_spec
+    from mcrl.envs._policy_specs import policy_from_spec
     from mcrl.envs._registry import make
+    from mcrl.exact._solvers import evaluate_policy
 
     env = make("Blackjack-v1")
     return float(evaluate_policy(env.model, policy_from_spec(policy_name, env)).start_value)
@@ -112,7 +112,7 @@ def test_every_interval_contains_the_exact_value(evaluation):
         assert low < e["value"] < high, name
         assert low <= exact <= high, (name, e, exact)
         assert abs(e["value"] - exact) <= 4.0 * e["standard_error"], (name, e, exact)
-        assert e["ci_method"] == "bootstrap-bca" and e["confidence"] == LEVEL
+        assert e["ci_method"] == "bootstrap-bca" and e["confidence_level"] == LEVEL
         assert e["assumptions"] and all(isinstance(text, str) for text in e["assumptions"])
     assert estimates["dr"]["n_episodes"] == N_EPISODES // 2  # Q is fitted on the other half
 
@@ -154,7 +154,7 @@ def test_compare_gives_a_paired_interval_of_the_difference(evaluation):
         assert low <= exact <= high, (entry, exact)
     low, high = comparison["ci"]
     assert high < 0  # sticking on 17 is better than on 20, and the paired interval is sure of it
-    assert comparison["confidence"] == LEVEL and "paired" in " ".join(comparison["assumptions"])
+    assert comparison["confidence_level"] == LEVEL and "paired" in " ".join(comparison["assumptions"])
 
 
 def test_report_files_are_written_and_listed(evaluation):
@@ -246,8 +246,9 @@ def test_csv_logs_need_the_env_for_a_policy_target(logs, tmp_path):
 def test_csv_logs_take_a_policy_file_that_records_its_state_space(logs, tmp_path):
     """A policy file from mcrl.save_policy records its state space, so logs without metadata (a production
     system's CSV) need no --env for it; a file that records none still needs one, and says so."""
-    from mcrl._policy_files import policy_from_spec, save_policy
+    from mcrl.envs._policy_specs import policy_from_spec
     from mcrl.envs._registry import make
+    from mcrl.policies._files import save_policy
 
     _, csv = with_target_columns(logs, tmp_path)
     common = ("--estimators", "ois,wis", "--ci", "t", "--column", "episode_id=session")
@@ -285,8 +286,9 @@ def test_a_policy_file_is_read_over_the_spaces_the_logs_record_when_their_env_is
                                                                                           stream):
     """Logs of a system this machine cannot build (a production service) still take a policy file: it is read over
     the state space and actions their metadata records, and gives what the same policy gives on the env's logs."""
-    from mcrl._policy_files import policy_from_spec, save_policy
+    from mcrl.envs._policy_specs import policy_from_spec
     from mcrl.envs._registry import make
+    from mcrl.policies._files import save_policy
 
     policy_file = save_policy(policy_from_spec("stick20", make("Blackjack-v1")), tmp_path / "stick20.json")
     foreign = with_recorded_env(logs, tmp_path, env_id)
@@ -396,7 +398,7 @@ def test_stream_gives_the_in_memory_t_document(logs, options):
         assert s["value"] == pytest.approx(e["value"], rel=1e-9, abs=1e-12), name
         assert s["standard_error"] == pytest.approx(e["standard_error"], rel=1e-9), name
         assert s["ci"] == pytest.approx(e["ci"], rel=1e-9), name
-        assert (s["ci_method"], s["confidence"], s["n_episodes"]) == (e["ci_method"], e["confidence"],
+        assert (s["ci_method"], s["confidence_level"], s["n_episodes"]) == (e["ci_method"], e["confidence_level"],
                                                                       e["n_episodes"])
     d_memory, d_stream = a.pop("diagnostics"), b.pop("diagnostics")
     assert set(d_memory) == set(d_stream)

@@ -77,7 +77,7 @@ def fitted_doc(logs) -> dict:
 @pytest.fixture(scope="module")
 def loaded(logs):
     """The stick-on-20 target's data as the command reads it, and the env."""
-    from mcrl._policy_files import policy_from_spec
+    from mcrl.envs._policy_specs import policy_from_spec
     from mcrl.envs._registry import make
     from mcrl.ope._loading import load_for_evaluation
 
@@ -86,9 +86,9 @@ def loaded(logs):
 
 
 def exact_stick20_value() -> float:
-    from mcrl._exact import evaluate_policy
-    from mcrl._policy_files import policy_from_spec
+    from mcrl.envs._policy_specs import policy_from_spec
     from mcrl.envs._registry import make
+    from mcrl.exact._solvers import evaluate_policy
 
     env = make("Blackjack-v1")
     return float(evaluate_policy(env.model, policy_from_spec("stick20", env)).start_value)
@@ -104,7 +104,7 @@ def test_entries_have_the_keys_of_the_others_and_the_normal_interval(model_doc):
     for name, baseline in (("epdis", "pdis"), ("wepdis", "wpdis")):
         e = estimates[name]
         assert set(estimates["wis"]) <= set(e)
-        assert e["estimator"] == name and e["ci_method"] == "normal" and e["confidence"] == 0.95
+        assert e["estimator"] == name and e["ci_method"] == "normal" and e["confidence_level"] == 0.95
         assert e["n_episodes"] == N_EPISODES and e["gamma"] == 1.0
         low, high = e["ci"]
         assert low == pytest.approx(e["value"] - z * e["standard_error"], abs=1e-12)

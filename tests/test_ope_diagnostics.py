@@ -8,21 +8,21 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mcrl._episodes import EpisodeBatch
-from mcrl._errors import McrlInputError
-from mcrl._policies import TabularPolicy
-from mcrl._spaces import StateSpace
+from mcrl._core.errors import McrlInputError
+from mcrl._core.spaces import StateSpace
+from mcrl.episodes._batch import EpisodeBatch
 from mcrl.ope._data import OffPolicyBatch
 from mcrl.ope._diagnostics import (
     DiagnosticThresholds,
     behavior_pairs_kernel,
-    behavior_pairs_twin,
+    behavior_pairs_reference,
     diagnose,
     episode_pass_kernel,
-    episode_pass_twin,
+    episode_pass_reference,
     length_summary,
     linear_quantiles,
 )
+from mcrl.policies._tabular import TabularPolicy
 
 
 def off_policy_log(episodes, n_states=4, n_actions=2, target=None, truncated=()):
@@ -218,7 +218,7 @@ def random_log(data, flags):
 def test_episode_pass_kernel_matches_twin(data, log_clip, log_cap, flags):
     offsets, _, _, _, log_rho, terminated, truncated = random_log(data, flags)
     got = episode_pass_kernel(log_rho, offsets, terminated, truncated, log_clip, log_cap)
-    want = episode_pass_twin(log_rho, offsets, terminated, truncated, log_clip, log_cap)
+    want = episode_pass_reference(log_rho, offsets, terminated, truncated, log_clip, log_cap)
     for g, w in zip(got[:5], want[:5], strict=True):
         np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-10)
     np.testing.assert_array_equal(got[5], want[5])
@@ -230,7 +230,7 @@ def test_episode_pass_kernel_matches_twin(data, log_clip, log_cap, flags):
 def test_behavior_pairs_kernel_matches_twin(data, log_small, flags):
     _, state, action, log_b, log_rho, _, _ = random_log(data, flags)
     got = behavior_pairs_kernel(state, action, log_b, log_rho, 4, 3, log_small)
-    want = behavior_pairs_twin(state, action, log_b, log_rho, 4, 3, log_small)
+    want = behavior_pairs_reference(state, action, log_b, log_rho, 4, 3, log_small)
     for g, w in zip(got[:3], want[:3], strict=True):
         np.testing.assert_array_equal(g, w)
     assert got[3:] == want[3:]

@@ -14,15 +14,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import mcrl
-from mcrl._episodes import EpisodeBatch
-from mcrl._errors import McrlInputError
-from mcrl._rng import spawn_generators
-from mcrl._spaces import StateSpace
+from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import spawn_generators
+from mcrl._core.spaces import StateSpace
 from mcrl.envs._base import Environment
 from mcrl.envs._blackjack import model_state
+from mcrl.episodes._batch import EpisodeBatch
 from mcrl.ope._data import OffPolicyBatch
 from mcrl.ope._estimators import (
-    ESTIMATORS,
     KernelInputs,
     episode_contributions,
     estimate,
@@ -31,7 +30,8 @@ from mcrl.ope._estimators import (
     prepare_estimators,
     subset,
 )
-from mcrl.ope._reference import reference_dr_recursive, reference_estimates, reference_fit_q, reference_terms
+from mcrl.ope._names import ESTIMATORS
+from twins.ope_reference import dr_recursive_reference, estimates_reference, fit_q_reference, terms_reference
 
 RTOL = 1e-9
 RANDOM = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -116,7 +116,7 @@ def test_every_estimator_matches_the_naive_reference_on_random_logs(logs, settin
                                          max_size=batch.episodes.n_episodes)), float)
     if counts.sum() == 0:
         counts[0] = 1.0
-    want = reference_estimates(batch, q_model=q, counts=counts, **settings_)
+    want = estimates_reference(batch, q_model=q, counts=counts, **settings_)
     assert_same(compiled_all(batch, q_model=q, counts=counts, **settings_), want)
 
 
@@ -131,7 +131,7 @@ def test_per_episode_terms_match_the_reference(logs, settings_):
                              math.log(settings_["truncate"]) if settings_["truncate"] else math.inf, q)
     values, terms, _ = inputs.terms()
     for j, name in enumerate(ESTIMATORS):
-        want = np.array(reference_terms(batch, name, q_model=q, **settings_))
+        want = np.array(terms_reference(batch, name, q_model=q, **settings_))
         if np.isnan(want).all():
             assert np.isnan(terms[:, j]).all(), name
             continue
@@ -148,7 +148,7 @@ def test_q_fit_matches_the_reference(logs, gamma, data):
     if counts.sum() == 0:
         counts[-1] = 1.0
     np.testing.assert_allclose(fit_q_model(batch, gamma=gamma, counts=counts),
-                               reference_fit_q(batch, gamma, counts), rtol=RTOL, atol=1e-12)
+                               fit_q_reference(batch, gamma, counts), rtol=RTOL, atol=1e-12)
 
 
 @RANDOM
@@ -156,7 +156,7 @@ def test_q_fit_matches_the_reference(logs, gamma, data):
 def test_doubly_robust_is_jiang_and_li_recursion(logs, gamma):
     batch, q = logs
     assert estimate(batch, "dr", gamma=gamma, q_model=q) == pytest.approx(
-        reference_dr_recursive(batch, q, gamma), rel=RTOL, abs=1e-12)
+        dr_recursive_reference(batch, q, gamma), rel=RTOL, abs=1e-12)
 
 
 def test_fast_exponential_is_accurate_to_two_ulp():
@@ -242,7 +242,7 @@ def test_weights_that_overflow_midway_cancel_exactly_in_log_space():
     # ratio 2 for 5000 steps then 0.5 for 5000: every weight is 1, but 2^5000 overflows a linear-space product
     up_down = np.concatenate([np.full(T_LONG // 2, 2.0), np.full(T_LONG // 2, 0.5)])
     data = long_episodes([up_down] * 3, [1.0, 2.0, 6.0])
-    naive = reference_estimates(data)
+    naive = estimates_reference(data)
     assert not (math.isfinite(naive["wis"]) or math.isfinite(naive["ois"]) or math.isfinite(naive["wpdis"]))
     for name in ("ois", "wis", "pdis", "wpdis"):
         assert estimate(data, name) == pytest.approx(3.0, rel=1e-10), name
@@ -251,7 +251,7 @@ def test_weights_that_overflow_midway_cancel_exactly_in_log_space():
 def test_self_normalised_estimates_of_overflowing_weights_are_finite():
     # two episodes of weight 2^10000 (returns 1, 3) and one of weight 2^-10000 (return 100)
     data = long_episodes([np.full(T_LONG, 2.0)] * 2 + [np.full(T_LONG, 0.5)], [1.0, 3.0, 100.0])
-    assert math.isnan(reference_estimates(data)["wis"])
+    assert math.isnan(estimates_reference(data)["wis"])
     assert estimate(data, "wis") == pytest.approx(2.0, rel=1e-12)
     assert estimate(data, "wpdis") == pytest.approx(2.0, rel=1e-12)
     assert estimate(data, "ois") == math.inf  # (2^10000 * 4 + ...) / 3 is beyond float64: the honest answer
@@ -263,7 +263,7 @@ def test_self_normalised_estimates_of_overflowing_weights_are_finite():
 def test_underflowing_weights_keep_their_ratios():
     # every weight is 2^-10000 (0 in float64), yet they are equal, so wis is the mean return
     data = long_episodes([np.full(T_LONG, 0.5)] * 3, [1.0, 3.0, 5.0])
-    assert math.isnan(reference_estimates(data)["wis"])
+    assert math.isnan(estimates_reference(data)["wis"])
     assert estimate(data, "wis") == pytest.approx(3.0, rel=1e-12)
     assert estimate(data, "wpdis") == pytest.approx(3.0, rel=1e-12)
     assert estimate(data, "ois") == 0.0  # 3 * 2^-10000 underflows: correct to float64
@@ -351,16 +351,16 @@ def test_fitted_q_with_target_equal_to_behaviour_is_every_visit_mc():
 
 def test_fitted_q_uses_a_seeded_random_half():
     data = blackjack_logs(101, seed=4, target=mcrl.blackjack_threshold_policy(18))
-    a = prepare_estimators(data, ("dr", "wdr"), rng=spawn_generators(1, 1)[0])
-    b = prepare_estimators(data, ("dr", "wdr"), rng=spawn_generators(1, 1)[0])
-    c = prepare_estimators(data, ("dr", "wdr"), rng=spawn_generators(2, 1)[0])
+    a = prepare_estimators(data, ("dr", "wdr"), seed=spawn_generators(1, 1)[0])
+    b = prepare_estimators(data, ("dr", "wdr"), seed=spawn_generators(1, 1)[0])
+    c = prepare_estimators(data, ("dr", "wdr"), seed=spawn_generators(2, 1)[0])
     assert len(a.dr_episodes) == 51 and a.episodes_used("dr") == 51 and a.episodes_used("wdr") == 51
     np.testing.assert_array_equal(a.dr_episodes, b.dr_episodes)
     assert a.values() == b.values()
     assert not np.array_equal(a.dr_episodes, c.dr_episodes)
     fit = np.setdiff1d(np.arange(101), a.dr_episodes)
     np.testing.assert_allclose(a.q_model, fit_q_model(subset(data, fit)))
-    assert len(episode_contributions(data, "dr", rng=spawn_generators(1, 1)[0])) == 51
+    assert len(episode_contributions(data, "dr", seed=spawn_generators(1, 1)[0])) == 51
 
 
 # ---------------------------------------------------------------------------------------------------------------

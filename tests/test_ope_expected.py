@@ -12,15 +12,15 @@ import pytest
 
 import mcrl
 from conftest import tabular_env
-from mcrl._episodes import EpisodeBatch
-from mcrl._errors import McrlInputError
-from mcrl._exact import evaluate_policy
-from mcrl._spaces import StateSpace
+from mcrl._core.errors import McrlInputError
+from mcrl._core.spaces import StateSpace
+from mcrl.episodes._batch import EpisodeBatch
+from mcrl.exact._solvers import evaluate_policy
 from mcrl.ope._data import OffPolicyBatch
 from mcrl.ope._estimators import episode_contributions, estimate
 from mcrl.ope._expected import (
     expected_pass,
-    expected_pass_twin,
+    expected_pass_reference,
     expected_per_decision,
     fitted_reward_table,
     model_reward_table,
@@ -168,7 +168,7 @@ def random_inputs(rng, n_episodes, gamma):
 def test_kernels_match_the_twin_on_random_logs(seed):
     rng = np.random.default_rng(seed)
     args = random_inputs(rng, int(rng.integers(1, 8)), float(rng.choice([1.0, 0.9, 0.0])))
-    got, want = expected_pass(*args), expected_pass_twin(*args)
+    got, want = expected_pass(*args), expected_pass_reference(*args)
     for a, b in zip(got, want, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
 

@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 import mcrl
-from mcrl._errors import McrlInputError
-from mcrl._rng import spawn_generators
-from mcrl._spaces import StateSpace
+from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import spawn_generators
+from mcrl._core.spaces import StateSpace
+from mcrl._core.stats import t_interval_of_mean as t_interval
 from mcrl.envs._base import Environment
 from mcrl.envs._blackjack import model_state
 from mcrl.envs._tabular import TabularMDP
@@ -27,12 +28,11 @@ from mcrl.ope._intervals import (
     bootstrap_intervals,
     compare_targets,
     counts_from_indices,
-    counts_from_indices_twin,
+    counts_from_indices_reference,
     evaluate,
     evaluate_estimators,
     hcope_lower_bound,
     predicted_bounds,
-    t_interval,
 )
 
 SIX = ("ois", "wis", "pdis", "wpdis", "dr", "wdr")
@@ -100,7 +100,7 @@ def blackjack_logs(n_episodes, seed, target=None):
 
 def test_counts_kernel_matches_twin():
     indices = np.random.default_rng(3).integers(0, 50, size=(40, 50))
-    np.testing.assert_array_equal(counts_from_indices(indices, 50), counts_from_indices_twin(indices, 50))
+    np.testing.assert_array_equal(counts_from_indices(indices, 50), counts_from_indices_reference(indices, 50))
 
 
 def test_counts_from_indices():
@@ -110,7 +110,7 @@ def test_counts_from_indices():
 
 def test_resampled_values_recompute_every_self_normaliser():
     data = blackjack_logs(300, seed=2)
-    prepared = prepare_estimators(data, SIX, rng=seeded(3))
+    prepared = prepare_estimators(data, SIX, seed=seeded(3))
     counts = counts_from_indices(seeded(5).integers(0, 300, (4, 300)), 300)
     got = prepared.resampled_values(counts)
     evaluation_half = np.isin(np.arange(300), prepared.dr_episodes)
@@ -128,7 +128,7 @@ def test_percentile_interval_is_the_quantiles_of_the_resampled_estimates():
     prepared = prepare_estimators(data, ("wis", "wpdis"))
     values, n_resamples = prepared.values(), 500
     boot = bootstrap_intervals(prepared.resampled_values, 200, np.array([values["wis"], values["wpdis"]]),
-                               [np.zeros(200)] * 2, method="bootstrap-percentile", confidence=0.9,
+                               [np.zeros(200)] * 2, method="bootstrap-percentile", confidence_level=0.9,
                                n_resamples=n_resamples, rng=seeded(11), steps=data.episodes.n_steps)
     # scipy draws the resample indices as rng.integers(0, n, (n_resamples, n)) from the generator it is given
     indices = seeded(11).integers(0, 200, (n_resamples, 200))
@@ -142,9 +142,9 @@ def test_percentile_interval_is_the_quantiles_of_the_resampled_estimates():
 
 def test_bca_acceleration_from_influence_values_agrees_with_the_jackknife(monkeypatch):
     data = blackjack_logs(1500, seed=8)
-    jackknife = evaluate_estimators(data, SIX, ci="bootstrap-bca", n_resamples=1000, rng=seeded(1))
+    jackknife = evaluate_estimators(data, SIX, ci="bootstrap-bca", n_resamples=1000, seed=seeded(1))
     monkeypatch.setattr(_intervals, "JACKKNIFE_MAX_EPISODES", 0)
-    influence = evaluate_estimators(data, SIX, ci="bootstrap-bca", n_resamples=1000, rng=seeded(1))
+    influence = evaluate_estimators(data, SIX, ci="bootstrap-bca", n_resamples=1000, seed=seeded(1))
     for name in SIX:
         a, b = jackknife[name], influence[name]
         assert "BCa acceleration from the jackknife" in a.notes
@@ -188,10 +188,10 @@ def coverage():
     for r in range(REPETITIONS):
         run = subset(data, np.arange(r * EPISODES, (r + 1) * EPISODES))
         for ci in ("t", "bootstrap-percentile", "bootstrap-bca"):
-            for name, e in evaluate_estimators(run, SIX, ci=ci, n_resamples=1000, rng=generators[r]).items():
+            for name, e in evaluate_estimators(run, SIX, ci=ci, n_resamples=1000, seed=generators[r]).items():
                 hits.setdefault((ci, name), []).append(e.ci[0] <= truth <= e.ci[1])
         for ci in ("bernstein", "hcope"):
-            e = evaluate(run, "ois", ci=ci, clip=1.6, return_range=(0.0, 6.0), rng=generators[r])
+            e = evaluate(run, "ois", ci=ci, clip=1.6, return_range=(0.0, 6.0), seed=generators[r])
             hits.setdefault((ci, "ois"), []).append(e.ci[0] <= truth <= e.ci[1])
     return {key: float(np.mean(v)) for key, v in hits.items()}
 
@@ -225,10 +225,10 @@ def example_5_4_logs():
 @pytest.mark.parametrize("ci", ["t", "bootstrap-bca"])
 def test_example_5_4_estimates_agree_with_the_exact_value_within_their_intervals(example_5_4_logs, ci):
     data, truth = example_5_4_logs
-    for name, e in evaluate_estimators(data, SIX, ci=ci, confidence=0.99, rng=seeded(3)).items():
+    for name, e in evaluate_estimators(data, SIX, ci=ci, confidence_level=0.99, seed=seeded(3)).items():
         assert e.ci[0] <= truth <= e.ci[1], (name, e.value, e.ci)
         assert e.ci[1] - e.ci[0] < 0.3, name  # and the interval says something
-    bound = evaluate(data, "ois", ci="hcope", return_range=(-1.0, 1.0), rng=seeded(3))
+    bound = evaluate(data, "ois", ci="hcope", return_range=(-1.0, 1.0), seed=seeded(3))
     assert -1.0 < bound.ci[0] <= truth and bound.ci[1] == math.inf
 
 
@@ -242,22 +242,22 @@ def test_undefined_resamples_are_reported():
     data = OffPolicyBatch.from_policy(episodes, mcrl.deterministic_policy(env.state_space, np.array([0]), 2))
     consistent = int((np.exp(np.add.reduceat(data.log_ratio, episodes.offsets[:-1])) > 0).sum())
     assert consistent == 1  # so about (14/15)^15 = 36% of the resamples draw no consistent episode
-    e = evaluate(data, "wis", ci="bootstrap-percentile", n_resamples=500, rng=seeded(2))
+    e = evaluate(data, "wis", ci="bootstrap-percentile", n_resamples=500, seed=seeded(2))
     assert e.value == 1.0 and all(math.isnan(x) for x in e.ci)
     assert any("no episode with positive weight" in note for note in e.notes)
 
 
 def test_estimate_states_its_assumptions_and_serialises_to_json():
     data = blackjack_logs(500, seed=3)
-    results = evaluate_estimators(data, SIX, ci="t", rng=seeded(4))
+    results = evaluate_estimators(data, SIX, ci="t", seed=seeded(4))
     for name, e in results.items():
-        assert e.estimator == name and e.ci_method == "t" and e.confidence == 0.95
+        assert e.estimator == name and e.ci_method == "t" and e.confidence_level == 0.95
         assert e.confidence_interval() == e.ci and e.ci[0] < e.value < e.ci[1]
         assert any("Student t" in text for text in e.assumptions)
         json.dumps(e.to_dict(), allow_nan=False)
     assert results["wis"].n_episodes == 500 and results["dr"].n_episodes == 250
     assert any("random half" in text for text in results["wdr"].assumptions)
-    hcope = evaluate(data, "ois", ci="hcope", rng=seeded(4))
+    hcope = evaluate(data, "ois", ci="hcope", seed=seeded(4))
     assert hcope.to_dict()["ci"][1] is None and any("taken from the logs" in n for n in hcope.notes)
 
 
@@ -284,9 +284,9 @@ def test_clipping_report_by_hand():
 
 def test_same_generator_gives_the_same_intervals():
     data = blackjack_logs(300, seed=5)
-    a = evaluate_estimators(data, SIX, n_resamples=300, rng=seeded(9))
-    b = evaluate_estimators(data, SIX, n_resamples=300, rng=seeded(9))
-    c = evaluate_estimators(data, SIX, n_resamples=300, rng=seeded(10))
+    a = evaluate_estimators(data, SIX, n_resamples=300, seed=seeded(9))
+    b = evaluate_estimators(data, SIX, n_resamples=300, seed=seeded(9))
+    c = evaluate_estimators(data, SIX, n_resamples=300, seed=seeded(10))
     assert all(a[name] == b[name] for name in SIX)
     assert any(a[name].ci != c[name].ci for name in SIX)
 
@@ -298,7 +298,7 @@ def test_same_generator_gives_the_same_intervals():
 def test_comparing_a_target_with_itself_gives_zero_difference():
     data = blackjack_logs(400, seed=6)
     for ci in ("t", "bootstrap-percentile"):
-        c = compare_targets(data, data, "wis", ci=ci, n_resamples=300, rng=seeded(1))
+        c = compare_targets(data, data, "wis", ci=ci, n_resamples=300, seed=seeded(1))
         assert c.difference == 0.0 and c.ci == (0.0, 0.0) and c.standard_error == 0.0
 
 
@@ -307,7 +307,7 @@ def test_paired_interval_of_close_targets_is_narrower_than_unpaired(ci):
     env = mcrl.make("Blackjack-v1")
     data_a = blackjack_logs(3000, seed=7, target=mcrl.blackjack_threshold_policy(18))
     data_b = OffPolicyBatch.from_policy(data_a.episodes, mcrl.blackjack_threshold_policy(19))
-    c = compare_targets(data_a, data_b, "wpdis", ci=ci, rng=seeded(2))
+    c = compare_targets(data_a, data_b, "wpdis", ci=ci, seed=seeded(2))
     assert c.difference == pytest.approx(c.a.value - c.b.value)
     assert c.a.value == pytest.approx(estimate(data_a, "wpdis")) and c.b.value == estimate(data_b, "wpdis")
     unpaired = math.hypot(c.a.ci[1] - c.a.ci[0], c.b.ci[1] - c.b.ci[0])
@@ -321,7 +321,7 @@ def test_paired_interval_of_close_targets_is_narrower_than_unpaired(ci):
 def test_paired_comparison_with_fitted_q_uses_one_split():
     data_a = blackjack_logs(600, seed=8, target=mcrl.blackjack_threshold_policy(17))
     data_b = OffPolicyBatch.from_policy(data_a.episodes, mcrl.blackjack_threshold_policy(20))
-    c = compare_targets(data_a, data_b, "dr", ci="t", rng=seeded(3))
+    c = compare_targets(data_a, data_b, "dr", ci="t", seed=seeded(3))
     assert c.n_episodes == c.a.n_episodes == c.b.n_episodes == 300
     assert c.difference == pytest.approx(c.a.value - c.b.value) and c.ci[0] < c.difference < c.ci[1]
     assert c.standard_error < math.hypot(c.a.standard_error, c.b.standard_error)
@@ -336,7 +336,7 @@ def test_bad_interval_options_raise_one_line_errors():
     other = blackjack_logs(50, seed=10)
     cases = [
         (lambda: evaluate(data, "wis", ci="jackknife"), "unknown interval method"),
-        (lambda: evaluate(data, "wis", confidence=1.0), "confidence must be in"),
+        (lambda: evaluate(data, "wis", confidence_level=1.0), "confidence must be in"),
         (lambda: evaluate(data, "wis", n_resamples=10), "n_resamples must be an integer >= 100"),
         (lambda: evaluate(data, "wis", ci="bernstein"), "bernstein needs per-episode terms of known range"),
         (lambda: evaluate(data, "ois", ci="bernstein"), "unbounded without clip or truncate"),
@@ -355,6 +355,6 @@ def test_bad_interval_options_raise_one_line_errors():
 
 def test_evaluate_and_estimate_draw_the_same_q_split_from_a_generator():
     data = blackjack_logs(200, seed=11)
-    e = evaluate(data, "wdr", ci="t", rng=seeded(12))
-    assert e.value == estimate(data, "wdr", rng=seeded(12))
+    e = evaluate(data, "wdr", ci="t", seed=seeded(12))
+    assert e.value == estimate(data, "wdr", seed=seeded(12))
     assert evaluate(data, "wdr", ci="t").value == estimate(data, "wdr")  # default: seed 0 for both

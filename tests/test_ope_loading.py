@@ -17,22 +17,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import mcrl
-from mcrl._episodes import EpisodeBatch
-from mcrl._errors import McrlInputError
-from mcrl._logs import episode_table, write_episodes
-from mcrl._policies import TabularPolicy, epsilon_greedy_policy, uniform_policy
-from mcrl._rng import spawn_generators
-from mcrl._spaces import StateSpace
-from mcrl.ope._loading import (
-    FLOAT_PATTERN,
-    INTEGER_PATTERN,
-    KIND_WORDS,
-    iter_evaluation_chunks,
-    json_column,
-    json_value,
-    load_for_evaluation,
-    needs_python_path,
-)
+from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import spawn_generators
+from mcrl._core.spaces import StateSpace
+from mcrl.episodes._batch import EpisodeBatch
+from mcrl.logs._parquet import episode_table, write_episodes
+from mcrl.logs._sources import FLOAT_PATTERN, INTEGER_PATTERN, KIND_WORDS, json_column, json_value, needs_python_path
+from mcrl.ope._loading import iter_evaluation_chunks, load_for_evaluation
+from mcrl.policies._tabular import TabularPolicy, epsilon_greedy_policy, uniform_policy
 
 BLACKJACK = StateSpace.tuple_of([32, 11, 2], ["player_sum", "dealer_card", "usable_ace"])
 ARRAYS = ("offsets", "state", "action", "reward", "terminated", "truncated", "behavior_logp", "episode_id")

@@ -16,10 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mcrl._episodes import EpisodeBatch
-from mcrl._spaces import StateSpace
-from mcrl.ope import _report
+from mcrl._core.spaces import StateSpace
+from mcrl.episodes._batch import EpisodeBatch
 from mcrl.ope._data import OffPolicyBatch
+from mcrl.ope._estimators import episode_log_weights
+from mcrl.plots import _report
 
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 PLOT_BLUE = np.array([0x1F, 0x77, 0xB4]) / 255  # matplotlib's C0, the first estimate's colour
@@ -53,17 +54,17 @@ def test_episode_log_weights_clip_each_ratio_and_cap_the_product():
     # episode 0: two steps with pi = 1, b = 1/2 (rho = 2 each, w = 4); episode 1: the target never acts so (w = 0)
     half = math.log(0.5)
     data = tiny_batch(np.array([0.0, 0.0, -np.inf]), np.full(3, half), [0, 2, 3])
-    assert np.exp(_report.episode_log_weights(data)).tolist() == pytest.approx([4.0, 0.0])
-    assert np.exp(_report.episode_log_weights(data, clip=1.5)).tolist() == pytest.approx([2.25, 0.0])
-    assert np.exp(_report.episode_log_weights(data, truncate=3.0)).tolist() == pytest.approx([3.0, 0.0])
-    assert np.exp(_report.episode_log_weights(data, clip=1.5, truncate=3.0)).tolist() == pytest.approx([2.25, 0.0])
+    assert np.exp(episode_log_weights(data)).tolist() == pytest.approx([4.0, 0.0])
+    assert np.exp(episode_log_weights(data, clip=1.5)).tolist() == pytest.approx([2.25, 0.0])
+    assert np.exp(episode_log_weights(data, truncate=3.0)).tolist() == pytest.approx([3.0, 0.0])
+    assert np.exp(episode_log_weights(data, clip=1.5, truncate=3.0)).tolist() == pytest.approx([2.25, 0.0])
 
 
 def test_ten_thousand_step_weights_stay_in_log_space():
     # w = 2^10000 overflows float64 a thousand times over; its log and its share of the weight do not
     n = 10_000
     data = tiny_batch(np.r_[np.zeros(n), 0.0], np.r_[np.full(n, math.log(0.5)), 0.0], [0, n, n + 1])
-    log_w = _report.episode_log_weights(data)
+    log_w = episode_log_weights(data)
     assert log_w == pytest.approx([n * math.log(2.0), 0.0], rel=1e-12)
     assert _report.top_weight_share(log_w).tolist() == [1.0, 1.0]
     log10_w, _ = _report.log10_weights(log_w)
@@ -77,7 +78,7 @@ def test_ten_thousand_step_weights_stay_in_log_space():
 
 def hand_document() -> dict:
     estimate = {"value": -0.27726, "standard_error": 0.0123, "ci": [-0.3, None], "ci_method": "hcope",
-                "confidence": 0.95, "n_episodes": 500, "assumptions": ["coverage", "independent episodes"],
+                "confidence_level": 0.95, "n_episodes": 500, "assumptions": ["coverage", "independent episodes"],
                 "notes": ["c = 3 chosen on 25 episodes"]}
     return {
         "logs": "logs/<sessions>.parquet", "target": "new<script>alert(1)</script>", "env": "Blackjack-v1",
@@ -124,12 +125,13 @@ def test_numbers_for_people():
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory) -> tuple[Path, dict]:
-    from mcrl import _cli_output as out
-    from mcrl._logs import write_episodes
-    from mcrl._policy_files import policy_from_spec
-    from mcrl._simulate import simulate
+    from mcrl.cli import _evaluate as out
+    from mcrl.envs._policy_specs import policy_from_spec
     from mcrl.envs._registry import make
+    from mcrl.envs._rollouts import simulate
+    from mcrl.logs._parquet import write_episodes
     from mcrl.ope._diagnostics import diagnose
+    from mcrl.ope._evaluation import Evaluation
     from mcrl.ope._intervals import compare_targets, evaluate_estimators
     from mcrl.ope._loading import load_for_evaluation
 
@@ -141,9 +143,10 @@ def report(tmp_path_factory) -> tuple[Path, dict]:
     loaded = load_for_evaluation(logs, target, env=env)
     estimates = evaluate_estimators(loaded.data, ci="t")
     comparison = compare_targets(loaded.data, OffPolicyBatch.from_policy(loaded.data.episodes, other), ci="t")
-    document = out.evaluation_document(logs, env, loaded, estimates, comparison, diagnose(loaded.data), 1.0, {},
-                                       {"ci": "t"}, "stick17")
-    log_w = _report.episode_log_weights(loaded.data)
+    evaluation = Evaluation.of_loaded(loaded, estimates, diagnose(loaded.data), 1.0)
+    document = out.evaluation_document(logs, env, evaluation, {}, {"ci": "t"}, comparison=comparison,
+                                       compare="stick17")
+    log_w = episode_log_weights(loaded.data)
     paths = _report.write_report(directory / "report", document, log_w,
                                  command="mcrl evaluate logs.parquet --target stick20 --compare stick17 --ci t")
     return paths["index"], document, log_w

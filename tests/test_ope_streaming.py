@@ -20,12 +20,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as hypothesis_strategies
 
 import mcrl
-from mcrl._episodes import EpisodeBatch
-from mcrl._errors import McrlInputError
-from mcrl._logs import write_episodes
-from mcrl._policies import TabularPolicy, uniform_policy
-from mcrl._rng import spawn_generators
-from mcrl._spaces import StateSpace
+from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import spawn_generators
+from mcrl._core.spaces import StateSpace
+from mcrl._core.stats import t_interval_of_mean as t_interval
+from mcrl._core.threads import prefetched
+from mcrl.episodes._batch import EpisodeBatch
+from mcrl.logs._parquet import write_episodes
 from mcrl.ope import _streaming as streaming
 from mcrl.ope._data import OffPolicyBatch
 from mcrl.ope._diagnostics import diagnose
@@ -38,9 +39,9 @@ from mcrl.ope._estimators import (
     step_normalisers,
     subset,
 )
-from mcrl.ope._intervals import evaluate_estimators, t_interval
+from mcrl.ope._intervals import evaluate_estimators
 from mcrl.ope._loading import iter_evaluation_chunks, load_for_evaluation
-from mcrl.ope._streaming import (
+from mcrl.ope._stream_kernels import (
     MAX_ABS_RETURN,
     N_CAPPED,
     N_TRUNCATED,
@@ -54,18 +55,14 @@ from mcrl.ope._streaming import (
     W2_SUM,
     W_SHIFT,
     W_SUM,
-    ChunkColumns,
-    Sums,
     dr_corrections_kernel,
-    evaluate_log,
-    evaluate_stream,
     influence_moments_kernel,
-    influence_twin,
-    new_moments,
-    prefetched,
-    stream_statistics,
-    stream_twin,
+    influence_moments_reference,
+    stream_reference,
 )
+from mcrl.ope._stream_statistics import ChunkColumns, Sums, new_moments
+from mcrl.ope._streaming import evaluate_log, evaluate_stream, stream_statistics
+from mcrl.policies._tabular import TabularPolicy, uniform_policy
 from test_logs import batches, corrupted_table
 
 RTOL = 1e-12
@@ -162,8 +159,8 @@ def test_episodes_of_10000_steps_with_weights_beyond_float64():
 @pytest.mark.parametrize("options", [{}, {"gamma": 0.8, "clip": 2.0}])
 def test_t_intervals_equal_the_in_memory_t_intervals_with_a_given_q(options):
     data, q = random_logs(4, 300)
-    memory = evaluate_estimators(data, ALL, ci="t", confidence=0.9, q_model=q, **options)
-    streamed = evaluate_stream(chunked(data, 13), ALL, confidence=0.9, q_model=q, **options)
+    memory = evaluate_estimators(data, ALL, ci="t", confidence_level=0.9, q_model=q, **options)
+    streamed = evaluate_stream(chunked(data, 13), ALL, confidence_level=0.9, q_model=q, **options)
     for name in ALL:
         assert streamed[name].ci_method == "t"
         assert streamed[name].standard_error == pytest.approx(memory[name].standard_error, rel=1e-10), name
@@ -189,7 +186,7 @@ def test_the_wis_standard_error_by_hand():
     episodes = EpisodeBatch([0, 1, 2, 3], [0, 0, 0], [0, 1, 1], [1.0, 4.0, 0.0], [True] * 3, [False] * 3,
                             np.log([0.25, 0.5, 0.5]), StateSpace.discrete(1), 2)
     data = OffPolicyBatch(episodes, np.log([0.5, 0.5, 0.5]))
-    estimate = evaluate_stream([subset(data, [0]), subset(data, [1, 2])], ("wis",), confidence=0.9)["wis"]
+    estimate = evaluate_stream([subset(data, [0]), subset(data, [1, 2])], ("wis",), confidence_level=0.9)["wis"]
     assert estimate.value == pytest.approx(1.5, rel=1e-15)
     se = math.sqrt(2.671875 / 3)
     assert estimate.standard_error == pytest.approx(se, rel=1e-14)
@@ -368,7 +365,7 @@ def test_the_stream_kernel_agrees_with_its_twin(seed):
             math.log(1.3), math.log(1.5), True)
     sums = Sums()
     sums.add(ChunkColumns.of(data), counts, *args[2:6], *args[8:])
-    twin = stream_twin(*args, int(e.lengths.max()))
+    twin = stream_reference(*args, int(e.lengths.max()))
     shift = np.exp(sums.table[:, SHIFT])
     np.testing.assert_allclose(sums.table[:, 1:6] * shift[:, None], twin["table"][:, :5], rtol=1e-10)
     np.testing.assert_allclose(sums.table[:, 6:], twin["table"][:, 5:], rtol=1e-12)
@@ -425,7 +422,7 @@ def test_the_influence_kernel_agrees_with_its_twin():
             theta, beta, float(e.n_episodes), float(v_start.mean()))
     moments = new_moments()
     influence_moments_kernel(*args, moments)
-    twin = influence_twin(*args)
+    twin = influence_moments_reference(*args)
     for name in ("wpdis", "wdr"):
         row = moments[TERM_ROWS[name]]
         assert row[TERM_MEAN] * math.exp(row[TERM_SHIFT]) == pytest.approx(twin[name].mean(), rel=1e-10)

@@ -5,10 +5,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from mcrl._control import mc_exploring_starts, mc_on_policy
-from mcrl._errors import McrlInputError
-from mcrl._exact import evaluate_policy, solve_optimal
-from mcrl._plots import (
+from mcrl._core.errors import McrlInputError
+from mcrl._core.spaces import StateSpace
+from mcrl.envs._base import Environment
+from mcrl.envs._blackjack import blackjack_threshold_policy, make_blackjack
+from mcrl.envs._random_walk import make_random_walk
+from mcrl.exact._solvers import evaluate_policy, solve_optimal
+from mcrl.plots._results import (
     _error_summary,
     blackjack_grid,
     blackjack_policy_figure,
@@ -20,12 +23,9 @@ from mcrl._plots import (
     write_control_figures,
     write_prediction_figures,
 )
-from mcrl._policies import deterministic_policy
-from mcrl._prediction import predict_policy
-from mcrl._spaces import StateSpace
-from mcrl.envs._base import Environment
-from mcrl.envs._blackjack import blackjack_threshold_policy, make_blackjack
-from mcrl.envs._random_walk import make_random_walk
+from mcrl.policies._tabular import deterministic_policy
+from mcrl.prediction._tabular import predict_policy
+from mcrl.runs._learners import mc_exploring_starts, mc_on_policy
 
 N_BLACKJACK = 704
 

@@ -7,11 +7,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from mcrl._errors import McrlInputError
-from mcrl._policies import TabularPolicy, deterministic_policy
-from mcrl._policy_files import load_policy, policy_from_spec, save_policy
-from mcrl._spaces import StateSpace
+from mcrl._core.errors import McrlInputError
+from mcrl._core.spaces import StateSpace
 from mcrl.envs._base import Environment
+from mcrl.envs._policy_specs import policy_from_spec
+from mcrl.policies._files import load_policy, save_policy
+from mcrl.policies._tabular import TabularPolicy, deterministic_policy
 
 BLACKJACK = StateSpace.tuple_of([32, 11, 2], ["player_sum", "dealer_card", "usable_ace"])
 WALK = StateSpace.discrete(5, start=1)

@@ -3,12 +3,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mcrl._episodes import EpisodeBatch
-from mcrl._errors import McrlInputError
-from mcrl._policies import uniform_policy
-from mcrl._prediction import accumulate_batch_kernel, accumulate_batch_twin, predict, predict_policy
-from mcrl._simulate import simulate
-from mcrl._spaces import StateSpace
+from mcrl._core.errors import McrlInputError
+from mcrl._core.spaces import StateSpace
+from mcrl.envs._rollouts import simulate
+from mcrl.episodes._batch import EpisodeBatch
+from mcrl.policies._tabular import uniform_policy
+from mcrl.prediction._tabular import accumulate_batch_kernel, accumulate_batch_reference, predict, predict_policy
 
 
 def batch_of(episodes, n_states=1, n_actions=1):
@@ -96,7 +96,7 @@ def test_accumulator_kernel_matches_twin(data, gamma, first_visit, alpha):
     reward = np.array([float(r) for ep in data for _, r in ep])
     offsets = np.concatenate([[0], np.cumsum([len(ep) for ep in data])]).astype(np.int64)
     acc, v = accumulate_batch_kernel(key, reward, offsets, 4, gamma, first_visit, alpha)
-    acc_twin, v_twin = accumulate_batch_twin(key, reward, offsets, 4, gamma, first_visit, alpha)
+    acc_twin, v_twin = accumulate_batch_reference(key, reward, offsets, 4, gamma, first_visit, alpha)
     np.testing.assert_allclose(acc, acc_twin, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(v, v_twin, rtol=1e-12, atol=1e-12)
 
@@ -126,7 +126,7 @@ def test_bad_episode_counts(random_walk_env):
 
 
 def test_a_policy_that_does_not_cover_a_visited_state_is_refused(random_walk_env):
-    from mcrl._policies import TabularPolicy
+    from mcrl.policies._tabular import TabularPolicy
 
     defined = np.array([True, True, True, False, True])
     policy = TabularPolicy(np.ones((5, 1)), defined, random_walk_env.state_space, "partial")

@@ -8,9 +8,7 @@ from collections import deque
 import numpy as np
 import pytest
 
-from mcrl._errors import McrlInputError
-from mcrl._policies import TabularPolicy, deterministic_policy, uniform_policy
-from mcrl._simulate import simulate
+from mcrl._core.errors import McrlInputError
 from mcrl.envs._racetrack import (
     ACTION_NAMES,
     INCREMENTS,
@@ -23,7 +21,9 @@ from mcrl.envs._racetrack import (
     render_track,
     track_grid,
 )
-from mcrl.envs._tabular import nonterminal_states
+from mcrl.envs._rollouts import simulate
+from mcrl.policies._tabular import TabularPolicy, deterministic_policy, uniform_policy
+from twins.tabular import reachable_states_reference
 
 
 def action(d_row: int, d_col: int) -> int:
@@ -199,8 +199,8 @@ def test_outcomes_are_distributions_and_impossible_states_are_absorbing(track, m
     assert np.allclose(model.initial_probs[start], 1 / len(start))
     assert live[model.es_states].all() and set(start) <= set(model.es_states.tolist())
     if track == "a":  # the vectorised search finds the same states as the tabular module's plain one
-        expected = nonterminal_states(model.offsets, model.next_state, model.terminated,
-                                      model.initial_probs, 9)
+        expected = reachable_states_reference(model.offsets, model.next_state, model.terminated,
+                                              model.initial_probs, 9)
         np.testing.assert_array_equal(model.es_states, expected)
 
 
@@ -220,7 +220,7 @@ def sampled_path(v_row: int, v_col: int, n: int = 1024) -> list[tuple[int, int]]
 SAMPLED_PATHS = {(vr, vc): sampled_path(vr, vc) for vr in range(5) for vc in range(5)}
 
 
-def reference_move(grid, row, col, v_row, v_col, d_row, d_col):
+def move_reference(grid, row, col, v_row, v_col, d_row, d_col):
     """``("move"|"finish", row', col', v_row', v_col')`` or ``("crash",)``: the book's rule, plainly."""
     w_row, w_col = min(max(v_row + d_row, 0), 4), min(max(v_col + d_col, 0), 4)
     if w_row == 0 and w_col == 0 and grid[row, col] != "S":
@@ -234,13 +234,13 @@ def reference_move(grid, row, col, v_row, v_col, d_row, d_col):
     return ("move", row - w_row, col + w_col, w_row, w_col)
 
 
-def reference_outcomes(grid, noise, row, col, v_row, v_col, a):
+def outcomes_reference(grid, noise, row, col, v_row, v_col, a):
     starts = np.argwhere(grid == "S")
     table: dict[tuple[int, bool], float] = {}
     for (d_row, d_col), p in (((INCREMENTS[a][0], INCREMENTS[a][1]), 1 - noise), ((0, 0), noise)):
         if p == 0:
             continue
-        result = reference_move(grid, row, col, v_row, v_col, int(d_row), int(d_col))
+        result = move_reference(grid, row, col, v_row, v_col, int(d_row), int(d_col))
         if result[0] == "crash":
             targets = [((state(grid, r, c, 0, 0), False), p / len(starts)) for r, c in starts]
         else:
@@ -264,7 +264,7 @@ def test_model_agrees_with_a_plain_reimplementation(track, model_a, model_b):
                     continue
                 s = state(g, row, col, v_row, v_col)
                 for a in range(9):
-                    expected = reference_outcomes(g, 0.1, row, col, v_row, v_col, a)
+                    expected = outcomes_reference(g, 0.1, row, col, v_row, v_col, a)
                     assert outcome_table(model, s, a) == pytest.approx(expected), (row, col, v_row, v_col, a)
                     checked += 1
     assert checked > 10_000
@@ -298,7 +298,7 @@ def steps_to(grid, event: str) -> dict[tuple, int]:
                 if not occupiable(grid, *s):
                     continue
                 for a in range(9):
-                    result = reference_move(grid, *s, int(INCREMENTS[a][0]), int(INCREMENTS[a][1]))
+                    result = move_reference(grid, *s, int(INCREMENTS[a][0]), int(INCREMENTS[a][1]))
                     if result[0] == event and s not in distance:
                         distance[s] = 1
                         frontier.append(s)

@@ -14,11 +14,12 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from mcrl._errors import McrlInputError  # noqa: E402
-from mcrl._executors import LocalExecutor, RayExecutor, simulate_parallel  # noqa: E402
-from mcrl._multiseed import control_seeds, predict_seeds, run_seeds  # noqa: E402
-from mcrl._policies import uniform_policy  # noqa: E402
+from mcrl._core.errors import McrlInputError  # noqa: E402
+from mcrl._core.executors import LocalExecutor, RayExecutor  # noqa: E402
 from mcrl.envs import make  # noqa: E402
+from mcrl.envs._rollouts import simulate_parallel  # noqa: E402
+from mcrl.policies._tabular import uniform_policy  # noqa: E402
+from mcrl.runs._multiseed import control_seeds, predict_seeds, run_seeds  # noqa: E402
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -55,7 +56,7 @@ def test_control_seeds_on_ray_equal_local(corridor_env):
 
 
 def test_gymnasium_rollouts_on_ray_equal_the_local_batch():
-    from mcrl._simulate import simulate
+    from mcrl.envs._rollouts import simulate
 
     env = make("FrozenLake-v1", backend="gymnasium")
     policy = uniform_policy(env.state_space, env.n_actions)

@@ -18,10 +18,10 @@ import pytest
 from tests.conftest import tabular_env
 
 import mcrl
-from mcrl import _reproduce as rep
-from mcrl._policies import TabularPolicy, deterministic_policy, uniform_policy
-from mcrl._rng import spawn_streams
-from mcrl._simulate import simulate_block
+from mcrl._core.rng import spawn_streams
+from mcrl.envs._rollouts import simulate_block
+from mcrl.policies._tabular import TabularPolicy, deterministic_policy, uniform_policy
+from mcrl.textbook import _reproductions as rep
 
 
 def left_policy(env) -> TabularPolicy:
@@ -32,7 +32,7 @@ def kernel_and_twin(env, target, behaviour, n_episodes, checkpoints, seed, max_s
     kernel = rep.running_is_estimates(env, target, behaviour, n_episodes, checkpoints, spawn_streams(seed, 1),
                                       gamma=gamma, max_steps=max_steps)[0]
     batch = simulate_block(env, behaviour, n_episodes, spawn_streams(seed, 1)[0], max_steps)
-    return kernel, rep.running_is_twin(batch, target, gamma, checkpoints)
+    return kernel, rep.running_is_reference(batch, target, gamma, checkpoints)
 
 
 @pytest.mark.parametrize("max_steps", [3, 100_000])
@@ -162,8 +162,8 @@ def test_racetrack_reports_laps_against_the_exact_optimum(tmp_path):
 def test_off_policy_control_finishes_from_every_start_of_track_b(seed):
     # The trace rule of mcrl's off-policy control (the target is the greedy policy each step was played with):
     # with the book's box, one of the 23 start cells stood still in about half of the seeds (docs/reproductions.md).
-    from mcrl._control import mc_off_policy
     from mcrl.envs._racetrack import make_racetrack
+    from mcrl.runs._learners import mc_off_policy
 
     env = make_racetrack("b")
     result = mc_off_policy(env, 1_000_000, schedule=mcrl.EpsilonSchedule("constant", rep.RACETRACK_EPSILON),
@@ -193,8 +193,8 @@ def test_standing_starts_are_the_actions_that_keep_the_velocity_zero():
 def test_standing_still_costs_exactly_one_step_at_every_start():
     # Why standing still is the failure: q*(s, stand) = -1 + v*(s), one step behind the best move, on every start cell
     # (noise or not, a standing car stays where it is).
-    from mcrl._exact import solve_optimal
     from mcrl.envs._racetrack import make_racetrack, start_cells, track_grid
+    from mcrl.exact._solvers import solve_optimal
 
     env = make_racetrack("a")
     optimal = solve_optimal(env.model)

@@ -2,7 +2,12 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mcrl._returns import discounted_returns, discounted_returns_twin, first_visit_mask, first_visit_mask_twin
+from mcrl.episodes._returns import (
+    discounted_returns,
+    discounted_returns_reference,
+    first_visit_mask,
+    first_visit_mask_reference,
+)
 
 
 def test_returns_by_hand():
@@ -26,6 +31,6 @@ def test_kernels_match_twins(data, gamma):
     keys = np.array([k for ep in data for k, _ in ep])
     rewards = np.array([r for ep in data for _, r in ep])
     offsets = np.concatenate([[0], np.cumsum([len(ep) for ep in data])])
-    np.testing.assert_array_equal(first_visit_mask(keys, offsets, 5), first_visit_mask_twin(keys, offsets))
+    np.testing.assert_array_equal(first_visit_mask(keys, offsets, 5), first_visit_mask_reference(keys, offsets))
     np.testing.assert_allclose(discounted_returns(rewards, offsets, gamma),
-                               discounted_returns_twin(rewards, offsets, gamma), rtol=1e-12, atol=1e-12)
+                               discounted_returns_reference(rewards, offsets, gamma), rtol=1e-12, atol=1e-12)

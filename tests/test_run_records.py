@@ -11,14 +11,16 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import tabular_env
-from mcrl._checkpoints import checkpoints
-from mcrl._control import _Sums, compiled_block_runner, learn, mc_exploring_starts, mc_on_policy
-from mcrl._control_twin import tabular_block_runner_twin
-from mcrl._errors import McrlInputError
-from mcrl._rng import spawn_streams
-from mcrl._run_records import METRIC_COLUMNS, ROWS_PER_PART, read_recorded_config
-from mcrl._schedules import EpsilonSchedule
+from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import spawn_streams
+from mcrl.control._schedules import EpsilonSchedule
+from mcrl.control._tabular import ReturnSums as _Sums
+from mcrl.control._tabular import compiled_block_runner
 from mcrl.envs._registry import make
+from mcrl.runs._checkpoints import checkpoints
+from mcrl.runs._learners import learn, mc_exploring_starts, mc_on_policy
+from mcrl.runs._records import METRIC_COLUMNS, ROWS_PER_PART, read_recorded_config
+from twins.control import tabular_block_runner_reference
 
 
 @pytest.fixture
@@ -70,7 +72,7 @@ def test_the_kernel_sums_squared_returns_as_its_twin(corridor_env):
     schedule = EpsilonSchedule("inverse", 0.5, 20.0)
     sums = _Sums.zeros(corridor_env.state_space.n, corridor_env.n_actions)
     compiled = compiled_block_runner(corridor_env, 1, schedule, 0.9, 60)(sums, spawn_streams(3, 1)[0], 400, 0)
-    twin = tabular_block_runner_twin(corridor_env.kernel_params, 1, schedule, 0.9, 60)(
+    twin = tabular_block_runner_reference(corridor_env.kernel_params, 1, schedule, 0.9, 60)(
         sums, spawn_streams(3, 1)[0], 400, 0)
     assert compiled[6] == twin[6] > 0.0  # bit for bit
 
@@ -132,8 +134,8 @@ def space_size(env) -> int:
 
 
 def test_diagnostics_json_is_the_convergence_report(tmp_path):
-    pytest.importorskip("mcrl._convergence")
-    from mcrl._convergence import control_diagnostics
+    pytest.importorskip("mcrl.diagnostics._convergence")
+    from mcrl.diagnostics._convergence import control_diagnostics
 
     result = mc_exploring_starts(make("Blackjack-v1"), 50_000, seed=2, run_dir=tmp_path / "run")
     written = json.loads((tmp_path / "run" / "diagnostics.json").read_text())
@@ -159,7 +161,7 @@ def test_metrics_are_written_in_parts_while_the_run_goes_on(corridor_env, tmp_pa
 
 def test_a_resumed_run_has_each_round_once_in_its_metrics(corridor_env, tmp_path):
     import mcrl.envs._registry as registry
-    from mcrl._run_records import resume_control
+    from mcrl.runs._records import resume_control
 
     class Killed(Exception):
         pass
@@ -222,9 +224,9 @@ def test_cli_option_checks(tmp_path):
 
 
 def test_predict_records_its_run(tmp_path, capsys):
-    from mcrl._policy_files import policy_from_spec
-    from mcrl._prediction import predict_policy
     from mcrl.cli import main
+    from mcrl.envs._policy_specs import policy_from_spec
+    from mcrl.prediction._tabular import predict_policy
 
     run_dir = tmp_path / "run"
     with pytest.raises(SystemExit) as exit_request:
@@ -253,7 +255,7 @@ def read_recorded_config_of_prediction(run_dir):
 
 
 def test_crc32c_known_answers():
-    from mcrl._run_records import crc32c
+    from mcrl.runs._tensorboard import crc32c
 
     assert crc32c(b"123456789") == 0xE3069283  # the CRC-32C check value
     assert crc32c(bytes(32)) == 0x8A9136AA  # RFC 3720, B.4: 32 bytes of zeros
@@ -264,7 +266,7 @@ def read_tfrecords(path) -> list[bytes]:
     """The payloads of a TFRecord file, checking both masked CRCs of every record."""
     import struct
 
-    from mcrl._run_records import crc32c
+    from mcrl.runs._tensorboard import crc32c
 
     def masked(data: bytes) -> int:
         crc = crc32c(data)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import mcrl
-from mcrl._exact import evaluate_policy, solve_optimal
+from mcrl.exact._solvers import evaluate_policy, solve_optimal
 
 Z_FAMILY = 4.6
 

@@ -7,14 +7,15 @@ import pytest
 
 import mcrl
 from conftest import tabular_env
-from mcrl._exact import evaluate_policy
-from mcrl._policies import deterministic_policy, uniform_policy
-from mcrl._rng import spawn_streams
+from mcrl._core.rng import spawn_streams
+from mcrl._core.stats import variance_reduction_factor
 from mcrl.cli import main
+from mcrl.exact._solvers import evaluate_policy
+from mcrl.policies._tabular import deterministic_policy, uniform_policy
 from mcrl.variance import _control_variates as cv
 from mcrl.variance._crn import compare_policies
-from mcrl.variance._episodes import simulate_uniform, simulate_uniform_twin
-from mcrl.variance._estimates import clustered_ratio, clustered_ratio_twin, variance_reduction_factor
+from mcrl.variance._episodes import simulate_uniform, simulate_uniform_reference
+from mcrl.variance._estimates import clustered_ratio, clustered_ratio_reference
 from mcrl.variance._prediction import plain_episodes, predict_variance_reduced
 from mcrl.variance._uniforms import antithetic_uniforms
 
@@ -65,7 +66,7 @@ def test_kernel_matches_twin_on_blackjack_with_fallback_past_the_rows(blackjack,
     u = np.random.default_rng(1).random((400, 3))  # 3 columns: long hands run past them onto the generator
     args = (u, np.zeros((400, 0)))
     a = simulate_uniform(blackjack, stick20, *args, np.random.default_rng(5), np.random.default_rng(6), 100)
-    b = simulate_uniform_twin(blackjack, stick20, *args, np.random.default_rng(5), np.random.default_rng(6), 100)
+    b = simulate_uniform_reference(blackjack, stick20, *args, np.random.default_rng(5), np.random.default_rng(6), 100)
     assert_same_episodes(a, b)
     assert np.diff(a.offsets).max() > 2
 
@@ -76,7 +77,7 @@ def test_kernel_matches_twin_with_a_stochastic_policy_and_step_limit():
     rng = np.random.default_rng(2)
     env_u, policy_u = rng.random((150, 6)), rng.random((150, 5))
     a = simulate_uniform(env, pi, env_u, policy_u, np.random.default_rng(7), np.random.default_rng(8), 12)
-    b = simulate_uniform_twin(env, pi, env_u, policy_u, np.random.default_rng(7), np.random.default_rng(8), 12)
+    b = simulate_uniform_reference(env, pi, env_u, policy_u, np.random.default_rng(7), np.random.default_rng(8), 12)
     assert_same_episodes(a, b)
     assert (~a.terminated).any() and a.terminated.any()
 
@@ -145,13 +146,13 @@ def test_td_corrected_rewards_match_their_twin(blackjack, stick20, stick20_exact
     episodes = plain_episodes(blackjack, stick20, np.random.SeedSequence(7), 300, 2, 100, 1)
     v = np.random.default_rng(0).normal(size=blackjack.model.n_states)
     fast = cv.td_corrected_rewards(episodes, blackjack.model, v[None, :], 0.9, np.zeros(episodes.n_steps, np.int64))
-    np.testing.assert_allclose(fast, cv.td_corrected_rewards_twin(episodes, blackjack.model, v, 0.9), atol=1e-12)
+    np.testing.assert_allclose(fast, cv.td_corrected_rewards_reference(episodes, blackjack.model, v, 0.9), atol=1e-12)
 
 
 def test_clustered_ratio_matches_its_twin():
     rng = np.random.default_rng(3)
     unit, key, y = rng.integers(0, 30, 500), rng.integers(0, 7, 500), rng.normal(size=500)
-    for fast, slow in zip(clustered_ratio(unit, key, y, 9), clustered_ratio_twin(unit, key, y, 9), strict=True):
+    for fast, slow in zip(clustered_ratio(unit, key, y, 9), clustered_ratio_reference(unit, key, y, 9), strict=True):
         np.testing.assert_allclose(fast, slow, atol=1e-12)
 
 

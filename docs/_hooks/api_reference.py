@@ -1,7 +1,9 @@
-"""mkdocs hook: writes the Python API page from ``mcrl._EXPORTS``, so it lists every public name.
+"""mkdocs hook: writes the Python API page from ``mcrl._PUBLIC``, so it lists every public name.
 
 ``docs/api.md`` holds the marker ``<!-- public-api -->``; this hook replaces it with one section per comment group
-of ``_EXPORTS`` in ``src/mcrl/__init__.py`` and one mkdocstrings block (``::: module.name``) per name.
+of ``_PUBLIC`` in ``src/mcrl/__init__.py`` and one mkdocstrings block (``::: module.name``) per name. The facade
+maps a name to its subpackage; the blocks name the module that defines it (``mcrl._EXPORTS``), since mkdocstrings
+reads the sources statically and cannot follow the packages' lazy ``__getattr__``.
 """
 
 from __future__ import annotations
@@ -9,13 +11,15 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import mcrl
+
 MARKER = "<!-- public-api -->"
 INIT = Path(__file__).resolve().parents[2] / "src" / "mcrl" / "__init__.py"
 
 
 def export_groups(source: str) -> list[tuple[str, list[tuple[str, str]]]]:
-    """``[(group title, [(name, module), ...]), ...]`` in the order of the ``_EXPORTS`` literal."""
-    body = source.split("_EXPORTS = {", 1)[1].split("\n}", 1)[0]
+    """``[(group title, [(name, module), ...]), ...]`` in the order of the ``_PUBLIC`` literal."""
+    body = source.split("_PUBLIC = {", 1)[1].split("\n}", 1)[0]
     groups: list[tuple[str, list[tuple[str, str]]]] = []
     for line in body.splitlines():
         line = line.strip()
@@ -32,8 +36,8 @@ def api_markdown(source: str) -> str:
     parts = []
     for title, names in export_groups(source):
         parts.append(f"## {title}\n")
-        for name, module in names:
-            parts.append(f"::: {module}.{name}\n    options:\n      show_root_full_path: false\n")
+        for name, _ in names:
+            parts.append(f"::: {mcrl._EXPORTS[name]}.{name}\n    options:\n      show_root_full_path: false\n")
     return "\n".join(parts)
 
 

@@ -1,48 +1,24 @@
-"""mcrl's environments: the registry (:func:`make`), the built-ins and the generic Gymnasium path.
+"""Environments: one contract (:class:`Environment`), mcrl's compiled built-ins, every finite Gymnasium env, and the
+rollouts that turn an environment and a policy into an episode batch.
 
-Blackjack and the racetrack are imported on first use (``mcrl.envs.make_blackjack``), as is Gymnasium itself.
+Blackjack, the racetrack and Gymnasium itself are imported on first use.
 """
 
-from __future__ import annotations
+from mcrl._core.lazy import exports_by_module, lazy_exports
 
-import importlib
-
-from mcrl.envs._base import DEFAULT_MAX_STEPS, Environment
-from mcrl.envs._infinite_variance import make_infinite_variance
-from mcrl.envs._random_walk import make_random_walk
-from mcrl.envs._registry import list_environments, make, parse_env_options
-from mcrl.envs._tabular import TabularMDP
-
-_LAZY = {
-    "make_blackjack": "mcrl.envs._blackjack",
-    "blackjack_model": "mcrl.envs._blackjack",
-    "blackjack_threshold_policy": "mcrl.envs._blackjack",
-    "make_racetrack": "mcrl.envs._racetrack",
-    "make_gymnasium_env": "mcrl.envs._gymnasium",
-    "model_from_p_table": "mcrl.envs._gymnasium",
-    "rollout_gymnasium": "mcrl.envs._gymnasium",
-    "GymnasiumEpisodeSource": "mcrl.envs._gymnasium",
-    "Episode": "mcrl.envs._gymnasium",
-}
-
-__all__ = [
-    "DEFAULT_MAX_STEPS",
-    "Environment",
-    "TabularMDP",
-    "list_environments",
-    "make",
-    "make_infinite_variance",
-    "make_random_walk",
-    "parse_env_options",
-    *_LAZY,
-]
-
-
-def __getattr__(name: str):
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'mcrl.envs' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_LAZY))
+_EXPORTS = exports_by_module(__name__, {
+    "_base": ("DEFAULT_MAX_STEPS", "Environment"),
+    "_tabular": ("TabularMDP",),
+    "_registry": ("make", "list_environments", "parse_env_options"),
+    "_infinite_variance": ("make_infinite_variance",),
+    "_random_walk": ("make_random_walk",),
+    "_blackjack": ("make_blackjack", "blackjack_model", "blackjack_threshold_policy"),
+    "_racetrack": ("make_racetrack",),
+    "_drifting": ("make_drifting_bandit",),
+    "_gymnasium": (
+        "make_gymnasium_env", "model_from_p_table", "rollout_gymnasium", "GymnasiumEpisodeSource", "Episode",
+    ),
+    "_rollouts": ("simulate", "simulate_parallel"),
+    "_policy_specs": ("policy_from_spec",),
+})
+__all__, __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -7,7 +7,10 @@ from typing import Any
 
 import numpy as np
 
-from mcrl._spaces import StateSpace
+from mcrl._core.checks import check_positive_int
+from mcrl._core.errors import McrlInputError
+from mcrl._core.spaces import StateSpace
+from mcrl.policies._tabular import TabularPolicy
 
 DEFAULT_MAX_STEPS = 100_000
 """Episodes still running after this many steps are cut and flagged truncated (override with ``max_steps``)."""
@@ -50,7 +53,7 @@ class Environment:
     def require_stationary(self, what: str) -> None:
         """McrlInputError unless the env's dynamics are the same in every episode (``what`` names the caller)."""
         if not self.stationary:
-            from mcrl._errors import McrlInputError
+            from mcrl._core.errors import McrlInputError
 
             raise McrlInputError(f"{self.id} changes with the episode number, so {what} cannot play it (it would "
                                  "only ever see the first phase); use adaptive control: docs/nonstationary.md")
@@ -60,3 +63,36 @@ class Environment:
         if self.model is not None:
             return np.unique(self.model.observation_index[self.model.es_states])
         return np.arange(self.state_space.n, dtype=np.int64)
+
+
+def check_max_steps(max_steps: int | None, env: Environment) -> int:
+    """The step limit to use: ``max_steps`` if given, else the env's.
+
+    A Gymnasium environment's own TimeLimit still cuts its episodes when ``max_steps`` is larger, so the limit is
+    capped at it on every backend and the compiled and Gymnasium backends give the same episodes.
+    """
+    if max_steps is None:
+        return env.max_steps
+    max_steps = check_positive_int(max_steps, "max_steps")
+    return min(max_steps, env.max_steps) if env.gymnasium_factory is not None else max_steps
+
+
+def check_policy_fits(policy: TabularPolicy, env: Environment) -> None:
+    if policy.state_space != env.state_space or policy.n_actions != env.n_actions:
+        raise McrlInputError(
+            f"policy {policy.name} is over {policy.state_space.n} states x {policy.n_actions} actions, "
+            f"but {env.id} has {env.state_space.n} x {env.n_actions}"
+        )
+
+
+def resolve_backend(env: Environment, backend: str) -> str:
+    """``"compiled"`` or ``"gymnasium"`` for the requested backend, or McrlInputError if the env lacks it."""
+    if backend not in ("auto", "compiled", "gymnasium"):
+        raise McrlInputError(f"backend must be auto, compiled or gymnasium, got {backend!r}")
+    if backend == "compiled" and not env.has_compiled:
+        raise McrlInputError(f"{env.id} has no compiled simulator; use --backend gymnasium")
+    if backend == "gymnasium" and env.gymnasium_factory is None:
+        raise McrlInputError(f"{env.id} is built into mcrl and has no Gymnasium version; use --backend compiled")
+    if backend == "auto":
+        return "compiled" if env.has_compiled else "gymnasium"
+    return backend

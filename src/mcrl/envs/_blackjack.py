@@ -32,9 +32,8 @@ import numba as nb
 import numpy as np
 from numba.extending import overload
 
-from mcrl._errors import McrlInputError
-from mcrl._policies import TabularPolicy, deterministic_policy
-from mcrl._spaces import StateSpace
+from mcrl._core.errors import McrlInputError
+from mcrl._core.spaces import StateSpace
 from mcrl.envs._base import Environment
 from mcrl.envs._kernel_api import (
     draw_uniform,
@@ -46,6 +45,7 @@ from mcrl.envs._kernel_api import (
     is_params_of,
 )
 from mcrl.envs._tabular import TabularMDP
+from mcrl.policies._tabular import TabularPolicy, deterministic_policy
 
 BlackjackParams = namedtuple("BlackjackParams", ["natural", "sab"])
 """The compiled Blackjack's parameters: the two reward flags, as booleans."""
@@ -66,8 +66,14 @@ N_EXPLORING_STARTS = 200
 CARD_PROBABILITIES = {card: Fraction(4 if card == 10 else 1, 13) for card in range(1, 11)}
 """Infinite deck: ace (1) and 2..9 with probability 1/13 each, ten-valued cards (10, J, Q, K) 4/13."""
 
+BLACKJACK_ID = "Blackjack-v1"
 BLACKJACK_STATE_SPACE = StateSpace.tuple_of([N_PLAYER_SUMS, N_DEALER_CARDS, 2],
                                             ["player_sum", "dealer_card", "usable_ace"])
+
+
+def is_blackjack(env) -> bool:
+    """Whether ``env`` is Blackjack-v1 with mcrl's observation layout, so the textbook's tables and figures apply."""
+    return env.id == BLACKJACK_ID and env.state_space == BLACKJACK_STATE_SPACE
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -448,7 +454,7 @@ def check_flags(natural, sab) -> tuple[bool, bool]:
 def _gymnasium_blackjack(natural: bool, sab: bool):
     import gymnasium
 
-    return gymnasium.make("Blackjack-v1", natural=natural, sab=sab)
+    return gymnasium.make(BLACKJACK_ID, natural=natural, sab=sab)
 
 
 def make_blackjack(natural: bool = False, sab: bool = True) -> Environment:
@@ -479,7 +485,7 @@ def make_blackjack(natural: bool = False, sab: bool = True) -> Environment:
     """
     natural, sab = check_flags(natural, sab)
     return Environment(
-        id="Blackjack-v1",
+        id=BLACKJACK_ID,
         options={"natural": natural, "sab": sab},
         state_space=BLACKJACK_STATE_SPACE,
         n_actions=2,

@@ -8,9 +8,10 @@ costs nothing); for :class:`DriftingParams` it is phase 0 and the model before t
 phase 1 and the model after it from then on.
 
 Kernels that do not count episodes (simulation, prediction, the additive control learners of
-:mod:`mcrl._control`, whose parallel blocks cannot share an episode counter) would play a :class:`DriftingParams`
+:mod:`mcrl.control._tabular`, whose parallel blocks cannot share an episode counter) would play a
+:class:`DriftingParams`
 as its phase 0, so their entry points refuse an environment with ``stationary=False``; the adaptive learner
-(:mod:`mcrl._adaptive`) is the one that passes the episode number.
+(:mod:`mcrl.control._adaptive`) is the one that passes the episode number.
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ from collections.abc import Sequence
 import numpy as np
 from numba.extending import overload
 
-from mcrl._errors import McrlInputError
-from mcrl._spaces import StateSpace
+from mcrl._core.errors import McrlInputError
+from mcrl._core.spaces import StateSpace
 from mcrl.envs._base import DEFAULT_MAX_STEPS, Environment
 from mcrl.envs._kernel_api import env_exploring_start, env_observe, env_reset, env_step, is_params_of
 from mcrl.envs._tabular import TabularMDP

@@ -27,13 +27,13 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from mcrl._episodes import EpisodeBatch
-from mcrl._errors import McrlInputError
-from mcrl._policies import TabularPolicy
-from mcrl._rng import Stream
-from mcrl._spaces import StateSpace
+from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import Stream
+from mcrl._core.spaces import StateSpace
 from mcrl.envs._base import DEFAULT_MAX_STEPS, Environment
 from mcrl.envs._tabular import TabularMDP
+from mcrl.episodes._batch import EpisodeBatch
+from mcrl.policies._tabular import TabularPolicy
 
 ACTION_NAMES = {
     "gymnasium.envs.toy_text.frozen_lake.FrozenLakeEnv": ("left", "down", "right", "up"),
@@ -105,7 +105,7 @@ def unknown_environment_message(env_id: str, detail: str = "") -> str:
     """``unknown environment 'X'`` with Gymnasium's explanation and the closest known ids."""
     import gymnasium
 
-    from mcrl.envs._registry import builtin_ids
+    from mcrl.envs._builtins import builtin_ids
 
     known = sorted(set(gymnasium.registry) | set(builtin_ids()))
     close = difflib.get_close_matches(env_id, known, n=3, cutoff=0.6)

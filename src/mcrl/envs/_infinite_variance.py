@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mcrl._spaces import StateSpace
+from mcrl._core.spaces import StateSpace
 from mcrl.envs._base import DEFAULT_MAX_STEPS, Environment
 from mcrl.envs._tabular import TabularMDP
 

@@ -29,12 +29,12 @@ from fractions import Fraction
 
 import numpy as np
 
-from mcrl._errors import McrlInputError
-from mcrl._policies import TabularPolicy
-from mcrl._rng import spawn_generators
-from mcrl._spaces import StateSpace
+from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import spawn_generators
+from mcrl._core.spaces import StateSpace
 from mcrl.envs._base import Environment
-from mcrl.envs._tabular import TabularMDP
+from mcrl.envs._tabular import TabularMDP, reachable_states
+from mcrl.policies._tabular import TabularPolicy
 
 RACETRACK_ID = "mcrl/Racetrack-v0"
 
@@ -289,25 +289,6 @@ def merged_outcomes(pair, prob, next_state, reward, terminated):
                | (terminated[1:] != terminated[:-1]))
     first = np.flatnonzero(new)
     return pair[first], np.add.reduceat(prob, first), next_state[first], reward[first], terminated[first]
-
-
-def reachable_states(offsets, next_state, terminated, initial_states, n_actions) -> np.ndarray:
-    """Sorted int64 states reachable from ``initial_states`` through outcomes that do not end the episode.
-
-    Breadth-first, one NumPy step per level (the same set as :func:`mcrl.envs._tabular.nonterminal_states`).
-    """
-    n_states = (len(offsets) - 1) // n_actions
-    seen = np.zeros(n_states, bool)
-    frontier = np.unique(initial_states)
-    seen[frontier] = True
-    while len(frontier):
-        lo, hi = offsets[frontier * n_actions], offsets[(frontier + 1) * n_actions]
-        first_of_block = np.concatenate([[0], np.cumsum(hi - lo)[:-1]])
-        k = np.repeat(lo - first_of_block, hi - lo) + np.arange((hi - lo).sum())
-        successors = np.unique(next_state[k[~terminated[k]]])
-        frontier = successors[~seen[successors]]
-        seen[frontier] = True
-    return np.flatnonzero(seen).astype(np.int64)
 
 
 def make_racetrack(track: str = "a", noise: float = 0.1) -> Environment:

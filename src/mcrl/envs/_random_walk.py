@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from mcrl._errors import McrlInputError
-from mcrl._spaces import StateSpace
+from mcrl._core.errors import McrlInputError
+from mcrl._core.spaces import StateSpace
 from mcrl.envs._base import DEFAULT_MAX_STEPS, Environment
 from mcrl.envs._tabular import TabularMDP
 

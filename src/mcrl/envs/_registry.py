@@ -16,57 +16,11 @@ import importlib
 import inspect
 import json
 from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple
+from typing import Any
 
-from mcrl._errors import McrlInputError
+from mcrl._core.errors import McrlInputError
 from mcrl.envs._base import Environment
-
-MCRL_PREFIX = "mcrl/"
-
-
-class BuiltinEnv(NamedTuple):
-    """A built-in id: the factory (``"module:function"``, imported on first use), options the id fixes, a summary."""
-
-    factory: str
-    fixed: dict[str, Any]
-    summary: str
-
-
-BUILTINS: dict[str, BuiltinEnv] = {
-    "Blackjack-v1": BuiltinEnv(
-        "mcrl.envs._blackjack:make_blackjack", {},
-        "Blackjack as in Sutton & Barto Example 5.1 (compiled; Gymnasium's rules with backend gymnasium)",
-    ),
-    "mcrl/RandomWalk-v0": BuiltinEnv(
-        "mcrl.envs._random_walk:make_random_walk", {},
-        "random walk of Examples 6.2/7.1 (n_states odd >= 3, default 5)",
-    ),
-    "mcrl/RandomWalk5-v0": BuiltinEnv(
-        "mcrl.envs._random_walk:make_random_walk", {"n_states": 5},
-        "5-state random walk, Example 6.2 (exits 0 / +1, values 1/6..5/6)",
-    ),
-    "mcrl/RandomWalk19-v0": BuiltinEnv(
-        "mcrl.envs._random_walk:make_random_walk", {"n_states": 19},
-        "19-state random walk, Example 7.1 (exits -1 / +1, values -0.9..0.9)",
-    ),
-    "mcrl/InfiniteVariance-v0": BuiltinEnv(
-        "mcrl.envs._infinite_variance:make_infinite_variance", {},
-        "one-state MDP of Example 5.5 (ordinary importance sampling has infinite variance)",
-    ),
-    "mcrl/Racetrack-v0": BuiltinEnv(
-        "mcrl.envs._racetrack:make_racetrack", {},
-        "racetrack of Exercise 5.12",
-    ),
-    "mcrl/DriftingBandit-v0": BuiltinEnv(
-        "mcrl.envs._drifting:make_drifting_bandit", {},
-        "Bernoulli bandit whose best arm changes at episode switch_at (default 1000); non-stationary",
-    ),
-}
-
-
-def builtin_ids() -> list[str]:
-    """Every id mcrl builds itself (Gymnasium ids are found by Gymnasium)."""
-    return list(BUILTINS)
+from mcrl.envs._builtins import BUILTINS, canonical_id
 
 
 def make(env_id: str, *, backend: str = "auto", **options) -> Environment:
@@ -83,7 +37,7 @@ def make(env_id: str, *, backend: str = "auto", **options) -> Environment:
     Raises:
         McrlInputError: unknown id, unknown or bad option, unsupported spaces, or a backend the env lacks.
     """
-    from mcrl._simulate import resolve_backend
+    from mcrl.envs._base import resolve_backend
 
     if not isinstance(env_id, str) or not env_id:
         raise McrlInputError(f"environment id must be a non-empty string, got {env_id!r}")
@@ -103,13 +57,6 @@ def is_known_environment(env_id: str) -> bool:
     import gymnasium
 
     return canonical_id(env_id) in BUILTINS or env_id in gymnasium.registry
-
-
-def canonical_id(env_id: str) -> str:
-    """``env_id`` with the ``mcrl/`` prefix added when it names a built-in without it."""
-    if env_id not in BUILTINS and MCRL_PREFIX + env_id in BUILTINS:
-        return MCRL_PREFIX + env_id
-    return env_id
 
 
 def make_builtin(env_id: str, options: dict[str, Any]) -> Environment:

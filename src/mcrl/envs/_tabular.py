@@ -20,15 +20,8 @@ import numba as nb
 import numpy as np
 from numba.extending import overload
 
-from mcrl._errors import McrlInputError
-from mcrl.envs._kernel_api import (
-    draw_uniform,
-    env_exploring_start,
-    env_observe,
-    env_reset,
-    env_step,
-    is_params_of,
-)
+from mcrl._core.errors import McrlInputError
+from mcrl.envs._kernel_api import draw_uniform, env_exploring_start, env_observe, env_reset, env_step, is_params_of
 
 TabularParams = namedtuple(
     "TabularParams",
@@ -111,8 +104,8 @@ class TabularMDP:
                 offsets.append(len(prob))
         initial_probs = np.asarray(initial_probs, dtype=np.float64)
         if es_states is None:
-            es_states = nonterminal_states(np.array(offsets), np.array(next_state, np.int64),
-                                           np.array(terminated, bool), initial_probs, n_actions)
+            es_states = reachable_states(np.array(offsets), np.array(next_state, np.int64),
+                                         np.array(terminated, bool), np.flatnonzero(initial_probs > 0), n_actions)
         if observation_index is None:
             observation_index = np.arange(n_states)
         return cls(n_states, n_actions, np.array(offsets), np.array(prob), np.array(next_state), np.array(reward),
@@ -123,6 +116,15 @@ class TabularMDP:
         """The slice of the outcome arrays for the pair ``(state, action)``."""
         k = state * self.n_actions + action
         return slice(int(self.offsets[k]), int(self.offsets[k + 1]))
+
+    def reachable(self, sources: np.ndarray) -> np.ndarray:
+        """bool ``[n_states]``: the model states some policy reaches from ``sources`` (a bool mask or int64 states)
+        before the episode ends, ``sources`` included."""
+        sources = np.asarray(sources)
+        starts = np.flatnonzero(sources) if sources.dtype == np.bool_ else sources
+        mask = np.zeros(self.n_states, bool)
+        mask[reachable_states(self.offsets, self.next_state, self.terminated, starts, self.n_actions)] = True
+        return mask
 
     def kernel_params(self) -> TabularParams:
         """The compiled simulator's view of this model."""
@@ -140,20 +142,21 @@ class TabularMDP:
         )
 
 
-def nonterminal_states(offsets, next_state, terminated, initial_probs, n_actions) -> np.ndarray:
-    """States reachable from the start distribution from which the episode has not yet ended."""
-    n_states = len(initial_probs)
+def reachable_states(offsets, next_state, terminated, sources, n_actions) -> np.ndarray:
+    """Sorted int64: the states reachable from the states ``sources`` through outcomes that do not end the episode,
+    whatever the actions (so: the states some policy reaches before the episode ends). Breadth first, one NumPy step
+    per level."""
+    n_states = (len(offsets) - 1) // n_actions
     seen = np.zeros(n_states, bool)
-    frontier = list(np.flatnonzero(initial_probs > 0))
+    frontier = np.unique(np.asarray(sources, np.int64))
     seen[frontier] = True
-    while frontier:
-        s = frontier.pop()
-        lo, hi = offsets[s * n_actions], offsets[(s + 1) * n_actions]
-        for k in range(lo, hi):
-            s2 = next_state[k]
-            if not terminated[k] and not seen[s2]:
-                seen[s2] = True
-                frontier.append(s2)
+    while len(frontier):
+        lo, hi = offsets[frontier * n_actions], offsets[(frontier + 1) * n_actions]
+        first_of_block = np.concatenate([[0], np.cumsum(hi - lo)[:-1]])
+        k = np.repeat(lo - first_of_block, hi - lo) + np.arange((hi - lo).sum())
+        successors = np.unique(next_state[k[~terminated[k]]])
+        frontier = successors[~seen[successors]]
+        seen[frontier] = True
     return np.flatnonzero(seen).astype(np.int64)
 
 

@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mcrl._episodes import EpisodeBatch
-from mcrl._errors import McrlInputError
-from mcrl._policies import TabularPolicy
+from mcrl._core.errors import McrlInputError
+from mcrl.episodes._batch import EpisodeBatch
+from mcrl.policies._tabular import TabularPolicy
 
 
 @dataclass(frozen=True, eq=False)

@@ -28,9 +28,10 @@ from dataclasses import asdict, dataclass, fields
 import numba as nb
 import numpy as np
 
-from mcrl._errors import McrlInputError
-from mcrl._json import json_ready
-from mcrl._spaces import StateSpace
+from mcrl._core.checks import check_gamma, check_threshold
+from mcrl._core.errors import McrlInputError
+from mcrl._core.jsonable import json_ready
+from mcrl._core.spaces import StateSpace
 from mcrl.ope._data import OffPolicyBatch
 
 WEIGHT_QUANTILES = (0.5, 0.9, 0.99, 0.999)
@@ -280,8 +281,8 @@ def episode_pass_kernel(log_rho, offsets, terminated, truncated, log_clip, log_c
             n_clipped, n_capped, max_log_rho)
 
 
-def episode_pass_twin(log_rho: np.ndarray, offsets: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
-                      log_clip: float, log_cap: float):
+def episode_pass_reference(log_rho: np.ndarray, offsets: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
+                           log_clip: float, log_cap: float):
     """NumPy twin of :func:`episode_pass_kernel`: cumulative sums per episode, then a log-sum-exp per step."""
     lengths = np.diff(offsets)
     clipped = np.minimum(log_rho, log_clip)
@@ -333,7 +334,7 @@ def behavior_pairs_kernel(state, action, behavior_logp, log_rho, n_states, n_act
     return count, logp_min, logp_max, n_small, n_small_target_positive, min_logp_target_positive
 
 
-def behavior_pairs_twin(state, action, behavior_logp, log_rho, n_states, n_actions, log_small):
+def behavior_pairs_reference(state, action, behavior_logp, log_rho, n_states, n_actions, log_small):
     """NumPy twin of :func:`behavior_pairs_kernel` (``bincount`` and unbuffered ``minimum.at`` / ``maximum.at``)."""
     pair = state * n_actions + action
     count = np.bincount(pair, minlength=n_states * n_actions).astype(np.int64)
@@ -610,14 +611,9 @@ def diagnose(data: OffPolicyBatch, *, gamma: float = 1.0, clip: float | None = N
     episodes = data.episodes
     if episodes.n_episodes == 0:
         raise McrlInputError("no episodes to diagnose")
-    if not 0.0 <= gamma <= 1.0:
-        raise McrlInputError(f"gamma must be in [0, 1], got {gamma}")
-    for name, value in (("clip", clip), ("truncate", truncate)):
-        if value is not None and not (value > 0 and math.isfinite(value)):
-            raise McrlInputError(f"{name} must be a finite number > 0, got {value}")
+    gamma = check_gamma(gamma)
+    log_clip, log_cap = check_threshold(clip, "clip"), check_threshold(truncate, "truncate")
     n = episodes.n_episodes
-    log_clip = math.inf if clip is None else math.log(clip)
-    log_cap = math.inf if truncate is None else math.log(truncate)
     log_small = math.log(thresholds.small_behavior_prob) if thresholds.small_behavior_prob > 0 else -math.inf
     (log_w, log_sum_t, log_sum_sq_t, log_sum_w, log_sum_sq_w, length_counts, n_terminated, n_truncated, n_clipped,
      n_capped, max_log_rho) = episode_pass_kernel(data.log_ratio, episodes.offsets, episodes.terminated,

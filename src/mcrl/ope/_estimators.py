@@ -50,18 +50,12 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from mcrl._errors import McrlInputError
-from mcrl._policies import PROBABILITY_TOLERANCE
-from mcrl._prediction import check_gamma
-from mcrl._rng import spawn_generators
+from mcrl._core.checks import check_gamma, check_threshold
+from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import SeedLike, as_generator
 from mcrl.ope._data import OffPolicyBatch
-
-ESTIMATORS = ("on-policy", "ois", "wis", "pdis", "wpdis", "dr", "wdr")
-ON_POLICY, OIS, WIS, PDIS, WPDIS, DR, WDR = range(len(ESTIMATORS))
-UNBIASED = ("on-policy", "ois", "pdis", "dr")
-"""Estimators whose value is the mean of independent per-episode terms (unbiased under coverage)."""
-SELF_NORMALISED = ("wis", "wpdis", "wdr")
-DOUBLY_ROBUST = ("dr", "wdr")
+from mcrl.ope._names import DOUBLY_ROBUST, DR, ESTIMATORS, OIS, ON_POLICY, PDIS, WDR, WIS, WPDIS
+from mcrl.policies._tabular import PROBABILITY_TOLERANCE
 
 # Columns of the per-time-step table of a kernel pass. Row t holds sums over episodes at step t, each a multiple of
 # exp(SHIFT): WEIGHT = sum c w_t, REWARD = sum c w_t gamma^t R, DELTA = sum c w_t gamma^t delta_t; over the episodes
@@ -448,15 +442,6 @@ def check_estimators(estimators) -> tuple[str, ...]:
     return estimators
 
 
-def check_threshold(value: float | None, name: str) -> float:
-    """``log(value)`` of a clipping threshold (``inf`` for None); McrlInputError unless it is a number > 0."""
-    if value is None:
-        return math.inf
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer) or not value > 0:
-        raise McrlInputError(f"{name} must be a number > 0, got {value!r}")
-    return math.log(float(value))
-
-
 def check_counts(counts, n_episodes: int) -> np.ndarray:
     if counts is None:
         return np.ones(n_episodes)
@@ -552,7 +537,7 @@ class KernelInputs:
 
         Resamples are independent rows, so they are split over the thread pool (same values for any thread count).
         """
-        from mcrl._simulate import default_threads, run_blocks, split_evenly
+        from mcrl._core.threads import default_threads, run_blocks, split_evenly
 
         counts = counts if counts.dtype == np.float64 and counts.flags.c_contiguous else \
             np.ascontiguousarray(counts, dtype=np.float64)
@@ -700,12 +685,13 @@ class EpisodeTerms:
 
 def prepare_estimators(data: OffPolicyBatch, estimators=ESTIMATORS[1:], *, gamma: float = 1.0,
                        clip: float | None = None, truncate: float | None = None, q_model: np.ndarray | None = None,
-                       rng: np.random.Generator | None = None, split: tuple[np.ndarray, np.ndarray] | None = None,
+                       seed: SeedLike | np.random.Generator = 0, split: tuple[np.ndarray, np.ndarray] | None = None,
                        fit_counts: np.ndarray | None = None) -> PreparedEstimators:
     """Check the options and set up the kernel inputs of ``estimators`` on ``data``.
 
     Without ``q_model``, the doubly robust estimators fit Q on a random half of the episodes (``split``, or drawn
-    with ``rng``; default seed 0) and estimate on the other half (``fit_counts`` weight the fit).
+    from ``seed``, an int, a SeedSequence or a Generator) and estimate on the other half (``fit_counts`` weight the
+    fit).
     """
     estimators = check_estimators(estimators)
     gamma = check_gamma(gamma)
@@ -722,7 +708,7 @@ def prepare_estimators(data: OffPolicyBatch, estimators=ESTIMATORS[1:], *, gamma
         main = KernelInputs.of(data, gamma, log_clip, log_cap, q)
         return PreparedEstimators(estimators, n, main, None, None, q, "given" if q is not None else "")
     if split is None:
-        split = random_halves(n, spawn_generators(0, 1)[0] if rng is None else rng)
+        split = random_halves(n, as_generator(seed))
     fit, evaluate = split
     fit_weights = np.ones(len(fit)) if fit_counts is None else check_counts(fit_counts, n)[fit]
     q = weighted_is_q(subset(data, fit), gamma, fit_weights)
@@ -734,7 +720,7 @@ def prepare_estimators(data: OffPolicyBatch, estimators=ESTIMATORS[1:], *, gamma
 
 def estimate(data: OffPolicyBatch, estimator: str, *, gamma: float = 1.0, clip: float | None = None,
              truncate: float | None = None, q_model: np.ndarray | None = None, counts: np.ndarray | None = None,
-             rng: np.random.Generator | None = None) -> float:
+             seed: SeedLike | np.random.Generator = 0) -> float:
     """The value of ``data``'s target policy by one estimator (see the module docstring for the equations).
 
     Args:
@@ -743,8 +729,8 @@ def estimate(data: OffPolicyBatch, estimator: str, *, gamma: float = 1.0, clip: 
         gamma: discount in ``[0, 1]``.
         clip: per-step ratio cap ``c``: ``rho_t <- min(rho_t, c)`` (None: no clipping).
         truncate: cap on the cumulative weights ``w_t`` (and so on the episode weight) (None: none).
-        q_model: ``Q[s, a]`` for dr / wdr; None fits it on a random half of the episodes (drawn with ``rng``,
-            default seed 0) and estimates on the other half.
+        q_model: ``Q[s, a]`` for dr / wdr; None fits it on a random half of the episodes (drawn from ``seed``)
+            and estimates on the other half.
         counts: episode multiplicities (float64 ``[n_episodes]``, default all 1); with a fitted Q they weight the
             fit half's Q fit and the evaluation half's estimate.
 
@@ -752,13 +738,13 @@ def estimate(data: OffPolicyBatch, estimator: str, *, gamma: float = 1.0, clip: 
     """
     counts = check_counts(counts, data.episodes.n_episodes)
     prepared = prepare_estimators(data, (estimator,), gamma=gamma, clip=clip, truncate=truncate, q_model=q_model,
-                                  rng=rng, fit_counts=counts)
+                                  seed=seed, fit_counts=counts)
     return prepared.values(counts)[estimator]
 
 
 def episode_contributions(data: OffPolicyBatch, estimator: str, *, gamma: float = 1.0, clip: float | None = None,
                           truncate: float | None = None, q_model: np.ndarray | None = None,
-                          rng: np.random.Generator | None = None) -> np.ndarray:
+                          seed: SeedLike | np.random.Generator = 0) -> np.ndarray:
     """Per-episode terms whose mean is the estimate (float64, one per episode the estimate uses).
 
     For on-policy, ois, pdis and dr these are the independent contributions (``w_i G_i`` for ois). For wis, wpdis
@@ -767,7 +753,7 @@ def episode_contributions(data: OffPolicyBatch, estimator: str, *, gamma: float 
     fitted Q (dr, wdr without ``q_model``) only the evaluation half contributes.
     """
     prepared = prepare_estimators(data, (estimator,), gamma=gamma, clip=clip, truncate=truncate, q_model=q_model,
-                                  rng=rng)
+                                  seed=seed)
     return prepared.terms().by_estimator[estimator]
 
 
@@ -841,3 +827,13 @@ def clipping_summary(clip: float | None, truncate: float | None, steps: float, a
     )
     return ClippingReport(None if clip is None else float(clip), None if truncate is None else float(truncate),
                           float(steps), float(affected), float(share), float(mean_removed), float(bound), bias)
+
+
+def episode_log_weights(data, *, clip: float | None = None, truncate: float | None = None) -> np.ndarray:
+    """float64 ``[n_episodes]``: ``log w_e = min(sum_t min(log rho_t, log clip), log truncate)`` of an
+    :class:`~mcrl.ope._data.OffPolicyBatch`, the episode weights the estimators use (``-inf`` for weight 0)."""
+    log_clip = math.inf if clip is None else math.log(clip)
+    log_cap = math.inf if truncate is None else math.log(truncate)
+    offsets = data.episodes.offsets
+    log_w = np.add.reduceat(np.minimum(data.log_ratio, log_clip), offsets[:-1])
+    return np.minimum(log_w, log_cap)

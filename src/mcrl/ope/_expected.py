@@ -53,7 +53,7 @@ later steps. Sources:
   distributed as the start distribution ``mu`` restricted to it (the policy only sees observations), so row 0 is
   the ``mu``-weighted average: exact. Where an observation aliases model states with different rewards (Blackjack's
   natural vs a soft 21 reached by hitting), row 1 is their average weighted by the target's discounted visits from
-  ``t = 1`` on, ``eta_pi(s) - mu(s)`` (:func:`mcrl._exact.expected_visits`): then ``E[EPDIS]`` equals
+  ``t = 1`` on, ``eta_pi(s) - mu(s)`` (:func:`mcrl.exact._solvers.expected_visits`): then ``E[EPDIS]`` equals
   ``sum_s eta_pi(s) sum_a pi(a | s) r(s, a) = v_pi(mu)`` exactly. For Blackjack both rows are exact conditional
   expectations (naturals occur only at ``t = 0``).
 * ``fitted``: per ``(row, s, a)`` mean reward of the fit half. A needed entry the fit half never saw has no value
@@ -77,7 +77,7 @@ means). The mean of the terms is the estimate and their variance / n its large-s
 only if the value itself exceeds float64.
 
 The variance reduction factor against PDIS and OIS (WPDIS and WIS for the weighted variant) is measured on the same
-episodes, paired (:func:`mcrl.variance._estimates.variance_reduction_factor`). See docs/variance-reduction.md.
+episodes, paired (:func:`mcrl._core.stats.variance_reduction_factor`). See docs/variance-reduction.md.
 """
 
 from __future__ import annotations
@@ -89,9 +89,17 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from mcrl._errors import McrlInputError
-from mcrl._prediction import check_gamma
-from mcrl._rng import SeedLike, spawn_generators
+from mcrl._core.checks import check_gamma
+from mcrl._core.errors import McrlInputError
+from mcrl._core.jsonable import json_ready
+from mcrl._core.rng import SeedLike, spawn_generators
+from mcrl._core.stats import (
+    DEFAULT_CONFIDENCE_LEVEL,
+    mean_and_standard_error,
+    normal_interval,
+    normal_quantile,
+    variance_reduction_factor,
+)
 from mcrl.envs._base import Environment
 from mcrl.envs._tabular import TabularMDP
 from mcrl.ope._data import OffPolicyBatch
@@ -113,7 +121,6 @@ from mcrl.ope._estimators import (
     step_normalisers,
     subset,
 )
-from mcrl.variance._estimates import mean_and_standard_error, variance_reduction_factor, z_value
 
 ALIAS_TOLERANCE = 1e-12
 """Model states of one observation whose expected rewards differ by more than this are aliased."""
@@ -227,9 +234,9 @@ def expected_pass(log_ratio: np.ndarray, v: np.ndarray, u: np.ndarray, key: np.n
     return value, weighted_value, terms, weighted_terms, c_key, cw_key
 
 
-def expected_pass_twin(log_ratio: np.ndarray, v: np.ndarray, u: np.ndarray, key: np.ndarray, offsets: np.ndarray,
-                       gamma: float, n_keys: int
-                       ) -> tuple[float, float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def expected_pass_reference(log_ratio: np.ndarray, v: np.ndarray, u: np.ndarray, key: np.ndarray, offsets: np.ndarray,
+                            gamma: float, n_keys: int
+                            ) -> tuple[float, float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Plain-Python twin of :func:`expected_pass`, straight from the formulas in linear space (tests, small logs)."""
     n = len(offsets) - 1
     lengths = np.diff(offsets)
@@ -316,7 +323,7 @@ def model_reward_table(model: TabularMDP, target_probs: np.ndarray, gamma: float
     """``(rbar [2, n_obs, n_actions], n_aliased)``: the expected reward of each observation and action at the first
     step (row 0, start-distribution weighted) and later (row 1, target-visit weighted where aliased), see the module
     docstring. ``target_probs``: float64 ``[n_obs, n_actions]``."""
-    from mcrl._exact import expected_visits, pair_dynamics
+    from mcrl.exact._solvers import expected_visits, pair_dynamics
 
     r_model = pair_dynamics(model).reward.reshape(model.n_states, model.n_actions)
     plain, _ = observation_mean(model, r_model, np.ones(model.n_states))
@@ -415,10 +422,7 @@ class VarianceReduction:
     baseline_standard_error: float
 
     def to_dict(self) -> dict:
-        return {"baseline": self.baseline, "factor": finite(self.factor),
-                "interval": None if self.interval is None else [finite(x) for x in self.interval],
-                "baseline_value": finite(self.baseline_value),
-                "baseline_standard_error": finite(self.baseline_standard_error)}
+        return json_ready(vars(self))
 
 
 @dataclass(frozen=True, eq=False)
@@ -455,28 +459,23 @@ class ExpectedPerDecision:
     confidence_level: float = 0.95
     seconds: float = 0.0
 
-    def confidence_interval(self, confidence_level: float | None = None) -> tuple[float, float]:
-        """Normal interval ``value -/+ z * standard_error`` (at ``confidence_level``, default the result's)."""
-        z = z_value(self.confidence_level if confidence_level is None else confidence_level)
-        return self.value - z * self.standard_error, self.value + z * self.standard_error
+    def confidence_interval(self, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL) -> tuple[float, float]:
+        """Normal interval ``value -/+ z * standard_error`` at ``confidence_level``."""
+        return normal_interval(self.value, self.standard_error, confidence_level)
 
     def to_dict(self) -> dict:
         """JSON-ready (non-finite numbers as None; the per-episode terms are left out)."""
-        low, high = self.confidence_interval()
-        return {
-            "estimator": self.estimator, "value": finite(self.value), "standard_error": finite(self.standard_error),
-            "interval": [finite(low), finite(high)], "confidence_level": self.confidence_level,
+        low, high = self.confidence_interval(self.confidence_level)
+        return json_ready({
+            "estimator": self.estimator, "value": self.value, "standard_error": self.standard_error,
+            "interval": [low, high], "confidence_level": self.confidence_level,
             "n_episodes": self.n_episodes, "gamma": self.gamma, "reward_model": self.reward_model,
             "reward_model_detail": self.reward_model_detail,
             "variance_reduction": [vr.to_dict() for vr in self.variance_reduction],
             "variance_reduction_interval_method": "delta method on log(se_baseline^2 / se^2), paired episode terms",
             "coverage": vars(self.coverage), "aliased_observations": self.aliased_observations,
             "unbiased_by": self.unbiased_by, "seconds": self.seconds,
-        }
-
-
-def finite(x) -> float | None:
-    return None if x is None or not math.isfinite(x) else float(x)
+        })
 
 
 UNBIASED_BY = {
@@ -577,7 +576,7 @@ def expected_per_decision(data: OffPolicyBatch, *, weighted: bool = False, gamma
     """
     start = time.perf_counter()
     gamma = check_gamma(gamma)
-    z_value(confidence_level)
+    normal_quantile(confidence_level)
     if data.target_probs is None:
         raise McrlInputError("the expected per-decision estimator needs the target's action probabilities "
                              "(a policy table), not only logged target log-probabilities")

@@ -39,11 +39,12 @@ import numpy as np
 import scipy.stats
 from scipy.special import ndtr, ndtri
 
-from mcrl._errors import McrlInputError
-from mcrl._rng import spawn_generators
+from mcrl._core.errors import McrlInputError
+from mcrl._core.jsonable import json_ready
+from mcrl._core.rng import SeedLike, as_generator
+from mcrl._core.stats import DEFAULT_CONFIDENCE_LEVEL, check_confidence_level, t_interval, t_interval_of_mean
 from mcrl.ope._data import OffPolicyBatch
 from mcrl.ope._estimators import (
-    DOUBLY_ROBUST,
     ClippingReport,
     PreparedEstimators,
     check_estimators,
@@ -51,12 +52,8 @@ from mcrl.ope._estimators import (
     prepare_estimators,
     random_halves,
 )
+from mcrl.ope._names import BOOTSTRAP_METHODS, BOUNDED_ESTIMATORS, CI_METHODS, DEFAULT_ESTIMATORS, DOUBLY_ROBUST
 
-CI_METHODS = ("bootstrap-bca", "bootstrap-percentile", "t", "bernstein", "hcope")
-BOOTSTRAP_METHODS = ("bootstrap-bca", "bootstrap-percentile")
-DEFAULT_ESTIMATORS = ("ois", "wis", "pdis", "wpdis", "dr", "wdr")
-BOUNDED_ESTIMATORS = ("on-policy", "ois")
-"""The estimators whose per-episode terms have a known range, for ``bernstein`` and ``hcope``."""
 DEFAULT_RESAMPLES = 2000
 JACKKNIFE_MAX_EPISODES = 2000
 JACKKNIFE_MAX_WORK = 50_000_000
@@ -112,7 +109,7 @@ class Estimate:
             per-episode terms).
         ci: ``(low, high)``; ``high = inf`` for the one-sided ``hcope``; NaN where undefined.
         ci_method: one of ``CI_METHODS``.
-        confidence: the level of ``ci``.
+        confidence_level: the level of ``ci``.
         n_episodes: the episodes the estimate uses (the evaluation half for a fitted Q).
         gamma: the discount.
         assumptions: what the estimate and its interval rest on.
@@ -125,26 +122,25 @@ class Estimate:
     standard_error: float
     ci: tuple[float, float]
     ci_method: str
-    confidence: float
+    confidence_level: float
     n_episodes: int
     gamma: float
     assumptions: tuple[str, ...]
     clipping: ClippingReport
     notes: tuple[str, ...] = ()
 
-    def confidence_interval(self) -> tuple[float, float]:
-        return self.ci
+    def confidence_interval(self, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL) -> tuple[float, float]:
+        """``(low, high)`` at ``confidence_level``: :attr:`ci` at its own level, and recomputed from the standard
+        error for the other levels of a ``t`` interval (McrlInputError for the other methods: evaluate again)."""
+        return interval_at(self, self.value, confidence_level)
 
     def to_dict(self) -> dict:
         """JSON-ready: non-finite numbers become None."""
-        return {
-            "estimator": self.estimator, "value": finite_or_none(self.value),
-            "standard_error": finite_or_none(self.standard_error), "ci": [finite_or_none(x) for x in self.ci],
-            "ci_method": self.ci_method, "confidence": self.confidence, "n_episodes": self.n_episodes,
-            "gamma": self.gamma, "assumptions": list(self.assumptions), "notes": list(self.notes),
-            "clipping": {key: finite_or_none(value) if isinstance(value, float) else value
-                         for key, value in vars(self.clipping).items()},
-        }
+        return json_ready({
+            "estimator": self.estimator, "value": self.value, "standard_error": self.standard_error, "ci": self.ci,
+            "ci_method": self.ci_method, "confidence_level": self.confidence_level, "n_episodes": self.n_episodes,
+            "gamma": self.gamma, "assumptions": self.assumptions, "notes": self.notes, "clipping": vars(self.clipping),
+        })
 
 
 @dataclass(frozen=True)
@@ -155,8 +151,8 @@ class Comparison:
         estimator: the estimator used for both.
         a, b: each target's estimate with its own interval.
         difference: ``a.value - b.value``.
-        standard_error, ci, ci_method, confidence: of the difference, from the paired resampling (the same episodes
-            in every resample for both targets) or the paired per-episode terms.
+        standard_error, ci, ci_method, confidence_level: of the difference, from the paired resampling (the same
+            episodes in every resample for both targets) or the paired per-episode terms.
         n_episodes: the episodes both estimates use.
         assumptions: what the paired interval rests on.
     """
@@ -168,40 +164,38 @@ class Comparison:
     standard_error: float
     ci: tuple[float, float]
     ci_method: str
-    confidence: float
+    confidence_level: float
     n_episodes: int
     assumptions: tuple[str, ...] = field(default=())
 
-    def confidence_interval(self) -> tuple[float, float]:
-        return self.ci
+    def confidence_interval(self, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL) -> tuple[float, float]:
+        """``(low, high)`` at ``confidence_level``: :attr:`ci` at its own level, and recomputed from the standard
+        error for the other levels of a ``t`` interval (McrlInputError for the other methods: evaluate again)."""
+        return interval_at(self, self.difference, confidence_level)
 
     def to_dict(self) -> dict:
-        return {
-            "estimator": self.estimator, "a": self.a.to_dict(), "b": self.b.to_dict(),
-            "difference": finite_or_none(self.difference), "standard_error": finite_or_none(self.standard_error),
-            "ci": [finite_or_none(x) for x in self.ci], "ci_method": self.ci_method, "confidence": self.confidence,
-            "n_episodes": self.n_episodes, "assumptions": list(self.assumptions),
-        }
+        return json_ready({
+            "estimator": self.estimator, "a": self.a.to_dict(), "b": self.b.to_dict(), "difference": self.difference,
+            "standard_error": self.standard_error, "ci": self.ci, "ci_method": self.ci_method,
+            "confidence_level": self.confidence_level, "n_episodes": self.n_episodes, "assumptions": self.assumptions,
+        })
 
 
-def finite_or_none(x):
-    return float(x) if x is not None and math.isfinite(x) else None
+def interval_at(result: Estimate | Comparison, center: float, confidence_level: float) -> tuple[float, float]:
+    """``result.ci`` when ``confidence_level`` is its level, else the t interval ``center -/+ t se`` of the same
+    standard error and episodes (what a ``t`` interval at that level is); McrlInputError for other methods, whose
+    interval cannot be had from the standard error."""
+    if check_confidence_level(confidence_level) == result.confidence_level:
+        return result.ci
+    if result.ci_method != "t":
+        raise McrlInputError(f"the {result.ci_method} interval was computed at confidence {result.confidence_level}; "
+                             f"evaluate again with confidence_level={confidence_level}")
+    return t_interval(center, result.standard_error, result.n_episodes, confidence_level)
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # Intervals from per-episode terms
 # ---------------------------------------------------------------------------------------------------------------
-
-def t_interval(terms: np.ndarray, confidence: float) -> tuple[float, float, float]:
-    """``(low, high, standard_error)``: ``mean -/+ t_{n-1, (1 + confidence)/2} s / sqrt(n)``; NaN for n < 2 or
-    non-finite terms."""
-    n = len(terms)
-    if n < 2 or not np.isfinite(terms).all():
-        return math.nan, math.nan, math.nan
-    mean, se = float(np.mean(terms)), float(np.std(terms, ddof=1) / math.sqrt(n))
-    half = float(scipy.stats.t.ppf(0.5 + confidence / 2.0, n - 1)) * se
-    return mean - half, mean + half, se
-
 
 def bernstein_lower_bound(x: np.ndarray, b: float, delta: float) -> float:
     """Maurer & Pontil (2009, Thm 4): ``E X >= mean - sqrt(2 V ln(2/delta) / n) - 7 b ln(2/delta) / (3 (n - 1))``
@@ -213,11 +207,11 @@ def bernstein_lower_bound(x: np.ndarray, b: float, delta: float) -> float:
 
 
 def bernstein_interval(upper_terms: np.ndarray, lower_terms: np.ndarray, b: float, g_lo: float, g_hi: float,
-                       confidence: float) -> tuple[float, float]:
+                       confidence_level: float) -> tuple[float, float]:
     """``(g_lo + LB(upper_terms), g_hi - LB(lower_terms))``, each one-sided bound at ``(1 - confidence) / 2``, for
     terms in ``[0, b]`` with ``E[upper_terms] <= v - g_lo`` and ``E[lower_terms] <= g_hi - v``; clamped to
     ``[g_lo, g_hi]``."""
-    delta = (1.0 - confidence) / 2.0
+    delta = (1.0 - confidence_level) / 2.0
     low = g_lo + bernstein_lower_bound(upper_terms, b, delta)
     high = g_hi - bernstein_lower_bound(lower_terms, b, delta)
     return max(low, g_lo), min(high, g_hi)
@@ -238,7 +232,7 @@ def predicted_bounds(x_pre: np.ndarray, thresholds: np.ndarray, n_post: int, del
     return mean - np.sqrt(2.0 * variance * log_term / n_post) - 7.0 * thresholds * log_term / (3.0 * (n_post - 1))
 
 
-def hcope_lower_bound(x: np.ndarray, confidence: float, rng: np.random.Generator,
+def hcope_lower_bound(x: np.ndarray, confidence_level: float, rng: np.random.Generator,
                       pre_fraction: float = HCOPE_PRE_FRACTION) -> tuple[float, float, int, int]:
     """``(bound, c, n_pre, n_post)``: with probability at least ``confidence``, ``E X >= bound`` for i.i.d.
     ``X >= 0`` (Thomas et al. 2015's Theorem 1 with one threshold ``c`` chosen on a random ``pre_fraction``)."""
@@ -248,7 +242,7 @@ def hcope_lower_bound(x: np.ndarray, confidence: float, rng: np.random.Generator
         raise McrlInputError(f"hcope needs at least {n_pre + 2} episodes, got {n}")
     order = rng.permutation(n)
     x_pre, x_post = x[order[:n_pre]], x[order[n_pre:]]
-    delta = 1.0 - confidence
+    delta = 1.0 - confidence_level
     candidates = np.unique(x_pre[x_pre > 0])
     if candidates.size == 0:
         candidates = np.array([1.0])  # every held-out term is 0: any c gives the same (trivial) bound
@@ -265,7 +259,7 @@ def counts_from_indices(indices: np.ndarray, n: int) -> np.ndarray:
     return counts_from_indices_kernel(np.ascontiguousarray(indices, dtype=np.int64), n)
 
 
-def counts_from_indices_twin(indices: np.ndarray, n: int) -> np.ndarray:
+def counts_from_indices_reference(indices: np.ndarray, n: int) -> np.ndarray:
     """NumPy twin of :func:`counts_from_indices_kernel`."""
     rows = indices.shape[0]
     flat = (indices + n * np.arange(rows)[:, None]).ravel()
@@ -301,11 +295,11 @@ class BootstrapIntervals:
 
 
 def bca_from_influence(distribution: np.ndarray, theta: np.ndarray, influence: list[np.ndarray],
-                       confidence: float) -> tuple[np.ndarray, np.ndarray]:
+                       confidence_level: float) -> tuple[np.ndarray, np.ndarray]:
     """BCa percentiles (Efron & Tibshirani 1993, eq. 14.10) from a bootstrap distribution ``[k, B]``, the estimates
     ``theta`` ``[k]`` and, per statistic, influence values ``U`` (acceleration ``sum U^3 / (6 (sum U^2)^{3/2})``)."""
     low, high = np.full(len(theta), np.nan), np.full(len(theta), np.nan)
-    z = float(ndtri((1.0 - confidence) / 2.0))
+    z = float(ndtri((1.0 - confidence_level) / 2.0))
     for j, u in enumerate(influence):
         row = distribution[j]
         if not np.isfinite(row).all() or not np.isfinite(theta[j]) or not np.isfinite(u).all():
@@ -321,7 +315,7 @@ def bca_from_influence(distribution: np.ndarray, theta: np.ndarray, influence: l
 
 
 def bootstrap_intervals(statistic, n: int, theta: np.ndarray, influence: list[np.ndarray], *, method: str,
-                        confidence: float, n_resamples: int, rng: np.random.Generator,
+                        confidence_level: float, n_resamples: int, rng: np.random.Generator,
                         steps: int) -> BootstrapIntervals:
     """Percentile or BCa intervals of the statistics ``statistic(counts [B, n]) -> [k, B]`` under resampling of
     the ``n`` episodes (see the module docstring for the BCa strategy; ``steps`` is the data's size)."""
@@ -341,12 +335,12 @@ def bootstrap_intervals(statistic, n: int, theta: np.ndarray, influence: list[np
         result = scipy.stats.bootstrap(
             (np.arange(n),), indexed, vectorized=True, n_resamples=n_resamples,
             batch=max(1, RESAMPLE_BATCH_CELLS // n), method="BCa" if bca and jackknife else "percentile",
-            confidence_level=confidence, **scipy_rng_argument(rng))
+            confidence_level=confidence_level, **scipy_rng_argument(rng))
     distribution = np.atleast_2d(result.bootstrap_distribution)
     low = np.atleast_1d(np.asarray(result.confidence_interval.low, dtype=float)).copy()
     high = np.atleast_1d(np.asarray(result.confidence_interval.high, dtype=float)).copy()
     if bca and not jackknife:
-        low, high = bca_from_influence(distribution, theta, influence, confidence)
+        low, high = bca_from_influence(distribution, theta, influence, confidence_level)
     constant = (distribution == theta[:, None]).all(axis=1)  # no resample moves the estimate (BCa gives NaN)
     low[constant], high[constant] = theta[constant], theta[constant]
     undefined = ~np.isfinite(distribution).all(axis=1) | ~np.isfinite(theta)
@@ -359,12 +353,6 @@ def bootstrap_intervals(statistic, n: int, theta: np.ndarray, influence: list[np
 # ---------------------------------------------------------------------------------------------------------------
 # Top level
 # ---------------------------------------------------------------------------------------------------------------
-
-def check_confidence(confidence: float) -> float:
-    if isinstance(confidence, bool) or not isinstance(confidence, int | float) or not 0.0 < confidence < 1.0:
-        raise McrlInputError(f"confidence must be in (0, 1), got {confidence!r}")
-    return float(confidence)
-
 
 def check_ci(ci: str, allowed: tuple[str, ...] = CI_METHODS) -> str:
     if ci not in allowed:
@@ -426,36 +414,37 @@ def estimator_assumptions(name: str, prepared: PreparedEstimators, data: OffPoli
 
 
 def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, ci: str = "bootstrap-bca",
-                        confidence: float = 0.95, gamma: float = 1.0, clip: float | None = None,
+                        confidence_level: float = 0.95, gamma: float = 1.0, clip: float | None = None,
                         truncate: float | None = None, q_model: np.ndarray | None = None,
                         return_range: tuple[float, float] | None = None, n_resamples: int = DEFAULT_RESAMPLES,
-                        rng: np.random.Generator | None = None) -> dict[str, Estimate]:
+                        seed: SeedLike | np.random.Generator = 0) -> dict[str, Estimate]:
     """Every requested estimate with its standard error and interval.
 
     Args:
         data: logged episodes and the target's log-probabilities.
-        estimators: names from :data:`mcrl.ope._estimators.ESTIMATORS`.
+        estimators: names from :data:`mcrl.ope._names.ESTIMATORS`.
         ci: one of ``CI_METHODS`` (``bernstein`` and ``hcope`` only for on-policy and ois).
-        confidence: the interval's level in (0, 1).
+        confidence_level: the interval's level in (0, 1).
         gamma, clip, truncate, q_model: as for :func:`mcrl.ope._estimators.estimate`.
         return_range: ``(g_lo, g_hi)`` bounds of an episode's return for ``bernstein`` and ``hcope`` (default: the
             logs' extremes, flagged in the notes).
         n_resamples: bootstrap resamples.
-        rng: a generator (e.g. from :func:`mcrl._rng.spawn_generators`); its own stream draws the Q split (the
-            same split :func:`~mcrl.ope._estimators.estimate` draws with it), its spawned children the HCOPE split
-            and the bootstrap; default seed 0.
+        seed: an int, a SeedSequence or a Generator (:func:`mcrl._core.rng.as_generator`): the generator's own
+            stream draws the Q split (the same split :func:`~mcrl.ope._estimators.estimate` draws from the same seed),
+            its spawned children the HCOPE split and the bootstrap.
     """
     estimators = check_estimators(estimators)
-    ci, confidence, n_resamples = check_ci(ci), check_confidence(confidence), check_resamples(n_resamples)
+    ci, n_resamples = check_ci(ci), check_resamples(n_resamples)
+    confidence_level = check_confidence_level(confidence_level)
     if ci in ("bernstein", "hcope"):
         for name in estimators:
             if name not in BOUNDED_ESTIMATORS:
                 raise McrlInputError(f"{ci} needs per-episode terms of known range: it applies to "
                                      f"{' and '.join(BOUNDED_ESTIMATORS)}, not {name}")
-    rng = spawn_generators(0, 1)[0] if rng is None else rng
+    rng = as_generator(seed)
     hcope_rng, bootstrap_rng = rng.spawn(2)  # spawning leaves rng's own stream, which draws the Q split, as it is
     prepared = prepare_estimators(data, estimators, gamma=gamma, clip=clip, truncate=truncate, q_model=q_model,
-                                  rng=rng)
+                                  seed=rng)
     values = prepared.values()
     episode_terms = prepared.terms()
     terms, returns = episode_terms.by_estimator, episode_terms.returns
@@ -465,7 +454,7 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
     results: dict[str, Estimate] = {}
     if ci in BOOTSTRAP_METHODS:
         boot = bootstrap_intervals(prepared.resampled_values, prepared.n_episodes, theta, influence, method=ci,
-                                   confidence=confidence, n_resamples=n_resamples, rng=bootstrap_rng,
+                                   confidence_level=confidence_level, n_resamples=n_resamples, rng=bootstrap_rng,
                                    steps=data.episodes.n_steps)
         for j, name in enumerate(estimators):
             notes = [f"{n_resamples} resamples"]
@@ -479,10 +468,10 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
                              f"{', or none of the evaluation half' if name in DOUBLY_ROBUST else ''}): "
                              "interval undefined")
             results[name] = make_estimate(name, values[name], boot.standard_error[j], (boot.low[j], boot.high[j]),
-                                          ci, confidence, prepared, data, clipping, notes, gamma)
+                                          ci, confidence_level, prepared, data, clipping, notes, gamma)
         return results
     for name in estimators:
-        low, high, se = t_interval(terms[name], confidence)
+        low, high, se = t_interval_of_mean(terms[name], confidence_level)
         notes = []
         if ci == "t" and not np.isfinite(terms[name]).all():
             notes.append("a per-episode term is not finite: interval undefined")
@@ -494,21 +483,21 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
                 b = weight_bound(name, clip, truncate, prepared.main.max_length) * (g_hi - g_lo)
                 notes.append(f"terms in [0, {b:.6g}]")
                 low, high = bernstein_interval(weight * (returns - g_lo), weight * (g_hi - returns), b, g_lo, g_hi,
-                                               confidence)
+                                               confidence_level)
             else:
-                bound, c, n_pre, n_post = hcope_lower_bound(weight * (returns - g_lo), confidence, hcope_rng)
+                bound, c, n_pre, n_post = hcope_lower_bound(weight * (returns - g_lo), confidence_level, hcope_rng)
                 notes.append(f"truncation threshold c = {c:.6g} chosen on {n_pre} episodes, bound on {n_post}")
                 low, high = max(g_lo + bound, g_lo), math.inf
-        results[name] = make_estimate(name, values[name], se, (low, high), ci, confidence, prepared, data, clipping,
-                                      notes, gamma)
+        results[name] = make_estimate(name, values[name], se, (low, high), ci, confidence_level, prepared, data,
+                                      clipping, notes, gamma)
     return results
 
 
-def make_estimate(name: str, value: float, se: float, interval: tuple[float, float], ci: str, confidence: float,
+def make_estimate(name: str, value: float, se: float, interval: tuple[float, float], ci: str, confidence_level: float,
                   prepared: PreparedEstimators, data: OffPolicyBatch, clipping: ClippingReport, notes: list[str],
                   gamma: float) -> Estimate:
     assumptions = estimator_assumptions(name, prepared, data, clipping) + [CI_ASSUMPTIONS[ci]]
-    return Estimate(name, float(value), float(se), (float(interval[0]), float(interval[1])), ci, confidence,
+    return Estimate(name, float(value), float(se), (float(interval[0]), float(interval[1])), ci, confidence_level,
                     prepared.episodes_used(name), float(gamma), tuple(assumptions), clipping, tuple(notes))
 
 
@@ -525,21 +514,21 @@ def same_logs(a: OffPolicyBatch, b: OffPolicyBatch) -> bool:
 
 
 def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: str = "wis", *,
-                    ci: str = "bootstrap-bca", confidence: float = 0.95, gamma: float = 1.0,
+                    ci: str = "bootstrap-bca", confidence_level: float = 0.95, gamma: float = 1.0,
                     clip: float | None = None, truncate: float | None = None, q_model_a: np.ndarray | None = None,
                     q_model_b: np.ndarray | None = None, n_resamples: int = DEFAULT_RESAMPLES,
-                    rng: np.random.Generator | None = None) -> Comparison:
+                    seed: SeedLike | np.random.Generator = 0) -> Comparison:
     """Two targets scored on the same logs: both estimates and a paired interval for ``a - b``.
 
     The paired bootstrap applies the same resampled episodes to both targets (``ci`` a bootstrap method); ``t`` uses
     the differences of the per-episode terms. With fitted Q models both use the same random half for the fit.
     """
     (estimator,) = check_estimators((estimator,))
-    ci, confidence = check_ci(ci, (*BOOTSTRAP_METHODS, "t")), check_confidence(confidence)
+    ci, confidence_level = check_ci(ci, (*BOOTSTRAP_METHODS, "t")), check_confidence_level(confidence_level)
     n_resamples = check_resamples(n_resamples)
     if not same_logs(data_a, data_b):
         raise McrlInputError("compare_targets needs both targets scored on the same logs")
-    rng = spawn_generators(0, 1)[0] if rng is None else rng
+    rng = as_generator(seed)
     (bootstrap_rng,) = rng.spawn(1)
     n = data_a.episodes.n_episodes
     if (q_model_a is None) != (q_model_b is None):
@@ -555,12 +544,12 @@ def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: s
                  for t in term_sets]
     used = pair[0].episodes_used(estimator)
     if ci == "t":
-        singles = [t_interval(x, confidence) for x in terms]
-        low, high, se = t_interval(terms[0] - terms[1], confidence)
-        estimates = [make_estimate(estimator, v, s[2], s[:2], ci, confidence, p, d, c, [], gamma)
+        singles = [t_interval_of_mean(x, confidence_level) for x in terms]
+        low, high, se = t_interval_of_mean(terms[0] - terms[1], confidence_level)
+        estimates = [make_estimate(estimator, v, s[2], s[:2], ci, confidence_level, p, d, c, [], gamma)
                      for v, s, p, d, c in zip(values, singles, pair, (data_a, data_b), clippings, strict=True)]
         assumptions = (CI_ASSUMPTIONS["t"] + "; paired: the per-episode differences of the two targets' terms",)
-        return Comparison(estimator, *estimates, values[0] - values[1], se, (low, high), ci, confidence, used,
+        return Comparison(estimator, *estimates, values[0] - values[1], se, (low, high), ci, confidence_level, used,
                           assumptions)
 
     def statistic(counts: np.ndarray) -> np.ndarray:
@@ -569,12 +558,13 @@ def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: s
 
     theta = np.array([values[0], values[1], values[0] - values[1]])
     influence = [terms[0] - values[0], terms[1] - values[1], (terms[0] - values[0]) - (terms[1] - values[1])]
-    boot = bootstrap_intervals(statistic, n, theta, influence, method=ci, confidence=confidence,
+    boot = bootstrap_intervals(statistic, n, theta, influence, method=ci, confidence_level=confidence_level,
                                n_resamples=n_resamples, rng=bootstrap_rng, steps=data_a.episodes.n_steps)
     notes = [f"{n_resamples} paired resamples"] + ([f"BCa acceleration from the {boot.acceleration}"]
                                                    if boot.acceleration else [])
     estimates = [make_estimate(estimator, values[j], boot.standard_error[j], (boot.low[j], boot.high[j]), ci,
-                               confidence, pair[j], (data_a, data_b)[j], clippings[j], notes, gamma) for j in (0, 1)]
+                               confidence_level, pair[j], (data_a, data_b)[j], clippings[j], notes, gamma)
+                 for j in (0, 1)]
     assumptions = (CI_ASSUMPTIONS[ci] + "; paired: every resample applies the same episodes to both targets",)
     return Comparison(estimator, *estimates, values[0] - values[1], float(boot.standard_error[2]),
-                      (float(boot.low[2]), float(boot.high[2])), ci, confidence, used, assumptions)
+                      (float(boot.low[2]), float(boot.high[2])), ci, confidence_level, used, assumptions)

@@ -1,15 +1,15 @@
 """Off-policy evaluation of a partitioned Parquet log (a folder of files, one partition per file) on many workers.
 
 Each worker reads one partition and reduces it to the fixed-size sufficient statistics of
-:mod:`mcrl.ope._streaming` (:class:`~mcrl.ope._streaming.StreamStatistics`: per-time-step weighted sums in log
+:mod:`mcrl.ope._streaming` (:class:`~mcrl.ope._stream_statistics.StreamStatistics`: per-time-step weighted sums in log
 space, Welford moments of the per-episode terms, the wis sums, counts and extremes). Only those statistics travel
 back, a few kilobytes per partition whatever its size. The driver merges them in file order
-(:meth:`~mcrl.ope._streaming.StreamStatistics.merged`: rows added at the larger log shift, moments by Chan, Golub
-and LeVeque's pairwise update), which is exactly the streaming pass over the whole folder up to the order of float
+(:meth:`~mcrl.ope._stream_statistics.StreamStatistics.merged`: rows added at the larger log shift, moments by Chan,
+Golub and LeVeque's pairwise update), which is exactly the streaming pass over the whole folder up to the order of float
 additions; the merge order is fixed, so the result is the same bit for bit on any executor and worker count.
 wpdis and wdr intervals take a second distributed pass: each worker computes its partition's influence moments with
-the merged per-step normalisers (:meth:`~mcrl.ope._streaming.StreamStatistics.influence_moments`), and the driver
-adds them.
+the merged per-step normalisers (:meth:`~mcrl.ope._stream_statistics.StreamStatistics.influence_moments`), and the
+driver adds them.
 
 Partitions must hold whole episodes. Before any work is sent, the driver reads the first and last ``episode_id``
 of every file (one column of two row groups per file): an episode whose rows continue into the next file is
@@ -34,12 +34,11 @@ from typing import Any
 
 import numpy as np
 
-from mcrl._errors import McrlInputError
-from mcrl.ope._diagnostics import Diagnostics, DiagnosticThresholds
-from mcrl.ope._intervals import Estimate
-
-PARTITIONED_ESTIMATORS = ("on-policy", "ois", "wis", "pdis", "wpdis", "dr", "wdr")
-DOUBLY_ROBUST = ("dr", "wdr")
+from mcrl._core.errors import McrlInputError
+from mcrl.logs._quarantine import Skipped
+from mcrl.ope._diagnostics import DiagnosticThresholds
+from mcrl.ope._evaluation import Evaluation
+from mcrl.ope._names import DOUBLY_ROBUST
 
 
 @dataclass(frozen=True)
@@ -70,50 +69,6 @@ class PartitionStatistics:
     behavior_policy_ids: dict[str, int]
 
 
-@dataclass(frozen=True, eq=False)
-class PartitionedEvaluation:
-    """The result of :func:`evaluate_partitioned`.
-
-    Attributes:
-        estimates: estimator name -> :class:`~mcrl.ope._intervals.Estimate` (Student t intervals).
-        diagnostics: of every episode (weight quantiles NaN, as in streaming mode).
-        n_episodes, n_steps, n_rows: of the whole log.
-        files: the partitions, in the order merged; episodes_per_file: episodes of each.
-        behavior_policy_ids: episodes per behaviour policy id (empty without the column).
-        target_name: the target policy's label.
-        passes: distributed passes over the partitions (2 when wpdis or wdr intervals were computed).
-        executor, workers: where the partitions were reduced (never changes the result).
-        seconds: wall time.
-    """
-
-    estimates: dict[str, Estimate]
-    diagnostics: Diagnostics
-    n_episodes: int
-    n_steps: int
-    n_rows: int
-    files: tuple[Path, ...]
-    episodes_per_file: tuple[int, ...]
-    behavior_policy_ids: dict[str, int]
-    target_name: str
-    passes: int
-    executor: str
-    workers: int
-    seconds: float
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready."""
-        return {
-            "n_episodes": self.n_episodes, "n_steps": self.n_steps, "n_rows": self.n_rows,
-            "partitions": [{"file": str(f), "episodes": n} for f, n in zip(self.files, self.episodes_per_file,
-                                                                           strict=True)],
-            "target": self.target_name, "passes": self.passes, "executor": self.executor, "workers": self.workers,
-            "seconds": self.seconds, "estimates": {name: e.to_dict() for name, e in self.estimates.items()},
-            "diagnostics": self.diagnostics.to_dict(with_arrays=False),
-            "warnings": [w["message"] for w in self.diagnostics.warnings],
-            "behavior_policy_ids": self.behavior_policy_ids,
-        }
-
-
 # ---------------------------------------------------------------------------------------------------------------
 # Partition boundaries
 
@@ -123,7 +78,7 @@ def first_and_last_id(file: Path, column: str) -> tuple[int, int] | None:
     first and last non-empty row groups."""
     import pyarrow as pa
 
-    from mcrl._logs import _parquet_file, error_first_line
+    from mcrl.logs._parquet import _parquet_file, error_first_line
 
     reader = _parquet_file(file)
     try:
@@ -207,12 +162,17 @@ def check_partitioned_estimators(estimators: Sequence[str], q_model: np.ndarray 
     return estimators
 
 
+PartitionedEvaluation = Evaluation
+"""The name of :class:`~mcrl.ope._evaluation.Evaluation` when partitioned evaluation returned a type of its own."""
+
+
 def evaluate_partitioned(path: str | Path, target, estimators: Sequence[str] = ("ois", "wis", "pdis", "wpdis"), *,
                          executor=None, columns: Mapping[str, str] | None = None, env=None, state_space=None,
                          n_actions: int | None = None, gamma: float = 1.0, clip: float | None = None,
-                         truncate: float | None = None, q_model: np.ndarray | None = None, confidence: float = 0.95,
+                         truncate: float | None = None, q_model: np.ndarray | None = None,
+                         confidence_level: float = 0.95,
                          chunk_rows: int | None = None,
-                         thresholds: DiagnosticThresholds | None = None) -> PartitionedEvaluation:
+                         thresholds: DiagnosticThresholds | None = None) -> Evaluation:
     """Evaluate a folder of Parquet files, one partition per file, with the partitions reduced on ``executor``.
 
     Args:
@@ -220,9 +180,10 @@ def evaluate_partitioned(path: str | Path, target, estimators: Sequence[str] = (
         target: a :class:`~mcrl.TabularPolicy` or ``{"column": ...}``, as for
             :func:`~mcrl.ope._loading.iter_evaluation_chunks`.
         estimators: names among on-policy, ois, wis, pdis, wpdis, and dr / wdr with ``q_model``.
-        executor: a :class:`~mcrl._executors.LocalExecutor` (default) or :class:`~mcrl._executors.RayExecutor`.
+        executor: a :class:`~mcrl._core.executors.LocalExecutor` (default) or
+        :class:`~mcrl._core.executors.RayExecutor`.
         columns, env, state_space, n_actions: as for the reader; the spaces are settled once, here, for all files.
-        gamma, clip, truncate, q_model, confidence, thresholds: as for :func:`~mcrl.ope._streaming.evaluate_log`.
+        gamma, clip, truncate, q_model, confidence_level, thresholds: as for :func:`~mcrl.ope._streaming.evaluate_log`.
         chunk_rows: rows per chunk within a partition (memory per worker).
 
     The estimates equal :func:`~mcrl.ope._streaming.evaluate_log` on the folder up to the order of float additions.
@@ -231,9 +192,10 @@ def evaluate_partitioned(path: str | Path, target, estimators: Sequence[str] = (
         McrlInputError: an episode straddles two files, ids decrease across files, a bad row (one line naming the
             file and row), or an estimator this mode cannot do.
     """
-    from mcrl._executors import LocalExecutor
+    from mcrl._core.executors import LocalExecutor
     from mcrl.ope._loading import iter_evaluation_chunks
-    from mcrl.ope._streaming import DEFAULT_THRESHOLDS, STREAM_CHUNK_ROWS
+    from mcrl.ope._stream_statistics import DEFAULT_THRESHOLDS
+    from mcrl.ope._streaming import STREAM_CHUNK_ROWS
 
     start = time.perf_counter()
     estimators = check_partitioned_estimators(estimators, q_model)
@@ -261,96 +223,15 @@ def evaluate_partitioned(path: str | Path, target, estimators: Sequence[str] = (
     for part in parts:
         for name, n in part.behavior_policy_ids.items():
             behavior_ids[name] = behavior_ids.get(name, 0) + n
-    return PartitionedEvaluation(
-        merged.estimates(confidence), merged.diagnostics(thresholds), merged.n_episodes, merged.n_steps,
-        sum(p.n_rows for p in parts), tuple(opened.files), tuple(p.statistics.n_episodes for p in parts), behavior_ids,
-        opened.target_name, passes, executor.name, executor.workers, time.perf_counter() - start)
+    return Evaluation(
+        opened.target_name, merged.estimates(confidence_level), merged.diagnostics(thresholds), merged.n_episodes,
+        merged.n_steps, sum(p.n_rows for p in parts), sum(p.n_episodes_read for p in parts), Skipped(), None,
+        behavior_ids, tuple(opened.files), "parquet", "partitioned", passes, time.perf_counter() - start,
+        episodes_per_file=tuple(p.statistics.n_episodes for p in parts), executor=executor.name,
+        workers=executor.workers)
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # The command line: ``mcrl evaluate`` with ``--seeds K`` or ``--executor``
 
 
-def scaled_evaluate(logs: Path, *, target: str | None, target_column: str | None, env_id: str | None,
-                    env_option: list[str] | None, names: dict[str, str], estimators: str | None, ci, confidence: float,
-                    gamma: float, clip: float | None, truncate: float | None, return_range: str | None,
-                    resamples: int, seed: int, seeds: int, executor, ray_address: str | None, json_output: bool,
-                    unsupported: Mapping[str, Any]) -> None:
-    """``--seeds K``: the in-memory evaluation with each of the K child seeds (:func:`~mcrl._multiseed.evaluate_seeds`);
-    ``--executor`` alone: the partitions of a folder reduced on the executor (:func:`evaluate_partitioned`)."""
-    from mcrl import _cli_output as out
-    from mcrl import cli
-    from mcrl._executors import make_executor
-
-    for option, value in unsupported.items():
-        if value:
-            raise McrlInputError(f"{option} is not available with --seeds or --executor (docs/scaling.md)")
-    env, recorded = cli.evaluation_env(logs, env_id, env_option, needed=target is not None)
-    if target is not None:
-        from mcrl._policy_files import policy_from_spec
-
-        scored_by = policy_from_spec(target, cli.policy_spaces(logs, env, recorded, target))
-    else:
-        scored_by = out.target_column_spec(target_column)
-    ci_name = None if ci is None else str(ci.value if hasattr(ci, "value") else ci)
-    with make_executor(executor, ray_address) as runner:
-        if seeds > 1:
-            multiseed_evaluation(logs, scored_by, env, runner, names=names, estimators=estimators,
-                                 column_target=target_column is not None, ci=ci_name or "bootstrap-bca",
-                                 confidence=confidence, gamma=gamma, clip=clip, truncate=truncate,
-                                 return_range=out.parsed_return_range(return_range), resamples=resamples, seed=seed,
-                                 seeds=seeds, json_output=json_output)
-            return
-        if ci_name not in (None, "t"):
-            raise McrlInputError(f"--executor evaluates the partitions apart from sums of fixed size: Student t "
-                                 f"intervals only, not --ci {ci_name} (use --ci t)")
-        chosen = out.chosen_estimators(estimators, target_column is not None, "t")
-        if estimators is None:  # the defaults, less those this mode cannot do without a given Q
-            chosen = tuple(name for name in chosen if name not in DOUBLY_ROBUST)
-        cli.check_evaluation_options(chosen, cli.IntervalMethod.t, confidence, clip, truncate,
-                                     target_column is not None, None)
-        with cli.spinner(f"evaluating the partitions of {logs} on {runner.name}"):
-            result = evaluate_partitioned(logs, scored_by, chosen, executor=runner, columns=names or None, env=env,
-                                          gamma=gamma, clip=clip, truncate=truncate, confidence=confidence)
-    document = out.json_ready({"logs": str(logs), "env": None if env is None else env.id, **result.to_dict()})
-    if json_output:
-        for message in document["warnings"]:
-            cli.say(cli.stderr, f"warning: {message}")
-        cli.emit_json(document)
-        return
-    print_partitioned(document)
-
-
-def print_partitioned(document: dict[str, Any]) -> None:
-    from rich.console import Console
-
-    from mcrl import _cli_output as out
-    from mcrl.cli import say
-
-    console = Console()
-    say(console, f"{document['target']} on {document['n_episodes']:,} episodes ({document['n_steps']:,} steps) in "
-                 f"{len(document['partitions'])} partitions, reduced on {document['executor']} with "
-                 f"{document['workers']} workers in {document['seconds']:.2f} s ({document['passes']} passes)")
-    console.print(out.estimates_table(document["estimates"]))
-    console.print(out.diagnostics_table(document["diagnostics"]))
-    for message in document["warnings"]:
-        console.print("[bold yellow]warning[/]: ", end="")
-        say(console, message)
-
-
-def multiseed_evaluation(logs: Path, scored_by, env, runner, *, names, estimators, column_target: bool, ci: str,
-                         confidence, gamma, clip, truncate, return_range, resamples, seed, seeds, json_output) -> None:
-    from mcrl import _cli_output as out
-    from mcrl import cli
-    from mcrl._multiseed import evaluate_command
-    from mcrl.ope._loading import load_for_evaluation
-
-    chosen = out.chosen_estimators(estimators, column_target, ci)
-    cli.check_evaluation_options(chosen, cli.IntervalMethod(ci), confidence, clip, truncate, column_target, None)
-    with cli.spinner(f"reading {logs}"):
-        loaded = load_for_evaluation(logs, scored_by, columns=names or None, env=env)
-    header = {"logs": str(logs), "env": None if env is None else env.id, "target": loaded.data.target_name,
-              "n_episodes": loaded.data.episodes.n_episodes, "n_steps": loaded.data.episodes.n_steps}
-    evaluate_command(loaded.data, chosen, seeds=seeds, executor=runner, seed=seed, json_output=json_output,
-                     header=header, confidence=confidence, ci=ci, gamma=gamma, clip=clip, truncate=truncate,
-                     n_resamples=resamples, return_range=return_range)

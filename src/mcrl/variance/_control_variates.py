@@ -34,10 +34,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from mcrl._errors import McrlInputError
-from mcrl._returns import discounted_returns, first_visit_mask
+from mcrl._core.errors import McrlInputError
 from mcrl.envs._base import Environment
 from mcrl.envs._tabular import TabularMDP
+from mcrl.episodes._returns import discounted_returns, first_visit_mask
 from mcrl.variance._episodes import UniformEpisodes
 
 N_FOLDS = 2
@@ -162,8 +162,8 @@ def td_terms(episodes: UniformEpisodes, model: TabularMDP, fold: np.ndarray, gam
     return reward, corrected_start - start_control
 
 
-def td_corrected_rewards_twin(episodes: UniformEpisodes, model: TabularMDP, v: np.ndarray, gamma: float
-                              ) -> np.ndarray:
+def td_corrected_rewards_reference(episodes: UniformEpisodes, model: TabularMDP, v: np.ndarray, gamma: float
+                                   ) -> np.ndarray:
     """Loop twin of :func:`td_corrected_rewards` for one ``V`` (``[n_states]``), outcome by outcome (tests)."""
     out = np.empty(episodes.n_steps)
     for i in range(episodes.n_episodes):

@@ -19,22 +19,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mcrl._errors import McrlInputError
-from mcrl._policies import TabularPolicy
-from mcrl._prediction import check_gamma
-from mcrl._rng import SeedLike, as_seed_sequence
-from mcrl._simulate import (
-    DEFAULT_STREAMS,
-    check_episode_count,
-    check_max_steps,
-    check_policy_fits,
-    run_blocks,
-    split_evenly,
-)
-from mcrl.envs._base import Environment
+from mcrl._core.checks import check_gamma, check_positive_int
+from mcrl._core.errors import McrlInputError
+from mcrl._core.jsonable import json_ready
+from mcrl._core.rng import DEFAULT_STREAMS, SeedLike, as_seed_sequence
+from mcrl._core.stats import normal_quantile
+from mcrl._core.threads import run_blocks, split_evenly
+from mcrl.envs._base import Environment, check_max_steps, check_policy_fits
+from mcrl.policies._tabular import TabularPolicy
 from mcrl.variance._episodes import check_uniform_env, simulate_uniform
-from mcrl.variance._estimates import z_value
-from mcrl.variance._prediction import check_positive, default_dimension, finite
+from mcrl.variance._prediction import default_dimension
 from mcrl.variance._uniforms import independent_uniforms
 
 
@@ -77,25 +71,24 @@ class PolicyComparison:
 
     def confidence_interval(self, confidence_level: float = 0.95) -> tuple[float, float]:
         """Normal interval of the difference ``v_A - v_B``."""
-        z = z_value(confidence_level)
+        z = normal_quantile(confidence_level)
         return self.difference - z * self.standard_error, self.difference + z * self.standard_error
 
     def to_dict(self) -> dict:
         low, high = self.confidence_interval(self.confidence_level)
-        return {
-            "policies": list(self.policies), "crn": self.crn, "value_a": self.value_a, "value_b": self.value_b,
+        return json_ready({
+            "policies": self.policies, "crn": self.crn, "value_a": self.value_a, "value_b": self.value_b,
             "standard_error_a": self.standard_error_a, "standard_error_b": self.standard_error_b,
             "difference": self.difference, "standard_error": self.standard_error,
             "difference_interval": [low, high], "confidence_level": self.confidence_level,
-            "correlation": finite(self.correlation),
+            "correlation": self.correlation,
             "independent_difference": self.independent_difference,
             "independent_standard_error": self.independent_standard_error,
-            "variance_reduction": finite(self.variance_reduction),
-            "variance_reduction_interval": None if self.variance_reduction_interval is None else
-            [finite(x) for x in self.variance_reduction_interval],
+            "variance_reduction": self.variance_reduction,
+            "variance_reduction_interval": self.variance_reduction_interval,
             "variance_reduction_interval_method": "delta method on log(se_independent^2 / se_crn^2)",
             "n_episodes": self.n_episodes, "gamma": self.gamma, "dimension": self.dimension, "seconds": self.seconds,
-        }
+        })
 
 
 def start_returns_of(env, policy, seqs, counts, d_env, max_steps, gamma, threads) -> np.ndarray:
@@ -118,7 +111,7 @@ def paired_terms_interval(a: np.ndarray, b: np.ndarray, d: np.ndarray, confidenc
                           ) -> tuple[float, float, float]:
     """``(VRF, low, high)`` of ``(se_a^2 + se_b^2) / se_d^2`` (independent samples ``a``, ``b``; the CRN
     differences ``d``), by the delta method on the log with each sample's ``Var(s^2)`` from its fourth moment."""
-    z = z_value(confidence_level)
+    z = normal_quantile(confidence_level)
     n_a, n_b, n_d = len(a), len(b), len(d)
     va, vb, vd = np.var(a, ddof=1), np.var(b, ddof=1), np.var(d, ddof=1)
     numerator, denominator = va / n_a + vb / n_b, vd / n_d
@@ -141,13 +134,13 @@ def compare_policies(env: Environment, policy_a: TabularPolicy, policy_b: Tabula
     ``measure_reduction`` an independent-streams comparison on the same budget is run too and the VRF reported.
     ``dimension``: uniforms per episode shared by row (default as for prediction); ``seed``: the run's seed.
     """
-    n_episodes = check_episode_count(n_episodes)
+    n_episodes = check_positive_int(n_episodes, "episodes")
     gamma = check_gamma(gamma)
     for policy in (policy_a, policy_b):
         check_policy_fits(policy, env)
     check_uniform_env(env)
     max_steps = check_max_steps(max_steps, env)
-    d_env = default_dimension(env) if dimension is None else check_positive(dimension, "dimension")
+    d_env = default_dimension(env) if dimension is None else check_positive_int(dimension, "dimension")
     if n_episodes < 2:
         raise McrlInputError("comparing policies needs at least 2 episodes per policy")
     start = time.perf_counter()

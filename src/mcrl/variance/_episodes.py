@@ -18,23 +18,22 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from mcrl._errors import McrlInputError
-from mcrl._policies import TabularPolicy
-from mcrl._simulate import (
+from mcrl._core.buffers import (
     N_STEPS,
     N_TRUNCATED,
     NEXT_EPISODE,
     PENDING_LENGTH,
     PENDING_STATE,
-    inverse_cdf_action,
     new_progress,
-    policy_tables,
     run_growing,
 )
+from mcrl._core.errors import McrlInputError
 from mcrl.envs import _blackjack as bj
 from mcrl.envs._base import Environment
 from mcrl.envs._kernel_api import UniformSource, draw_uniform, env_observe, env_reset, env_step
 from mcrl.envs._tabular import TabularParams, sample_index
+from mcrl.policies._sampling import inverse_cdf_action, policy_tables
+from mcrl.policies._tabular import TabularPolicy
 
 BELOW_ONE = float(np.nextafter(1.0, 0.0))
 """The largest float64 below 1: uniforms are clipped to it, so ``1 - u`` of a ``u = 0`` stays in ``[0, 1)``."""
@@ -105,8 +104,8 @@ def uniform_episodes_kernel(params, cum_policy, deterministic_action, n_episodes
     ``end_state[i]`` (compiled) and ``terminated[i]`` after episode ``i``. ``env_start`` / ``policy_start`` are the
     streams' slices of a row and ``env_cursor`` / ``policy_cursor`` count each stream's draws in the current episode
     (see :class:`~mcrl.envs._kernel_api.UniformSource`). Returns False when the step arrays are full (call again
-    with larger arrays holding the same contents, see :func:`mcrl._simulate.run_growing`), True when done. A policy
-    row without randomness (one-hot) draws nothing, as in :func:`mcrl._simulate.simulate_kernel`.
+    with larger arrays holding the same contents, see :func:`mcrl._core.buffers.run_growing`), True when done. A policy
+    row without randomness (one-hot) draws nothing, as in :func:`mcrl.envs._rollouts.simulate_kernel`.
     """
     capacity = len(obs)
     n = progress[N_STEPS]
@@ -236,14 +235,14 @@ class VectorThenGenerator:
         return float(self.u[i]) if i < self.start[stream + 1] else float(self.fallback.random())
 
 
-def twin_reset(params, source) -> int:
+def reset_reference(params, source) -> int:
     if isinstance(params, bj.BlackjackParams):
         return int(bj.deal.py_func(source))
     k = sample_index.py_func(params.initial_cumprob, 0, len(params.initial_cumprob), draw_uniform(source))
     return int(params.initial_states[k])
 
 
-def twin_step(params, state: int, action: int, source) -> tuple[int, float, bool]:
+def step_reference(params, state: int, action: int, source) -> tuple[int, float, bool]:
     """Python twin of the ``env_step`` overloads of Blackjack and tabular models."""
     if isinstance(params, bj.BlackjackParams):
         o = state & bj.OBSERVATION_MASK
@@ -262,15 +261,15 @@ def twin_step(params, state: int, action: int, source) -> tuple[int, float, bool
     return int(params.next_state[k]), float(params.reward[k]), bool(params.terminated[k])
 
 
-def twin_observe(params, state: int) -> int:
+def observe_reference(params, state: int) -> int:
     if isinstance(params, bj.BlackjackParams):
         return state & bj.OBSERVATION_MASK
     return int(params.observation_index[state])
 
 
-def simulate_uniform_twin(env: Environment, policy: TabularPolicy, env_u: np.ndarray, policy_u: np.ndarray,
-                          env_gen: np.random.Generator, policy_gen: np.random.Generator, max_steps: int
-                          ) -> UniformEpisodes:
+def simulate_uniform_reference(env: Environment, policy: TabularPolicy, env_u: np.ndarray, policy_u: np.ndarray,
+                               env_gen: np.random.Generator, policy_gen: np.random.Generator, max_steps: int
+                               ) -> UniformEpisodes:
     """Plain-Python twin of :func:`simulate_uniform` (same draws, same episodes)."""
     params = env.kernel_params
     cum_policy, deterministic_action = policy_tables(policy)
@@ -279,13 +278,13 @@ def simulate_uniform_twin(env: Environment, policy: TabularPolicy, env_u: np.nda
     for i in range(env_u.shape[0]):
         env_source = VectorThenGenerator(env_u[i], stream_starts(env, env_u.shape[1]), env_gen)
         policy_source = VectorThenGenerator(policy_u[i], np.array([0, policy_u.shape[1]]), policy_gen)
-        s, t, done = twin_reset(params, env_source), 0, False
+        s, t, done = reset_reference(params, env_source), 0, False
         while not done and t < max_steps:
-            o = twin_observe(params, s)
+            o = observe_reference(params, s)
             a = int(deterministic_action[o])
             if a < 0:
                 a = int(inverse_cdf_action.py_func(cum_policy, o, policy_source.random()))
-            s_next, r, done = twin_step(params, s, a, env_source)
+            s_next, r, done = step_reference(params, s, a, env_source)
             rows.append((o, s, a, r))
             s, t = s_next, t + 1
         end_state.append(s)

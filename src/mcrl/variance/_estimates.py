@@ -7,7 +7,7 @@ error is ``sd(unit means) / sqrt(K)``.
 
 Per-state values are first-visit averages ``v(x) = sum_u S_u(x) / sum_u N_u(x)`` with ``S_u(x)`` the sum of the
 (corrected) returns after the first visits of ``x`` in unit ``u`` and ``N_u(x)`` their number; their standard error
-is the delta method clustered by unit, as in :mod:`mcrl._prediction`::
+is the delta method clustered by unit, as in :mod:`mcrl.prediction._tabular`::
 
     se(v) = sqrt(k / (k - 1) * sum_u (S_u - v N_u)^2) / sum_u N_u        (k units visiting x)
 
@@ -21,56 +21,11 @@ difference of the two ``z``'s, which accounts for their correlation.
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import norm
-
-from mcrl._errors import McrlInputError
-
-
-def z_value(confidence_level: float) -> float:
-    if not 0.0 < confidence_level < 1.0:
-        raise McrlInputError(f"confidence level must be in (0, 1), got {confidence_level}")
-    return float(norm.ppf(0.5 + confidence_level / 2.0))
 
 
 def unit_means(terms: np.ndarray, unit_size: int) -> np.ndarray:
     """float64 ``[K]``: the mean of each run of ``unit_size`` consecutive terms (``len(terms) = K * unit_size``)."""
     return terms.reshape(-1, unit_size).mean(axis=1)
-
-
-def mean_and_standard_error(unit_terms: np.ndarray) -> tuple[float, float]:
-    """``(mean, sd / sqrt(K))`` of ``K`` independent unit terms (standard error NaN for ``K < 2``)."""
-    k = len(unit_terms)
-    se = float(np.std(unit_terms, ddof=1) / np.sqrt(k)) if k >= 2 else float("nan")
-    return float(np.mean(unit_terms)), se
-
-
-def standardised_squares(unit_terms: np.ndarray) -> np.ndarray:
-    """``z_i = (y_i - ybar)^2 / s^2`` (all 0 when ``s = 0``)."""
-    deviation = (unit_terms - unit_terms.mean()) ** 2
-    s2 = deviation.sum() / (len(unit_terms) - 1)
-    return deviation / s2 if s2 > 0 else np.zeros_like(deviation)
-
-
-def variance_reduction_factor(plain_units: np.ndarray, method_units: np.ndarray, *, paired: bool = False,
-                              confidence_level: float = 0.95) -> tuple[float, float, float]:
-    """``(VRF, low, high)``: ``se_plain^2 / se_method^2`` and its delta-method interval on the log scale (module
-    docstring). ``paired``: the two arrays are terms of the same units (same length). ``inf`` when the method's
-    standard error is 0."""
-    z = z_value(confidence_level)
-    se2_plain = np.var(plain_units, ddof=1) / len(plain_units)
-    se2_method = np.var(method_units, ddof=1) / len(method_units)
-    if se2_method == 0.0:
-        return float("inf"), float("inf"), float("inf")
-    vrf = float(se2_plain / se2_method)
-    if se2_plain == 0.0:
-        return 0.0, 0.0, 0.0
-    za, zb = standardised_squares(plain_units), standardised_squares(method_units)
-    if paired:
-        var_log = np.var(za - zb, ddof=1) / len(za)
-    else:
-        var_log = np.var(za, ddof=1) / len(za) + np.var(zb, ddof=1) / len(zb)
-    half = z * float(np.sqrt(var_log))
-    return vrf, float(np.exp(np.log(vrf) - half)), float(np.exp(np.log(vrf) + half))
 
 
 def clustered_ratio(unit: np.ndarray, key: np.ndarray, y: np.ndarray, n_keys: int
@@ -93,8 +48,8 @@ def clustered_ratio(unit: np.ndarray, key: np.ndarray, y: np.ndarray, n_keys: in
     return values, se, sum_n.astype(np.int64)
 
 
-def clustered_ratio_twin(unit: np.ndarray, key: np.ndarray, y: np.ndarray, n_keys: int
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def clustered_ratio_reference(unit: np.ndarray, key: np.ndarray, y: np.ndarray, n_keys: int
+                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Plain-Python twin of :func:`clustered_ratio` (used by the tests)."""
     sums: dict[int, dict[int, list[float]]] = {}
     for u, x, value in zip(unit.tolist(), key.tolist(), y.tolist(), strict=True):

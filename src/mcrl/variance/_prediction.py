@@ -20,31 +20,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mcrl._errors import McrlInputError
-from mcrl._policies import TabularPolicy
-from mcrl._prediction import check_gamma
-from mcrl._rng import SeedLike, as_seed_sequence
-from mcrl._simulate import (
-    DEFAULT_STREAMS,
-    check_episode_count,
-    check_max_steps,
-    check_policy_fits,
-    run_blocks,
-    split_evenly,
-)
-from mcrl._spaces import StateSpace
-from mcrl.envs._base import Environment
+from mcrl._core.checks import check_gamma, check_positive_int
+from mcrl._core.errors import McrlInputError
+from mcrl._core.jsonable import json_ready
+from mcrl._core.rng import DEFAULT_STREAMS, SeedLike, as_seed_sequence
+from mcrl._core.spaces import StateSpace
+from mcrl._core.stats import mean_and_standard_error, normal_quantile, variance_reduction_factor
+from mcrl._core.threads import run_blocks, split_evenly
+from mcrl.envs._base import Environment, check_max_steps, check_policy_fits
 from mcrl.envs._blackjack import BlackjackParams
+from mcrl.policies._tabular import TabularPolicy
 from mcrl.variance import _control_variates as cv
 from mcrl.variance._episodes import UniformEpisodes, check_uniform_env, concatenate_episodes, simulate_uniform
-from mcrl.variance._estimates import (
-    clustered_ratio,
-    mean_and_standard_error,
-    median_ratio,
-    unit_means,
-    variance_reduction_factor,
-    z_value,
-)
+from mcrl.variance._estimates import clustered_ratio, median_ratio, unit_means
 from mcrl.variance._uniforms import antithetic_uniforms, independent_uniforms, sobol_uniforms
 
 METHODS = ("none", "antithetic", "qmc", "baseline", "td")
@@ -115,40 +103,32 @@ class VarianceReducedPrediction:
 
     def confidence_interval(self, confidence_level: float = 0.95) -> tuple[float, float]:
         """Normal interval of the start value, ``start_value -/+ z * start_standard_error``."""
-        z = z_value(confidence_level)
+        z = normal_quantile(confidence_level)
         return self.start_value - z * self.start_standard_error, self.start_value + z * self.start_standard_error
 
     def state_confidence_interval(self, confidence_level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
         """Normal intervals of the per-state values."""
-        z = z_value(confidence_level)
+        z = normal_quantile(confidence_level)
         return self.values - z * self.standard_error, self.values + z * self.standard_error
 
     def to_dict(self) -> dict:
         """A JSON-ready summary (per-state arrays as lists, non-finite numbers as None)."""
         low, high = self.confidence_interval(self.confidence_level)
-        return {
-            "method": self.method, "start_value": finite(self.start_value),
-            "start_standard_error": finite(self.start_standard_error),
-            "start_interval": [finite(low), finite(high)],
-            "plain_start_value": finite(self.plain_start_value),
-            "plain_start_standard_error": finite(self.plain_start_standard_error),
-            "variance_reduction": finite(self.variance_reduction),
-            "variance_reduction_interval": None if self.variance_reduction_interval is None else
-            [finite(x) for x in self.variance_reduction_interval],
+        return json_ready({
+            "method": self.method, "start_value": self.start_value, "start_standard_error": self.start_standard_error,
+            "start_interval": [low, high], "plain_start_value": self.plain_start_value,
+            "plain_start_standard_error": self.plain_start_standard_error,
+            "variance_reduction": self.variance_reduction,
+            "variance_reduction_interval": self.variance_reduction_interval,
             "variance_reduction_interval_method": "delta method on log(se_plain^2 / se_method^2)",
             "confidence_level": self.confidence_level,
-            "per_state_variance_reduction_median": finite(self.per_state_variance_reduction),
+            "per_state_variance_reduction_median": self.per_state_variance_reduction,
             "n_episodes": self.n_episodes, "n_units": self.n_units, "unit": self.unit, "paired": self.paired,
             "gamma": self.gamma, "dimension": self.dimension, "unbiased_by": self.unbiased_by,
             "n_steps": self.n_steps, "n_truncated": self.n_truncated, "seconds": self.seconds,
             "plain_seconds": self.plain_seconds,
-            "values": [finite(x) for x in self.values], "standard_error": [finite(x) for x in self.standard_error],
-            "plain_values": [finite(x) for x in self.plain_values],
-        }
-
-
-def finite(x) -> float | None:
-    return None if x is None or not np.isfinite(x) else float(x)
+            "values": self.values, "standard_error": self.standard_error, "plain_values": self.plain_values,
+        })
 
 
 def default_dimension(env: Environment) -> int:
@@ -160,12 +140,6 @@ def check_method(method: str) -> str:
     if method not in METHODS:
         raise McrlInputError(f"variance reduction must be one of {', '.join(METHODS)}, got {method!r}")
     return method
-
-
-def check_positive(value, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise McrlInputError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -249,14 +223,14 @@ def predict_variance_reduced(env: Environment, policy: TabularPolicy, n_episodes
         confidence_level: of the VRF interval.
     """
     method = check_method(method)
-    n_episodes = check_episode_count(n_episodes)
+    n_episodes = check_positive_int(n_episodes, "episodes")
     gamma = check_gamma(gamma)
     check_policy_fits(policy, env)
     check_uniform_env(env)
     max_steps = check_max_steps(max_steps, env)
-    d_env = default_dimension(env) if dimension is None else check_positive(dimension, "dimension")
+    d_env = default_dimension(env) if dimension is None else check_positive_int(dimension, "dimension")
     d_policy = 0 if policy.is_deterministic else d_env
-    z_value(confidence_level)
+    normal_quantile(confidence_level)
     method_seq, plain_seq, fold_seq = as_seed_sequence(seed).spawn(3)
     n_obs = env.state_space.n
     start = time.perf_counter()
@@ -287,7 +261,7 @@ def predict_variance_reduced(env: Environment, policy: TabularPolicy, n_episodes
             seqs, counts = method_seq.spawn(n_blocks), [2 * c for c in split_evenly(n_pairs, n_blocks)]
             unit_size, unit = 2, "antithetic pair"
         else:
-            replications = check_positive(replications, "replications")
+            replications = check_positive_int(replications, "replications")
             if replications < 2 or n_episodes // replications < 1:
                 raise McrlInputError(f"QMC needs at least 2 replications of at least 1 episode; got {replications} "
                                      f"replications for {n_episodes} episodes")

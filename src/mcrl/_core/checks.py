@@ -1,0 +1,39 @@
+"""Checks of the arguments many parts of mcrl take: one rule and one message each.
+
+Each returns the value in its canonical type, or raises :class:`~mcrl.McrlInputError` with one line naming the
+argument (``name``) and the value given.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mcrl._core.errors import McrlInputError
+
+
+def check_positive_int(value, name: str) -> int:
+    """``value`` as an int; McrlInputError unless it is an integer >= 1 (a bool is not an integer here)."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise McrlInputError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def check_gamma(gamma) -> float:
+    """The discount as a float; McrlInputError unless it is a number in [0, 1]."""
+    if isinstance(gamma, bool) or not isinstance(gamma, int | float | np.integer | np.floating) \
+            or not 0.0 <= gamma <= 1.0:
+        raise McrlInputError(f"gamma must be in [0, 1], got {gamma!r}")
+    return float(gamma)
+
+
+def check_threshold(value, name: str) -> float:
+    """``log(value)`` of a clipping threshold (``clip``, ``truncate``; ``inf`` for None, no threshold);
+    McrlInputError unless it is a finite number > 0."""
+    if value is None:
+        return math.inf
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) \
+            or not (value > 0 and math.isfinite(value)):
+        raise McrlInputError(f"{name} must be a number > 0 and finite, got {value!r}")
+    return math.log(float(value))

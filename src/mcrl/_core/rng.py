@@ -1,0 +1,59 @@
+"""The one place random generators are made.
+
+Every random stream in mcrl comes from :class:`numpy.random.SeedSequence` spawning: a run's seed gives a root
+sequence, the root spawns one child per stream block, and each block spawns separate children for the
+environment and the policy. Nothing uses ``seed + i`` or the global ``np.random`` state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+SeedLike = int | np.random.SeedSequence | None
+
+
+def as_seed_sequence(seed: SeedLike) -> np.random.SeedSequence:
+    """A fresh SeedSequence for ``seed`` (an int >= 0, a SeedSequence, or None for OS entropy)."""
+    if isinstance(seed, np.random.SeedSequence):
+        return np.random.SeedSequence(seed.entropy, spawn_key=seed.spawn_key, pool_size=seed.pool_size)
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0):
+        from mcrl._core.errors import McrlInputError
+
+        raise McrlInputError(f"seed must be a non-negative integer, got {seed!r}")
+    return np.random.SeedSequence(None if seed is None else int(seed))
+
+
+@dataclass(frozen=True)
+class Stream:
+    """The two generators of one block of episodes: one for the environment, one for the policy."""
+
+    env: np.random.Generator
+    policy: np.random.Generator
+
+
+def spawn_streams(seed: SeedLike, n_streams: int) -> list[Stream]:
+    """``n_streams`` independent (environment, policy) generator pairs, the same for the same seed."""
+    blocks = as_seed_sequence(seed).spawn(n_streams)
+    streams = []
+    for block in blocks:
+        env_seq, policy_seq = block.spawn(2)
+        streams.append(Stream(np.random.Generator(np.random.PCG64(env_seq)),
+                              np.random.Generator(np.random.PCG64(policy_seq))))
+    return streams
+
+
+def as_generator(seed: SeedLike | np.random.Generator) -> np.random.Generator:
+    """The generator a function draws from: ``seed`` itself when it is a Generator, else the first generator of
+    :func:`spawn_generators` for it."""
+    return seed if isinstance(seed, np.random.Generator) else spawn_generators(seed, 1)[0]
+
+
+def spawn_generators(seed: SeedLike, n: int) -> list[np.random.Generator]:
+    """``n`` independent generators from one seed (for bootstrap, splits and other non-episode streams)."""
+    return [np.random.Generator(np.random.PCG64(child)) for child in as_seed_sequence(seed).spawn(n)]
+
+
+DEFAULT_STREAMS = 8
+"""Blocks of episodes per run; results depend on this and the seed, not on the thread count."""

@@ -1,0 +1,121 @@
+"""The statistics every estimate in mcrl shares: the check of a confidence level, normal and Student t quantiles
+and intervals, means with their standard errors, and the variance reduction factor with its interval.
+
+The quantiles come from :mod:`scipy.special` (``ndtri``, ``stdtrit``: what ``scipy.stats.norm.ppf`` and
+``scipy.stats.t.ppf`` compute), imported when a quantile is first asked for: it takes a few hundred milliseconds,
+:mod:`scipy.stats` about a second.
+
+A *unit* is what a method makes independent: an episode (plain Monte Carlo, control variates), an antithetic pair,
+or a randomised-QMC replication (all its episodes share one scrambling). Per-unit terms ``y_i`` of a method average
+to its estimate; with ``K`` units the standard error is ``sd(y) / sqrt(K)``.
+
+Variance reduction factor (VRF) on the same budget: ``VRF = se_plain^2 / se_method^2``. Its interval is the delta
+method on ``log VRF``: with ``z_i = (y_i - ybar)^2 / s^2`` for each sample's unit terms, ``Var(log s^2) ~ Var(z) / K``
+(the large-sample variance of a sample variance, ``(kurtosis - 1) / K``); for two independent samples the variances
+add, for paired samples (the same units, as for control variates) ``z`` is the difference of the two ``z``'s, which
+accounts for their correlation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mcrl._core.errors import McrlInputError
+
+DEFAULT_CONFIDENCE_LEVEL = 0.95
+
+
+def check_confidence_level(confidence_level) -> float:
+    """The level as a float; McrlInputError unless it is a number in (0, 1)."""
+    if isinstance(confidence_level, bool) or not isinstance(confidence_level, int | float | np.integer | np.floating) \
+            or not 0.0 < confidence_level < 1.0:
+        raise McrlInputError(f"confidence must be in (0, 1), got {confidence_level!r} (the confidence level of an "
+                             "interval)")
+    return float(confidence_level)
+
+
+def normal_quantile(confidence_level: float) -> float:
+    """``z_{(1 + c) / 2}``: the half-width of a two-sided normal interval of level ``c`` in standard errors."""
+    from scipy.special import ndtri
+
+    return float(ndtri(0.5 + check_confidence_level(confidence_level) / 2.0))
+
+
+def t_quantile(confidence_level: float, df):
+    """``t_{df, (1 + c) / 2}`` (``df`` a number or an array of them)."""
+    from scipy.special import stdtrit
+
+    return stdtrit(df, 0.5 + check_confidence_level(confidence_level) / 2.0)
+
+
+def normal_interval(center, standard_error, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL) -> tuple:
+    """``center -/+ z se`` (scalars or arrays)."""
+    half = normal_quantile(confidence_level) * standard_error
+    return center - half, center + half
+
+
+def t_interval(center: float, standard_error: float, n: int,
+               confidence_level: float = DEFAULT_CONFIDENCE_LEVEL) -> tuple[float, float]:
+    """``center -/+ t_{n-1, (1 + c)/2} se`` of a mean of ``n`` independent terms; NaN for ``n < 2`` or a
+    non-finite center or standard error."""
+    if n < 2 or not (math.isfinite(center) and math.isfinite(standard_error)):
+        return math.nan, math.nan
+    half = float(t_quantile(confidence_level, n - 1)) * standard_error
+    return center - half, center + half
+
+
+def t_interval_of_mean(terms: np.ndarray, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL
+                       ) -> tuple[float, float, float]:
+    """``(low, high, standard_error)`` of the mean of independent ``terms``: the :func:`t_interval` with
+    ``se = s / sqrt(n)``; NaN for ``n < 2`` or non-finite terms."""
+    n = len(terms)
+    if n < 2 or not np.isfinite(terms).all():
+        return math.nan, math.nan, math.nan
+    mean, se = float(np.mean(terms)), float(np.std(terms, ddof=1) / math.sqrt(n))
+    return (*t_interval(mean, se, n, confidence_level), se)
+
+
+def t_intervals_of_means(n: np.ndarray, mean: np.ndarray, sd: np.ndarray,
+                         confidence_level: float = DEFAULT_CONFIDENCE_LEVEL) -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)`` arrays: ``mean -/+ t_{n-1, (1 + c)/2} sd / sqrt(n)`` entry by entry (NaN where ``n < 2``)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        half = np.where(n >= 2, t_quantile(confidence_level, np.maximum(n - 1, 1)) * sd / np.sqrt(n), np.nan)
+    return mean - half, mean + half
+
+
+def mean_and_standard_error(unit_terms: np.ndarray) -> tuple[float, float]:
+    """``(mean, sd / sqrt(K))`` of ``K`` independent unit terms (standard error NaN for ``K < 2``)."""
+    k = len(unit_terms)
+    se = float(np.std(unit_terms, ddof=1) / np.sqrt(k)) if k >= 2 else float("nan")
+    return float(np.mean(unit_terms)), se
+
+
+def standardised_squares(unit_terms: np.ndarray) -> np.ndarray:
+    """``z_i = (y_i - ybar)^2 / s^2`` (all 0 when ``s = 0``)."""
+    deviation = (unit_terms - unit_terms.mean()) ** 2
+    s2 = deviation.sum() / (len(unit_terms) - 1)
+    return deviation / s2 if s2 > 0 else np.zeros_like(deviation)
+
+
+def variance_reduction_factor(plain_units: np.ndarray, method_units: np.ndarray, *, paired: bool = False,
+                              confidence_level: float = 0.95) -> tuple[float, float, float]:
+    """``(VRF, low, high)``: ``se_plain^2 / se_method^2`` and its delta-method interval on the log scale (module
+    docstring). ``paired``: the two arrays are terms of the same units (same length). ``inf`` when the method's
+    standard error is 0."""
+    z = normal_quantile(confidence_level)
+    se2_plain = np.var(plain_units, ddof=1) / len(plain_units)
+    se2_method = np.var(method_units, ddof=1) / len(method_units)
+    if se2_method == 0.0:
+        return float("inf"), float("inf"), float("inf")
+    vrf = float(se2_plain / se2_method)
+    if se2_plain == 0.0:
+        return 0.0, 0.0, 0.0
+    za, zb = standardised_squares(plain_units), standardised_squares(method_units)
+    if paired:
+        var_log = np.var(za - zb, ddof=1) / len(za)
+    else:
+        var_log = np.var(za, ddof=1) / len(za) + np.var(zb, ddof=1) / len(zb)
+    half = z * float(np.sqrt(var_log))
+    return vrf, float(np.exp(np.log(vrf) - half)), float(np.exp(np.log(vrf) + half))

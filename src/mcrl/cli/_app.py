@@ -1,0 +1,83 @@
+"""The ``mcrl`` program: the commands, each from a module of its own, and the one way errors end a command.
+
+Each command makes its environment with :func:`mcrl.envs._registry.make` and calls the library; what is
+printed is built in :mod:`mcrl.cli._render`. ``--json`` prints exactly one JSON document on stdout; progress,
+warnings and errors go to stderr. Bad input (:class:`~mcrl.McrlInputError`, or a usage error) prints one line
+``error: ...`` on stderr and exits with status 2. Heavy modules (numba kernels, scipy, pyarrow, matplotlib,
+gymnasium) are imported inside the commands, so ``mcrl --help`` starts fast. See docs/cli.md.
+"""
+
+from __future__ import annotations
+
+import sys
+import warnings
+
+import typer
+
+from mcrl._core.errors import McrlInputError
+from mcrl.cli._compare import compare
+from mcrl.cli._console import INPUT_ERROR_STATUS, INTERRUPTED_STATUS, fail, show_warnings
+from mcrl.cli._control import control
+from mcrl.cli._demo import demo
+from mcrl.cli._diagnose import diagnose_command
+from mcrl.cli._envs import envs
+from mcrl.cli._evaluate import evaluate
+from mcrl.cli._exact import exact_command
+from mcrl.cli._predict import predict
+from mcrl.cli._reproduce import reproduce
+from mcrl.cli._simulate import simulate
+
+app = typer.Typer(
+    name="mcrl",
+    help="Tabular Monte Carlo reinforcement learning (Sutton & Barto, chapter 5).",
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+
+for name, command in (("control", control), ("predict", predict), ("compare", compare), ("exact", exact_command),
+                      ("simulate", simulate), ("evaluate", evaluate), ("demo", demo), ("reproduce", reproduce),
+                      ("envs", envs), ("diagnose", diagnose_command)):
+    app.command(name)(command)
+
+
+# --------------------------------------------------------------------------------------------------- entry
+
+
+def run(argv: list[str] | None) -> int:
+    """Run one command; its exit status, or SystemExit(2) after the ``error:`` line for bad input."""
+    command = typer.main.get_command(app)
+    try:
+        status = command.main(args=argv, prog_name="mcrl", standalone_mode=False)
+    except McrlInputError as error:
+        fail(str(error))
+    except typer.TyperException as error:  # click's usage errors (typer vendors click)
+        if type(error).__name__ == "NoArgsIsHelpError":  # the help was printed already
+            raise SystemExit(INPUT_ERROR_STATUS) from None
+        fail(error.format_message())
+    except typer.Abort:
+        sys.stderr.write("aborted\n")
+        raise SystemExit(INTERRUPTED_STATUS) from None
+    return status if isinstance(status, int) else 0
+
+
+def main(argv: list[str] | None = None) -> None:
+    """The ``mcrl`` program: bad input exits with status 2 and one ``error:`` line; bugs keep their traceback.
+
+    Python warnings raised by the libraries (Gymnasium's deprecation notices, ...) are held back and printed
+    as ``warning:`` lines at the end, except after bad input, whose output is the ``error:`` line alone.
+    """
+    with warnings.catch_warnings(record=True) as caught:
+        try:
+            status = run(argv)
+        except SystemExit as exit_request:
+            if exit_request.code != INPUT_ERROR_STATUS:
+                show_warnings(caught)
+            raise
+        except BaseException:
+            show_warnings(caught)
+            raise
+    show_warnings(caught)
+    raise SystemExit(status)
+
+

@@ -1,0 +1,125 @@
+"""What every command shares to talk to the user: plain lines, warnings (printed when the command ends), the one
+JSON document, progress bars and spinners on stderr (only on a terminal), and the ``error:`` line of bad input.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+import warnings
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+
+from mcrl._core.errors import McrlInputError
+from mcrl.cli import _render as out
+
+INPUT_ERROR_STATUS = 2
+
+
+INTERRUPTED_STATUS = 130
+
+
+stderr = Console(stderr=True)
+
+
+def say(console: Console, text: str) -> None:
+    """Print a line of plain text (no markup, no highlighting, no wrapping)."""
+    console.print(text, markup=False, highlight=False, soft_wrap=True)
+
+
+class CliWarning(UserWarning):
+    """A note for the user; :func:`main` prints it as a ``warning:`` line on stderr when the command ends."""
+
+
+def warn(message: str) -> None:
+    warnings.warn(message, CliWarning, stacklevel=2)
+
+
+def emit_json(document: dict[str, Any]) -> None:
+    sys.stdout.write(out.json_text(document) + "\n")
+    sys.stdout.flush()
+
+
+@contextmanager
+def episode_progress(description: str, total: int) -> Iterator[Callable[[int], None] | None]:
+    """A rich progress bar on stderr (only on a terminal); yields the callback taking episodes just done."""
+    if not stderr.is_terminal:
+        yield None
+        return
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=stderr, transient=True) as progress:
+        task = progress.add_task(description, total=total)
+        yield lambda n: progress.advance(task, n)
+
+
+@contextmanager
+def spinner(description: str) -> Iterator[None]:
+    """A spinner on stderr (only on a terminal) for work without a progress callback."""
+    if not stderr.is_terminal:
+        yield
+        return
+    with stderr.status(description):
+        yield
+
+
+def exact_or_warning(compute: Callable[[], Any], what: str):
+    """``compute()``, or None with a warning when the exact model cannot answer (e.g. an improper policy)."""
+    try:
+        return compute()
+    except McrlInputError as error:
+        warn(f"no exact {what}: {error}")
+        return None
+
+
+def require_visited_defined(policy, visits) -> None:
+    """McrlInputError naming a state the episodes visited but the policy does not define."""
+    policy.require_defined(out.updated_states(visits), " (the simulated episodes visited it)")
+
+
+def write_figures(kind: str, env, result, directory: Path, exact) -> list[Path]:
+    from mcrl.plots import _results as _plots
+
+    directory.mkdir(parents=True, exist_ok=True)
+    writer = _plots.write_control_figures if kind == "control" else _plots.write_prediction_figures
+    return [Path(p) for p in writer(env, result, directory, exact=exact)]
+
+
+def print_figures(console: Console, paths: list[Path]) -> None:
+    for path in paths:
+        say(console, f"wrote {path}")
+
+
+def print_rows(console: Console, table_and_left_out: tuple[Any, int]) -> None:
+    table, left_out = table_and_left_out
+    console.print(table)
+    if left_out:
+        say(console, f"... {left_out} more rows; use --json for all of them")
+
+
+def rate_text(n_episodes: int, seconds: float) -> str:
+    rate = f"{n_episodes / seconds:,.0f}" if seconds > 0 else "inf"
+    return f"{n_episodes:,} episodes in {seconds:.2f} s ({rate} episodes/s)"
+
+
+def one_line(text: str) -> str:
+    """``text`` on one line: its lines joined by spaces, terminal colour codes removed."""
+    plain = re.sub(r"\x1b\[[0-9;]*m", "", str(text))
+    return " ".join(part.strip() for part in plain.splitlines() if part.strip())
+
+
+def fail(message: str) -> None:
+    """Print ``error: <message>`` as one line on stderr and exit with status 2."""
+    sys.stderr.write(f"error: {one_line(message)}\n")
+    sys.stderr.flush()
+    raise SystemExit(INPUT_ERROR_STATUS)
+
+
+def show_warnings(caught: list[warnings.WarningMessage]) -> None:
+    for message in caught:
+        say(stderr, f"warning: {one_line(str(message.message))}")

@@ -1,0 +1,738 @@
+"""``mcrl evaluate LOGS --target P``: off-policy evaluation of logged episodes in memory, streamed (``--stream``),
+partitioned (``--executor``) or over seeds (``--seeds``), with the report (``--report``); docs/ope-cli.md.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+from rich.console import Console
+
+from mcrl._core.errors import McrlInputError
+from mcrl._core.jsonable import json_ready
+from mcrl._core.spaces import StateSpace
+from mcrl.cli import _render as out
+from mcrl.cli._console import emit_json, say, spinner, stderr
+from mcrl.cli._options import (
+    BadEpisode,
+    EnvOptions,
+    ExecutorName,
+    Gamma,
+    IntervalMethod,
+    JsonFlag,
+    RayAddress,
+    RewardModel,
+    Seed,
+    SeedsOption,
+    make_env,
+)
+from mcrl.ope._names import EXPECTED_ESTIMATORS
+
+
+def evaluate(
+    logs: Annotated[Path, typer.Argument(
+        metavar="LOGS", help="Logged episodes: a .parquet file or a folder of them, a .csv, or JSON Lines (.jsonl); "
+                             "CSV and JSON Lines may be compressed (.gz, .bz2, .zst).")],
+    target: Annotated[str | None, typer.Option(
+        metavar="P", help="The target policy: a built-in (uniform, random, stick12..stick21) or a .json/.parquet "
+                          "policy file, over the env of --env or of the logs' metadata.")] = None,
+    target_column: Annotated[str | None, typer.Option(
+        metavar="COL", help="Instead of --target: the logs' precomputed target probabilities (target_prob) or "
+                            "log-probabilities (target_logp) of the logged actions; rename a column with "
+                            "--column target_prob=NAME.")] = None,
+    env_id: Annotated[str | None, typer.Option(
+        "--env", metavar="ENV", help="The environment of the logs (default: the one their metadata records).")]
+    = None,
+    env_option: EnvOptions = None,
+    column: Annotated[list[str] | None, typer.Option(
+        metavar="CANON=NAME", help="The logs' name of a standard column (repeatable): --column episode_id=session "
+                                   "--column behavior_prob=propensity.")] = None,
+    estimators: Annotated[str | None, typer.Option(
+        metavar="LIST", help="Comma-separated estimators: on-policy, ois, wis, pdis, wpdis, dr, wdr, and the "
+                             "expected per-decision epdis, wepdis (--target only; normal intervals). Default: "
+                             "ois,wis,pdis,wpdis,dr,wdr with a policy, without dr,wdr with --target-column, ois with "
+                             "--ci bernstein or hcope.")] = None,
+    reward_model: Annotated[RewardModel | None, typer.Option(
+        help="Expected rewards of epdis / wepdis: env (the environment's exact model), fitted (mean rewards "
+             "cross-fitted on the logs with --seed), auto (env when it has a model, else fitted). Default auto.")]
+    = None,
+    ci: Annotated[IntervalMethod | None, typer.Option(
+        "--ci", help="Confidence interval: episode bootstrap (BCa or percentile), Student t, empirical Bernstein, "
+                     "or the one-sided high-confidence lower bound (hcope). Default bootstrap-bca; t with --stream "
+                     "(its only method).")] = None,
+    confidence_level: Annotated[float, typer.Option(
+        "--confidence", help="Level of the intervals, in (0, 1).")] = 0.95,
+    gamma: Gamma = 1.0,
+    clip: Annotated[float | None, typer.Option(
+        metavar="C", help="Clip every per-step ratio pi/b at C > 0 (lowers variance, adds a bias that the output "
+                          "states).")] = None,
+    truncate: Annotated[float | None, typer.Option(
+        metavar="W", help="Cap the cumulative importance weights at W > 0 (bias stated in the output).")] = None,
+    return_range: Annotated[str | None, typer.Option(
+        metavar="LOW,HIGH", help="Bounds of an episode's return for --ci bernstein / hcope (default: the logs' "
+                                 "smallest and largest return).")] = None,
+    resamples: Annotated[int, typer.Option(min=100, help="Bootstrap resamples.")] = 2000,
+    compare: Annotated[str | None, typer.Option(
+        metavar="P2", help="A second target policy: both values and a paired interval of target - P2.")] = None,
+    compare_estimator: Annotated[str, typer.Option(
+        metavar="E", help="The estimator of the comparison.")] = "wis",
+    on_bad_episode: Annotated[BadEpisode, typer.Option(
+        help="error: stop at the first bad row; skip: set bad episodes aside in a quarantine file and count "
+             "them.")] = BadEpisode.error,
+    quarantine: Annotated[Path | None, typer.Option(
+        metavar="FILE.parquet", help="Quarantine file of --on-bad-episode skip (default: quarantine.parquet in the "
+                                     "--report folder, else LOGS.quarantine.parquet beside the logs).")] = None,
+    report: Annotated[Path | None, typer.Option(
+        metavar="DIR", help="Write PNG plots and an index.html report into this folder.")] = None,
+    stream: Annotated[bool, typer.Option(
+        "--stream", help="Evaluate in one pass over the log's row groups and files, in memory that does not grow "
+                         "with the log: t intervals only, no --compare or --report (docs/ope-scale.md).")] = False,
+    seed: Seed = 0,
+    json_output: JsonFlag = False,
+    seeds: SeedsOption = 1,
+    executor: Annotated[ExecutorName | None, typer.Option(
+        "--executor", help="Evaluate the files of a Parquet folder as partitions on local (this machine's cores) or "
+                           "ray (pip install 'mcrl\\[ray]'); with --seeds, where the seeds run.")] = None,
+    ray_address: RayAddress = None,
+) -> None:
+    """Off-policy evaluation: estimate a target policy's value from logged episodes, with intervals and
+    diagnostics."""
+    import time
+
+    from mcrl.ope._loading import load_for_evaluation
+
+    started = time.perf_counter()
+    if (target is None) == (target_column is None):
+        raise McrlInputError("give the target policy: either --target P or --target-column COL")
+    names = column_mapping(column or [])
+    expected = check_expected_options(estimators, column_target=target_column is not None, stream=stream,
+                                          scaled=seeds > 1 or executor is not None,
+                                          compare_estimator=compare_estimator,
+                                          reward_model=reward_model and reward_model.value, clip=clip,
+                                          truncate=truncate)
+    if seeds > 1 or executor is not None:  # multi-seed runs and partitioned evaluation: docs/scaling.md
+        from mcrl.cli._evaluate import scaled_evaluate
+
+        unsupported = {"--compare": compare, "--report": report, "--quarantine": quarantine, "--stream": stream,
+                       "--on-bad-episode skip": on_bad_episode is BadEpisode.skip}
+        return scaled_evaluate(logs, target=target, target_column=target_column, env_id=env_id, env_option=env_option,
+                               names=names, estimators=estimators, ci=ci, confidence_level=confidence_level,
+                               gamma=gamma, clip=clip, truncate=truncate, return_range=return_range,
+                               resamples=resamples, seed=seed, seeds=seeds, executor=executor,
+                               ray_address=ray_address, json_output=json_output, unsupported=unsupported)
+    if stream:
+        check_streaming_options(ci, compare, report)
+    ci = ci or (IntervalMethod.t if stream else IntervalMethod.bootstrap_bca)
+    chosen = chosen_estimators(estimators, target_column is not None, ci.value)
+    bounds = parsed_return_range(return_range)
+    check_evaluation_options(chosen, ci, confidence_level, clip, truncate, target_column is not None,
+                             compare_estimator if compare is not None else None)
+    if compare is not None and target is None:
+        raise McrlInputError("--compare needs --target (a policy), not --target-column")
+    env, recorded = evaluation_env(logs, env_id, env_option, needed=target is not None)
+    requested = (reward_model or RewardModel.auto).value if expected else None
+    reward_env = expected_reward_env(requested, env) if expected else None
+    quarantine_path = quarantine_file(logs, quarantine, report) if on_bad_episode is BadEpisode.skip else None
+    policies = {}
+    if target is not None:
+        from mcrl.envs._policy_specs import policy_from_spec
+
+        policies = {"target": policy_from_spec(target, policy_spaces(logs, env, recorded, target))}
+        if compare is not None:
+            policies["compare"] = policy_from_spec(compare, policy_spaces(logs, env, recorded, compare))
+    scored_by = policies["target"] if target is not None else target_column_spec(target_column)
+    if stream:
+        document = stream_evaluation(logs, scored_by, chosen, env, started, names=names, quarantine=quarantine_path,
+                                     on_bad_episode=on_bad_episode, confidence_level=confidence_level, gamma=gamma,
+                                     clip=clip, truncate=truncate, seed=seed)
+        print_or_emit_evaluation(document, json_output)
+        return
+    with spinner(f"reading {logs}"):
+        loaded = load_for_evaluation(logs, scored_by, columns=names or None, on_bad_episode=on_bad_episode.value,
+                                     quarantine_path=quarantine_path, env=env)
+    timings = {"load": time.perf_counter() - started}
+    options = dict(ci=ci.value, confidence_level=confidence_level, gamma=gamma, clip=clip, truncate=truncate,
+                   n_resamples=resamples)
+    estimates, comparison, diagnostics = run_evaluation(loaded.data, chosen, options, bounds, policies, seed,
+                                                        compare_estimator, timings, (requested, reward_env))
+    seconds = time.perf_counter() - started
+    settings = {"estimators": list(chosen), **options, "return_range": bounds, "seed": seed,
+                "on_bad_episode": on_bad_episode.value, "columns": names,
+                "compare_estimator": compare_estimator if compare is not None else None, "stream": False,
+                "reward_model": requested}
+    from mcrl.ope._evaluation import Evaluation
+
+    standard = {name: estimate for name, estimate in estimates.items() if not isinstance(estimate, dict)}
+    evaluation = Evaluation.of_loaded(loaded, standard, diagnostics, seconds)
+    records = {name: e if isinstance(e, dict) else e.to_dict() for name, e in estimates.items()}
+    document = evaluation_document(logs, env, evaluation, timings, settings, estimates=records,
+                                   comparison=comparison, compare=compare)
+    if report is not None:
+        start = time.perf_counter()
+        document["report"] = write_evaluation_report(report, document, loaded.data, clip, truncate)
+        document["timings"]["report"] = time.perf_counter() - start
+    print_or_emit_evaluation(document, json_output)
+
+
+def print_or_emit_evaluation(document: dict[str, Any], json_output: bool) -> None:
+    """The JSON document on stdout (warnings on stderr), or the tables."""
+    if json_output:
+        for item in document["warnings"]:
+            say(stderr, f"warning: {item['message']}")
+        emit_json(document)
+        return
+    print_evaluation(Console(), document)
+
+
+STREAMING_REFUSALS = {
+    "ci": "--stream gives Student t intervals only (from sums of fixed size); --ci {ci} needs every episode in "
+          "memory: use --ci t, or drop --stream",
+    "compare": "--compare is not available with --stream: its paired interval needs both targets' terms for every "
+               "episode in memory; drop --stream",
+    "report": "--report is not available with --stream: its weight figure needs every episode's importance weight, "
+              "which streaming does not keep; drop --stream",
+}
+
+
+def check_streaming_options(ci: IntervalMethod | None, compare: str | None, report: Path | None) -> None:
+    """McrlInputError naming the first option ``--stream`` cannot honour (docs/ope-scale.md)."""
+    if ci is not None and ci is not IntervalMethod.t:
+        raise McrlInputError(STREAMING_REFUSALS["ci"].format(ci=ci.value))
+    if compare is not None:
+        raise McrlInputError(STREAMING_REFUSALS["compare"])
+    if report is not None:
+        raise McrlInputError(STREAMING_REFUSALS["report"])
+
+
+def stream_evaluation(logs: Path, scored_by, chosen: tuple[str, ...], env, started: float, *, names, quarantine,
+                      on_bad_episode: BadEpisode, confidence_level: float, gamma: float, clip: float | None,
+                      truncate: float | None, seed: int) -> dict[str, Any]:
+    """The document of ``mcrl evaluate --stream`` (the keys of the in-memory path) from
+    :func:`mcrl.ope._streaming.evaluate_log`."""
+    import dataclasses
+    import time
+
+    from mcrl.ope._streaming import evaluate_log
+
+    with spinner(f"streaming {logs}"):
+        result = evaluate_log(logs, scored_by, chosen, columns=names or None, on_bad_episode=on_bad_episode.value,
+                              quarantine_path=quarantine, env=env, gamma=gamma, clip=clip, truncate=truncate,
+                              confidence_level=confidence_level)
+    timings = {"stream": result.seconds}
+    result = dataclasses.replace(result, seconds=time.perf_counter() - started)
+    settings = {"estimators": list(chosen), "ci": "t", "confidence_level": confidence_level, "gamma": gamma,
+                "clip": clip, "truncate": truncate, "n_resamples": None, "return_range": None, "seed": seed,
+                "on_bad_episode": on_bad_episode.value, "columns": names, "compare_estimator": None, "stream": True,
+                "reward_model": None}
+    return evaluation_document(logs, env, result, timings, settings)
+
+
+def check_evaluation_options(chosen: tuple[str, ...], ci: IntervalMethod, confidence_level: float, clip: float | None,
+                             truncate: float | None, column_target: bool, compare_estimator: str | None) -> None:
+    """McrlInputError for options the estimators would refuse, before a possibly large log is read."""
+    from mcrl._core.checks import check_threshold
+    from mcrl._core.stats import check_confidence_level
+    from mcrl.ope._estimators import check_estimators
+    from mcrl.ope._names import BOUNDED_ESTIMATORS, DOUBLY_ROBUST
+
+    standard, _ = split_estimators(chosen)
+    if standard:
+        check_estimators(standard)
+    check_confidence_level(confidence_level)
+    check_threshold(clip, "--clip")
+    check_threshold(truncate, "--truncate")
+    if ci in (IntervalMethod.bernstein, IntervalMethod.hcope):
+        unbounded = [name for name in chosen if name not in BOUNDED_ESTIMATORS]
+        if unbounded:
+            raise McrlInputError(f"--ci {ci.value} needs per-episode terms of known range: it applies to "
+                                 f"{' and '.join(BOUNDED_ESTIMATORS)}, not {', '.join(unbounded)}")
+    if column_target and any(name in DOUBLY_ROBUST for name in chosen):
+        raise McrlInputError("dr and wdr need the target policy's probabilities in every state (--target P), not "
+                             "only those of the logged actions (--target-column)")
+    if compare_estimator is not None:
+        check_estimators((compare_estimator,))
+        if ci in (IntervalMethod.bernstein, IntervalMethod.hcope):
+            raise McrlInputError(f"--compare gives paired bootstrap or t intervals, not --ci {ci.value}")
+
+
+def run_evaluation(data, chosen, options, bounds, policies, seed, compare_estimator, timings,
+                   reward_model=(None, None)):
+    """``(estimates, comparison or None, diagnostics)`` of the loaded logs; adds the stages' seconds to ``timings``.
+    ``reward_model``: ``(--reward-model, the env whose model gives rbar or None)`` of the expected estimators."""
+    import time
+
+    from mcrl._core.rng import spawn_generators
+    from mcrl.ope._data import OffPolicyBatch
+    from mcrl.ope._diagnostics import diagnose
+    from mcrl.ope._intervals import compare_targets, evaluate_estimators
+
+    estimates_rng, compare_rng = spawn_generators(seed, 2)
+    standard, expected = split_estimators(chosen)
+    start = time.perf_counter()
+    estimates = {}
+    if standard:
+        with spinner(f"estimating {', '.join(standard)} with {options['ci']} intervals"):
+            estimates = evaluate_estimators(data, standard, return_range=bounds, seed=estimates_rng, **options)
+    if expected:
+        estimates |= expected_estimates(data, expected, options, seed, *reward_model)
+    estimates = {name: estimates[name] for name in chosen}
+    timings["estimates"] = time.perf_counter() - start
+    comparison = None
+    if "compare" in policies:
+        start = time.perf_counter()
+        with spinner(f"comparing {policies['target'].name} with {policies['compare'].name}"):
+            other = OffPolicyBatch.from_policy(data.episodes, policies["compare"])
+            comparison = compare_targets(data, other, compare_estimator, seed=compare_rng, **options)
+        timings["comparison"] = time.perf_counter() - start
+    start = time.perf_counter()
+    with spinner("diagnostics"):
+        diagnostics = diagnose(data, gamma=options["gamma"], clip=options["clip"], truncate=options["truncate"])
+    timings["diagnostics"] = time.perf_counter() - start
+    return estimates, comparison, diagnostics
+
+
+def expected_estimates(data, names: tuple[str, ...], options: dict[str, Any], seed: int, requested: str,
+                       reward_env) -> dict[str, dict[str, Any]]:
+    """The ``estimates`` entries of epdis / wepdis (:func:`mcrl.ope._expected.expected_per_decision`); a fitted
+    table is cross-fitted on halves drawn with ``SeedSequence(seed).spawn(3)[2]``, a stream of its own."""
+    import numpy as np
+
+    from mcrl.ope._expected import expected_per_decision
+
+    halves_seed = None if reward_env is not None else np.random.SeedSequence(seed).spawn(3)[2]
+    seed_record = None if halves_seed is None else {"entropy": seed, "spawn_key": list(halves_seed.spawn_key)}
+    source = "the env's model" if reward_env is not None else "a cross-fitted table"
+    records = {}
+    with spinner(f"estimating {', '.join(names)} with {source}"):
+        for name in names:
+            result = expected_per_decision(data, weighted=name == "wepdis", gamma=options["gamma"], env=reward_env,
+                                           seed=halves_seed, confidence_level=options["confidence_level"])
+            records[name] = expected_record(result, requested=requested, ci=options["ci"], seed=seed_record,
+                                                n_truncated=data.episodes.n_truncated)
+    return records
+
+
+def evaluation_env(logs: Path, env_id: str | None, env_option: list[str] | None, needed: bool):
+    """``(env, recorded)``: the env of ``--env``, else (when a policy needs one) the env the logs' metadata records
+    if this machine knows it, else None; and the spaces that metadata records (None without it), which a policy is
+    read over when there is no env (:func:`policy_spaces`)."""
+    if env_id is not None:
+        return make_env(env_id, env_option), None
+    if env_option:
+        raise McrlInputError("--env-option needs --env")
+    if not needed:
+        return None, None
+    from mcrl.envs._registry import is_known_environment, make
+
+    recorded = recorded_spaces(logs)
+    if recorded is not None and recorded.id is not None:
+        try:
+            return make(recorded.id, **(recorded.options or {})), recorded
+        except McrlInputError:
+            if is_known_environment(recorded.id):
+                raise  # a known env with bad options
+    return None, recorded
+
+
+def policy_spaces(logs: Path, env, recorded, spec: str):
+    """What the policy ``spec`` is read over (a ``state_space``, ``n_actions`` and ``id``): ``env``, else the spaces
+    the logs' metadata records (``recorded``: logs of an environment this machine does not know, such as a
+    production system's), else those the policy file records (logs without metadata: CSV, JSON Lines)."""
+    from mcrl.policies._files import recorded_policy_spaces
+
+    if env is not None:
+        return env
+    if recorded is not None:
+        return recorded
+    own = recorded_policy_spaces(spec)
+    if own is not None:
+        return RecordedSpaces(*own)
+    raise McrlInputError(f"{logs}: the logs record no environment; name it with --env to read the target policy "
+                         f"{spec!r} (or give a policy file that records its state space, as mcrl.save_policy writes)")
+
+
+def quarantine_file(logs: Path, given: Path | None, report: Path | None) -> Path:
+    """Where skipped episodes go: ``given``, else ``quarantine.parquet`` in the report folder, else beside the logs."""
+    if given is not None:
+        return given
+    if report is not None:
+        try:
+            report.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise McrlInputError(f"report folder {report}: {error.strerror or error}") from None
+        return report / "quarantine.parquet"
+    return logs.parent / f"{log_stem(logs)}.quarantine.parquet"
+
+
+def write_evaluation_report(report: Path, document: dict[str, Any], data, clip, truncate) -> dict[str, Any]:
+    """Write the report folder; its files for the ``"report"`` entry of the document."""
+    import shlex
+
+    from mcrl.ope._estimators import episode_log_weights
+    from mcrl.plots._report import write_report
+
+    with spinner(f"writing the report to {report}"):
+        log_w = episode_log_weights(data, clip=clip, truncate=truncate)
+        paths = write_report(report, document, log_w,
+                             command=shlex.join(["mcrl", *sys.argv[1:]]))
+    return {"index": str(paths["index"]), "figures": [str(p) for key, p in paths.items() if key != "index"]}
+
+
+def print_evaluation(console: Console, document: dict[str, Any]) -> None:
+    say(console, out.evaluation_headline(document))
+    console.print(out.estimates_table(document["estimates"]))
+    for line in expected_lines(document["estimates"]):
+        say(console, line)
+    if document.get("comparison"):
+        console.print(out.comparison_table(document["comparison"]))
+    console.print(out.diagnostics_table(document["diagnostics"]))
+    for item in document["warnings"]:
+        console.print(f"[bold yellow]warning[/] [dim]{item['code']}[/]: ", end="")
+        say(console, item["message"])
+    if document["behavior_policy_ids"]:
+        counts = ", ".join(f"{name} ({n:,})" for name, n in document["behavior_policy_ids"].items())
+        say(console, f"episodes per behaviour policy: {counts}")
+    skipped = document["skipped"]
+    if skipped["n_episodes"]:
+        say(console, f"set aside {skipped['n_episodes']:,} episodes ({skipped['n_rows']:,} rows) in "
+                     f"{skipped['quarantine']}")
+    if "report" in document:
+        say(console, f"wrote the report {document['report']['index']}")
+
+
+TARGET_COLUMNS = ("target_prob", "target_logp")
+
+
+REWARD_MODELS = ("auto", "env", "fitted")
+
+
+EXPECTED_INTERVAL = (
+    "normal interval value -/+ z se on the per-episode terms (with a fitted table each term includes the episode's "
+    "influence through the table it helped fit; delta-method pseudo-values for wepdis): needs a finite variance and "
+    "enough episodes for the central limit theorem; not valid under infinite variance")
+
+
+EXPECTED_COVERAGE = ("under coverage (the behaviour gives positive probability to every action the target can take) "
+                     "each step's term is replaced by its conditional expectation given the history")
+
+
+def column_mapping(items: Sequence[str]) -> dict[str, str]:
+    """``{"episode_id": "session"}`` from repeated ``--column CANON=NAME``; McrlInputError for a malformed item."""
+    mapping: dict[str, str] = {}
+    for item in items:
+        canonical, sep, name = (part.strip() for part in item.partition("="))
+        if not sep or not canonical or not name:
+            raise McrlInputError(f"--column {item!r} must be CANON=NAME, e.g. episode_id=session")
+        if canonical in mapping:
+            raise McrlInputError(f"--column {canonical} is given twice")
+        mapping[canonical] = name
+    return mapping
+
+
+def chosen_estimators(listing: str | None, column_target: bool, ci: str) -> tuple[str, ...]:
+    """The estimators of ``--estimators a,b,c`` (the default depends on the target and the interval)."""
+    if listing is None:
+        from mcrl.ope._names import BOUNDED_ESTIMATORS, DEFAULT_ESTIMATORS, LOGGED_ACTION_ESTIMATORS
+
+        if ci in ("bernstein", "hcope"):
+            return tuple(name for name in DEFAULT_ESTIMATORS if name in BOUNDED_ESTIMATORS)
+        return LOGGED_ACTION_ESTIMATORS if column_target else DEFAULT_ESTIMATORS
+    names = tuple(name.strip() for name in listing.split(","))
+    if not all(names):
+        raise McrlInputError(f"--estimators {listing!r}: a comma-separated list such as ois,wis,pdis")
+    return names
+
+
+def split_estimators(chosen: Sequence[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """``(those of mcrl.ope._intervals, the expected per-decision ones)`` of ``chosen``, each in the order asked;
+    McrlInputError for an unknown name or a name listed twice."""
+    from mcrl.ope._names import ESTIMATORS
+
+    for name in chosen:
+        if name not in ESTIMATORS and name not in EXPECTED_ESTIMATORS:
+            raise McrlInputError(f"unknown estimator {name!r}; choose from "
+                                 f"{', '.join((*ESTIMATORS, *EXPECTED_ESTIMATORS))}")
+    if len(set(chosen)) != len(chosen):
+        raise McrlInputError(f"estimator listed twice in {', '.join(chosen)}")
+    return (tuple(n for n in chosen if n not in EXPECTED_ESTIMATORS),
+            tuple(n for n in chosen if n in EXPECTED_ESTIMATORS))
+
+
+def check_expected_options(listing: str | None, *, column_target: bool, stream: bool, scaled: bool,
+                           compare_estimator: str, reward_model: str | None, clip: float | None,
+                           truncate: float | None) -> tuple[str, ...]:
+    """The expected per-decision estimators of ``--estimators`` (docs/ope-cli.md); McrlInputError naming the first
+    option they cannot honour, before anything is read."""
+    if compare_estimator in EXPECTED_ESTIMATORS:
+        raise McrlInputError(f"--compare-estimator {compare_estimator} is not available: the paired comparison of two "
+                             "targets has no expected per-decision form; use pdis or wpdis")
+    names = tuple(n.strip() for n in (listing or "").split(",") if n.strip() in EXPECTED_ESTIMATORS)
+    if not names:
+        if reward_model is not None:
+            raise McrlInputError(f"--reward-model applies to {' and '.join(EXPECTED_ESTIMATORS)}; add one to "
+                                 "--estimators")
+        return names
+    what = " and ".join(names)
+    needs, is_, does = ("need", "are", "do") if len(names) > 1 else ("needs", "is", "does")
+    if column_target:
+        raise McrlInputError(f"{what} {needs} the target's probabilities of every action in every state (--target P), "
+                             "not only those of the logged actions (--target-column)")
+    if stream:
+        raise McrlInputError(f"{what} {is_} not available with --stream: the cross-fitted reward table and the paired "
+                             "variance reduction need every episode in memory; drop --stream")
+    if scaled:
+        raise McrlInputError(f"{what} {is_} not available with --seeds or --executor: partitioned evaluation merges "
+                             "sums over files, and the cross-fitted reward table needs every episode at once")
+    if clip is not None or truncate is not None:
+        raise McrlInputError(f"{what} {does} not clip or truncate the importance weights: drop --clip and --truncate, "
+                             f"or evaluate {what} separately")
+    return names
+
+
+def expected_reward_env(reward_model: str | None, env):
+    """The environment whose model gives ``rbar`` for ``--reward-model`` (None: fit the table on the logs)."""
+    model = getattr(env, "model", None)
+    if reward_model == "env" and model is None:
+        name = "the logs record no environment" if env is None else f"{env.id} has no exact model"
+        raise McrlInputError(f"--reward-model env needs an environment with an exact model, and {name}: use "
+                             "--reward-model fitted (or auto)")
+    if reward_model == "fitted" or model is None:
+        return None
+    return env
+
+
+def parsed_return_range(text: str | None) -> tuple[float, float] | None:
+    """``(low, high)`` of ``--return-range LOW,HIGH``."""
+    if text is None:
+        return None
+    parts = text.split(",")
+    try:
+        low, high = (float(part) for part in parts)
+    except ValueError:
+        raise McrlInputError(f"--return-range {text!r} must be two numbers LOW,HIGH, e.g. -1,1") from None
+    return low, high
+
+
+def target_column_spec(column: str) -> dict[str, str]:
+    """The loader's column target of ``--target-column``."""
+    if column not in TARGET_COLUMNS:
+        raise McrlInputError(f"--target-column is target_prob or target_logp, not {column!r} (for a column of "
+                             f"another name add --column target_prob={column} or --column target_logp={column})")
+    return {"column": column}
+
+
+@dataclass(frozen=True)
+class RecordedSpaces:
+    """The state space and actions a log's metadata records, with its environment id and options (None if none):
+    what a policy file is read over when the environment itself cannot be made."""
+
+    state_space: StateSpace
+    n_actions: int
+    id: str | None
+    options: dict[str, Any] | None = None
+
+
+def recorded_spaces(logs: Path) -> RecordedSpaces | None:
+    """The :class:`RecordedSpaces` of a Parquet log with ``mcrl`` metadata, else None."""
+    from mcrl.logs._parquet import log_files, parquet_schemas, recorded_layout
+    from mcrl.logs._sources import log_format
+
+    if log_format(logs) != "parquet":
+        return None
+    files = log_files(logs)
+    layout = recorded_layout(files, parquet_schemas(files))
+    if layout.get("state_space") is None or layout.get("n_actions") is None:
+        return None
+    return RecordedSpaces(layout["state_space"], int(layout["n_actions"]), layout.get("env_id"),
+                          layout.get("env_options"))
+
+
+def log_stem(logs: Path) -> str:
+    """The name of a log without its format and compression suffixes (``sessions.csv.gz`` -> ``sessions``)."""
+    name = logs.name
+    for suffix in (".gz", ".bz2", ".zst"):
+        name = name.removesuffix(suffix)
+    for suffix in (".parquet", ".csv", ".jsonl", ".ndjson", ".json"):
+        name = name.removesuffix(suffix)
+    return name or "logs"
+
+
+def comparison_record(comparison, name_a: str, name_b: str) -> dict[str, Any]:
+    """``Comparison.to_dict()`` with each side's target named."""
+    record = comparison.to_dict()
+    record["a"]["target"], record["b"]["target"] = name_a, name_b
+    return record
+
+
+def expected_interval_note(estimator: str, ci: str, n_episodes: int, confidence_level: float) -> str:
+    """What the normal interval of an expected per-decision estimate stands in for, given ``--ci``."""
+    if ci != "t":
+        return (f"--ci {ci} is not implemented for {estimator}: this is its normal interval, from the standard error "
+                "of its per-episode terms")
+    from mcrl._core.stats import normal_quantile, t_quantile
+
+    ratio = t_quantile(confidence_level, n_episodes - 1) / normal_quantile(confidence_level)
+    return f"normal quantile z, not Student t's: with {n_episodes:,} episodes t_(n-1) / z = {ratio:.5f}"
+
+
+def expected_record(result, *, requested: str, ci: str, seed: dict[str, Any] | None, n_truncated: int
+                    ) -> dict[str, Any]:
+    """The ``estimates`` entry of an :class:`~mcrl.ope._expected.ExpectedPerDecision`: the keys of the other
+    estimates plus ``variance_reduction`` (against pdis, or wpdis for wepdis, paired on the same episodes),
+    ``variance_reduction_whole_episode`` (against ois or wis) and ``reward_model``."""
+    from mcrl.ope._estimators import clipping_report
+    from mcrl.ope._intervals import SHARED_ASSUMPTION
+
+    low, high = result.confidence_interval(result.confidence_level)
+    assumptions = [f"{EXPECTED_COVERAGE}: {result.unbiased_by}", SHARED_ASSUMPTION]
+    if n_truncated:
+        assumptions.append(f"{n_truncated} episodes were cut by a step limit: they count as ending at the cut, so "
+                           "this estimates the return up to the cut")
+    assumptions.append(EXPECTED_INTERVAL)
+    notes = [expected_interval_note(result.estimator, ci, result.n_episodes, result.confidence_level)]
+    coverage = result.coverage
+    if coverage.unseen_pairs:
+        notes.append(f"{coverage.unseen_pairs:,} table entries the target can take were never seen by the fit half: "
+                     f"{coverage.sampled_steps:,} steps keep their sampled per-decision term")
+    per_decision, whole_episode = (vr.to_dict() for vr in result.variance_reduction)
+    per_decision["interval_method"] = "delta method on log(se_baseline^2 / se^2), paired episode terms"
+    no_clipping = clipping_report(None, None, np.empty((0, 4)), np.empty(0), 0)
+    return json_ready({
+        "estimator": result.estimator, "value": result.value, "standard_error": result.standard_error,
+        "ci": [low, high], "ci_method": "normal", "confidence_level": result.confidence_level,
+        "n_episodes": result.n_episodes, "gamma": result.gamma, "assumptions": assumptions, "notes": notes,
+        "clipping": vars(no_clipping),
+        "variance_reduction": per_decision, "variance_reduction_whole_episode": whole_episode,
+        "reward_model": {"requested": requested, "source": "env" if result.reward_model == "model" else "fitted",
+                         "detail": result.reward_model_detail if seed is None else (
+                             "mean reward per (first step or later, state, action), 2-fold cross-fitted on halves "
+                             f"drawn with SeedSequence({seed['entropy']}).spawn(3)[2]"),
+                         "seed": seed, "coverage": vars(coverage),
+                         "aliased_observations": result.aliased_observations},
+    })
+
+
+def expected_lines(estimates: dict[str, dict[str, Any]]) -> list[str]:
+    """One line per expected per-decision estimate: its variance reduction and where its reward table came from."""
+    lines = []
+    for name, e in estimates.items():
+        if name not in EXPECTED_ESTIMATORS:
+            continue
+        vr = e["variance_reduction"]
+        factor = "undefined" if vr["factor"] is None else f"{vr['factor']:.3g}"
+        interval = ""
+        if vr["interval"] is not None:
+            low, high = vr["interval"]
+            interval = f" ({100 * e['confidence_level']:g}% interval {low:.3g} to {high:.3g})"
+        lines.append(f"{name}: variance reduction against {vr['baseline']} {factor}{interval}, paired on the same "
+                     f"episodes; reward model {e['reward_model']['source']}: {e['reward_model']['detail']}; "
+                     f"{e['notes'][0]}")
+    return lines
+
+
+def evaluation_document(logs: Path, env, evaluation, timings: dict[str, float], settings: dict[str, Any], *,
+                        estimates: dict[str, dict[str, Any]] | None = None, comparison=None,
+                        compare: str | None = None) -> dict[str, Any]:
+    """The JSON document of ``mcrl evaluate`` (schema in docs/ope-cli.md): the :class:`~mcrl.ope._evaluation.Evaluation`
+    with the command's logs, environment, timings and settings. ``estimates`` replaces the evaluation's records when
+    the command asked for estimators it does not hold (the expected per-decision ones), in the order asked;
+    ``comparison`` is the :class:`~mcrl.ope._intervals.Comparison` with the target ``compare``."""
+    document = {"logs": str(logs), "env": None if env is None else env.id, **evaluation.to_dict(), "timings": timings,
+                "settings": settings}
+    if estimates is not None:
+        document["estimates"] = estimates
+    if comparison is not None:
+        document["comparison"] = comparison_record(comparison, evaluation.target_name, compare)
+    return json_ready(document)
+
+
+def scaled_evaluate(logs: Path, *, target: str | None, target_column: str | None, env_id: str | None,
+                    env_option: list[str] | None, names: dict[str, str], estimators: str | None, ci,
+                    confidence_level: float, gamma: float, clip: float | None, truncate: float | None,
+                    return_range: str | None, resamples: int, seed: int, seeds: int, executor,
+                    ray_address: str | None, json_output: bool, unsupported: Mapping[str, Any]) -> None:
+    """``--seeds K``: the in-memory evaluation with each of the K child seeds
+    (:func:`~mcrl.runs._multiseed.evaluate_seeds`); ``--executor`` alone: the partitions of a folder reduced on the
+    executor (:func:`evaluate_partitioned`)."""
+    from mcrl._core.executors import make_executor
+    from mcrl.ope._partitioned import DOUBLY_ROBUST, evaluate_partitioned
+
+    for option, value in unsupported.items():
+        if value:
+            raise McrlInputError(f"{option} is not available with --seeds or --executor (docs/scaling.md)")
+    env, recorded = evaluation_env(logs, env_id, env_option, needed=target is not None)
+    if target is not None:
+        from mcrl.envs._policy_specs import policy_from_spec
+
+        scored_by = policy_from_spec(target, policy_spaces(logs, env, recorded, target))
+    else:
+        scored_by = target_column_spec(target_column)
+    ci_name = None if ci is None else str(ci.value if hasattr(ci, "value") else ci)
+    with make_executor(executor, ray_address) as runner:
+        if seeds > 1:
+            multiseed_evaluation(logs, scored_by, env, runner, names=names, estimators=estimators,
+                                 column_target=target_column is not None, ci=ci_name or "bootstrap-bca",
+                                 confidence_level=confidence_level, gamma=gamma, clip=clip, truncate=truncate,
+                                 return_range=parsed_return_range(return_range), resamples=resamples, seed=seed,
+                                 seeds=seeds, json_output=json_output)
+            return
+        if ci_name not in (None, "t"):
+            raise McrlInputError(f"--executor evaluates the partitions apart from sums of fixed size: Student t "
+                                 f"intervals only, not --ci {ci_name} (use --ci t)")
+        chosen = chosen_estimators(estimators, target_column is not None, "t")
+        if estimators is None:  # the defaults, less those this mode cannot do without a given Q
+            chosen = tuple(name for name in chosen if name not in DOUBLY_ROBUST)
+        check_evaluation_options(chosen, IntervalMethod.t, confidence_level, clip, truncate,
+                                     target_column is not None, None)
+        with spinner(f"evaluating the partitions of {logs} on {runner.name}"):
+            result = evaluate_partitioned(logs, scored_by, chosen, executor=runner, columns=names or None, env=env,
+                                          gamma=gamma, clip=clip, truncate=truncate, confidence_level=confidence_level)
+    document = evaluation_document(logs, env, result, {}, {"estimators": list(chosen), "ci": "t",
+                                                           "confidence_level": confidence_level, "gamma": gamma,
+                                                           "clip": clip, "truncate": truncate, "columns": names})
+    if json_output:
+        for item in document["warnings"]:
+            say(stderr, f"warning: {item['message']}")
+        emit_json(document)
+        return
+    print_partitioned(document)
+
+
+def print_partitioned(document: dict[str, Any]) -> None:
+    from rich.console import Console
+
+    from mcrl.cli import _render as out
+    from mcrl.cli._console import say
+
+    console = Console()
+    say(console, f"{document['target']} on {document['n_episodes']:,} episodes ({document['n_steps']:,} steps) in "
+                 f"{len(document['partitions'])} partitions, reduced on {document['executor']} with "
+                 f"{document['workers']} workers in {document['seconds']:.2f} s ({document['passes']} passes)")
+    console.print(out.estimates_table(document["estimates"]))
+    console.print(out.diagnostics_table(document["diagnostics"]))
+    for item in document["warnings"]:
+        console.print("[bold yellow]warning[/]: ", end="")
+        say(console, item["message"])
+
+
+def multiseed_evaluation(logs: Path, scored_by, env, runner, *, names, estimators, column_target: bool, ci: str,
+                         confidence_level, gamma, clip, truncate, return_range, resamples, seed, seeds,
+                         json_output) -> None:
+    from mcrl.cli._seeds import evaluate_command
+    from mcrl.ope._loading import load_for_evaluation
+
+    chosen = chosen_estimators(estimators, column_target, ci)
+    check_evaluation_options(chosen, IntervalMethod(ci), confidence_level, clip, truncate, column_target, None)
+    with spinner(f"reading {logs}"):
+        loaded = load_for_evaluation(logs, scored_by, columns=names or None, env=env)
+    header = {"logs": str(logs), "env": None if env is None else env.id, "target": loaded.data.target_name,
+              "n_episodes": loaded.data.episodes.n_episodes, "n_steps": loaded.data.episodes.n_steps}
+    evaluate_command(loaded.data, chosen, seeds=seeds, executor=runner, seed=seed, json_output=json_output,
+                     header=header, confidence_level=confidence_level, ci=ci, gamma=gamma, clip=clip, truncate=truncate,
+                     n_resamples=resamples, return_range=return_range)

@@ -1,0 +1,158 @@
+"""The options several commands share: their choices (enums), their typer declarations, and the helpers that turn
+them into library arguments.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from mcrl._core.errors import McrlInputError
+
+DEFAULT_EPSILON = 0.1
+
+
+class ControlMethod(StrEnum):
+    es = "es"
+    on_policy = "on-policy"
+    off_policy = "off-policy"
+
+
+class PredictionMethod(StrEnum):
+    first_visit = "first-visit"
+    every_visit = "every-visit"
+
+
+class Schedule(StrEnum):
+    constant = "constant"
+    inverse = "inverse"
+    exponential = "exponential"
+
+
+class Backend(StrEnum):
+    auto = "auto"
+    compiled = "compiled"
+    gymnasium = "gymnasium"
+
+
+class Target(StrEnum):
+    v = "v"
+    q = "q"
+
+
+class IntervalMethod(StrEnum):
+    bootstrap_bca = "bootstrap-bca"
+    bootstrap_percentile = "bootstrap-percentile"
+    t = "t"
+    bernstein = "bernstein"
+    hcope = "hcope"
+
+
+class BadEpisode(StrEnum):
+    error = "error"
+    skip = "skip"
+
+
+class ReturnNormalisation(StrEnum):
+    none = "none"
+    mean_std = "mean-std"
+    median_iqr = "median-iqr"
+
+
+class Exploration(StrEnum):
+    epsilon = "epsilon"
+    ucb = "ucb"
+    variance = "variance"
+
+
+# Options shared by several commands.
+EnvArgument = Annotated[str, typer.Argument(metavar="ENV", help="Environment id (see `mcrl envs`).")]
+
+
+EnvOptions = Annotated[list[str] | None, typer.Option(
+    "--env-option", metavar="KEY=VALUE",
+    help="Environment option (repeatable); VALUE is read as JSON when it is JSON, else as a string.")]
+
+
+BackendOption = Annotated[Backend, typer.Option(
+    help="Simulator: the compiled kernel, the real Gymnasium env, or auto (compiled when there is one).")]
+
+
+MaxSteps = Annotated[int | None, typer.Option(
+    min=1, help="Cut episodes after this many steps (flagged truncated, counted in n_truncated).")]
+
+
+Streams = Annotated[int | None, typer.Option(
+    min=1, help="Independent random streams (blocks of episodes); results depend on it. Default 8.")]
+
+
+Seed = Annotated[int, typer.Option(min=0, help="Seed of every random stream.")]
+
+
+Gamma = Annotated[float, typer.Option(min=0.0, max=1.0, help="Discount factor in [0, 1].")]
+
+
+JsonFlag = Annotated[bool, typer.Option(
+    "--json", help="Print one JSON document on stdout instead of tables.")]
+
+
+PlotDir = Annotated[Path | None, typer.Option(metavar="DIR", help="Write PNG figures into this folder.")]
+
+
+PolicyOption = Annotated[str, typer.Option(
+    "--policy", metavar="P",
+    help="A built-in policy (uniform, random, stick12..stick21) or a .json/.parquet policy file.")]
+
+
+SeedsOption = Annotated[int, typer.Option(
+    "--seeds", min=1, metavar="K", help="Run K independent seeds (children of --seed) in parallel; report the mean "
+                                        "and a Student t interval across seeds (docs/scaling.md).")]
+
+
+class ExecutorName(StrEnum):
+    local = "local"
+    ray = "ray"
+
+
+ExecutorOption = Annotated[ExecutorName | None, typer.Option(
+    "--executor", help="Where parallel work runs: local (this machine's cores: threads for compiled envs, processes "
+                       "for Gymnasium envs) or ray (pip install 'mcrl\\[ray]'). Default: this process; local with "
+                       "--seeds.")]
+
+
+RayAddress = Annotated[str | None, typer.Option(
+    "--ray-address", metavar="ADDRESS", help="A running Ray cluster (host:port, ray://host:10001, auto); without it "
+                                             "--executor ray starts a local Ray instance.")]
+
+
+def make_env(env_id: str, env_option: list[str] | None, backend: Backend = Backend.auto):
+    from mcrl.envs._registry import make, parse_env_options
+
+    return make(env_id, backend=backend.value, **parse_env_options(env_option or []))
+
+
+def streams_argument(streams: int | None) -> dict[str, int]:
+    return {} if streams is None else {"n_streams": streams}
+
+
+def epsilon_schedule(method: ControlMethod, schedule: Schedule, epsilon: float | None, scale: float,
+                     floor: float | None):
+    """The exploration schedule of ``method``; McrlInputError if epsilon options are given to ``es``."""
+    from mcrl.control._schedules import EpsilonSchedule
+
+    if method is ControlMethod.es:
+        if epsilon is not None or floor is not None or schedule is not Schedule.constant:
+            raise McrlInputError("--epsilon, --schedule and --epsilon-floor apply to on-policy and "
+                                 "off-policy, not es (exploring starts acts greedily)")
+        return None
+    return EpsilonSchedule(schedule.value, DEFAULT_EPSILON if epsilon is None else epsilon, scale,
+                           0.0 if floor is None else floor)
+
+
+class RewardModel(StrEnum):
+    auto = "auto"
+    env = "env"
+    fitted = "fitted"

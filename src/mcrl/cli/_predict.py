@@ -1,0 +1,167 @@
+"""``mcrl predict ENV --policy P``: Monte Carlo prediction against the exact values, with the variance-reduced
+methods (``--variance-reduction``) and the run folder of a prediction (``--run-dir``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+
+from mcrl.cli import _render as out
+from mcrl.cli._console import (
+    emit_json,
+    exact_or_warning,
+    print_figures,
+    print_rows,
+    rate_text,
+    require_visited_defined,
+    say,
+    spinner,
+    warn,
+    write_figures,
+)
+from mcrl.cli._options import (
+    Backend,
+    BackendOption,
+    EnvArgument,
+    EnvOptions,
+    ExecutorOption,
+    Gamma,
+    JsonFlag,
+    MaxSteps,
+    PlotDir,
+    PolicyOption,
+    PredictionMethod,
+    RayAddress,
+    Seed,
+    SeedsOption,
+    Streams,
+    Target,
+    make_env,
+    streams_argument,
+)
+
+
+def print_prediction(console: Console, env, result, exact_values, errors: dict[str, Any] | None) -> None:
+    say(console, f"{result.method} prediction of {result.target} on {env.id}: "
+                 f"{rate_text(result.n_episodes, result.seconds)}, {result.n_truncated:,} truncated")
+    from mcrl.envs._blackjack import is_blackjack
+
+    if is_blackjack(env) and result.target == "v":
+        for row in out.blackjack_value_tables(result.values, exact_values):
+            console.print(row)
+    else:
+        print_rows(console, out.prediction_table(env, result, exact_values))
+    if errors is not None and errors["max_abs_error"] is not None:
+        within = errors["within_3se_fraction"]
+        within_text = "" if within is None else f", {100 * within:.1f}% within 3 standard errors"
+        say(console, f"vs exact over {errors['states_compared']} entries: max |error| "
+                     f"{errors['max_abs_error']:.4f}, rmse {errors['rmse']:.4f}{within_text}")
+
+
+def prediction_exact(env, policy, result, gamma: float, enabled: bool):
+    """``(exact solution, exact values shaped like the estimate, error summary)``; Nones without a model."""
+    if not enabled or env.model is None:
+        return None, None, None
+    from mcrl.exact._solvers import evaluate_policy
+
+    with spinner("evaluating the policy exactly"):
+        solution = exact_or_warning(lambda: evaluate_policy(env.model, policy, gamma), "values of the policy")
+    if solution is None:
+        return None, None, None
+    exact_values = solution.v if result.target == "v" else solution.q
+    if result.n_truncated:
+        warn(f"{result.n_truncated:,} of {result.n_episodes:,} episodes were cut at the step limit: their returns are "
+             "partial, while the exact values assume episodes run to the end (raise --max-steps or the env's "
+             "max_episode_steps to compare)")
+    return solution, exact_values, out.prediction_errors(result.values, result.standard_error, exact_values)
+
+
+def predict(
+    env_id: EnvArgument,
+    policy: PolicyOption,
+    method: Annotated[PredictionMethod, typer.Option(help="Average the first or every visit's return.")]
+    = PredictionMethod.first_visit,
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes to simulate.")] = 100_000,
+    seed: Seed = 0,
+    gamma: Gamma = 1.0,
+    target: Annotated[Target, typer.Option(help="Estimate state values v or action values q.")] = Target.v,
+    step_size: Annotated[float | None, typer.Option(
+        help="A constant step size alpha in (0, 1] instead of sample averages.")] = None,
+    env_option: EnvOptions = None,
+    backend: BackendOption = Backend.auto,
+    max_steps: MaxSteps = None,
+    streams: Streams = None,
+    plot: PlotDir = None,
+    exact: Annotated[bool, typer.Option(
+        help="Compare with the policy's exact values when the env has a model.")] = True,
+    json_output: JsonFlag = False,
+    seeds: SeedsOption = 1,
+    executor: ExecutorOption = None,
+    ray_address: RayAddress = None,
+    run_dir: Annotated[Path | None, typer.Option(
+        metavar="DIR", help="Record the run in this new folder: config.json, result.npz, figures, diagnostics "
+                            "(docs/run-records.md).")] = None,
+    variance_reduction: Annotated[str, typer.Option(
+        metavar="{none,antithetic,qmc,baseline,td}", help="Estimate the start value and first-visit v with a "
+        "variance-reduction method and report its VRF against plain MC (docs/variance-reduction.md).")] = "none",
+    replications: Annotated[int, typer.Option(
+        min=2, help="With --variance-reduction qmc: independent Sobol scramblings.")] = 32,
+) -> None:
+    """Estimate a policy's values by Monte Carlo prediction and compare them with the exact values."""
+    from mcrl.envs._policy_specs import policy_from_spec
+    from mcrl.prediction._tabular import predict_policy
+
+    env = make_env(env_id, env_option, backend)
+    pi = policy_from_spec(policy, env)
+    if run_dir is not None:  # mcrl.runs._records (docs/run-records.md)
+        from mcrl.runs._records import check_prediction_record
+
+        check_prediction_record(run_dir, seeds > 1 or executor is not None or variance_reduction != "none")
+    if variance_reduction != "none":  # mcrl.cli._variance (docs/variance-reduction.md)
+        from mcrl.cli._variance import refuse_unsupported_options, run_variance_reduced_prediction
+
+        refuse_unsupported_options(variance_reduction, {
+            "--method every-visit": method is not PredictionMethod.first_visit, "--target q": target is not Target.v,
+            "--step-size": step_size is not None, "--plot": plot is not None,
+            "--backend gymnasium": backend is Backend.gymnasium, "--seeds": seeds > 1,
+            "--executor": executor is not None})
+        return run_variance_reduced_prediction(env, pi, policy, variance_reduction, episodes, seed=seed, gamma=gamma,
+                                               max_steps=max_steps, streams=streams_argument(streams),
+                                               replications=replications, exact=exact, json_output=json_output)
+    options = dict(method=method.value, target=target.value, gamma=gamma, step_size=step_size, max_steps=max_steps,
+                   backend=backend.value, **streams_argument(streams))
+    if seeds > 1 or executor is not None:  # multi-seed runs and executors: mcrl.runs._multiseed (docs/scaling.md)
+        from mcrl._core.executors import make_executor
+        from mcrl.cli._seeds import predict_command, refuse_with_seeds
+        from mcrl.runs._multiseed import predict_with_executor
+
+        refuse_with_seeds(seeds, plot=plot)
+        with make_executor(executor, ray_address) as runner:
+            if seeds > 1:
+                predict_command(env, pi, policy, episodes, seeds=seeds, executor=runner, seed=seed,
+                                json_output=json_output, exact=exact, **options)
+                return
+            result = predict_with_executor(runner, env, pi, episodes, seed=seed, **options)
+    else:
+        with spinner(f"{method.value} prediction on {env.id}"):
+            result = predict_policy(env, pi, episodes, seed=seed, **options)
+    require_visited_defined(pi, result.visits)
+    solution, exact_values, errors = prediction_exact(env, pi, result, gamma, exact)
+    document = out.prediction_document(env, policy, seed, result, errors)
+    if run_dir is not None:
+        from mcrl.runs._records import record_prediction
+
+        document["run_dir"] = record_prediction(run_dir, env, policy, pi, result, solution, seed=seed,
+                                                n_episodes=episodes, options=options, warn=warn)
+    if plot is not None:
+        document["figures"] = write_figures("prediction", env, result, plot, solution)
+    if json_output:
+        emit_json(document)
+        return
+    console = Console()
+    print_prediction(console, env, result, exact_values, errors)
+    print_figures(console, document.get("figures", []))

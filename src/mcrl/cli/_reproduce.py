@@ -1,0 +1,67 @@
+"""``mcrl reproduce NAME``: run a reproduction of :mod:`mcrl.textbook._reproductions` and print how it compares with
+the book.
+
+The command in :mod:`mcrl.cli` only parses its options and calls :func:`run_reproduce`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from mcrl.cli._console import emit_json, spinner
+from mcrl.cli._options import JsonFlag, Seed
+
+
+def run_reproduce(name: str, out_dir: Path, runs: int | None, episodes: int | None, seed: int,
+                  json_output: bool) -> None:
+    """Run ``name`` (or ``all``), write the figures and JSON files, print the comparison (or one JSON document)."""
+    from mcrl.textbook._reproductions import NAMES, reproduce
+
+    names = NAMES if name == "all" else (name,)
+    results = []
+    for each in names:
+        with spinner(f"reproducing {each}"):
+            results.extend(reproduce(each, out_dir, runs=runs, episodes=episodes, seed=seed))
+    if json_output:
+        emit_json({"reproductions": [r.to_dict() for r in results],
+                       "all_claims_hold": all(r.all_hold for r in results)})
+        return
+    console = Console()
+    for result in results:
+        print_reproduction(console, result)
+
+
+def print_reproduction(console: Console, result) -> None:
+    from mcrl.cli._console import say
+
+    console.rule(f"{result.name}: {result.title}")
+    table = Table("claim", "published", "measured", "agrees", show_lines=True)
+    for claim in result.claims:
+        table.add_row(claim.statement, claim.published, claim.measured,
+                      "[green]yes[/]" if claim.holds else "[red]no[/]")
+    console.print(table)
+    for path in (*result.figures, result.data):
+        say(console, f"wrote {path}")
+    say(console, f"({result.seconds:.1f} s)")
+
+
+def reproduce(
+    name: Annotated[str, typer.Argument(metavar="NAME", help="fig5.1, fig5.2, fig5.3, fig5.4, racetrack or all.")],
+    out_dir: Annotated[Path, typer.Option("--out", metavar="DIR", help="Folder for the PNG and JSON files.")]
+    = Path("mcrl-reproductions"),
+    runs: Annotated[int | None, typer.Option(min=1, help="Independent runs of fig5.3 (default 100) and fig5.4 "
+                                                         "(default 10).")] = None,
+    episodes: Annotated[int | None, typer.Option(min=1, help="Episode budget (per run; racetrack: per track).")]
+    = None,
+    seed: Seed = 0,
+    json_output: JsonFlag = False,
+) -> None:
+    """Reproduce a figure of Sutton & Barto chapter 5 and compare it with the published result."""
+    from mcrl.cli._reproduce import run_reproduce
+
+    run_reproduce(name, out_dir, runs, episodes, seed, json_output)

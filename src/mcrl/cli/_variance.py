@@ -1,0 +1,117 @@
+"""The variance-reduction commands: ``mcrl predict --variance-reduction`` and ``mcrl compare``.
+
+The command functions in :mod:`mcrl.cli` call these; they print a few lines, or one JSON document with ``--json``.
+See docs/variance-reduction.md.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rich.console import Console
+
+from mcrl._core.errors import McrlInputError
+from mcrl.cli import _render as out
+
+
+def say(console: Console, text: str) -> None:
+    console.print(text, markup=False, highlight=False, soft_wrap=True)
+
+
+def vrf_text(vrf: float | None, interval, level: float) -> str:
+    if vrf is None:
+        return "no comparison"
+    low, high = interval
+    return f"VRF {vrf:.3g} ({100 * level:.0f}% interval {low:.3g} to {high:.3g})"
+
+
+def exact_start_value(env, policy, gamma: float) -> float | None:
+    if env.model is None:
+        return None
+    from mcrl.exact._solvers import evaluate_policy
+
+    try:
+        return float(evaluate_policy(env.model, policy, gamma).start_value)
+    except McrlInputError:
+        return None
+
+
+def refuse_unsupported_options(method: str, given: dict[str, bool]) -> None:
+    """McrlInputError naming the ``predict`` options (``{option: whether it was given}``) that
+    ``--variance-reduction METHOD`` cannot honour, rather than ignoring them."""
+    unsupported = [option for option, was_given in given.items() if was_given]
+    if unsupported:
+        raise McrlInputError(f"--variance-reduction {method} estimates first-visit v on the compiled simulator in "
+                             f"one run; it cannot be combined with {', '.join(unsupported)}")
+
+
+def run_variance_reduced_prediction(env, policy, policy_spec: str, method: str, episodes: int, *, seed: int,
+                                    gamma: float, max_steps: int | None, streams: dict[str, int],
+                                    replications: int, exact: bool, json_output: bool) -> None:
+    """``mcrl predict --variance-reduction METHOD``: the estimate, plain MC on the same budget, the VRF."""
+    from mcrl.variance._prediction import predict_variance_reduced
+
+    result = predict_variance_reduced(env, policy, episodes, method=method, gamma=gamma, seed=seed,
+                                      max_steps=max_steps, replications=replications, **streams)
+    exact_value = exact_start_value(env, policy, gamma) if exact else None
+    document: dict[str, Any] = {"command": "predict", "env": env.id, "policy": policy_spec, "seed": seed,
+                                "variance_reduction": result.to_dict(), "exact_start_value": exact_value}
+    if json_output:
+        import sys
+
+        sys.stdout.write(out.json_text(document) + "\n")
+        return
+    console = Console()
+    low, high = result.confidence_interval()
+    say(console, f"{method} prediction of v on {env.id}: {result.n_episodes:,} episodes "
+                 f"({result.n_units:,} independent {result.unit}s) in {result.seconds:.2f} s")
+    say(console, f"start value {result.start_value:+.5f} +/- {result.start_standard_error:.5f} "
+                 f"(95% interval {low:+.5f} to {high:+.5f})")
+    say(console, f"plain Monte Carlo, same budget{' (same episodes)' if result.paired else ''}: "
+                 f"{result.plain_start_value:+.5f} +/- {result.plain_start_standard_error:.5f}")
+    say(console, f"variance reduction of the start value: "
+                 f"{vrf_text(result.variance_reduction, result.variance_reduction_interval, 0.95)}")
+    if result.per_state_variance_reduction is not None:
+        say(console, f"per-state variance reduction (median over states): {result.per_state_variance_reduction:.3g}")
+    if exact_value is not None:
+        say(console, f"exact start value {exact_value:+.5f}; error {result.start_value - exact_value:+.5f} "
+                     f"({(result.start_value - exact_value) / result.start_standard_error:+.2f} standard errors)"
+            if result.start_standard_error > 0 else f"exact start value {exact_value:+.5f}")
+    say(console, f"unbiased: {result.unbiased_by}")
+
+
+def run_comparison(env, policies: str, episodes: int, *, crn: bool, seed: int, gamma: float,
+                   max_steps: int | None, streams: dict[str, int], exact: bool, json_output: bool) -> None:
+    """``mcrl compare ENV --policies A,B``: ``v_A - v_B`` with common random numbers or independent streams."""
+    from mcrl.envs._policy_specs import policy_from_spec
+    from mcrl.variance._crn import compare_policies
+
+    specs = [part.strip() for part in policies.split(",")]
+    if len(specs) != 2 or not all(specs):
+        raise McrlInputError(f"--policies needs two policies separated by a comma, got {policies!r}")
+    pi_a, pi_b = (policy_from_spec(spec, env) for spec in specs)
+    result = compare_policies(env, pi_a, pi_b, episodes, crn=crn, gamma=gamma, seed=seed, max_steps=max_steps,
+                              **streams)
+    exact_a, exact_b = (exact_start_value(env, pi, gamma) if exact else None for pi in (pi_a, pi_b))
+    exact_difference = None if exact_a is None or exact_b is None else exact_a - exact_b
+    document = {"command": "compare", "env": env.id, "policies": specs, "seed": seed,
+                "comparison": result.to_dict(), "exact_difference": exact_difference}
+    if json_output:
+        import sys
+
+        sys.stdout.write(out.json_text(document) + "\n")
+        return
+    console = Console()
+    low, high = result.confidence_interval()
+    mode = "common random numbers" if crn else "independent streams"
+    say(console, f"{specs[0]} - {specs[1]} on {env.id}, {result.n_episodes:,} episodes each, {mode}: "
+                 f"{result.difference:+.5f} +/- {result.standard_error:.5f} (95% interval {low:+.5f} to {high:+.5f})")
+    say(console, f"{specs[0]} {result.value_a:+.5f} +/- {result.standard_error_a:.5f}, "
+                 f"{specs[1]} {result.value_b:+.5f} +/- {result.standard_error_b:.5f}")
+    if crn:
+        say(console, f"correlation of the paired returns {result.correlation:.3f}; independent streams, same budget: "
+                     f"{result.independent_difference:+.5f} +/- {result.independent_standard_error:.5f}")
+        say(console, f"variance reduction of the difference: "
+                     f"{vrf_text(result.variance_reduction, result.variance_reduction_interval, 0.95)}")
+    if exact_difference is not None:
+        say(console, f"exact difference {exact_difference:+.5f}")

@@ -1,0 +1,1222 @@
+"""Episode logs on disk: an :class:`~mcrl.EpisodeBatch` as a Parquet table with one row per step.
+
+The format (``mcrl.episodes/1``, described in ``docs/log-format.md``) has the columns::
+
+    episode_id  int64    the episode; an episode's rows are contiguous and ids strictly increase down the file
+    t           int64    0, 1, ..., len - 1 within the episode
+    <obs ...>   int64    one column per observation component, named by ``StateSpace.names``
+    action      int64    A_t in [0, n_actions)
+    reward      float64  R_{t+1}, finite
+    terminated  bool     set on the last step of an episode that reached a terminal state
+    truncated   bool     set on the last step of an episode that was cut off
+    behavior_prob  float64  b(A_t | S_t) in (0, 1]; null where unknown
+    behavior_logp  float64  log b(A_t | S_t), finite and <= 0; null where unknown
+
+and the Arrow schema metadata key ``mcrl`` holds JSON with the format tag, the state space, ``n_actions`` and
+the environment's id and options. :func:`write_episodes` writes both behaviour columns; a reader needs one of
+them and prefers ``behavior_logp`` (so logs written by mcrl restore bit-identical log-probabilities).
+
+Reading is built for logs larger than memory and is shared with the off-policy loader (``mcrl.ope._loading``),
+which adds CSV, JSON Lines, renamed columns and setting bad episodes aside. It goes in three stages:
+
+1. a :class:`Piece` is one record batch of a file with every column converted to the type of its kind
+   (:data:`ARROW_TYPES`), null where the file's value is missing or unreadable;
+2. :func:`decode_rows` turns a piece into :class:`StepRows`: NumPy columns plus, for every row, the first
+   :class:`Check` it fails (value checks: nulls, ranges, probabilities);
+3. :func:`complete_episode_blocks` groups rows into blocks of whole episodes (runs of rows with one
+   ``episode_id``), carrying the unfinished last episode into the next block, and :class:`EpisodeBlock` adds the
+   episode checks (``t``, end flags, id order). Memory is bounded by the chunk size plus the longest episode.
+
+:func:`read_episodes` raises the first problem of a block and composes the blocks into one batch.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from mcrl._core.checks import check_positive_int
+from mcrl._core.errors import McrlInputError
+from mcrl._core.spaces import StateSpace
+from mcrl.episodes._batch import EpisodeBatch
+from mcrl.logs._checks import LARGEST, N_CHECKS, N_RUNS, UNENDED, last_run_start_kernel, new_carry, scan_rows
+from mcrl.policies._tabular import PROBABILITY_TOLERANCE
+
+FORMAT = "mcrl.episodes/1"
+"""The format tag written to, and required in, the ``mcrl`` schema metadata."""
+
+METADATA_KEY = b"mcrl"
+
+DEFAULT_CHUNK_ROWS = 1 << 20
+"""Rows per record batch when reading: memory use is proportional to this, not to the size of the log."""
+
+
+DELTA_COLUMNS = ("episode_id", "t")
+"""Columns the writer delta-encodes (docs/ope-scale.md, Measured: the writer's encodings)."""
+
+
+def parquet_encodings(names: Sequence[str]) -> dict[str, Any]:
+    """Writer options: snappy (pyarrow's default codec); ``episode_id`` and ``t`` delta-encoded (ids rise by small
+    steps and ``t`` by 1: for ids a third of the decoding time and a tenth of the bytes of the dictionary encoding,
+    which overflows into plain values; for ``t`` about 3 ns less per row to decode and 2 % fewer bytes on the
+    benchmark log), the rest dictionary-encoded. Measured in docs/ope-scale.md."""
+    return {"use_dictionary": [name for name in names if name not in DELTA_COLUMNS],
+            "column_encoding": {name: "DELTA_BINARY_PACKED" for name in DELTA_COLUMNS if name in names},
+            "compression": "snappy"}
+
+INTEGER_COLUMNS = ("episode_id", "t", "action")
+FLAG_COLUMNS = ("terminated", "truncated")
+BEHAVIOR_COLUMNS = ("behavior_prob", "behavior_logp")
+RESERVED_COLUMNS = (*INTEGER_COLUMNS, "reward", *FLAG_COLUMNS, *BEHAVIOR_COLUMNS)
+
+# ---------------------------------------------------------------------------------------------------- writing
+
+
+def write_episodes(batch: EpisodeBatch, path: str | Path, *, env_id: str | None = None,
+                   env_options: dict[str, Any] | None = None, row_group_size: int = 1_000_000) -> Path:
+    """Write ``batch`` to the Parquet file ``path`` in the one-row-per-step format; returns the path.
+
+    ``behavior_logp`` is written as is and ``behavior_prob`` as ``exp(behavior_logp)``; steps whose
+    log-probability is unknown (NaN) are null in both. Episode ids must strictly increase (batches from
+    :func:`mcrl.simulate` and :func:`~mcrl.episodes._batch.concatenate` number them 0..n-1).
+    """
+    check_positive_int(row_group_size, "row_group_size")
+    table = episode_table(batch, env_id=env_id, env_options=env_options)
+    path = Path(path)
+    try:
+        pq.write_table(table, path, row_group_size=row_group_size, **parquet_encodings(table.column_names))
+    except (OSError, pa.ArrowException) as error:
+        raise McrlInputError(f"{path}: cannot write the episode log ({error_first_line(error)})") from None
+    return path
+
+
+def episode_table(batch: EpisodeBatch, *, env_id: str | None = None,
+                  env_options: dict[str, Any] | None = None) -> pa.Table:
+    """The Arrow table of ``batch``: one row per step, with the ``mcrl`` schema metadata."""
+    if batch.n_episodes == 0:
+        raise McrlInputError("the episode batch is empty; there is nothing to write")
+    check_column_names(batch.state_space)
+    decreasing = np.flatnonzero(np.diff(batch.episode_id) <= 0)
+    if decreasing.size:
+        i = int(decreasing[0])
+        raise McrlInputError(
+            f"episode ids must strictly increase to be written, but episode {batch.episode_id[i + 1]} "
+            f"follows episode {batch.episode_id[i]} (positions {i} and {i + 1} of the batch)"
+        )
+    unknown = np.isnan(batch.behavior_logp)
+    columns: dict[str, pa.Array] = {
+        "episode_id": pa.array(np.repeat(batch.episode_id, batch.lengths)),
+        "t": pa.array(batch.t),
+    }
+    for name, values in zip(batch.state_space.names, batch.state_space.components(batch.state), strict=True):
+        columns[name] = pa.array(values)
+    columns |= {
+        "action": pa.array(batch.action),
+        "reward": pa.array(batch.reward),
+        "terminated": pa.array(batch.terminated),
+        "truncated": pa.array(batch.truncated),
+        "behavior_prob": pa.array(np.exp(batch.behavior_logp), mask=unknown),
+        "behavior_logp": pa.array(batch.behavior_logp, mask=unknown),
+    }
+    metadata = log_metadata(batch.state_space, batch.n_actions, env_id, env_options)
+    # A column without nulls is written as required: no definition levels to decode, 29-30 % (9-10 ns) less CPU
+    # per row for the nine columns of the benchmark log (docs/ope-scale.md, Measured, third session).
+    schema = pa.schema([pa.field(name, array.type, nullable=array.null_count > 0) for name, array in columns.items()],
+                       metadata={METADATA_KEY: metadata})
+    return pa.Table.from_arrays(list(columns.values()), schema=schema)
+
+
+def log_metadata(state_space: StateSpace, n_actions: int, env_id: str | None,
+                 env_options: dict[str, Any] | None) -> bytes:
+    """The JSON stored under the ``mcrl`` schema metadata key."""
+    if env_id is not None and not isinstance(env_id, str):
+        raise McrlInputError(f"env_id must be a string, got {env_id!r}")
+    document = {
+        "format": FORMAT,
+        "state_space": {
+            "sizes": list(state_space.sizes), "starts": list(state_space.starts),
+            "names": list(state_space.names), "is_tuple": state_space.is_tuple,
+        },
+        "n_actions": int(n_actions),
+        "env_id": env_id,
+        "env_options": env_options,
+    }
+    try:
+        return json.dumps(document, allow_nan=False).encode()
+    except (TypeError, ValueError) as error:
+        raise McrlInputError(f"env_options must be JSON data (numbers, strings, lists, dicts): {error}") \
+            from None
+
+
+def check_column_names(state_space: StateSpace) -> None:
+    """McrlInputError unless the observation column names are distinct and not names of other log columns."""
+    names = state_space.names
+    clash = [name for name in names if name in RESERVED_COLUMNS]
+    if clash:
+        raise McrlInputError(f"observation component {clash[0]!r} has the name of another log column")
+    if len(set(names)) != len(names):
+        raise McrlInputError(f"observation component names {list(names)} are not distinct")
+
+
+
+# ---------------------------------------------------------------------------------------------- column kinds
+
+INTEGER, OBSERVATION, NUMBER, FLAG, PROBABILITY, LABEL = (
+    "integer", "observation", "number", "flag", "probability", "label"
+)
+"""What a column holds; the kind fixes which input types are accepted and the type the column is read as."""
+
+ARROW_TYPES = {
+    INTEGER: pa.int64(), OBSERVATION: pa.int64(), NUMBER: pa.float64(), FLAG: pa.bool_(),
+    PROBABILITY: pa.float64(), LABEL: pa.string(),
+}
+
+
+def _is_integer_or_bool(arrow_type: pa.DataType) -> bool:
+    return pa.types.is_integer(arrow_type) or pa.types.is_boolean(arrow_type)
+
+
+def _is_number(arrow_type: pa.DataType) -> bool:
+    return pa.types.is_floating(arrow_type) or pa.types.is_integer(arrow_type)
+
+
+def _is_label(arrow_type: pa.DataType) -> bool:
+    if pa.types.is_dictionary(arrow_type):
+        arrow_type = arrow_type.value_type
+    return pa.types.is_string(arrow_type) or pa.types.is_large_string(arrow_type) or pa.types.is_integer(arrow_type)
+
+
+PARQUET_TYPES = {
+    INTEGER: ("integer", pa.types.is_integer),
+    OBSERVATION: ("integer or bool", _is_integer_or_bool),
+    NUMBER: ("floating-point or integer", _is_number),
+    FLAG: ("bool", pa.types.is_boolean),
+    PROBABILITY: ("floating-point", pa.types.is_floating),
+    LABEL: ("string or integer", _is_label),
+}
+"""The Parquet types accepted for each kind, and how an error describes them."""
+
+
+@dataclass(frozen=True)
+class LogColumns:
+    """The columns a reader takes from a log: the kind of each, and its name in the files.
+
+    Columns are known by canonical names (``episode_id``, ``t``, the state space's observation names, ``action``,
+    ...). ``names`` maps each to the files' column (the identity unless the caller renames columns). Columns in
+    ``optional`` may be absent from a file and are then read as null; the behaviour columns are optional one by
+    one, but a file needs at least one of them.
+    """
+
+    kinds: dict[str, str]
+    names: dict[str, str]
+    observations: tuple[str, ...]
+    optional: frozenset[str] = frozenset(BEHAVIOR_COLUMNS)
+
+    @classmethod
+    def of(cls, observations: Sequence[str], behavior: Sequence[str] = BEHAVIOR_COLUMNS,
+           names: dict[str, str] | None = None, extra: dict[str, str] | None = None) -> LogColumns:
+        """The standard columns with the given observation and behaviour columns, plus ``extra`` (name -> kind)."""
+        kinds = {"episode_id": INTEGER, "t": INTEGER, **{name: OBSERVATION for name in observations},
+                 "action": INTEGER, "reward": NUMBER, "terminated": FLAG, "truncated": FLAG}
+        kinds |= {name: PROBABILITY for name in BEHAVIOR_COLUMNS if name in behavior}
+        kinds |= extra or {}
+        names = names or {}
+        return cls(kinds, {column: names.get(column, column) for column in kinds}, tuple(observations))
+
+    def subset(self, columns: Sequence[str]) -> LogColumns:
+        """The same names restricted to ``columns`` (for a pass that needs only some of them)."""
+        return replace(self, kinds={column: self.kinds[column] for column in columns})
+
+    @property
+    def behavior(self) -> list[str]:
+        return [name for name in BEHAVIOR_COLUMNS if name in self.kinds]
+
+    def label(self, *columns: str) -> str:
+        """How a message names columns: ``column 'reward'``, ``column 'r' (reward)``, ``columns 'a'/'b'``."""
+        shown = [self.names.get(column, column) for column in columns]
+        word = "column" if len(columns) == 1 else "columns"
+        quoted = "/".join(repr(name) for name in shown)
+        if shown == list(columns):
+            return f"{word} {quoted}"
+        return f"{word} {quoted} ({'/'.join(columns)})"
+
+
+# ---------------------------------------------------------------------------------------------------- reading
+
+
+@dataclass(frozen=True, eq=False)
+class EpisodeLog:
+    """An opened episode log (one Parquet file or a folder of them) whose schemas and metadata were checked.
+
+    Attributes:
+        files: the Parquet files, in the order they are read (sorted by name for a folder).
+        state_space: the observation space (from the metadata, the caller, or inferred).
+        n_actions: the number of actions.
+        env_id: the environment id recorded in the metadata, or None.
+        env_options: the environment options recorded in the metadata, or None.
+        columns: the columns read.
+    """
+
+    files: tuple[Path, ...]
+    state_space: StateSpace
+    n_actions: int
+    env_id: str | None = None
+    env_options: dict[str, Any] | None = None
+    columns: LogColumns = field(default=None)  # type: ignore[assignment]
+
+    def blocks(self, chunk_rows: int = DEFAULT_CHUNK_ROWS) -> Iterator[EpisodeBlock | CleanBlock]:
+        """Blocks of whole episodes of about ``chunk_rows`` rows (more when an episode is longer), each checked
+        completely; raises McrlInputError at the first bad row of the log."""
+        largest_id = None
+        pieces = parquet_pieces(self.files, self.columns, check_chunk_rows(chunk_rows))
+        for piece, next_id in complete_episode_blocks(pieces, self.columns, chunk_rows):
+            block = clean_block(piece, self.columns, self.state_space, self.n_actions, largest_id)
+            if block is None:
+                rows = decode_rows(piece, self.columns, self.state_space, self.n_actions)
+                block = EpisodeBlock(rows, self.columns, largest_id, next_id)
+                error = block.first_error()
+                if error is not None:
+                    raise error
+                del rows
+            largest_id = block.largest_id
+            del piece
+            yield block
+            del block
+
+
+def read_episodes(path: str | Path, *, state_space: StateSpace | None = None, n_actions: int | None = None,
+                  chunk_rows: int = DEFAULT_CHUNK_ROWS) -> EpisodeBatch:
+    """Read an episode log (a Parquet file, or a folder of ``.parquet`` files read in sorted name order).
+
+    Without ``mcrl`` metadata the caller's ``state_space`` and ``n_actions`` are used; if they are not given
+    either, the observation columns are the columns that are not standard log columns, each with start 0 and
+    size ``max + 1``, and ``n_actions`` is ``max(action) + 1``. Every failed check raises one McrlInputError
+    naming the file, column, episode and row.
+    """
+    log = open_log(path, state_space=state_space, n_actions=n_actions)
+    blocks = list(log.blocks(chunk_rows))
+
+    def column(name: str) -> np.ndarray:
+        return _concatenated([block.columns[name] for block in blocks])
+
+    lengths = _concatenated([np.diff(block.run_offsets) for block in blocks])
+    return EpisodeBatch(
+        np.concatenate([[0], np.cumsum(lengths)]), column("state"), column("action"), column("reward"),
+        column("terminated"), column("truncated"), column("behavior_logp"), log.state_space, log.n_actions,
+        _concatenated([block.run_ids for block in blocks]),
+    )
+
+
+def open_log(path: str | Path, *, state_space: StateSpace | None = None,
+             n_actions: int | None = None) -> EpisodeLog:
+    """Check the files' schemas and metadata and settle the state space and number of actions (see
+    :func:`read_episodes`); the rows are checked as :meth:`EpisodeLog.blocks` reads them."""
+    files = log_files(Path(path))
+    schemas = parquet_schemas(files)
+    recorded = recorded_layout(files, schemas)
+    state_space = _agreed(state_space, recorded.get("state_space"), files[0], "state space")
+    n_actions = _agreed(n_actions, recorded.get("n_actions"), files[0], "number of actions")
+    check_n_actions(n_actions)
+    names = observation_names(schemas[0], files[0]) if state_space is None else state_space.names
+    columns = LogColumns.of(names, behavior_columns_present(files, schemas))
+    for file, schema in zip(files, schemas, strict=True):
+        check_schema(schema, columns, file)
+    if state_space is None or n_actions is None:
+        needed = ["episode_id", *names, "action"]
+        largest = observed_maxima(parquet_pieces(files, columns.subset(needed), DEFAULT_CHUNK_ROWS), columns,
+                                  [*names, "action"])
+        state_space = state_space or inferred_state_space(names, [largest[name] for name in names])
+        n_actions = n_actions or largest["action"] + 1
+    check_column_names(state_space)
+    return EpisodeLog(tuple(files), state_space, n_actions, recorded.get("env_id"), recorded.get("env_options"),
+                      columns)
+
+
+def log_files(path: Path) -> list[Path]:
+    """``[path]`` for a file, or the ``.parquet`` files of a folder sorted by name."""
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.suffix == ".parquet" and p.is_file())
+        if not files:
+            raise McrlInputError(f"{path}: the folder holds no .parquet files")
+        return files
+    if not path.exists():
+        raise McrlInputError(f"{path}: no such file or folder")
+    return [path]
+
+
+def parquet_schemas(files: Sequence[Path]) -> list[pa.Schema]:
+    """The Arrow schema of each file; McrlInputError for an unreadable or empty file."""
+    schemas = []
+    for file in files:
+        parquet = _parquet_file(file)
+        try:
+            n_rows, schema = parquet.metadata.num_rows, parquet.schema_arrow
+            schema.names  # noqa: B018 (decodes the names: a damaged footer fails here)
+        except (OSError, pa.ArrowException, UnicodeDecodeError) as error:
+            raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
+        if n_rows == 0:
+            raise McrlInputError(f"{file}: the episode log is empty (no rows)")
+        schemas.append(schema)
+    return schemas
+
+
+def log_columns(observation_names: Sequence[str]) -> list[str]:
+    """The columns every log must have, in the order mcrl writes them."""
+    return ["episode_id", "t", *observation_names, "action", "reward", *FLAG_COLUMNS]
+
+
+def behavior_columns_present(files: Sequence[Path], schemas: Sequence[pa.Schema],
+                             names: dict[str, str] | None = None) -> list[str]:
+    """The behaviour columns found in any file (:func:`check_schema` requires one in each)."""
+    names = names or {}
+    return [column for column in BEHAVIOR_COLUMNS
+            if any(names.get(column, column) in schema.names for schema in schemas)]
+
+
+def missing_behavior_error(file: Path, names: dict[str, str]) -> McrlInputError:
+    logp, prob = (names.get(column, column) for column in ("behavior_logp", "behavior_prob"))
+    return McrlInputError(
+        f"{file}: missing column {logp!r} (or {prob!r}), the behaviour policy's probability of each action "
+        f"(null where unknown)"
+    )
+
+
+def check_n_actions(n_actions) -> None:
+    if n_actions is not None:
+        check_positive_int(n_actions, "n_actions")
+
+
+def check_chunk_rows(chunk_rows) -> int:
+    return check_positive_int(chunk_rows, "chunk_rows")
+
+
+# --------------------------------------------------------------------------------- metadata and schema checks
+
+
+def recorded_layout(files: Sequence[Path], schemas: Sequence[pa.Schema]) -> dict[str, Any]:
+    """What the files' ``mcrl`` metadata records (``{}`` if none has any); McrlInputError if two disagree."""
+    layouts = [(file, parsed_metadata(schema, file)) for file, schema in zip(files, schemas, strict=True)]
+    layouts = [(file, layout) for file, layout in layouts if layout is not None]
+    if not layouts:
+        return {}
+    first_file, first = layouts[0]
+    for file, layout in layouts[1:]:
+        for key in ("state_space", "n_actions", "env_id", "env_options"):
+            if layout[key] != first[key]:
+                raise McrlInputError(
+                    f"{file}: metadata {key} {describe_value(layout[key])} differs from {first_file}'s "
+                    f"{describe_value(first[key])}"
+                )
+    return first
+
+
+def parsed_metadata(schema: pa.Schema, file: Path) -> dict[str, Any] | None:
+    """The ``mcrl`` metadata of one file with its state space as a StateSpace, or None if it has none."""
+    raw = (schema.metadata or {}).get(METADATA_KEY)
+    if raw is None:
+        return None
+    try:
+        document = json.loads(raw)
+    except (ValueError, UnicodeDecodeError) as error:
+        raise McrlInputError(f"{file}: the 'mcrl' schema metadata is not valid JSON ({error})") from None
+    if not isinstance(document, dict) or document.get("format") != FORMAT:
+        found = document.get("format") if isinstance(document, dict) else document
+        raise McrlInputError(f"{file}: unsupported episode log format {found!r}; this mcrl reads {FORMAT!r}")
+    try:
+        space = document["state_space"]
+        state_space = StateSpace(
+            tuple(_int(v) for v in space["sizes"]), tuple(_int(v) for v in space["starts"]),
+            tuple(_str(v) for v in space["names"]), _bool(space["is_tuple"]),
+        )
+        n_actions = _int(document["n_actions"])
+        env_id = document.get("env_id")
+        env_options = document.get("env_options")
+        if min(state_space.sizes) < 1 or n_actions < 1 or not isinstance(env_id, str | None) \
+                or not isinstance(env_options, dict | None):
+            raise ValueError("a size, n_actions, env_id or env_options has an impossible value")
+    except (KeyError, TypeError, ValueError) as error:
+        raise McrlInputError(f"{file}: malformed 'mcrl' schema metadata ({error_first_line(error)})") from None
+    return {"state_space": state_space, "n_actions": n_actions, "env_id": env_id, "env_options": env_options}
+
+
+def check_schema(schema: pa.Schema, columns: LogColumns, file: Path) -> None:
+    """McrlInputError naming the first missing column or column of a type its kind does not accept."""
+    for column in columns.kinds:
+        if column not in columns.optional and columns.names[column] not in schema.names:
+            raise missing_column_error(file, columns.label(column), schema.names)
+    if not any(columns.names.get(column, column) in schema.names for column in BEHAVIOR_COLUMNS):
+        raise missing_behavior_error(file, columns.names)
+    for column, kind in columns.kinds.items():
+        name = columns.names[column]
+        expected, accepts = PARQUET_TYPES[kind]
+        if name in schema.names and not accepts(schema.field(name).type):
+            found = schema.field(name).type
+            raise McrlInputError(f"{file}: {columns.label(column)} has type {found}, expected {expected}")
+
+
+def missing_column_error(file: Path, label: str, present: Sequence[str]) -> McrlInputError:
+    return McrlInputError(f"{file}: missing {label} (the file has {', '.join(present) or 'no columns'})")
+
+
+def observation_names(schema: pa.Schema, file: Path) -> list[str]:
+    """The columns of a metadata-less file that are not standard log columns: its observation components."""
+    names = [name for name in schema.names if name not in RESERVED_COLUMNS]
+    if not names:
+        raise McrlInputError(f"{file}: missing observation columns (the file has {', '.join(schema.names)})")
+    return names
+
+
+def inferred_state_space(names: Sequence[str], largest: Sequence[int]) -> StateSpace:
+    """Components with start 0 and size ``largest + 1`` (a Discrete space if there is one component)."""
+    sizes = [value + 1 for value in largest]
+    if len(names) == 1:
+        return StateSpace.discrete(sizes[0], name=names[0])
+    return StateSpace.tuple_of(sizes, names)
+
+
+def observed_maxima(pieces: Iterable[Piece], columns: LogColumns, names: Sequence[str]) -> dict[str, int]:
+    """The largest value of each integer column ``names`` (0 if it has none); McrlInputError at a negative value.
+
+    Missing and unreadable values are left out: the row checks report them.
+    """
+    largest = dict.fromkeys(names, 0)
+    for piece in pieces:
+        for name in names:
+            column = piece.table.column(name)
+            values = column.fill_null(0).to_numpy()
+            negative = np.flatnonzero(values < 0)
+            if negative.size:
+                row = int(negative[0])
+                episode = piece.table.column("episode_id")[row].as_py()
+                raise _row_error(
+                    piece.file, columns.label(name), episode, piece.first_row + row,
+                    f"value {values[row]} is negative; pass the state space and n_actions to read this log",
+                )
+            largest[name] = max(largest[name], int(values.max(initial=0)))
+    return largest
+
+
+# --------------------------------------------------------------------------------------- pieces and row checks
+
+
+@dataclass(frozen=True, eq=False)
+class Check:
+    """One rule over the rows of a piece or block: which rows break it and how to describe a broken row.
+
+    Attributes:
+        columns: how the message names the columns at fault (``column 'reward'``).
+        failed: bool ``[n]``, the rows that break the rule.
+        problem: ``problem(i)`` describes row ``i`` (``"reward nan is not finite"``).
+    """
+
+    columns: str
+    failed: np.ndarray
+    problem: Callable[[int], str]
+
+    def slice(self, lo: int, hi: int) -> Check:
+        return Check(self.columns, self.failed[lo:hi], lambda i: self.problem(i + lo))
+
+
+def first_failed(checks: Sequence[Check], n: int) -> np.ndarray:
+    """int16 ``[n]``: the index of the first check each row fails, -1 where it passes them all."""
+    code = np.full(n, -1, np.int16)
+    for k in range(len(checks) - 1, -1, -1):
+        code[checks[k].failed] = k
+    return code
+
+
+@dataclass(frozen=True)
+class Origin:
+    """Rows of a piece from one file: from piece row ``start`` on, they are the file's rows ``first_row``, ..."""
+
+    start: int
+    file: Path
+    first_row: int
+
+
+@dataclass(frozen=True, eq=False)
+class Piece:
+    """Rows of a log as read, before the row checks.
+
+    A reader yields one piece per record batch of a file; :func:`complete_episode_blocks` slices and joins them
+    into pieces of whole episodes, which may span files.
+
+    Attributes:
+        origins: where the rows come from (one entry per file, by increasing ``start``).
+        table: one column per canonical name of the :class:`LogColumns`, in the type of its kind; null where the
+            file's value is missing or unreadable, or the (optional) column is absent from the file.
+        unreadable: canonical name -> the check that reports the values that could not be read as the kind.
+        ids: int64 ``[n]`` episode ids, once :func:`episode_ids` has checked them; else None.
+    """
+
+    origins: tuple[Origin, ...]
+    table: pa.Table
+    unreadable: dict[str, Check]
+    ids: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, file: Path, first_row: int, table: pa.Table, unreadable: dict[str, Check] | None = None) -> Piece:
+        return cls((Origin(0, file, first_row),), table, unreadable or {})
+
+    def __len__(self) -> int:
+        return self.table.num_rows
+
+    def where(self, i: int) -> tuple[Path, int]:
+        """The file and the row in it of piece row ``i``."""
+        return _where(self.origins, i)
+
+    def slice(self, lo: int, hi: int, copy: bool = False) -> Piece:
+        """Rows ``lo:hi``; with ``copy``, in buffers of their own (a slice keeps the whole piece's buffers alive)."""
+        origins = tuple(
+            Origin(max(o.start - lo, 0), o.file, o.first_row + max(lo - o.start, 0))
+            for o, end in zip(self.origins, [*(o.start for o in self.origins[1:]), len(self)], strict=True)
+            if o.start < hi and end > lo
+        )
+        unreadable = {column: check.slice(lo, hi) for column, check in self.unreadable.items()}
+        ids = None if self.ids is None else self.ids[lo:hi]
+        table = self.table.slice(lo, hi - lo)
+        if copy:
+            table = table.take(pa.array(np.arange(hi - lo)))
+            ids = None if ids is None else ids.copy()
+            unreadable = {column: replace(check, failed=check.failed.copy()) for column, check in unreadable.items()}
+        return Piece(origins, table, unreadable, ids)
+
+    @staticmethod
+    def joined(pieces: Sequence[Piece]) -> Piece:
+        """One piece holding ``pieces`` in order (the Arrow columns are not copied)."""
+        if len(pieces) == 1:
+            return pieces[0]
+        starts = np.cumsum([0, *(len(piece) for piece in pieces)])
+        origins = []
+        for piece, start in zip(pieces, starts[:-1], strict=True):
+            for o in piece.origins:
+                if origins and origins[-1].file == o.file and \
+                        origins[-1].first_row + (start + o.start - origins[-1].start) == o.first_row:
+                    continue  # the same file goes on
+                origins.append(Origin(int(start + o.start), o.file, o.first_row))
+        unreadable = {}
+        for column in dict.fromkeys(column for piece in pieces for column in piece.unreadable):
+            unreadable[column] = _joined_check(pieces, starts, column)
+        ids = None if any(piece.ids is None for piece in pieces) else np.concatenate([p.ids for p in pieces])
+        return Piece(tuple(origins), pa.concat_tables([piece.table for piece in pieces]), unreadable, ids)
+
+
+def _joined_check(pieces: Sequence[Piece], starts: np.ndarray, column: str) -> Check:
+    """The unreadable-value check of ``column`` over joined pieces (some pieces may have none)."""
+    parts = [piece.unreadable.get(column) for piece in pieces]
+    failed = np.concatenate([np.zeros(len(piece), bool) if part is None else part.failed
+                             for piece, part in zip(pieces, parts, strict=True)])
+
+    def problem(i: int) -> str:
+        k = int(np.searchsorted(starts, i, side="right")) - 1
+        return parts[k].problem(i - int(starts[k]))
+
+    return Check(next(part for part in parts if part is not None).columns, failed, problem)
+
+
+def _where(origins: Sequence[Origin], i: int) -> tuple[Path, int]:
+    k = int(np.searchsorted([o.start for o in origins], i, side="right")) - 1
+    return origins[k].file, origins[k].first_row + i - origins[k].start
+
+
+def parquet_pieces(files: Sequence[Path], columns: LogColumns, chunk_rows: int,
+                   parallel_decode: bool = True) -> Iterator[Piece]:
+    """The pieces of Parquet files, one record batch of at most ``chunk_rows`` rows at a time (``parallel_decode``:
+    see :func:`_record_batches`)."""
+    for file in files:
+        parquet = _parquet_file(file)
+        available = set(parquet.schema_arrow.names)
+        wanted = list(dict.fromkeys(name for name in columns.names.values() if name in available))
+        first_row = 0
+        for record_batch in _record_batches(parquet, file, wanted, chunk_rows, parallel_decode):
+            if record_batch.num_rows:
+                yield parquet_piece(record_batch, columns, file, first_row)
+            first_row += record_batch.num_rows
+
+
+def parquet_piece(record_batch: pa.RecordBatch, columns: LogColumns, file: Path, first_row: int) -> Piece:
+    """A Parquet record batch (types already accepted by :func:`check_schema`) as a :class:`Piece`."""
+    n = record_batch.num_rows
+    arrays, unreadable = {}, {}
+    for column, kind in columns.kinds.items():
+        name = columns.names[column]
+        if name not in record_batch.schema.names:
+            arrays[column] = pa.nulls(n, ARROW_TYPES[kind])
+            continue
+        arrays[column], check = converted(record_batch.column(name), kind, columns.label(column))
+        if check is not None:
+            unreadable[column] = check
+    return Piece.of(file, first_row, pa.table(arrays), unreadable)
+
+
+def converted(array: pa.Array, kind: str, label: str) -> tuple[pa.Array, Check | None]:
+    """An array of a type its kind accepts, as the kind's type; uint64 values beyond int64 become null, with the
+    check that reports them (None if there are none)."""
+    check = None
+    if pa.types.is_uint64(array.type) and kind in (INTEGER, OBSERVATION):
+        too_large = pc.fill_null(pc.greater(array, pa.scalar(np.iinfo(np.int64).max, pa.uint64())), False)
+        mask = too_large.to_numpy(zero_copy_only=False)
+        if mask.any():
+            values = array.to_numpy(zero_copy_only=False)
+            check = Check(label, mask, lambda i: f"value {values[i]} does not fit in int64")
+            array = pc.if_else(too_large, pa.scalar(None, array.type), array)
+    # Large integers become the nearest float64 (a safe cast would refuse them).
+    return array.cast(ARROW_TYPES[kind], safe=kind not in (NUMBER, PROBABILITY)), check
+
+
+def episode_ids(piece: Piece, columns: LogColumns) -> np.ndarray:
+    """int64 ``[n]``; McrlInputError at a missing or unreadable id (such a row belongs to no episode)."""
+    if piece.ids is not None:
+        return piece.ids
+    column = piece.table.column("episode_id")
+    missing = _nulls(column)
+    if missing.any():
+        row = int(np.argmax(missing))
+        unreadable = piece.unreadable.get("episode_id")
+        problem = unreadable.problem(row) if unreadable is not None and unreadable.failed[row] else \
+            "value is missing (null)"
+        file, file_row = piece.where(row)
+        raise _row_error(file, columns.label("episode_id"), None, file_row,
+                         f"{problem}; every row needs the id of its episode")
+    return column.to_numpy()
+
+
+@dataclass(frozen=True, eq=False)
+class StepRows:
+    """Decoded rows, each with the first check it fails.
+
+    Attributes:
+        origins: where the rows come from (see :class:`Piece`).
+        columns: canonical name -> NumPy ``[n]``: ``episode_id``, ``t``, ``state`` (flat index, 0 where an
+            observation is bad), ``action`` (0 where bad), ``reward``, ``terminated``, ``truncated``,
+            ``behavior_logp`` (NaN where unknown); callers may add their own.
+        table: the rows as read (the piece's Arrow table, canonical columns and types).
+        checks: the row checks.
+        failed: int16 ``[n]``: the index in ``checks`` of the row's first failed check, -1 if it passes them all.
+    """
+
+    origins: tuple[Origin, ...]
+    columns: dict[str, np.ndarray]
+    table: pa.Table
+    checks: tuple[Check, ...]
+    failed: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.failed)
+
+    def where(self, i: int) -> tuple[Path, int]:
+        return _where(self.origins, i)
+
+    def message(self, i: int) -> str:
+        """The one-line message for row ``i``'s first failed check."""
+        check = self.checks[self.failed[i]]
+        file, row = self.where(i)
+        return _row_error(file, check.columns, self.columns["episode_id"][i], row, check.problem(i)).args[0]
+
+    def with_checks(self, checks: Sequence[Check], **columns: np.ndarray) -> StepRows:
+        """These rows with more checks (a row that fails an earlier check keeps it as its first) and columns."""
+        added = first_failed(checks, len(self))
+        base = len(self.checks)
+        failed = np.where(self.failed >= 0, self.failed, np.where(added >= 0, added + base, -1)).astype(np.int16)
+        return replace(self, columns=self.columns | columns, checks=(*self.checks, *checks), failed=failed)
+
+
+def decode_rows(piece: Piece, columns: LogColumns, state_space: StateSpace, n_actions: int) -> StepRows:
+    """The rows of a piece with their value checks.
+
+    Every row needs a readable ``episode_id`` (else McrlInputError: a row that belongs to no episode cannot be
+    checked as part of one). Checks, in the order a row reports them: unreadable values, missing (null) values,
+    observations inside the state space, actions in ``[0, n_actions)``, finite rewards, ``behavior_prob`` in
+    ``(0, 1]``, ``behavior_logp`` finite and ``<= 0``, and, where both are given,
+    ``|exp(behavior_logp) - behavior_prob| <= 1e-6``.
+    """
+    table, n = piece.table, len(piece)
+    episode_id = episode_ids(piece, columns)
+    checks = [check for column, check in piece.unreadable.items() if column != "episode_id"]
+    required = [column for column in columns.kinds if column in log_columns(columns.observations)]
+    for column in required[1:]:
+        checks.append(Check(columns.label(column), _nulls(table.column(column)), lambda i: "value is missing (null)"))
+
+    t = _ints(table.column("t"))
+    state, state_ok = np.zeros(n, np.int64), np.ones(n, bool)
+    for name, size, start in zip(state_space.names, state_space.sizes, state_space.starts, strict=True):
+        component = _ints(table.column(name))
+        outside = ~_nulls(table.column(name)) & ((component < start) | (component >= start + size))
+        checks.append(Check(columns.label(name), outside, lambda i, v=component, lo=start, hi=start + size - 1:
+                            f"value {v[i]} is outside [{lo}, {hi}]"))
+        state_ok &= ~outside
+        state = state * size + (component - start)
+    action = _ints(table.column("action"))
+    outside = (action < 0) | (action >= n_actions)
+    checks.append(Check(columns.label("action"), outside & ~_nulls(table.column("action")),
+                        lambda i: f"action {action[i]} is outside [0, {n_actions - 1}]"))
+    reward = table.column("reward").to_numpy()
+    checks.append(Check(columns.label("reward"), ~np.isfinite(reward) & ~_nulls(table.column("reward")),
+                        lambda i: f"reward {reward[i]} is not finite"))
+    behavior_logp, behavior_checks = behavior_log_probabilities(table, columns)
+    checks += behavior_checks
+    decoded = {
+        "episode_id": episode_id, "t": t, "state": np.where(state_ok, state, 0),
+        "action": np.where(outside, 0, action), "reward": reward, "terminated": _flags(table.column("terminated")),
+        "truncated": _flags(table.column("truncated")), "behavior_logp": behavior_logp,
+    }
+    return StepRows(piece.origins, decoded, table, tuple(checks), first_failed(checks, n))
+
+
+def behavior_log_probabilities(table: pa.Table, columns: LogColumns) -> tuple[np.ndarray, list[Check]]:
+    """float64 ``[n]``: ``behavior_logp`` where given, else ``log(behavior_prob)``, else NaN (unknown); and the
+    checks on the behaviour columns."""
+    n = table.num_rows
+    logp, logp_given = np.full(n, np.nan), np.zeros(n, bool)
+    prob, prob_given = np.full(n, np.nan), np.zeros(n, bool)
+    checks = []
+    if "behavior_prob" in columns.kinds:
+        prob, prob_given = table.column("behavior_prob").to_numpy(), ~_nulls(table.column("behavior_prob"))
+        checks.append(Check(columns.label("behavior_prob"), prob_given & ~((prob > 0) & (prob <= 1)),
+                            lambda i: f"probability {prob[i]} is not in (0, 1]"))
+    if "behavior_logp" in columns.kinds:
+        logp, logp_given = table.column("behavior_logp").to_numpy(), ~_nulls(table.column("behavior_logp"))
+        checks.append(Check(columns.label("behavior_logp"), logp_given & ~(np.isfinite(logp) & (logp <= 0)),
+                            lambda i: f"log-probability {logp[i]} is not finite and <= 0"))
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        if "behavior_prob" in columns.kinds and "behavior_logp" in columns.kinds:
+            disagree = logp_given & prob_given & (np.abs(np.exp(logp) - prob) > PROBABILITY_TOLERANCE)
+            checks.append(Check(columns.label("behavior_prob"), disagree, lambda i: (
+                f"probability {prob[i]} disagrees with behavior_logp {logp[i]} (exp = {math.exp(logp[i])})")))
+        if "behavior_prob" not in columns.kinds or logp_given.all():
+            return logp, checks
+        return np.where(logp_given, logp, np.log(prob)), checks
+
+
+# ---------------------------------------------------------------------------------------------- episode blocks
+
+
+def complete_episode_blocks(pieces: Iterable[Piece], columns: LogColumns, chunk_rows: int
+                            ) -> Iterator[tuple[Piece, int | None]]:
+    """Group pieces into pieces of whole episodes: ``(block, next_id)`` pairs.
+
+    A block is cut once at least ``chunk_rows`` rows are waiting, just before the start of the last run of rows
+    with one ``episode_id``; that run (which may go on in the next piece or file) waits for the next block. So a
+    block holds fewer than ``chunk_rows`` rows plus one piece plus the longest episode. ``next_id`` is the
+    episode id of the row after the block, None after the last block. Raises McrlInputError at a row without a
+    readable episode id.
+    """
+    pending: list[Piece] = []
+    waiting = 0
+    for piece in pieces:
+        if not len(piece):
+            continue
+        pending.append(replace(piece, ids=episode_ids(piece, columns)))
+        waiting += len(piece)
+        if waiting < chunk_rows:
+            continue
+        cut = last_run_start([waiting_piece.ids for waiting_piece in pending])
+        if cut is None:
+            continue  # one episode so far: wait for its end
+        p, i = cut
+        block = pending[:p] + ([pending[p].slice(0, i)] if i else [])
+        pending = [pending[p].slice(i, len(pending[p]), copy=p == len(pending) - 1), *pending[p + 1:]]
+        waiting = sum(len(waiting_piece) for waiting_piece in pending)
+        block = Piece.joined(block)
+        del piece  # hold no reference to the block while the next piece is read
+        yield block, int(pending[0].ids[0])
+        del block
+    if pending:
+        yield Piece.joined(pending), None
+
+
+def last_run_start(ids: Sequence[np.ndarray]) -> tuple[int, int] | None:
+    """``(piece, row)`` where the last run of one episode id starts, None if the pieces' ``ids`` are one run."""
+    for p in range(len(ids) - 1, -1, -1):
+        start = last_run_start_kernel(ids[p])
+        if start > 0:
+            return p, start
+        if p > 0 and ids[p][0] != ids[p - 1][-1]:
+            return p, 0
+    return None
+
+
+class EpisodeBlock:
+    """Whole episodes, as runs of consecutive rows with one ``episode_id``, with every row's first problem.
+
+    On top of the rows' value checks it checks the episodes: ids strictly increase from one run to the next
+    (over the whole log: ``largest_before`` is the largest id of all earlier blocks), so the rows of an episode
+    are contiguous; ``t`` runs 0, 1, ...; ``terminated`` or ``truncated`` is set on a run's last row and on no
+    other. ``extra_checks(block)`` may add the caller's own episode checks.
+
+    Attributes:
+        rows: the decoded rows.
+        columns: ``rows.columns``.
+        run_start: bool ``[n]``: rows that start a run.
+        run_offsets: int64 ``[n_runs + 1]``: run ``r`` is rows ``run_offsets[r]:run_offsets[r + 1]``.
+        run_ids: int64 ``[n_runs]``: the episode id of each run.
+        failed: bool ``[n]``: rows that fail any check.
+        largest_id: the largest episode id up to the end of this block.
+    """
+
+    def __init__(self, rows: StepRows, columns: LogColumns, largest_before: int | None, next_id: int | None,
+                 extra_checks: Callable[[EpisodeBlock], list[Check]] | None = None):
+        self.rows = rows
+        self.columns = rows.columns
+        episode = self.columns["episode_id"]
+        self.run_start = np.concatenate([[True], episode[1:] != episode[:-1]])
+        self.run_offsets = np.append(np.flatnonzero(self.run_start), len(episode)).astype(np.int64)
+        self.run_ids = episode[self.run_offsets[:-1]]
+        self.largest_id = int(self.run_ids.max()) if largest_before is None else \
+            max(largest_before, int(self.run_ids.max()))
+        self.checks = episode_checks(self, columns, largest_before, next_id)
+        self.checks += extra_checks(self) if extra_checks is not None else []
+        self._episode_failed = first_failed(self.checks, len(episode))
+        self.failed = (rows.failed >= 0) | (self._episode_failed >= 0) if self.checks else rows.failed >= 0
+
+    def __len__(self) -> int:
+        return len(self.failed)
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.run_ids)
+
+    def message(self, row: int) -> str:
+        """The one-line message for the first problem of block row ``row`` (which must have one)."""
+        if self.rows.failed[row] >= 0:
+            return self.rows.message(row)
+        check = self.checks[self._episode_failed[row]]
+        file, file_row = self.rows.where(row)
+        return _row_error(file, check.columns, self.columns["episode_id"][row], file_row, check.problem(row)).args[0]
+
+    def first_error(self) -> McrlInputError | None:
+        """The error for the block's first bad row, or None if every row passes."""
+        if not self.failed.any():
+            return None
+        return McrlInputError(self.message(int(np.argmax(self.failed))))
+
+    def first_failed_rows(self) -> np.ndarray:
+        """int64 ``[n_runs]``: the first bad row of each run, -1 for a run whose rows all pass."""
+        if not self.failed.any():
+            return np.full(self.n_runs, -1, np.int64)
+        rows = np.where(self.failed, np.arange(len(self)), len(self))
+        first = np.minimum.reduceat(rows, self.run_offsets[:-1])
+        return np.where(first < self.run_offsets[1:], first, -1)
+
+
+class CleanBlock:
+    """Whole episodes whose rows pass every check, decoded in one pass by :func:`mcrl.logs._checks.scan_rows`;
+    the same attributes as an :class:`EpisodeBlock` that found no problem.
+
+    Attributes:
+        columns: canonical name -> NumPy ``[n]``: ``episode_id``, ``state``, ``action``, ``reward``, ``terminated``,
+            ``truncated``, ``behavior_logp`` and, with a target policy, ``target_logp`` (``log pi(A_t | S_t)``).
+        run_offsets: int64 ``[n_runs + 1]``; run_ids: int64 ``[n_runs]``; largest_id: as in EpisodeBlock.
+    """
+
+    def __init__(self, columns: dict[str, np.ndarray], run_offsets: np.ndarray, largest_id: int):
+        self.columns = columns
+        self.run_offsets = run_offsets
+        self.run_ids = columns["episode_id"][run_offsets[:-1]]
+        self.largest_id = largest_id
+
+    def __len__(self) -> int:
+        return len(self.columns["episode_id"])
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.run_ids)
+
+    @property
+    def failed(self) -> np.ndarray:
+        return np.zeros(len(self), bool)
+
+    def first_error(self) -> None:
+        return None
+
+    def first_failed_rows(self) -> np.ndarray:
+        return np.full(self.n_runs, -1, np.int64)
+
+
+STANDARD_KINDS = {"episode_id": INTEGER, "t": INTEGER, "action": INTEGER, "reward": NUMBER, "terminated": FLAG,
+                  "truncated": FLAG, "behavior_prob": PROBABILITY, "behavior_logp": PROBABILITY}
+
+
+def clean_block(piece: Piece, columns: LogColumns, state_space: StateSpace, n_actions: int,
+                largest_before: int | None, policy_tables: tuple[np.ndarray, np.ndarray] | None = None
+                ) -> CleanBlock | None:
+    """The block of a piece of whole episodes if every row passes every check, else None (then the NumPy checks
+    of :func:`decode_rows` and :class:`EpisodeBlock` find and describe the problem).
+
+    Only blocks of the standard columns without a null or unreadable value take this path. ``policy_tables`` is
+    ``(defined, log_probs)`` of a target policy (bool ``[n_states]``, float64 ``[n_states, n_actions]``): its
+    states must be defined, and the block gets ``target_logp``.
+    """
+    scanned = scanned_block(piece, columns, state_space, n_actions, largest_before, policy_tables)
+    if scanned is None:
+        return None
+    first, decoded, run_offsets, largest_id = scanned
+    if (first >= 0).any():
+        return None
+    if "behavior_logp" not in columns.behavior:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            np.log(decoded["behavior_logp"], out=decoded["behavior_logp"])
+    return CleanBlock(decoded, run_offsets, largest_id)
+
+
+def scanned_block(piece: Piece, columns: LogColumns, state_space: StateSpace, n_actions: int,
+                  largest_before: int | None, policy_tables: tuple[np.ndarray, np.ndarray] | None = None
+                  ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray, int] | None:
+    """One :func:`~mcrl.logs._checks.scan_rows` pass over a piece of whole episodes, record batch by record batch:
+    ``(first, columns, run_offsets, largest_id)``, where ``first`` (int64 ``[m + N_CHECKS]``) holds each check's
+    first failing row (-1 if none; slots as in ``mcrl.logs._checks``) and ``columns`` the decoded rows (with
+    ``behavior_prob``, not its log, where ``behavior_logp`` is absent). None if the piece has columns besides the
+    standard ones or a null or unreadable value."""
+    segments = scan_segments(piece, columns, state_space)
+    if segments is None:
+        return None
+    n, m = len(piece), len(state_space.names)
+    sizes, starts = np.array(state_space.sizes, np.int64), np.array(state_space.starts, np.int64)
+    defined, log_probs = policy_tables if policy_tables is not None else (np.zeros(0, bool), np.zeros((0, 1)))
+    out = {"state": np.empty(n, np.int64), "action": np.empty(n, np.int64), "reward": np.empty(n),
+           "terminated": np.empty(n, bool), "truncated": np.empty(n, bool), "behavior_logp": np.empty(n),
+           "target_logp": np.empty(n if policy_tables is not None else 0)}
+    run_first = np.empty(n + 1, np.int64)
+    carry, first = new_carry(largest_before), np.full(m + N_CHECKS, -1, np.int64)
+    offset = 0
+    for segment in segments:
+        scan_rows(*segment[:3], sizes, starts, segment[3], n_actions, *segment[4:], defined, log_probs, offset,
+                  out["state"], out["action"], out["reward"], out["terminated"], out["truncated"],
+                  out["behavior_logp"], out["target_logp"], run_first, carry, first)
+        offset += len(segment[0])
+    if not (out["terminated"][-1] or out["truncated"][-1]) and first[m + UNENDED] < 0:
+        first[m + UNENDED] = n - 1
+    if policy_tables is None:
+        del out["target_logp"]
+    out["episode_id"] = piece.ids
+    n_runs = int(carry[N_RUNS])
+    run_first[n_runs] = n
+    return first, out, run_first[:n_runs + 1].copy(), int(carry[LARGEST])
+
+
+def scan_segments(piece: Piece, columns: LogColumns, state_space: StateSpace) -> list[tuple] | None:
+    """The arguments of :func:`~mcrl.logs._checks.scan_rows` that come from the rows, one tuple per record batch
+    of the piece: ``(episode_id, t, components, action, reward, terminated, truncated, prob, logp)`` as NumPy
+    arrays in the file's types (``prob`` / ``logp`` of length 0 when absent). None if the piece has columns besides
+    the standard ones, or a null or unreadable value (those take the NumPy checks)."""
+    table = piece.table
+    kinds = STANDARD_KINDS | dict.fromkeys(state_space.names, OBSERVATION)
+    standard = all(kinds.get(column) == kind for column, kind in columns.kinds.items())
+    if piece.unreadable or piece.ids is None or not standard \
+            or any(table.column(column).null_count for column in columns.kinds):
+        return None
+    behavior, absent = columns.behavior, np.zeros(0)
+    absent.flags.writeable = False  # as the columns read without a copy: one compiled signature fewer
+    segments = []
+    for segment in table.to_batches():
+        def array(name: str, segment=segment) -> np.ndarray:
+            return segment.column(name).to_numpy(zero_copy_only=False)
+
+        segments.append((array("episode_id"), array("t"), tuple(array(name) for name in state_space.names),
+                         array("action"), array("reward"), array("terminated"), array("truncated"),
+                         array("behavior_prob") if "behavior_prob" in behavior else absent,
+                         array("behavior_logp") if "behavior_logp" in behavior else absent))
+    return segments
+
+
+def episode_checks(block: EpisodeBlock, columns: LogColumns, largest_before: int | None,
+                   next_id: int | None) -> list[Check]:
+    """The episode rules over a block of whole runs (see :class:`EpisodeBlock`); ``[]`` if every row keeps them.
+
+    A block keeps them exactly when run ids increase, ``t`` equals each row's position in its run, and the rows
+    with a flag set are the runs' last rows; only otherwise are the six checks built one by one.
+    """
+    episode, t = block.columns["episode_id"], block.columns["t"]
+    ended = block.columns["terminated"] | block.columns["truncated"]
+    n = len(t)
+    start, run_first = block.run_start, block.run_offsets[:-1]
+    last = np.append(start[1:], True)
+    earlier = np.concatenate([[np.iinfo(np.int64).min if largest_before is None else largest_before],
+                              np.maximum.accumulate(block.run_ids)[:-1]])
+    has_earlier = np.ones(block.n_runs, bool)
+    has_earlier[0] = largest_before is not None
+    run_out_of_order = has_earlier & (block.run_ids <= earlier)
+    position = np.arange(n, dtype=np.int64) - np.repeat(run_first, np.diff(block.run_offsets))
+    if not run_out_of_order.any() and np.array_equal(t, position) and np.array_equal(ended, last):
+        return []
+    out_of_order = np.zeros(n, bool)
+    out_of_order[run_first] = run_out_of_order
+    previous_t = np.concatenate([[-1], t[:-1]])
+    previous_ended = np.concatenate([[True], ended[:-1]])
+    within = ~start
+    flags = columns.label(*FLAG_COLUMNS)
+
+    def largest_earlier(i: int) -> int:
+        return int(earlier[np.searchsorted(run_first, i, side="right") - 1])
+
+    def unended(i: int) -> str:
+        if i == n - 1 and next_id is None:
+            return f"the log ends, but the episode's last step (t={t[i]}) has neither flag set"
+        following = episode[i + 1] if i + 1 < n else next_id
+        return f"the episode's last step (t={t[i]}) has neither flag set, and episode {following} starts at " \
+               f"the next row"
+
+    return [
+        Check(columns.label("episode_id"), out_of_order, lambda i: (
+            f"episode {episode[i]} comes after episode {largest_earlier(i)}; the rows of each episode must be "
+            f"contiguous and episode ids must increase down the log")),
+        Check(columns.label("t"), start & (t != 0), lambda i: f"the episode starts at t={t[i]}, expected t=0"),
+        Check(flags, within & previous_ended, lambda i: (
+            f"the episode goes on at t={t[i]} after a step with a flag set; only an episode's last step may set "
+            f"one")),
+        Check(columns.label("t"), within & (t == previous_t), lambda i: f"duplicate t={t[i]}"),
+        Check(columns.label("t"), within & (t != previous_t + 1), lambda i: (
+            f"t={t[i]} follows t={previous_t[i]}, expected t={previous_t[i] + 1}")),
+        Check(flags, last & ~ended, unended),
+    ]
+
+
+# ---------------------------------------------------------------------------------------------------- helpers
+
+
+def _row_error(file: Path, columns: str, episode_id, row: int, problem: str) -> McrlInputError:
+    episode = "" if episode_id is None else f", episode {episode_id}"
+    return McrlInputError(f"{file}: {columns}{episode}, row {row}: {problem}")
+
+
+def _parquet_file(file: Path) -> pq.ParquetFile:
+    try:
+        return pq.ParquetFile(file, pre_buffer=False)  # pre-buffering holds every row group: memory grows with the file
+    except (OSError, pa.ArrowException, UnicodeDecodeError) as error:  # a damaged footer's names may not decode
+        raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
+
+
+WHOLE_ROW_GROUP_CHUNKS = 4
+"""A row group of at most this many chunks of rows is decoded whole (its columns in parallel), else in batches."""
+
+
+def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chunk_rows: int,
+                    parallel_decode: bool = True) -> Iterator[pa.RecordBatch]:
+    """The file's record batches of at most ``chunk_rows`` rows, pyarrow's errors on a damaged file as one
+    McrlInputError.
+
+    With ``parallel_decode`` (the readers whose checks run in NumPy), a row group of at most
+    ``WHOLE_ROW_GROUP_CHUNKS * chunk_rows`` rows is read whole with ``read_row_group``, which decodes its columns in
+    parallel (1.3-1.6 times ``iter_batches`` here, docs/ope-scale.md), then sliced; the next such row group is read
+    meanwhile by a worker of ``mcrl._core.threads.thread_pool(1)``, so decoding overlaps the caller's checks. A larger
+    row group is read in batches, so memory stays bounded by ``chunk_rows``. (A read-ahead thread feeding a queue
+    deadlocked when a caller abandoned the generator mid-file: a future cannot block on its consumer, and an
+    abandoned generator waits for the one read in flight.)
+
+    Without (the fused first pass of ``mcrl.ope._streaming``, whose compiled kernel keeps the other core busy and
+    which reads in a thread of its own), every row group is read in batches of ``chunk_rows`` rows, in the calling
+    thread, one column after the other: three whole row groups were alive at a time (the one read ahead, the one
+    sliced, the one in the kernel), and the allocator handed each one's pages back to the system before the next
+    was decoded, to be zeroed again on first touch (9-12 ns of system time per step on the benchmark log, against
+    2-4 ns in batches); in batches the one-pass evaluation is 15-20 % faster and its peak memory 140 MiB smaller
+    (docs/ope-scale.md).
+    """
+    from mcrl._core.threads import thread_pool
+
+    try:
+        groups = [parquet.metadata.row_group(k).num_rows for k in range(parquet.metadata.num_row_groups)]
+    except (OSError, pa.ArrowException) as error:
+        raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
+
+    def whole(k: int) -> bool:
+        return parallel_decode and k < len(groups) and groups[k] <= WHOLE_ROW_GROUP_CHUNKS * chunk_rows
+
+    def read(k: int) -> pa.Table:
+        return parquet.read_row_group(k, columns=columns, use_threads=True)
+
+    pool = thread_pool(1)
+    ahead = pool.submit(read, 0) if whole(0) else None
+    try:
+        for k in range(len(groups)):
+            try:
+                if whole(k):
+                    table, ahead = ahead.result(), pool.submit(read, k + 1) if whole(k + 1) else None
+                    batches = iter(table.to_batches(chunk_rows))
+                    del table
+                else:
+                    batches = parquet.iter_batches(batch_size=chunk_rows, row_groups=[k], columns=columns,
+                                                   use_threads=parallel_decode)
+            except (OSError, pa.ArrowException) as error:
+                raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
+            while True:
+                try:
+                    record_batch = next(batches, None)
+                except (OSError, pa.ArrowException) as error:
+                    raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
+                if record_batch is None:
+                    break
+                yield record_batch
+            if whole(k + 1) and ahead is None:
+                ahead = pool.submit(read, k + 1)  # after a row group read in batches
+    finally:
+        if ahead is not None:
+            ahead.cancel() or ahead.exception()  # wait for a read in flight: the file is not read after this
+
+
+def _concatenated(arrays: Sequence[np.ndarray]) -> np.ndarray:
+    return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
+
+
+def _nulls(column) -> np.ndarray:
+    """bool ``[n]``: the null rows of an Arrow array."""
+    if not column.null_count:
+        return np.zeros(len(column), bool)
+    return column.is_null().to_numpy(zero_copy_only=False)
+
+
+def _ints(column) -> np.ndarray:
+    """An int64 Arrow array as NumPy, 0 where null (the null check reports those rows)."""
+    return (column.fill_null(0) if column.null_count else column).to_numpy()
+
+
+def _flags(column) -> np.ndarray:
+    return (column.fill_null(False) if column.null_count else column).to_numpy(zero_copy_only=False)
+
+
+def _agreed(given, recorded, file: Path, what: str):
+    """The caller's value, or the recorded one; McrlInputError if both are given and differ."""
+    if given is not None and recorded is not None and given != recorded:
+        raise McrlInputError(
+            f"{file}: the log's {what} {describe_value(recorded)} differs from the expected {describe_value(given)}"
+        )
+    return recorded if given is None else given
+
+
+def describe_value(value) -> str:
+    """A value for an error message (a StateSpace by its sizes, starts and names)."""
+    if isinstance(value, StateSpace):
+        return f"(sizes {value.sizes}, starts {value.starts}, names {value.names})"
+    return repr(value)
+
+
+def error_first_line(error: BaseException) -> str:
+    """The first line of an exception's message (its type's name if empty), for a one-line error."""
+    text = str(error).strip()
+    return text.splitlines()[0] if text else type(error).__name__
+
+
+def _int(value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"expected an integer, got {value!r}")
+    return value
+
+
+def _str(value) -> str:
+    if not isinstance(value, str):
+        raise TypeError(f"expected a string, got {value!r}")
+    return value
+
+
+def _bool(value) -> bool:
+    if not isinstance(value, bool):
+        raise TypeError(f"expected true or false, got {value!r}")
+    return value

@@ -1,0 +1,104 @@
+"""The figures of ``mcrl reproduce`` (Sutton & Barto, 2nd ed., Figures 5.1 to 5.5), written as PNG files.
+
+The Blackjack panels and the racetrack trajectories are drawn by :mod:`mcrl.plots._results`; this module lays them out
+the way the book does and adds the importance-sampling curves of Figures 5.3 and 5.4. matplotlib is imported
+inside the functions and every figure is drawn on its own :class:`matplotlib.figure.Figure` (Agg canvas).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mcrl.plots import _results as _plots
+
+ORDINARY_COLOR = "#cb181d"
+WEIGHTED_COLOR = "#2171b5"
+
+
+def fig5_1_figure(values_small, values_large, n_small: int, n_large: int, path: Path) -> Path:
+    """Figure 5.1: value surfaces of the stick-on-20 policy, rows usable ace / no usable ace, columns after
+    ``n_small`` and ``n_large`` episodes. ``values_*`` are float ``[704]`` (flat Blackjack observations)."""
+    fig = _plots._figure(10.4, 8.4)
+    zlim = _plots._value_limits(np.concatenate([values_small, values_large]), None)
+    for row, (usable, label) in enumerate(_plots.ACE_ROWS):
+        for col, (values, n) in enumerate(((values_small, n_small), (values_large, n_large))):
+            ax = fig.add_subplot(2, 2, 2 * row + col + 1, projection="3d")
+            _plots.plot_value_surface(ax, _plots.blackjack_grid(values, usable), title=f"{label}, after {n:,} episodes",
+                                      zlim=zlim, zlabel="V(s)")
+    fig.suptitle("Figure 5.1: first-visit MC estimates of the stick-on-20 policy", fontsize=12)
+    return _plots._save(fig, path)
+
+
+def fig5_2_figure(env, result, optimal, path: Path) -> Path:
+    """Figure 5.2: the greedy policy of MC ES with the exact optimal boundary, ``max_a Q`` and the exact ``v*``."""
+    v_star = _plots.learned_state_values(result.q, result.visits)
+    fig = _plots.blackjack_policy_figure(result.policy.greedy_actions(), np.asarray(result.policy.defined, bool),
+                                         v_star, optimal,
+                                         f"Figure 5.2: Monte Carlo ES, {result.n_episodes:,} episodes "
+                                         "(black line: exact optimal boundary; x: not optimal)")
+    return _plots._save(fig, path)
+
+
+def fig5_3_figure(episodes, mse_ordinary, mse_weighted, runs: int, path: Path) -> Path:
+    """Figure 5.3: mean squared error of both estimators against episodes (log scale), averaged over ``runs``."""
+    fig = _plots._figure(6.4, 4.2)
+    ax = fig.add_subplot(1, 1, 1)
+    ax.plot(episodes, mse_ordinary, color=ORDINARY_COLOR, linewidth=1.4, label="ordinary importance sampling")
+    ax.plot(episodes, mse_weighted, color=WEIGHTED_COLOR, linewidth=1.4, label="weighted importance sampling")
+    ax.set_xscale("log")
+    ax.set_ylim(bottom=0.0, top=max(5.0, 1.05 * float(np.nanmax(mse_weighted))))
+    ax.set_xlabel("episodes (log scale)")
+    ax.set_ylabel(f"mean square error\n(average over {runs} runs)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=9)
+    ax.set_title("Figure 5.3: player 13 with a usable ace vs dealer 2, target stick-on-20, behaviour random",
+                 fontsize=9)
+    return _plots._save(fig, path)
+
+
+def fig5_4_figure(checkpoints, ordinary, weighted, path: Path) -> Path:
+    """Figure 5.4: each run's ordinary IS estimate (``[runs, len(checkpoints)]``) against episodes (log scale);
+    the weighted estimates drawn dashed."""
+    fig = _plots._figure(7.2, 4.2)
+    ax = fig.add_subplot(1, 1, 1)
+    for k, run in enumerate(ordinary):
+        ax.plot(checkpoints, run, linewidth=1.0, color=f"C{k % 10}",
+                label="ordinary IS, one line per run" if k == 0 else None)
+    for k, run in enumerate(weighted):
+        ax.plot(checkpoints, run, linewidth=1.0, linestyle="--", color=WEIGHTED_COLOR, alpha=0.6,
+                label="weighted IS" if k == 0 else None)
+    ax.axhline(1.0, color="black", linewidth=0.8)
+    ax.set_xscale("log")
+    ax.set_ylim(0.0, max(2.0, 1.05 * float(np.nanmax(ordinary[:, len(checkpoints) // 4:]))))
+    ax.set_xlabel("episodes (log scale)")
+    ax.set_ylabel("Monte Carlo estimate of v\u03c0(s)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=9, loc="upper right")
+    ax.set_title(f"Figure 5.4: {len(ordinary)} runs on Example 5.5 (true value 1)", fontsize=10)
+    return _plots._save(fig, path)
+
+
+def racetrack_trajectories_figure(env, policy, title: str, path: Path) -> Path:
+    """Exercise 5.12: the track with the greedy policy's noise-free trajectory from every start cell."""
+    return _plots._save(_plots.racetrack_figure(env, policy, title), path)
+
+
+def racetrack_learning_figure(results: dict, references: dict, optimal_values: dict, path: Path,
+                              settings: str) -> Path:
+    """The learning curves of each track (mean return per round of the episodes played) of off-policy control
+    (``results``) and of the on-policy reference (``references``), with the exact ``v*`` of the start line; all
+    three dicts keyed by track name. ``settings`` (e.g. the epsilons) goes into the title."""
+    fig = _plots._figure(6.4 * len(results), 4.0)
+    for k, (track, result) in enumerate(results.items()):
+        ax = fig.add_subplot(1, len(results), k + 1)
+        _plots.plot_learning_curve(ax, result, optimal_start_value=optimal_values[track],
+                                   title=f"track {track}: {result.n_episodes:,} episodes")
+        reference = references[track]
+        ax.plot(reference.curve_episodes, reference.curve_return, color=ORDINARY_COLOR, linewidth=1.5,
+                label="on-policy MC control (reference)")
+        ax.lines[0].set_label("off-policy MC control (behaviour episodes)")
+        ax.legend(fontsize=8, loc="lower right")
+    fig.suptitle(f"Exercise 5.12: learning curves ({settings})", fontsize=11)
+    return _plots._save(fig, path)

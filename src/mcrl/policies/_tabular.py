@@ -1,0 +1,121 @@
+"""Tabular stochastic policies: a probability for every action in every state.
+
+Importance sampling needs ``pi(a | s)`` for the actions that were taken, so every policy in mcrl is a table of
+probabilities, even a greedy one (a row with a single 1). States the policy says nothing about are marked
+undefined; acting in them, or asking their probabilities, is an error rather than a silent default.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mcrl._core.errors import McrlInputError
+from mcrl._core.spaces import StateSpace
+
+PROBABILITY_TOLERANCE = 1e-6
+"""How far a row of action probabilities may be from summing to 1."""
+
+
+@dataclass(frozen=True, eq=False)
+class TabularPolicy:
+    """``probs[s, a] = pi(a | s)`` over a finite state space.
+
+    Attributes:
+        probs: float64 ``[n_states, n_actions]``; every defined row is non-negative and sums to 1.
+        defined: bool ``[n_states]``; False for states the policy does not cover (their rows are uniform).
+        state_space: the observation space the rows are indexed by.
+        name: a label for output (``"stick20"``, a file name, ``"greedy"``).
+    """
+
+    probs: np.ndarray
+    defined: np.ndarray
+    state_space: StateSpace
+    name: str = "policy"
+
+    def __post_init__(self) -> None:
+        probs = np.ascontiguousarray(self.probs, dtype=np.float64)
+        defined = np.ascontiguousarray(self.defined, dtype=np.bool_)
+        if probs.ndim != 2 or probs.shape[0] != self.state_space.n or probs.shape[1] < 1:
+            raise McrlInputError(f"policy {self.name}: probabilities must have shape [{self.state_space.n}, n_actions]")
+        if defined.shape != (self.state_space.n,):
+            raise McrlInputError(f"policy {self.name}: 'defined' must have one entry per state")
+        bad = np.flatnonzero(defined & ~(np.isfinite(probs).all(axis=1) & (probs >= 0).all(axis=1)))
+        if bad.size:
+            raise McrlInputError(
+                f"policy {self.name}: state {self.state_space.to_json(int(bad[0]))} "
+                "has a negative or non-finite probability"
+            )
+        sums = probs.sum(axis=1)
+        bad = np.flatnonzero(defined & (np.abs(sums - 1.0) > PROBABILITY_TOLERANCE))
+        if bad.size:
+            s = int(bad[0])
+            raise McrlInputError(
+                f"policy {self.name}: probabilities of state {self.state_space.to_json(s)} sum to {sums[s]:.6g}, not 1"
+            )
+        probs = np.where(defined[:, None], probs / np.where(defined, sums, 1.0)[:, None], 1.0 / probs.shape[1])
+        object.__setattr__(self, "probs", probs)
+        object.__setattr__(self, "defined", defined)
+
+    @property
+    def n_actions(self) -> int:
+        return self.probs.shape[1]
+
+    @property
+    def is_deterministic(self) -> bool:
+        return bool((self.probs[self.defined].max(axis=1) == 1.0).all())
+
+    def greedy_actions(self) -> np.ndarray:
+        """int64 ``[n_states]``: the most probable action of each state (lowest index on ties)."""
+        return np.argmax(self.probs, axis=1).astype(np.int64)
+
+    def log_prob(self, state: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """``log pi(a_t | s_t)`` for arrays of flat states and actions (``-inf`` where the probability is 0)."""
+        with np.errstate(divide="ignore"):
+            return np.log(self.probs[state, action])
+
+    def cumulative(self) -> np.ndarray:
+        """float64 ``[n_states, n_actions]``: row-wise cumulative probabilities for inverse-CDF sampling."""
+        cum = np.cumsum(self.probs, axis=1)
+        cum[:, -1] = 1.0
+        return cum
+
+    def require_defined(self, states: np.ndarray, where: str = "") -> None:
+        """Raise McrlInputError naming the first state in ``states`` this policy does not define."""
+        undefined = np.flatnonzero(~self.defined[np.asarray(states, dtype=np.int64)])
+        if undefined.size:
+            s = int(np.asarray(states)[undefined[0]])
+            raise McrlInputError(f"policy {self.name} does not define state {self.state_space.to_json(s)}{where}")
+
+
+def uniform_policy(state_space: StateSpace, n_actions: int) -> TabularPolicy:
+    """``pi(a | s) = 1 / n_actions`` everywhere."""
+    n = state_space.n
+    return TabularPolicy(np.full((n, n_actions), 1.0 / n_actions), np.ones(n, bool), state_space, "uniform")
+
+
+def deterministic_policy(state_space: StateSpace, actions: np.ndarray, n_actions: int, name: str = "deterministic",
+                         defined: np.ndarray | None = None) -> TabularPolicy:
+    """The policy that takes ``actions[s]`` in state ``s`` with probability 1."""
+    actions = np.asarray(actions, dtype=np.int64)
+    probs = np.zeros((state_space.n, n_actions))
+    probs[np.arange(state_space.n), actions] = 1.0
+    defined = np.ones(state_space.n, bool) if defined is None else defined
+    return TabularPolicy(probs, defined, state_space, name)
+
+
+def greedy_policy(q: np.ndarray, state_space: StateSpace, name: str = "greedy") -> TabularPolicy:
+    """The greedy policy of an action-value table ``q[s, a]`` (ties go to the lowest action)."""
+    return deterministic_policy(state_space, np.argmax(q, axis=1), q.shape[1], name)
+
+
+def epsilon_greedy_policy(q: np.ndarray, epsilon: float, state_space: StateSpace, name: str = "epsilon-greedy"
+                          ) -> TabularPolicy:
+    """``pi(a | s) = epsilon / |A| + (1 - epsilon) [a = argmax_b q(s, b)]`` (Sutton & Barto eq. 5.2's soft policy)."""
+    if not 0.0 <= epsilon <= 1.0:
+        raise McrlInputError(f"epsilon must be in [0, 1], got {epsilon}")
+    n_states, n_actions = q.shape
+    probs = np.full((n_states, n_actions), epsilon / n_actions)
+    probs[np.arange(n_states), np.argmax(q, axis=1)] += 1.0 - epsilon
+    return TabularPolicy(probs, np.ones(n_states, bool), state_space, name)

@@ -1,0 +1,507 @@
+"""Run records of control runs: a folder holding everything about a run, and resuming a run from it.
+
+Layout of a run folder (docs/run-records.md)::
+
+    config.json          the configuration (every hyperparameter, seed, streams, round size, versions, start time)
+    metrics.parquet      one row per round (written at the end; meanwhile rows go to metrics/ in parts)
+    result.npz           q, q_standard_error, visits, policy probabilities, valid_pairs (when the env has a model),
+                         length_histogram, max_length, pair_return_moments, checkpoint_episodes
+    diagnostics.json     the convergence report (mcrl.diagnostics._convergence), when that module is installed
+    figures/             the control figures (written by the CLI, or :func:`write_run_figures`)
+    checkpoint-*.json/.npz  the last two checkpoints (mcrl.runs._checkpoints)
+
+:func:`record_new_run` starts a recorded run, :func:`resume_control` continues one from its newest checkpoint
+(or from the start when it has none) and ends with bit-identical tables to a run never interrupted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import io
+import json
+import platform
+import shlex
+import shutil
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mcrl._core.checks import check_positive_int
+from mcrl._core.errors import McrlInputError
+from mcrl._core.files import (
+    fsync_directory,
+    remove_leftovers,
+    write_atomically,
+    write_bytes_atomically,
+    write_json_atomically,
+)
+from mcrl._core.rng import DEFAULT_STREAMS
+from mcrl._core.threads import default_threads
+from mcrl.control._rounds import ControlConfig, RoundHook, RoundMetrics, RunState, continue_control, control_result
+from mcrl.control._tabular import ControlResult
+from mcrl.runs._checkpoints import checkpoints, load_checkpoint, save_checkpoint
+from mcrl.runs._tensorboard import TensorBoardWriter
+
+KIND = "mcrl-control-run"
+CONFIG, METRICS, RESULT, DIAGNOSTICS, FIGURES, METRIC_PARTS = (
+    "config.json", "metrics.parquet", "result.npz", "diagnostics.json", "figures", "metrics")
+METRIC_COLUMNS = ("round", "episodes", "seconds", "mean_return", "return_variance", "mean_length", "n_truncated",
+                  "epsilon")
+ROWS_PER_PART = 64
+"""Rounds of metrics held in memory before they are written out as a part (also written at every checkpoint)."""
+
+
+# ------------------------------------------------------------------------------------------------ configuration
+
+
+def versions() -> dict[str, str]:
+    import gymnasium
+    import numba
+
+    from mcrl._core.version import __version__
+
+    return {"mcrl": __version__, "numpy": np.__version__, "numba": numba.__version__,
+            "python": platform.python_version(), "gymnasium": gymnasium.__version__}
+
+
+def now() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+def command_line() -> str:
+    return shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv and sys.argv[0] else "python"
+
+
+def recorded_config(config: ControlConfig, *, checkpoint_every: int | None, threads: int, command: str | None,
+                    tensorboard: bool = False) -> dict[str, Any]:
+    """The document of ``config.json``."""
+    return {"kind": KIND, "command": command or command_line(), **config.to_dict(),
+            "checkpoint_every": checkpoint_every, "threads": threads, "tensorboard": bool(tensorboard),
+            "versions": versions(), "started": now(), "resumed": []}
+
+
+def read_recorded_config(run_dir: Path) -> dict[str, Any]:
+    """``config.json`` of a run folder; McrlInputError if it is missing or not an mcrl control run's."""
+    path = Path(run_dir) / CONFIG
+    try:
+        document = json.loads(path.read_bytes())
+    except FileNotFoundError:
+        raise McrlInputError(f"{run_dir} is not a run folder: it has no {CONFIG}") from None
+    except OSError as error:
+        raise McrlInputError(f"{path}: cannot read it ({error.strerror or error})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise McrlInputError(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(document, dict) or document.get("kind") != KIND:
+        raise McrlInputError(f"{path}: not the record of an mcrl control run")
+    return document
+
+
+def config_from_record(path: Path, recorded: dict[str, Any]) -> ControlConfig:
+    try:
+        return ControlConfig.from_dict(recorded)
+    except (KeyError, TypeError, ValueError) as error:
+        raise McrlInputError(f"{path}: malformed configuration ({type(error).__name__}: {error})") from None
+
+
+def seeded(config: ControlConfig) -> ControlConfig:
+    """``config`` with an integer seed: OS entropy when the seed is None (recorded, so a resume draws the same)."""
+    if config.seed is None:
+        return dataclasses.replace(config, seed=int(np.random.SeedSequence().entropy))
+    if isinstance(config.seed, bool) or not isinstance(config.seed, int | np.integer):
+        raise McrlInputError(f"a recorded run needs an integer seed (or None), got {config.seed!r}")
+    return dataclasses.replace(config, seed=int(config.seed))
+
+
+def check_checkpoint_every(checkpoint_every: int | None, config: ControlConfig) -> int | None:
+    if checkpoint_every is None:
+        return None
+    checkpoint_every = check_positive_int(checkpoint_every, "checkpoint_every")
+    if config.backend != "compiled":
+        raise McrlInputError("checkpoints need the compiled backend: a Gymnasium env's own random state is not "
+                             "saved, so a resumed run would not repeat the episodes")
+    return int(checkpoint_every)
+
+
+# ------------------------------------------------------------------------------------------------ recording
+
+
+def record_new_run(env, config: ControlConfig, run_dir, *, checkpoint_every: int | None = None,
+                   threads: int | None = None, progress: Callable[[int], None] | None = None,
+                   on_round: RoundHook | None = None, command: str | None = None,
+                   tensorboard: bool = False) -> ControlResult:
+    """Run ``config`` from the start, recording it in the new folder ``run_dir`` (see the module docstring);
+    with ``tensorboard``, also TensorBoard event files of the per-round metrics."""
+    run_dir = Path(run_dir)
+    config = seeded(config)
+    checkpoint_every = check_checkpoint_every(checkpoint_every, config)
+    if (run_dir / CONFIG).exists():
+        raise McrlInputError(f"{run_dir} already holds a run ({CONFIG}); continue it with --resume {run_dir} "
+                             "or choose a new folder")
+    try:
+        json.dumps(config.env_options, allow_nan=False)
+    except (TypeError, ValueError):
+        raise McrlInputError(f"a recorded run needs JSON-able env options, got {config.env_options!r}") from None
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise McrlInputError(f"run folder {run_dir}: {error.strerror or error}") from None
+    threads = 1 if config.backend != "compiled" else default_threads() if threads is None else threads
+    write_json_atomically(run_dir / CONFIG, recorded_config(config, checkpoint_every=checkpoint_every,
+                                                            threads=threads, command=command,
+                                                            tensorboard=tensorboard))
+    recorder = RunRecorder(run_dir, env, config, checkpoint_every, next_round=0, tensorboard=tensorboard)
+    result = continue_control(env, config, None, threads=threads, progress=progress,
+                              on_round=recorder.hook(on_round))
+    recorder.finish(result)
+    return result
+
+
+class RunRecorder:
+    """Writes a run's metrics and checkpoints round by round, and its final files at the end."""
+
+    def __init__(self, run_dir: Path, env, config: ControlConfig, checkpoint_every: int | None, next_round: int,
+                 episodes_checkpointed: int = 0, tensorboard: bool = False) -> None:
+        self.run_dir, self.env, self.config, self.every = run_dir, env, config, checkpoint_every
+        self.metrics = MetricsLog(run_dir, next_round)
+        self.events = TensorBoardWriter(run_dir) if tensorboard else None
+        self.episodes_checkpointed = episodes_checkpointed
+        self.state: RunState | None = None
+
+    def hook(self, then: RoundHook | None) -> RoundHook:
+        def on_round(metrics: RoundMetrics, state: RunState) -> None:
+            self.on_round(metrics, state)
+            if then is not None:
+                then(metrics, state)
+
+        return on_round
+
+    def on_round(self, metrics: RoundMetrics, state: RunState) -> None:
+        self.state = state
+        self.metrics.append(metrics)
+        if self.events is not None:
+            self.events.write(metrics)
+        if self.every is not None and state.n_episodes_done // self.every > self.episodes_checkpointed // self.every:
+            self.checkpoint(state)
+
+    def checkpoint(self, state: RunState) -> None:
+        try:
+            self.metrics.flush()  # rows up to this boundary are on disk before the checkpoint that covers them
+            save_checkpoint(self.run_dir, state, self.config)
+        except OSError as error:  # disk full, folder removed, ...: the previous checkpoints are intact
+            raise McrlInputError(f"run folder {self.run_dir}: cannot write the checkpoint after "
+                                 f"{state.n_episodes_done:,} episodes ({error.strerror or error})") from None
+        self.episodes_checkpointed = state.n_episodes_done
+
+    def finish(self, result: ControlResult) -> list[str]:
+        """The final checkpoint (unless the last round wrote one), metrics.parquet, result.npz, diagnostics.json;
+        the diagnostics' warnings."""
+        if self.state is not None and self.config.backend == "compiled" \
+                and self.episodes_checkpointed != self.state.n_episodes_done:
+            self.checkpoint(self.state)
+        self.metrics.finish()
+        if self.events is not None:
+            self.events.close()
+        return write_final_files(self.run_dir, self.env, self.config, result)
+
+
+def write_final_files(run_dir: Path, env, config: ControlConfig, result: ControlResult) -> list[str]:
+    pairs = valid_pairs(env, config.method)
+    write_result(run_dir / RESULT, result, pairs)
+    return write_diagnostics(run_dir / DIAGNOSTICS, result, config.max_steps, pairs)
+
+
+def valid_pairs(env, method: str) -> np.ndarray | None:
+    """bool ``[n_obs, n_actions]``: the pairs a run can try, every action in the observations some policy reaches
+    from where ``method`` starts episodes (the exploring-start states for ``es``, else the start distribution);
+    None without a model."""
+    if env.model is None:
+        return None
+    model = env.model
+    if method == "es":
+        sources = np.zeros(model.n_states, bool)
+        sources[model.es_states] = True
+    else:
+        sources = model.initial_probs > 0
+    pairs = np.zeros((env.state_space.n, env.n_actions), bool)
+    pairs[np.unique(model.observation_index[model.reachable(sources)])] = True
+    return pairs
+
+
+def write_result(path: Path, result: ControlResult, pairs: np.ndarray | None) -> Path:
+    """``result.npz``: the tables, the episode-length histogram and the per-pair return moments over time."""
+    arrays = {"q": result.q, "visits": result.visits, "policy": result.policy.probs}
+    extras = {"q_standard_error": result.q_standard_error, "length_histogram": result.length_histogram,
+              "pair_return_moments": result.pair_return_moments, "checkpoint_episodes": result.checkpoint_episodes}
+    arrays |= {name: value for name, value in extras.items() if value is not None}
+    if result.max_length is not None:
+        arrays["max_length"] = np.int64(result.max_length)
+    if pairs is not None:
+        arrays["valid_pairs"] = pairs
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return write_bytes_atomically(path, buffer.getvalue())
+
+
+def write_diagnostics(path: Path, result: ControlResult, step_limit: int, pairs: np.ndarray | None) -> list[str]:
+    """``diagnostics.json`` from :func:`mcrl.diagnostics._convergence.control_diagnostics` and its warnings; nothing
+    (and no
+    warnings) while that module is not installed."""
+    try:
+        from mcrl.diagnostics._convergence import control_diagnostics
+    except ImportError:
+        return []
+    report = control_diagnostics(result, step_limit=step_limit, valid_pairs=pairs)
+    write_json_atomically(path, report.to_dict())
+    return [str(w) for w in report.warnings]
+
+
+def write_run_figures(run_dir, env, result: ControlResult, exact=None) -> list[Path]:
+    """The control figures (:func:`mcrl.plots._results.write_control_figures`) in ``run_dir/figures``."""
+    from mcrl.plots._results import write_control_figures
+
+    return [Path(p) for p in write_control_figures(env, result, Path(run_dir) / FIGURES, exact=exact)]
+
+
+class MetricsLog:
+    """Per-round metrics on disk in parts (``metrics/rounds-FIRST-LAST.parquet``), merged into metrics.parquet at
+    the end; at most :data:`ROWS_PER_PART` rows in memory.
+
+    Opening it for a run resumed at round ``next_round`` drops rows of rounds ``>= next_round`` (written after
+    the checkpoint, they are played again).
+    """
+
+    def __init__(self, run_dir: Path, next_round: int) -> None:
+        self.parts = Path(run_dir) / METRIC_PARTS
+        self.merged = Path(run_dir) / METRICS
+        self.rows: list[RoundMetrics] = []
+        self.parts.mkdir(exist_ok=True)
+        if self.merged.exists():  # an ended run extended: its merged rows become the first part
+            for part in self.parts.glob("*.parquet"):
+                part.unlink()
+            self.merged.replace(self.parts / "rounds-0000000-merged.parquet")
+        for part in sorted(self.parts.glob("*.parquet")):
+            self.drop_rounds_from(part, next_round)
+
+    @staticmethod
+    def drop_rounds_from(part: Path, next_round: int) -> None:
+        import pyarrow.compute as pc
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(part)
+        if len(table) == 0 or pc.max(table["round"]).as_py() < next_round:
+            return
+        kept = table.filter(pc.less(table["round"], next_round))
+        if len(kept) == 0:
+            part.unlink()
+            return
+        write_atomically(part, lambda f: pq.write_table(kept, f))
+
+    def append(self, metrics: RoundMetrics) -> None:
+        self.rows.append(metrics)
+        if len(self.rows) >= ROWS_PER_PART:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.rows:
+            return
+        import pyarrow.parquet as pq
+
+        table = metrics_table(self.rows)
+        name = f"rounds-{self.rows[0].round:07d}-{self.rows[-1].round:07d}.parquet"
+        write_atomically(self.parts / name, lambda f: pq.write_table(table, f))
+        self.rows = []
+
+    def finish(self) -> Path:
+        """Merge the parts, in round order and one at a time, into metrics.parquet; remove the parts."""
+        import pyarrow.parquet as pq
+
+        self.flush()
+        parts = sorted(self.parts.glob("*.parquet"))  # names start with the zero-padded first round
+
+        def merge(f) -> None:
+            with pq.ParquetWriter(f, metrics_table([]).schema) as writer:
+                for part in parts:
+                    writer.write_table(pq.read_table(part))
+
+        write_atomically(self.merged, merge)
+        shutil.rmtree(self.parts, ignore_errors=True)
+        fsync_directory(self.merged.parent)
+        return self.merged
+
+
+def metrics_table(rows: list[RoundMetrics]):
+    import pyarrow as pa
+
+    types = {"round": pa.int64(), "episodes": pa.int64(), "n_truncated": pa.int64()}
+    return pa.table({name: pa.array([getattr(r, name) for r in rows], types.get(name, pa.float64()))
+                     for name in METRIC_COLUMNS})
+
+
+# ------------------------------------------------------------------------------------------------ resuming
+
+
+@dataclass
+class ResumePlan:
+    """A recorded run about to be continued: its env, configuration (with the episodes to reach) and state."""
+
+    run_dir: Path
+    env: Any
+    config: ControlConfig
+    recorded: dict[str, Any]
+    state: RunState | None
+    checkpoint: Path | None
+
+    @property
+    def episodes_done(self) -> int:
+        return 0 if self.state is None else self.state.n_episodes_done
+
+    @property
+    def finished(self) -> bool:
+        return self.episodes_done == self.config.n_episodes
+
+
+def plan_resume(run_dir, n_episodes: int | None = None) -> ResumePlan:
+    """Read a run folder and its newest checkpoint (checked whole, see :func:`mcrl.runs._checkpoints.load_checkpoint`).
+
+    ``n_episodes`` (default: the recorded number) may extend the run when the extended run's rounds begin with
+    the rounds done, i.e. when the result equals a run of ``n_episodes`` with the recorded round size.
+    """
+    from mcrl.envs._registry import make
+
+    run_dir = Path(run_dir)
+    recorded = read_recorded_config(run_dir)
+    config = config_from_record(run_dir / CONFIG, recorded)
+    if config.backend != "compiled":
+        raise McrlInputError(f"{run_dir}: the run used the {config.backend} backend, whose environments' random "
+                             "state is not checkpointed, so it cannot be resumed")
+    env = make(config.env_id, backend=config.backend, **config.env_options)
+    remove_leftovers(run_dir)
+    manifests = checkpoints(run_dir)
+    state = None
+    if manifests:
+        state = load_checkpoint(manifests[-1], recorded, (env.state_space.n, env.n_actions))
+    target = config.n_episodes if n_episodes is None else check_positive_int(n_episodes, "episodes")
+    if target < config.n_episodes:
+        raise McrlInputError(f"--episodes {target:,} is fewer than the {config.n_episodes:,} episodes {run_dir} "
+                             "records; a run can be extended, not shortened")
+    extended = dataclasses.replace(config, n_episodes=target)
+    if state is not None:
+        check_same_rounds(manifests[-1], config, extended, state)
+    return ResumePlan(run_dir, env, extended, recorded, state, manifests[-1] if manifests else None)
+
+
+def check_same_rounds(path: Path, recorded: ControlConfig, extended: ControlConfig, state: RunState) -> None:
+    """McrlInputError unless the rounds done are the first rounds of both the recorded and the extended run."""
+    done = recorded.rounds()[:state.next_round]
+    if sum(sum(counts) for counts, _ in done) != state.n_episodes_done:
+        raise McrlInputError(f"checkpoint {path}: {state.n_episodes_done:,} episodes in {state.next_round} rounds do "
+                             "not fit the run's round plan; not loaded")
+    if extended.rounds()[:state.next_round] != done:
+        raise McrlInputError(
+            f"cannot extend {path.parent} to {extended.n_episodes:,} episodes deterministically: its last round "
+            f"held {sum(done[-1][0]):,} episodes, not a full round of {recorded.n_streams} x {recorded.round_size:,}, "
+            "so a run never interrupted would have split the episodes differently")
+
+
+def run_resume(plan: ResumePlan, *, threads: int | None = None, progress: Callable[[int], None] | None = None,
+               on_round: RoundHook | None = None, command: str | None = None) -> ControlResult:
+    """Continue the run of ``plan`` to its end; a run already ended returns its result and changes nothing."""
+    run_dir, config, state = plan.run_dir, plan.config, plan.state
+    if plan.finished:
+        result = control_result(plan.env, config, state)
+        if not (run_dir / RESULT).exists() or not (run_dir / METRICS).exists():  # killed while finishing
+            MetricsLog(run_dir, state.next_round).finish()
+            write_final_files(run_dir, plan.env, config, result)
+        return result
+    recorded = dict(plan.recorded)
+    recorded["n_episodes"] = config.n_episodes
+    recorded["resumed"] = [*recorded.get("resumed", []), {"time": now(), "command": command or command_line(),
+                                                          "from_episodes": plan.episodes_done}]
+    write_json_atomically(run_dir / CONFIG, recorded)
+    threads = default_threads() if threads is None else threads
+    recorder = RunRecorder(run_dir, plan.env, config, recorded.get("checkpoint_every"),
+                           next_round=0 if state is None else state.next_round,
+                           episodes_checkpointed=plan.episodes_done, tensorboard=bool(recorded.get("tensorboard")))
+    result = continue_control(plan.env, config, state, threads=threads, progress=progress,
+                              on_round=recorder.hook(on_round))
+    recorder.finish(result)
+    return result
+
+
+def resume_control(run_dir, *, n_episodes: int | None = None, threads: int | None = None,
+                   progress: Callable[[int], None] | None = None) -> ControlResult:
+    """Continue the recorded control run in ``run_dir`` from its newest checkpoint to its end (or to
+    ``n_episodes``, extending it); its :class:`~mcrl.ControlResult`, with ``q`` bit-identical to a run never
+    interrupted. A run that ended is returned as it is.
+
+    Raises:
+        McrlInputError: not a run folder, a corrupted or mismatched checkpoint (never loaded), or an extension
+            that would not be deterministic.
+    """
+    return run_resume(plan_resume(run_dir, n_episodes), threads=threads, progress=progress)
+
+
+# ------------------------------------------------------------------------------------------------ the CLI
+
+
+# ------------------------------------------------------------------------------------------------ prediction
+
+
+PREDICTION_KIND = "mcrl-prediction-run"
+
+
+def check_prediction_record(run_dir, scaled: bool) -> None:
+    """McrlInputError before a prediction when ``run_dir`` cannot take its record."""
+    if scaled:
+        raise McrlInputError("--run-dir records one run: it does not apply with --seeds, --executor or "
+                             "--variance-reduction")
+    if (Path(run_dir) / CONFIG).exists():
+        raise McrlInputError(f"{run_dir} already holds a run ({CONFIG}); choose a new folder")
+
+
+def record_prediction(run_dir, env, policy_spec: str, policy, result, solution, *, seed: int, n_episodes: int,
+                      options: dict[str, Any], warn: Callable[[str], None]) -> dict:
+    """The record of a prediction run (no rounds, so no metrics or checkpoints): config.json, result.npz
+    (``values``, ``standard_error``, ``visits``, ``episodes_visiting``, ``policy``), figures/ and diagnostics.json;
+    the ``run_dir`` entry of the JSON document."""
+    from mcrl.plots._results import write_prediction_figures
+
+    run_dir = Path(run_dir)
+    check_prediction_record(run_dir, False)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise McrlInputError(f"run folder {run_dir}: {error.strerror or error}") from None
+    write_json_atomically(run_dir / CONFIG, {
+        "kind": PREDICTION_KIND, "command": command_line(), "env_id": env.id, "env_options": env.options,
+        "policy": policy_spec, "n_episodes": n_episodes, "seed": seed, "n_streams": DEFAULT_STREAMS, **options,
+        "versions": versions(),
+        "started": now()})
+    arrays = {"values": result.values, "standard_error": result.standard_error, "visits": result.visits,
+              "episodes_visiting": result.episodes_visiting, "policy": policy.probs}
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    write_bytes_atomically(run_dir / RESULT, buffer.getvalue())
+    figures = [Path(p) for p in write_prediction_figures(env, result, run_dir / FIGURES, exact=solution)]
+    warnings = []
+    try:
+        from mcrl.diagnostics._convergence import prediction_diagnostics
+    except ImportError:
+        prediction_diagnostics = None
+    if prediction_diagnostics is not None:
+        report = prediction_diagnostics(result, step_limit=options.get("max_steps"))
+        write_json_atomically(run_dir / DIAGNOSTICS, report.to_dict())
+        warnings = [str(w) for w in report.warnings]
+    for line in warnings:
+        warn(f"diagnostics: {line}")
+    return {"path": str(run_dir), "figures": [str(p) for p in figures], "warnings": warnings}
+
+
+# ------------------------------------------------------------------------------------------------ TensorBoard
+
+

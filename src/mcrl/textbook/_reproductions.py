@@ -1,0 +1,684 @@
+"""Reproductions of the figures of Sutton & Barto (2nd ed.) chapter 5, each checked against the published result.
+
+``mcrl reproduce NAME`` runs one of them (see docs/reproductions.md):
+
+* ``fig5.1``: first-visit MC prediction of the stick-on-20 policy on Blackjack after 10,000 and 500,000 episodes
+  (Example 5.1), against the exact values of :func:`mcrl.evaluate_policy`;
+* ``fig5.2``: Monte Carlo ES on Blackjack (Example 5.3), its greedy policy and ``V = max_a Q`` compared state by
+  state with :func:`mcrl.solve_optimal` over the 200 states of the figure;
+* ``fig5.3``: ordinary and weighted importance sampling of the single Blackjack state of Example 5.4, mean squared
+  error over 1..10,000 episodes averaged over 100 runs;
+* ``fig5.4``: ordinary importance sampling on the one-state MDP of Example 5.5 (infinite variance) over 10 runs,
+  against weighted importance sampling, which is exactly 1 after the first episode with a nonzero weight;
+* ``racetrack``: off-policy MC control on both tracks of Exercise 5.12, the greedy policy's noise-free trajectory
+  from every start cell against the exact optimal episode lengths, and the learning curve.
+
+Each ``reproduce_*`` function runs the experiment, writes its PNG figure and a JSON file of its numbers into
+``out_dir``, and returns a :class:`Reproduction`: the numbers, and :class:`Claim` s, each a published statement with
+what this run measured and whether it holds.
+
+The importance-sampling curves (Figures 5.3 and 5.4) come from :func:`running_is_kernel`, which plays episodes of a
+behaviour policy on a compiled environment with the draws of :func:`mcrl.simulate` and keeps only the running sums
+``sum_i rho_i G_i`` and ``sum_i rho_i`` (eq. 5.5 and 5.6), so 10^7 episodes need no episode storage;
+:func:`running_is_reference` computes the same numbers from a simulated :class:`~mcrl.EpisodeBatch`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numba as nb
+import numpy as np
+
+from mcrl._core.checks import check_positive_int
+from mcrl._core.errors import McrlInputError
+from mcrl._core.files import made_folder
+from mcrl._core.jsonable import json_ready
+from mcrl._core.rng import SeedLike, Stream, spawn_streams
+from mcrl._core.threads import run_blocks
+from mcrl.envs._base import Environment
+from mcrl.envs._kernel_api import env_observe, env_reset, env_step
+from mcrl.policies._sampling import inverse_cdf_action, policy_tables
+from mcrl.policies._tabular import TabularPolicy, deterministic_policy, uniform_policy
+
+NAMES = ("fig5.1", "fig5.2", "fig5.3", "fig5.4", "racetrack")
+
+BOOK_FIG5_3_VALUE = -0.27726
+"""Example 5.4's value of the state (player 13 with a usable ace, dealer 2) under the stick-on-20 policy, as the book
+gives it (from 100 million episodes)."""
+
+OIS, WIS, N_CONSISTENT = 0, 1, 2
+"""Columns of :func:`running_is_kernel`'s output: ordinary IS, weighted IS, episodes with a nonzero weight so far."""
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One published statement, what this run measured, and whether the measurement agrees with it."""
+
+    statement: str
+    published: str
+    measured: str
+    holds: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class Reproduction:
+    """The outcome of one reproduction.
+
+    Attributes:
+        name: ``"fig5.1"`` ... ``"racetrack"``.
+        title: what the textbook figure shows.
+        numbers: the measured numbers (JSON-ready).
+        claims: the published results and how this run compares.
+        figures: the PNG files written.
+        data: the JSON file of :meth:`to_dict` written beside it.
+        settings: the budget and seed.
+        seconds: wall time.
+    """
+
+    name: str
+    title: str
+    numbers: dict[str, Any]
+    claims: tuple[Claim, ...]
+    figures: tuple[Path, ...]
+    data: Path
+    settings: dict[str, Any] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    @property
+    def all_hold(self) -> bool:
+        return all(claim.holds for claim in self.claims)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON types only (NumPy scalars and arrays converted)."""
+        document = {"name": self.name, "title": self.title, "settings": self.settings, "numbers": self.numbers,
+                    "claims": [claim.to_dict() for claim in self.claims], "all_claims_hold": self.all_hold,
+                    "figures": [str(p) for p in self.figures], "data": str(self.data),
+                    "seconds": round(self.seconds, 3)}
+        return json_ready(document)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Running importance-sampling estimates (Figures 5.3 and 5.4)
+# ------------------------------------------------------------------------------------------------------------------
+
+@nb.njit(cache=True, nogil=True)
+def running_is_kernel(params, cum_b, deterministic_b, log_ratio, n_episodes, max_steps, gamma, checkpoints,
+                      env_gen, policy_gen, out):
+    """Ordinary and weighted importance-sampling estimates of ``v_pi(S_0)`` after each checkpoint.
+
+    Plays ``n_episodes`` episodes of the behaviour policy ``b`` (rows of ``cum_b``; ``deterministic_b[obs] >= 0``
+    for one-hot rows), drawing exactly as :func:`mcrl.envs._rollouts.simulate_kernel` does. Episode ``i`` has the weight
+    ``rho_i = exp(sum_t log_ratio[S_t, A_t])`` (``log_ratio = log pi - log b``, ``[n_obs, n_actions]``, ``-inf``
+    where ``pi`` never acts) and the return ``G_i = sum_t gamma^t R_{t+1}``. After ``n = checkpoints[k]`` episodes
+    (increasing, 1-based):
+
+        out[k, 0] = sum_{i<=n} rho_i G_i / n                  (ordinary IS, eq. 5.5)
+        out[k, 1] = sum_{i<=n} rho_i G_i / sum_{i<=n} rho_i    (weighted IS, eq. 5.6; 0 while the sum is 0)
+        out[k, 2] = #{i <= n : rho_i > 0}
+
+    ``out`` is float64 ``[len(checkpoints), 3]``. An episode still running after ``max_steps`` is cut there.
+    """
+    sum_wg = 0.0
+    sum_w = 0.0
+    n_consistent = 0
+    k = 0
+    for i in range(n_episodes):
+        s = env_reset(params, env_gen)
+        t = 0
+        log_rho = 0.0
+        g = 0.0
+        discount = 1.0
+        while True:
+            obs = env_observe(params, s)
+            a = deterministic_b[obs]
+            if a < 0:
+                a = inverse_cdf_action(cum_b, obs, policy_gen.random())
+            s, r, done = env_step(params, s, a, env_gen)
+            log_rho += log_ratio[obs, a]
+            g += discount * r
+            discount *= gamma
+            t += 1
+            if done or t == max_steps:
+                break
+        w = np.exp(log_rho)
+        sum_wg += w * g
+        sum_w += w
+        if w > 0.0:
+            n_consistent += 1
+        while k < len(checkpoints) and checkpoints[k] == i + 1:
+            out[k, OIS] = sum_wg / (i + 1)
+            out[k, WIS] = sum_wg / sum_w if sum_w > 0.0 else 0.0
+            out[k, N_CONSISTENT] = n_consistent
+            k += 1
+
+
+def log_ratio_table(target: TabularPolicy, behaviour: TabularPolicy) -> np.ndarray:
+    """float64 ``[n_obs, n_actions]``: ``log pi(a | s) - log b(a | s)``; ``-inf`` where ``pi`` is 0, 0 where ``b``
+    is 0 (such actions are never drawn)."""
+    drawn = behaviour.probs > 0
+    with np.errstate(divide="ignore"):
+        log_pi = np.log(target.probs)
+    return np.where(drawn, log_pi - np.log(np.where(drawn, behaviour.probs, 1.0)), 0.0)
+
+
+def running_is_reference(batch, target: TabularPolicy, gamma: float, checkpoints: np.ndarray) -> np.ndarray:
+    """NumPy twin of :func:`running_is_kernel` computed from the episodes ``batch`` (an :class:`~mcrl.EpisodeBatch`
+    of the behaviour policy); returns the same ``[len(checkpoints), 3]`` table."""
+    from mcrl.episodes._returns import discounted_returns_reference
+
+    starts = batch.offsets[:-1]
+    with np.errstate(divide="ignore"):
+        log_rho_t = np.log(target.probs[batch.state, batch.action]) - batch.behavior_logp
+    w = np.exp(np.add.reduceat(log_rho_t, starts))
+    g = discounted_returns_reference(batch.reward, batch.offsets, gamma)[starts]
+    sum_wg, sum_w = np.cumsum(w * g), np.cumsum(w)
+    n = np.asarray(checkpoints, np.int64)
+    out = np.empty((len(n), 3))
+    out[:, OIS] = sum_wg[n - 1] / n
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out[:, WIS] = np.where(sum_w[n - 1] > 0, sum_wg[n - 1] / sum_w[n - 1], 0.0)
+    out[:, N_CONSISTENT] = np.cumsum(w > 0)[n - 1]
+    return out
+
+
+def running_is_estimates(env: Environment, target: TabularPolicy, behaviour: TabularPolicy, n_episodes: int,
+                         checkpoints: np.ndarray, streams: list[Stream], *, gamma: float = 1.0,
+                         max_steps: int | None = None, threads: int | None = None) -> np.ndarray:
+    """float64 ``[len(streams), len(checkpoints), 3]``: one independent run of :func:`running_is_kernel` per
+    stream (runs in parallel; the result does not depend on ``threads``)."""
+    cum_b, deterministic_b = policy_tables(behaviour)
+    ratio = log_ratio_table(target, behaviour)
+    checkpoints = np.ascontiguousarray(checkpoints, np.int64)
+    limit = env.max_steps if max_steps is None else int(max_steps)
+
+    def run(stream: Stream) -> np.ndarray:
+        out = np.zeros((len(checkpoints), 3))
+        running_is_kernel(env.kernel_params, cum_b, deterministic_b, ratio, int(n_episodes), limit, float(gamma),
+                          checkpoints, stream.env, stream.policy, out)
+        return out
+
+    return np.stack(run_blocks(run, list(streams), threads))
+
+
+def log_checkpoints(n_episodes: int, per_decade: int = 60) -> np.ndarray:
+    """int64, increasing: 1..n_episodes spaced evenly on a log scale (every integer up to ``per_decade``), ending
+    at ``n_episodes``."""
+    n_points = int(np.ceil(np.log10(max(n_episodes, 1)) * per_decade)) + 1
+    points = np.unique(np.round(np.logspace(0, np.log10(n_episodes), n_points)).astype(np.int64))
+    return np.unique(np.concatenate([points, np.arange(1, min(per_decade, n_episodes) + 1), [n_episodes]]))
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Helpers
+# ------------------------------------------------------------------------------------------------------------------
+
+
+
+def finished(name: str, title: str, numbers: dict, claims: list[Claim], figures: tuple[Path, ...], out: Path,
+             settings: dict, started: float) -> Reproduction:
+    """The :class:`Reproduction`, after writing its JSON file ``<name>.json`` into ``out``."""
+    data = out / f"{name.replace('.', '_')}.json"
+    result = Reproduction(name, title, numbers, tuple(claims), tuple(figures), data, settings,
+                          time.perf_counter() - started)
+    data.write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+    return result
+
+
+def rounded(x: float, digits: int = 6) -> float | None:
+    return None if x is None or not np.isfinite(x) else round(float(x), digits)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Figure 5.1: first-visit prediction of the stick-on-20 policy
+# ------------------------------------------------------------------------------------------------------------------
+
+FIG5_1_EPISODES = (10_000, 500_000)
+Z_FAMILY = 4.6
+"""Two-sided Bonferroni bound for ~200 states at family level 0.001: an estimate may miss by this many SE."""
+
+
+def figure_states(env: Environment) -> np.ndarray:
+    """int64 ``[200]``: the observations of Figures 5.1 and 5.2 (player 12..21 x dealer A..10 x usable ace 0/1),
+    whose indices are also the model states of the exploring starts (no natural among them)."""
+    return np.asarray(env.model.observation_index[env.model.es_states], np.int64)
+
+
+def value_errors(estimate: np.ndarray, se: np.ndarray, exact: np.ndarray, states: np.ndarray) -> dict[str, Any]:
+    """RMS and max ``|estimate - exact|`` over ``states`` and how many lie beyond ``Z_FAMILY`` standard errors."""
+    error = estimate[states] - exact[states]
+    beyond = np.abs(error) > Z_FAMILY * se[states]
+    return {"states": int(len(states)), "rms_error": rounded(np.sqrt(np.mean(error ** 2))),
+            "max_abs_error": rounded(np.abs(error).max()), "beyond_4.6_se": int(beyond.sum())}
+
+
+def reproduce_fig5_1(out_dir, *, episodes: tuple[int, int] = FIG5_1_EPISODES, seed: SeedLike = 0) -> Reproduction:
+    """Figure 5.1: first-visit MC estimates of ``v_pi`` for the stick-on-20 policy (Example 5.1), after
+    ``episodes[0]`` and ``episodes[1]`` episodes, against the exact values, over the 200 states of the figure."""
+    from mcrl.envs._blackjack import blackjack_threshold_policy
+    from mcrl.envs._registry import make
+    from mcrl.exact._solvers import evaluate_policy
+    from mcrl.plots._textbook import fig5_1_figure
+    from mcrl.prediction._tabular import predict_policy
+
+    started = time.perf_counter()
+    small, large = (check_positive_int(n, "episodes") for n in episodes)
+    out = made_folder(out_dir)
+    env = make("Blackjack-v1")
+    pi = blackjack_threshold_policy(20)
+    exact = evaluate_policy(env.model, pi).v  # on observations: (21, d, 1) averages in the naturals, as MC does
+    states = figure_states(env)
+    usable = env.state_space.components(states)[2] == 1
+    estimates, numbers = {}, {"exact_values": "mcrl.evaluate_policy on the exact Blackjack model"}
+    for n, child in zip((small, large), np.random.SeedSequence(seed).spawn(2), strict=True):
+        result = predict_policy(env, pi, n, seed=child)
+        values, se = np.nan_to_num(result.values, nan=0.0), result.standard_error
+        estimates[n] = values
+        numbers[f"{n}_episodes"] = {
+            "usable_ace": value_errors(values, se, exact, states[usable]),
+            "no_usable_ace": value_errors(values, se, exact, states[~usable]),
+            "all": value_errors(values, se, exact, states),
+        }
+    first, last = numbers[f"{small}_episodes"], numbers[f"{large}_episodes"]
+    sums = env.state_space.components(states)[0]
+    high = estimates[large][states[sums >= 20]].min()
+    low = estimates[large][states[sums < 20]].max()
+    claims = [
+        Claim("After many episodes the estimates match the true values of the policy",
+              f"after {large:,} episodes the surfaces are close to the true values",
+              f"{last['all']['beyond_4.6_se']} of 200 states beyond 4.6 standard errors of the exact value; max "
+              f"|error| {last['all']['max_abs_error']:.4f}, RMS {last['all']['rms_error']:.4f}",
+              last["all"]["beyond_4.6_se"] == 0),
+        Claim("Usable-ace states are rarer, so their early estimates are noisier",
+              f"after {small:,} episodes the usable-ace surfaces are the rougher ones",
+              f"RMS error usable ace {first['usable_ace']['rms_error']:.4f} vs no usable ace "
+              f"{first['no_usable_ace']['rms_error']:.4f}",
+              first["usable_ace"]["rms_error"] > first["no_usable_ace"]["rms_error"]),
+        Claim("Sticking only on 20 or 21 pays only there: the values jump up at player sums 20 and 21",
+              "surfaces high at 20-21, low below",
+              f"lowest estimate at 20-21: {high:+.3f}; highest at 12-19: {low:+.3f}", bool(high > low)),
+    ]
+    figure = fig5_1_figure(estimates[small], estimates[large], small, large, out / "fig5_1.png")
+    return finished("fig5.1", "Figure 5.1: values of the stick-on-20 policy by first-visit MC prediction", numbers,
+                    claims, (figure,), out, {"episodes": [small, large], "seed": seed}, started)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Figure 5.2: Monte Carlo ES
+# ------------------------------------------------------------------------------------------------------------------
+
+FIG5_2_EPISODES = 5_000_000
+NEAR_TIE = 0.05
+"""A learned action that is not optimal is excused when the two actions' exact values differ by less than this."""
+V_TOLERANCE = 0.05
+"""Largest accepted ``|max_a Q(s, a) - v*(s)|`` over the 200 states at the default budget."""
+NOTCH = (18, 1, 1)
+"""Soft 18 (usable ace) against a dealer's ace: the notch of Figure 5.2's usable-ace policy."""
+
+
+def reproduce_fig5_2(out_dir, *, episodes: int = FIG5_2_EPISODES, seed: SeedLike = 0) -> Reproduction:
+    """Figure 5.2: the policy and state values Monte Carlo ES finds on Blackjack (Example 5.3), compared state by
+    state with the exact optimum of :func:`mcrl.solve_optimal` over the 200 exploring-start states."""
+    from mcrl.envs._registry import make
+    from mcrl.exact._solvers import solve_optimal
+    from mcrl.plots._textbook import fig5_2_figure
+    from mcrl.runs._learners import mc_exploring_starts
+
+    started = time.perf_counter()
+    episodes = check_positive_int(episodes, "episodes")
+    out = made_folder(out_dir)
+    env = make("Blackjack-v1")
+    optimal = solve_optimal(env.model)
+    result = mc_exploring_starts(env, episodes, seed=seed)
+    states = figure_states(env)
+    learned = result.policy.greedy_actions()[states]
+    agrees = optimal.optimal_actions[states, learned]
+    gap = np.abs(optimal.q_model[states, 0] - optimal.q_model[states, 1])
+    v_learned = np.nanmax(np.where(result.visits[states] > 0, result.q[states], np.nan), axis=1)
+    v_error = np.abs(v_learned - optimal.v_model[states])
+    usable = env.state_space.components(states)[2] == 1
+    notch = env.state_space.index(NOTCH)
+    names = env.action_names
+    notch_exact = [names[a] for a in np.flatnonzero(optimal.optimal_actions[notch])]
+    notch_learned = names[int(result.policy.greedy_actions()[notch])]
+    misses = [{"state": env.state_space.to_json(int(s)), "learned": names[int(a)], "exact_gap": rounded(g)}
+              for s, a, g in zip(states[~agrees], learned[~agrees], gap[~agrees], strict=True)]
+    numbers = {
+        "states_agreeing": int(agrees.sum()), "states_compared": int(len(states)),
+        "agreeing_usable_ace": int(agrees[usable].sum()), "agreeing_no_usable_ace": int(agrees[~usable].sum()),
+        "disagreements": misses,
+        "max_abs_v_error": rounded(np.nanmax(v_error)), "rms_v_error": rounded(np.sqrt(np.nanmean(v_error ** 2))),
+        "notch": {"state": list(NOTCH), "exact_optimal": notch_exact, "learned": notch_learned},
+        "episodes_per_second": rounded(result.episodes_per_second, 0),
+    }
+    claims = [
+        Claim("Monte Carlo ES finds the optimal policy", "the policy of Figure 5.2 is optimal",
+              f"{int(agrees.sum())} of 200 states take an optimal action; the others are near-ties "
+              f"(largest exact gap {max([m['exact_gap'] for m in misses], default=0.0):.4f})",
+              bool(agrees.sum() >= 195 and (gap[~agrees] < NEAR_TIE).all())),
+        Claim("Usable ace: hit a soft 18 against the dealer's ace (the notch)",
+              "usable-ace policy: STICK from 18 except against A, 9, 10",
+              f"exact optimal: {', '.join(notch_exact)}; learned: {notch_learned}", notch_learned in notch_exact),
+        Claim("max_a Q of the learned Q is the optimal value v_*",
+              "v_* surfaces of Figure 5.2",
+              f"max |V - V*| over the 200 states {np.nanmax(v_error):.4f} (RMS "
+              f"{np.sqrt(np.nanmean(v_error ** 2)):.4f})", bool(np.nanmax(v_error) < V_TOLERANCE)),
+    ]
+    figure = fig5_2_figure(env, result, optimal, out / "fig5_2.png")
+    return finished("fig5.2", "Figure 5.2: the optimal policy and state values found by Monte Carlo ES", numbers,
+                    claims, (figure,), out, {"episodes": episodes, "seed": seed}, started)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Figure 5.3: ordinary vs weighted importance sampling on one Blackjack state
+# ------------------------------------------------------------------------------------------------------------------
+
+FIG5_3_STATE = (13, 2, 1)
+"""Example 5.4: player sum 13 with a usable ace, dealer showing a deuce."""
+FIG5_3_EPISODES, FIG5_3_RUNS = 10_000, 100
+
+
+def example_5_4_environment() -> Environment:
+    """Blackjack whose every episode starts in Example 5.4's state (player 13 with a usable ace, dealer 2).
+
+    It is the exact Blackjack model with the start distribution on that one state, simulated by the compiled
+    tabular kernel; its exact start value is the true value of the state.
+    """
+    from mcrl.envs._blackjack import model_state
+    from mcrl.envs._registry import make
+
+    blackjack = make("Blackjack-v1")
+    start = np.zeros(blackjack.model.n_states)
+    start[model_state(*FIG5_3_STATE)] = 1.0
+    model = dataclasses.replace(blackjack.model, initial_probs=start)
+    return dataclasses.replace(blackjack, options={**blackjack.options, "start": list(FIG5_3_STATE)},
+                               kernel_params=model.kernel_params(), model=model, gymnasium_factory=None)
+
+
+def reproduce_fig5_3(out_dir, *, runs: int = FIG5_3_RUNS, episodes: int = FIG5_3_EPISODES,
+                     seed: SeedLike = 0) -> Reproduction:
+    """Figure 5.3: mean squared error of ordinary and weighted importance sampling of Example 5.4's state, target
+    stick-on-20, behaviour uniform random, over 1..``episodes`` episodes averaged over ``runs`` independent runs."""
+    from mcrl.envs._blackjack import blackjack_threshold_policy
+    from mcrl.exact._solvers import evaluate_policy
+    from mcrl.plots._textbook import fig5_3_figure
+
+    started = time.perf_counter()
+    runs, episodes = check_positive_int(runs, "runs"), check_positive_int(episodes, "episodes")
+    out = made_folder(out_dir)
+    env = example_5_4_environment()
+    target, behaviour = blackjack_threshold_policy(20), uniform_policy(env.state_space, env.n_actions)
+    v_true = evaluate_policy(env.model, target).start_value
+    n = np.arange(1, episodes + 1)
+    estimates = running_is_estimates(env, target, behaviour, episodes, n, spawn_streams(seed, runs))
+    squared = (estimates[:, :, :2] - v_true) ** 2
+    mse_ois, mse_wis = squared[:, :, OIS].mean(axis=0), squared[:, :, WIS].mean(axis=0)
+    early = min(10, episodes)
+    final_ois = estimates[:, -1, OIS]
+    se_final = final_ois.std(ddof=1) / np.sqrt(runs) if runs > 1 else np.nan
+    marks = [m for m in (1, 10, 100, 1000, 10_000, 100_000) if m <= episodes]
+    numbers = {
+        "true_value": rounded(v_true), "book_true_value": BOOK_FIG5_3_VALUE,
+        "mse": {str(m): {"ordinary": rounded(mse_ois[m - 1]), "weighted": rounded(mse_wis[m - 1])} for m in marks},
+        "ordinary_mean_at_end": rounded(final_ois.mean()), "ordinary_mean_se": rounded(se_final),
+    }
+    claims = [
+        Claim("The true value of the state", f"{BOOK_FIG5_3_VALUE} (book, from 100 million episodes)",
+              f"{v_true:.5f} (mcrl's exact solver)", abs(v_true - BOOK_FIG5_3_VALUE) < 1e-3),
+        Claim("Weighted importance sampling has much lower error early on",
+              "weighted IS error lower at the start of Figure 5.3",
+              f"MSE after {early} episodes: weighted {mse_wis[early - 1]:.3f}, ordinary {mse_ois[early - 1]:.3f}",
+              bool(mse_wis[early - 1] < mse_ois[early - 1])),
+        Claim("The error of both goes to zero as episodes accumulate", "both curves decline towards 0",
+              f"MSE after {episodes:,} episodes: weighted {mse_wis[-1]:.4f}, ordinary {mse_ois[-1]:.4f} (a tenth of "
+              f"the MSE at {early} needed)",
+              bool(mse_wis[-1] < mse_wis[early - 1] / 10 and mse_ois[-1] < mse_ois[early - 1] / 10)),
+        Claim("Ordinary importance sampling is unbiased", "unbiased (section 5.5)",
+              f"mean over {runs} runs after {episodes:,} episodes {final_ois.mean():+.4f} +- {se_final:.4f} (SE) vs "
+              f"{v_true:+.4f}", bool(runs > 1 and abs(final_ois.mean() - v_true) < 3 * se_final)),
+    ]
+    figure = fig5_3_figure(n, mse_ois, mse_wis, runs, out / "fig5_3.png")
+    return finished("fig5.3", "Figure 5.3: ordinary vs weighted importance sampling on one Blackjack state",
+                    numbers, claims, (figure,), out, {"runs": runs, "episodes": episodes, "seed": seed}, started)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Figure 5.4: infinite variance of ordinary importance sampling
+# ------------------------------------------------------------------------------------------------------------------
+
+FIG5_4_EPISODES, FIG5_4_RUNS = 10_000_000, 10
+FAR_FROM_ONE = 0.05
+"""Ordinary IS 'has not converged' when some run ends further than this from the true value 1."""
+
+
+def reproduce_fig5_4(out_dir, *, runs: int = FIG5_4_RUNS, episodes: int = FIG5_4_EPISODES,
+                     seed: SeedLike = 0) -> Reproduction:
+    """Figure 5.4: ordinary importance-sampling estimates of ``v_pi(s) = 1`` on Example 5.5 (target always left,
+    behaviour uniform) over ``runs`` runs of ``episodes`` episodes, and the weighted estimates beside them."""
+    from mcrl.envs._infinite_variance import LEFT
+    from mcrl.envs._registry import make
+    from mcrl.plots._textbook import fig5_4_figure
+
+    started = time.perf_counter()
+    runs, episodes = check_positive_int(runs, "runs"), check_positive_int(episodes, "episodes")
+    out = made_folder(out_dir)
+    env = make("mcrl/InfiniteVariance-v0")
+    target = deterministic_policy(env.state_space, np.array([LEFT]), env.n_actions, "always left")
+    behaviour = uniform_policy(env.state_space, env.n_actions)
+    checkpoints = log_checkpoints(episodes)
+    estimates = running_is_estimates(env, target, behaviour, episodes, checkpoints, spawn_streams(seed, runs))
+    ois, wis, consistent = estimates[:, :, OIS], estimates[:, :, WIS], estimates[:, :, N_CONSISTENT] > 0
+    wis_exact = bool(np.all(wis[consistent] == 1.0))
+    first = [int(checkpoints[np.argmax(row)]) if row.any() else None for row in consistent]
+    final = ois[:, -1]
+    worst = float(np.abs(final - 1.0).max())
+    decades = [m for m in 10 ** np.arange(1, 10) if m <= episodes]
+    numbers = {
+        "true_value": 1.0,
+        "ordinary_by_episodes": {str(m): [rounded(x, 4) for x in ois[:, np.searchsorted(checkpoints, m)]]
+                                 for m in decades},
+        "ordinary_at_end": [rounded(x, 4) for x in final],
+        "max_abs_error_at_end": rounded(worst, 4),
+        "weighted_exactly_one_after_first_consistent_episode": wis_exact,
+        "first_consistent_episode_by_run": first,
+    }
+    claims = [
+        Claim("Weighted importance sampling is exactly 1 from the first episode that ends with left",
+              "weighted IS gives exactly 1 once an episode consistent with the target has been seen",
+              f"weighted estimate == 1.0 at every checkpoint after the first consistent episode in "
+              f"{'all' if wis_exact else 'not all'} {runs} runs", wis_exact),
+        Claim("Ordinary importance sampling fails to converge to 1 within the budget",
+              "the ordinary IS estimates are still erratic and away from 1 after millions of episodes",
+              f"after {episodes:,} episodes the {runs} runs lie in [{final.min():.3f}, {final.max():.3f}], up to "
+              f"{worst:.3f} from 1", worst > FAR_FROM_ONE),
+    ]
+    figure = fig5_4_figure(checkpoints, ois, wis, out / "fig5_4.png")
+    return finished("fig5.4", "Figure 5.4: ordinary importance sampling on Example 5.5 (infinite variance)",
+                    numbers, claims, (figure,), out, {"runs": runs, "episodes": episodes, "seed": seed}, started)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Exercise 5.12: the racetrack
+# ------------------------------------------------------------------------------------------------------------------
+
+RACETRACK_EPISODES = 3_000_000
+RACETRACK_STEP_LIMIT = 300
+"""Off-policy episodes are cut (truncated) after this many steps. A greedy policy that stands still on a start
+cell never ends an episode, and its standing action is updated only by a greedy tail that does; with the limit, an
+episode that stands until it is cut gives the standing action returns near -300 and frees it. Measured
+(docs/reproductions.md): the library's runs at epsilon 0.05 finished everywhere with or without it; a sequential
+implementation at epsilon 0.02 without it missed 1 to 6 of the 23 starts of track b at 1M episodes, none with it."""
+RACETRACK_EPSILON = 0.05
+"""The off-policy behaviour: epsilon-greedy in the current ``Q``. Every greedy step multiplies the importance weight
+by ``1 / (1 - epsilon + epsilon / 9)``, 1.05 at 0.05 against 1.10 at 0.1, so the weights of a tail of 10-30 steps
+stay within a factor of a few of each other; 0.05 gave the shortest laps of 0.02, 0.05 and 0.1
+(docs/reproductions.md)."""
+RACETRACK_REFERENCE_EPSILON = 0.1
+
+
+LAP_LIMIT = 1000
+
+
+def greedy_lap(env: Environment, actions: np.ndarray, cell: tuple[int, int]) -> int | None:
+    """Steps the deterministic policy ``actions`` (``[n_obs]``) takes from ``cell`` to the finish with the noise
+    off, or None when it is still driving after ``LAP_LIMIT`` steps. A crash restarts the car on a start cell drawn
+    from a fixed seed, as in the environment (optimal policies crash on purpose from some start cells)."""
+    from mcrl.envs._racetrack import racetrack_trajectory, track_grid
+
+    path = racetrack_trajectory(env, actions, cell, max_steps=LAP_LIMIT, restart_seed=0)
+    return len(path) - 1 if track_grid(env.options["track"])[path[-1]] == "F" else None
+
+
+def start_values(env: Environment, probs: np.ndarray) -> list[float | None]:
+    """The exact expected return (minus the expected steps, noise on) of the policy ``probs`` from each start
+    cell; Nones when the policy may never finish."""
+    from mcrl.envs._racetrack import start_cells, track_grid
+    from mcrl.exact._solvers import evaluate_policy
+
+    try:
+        v = evaluate_policy(env.model, probs).v
+    except McrlInputError:
+        return [None] * len(start_cells(track_grid(env.options["track"])))
+    return [rounded(v[env.state_space.index((r, c, 0, 0))], 3)
+            for r, c in start_cells(track_grid(env.options["track"]))]
+
+
+def standing_starts(env: Environment, actions: np.ndarray) -> list[list[int]]:
+    """The start cells where the deterministic policy ``actions`` keeps the car standing: its action in
+    ``(row, col, 0, 0)`` leaves the velocity at ``(0, 0)``, which only the start line allows, so it never leaves."""
+    from mcrl.envs._racetrack import INCREMENTS, next_velocity, start_cells, track_grid
+
+    standing = []
+    for r, c in start_cells(track_grid(env.options["track"])):
+        d_row, d_col = INCREMENTS[actions[env.state_space.index((r, c, 0, 0))]]
+        if tuple(int(v) for v in next_velocity(0, 0, d_row, d_col, True)) == (0, 0):
+            standing.append([r, c])
+    return standing
+
+
+def track_summary(env: Environment, result, optimal) -> dict[str, Any]:
+    """Per start cell: the noise-free lap of the learned greedy policy and of the exact optimal one, and both
+    policies' exact expected returns with the noise on; the start cells where the learned policy stands still."""
+    from mcrl.envs._racetrack import start_cells, track_grid
+
+    cells = start_cells(track_grid(env.options["track"]))
+    learned = result.policy.greedy_actions()
+    best = optimal.policy.argmax(axis=1)
+    laps = [greedy_lap(env, learned, cell) for cell in cells]
+    return {"start_cells": [list(c) for c in cells], "learned_laps": laps,
+            "optimal_laps": [greedy_lap(env, best, cell) for cell in cells],
+            "starts_finishing": sum(lap is not None for lap in laps), "n_starts": len(cells),
+            "standing_starts": standing_starts(env, learned),
+            "learned_expected_return": start_values(env, result.policy.probs),
+            "optimal_expected_return": start_values(env, optimal.policy),
+            "optimal_start_value": rounded(optimal.start_value, 3), "n_truncated": result.n_truncated,
+            "seconds": rounded(result.seconds, 2)}
+
+
+def reproduce_racetrack(out_dir, *, episodes: int = RACETRACK_EPISODES, seed: SeedLike = 0,
+                        tracks: tuple[str, ...] = ("a", "b")) -> Reproduction:
+    """Exercise 5.12: off-policy MC control (weighted importance sampling, epsilon-greedy behaviour in the current
+    ``Q`` with epsilon :data:`RACETRACK_EPSILON`, greedy target, episodes cut at :data:`RACETRACK_STEP_LIMIT`
+    steps) on both tracks of Figure 5.5, ``episodes`` per track; the greedy policy's noise-free laps from every
+    start cell against the exact optimal policy of :func:`mcrl.solve_optimal`.
+
+    On-policy first-visit MC control (epsilon 0.1) with the same budget runs beside it as a reference. The JSON
+    lists the start cells where a learned policy stands still (``standing_starts``: standing costs exactly one step
+    more than the best move, ``q*(s, stand) = v*(s) - 1``, and is the way off-policy control used to fail here;
+    docs/reproductions.md has the measurements).
+    """
+    from mcrl.control._schedules import EpsilonSchedule
+    from mcrl.envs._racetrack import make_racetrack
+    from mcrl.exact._solvers import solve_optimal
+    from mcrl.plots._textbook import racetrack_learning_figure, racetrack_trajectories_figure
+    from mcrl.runs._learners import mc_off_policy, mc_on_policy
+
+    started = time.perf_counter()
+    episodes = check_positive_int(episodes, "episodes")
+    out = made_folder(out_dir)
+    behaviour = EpsilonSchedule("constant", RACETRACK_EPSILON)
+    reference_schedule = EpsilonSchedule("constant", RACETRACK_REFERENCE_EPSILON)
+    numbers: dict[str, Any] = {}
+    figures, off_results, on_results, optimal_values, claims = [], {}, {}, {}, []
+    for track, child in zip(tracks, np.random.SeedSequence(seed).spawn(len(tracks)), strict=True):
+        env = make_racetrack(track)
+        optimal = solve_optimal(env.model)
+        off_seed, on_seed = child.spawn(2)
+        off = mc_off_policy(env, episodes, schedule=behaviour, seed=off_seed, max_steps=RACETRACK_STEP_LIMIT)
+        on = mc_on_policy(env, episodes, schedule=reference_schedule, seed=on_seed)
+        numbers[f"track_{track}"] = {"off_policy": track_summary(env, off, optimal),
+                                     "on_policy_reference": track_summary(env, on, optimal)}
+        off_results[track], on_results[track], optimal_values[track] = off, on, optimal.start_value
+        for name, result, key in (("off-policy", off, "off_policy"), ("on-policy", on, "on_policy_reference")):
+            summary = numbers[f"track_{track}"][key]
+            title = (f"Exercise 5.12, track {track}: {name} MC control, {episodes:,} episodes\n"
+                     f"{summary['starts_finishing']} of {summary['n_starts']} starts finish when a crash restarts")
+            figures.append(racetrack_trajectories_figure(
+                env, result.policy, title, out / f"racetrack_{track}_{name.replace('-', '_')}.png"))
+        claims.append(racetrack_claim(track, episodes, numbers[f"track_{track}"]))
+    figures.append(racetrack_learning_figure(
+        off_results, on_results, optimal_values, out / "racetrack_learning.png",
+        f"off-policy epsilon = {RACETRACK_EPSILON}, on-policy epsilon = {RACETRACK_REFERENCE_EPSILON}"))
+    return finished("racetrack", "Exercise 5.12: off-policy MC control on the racetracks of Figure 5.5", numbers,
+                    claims, tuple(figures), out,
+                    {"episodes": episodes, "epsilon": RACETRACK_EPSILON, "n_streams": off.settings["n_streams"],
+                     "round_size": off.settings["round_size"], "max_steps": RACETRACK_STEP_LIMIT,
+                     "reference_epsilon": RACETRACK_REFERENCE_EPSILON, "seed": seed, "tracks": list(tracks)},
+                    started)
+
+
+def racetrack_claim(track: str, episodes: int, summaries: dict[str, Any]) -> Claim:
+    """Exercise 5.12's claim for one track: off-policy control's greedy policy finishes from every start cell."""
+    off, on = summaries["off_policy"], summaries["on_policy_reference"]
+    measured = (f"{off['starts_finishing']} of {off['n_starts']} start cells finish, laps {off['learned_laps']} vs "
+                f"optimal {off['optimal_laps']} after {episodes:,} episodes")
+    if off["starts_finishing"] < off["n_starts"]:
+        measured += (f"; the greedy policy stands still on {len(off['standing_starts'])} start cell(s) "
+                     f"{off['standing_starts']} (on-policy MC control with the same budget: "
+                     f"{on['starts_finishing']} of {on['n_starts']}, laps {on['learned_laps']})")
+    return Claim(f"Track {track}: off-policy MC control finds a policy that finishes from every start (noise off)",
+                 "Exercise 5.12 asks for the optimal policy by off-policy MC control", measured,
+                 off["starts_finishing"] == off["n_starts"])
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# By name
+# ------------------------------------------------------------------------------------------------------------------
+
+REPRODUCERS: dict[str, Callable[..., Reproduction]] = {
+    "fig5.1": reproduce_fig5_1, "fig5.2": reproduce_fig5_2, "fig5.3": reproduce_fig5_3,
+    "fig5.4": reproduce_fig5_4, "racetrack": reproduce_racetrack,
+}
+WITH_RUNS = ("fig5.3", "fig5.4")
+
+
+def reproduce(name: str, out_dir, *, runs: int | None = None, episodes: int | None = None,
+              seed: SeedLike = 0) -> list[Reproduction]:
+    """Run the reproduction ``name`` (one of :data:`NAMES`, or ``"all"``) into ``out_dir``.
+
+    ``runs`` (independent runs) applies to fig5.3 and fig5.4; ``episodes`` replaces the episode budget (fig5.1:
+    the larger of its two budgets; fig5.3, fig5.4: per run; racetrack: per track and method).
+    """
+    if name != "all" and name not in REPRODUCERS:
+        raise McrlInputError(f"unknown reproduction {name!r}; choose one of {', '.join(NAMES)} or all")
+    if runs is not None and name not in (*WITH_RUNS, "all"):
+        raise McrlInputError(f"--runs applies to {' and '.join(WITH_RUNS)}, not {name}")
+    results = []
+    for each in NAMES if name == "all" else (name,):
+        options: dict[str, Any] = {"seed": seed}
+        if runs is not None and each in WITH_RUNS:
+            options["runs"] = runs
+        if episodes is not None:
+            check_positive_int(episodes, "episodes")
+            options["episodes"] = (min(FIG5_1_EPISODES[0], episodes), episodes) if each == "fig5.1" else episodes
+        results.append(REPRODUCERS[each](out_dir, **options))
+    return results
