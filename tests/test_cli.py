@@ -269,6 +269,46 @@ def test_importing_the_cli_loads_no_heavy_library():
     assert proc.stdout.strip() == ""
 
 
+NEVER_ON_A_RUN = ("scipy.stats", "matplotlib", "pyarrow", "ray", "gymnasium", "rich", "onnxruntime", "tensorboardX")
+"""What a tabular run with ``--json`` into a pipe needs none of (each is a tenth of a second or more to import)."""
+IMPORT_PATHS = {
+    "control --help": (["control", "Blackjack-v1", "--help"], ("numba", "scipy", "matplotlib", "pyarrow", "ray")),
+    "control": (["control", "Blackjack-v1", "--episodes", "2000", "--json"], NEVER_ON_A_RUN),
+    "control on-policy": (["control", "Blackjack-v1", "--method", "on-policy", "--episodes", "2000", "--json"],
+                          NEVER_ON_A_RUN),
+    "predict": (["predict", "mcrl/RandomWalk19-v0", "--policy", "uniform", "--episodes", "200", "--json"],
+                NEVER_ON_A_RUN),
+    "exact": (["exact", "Blackjack-v1", "--json"], NEVER_ON_A_RUN),
+}
+
+
+def imported_modules(*args) -> set[str]:
+    """The modules ``python -X importtime -m mcrl.cli ARGS`` imports (the command must succeed)."""
+    proc = subprocess.run([sys.executable, "-X", "importtime", "-m", "mcrl.cli", *args], capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = [line.split("|")[-1].strip() for line in proc.stderr.splitlines() if line.startswith("import time:")]
+    return set(lines[1:])  # the first line is the header
+
+
+@pytest.mark.parametrize("case", list(IMPORT_PATHS))
+def test_a_command_imports_only_what_it_uses(case):
+    args, never = IMPORT_PATHS[case]
+    modules = imported_modules(*args)
+    assert "typer" in modules  # the parse of -X importtime's lines works
+    loaded = sorted(name for name in never if name in modules)
+    assert not loaded, f"mcrl {' '.join(args)} imports {loaded}"
+
+
+def test_an_evaluation_imports_only_what_it_uses(tmp_path):
+    logs = tmp_path / "logs.parquet"
+    assert run_cli("simulate", "Blackjack-v1", "--policy", "uniform", "--episodes", 500, "--out", logs).returncode == 0
+    modules = imported_modules("evaluate", logs, "--target", "stick20", "--json")
+    assert "pyarrow" in modules  # it reads Parquet
+    loaded = sorted(name for name in NEVER_ON_A_RUN if name != "pyarrow" and name in modules)
+    assert not loaded, f"mcrl evaluate imports {loaded}"
+
+
 # ------------------------------------------------------------------------------------------------- errors
 
 

@@ -214,7 +214,7 @@ def test_partitioned_doubly_robust_needs_a_given_q(tmp_path):
     from mcrl.ope._streaming import evaluate_log
 
     target, _ = write_partitions(tmp_path, [600])
-    with pytest.raises(McrlInputError, match="dr and wdr with a Q fitted on half"):
+    with pytest.raises(McrlInputError, match="dr and wdr with a Q cross-fitted on the episodes"):
         evaluate_partitioned(tmp_path, target, ("wis", "dr", "wdr"), executor=LocalExecutor(1))
     q = np.linspace(0.0, 1.0, 16 * 4).reshape(16, 4)
     parts = evaluate_partitioned(tmp_path, target, ("dr", "wdr"), executor=LocalExecutor(2), q_model=q)

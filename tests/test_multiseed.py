@@ -143,7 +143,7 @@ def test_evaluate_seeds_only_dr_depends_on_the_seed():
     values = result.samples["estimate"]
     assert values.shape == (3, 2)
     assert np.all(values[:, 0] == values[0, 0])  # wis: no random part
-    assert len(set(values[:, 1].tolist())) == 3  # dr: a different fitting half per seed
+    assert len(set(values[:, 1].tolist())) == 3  # dr: different cross-fitting folds per seed
     assert result.labels["estimate"] == ("wis", "dr")
 
 

@@ -113,8 +113,9 @@ def test_every_interval_contains_the_exact_value(evaluation):
         assert low <= exact <= high, (name, e, exact)
         assert abs(e["value"] - exact) <= 4.0 * e["standard_error"], (name, e, exact)
         assert e["ci_method"] == "bootstrap-bca" and e["confidence_level"] == LEVEL
+        assert e["notes"][0].startswith("interval chosen by log size (ci auto): bootstrap-bca"), e["notes"]
         assert e["assumptions"] and all(isinstance(text, str) for text in e["assumptions"])
-    assert estimates["dr"]["n_episodes"] == N_EPISODES // 2  # Q is fitted on the other half
+    assert estimates["dr"]["n_episodes"] == N_EPISODES  # cross-fitted: every episode, each with the other fold's Q
 
 
 def test_estimates_and_diagnostics_are_the_textbook_formulas_on_the_log(logs, evaluation):
@@ -182,7 +183,18 @@ def test_the_seed_fixes_the_bootstrap(logs):
     assert first == again
     assert first["estimates"]["wis"]["value"] == other["estimates"]["wis"]["value"]  # the data decide the value
     assert first["estimates"]["wis"]["ci"] != other["estimates"]["wis"]["ci"]  # the resamples decide the interval
-    assert first["estimates"]["dr"]["value"] != other["estimates"]["dr"]["value"]  # and the half Q is fitted on
+    assert first["estimates"]["dr"]["value"] != other["estimates"]["dr"]["value"]  # and the folds Q is fitted on
+
+
+def test_the_default_interval_is_t_past_the_bootstrap_budget(logs):
+    resamples = 100_000_000 // pq.read_metadata(logs).num_rows + 1  # steps x resamples just past the budget
+    auto = run_json("evaluate", logs, "--target", "stick20", "--estimators", "ois,wis", "--resamples", resamples)
+    t = run_json("evaluate", logs, "--target", "stick20", "--estimators", "ois,wis", "--ci", "t")
+    assert auto["settings"]["ci"] == "auto"
+    for name in ("ois", "wis"):
+        chosen = auto["estimates"][name]
+        assert chosen["ci_method"] == "t" and chosen["ci"] == t["estimates"][name]["ci"]
+        assert "exceeds the bootstrap budget of 100,000,000 step-resamples" in chosen["notes"][0]
 
 
 def test_human_output_shows_the_estimates_and_the_warnings(logs):
@@ -410,14 +422,14 @@ def test_stream_gives_the_in_memory_t_document(logs, options):
     assert a == b  # counts, files, target, warnings, skipped: the same
 
 
-def test_stream_fits_q_on_even_positions_and_covers_the_exact_value(logs):
+def test_stream_cross_fits_q_on_even_and_odd_positions_and_covers_the_exact_value(logs):
     doc = run_json("evaluate", logs, "--target", "stick20", "--stream", "--estimators", "dr,wdr", "--confidence",
                    LEVEL)
     exact = exact_start_value("stick20")
     for name, e in doc["estimates"].items():
-        assert e["n_episodes"] == N_EPISODES // 2, name
+        assert e["n_episodes"] == N_EPISODES, name
         assert e["ci"][0] <= exact <= e["ci"][1], (name, e, exact)
-        assert "even positions" in " ".join(e["assumptions"])
+        assert "even positions and on the" in " ".join(e["assumptions"])
 
 
 def test_stream_sets_bad_episodes_aside_like_the_in_memory_path(logs, tmp_path):

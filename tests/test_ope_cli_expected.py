@@ -173,7 +173,8 @@ def test_the_seed_draws_the_halves_of_a_fitted_table(logs, fitted_doc):
 
 
 def test_other_intervals_leave_epdis_normal_and_say_so(logs):
-    doc = run_json("evaluate", logs, "--target", "stick20", "--estimators", "epdis,wis", "--resamples", 200)
+    doc = run_json("evaluate", logs, "--target", "stick20", "--estimators", "epdis,wis", "--resamples", 200,
+                   "--ci", "bootstrap-bca")
     assert doc["estimates"]["wis"]["ci_method"] == "bootstrap-bca"
     epdis = doc["estimates"]["epdis"]
     assert epdis["ci_method"] == "normal"

@@ -28,6 +28,7 @@ from mcrl.ope._estimators import (
     exp_nonpositive,
     fit_q_model,
     prepare_estimators,
+    random_halves,
     subset,
 )
 from mcrl.ope._names import ESTIMATORS
@@ -133,10 +134,10 @@ def test_per_episode_terms_match_the_reference(logs, settings_):
     for j, name in enumerate(ESTIMATORS):
         want = np.array(terms_reference(batch, name, q_model=q, **settings_))
         if np.isnan(want).all():
-            assert np.isnan(terms[:, j]).all(), name
+            assert np.isnan(terms[j]).all(), name
             continue
-        assert terms[:, j] == pytest.approx(want, rel=1e-6, abs=1e-6), name
-        assert terms[:, j].mean() == pytest.approx(values[j], rel=1e-9, abs=1e-12), name
+        assert terms[j] == pytest.approx(want, rel=1e-6, abs=1e-6), name
+        assert terms[j].mean() == pytest.approx(values[j], rel=1e-9, abs=1e-12), name
 
 
 @RANDOM
@@ -301,6 +302,18 @@ def blackjack_logs(n_episodes, seed, behaviour=None, target=None):
     return OffPolicyBatch.from_policy(episodes, target or behaviour)
 
 
+def test_per_episode_terms_are_the_same_bits_on_one_or_two_threads(monkeypatch):
+    from mcrl.ope import _estimators
+
+    monkeypatch.setattr(_estimators, "TERMS_BLOCK_EPISODES", 50)  # 301 episodes: blocks of 150 and 151
+    data = blackjack_logs(301, seed=3, target=mcrl.blackjack_threshold_policy(19))
+    inputs = prepare_estimators(data, ESTIMATORS[1:], seed=4).main
+    one, two = inputs.terms(threads=1), inputs.terms(threads=2)
+    for a, b in zip(one, two, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert np.isfinite(one[1]).all() and one[1].shape == (len(ESTIMATORS), 301)
+
+
 def test_integer_counts_equal_repeated_episodes():
     data = blackjack_logs(40, seed=3, target=mcrl.blackjack_threshold_policy(18))
     rng = spawn_generators(8, 1)[0]
@@ -349,18 +362,23 @@ def test_fitted_q_with_target_equal_to_behaviour_is_every_visit_mc():
     np.testing.assert_allclose(fit_q_model(data), np.nan_to_num(mc, nan=0.0), rtol=1e-12, atol=1e-12)
 
 
-def test_fitted_q_uses_a_seeded_random_half():
+def test_fitted_q_is_cross_fitted_on_two_seeded_random_folds():
     data = blackjack_logs(101, seed=4, target=mcrl.blackjack_threshold_policy(18))
     a = prepare_estimators(data, ("dr", "wdr"), seed=spawn_generators(1, 1)[0])
     b = prepare_estimators(data, ("dr", "wdr"), seed=spawn_generators(1, 1)[0])
     c = prepare_estimators(data, ("dr", "wdr"), seed=spawn_generators(2, 1)[0])
-    assert len(a.dr_episodes) == 51 and a.episodes_used("dr") == 51 and a.episodes_used("wdr") == 51
-    np.testing.assert_array_equal(a.dr_episodes, b.dr_episodes)
+    assert a.n_episodes == 101 and "cross-fitted" in a.q_source and "50 and 51 episodes" in a.q_source
     assert a.values() == b.values()
-    assert not np.array_equal(a.dr_episodes, c.dr_episodes)
-    fit = np.setdiff1d(np.arange(101), a.dr_episodes)
-    np.testing.assert_allclose(a.q_model, fit_q_model(subset(data, fit)))
-    assert len(episode_contributions(data, "dr", seed=spawn_generators(1, 1)[0])) == 51
+    assert not np.array_equal(a.q_models[0], c.q_models[0])
+    fold_a, fold_b = random_halves(101, spawn_generators(1, 1)[0])
+    np.testing.assert_allclose(a.q_models[0], fit_q_model(subset(data, fold_a)), rtol=1e-12)
+    np.testing.assert_allclose(a.q_models[1], fit_q_model(subset(data, fold_b)), rtol=1e-12)
+    # Every episode counts, each corrected with the Q of the fold it is not in: dr is the mean over both folds of
+    # each fold's dr with the other fold's Q.
+    by_fold = [estimate(subset(data, fold), "dr", q_model=q) for fold, q in ((fold_a, a.q_models[1]),
+                                                                              (fold_b, a.q_models[0]))]
+    assert a.values()["dr"] == pytest.approx((50 * by_fold[0] + 51 * by_fold[1]) / 101, rel=1e-12)
+    assert len(episode_contributions(data, "dr", seed=spawn_generators(1, 1)[0])) == 101
 
 
 # ---------------------------------------------------------------------------------------------------------------

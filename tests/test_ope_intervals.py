@@ -21,19 +21,19 @@ from mcrl.envs._base import Environment
 from mcrl.envs._blackjack import model_state
 from mcrl.envs._tabular import TabularMDP
 from mcrl.ope import _intervals
+from mcrl.ope._bootstrap import BLOCK, bootstrap_estimates, jackknife_estimates
 from mcrl.ope._data import OffPolicyBatch
-from mcrl.ope._estimators import estimate, prepare_estimators, subset
+from mcrl.ope._estimators import estimate, prepare_estimators, random_halves, subset
 from mcrl.ope._intervals import (
     bernstein_lower_bound,
     bootstrap_intervals,
     compare_targets,
-    counts_from_indices,
-    counts_from_indices_reference,
     evaluate,
     evaluate_estimators,
     hcope_lower_bound,
     predicted_bounds,
 )
+from mcrl.ope._names import ESTIMATORS
 
 SIX = ("ois", "wis", "pdis", "wpdis", "dr", "wdr")
 
@@ -98,46 +98,80 @@ def blackjack_logs(n_episodes, seed, target=None):
     return OffPolicyBatch.from_policy(episodes, target or mcrl.blackjack_threshold_policy(18))
 
 
-def test_counts_kernel_matches_twin():
-    indices = np.random.default_rng(3).integers(0, 50, size=(40, 50))
-    np.testing.assert_array_equal(counts_from_indices(indices, 50), counts_from_indices_reference(indices, 50))
-
-
-def test_counts_from_indices():
-    np.testing.assert_array_equal(counts_from_indices(np.array([[0, 0, 2], [1, 2, 2]]), 3),
-                                  [[2, 0, 1], [0, 1, 2]])
-
-
 def test_resampled_values_recompute_every_self_normaliser():
     data = blackjack_logs(300, seed=2)
     prepared = prepare_estimators(data, SIX, seed=seeded(3))
-    counts = counts_from_indices(seeded(5).integers(0, 300, (4, 300)), 300)
+    counts = np.stack([np.bincount(row, minlength=300) for row in seeded(5).integers(0, 300, (4, 300))])
     got = prepared.resampled_values(counts)
-    evaluation_half = np.isin(np.arange(300), prepared.dr_episodes)
+    fold_a, _ = random_halves(300, seeded(3))
+    in_a = np.isin(np.arange(300), fold_a)
+    q_a, q_b = prepared.q_models
     for b in range(4):
         for j, name in enumerate(SIX):
-            if name in ("dr", "wdr"):  # Q stays the one fitted on the fit half; only the other half is reweighted
-                want = estimate(data, name, q_model=prepared.q_model, counts=counts[b] * evaluation_half)
+            if name == "dr":  # the Qs stay the folds' fits; each fold's episodes are corrected with the other's Q
+                c_a, c_b = counts[b] * in_a, counts[b] * ~in_a
+                want = (estimate(data, "dr", q_model=q_b, counts=c_a) * c_a.sum()
+                        + estimate(data, "dr", q_model=q_a, counts=c_b) * c_b.sum()) / counts[b].sum()
+            elif name == "wdr":  # self-normalised over both folds: the single pass with these corrections
+                want = prepared.main.values(counts[b])[ESTIMATORS.index("wdr")]
             else:
                 want = estimate(data, name, counts=counts[b])
             assert got[j, b] == pytest.approx(want, rel=1e-12), name
+
+
+def resample_counts_reference(n: int, n_resamples: int, rng: np.random.Generator) -> np.ndarray:
+    """The episode counts the compiled bootstrap draws (n <= TWO_PER_UNIFORM): blocks of BLOCK resamples, each block
+    from its own child of ``rng``; each resample's uniforms ``u`` give the draws ``floor(u n)`` and
+    ``floor(frac(u n) n)``, and one more ``floor(u n)`` for an odd ``n``."""
+    rows = []
+    for gen in rng.spawn(len(range(0, n_resamples, BLOCK))):
+        for u in gen.random((min(BLOCK, n_resamples - len(rows)), (n + 1) // 2)):
+            x = u[: n // 2] * n
+            first = np.minimum(x.astype(int), n - 1)
+            draws = [first, np.minimum(((x - first) * n).astype(int), n - 1)]
+            if n % 2:
+                draws.append(np.minimum((u[n // 2:] * n).astype(int), n - 1))
+            rows.append(np.bincount(np.concatenate(draws), minlength=n))
+    return np.array(rows, dtype=float)
 
 
 def test_percentile_interval_is_the_quantiles_of_the_resampled_estimates():
     data = blackjack_logs(200, seed=7)
     prepared = prepare_estimators(data, ("wis", "wpdis"))
     values, n_resamples = prepared.values(), 500
-    boot = bootstrap_intervals(prepared.resampled_values, 200, np.array([values["wis"], values["wpdis"]]),
-                               [np.zeros(200)] * 2, method="bootstrap-percentile", confidence_level=0.9,
-                               n_resamples=n_resamples, rng=seeded(11), steps=data.episodes.n_steps)
-    # scipy draws the resample indices as rng.integers(0, n, (n_resamples, n)) from the generator it is given
-    indices = seeded(11).integers(0, 200, (n_resamples, 200))
-    manual = np.array([[estimate(data, name, counts=np.bincount(row, minlength=200).astype(float))
-                        for row in indices] for name in ("wis", "wpdis")])
+    columns = [ESTIMATORS.index("wis"), ESTIMATORS.index("wpdis")]
+    distribution = bootstrap_estimates([prepared.main], n_resamples, seeded(11))[0][:, columns].T
+    boot = bootstrap_intervals(distribution, np.array([values["wis"], values["wpdis"]]), [np.zeros(200)] * 2,
+                               jackknife=None, method="bootstrap-percentile", confidence_level=0.9)
+    counts = resample_counts_reference(200, n_resamples, seeded(11))
+    manual = np.array([[estimate(data, name, counts=row) for row in counts] for name in ("wis", "wpdis")])
     np.testing.assert_allclose(boot.distribution, manual, rtol=1e-12)
     np.testing.assert_allclose(boot.low, np.quantile(manual, 0.05, axis=1), rtol=1e-12)
     np.testing.assert_allclose(boot.high, np.quantile(manual, 0.95, axis=1), rtol=1e-12)
     np.testing.assert_allclose(boot.standard_error, manual.std(axis=1, ddof=1), rtol=1e-12)
+
+
+def test_the_bootstrap_is_the_same_on_one_or_two_threads_and_pairs_two_targets():
+    data = blackjack_logs(300, seed=3)
+    other = OffPolicyBatch.from_policy(data.episodes, mcrl.blackjack_threshold_policy(20))
+    inputs = [prepare_estimators(d, SIX).main for d in (data, other)]
+    one = bootstrap_estimates(inputs, 100, seeded(4), threads=1)
+    two = bootstrap_estimates(inputs, 100, seeded(4), threads=2)
+    np.testing.assert_array_equal(one, two)
+    alone = bootstrap_estimates(inputs[1:], 100, seeded(4), threads=1)
+    np.testing.assert_array_equal(one[1], alone[0])  # the same counts for both targets: a paired resample
+
+
+def test_the_jackknife_leaves_each_episode_out():
+    data = blackjack_logs(40, seed=6)
+    prepared = prepare_estimators(data, SIX)
+    jack = jackknife_estimates(prepared.main)
+    for i in (0, 17, 39):
+        counts = np.ones(40)
+        counts[i] = 0.0
+        for name in ("ois", "wis", "pdis", "wpdis"):  # dr and wdr keep the Qs fitted on every episode
+            want = estimate(data, name, counts=counts)
+            assert jack[i, ESTIMATORS.index(name)] == pytest.approx(want, rel=1e-12), name
 
 
 def test_bca_acceleration_from_influence_values_agrees_with_the_jackknife(monkeypatch):
@@ -255,8 +289,8 @@ def test_estimate_states_its_assumptions_and_serialises_to_json():
         assert e.confidence_interval() == e.ci and e.ci[0] < e.value < e.ci[1]
         assert any("Student t" in text for text in e.assumptions)
         json.dumps(e.to_dict(), allow_nan=False)
-    assert results["wis"].n_episodes == 500 and results["dr"].n_episodes == 250
-    assert any("random half" in text for text in results["wdr"].assumptions)
+    assert results["wis"].n_episodes == 500 and results["dr"].n_episodes == 500
+    assert any("cross-fitted" in text for text in results["wdr"].assumptions)
     hcope = evaluate(data, "ois", ci="hcope", seed=seeded(4))
     assert hcope.to_dict()["ci"][1] is None and any("taken from the logs" in n for n in hcope.notes)
 
@@ -291,6 +325,33 @@ def test_same_generator_gives_the_same_intervals():
     assert any(a[name].ci != c[name].ci for name in SIX)
 
 
+def test_auto_interval_is_the_bootstrap_within_the_budget_and_t_beyond(monkeypatch):
+    data = blackjack_logs(300, seed=5)
+    auto = evaluate_estimators(data, SIX, n_resamples=300, seed=seeded(9))
+    bca = evaluate_estimators(data, SIX, ci="bootstrap-bca", n_resamples=300, seed=seeded(9))
+    for name in SIX:
+        assert auto[name].ci_method == "bootstrap-bca" and auto[name].ci == bca[name].ci
+        assert auto[name].notes == (f"interval chosen by log size (ci auto): bootstrap-bca, as "
+                                    f"{data.episodes.n_steps:,} steps x 300 resamples is within the bootstrap "
+                                    f"budget of {_intervals.BOOTSTRAP_BUDGET:,} step-resamples", *bca[name].notes)
+    monkeypatch.setattr(_intervals, "BOOTSTRAP_BUDGET", data.episodes.n_steps * 300 - 1)
+    past = evaluate_estimators(data, SIX, n_resamples=300, seed=seeded(9))
+    t = evaluate_estimators(data, SIX, ci="t", n_resamples=300, seed=seeded(9))
+    for name in SIX:
+        assert past[name].ci_method == "t" and past[name].ci == t[name].ci
+        assert past[name].notes[0].startswith("interval chosen by log size (ci auto): t (delta method")
+        assert "ci bootstrap-bca forces the bootstrap" in past[name].notes[0]
+    comparison = compare_targets(data, data, "wis", n_resamples=300, seed=seeded(1))
+    assert comparison.ci_method == "t" and comparison.notes[0].startswith("interval chosen by log size")
+
+
+def test_chosen_interval_keeps_a_requested_method():
+    for ci in ("bootstrap-bca", "bootstrap-percentile", "t", "bernstein", "hcope"):
+        assert _intervals.chosen_interval(ci, 10**9, 2000) == (ci, [])
+    assert _intervals.chosen_interval("auto", 50_000, 2000)[0] == "bootstrap-bca"
+    assert _intervals.chosen_interval("auto", 50_001, 2000)[0] == "t"
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Comparing two targets
 # ---------------------------------------------------------------------------------------------------------------
@@ -318,11 +379,11 @@ def test_paired_interval_of_close_targets_is_narrower_than_unpaired(ci):
     json.dumps(c.to_dict(), allow_nan=False)
 
 
-def test_paired_comparison_with_fitted_q_uses_one_split():
+def test_paired_comparison_with_fitted_q_uses_the_same_folds():
     data_a = blackjack_logs(600, seed=8, target=mcrl.blackjack_threshold_policy(17))
     data_b = OffPolicyBatch.from_policy(data_a.episodes, mcrl.blackjack_threshold_policy(20))
     c = compare_targets(data_a, data_b, "dr", ci="t", seed=seeded(3))
-    assert c.n_episodes == c.a.n_episodes == c.b.n_episodes == 300
+    assert c.n_episodes == c.a.n_episodes == c.b.n_episodes == 600
     assert c.difference == pytest.approx(c.a.value - c.b.value) and c.ci[0] < c.difference < c.ci[1]
     assert c.standard_error < math.hypot(c.a.standard_error, c.b.standard_error)
 

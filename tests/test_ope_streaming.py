@@ -108,7 +108,7 @@ def even_odd(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def in_memory(data, estimators=ALL, **options):
-    """``(values, terms)`` of the in-memory path with the streaming split (Q fitted on even positions)."""
+    """``(values, terms)`` of the in-memory path with the streaming folds (even and odd positions)."""
     prepared = prepare_estimators(data, estimators, split=even_odd(data.episodes.n_episodes), **options)
     return prepared.values(), prepared.terms().by_estimator
 
@@ -167,12 +167,12 @@ def test_t_intervals_equal_the_in_memory_t_intervals_with_a_given_q(options):
         np.testing.assert_allclose(streamed[name].ci, memory[name].ci, rtol=1e-10, err_msg=name)
 
 
-def test_t_intervals_with_the_fitted_q_equal_the_in_memory_terms_on_the_same_split():
+def test_t_intervals_with_the_cross_fitted_q_equal_the_in_memory_terms_on_the_same_folds():
     data, _ = random_logs(5, 301)
     _, terms = in_memory(data)
     stats = stream_statistics(chunked(data, 11), ALL)
     assert stats.passes == 3  # Q fit; dr, wdr and wpdis's influence values; wdr's influence values
-    assert (stats.n_dr_episodes, stats.q_source.split()[2]) == (150, "151")
+    assert "the 151 episodes at even positions and on the 150 at odd positions" in stats.q_source
     streamed = stats.estimates(0.95)
     for name in ALL:
         low, high, se = t_interval(terms[name], 0.95)

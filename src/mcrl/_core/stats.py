@@ -1,9 +1,10 @@
 """The statistics every estimate in mcrl shares: the check of a confidence level, normal and Student t quantiles
 and intervals, means with their standard errors, and the variance reduction factor with its interval.
 
-The quantiles come from :mod:`scipy.special` (``ndtri``, ``stdtrit``: what ``scipy.stats.norm.ppf`` and
-``scipy.stats.t.ppf`` compute), imported when a quantile is first asked for: it takes a few hundred milliseconds,
-:mod:`scipy.stats` about a second.
+The normal quantile comes from the standard library (:class:`statistics.NormalDist`: Wichura's AS241, accurate to
+about 1e-16) and its distribution function from :func:`math.erfc`, Student t's quantile from :func:`scipy.special.stdtrit` (what ``scipy.stats.t.ppf``
+computes), imported when a t quantile is first asked for: :mod:`scipy.special` takes a tenth of a second or more to
+import, :mod:`scipy.stats` about a second, and a command that needs neither should not wait for them.
 
 A *unit* is what a method makes independent: an episode (plain Monte Carlo, control variates), an antithetic pair,
 or a randomised-QMC replication (all its episodes share one scrambling). Per-unit terms ``y_i`` of a method average
@@ -19,6 +20,7 @@ accounts for their correlation.
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 
 import numpy as np
 
@@ -36,11 +38,25 @@ def check_confidence_level(confidence_level) -> float:
     return float(confidence_level)
 
 
+STANDARD_NORMAL = NormalDist()
+
+
+def normal_ppf(p: float) -> float:
+    """The standard normal quantile of a probability ``p`` (``-inf`` at 0, ``inf`` at 1, NaN outside [0, 1])."""
+    if not 0.0 < p < 1.0:
+        return -math.inf if p == 0.0 else math.inf if p == 1.0 else math.nan
+    return STANDARD_NORMAL.inv_cdf(p)
+
+
+def normal_cdf(x: float) -> float:
+    """The standard normal distribution function at ``x``, ``erfc(-x / sqrt 2) / 2``: accurate relative to its value
+    in the lower tail too (``NormalDist.cdf``'s ``(1 + erf) / 2`` is not, below about -5)."""
+    return 0.5 * math.erfc(-x / math.sqrt(2.0))
+
+
 def normal_quantile(confidence_level: float) -> float:
     """``z_{(1 + c) / 2}``: the half-width of a two-sided normal interval of level ``c`` in standard errors."""
-    from scipy.special import ndtri
-
-    return float(ndtri(0.5 + check_confidence_level(confidence_level) / 2.0))
+    return normal_ppf(0.5 + check_confidence_level(confidence_level) / 2.0)
 
 
 def t_quantile(confidence_level: float, df):

@@ -1,34 +1,53 @@
 """What every command shares to talk to the user: plain lines, warnings (printed when the command ends), the one
 JSON document, progress bars and spinners on stderr (only on a terminal), and the ``error:`` line of bad input.
+
+rich is imported only when something is drawn with it (tables, a progress bar or spinner on a terminal): a command
+with ``--json`` and its output in a file or a pipe never loads it.
 """
 
 from __future__ import annotations
 
+import functools
 import re
 import sys
 import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
-
-from rich.console import Console
+from typing import TYPE_CHECKING, Any
 
 from mcrl._core.errors import McrlInputError
 from mcrl.cli import _render as out
 
+if TYPE_CHECKING:
+    from rich.console import Console
+
 INPUT_ERROR_STATUS = 2
-
-
 INTERRUPTED_STATUS = 130
 
 
-stderr = Console(stderr=True)
+def rich_console(*, stderr: bool = False) -> Console:
+    """A rich console on stdout (or stderr) for a command's tables."""
+    from rich.console import Console
+
+    return Console(stderr=stderr)
+
+
+@functools.cache
+def stderr_console() -> Console:
+    """The console of the progress bars and spinners (created once, on first use)."""
+    return rich_console(stderr=True)
 
 
 def say(console: Console, text: str) -> None:
     """Print a line of plain text (no markup, no highlighting, no wrapping)."""
     console.print(text, markup=False, highlight=False, soft_wrap=True)
+
+
+def say_on_stderr(text: str) -> None:
+    """A plain line on stderr (what :func:`say` prints), without loading rich."""
+    sys.stderr.write(text + "\n")
+    sys.stderr.flush()
 
 
 class CliWarning(UserWarning):
@@ -47,13 +66,13 @@ def emit_json(document: dict[str, Any]) -> None:
 @contextmanager
 def episode_progress(description: str, total: int) -> Iterator[Callable[[int], None] | None]:
     """A rich progress bar on stderr (only on a terminal); yields the callback taking episodes just done."""
-    if not stderr.is_terminal:
+    if not sys.stderr.isatty() or not stderr_console().is_terminal:
         yield None
         return
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=stderr, transient=True) as progress:
+    with Progress(*columns, console=stderr_console(), transient=True) as progress:
         task = progress.add_task(description, total=total)
         yield lambda n: progress.advance(task, n)
 
@@ -61,10 +80,10 @@ def episode_progress(description: str, total: int) -> Iterator[Callable[[int], N
 @contextmanager
 def spinner(description: str) -> Iterator[None]:
     """A spinner on stderr (only on a terminal) for work without a progress callback."""
-    if not stderr.is_terminal:
+    if not sys.stderr.isatty() or not stderr_console().is_terminal:
         yield
         return
-    with stderr.status(description):
+    with stderr_console().status(description):
         yield
 
 
@@ -122,4 +141,4 @@ def fail(message: str) -> None:
 
 def show_warnings(caught: list[warnings.WarningMessage]) -> None:
     for message in caught:
-        say(stderr, f"warning: {one_line(str(message.message))}")
+        say_on_stderr(f"warning: {one_line(str(message.message))}")

@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-from rich.console import Console
 
 from mcrl._core.errors import McrlInputError
 from mcrl.cli import _render as out
@@ -23,6 +22,7 @@ from mcrl.cli._console import (
     print_figures,
     print_rows,
     rate_text,
+    rich_console,
     say,
     spinner,
     warn,
@@ -51,6 +51,8 @@ from mcrl.cli._options import (
 )
 
 if TYPE_CHECKING:
+    from rich.console import Console
+
     from mcrl.control._adaptive import AdaptiveControlResult
     from mcrl.control._rounds import ControlConfig
     from mcrl.control._schedules import EpsilonSchedule
@@ -175,7 +177,6 @@ def control(
         "--ucb-c", metavar="C", help="Adaptive learner: the UCB constant c > 0. Default 2.")] = None,
 ) -> None:
     """Learn a policy by Monte Carlo control and compare it with the exact optimum."""
-
     check_run_options(env_id, run_dir, checkpoint_every, resume, seeds > 1 or executor is not None, tensorboard)
     if resume is not None:
         env_id, env_option, method, seed, gamma, episodes = resumed_cli_options(ctx, resume, env_id)
@@ -234,7 +235,7 @@ def control(
     if json_output:
         emit_json(document)
         return
-    console = Console()
+    console = rich_console()
     print_control(console, env, result, optimal, summary)
     if save_policy is not None:
         say(console, f"saved the policy to {document['policy_file']}")

@@ -8,10 +8,9 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 
 from mcrl.cli import _render as out
-from mcrl.cli._console import emit_json, print_figures, spinner, write_figures
+from mcrl.cli._console import emit_json, print_figures, rich_console, spinner, write_figures
 from mcrl.cli._control import control_exact, print_control, run_control
 from mcrl.cli._options import Backend, ControlMethod, JsonFlag, Seed, make_env
 from mcrl.cli._predict import prediction_exact, print_prediction
@@ -41,7 +40,7 @@ def demo(
     from mcrl.runs._learners import mc_exploring_starts
 
     env = make_env("Blackjack-v1", [])
-    console = Console(stderr=json_output)
+    console = rich_console(stderr=json_output)
     pi = policy_from_spec(DEMO_POLICY, env)
     # Compile (or load from numba's cache) before the timed runs, so episodes/s measures the runs themselves.
     with spinner("compiling kernels (cached on disk after the first run)"):

@@ -85,8 +85,7 @@ def diagnose_command(
         "--json", help="Print one JSON document on stdout instead of tables.")] = False,
 ) -> None:
     """Recompute a run's convergence diagnostics, print its warnings and draw the figures."""
-    from rich.console import Console
-
+    from mcrl.cli._console import rich_console
     from mcrl.cli._render import json_text
     from mcrl.runs._diagnose import diagnose_run
 
@@ -94,4 +93,4 @@ def diagnose_command(
     if json_output:
         print(json_text(document), flush=True)
         return
-    print_diagnosis(Console(), document)
+    print_diagnosis(rich_console(), document)

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-from rich.console import Console
-
 from mcrl.cli import _render as out
-from mcrl.cli._console import emit_json
+from mcrl.cli._console import emit_json, rich_console
 from mcrl.cli._options import JsonFlag
 
 
@@ -17,4 +15,4 @@ def envs(json_output: JsonFlag = False) -> None:
     if json_output:
         emit_json({"environments": [{"id": env_id, "summary": summary} for env_id, summary in entries]})
         return
-    Console().print(out.environment_table(entries))
+    rich_console().print(out.environment_table(entries))

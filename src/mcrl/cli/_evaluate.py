@@ -8,17 +8,16 @@ import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 import typer
-from rich.console import Console
 
 from mcrl._core.errors import McrlInputError
 from mcrl._core.jsonable import json_ready
 from mcrl._core.spaces import StateSpace
 from mcrl.cli import _render as out
-from mcrl.cli._console import emit_json, say, spinner, stderr
+from mcrl.cli._console import emit_json, rich_console, say, say_on_stderr, spinner
 from mcrl.cli._options import (
     BadEpisode,
     EnvOptions,
@@ -34,6 +33,8 @@ from mcrl.cli._options import (
 )
 from mcrl.ope._names import EXPECTED_ESTIMATORS
 
+if TYPE_CHECKING:
+    from rich.console import Console
 
 def evaluate(
     logs: Annotated[Path, typer.Argument(
@@ -64,8 +65,9 @@ def evaluate(
     = None,
     ci: Annotated[IntervalMethod | None, typer.Option(
         "--ci", help="Confidence interval: episode bootstrap (BCa or percentile), Student t, empirical Bernstein, "
-                     "or the one-sided high-confidence lower bound (hcope). Default bootstrap-bca; t with --stream "
-                     "(its only method).")] = None,
+                     "or the one-sided high-confidence lower bound (hcope). Default auto: bootstrap-bca while "
+                     "steps x resamples is at most 1e8, else t (docs/ope-estimators.md); t with --stream (its only "
+                     "method).")] = None,
     confidence_level: Annotated[float, typer.Option(
         "--confidence", help="Level of the intervals, in (0, 1).")] = 0.95,
     gamma: Gamma = 1.0,
@@ -128,7 +130,7 @@ def evaluate(
                                ray_address=ray_address, json_output=json_output, unsupported=unsupported)
     if stream:
         check_streaming_options(ci, compare, report)
-    ci = ci or (IntervalMethod.t if stream else IntervalMethod.bootstrap_bca)
+    ci = ci or (IntervalMethod.t if stream else IntervalMethod.auto)
     chosen = chosen_estimators(estimators, target_column is not None, ci.value)
     bounds = parsed_return_range(return_range)
     check_evaluation_options(chosen, ci, confidence_level, clip, truncate, target_column is not None,
@@ -184,10 +186,10 @@ def print_or_emit_evaluation(document: dict[str, Any], json_output: bool) -> Non
     """The JSON document on stdout (warnings on stderr), or the tables."""
     if json_output:
         for item in document["warnings"]:
-            say(stderr, f"warning: {item['message']}")
+            say_on_stderr(f"warning: {item['message']}")
         emit_json(document)
         return
-    print_evaluation(Console(), document)
+    print_evaluation(rich_console(), document)
 
 
 STREAMING_REFUSALS = {
@@ -202,7 +204,7 @@ STREAMING_REFUSALS = {
 
 def check_streaming_options(ci: IntervalMethod | None, compare: str | None, report: Path | None) -> None:
     """McrlInputError naming the first option ``--stream`` cannot honour (docs/ope-scale.md)."""
-    if ci is not None and ci is not IntervalMethod.t:
+    if ci not in (None, IntervalMethod.auto, IntervalMethod.t):
         raise McrlInputError(STREAMING_REFUSALS["ci"].format(ci=ci.value))
     if compare is not None:
         raise McrlInputError(STREAMING_REFUSALS["compare"])
@@ -572,7 +574,7 @@ def comparison_record(comparison, name_a: str, name_b: str) -> dict[str, Any]:
 
 def expected_interval_note(estimator: str, ci: str, n_episodes: int, confidence_level: float) -> str:
     """What the normal interval of an expected per-decision estimate stands in for, given ``--ci``."""
-    if ci != "t":
+    if ci not in ("t", "auto"):
         return (f"--ci {ci} is not implemented for {estimator}: this is its normal interval, from the standard error "
                 "of its per-episode terms")
     from mcrl._core.stats import normal_quantile, t_quantile
@@ -677,12 +679,12 @@ def scaled_evaluate(logs: Path, *, target: str | None, target_column: str | None
     with make_executor(executor, ray_address) as runner:
         if seeds > 1:
             multiseed_evaluation(logs, scored_by, env, runner, names=names, estimators=estimators,
-                                 column_target=target_column is not None, ci=ci_name or "bootstrap-bca",
+                                 column_target=target_column is not None, ci=ci_name or "auto",
                                  confidence_level=confidence_level, gamma=gamma, clip=clip, truncate=truncate,
                                  return_range=parsed_return_range(return_range), resamples=resamples, seed=seed,
                                  seeds=seeds, json_output=json_output)
             return
-        if ci_name not in (None, "t"):
+        if ci_name not in (None, "auto", "t"):
             raise McrlInputError(f"--executor evaluates the partitions apart from sums of fixed size: Student t "
                                  f"intervals only, not --ci {ci_name} (use --ci t)")
         chosen = chosen_estimators(estimators, target_column is not None, "t")
@@ -698,19 +700,17 @@ def scaled_evaluate(logs: Path, *, target: str | None, target_column: str | None
                                                            "clip": clip, "truncate": truncate, "columns": names})
     if json_output:
         for item in document["warnings"]:
-            say(stderr, f"warning: {item['message']}")
+            say_on_stderr(f"warning: {item['message']}")
         emit_json(document)
         return
     print_partitioned(document)
 
 
 def print_partitioned(document: dict[str, Any]) -> None:
-    from rich.console import Console
-
     from mcrl.cli import _render as out
     from mcrl.cli._console import say
 
-    console = Console()
+    console = rich_console()
     say(console, f"{document['target']} on {document['n_episodes']:,} episodes ({document['n_steps']:,} steps) in "
                  f"{len(document['partitions'])} partitions, reduced on {document['executor']} with "
                  f"{document['workers']} workers in {document['seconds']:.2f} s ({document['passes']} passes)")

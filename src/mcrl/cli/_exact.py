@@ -5,11 +5,10 @@ from __future__ import annotations
 from typing import Annotated
 
 import typer
-from rich.console import Console
 
 from mcrl._core.errors import McrlInputError
 from mcrl.cli import _render as out
-from mcrl.cli._console import emit_json, print_rows, say, spinner
+from mcrl.cli._console import emit_json, print_rows, rich_console, say, spinner
 from mcrl.cli._options import EnvArgument, EnvOptions, Gamma, JsonFlag, make_env
 
 
@@ -39,7 +38,7 @@ def exact_command(
     if json_output:
         emit_json(document)
         return
-    console = Console()
+    console = rich_console()
     what = "optimal policy" if policy is None else f"policy {policy}"
     say(console, f"{env.id}, {what}, gamma {gamma:g}: expected return from the start states "
                  f"{solution.start_value:+.6f}")

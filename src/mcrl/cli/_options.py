@@ -44,6 +44,7 @@ class Target(StrEnum):
 
 
 class IntervalMethod(StrEnum):
+    auto = "auto"
     bootstrap_bca = "bootstrap-bca"
     bootstrap_percentile = "bootstrap-percentile"
     t = "t"

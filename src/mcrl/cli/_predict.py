@@ -5,10 +5,9 @@ methods (``--variance-reduction``) and the run folder of a prediction (``--run-d
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-from rich.console import Console
 
 from mcrl.cli import _render as out
 from mcrl.cli._console import (
@@ -18,6 +17,7 @@ from mcrl.cli._console import (
     print_rows,
     rate_text,
     require_visited_defined,
+    rich_console,
     say,
     spinner,
     warn,
@@ -44,6 +44,8 @@ from mcrl.cli._options import (
     streams_argument,
 )
 
+if TYPE_CHECKING:
+    from rich.console import Console
 
 def print_prediction(console: Console, env, result, exact_values, errors: dict[str, Any] | None) -> None:
     say(console, f"{result.method} prediction of {result.target} on {env.id}: "
@@ -162,6 +164,6 @@ def predict(
     if json_output:
         emit_json(document)
         return
-    console = Console()
+    console = rich_console()
     print_prediction(console, env, result, exact_values, errors)
     print_figures(console, document.get("figures", []))

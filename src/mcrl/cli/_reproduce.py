@@ -7,15 +7,15 @@ The command in :mod:`mcrl.cli` only parses its options and calls :func:`run_repr
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
-from mcrl.cli._console import emit_json, spinner
+from mcrl.cli._console import emit_json, rich_console, spinner
 from mcrl.cli._options import JsonFlag, Seed
 
+if TYPE_CHECKING:
+    from rich.console import Console
 
 def run_reproduce(name: str, out_dir: Path, runs: int | None, episodes: int | None, seed: int,
                   json_output: bool) -> None:
@@ -31,12 +31,14 @@ def run_reproduce(name: str, out_dir: Path, runs: int | None, episodes: int | No
         emit_json({"reproductions": [r.to_dict() for r in results],
                        "all_claims_hold": all(r.all_hold for r in results)})
         return
-    console = Console()
+    console = rich_console()
     for result in results:
         print_reproduction(console, result)
 
 
 def print_reproduction(console: Console, result) -> None:
+    from rich.table import Table
+
     from mcrl.cli._console import say
 
     console.rule(f"{result.name}: {result.title}")

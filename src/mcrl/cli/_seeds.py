@@ -51,10 +51,8 @@ def predict_command(env, policy, policy_spec: str, n_episodes: int, *, seeds: in
                     json_output: bool, exact: bool, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL,
                     **options) -> None:
     """``mcrl predict --seeds K``: the K runs, the mean and Student t interval across seeds per entry."""
-    from rich.console import Console
-
     from mcrl.cli import _render as out
-    from mcrl.cli._console import emit_json, print_rows, say, spinner
+    from mcrl.cli._console import emit_json, print_rows, rich_console, say, spinner
 
     with spinner(f"{seeds} seeds of {options.get('method', 'first-visit')} prediction on {env.id}"):
         result = predict_seeds(env, policy, n_episodes, seeds=seeds, seed=seed, executor=executor, **options)
@@ -76,7 +74,7 @@ def predict_command(env, policy, policy_spec: str, n_episodes: int, *, seeds: in
     if json_output:
         emit_json(out.json_ready(document))
         return
-    console = Console()
+    console = rich_console()
     say(console, f"{document['method']} prediction of {target} on {env.id}: {seeds} seeds x {n_episodes:,} episodes "
                  f"in {result.seconds:.2f} s ({executor_record(result)}); mean and {100 * confidence_level:g}% "
                  "Student t interval across seeds")
@@ -129,10 +127,8 @@ def control_command(env, method: str, n_episodes: int, *, seeds: int, executor, 
                     exact: bool, plot=None, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL, **options) -> None:
     """``mcrl control --seeds K``: the K runs; per state the modal greedy action and how many seeds agree,
     ``Q``'s mean and interval across seeds; the learning curve with its band."""
-    from rich.console import Console
-
     from mcrl.cli import _render as out
-    from mcrl.cli._console import emit_json, print_rows, say, spinner
+    from mcrl.cli._console import emit_json, print_rows, rich_console, say, spinner
 
     with spinner(f"{seeds} seeds of {method} on {env.id}"):
         result = control_seeds(env, method, n_episodes, seeds=seeds, seed=seed, executor=executor, **options)
@@ -154,7 +150,7 @@ def control_command(env, method: str, n_episodes: int, *, seeds: int, executor, 
     if json_output:
         emit_json(out.json_ready(document))
         return
-    console = Console()
+    console = rich_console()
     say(console, f"{method} on {env.id}: {seeds} seeds x {n_episodes:,} episodes in {result.seconds:.2f} s "
                  f"({executor_record(result)})")
     print_rows(console, multiseed_control_table(env, records, confidence_level))
@@ -219,11 +215,12 @@ def evaluate_command(data, estimators, *, seeds: int, executor, seed: int, json_
                      confidence_level: float = DEFAULT_CONFIDENCE_LEVEL, **options) -> None:
     """``mcrl evaluate --seeds K``: each estimator's mean over the K seeds, its interval across seeds, and the mean
     of the runs' own intervals."""
-    from rich.console import Console
     from rich.table import Table
 
     from mcrl.cli import _render as out
-    from mcrl.cli._console import emit_json, say, spinner
+    from mcrl.cli._console import emit_json, rich_console, say, spinner
+    from mcrl.ope._intervals import DEFAULT_RESAMPLES, chosen_interval
+    from mcrl.ope._names import AUTO_CI
 
     with spinner(f"{seeds} seeds of {', '.join(estimators)}"):
         result = evaluate_seeds(data, estimators, seeds=seeds, seed=seed, executor=executor,
@@ -233,14 +230,16 @@ def evaluate_command(data, estimators, *, seeds: int, executor, seed: int, json_
     records = [{"estimator": name, "mean": value["mean"][j], "std": value["std"][j], "low": value["low"][j],
                 "high": value["high"][j], "run_ci_mean": [run_low[j], run_high[j]],
                 "values": result.samples["estimate"][:, j]} for j, name in enumerate(estimators)]
+    method, why = chosen_interval(options.get("ci", AUTO_CI), data.episodes.n_steps,
+                                  options.get("n_resamples", DEFAULT_RESAMPLES))
     document = {**header, **multiseed_header(result, confidence_level), "estimates": records,
-                "ci_method_of_runs": options.get("ci", "bootstrap-bca")}
+                "ci_method_of_runs": method, "ci_notes": why}
     if json_output:
         emit_json(out.json_ready(document))
         return
-    console = Console()
+    console = rich_console()
     say(console, f"{seeds} seeds of the evaluation in {result.seconds:.2f} s ({executor_record(result)}); the seed "
-                 "changes the dr/wdr fitting half, the bootstrap resamples and the HCOPE split")
+                 "changes the dr/wdr cross-fitting folds, the bootstrap resamples and the HCOPE split")
     table = Table(title=f"estimates across seeds ({100 * confidence_level:g}% Student t interval of the mean)")
     for name in ("estimator", "mean", "low", "high", "std", "runs' interval (mean)"):
         table.add_column(name, justify="right" if name != "estimator" else "left")

@@ -8,10 +8,9 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 
 from mcrl._core.errors import McrlInputError
-from mcrl.cli._console import emit_json, say, spinner
+from mcrl.cli._console import emit_json, rich_console, say, spinner
 from mcrl.cli._options import (
     Backend,
     BackendOption,
@@ -63,5 +62,5 @@ def simulate(
     if json_output:
         emit_json(document)
         return
-    say(Console(), f"wrote {batch.n_episodes:,} episodes ({batch.n_steps:,} steps, {batch.n_truncated:,} "
+    say(rich_console(), f"wrote {batch.n_episodes:,} episodes ({batch.n_steps:,} steps, {batch.n_truncated:,} "
                    f"truncated) to {path}")

@@ -8,14 +8,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from rich.console import Console
-
 from mcrl._core.errors import McrlInputError
 from mcrl.cli import _render as out
-
-
-def say(console: Console, text: str) -> None:
-    console.print(text, markup=False, highlight=False, soft_wrap=True)
+from mcrl.cli._console import rich_console, say
 
 
 def vrf_text(vrf: float | None, interval, level: float) -> str:
@@ -61,7 +56,7 @@ def run_variance_reduced_prediction(env, policy, policy_spec: str, method: str, 
 
         sys.stdout.write(out.json_text(document) + "\n")
         return
-    console = Console()
+    console = rich_console()
     low, high = result.confidence_interval()
     say(console, f"{method} prediction of v on {env.id}: {result.n_episodes:,} episodes "
                  f"({result.n_units:,} independent {result.unit}s) in {result.seconds:.2f} s")
@@ -101,7 +96,7 @@ def run_comparison(env, policies: str, episodes: int, *, crn: bool, seed: int, g
 
         sys.stdout.write(out.json_text(document) + "\n")
         return
-    console = Console()
+    console = rich_console()
     low, high = result.confidence_interval()
     mode = "common random numbers" if crn else "independent streams"
     say(console, f"{specs[0]} - {specs[1]} on {env.id}, {result.n_episodes:,} episodes each, {mode}: "

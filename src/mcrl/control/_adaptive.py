@@ -53,6 +53,7 @@ import numpy as np
 
 from mcrl._core.buffers import N_STEPS, N_TRUNCATED, NEXT_EPISODE, PENDING_LENGTH, PENDING_STATE, run_growing
 from mcrl._core.checks import check_gamma, check_positive_int
+from mcrl._core.compiled import start_numba
 from mcrl._core.errors import McrlInputError
 from mcrl._core.jsonable import json_ready
 from mcrl._core.rng import SeedLike, spawn_streams
@@ -587,6 +588,7 @@ def run_adaptive_control(env: Environment, n_episodes: int, *, step_size: float 
     if not env.has_compiled:
         raise McrlInputError(f"{env.id} has no compiled simulator; the adaptive learner (--step-size, --window, "
                              "--normalise-returns, --exploration) needs one")
+    start_numba()
     start = time.perf_counter()
     n_obs, n_actions = env.state_space.n, env.n_actions
     optimal = optimal_action_table(env, gamma)

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mcrl._core.checks import check_gamma, check_positive_int
+from mcrl._core.compiled import start_numba
 from mcrl._core.errors import McrlInputError
 from mcrl._core.rng import SeedLike, Stream, spawn_streams
 from mcrl._core.threads import default_threads, split_evenly, thread_pool
@@ -258,6 +259,7 @@ def continue_control(env: Environment, config: ControlConfig, state: RunState | 
         stream.env.bit_generator.state = env_state
         stream.policy.bit_generator.state = policy_state
     rounds = config.rounds()[state.next_round:]
+    start_numba()
     segment_start, seconds_before = time.perf_counter(), state.seconds
     for counts, parts in play_rounds(recording_generator_states(runner), state.sums, streams, rounds, threads,
                                      state.previous):

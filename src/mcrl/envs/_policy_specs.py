@@ -7,8 +7,12 @@ import re
 from pathlib import Path
 
 from mcrl._core.errors import McrlInputError
-from mcrl.policies._files import BUILTINS, STICK_THRESHOLDS, load_policy
 from mcrl.policies._tabular import TabularPolicy, uniform_policy
+
+STICK_THRESHOLDS = range(12, 22)
+"""Blackjack's ``stickN`` built-ins: stick on a sum of N or more, else hit."""
+
+BUILTINS = "uniform, random (= uniform), stick12 .. stick21 (Blackjack: stick on N or more)"
 
 
 def policy_from_spec(spec: str, env) -> TabularPolicy:
@@ -27,6 +31,8 @@ def policy_from_spec(spec: str, env) -> TabularPolicy:
         return stick_policy(int(stick.group(1)), env)
     path = Path(name)
     if path.suffix.lower() in (".json", ".parquet"):
+        from mcrl.policies._files import load_policy  # pyarrow, for Parquet files, only when a file is named
+
         return load_policy(path, env.state_space, env.n_actions, env_id=env.id)
     hint = " (policy files must end in .json or .parquet)" if path.exists() else ""
     raise McrlInputError(

@@ -319,10 +319,17 @@ def ended_suffixes(log_d, theta, beta):
     return rho, s_theta, s_beta
 
 
+TERMS_BLOCK_EPISODES = 100_000
+"""Episodes per thread at least, for the per-episode terms (smaller logs run on one thread)."""
+
+
 @nb.njit(cache=True, nogil=True)
 def episode_terms_kernel(log_ratio, reward, delta, v_start, offsets, gamma, log_clip, log_cap, with_dr, log_d,
-                         theta, beta, log_final, values, terms, diagnostics):
-    """Per-episode terms of every estimator (all ``c_i = 1``) into ``terms`` (``[n_episodes, 7]``).
+                         theta, beta, log_final, values, n_total, v_start_mean, terms, diagnostics):
+    """Per-episode terms of every estimator (all ``c_i = 1``) into ``terms`` (``[7, n_episodes]``), for the episodes
+    of ``offsets`` (a block of ``n_total`` episodes; ``v_start``, ``terms`` and ``diagnostics`` the block's rows,
+    ``v_start_mean`` over all episodes): each episode's terms depend only on it and the whole log's sums, so blocks
+    may run on threads.
 
     For the unbiased estimators the term of episode ``i`` is its contribution (``w_i G_i`` for ois); the estimate is
     their mean. For the self-normalised ones it is the pseudo-value ``estimate + IF_i`` with the empirical influence
@@ -337,10 +344,9 @@ def episode_terms_kernel(log_ratio, reward, delta, v_start, offsets, gamma, log_
     ``diagnostics[i]`` = (log of the unclipped episode weight, steps whose ratio was clipped, 1 if the cumulative
     weight was truncated at some step, log of the episode weight used).
     """
-    n = len(offsets) - 1
+    n = n_total
     rho, s_theta, s_beta = ended_suffixes(log_d, theta, beta)
-    v_start_mean = v_start.mean() if with_dr else 0.0
-    for i in range(n):
+    for i in range(len(offsets) - 1):
         lo, hi = offsets[i], offsets[i + 1]
         log_w = 0.0
         log_w_raw = 0.0
@@ -379,13 +385,13 @@ def episode_terms_kernel(log_ratio, reward, delta, v_start, offsets, gamma, log_
         wdr -= frozen * s_beta[length]
         w_share = exp_nonpositive(log_w_t - log_final) if log_w_t > -np.inf else 0.0
         v_0 = v_start[i] if with_dr else 0.0
-        terms[i, ON_POLICY] = g
-        terms[i, OIS] = exp_any(log_w_t) * g if g != 0.0 else 0.0
-        terms[i, WIS] = values[WIS] + n * w_share * (g - values[WIS])
-        terms[i, PDIS] = pdis
-        terms[i, WPDIS] = values[WPDIS] + n * wpdis
-        terms[i, DR] = v_0 + dr
-        terms[i, WDR] = values[WDR] + (v_0 - v_start_mean) + n * wdr
+        terms[ON_POLICY, i] = g
+        terms[OIS, i] = exp_any(log_w_t) * g if g != 0.0 else 0.0
+        terms[WIS, i] = values[WIS] + n * w_share * (g - values[WIS])
+        terms[PDIS, i] = pdis
+        terms[WPDIS, i] = values[WPDIS] + n * wpdis
+        terms[DR, i] = v_0 + dr
+        terms[WDR, i] = values[WDR] + (v_0 - v_start_mean) + n * wdr
         diagnostics[i, 0] = log_w_raw
         diagnostics[i, 1] = n_clipped
         diagnostics[i, 2] = capped
@@ -502,14 +508,16 @@ class KernelInputs:
 
     @classmethod
     def of(cls, data: OffPolicyBatch, gamma: float, log_clip: float, log_cap: float,
-           q_model: np.ndarray | None) -> KernelInputs:
+           q_model: np.ndarray | None = None, *,
+           corrections: tuple[np.ndarray, np.ndarray] | None = None) -> KernelInputs:
+        """The inputs of ``data``, with the doubly robust corrections ``(delta, v_start)`` (:func:`dr_corrections`)
+        of ``q_model`` or given as ``corrections`` (cross-fitted ones), or without."""
         e = data.episodes
-        if q_model is None:
-            delta, v_start = np.zeros(0), np.zeros(0)
-        else:
-            delta, v_start = dr_corrections(data, np.asarray(q_model, dtype=np.float64), gamma)
+        if q_model is not None:
+            corrections = dr_corrections(data, np.asarray(q_model, dtype=np.float64), gamma)
+        delta, v_start = (np.zeros(0), np.zeros(0)) if corrections is None else corrections
         return cls(data.log_ratio, e.reward, delta, v_start, e.offsets, gamma, log_clip, log_cap,
-                   q_model is not None, int(e.lengths.max()))
+                   corrections is not None, int(e.lengths.max()))
 
     @property
     def n_episodes(self) -> int:
@@ -553,17 +561,31 @@ class KernelInputs:
         run_blocks(rows, list(zip(starts[:-1], starts[1:], strict=True)))
         return out
 
-    def terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(values [7], terms [n_episodes, 7], diagnostics [n_episodes, 4])`` with unit counts (see
-        :func:`episode_terms_kernel`)."""
-        table, totals = self.sums(np.ones(self.n_episodes))
+    def terms(self, threads: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(values [7], terms [7, n_episodes], diagnostics [n_episodes, 4])`` with unit counts (see
+        :func:`episode_terms_kernel`), blocks of episodes on ``threads`` (the same bits for any number)."""
+        from mcrl._core.threads import default_threads, run_blocks, split_evenly
+
+        n = self.n_episodes
+        table, totals = self.sums(np.ones(n))
         log_d, theta, beta = (np.empty(self.max_length) for _ in range(3))
         values = np.empty(len(ESTIMATORS))
         values_kernel(table, totals, log_d, theta, beta, values)
         log_final = step_normalisers(table, log_d, theta, beta)
-        terms, diagnostics = np.empty((self.n_episodes, len(ESTIMATORS))), np.empty((self.n_episodes, 4))
-        episode_terms_kernel(*self.pass_args(), self.gamma, self.log_clip, self.log_cap, self.with_dr, log_d,
-                             theta, beta, log_final, values, terms, diagnostics)
+        terms, diagnostics = np.empty((len(ESTIMATORS), n)), np.empty((n, 4))
+        v_start_mean = float(self.v_start.mean()) if self.with_dr else 0.0
+        threads = default_threads() if threads is None else threads
+        sizes = split_evenly(n, max(1, min(threads, n // TERMS_BLOCK_EPISODES)))
+        starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+
+        def block(bounds: tuple[int, int]) -> None:
+            lo, hi = bounds
+            v_start = self.v_start[lo:hi] if self.with_dr else self.v_start
+            episode_terms_kernel(self.log_ratio, self.reward, self.delta, v_start, self.offsets[lo:hi + 1],
+                                 self.gamma, self.log_clip, self.log_cap, self.with_dr, log_d, theta, beta,
+                                 log_final, values, n, v_start_mean, terms[:, lo:hi], diagnostics[lo:hi])
+
+        run_blocks(block, list(zip(starts[:-1].tolist(), starts[1:].tolist(), strict=True)), threads)
         return values, terms, diagnostics
 
 
@@ -606,10 +628,24 @@ def check_on_policy(data: OffPolicyBatch) -> None:
         )
 
 
+def cross_fitted_corrections(data: OffPolicyBatch, folds: tuple[np.ndarray, np.ndarray], gamma: float,
+                             weights: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, ...]]:
+    """``((delta, v_start), (q_a, q_b))`` of cross-fitting (Chernozhukov et al. 2018): Q fitted on each fold (episode
+    positions ``folds[0]``, ``folds[1]``; ``weights`` weight the fits) and each episode's corrections from the Q of
+    the fold it is not in, so every episode is evaluated and none with a Q fitted on itself."""
+    in_a = np.zeros(data.episodes.n_episodes, bool)
+    in_a[folds[0]] = True
+    q_a = weighted_is_q(data, gamma, np.where(in_a, weights, 0.0))
+    q_b = weighted_is_q(data, gamma, np.where(in_a, 0.0, weights))
+    (delta_a, v_a), (delta_b, v_b) = dr_corrections(data, q_a, gamma), dr_corrections(data, q_b, gamma)
+    step_in_a = np.repeat(in_a, data.episodes.lengths)
+    return (np.where(step_in_a, delta_b, delta_a), np.where(in_a, v_b, v_a)), (q_a, q_b)
+
+
 def random_halves(n_episodes: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """``(fit, evaluate)``: a random half of the episode positions (``n // 2``) and the rest, each sorted."""
+    """Two random folds of the episode positions: ``n // 2`` of them and the rest, each sorted."""
     if n_episodes < 2:
-        raise McrlInputError("fitting a Q model on half of the episodes needs at least 2 episodes")
+        raise McrlInputError("cross-fitting a Q model on two folds of the episodes needs at least 2 episodes")
     order = rng.permutation(n_episodes)
     return np.sort(order[: n_episodes // 2]), np.sort(order[n_episodes // 2:])
 
@@ -620,31 +656,23 @@ class PreparedEstimators:
 
     Attributes:
         estimators: the requested names.
-        n_episodes: episodes of the batch (the bootstrap's sample size).
-        main: the kernel inputs over all episodes (every estimator, doubly robust ones too when Q was given).
-        dr: kernel inputs over the evaluation half when Q was fitted on the other half, else None.
-        dr_episodes: the positions of the evaluation half in the batch (None when Q was given).
-        q_model: the Q model the doubly robust estimators use, or None.
-        q_source: ``"given"``, ``"fitted on N episodes (every-visit weighted IS)"`` or ``""``.
+        n_episodes: episodes of the batch (the bootstrap's sample size); every estimator uses all of them.
+        main: the kernel inputs over all episodes, with the doubly robust corrections when they are wanted.
+        q_models: the Q model(s) of the doubly robust estimators: ``(Q,)`` given, ``(Q_a, Q_b)`` cross-fitted on
+            the two folds, or ``()``.
+        q_source: ``"given"``, how they were cross-fitted, or ``""``.
     """
 
     estimators: tuple[str, ...]
     n_episodes: int
     main: KernelInputs
-    dr: KernelInputs | None
-    dr_episodes: np.ndarray | None
-    q_model: np.ndarray | None
+    q_models: tuple[np.ndarray, ...]
     q_source: str
-
-    def episodes_used(self, estimator: str) -> int:
-        return len(self.dr_episodes) if estimator in DOUBLY_ROBUST and self.dr is not None else self.n_episodes
 
     def resampled_values(self, counts: np.ndarray) -> np.ndarray:
         """float64 ``[len(estimators), n_resamples]``: the estimates for each row of ``counts``
-        (``[n_resamples, n_episodes]``); the doubly robust ones read the evaluation half's columns."""
+        (``[n_resamples, n_episodes]``)."""
         out = self.main.resampled_values(counts)
-        if self.dr is not None and any(name in DOUBLY_ROBUST for name in self.estimators):
-            out[:, [DR, WDR]] = self.dr.resampled_values(counts[:, self.dr_episodes])[:, [DR, WDR]]
         return out[:, [ESTIMATORS.index(name) for name in self.estimators]].T
 
     def values(self, counts: np.ndarray | None = None) -> dict[str, float]:
@@ -652,15 +680,11 @@ class PreparedEstimators:
         return dict(zip(self.estimators, self.resampled_values(counts)[:, 0].tolist(), strict=True))
 
     def terms(self) -> EpisodeTerms:
-        """Per-episode terms of each estimator (see :func:`episode_terms_kernel`), with the main pass's diagnostics
-        and returns. The doubly robust terms are those of the evaluation half when Q was fitted."""
-        _, main_terms, diagnostics = self.main.terms()
-        dr_terms = self.dr.terms()[1] if self.dr is not None and set(self.estimators) & set(DOUBLY_ROBUST) else None
-        by_estimator = {}
-        for name in self.estimators:
-            source = dr_terms if name in DOUBLY_ROBUST and dr_terms is not None else main_terms
-            by_estimator[name] = source[:, ESTIMATORS.index(name)].copy()
-        return EpisodeTerms(by_estimator, diagnostics, main_terms[:, ON_POLICY].copy())
+        """Per-episode terms of each estimator (see :func:`episode_terms_kernel`), with the pass's diagnostics and
+        returns."""
+        _, terms, diagnostics = self.main.terms()
+        by_estimator = {name: terms[ESTIMATORS.index(name)] for name in self.estimators}
+        return EpisodeTerms(by_estimator, diagnostics, terms[ON_POLICY])
 
 
 @dataclass(frozen=True, eq=False)
@@ -689,9 +713,9 @@ def prepare_estimators(data: OffPolicyBatch, estimators=ESTIMATORS[1:], *, gamma
                        fit_counts: np.ndarray | None = None) -> PreparedEstimators:
     """Check the options and set up the kernel inputs of ``estimators`` on ``data``.
 
-    Without ``q_model``, the doubly robust estimators fit Q on a random half of the episodes (``split``, or drawn
-    from ``seed``, an int, a SeedSequence or a Generator) and estimate on the other half (``fit_counts`` weight the
-    fit).
+    Without ``q_model``, the doubly robust estimators are cross-fitted: Q is fitted on each of two random folds of
+    the episodes (``split``, or drawn from ``seed``, an int, a SeedSequence or a Generator; ``fit_counts`` weight
+    the fits) and each episode is corrected with the Q of the other fold (:func:`cross_fitted_corrections`).
     """
     estimators = check_estimators(estimators)
     gamma = check_gamma(gamma)
@@ -703,19 +727,19 @@ def prepare_estimators(data: OffPolicyBatch, estimators=ESTIMATORS[1:], *, gamma
     if wants_dr and data.target_probs is None:
         raise McrlInputError("dr and wdr need the target policy's probabilities (a policy table), "
                              "not only logged target log-probabilities")
-    if q_model is not None or not wants_dr:
-        q = check_q_model(q_model, data) if q_model is not None and wants_dr else None
+    if not wants_dr:
+        return PreparedEstimators(estimators, n, KernelInputs.of(data, gamma, log_clip, log_cap, None), (), "")
+    if q_model is not None:
+        q = check_q_model(q_model, data)
         main = KernelInputs.of(data, gamma, log_clip, log_cap, q)
-        return PreparedEstimators(estimators, n, main, None, None, q, "given" if q is not None else "")
-    if split is None:
-        split = random_halves(n, as_generator(seed))
-    fit, evaluate = split
-    fit_weights = np.ones(len(fit)) if fit_counts is None else check_counts(fit_counts, n)[fit]
-    q = weighted_is_q(subset(data, fit), gamma, fit_weights)
-    main = KernelInputs.of(data, gamma, log_clip, log_cap, None)
-    dr = KernelInputs.of(subset(data, evaluate), gamma, log_clip, log_cap, q)
-    return PreparedEstimators(estimators, n, main, dr, evaluate, q,
-                              f"fitted on {len(fit)} episodes (every-visit weighted IS)")
+        return PreparedEstimators(estimators, n, main, (q,), "given")
+    folds = random_halves(n, as_generator(seed)) if split is None else split
+    weights = np.ones(n) if fit_counts is None else check_counts(fit_counts, n)
+    corrections, q_models = cross_fitted_corrections(data, folds, gamma, weights)
+    main = KernelInputs.of(data, gamma, log_clip, log_cap, corrections=corrections)
+    return PreparedEstimators(estimators, n, main, q_models,
+                              f"cross-fitted: fitted on each of two random folds of {len(folds[0])} and "
+                              f"{len(folds[1])} episodes (every-visit weighted IS) and used on the other")
 
 
 def estimate(data: OffPolicyBatch, estimator: str, *, gamma: float = 1.0, clip: float | None = None,
@@ -729,10 +753,10 @@ def estimate(data: OffPolicyBatch, estimator: str, *, gamma: float = 1.0, clip: 
         gamma: discount in ``[0, 1]``.
         clip: per-step ratio cap ``c``: ``rho_t <- min(rho_t, c)`` (None: no clipping).
         truncate: cap on the cumulative weights ``w_t`` (and so on the episode weight) (None: none).
-        q_model: ``Q[s, a]`` for dr / wdr; None fits it on a random half of the episodes (drawn from ``seed``)
-            and estimates on the other half.
-        counts: episode multiplicities (float64 ``[n_episodes]``, default all 1); with a fitted Q they weight the
-            fit half's Q fit and the evaluation half's estimate.
+        q_model: ``Q[s, a]`` for dr / wdr; None cross-fits one on two random folds of the episodes (drawn from
+            ``seed``), each episode corrected with the Q of the other fold.
+        counts: episode multiplicities (float64 ``[n_episodes]``, default all 1); with cross-fitted Qs they weight
+            the fits and the estimate.
 
     Returns NaN for a self-normalised estimator when every episode has weight 0.
     """
@@ -749,8 +773,8 @@ def episode_contributions(data: OffPolicyBatch, estimator: str, *, gamma: float 
 
     For on-policy, ois, pdis and dr these are the independent contributions (``w_i G_i`` for ois). For wis, wpdis
     and wdr they are delta-method pseudo-values ``estimate + IF_i`` (see :func:`episode_terms_kernel`): their mean
-    is the estimate and their variance / n its large-sample variance, but they depend on the whole sample. With a
-    fitted Q (dr, wdr without ``q_model``) only the evaluation half contributes.
+    is the estimate and their variance / n its large-sample variance, but they depend on the whole sample. With
+    cross-fitted Qs (dr, wdr without ``q_model``) each episode's term uses the Q of the fold it is not in.
     """
     prepared = prepare_estimators(data, (estimator,), gamma=gamma, clip=clip, truncate=truncate, q_model=q_model,
                                   seed=seed)

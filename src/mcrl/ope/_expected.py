@@ -90,6 +90,7 @@ import numba as nb
 import numpy as np
 
 from mcrl._core.checks import check_gamma
+from mcrl._core.compiled import start_numba
 from mcrl._core.errors import McrlInputError
 from mcrl._core.jsonable import json_ready
 from mcrl._core.rng import SeedLike, spawn_generators
@@ -574,6 +575,7 @@ def expected_per_decision(data: OffPolicyBatch, *, weighted: bool = False, gamma
         seed: of the random halves of the cross-fitting.
         confidence_level: of the interval and of the variance reduction intervals.
     """
+    start_numba()
     start = time.perf_counter()
     gamma = check_gamma(gamma)
     normal_quantile(confidence_level)

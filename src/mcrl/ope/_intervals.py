@@ -1,15 +1,15 @@
 """Standard errors, confidence intervals and bounds for off-policy estimates, and comparisons of two targets.
 
-Five methods, each stating what it rests on in the result (``Estimate.assumptions``):
+Five methods, each stating what it rests on in the result (``Estimate.assumptions``), and ``auto``, the default,
+which picks one by the size of the logs (:func:`chosen_interval`):
 
-* ``bootstrap-percentile`` and ``bootstrap-bca``: the episode-level bootstrap through :func:`scipy.stats.bootstrap`.
-  A resample draws episodes with replacement; the estimator runs again with those multiplicities as ``counts``, so
-  every self-normaliser (wis, wpdis per step, wdr per step) is recomputed in every resample. BCa (Efron 1987) needs
-  the acceleration ``a = sum U_i^3 / (6 (sum U_i^2)^{3/2})``; scipy computes ``U`` by the jackknife, ``n`` more passes
-  over the data. Up to ``JACKKNIFE_MAX_EPISODES`` episodes and ``JACKKNIFE_MAX_WORK`` episode-steps that is what
-  runs; above, ``U`` are the empirical influence values (the delta-method terms of
-  :func:`mcrl.ope._estimators.episode_terms_kernel`, what the jackknife approximates; Efron & Tibshirani 1993,
-  ch. 14 and 22) and the BCa percentiles are applied to scipy's bootstrap distribution.
+* ``bootstrap-percentile`` and ``bootstrap-bca``: the episode-level bootstrap, compiled (:mod:`mcrl.ope._bootstrap`).
+  A resample draws episodes with replacement; the estimators run again with those multiplicities, so every
+  self-normaliser (wis, wpdis per step, wdr per step) is recomputed in every resample. BCa (Efron 1987) needs the
+  acceleration ``a = sum U_i^3 / (6 (sum U_i^2)^{3/2})``: ``U`` from the jackknife (the leave-one-out estimates) up to
+  ``JACKKNIFE_MAX_EPISODES`` episodes and ``JACKKNIFE_MAX_WORK`` episode-steps; above, the empirical influence values
+  (the delta-method terms of :func:`mcrl.ope._estimators.episode_terms_kernel`, what the jackknife approximates;
+  Efron & Tibshirani 1993, ch. 14 and 22).
 * ``t``: Student t on the per-episode terms (contributions of the unbiased estimators, delta-method pseudo-values of
   the self-normalised ones): ``value -/+ t_{n-1} s / sqrt(n)``.
 * ``bernstein``: the empirical Bernstein bound of Maurer & Pontil (2009, Theorem 4): for i.i.d. ``X`` in
@@ -29,20 +29,23 @@ return in the logs (then the bound holds only if no episode can return more or l
 
 from __future__ import annotations
 
-import inspect
 import math
-import warnings
 from dataclasses import dataclass, field
 
-import numba as nb
 import numpy as np
-import scipy.stats
-from scipy.special import ndtr, ndtri
 
 from mcrl._core.errors import McrlInputError
 from mcrl._core.jsonable import json_ready
 from mcrl._core.rng import SeedLike, as_generator
-from mcrl._core.stats import DEFAULT_CONFIDENCE_LEVEL, check_confidence_level, t_interval, t_interval_of_mean
+from mcrl._core.stats import (
+    DEFAULT_CONFIDENCE_LEVEL,
+    check_confidence_level,
+    normal_cdf,
+    normal_ppf,
+    t_interval,
+    t_interval_of_mean,
+)
+from mcrl.ope._bootstrap import bootstrap_estimates, jackknife_estimates
 from mcrl.ope._data import OffPolicyBatch
 from mcrl.ope._estimators import (
     ClippingReport,
@@ -52,17 +55,27 @@ from mcrl.ope._estimators import (
     prepare_estimators,
     random_halves,
 )
-from mcrl.ope._names import BOOTSTRAP_METHODS, BOUNDED_ESTIMATORS, CI_METHODS, DEFAULT_ESTIMATORS, DOUBLY_ROBUST
+from mcrl.ope._names import (
+    AUTO_CI,
+    BOOTSTRAP_METHODS,
+    BOUNDED_ESTIMATORS,
+    CI_CHOICES,
+    DEFAULT_ESTIMATORS,
+    DOUBLY_ROBUST,
+    ESTIMATORS,
+)
 
 DEFAULT_RESAMPLES = 2000
 JACKKNIFE_MAX_EPISODES = 2000
 JACKKNIFE_MAX_WORK = 50_000_000
-"""BCa uses scipy's jackknife when ``n_episodes <= JACKKNIFE_MAX_EPISODES`` and ``n_episodes * n_steps <=
-JACKKNIFE_MAX_WORK`` (the jackknife is ``n`` passes over the steps); above, the influence-value acceleration."""
+"""BCa takes its acceleration from the jackknife when ``n_episodes <= JACKKNIFE_MAX_EPISODES`` and
+``n_episodes * n_steps <= JACKKNIFE_MAX_WORK`` (the jackknife is ``n`` passes over the steps); above, from the influence
+values."""
+BOOTSTRAP_BUDGET = 100_000_000
+"""``ci="auto"`` resamples while ``n_steps * n_resamples`` is at most this many step-resamples (about 0.3 s on two
+cores; docs/benchmarks.md), and gives ``t`` intervals beyond."""
 HCOPE_PRE_FRACTION = 1 / 20
 """Share of the episodes (at least 2) that chooses the HCOPE truncation threshold; the bound uses the rest."""
-RESAMPLE_BATCH_CELLS = 4_000_000
-"""Resamples are evaluated in batches of about this many (resample, episode) multiplicities."""
 
 ESTIMATOR_ASSUMPTIONS = {
     "on-policy": "the logs come from the target policy itself (checked: every ratio is 1)",
@@ -108,9 +121,9 @@ class Estimate:
         standard_error: its standard error (the bootstrap's for bootstrap methods, else ``s / sqrt(n)`` of the
             per-episode terms).
         ci: ``(low, high)``; ``high = inf`` for the one-sided ``hcope``; NaN where undefined.
-        ci_method: one of ``CI_METHODS``.
+        ci_method: one of ``CI_METHODS``: the method used (``auto`` chooses one; the notes say which and why).
         confidence_level: the level of ``ci``.
-        n_episodes: the episodes the estimate uses (the evaluation half for a fitted Q).
+        n_episodes: the episodes the estimate uses.
         gamma: the discount.
         assumptions: what the estimate and its interval rest on.
         clipping: what clipping and truncation removed, and the bias it can cause.
@@ -155,6 +168,7 @@ class Comparison:
             episodes in every resample for both targets) or the paired per-episode terms.
         n_episodes: the episodes both estimates use.
         assumptions: what the paired interval rests on.
+        notes: facts about this run that qualify the interval (how ``auto`` chose it, the resamples).
     """
 
     estimator: str
@@ -167,6 +181,7 @@ class Comparison:
     confidence_level: float
     n_episodes: int
     assumptions: tuple[str, ...] = field(default=())
+    notes: tuple[str, ...] = field(default=())
 
     def confidence_interval(self, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL) -> tuple[float, float]:
         """``(low, high)`` at ``confidence_level``: :attr:`ci` at its own level, and recomputed from the standard
@@ -178,6 +193,7 @@ class Comparison:
             "estimator": self.estimator, "a": self.a.to_dict(), "b": self.b.to_dict(), "difference": self.difference,
             "standard_error": self.standard_error, "ci": self.ci, "ci_method": self.ci_method,
             "confidence_level": self.confidence_level, "n_episodes": self.n_episodes, "assumptions": self.assumptions,
+            "notes": self.notes,
         })
 
 
@@ -254,34 +270,6 @@ def hcope_lower_bound(x: np.ndarray, confidence_level: float, rng: np.random.Gen
 # The episode-level bootstrap
 # ---------------------------------------------------------------------------------------------------------------
 
-def counts_from_indices(indices: np.ndarray, n: int) -> np.ndarray:
-    """float64 ``[n_rows, n]``: how often each episode appears in each row of resampled indices ``[n_rows, m]``."""
-    return counts_from_indices_kernel(np.ascontiguousarray(indices, dtype=np.int64), n)
-
-
-def counts_from_indices_reference(indices: np.ndarray, n: int) -> np.ndarray:
-    """NumPy twin of :func:`counts_from_indices_kernel`."""
-    rows = indices.shape[0]
-    flat = (indices + n * np.arange(rows)[:, None]).ravel()
-    return np.bincount(flat, minlength=rows * n).reshape(rows, n).astype(np.float64)
-
-
-@nb.njit(cache=True, nogil=True)
-def counts_from_indices_kernel(indices, n):
-    """``counts[r, e]`` = how often episode ``e`` appears in row ``r`` of the resampled indices."""
-    counts = np.zeros((indices.shape[0], n), np.float64)
-    for r in range(indices.shape[0]):
-        for j in range(indices.shape[1]):
-            counts[r, indices[r, j]] += 1.0
-    return counts
-
-
-def scipy_rng_argument(rng: np.random.Generator) -> dict:
-    """``rng=`` for scipy >= 1.15, ``random_state=`` before."""
-    name = "rng" if "rng" in inspect.signature(scipy.stats.bootstrap).parameters else "random_state"
-    return {name: rng}
-
-
 @dataclass(frozen=True)
 class BootstrapIntervals:
     """Per statistic: ``low``, ``high``, ``standard_error`` (float64 ``[k]``), the distribution ``[k, n_resamples]``
@@ -299,65 +287,77 @@ def bca_from_influence(distribution: np.ndarray, theta: np.ndarray, influence: l
     """BCa percentiles (Efron & Tibshirani 1993, eq. 14.10) from a bootstrap distribution ``[k, B]``, the estimates
     ``theta`` ``[k]`` and, per statistic, influence values ``U`` (acceleration ``sum U^3 / (6 (sum U^2)^{3/2})``)."""
     low, high = np.full(len(theta), np.nan), np.full(len(theta), np.nan)
-    z = float(ndtri((1.0 - confidence_level) / 2.0))
+    z = normal_ppf((1.0 - confidence_level) / 2.0)
     for j, u in enumerate(influence):
         row = distribution[j]
         if not np.isfinite(row).all() or not np.isfinite(theta[j]) or not np.isfinite(u).all():
             continue
-        z0 = ndtri(((row < theta[j]).sum() + (row <= theta[j]).sum()) / (2.0 * len(row)))
+        z0 = normal_ppf(((row < theta[j]).sum() + (row <= theta[j]).sum()) / (2.0 * len(row)))
         scale = float(np.sum(u ** 2)) ** 1.5
         a = float(np.sum(u ** 3)) / (6.0 * scale) if scale > 0 else 0.0
-        alpha_1 = ndtr(z0 + (z0 + z) / (1.0 - a * (z0 + z)))
-        alpha_2 = ndtr(z0 + (z0 - z) / (1.0 - a * (z0 - z)))
+        alpha_1 = normal_cdf(z0 + (z0 + z) / (1.0 - a * (z0 + z)))
+        alpha_2 = normal_cdf(z0 + (z0 - z) / (1.0 - a * (z0 - z)))
         if np.isfinite(alpha_1) and np.isfinite(alpha_2):
             low[j], high[j] = np.quantile(row, [alpha_1, alpha_2])
     return low, high
 
 
-def bootstrap_intervals(statistic, n: int, theta: np.ndarray, influence: list[np.ndarray], *, method: str,
-                        confidence_level: float, n_resamples: int, rng: np.random.Generator,
-                        steps: int) -> BootstrapIntervals:
-    """Percentile or BCa intervals of the statistics ``statistic(counts [B, n]) -> [k, B]`` under resampling of
-    the ``n`` episodes (see the module docstring for the BCa strategy; ``steps`` is the data's size)."""
-    def indexed(indices, axis=-1):
-        indices = np.asarray(indices)
-        rows = indices.reshape(-1, indices.shape[-1])
-        values = statistic(counts_from_indices(rows, n))
-        return values.reshape((values.shape[0],) + indices.shape[:-1])
-
-    jackknife = n <= JACKKNIFE_MAX_EPISODES and n * steps <= JACKKNIFE_MAX_WORK
+def bootstrap_intervals(distribution: np.ndarray, theta: np.ndarray, influence: list[np.ndarray], *,
+                        jackknife: np.ndarray | None, method: str, confidence_level: float) -> BootstrapIntervals:
+    """Percentile or BCa intervals of ``k`` statistics from their bootstrap ``distribution`` (``[k, B]``, from
+    :func:`~mcrl.ope._bootstrap.bootstrap_estimates`) and estimates ``theta`` (``[k]``). The BCa acceleration comes
+    from the ``jackknife`` (``[k, n]`` leave-one-out estimates) when given, else from the ``influence`` values."""
+    k = len(theta)
+    if distribution.shape[1] == 0 or not len(influence[0]) >= 2:  # fewer than 2 episodes: nothing to resample
+        nothing = np.full(k, np.nan)
+        return BootstrapIntervals(nothing, nothing.copy(), nothing.copy(), np.full((k, 1), np.nan), "")
     bca = method == "bootstrap-bca"
-    if n < 2:  # nothing to resample
-        nothing = np.full(len(theta), np.nan)
-        return BootstrapIntervals(nothing, nothing.copy(), nothing.copy(), np.full((len(theta), 1), np.nan), "")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # degenerate rows become NaN and are reported by the caller
-        result = scipy.stats.bootstrap(
-            (np.arange(n),), indexed, vectorized=True, n_resamples=n_resamples,
-            batch=max(1, RESAMPLE_BATCH_CELLS // n), method="BCa" if bca and jackknife else "percentile",
-            confidence_level=confidence_level, **scipy_rng_argument(rng))
-    distribution = np.atleast_2d(result.bootstrap_distribution)
-    low = np.atleast_1d(np.asarray(result.confidence_interval.low, dtype=float)).copy()
-    high = np.atleast_1d(np.asarray(result.confidence_interval.high, dtype=float)).copy()
-    if bca and not jackknife:
-        low, high = bca_from_influence(distribution, theta, influence, confidence_level)
+    if bca:
+        accelerations = influence if jackknife is None else [row.mean() - row for row in jackknife]
+        low, high = bca_from_influence(distribution, theta, accelerations, confidence_level)
+    else:
+        alpha = (1.0 - confidence_level) / 2.0
+        with np.errstate(invalid="ignore"):
+            low, high = np.quantile(distribution, [alpha, 1.0 - alpha], axis=1)
     constant = (distribution == theta[:, None]).all(axis=1)  # no resample moves the estimate (BCa gives NaN)
     low[constant], high[constant] = theta[constant], theta[constant]
     undefined = ~np.isfinite(distribution).all(axis=1) | ~np.isfinite(theta)
     low[undefined], high[undefined] = np.nan, np.nan
-    se = np.where(undefined, np.nan, np.std(distribution, axis=1, ddof=1))
-    acceleration = ("jackknife" if jackknife else "influence values") if bca else ""
+    with np.errstate(invalid="ignore"):
+        se = np.where(undefined, np.nan, np.std(distribution, axis=1, ddof=1))
+    acceleration = ("jackknife" if jackknife is not None else "influence values") if bca else ""
     return BootstrapIntervals(low, high, se, distribution, acceleration)
+
+
+def uses_jackknife(n_episodes: int, n_steps: int) -> bool:
+    """Whether the BCa acceleration comes from the jackknife (small logs) or from influence values."""
+    return n_episodes <= JACKKNIFE_MAX_EPISODES and n_episodes * n_steps <= JACKKNIFE_MAX_WORK
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # Top level
 # ---------------------------------------------------------------------------------------------------------------
 
-def check_ci(ci: str, allowed: tuple[str, ...] = CI_METHODS) -> str:
+def check_ci(ci: str, allowed: tuple[str, ...] = CI_CHOICES) -> str:
     if ci not in allowed:
         raise McrlInputError(f"unknown interval method {ci!r}; choose from {', '.join(allowed)}")
     return ci
+
+
+def chosen_interval(ci: str, n_steps: int, n_resamples: int) -> tuple[str, list[str]]:
+    """``(method, notes)``: ``ci`` itself, or for ``auto`` the BCa bootstrap while resampling the logs costs at most
+    :data:`BOOTSTRAP_BUDGET` step-resamples, else ``t``; the notes say which and why.
+
+    Past the budget the logs hold enough episodes for the central limit theorem that the t interval rests on, and
+    both methods cover at their level there (the coverage experiment of docs/ope-estimators.md)."""
+    if ci != AUTO_CI:
+        return ci, []
+    work = f"{n_steps:,} steps x {n_resamples:,} resamples"
+    budget = f"the bootstrap budget of {BOOTSTRAP_BUDGET:,} step-resamples"
+    if n_steps * n_resamples <= BOOTSTRAP_BUDGET:
+        return "bootstrap-bca", [f"interval chosen by log size (ci auto): bootstrap-bca, as {work} is within {budget}"]
+    return "t", [f"interval chosen by log size (ci auto): t (delta method for the self-normalised estimators), as "
+                 f"{work} exceeds {budget}; ci bootstrap-bca forces the bootstrap"]
 
 
 def check_resamples(n_resamples: int) -> int:
@@ -399,9 +399,9 @@ def estimator_assumptions(name: str, prepared: PreparedEstimators, data: OffPoli
                           clipping: ClippingReport) -> list[str]:
     out = [ESTIMATOR_ASSUMPTIONS[name], SHARED_ASSUMPTION]
     if name in DOUBLY_ROBUST:
-        if prepared.dr is not None:
-            out.append(f"Q {prepared.q_source}, a random half; the estimate uses the other "
-                       f"{len(prepared.dr_episodes)} episodes and its interval is conditional on that Q")
+        if prepared.q_source != "given":
+            out.append(f"Q {prepared.q_source}; every episode counts, each corrected with the Q it did not help fit, "
+                       "and the interval is conditional on the two fits")
         else:
             out.append("Q given; it must not have been fitted on these episodes for the unbiasedness to hold")
     truncated = data.episodes.n_truncated
@@ -413,7 +413,7 @@ def estimator_assumptions(name: str, prepared: PreparedEstimators, data: OffPoli
     return out
 
 
-def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, ci: str = "bootstrap-bca",
+def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, ci: str = AUTO_CI,
                         confidence_level: float = 0.95, gamma: float = 1.0, clip: float | None = None,
                         truncate: float | None = None, q_model: np.ndarray | None = None,
                         return_range: tuple[float, float] | None = None, n_resamples: int = DEFAULT_RESAMPLES,
@@ -423,7 +423,8 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
     Args:
         data: logged episodes and the target's log-probabilities.
         estimators: names from :data:`mcrl.ope._names.ESTIMATORS`.
-        ci: one of ``CI_METHODS`` (``bernstein`` and ``hcope`` only for on-policy and ois).
+        ci: ``auto`` (:func:`chosen_interval`: ``bootstrap-bca`` on small logs, else ``t``) or one of
+            ``CI_METHODS`` (``bernstein`` and ``hcope`` only for on-policy and ois).
         confidence_level: the interval's level in (0, 1).
         gamma, clip, truncate, q_model: as for :func:`mcrl.ope._estimators.estimate`.
         return_range: ``(g_lo, g_hi)`` bounds of an episode's return for ``bernstein`` and ``hcope`` (default: the
@@ -434,7 +435,8 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
             its spawned children the HCOPE split and the bootstrap.
     """
     estimators = check_estimators(estimators)
-    ci, n_resamples = check_ci(ci), check_resamples(n_resamples)
+    n_resamples = check_resamples(n_resamples)
+    ci, ci_notes = chosen_interval(check_ci(ci), data.episodes.n_steps, n_resamples)
     confidence_level = check_confidence_level(confidence_level)
     if ci in ("bernstein", "hcope"):
         for name in estimators:
@@ -453,26 +455,29 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
     influence = [terms[name] - values[name] for name in estimators]
     results: dict[str, Estimate] = {}
     if ci in BOOTSTRAP_METHODS:
-        boot = bootstrap_intervals(prepared.resampled_values, prepared.n_episodes, theta, influence, method=ci,
-                                   confidence_level=confidence_level, n_resamples=n_resamples, rng=bootstrap_rng,
-                                   steps=data.episodes.n_steps)
+        columns = [ESTIMATORS.index(name) for name in estimators]
+        distribution = bootstrap_estimates([prepared.main], n_resamples, bootstrap_rng)[0][:, columns].T
+        jackknife = None
+        if ci == "bootstrap-bca" and uses_jackknife(prepared.n_episodes, data.episodes.n_steps):
+            jackknife = jackknife_estimates(prepared.main)[:, columns].T
+        boot = bootstrap_intervals(distribution, theta, influence, jackknife=jackknife, method=ci,
+                                   confidence_level=confidence_level)
         for j, name in enumerate(estimators):
-            notes = [f"{n_resamples} resamples"]
+            notes = [*ci_notes, f"{n_resamples} resamples"]
             if boot.acceleration:
                 notes.append(f"BCa acceleration from the {boot.acceleration}")
-            if prepared.episodes_used(name) < 2:
+            if prepared.n_episodes < 2:
                 notes.append("fewer than 2 episodes: nothing to resample, interval undefined")
             elif not np.isfinite(boot.distribution[j]).all():
                 bad = int((~np.isfinite(boot.distribution[j])).sum())
-                notes.append(f"{bad} of {n_resamples} resamples gave no estimate (no episode with positive weight"
-                             f"{', or none of the evaluation half' if name in DOUBLY_ROBUST else ''}): "
+                notes.append(f"{bad} of {n_resamples} resamples gave no estimate (no episode with positive weight): "
                              "interval undefined")
             results[name] = make_estimate(name, values[name], boot.standard_error[j], (boot.low[j], boot.high[j]),
                                           ci, confidence_level, prepared, data, clipping, notes, gamma)
         return results
     for name in estimators:
         low, high, se = t_interval_of_mean(terms[name], confidence_level)
-        notes = []
+        notes = list(ci_notes)
         if ci == "t" and not np.isfinite(terms[name]).all():
             notes.append("a per-episode term is not finite: interval undefined")
         if ci in ("bernstein", "hcope"):
@@ -498,7 +503,7 @@ def make_estimate(name: str, value: float, se: float, interval: tuple[float, flo
                   gamma: float) -> Estimate:
     assumptions = estimator_assumptions(name, prepared, data, clipping) + [CI_ASSUMPTIONS[ci]]
     return Estimate(name, float(value), float(se), (float(interval[0]), float(interval[1])), ci, confidence_level,
-                    prepared.episodes_used(name), float(gamma), tuple(assumptions), clipping, tuple(notes))
+                    prepared.n_episodes, float(gamma), tuple(assumptions), clipping, tuple(notes))
 
 
 def evaluate(data: OffPolicyBatch, estimator: str = "wis", **options) -> Estimate:
@@ -514,18 +519,21 @@ def same_logs(a: OffPolicyBatch, b: OffPolicyBatch) -> bool:
 
 
 def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: str = "wis", *,
-                    ci: str = "bootstrap-bca", confidence_level: float = 0.95, gamma: float = 1.0,
+                    ci: str = AUTO_CI, confidence_level: float = 0.95, gamma: float = 1.0,
                     clip: float | None = None, truncate: float | None = None, q_model_a: np.ndarray | None = None,
                     q_model_b: np.ndarray | None = None, n_resamples: int = DEFAULT_RESAMPLES,
                     seed: SeedLike | np.random.Generator = 0) -> Comparison:
     """Two targets scored on the same logs: both estimates and a paired interval for ``a - b``.
 
     The paired bootstrap applies the same resampled episodes to both targets (``ci`` a bootstrap method); ``t`` uses
-    the differences of the per-episode terms. With fitted Q models both use the same random half for the fit.
+    the differences of the per-episode terms; ``auto`` chooses between ``bootstrap-bca`` and ``t`` as
+    :func:`evaluate_estimators` does. With cross-fitted Q models both use the same two folds.
     """
     (estimator,) = check_estimators((estimator,))
-    ci, confidence_level = check_ci(ci, (*BOOTSTRAP_METHODS, "t")), check_confidence_level(confidence_level)
+    confidence_level = check_confidence_level(confidence_level)
     n_resamples = check_resamples(n_resamples)
+    ci, ci_notes = chosen_interval(check_ci(ci, (AUTO_CI, *BOOTSTRAP_METHODS, "t")), data_a.episodes.n_steps,
+                                   n_resamples)
     if not same_logs(data_a, data_b):
         raise McrlInputError("compare_targets needs both targets scored on the same logs")
     rng = as_generator(seed)
@@ -542,29 +550,32 @@ def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: s
     terms = [t.by_estimator[estimator] for t in term_sets]
     clippings = [clipping_report(clip, truncate, t.diagnostics, t.returns, data_a.episodes.n_steps)
                  for t in term_sets]
-    used = pair[0].episodes_used(estimator)
+    used = pair[0].n_episodes
     if ci == "t":
         singles = [t_interval_of_mean(x, confidence_level) for x in terms]
         low, high, se = t_interval_of_mean(terms[0] - terms[1], confidence_level)
-        estimates = [make_estimate(estimator, v, s[2], s[:2], ci, confidence_level, p, d, c, [], gamma)
+        estimates = [make_estimate(estimator, v, s[2], s[:2], ci, confidence_level, p, d, c, ci_notes, gamma)
                      for v, s, p, d, c in zip(values, singles, pair, (data_a, data_b), clippings, strict=True)]
         assumptions = (CI_ASSUMPTIONS["t"] + "; paired: the per-episode differences of the two targets' terms",)
         return Comparison(estimator, *estimates, values[0] - values[1], se, (low, high), ci, confidence_level, used,
-                          assumptions)
+                          assumptions, tuple(ci_notes))
 
-    def statistic(counts: np.ndarray) -> np.ndarray:
-        a, b = (p.resampled_values(counts)[0] for p in pair)
-        return np.stack([a, b, a - b])
-
+    column = ESTIMATORS.index(estimator)
+    a, b = bootstrap_estimates([p.main for p in pair], n_resamples, bootstrap_rng)[:, :, column]
+    jackknife = None
+    if ci == "bootstrap-bca" and uses_jackknife(n, data_a.episodes.n_steps):
+        jack_a, jack_b = (jackknife_estimates(p.main)[:, column] for p in pair)
+        jackknife = np.stack([jack_a, jack_b, jack_a - jack_b])
     theta = np.array([values[0], values[1], values[0] - values[1]])
     influence = [terms[0] - values[0], terms[1] - values[1], (terms[0] - values[0]) - (terms[1] - values[1])]
-    boot = bootstrap_intervals(statistic, n, theta, influence, method=ci, confidence_level=confidence_level,
-                               n_resamples=n_resamples, rng=bootstrap_rng, steps=data_a.episodes.n_steps)
-    notes = [f"{n_resamples} paired resamples"] + ([f"BCa acceleration from the {boot.acceleration}"]
-                                                   if boot.acceleration else [])
+    boot = bootstrap_intervals(np.stack([a, b, a - b]), theta, influence, jackknife=jackknife, method=ci,
+                               confidence_level=confidence_level)
+    notes = [*ci_notes, f"{n_resamples} paired resamples"]
+    if boot.acceleration:
+        notes.append(f"BCa acceleration from the {boot.acceleration}")
     estimates = [make_estimate(estimator, values[j], boot.standard_error[j], (boot.low[j], boot.high[j]), ci,
                                confidence_level, pair[j], (data_a, data_b)[j], clippings[j], notes, gamma)
                  for j in (0, 1)]
     assumptions = (CI_ASSUMPTIONS[ci] + "; paired: every resample applies the same episodes to both targets",)
     return Comparison(estimator, *estimates, values[0] - values[1], float(boot.standard_error[2]),
-                      (float(boot.low[2]), float(boot.high[2])), ci, confidence_level, used, assumptions)
+                      (float(boot.low[2]), float(boot.high[2])), ci, confidence_level, used, assumptions, tuple(notes))

@@ -385,23 +385,24 @@ class EvaluationChunks:
 
 
 def concatenated(batches: Sequence[OffPolicyBatch]) -> OffPolicyBatch:
-    """One OffPolicyBatch holding ``batches`` in order (episode ids kept)."""
+    """One OffPolicyBatch holding ``batches`` in order (episode ids kept). The batches were checked when they were
+    made, so the whole is not checked again: each array is copied once, the offsets shifted by the steps before."""
     if len(batches) == 1:
         return batches[0]
     parts = [batch.episodes for batch in batches]
-    lengths = np.concatenate([part.lengths for part in parts])
+    starts = np.cumsum([0] + [part.n_steps for part in parts])
+    offsets = np.concatenate([part.offsets[:-1] + start for part, start in zip(parts, starts, strict=False)]
+                             + [starts[-1:]])
 
     def column(name: str) -> np.ndarray:
         return np.concatenate([getattr(part, name) for part in parts])
 
     first = parts[0]
-    episodes = EpisodeBatch(
-        np.concatenate([[0], np.cumsum(lengths)]), column("state"), column("action"), column("reward"),
-        column("terminated"), column("truncated"), column("behavior_logp"), first.state_space, first.n_actions,
-        column("episode_id"),
-    )
-    return OffPolicyBatch(episodes, np.concatenate([batch.target_logp for batch in batches]),
-                          batches[0].target_probs, batches[0].target_name)
+    episodes = EpisodeBatch.trusted(offsets, column("state"), column("action"), column("reward"),
+                                    column("terminated"), column("truncated"), column("behavior_logp"),
+                                    first.state_space, first.n_actions, column("episode_id"))
+    return OffPolicyBatch.trusted(episodes, np.concatenate([batch.target_logp for batch in batches]),
+                                  batches[0].target_probs, batches[0].target_name)
 
 
 # ------------------------------------------------------------------------------------------------- the target

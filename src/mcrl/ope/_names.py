@@ -20,4 +20,8 @@ EXPECTED_ESTIMATORS = ("epdis", "wepdis")
 """The expected per-decision estimators (``wepdis`` self-normalised): never a default, since they need ``pi(a | s)``
 of every action (a policy table) and every episode in memory."""
 CI_METHODS = ("bootstrap-bca", "bootstrap-percentile", "t", "bernstein", "hcope")
+AUTO_CI = "auto"
+"""The default ``ci``: ``bootstrap-bca`` on logs small enough to resample cheaply, else ``t``
+(:func:`mcrl.ope._intervals.chosen_interval`)."""
+CI_CHOICES = (AUTO_CI, *CI_METHODS)
 BOOTSTRAP_METHODS = ("bootstrap-bca", "bootstrap-percentile")

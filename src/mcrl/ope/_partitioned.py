@@ -18,9 +18,9 @@ single-machine reader refuses too) likewise. Regrouping such episodes would need
 one worker, which is what partitioning avoids: write each episode into one file.
 
 Not available here, with a clear error: ``--on-bad-episode skip`` (one quarantine file for the whole log), dr and
-wdr with a Q model fitted on half of the episodes (the half is the even positions of the whole log, and a Q fitted
-on each partition is not the Q of the whole; give ``q_model``), bootstrap, Bernstein and HCOPE intervals (they need
-every episode's terms: the intervals are Student t, as in streaming mode).
+wdr with a Q model cross-fitted on the episodes (the folds are the even and odd positions of the whole log, and
+Qs fitted on each partition are not those of the whole; give ``q_model``), bootstrap, Bernstein and HCOPE
+intervals (they need every episode's terms: the intervals are Student t, as in streaming mode).
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from mcrl._core.compiled import start_numba
 from mcrl._core.errors import McrlInputError
 from mcrl.logs._quarantine import Skipped
 from mcrl.ope._diagnostics import DiagnosticThresholds
@@ -156,8 +157,8 @@ def check_partitioned_estimators(estimators: Sequence[str], q_model: np.ndarray 
     estimators = check_estimators(estimators)
     fitted = [name for name in estimators if name in DOUBLY_ROBUST]
     if fitted and q_model is None:
-        raise McrlInputError(f"{' and '.join(fitted)} with a Q fitted on half of the episodes cannot be evaluated "
-                             "partition by partition (the half is the even positions of the whole log); give a Q "
+        raise McrlInputError(f"{' and '.join(fitted)} with a Q cross-fitted on the episodes cannot be evaluated "
+                             "partition by partition (the folds are positions in the whole log); give a Q "
                              "model, or leave them out of the estimators")
     return estimators
 
@@ -197,6 +198,7 @@ def evaluate_partitioned(path: str | Path, target, estimators: Sequence[str] = (
     from mcrl.ope._stream_statistics import DEFAULT_THRESHOLDS
     from mcrl.ope._streaming import STREAM_CHUNK_ROWS
 
+    start_numba()
     start = time.perf_counter()
     estimators = check_partitioned_estimators(estimators, q_model)
     executor = LocalExecutor() if executor is None else executor

@@ -271,13 +271,15 @@ class StreamStatistics:
     Attributes:
         estimators, gamma, clip, truncate: as requested.
         log_clip, log_cap: ``log`` of the thresholds (``inf`` for none).
-        q_model: the Q model of dr / wdr (given or fitted), or None.
-        q_source: how it was obtained (``""`` without one).
+        q_model: the Q model of dr / wdr when it was given, else None.
+        cross_fitted: ``(Q_even, Q_odd)`` fitted on the episodes at even and at odd positions of the stream, each
+            used on the other parity's episodes, when dr / wdr had no Q given; else None.
+        q_source: how the Q models were obtained (``""`` without one).
         state_space, n_actions, target_probs: of the first chunk (every chunk must agree).
-        n_episodes, n_steps, n_dr_episodes: episodes and steps of the stream, and the episodes dr / wdr use.
+        n_episodes, n_steps: episodes and steps of the stream (every estimator uses every episode).
         passes: passes made over the chunks; spill_nbytes: bytes of the spill the later passes read (0: none).
         main: the sums of every episode (with the Q model's corrections when it was given).
-        dr: the sums of the episodes at odd positions with the fitted Q, or None.
+        dr: the sums of every episode with the cross-fitted corrections, or None.
         pairs: the logged-probability sums.
         influence_done: the estimators whose influence moments (rows of ``main.moments``) are complete.
         notes: facts about the run that qualify the intervals.
@@ -291,13 +293,13 @@ class StreamStatistics:
     log_cap: float
     pairs: PairSums
     q_model: np.ndarray | None = None
+    cross_fitted: tuple[np.ndarray, np.ndarray] | None = None
     q_source: str = ""
     state_space: StateSpace | None = None
     n_actions: int = 0
     target_probs: np.ndarray | None = None
     n_episodes: int = 0
     n_steps: int = 0
-    n_dr_episodes: int = 0
     passes: int = 0
     spill_nbytes: int = 0
     main: Sums = field(default_factory=Sums)
@@ -308,22 +310,33 @@ class StreamStatistics:
     @property
     def nbytes(self) -> int:
         """Bytes held by the statistics' arrays: set by the longest episode and the spaces, not the log's size."""
-        extra = [x.nbytes for x in (self.q_model, self.target_probs) if x is not None]
+        extra = [x.nbytes for x in (self.q_model, *(self.cross_fitted or ()), self.target_probs) if x is not None]
         return self.main.nbytes + (self.dr.nbytes if self.dr else 0) + self.pairs.nbytes + sum(extra)
 
     @property
     def fitted_q(self) -> bool:
-        return self.dr is not None
+        return self.cross_fitted is not None
+
+    def corrections(self, columns: ChunkColumns, position: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(delta, v_start)`` of a chunk whose first episode is at ``position`` in the stream: of the given Q, or
+        cross-fitted (an episode at an even position corrected with the Q fitted on the odd ones, and the other way
+        round); empty arrays without a Q model."""
+        if self.cross_fitted is None:
+            v = None if self.q_model is None else (self.target_probs * self.q_model).sum(axis=1)
+            return columns.corrections(self.q_model, v, self.gamma)
+        q_even, q_odd = self.cross_fitted
+        from_even, from_odd = (columns.corrections(q, (self.target_probs * q).sum(axis=1), self.gamma)
+                               for q in (q_even, q_odd))
+        even = ~(np.arange(position, position + columns.n_episodes) % 2).astype(bool)
+        step_even = np.repeat(even, np.diff(columns.offsets))
+        return (np.where(step_even, from_odd[0], from_even[0]), np.where(even, from_odd[1], from_even[1]))
 
     def values(self) -> dict[str, float]:
-        """The point estimates from the tables (the doubly robust ones of the odd positions with a fitted Q)."""
+        """The point estimates from the tables (the doubly robust ones from the cross-fitted sums when fitted)."""
         out = self.main.values()
         if self.fitted_q:
             out[[DR, WDR]] = self.dr.values()[[DR, WDR]]
         return {name: float(out[ESTIMATORS.index(name)]) for name in self.estimators}
-
-    def episodes_used(self, name: str) -> int:
-        return self.n_dr_episodes if name in DOUBLY_ROBUST else self.n_episodes
 
     def term_moments(self, name: str) -> np.ndarray:
         source = self.dr if name == "dr" and self.fitted_q else self.main
@@ -341,7 +354,7 @@ class StreamStatistics:
         results = {}
         for name in self.estimators:
             notes = list(self.notes)
-            n = self.episodes_used(name)
+            n = self.n_episodes
             if name in ("wpdis", "wdr"):
                 if name in self.influence_done:
                     mean_if, se, _ = term_mean_and_se(self.term_moments(name))
@@ -368,8 +381,8 @@ class StreamStatistics:
         out = [ESTIMATOR_ASSUMPTIONS[name], SHARED_ASSUMPTION]
         if name in DOUBLY_ROBUST:
             if self.fitted_q:
-                out.append(f"Q {self.q_source}; the estimate uses the other {self.n_dr_episodes} episodes (odd "
-                           "positions) and its interval is conditional on that Q")
+                out.append(f"Q {self.q_source}; every episode counts, each corrected with the Q it did not help "
+                           "fit, and the interval is conditional on the two fits")
             else:
                 out.append("Q given; it must not have been fitted on these episodes for the unbiasedness to hold")
         truncated = int(self.main.episode_counts[N_TRUNCATED])
@@ -409,9 +422,9 @@ class StreamStatistics:
         main.moments[[TERM_ROWS["wpdis"], TERM_ROWS["wdr"]]] = new_moments()[:2]
         return StreamStatistics(
             self.estimators, self.gamma, self.clip, self.truncate, self.log_clip, self.log_cap,
-            self.pairs.merged(other.pairs), self.q_model, self.q_source, self.state_space, self.n_actions,
+            self.pairs.merged(other.pairs), self.q_model, None, self.q_source, self.state_space, self.n_actions,
             self.target_probs, self.n_episodes + other.n_episodes, self.n_steps + other.n_steps,
-            self.n_dr_episodes + other.n_dr_episodes, max(self.passes, other.passes),
+            max(self.passes, other.passes),
             self.spill_nbytes + other.spill_nbytes, main, None, set(),
             list(dict.fromkeys([*self.notes, *other.notes, "merged from statistics of parts of the stream"])))
 

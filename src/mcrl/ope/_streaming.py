@@ -31,12 +31,13 @@ estimates at the end are those of the whole log:
   weight share, zero weights, ESS over ``t``, lengths, support and logged-probability checks;
 * the clipping report (steps and episodes clipped, log-sums of removed and unclipped weights, ``max |G|``).
 
-Doubly robust estimators need a Q model. Given (``q_model``), everything runs in the first pass. Otherwise Q is
-fitted in the first pass (every-visit weighted IS, :func:`~mcrl.ope._estimators.fit_q_kernel`, whose
-``[n_states, n_actions]`` sums merge by log shifts) on the episodes at **even positions** of the stream (0, 2,
-...), and dr and wdr are estimated in a second pass on the episodes at odd positions: a split fixed in advance, so
-a rerun gives the same answer and no episode both fits Q and is evaluated with it. (The in-memory path draws a
-random half; with ``split=`` set to the even and odd positions it gives the same numbers.)
+Doubly robust estimators need a Q model. Given (``q_model``), everything runs in the first pass. Otherwise they are
+**cross-fitted**: the first pass fits two Qs (every-visit weighted IS, :func:`~mcrl.ope._estimators.fit_q_kernel`,
+whose ``[n_states, n_actions]`` sums merge by log shifts), one on the episodes at even positions of the stream (0,
+2, ...) and one on those at odd positions, and dr and wdr are estimated in a second pass over every episode, each
+corrected with the Q of the other parity: folds fixed in advance, so a rerun gives the same answer and no episode is
+evaluated with a Q it helped fit. (The in-memory path draws two random folds; with ``split=`` set to the even and
+odd positions it gives the same numbers.)
 
 Passes after the first read a spill of the four columns they need (:class:`Spill`, about 19 bytes per step, in a
 temporary folder deleted at the end) when the source is a one-shot iterator or a file, so a log is read and
@@ -68,6 +69,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from mcrl._core.checks import check_gamma
+from mcrl._core.compiled import start_numba
 from mcrl._core.errors import McrlInputError
 from mcrl._core.spaces import StateSpace
 from mcrl._core.threads import prefetched
@@ -381,23 +383,24 @@ def later_chunks(source, stats: StreamStatistics):
                              f"and {rows} steps, the first {stats.n_episodes} and {stats.n_steps}")
 
 
-def fitted_q_sums(columns: ChunkColumns, stats: StreamStatistics, q_sums: tuple[np.ndarray, ...] | None
-                  ) -> tuple[np.ndarray, ...]:
-    """The Q fit's sums (:func:`~mcrl.ope._estimators.fit_q_kernel`) over the episodes at even positions so far,
-    this chunk's added (its first episode is at position ``stats.n_episodes``)."""
-    even, _ = parities(stats.n_episodes, columns.n_episodes)
-    sums = tuple(np.empty((stats.state_space.n, stats.n_actions)) for _ in range(3))
-    fit_q_kernel(columns.log_ratio, columns.reward, columns.state, columns.action, columns.offsets,
-                 even.astype(np.float64), stats.gamma, *sums)
-    return sums if q_sums is None else merged_q_sums(q_sums, sums)
+def fitted_q_sums(columns: ChunkColumns, stats: StreamStatistics, q_sums: list | None) -> list:
+    """The two Q fits' sums (:func:`~mcrl.ope._estimators.fit_q_kernel`) over the episodes at even and at odd
+    positions so far, this chunk's added (its first episode is at position ``stats.n_episodes``)."""
+    fits = []
+    for parity in parities(stats.n_episodes, columns.n_episodes):
+        sums = tuple(np.empty((stats.state_space.n, stats.n_actions)) for _ in range(3))
+        fit_q_kernel(columns.log_ratio, columns.reward, columns.state, columns.action, columns.offsets,
+                     parity.astype(np.float64), stats.gamma, *sums)
+        fits.append(sums)
+    return fits if q_sums is None else [merged_q_sums(a, b) for a, b in zip(q_sums, fits, strict=True)]
 
 
 def first_pass(source, stats: StreamStatistics, wants_dr: bool, fit_q: bool, spill_dir: str | Path | None,
                fused: FusedScan | None = None) -> tuple[tuple[np.ndarray, ...] | None, Spill | None]:
-    """The main and pair sums of every episode, the Q fit's sums over the even positions, and (with
+    """The main and pair sums of every episode, the two Q fits' sums (even and odd positions), and (with
     ``spill_dir``) the spill of the columns for the later passes. ``source`` yields OffPolicyBatch chunks, and
     :class:`ScannedChunk` s from ``fused`` (which added their main and pair sums already; one pass only)."""
-    q_sums, spill, v = None, None, None
+    q_sums, spill = None, None
     with_dr = stats.q_model is not None
     try:
         for data in source:
@@ -416,13 +419,12 @@ def first_pass(source, stats: StreamStatistics, wants_dr: bool, fit_q: bool, spi
                 stats.state_space, stats.n_actions, stats.target_probs = e.state_space, e.n_actions, data.target_probs
                 if with_dr:
                     stats.q_model = check_q_model(stats.q_model, data)
-                    v = (data.target_probs * stats.q_model).sum(axis=1)
                 if spill_dir is not None:
                     spill = Spill(spill_dir, e.state_space.n, e.n_actions)
             columns = ChunkColumns.of(data)
             if spill is not None:
                 spill.write(columns)
-            delta, v_start = columns.corrections(stats.q_model if with_dr else None, v, stats.gamma)
+            delta, v_start = stats.corrections(columns, stats.n_episodes)
             stats.main.add(columns, np.ones(e.n_episodes), delta, v_start, e.terminated, e.truncated, stats.gamma,
                            stats.log_clip, stats.log_cap, with_dr)
             stats.pairs.add(data)
@@ -444,21 +446,19 @@ def first_pass(source, stats: StreamStatistics, wants_dr: bool, fit_q: bool, spi
             raise
     if stats.n_episodes == 0:
         raise EmptyStream("the stream has no episodes to evaluate")
-    stats.n_dr_episodes = stats.n_episodes // 2 if fit_q else stats.n_episodes
     return q_sums, spill
 
 
 def dr_pass(source, stats: StreamStatistics, wpdis_influence: bool) -> None:
-    """With the fitted Q: the sums of the odd positions (dr, wdr); wpdis's influence values if asked."""
+    """With the cross-fitted Qs: the sums of every episode with its corrections (dr, wdr); wpdis's influence
+    values if asked."""
     normalisers = finished_normalisers(stats.main, stats.n_episodes) if wpdis_influence else None
-    v = (stats.target_probs * stats.q_model).sum(axis=1)
     dr = Sums(table=empty_table(len(stats.main.table)), square_t=np.zeros(len(stats.main.table)))
     no_flags = np.zeros(0, bool)
     for columns, position in later_chunks(source, stats):
-        _, odd = parities(position, columns.n_episodes)
-        delta, v_start = columns.corrections(stats.q_model, v, stats.gamma)
-        dr.add(columns, odd.astype(np.float64), delta, v_start, no_flags, no_flags, stats.gamma, stats.log_clip,
-               stats.log_cap, True)
+        delta, v_start = stats.corrections(columns, position)
+        dr.add(columns, np.ones(columns.n_episodes), delta, v_start, no_flags, no_flags, stats.gamma,
+               stats.log_clip, stats.log_cap, True)
         if normalisers is not None:
             influence_moments_kernel(columns.log_ratio, columns.reward, delta, v_start, columns.offsets,
                                      np.ones(columns.n_episodes, bool), stats.gamma, stats.log_clip, stats.log_cap,
@@ -473,15 +473,13 @@ def influence_pass(source, stats: StreamStatistics, names: set[str]) -> None:
     """The influence values of ``names`` (wpdis with the main sums, wdr with the doubly robust ones)."""
     with_dr = "wdr" in names
     on_dr = with_dr and stats.fitted_q
-    normalisers = finished_normalisers(stats.dr, stats.n_dr_episodes) if on_dr else finished_normalisers(
-        stats.main, stats.n_episodes)
-    v = (stats.target_probs * stats.q_model).sum(axis=1) if with_dr else None
+    normalisers = finished_normalisers(stats.dr if on_dr else stats.main, stats.n_episodes)
     moments = new_moments()  # the kernel fills both rows; only those of ``names`` are kept
     for columns, position in later_chunks(source, stats):
-        include = parities(position, columns.n_episodes)[1] if on_dr else np.ones(columns.n_episodes, bool)
-        delta, v_start = columns.corrections(stats.q_model if with_dr else None, v, stats.gamma)
-        influence_moments_kernel(columns.log_ratio, columns.reward, delta, v_start, columns.offsets, include,
-                                 stats.gamma, stats.log_clip, stats.log_cap, with_dr, *normalisers, moments)
+        delta, v_start = stats.corrections(columns, position) if with_dr else (np.zeros(0), np.zeros(0))
+        influence_moments_kernel(columns.log_ratio, columns.reward, delta, v_start, columns.offsets,
+                                 np.ones(columns.n_episodes, bool), stats.gamma, stats.log_clip, stats.log_cap,
+                                 with_dr, *normalisers, moments)
     stats.passes += 1
     for name in names:
         stats.main.moments[TERM_ROWS[name]] = moments[TERM_ROWS[name]]
@@ -555,12 +553,12 @@ def streamed_statistics(chunks, estimators, *, gamma: float, clip: float | None,
     try:
         if fit_q:
             if stats.n_episodes < 2:
-                raise McrlInputError("fitting a Q model on half of the episodes needs at least 2 episodes")
-            q_num, q_den, _ = q_sums
+                raise McrlInputError("cross-fitting a Q model on two folds of the episodes needs at least 2 episodes")
             with np.errstate(invalid="ignore", divide="ignore"):
-                stats.q_model = np.where(q_den > 0, q_num / q_den, 0.0)
-            stats.q_source = (f"fitted on {(stats.n_episodes + 1) // 2} episodes (every-visit weighted IS), those "
-                              "at even positions")
+                stats.cross_fitted = tuple(np.where(q_den > 0, q_num / q_den, 0.0) for q_num, q_den, _ in q_sums)
+            stats.q_source = (f"cross-fitted: fitted on the {(stats.n_episodes + 1) // 2} episodes at even positions "
+                              f"and on the {stats.n_episodes // 2} at odd positions (every-visit weighted IS), each "
+                              "used on the other")
             dr_pass(later, stats, "wpdis" in influence)
             influence -= stats.influence_done
         if influence:
@@ -624,6 +622,7 @@ def evaluate_log(path: str | Path, target, estimators=DEFAULT_ESTIMATORS, *, col
     """
     from mcrl.ope._loading import iter_evaluation_chunks
 
+    start_numba()
     start = time.perf_counter()
     chunks = iter_evaluation_chunks(path, target, columns=columns, on_bad_episode=on_bad_episode,
                                     quarantine_path=quarantine_path, state_space=state_space, n_actions=n_actions,

@@ -31,11 +31,6 @@ from mcrl.policies._tabular import PROBABILITY_TOLERANCE, TabularPolicy
 
 FORMAT = "mcrl.policy/1"
 METADATA_KEY = b"mcrl"
-STICK_THRESHOLDS = range(12, 22)
-"""Blackjack's ``stickN`` built-ins: stick on a sum of N or more, else hit."""
-
-BUILTINS = "uniform, random (= uniform), stick12 .. stick21 (Blackjack: stick on N or more)"
-
 
 # ----------------------------------------------------------------------------------------------------- saving
 

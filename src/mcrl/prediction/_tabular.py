@@ -37,6 +37,7 @@ from mcrl._core.buffers import (
     run_growing,
 )
 from mcrl._core.checks import check_gamma, check_positive_int
+from mcrl._core.compiled import start_numba
 from mcrl._core.errors import McrlInputError
 from mcrl._core.jsonable import json_ready
 from mcrl._core.rng import DEFAULT_STREAMS, SeedLike, Stream, spawn_streams
@@ -307,6 +308,7 @@ def predict(batch: EpisodeBatch, *, method: str = "first-visit", target: str = "
         step_size: None for sample averages, or a constant ``alpha`` in (0, 1].
     """
     check_prediction_options(method, target, gamma, step_size)
+    start_numba()
     start = time.perf_counter()
     n_obs = batch.state_space.n
     key = batch.state if target == "v" else batch.state * batch.n_actions + batch.action
@@ -340,11 +342,13 @@ def predict_policy(env: Environment, policy: TabularPolicy, n_episodes: int, *, 
     if step_size is not None:
         n_streams = 1
     if resolve_backend(env, backend) != "compiled" or step_size is not None:
+        start_numba()
         start = time.perf_counter()
         batch = simulate(env, policy, n_episodes, seed=seed, max_steps=max_steps, backend=backend,
                          n_streams=n_streams, threads=threads)
         result = predict(batch, method=method, target=target, gamma=gamma, step_size=step_size)
         return _with_seconds(result, time.perf_counter() - start)
+    start_numba()
     start = time.perf_counter()
     n_streams = max(1, min(n_streams, n_episodes))
     cum_policy, deterministic_action = policy_tables(policy)

@@ -334,8 +334,8 @@ def evaluation_summary(estimates: Mapping[str, Any]) -> dict[str, np.ndarray]:
 def evaluate_seeds(data, estimators, *, seeds: int, seed: SeedLike = 0, executor=None, **options) -> MultiSeedResult:
     """:func:`~mcrl.evaluate_estimators` of one log with each of the K children of ``seed``.
 
-    What a seed changes in off-policy evaluation is the random part of the estimators: the half of the episodes
-    that fits dr / wdr's Q, the bootstrap resamples, HCOPE's split. The spread across seeds says how much the
+    What a seed changes in off-policy evaluation is the random part of the estimators: the folds of the episodes
+    that cross-fit dr / wdr's Q, the bootstrap resamples, HCOPE's split. The spread across seeds says how much the
     answer depends on those draws; each run's interval is still the data's uncertainty. ``samples``:
     ``"estimate"``, ``"low"``, ``"high"``, each ``[K, n_estimators]`` (``labels`` name the estimators).
     """

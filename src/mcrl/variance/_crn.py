@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mcrl._core.checks import check_gamma, check_positive_int
+from mcrl._core.compiled import start_numba
 from mcrl._core.errors import McrlInputError
 from mcrl._core.jsonable import json_ready
 from mcrl._core.rng import DEFAULT_STREAMS, SeedLike, as_seed_sequence
@@ -143,6 +144,7 @@ def compare_policies(env: Environment, policy_a: TabularPolicy, policy_b: Tabula
     d_env = default_dimension(env) if dimension is None else check_positive_int(dimension, "dimension")
     if n_episodes < 2:
         raise McrlInputError("comparing policies needs at least 2 episodes per policy")
+    start_numba()
     start = time.perf_counter()
     shared_seq, a_seq, b_seq = as_seed_sequence(seed).spawn(3)
     n_blocks = max(1, min(n_streams, n_episodes))

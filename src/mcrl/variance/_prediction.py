@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mcrl._core.checks import check_gamma, check_positive_int
+from mcrl._core.compiled import start_numba
 from mcrl._core.errors import McrlInputError
 from mcrl._core.jsonable import json_ready
 from mcrl._core.rng import DEFAULT_STREAMS, SeedLike, as_seed_sequence
@@ -233,6 +234,7 @@ def predict_variance_reduced(env: Environment, policy: TabularPolicy, n_episodes
     normal_quantile(confidence_level)
     method_seq, plain_seq, fold_seq = as_seed_sequence(seed).spawn(3)
     n_obs = env.state_space.n
+    start_numba()
     start = time.perf_counter()
     if method in ("none", "baseline", "td"):
         model = None if method == "none" else cv.require_model(env, method)
