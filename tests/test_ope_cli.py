@@ -171,6 +171,7 @@ def test_report_files_are_written_and_listed(evaluation):
         assert f'src="{name}"' in page
     for e in evaluation["estimates"].values():
         assert f"{e['value']:,.4f}" in page and f"{e['ci'][0]:,.4f}" in page
+    assert "interval chosen by log size (ci auto): bootstrap-bca, as " in page  # which interval, and why
 
 
 def test_the_seed_fixes_the_bootstrap(logs):
