@@ -314,6 +314,12 @@ def test_per_episode_terms_are_the_same_bits_on_one_or_two_threads(monkeypatch):
     assert np.isfinite(one[1]).all() and one[1].shape == (len(ESTIMATORS), 301)
 
 
+def test_the_terms_pass_gives_the_estimates_bit_for_bit():
+    data = blackjack_logs(400, seed=8, target=mcrl.blackjack_threshold_policy(18))
+    prepared = prepare_estimators(data, ESTIMATORS[1:], clip=3.0, gamma=0.9, seed=2)
+    assert prepared.terms().values == prepared.values()
+
+
 def test_integer_counts_equal_repeated_episodes():
     data = blackjack_logs(40, seed=3, target=mcrl.blackjack_threshold_policy(18))
     rng = spawn_generators(8, 1)[0]

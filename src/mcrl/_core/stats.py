@@ -2,9 +2,10 @@
 and intervals, means with their standard errors, and the variance reduction factor with its interval.
 
 The normal quantile comes from the standard library (:class:`statistics.NormalDist`: Wichura's AS241, accurate to
-about 1e-16) and its distribution function from :func:`math.erfc`, Student t's quantile from :func:`scipy.special.stdtrit` (what ``scipy.stats.t.ppf``
-computes), imported when a t quantile is first asked for: :mod:`scipy.special` takes a tenth of a second or more to
-import, :mod:`scipy.stats` about a second, and a command that needs neither should not wait for them.
+about 1e-16) and its distribution function from :func:`math.erfc`; Student t's quantile from
+:func:`scipy.special.stdtrit` (what ``scipy.stats.t.ppf`` computes), imported when a t quantile is first asked for:
+:mod:`scipy.special` takes a tenth of a second or more to import, :mod:`scipy.stats` about a second, and a command
+that needs neither should not wait for them.
 
 A *unit* is what a method makes independent: an episode (plain Monte Carlo, control variates), an antithetic pair,
 or a randomised-QMC replication (all its episodes share one scrambling). Per-unit terms ``y_i`` of a method average

@@ -680,11 +680,12 @@ class PreparedEstimators:
         return dict(zip(self.estimators, self.resampled_values(counts)[:, 0].tolist(), strict=True))
 
     def terms(self) -> EpisodeTerms:
-        """Per-episode terms of each estimator (see :func:`episode_terms_kernel`), with the pass's diagnostics and
-        returns."""
-        _, terms, diagnostics = self.main.terms()
-        by_estimator = {name: terms[ESTIMATORS.index(name)] for name in self.estimators}
-        return EpisodeTerms(by_estimator, diagnostics, terms[ON_POLICY])
+        """Per-episode terms of each estimator (see :func:`episode_terms_kernel`), with the estimates (those of
+        :meth:`values`: the same pass and kernel), the pass's diagnostics and returns."""
+        values, terms, diagnostics = self.main.terms()
+        columns = {name: ESTIMATORS.index(name) for name in self.estimators}
+        return EpisodeTerms({name: terms[j] for name, j in columns.items()},
+                            {name: float(values[j]) for name, j in columns.items()}, diagnostics, terms[ON_POLICY])
 
 
 @dataclass(frozen=True, eq=False)
@@ -693,11 +694,13 @@ class EpisodeTerms:
 
     Attributes:
         by_estimator: name -> float64 terms whose mean is the estimate (see :func:`episode_terms_kernel`).
+        values: name -> the estimate.
         diagnostics: float64 ``[n_episodes, 4]`` of all episodes (see :func:`episode_terms_kernel`).
         returns: float64 ``[n_episodes]``, ``G_i`` of all episodes.
     """
 
     by_estimator: dict[str, np.ndarray]
+    values: dict[str, float]
     diagnostics: np.ndarray
     returns: np.ndarray
 

@@ -447,8 +447,8 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
     hcope_rng, bootstrap_rng = rng.spawn(2)  # spawning leaves rng's own stream, which draws the Q split, as it is
     prepared = prepare_estimators(data, estimators, gamma=gamma, clip=clip, truncate=truncate, q_model=q_model,
                                   seed=rng)
-    values = prepared.values()
     episode_terms = prepared.terms()
+    values = episode_terms.values
     terms, returns = episode_terms.by_estimator, episode_terms.returns
     clipping = clipping_report(clip, truncate, episode_terms.diagnostics, returns, data.episodes.n_steps)
     theta = np.array([values[name] for name in estimators])
@@ -545,8 +545,8 @@ def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: s
     pair = [prepare_estimators(data, (estimator,), gamma=gamma, clip=clip, truncate=truncate, q_model=q,
                                split=split if q is None else None)
             for data, q in ((data_a, q_model_a), (data_b, q_model_b))]
-    values = [p.values()[estimator] for p in pair]
     term_sets = [p.terms() for p in pair]
+    values = [t.values[estimator] for t in term_sets]
     terms = [t.by_estimator[estimator] for t in term_sets]
     clippings = [clipping_report(clip, truncate, t.diagnostics, t.returns, data_a.episodes.n_steps)
                  for t in term_sets]
