@@ -74,6 +74,7 @@ nav:
   - Off-policy evaluation:
       - Command line: ope-cli.md
       - Input logs: ope-input.md
+      - Production logs: production-logs.md
       - Estimators and intervals: ope-estimators.md
       - Diagnostics: ope-diagnostics.md
       - Logs larger than memory: ope-scale.md

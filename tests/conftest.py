@@ -1,5 +1,7 @@
 """Small models shared by the tests, built inline so each test states its own ground truth."""
 
+import contextlib
+import io
 import os
 
 import numpy as np
@@ -52,3 +54,17 @@ def corridor_env() -> Environment:
         right = [(1.0, s + 1 if s < 3 else 3, -1.0, s == 3)]
         outcomes.append([left, right])
     return tabular_env(outcomes, [1, 0, 0, 0], max_steps=200)
+
+
+def run_mcrl(*args) -> tuple[int, str, str]:
+    """``(exit status, stdout, stderr)`` of ``mcrl ARGS`` run in this process through :func:`mcrl.cli.main`."""
+    from mcrl.cli import main
+
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        try:
+            main([str(a) for a in args])
+            status = 0
+        except SystemExit as exit_request:
+            status = exit_request.code
+    return status, stdout.getvalue(), stderr.getvalue()

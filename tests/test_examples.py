@@ -30,7 +30,8 @@ def numbers_after(label: str, text: str) -> list[float]:
 
 
 def test_every_example_has_a_test():
-    tested = {"blackjack_prediction.py", "blackjack_control.py", "evaluate_logs.py", "frozenlake_gymnasium.py"}
+    tested = {"blackjack_prediction.py", "blackjack_control.py", "evaluate_logs.py", "frozenlake_gymnasium.py",
+              "production_logs.py"}
     assert {p.name for p in EXAMPLES.glob("*.py")} == tested
 
 
@@ -69,3 +70,17 @@ def test_frozenlake_gymnasium():
     assert largest_z < 4.6
     learned, optimal = numbers_after("learned greedy policy", text)
     assert optimal == pytest.approx(0.180, abs=0.001) and 0.0 <= learned <= optimal + 1e-9
+
+
+def test_production_logs_estimates_agree_with_the_on_policy_value():
+    text = run_example("production_logs.py", 3_000)
+    truth, truth_se = numbers_after("target value measured on-policy:", text)[:2]
+    steps, sessions, set_aside = numbers_after("read", text)[:3]
+    assert sessions == 3000 and set_aside == 0 and steps > sessions
+    widths = {}
+    for name in ("ois", "wis", "pdis", "wpdis", "dr", "wdr"):
+        value, low, high, width, z = numbers_after(f"{name:5}:", text.replace("95% [", "["))[:5]
+        assert low < value < high and width == pytest.approx(high - low, abs=2e-4)
+        assert abs(z) < 4, (name, z)  # within 4 standard errors of the on-policy value (fixed seeds)
+        widths[name] = width
+    assert widths["dr"] < widths["pdis"] < widths["ois"]  # the Q model and the per-decision form both help

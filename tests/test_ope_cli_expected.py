@@ -10,8 +10,6 @@ seeds.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import os
 import subprocess
@@ -22,25 +20,13 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
+from conftest import run_mcrl
+
 N_EPISODES = 3_000
 SEED = 13
 K_SE = 4.0
 BANDIT_P = (0.3, 0.7)
 BANDIT_TARGET = (0.2, 0.8)
-
-
-def run_mcrl(*args) -> tuple[int, str, str]:
-    """``(exit status, stdout, stderr)`` of ``mcrl ARGS`` run in this process through :func:`mcrl.cli.main`."""
-    from mcrl.cli import main
-
-    stdout, stderr = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-        try:
-            main([str(a) for a in args])
-            status = 0
-        except SystemExit as exit_request:
-            status = exit_request.code
-    return status, stdout.getvalue(), stderr.getvalue()
 
 
 def not_json(constant: str):

@@ -408,9 +408,9 @@ EPISODE_CASES = [  # (column, values, the message after the file name)
     ("t", [1, 2, 0, 0, 1, 2], "column 't', episode 3, row 0: the episode starts at t=1, expected t=0"),
     ("t", [0, 1, 0, 0, 2, 3], "column 't', episode 9, row 4: t=2 follows t=0, expected t=1"),
     ("t", [0, 1, 0, 0, 1, 1], "column 't', episode 9, row 5: duplicate t=1"),
-    ("episode_id", [3, 3, 7, 3, 3, 3], "column 'episode_id', episode 3, row 3: episode 3 comes after episode 7; "
-                                       "the rows of each episode must be contiguous and episode ids must increase "
-                                       "down the log"),
+    ("episode_id", [3, 3, 7, 3, 3, 3], "column 'episode_id', episode 3, row 3: episode 3 appears again after "
+                                       "other episodes (its first rows start at row 0 of {path}); the rows of each "
+                                       "episode must be contiguous"),
     ("terminated", [False, False, True, False, False, False], "columns 'terminated'/'truncated', episode 3, row 1: "
      "the episode's last step (t=1) has neither flag set, and episode 7 starts at the next row"),
     ("truncated", [False] * 6, "columns 'terminated'/'truncated', episode 9, row 5: the log ends, but the "
@@ -427,7 +427,7 @@ def test_a_broken_episode_names_column_episode_and_row(tmp_path, blackjack, form
     table = with_column(table, column, values, table.schema.field(column).type)
     path = write_log(table, tmp_path / "log", format_)
     for chunk_rows in (1, 4, 100):
-        assert error_of(path, env=blackjack, chunk_rows=chunk_rows) == f"{path}: {problem}"
+        assert error_of(path, env=blackjack, chunk_rows=chunk_rows) == f"{path}: {problem.replace('{path}', str(path))}"
 
 
 TYPE_CASES = [  # (format, column, row, the file's text for the value, the problem)
@@ -648,7 +648,7 @@ def test_an_episode_split_in_two_keeps_its_first_part_and_sets_the_second_aside(
     loaded = load_for_evaluation(path, uniform_policy(BLACKJACK, 2), on_bad_episode="skip",
                                  quarantine_path=tmp_path / "q.parquet")
     assert loaded.data.episodes.episode_id.tolist() == [3, 7]
-    assert loaded.skipped.n_rows == 3 and "episode 3 comes after episode 7" in loaded.skipped.episodes[0][1]
+    assert loaded.skipped.n_rows == 3 and "episode 3 appears again" in loaded.skipped.episodes[0][1]
     assert loaded.n_rows == 6
 
 
@@ -829,7 +829,7 @@ def test_the_json_fast_path_reads_values_as_the_python_path_does(values, kind):
         table = pa_json.read_json(pa.py_buffer(text))
     except pa.ArrowInvalid:
         return  # pyarrow cannot type the block: the loader takes the Python path for all of it
-    if needs_python_path(table, ["v"]) and kind in ("integer", "observation", "label"):
+    if needs_python_path(table, ["v"]) and kind in ("integer", "observation", "label", "episode"):
         return  # integers pyarrow stored as inexact doubles: the Python path again
     array = table.column("v").combine_chunks() if "v" in table.column_names else pa.nulls(len(values))
     fast, check = json_column(array, kind, "column 'v'")

@@ -26,6 +26,7 @@ _PUBLIC = {
     "simulate": "mcrl.envs",
     "read_episodes": "mcrl.logs",
     "write_episodes": "mcrl.logs",
+    "write_observation_log": "mcrl.logs",
     "discounted_returns": "mcrl.episodes",
     "first_visit_mask": "mcrl.episodes",
     # policies
@@ -36,6 +37,8 @@ _PUBLIC = {
     "epsilon_greedy_policy": "mcrl.policies",
     "load_policy": "mcrl.policies",
     "save_policy": "mcrl.policies",
+    "load_function": "mcrl.policies",
+    "ObservationFunction": "mcrl.policies",
     "policy_from_spec": "mcrl.envs",
     # prediction and control
     "predict": "mcrl.prediction",
@@ -153,7 +156,7 @@ if TYPE_CHECKING:  # pragma: no cover
     )
     from mcrl.episodes import EpisodeBatch, concatenate, discounted_returns, first_visit_mask  # noqa: F401
     from mcrl.exact import ExactSolution, evaluate_policy, expected_visits, solve_optimal  # noqa: F401
-    from mcrl.logs import read_episodes, write_episodes  # noqa: F401
+    from mcrl.logs import read_episodes, write_episodes, write_observation_log  # noqa: F401
     from mcrl.ope import (  # noqa: F401
         Comparison,
         Diagnostics,
@@ -176,10 +179,12 @@ if TYPE_CHECKING:  # pragma: no cover
     )
     from mcrl.plots import plot_optimal_action_fraction, write_report  # noqa: F401
     from mcrl.policies import (  # noqa: F401
+        ObservationFunction,
         TabularPolicy,
         deterministic_policy,
         epsilon_greedy_policy,
         greedy_policy,
+        load_function,
         load_policy,
         save_policy,
         uniform_policy,

@@ -29,9 +29,11 @@ from mcrl.cli._options import (
     RewardModel,
     Seed,
     SeedsOption,
+    TargetOutput,
     make_env,
 )
 from mcrl.ope._names import EXPECTED_ESTIMATORS
+from mcrl.policies._functions import is_function_spec
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -42,7 +44,17 @@ def evaluate(
                              "CSV and JSON Lines may be compressed (.gz, .bz2, .zst).")],
     target: Annotated[str | None, typer.Option(
         metavar="P", help="The target policy: a built-in (uniform, random, stick12..stick21) or a .json/.parquet "
-                          "policy file, over the env of --env or of the logs' metadata.")] = None,
+                          "policy file, over the env of --env or of the logs' metadata; or a function of the "
+                          "observations, FILE.py:FUNCTION, package.module:FUNCTION or MODEL.onnx (observations "
+                          "[n, d] -> probabilities [n, k]; docs/production-logs.md).")] = None,
+    target_output: Annotated[TargetOutput, typer.Option(
+        help="What a function or ONNX target returns: probs (each row sums to 1) or logits (softmaxed).")]
+    = TargetOutput.probs,
+    q_model: Annotated[str | None, typer.Option(
+        metavar="Q", help="The Q model of dr and wdr as a function of the observations: FILE.py:FUNCTION, "
+                          "package.module:FUNCTION or MODEL.onnx (observations [n, d] -> action values [n, k]); "
+                          "V(s) from the target's probabilities. Default: Q cross-fitted on the logs (table "
+                          "targets).")] = None,
     target_column: Annotated[str | None, typer.Option(
         metavar="COL", help="Instead of --target: the logs' precomputed target probabilities (target_prob) or "
                             "log-probabilities (target_logp) of the logged actions; rename a column with "
@@ -113,6 +125,9 @@ def evaluate(
     if (target is None) == (target_column is None):
         raise McrlInputError("give the target policy: either --target P or --target-column COL")
     names = column_mapping(column or [])
+    function_target = target is not None and is_function_spec(target)
+    check_function_options(function_target, target_output, q_model, target_column, compare=compare,
+                           scaled=seeds > 1 or executor is not None, estimators=estimators)
     expected = check_expected_options(estimators, column_target=target_column is not None, stream=stream,
                                           scaled=seeds > 1 or executor is not None,
                                           compare_estimator=compare_estimator,
@@ -131,33 +146,45 @@ def evaluate(
     if stream:
         check_streaming_options(ci, compare, report)
     ci = ci or (IntervalMethod.t if stream else IntervalMethod.auto)
-    chosen = chosen_estimators(estimators, target_column is not None, ci.value)
+    chosen = chosen_estimators(estimators, target_column is not None or (function_target and q_model is None),
+                               ci.value)
     bounds = parsed_return_range(return_range)
     check_evaluation_options(chosen, ci, confidence_level, clip, truncate, target_column is not None,
                              compare_estimator if compare is not None else None)
     if compare is not None and target is None:
         raise McrlInputError("--compare needs --target (a policy), not --target-column")
-    env, recorded = evaluation_env(logs, env_id, env_option, needed=target is not None)
+    env, recorded = evaluation_env(logs, env_id, env_option, needed=target is not None and not function_target)
     requested = (reward_model or RewardModel.auto).value if expected else None
     reward_env = expected_reward_env(requested, env) if expected else None
     quarantine_path = quarantine_file(logs, quarantine, report) if on_bad_episode is BadEpisode.skip else None
-    policies = {}
-    if target is not None:
+    policies, functions = {}, {}
+    if function_target:
+        from mcrl.policies._functions import load_function
+
+        functions["target"] = load_function(target, role="target")
+        if q_model is not None:
+            functions["q_model"] = load_function(q_model, role="q-model")
+    elif target is not None:
         from mcrl.envs._policy_specs import policy_from_spec
 
         policies = {"target": policy_from_spec(target, policy_spaces(logs, env, recorded, target))}
         if compare is not None:
             policies["compare"] = policy_from_spec(compare, policy_spaces(logs, env, recorded, compare))
-    scored_by = policies["target"] if target is not None else target_column_spec(target_column)
+    if q_model is not None and not function_target:
+        from mcrl.policies._functions import load_function
+
+        functions["q_model"] = load_function(q_model, role="q-model")
+    scored_by = functions.get("target") or (policies["target"] if target is not None else
+                                            target_column_spec(target_column))
+    reading = dict(columns=names or None, on_bad_episode=on_bad_episode.value, quarantine_path=quarantine_path,
+                   env=env, q_model=functions.get("q_model"), target_output=target_output.value)
     if stream:
-        document = stream_evaluation(logs, scored_by, chosen, env, started, names=names, quarantine=quarantine_path,
-                                     on_bad_episode=on_bad_episode, confidence_level=confidence_level, gamma=gamma,
-                                     clip=clip, truncate=truncate, seed=seed)
+        document = stream_evaluation(logs, scored_by, chosen, started, reading, confidence_level=confidence_level,
+                                     gamma=gamma, clip=clip, truncate=truncate, seed=seed, names=names)
         print_or_emit_evaluation(document, json_output)
         return
     with spinner(f"reading {logs}"):
-        loaded = load_for_evaluation(logs, scored_by, columns=names or None, on_bad_episode=on_bad_episode.value,
-                                     quarantine_path=quarantine_path, env=env)
+        loaded = load_for_evaluation(logs, scored_by, **reading)
     timings = {"load": time.perf_counter() - started}
     options = dict(ci=ci.value, confidence_level=confidence_level, gamma=gamma, clip=clip, truncate=truncate,
                    n_resamples=resamples)
@@ -212,25 +239,26 @@ def check_streaming_options(ci: IntervalMethod | None, compare: str | None, repo
         raise McrlInputError(STREAMING_REFUSALS["report"])
 
 
-def stream_evaluation(logs: Path, scored_by, chosen: tuple[str, ...], env, started: float, *, names, quarantine,
-                      on_bad_episode: BadEpisode, confidence_level: float, gamma: float, clip: float | None,
-                      truncate: float | None, seed: int) -> dict[str, Any]:
+def stream_evaluation(logs: Path, scored_by, chosen: tuple[str, ...], started: float, reading: dict[str, Any], *,
+                      confidence_level: float, gamma: float, clip: float | None, truncate: float | None, seed: int,
+                      names: dict[str, str]) -> dict[str, Any]:
     """The document of ``mcrl evaluate --stream`` (the keys of the in-memory path) from
-    :func:`mcrl.ope._streaming.evaluate_log`."""
+    :func:`mcrl.ope._streaming.evaluate_log`; ``reading``: the reader's arguments."""
     import dataclasses
     import time
 
     from mcrl.ope._streaming import evaluate_log
 
+    env = reading["env"]
+    on_bad_episode = reading["on_bad_episode"]
     with spinner(f"streaming {logs}"):
-        result = evaluate_log(logs, scored_by, chosen, columns=names or None, on_bad_episode=on_bad_episode.value,
-                              quarantine_path=quarantine, env=env, gamma=gamma, clip=clip, truncate=truncate,
-                              confidence_level=confidence_level)
+        result = evaluate_log(logs, scored_by, chosen, gamma=gamma, clip=clip, truncate=truncate,
+                              confidence_level=confidence_level, **reading)
     timings = {"stream": result.seconds}
     result = dataclasses.replace(result, seconds=time.perf_counter() - started)
     settings = {"estimators": list(chosen), "ci": "t", "confidence_level": confidence_level, "gamma": gamma,
                 "clip": clip, "truncate": truncate, "n_resamples": None, "return_range": None, "seed": seed,
-                "on_bad_episode": on_bad_episode.value, "columns": names, "compare_estimator": None, "stream": True,
+                "on_bad_episode": on_bad_episode, "columns": names, "compare_estimator": None, "stream": True,
                 "reward_model": None}
     return evaluation_document(logs, env, result, timings, settings)
 
@@ -422,6 +450,32 @@ EXPECTED_INTERVAL = (
 
 EXPECTED_COVERAGE = ("under coverage (the behaviour gives positive probability to every action the target can take) "
                      "each step's term is replaced by its conditional expectation given the history")
+
+
+def check_function_options(function_target: bool, target_output, q_model: str | None, target_column: str | None, *,
+                           compare: str | None, scaled: bool, estimators: str | None) -> None:
+    """McrlInputError for the options a target or Q model given as a function of the observations cannot take."""
+    if target_output.value != "probs" and not function_target:
+        raise McrlInputError("--target-output applies to a target given as a function or an ONNX model "
+                             "(--target FILE.py:FUNCTION or MODEL.onnx)")
+    if q_model is not None and target_column is not None:
+        raise McrlInputError("--q-model needs the target's probability of every action (--target P or a target "
+                             "function), not only that of the logged action (--target-column)")
+    if not function_target and q_model is None:
+        return
+    what = "a target function" if function_target else "--q-model"
+    if compare is not None:
+        raise McrlInputError(f"--compare is not available with {what}: it compares two policy tables")
+    if scaled:
+        raise McrlInputError(f"--seeds and --executor are not available with {what}: evaluate the log in one "
+                             "process (--stream for logs larger than memory)")
+    expected = [name.strip() for name in (estimators or "").split(",") if name.strip() in EXPECTED_ESTIMATORS]
+    if expected:
+        raise McrlInputError(f"{', '.join(expected)} need a policy table over a finite state space, not {what}")
+    doubly_robust = [name.strip() for name in (estimators or "").split(",") if name.strip() in ("dr", "wdr")]
+    if function_target and q_model is None and doubly_robust:
+        raise McrlInputError(f"{' and '.join(doubly_robust)} with a target function need its Q model: add --q-model "
+                             "FILE.py:FUNCTION (observations -> action values [n, k])")
 
 
 def column_mapping(items: Sequence[str]) -> dict[str, str]:

@@ -52,6 +52,11 @@ class IntervalMethod(StrEnum):
     hcope = "hcope"
 
 
+class TargetOutput(StrEnum):
+    probs = "probs"
+    logits = "logits"
+
+
 class BadEpisode(StrEnum):
     error = "error"
     skip = "skip"

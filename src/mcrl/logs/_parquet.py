@@ -135,26 +135,79 @@ def episode_table(batch: EpisodeBatch, *, env_id: str | None = None,
     return pa.Table.from_arrays(list(columns.values()), schema=schema)
 
 
-def log_metadata(state_space: StateSpace, n_actions: int, env_id: str | None,
-                 env_options: dict[str, Any] | None) -> bytes:
-    """The JSON stored under the ``mcrl`` schema metadata key."""
+def log_metadata(state_space: StateSpace | None, n_actions: int, env_id: str | None,
+                 env_options: dict[str, Any] | None, observation_dim: int | None = None) -> bytes:
+    """The JSON stored under the ``mcrl`` schema metadata key: a table state space, or (``state_space`` None) the
+    length ``observation_dim`` of feature-vector observations."""
     if env_id is not None and not isinstance(env_id, str):
         raise McrlInputError(f"env_id must be a string, got {env_id!r}")
+    space = None if state_space is None else {
+        "sizes": list(state_space.sizes), "starts": list(state_space.starts),
+        "names": list(state_space.names), "is_tuple": state_space.is_tuple,
+    }
     document = {
         "format": FORMAT,
-        "state_space": {
-            "sizes": list(state_space.sizes), "starts": list(state_space.starts),
-            "names": list(state_space.names), "is_tuple": state_space.is_tuple,
-        },
+        "state_space": space,
         "n_actions": int(n_actions),
         "env_id": env_id,
         "env_options": env_options,
     }
+    if observation_dim is not None:
+        document["observation_dim"] = int(observation_dim)
     try:
         return json.dumps(document, allow_nan=False).encode()
     except (TypeError, ValueError) as error:
         raise McrlInputError(f"env_options must be JSON data (numbers, strings, lists, dicts): {error}") \
             from None
+
+
+def write_observation_log(path: str | Path, *, episode_id, t, observation, action, reward, terminated, truncated,
+                          behavior_prob, n_actions: int | None = None, extra: dict[str, Any] | None = None,
+                          env_id: str | None = None, row_group_size: int = 1_000_000) -> Path:
+    """Write logged steps whose observations are feature vectors to the Parquet file ``path``; returns the path.
+
+    ``observation`` is float ``[n_steps, d]`` and becomes the column ``observation`` of type
+    ``fixed_size_list<double>[d]``; ``episode_id`` may hold integers or strings (session ids); the other arguments
+    are ``[n_steps]`` as in :func:`write_episodes`'s format, and ``extra`` adds columns (``target_prob``, ...). The
+    ``mcrl`` metadata records ``observation_dim`` (``d``) and ``n_actions`` (default ``max(action) + 1``), so a
+    reader knows both before it reads a row. Values are written as given: the reader checks them.
+    """
+    check_positive_int(row_group_size, "row_group_size")
+    observation = np.ascontiguousarray(observation, dtype=np.float64)
+    if observation.ndim != 2 or observation.shape[1] < 1:
+        raise McrlInputError(f"observation must be [n_steps, d] with d >= 1, got shape {observation.shape}")
+    n, d = observation.shape
+    action = np.asarray(action, dtype=np.int64)
+    columns = {
+        "episode_id": pa.array(np.asarray(episode_id).tolist() if np.asarray(episode_id).dtype.kind in "OUS"
+                               else np.asarray(episode_id, dtype=np.int64)),
+        "t": pa.array(np.asarray(t, dtype=np.int64)),
+        "observation": pa.FixedSizeListArray.from_arrays(pa.array(observation.reshape(-1)), d),
+        "action": pa.array(action),
+        "reward": pa.array(np.asarray(reward, dtype=np.float64)),
+        "terminated": pa.array(np.asarray(terminated, dtype=bool)),
+        "truncated": pa.array(np.asarray(truncated, dtype=bool)),
+        "behavior_prob": pa.array(np.asarray(behavior_prob, dtype=np.float64)),
+    }
+    columns |= {name: pa.array(values) for name, values in (extra or {}).items()}
+    lengths = {name: len(array) for name, array in columns.items() if len(array) != n}
+    if lengths:
+        raise McrlInputError(f"every column needs one value per step ({n}); {lengths}")
+    n_actions = int(action.max(initial=0)) + 1 if n_actions is None else n_actions
+    metadata = log_metadata(None, n_actions, env_id, None, observation_dim=d)
+    schema = pa.schema([pa.field(name, array.type, nullable=array.null_count > 0) for name, array in columns.items()],
+                       metadata={METADATA_KEY: metadata})
+    encodings = parquet_encodings(schema.names)
+    if not pa.types.is_integer(columns["episode_id"].type):  # string ids: dictionary-encoded like the rest
+        del encodings["column_encoding"]["episode_id"]
+        encodings["use_dictionary"].append("episode_id")
+    path = Path(path)
+    try:
+        pq.write_table(pa.Table.from_arrays(list(columns.values()), schema=schema), path,
+                       row_group_size=row_group_size, **encodings)
+    except (OSError, pa.ArrowException) as error:
+        raise McrlInputError(f"{path}: cannot write the log ({error_first_line(error)})") from None
+    return path
 
 
 def check_column_names(state_space: StateSpace) -> None:
@@ -170,14 +223,17 @@ def check_column_names(state_space: StateSpace) -> None:
 
 # ---------------------------------------------------------------------------------------------- column kinds
 
-INTEGER, OBSERVATION, NUMBER, FLAG, PROBABILITY, LABEL = (
-    "integer", "observation", "number", "flag", "probability", "label"
+INTEGER, OBSERVATION, NUMBER, FLAG, PROBABILITY, LABEL, EPISODE, VECTOR = (
+    "integer", "observation", "number", "flag", "probability", "label", "episode", "vector"
 )
-"""What a column holds; the kind fixes which input types are accepted and the type the column is read as."""
+"""What a column holds; the kind fixes which input types are accepted and the type the column is read as.
+``EPISODE`` is an episode id of the off-policy loader (an integer, or a string such as a session id: read as
+int64 or as string, whichever the file holds); ``VECTOR`` a feature-vector observation (a list of numbers per
+row, read as ``list<float64>``)."""
 
 ARROW_TYPES = {
     INTEGER: pa.int64(), OBSERVATION: pa.int64(), NUMBER: pa.float64(), FLAG: pa.bool_(),
-    PROBABILITY: pa.float64(), LABEL: pa.string(),
+    PROBABILITY: pa.float64(), LABEL: pa.string(), EPISODE: pa.int64(), VECTOR: pa.list_(pa.float64()),
 }
 
 
@@ -195,8 +251,28 @@ def _is_label(arrow_type: pa.DataType) -> bool:
     return pa.types.is_string(arrow_type) or pa.types.is_large_string(arrow_type) or pa.types.is_integer(arrow_type)
 
 
+def _is_episode_id(arrow_type: pa.DataType) -> bool:
+    if pa.types.is_dictionary(arrow_type):
+        arrow_type = arrow_type.value_type
+    return pa.types.is_integer(arrow_type) or is_text(arrow_type)
+
+
+def is_text(arrow_type: pa.DataType) -> bool:
+    return pa.types.is_string(arrow_type) or pa.types.is_large_string(arrow_type)
+
+
+def is_list_of_numbers(arrow_type: pa.DataType) -> bool:
+    """A Parquet / Arrow list, large list or fixed-size list of integers or floats: a vector observation."""
+    if not (pa.types.is_list(arrow_type) or pa.types.is_large_list(arrow_type)
+            or pa.types.is_fixed_size_list(arrow_type)):
+        return False
+    return _is_number(arrow_type.value_type)
+
+
 PARQUET_TYPES = {
     INTEGER: ("integer", pa.types.is_integer),
+    EPISODE: ("integer or string", _is_episode_id),
+    VECTOR: ("list of numbers", is_list_of_numbers),
     OBSERVATION: ("integer or bool", _is_integer_or_bool),
     NUMBER: ("floating-point or integer", _is_number),
     FLAG: ("bool", pa.types.is_boolean),
@@ -220,6 +296,11 @@ class LogColumns:
     names: dict[str, str]
     observations: tuple[str, ...]
     optional: frozenset[str] = frozenset(BEHAVIOR_COLUMNS)
+    observation_dim: int = 0
+    """The length of a ``VECTOR`` observation (0 for a table state)."""
+    components: tuple[str, ...] = ()
+    """The files' numbered columns ``observation_0 .. observation_{d-1}`` that a ``VECTOR`` column ``observation``
+    is read from (a CSV, a flat warehouse export), or ``()`` when the files hold it as one list column."""
 
     @classmethod
     def of(cls, observations: Sequence[str], behavior: Sequence[str] = BEHAVIOR_COLUMNS,
@@ -235,6 +316,21 @@ class LogColumns:
     def subset(self, columns: Sequence[str]) -> LogColumns:
         """The same names restricted to ``columns`` (for a pass that needs only some of them)."""
         return replace(self, kinds={column: self.kinds[column] for column in columns})
+
+    @property
+    def vector(self) -> bool:
+        """Whether the observation is a feature vector (the ``VECTOR`` column ``observation``)."""
+        return self.kinds.get("observation") == VECTOR
+
+    def file_columns(self) -> list[str]:
+        """The files' columns read, each once (the components in place of a numbered vector observation)."""
+        names = []
+        for column in self.kinds:
+            if column == "observation" and self.components:
+                names += self.components
+            else:
+                names.append(self.names[column])
+        return list(dict.fromkeys(names))
 
     @property
     def behavior(self) -> list[str]:
@@ -410,7 +506,7 @@ def recorded_layout(files: Sequence[Path], schemas: Sequence[pa.Schema]) -> dict
         return {}
     first_file, first = layouts[0]
     for file, layout in layouts[1:]:
-        for key in ("state_space", "n_actions", "env_id", "env_options"):
+        for key in ("state_space", "n_actions", "env_id", "env_options", "observation_dim"):
             if layout[key] != first[key]:
                 raise McrlInputError(
                     f"{file}: metadata {key} {describe_value(layout[key])} differs from {first_file}'s "
@@ -433,31 +529,45 @@ def parsed_metadata(schema: pa.Schema, file: Path) -> dict[str, Any] | None:
         raise McrlInputError(f"{file}: unsupported episode log format {found!r}; this mcrl reads {FORMAT!r}")
     try:
         space = document["state_space"]
-        state_space = StateSpace(
+        state_space = None if space is None else StateSpace(
             tuple(_int(v) for v in space["sizes"]), tuple(_int(v) for v in space["starts"]),
             tuple(_str(v) for v in space["names"]), _bool(space["is_tuple"]),
         )
         n_actions = _int(document["n_actions"])
         env_id = document.get("env_id")
         env_options = document.get("env_options")
-        if min(state_space.sizes) < 1 or n_actions < 1 or not isinstance(env_id, str | None) \
-                or not isinstance(env_options, dict | None):
-            raise ValueError("a size, n_actions, env_id or env_options has an impossible value")
+        observation_dim = document.get("observation_dim")
+        if (state_space is None) == (observation_dim is None):
+            raise ValueError("it needs a state_space or an observation_dim, not both")
+        if (state_space is not None and min(state_space.sizes) < 1) or n_actions < 1 \
+                or not isinstance(env_id, str | None) or not isinstance(env_options, dict | None) \
+                or (observation_dim is not None and _int(observation_dim) < 1):
+            raise ValueError("a size, n_actions, observation_dim, env_id or env_options has an impossible value")
     except (KeyError, TypeError, ValueError) as error:
         raise McrlInputError(f"{file}: malformed 'mcrl' schema metadata ({error_first_line(error)})") from None
-    return {"state_space": state_space, "n_actions": n_actions, "env_id": env_id, "env_options": env_options}
+    return {"state_space": state_space, "n_actions": n_actions, "env_id": env_id, "env_options": env_options,
+            "observation_dim": observation_dim}
 
 
 def check_schema(schema: pa.Schema, columns: LogColumns, file: Path) -> None:
     """McrlInputError naming the first missing column or column of a type its kind does not accept."""
     for column in columns.kinds:
-        if column not in columns.optional and columns.names[column] not in schema.names:
+        if column == "observation" and columns.components:
+            for name in columns.components:
+                if name not in schema.names:
+                    raise missing_column_error(file, f"column {name!r}", schema.names)
+                if not _is_number(schema.field(name).type):
+                    raise McrlInputError(f"{file}: column {name!r} has type {schema.field(name).type}, expected "
+                                         "floating-point or integer")
+        elif column not in columns.optional and columns.names[column] not in schema.names:
             raise missing_column_error(file, columns.label(column), schema.names)
     if not any(columns.names.get(column, column) in schema.names for column in BEHAVIOR_COLUMNS):
         raise missing_behavior_error(file, columns.names)
     for column, kind in columns.kinds.items():
         name = columns.names[column]
         expected, accepts = PARQUET_TYPES[kind]
+        if column == "observation" and columns.components:
+            continue
         if name in schema.names and not accepts(schema.field(name).type):
             found = schema.field(name).type
             raise McrlInputError(f"{file}: {columns.label(column)} has type {found}, expected {expected}")
@@ -635,7 +745,7 @@ def parquet_pieces(files: Sequence[Path], columns: LogColumns, chunk_rows: int,
     for file in files:
         parquet = _parquet_file(file)
         available = set(parquet.schema_arrow.names)
-        wanted = list(dict.fromkeys(name for name in columns.names.values() if name in available))
+        wanted = [name for name in columns.file_columns() if name in available]
         first_row = 0
         for record_batch in _record_batches(parquet, file, wanted, chunk_rows, parallel_decode):
             if record_batch.num_rows:
@@ -645,24 +755,69 @@ def parquet_pieces(files: Sequence[Path], columns: LogColumns, chunk_rows: int,
 
 def parquet_piece(record_batch: pa.RecordBatch, columns: LogColumns, file: Path, first_row: int) -> Piece:
     """A Parquet record batch (types already accepted by :func:`check_schema`) as a :class:`Piece`."""
-    n = record_batch.num_rows
+    return converted_piece(record_batch, columns, file, first_row, converted)
+
+
+def converted_piece(record_batch, columns: LogColumns, file: Path, first_row: int, convert) -> Piece:
+    """A piece from a batch of the files' columns, each converted by ``convert(array, kind, label)`` (a vector
+    observation of numbered columns from its components); absent optional columns are null."""
     arrays, unreadable = {}, {}
+    n = record_batch.num_rows
     for column, kind in columns.kinds.items():
-        name = columns.names[column]
-        if name not in record_batch.schema.names:
-            arrays[column] = pa.nulls(n, ARROW_TYPES[kind])
-            continue
-        arrays[column], check = converted(record_batch.column(name), kind, columns.label(column))
+        if column == "observation" and columns.components:
+            arrays[column], check = vector_of_components(record_batch, columns, convert)
+        elif columns.names[column] not in record_batch.schema.names:
+            arrays[column], check = pa.nulls(n, ARROW_TYPES[kind]), None
+        else:
+            array = record_batch.column(columns.names[column])
+            if isinstance(array, pa.ChunkedArray):
+                array = array.combine_chunks()
+            arrays[column], check = convert(array, kind, columns.label(column))
         if check is not None:
             unreadable[column] = check
     return Piece.of(file, first_row, pa.table(arrays), unreadable)
+
+
+def vector_of_components(record_batch, columns: LogColumns, convert) -> tuple[pa.Array, Check | None]:
+    """The ``list<float64>`` observation of the numbered columns ``columns.components`` (a null component is a
+    null value of the list), and the check reporting components that could not be read as numbers."""
+    parts, checks = [], []
+    for name in columns.components:
+        array = record_batch.column(name)
+        if isinstance(array, pa.ChunkedArray):
+            array = array.combine_chunks()
+        values, check = convert(array, NUMBER, columns.label("observation"))
+        parts.append(values)
+        if check is not None:
+            checks.append((name, check))
+    n, d = record_batch.num_rows, len(parts)
+    flat = np.stack([part.to_numpy(zero_copy_only=False) for part in parts], axis=1).reshape(-1)
+    missing = np.stack([_nulls(part) for part in parts], axis=1).reshape(-1)
+    offsets = pa.array(np.arange(0, n * d + 1, d, dtype=np.int32))
+    vector = pa.ListArray.from_arrays(offsets, pa.array(flat, pa.float64(), mask=missing if missing.any() else None))
+    if not checks:
+        return vector, None
+    failed = np.logical_or.reduce([check.failed for _, check in checks])
+
+    def problem(i: int) -> str:
+        name, check = next((name, check) for name, check in checks if check.failed[i])
+        return f"{check.problem(i)} (column {name!r})"
+
+    return vector, Check(columns.label("observation"), failed, problem)
 
 
 def converted(array: pa.Array, kind: str, label: str) -> tuple[pa.Array, Check | None]:
     """An array of a type its kind accepts, as the kind's type; uint64 values beyond int64 become null, with the
     check that reports them (None if there are none)."""
     check = None
-    if pa.types.is_uint64(array.type) and kind in (INTEGER, OBSERVATION):
+    if kind == VECTOR:
+        return array.cast(ARROW_TYPES[VECTOR]), None
+    if kind == EPISODE:
+        if pa.types.is_dictionary(array.type):
+            array = array.cast(array.type.value_type)
+        if is_text(array.type):
+            return array.cast(pa.string()), None
+    if pa.types.is_uint64(array.type) and kind in (INTEGER, OBSERVATION, EPISODE):
         too_large = pc.fill_null(pc.greater(array, pa.scalar(np.iinfo(np.int64).max, pa.uint64())), False)
         mask = too_large.to_numpy(zero_copy_only=False)
         if mask.any():
@@ -673,8 +828,10 @@ def converted(array: pa.Array, kind: str, label: str) -> tuple[pa.Array, Check |
     return array.cast(ARROW_TYPES[kind], safe=kind not in (NUMBER, PROBABILITY)), check
 
 
-def episode_ids(piece: Piece, columns: LogColumns) -> np.ndarray:
-    """int64 ``[n]``; McrlInputError at a missing or unreadable id (such a row belongs to no episode)."""
+def episode_ids(piece: Piece, columns: LogColumns, ids=None, first_global_row: int = 0) -> np.ndarray:
+    """int64 ``[n]``; McrlInputError at a missing or unreadable id (such a row belongs to no episode). With ``ids``
+    (an :class:`~mcrl.logs._ids.EpisodeIds`; the piece's first row is global row ``first_global_row``), the codes
+    of integer or string ids."""
     if piece.ids is not None:
         return piece.ids
     column = piece.table.column("episode_id")
@@ -687,6 +844,8 @@ def episode_ids(piece: Piece, columns: LogColumns) -> np.ndarray:
         file, file_row = piece.where(row)
         raise _row_error(file, columns.label("episode_id"), None, file_row,
                          f"{problem}; every row needs the id of its episode")
+    if ids is not None:
+        return ids.codes(column, first_global_row, piece.where)
     return column.to_numpy()
 
 
@@ -720,7 +879,11 @@ class StepRows:
         """The one-line message for row ``i``'s first failed check."""
         check = self.checks[self.failed[i]]
         file, row = self.where(i)
-        return _row_error(file, check.columns, self.columns["episode_id"][i], row, check.problem(i)).args[0]
+        return _row_error(file, check.columns, self.episode_label(i), row, check.problem(i)).args[0]
+
+    def episode_label(self, i: int):
+        """Row ``i``'s episode id as the log wrote it (an int, or a string)."""
+        return self.table.column("episode_id")[i].as_py()
 
     def with_checks(self, checks: Sequence[Check], **columns: np.ndarray) -> StepRows:
         """These rows with more checks (a row that fails an earlier check keeps it as its first) and columns."""
@@ -748,13 +911,20 @@ def decode_rows(piece: Piece, columns: LogColumns, state_space: StateSpace, n_ac
 
     t = _ints(table.column("t"))
     state, state_ok = np.zeros(n, np.int64), np.ones(n, bool)
-    for name, size, start in zip(state_space.names, state_space.sizes, state_space.starts, strict=True):
+    components = zip(state_space.names, state_space.sizes, state_space.starts, strict=True) \
+        if columns.observations else ()  # none: feature vectors, or no observation (one state)
+    for name, size, start in components:
         component = _ints(table.column(name))
         outside = ~_nulls(table.column(name)) & ((component < start) | (component >= start + size))
         checks.append(Check(columns.label(name), outside, lambda i, v=component, lo=start, hi=start + size - 1:
                             f"value {v[i]} is outside [{lo}, {hi}]"))
         state_ok &= ~outside
         state = state * size + (component - start)
+    observation = None
+    if columns.vector:
+        observation, vector_checks = vector_observations(table.column("observation"), columns.observation_dim,
+                                                         columns.label("observation"))
+        checks += vector_checks
     action = _ints(table.column("action"))
     outside = (action < 0) | (action >= n_actions)
     checks.append(Check(columns.label("action"), outside & ~_nulls(table.column("action")),
@@ -769,7 +939,55 @@ def decode_rows(piece: Piece, columns: LogColumns, state_space: StateSpace, n_ac
         "action": np.where(outside, 0, action), "reward": reward, "terminated": _flags(table.column("terminated")),
         "truncated": _flags(table.column("truncated")), "behavior_logp": behavior_logp,
     }
+    if observation is not None:
+        decoded["observation"] = observation
     return StepRows(piece.origins, decoded, table, tuple(checks), first_failed(checks, n))
+
+
+def vector_observations(column, d: int, label: str) -> tuple[np.ndarray, list[Check]]:
+    """float64 ``[n, d]`` feature vectors of a ``list<float64>`` column, 0 in the rows that fail a check, and the
+    checks: the value is given, has ``d`` numbers, and each is given and finite."""
+    array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    n = len(array)
+    missing = _nulls(array)
+    lengths = pc.list_value_length(array).fill_null(d).to_numpy(zero_copy_only=False)
+    flat_array = array.values.slice(array.offsets[0].as_py(), array.offsets[-1].as_py() - array.offsets[0].as_py()) \
+        if n else array.values
+    flat = flat_array.to_numpy(zero_copy_only=False)
+    flat_missing = _nulls(flat_array)
+    ragged = lengths != d
+    if not ragged.any() and not missing.any():
+        observation = flat.reshape(n, d)
+        if np.isfinite(observation).all():  # the common case: one pass, no check can fail
+            return observation, []
+        observation = observation.copy()
+        component_missing = flat_missing.reshape(n, d)
+    else:
+        observation = np.zeros((n, d))
+        sized = ~ragged & ~missing
+        starts = array.offsets.to_numpy()[:-1] - array.offsets[0].as_py()
+        index = starts[sized, None] + np.arange(d)
+        observation[sized] = flat[index]
+        component_missing = np.zeros((n, d), bool)
+        component_missing[sized] = flat_missing[index]
+    bad_values = component_missing | ~np.isfinite(observation)
+    not_finite = bad_values.any(axis=1)
+    observation[ragged | missing | not_finite] = 0.0
+
+    def bad_value(i: int) -> str:
+        j = int(np.argmax(bad_values[i]))
+        if component_missing[i, j]:
+            return f"observation value {j} is missing (null)"
+        return f"observation value {j} is {flat[starts_of(i) + j]}, not finite"
+
+    def starts_of(i: int) -> int:
+        return int(array.offsets[i].as_py() - array.offsets[0].as_py())
+
+    return observation, [
+        Check(label, missing, lambda i: "value is missing (null)"),
+        Check(label, ragged & ~missing, lambda i: f"the observation has {lengths[i]} values, expected {d}"),
+        Check(label, not_finite & ~ragged & ~missing, bad_value),
+    ]
 
 
 def behavior_log_probabilities(table: pa.Table, columns: LogColumns) -> tuple[np.ndarray, list[Check]]:
@@ -800,7 +1018,7 @@ def behavior_log_probabilities(table: pa.Table, columns: LogColumns) -> tuple[np
 # ---------------------------------------------------------------------------------------------- episode blocks
 
 
-def complete_episode_blocks(pieces: Iterable[Piece], columns: LogColumns, chunk_rows: int
+def complete_episode_blocks(pieces: Iterable[Piece], columns: LogColumns, chunk_rows: int, ids=None
                             ) -> Iterator[tuple[Piece, int | None]]:
     """Group pieces into pieces of whole episodes: ``(block, next_id)`` pairs.
 
@@ -808,15 +1026,16 @@ def complete_episode_blocks(pieces: Iterable[Piece], columns: LogColumns, chunk_
     with one ``episode_id``; that run (which may go on in the next piece or file) waits for the next block. So a
     block holds fewer than ``chunk_rows`` rows plus one piece plus the longest episode. ``next_id`` is the
     episode id of the row after the block, None after the last block. Raises McrlInputError at a row without a
-    readable episode id.
+    readable episode id. ``ids``: see :func:`episode_ids`.
     """
     pending: list[Piece] = []
-    waiting = 0
+    waiting = read = 0
     for piece in pieces:
         if not len(piece):
             continue
-        pending.append(replace(piece, ids=episode_ids(piece, columns)))
+        pending.append(replace(piece, ids=episode_ids(piece, columns, ids, read)))
         waiting += len(piece)
+        read += len(piece)
         if waiting < chunk_rows:
             continue
         cut = last_run_start([waiting_piece.ids for waiting_piece in pending])
@@ -864,7 +1083,8 @@ class EpisodeBlock:
     """
 
     def __init__(self, rows: StepRows, columns: LogColumns, largest_before: int | None, next_id: int | None,
-                 extra_checks: Callable[[EpisodeBlock], list[Check]] | None = None):
+                 extra_checks: Callable[[EpisodeBlock], list[Check]] | None = None, ids=None,
+                 first_global_row: int = 0):
         self.rows = rows
         self.columns = rows.columns
         episode = self.columns["episode_id"]
@@ -873,7 +1093,7 @@ class EpisodeBlock:
         self.run_ids = episode[self.run_offsets[:-1]]
         self.largest_id = int(self.run_ids.max()) if largest_before is None else \
             max(largest_before, int(self.run_ids.max()))
-        self.checks = episode_checks(self, columns, largest_before, next_id)
+        self.checks = episode_checks(self, columns, largest_before, next_id, ids, first_global_row)
         self.checks += extra_checks(self) if extra_checks is not None else []
         self._episode_failed = first_failed(self.checks, len(episode))
         self.failed = (rows.failed >= 0) | (self._episode_failed >= 0) if self.checks else rows.failed >= 0
@@ -891,7 +1111,7 @@ class EpisodeBlock:
             return self.rows.message(row)
         check = self.checks[self._episode_failed[row]]
         file, file_row = self.rows.where(row)
-        return _row_error(file, check.columns, self.columns["episode_id"][row], file_row, check.problem(row)).args[0]
+        return _row_error(file, check.columns, self.rows.episode_label(row), file_row, check.problem(row)).args[0]
 
     def first_error(self) -> McrlInputError | None:
         """The error for the block's first bad row, or None if every row passes."""
@@ -1010,18 +1230,22 @@ def scan_segments(piece: Piece, columns: LogColumns, state_space: StateSpace) ->
     the standard ones, or a null or unreadable value (those take the NumPy checks)."""
     table = piece.table
     kinds = STANDARD_KINDS | dict.fromkeys(state_space.names, OBSERVATION)
-    standard = all(kinds.get(column) == kind for column, kind in columns.kinds.items())
+    standard = all(kinds.get(column) == kind or (column == "episode_id" and kind == EPISODE)
+                   for column, kind in columns.kinds.items())
     if piece.unreadable or piece.ids is None or not standard \
             or any(table.column(column).null_count for column in columns.kinds):
         return None
     behavior, absent = columns.behavior, np.zeros(0)
     absent.flags.writeable = False  # as the columns read without a copy: one compiled signature fewer
-    segments = []
+    segments, start = [], 0
     for segment in table.to_batches():
         def array(name: str, segment=segment) -> np.ndarray:
             return segment.column(name).to_numpy(zero_copy_only=False)
 
-        segments.append((array("episode_id"), array("t"), tuple(array(name) for name in state_space.names),
+        codes = piece.ids[start:start + segment.num_rows].view()  # the ids' codes (the ids for integers)
+        codes.flags.writeable = False  # as the other columns: one compiled signature
+        start += segment.num_rows
+        segments.append((codes, array("t"), tuple(array(name) for name in state_space.names),
                          array("action"), array("reward"), array("terminated"), array("truncated"),
                          array("behavior_prob") if "behavior_prob" in behavior else absent,
                          array("behavior_logp") if "behavior_logp" in behavior else absent))
@@ -1029,11 +1253,13 @@ def scan_segments(piece: Piece, columns: LogColumns, state_space: StateSpace) ->
 
 
 def episode_checks(block: EpisodeBlock, columns: LogColumns, largest_before: int | None,
-                   next_id: int | None) -> list[Check]:
+                   next_id: int | None, ids=None, first_global_row: int = 0) -> list[Check]:
     """The episode rules over a block of whole runs (see :class:`EpisodeBlock`); ``[]`` if every row keeps them.
 
     A block keeps them exactly when run ids increase, ``t`` equals each row's position in its run, and the rows
-    with a flag set are the runs' last rows; only otherwise are the six checks built one by one.
+    with a flag set are the runs' last rows; only otherwise are the six checks built one by one. With ``ids`` (an
+    :class:`~mcrl.logs._ids.EpisodeIds` of the off-policy loader, the block's first row being global row
+    ``first_global_row``) ids need not increase: only an id that appears again after another episode fails.
     """
     episode, t = block.columns["episode_id"], block.columns["t"]
     ended = block.columns["terminated"] | block.columns["truncated"]
@@ -1045,11 +1271,15 @@ def episode_checks(block: EpisodeBlock, columns: LogColumns, largest_before: int
     has_earlier = np.ones(block.n_runs, bool)
     has_earlier[0] = largest_before is not None
     run_out_of_order = has_earlier & (block.run_ids <= earlier)
+    within_block = np.full(block.n_runs, -1, np.int64)
+    if ids is not None and ids.kind == "integer" and run_out_of_order.any():
+        run_out_of_order, within_block = reappearing_integer_ids(block.run_ids, ids)
     position = np.arange(n, dtype=np.int64) - np.repeat(run_first, np.diff(block.run_offsets))
     if not run_out_of_order.any() and np.array_equal(t, position) and np.array_equal(ended, last):
         return []
     out_of_order = np.zeros(n, bool)
     out_of_order[run_first] = run_out_of_order
+    describe = repr if ids is None else ids.describe
     previous_t = np.concatenate([[-1], t[:-1]])
     previous_ended = np.concatenate([[True], ended[:-1]])
     within = ~start
@@ -1062,13 +1292,24 @@ def episode_checks(block: EpisodeBlock, columns: LogColumns, largest_before: int
         if i == n - 1 and next_id is None:
             return f"the log ends, but the episode's last step (t={t[i]}) has neither flag set"
         following = episode[i + 1] if i + 1 < n else next_id
-        return f"the episode's last step (t={t[i]}) has neither flag set, and episode {following} starts at " \
-               f"the next row"
+        return f"the episode's last step (t={t[i]}) has neither flag set, and episode {describe(int(following))} " \
+               f"starts at the next row"
+
+    def appears_again(i: int) -> str:
+        if ids is None:
+            return (f"episode {episode[i]} comes after episode {largest_earlier(i)}; the rows of each episode must "
+                    f"be contiguous and episode ids must increase down the log")
+        code = int(episode[i])
+        if ids.kind == "integer" and within_block[np.searchsorted(run_first, i)] >= 0:
+            where = ids.place(first_global_row + int(run_first[within_block[np.searchsorted(run_first, i)]]))
+            earlier_rows = f"its first rows start at {where}"
+        else:
+            earlier_rows = ids.earlier_rows(code)
+        return (f"episode {describe(code)} appears again after other episodes ({earlier_rows}); the rows of each "
+                "episode must be contiguous")
 
     return [
-        Check(columns.label("episode_id"), out_of_order, lambda i: (
-            f"episode {episode[i]} comes after episode {largest_earlier(i)}; the rows of each episode must be "
-            f"contiguous and episode ids must increase down the log")),
+        Check(columns.label("episode_id"), out_of_order, appears_again),
         Check(columns.label("t"), start & (t != 0), lambda i: f"the episode starts at t={t[i]}, expected t=0"),
         Check(flags, within & previous_ended, lambda i: (
             f"the episode goes on at t={t[i]} after a step with a flag set; only an episode's last step may set "
@@ -1080,17 +1321,34 @@ def episode_checks(block: EpisodeBlock, columns: LogColumns, largest_before: int
     ]
 
 
+def reappearing_integer_ids(run_ids: np.ndarray, ids) -> tuple[np.ndarray, np.ndarray]:
+    """bool ``[n_runs]``: the runs whose integer id was seen before (in an earlier block, or an earlier run of this
+    one), and int64 ``[n_runs]``: the earlier run of this block with the id, -1 if none."""
+    _, first, inverse = np.unique(run_ids, return_index=True, return_inverse=True)
+    earlier_run = first[inverse]
+    within = np.where(earlier_run < np.arange(len(run_ids)), earlier_run, -1)
+    return (within >= 0) | (ids.earlier(run_ids) >= 0), within
+
+
 # ---------------------------------------------------------------------------------------------------- helpers
 
 
 def _row_error(file: Path, columns: str, episode_id, row: int, problem: str) -> McrlInputError:
-    episode = "" if episode_id is None else f", episode {episode_id}"
+    if episode_id is not None and not isinstance(episode_id, str):
+        episode_id = int(episode_id)
+    episode = "" if episode_id is None else f", episode {episode_id!r}"
     return McrlInputError(f"{file}: {columns}{episode}, row {row}: {problem}")
+
+
+READ_BUFFER_BYTES = 1 << 20
+"""Parquet column chunks are read through buffered streams of this size, not whole: pre-buffering holds every row
+group (memory grows with the file), and reading a row group's column chunks whole held 260 MB more and cost
+0.8 s more system time on a 10M-step log of 8-float observations (docs/benchmarks.md, production logs)."""
 
 
 def _parquet_file(file: Path) -> pq.ParquetFile:
     try:
-        return pq.ParquetFile(file, pre_buffer=False)  # pre-buffering holds every row group: memory grows with the file
+        return pq.ParquetFile(file, pre_buffer=False, buffer_size=READ_BUFFER_BYTES)
     except (OSError, pa.ArrowException, UnicodeDecodeError) as error:  # a damaged footer's names may not decode
         raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
 

@@ -47,19 +47,32 @@ class Quarantine:
             if columns.names[column] not in [columns.names[c] for c in self.canonical]:
                 self.canonical.append(column)
         self.names = [columns.names[column] for column in self.canonical]
-        types = [ARROW_TYPES[columns.kinds[column]] for column in self.canonical]
-        self.schema = pa.schema([*zip(self.names, types, strict=True), (QUARANTINE_REASON, pa.string())])
+        self.types = [ARROW_TYPES[columns.kinds[column]] for column in self.canonical]
+        self.writer, self.written = None, False
+        self._open()  # at once: a folder that cannot be written fails before the log is read
+
+    def _open(self) -> None:
+        self.schema = pa.schema([*zip(self.names, self.types, strict=True), (QUARANTINE_REASON, pa.string())])
         try:
             self.writer = pq.ParquetWriter(self.partial, self.schema)
         except (OSError, pa.ArrowException) as error:
-            raise McrlInputError(f"{path}: cannot write the quarantine file ({error})") from None
+            raise McrlInputError(f"{self.path}: cannot write the quarantine file ({error})") from None
 
     def write(self, block: EpisodeBlock, bad: np.ndarray, reasons: list[str]) -> None:
         lengths = np.diff(block.run_offsets)
         rows = block.rows.table.filter(pa.array(np.repeat(bad, lengths)))
         arrays = [rows.column(column) for column in self.canonical]
+        types = [array.type for array in arrays]
+        if types != self.types:  # episode ids read as strings: the file takes the log's types
+            if self.written:
+                arrays = [array.cast(kind) for array, kind in zip(arrays, self.types, strict=True)]
+            else:
+                self.writer.close()
+                self.types = types
+                self._open()
         arrays.append(pa.array(np.repeat(np.array(reasons, dtype=object), lengths[bad]), pa.string()))
         self.writer.write_table(pa.Table.from_arrays(arrays, schema=self.schema))
+        self.written = True
 
     def commit(self) -> None:
         self.writer.close()

@@ -22,19 +22,23 @@ from mcrl._core.errors import McrlInputError
 from mcrl.logs._parquet import (
     ARROW_TYPES,
     BEHAVIOR_COLUMNS,
+    EPISODE,
     FLAG,
     INTEGER,
     LABEL,
     NUMBER,
     OBSERVATION,
     PROBABILITY,
+    VECTOR,
     Check,
     LogColumns,
     Piece,
     behavior_columns_present,
     check_schema,
     converted,
+    converted_piece,
     error_first_line,
+    is_list_of_numbers,
     log_files,
     missing_behavior_error,
     missing_column_error,
@@ -95,6 +99,10 @@ class ParquetSource:
     def behavior_columns(self, names: Mapping[str, str]) -> list[str]:
         return behavior_columns_present(self.files, self.schemas, dict(names))
 
+    def list_columns(self) -> list[str]:
+        """The columns holding lists of numbers (vector observations)."""
+        return [field.name for field in self.schemas[0] if is_list_of_numbers(field.type)]
+
     def check_columns(self, columns: LogColumns) -> None:
         for file, schema in zip(self.files, self.schemas, strict=True):
             check_schema(schema, columns, file)
@@ -122,16 +130,21 @@ class TextSource:
     def column_names(self) -> list[str]:
         return self.names
 
+    def list_columns(self) -> list[str]:
+        return []
+
     def behavior_columns(self, names: Mapping[str, str]) -> list[str]:
         return [column for column in BEHAVIOR_COLUMNS if names.get(column, column) in self.names]
 
     def check_columns(self, columns: LogColumns) -> None:
         for column in columns.kinds:
+            if column == "observation" and columns.components:
+                continue  # found by their names
             if column not in columns.optional and columns.names[column] not in self.names:
                 raise missing_column_error(self.file, columns.label(column), self.names)
         if not columns.behavior:
             raise missing_behavior_error(self.file, columns.names)
-        for name in dict.fromkeys(columns.names[column] for column in columns.kinds):
+        for name in columns.file_columns():
             if self.names.count(name) > 1:
                 raise McrlInputError(f"{self.file}: the header names column {name!r} more than once")
 
@@ -155,7 +168,8 @@ FALSE_WORDS = ["false", "False", "FALSE", "0"]
 
 
 KIND_WORDS = {INTEGER: "an integer", OBSERVATION: "an integer", NUMBER: "a number", PROBABILITY: "a number",
-              FLAG: "true or false", LABEL: "a string or an integer"}
+              FLAG: "true or false", LABEL: "a string or an integer", EPISODE: "an integer or a string",
+              VECTOR: "a list of numbers"}
 
 
 class CsvSource(TextSource):
@@ -189,7 +203,7 @@ class CsvSource(TextSource):
             raise McrlInputError(f"{self.file}: not a readable CSV file ({error_first_line(error)})") from None
 
     def pieces(self, columns: LogColumns, chunk_rows: int) -> Iterator[Piece]:
-        wanted = list(dict.fromkeys(name for name in columns.names.values() if name in self.names))
+        wanted = [name for name in columns.file_columns() if name in self.names]
         reader = self._reader(wanted)
         first_row = 0
         while True:
@@ -201,7 +215,7 @@ class CsvSource(TextSource):
                 raise McrlInputError(f"{self.file}: not a readable CSV file ({error_first_line(error)})") from None
             for lo in range(0, record_batch.num_rows, chunk_rows):
                 part = record_batch.slice(lo, chunk_rows)
-                yield text_piece(part, columns, self.file, first_row + lo, csv_column)
+                yield converted_piece(part, columns, self.file, first_row + lo, csv_column)
             first_row += record_batch.num_rows
 
 
@@ -209,6 +223,9 @@ def csv_column(text: pa.Array, kind: str, label: str) -> tuple[pa.Array, Check |
     """A column of CSV text as its kind's type, and the check reporting values its grammar does not accept."""
     if kind == LABEL:
         return text, None
+    if kind == EPISODE:  # integers if every id of the piece is one, else strings (session ids, UUIDs)
+        integers = pc.all(pc.match_substring_regex(text, INTEGER_PATTERN)).as_py() is not False
+        return (text.cast(pa.int64()) if integers else text), None
     if kind == FLAG:
         true, false = pc.is_in(text, pa.array(TRUE_WORDS)), pc.is_in(text, pa.array(FALSE_WORDS))
         values = pc.if_else(true, True, pc.if_else(false, False, pa.scalar(None, pa.bool_())))
@@ -226,24 +243,6 @@ def csv_column(text: pa.Array, kind: str, label: str) -> tuple[pa.Array, Check |
     return values, Check(label, bad, lambda i: f"value {text[i].as_py()!r} is not {KIND_WORDS[kind]}")
 
 
-def text_piece(record_batch, columns: LogColumns, file: Path, first_row: int, convert) -> Piece:
-    """A piece from a batch of text-format columns, each converted by ``convert(array, kind, label)``."""
-    arrays, unreadable = {}, {}
-    n = record_batch.num_rows
-    for column, kind in columns.kinds.items():
-        name = columns.names[column]
-        if name not in record_batch.column_names:
-            arrays[column] = pa.nulls(n, ARROW_TYPES[kind])
-            continue
-        array = record_batch.column(name)
-        if isinstance(array, pa.ChunkedArray):
-            array = array.combine_chunks()
-        arrays[column], check = convert(array, kind, columns.label(column))
-        if check is not None:
-            unreadable[column] = check
-    return Piece.of(file, first_row, pa.table(arrays), unreadable)
-
-
 class JsonLinesSource(TextSource):
     """A file of JSON objects, one per row (JSON Lines; blank lines are skipped). Values keep their JSON types:
     integers (an integral number such as ``2.0`` counts as ``2``), numbers, ``true``/``false`` (also for
@@ -258,9 +257,16 @@ class JsonLinesSource(TextSource):
     def read_column_names(self) -> list[str]:
         for _, _, _, records in self.blocks():
             if isinstance(records, pa.Table):
+                self._lists = [name for name in records.column_names if is_list_of_numbers(records.column(name).type)]
                 return list(records.column_names)
+            self._lists = list(dict.fromkeys(key for record in records for key, value in record.items()
+                                             if isinstance(value, list)))
             return list(dict.fromkeys(key for record in records for key in record))
         raise McrlInputError(f"{self.file}: the episode log is empty (no rows)")
+
+    def list_columns(self) -> list[str]:
+        """The columns whose first block holds JSON arrays (vector observations)."""
+        return self._lists
 
     def blocks(self) -> Iterator[tuple[int, int, bytes, pa.Table | list[dict]]]:
         """``(first_row, first_line, text, rows)`` for each block of whole lines; ``rows`` is a pyarrow table, or
@@ -292,15 +298,15 @@ class JsonLinesSource(TextSource):
         return table
 
     def pieces(self, columns: LogColumns, chunk_rows: int) -> Iterator[Piece]:
-        exact = [columns.names[column] for column, kind in columns.kinds.items() if kind in (INTEGER, OBSERVATION,
-                                                                                            LABEL)]
+        exact = [columns.names[column] for column, kind in columns.kinds.items()
+                 if kind in (INTEGER, OBSERVATION, LABEL, EPISODE)]
         for first_row, first_line, chunk, rows in self.blocks():
             if isinstance(rows, pa.Table) and needs_python_path(rows, exact):
                 rows = json_records(chunk, first_row, first_line, self.file)
             n = rows.num_rows if isinstance(rows, pa.Table) else len(rows)
             for lo in range(0, n, chunk_rows):
                 if isinstance(rows, pa.Table):
-                    yield text_piece(rows.slice(lo, chunk_rows), columns, self.file, first_row + lo, json_column)
+                    yield converted_piece(rows.slice(lo, chunk_rows), columns, self.file, first_row + lo, json_column)
                 else:
                     yield json_records_piece(rows[lo:lo + chunk_rows], columns, self.file, first_row + lo)
 
@@ -370,12 +376,18 @@ def json_column(array: pa.Array, kind: str, label: str) -> tuple[pa.Array, Check
     if pa.types.is_null(arrow_type):
         return pa.nulls(n, ARROW_TYPES[kind]), None
     integers = pa.types.is_integer(arrow_type)
-    if (kind in (INTEGER, OBSERVATION, NUMBER, PROBABILITY, LABEL) and integers) \
+    if kind == VECTOR:
+        if is_list_of_numbers(arrow_type):
+            return converted(array, kind, label)
+        bad = ~_nulls(array)
+        return pa.nulls(n, ARROW_TYPES[kind]), Check(label, bad, lambda i: (
+            f"value {json.dumps(array[i].as_py())[:60]} is not {KIND_WORDS[kind]}"))
+    if (kind in (INTEGER, OBSERVATION, NUMBER, PROBABILITY, LABEL, EPISODE) and integers) \
             or (kind in (NUMBER, PROBABILITY) and pa.types.is_floating(arrow_type)) \
             or (kind in (OBSERVATION, FLAG) and pa.types.is_boolean(arrow_type)) \
-            or (kind == LABEL and pa.types.is_string(arrow_type)):
+            or (kind in (LABEL, EPISODE) and pa.types.is_string(arrow_type)):
         return converted(array, kind, label)
-    if kind in (INTEGER, OBSERVATION, LABEL) and pa.types.is_floating(arrow_type):
+    if kind in (INTEGER, OBSERVATION, LABEL, EPISODE) and pa.types.is_floating(arrow_type):
         floats = array.to_numpy(zero_copy_only=False)
         with np.errstate(invalid="ignore"):
             readable = (np.floor(floats) == floats) & (floats >= INT64_RANGE[0]) & (floats < INT64_RANGE[1])
@@ -392,6 +404,10 @@ def json_value(value: Any, kind: str) -> tuple[Any, bool]:
     """``(converted, readable)`` for one Python JSON value of a column of ``kind`` (None is null, readable)."""
     if value is None:
         return None, True
+    if kind == VECTOR:
+        numbers = isinstance(value, list) and all(
+            item is None or (isinstance(item, int | float) and not isinstance(item, bool)) for item in value)
+        return ([None if item is None else float(item) for item in value], True) if numbers else (None, False)
     is_int = isinstance(value, int) and not isinstance(value, bool)
     if kind in (INTEGER, OBSERVATION):
         if kind == OBSERVATION and isinstance(value, bool):
@@ -409,6 +425,8 @@ def json_value(value: Any, kind: str) -> tuple[Any, bool]:
         return (value, True) if isinstance(value, bool) else (None, False)
     if isinstance(value, str):
         return value, True
+    if kind == EPISODE:
+        return json_value(value, INTEGER)
     if isinstance(value, float) and value.is_integer():
         value, is_int = int(value), True
     if is_int and INT64_RANGE[0] <= value < INT64_RANGE[1]:
@@ -422,8 +440,13 @@ def json_records_piece(records: list[dict], columns: LogColumns, file: Path, fir
     for column, kind in columns.kinds.items():
         name = columns.names[column]
         raw = [record.get(name) for record in records]
-        converted = [json_value(value, kind) for value in raw]
-        arrays[column] = pa.array([value for value, _ in converted], ARROW_TYPES[kind])
+        if column == "observation" and columns.components:
+            raw = [[record.get(part) for part in columns.components] for record in records]
+        converted, arrow_type = [json_value(value, kind) for value in raw], ARROW_TYPES[kind]
+        if kind == EPISODE and any(isinstance(value, str) for value, _ in converted):  # then all are strings
+            converted = [(None if value is None else str(value), readable) for value, readable in converted]
+            arrow_type = pa.string()
+        arrays[column] = pa.array([value for value, _ in converted], arrow_type)
         bad = np.array([not readable for _, readable in converted], bool)
         if bad.any():
             unreadable[column] = Check(columns.label(column), bad, lambda i, raw=raw, kind=kind: (

@@ -19,6 +19,25 @@ from mcrl.policies._tabular import TabularPolicy
 
 
 @dataclass(frozen=True, eq=False)
+class StepValues:
+    """A Q model's values at the logged steps, for the doubly robust estimators when the model is a function of
+    the observations rather than a table.
+
+    Attributes:
+        q_taken: float64 ``[n_steps]``, ``Q(S_t, A_t)``.
+        v: float64 ``[n_steps]``, ``V(S_t) = sum_a pi(a | S_t) Q(S_t, a)`` under the target policy.
+        name: the model's label.
+    """
+
+    q_taken: np.ndarray
+    v: np.ndarray
+    name: str = "q-model"
+
+    def select(self, rows) -> StepValues:
+        return StepValues(self.q_taken[rows], self.v[rows], self.name)
+
+
+@dataclass(frozen=True, eq=False)
 class OffPolicyBatch:
     """Logged episodes and the target policy's log-probability of each logged action.
 
@@ -29,12 +48,15 @@ class OffPolicyBatch:
         target_probs: float64 ``[n_states, n_actions]`` if the target is a policy table (needed by doubly robust
             estimators for ``V(s) = sum_a pi(a | s) Q(s, a)``), else None (target given as a column).
         target_name: a label for output.
+        step_values: the Q model's values at every step (:class:`StepValues`) when the logs were scored by a model
+            of the observations, else None.
     """
 
     episodes: EpisodeBatch
     target_logp: np.ndarray
     target_probs: np.ndarray | None = None
     target_name: str = "target"
+    step_values: StepValues | None = None
     log_ratio: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
@@ -49,19 +71,28 @@ class OffPolicyBatch:
             row = int(np.flatnonzero(~np.isfinite(behavior))[0])
             raise McrlInputError(
                 f"behaviour log-probability at row {row} is {behavior[row]}: it must be known and > -inf")
+        if self.step_values is not None and any(
+                values.shape != (self.episodes.n_steps,) for values in (self.step_values.q_taken, self.step_values.v)):
+            raise McrlInputError(f"the Q model's step values need one value per step ({self.episodes.n_steps})")
         object.__setattr__(self, "target_logp", target_logp)
         object.__setattr__(self, "log_ratio", target_logp - behavior)
 
     @classmethod
     def trusted(cls, episodes: EpisodeBatch, target_logp: np.ndarray, target_probs: np.ndarray | None,
-                target_name: str) -> OffPolicyBatch:
+                target_name: str, step_values: StepValues | None = None) -> OffPolicyBatch:
         """A batch of already checked arrays (contiguous float64 ``target_logp`` in ``[-inf, 0]``, finite
         ``behavior_logp``: the log reader's compiled scan checked them): only ``log_ratio`` is computed."""
         batch = object.__new__(cls)
         for name, value in (("episodes", episodes), ("target_logp", target_logp), ("target_probs", target_probs),
-                            ("target_name", target_name), ("log_ratio", target_logp - episodes.behavior_logp)):
+                            ("target_name", target_name), ("step_values", step_values),
+                            ("log_ratio", target_logp - episodes.behavior_logp)):
             object.__setattr__(batch, name, value)
         return batch
+
+    @property
+    def has_q_model(self) -> bool:
+        """Whether the doubly robust estimators can run: a target table or the Q model's step values."""
+        return self.target_probs is not None or self.step_values is not None
 
     @classmethod
     def from_policy(cls, episodes: EpisodeBatch, target: TabularPolicy) -> OffPolicyBatch:

@@ -468,7 +468,9 @@ def subset(data: OffPolicyBatch, episodes: np.ndarray) -> OffPolicyBatch:
     lengths = batch.lengths[episodes]
     rows = np.repeat(batch.offsets[episodes] - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
     rows = rows + np.arange(int(lengths.sum()))
-    return OffPolicyBatch(batch.select(episodes), data.target_logp[rows], data.target_probs, data.target_name)
+    step_values = None if data.step_values is None else data.step_values.select(rows)
+    return OffPolicyBatch(batch.select(episodes), data.target_logp[rows], data.target_probs, data.target_name,
+                          step_values)
 
 
 def dr_corrections(data: OffPolicyBatch, q: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -480,6 +482,20 @@ def dr_corrections(data: OffPolicyBatch, q: np.ndarray, gamma: float) -> tuple[n
     v_next[:-1] = v[e.state[1:]]
     v_next[e.offsets[1:] - 1] = 0.0
     return e.reward - q[e.state, e.action] + gamma * v_next, v[e.state[e.offsets[:-1]]]
+
+
+def step_dr_corrections(data: OffPolicyBatch, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`dr_corrections` of a Q model given by its values at the logged steps (``data.step_values``):
+    ``delta_t = R_{t+1} - Q(S_t, A_t) + gamma V(S_{t+1})``, ``V = 0`` after an episode's last step, and ``V(S_0)``.
+
+    With them the doubly robust estimate is Jiang & Li (2016)'s per-step form
+    ``sum_t gamma^t [w_t R_{t+1} - (w_t Q(S_t, A_t) - w_{t-1} V(S_t))]``, ``w_{-1} = 1``.
+    """
+    e, values = data.episodes, data.step_values
+    v_next = np.zeros(e.n_steps)
+    v_next[:-1] = values.v[1:]
+    v_next[e.offsets[1:] - 1] = 0.0
+    return e.reward - values.q_taken + gamma * v_next, values.v[e.offsets[:-1]]
 
 
 @dataclass(frozen=True, eq=False)
@@ -727,11 +743,14 @@ def prepare_estimators(data: OffPolicyBatch, estimators=ESTIMATORS[1:], *, gamma
         check_on_policy(data)
     n = data.episodes.n_episodes
     wants_dr = any(name in DOUBLY_ROBUST for name in estimators)
-    if wants_dr and data.target_probs is None:
-        raise McrlInputError("dr and wdr need the target policy's probabilities (a policy table), "
-                             "not only logged target log-probabilities")
+    if wants_dr and not data.has_q_model:
+        raise McrlInputError("dr and wdr need the target policy's probabilities (a policy table) or a Q model of "
+                             "the observations, not only logged target log-probabilities")
     if not wants_dr:
         return PreparedEstimators(estimators, n, KernelInputs.of(data, gamma, log_clip, log_cap, None), (), "")
+    if q_model is None and data.step_values is not None:
+        main = KernelInputs.of(data, gamma, log_clip, log_cap, corrections=step_dr_corrections(data, gamma))
+        return PreparedEstimators(estimators, n, main, (), f"given: {data.step_values.name} (per step)")
     if q_model is not None:
         q = check_q_model(q_model, data)
         main = KernelInputs.of(data, gamma, log_clip, log_cap, q)

@@ -90,6 +90,14 @@ ESTIMATOR_ASSUMPTIONS = {
 SHARED_ASSUMPTION = ("episodes are independent draws of the logging process, and the logged behaviour "
                      "probabilities are those the actions were drawn with")
 
+
+def q_model_assumption(q_source: str) -> str:
+    """What the doubly robust estimates assume of their Q model, given how it was obtained (``q_source``)."""
+    if q_source.startswith("given"):
+        return f"Q {q_source}; it must not have been fitted on these episodes for the unbiasedness to hold"
+    return (f"Q {q_source}; every episode counts, each corrected with the Q it did not help fit, and the interval "
+            "is conditional on the two fits")
+
 CI_ASSUMPTIONS = {
     "bootstrap-percentile": (
         "episode-level bootstrap, percentile interval: approximate; needs enough episodes that resampling them "
@@ -399,11 +407,7 @@ def estimator_assumptions(name: str, prepared: PreparedEstimators, data: OffPoli
                           clipping: ClippingReport) -> list[str]:
     out = [ESTIMATOR_ASSUMPTIONS[name], SHARED_ASSUMPTION]
     if name in DOUBLY_ROBUST:
-        if prepared.q_source != "given":
-            out.append(f"Q {prepared.q_source}; every episode counts, each corrected with the Q it did not help fit, "
-                       "and the interval is conditional on the two fits")
-        else:
-            out.append("Q given; it must not have been fitted on these episodes for the unbiasedness to hold")
+        out.append(q_model_assumption(prepared.q_source))
     truncated = data.episodes.n_truncated
     if truncated:
         out.append(f"{truncated} episodes were cut by a step limit: they count as ending at the cut, so this "

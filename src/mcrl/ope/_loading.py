@@ -38,16 +38,20 @@ import pyarrow.compute as pc
 from mcrl._core.errors import McrlInputError
 from mcrl._core.spaces import StateSpace
 from mcrl.episodes._batch import EpisodeBatch
+from mcrl.logs._ids import EpisodeIds
 from mcrl.logs._parquet import (
     BEHAVIOR_COLUMNS,
     DEFAULT_CHUNK_ROWS,
+    EPISODE,
     LABEL,
     PROBABILITY,
     RESERVED_COLUMNS,
+    VECTOR,
     Check,
     CleanBlock,
     EpisodeBlock,
     LogColumns,
+    Piece,
     StepRows,
     check_chunk_rows,
     check_column_names,
@@ -62,7 +66,9 @@ from mcrl.logs._parquet import (
 )
 from mcrl.logs._quarantine import QUARANTINE_REASON, SKIPPED_LISTED, Quarantine, Skipped, checked_quarantine_path
 from mcrl.logs._sources import _nulls, open_source
-from mcrl.ope._data import OffPolicyBatch
+from mcrl.ope._data import OffPolicyBatch, StepValues
+from mcrl.ope._target_checks import checked_log_probabilities
+from mcrl.policies._functions import ObservationFunction, softmax
 from mcrl.policies._tabular import PROBABILITY_TOLERANCE, TabularPolicy
 
 POLICY_ID = "behavior_policy_id"
@@ -71,6 +77,16 @@ ACTION_PROBABILITY = re.compile(r"target_prob_(\d+)")
 """``target_prob_<a>``: the target policy's probability of action ``a`` in the step's state."""
 OPE_COLUMNS = (POLICY_ID, *TARGET_COLUMNS)
 ON_BAD_EPISODE = ("error", "skip")
+TARGET_OUTPUTS = ("probs", "logits")
+OBSERVATION = "observation"
+"""The canonical name of a feature-vector observation: one list column, or numbered columns ``observation_<j>``."""
+OBSERVATION_COMPONENT = re.compile(r"(.+)_(\d+)")
+NO_STATE = StateSpace.discrete(1, name=OBSERVATION)
+"""The state space of logs whose observations are feature vectors, or absent: one state (the estimators of the
+importance-sampling family never look at it; a Q model of the observations gives the doubly robust ones)."""
+
+ANY_NUMBER_OF_ACTIONS = np.iinfo(np.int64).max
+"""What the row checks take as the number of actions before a target function's first block says it."""
 
 EVALUATION_CHUNK_ROWS = 1 << 18
 """Rows per chunk by default. Peak memory grows with it (an 82-million-step Blackjack log streams in 460 MB RSS
@@ -113,14 +129,16 @@ class LoadedLogs:
 def load_for_evaluation(path: str | Path, target, *, columns: Mapping[str, str] | None = None,
                         on_bad_episode: str = "error", quarantine_path: str | Path | None = None,
                         state_space: StateSpace | None = None, n_actions: int | None = None, env=None,
-                        chunk_rows: int = EVALUATION_CHUNK_ROWS) -> LoadedLogs:
+                        chunk_rows: int = EVALUATION_CHUNK_ROWS, q_model=None,
+                        target_output: str = "probs") -> LoadedLogs:
     """Read a log for off-policy evaluation (see :func:`iter_evaluation_chunks` for the arguments).
 
     Raises McrlInputError at the first bad row (``on_bad_episode="error"``), or if every episode was set aside.
     """
     chunks = iter_evaluation_chunks(
         path, target, columns=columns, on_bad_episode=on_bad_episode, quarantine_path=quarantine_path,
-        state_space=state_space, n_actions=n_actions, env=env, chunk_rows=chunk_rows,
+        state_space=state_space, n_actions=n_actions, env=env, chunk_rows=chunk_rows, q_model=q_model,
+        target_output=target_output,
     )
     parts = list(chunks.batches_with_policy_codes())
     if not parts:
@@ -143,15 +161,19 @@ def load_for_evaluation(path: str | Path, target, *, columns: Mapping[str, str] 
 def iter_evaluation_chunks(path: str | Path, target, *, columns: Mapping[str, str] | None = None,
                            on_bad_episode: str = "error", quarantine_path: str | Path | None = None,
                            state_space: StateSpace | None = None, n_actions: int | None = None, env=None,
-                           chunk_rows: int = EVALUATION_CHUNK_ROWS) -> EvaluationChunks:
+                           chunk_rows: int = EVALUATION_CHUNK_ROWS, q_model=None,
+                           target_output: str = "probs") -> EvaluationChunks:
     """The episodes of a log as OffPolicyBatch chunks of whole episodes (iterate the result).
 
     Args:
         path: a ``.parquet`` file or a folder of them, a ``.csv`` file, or a JSON Lines file (``.jsonl``,
             ``.ndjson``, ``.json``); CSV and JSON Lines may be compressed (``.gz``, ``.bz2``, ``.zst``).
-        target: a :class:`~mcrl.TabularPolicy` over the logs' state space, or ``{"column": "target_prob"}`` /
+        target: a :class:`~mcrl.TabularPolicy` over the logs' state space; ``{"column": "target_prob"}`` /
             ``{"column": "target_logp"}`` (optionally with ``"name"``) for precomputed target probabilities or
-            log-probabilities of the logged actions.
+            log-probabilities of the logged actions; or a function of the observations (a Python callable, or an
+            :class:`~mcrl.policies.ObservationFunction` from ``load_function("target.py:policy")`` or an ONNX
+            model) that takes float64 ``[n, d]`` and returns the probabilities ``[n, k]`` of every action, called
+            once per block of steps.
         columns: canonical column name -> the logs' column name, for logs whose columns are named otherwise.
         on_bad_episode: ``"error"`` (raise at the first bad row) or ``"skip"`` (set bad episodes aside).
         quarantine_path: the Parquet file for the episodes set aside; required with ``"skip"``.
@@ -159,13 +181,19 @@ def iter_evaluation_chunks(path: str | Path, target, *, columns: Mapping[str, st
             that are given, the target policy's and the Parquet metadata's must agree. Without any, they are
             inferred (see ``docs/ope-input.md``).
         chunk_rows: rows per chunk (a chunk holds whole episodes: about this many rows, more for a long episode).
+        q_model: a function of the observations (as for ``target``) returning action values ``[n, k]``, for the
+            doubly robust estimators: each chunk then carries ``Q(S_t, A_t)`` and ``V(S_t) = sum_a pi(a | S_t)
+            Q(S_t, a)`` (:class:`~mcrl.ope._data.StepValues`). Needs a target that gives every action's
+            probability (a function or a policy table).
+        target_output: ``"probs"`` or ``"logits"`` (a function target's output is softmaxed).
 
     Opening checks the files, columns and spaces at once; rows are checked as the chunks are read. The counts
     (``n_rows``, ``skipped``, ...) are complete once the iteration ends.
     """
     return EvaluationChunks(
         Path(path), target, columns=columns, on_bad_episode=on_bad_episode, quarantine_path=quarantine_path,
-        state_space=state_space, n_actions=n_actions, env=env, chunk_rows=chunk_rows,
+        state_space=state_space, n_actions=n_actions, env=env, chunk_rows=chunk_rows, q_model=q_model,
+        target_output=target_output,
     )
 
 
@@ -188,25 +216,39 @@ class EvaluationChunks:
 
     def __init__(self, path: Path, target, *, columns: Mapping[str, str] | None, on_bad_episode: str,
                  quarantine_path: str | Path | None, state_space: StateSpace | None, n_actions: int | None, env,
-                 chunk_rows: int):
+                 chunk_rows: int, q_model=None, target_output: str = "probs"):
         self.path = path
         self.chunk_rows = check_chunk_rows(chunk_rows)
         if on_bad_episode not in ON_BAD_EPISODE:
             raise McrlInputError(f"on_bad_episode must be 'error' or 'skip', got {on_bad_episode!r}")
         self.on_bad_episode = on_bad_episode
         names = checked_mapping(columns)
-        self._target = checked_target(target)
+        self._target = checked_target(target, target_output)
+        self._q_model = checked_q_function(q_model, self._target)
         self._source = open_source(path)
         self.files, self.format = self._source.files, self._source.format
         self.quarantine_path = checked_quarantine_path(quarantine_path, on_bad_episode, path, self.files)
-        layout = settled_layout(self._source, names, self._target, state_space, n_actions, env)
+        layout = settled_layout(self._source, names, self._target, state_space, n_actions, env,
+                                needs_observations=self._q_model is not None)
         self.state_space, self.n_actions, self.columns, self._target = layout
+        self._decoded_actions = self.n_actions or ANY_NUMBER_OF_ACTIONS  # None: the target function's, checked then
         self.target_name = self._target.name(self.columns)
         self.has_policy_ids = POLICY_ID in self.columns.kinds
         self._restart()
 
+    @property
+    def q_model_name(self) -> str | None:
+        """The name of the Q model of the observations whose values each chunk carries, else None."""
+        return None if self._q_model is None else self._q_model.name
+
+    @property
+    def observation_dim(self) -> int:
+        """The length of a feature-vector observation (0 for logs of table states)."""
+        return self.columns.observation_dim
+
     def _restart(self) -> None:
         self.policy_names: list[str] = []
+        self._ids = EpisodeIds()
         self._codes: dict[str, int] = {}
         self.n_rows = self.n_episodes_read = 0
         self.skipped = Skipped()
@@ -279,14 +321,17 @@ class EvaluationChunks:
         policy_tables = (self._target.policy.defined, self._target.log_probs) \
             if isinstance(self._target, PolicyTarget) and not self.has_policy_ids else None
         blocks = ((piece, next_id, None) for piece, next_id in
-                  complete_episode_blocks(pieces, self.columns, self.chunk_rows))
+                  complete_episode_blocks(pieces, self.columns, self.chunk_rows, self._ids))
         if scan is not None:  # a worker thread reads and prepares the next block while ``scan`` takes this one
             from mcrl._core.threads import prefetched
 
             blocks = prefetched((piece, next_id, scan.prepared(piece, self.columns)) for piece, next_id, _ in blocks)
         for piece, next_id, prepared in blocks:
+            self._ids.add_file_rows(self.n_rows, piece.origins)
             scanned = None if scan is None else scan(piece, self.columns, largest_id, prepared)
             if scanned is not None:
+                starts = np.flatnonzero(np.concatenate([[True], piece.ids[1:] != piece.ids[:-1]]))
+                self._ids.record(piece.ids[starts], self.n_rows + starts)
                 largest_id = scanned.largest_id
                 self.n_rows += scanned.n_steps
                 self.n_episodes_read += scanned.n_episodes
@@ -297,9 +342,11 @@ class EvaluationChunks:
             block = None if policy_tables is None or scan is not None else \
                 clean_block(piece, self.columns, self.state_space, self.n_actions, largest_id, policy_tables)
             if block is None:
-                rows = self._scored(decode_rows(piece, self.columns, self.state_space, self.n_actions))
-                block = EpisodeBlock(rows, self.columns, largest_id, next_id, self._episode_checks)
+                rows = self._scored(self._decoded(piece))
+                block = EpisodeBlock(rows, self.columns, largest_id, next_id, self._episode_checks, self._ids,
+                                     self.n_rows)
                 del rows
+            self._ids.record(block.run_ids, self.n_rows + block.run_offsets[:-1])
             largest_id = block.largest_id
             self.n_rows += len(block)
             self.n_episodes_read += block.n_runs
@@ -313,28 +360,58 @@ class EvaluationChunks:
         reasons = [block.message(int(row)) for row in first_bad[bad]]
         quarantine.write(block, bad, reasons)
         listed = self.skipped.episodes
-        listed += tuple(zip(block.run_ids[bad].tolist(), reasons, strict=True))[:SKIPPED_LISTED - len(listed)]
+        labels = [self._ids.label(code) for code in block.run_ids[bad][:SKIPPED_LISTED - len(listed)].tolist()]
+        listed += tuple(zip(labels, reasons, strict=False))
         self.skipped = Skipped(self.skipped.n_episodes + int(bad.sum()),
                                self.skipped.n_rows + int(np.diff(block.run_offsets)[bad].sum()), listed)
 
     # ------------------------------------------------------------------------------------ per rows and blocks
 
     def _scored(self, rows: StepRows) -> StepRows:
-        """The rows with the evaluation's checks and columns: ``target_logp`` and, with the column,
-        ``behavior_policy`` (a code per row, -1 where null)."""
+        """The rows with the evaluation's checks and columns: ``target_logp`` (-inf in rows that fail a target
+        check); with a Q model, ``q_taken`` and ``v`` (:class:`~mcrl.ope._data.StepValues`); with the column,
+        ``behavior_policy`` (a code per row, -1 where null). A target function and the Q model are called once on
+        the whole block."""
         table = rows.table
         behavior = self.columns.behavior
         unknown = np.logical_and.reduce([_nulls(table.column(name)) for name in behavior])
         checks = [Check(self.columns.label(*behavior), unknown, lambda i: (
             "the behaviour probability is unknown (null); off-policy evaluation needs b(A_t | S_t) on every step"))]
-        target_checks, target_logp = self._target.score(rows, self.columns, self.state_space)
+        extra = {}
+        if isinstance(self._target, FunctionTarget):
+            observation = self._observations(rows)
+            target_checks, probs, target_logp = self._target.probabilities(observation, rows, self.columns)
+            if self.n_actions is None:  # the first block scored: the function's width is the number of actions
+                self.n_actions = probs.shape[1]
+                self._target = dataclasses.replace(self._target, n_actions=self.n_actions)
+        else:
+            target_checks, target_logp = self._target.score(rows, self.columns, self.state_space)
+            probs = self._target.probs[rows.columns["state"]] if self._q_model is not None else None
         checks += target_checks
-        extra = {"target_logp": target_logp}
+        if self._q_model is not None:
+            observation = observation if isinstance(self._target, FunctionTarget) else self._observations(rows)
+            q_checks, q_taken, v = q_model_values(self._q_model, observation, probs, rows)
+            checks += q_checks
+            extra |= {"q_taken": q_taken, "v": v}
+        failed = np.logical_or.reduce([check.failed for check in target_checks]) if target_checks else None
+        extra["target_logp"] = target_logp if failed is None else np.where(failed, -np.inf, target_logp)
         if self.has_policy_ids:
             codes = self._policy_codes(table.column(POLICY_ID))
             checks.append(Check(self.columns.label(POLICY_ID), codes < 0, lambda i: "value is missing (null)"))
             extra["behavior_policy"] = codes
         return rows.with_checks(checks, **extra)
+
+    def _decoded(self, piece: Piece) -> StepRows:
+        """The rows of a block with their value checks (:func:`~mcrl.logs._parquet.decode_rows`)."""
+        return decode_rows(piece, self.columns, self.state_space, self._decoded_actions)
+
+    def _observations(self, rows: StepRows) -> np.ndarray:
+        """float64 ``[n, d]``: the feature vectors, or a table state's components as numbers (0 in bad rows)."""
+        if "observation" in rows.columns:
+            return rows.columns["observation"]
+        table = rows.table
+        return np.stack([table.column(name).fill_null(0).to_numpy().astype(np.float64)
+                         for name in self.columns.observations], axis=1)
 
     def _policy_codes(self, column: pa.ChunkedArray) -> np.ndarray:
         """int64 ``[n]``: each row's behaviour policy id as a code (first appearance order), -1 where null."""
@@ -372,8 +449,10 @@ class EvaluationChunks:
             batch = OffPolicyBatch.trusted(EpisodeBatch.trusted(*parts), columns["target_logp"], self._target.probs,
                                            self.target_name)
         else:
+            step_values = None if self._q_model is None else \
+                StepValues(columns["q_taken"][rows], columns["v"][rows], self._q_model.name)
             batch = OffPolicyBatch(EpisodeBatch(*parts), columns["target_logp"][rows], self._target.probs,
-                                   self.target_name)
+                                   self.target_name, step_values)
         if not self.has_policy_ids:
             return batch, None
         codes = columns["behavior_policy"][block.run_offsets[:-1][keep]]
@@ -401,8 +480,13 @@ def concatenated(batches: Sequence[OffPolicyBatch]) -> OffPolicyBatch:
     episodes = EpisodeBatch.trusted(offsets, column("state"), column("action"), column("reward"),
                                     column("terminated"), column("truncated"), column("behavior_logp"),
                                     first.state_space, first.n_actions, column("episode_id"))
+    step_values = None
+    if batches[0].step_values is not None:
+        step_values = StepValues(np.concatenate([batch.step_values.q_taken for batch in batches]),
+                                 np.concatenate([batch.step_values.v for batch in batches]),
+                                 batches[0].step_values.name)
     return OffPolicyBatch.trusted(episodes, np.concatenate([batch.target_logp for batch in batches]),
-                                  batches[0].target_probs, batches[0].target_name)
+                                  batches[0].target_probs, batches[0].target_name, step_values)
 
 
 # ------------------------------------------------------------------------------------------------- the target
@@ -477,6 +561,126 @@ class ColumnTarget:
         return checks, np.where(failed, -np.inf, target_logp)
 
 
+@dataclass(frozen=True, eq=False)
+class FunctionTarget:
+    """A target policy given as a function of the observations (code or an ONNX model): called once per block
+    of steps on float64 ``[n, d]`` observations, it returns every action's probability ``[n, k]`` (or logits,
+    ``output="logits"``, which are softmaxed). ``n_actions``: the number of actions the spaces state (the
+    function must return that many columns), None when it is inferred from the logged actions."""
+
+    function: ObservationFunction
+    output: str = "probs"
+    n_actions: int | None = None
+
+    @property
+    def probs(self) -> None:
+        return None  # no policy table: the doubly robust estimators need a Q model of the observations
+
+    @property
+    def log_probs_in_range(self) -> bool:
+        return False
+
+    def name(self, columns: LogColumns) -> str:
+        return self.function.name
+
+    def probabilities(self, observation: np.ndarray, rows: StepRows, columns: LogColumns
+                      ) -> tuple[list[Check], np.ndarray, np.ndarray]:
+        """The checks of the function's output on a block (``[]`` when every row passes), the probabilities
+        float64 ``[n, k]`` (0 in the rows that fail a check) and ``log pi(A_t | S_t)`` ``[n]``."""
+        output = called_on_block(self.function, observation, rows, "target")
+        n = len(rows)
+        if output.ndim != 2 or output.shape[0] != n:
+            raise McrlInputError(f"target {self.function.name} returned an array of shape {output.shape} for {n} "
+                                 f"observations; expected [{n}, k], a probability for each of the k actions "
+                                 f"({block_rows(rows)})")
+        k = output.shape[1]
+        if self.n_actions is not None and k != self.n_actions:
+            raise McrlInputError(f"target {self.function.name} returned {k} probabilities per observation, but the "
+                                 f"logs have {self.n_actions} actions ({block_rows(rows)})")
+        probs = softmax(output) if self.output == "logits" else output
+        action = rows.columns["action"]
+        logp = checked_log_probabilities(probs, action, PROBABILITY_TOLERANCE)
+        if logp is not None:  # every row passes (one compiled pass)
+            return [], probs, logp
+        checks = probability_checks(f"target {self.function.name}", probs, output, self.output)
+        checks.append(Check(columns.label("action"), action >= k, lambda i: (
+            f"action {action[i]} is outside the target's {k} actions")))
+        failed = np.logical_or.reduce([check.failed for check in checks])
+        probs = np.where(failed[:, None], 0.0, probs)
+        with np.errstate(divide="ignore"):
+            return checks, probs, np.log(probs[np.arange(len(rows)), np.minimum(action, k - 1)])
+
+
+def probability_checks(label: str, probs: np.ndarray, output: np.ndarray, kind: str) -> list[Check]:
+    """The row checks of a target function's probabilities ``[n, k]`` (``output``: what it returned,
+    probabilities or logits): each row finite, in [0, 1] and summing to 1 within 1e-6."""
+    sums = probs.sum(axis=1)
+    off = np.abs(sums - 1) > PROBABILITY_TOLERANCE
+    finite = np.isfinite(probs).all(axis=1)
+    if kind == "logits":
+        return [Check(label, ~finite, lambda i: f"the logits {row_text(output[i])} are not finite")]
+    in_range = ((probs >= 0) & (probs <= 1)).all(axis=1)
+    return [
+        Check(label, ~finite, lambda i: f"the probabilities {row_text(probs[i])} are not finite"),
+        Check(label, finite & ~in_range, lambda i: f"the probabilities {row_text(probs[i])} are not all in [0, 1]"),
+        Check(label, finite & in_range & off, lambda i: (
+            f"the probabilities {row_text(probs[i])} sum to {sums[i]:.10g}, not 1 (within {PROBABILITY_TOLERANCE})")),
+    ]
+
+
+def checked_q_function(q_model, target) -> ObservationFunction | None:
+    """The Q model of the observations as an ObservationFunction (None without one); it needs a target that
+    gives every action's probability."""
+    if q_model is None:
+        return None
+    if not callable(q_model):
+        raise McrlInputError(f"the reader's q_model must be a function of the observations, got "
+                             f"{type(q_model).__name__} (a table Q[s, a] goes to the estimators)")
+    if isinstance(target, ColumnTarget):
+        raise McrlInputError("a Q model of the observations needs the target's probability of every action in each "
+                             "logged state (a target function or policy table), not only that of the logged action")
+    return ObservationFunction.of_callable(q_model, role="q-model")
+
+
+def q_model_values(q_model: ObservationFunction, observation: np.ndarray, probs: np.ndarray, rows: StepRows
+                   ) -> tuple[list[Check], np.ndarray, np.ndarray]:
+    """The check that the Q model's values are finite, ``Q(S_t, A_t)`` and ``V(S_t) = sum_a pi(a | S_t) Q(S_t,
+    a)`` (float64 ``[n]``) of a block; McrlInputError if its output is not ``[n, k]`` like the target's."""
+    q = called_on_block(q_model, observation, rows, "q-model")
+    if q.shape != probs.shape:
+        raise McrlInputError(f"q-model {q_model.name} returned an array of shape {q.shape} for {len(rows)} "
+                             f"observations; expected {list(probs.shape)}, a value for each action the target has "
+                             f"({block_rows(rows)})")
+    checks = []
+    if not np.isfinite(q).all():
+        finite = np.isfinite(q).all(axis=1)
+        q = np.where(finite[:, None], q, 0.0)
+        checks.append(Check(f"q-model {q_model.name}", ~finite, lambda i: "an action value is not finite"))
+    taken = np.minimum(rows.columns["action"], q.shape[1] - 1)  # a larger action failed a check
+    return checks, q[np.arange(len(rows)), taken], (probs * q).sum(axis=1)
+
+
+def called_on_block(function: ObservationFunction, observation: np.ndarray, rows: StepRows, role: str) -> np.ndarray:
+    """``function(observation)``, a failure naming the block's rows."""
+    try:
+        return function(observation)
+    except McrlInputError as error:
+        raise McrlInputError(f"{error} (on {block_rows(rows)})") from None
+
+
+def block_rows(rows: StepRows) -> str:
+    """``rows 0-262143 of FILE`` for a message about a whole block."""
+    first_file, first = rows.where(0)
+    last_file, last = rows.where(len(rows) - 1)
+    if first_file == last_file:
+        return f"rows {first}-{last} of {first_file}"
+    return f"rows {first} of {first_file} to {last} of {last_file}"
+
+
+def row_text(values: np.ndarray) -> str:
+    return "[" + ", ".join(f"{value:.6g}" for value in values[:8]) + (", ..." if len(values) > 8 else "") + "]"
+
+
 def target_column_checks(table: pa.Table, column: str, columns: LogColumns) -> tuple[list[Check], np.ndarray]:
     """The checks of ``target_prob`` (in [0, 1]) or ``target_logp`` (<= 0; -inf is probability 0), and
     ``log pi(A_t | S_t)`` from it."""
@@ -522,8 +726,12 @@ def agreement_check(rows: StepRows, column: str, target_logp: np.ndarray, taken:
         f"action {action[i]}"))
 
 
-def checked_target(target) -> PolicyTarget | ColumnTarget:
-    """The target as given: a policy table or a column spec."""
+def checked_target(target, output: str = "probs") -> PolicyTarget | ColumnTarget | FunctionTarget:
+    """The target as given: a policy table, a column spec, or a function of the observations."""
+    if output not in TARGET_OUTPUTS:
+        raise McrlInputError(f"target_output must be 'probs' or 'logits', got {output!r}")
+    if output != "probs" and (isinstance(target, TabularPolicy | Mapping) or not callable(target)):
+        raise McrlInputError("target_output='logits' applies to a target given as a function or an ONNX model")
     if isinstance(target, TabularPolicy):
         return PolicyTarget(target)
     if isinstance(target, Mapping):
@@ -536,8 +744,11 @@ def checked_target(target) -> PolicyTarget | ColumnTarget:
                 f"{{'column': 'target_logp'}}, optionally with a 'name'"
             )
         return ColumnTarget(column, label)
+    if callable(target):
+        return FunctionTarget(ObservationFunction.of_callable(target, role="target"), output)
     raise McrlInputError(
-        f"target must be a TabularPolicy or {{'column': 'target_prob' | 'target_logp'}}, got {type(target).__name__}"
+        f"target must be a TabularPolicy, {{'column': 'target_prob' | 'target_logp'}} or a function of the "
+        f"observations, got {type(target).__name__}"
     )
 
 
@@ -558,7 +769,7 @@ def checked_mapping(columns: Mapping[str, str] | None) -> dict[str, str]:
 
 def canonical_names(state_space: StateSpace | None) -> list[str]:
     """The names a column mapping may use (observation names only with a known state space)."""
-    observations = list(state_space.names) if state_space is not None else []
+    observations = list(state_space.names) if state_space is not None else [OBSERVATION]
     return ["episode_id", "t", *observations, "action", "reward", "terminated", "truncated", *BEHAVIOR_COLUMNS,
             *OPE_COLUMNS]
 
@@ -595,9 +806,16 @@ def settled(what: str, candidates: Sequence[Candidate]) -> Any:
 
 
 def settled_layout(source, names: dict[str, str], target, state_space: StateSpace | None, n_actions: int | None,
-                   env) -> tuple[StateSpace, int, LogColumns, PolicyTarget | ColumnTarget]:
+                   env, needs_observations: bool = False
+                   ) -> tuple[StateSpace, int | None, LogColumns, PolicyTarget | ColumnTarget | FunctionTarget]:
     """The logs' state space, number of actions and columns, and the target with its columns: from every source
-    that says something, else inferred from the data. Checks that the files have the columns."""
+    that says something, else inferred from the data. Checks that the files have the columns.
+
+    Without a known state space the observation is a feature vector when the files have a list column
+    ``observation`` or numbered columns ``observation_0 ..`` (under the caller's name for it); else the columns
+    no other role uses are a table state's components; a log may have none when nothing needs the observations
+    (a target given as a column). The number of actions of feature-vector logs scored by a function, when no
+    source states it, is the width of the function's output (None until the first block is scored)."""
     file, file_columns = source.files[0], source.column_names()
     recorded = source.recorded()
     if env is not None and recorded.get("env_id") is not None and recorded["env_id"] != env.id:
@@ -608,20 +826,81 @@ def settled_layout(source, names: dict[str, str], target, state_space: StateSpac
         target = dataclasses.replace(target, action_columns=tuple(action_columns))
     state_space, n_actions = settled_spaces(file, recorded, target, state_space, n_actions, env)
     check_mapping_keys(names, state_space)
+    needs_observations = needs_observations or isinstance(target, FunctionTarget)
+    vector = None
     if state_space is not None:
         check_column_names(state_space)
         observations = list(state_space.names)
     else:
-        observations = inferred_observation_names(file_columns, names, file)
-    extra = evaluation_columns(target, names, file_columns, file)
+        vector = vector_columns(source, names, file_columns)
+        observations = [] if vector is not None else inferred_observation_names(file_columns, names, file)
+        if not observations and vector is None and needs_observations:
+            name = names.get(OBSERVATION, OBSERVATION)
+            raise McrlInputError(f"{file}: missing column {name!r} (or {name}_0, {name}_1, ...), the observations "
+                                 f"the target is called on (the file has {', '.join(file_columns)})")
+        if not observations:
+            state_space = NO_STATE
+    extra = {"episode_id": EPISODE} | evaluation_columns(target, names, file_columns, file)
+    if vector is not None:
+        extra[OBSERVATION] = VECTOR
     columns = LogColumns.of(observations, source.behavior_columns(names), names, extra)
+    if vector is not None:
+        columns = dataclasses.replace(columns, components=vector)
     source.check_columns(columns)
+    if vector is not None:
+        columns = dataclasses.replace(columns, observation_dim=len(vector) or vector_length(source, columns, recorded))
+    if isinstance(target, FunctionTarget):
+        target = dataclasses.replace(target, n_actions=n_actions)
+        if n_actions is None and not observations:
+            return state_space, None, columns, target
+    if not observations and n_actions is None:
+        largest = observed_maxima(source.pieces(columns.subset(["episode_id", "action"]), DEFAULT_CHUNK_ROWS),
+                                  columns, ["action"])
+        n_actions = largest["action"] + 1
     if state_space is None or n_actions is None:
         pieces = source.pieces(columns.subset(["episode_id", *observations, "action"]), DEFAULT_CHUNK_ROWS)
         largest = observed_maxima(pieces, columns, [*observations, "action"])
         state_space = state_space or inferred_state_space(observations, [largest[name] for name in observations])
         n_actions = n_actions or largest["action"] + 1
     return state_space, n_actions, columns, target
+
+
+def vector_columns(source, names: Mapping[str, str], file_columns: Sequence[str]) -> tuple[str, ...] | None:
+    """How the files hold a feature-vector observation: ``()`` for one list column, the numbered columns
+    ``(name_0, .., name_{d-1})`` in order, or None if they hold none."""
+    name = names.get(OBSERVATION, OBSERVATION)
+    if name in source.list_columns():
+        return ()
+    numbered = {}
+    for column in file_columns:
+        match = OBSERVATION_COMPONENT.fullmatch(column)
+        if match and match.group(1) == name:
+            numbered[int(match.group(2))] = column
+    if not numbered:
+        return None
+    if sorted(numbered) != list(range(len(numbered))):
+        missing = min(set(range(max(numbered) + 1)) - set(numbered))
+        raise McrlInputError(f"{source.files[0]}: the logs have observation columns {name}_<j> for j in "
+                             f"{sorted(numbered)} but not {name}_{missing}; they must be {name}_0 .. {name}_<d-1>")
+    return tuple(numbered[j] for j in range(len(numbered)))
+
+
+def vector_length(source, columns: LogColumns, recorded: Mapping[str, Any]) -> int:
+    """The length of the feature vectors: the Parquet metadata's ``observation_dim`` or fixed-size list, else the
+    length of the first observation of the log."""
+    if recorded.get("observation_dim"):
+        return int(recorded["observation_dim"])
+    for schema in getattr(source, "schemas", [])[:1]:
+        arrow_type = schema.field(columns.names[OBSERVATION]).type
+        if pa.types.is_fixed_size_list(arrow_type):
+            return arrow_type.list_size
+    for piece in source.pieces(columns.subset(["episode_id", OBSERVATION]), 1024):
+        array = piece.table.column(OBSERVATION).combine_chunks()
+        lengths = pc.list_value_length(array).drop_null().to_numpy(zero_copy_only=False)
+        if len(lengths):
+            return int(lengths[0])
+    raise McrlInputError(f"{source.files[0]}: {columns.label(OBSERVATION)} holds no observation (every value is "
+                         "null)")
 
 
 def settled_spaces(file: Path, recorded: dict[str, Any], target, state_space: StateSpace | None,
@@ -662,12 +941,10 @@ def evaluation_columns(target, names: Mapping[str, str], file_columns: Sequence[
 
 
 def inferred_observation_names(file_columns: Sequence[str], names: Mapping[str, str], file: Path) -> list[str]:
-    """The logs' columns that no other role uses: the observation components of a log without a state space."""
+    """The logs' columns that no other role uses: the observation components of a log without a state space (none
+    is fine for a target given as a column)."""
     used = set(names.values()) | set(RESERVED_COLUMNS) | set(OPE_COLUMNS) | {QUARANTINE_REASON}
-    observations = [name for name in file_columns if name not in used and not ACTION_PROBABILITY.fullmatch(name)]
-    if not observations:
-        raise McrlInputError(f"{file}: missing observation columns (the file has {', '.join(file_columns)})")
-    return observations
+    return [name for name in file_columns if name not in used and not ACTION_PROBABILITY.fullmatch(name)]
 
 
 def action_probability_columns(file_columns: Sequence[str], names: Mapping[str, str], file: Path) -> list[str]:

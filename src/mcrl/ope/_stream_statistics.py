@@ -42,7 +42,7 @@ from mcrl.ope._estimators import (
     step_normalisers,
     values_kernel,
 )
-from mcrl.ope._intervals import CI_ASSUMPTIONS, ESTIMATOR_ASSUMPTIONS, SHARED_ASSUMPTION, Estimate
+from mcrl.ope._intervals import CI_ASSUMPTIONS, ESTIMATOR_ASSUMPTIONS, SHARED_ASSUMPTION, Estimate, q_model_assumption
 from mcrl.ope._names import DOUBLY_ROBUST, DR, ESTIMATORS, WDR
 from mcrl.ope._stream_kernels import (
     AFFECTED,
@@ -271,7 +271,9 @@ class StreamStatistics:
     Attributes:
         estimators, gamma, clip, truncate: as requested.
         log_clip, log_cap: ``log`` of the thresholds (``inf`` for none).
-        q_model: the Q model of dr / wdr when it was given, else None.
+        q_model: the Q model of dr / wdr when it was given as a table, else None.
+        step_q: whether the Q model's values come with every chunk (``OffPolicyBatch.step_values``: a model of
+            the observations that the reader called).
         cross_fitted: ``(Q_even, Q_odd)`` fitted on the episodes at even and at odd positions of the stream, each
             used on the other parity's episodes, when dr / wdr had no Q given; else None.
         q_source: how the Q models were obtained (``""`` without one).
@@ -306,6 +308,7 @@ class StreamStatistics:
     dr: Sums | None = None
     influence_done: set[str] = field(default_factory=set)
     notes: list[str] = field(default_factory=list)
+    step_q: bool = False
 
     @property
     def nbytes(self) -> int:
@@ -321,6 +324,8 @@ class StreamStatistics:
         """``(delta, v_start)`` of a chunk whose first episode is at ``position`` in the stream: of the given Q, or
         cross-fitted (an episode at an even position corrected with the Q fitted on the odd ones, and the other way
         round); empty arrays without a Q model."""
+        if self.step_q:
+            return columns.step_corrections(self.gamma)
         if self.cross_fitted is None:
             v = None if self.q_model is None else (self.target_probs * self.q_model).sum(axis=1)
             return columns.corrections(self.q_model, v, self.gamma)
@@ -380,11 +385,7 @@ class StreamStatistics:
     def assumptions(self, name: str, clipping: ClippingReport) -> list[str]:
         out = [ESTIMATOR_ASSUMPTIONS[name], SHARED_ASSUMPTION]
         if name in DOUBLY_ROBUST:
-            if self.fitted_q:
-                out.append(f"Q {self.q_source}; every episode counts, each corrected with the Q it did not help "
-                           "fit, and the interval is conditional on the two fits")
-            else:
-                out.append("Q given; it must not have been fitted on these episodes for the unbiasedness to hold")
+            out.append(q_model_assumption(self.q_source))
         truncated = int(self.main.episode_counts[N_TRUNCATED])
         if truncated:
             out.append(f"{truncated} episodes were cut by a step limit: they count as ending at the cut, so this "
@@ -411,6 +412,9 @@ class StreamStatistics:
             if getattr(self, attribute) != getattr(other, attribute):
                 raise McrlInputError(f"cannot merge stream statistics with different {attribute}: "
                                      f"{getattr(self, attribute)!r} and {getattr(other, attribute)!r}")
+        if self.step_q or other.step_q:
+            raise McrlInputError("cannot merge stream statistics whose Q model came with the chunks (a model of the "
+                                 "observations): evaluate the whole log in one stream")
         if self.fitted_q or other.fitted_q:
             raise McrlInputError("cannot merge stream statistics with a Q fitted on each part: fit Q first (or give "
                                  "it) and pass it as q_model to every part")
@@ -565,11 +569,23 @@ class ChunkColumns:
     state: np.ndarray
     action: np.ndarray
     offsets: np.ndarray
+    q_taken: np.ndarray | None = None
+    v: np.ndarray | None = None
 
     @classmethod
     def of(cls, data: OffPolicyBatch) -> ChunkColumns:
-        e = data.episodes
-        return cls(data.log_ratio, e.reward, e.state, e.action, e.offsets)
+        e, values = data.episodes, data.step_values
+        if values is None:
+            return cls(data.log_ratio, e.reward, e.state, e.action, e.offsets)
+        return cls(data.log_ratio, e.reward, e.state, e.action, e.offsets, values.q_taken, values.v)
+
+    def step_corrections(self, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(delta, V(S_0))`` of the Q model's step values ``q_taken`` and ``v`` (see
+        :func:`~mcrl.ope._estimators.step_dr_corrections`, the same operations)."""
+        v_next = np.zeros(self.n_steps)
+        v_next[:-1] = self.v[1:]
+        v_next[self.offsets[1:] - 1] = 0.0
+        return self.reward - self.q_taken + gamma * v_next, self.v[self.offsets[:-1]]
 
     @property
     def n_episodes(self) -> int:

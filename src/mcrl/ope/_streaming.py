@@ -148,7 +148,7 @@ class Spill:
 
     SPILL_QUEUE = 4
 
-    def __init__(self, directory: str | Path, n_states: int, n_actions: int):
+    def __init__(self, directory: str | Path, n_states: int, n_actions: int, step_values: bool = False):
         try:
             self._folder = tempfile.TemporaryDirectory(prefix="mcrl-stream-", dir=directory)
         except OSError as error:
@@ -158,6 +158,8 @@ class Spill:
                        "state": np.min_scalar_type(max(n_states - 1, 0)),
                        "action": np.min_scalar_type(max(n_actions - 1, 0)), "lengths": np.dtype(np.int64),
                        "chunks": np.dtype(np.int64)}
+        if step_values:  # a Q model's values at every step (float64 Q(S_t, A_t) and V(S_t))
+            self.dtypes |= {"q_taken": np.dtype(np.float64), "v": np.dtype(np.float64)}
         self._paths = {name: Path(self._folder.name) / f"{name}.bin" for name in self.dtypes}
         self._files = {name: open(path, "wb") for name, path in self._paths.items()}
         self._queue: queue.Queue = queue.Queue(maxsize=self.SPILL_QUEUE)
@@ -177,6 +179,8 @@ class Spill:
         parts = {"log_ratio": columns.log_ratio, "reward": columns.reward, "state": columns.state,
                  "action": columns.action, "lengths": np.diff(columns.offsets),
                  "chunks": np.array([columns.n_episodes, columns.n_steps])}
+        if "v" in self.dtypes:
+            parts |= {"q_taken": columns.q_taken, "v": columns.v}
         self._queue.put({name: np.asarray(values, dtype=self.dtypes[name]) for name, values in parts.items()})
 
     def _drain(self) -> None:
@@ -217,7 +221,7 @@ class Spill:
                 lengths = np.fromfile(files["lengths"], dtype=np.int64, count=n_episodes)
                 offsets = np.concatenate([[0], np.cumsum(lengths)])
                 columns = {name: np.fromfile(files[name], dtype=self.dtypes[name], count=n_steps)
-                           for name in ("log_ratio", "reward", "state", "action")}
+                           for name in self.dtypes if name not in ("lengths", "chunks")}
                 yield ChunkColumns(**columns, offsets=offsets)
         finally:
             for file in files.values():
@@ -357,9 +361,12 @@ def checked_chunk(data, stats: StreamStatistics, wants_dr: bool) -> OffPolicyBat
             k = int(off[0])
             raise McrlInputError(f"on-policy estimator needs target == behaviour, but row {stats.n_steps + k} has "
                                  f"pi/b = {np.exp(data.log_ratio[k]):.6g}")
-    if wants_dr and data.target_probs is None:
-        raise McrlInputError("dr and wdr need the target policy's probabilities (a policy table), "
-                             "not only logged target log-probabilities")
+    if wants_dr and not data.has_q_model:
+        raise McrlInputError("dr and wdr need the target policy's probabilities (a policy table) or a Q model of "
+                             "the observations, not only logged target log-probabilities")
+    if stats.step_q and data.step_values is None:
+        raise McrlInputError(f"the chunk starting at episode {stats.n_episodes} has no Q model values, but the "
+                             "first had")
     e = data.episodes
     if stats.state_space is not None and (e.state_space, e.n_actions) != (stats.state_space, stats.n_actions):
         raise McrlInputError(f"the chunk starting at episode {stats.n_episodes} has other state or action spaces "
@@ -401,7 +408,7 @@ def first_pass(source, stats: StreamStatistics, wants_dr: bool, fit_q: bool, spi
     ``spill_dir``) the spill of the columns for the later passes. ``source`` yields OffPolicyBatch chunks, and
     :class:`ScannedChunk` s from ``fused`` (which added their main and pair sums already; one pass only)."""
     q_sums, spill = None, None
-    with_dr = stats.q_model is not None
+    with_dr = stats.q_model is not None or stats.step_q
     try:
         for data in source:
             if isinstance(data, ScannedChunk):
@@ -417,10 +424,10 @@ def first_pass(source, stats: StreamStatistics, wants_dr: bool, fit_q: bool, spi
                 continue
             if stats.state_space is None:
                 stats.state_space, stats.n_actions, stats.target_probs = e.state_space, e.n_actions, data.target_probs
-                if with_dr:
+                if stats.q_model is not None:
                     stats.q_model = check_q_model(stats.q_model, data)
                 if spill_dir is not None:
-                    spill = Spill(spill_dir, e.state_space.n, e.n_actions)
+                    spill = Spill(spill_dir, e.state_space.n, e.n_actions, step_values=stats.step_q)
             columns = ChunkColumns.of(data)
             if spill is not None:
                 spill.write(columns)
@@ -501,8 +508,10 @@ def fused_scan(reader, stats: StreamStatistics, one_pass: bool) -> FusedScan | N
     on-policy estimator (its check of every ratio), a Q model given for dr / wdr (their corrections need the next
     step's state), or a pair table too large to copy per block."""
     tables = reader.policy_tables
+    if tables is None:
+        return None
     n_pairs = reader.state_space.n * reader.n_actions
-    if not one_pass or tables is None or "on-policy" in stats.estimators or stats.q_model is not None \
+    if not one_pass or "on-policy" in stats.estimators or stats.q_model is not None or stats.step_q \
             or n_pairs > max(FUSED_PAIRS, FUSED_PAIRS_PER_CHUNK_ROW * reader.chunk_rows):
         return None
     return FusedScan(stats, reader.state_space, reader.n_actions, tables, reader.target_probs)
@@ -526,22 +535,27 @@ def stream_statistics(chunks: Iterable[OffPolicyBatch], estimators=DEFAULT_ESTIM
 
 def streamed_statistics(chunks, estimators, *, gamma: float, clip: float | None, truncate: float | None,
                         q_model: np.ndarray | None, self_normalised_intervals: bool, spill_dir: str | Path | None,
-                        thresholds: DiagnosticThresholds, reader=None) -> StreamStatistics:
+                        thresholds: DiagnosticThresholds, reader=None, step_q: str | None = None
+                        ) -> StreamStatistics:
     """:func:`stream_statistics`; with ``reader`` (an :class:`~mcrl.ope._loading.EvaluationChunks` over Parquet
     files, ``chunks`` ignored) the first pass takes its clean blocks through :class:`FusedScan` when it can (see
-    :func:`fused_scan`), the others as chunks."""
+    :func:`fused_scan`), the others as chunks. ``step_q``: the name of the Q model whose values come with every
+    chunk (``OffPolicyBatch.step_values``), else None."""
     estimators = check_estimators(estimators)
     gamma = check_gamma(gamma)
     log_clip, log_cap = check_threshold(clip, "clip"), check_threshold(truncate, "truncate")
     wants_dr = any(name in DOUBLY_ROBUST for name in estimators)
-    fit_q = wants_dr and q_model is None
+    fit_q = wants_dr and q_model is None and step_q is None
     influence = {name for name in ("wpdis", "wdr") if name in estimators} if self_normalised_intervals else set()
     if spill_dir is None and iter(chunks) is chunks and (fit_q or influence):
         spill_dir = tempfile.gettempdir()
     small = thresholds.small_behavior_prob
     stats = StreamStatistics(estimators, gamma, clip, truncate, log_clip, log_cap,
                              PairSums(math.log(small) if small > 0 else -math.inf),
-                             q_model=q_model if wants_dr else None, q_source="given" if wants_dr and not fit_q else "")
+                             q_model=q_model if wants_dr else None, q_source="given" if wants_dr and not fit_q else "",
+                             step_q=wants_dr and step_q is not None)
+    if stats.step_q:
+        stats.q_source = f"given: {step_q} (per step)"
     spill_dir = spill_dir if fit_q or influence else None
     fused = None if reader is None else fused_scan(reader, stats, one_pass=spill_dir is None)
     if fused is not None:
@@ -609,13 +623,15 @@ def evaluate_log(path: str | Path, target, estimators=DEFAULT_ESTIMATORS, *, col
                  on_bad_episode: str = "error", quarantine_path: str | Path | None = None,
                  state_space: StateSpace | None = None, n_actions: int | None = None, env=None,
                  chunk_rows: int = STREAM_CHUNK_ROWS, gamma: float = 1.0, clip: float | None = None,
-                 truncate: float | None = None, q_model: np.ndarray | None = None, confidence_level: float = 0.95,
+                 truncate: float | None = None, q_model=None, confidence_level: float = 0.95,
                  self_normalised_intervals: bool = True, spill_dir: str | Path | None = None,
-                 thresholds: DiagnosticThresholds = DEFAULT_THRESHOLDS) -> Evaluation:
+                 thresholds: DiagnosticThresholds = DEFAULT_THRESHOLDS, target_output: str = "probs") -> Evaluation:
     """Evaluate a log of any size: :func:`~mcrl.ope._loading.iter_evaluation_chunks` then :func:`evaluate_stream`.
 
     ``path``, ``target``, ``columns``, ``on_bad_episode``, ``quarantine_path``, ``state_space``, ``n_actions``,
-    ``env`` and ``chunk_rows`` go to the reader, the rest to :func:`stream_statistics`. The log is read and checked
+    ``env``, ``chunk_rows`` and ``target_output`` go to the reader, the rest to :func:`stream_statistics`;
+    ``q_model`` is a table ``Q[s, a]`` for the estimators, or a function of the observations that the reader calls
+    on every block (see :func:`~mcrl.ope._loading.iter_evaluation_chunks`). The log is read and checked
     once, one chunk ahead in a worker thread (:func:`prefetched`); passes after the first (a fitted Q, the wpdis /
     wdr intervals) read a spill of the columns they need in ``spill_dir`` (default: the system's temporary
     folder; about 19 bytes per step, deleted at the end).
@@ -624,14 +640,16 @@ def evaluate_log(path: str | Path, target, estimators=DEFAULT_ESTIMATORS, *, col
 
     start_numba()
     start = time.perf_counter()
+    q_function = q_model if callable(q_model) else None
     chunks = iter_evaluation_chunks(path, target, columns=columns, on_bad_episode=on_bad_episode,
                                     quarantine_path=quarantine_path, state_space=state_space, n_actions=n_actions,
-                                    env=env, chunk_rows=chunk_rows)
+                                    env=env, chunk_rows=chunk_rows, q_model=q_function, target_output=target_output)
     try:
         stats = streamed_statistics(chunks, estimators, gamma=gamma, clip=clip, truncate=truncate,
-                                    q_model=q_model, self_normalised_intervals=self_normalised_intervals,
+                                    q_model=None if q_function is not None else q_model,
+                                    self_normalised_intervals=self_normalised_intervals,
                                     spill_dir=tempfile.gettempdir() if spill_dir is None else spill_dir,
-                                    thresholds=thresholds, reader=chunks)
+                                    thresholds=thresholds, reader=chunks, step_q=chunks.q_model_name)
     except EmptyStream:
         raise McrlInputError(f"{chunks.path}: no episode is left to evaluate: all {chunks.n_episodes_read} "
                              f"episodes were set aside (see {chunks.quarantine_path})") from None

@@ -1,5 +1,5 @@
-"""Policies: tabular action probabilities, the tables the compiled kernels sample from, and policy files
-(JSON and Parquet, docs/policies.md).
+"""Policies: tabular action probabilities, the tables the compiled kernels sample from, policy files
+(JSON and Parquet, docs/policies.md), and functions of observations given as code or as ONNX models.
 """
 
 from mcrl._core.lazy import exports_by_module, lazy_exports
@@ -10,5 +10,6 @@ _EXPORTS = exports_by_module(__name__, {
         "PROBABILITY_TOLERANCE",
     ),
     "_files": ("load_policy", "save_policy"),
+    "_functions": ("load_function", "ObservationFunction"),
 })
 __all__, __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -1,0 +1,53 @@
+"""The one-pass test of a target function's output on a block of logged steps, and the log-probabilities it gives.
+
+A target given as code returns every action's probability ``pi(. | S_t)``, float64 ``[n, k]``, for a block of
+steps. Every row must be a distribution (each value in [0, 1], summing to 1 within a tolerance) and hold the logged
+action (``A_t < k``); then ``log pi(A_t | S_t)`` is what the estimators need. The compiled kernel tests the rows in
+one pass and takes the logs; only when a row fails does the loader build its row-by-row checks (which name the row
+and the problem). :func:`taken_log_probabilities` is its NumPy twin (the same results, tested).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+
+@nb.njit(cache=True, nogil=True)
+def taken_log_probabilities_kernel(probs, action, tolerance, logp):
+    """The first row of ``probs`` (``[n, k]``) that is not a distribution within ``tolerance`` or whose ``action``
+    (``[n]``) is not in ``[0, k)``, -1 if none; ``logp[i] = log probs[i, action[i]]`` (``[n]``) for the rows
+    before it."""
+    n, k = probs.shape
+    for i in range(n):
+        total = 0.0
+        for a in range(k):
+            p = probs[i, a]
+            if not (p >= 0.0 and p <= 1.0):  # NaN fails too
+                return i
+            total += p
+        if abs(total - 1.0) > tolerance or action[i] < 0 or action[i] >= k:
+            return i
+        logp[i] = np.log(probs[i, action[i]])
+    return -1
+
+
+def taken_log_probabilities(probs: np.ndarray, action: np.ndarray, tolerance: float) -> tuple[int, np.ndarray]:
+    """NumPy twin of :func:`taken_log_probabilities_kernel`: ``(first bad row or -1, log probs[i, action[i]])``
+    (the logs of every row, where the kernel stops at the first bad one)."""
+    n, k = probs.shape
+    bad = ~((probs >= 0) & (probs <= 1)).all(axis=1) | (np.abs(probs.sum(axis=1) - 1) > tolerance) \
+        | (action < 0) | (action >= k)
+    with np.errstate(divide="ignore"):
+        logp = np.log(probs[np.arange(n), np.clip(action, 0, k - 1)])
+    return (int(np.argmax(bad)) if bad.any() else -1), logp
+
+
+def checked_log_probabilities(probs: np.ndarray, action: np.ndarray, tolerance: float) -> np.ndarray | None:
+    """``log pi(A_t | S_t)`` float64 ``[n]`` of a block whose every row passes, else None (the caller then finds and
+    names the rows at fault)."""
+    probs = np.ascontiguousarray(probs, dtype=np.float64)
+    logp = np.empty(len(probs))
+    if taken_log_probabilities_kernel(probs, np.ascontiguousarray(action, dtype=np.int64), tolerance, logp) >= 0:
+        return None
+    return logp
