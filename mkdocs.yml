@@ -60,6 +60,7 @@ nav:
   - Troubleshooting: troubleshooting.md
   - Guide:
       - Prediction and control: algorithms.md
+      - Learned agents: learned-agents.md
       - Environments: environments.md
       - Blackjack: blackjack.md
       - Racetrack: racetrack.md

@@ -31,7 +31,7 @@ def numbers_after(label: str, text: str) -> list[float]:
 
 def test_every_example_has_a_test():
     tested = {"blackjack_prediction.py", "blackjack_control.py", "evaluate_logs.py", "frozenlake_gymnasium.py",
-              "production_logs.py"}
+              "production_logs.py", "learned_agent.py"}
     assert {p.name for p in EXAMPLES.glob("*.py")} == tested
 
 
@@ -84,3 +84,15 @@ def test_production_logs_estimates_agree_with_the_on_policy_value():
         assert abs(z) < 4, (name, z)  # within 4 standard errors of the on-policy value (fixed seeds)
         widths[name] = width
     assert widths["dr"] < widths["pdis"] < widths["ois"]  # the Q model and the per-decision form both help
+
+
+def test_learned_agent_audit_finds_the_td_critics_bias():
+    text = run_example("learned_agent.py", 1000)
+    value, low, high = numbers_after("start value (gamma 0.99):", text.replace("95% [", "["))[:3]
+    assert low < value < high
+    td = text.splitlines()[-2]
+    mc = text.splitlines()[-1]
+    assert td.startswith("TD(0) fixed point") and td.endswith("overestimates")
+    td_bias = numbers_after("bias", td)[0]
+    mc_bias = numbers_after("bias", mc)[0]
+    assert td_bias > 3 * abs(mc_bias) > 0  # the bootstrapped critic is the biased one

@@ -375,7 +375,7 @@ def test_the_vector_log_writer_records_the_dimension(tmp_path, rows):
 
 @pytest.mark.parametrize("broken", ["none", "nan", "negative", "sum", "action"])
 def test_the_compiled_probability_pass_equals_its_numpy_twin(broken):
-    from mcrl.ope._target_checks import taken_log_probabilities, taken_log_probabilities_kernel
+    from mcrl.policies._distributions import taken_log_probabilities, taken_log_probabilities_kernel
 
     rng = np.random.default_rng(5)
     probs = softmax(rng.normal(size=(1000, N_ACTIONS)))

@@ -44,6 +44,10 @@ _PUBLIC = {
     "predict": "mcrl.prediction",
     "predict_policy": "mcrl.prediction",
     "PredictionResult": "mcrl.prediction",
+    "evaluate_agent": "mcrl.prediction",
+    "AgentEvaluation": "mcrl.prediction",
+    "audit_critic": "mcrl.prediction",
+    "CriticAudit": "mcrl.prediction",
     "mc_exploring_starts": "mcrl.runs",
     "mc_on_policy": "mcrl.runs",
     "mc_off_policy": "mcrl.runs",
@@ -189,7 +193,15 @@ if TYPE_CHECKING:  # pragma: no cover
         save_policy,
         uniform_policy,
     )
-    from mcrl.prediction import PredictionResult, predict, predict_policy  # noqa: F401
+    from mcrl.prediction import (  # noqa: F401
+        AgentEvaluation,
+        CriticAudit,
+        PredictionResult,
+        audit_critic,
+        evaluate_agent,
+        predict,
+        predict_policy,
+    )
     from mcrl.runs import (  # noqa: F401
         CheckpointError,
         MultiSeedResult,

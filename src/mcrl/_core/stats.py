@@ -102,6 +102,30 @@ def t_intervals_of_means(n: np.ndarray, mean: np.ndarray, sd: np.ndarray,
     return mean - half, mean + half
 
 
+def confidence_sequence_rho2(confidence_level: float, n_target: int) -> float:
+    """The mixing variance ``rho^2`` that makes :func:`confidence_sequence_half_width` narrowest at ``n_target``
+    samples: ``(-2 log alpha + log(-2 log alpha + 1)) / n_target`` (Waudby-Smith et al. 2024, eq. 2.5)."""
+    log_alpha = math.log(1.0 - confidence_level)
+    return (-2.0 * log_alpha + math.log(-2.0 * log_alpha + 1.0)) / n_target
+
+
+def confidence_sequence_half_width(standard_deviation: float, n: int, confidence_level: float, rho2: float) -> float:
+    """Half-width of the asymptotic confidence sequence for a mean (Waudby-Smith, Arnold, Wu & Ramdas 2024,
+    "Time-uniform central limit theory and asymptotic confidence sequences", Theorem 2.2): after ``n`` i.i.d.
+    samples of standard deviation ``s``,
+
+        ``s sqrt( 2 (n rho^2 + 1) / (n^2 rho^2) log( sqrt(n rho^2 + 1) / alpha ) )``, ``alpha = 1 - level``.
+
+    The interval ``mean -/+ half-width`` holds the mean at every ``n`` at once with probability about ``level``
+    (asymptotically), so a run may stop when it is narrow enough and keep its coverage: a t interval looked at
+    after every batch would not. NaN for ``n < 2``."""
+    if n < 2 or not math.isfinite(standard_deviation):
+        return math.nan
+    alpha = 1.0 - confidence_level
+    scale = n * rho2 + 1.0
+    return standard_deviation * math.sqrt(2.0 * scale / (n * n * rho2) * math.log(math.sqrt(scale) / alpha))
+
+
 def mean_and_standard_error(unit_terms: np.ndarray) -> tuple[float, float]:
     """``(mean, sd / sqrt(K))`` of ``K`` independent unit terms (standard error NaN for ``K < 2``)."""
     k = len(unit_terms)

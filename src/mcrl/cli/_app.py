@@ -15,6 +15,7 @@ import warnings
 import typer
 
 from mcrl._core.errors import McrlInputError
+from mcrl.cli._agents import audit
 from mcrl.cli._compare import compare
 from mcrl.cli._console import INPUT_ERROR_STATUS, INTERRUPTED_STATUS, fail, show_warnings
 from mcrl.cli._control import control
@@ -37,7 +38,7 @@ app = typer.Typer(
 
 for name, command in (("control", control), ("predict", predict), ("compare", compare), ("exact", exact_command),
                       ("simulate", simulate), ("evaluate", evaluate), ("demo", demo), ("reproduce", reproduce),
-                      ("envs", envs), ("diagnose", diagnose_command)):
+                      ("envs", envs), ("diagnose", diagnose_command), ("audit", audit)):
     app.command(name)(command)
 
 

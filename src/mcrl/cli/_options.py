@@ -52,6 +52,11 @@ class IntervalMethod(StrEnum):
     hcope = "hcope"
 
 
+class CriticKind(StrEnum):
+    v = "v"
+    q = "q"
+
+
 class TargetOutput(StrEnum):
     probs = "probs"
     logits = "logits"

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from mcrl._core.errors import McrlInputError
 from mcrl.cli import _render as out
 from mcrl.cli._console import (
     emit_json,
@@ -112,8 +113,31 @@ def predict(
         "variance-reduction method and report its VRF against plain MC (docs/variance-reduction.md).")] = "none",
     replications: Annotated[int, typer.Option(
         min=2, help="With --variance-reduction qmc: independent Sobol scramblings.")] = 32,
+    envs: Annotated[int, typer.Option(
+        min=1, help="With a policy given as code or ONNX: sub-envs stepped together by Gymnasium's vector API.")]
+    = 64,
+    precision: Annotated[float | None, typer.Option(
+        metavar="EPS", help="With a policy given as code or ONNX: run rounds of 1,000 episodes until the start "
+                            "value's anytime-valid interval has half-width <= EPS (at most --episodes).")] = None,
 ) -> None:
-    """Estimate a policy's values by Monte Carlo prediction and compare them with the exact values."""
+    """Estimate a policy's values by Monte Carlo prediction and compare them with the exact values; or, for a policy
+    given as code or ONNX (--policy agent.py:policy), its value from the env's start distribution with an
+    interval, in any Gymnasium env with Box or Discrete observations."""
+    from mcrl.policies._functions import is_function_spec
+
+    if is_function_spec(policy):  # a learned agent: mcrl.cli._agents (docs/learned-agents.md)
+        from mcrl.cli._agents import predict_agent
+
+        return predict_agent(env_id, policy, episodes, seed=seed, gamma=gamma, env_option=env_option, n_envs=envs,
+                             precision=precision, json_output=json_output, unsupported={
+                                 "--method every-visit": method is not PredictionMethod.first_visit,
+                                 "--target q": target is not Target.v, "--step-size": step_size is not None,
+                                 "--backend": backend is not Backend.auto, "--max-steps": max_steps is not None,
+                                 "--streams": streams is not None, "--plot": plot is not None, "--seeds": seeds > 1,
+                                 "--executor": executor is not None, "--run-dir": run_dir is not None,
+                                 "--variance-reduction": variance_reduction != "none"})
+    if precision is not None:
+        raise McrlInputError("--precision applies to a policy given as code or ONNX (--policy agent.py:policy)")
     from mcrl.envs._policy_specs import policy_from_spec
     from mcrl.prediction._tabular import predict_policy
 

@@ -67,7 +67,7 @@ from mcrl.logs._parquet import (
 from mcrl.logs._quarantine import QUARANTINE_REASON, SKIPPED_LISTED, Quarantine, Skipped, checked_quarantine_path
 from mcrl.logs._sources import _nulls, open_source
 from mcrl.ope._data import OffPolicyBatch, StepValues
-from mcrl.ope._target_checks import checked_log_probabilities
+from mcrl.policies._distributions import checked_log_probabilities
 from mcrl.policies._functions import ObservationFunction, softmax
 from mcrl.policies._tabular import PROBABILITY_TOLERANCE, TabularPolicy
 

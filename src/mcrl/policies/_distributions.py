@@ -1,10 +1,11 @@
-"""The one-pass test of a target function's output on a block of logged steps, and the log-probabilities it gives.
+"""Action distributions a function of observations returns for a block of steps: the one-pass test that each row is
+a distribution, the log-probabilities of the actions taken, and sampling actions from them.
 
-A target given as code returns every action's probability ``pi(. | S_t)``, float64 ``[n, k]``, for a block of
-steps. Every row must be a distribution (each value in [0, 1], summing to 1 within a tolerance) and hold the logged
-action (``A_t < k``); then ``log pi(A_t | S_t)`` is what the estimators need. The compiled kernel tests the rows in
-one pass and takes the logs; only when a row fails does the loader build its row-by-row checks (which name the row
-and the problem). :func:`taken_log_probabilities` is its NumPy twin (the same results, tested).
+A target or a policy given as code returns every action's probability ``pi(. | S_t)``, float64 ``[n, k]``, for a
+block of observations. Every row must be a distribution (each value in [0, 1], summing to 1 within a tolerance)
+and, for logged steps, hold the logged action (``A_t < k``). The compiled kernel tests the rows in one pass and
+takes the logs; only when a row fails does the caller build its row-by-row checks (which name the row and the
+problem). :func:`taken_log_probabilities` is its NumPy twin (the same results, tested).
 """
 
 from __future__ import annotations
@@ -51,3 +52,11 @@ def checked_log_probabilities(probs: np.ndarray, action: np.ndarray, tolerance: 
     if taken_log_probabilities_kernel(probs, np.ascontiguousarray(action, dtype=np.int64), tolerance, logp) >= 0:
         return None
     return logp
+
+
+def sampled_actions(probs: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
+    """int64 ``[n]``: the action of each row of ``probs`` (``[n, k]``) drawn by inverse CDF from ``uniforms``
+    (``[n]`` in [0, 1)): the first ``a`` with ``u < sum_{b <= a} pi(b)``, the last action where rounding leaves the
+    sum below ``u``."""
+    cumulative = np.cumsum(probs, axis=1)
+    return np.minimum((uniforms[:, None] >= cumulative).sum(axis=1), probs.shape[1] - 1)

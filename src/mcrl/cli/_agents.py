@@ -1,0 +1,114 @@
+"""``mcrl predict ENV --policy FILE.py:FUNCTION``: the Monte Carlo value of a learned agent in any Gymnasium env;
+``mcrl audit ENV --policy P --critic C``: its critic against Monte Carlo returns (docs/learned-agents.md)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Annotated, Any
+
+import typer
+
+from mcrl._core.errors import McrlInputError
+from mcrl.cli._console import emit_json, rich_console, say, spinner, warn
+from mcrl.cli._options import CriticKind, EnvArgument, EnvOptions, Gamma, JsonFlag, Seed
+
+
+def predict_agent(env_id: str, spec: str, episodes: int, *, seed: int, gamma: float, env_option: list[str] | None,
+                  n_envs: int, precision: float | None, json_output: bool, unsupported: Mapping[str, bool]) -> None:
+    """Roll out the agent ``spec`` in ``env_id`` and print its start value with an interval."""
+    from mcrl.envs._registry import parse_env_options
+    from mcrl.policies._functions import load_function
+    from mcrl.prediction._agents import evaluate_agent
+
+    for option, given in unsupported.items():
+        if given:
+            raise McrlInputError(f"{option} is not available with a policy given as code or ONNX ({spec}): it "
+                                 "applies to table policies")
+    policy = load_function(spec, role="policy")
+    with spinner(f"rolling out {spec} in {env_id}"):
+        result = evaluate_agent(env_id, policy, episodes, seed=seed, gamma=gamma, n_envs=n_envs,
+                                options=parse_env_options(env_option or []), precision=precision)
+    document: dict[str, Any] = {"command": "predict", "seed": seed, **result.to_dict()}
+    if json_output:
+        for note in result.notes:
+            warn(note)
+        emit_json(document)
+        return
+    console = rich_console()
+    value = document["start_value"]
+    low, high = value["ci"]
+    say(console, f"{spec} in {env_id}: start value {value['value']:.4f} (standard error "
+                 f"{value['standard_error']:.4f}, {100 * value['confidence_level']:.0f}% interval [{low:.4f}, "
+                 f"{high:.4f}]) over {document['n_episodes']:,} episodes, {document['n_steps']:,} steps at "
+                 f"{document['steps_per_second']:,.0f} steps/s")
+    lengths = document["lengths"]
+    say(console, f"episode lengths: mean {lengths['mean']:.1f}, min {lengths['min']}, max {lengths['max']}; "
+                 f"{document['n_truncated']:,} truncated ({100 * document['truncated_share']:.1f}%)")
+    for note in result.notes:
+        warn(note)
+
+
+def audit(
+    env_id: EnvArgument,
+    policy: Annotated[str, typer.Option(
+        metavar="P", help="The policy: FILE.py:FUNCTION, package.module:FUNCTION or MODEL.onnx (observations [n, d] "
+                          "-> probabilities [n, k] or actions [n]).")],
+    critic: Annotated[str, typer.Option(
+        metavar="C", help="The critic: FILE.py:FUNCTION, package.module:FUNCTION or MODEL.onnx (observations "
+                          "-> state values [n], or action values [n, k] with --critic-kind q).")],
+    critic_kind: Annotated[CriticKind, typer.Option(
+        help="v: the critic gives V(s); q: Q(s, a), read at the action taken.")] = CriticKind.v,
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes to roll out.")] = 3000,
+    seed: Seed = 0,
+    gamma: Gamma = 1.0,
+    confidence_level: Annotated[float, typer.Option("--confidence", help="Level of the intervals, in (0, 1).")]
+    = 0.95,
+    max_bias: Annotated[float | None, typer.Option(
+        metavar="X", help="Exit with status 1 when the pooled bias's interval lies beyond +/- X (for CI "
+                          "pipelines).")] = None,
+    exclude_truncated_tail: Annotated[int, typer.Option(
+        min=0, metavar="K", help="Leave out the last K steps of each truncated episode, whose returns stop at the "
+                                 "cut.")] = 0,
+    env_option: EnvOptions = None,
+    envs: Annotated[int, typer.Option(min=1, help="Sub-envs stepped together by Gymnasium's vector API.")] = 64,
+    json_output: JsonFlag = False,
+) -> int:
+    """Audit a critic (a TD-trained value function, say) against the Monte Carlo returns of its policy: the bias
+    C(S_t) - G_t pooled over every visited step with an interval, at the start states, by time step, and a
+    calibration table (docs/learned-agents.md)."""
+    from mcrl.envs._registry import parse_env_options
+    from mcrl.policies._functions import load_function
+    from mcrl.prediction._agents import audit_critic
+
+    if max_bias is not None and not max_bias >= 0:
+        raise McrlInputError(f"--max-bias must be >= 0, got {max_bias}")
+    policy_function = load_function(policy, role="policy")
+    critic_function = load_function(critic, role="critic")
+    with spinner(f"rolling out {policy} in {env_id} and reading {critic}"):
+        result = audit_critic(env_id, policy_function, critic_function, episodes, critic_kind=critic_kind.value,
+                              seed=seed, gamma=gamma, confidence_level=confidence_level, n_envs=envs,
+                              exclude_truncated_tail=exclude_truncated_tail,
+                              options=parse_env_options(env_option or []))
+    document: dict[str, Any] = {"command": "audit", "seed": seed, **result.to_dict()}
+    failed = max_bias is not None and result.exceeds(max_bias)
+    if max_bias is not None:
+        document["max_bias"] = {"threshold": max_bias, "exceeded": failed}
+    if json_output:
+        for note in result.evaluation.notes:
+            warn(note)
+        emit_json(document)
+        return 1 if failed else 0
+    console = rich_console()
+    bias, start = document["bias"], document["start_bias"]
+    say(console, f"critic {critic} against Monte Carlo returns of {policy} in {env_id} ({document['n_episodes']:,} "
+                 f"episodes, {document['n_steps']:,} steps): {result.verdict}")
+    say(console, f"bias C - G pooled over every step: {bias['value']:+.4f} (standard error "
+                 f"{bias['standard_error']:.4f}, interval [{bias['ci'][0]:+.4f}, {bias['ci'][1]:+.4f}]); at the start "
+                 f"states {start['value']:+.4f} [{start['ci'][0]:+.4f}, {start['ci'][1]:+.4f}]")
+    say(console, "calibration (critic deciles): " + "; ".join(
+        f"{row['critic_mean']:.3g} -> {row['return_mean']:.3g}" for row in document["calibration"]))
+    for note in result.evaluation.notes:
+        warn(note)
+    if failed:
+        warn(f"the bias's interval lies beyond +/- {max_bias}: exit status 1")
+    return 1 if failed else 0

@@ -1,0 +1,206 @@
+"""Rollouts of a learned agent in any Gymnasium env with vector observations, through Gymnasium's vector API.
+
+The agent is a function of observations (:class:`~mcrl.policies.ObservationFunction`: code or an ONNX model) that
+takes float64 ``[n_envs, d]`` and returns every action's probability ``[n_envs, k]``, or the actions ``[n_envs]``
+of a deterministic policy. :func:`rollout_agent` steps ``gymnasium.make_vec(env_id, num_envs)`` (the env's own
+vectorised implementation where it has one, CartPole's say, else a ``SyncVectorEnv``) and calls the agent once per
+step on the whole batch.
+
+Episodes are counted in the order they start, and every episode that starts is finished and kept: collecting the
+first ``n`` episodes to *finish* would over-sample short ones. Gymnasium's vector envs reset a sub-env on the step
+after its episode ends (``AutoresetMode.NEXT_STEP``): that step's action is ignored and its reward, 0, is not part
+of any episode, so it is not counted. A truncated episode (the env's TimeLimit) is kept and flagged: its return is
+the return up to the cut, not the value.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mcrl._core.checks import check_positive_int
+from mcrl._core.errors import McrlInputError
+from mcrl.policies._distributions import checked_log_probabilities, sampled_actions
+from mcrl.policies._functions import ObservationFunction
+from mcrl.policies._tabular import PROBABILITY_TOLERANCE
+
+DEFAULT_ENVS = 64
+"""Sub-envs stepped together: a batch the agent is called on at every step."""
+
+
+@dataclass(frozen=True, eq=False)
+class AgentReturns:
+    """The episodes of an agent's rollout.
+
+    Attributes:
+        returns: float64 ``[n_episodes]``, ``G_0 = sum_t gamma^t R_{t+1}`` of each episode.
+        lengths: int64 ``[n_episodes]``, steps of each episode.
+        truncated: bool ``[n_episodes]``, the episodes the env cut off (their return is not the value).
+        n_actions: the env's number of actions; observation_dim: ``d``.
+        n_envs: sub-envs stepped together; seconds: time spent stepping and calling the agent (and the critic).
+        critic_t, g_t: with a critic, float64 ``[n_steps]``: its value ``C(S_t)`` (or ``Q(S_t, A_t)``) and the
+            Monte Carlo return ``G_t`` at every step, episode after episode (``offsets``, int64
+            ``[n_episodes + 1]``); else None.
+    """
+
+    returns: np.ndarray
+    lengths: np.ndarray
+    truncated: np.ndarray
+    n_actions: int
+    observation_dim: int
+    n_envs: int
+    seconds: float
+    critic_t: np.ndarray | None = None
+    g_t: np.ndarray | None = None
+
+    @property
+    def offsets(self) -> np.ndarray:
+        return np.concatenate([[0], np.cumsum(self.lengths)])
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.lengths.sum())
+
+
+def make_vector_env(env_id: str, n_envs: int, options: dict | None = None):
+    """``gymnasium.make_vec(env_id, num_envs=n_envs, **options)`` with a Box or Discrete observation space and a
+    Discrete action space; McrlInputError otherwise."""
+    import gymnasium
+
+    try:
+        env = gymnasium.make_vec(env_id, num_envs=n_envs, **(options or {}))
+    except gymnasium.error.Error as error:
+        raise McrlInputError(f"environment {env_id!r}: {error}") from None
+    except TypeError as error:
+        raise McrlInputError(f"environment {env_id!r}: bad option ({error})") from None
+    observations, actions = env.single_observation_space, env.single_action_space
+    if not isinstance(actions, gymnasium.spaces.Discrete):
+        env.close()
+        raise McrlInputError(f"environment {env_id!r}: action space {actions} is not Discrete")
+    if not isinstance(observations, gymnasium.spaces.Box | gymnasium.spaces.Discrete):
+        env.close()
+        raise McrlInputError(f"environment {env_id!r}: observation space {observations} is not a Box or Discrete")
+    return env
+
+
+def observation_rows(obs) -> np.ndarray:
+    """float64 ``[n_envs, d]``: a batch of Box observations flattened, or Discrete ones as one column."""
+    obs = np.asarray(obs, dtype=np.float64)
+    return obs.reshape(len(obs), -1)
+
+
+def agent_actions(policy: ObservationFunction, observation: np.ndarray, n_actions: int, uniforms: np.ndarray,
+                  step: int) -> np.ndarray:
+    """The actions ``[n_envs]`` the agent takes: drawn from its probabilities ``[n_envs, k]``, or its own actions
+    ``[n_envs]``; McrlInputError naming the policy and the step for output of another shape or invalid values."""
+    output = policy(observation)
+    n = len(observation)
+    if output.shape == (n,):
+        actions = output.astype(np.int64)
+        if not ((actions == output) & (actions >= 0) & (actions < n_actions)).all():
+            bad = int(np.argmax(~((actions == output) & (actions >= 0) & (actions < n_actions))))
+            raise McrlInputError(f"policy {policy.name} returned action {output[bad]:g} at step {step} (sub-env "
+                                 f"{bad}); actions are integers in [0, {n_actions - 1}]")
+        return actions
+    if output.shape != (n, n_actions):
+        raise McrlInputError(f"policy {policy.name} returned an array of shape {output.shape} for {n} observations; "
+                             f"expected [{n}, {n_actions}] probabilities or [{n}] actions")
+    if checked_log_probabilities(output, np.zeros(n, np.int64), PROBABILITY_TOLERANCE) is None:
+        bad = int(np.argmax(~(np.isfinite(output).all(axis=1) & (np.abs(output.sum(axis=1) - 1) <= 1e-6)
+                              & (output >= 0).all(axis=1) & (output <= 1).all(axis=1))))
+        raise McrlInputError(f"policy {policy.name} returned probabilities {output[bad].tolist()} at step {step} "
+                             f"(sub-env {bad}): each row must be in [0, 1] and sum to 1 within {PROBABILITY_TOLERANCE}")
+    return sampled_actions(output, uniforms)
+
+
+def critic_values(critic: ObservationFunction, kind: str, observation: np.ndarray, actions: np.ndarray,
+                  n_actions: int, step: int) -> np.ndarray:
+    """float64 ``[n_envs]``: a state-value critic's ``C(S_t)`` (output ``[n]``) or an action-value critic's
+    ``Q(S_t, A_t)`` (output ``[n, k]`` read at the actions taken); McrlInputError for another shape or a value
+    that is not finite."""
+    output = critic(observation)
+    n = len(observation)
+    expected = (n,) if kind == "v" else (n, n_actions)
+    if output.shape != expected:
+        raise McrlInputError(f"critic {critic.name} returned an array of shape {output.shape} for {n} observations; "
+                             f"expected {list(expected)} ({'state values' if kind == 'v' else 'action values'})")
+    values = output if kind == "v" else output[np.arange(n), actions]
+    if not np.isfinite(values).all():
+        bad = int(np.argmax(~np.isfinite(values)))
+        raise McrlInputError(f"critic {critic.name} returned {values[bad]} at step {step} (sub-env {bad}): values "
+                             "must be finite")
+    return values
+
+
+def rollout_agent(env_id: str, policy: ObservationFunction, n_episodes: int, *,
+                  seed: int | np.random.SeedSequence = 0, gamma: float = 1.0,
+                  n_envs: int = DEFAULT_ENVS, options: dict | None = None, critic: ObservationFunction | None = None,
+                  critic_kind: str = "v") -> AgentReturns:
+    """Roll out ``policy`` in ``env_id`` for ``n_episodes`` episodes (see the module docstring).
+
+    ``seed`` spawns the streams (``SeedSequence(seed).spawn(2)``): the sub-envs' reset seeds and the actions'
+    uniforms; the same seed and ``n_envs`` give the same episodes. With ``critic`` (kind ``"v"``: observations
+    -> ``[n]``, or ``"q"``: -> ``[n, k]``), it is called on the same observations at every step and the result
+    holds its values and the returns ``G_t`` of every step (memory: two floats per step and sub-env).
+    """
+    check_positive_int(n_episodes, "episodes")
+    check_positive_int(n_envs, "n_envs")
+    n_envs = min(n_envs, n_episodes)
+    root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    env_stream, action_stream = root.spawn(2)
+    rng = np.random.default_rng(action_stream)
+    env = make_vector_env(env_id, n_envs, options)
+    n_actions = int(env.single_action_space.n)
+    start = time.perf_counter()
+    try:
+        obs, _ = env.reset(seed=int(env_stream.generate_state(1)[0]))  # a vector env seeds its sub-envs from it
+        returns, lengths, truncated = [], [], []
+        running = np.ones(n_envs, bool)  # the sub-env is in an episode that counts
+        resetting = np.zeros(n_envs, bool)  # its next step is Gymnasium's autoreset step
+        started = n_envs
+        total, discount, length = np.zeros(n_envs), np.ones(n_envs), np.zeros(n_envs, np.int64)
+        step = 0
+        rewards_by_step, values_by_step, spans = [], [], []  # with a critic: [n_envs] per step, (env, first, last)
+        first_step = np.zeros(n_envs, np.int64)
+        while running.any():
+            observation = observation_rows(obs)
+            actions = agent_actions(policy, observation, n_actions, rng.random(n_envs), step)
+            if critic is not None:
+                values_by_step.append(critic_values(critic, critic_kind, observation, actions, n_actions, step))
+            obs, reward, terminated, cut, _ = env.step(actions)
+            reward = np.asarray(reward, dtype=np.float64)
+            if critic is not None:
+                rewards_by_step.append(reward)
+            counted = running & ~resetting
+            total += np.where(counted, discount * reward, 0.0)
+            discount = np.where(counted, discount * gamma, discount)
+            length += counted
+            ended = counted & (np.asarray(terminated) | np.asarray(cut))
+            for i in np.flatnonzero(ended):
+                returns.append(total[i])
+                lengths.append(length[i])
+                truncated.append(bool(cut[i]) and not bool(terminated[i]))
+                spans.append((i, first_step[i], step))
+            restarted = resetting & running  # the autoreset step just gave a new episode's first observation
+            total[restarted], discount[restarted], length[restarted] = 0.0, 1.0, 0
+            first_step[restarted] = step + 1
+            step += 1
+            resetting = ended
+            more = np.flatnonzero(ended)
+            keep = more[:max(n_episodes - started, 0)]
+            running[np.setdiff1d(more, keep)] = False
+            started += len(keep)
+    finally:
+        env.close()
+    critic_t = g_t = None
+    if critic is not None:
+        from mcrl.episodes._returns import discounted_returns
+
+        rewards, values = np.stack(rewards_by_step), np.stack(values_by_step)
+        critic_t = np.concatenate([values[lo:hi + 1, e] for e, lo, hi in spans])
+        step_rewards = np.concatenate([rewards[lo:hi + 1, e] for e, lo, hi in spans])
+        g_t = discounted_returns(step_rewards, np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64), gamma)
+    return AgentReturns(np.array(returns), np.array(lengths, np.int64), np.array(truncated, bool), n_actions,
+                        observation_rows(obs).shape[1], n_envs, time.perf_counter() - start, critic_t, g_t)

@@ -1,0 +1,315 @@
+"""Monte Carlo evaluation of a learned agent: its value from the env's start distribution, with an interval, and
+the audit of its critic against Monte Carlo returns.
+
+``v_pi(start) = E[G_0]``, estimated by the mean return of ``n`` independent episodes (each from a reset) with a
+Student t interval ``mean -/+ t_{n-1} s / sqrt(n)``, next to the returns' quantiles, the episodes' lengths and the
+share the env truncated: a truncated return is the return up to the cut, so when episodes are truncated the
+estimate is the value of the time-limited task, not of the unlimited one (the notes say so).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mcrl._core.errors import McrlInputError
+from mcrl._core.stats import DEFAULT_CONFIDENCE_LEVEL, check_confidence_level, t_interval_of_mean
+from mcrl.envs._agents import DEFAULT_ENVS, AgentReturns, rollout_agent
+
+QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
+
+
+@dataclass(frozen=True, eq=False)
+class AgentEvaluation:
+    """The Monte Carlo value of an agent from the env's start distribution.
+
+    Attributes:
+        env_id, policy: what was evaluated.
+        value, standard_error: the mean return and its standard error ``s / sqrt(n)``.
+        confidence_level, interval: the Student t interval of the value.
+        gamma: the discount of the returns.
+        episodes: the rollout (returns, lengths, truncation flags).
+        notes: what qualifies the estimate (truncation).
+    """
+
+    env_id: str
+    policy: str
+    value: float
+    standard_error: float
+    confidence_level: float
+    interval: tuple[float, float]
+    gamma: float
+    episodes: AgentReturns
+    notes: tuple[str, ...]
+    interval_method: str = "t"
+
+    def confidence_interval(self) -> tuple[float, float]:
+        return self.interval
+
+    def to_dict(self) -> dict:
+        e = self.episodes
+        lengths = e.lengths
+        return {
+            "env": self.env_id, "policy": self.policy, "gamma": self.gamma,
+            "start_value": {"value": self.value, "standard_error": self.standard_error,
+                            "ci": list(self.interval), "confidence_level": self.confidence_level,
+                            "ci_method": self.interval_method},
+            "returns": {"mean": self.value, "std": float(np.std(e.returns, ddof=1)) if len(e.returns) > 1 else None,
+                        "min": float(e.returns.min()), "max": float(e.returns.max()),
+                        "quantiles": {str(q): float(np.quantile(e.returns, q)) for q in QUANTILES}},
+            "lengths": {"mean": float(lengths.mean()), "min": int(lengths.min()), "max": int(lengths.max()),
+                        "quantiles": {str(q): float(np.quantile(lengths, q)) for q in QUANTILES}},
+            "n_episodes": len(e.returns), "n_truncated": int(e.truncated.sum()),
+            "truncated_share": float(e.truncated.mean()), "n_steps": e.n_steps, "n_envs": e.n_envs,
+            "seconds": e.seconds, "steps_per_second": e.n_steps / e.seconds if e.seconds > 0 else None,
+            "notes": list(self.notes),
+        }
+
+
+PRECISION_ROUND = 1000
+"""Episodes between two looks at the confidence sequence's width with ``precision``."""
+
+
+def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma: float = 1.0,
+                   confidence_level: float = DEFAULT_CONFIDENCE_LEVEL, n_envs: int = DEFAULT_ENVS,
+                   options: dict | None = None, precision: float | None = None) -> AgentEvaluation:
+    """The Monte Carlo value of ``policy`` (an :class:`~mcrl.policies.ObservationFunction`, or a Python callable
+    ``observations [n, d] -> probabilities [n, k] | actions [n]``) in the Gymnasium env ``env_id`` over
+    ``n_episodes`` episodes (:func:`~mcrl.envs._agents.rollout_agent`), with a Student t interval.
+
+    With ``precision``, episodes are run in rounds of ``PRECISION_ROUND`` until the half-width of the asymptotic
+    confidence sequence (:func:`~mcrl._core.stats.confidence_sequence_half_width`, tuned for the first round) is at
+    most ``precision``, or ``n_episodes`` have run: stopping on the interval keeps its coverage. Round ``r`` rolls
+    out from ``SeedSequence(seed).spawn(...)[r]``.
+    """
+    from mcrl._core.checks import check_gamma
+    from mcrl.policies._functions import ObservationFunction
+
+    confidence_level = check_confidence_level(confidence_level)
+    gamma = check_gamma(gamma)
+    policy = ObservationFunction.of_callable(policy, role="policy")
+    notes = []
+    if precision is None:
+        episodes = rollout_agent(env_id, policy, n_episodes, seed=seed, gamma=gamma, n_envs=n_envs, options=options)
+        low, high, se = t_interval_of_mean(episodes.returns, confidence_level)
+        method = "t"
+    else:
+        episodes, (low, high), se = sequential_rollout(env_id, policy, n_episodes, precision, seed=seed, gamma=gamma,
+                                                       confidence_level=confidence_level, n_envs=n_envs,
+                                                       options=options)
+        method = "confidence-sequence"
+        n = len(episodes.returns)
+        reached = (high - low) / 2 <= precision
+        notes.append("anytime-valid interval (asymptotic confidence sequence, Waudby-Smith et al. 2024): "
+                     + (f"stopped after {n} episodes, when its half-width reached {precision:g}" if reached else
+                        f"its half-width is {(high - low) / 2:.4g} after the {n} episodes allowed, above the "
+                        f"precision {precision:g} asked for"))
+    n_truncated = int(episodes.truncated.sum())
+    if n_truncated:
+        notes.append(f"{n_truncated} of {len(episodes.returns)} episodes were truncated by the env's time limit: "
+                     "their returns stop at the cut, so this is the value of the time-limited task")
+    return AgentEvaluation(env_id, policy.name, float(episodes.returns.mean()), se, confidence_level, (low, high),
+                           gamma, episodes, tuple(notes), method)
+
+
+def sequential_rollout(env_id: str, policy, max_episodes: int, precision: float, *, seed: int, gamma: float,
+                       confidence_level: float, n_envs: int, options: dict | None
+                       ) -> tuple[AgentReturns, tuple[float, float], float]:
+    """Rounds of episodes until the confidence sequence's half-width is at most ``precision`` (or
+    ``max_episodes``, :func:`sequential_rounds`): the episodes, the interval and the standard error of the mean."""
+    parts, half = sequential_rounds(
+        lambda size, round_seed: rollout_agent(env_id, policy, size, seed=round_seed, gamma=gamma, n_envs=n_envs,
+                                               options=options),
+        max_episodes, precision, confidence_level, seed)
+    returns = np.concatenate([part.returns for part in parts])
+    episodes = AgentReturns(returns, np.concatenate([part.lengths for part in parts]),
+                            np.concatenate([part.truncated for part in parts]), parts[0].n_actions,
+                            parts[0].observation_dim, parts[0].n_envs, sum(part.seconds for part in parts))
+    mean = float(returns.mean())
+    se = float(np.std(returns, ddof=1) / np.sqrt(len(returns))) if len(returns) > 1 else float("nan")
+    return episodes, (mean - half, mean + half), se
+
+
+def sequential_rounds(run_round, max_n: int, precision: float, confidence_level: float, seed) -> tuple[list, float]:
+    """``run_round(size, seed_sequence)`` (a part with ``returns``) in rounds of ``PRECISION_ROUND`` (round ``r``
+    from ``SeedSequence(seed).spawn(...)[r]``) until the half-width of the asymptotic confidence sequence of the
+    mean return, tuned for the first round, is at most ``precision``, or ``max_n`` returns are in: the parts and
+    that half-width."""
+    from mcrl._core.stats import confidence_sequence_half_width, confidence_sequence_rho2
+
+    if not (isinstance(precision, int | float) and not isinstance(precision, bool) and precision > 0
+            and np.isfinite(precision)):
+        raise McrlInputError(f"precision must be a number > 0, got {precision!r}")
+    first_round = min(PRECISION_ROUND, max_n)
+    rho2 = confidence_sequence_rho2(confidence_level, first_round)
+    rounds = np.random.SeedSequence(seed).spawn(-(-max_n // first_round))
+    parts, total, half = [], 0, float("nan")
+    while total < max_n:
+        size = min(first_round, max_n - total)
+        parts.append(run_round(size, rounds[len(parts)]))
+        total += size
+        returns = np.concatenate([part.returns for part in parts])
+        half = confidence_sequence_half_width(float(np.std(returns, ddof=1)) if total > 1 else math.nan, total,
+                                              confidence_level, rho2)
+        if half <= precision:
+            break
+    return parts, half
+
+
+# ------------------------------------------------------------------------------------------- the critic's audit
+
+CALIBRATION_BINS = 10
+BY_TIME_STEPS = 50
+
+
+@dataclass(frozen=True)
+class Bias:
+    """A mean of ``C - G`` with its standard error and interval."""
+
+    value: float
+    standard_error: float
+    interval: tuple[float, float]
+    n: int
+
+    def to_dict(self) -> dict:
+        return {"value": self.value, "standard_error": self.standard_error, "ci": list(self.interval), "n": self.n}
+
+
+def pooled_bias(difference_t: np.ndarray, offsets: np.ndarray, confidence_level: float) -> Bias:
+    """``sum_i sum_t (C(S_t) - G_t) / sum_i n_i`` over every visited step, with the episode-clustered (delta method)
+    standard error of a ratio of means: ``sqrt(sum_i (D_i - b n_i)^2 / (N (N - 1))) / mean(n_i)``, ``D_i`` the sum
+    of episode ``i``'s differences and ``n_i`` its steps: the steps of one episode are not independent, its episodes
+    are."""
+    from mcrl._core.stats import t_interval
+
+    per_episode = np.add.reduceat(difference_t, offsets[:-1]) if len(difference_t) else np.zeros(0)
+    steps = np.diff(offsets).astype(np.float64)
+    n = len(steps)
+    bias = float(per_episode.sum() / steps.sum())
+    se = float(np.sqrt(((per_episode - bias * steps) ** 2).sum() / (n * (n - 1))) / steps.mean()) if n > 1 \
+        else float("nan")
+    return Bias(bias, se, t_interval(bias, se, n, confidence_level), int(steps.sum()))
+
+
+def mean_bias(difference: np.ndarray, confidence_level: float) -> Bias:
+    """The mean of independent differences (one per episode) with its t interval."""
+    low, high, se = t_interval_of_mean(difference, confidence_level)
+    return Bias(float(difference.mean()), se, (low, high), len(difference))
+
+
+@dataclass(frozen=True, eq=False)
+class CriticAudit:
+    """A critic's values against the Monte Carlo returns of the policy it should describe.
+
+    Attributes:
+        env_id, policy, critic, critic_kind: what was audited (``"v"``: ``C(S_t)``; ``"q"``: ``Q(S_t, A_t)``).
+        bias: ``C - G`` pooled over every visited step (episode-clustered standard error).
+        start_bias: ``C(S_0) - G_0`` over the episodes' first steps.
+        by_time_step: ``(t, Bias)`` for the first ``BY_TIME_STEPS`` steps.
+        calibration: rows ``{critic_mean, return_mean, return_ci, n}`` of the critic's value deciles.
+        verdict: ``"overestimates"``, ``"underestimates"`` or ``"consistent"`` (the interval holds 0).
+        truncated_steps: steps of truncated episodes in the pooled bias (their ``G_t`` understate the value);
+        excluded_tail: the last steps of each truncated episode left out (``exclude_truncated_tail``).
+        evaluation: the rollout's start value (:class:`AgentEvaluation`).
+    """
+
+    env_id: str
+    policy: str
+    critic: str
+    critic_kind: str
+    bias: Bias
+    start_bias: Bias
+    by_time_step: tuple[tuple[int, Bias], ...]
+    calibration: tuple[dict, ...]
+    verdict: str
+    truncated_steps: int
+    excluded_tail: int
+    evaluation: AgentEvaluation
+
+    def exceeds(self, max_bias: float) -> bool:
+        """Whether the pooled bias's interval lies beyond ``+/- max_bias`` (a CI pipeline's failure)."""
+        low, high = self.bias.interval
+        return low > max_bias or high < -max_bias
+
+    def to_dict(self) -> dict:
+        return {
+            "env": self.env_id, "policy": self.policy, "critic": self.critic, "critic_kind": self.critic_kind,
+            "bias": self.bias.to_dict(), "start_bias": self.start_bias.to_dict(),
+            "bias_by_time_step": [{"t": t, **bias.to_dict()} for t, bias in self.by_time_step],
+            "calibration": list(self.calibration), "verdict": self.verdict,
+            "truncated_steps": self.truncated_steps, "excluded_truncated_tail": self.excluded_tail,
+            "start_value": self.evaluation.to_dict()["start_value"],
+            "n_episodes": len(self.evaluation.episodes.returns), "n_steps": self.evaluation.episodes.n_steps,
+            "seconds": self.evaluation.episodes.seconds, "notes": list(self.evaluation.notes),
+        }
+
+
+def audit_critic(env_id: str, policy, critic, n_episodes: int, *, critic_kind: str = "v", seed: int = 0,
+                 gamma: float = 1.0, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL, n_envs: int = DEFAULT_ENVS,
+                 exclude_truncated_tail: int = 0, options: dict | None = None) -> CriticAudit:
+    """Roll out ``policy`` and compare ``critic`` (observations -> ``[n]`` state values, or ``[n, k]`` action
+    values with ``critic_kind="q"``) with the Monte Carlo return ``G_t`` at every visited step: Monte Carlo
+    returns are unbiased for ``v_pi(S_t)`` (and ``q_pi(S_t, A_t)``), so a bias of ``C - G`` is the critic's.
+    ``exclude_truncated_tail`` leaves out the last K steps of each truncated episode, whose returns stop at the
+    cut."""
+    from mcrl._core.checks import check_gamma
+    from mcrl.policies._functions import ObservationFunction
+
+    if critic_kind not in ("v", "q"):
+        raise McrlInputError(f"critic_kind must be 'v' or 'q', got {critic_kind!r}")
+    if isinstance(exclude_truncated_tail, bool) or not isinstance(exclude_truncated_tail, int) \
+            or exclude_truncated_tail < 0:
+        raise McrlInputError(f"exclude_truncated_tail must be an integer >= 0, got {exclude_truncated_tail!r}")
+    confidence_level = check_confidence_level(confidence_level)
+    gamma = check_gamma(gamma)
+    policy = ObservationFunction.of_callable(policy, role="policy")
+    critic = ObservationFunction.of_callable(critic, role="critic")
+    e = rollout_agent(env_id, policy, n_episodes, seed=seed, gamma=gamma, n_envs=n_envs, options=options,
+                      critic=critic, critic_kind=critic_kind)
+    low, high, se = t_interval_of_mean(e.returns, confidence_level)
+    notes = [] if not e.truncated.any() else [
+        f"{int(e.truncated.sum())} of {len(e.returns)} episodes were truncated by the env's time limit: their "
+        "returns G_t stop at the cut and understate the value, most near the cut"]
+    evaluation = AgentEvaluation(env_id, policy.name, float(e.returns.mean()), se, confidence_level, (low, high),
+                                 gamma, e, tuple(notes))
+    offsets = e.offsets
+    position = np.arange(e.n_steps) - np.repeat(offsets[:-1], e.lengths)  # t within the episode
+    keep = ~(np.repeat(e.truncated, e.lengths) & (position >= np.repeat(e.lengths, e.lengths) - exclude_truncated_tail))
+    difference = e.critic_t - e.g_t
+    kept_lengths = np.add.reduceat(keep.astype(np.int64), offsets[:-1])
+    has_steps = kept_lengths > 0
+    kept_offsets = np.concatenate([[0], np.cumsum(kept_lengths[has_steps])])
+    bias = pooled_bias(difference[keep], kept_offsets, confidence_level)
+    start = mean_bias(difference[offsets[:-1]], confidence_level)
+    by_time = []
+    for t in range(min(BY_TIME_STEPS, int(e.lengths.max()))):
+        at_t = difference[(position == t) & keep]
+        if len(at_t) > 1:
+            by_time.append((t, mean_bias(at_t, confidence_level)))
+    calibration = calibration_rows(e.critic_t[keep], e.g_t[keep], confidence_level)
+    verdict = "consistent"
+    if bias.interval[0] > 0:
+        verdict = "overestimates"
+    elif bias.interval[1] < 0:
+        verdict = "underestimates"
+    truncated_steps = int(np.repeat(e.truncated, e.lengths)[keep].sum())
+    return CriticAudit(env_id, policy.name, critic.name, critic_kind, bias, start, tuple(by_time), calibration,
+                       verdict, truncated_steps, exclude_truncated_tail, evaluation)
+
+
+def calibration_rows(critic_t: np.ndarray, g_t: np.ndarray, confidence_level: float) -> tuple[dict, ...]:
+    """The critic's value deciles: each bin's mean critic value, mean return with a t interval (over its steps,
+    which ignores the correlation of steps within an episode: an indication, not a test), and size."""
+    edges = np.unique(np.quantile(critic_t, np.linspace(0, 1, CALIBRATION_BINS + 1)))
+    bins = np.clip(np.searchsorted(edges, critic_t, side="right") - 1, 0, max(len(edges) - 2, 0))
+    rows = []
+    for b in range(max(len(edges) - 1, 1)):
+        inside = bins == b
+        if inside.sum() < 2:
+            continue
+        low, high, _ = t_interval_of_mean(g_t[inside], confidence_level)
+        rows.append({"critic_mean": float(critic_t[inside].mean()), "return_mean": float(g_t[inside].mean()),
+                     "return_ci": [low, high], "n": int(inside.sum())})
+    return tuple(rows)

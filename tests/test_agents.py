@@ -1,0 +1,302 @@
+"""Monte Carlo values of learned agents (policies given as code) in Gymnasium envs, through the vector API.
+
+Ground truths: an independent loop over ``gymnasium.make`` written here, one env and one episode at a time; and the
+exact value of the uniform policy on FrozenLake from mcrl's dynamic programming on the env's own ``P`` table.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import gymnasium
+import numpy as np
+import pytest
+
+from conftest import run_mcrl
+from mcrl.prediction._agents import audit_critic, evaluate_agent
+
+WEAK = np.array([[0.0, 0.0, -1.0, -0.3], [0.0, 0.0, 1.0, 0.3]])
+"""Logits of a CartPole policy that balances for about 40 steps: short episodes, so the reference loop is quick."""
+
+AGENT = '''
+import numpy as np
+
+WEAK = np.array({weak})
+
+
+def policy(obs):
+    z = obs @ WEAK.T
+    p = np.exp(z - z.max(axis=1, keepdims=True))
+    return p / p.sum(axis=1, keepdims=True)
+
+
+def greedy(obs):
+    return (obs[:, 2] + 0.5 * obs[:, 3] > 0).astype(np.int64)
+
+
+def wrong_shape(obs):
+    return np.full((len(obs), 3), 1 / 3)
+
+
+def nan(obs):
+    return np.full((len(obs), 2), np.nan)
+
+
+def raises(obs):
+    raise RuntimeError("the model server is down")
+
+
+def bad_action(obs):
+    return np.full(len(obs), 2)
+
+
+def critic(obs):
+    return 100.0 + 10.0 * obs[:, 0]
+
+
+def critic_wrong_shape(obs):
+    return np.zeros((len(obs), 5))
+
+
+def critic_nan(obs):
+    return np.full(len(obs), np.nan)
+
+
+def critic_raises(obs):
+    raise KeyError("weights")
+'''
+
+
+def weak_policy(obs: np.ndarray) -> np.ndarray:
+    z = obs @ WEAK.T
+    p = np.exp(z - z.max(axis=1, keepdims=True))
+    return p / p.sum(axis=1, keepdims=True)
+
+
+def reference_returns(n_episodes: int, seed: int) -> np.ndarray:
+    """CartPole-v1 returns of the weak policy, one ``gymnasium.make`` env, one step at a time."""
+    env = gymnasium.make("CartPole-v1")
+    rng = np.random.default_rng(seed)
+    returns = []
+    for episode in range(n_episodes):
+        obs, _ = env.reset(seed=seed * 100_003 + episode)
+        total, done = 0.0, False
+        while not done:
+            probs = weak_policy(np.asarray(obs, dtype=np.float64)[None, :])[0]
+            obs, reward, terminated, truncated, _ = env.step(int(rng.random() >= probs[0]))
+            total += reward
+            done = terminated or truncated
+        returns.append(total)
+    env.close()
+    return np.array(returns)
+
+
+def test_the_start_value_agrees_with_an_independent_gymnasium_loop():
+    result = evaluate_agent("CartPole-v1", weak_policy, 3000, seed=3)
+    reference = reference_returns(1000, seed=4)
+    reference_se = reference.std(ddof=1) / math.sqrt(len(reference))
+    combined = math.hypot(result.standard_error, reference_se)
+    assert abs(result.value - reference.mean()) < 4 * combined
+    per_episode = result.standard_error * math.sqrt(3000)
+    assert 1 / 1.5 < per_episode / (reference_se * math.sqrt(1000)) < 1.5  # the same spread of returns
+    low, high = result.confidence_interval()
+    assert low < result.value < high
+    assert result.episodes.n_steps == int(result.episodes.returns.sum())  # CartPole: reward 1 per step
+
+
+def test_the_uniform_policy_on_frozenlake_has_its_exact_value():
+    import mcrl
+    from mcrl.exact._solvers import evaluate_policy
+
+    env = mcrl.make("FrozenLake-v1")
+    exact = evaluate_policy(env.model, mcrl.uniform_policy(env.state_space, env.n_actions)).start_value
+    result = evaluate_agent("FrozenLake-v1", lambda obs: np.full((len(obs), 4), 0.25), 20_000, seed=1, n_envs=16,
+                            options={"max_episode_steps": 100_000})
+    assert abs(result.value - exact) < 4 * result.standard_error
+    assert len(result.episodes.returns) == 20_000
+
+
+def test_the_same_seed_gives_the_same_episodes_and_a_deterministic_policy_runs():
+    a = evaluate_agent("CartPole-v1", weak_policy, 200, seed=9)
+    b = evaluate_agent("CartPole-v1", weak_policy, 200, seed=9)
+    np.testing.assert_array_equal(a.episodes.returns, b.episodes.returns)
+    greedy = evaluate_agent("CartPole-v1", lambda obs: (obs[:, 2] + 0.5 * obs[:, 3] > 0).astype(np.int64), 20)
+    assert greedy.value == 500.0 and greedy.episodes.truncated.all() and greedy.notes
+
+
+def test_predict_takes_a_policy_file(tmp_path):
+    (tmp_path / "agent.py").write_text(AGENT.format(weak=WEAK.tolist()))
+    status, stdout, stderr = run_mcrl("predict", "CartPole-v1", "--policy", f"{tmp_path / 'agent.py'}:policy",
+                                      "--episodes", 500, "--json")
+    assert status == 0, stderr
+    document = json.loads(stdout)
+    assert document["n_episodes"] == 500 and document["start_value"]["ci"][0] < document["start_value"]["value"]
+    assert set(document["returns"]["quantiles"]) == {"0.05", "0.25", "0.5", "0.75", "0.95"}
+
+
+@pytest.mark.parametrize("function, message", [
+    ("wrong_shape", "returned an array of shape (64, 3) for 64 observations; expected [64, 2] probabilities or "
+                    "[64] actions"),
+    ("nan", "returned probabilities [nan, nan] at step 0 (sub-env 0)"),
+    ("raises", "raised RuntimeError: the model server is down"),
+    ("bad_action", "returned action 2 at step 0 (sub-env 0); actions are integers in [0, 1]"),
+    ("missing", "has no function 'missing'"),
+])
+def test_a_bad_policy_is_one_line(tmp_path, function, message):
+    (tmp_path / "agent.py").write_text(AGENT.format(weak=WEAK.tolist()))
+    spec = f"{tmp_path / 'agent.py'}:{function}"
+    status, stdout, stderr = run_mcrl("predict", "CartPole-v1", "--policy", spec, "--episodes", 100)
+    assert status == 2 and stdout == "" and "Traceback" not in stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: policy {spec}") and message in lines[0], stderr
+
+
+def test_table_options_are_refused_for_a_policy_given_as_code(tmp_path):
+    (tmp_path / "agent.py").write_text(AGENT.format(weak=WEAK.tolist()))
+    status, _, stderr = run_mcrl("predict", "CartPole-v1", "--policy", f"{tmp_path / 'agent.py'}:policy",
+                                 "--target", "q")
+    assert status == 2 and stderr.startswith("error: --target q is not available with a policy given as code")
+
+
+# ----------------------------------------------------------------------------------------------- the audit
+
+
+def linear_critic(obs: np.ndarray) -> np.ndarray:
+    return 20.0 + 10.0 * obs[:, 0]
+
+
+def reference_pooled_bias(n_episodes: int, seed: int) -> tuple[float, float]:
+    """``sum (C(S_t) - G_t) / sum n_i`` and its episode-clustered standard error, from one ``gymnasium.make``
+    env, one step at a time (gamma = 1)."""
+    env = gymnasium.make("CartPole-v1")
+    rng = np.random.default_rng(seed)
+    sums, steps = [], []
+    for episode in range(n_episodes):
+        obs, _ = env.reset(seed=seed * 100_003 + episode)
+        values, rewards, done = [], [], False
+        while not done:
+            observation = np.asarray(obs, dtype=np.float64)[None, :]
+            values.append(linear_critic(observation)[0])
+            obs, reward, terminated, truncated, _ = env.step(int(rng.random() >= weak_policy(observation)[0, 0]))
+            rewards.append(reward)
+            done = terminated or truncated
+        g = np.cumsum(rewards[::-1])[::-1]
+        sums.append(float(np.sum(np.array(values) - g)))
+        steps.append(len(rewards))
+    env.close()
+    sums, steps = np.array(sums), np.array(steps, float)
+    bias = sums.sum() / steps.sum()
+    se = np.sqrt(((sums - bias * steps) ** 2).sum() / (n_episodes * (n_episodes - 1))) / steps.mean()
+    return bias, se
+
+
+def test_the_pooled_bias_agrees_with_an_independent_gymnasium_loop():
+    audit = audit_critic("CartPole-v1", weak_policy, linear_critic, 3000, seed=5)
+    bias, se = reference_pooled_bias(1000, seed=6)
+    assert abs(audit.bias.value - bias) < 4 * math.hypot(audit.bias.standard_error, se)
+    assert 1 / 1.5 < audit.bias.standard_error * math.sqrt(3000) / (se * math.sqrt(1000)) < 1.5
+    assert audit.bias.n == audit.evaluation.episodes.n_steps
+
+
+@pytest.fixture(scope="module")
+def frozenlake_values():
+    import mcrl
+    from mcrl.exact._solvers import evaluate_policy
+
+    env = mcrl.make("FrozenLake-v1")
+    return evaluate_policy(env.model, mcrl.uniform_policy(env.state_space, env.n_actions))
+
+
+NO_TIME_LIMIT = {"max_episode_steps": 100_000}
+"""The exact values are those of the task without FrozenLake's limit of 100 steps: truncated episodes' returns
+stop at the cut and would bias every comparison with them upwards (C - G > 0)."""
+
+
+def uniform4(obs):
+    return np.full((len(obs), 4), 0.25)
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.1])
+def test_a_critic_with_a_known_bias_is_found(frozenlake_values, offset):
+    v = frozenlake_values.v
+
+    def critic(obs):
+        return v[obs[:, 0].astype(int)] + offset
+
+    audit = audit_critic("FrozenLake-v1", uniform4, critic, 10_000, seed=2, n_envs=16, options=NO_TIME_LIMIT)
+    assert abs(audit.bias.value - offset) < 4 * audit.bias.standard_error  # 4 standard errors, a fixed seed
+    assert abs(audit.start_bias.value - offset) < 4 * audit.start_bias.standard_error
+    if offset:
+        assert audit.verdict == "overestimates"
+
+
+def test_an_action_value_critic_is_read_at_the_action_taken(frozenlake_values):
+    q = frozenlake_values.q
+
+    def critic(obs):
+        return q[obs[:, 0].astype(int)] - 0.05
+
+    audit = audit_critic("FrozenLake-v1", uniform4, critic, 10_000, critic_kind="q", seed=3, n_envs=16,
+                         options=NO_TIME_LIMIT)
+    assert abs(audit.bias.value + 0.05) < 4 * audit.bias.standard_error and audit.verdict == "underestimates"
+
+
+def test_truncated_tails_can_be_left_out():
+    always_up = lambda obs: (obs[:, 2] + 0.5 * obs[:, 3] > 0).astype(np.int64)  # noqa: E731 (500 steps each)
+    full = audit_critic("CartPole-v1", always_up, lambda obs: np.zeros(len(obs)), 8)
+    cut = audit_critic("CartPole-v1", always_up, lambda obs: np.zeros(len(obs)), 8, exclude_truncated_tail=100)
+    assert full.truncated_steps == 8 * 500 and cut.truncated_steps == 8 * 400
+    assert full.bias.value == pytest.approx(-250.5) and cut.bias.value == pytest.approx(-300.5)  # G_t = 500 - t
+
+
+def test_audit_exits_1_beyond_max_bias_and_2_for_a_bad_critic(tmp_path):
+    (tmp_path / "agent.py").write_text(AGENT.format(weak=WEAK.tolist()))
+    agent = tmp_path / "agent.py"
+    common = ("audit", "CartPole-v1", "--policy", f"{agent}:policy", "--episodes", 300)
+    status, stdout, stderr = run_mcrl(*common, "--critic", f"{agent}:critic", "--max-bias", 0.5, "--json")
+    document = json.loads(stdout)
+    assert status == 1 and document["max_bias"]["exceeded"] and document["verdict"] == "overestimates"
+    status, _, stderr = run_mcrl(*common, "--critic", f"{agent}:critic", "--max-bias", 1000)
+    assert status == 0, stderr
+    for name, message in (("critic_wrong_shape", "returned an array of shape (64, 5) for 64 observations; "
+                                                 "expected [64] (state values)"),
+                          ("critic_nan", "returned nan at step 0 (sub-env 0): values must be finite"),
+                          ("critic_raises", "raised KeyError: 'weights'")):
+        status, stdout, stderr = run_mcrl(*common, "--critic", f"{agent}:{name}")
+        lines = stderr.strip().splitlines()
+        assert status == 2 and stdout == "" and len(lines) == 1, stderr
+        assert lines[0].startswith(f"error: critic {agent}:{name}") and message in lines[0], stderr
+
+
+# ------------------------------------------------------------------------------------ stopping at a precision
+
+
+def bernoulli_rounds(p: float):
+    """A round of ``size`` returns of FrozenLake's uniform policy (a return is 1 at the goal, else 0: Bernoulli)."""
+    from types import SimpleNamespace
+
+    return lambda size, seed: SimpleNamespace(returns=(np.random.default_rng(seed).random(size) < p).astype(float))
+
+
+def test_stopping_on_the_confidence_sequence_keeps_its_coverage(frozenlake_values):
+    from mcrl.prediction._agents import sequential_rounds
+
+    p = frozenlake_values.start_value
+    covered, sizes = [], []
+    for rep in range(400):
+        parts, half = sequential_rounds(bernoulli_rounds(p), 100_000, 0.007, 0.95, rep)
+        returns = np.concatenate([part.returns for part in parts])
+        covered.append(abs(returns.mean() - p) <= half)
+        sizes.append(len(returns))
+    assert np.mean(covered) >= 0.95 - 0.015  # measured 98-99.6%: conservative, never below nominal
+    assert len(set(sizes)) > 1  # the runs stopped at different sizes: the stopping rule was exercised
+
+
+def test_predict_stops_at_the_precision_asked(frozenlake_values):
+    result = evaluate_agent("FrozenLake-v1", uniform4, 20_000, seed=4, n_envs=16, precision=0.01,
+                            options=NO_TIME_LIMIT)
+    low, high = result.interval
+    assert (high - low) / 2 <= 0.01 and result.interval_method == "confidence-sequence"
+    assert len(result.episodes.returns) % 1000 == 0 and low < frozenlake_values.start_value < high
+    assert "stopped after" in result.notes[0]
