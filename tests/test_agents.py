@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from conftest import run_mcrl
+from mcrl._core.errors import McrlInputError
 from mcrl.prediction._agents import audit_critic, evaluate_agent
 
 WEAK = np.array([[0.0, 0.0, -1.0, -0.3], [0.0, 0.0, 1.0, 0.3]])
@@ -300,3 +301,29 @@ def test_predict_stops_at_the_precision_asked(frozenlake_values):
     assert (high - low) / 2 <= 0.01 and result.interval_method == "confidence-sequence"
     assert len(result.episodes.returns) % 1000 == 0 and low < frozenlake_values.start_value < high
     assert "stopped after" in result.notes[0]
+
+
+def test_the_episodes_are_the_same_on_an_executor(tmp_path):
+    from mcrl._core.executors import LocalExecutor
+    from mcrl.policies._functions import load_function
+
+    (tmp_path / "agent.py").write_text(AGENT.format(weak=WEAK.tolist()))
+    policy = load_function(f"{tmp_path / 'agent.py'}:policy", role="policy")
+    here = evaluate_agent("CartPole-v1", policy, 2500, seed=8)
+    with LocalExecutor(2) as executor:
+        there = evaluate_agent("CartPole-v1", policy, 2500, seed=8, executor=executor)
+    np.testing.assert_array_equal(here.episodes.returns, there.episodes.returns)
+    np.testing.assert_array_equal(here.episodes.lengths, there.episodes.lengths)
+    with pytest.raises(McrlInputError, match="give it as FILE.py:FUNCTION"):
+        evaluate_agent("CartPole-v1", weak_policy, 10, executor=LocalExecutor(2))
+
+
+def test_audit_writes_its_figures(tmp_path, frozenlake_values):
+    from mcrl.plots._agents import write_audit_figures
+
+    v = frozenlake_values.v
+    audit = audit_critic("FrozenLake-v1", uniform4, lambda obs: v[obs[:, 0].astype(int)] + 0.1, 2000, seed=1,
+                         n_envs=16, options=NO_TIME_LIMIT)
+    paths = write_audit_figures(audit, tmp_path / "figures")
+    assert [path.name for path in paths] == ["critic_calibration.png", "critic_bias_by_step.png"]
+    assert all(path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 5000 for path in paths)

@@ -4,18 +4,31 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from contextlib import nullcontext
 from typing import Annotated, Any
 
 import typer
 
 from mcrl._core.errors import McrlInputError
 from mcrl.cli._console import emit_json, rich_console, say, spinner, warn
-from mcrl.cli._options import CriticKind, EnvArgument, EnvOptions, Gamma, JsonFlag, Seed
+from mcrl.cli._options import (
+    CriticKind,
+    EnvArgument,
+    EnvOptions,
+    ExecutorOption,
+    Gamma,
+    JsonFlag,
+    PlotDir,
+    RayAddress,
+    Seed,
+)
 
 
 def predict_agent(env_id: str, spec: str, episodes: int, *, seed: int, gamma: float, env_option: list[str] | None,
-                  n_envs: int, precision: float | None, json_output: bool, unsupported: Mapping[str, bool]) -> None:
+                  n_envs: int, precision: float | None, executor, ray_address: str | None, json_output: bool,
+                  unsupported: Mapping[str, bool]) -> None:
     """Roll out the agent ``spec`` in ``env_id`` and print its start value with an interval."""
+    from mcrl._core.executors import make_executor
     from mcrl.envs._registry import parse_env_options
     from mcrl.policies._functions import load_function
     from mcrl.prediction._agents import evaluate_agent
@@ -24,10 +37,13 @@ def predict_agent(env_id: str, spec: str, episodes: int, *, seed: int, gamma: fl
         if given:
             raise McrlInputError(f"{option} is not available with a policy given as code or ONNX ({spec}): it "
                                  "applies to table policies")
+    if executor is not None and precision is not None:
+        raise McrlInputError("--precision runs its blocks one after the other, in this process: drop --executor")
     policy = load_function(spec, role="policy")
-    with spinner(f"rolling out {spec} in {env_id}"):
+    with spinner(f"rolling out {spec} in {env_id}"), \
+            make_executor(executor.value, ray_address) if executor is not None else nullcontext() as runner:
         result = evaluate_agent(env_id, policy, episodes, seed=seed, gamma=gamma, n_envs=n_envs,
-                                options=parse_env_options(env_option or []), precision=precision)
+                                options=parse_env_options(env_option or []), precision=precision, executor=runner)
     document: dict[str, Any] = {"command": "predict", "seed": seed, **result.to_dict()}
     if json_output:
         for note in result.notes:
@@ -71,6 +87,9 @@ def audit(
                                  "cut.")] = 0,
     env_option: EnvOptions = None,
     envs: Annotated[int, typer.Option(min=1, help="Sub-envs stepped together by Gymnasium's vector API.")] = 64,
+    executor: ExecutorOption = None,
+    ray_address: RayAddress = None,
+    plot: PlotDir = None,
     json_output: JsonFlag = False,
 ) -> int:
     """Audit a critic (a TD-trained value function, say) against the Monte Carlo returns of its policy: the bias
@@ -84,12 +103,19 @@ def audit(
         raise McrlInputError(f"--max-bias must be >= 0, got {max_bias}")
     policy_function = load_function(policy, role="policy")
     critic_function = load_function(critic, role="critic")
-    with spinner(f"rolling out {policy} in {env_id} and reading {critic}"):
+    from mcrl._core.executors import make_executor
+
+    with spinner(f"rolling out {policy} in {env_id} and reading {critic}"), \
+            make_executor(executor.value, ray_address) if executor is not None else nullcontext() as runner:
         result = audit_critic(env_id, policy_function, critic_function, episodes, critic_kind=critic_kind.value,
                               seed=seed, gamma=gamma, confidence_level=confidence_level, n_envs=envs,
                               exclude_truncated_tail=exclude_truncated_tail,
-                              options=parse_env_options(env_option or []))
+                              options=parse_env_options(env_option or []), executor=runner)
     document: dict[str, Any] = {"command": "audit", "seed": seed, **result.to_dict()}
+    if plot is not None:
+        from mcrl.plots._agents import write_audit_figures
+
+        document["figures"] = [str(path) for path in write_audit_figures(result, plot)]
     failed = max_bias is not None and result.exceeds(max_bias)
     if max_bias is not None:
         document["max_bias"] = {"threshold": max_bias, "exceeded": failed}
@@ -107,6 +133,8 @@ def audit(
                  f"states {start['value']:+.4f} [{start['ci'][0]:+.4f}, {start['ci'][1]:+.4f}]")
     say(console, "calibration (critic deciles): " + "; ".join(
         f"{row['critic_mean']:.3g} -> {row['return_mean']:.3g}" for row in document["calibration"]))
+    for path in document.get("figures", []):
+        say(console, f"wrote {path}")
     for note in result.evaluation.notes:
         warn(note)
     if failed:

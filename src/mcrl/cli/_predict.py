@@ -129,12 +129,13 @@ def predict(
         from mcrl.cli._agents import predict_agent
 
         return predict_agent(env_id, policy, episodes, seed=seed, gamma=gamma, env_option=env_option, n_envs=envs,
-                             precision=precision, json_output=json_output, unsupported={
+                             precision=precision, executor=executor, ray_address=ray_address,
+                             json_output=json_output, unsupported={
                                  "--method every-visit": method is not PredictionMethod.first_visit,
                                  "--target q": target is not Target.v, "--step-size": step_size is not None,
                                  "--backend": backend is not Backend.auto, "--max-steps": max_steps is not None,
                                  "--streams": streams is not None, "--plot": plot is not None, "--seeds": seeds > 1,
-                                 "--executor": executor is not None, "--run-dir": run_dir is not None,
+                                 "--run-dir": run_dir is not None,
                                  "--variance-reduction": variance_reduction != "none"})
     if precision is not None:
         raise McrlInputError("--precision applies to a policy given as code or ONNX (--policy agent.py:policy)")

@@ -15,6 +15,7 @@ the return up to the cut, not the value.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
@@ -204,3 +205,90 @@ def rollout_agent(env_id: str, policy: ObservationFunction, n_episodes: int, *,
         g_t = discounted_returns(step_rewards, np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64), gamma)
     return AgentReturns(np.array(returns), np.array(lengths, np.int64), np.array(truncated, bool), n_actions,
                         observation_rows(obs).shape[1], n_envs, time.perf_counter() - start, critic_t, g_t)
+
+
+# ------------------------------------------------------------------------------------- blocks and executors
+
+AGENT_BLOCK = 1000
+"""Episodes per block: the unit of work an executor runs, each from its own child of the run's seed, so a run's
+episodes do not depend on where or in how many workers the blocks run."""
+
+
+def block_sizes(n_episodes: int, block: int = AGENT_BLOCK) -> list[int]:
+    """``n_episodes`` in blocks of ``block`` (the last one smaller)."""
+    return [min(block, n_episodes - start) for start in range(0, n_episodes, block)]
+
+
+@dataclass(frozen=True)
+class RolloutTask:
+    """One block of a rollout as plain data, for a worker process: the policy and critic by their specs (loaded in
+    the worker: a function read from a user's file is never pickled)."""
+
+    env_id: str
+    policy: str
+    size: int
+    seed: np.random.SeedSequence
+    gamma: float
+    n_envs: int
+    options: dict | None
+    critic: str | None = None
+    critic_kind: str = "v"
+
+
+@functools.lru_cache(maxsize=16)
+def loaded(spec: str, role: str) -> ObservationFunction:
+    """A worker's functions, loaded once per process."""
+    from mcrl.policies._functions import load_function
+
+    return load_function(spec, role=role)
+
+
+def run_rollout_task(task: RolloutTask) -> AgentReturns:
+    """A block of episodes in a worker (the executors' function: importable, top level)."""
+    critic = None if task.critic is None else loaded(task.critic, "critic")
+    return rollout_agent(task.env_id, loaded(task.policy, "policy"), task.size, seed=task.seed, gamma=task.gamma,
+                         n_envs=task.n_envs, options=task.options, critic=critic, critic_kind=task.critic_kind)
+
+
+def concatenated_returns(parts: list[AgentReturns]) -> AgentReturns:
+    """The blocks of a rollout as one, in block order."""
+    def column(name: str):
+        values = [getattr(part, name) for part in parts]
+        return None if values[0] is None else np.concatenate(values)
+
+    first = parts[0]
+    return AgentReturns(column("returns"), column("lengths"), column("truncated"), first.n_actions,
+                        first.observation_dim, first.n_envs, sum(part.seconds for part in parts), column("critic_t"),
+                        column("g_t"))
+
+
+def rollout_blocks(env_id: str, policy: ObservationFunction, sizes: list[int], seeds: list, *, gamma: float,
+                   n_envs: int, options: dict | None, critic: ObservationFunction | None = None,
+                   critic_kind: str = "v", executor=None) -> AgentReturns:
+    """Blocks of episodes (``sizes[b]`` from ``seeds[b]``), in this process or on ``executor`` (a
+    :class:`~mcrl._core.executors.LocalExecutor`'s processes or Ray's workers): the same episodes either way."""
+    if executor is None:
+        return concatenated_returns([
+            rollout_agent(env_id, policy, size, seed=block_seed, gamma=gamma, n_envs=n_envs, options=options,
+                          critic=critic, critic_kind=critic_kind)
+            for size, block_seed in zip(sizes, seeds, strict=True)])
+    from mcrl.policies._functions import is_function_spec
+
+    for function in (policy, critic):
+        if function is not None and not is_function_spec(function.name):
+            raise McrlInputError(f"parallel rollouts load the {function.name!r} function in each worker: give it as "
+                                 "FILE.py:FUNCTION, package.module:FUNCTION or MODEL.onnx, not as a Python object")
+    tasks = [RolloutTask(env_id, absolute_spec(policy.name), size, block_seed, gamma, n_envs, options,
+                         None if critic is None else absolute_spec(critic.name), critic_kind)
+             for size, block_seed in zip(sizes, seeds, strict=True)]
+    return concatenated_returns(executor.map(run_rollout_task, tasks, holds_gil=True))
+
+
+def absolute_spec(spec: str) -> str:
+    """A spec whose file is named by its absolute path (a worker may run in another folder)."""
+    from pathlib import Path
+
+    if spec.lower().endswith(".onnx"):
+        return str(Path(spec).resolve())
+    source, colon, function = spec.rpartition(":")
+    return f"{Path(source).resolve()}:{function}" if source.lower().endswith(".py") else spec

@@ -9,5 +9,6 @@ _EXPORTS = exports_by_module(__name__, {
     "_convergence": ("write_diagnostic_figures",),
     "_adaptive": ("plot_optimal_action_fraction",),
     "_report": ("write_report",),
+    "_agents": ("write_audit_figures",),
 })
 __all__, __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -16,7 +16,7 @@ import numpy as np
 
 from mcrl._core.errors import McrlInputError
 from mcrl._core.stats import DEFAULT_CONFIDENCE_LEVEL, check_confidence_level, t_interval_of_mean
-from mcrl.envs._agents import DEFAULT_ENVS, AgentReturns, rollout_agent
+from mcrl.envs._agents import AGENT_BLOCK, DEFAULT_ENVS, AgentReturns, block_sizes, concatenated_returns, rollout_blocks
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
 
@@ -68,21 +68,20 @@ class AgentEvaluation:
         }
 
 
-PRECISION_ROUND = 1000
-"""Episodes between two looks at the confidence sequence's width with ``precision``."""
 
 
 def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma: float = 1.0,
                    confidence_level: float = DEFAULT_CONFIDENCE_LEVEL, n_envs: int = DEFAULT_ENVS,
-                   options: dict | None = None, precision: float | None = None) -> AgentEvaluation:
+                   options: dict | None = None, precision: float | None = None, executor=None) -> AgentEvaluation:
     """The Monte Carlo value of ``policy`` (an :class:`~mcrl.policies.ObservationFunction`, or a Python callable
     ``observations [n, d] -> probabilities [n, k] | actions [n]``) in the Gymnasium env ``env_id`` over
     ``n_episodes`` episodes (:func:`~mcrl.envs._agents.rollout_agent`), with a Student t interval.
 
-    With ``precision``, episodes are run in rounds of ``PRECISION_ROUND`` until the half-width of the asymptotic
-    confidence sequence (:func:`~mcrl._core.stats.confidence_sequence_half_width`, tuned for the first round) is at
-    most ``precision``, or ``n_episodes`` have run: stopping on the interval keeps its coverage. Round ``r`` rolls
-    out from ``SeedSequence(seed).spawn(...)[r]``.
+    Episodes run in blocks of ``AGENT_BLOCK``, block ``b`` from ``SeedSequence(seed).spawn(...)[b]``, in this
+    process or on ``executor`` (local processes or Ray; the policy then given by its spec): the same episodes on any
+    executor and number of workers. With ``precision``, the blocks run one at a time until the half-width of the
+    asymptotic confidence sequence (:func:`~mcrl._core.stats.confidence_sequence_half_width`, tuned for the first
+    block) is at most ``precision``, or ``n_episodes`` have run: stopping on the interval keeps its coverage.
     """
     from mcrl._core.checks import check_gamma
     from mcrl.policies._functions import ObservationFunction
@@ -92,7 +91,9 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
     policy = ObservationFunction.of_callable(policy, role="policy")
     notes = []
     if precision is None:
-        episodes = rollout_agent(env_id, policy, n_episodes, seed=seed, gamma=gamma, n_envs=n_envs, options=options)
+        sizes = block_sizes(n_episodes)
+        episodes = rollout_blocks(env_id, policy, sizes, np.random.SeedSequence(seed).spawn(len(sizes)), gamma=gamma,
+                                  n_envs=n_envs, options=options, executor=executor)
         low, high, se = t_interval_of_mean(episodes.returns, confidence_level)
         method = "t"
     else:
@@ -120,20 +121,18 @@ def sequential_rollout(env_id: str, policy, max_episodes: int, precision: float,
     """Rounds of episodes until the confidence sequence's half-width is at most ``precision`` (or
     ``max_episodes``, :func:`sequential_rounds`): the episodes, the interval and the standard error of the mean."""
     parts, half = sequential_rounds(
-        lambda size, round_seed: rollout_agent(env_id, policy, size, seed=round_seed, gamma=gamma, n_envs=n_envs,
-                                               options=options),
+        lambda size, round_seed: rollout_blocks(env_id, policy, [size], [round_seed], gamma=gamma, n_envs=n_envs,
+                                                options=options),
         max_episodes, precision, confidence_level, seed)
-    returns = np.concatenate([part.returns for part in parts])
-    episodes = AgentReturns(returns, np.concatenate([part.lengths for part in parts]),
-                            np.concatenate([part.truncated for part in parts]), parts[0].n_actions,
-                            parts[0].observation_dim, parts[0].n_envs, sum(part.seconds for part in parts))
+    episodes = concatenated_returns(parts)
+    returns = episodes.returns
     mean = float(returns.mean())
     se = float(np.std(returns, ddof=1) / np.sqrt(len(returns))) if len(returns) > 1 else float("nan")
     return episodes, (mean - half, mean + half), se
 
 
 def sequential_rounds(run_round, max_n: int, precision: float, confidence_level: float, seed) -> tuple[list, float]:
-    """``run_round(size, seed_sequence)`` (a part with ``returns``) in rounds of ``PRECISION_ROUND`` (round ``r``
+    """``run_round(size, seed_sequence)`` (a part with ``returns``) in rounds of ``AGENT_BLOCK`` (round ``r``
     from ``SeedSequence(seed).spawn(...)[r]``) until the half-width of the asymptotic confidence sequence of the
     mean return, tuned for the first round, is at most ``precision``, or ``max_n`` returns are in: the parts and
     that half-width."""
@@ -142,7 +141,7 @@ def sequential_rounds(run_round, max_n: int, precision: float, confidence_level:
     if not (isinstance(precision, int | float) and not isinstance(precision, bool) and precision > 0
             and np.isfinite(precision)):
         raise McrlInputError(f"precision must be a number > 0, got {precision!r}")
-    first_round = min(PRECISION_ROUND, max_n)
+    first_round = min(AGENT_BLOCK, max_n)
     rho2 = confidence_sequence_rho2(confidence_level, first_round)
     rounds = np.random.SeedSequence(seed).spawn(-(-max_n // first_round))
     parts, total, half = [], 0, float("nan")
@@ -248,7 +247,7 @@ class CriticAudit:
 
 def audit_critic(env_id: str, policy, critic, n_episodes: int, *, critic_kind: str = "v", seed: int = 0,
                  gamma: float = 1.0, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL, n_envs: int = DEFAULT_ENVS,
-                 exclude_truncated_tail: int = 0, options: dict | None = None) -> CriticAudit:
+                 exclude_truncated_tail: int = 0, options: dict | None = None, executor=None) -> CriticAudit:
     """Roll out ``policy`` and compare ``critic`` (observations -> ``[n]`` state values, or ``[n, k]`` action
     values with ``critic_kind="q"``) with the Monte Carlo return ``G_t`` at every visited step: Monte Carlo
     returns are unbiased for ``v_pi(S_t)`` (and ``q_pi(S_t, A_t)``), so a bias of ``C - G`` is the critic's.
@@ -266,8 +265,9 @@ def audit_critic(env_id: str, policy, critic, n_episodes: int, *, critic_kind: s
     gamma = check_gamma(gamma)
     policy = ObservationFunction.of_callable(policy, role="policy")
     critic = ObservationFunction.of_callable(critic, role="critic")
-    e = rollout_agent(env_id, policy, n_episodes, seed=seed, gamma=gamma, n_envs=n_envs, options=options,
-                      critic=critic, critic_kind=critic_kind)
+    sizes = block_sizes(n_episodes)
+    e = rollout_blocks(env_id, policy, sizes, np.random.SeedSequence(seed).spawn(len(sizes)), gamma=gamma,
+                       n_envs=n_envs, options=options, critic=critic, critic_kind=critic_kind, executor=executor)
     low, high, se = t_interval_of_mean(e.returns, confidence_level)
     notes = [] if not e.truncated.any() else [
         f"{int(e.truncated.sum())} of {len(e.returns)} episodes were truncated by the env's time limit: their "

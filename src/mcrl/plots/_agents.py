@@ -1,0 +1,62 @@
+"""The figures of a critic's audit (:func:`mcrl.prediction._agents.audit_critic`), written by ``mcrl audit --plot``.
+
+* ``critic_calibration.png``: the critic's value deciles against the mean Monte Carlo return in each, with 95%
+  intervals, and the diagonal a calibrated critic lies on;
+* ``critic_bias_by_step.png``: the bias ``C(S_t) - G_t`` at each of the first time steps with its 95% interval, and
+  the pooled bias's band.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mcrl.plots._results import _figure, _output_dir, _save
+
+POINT_COLOR = "#2171b5"
+BAND_COLOR = "#d94801"
+
+
+def write_audit_figures(audit, out_dir) -> list[Path]:
+    """Write the audit's two figures into ``out_dir`` (made if needed); their paths."""
+    folder = _output_dir(out_dir)
+    return [_save(calibration_figure(audit), folder / "critic_calibration.png"),
+            _save(bias_by_step_figure(audit), folder / "critic_bias_by_step.png")]
+
+
+def calibration_figure(audit):
+    fig = _figure(5.5, 4.5)
+    ax = fig.add_subplot()
+    rows = audit.calibration
+    critic = np.array([row["critic_mean"] for row in rows])
+    mean = np.array([row["return_mean"] for row in rows])
+    low = np.array([row["return_ci"][0] for row in rows])
+    high = np.array([row["return_ci"][1] for row in rows])
+    ax.errorbar(critic, mean, yerr=[mean - low, high - mean], fmt="o", color=POINT_COLOR, capsize=3,
+                label="mean Monte Carlo return, 95% interval")
+    span = [min(critic.min(), low.min()), max(critic.max(), high.max())]
+    ax.plot(span, span, color="grey", linestyle="--", linewidth=1, label="calibrated: return = critic")
+    ax.set_xlabel(f"critic {'V(s)' if audit.critic_kind == 'v' else 'Q(s, a)'} (decile mean)")
+    ax.set_ylabel("mean return G_t")
+    ax.set_title(f"{audit.critic} against Monte Carlo returns: {audit.verdict}", fontsize=9)
+    ax.legend(fontsize=8)
+    return fig
+
+
+def bias_by_step_figure(audit):
+    fig = _figure(6.0, 3.8)
+    ax = fig.add_subplot()
+    steps = np.array([t for t, _ in audit.by_time_step])
+    value = np.array([bias.value for _, bias in audit.by_time_step])
+    low = np.array([bias.interval[0] for _, bias in audit.by_time_step])
+    high = np.array([bias.interval[1] for _, bias in audit.by_time_step])
+    ax.fill_between(steps, low, high, color=POINT_COLOR, alpha=0.25, linewidth=0)
+    ax.plot(steps, value, color=POINT_COLOR, label="C(S_t) - G_t at step t, 95% interval")
+    pooled_low, pooled_high = audit.bias.interval
+    ax.axhspan(pooled_low, pooled_high, color=BAND_COLOR, alpha=0.3, label="pooled bias, 95% interval")
+    ax.axhline(0.0, color="grey", linewidth=1)
+    ax.set_xlabel("time step t")
+    ax.set_ylabel("bias")
+    ax.legend(fontsize=8)
+    return fig
