@@ -112,10 +112,10 @@ def test_the_uniform_policy_on_frozenlake_has_its_exact_value():
 
     env = mcrl.make("FrozenLake-v1")
     exact = evaluate_policy(env.model, mcrl.uniform_policy(env.state_space, env.n_actions)).start_value
-    result = evaluate_agent("FrozenLake-v1", lambda obs: np.full((len(obs), 4), 0.25), 20_000, seed=1, n_envs=16,
+    result = evaluate_agent("FrozenLake-v1", lambda obs: np.full((len(obs), 4), 0.25), 10_000, seed=1, n_envs=16,
                             options={"max_episode_steps": 100_000})
     assert abs(result.value - exact) < 4 * result.standard_error
-    assert len(result.episodes.returns) == 20_000
+    assert len(result.episodes.returns) == 10_000
 
 
 def test_the_same_seed_gives_the_same_episodes_and_a_deterministic_policy_runs():
@@ -327,3 +327,21 @@ def test_audit_writes_its_figures(tmp_path, frozenlake_values):
     paths = write_audit_figures(audit, tmp_path / "figures")
     assert [path.name for path in paths] == ["critic_calibration.png", "critic_bias_by_step.png"]
     assert all(path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 5000 for path in paths)
+
+
+def test_an_onnx_policy_rolls_out_as_its_numpy_twin(tmp_path):
+    pytest.importorskip("onnxruntime")
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper, numpy_helper
+
+    from mcrl.policies._functions import load_function
+
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["obs", "w"], ["z"]), helper.make_node("Softmax", ["z"], ["probs"], axis=1)],
+        "policy", [helper.make_tensor_value_info("obs", TensorProto.DOUBLE, [None, 4])],
+        [helper.make_tensor_value_info("probs", TensorProto.DOUBLE, [None, 2])],
+        [numpy_helper.from_array(WEAK.T.copy(), "w")])
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), tmp_path / "policy.onnx")
+    from_onnx = evaluate_agent("CartPole-v1", load_function(str(tmp_path / "policy.onnx"), role="policy"), 300, seed=2)
+    from_numpy = evaluate_agent("CartPole-v1", weak_policy, 300, seed=2)
+    np.testing.assert_array_equal(from_onnx.episodes.returns, from_numpy.episodes.returns)

@@ -587,7 +587,7 @@ class FunctionTarget:
                       ) -> tuple[list[Check], np.ndarray, np.ndarray]:
         """The checks of the function's output on a block (``[]`` when every row passes), the probabilities
         float64 ``[n, k]`` (0 in the rows that fail a check) and ``log pi(A_t | S_t)`` ``[n]``."""
-        output = called_on_block(self.function, observation, rows, "target")
+        output = called_on_block(self.function, observation, rows)
         n = len(rows)
         if output.ndim != 2 or output.shape[0] != n:
             raise McrlInputError(f"target {self.function.name} returned an array of shape {output.shape} for {n} "
@@ -646,7 +646,7 @@ def q_model_values(q_model: ObservationFunction, observation: np.ndarray, probs:
                    ) -> tuple[list[Check], np.ndarray, np.ndarray]:
     """The check that the Q model's values are finite, ``Q(S_t, A_t)`` and ``V(S_t) = sum_a pi(a | S_t) Q(S_t,
     a)`` (float64 ``[n]``) of a block; McrlInputError if its output is not ``[n, k]`` like the target's."""
-    q = called_on_block(q_model, observation, rows, "q-model")
+    q = called_on_block(q_model, observation, rows)
     if q.shape != probs.shape:
         raise McrlInputError(f"q-model {q_model.name} returned an array of shape {q.shape} for {len(rows)} "
                              f"observations; expected {list(probs.shape)}, a value for each action the target has "
@@ -660,7 +660,7 @@ def q_model_values(q_model: ObservationFunction, observation: np.ndarray, probs:
     return checks, q[np.arange(len(rows)), taken], (probs * q).sum(axis=1)
 
 
-def called_on_block(function: ObservationFunction, observation: np.ndarray, rows: StepRows, role: str) -> np.ndarray:
+def called_on_block(function: ObservationFunction, observation: np.ndarray, rows: StepRows) -> np.ndarray:
     """``function(observation)``, a failure naming the block's rows."""
     try:
         return function(observation)
