@@ -61,6 +61,7 @@ nav:
   - Guide:
       - Prediction and control: algorithms.md
       - Learned agents: learned-agents.md
+      - Function approximation: function-approximation.md
       - Environments: environments.md
       - Blackjack: blackjack.md
       - Racetrack: racetrack.md

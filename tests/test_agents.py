@@ -345,3 +345,17 @@ def test_an_onnx_policy_rolls_out_as_its_numpy_twin(tmp_path):
     from_onnx = evaluate_agent("CartPole-v1", load_function(str(tmp_path / "policy.onnx"), role="policy"), 300, seed=2)
     from_numpy = evaluate_agent("CartPole-v1", weak_policy, 300, seed=2)
     np.testing.assert_array_equal(from_onnx.episodes.returns, from_numpy.episodes.returns)
+
+
+def test_a_linear_softmax_file_runs_compiled_and_agrees_with_the_gymnasium_path(tmp_path):
+    from mcrl.policies._functions import load_function
+
+    path = tmp_path / "linear.json"
+    path.write_text(json.dumps({"kind": "linear-softmax", "weights": WEAK.tolist(), "bias": [0.0, 0.0]}))
+    policy = load_function(str(path), role="policy")
+    compiled = evaluate_agent("CartPole-v1", policy, 20_000, seed=1)
+    generic = evaluate_agent("CartPole-v1", policy, 3000, seed=1, backend="gymnasium")
+    assert compiled.notes[0].startswith("compiled CartPole-v1") and not generic.notes
+    assert abs(compiled.value - generic.value) < 4 * math.hypot(compiled.standard_error, generic.standard_error)
+    with pytest.raises(McrlInputError, match="the compiled backend runs a linear-softmax policy file"):
+        evaluate_agent("CartPole-v1", weak_policy, 10, backend="compiled")

@@ -48,6 +48,13 @@ _PUBLIC = {
     "AgentEvaluation": "mcrl.prediction",
     "audit_critic": "mcrl.prediction",
     "CriticAudit": "mcrl.prediction",
+    # function approximation (chapter 9)
+    "parse_features": "mcrl.features",
+    "predict_approximate": "mcrl.prediction",
+    "gradient_mc": "mcrl.prediction",
+    "least_squares_mc": "mcrl.prediction",
+    "semi_gradient_td": "mcrl.prediction",
+    "ApproximatePrediction": "mcrl.prediction",
     "mc_exploring_starts": "mcrl.runs",
     "mc_on_policy": "mcrl.runs",
     "mc_off_policy": "mcrl.runs",
@@ -63,6 +70,8 @@ _PUBLIC = {
     "solve_optimal": "mcrl.exact",
     "ExactSolution": "mcrl.exact",
     "expected_visits": "mcrl.exact",
+    "value_projection": "mcrl.exact",
+    "td_fixed_point": "mcrl.exact",
     # off-policy evaluation
     "OffPolicyBatch": "mcrl.ope",
     "load_for_evaluation": "mcrl.ope",
@@ -159,7 +168,15 @@ if TYPE_CHECKING:  # pragma: no cover
         simulate_parallel,
     )
     from mcrl.episodes import EpisodeBatch, concatenate, discounted_returns, first_visit_mask  # noqa: F401
-    from mcrl.exact import ExactSolution, evaluate_policy, expected_visits, solve_optimal  # noqa: F401
+    from mcrl.exact import (  # noqa: F401
+        ExactSolution,
+        evaluate_policy,
+        expected_visits,
+        solve_optimal,
+        td_fixed_point,
+        value_projection,
+    )
+    from mcrl.features import parse_features  # noqa: F401
     from mcrl.logs import read_episodes, write_episodes, write_observation_log  # noqa: F401
     from mcrl.ope import (  # noqa: F401
         Comparison,
@@ -195,12 +212,17 @@ if TYPE_CHECKING:  # pragma: no cover
     )
     from mcrl.prediction import (  # noqa: F401
         AgentEvaluation,
+        ApproximatePrediction,
         CriticAudit,
         PredictionResult,
         audit_critic,
         evaluate_agent,
+        gradient_mc,
+        least_squares_mc,
         predict,
+        predict_approximate,
         predict_policy,
+        semi_gradient_td,
     )
     from mcrl.runs import (  # noqa: F401
         CheckpointError,

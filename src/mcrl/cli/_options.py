@@ -24,6 +24,15 @@ class ControlMethod(StrEnum):
 class PredictionMethod(StrEnum):
     first_visit = "first-visit"
     every_visit = "every-visit"
+    gradient_mc = "gradient-mc"
+    least_squares = "least-squares"
+    td = "td"
+    n_step_td = "n-step-td"
+
+
+class Visit(StrEnum):
+    every_visit = "every-visit"
+    first_visit = "first-visit"
 
 
 class Schedule(StrEnum):

@@ -41,6 +41,7 @@ from mcrl.cli._options import (
     SeedsOption,
     Streams,
     Target,
+    Visit,
     make_env,
     streams_argument,
 )
@@ -86,8 +87,18 @@ def prediction_exact(env, policy, result, gamma: float, enabled: bool):
 def predict(
     env_id: EnvArgument,
     policy: PolicyOption,
-    method: Annotated[PredictionMethod, typer.Option(help="Average the first or every visit's return.")]
+    method: Annotated[PredictionMethod, typer.Option(
+        help="Average the first or every visit's return (tables); or, with --features, gradient Monte Carlo, "
+             "least-squares Monte Carlo, or semi-gradient TD(0) / n-step TD for comparison (Sutton & Barto ch. 9).")]
     = PredictionMethod.first_visit,
+    features: Annotated[str | None, typer.Option(
+        metavar="F", help="Features of the approximate methods: aggregate:SIZE, polynomial:ORDER, fourier:ORDER, "
+                          "tiles:TILINGS:TILES_PER_DIM[:HASH], onehot.")] = None,
+    visit: Annotated[Visit, typer.Option(
+        help="Gradient and least-squares Monte Carlo: update on every visit's return or the first's.")]
+    = Visit.every_visit,
+    n: Annotated[int, typer.Option("--n", min=1, help="The steps of --method n-step-td.")] = 1,
+    ridge: Annotated[float, typer.Option(min=0.0, help="Ridge penalty of --method least-squares.")] = 0.0,
     episodes: Annotated[int, typer.Option(min=1, help="Episodes to simulate.")] = 100_000,
     seed: Seed = 0,
     gamma: Gamma = 1.0,
@@ -129,16 +140,29 @@ def predict(
         from mcrl.cli._agents import predict_agent
 
         return predict_agent(env_id, policy, episodes, seed=seed, gamma=gamma, env_option=env_option, n_envs=envs,
-                             precision=precision, executor=executor, ray_address=ray_address,
+                             precision=precision, executor=executor, ray_address=ray_address, backend=backend.value,
                              json_output=json_output, unsupported={
                                  "--method every-visit": method is not PredictionMethod.first_visit,
                                  "--target q": target is not Target.v, "--step-size": step_size is not None,
-                                 "--backend": backend is not Backend.auto, "--max-steps": max_steps is not None,
+                                 "--max-steps": max_steps is not None,
                                  "--streams": streams is not None, "--plot": plot is not None, "--seeds": seeds > 1,
                                  "--run-dir": run_dir is not None,
                                  "--variance-reduction": variance_reduction != "none"})
     if precision is not None:
         raise McrlInputError("--precision applies to a policy given as code or ONNX (--policy agent.py:policy)")
+    from mcrl.cli._approximate import ALGORITHMS
+
+    if method.value in ALGORITHMS:  # linear function approximation: mcrl.cli._approximate
+        from mcrl.cli._approximate import predict_approximate_command
+        from mcrl.envs._policy_specs import policy_from_spec
+
+        env = make_env(env_id, env_option, backend)
+        return predict_approximate_command(env, policy_from_spec(policy, env), policy, method.value, features,
+                                           episodes, seed=seed, gamma=gamma, step_size=step_size, visit=visit.value,
+                                           n=n, ridge=ridge, max_steps=max_steps, exact=exact,
+                                           json_output=json_output)
+    if features is not None:
+        raise McrlInputError("--features applies to --method gradient-mc, least-squares, td or n-step-td")
     from mcrl.envs._policy_specs import policy_from_spec
     from mcrl.prediction._tabular import predict_policy
 

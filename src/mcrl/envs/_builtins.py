@@ -32,6 +32,10 @@ BUILTINS: dict[str, BuiltinEnv] = {
         "mcrl.envs._random_walk:make_random_walk", {"n_states": 19},
         "19-state random walk, Example 7.1 (exits -1 / +1, values -0.9..0.9)",
     ),
+    "mcrl/RandomWalk1000-v0": BuiltinEnv(
+        "mcrl.envs._random_walk_1000:make_random_walk_1000", {"n_states": 1000, "jump": 100},
+        "1000-state random walk, Example 9.1 (jumps of 1..100 either way, exits -1 / +1; chapter 9)",
+    ),
     "mcrl/InfiniteVariance-v0": BuiltinEnv(
         "mcrl.envs._infinite_variance:make_infinite_variance", {},
         "one-state MDP of Example 5.5 (ordinary importance sampling has infinite variance)",

@@ -1,5 +1,6 @@
 """Policies: tabular action probabilities, the tables the compiled kernels sample from, policy files
-(JSON and Parquet, docs/policies.md), and functions of observations given as code or as ONNX models.
+(JSON and Parquet, docs/policies.md), and functions of observations given as code, as ONNX models or as
+linear-softmax policy files.
 """
 
 from mcrl._core.lazy import exports_by_module, lazy_exports
@@ -10,6 +11,6 @@ _EXPORTS = exports_by_module(__name__, {
         "PROBABILITY_TOLERANCE",
     ),
     "_files": ("load_policy", "save_policy"),
-    "_functions": ("load_function", "ObservationFunction"),
+    "_functions": ("load_function", "ObservationFunction", "load_linear_softmax", "is_linear_softmax_file"),
 })
 __all__, __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -6,6 +6,10 @@ A spec names one of::
     mypackage.policies:greedy a function in an importable module
     model.onnx                an ONNX model with one input [batch, d] and one output (needs onnxruntime)
 
+and :func:`load_linear_softmax` reads a linear-softmax policy file ``{"kind": "linear-softmax", "weights": [[...],
+...], "bias": [...]}`` (one row of weights per action): ``pi(a | o) = softmax(W o + b)``, which compiled kernels can
+also run themselves (:attr:`ObservationFunction.linear`).
+
 The function is called once on a whole float64 array of observations ``[n, d]`` and returns an array whose rows
 belong to the observations (action probabilities, logits or action values ``[n, k]``). Only the file or module the
 user names is executed; nothing is unpickled or evaluated. Every failure, while loading or when called, is one
@@ -18,6 +22,9 @@ import importlib
 import importlib.machinery
 import importlib.util
 import itertools
+import json
+import math
+import os
 import re
 import sys
 from collections.abc import Callable
@@ -30,12 +37,16 @@ import numpy as np
 
 from mcrl._core.errors import McrlInputError
 
-__all__ = ["FUNCTION_SPEC_HELP", "ObservationFunction", "is_function_spec", "load_function", "softmax"]
+__all__ = ["FUNCTION_SPEC_HELP", "LINEAR_SOFTMAX_KIND", "ObservationFunction", "is_function_spec",
+           "is_linear_softmax_file", "load_function", "load_linear_softmax", "softmax"]
 
 FUNCTION_SPEC_HELP = "FILE.py:FUNCTION, package.module:FUNCTION or MODEL.onnx"
 
 ROLES = ("target", "policy", "q-model", "critic")
 """The words messages use for what a function is."""
+
+LINEAR_SOFTMAX_KIND = "linear-softmax"
+"""The ``"kind"`` of a linear-softmax policy file."""
 
 ONNX_INPUT_TYPES = {"tensor(float)": np.float32, "tensor(double)": np.float64}
 """The element types an ONNX model's input may declare, and the NumPy type its observations are fed in."""
@@ -51,14 +62,18 @@ class ObservationFunction:
 
     Attributes:
         name: the spec as the user gave it (``"target.py:policy"``); every message names it.
-        kind: ``"code"`` or ``"onnx"``.
-        input_dim: the feature dimension ``d`` an ONNX model declares, if static; None for code and dynamic ``d``.
+        kind: ``"code"``, ``"onnx"`` or ``"linear-softmax"``.
+        input_dim: the feature dimension ``d`` an ONNX model or a linear-softmax file declares (if static); None for
+            code and dynamic ``d``.
+        linear: for a linear-softmax policy, its ``(weights float64 [k, d], bias float64 [k])`` (read-only), so
+            that a compiled kernel can compute ``softmax(weights @ o + bias)`` itself; None otherwise.
     """
 
     name: str
     kind: str
     input_dim: int | None
     _evaluate: Callable[[np.ndarray], np.ndarray] = field(repr=False)
+    linear: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     def __call__(self, observations: np.ndarray) -> np.ndarray:
         """The function's output on float64 ``observations [n, d]``, as a float64 array (``[n, k]`` for a policy
@@ -77,19 +92,21 @@ class ObservationFunction:
 
 def is_function_spec(spec: str) -> bool:
     """Whether a ``--target``/``--policy``/``--q-model`` string names code or a model (ends in ``.onnx``, or has the
-    form ``X.py:NAME`` or ``dotted.module:NAME``), as opposed to a built-in policy name or a .json/.parquet policy
-    file. A bare ``X.py`` counts as code too, so that :func:`load_function` can say the function name is missing."""
+    form ``X.py:NAME`` or ``dotted.module:NAME``, or is a linear-softmax ``.json`` file), as opposed to a built-in
+    policy name or a table policy file. A bare ``X.py`` counts as code too, so that :func:`load_function` can say the
+    function name is missing."""
     if not isinstance(spec, str):
         return False
     text = spec.strip()
-    if text.lower().endswith((".onnx", ".py")):
+    if text.lower().endswith((".onnx", ".py")) or is_linear_softmax_file(text):
         return True
     source, colon, _ = text.rpartition(":")
     return bool(colon) and (source.lower().endswith(".py") or _DOTTED_MODULE_NAME.fullmatch(source) is not None)
 
 
 def load_function(spec: str, *, role: str = "target") -> ObservationFunction:
-    """The function ``spec`` names (``FILE.py:FUNCTION``, ``package.module:FUNCTION`` or ``MODEL.onnx``).
+    """The function ``spec`` names (``FILE.py:FUNCTION``, ``package.module:FUNCTION``, ``MODEL.onnx``, or a
+    linear-softmax policy file ``policy.json``, :func:`load_linear_softmax`).
 
     ``role`` (``"target"``, ``"policy"``, ``"q-model"`` or ``"critic"``) is the word messages use. Raises
     McrlInputError, one line naming the role and the spec, if the file or module is missing, does not import, has no
@@ -100,6 +117,8 @@ def load_function(spec: str, *, role: str = "target") -> ObservationFunction:
     if not isinstance(spec, str) or not is_function_spec(spec):
         raise McrlInputError(f"{role} {spec!r} is neither code nor a model: use {FUNCTION_SPEC_HELP}")
     name = spec.strip()
+    if is_linear_softmax_file(name):
+        return load_linear_softmax(name, role=role)
     if name.lower().endswith(".onnx"):
         return load_onnx_function(name, role)
     source, _, function_name = name.rpartition(":")
@@ -113,6 +132,130 @@ def load_function(spec: str, *, role: str = "target") -> ObservationFunction:
         module = import_module(source, name, role)
     function = module_function(module, source, function_name, name, role)
     return ObservationFunction(name, "code", None, lambda observations: call_code(function, observations, name, role))
+
+
+# -------------------------------------------------------------------------------------------------- linear softmax
+
+
+def is_linear_softmax_file(spec: str) -> bool:
+    """Whether ``spec`` is the path of a ``.json`` file holding a JSON object with ``"kind": "linear-softmax"``.
+    False for anything else (another kind, no such file, unreadable or invalid JSON, not a string); never raises."""
+    try:
+        if not isinstance(spec, str | os.PathLike):
+            return False
+        path = Path(spec)
+        if path.suffix.lower() != ".json" or not path.is_file():
+            return False
+        document = json.loads(path.read_text(encoding="utf-8"))
+        return isinstance(document, dict) and document.get("kind") == LINEAR_SOFTMAX_KIND
+    except Exception:  # anything at all: this only asks whether the file is one
+        return False
+
+
+def load_linear_softmax(path, *, role: str = "policy") -> ObservationFunction:
+    """The linear-softmax policy of the JSON file ``path``: ``{"kind": "linear-softmax", "weights": [[w_00, ...,
+    w_0(d-1)], ...] (one row per action), "bias": [b_0, ..., b_(k-1)]}``.
+
+    Returns an :class:`ObservationFunction` (``kind="linear-softmax"``, ``input_dim = d``) computing the action
+    probabilities ``softmax(observations @ weights.T + bias)`` (float64 ``[n, k]``), with ``linear = (weights,
+    bias)``. The file is read as JSON and nothing else. McrlInputError, one line naming ``role``, the file and the
+    problem, unless the weights are a rectangular ``k x d`` array of finite numbers (``k, d >= 1``) and the bias
+    ``k`` finite numbers.
+    """
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {ROLES}, got {role!r}")
+    name = os.fspath(path)
+    weights, bias = read_linear_softmax(Path(name), f"{role} {name}")
+    k, d = weights.shape
+
+    def evaluate(observations: np.ndarray) -> np.ndarray:
+        if observations.shape[1] != d:
+            raise McrlInputError(f"{role} {name}: the policy takes observations of dimension {d}, these have "
+                                 f"dimension {observations.shape[1]}")
+        return softmax(observations @ weights.T + bias)
+
+    return ObservationFunction(name, LINEAR_SOFTMAX_KIND, d, evaluate, linear=(weights, bias))
+
+
+def read_linear_softmax(path: Path, label: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(weights [k, d], bias [k])`` of a linear-softmax file, read-only float64; ``label`` starts every message."""
+    if not path.is_file():
+        raise McrlInputError(f"{label}: no such file {path}")
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise McrlInputError(f"{label}: not a JSON file (it is not UTF-8 text)") from None
+    except json.JSONDecodeError as error:
+        raise McrlInputError(f"{label}: not valid JSON ({error.msg} at line {error.lineno} column "
+                             f"{error.colno})") from None
+    except (OSError, RecursionError) as error:
+        raise McrlInputError(f"{label}: cannot be read ({exception_text(error)})") from None
+    if not isinstance(document, dict):
+        raise McrlInputError(f"{label}: the file must hold a JSON object, it holds {json_type(document)}")
+    if "kind" not in document:
+        raise McrlInputError(f'{label}: no "kind"; a linear-softmax policy file has "kind": "{LINEAR_SOFTMAX_KIND}"')
+    if document["kind"] != LINEAR_SOFTMAX_KIND:
+        raise McrlInputError(f'{label}: "kind" is {json.dumps(document["kind"])}, not "{LINEAR_SOFTMAX_KIND}"')
+    for key in ("weights", "bias"):
+        if key not in document:
+            raise McrlInputError(f'{label}: no "{key}" (a linear-softmax file has "weights", one row of numbers per '
+                                 'action, and "bias", one number per action)')
+    rows = document["weights"]
+    if rows == []:
+        raise McrlInputError(f'{label}: "weights" is empty; it needs one row of numbers per action')
+    if not isinstance(rows, list):
+        raise McrlInputError(f'{label}: "weights" must be a non-empty list of rows (one per action), got '
+                             f"{json_type(rows)}")
+    for i, row in enumerate(rows):
+        if not isinstance(row, list) or not row:
+            raise McrlInputError(f'{label}: "weights" row {i} must be a non-empty list of numbers, got '
+                                 f"{'an empty array' if row == [] else json_type(row)}")
+        if len(row) != len(rows[0]):
+            raise McrlInputError(f'{label}: "weights" is ragged: row 0 has {len(rows[0])} numbers, row {i} has '
+                                 f"{len(row)}")
+    weights = np.array([[finite_number(v, f'"weights" row {i} entry {j}', label) for j, v in enumerate(row)]
+                        for i, row in enumerate(rows)], dtype=np.float64)
+    if not isinstance(document["bias"], list):
+        raise McrlInputError(f'{label}: "bias" must be a list of numbers (one per action), got '
+                             f'{json_type(document["bias"])}')
+    bias = np.array([finite_number(v, f'"bias" entry {j}', label) for j, v in enumerate(document["bias"])],
+                    dtype=np.float64)
+    if len(bias) != len(weights):
+        raise McrlInputError(f'{label}: "bias" has {len(bias)} number{"" if len(bias) == 1 else "s"}, but '
+                             f'"weights" has {len(weights)} row{"" if len(weights) == 1 else "s"} (one per action)')
+    weights.flags.writeable = False
+    bias.flags.writeable = False
+    return weights, bias
+
+
+def finite_number(value: Any, where: str, label: str) -> float:
+    """``value`` as a float; McrlInputError unless it is a finite JSON number (not a boolean)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise McrlInputError(f"{label}: {where} is {json.dumps(value)[:40]}, not a number")
+    try:
+        number = float(value)
+    except OverflowError:
+        number = math.inf
+    if not math.isfinite(number):
+        raise McrlInputError(f"{label}: {where} is {value if isinstance(value, float) else 'too large'}, not a "
+                             "finite number")
+    return number
+
+
+def json_type(value: Any) -> str:
+    """What a parsed JSON value is, for messages: ``"an object"``, ``"an array"``, ``"a string"``, ``"a number"``,
+    ``"a boolean"`` or ``"null"``."""
+    if isinstance(value, dict):
+        return "an object"
+    if isinstance(value, list):
+        return "an array"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, bool):
+        return "a boolean"
+    if value is None:
+        return "null"
+    return "a number"
 
 
 # ------------------------------------------------------------------------------------------------------------ code

@@ -72,7 +72,8 @@ class AgentEvaluation:
 
 def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma: float = 1.0,
                    confidence_level: float = DEFAULT_CONFIDENCE_LEVEL, n_envs: int = DEFAULT_ENVS,
-                   options: dict | None = None, precision: float | None = None, executor=None) -> AgentEvaluation:
+                   options: dict | None = None, precision: float | None = None, executor=None,
+                   backend: str = "auto") -> AgentEvaluation:
     """The Monte Carlo value of ``policy`` (an :class:`~mcrl.policies.ObservationFunction`, or a Python callable
     ``observations [n, d] -> probabilities [n, k] | actions [n]``) in the Gymnasium env ``env_id`` over
     ``n_episodes`` episodes (:func:`~mcrl.envs._agents.rollout_agent`), with a Student t interval.
@@ -82,6 +83,11 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
     executor and number of workers. With ``precision``, the blocks run one at a time until the half-width of the
     asymptotic confidence sequence (:func:`~mcrl._core.stats.confidence_sequence_half_width`, tuned for the first
     block) is at most ``precision``, or ``n_episodes`` have run: stopping on the interval keeps its coverage.
+
+    ``backend``: ``"auto"`` runs a linear-softmax policy file (:func:`~mcrl.policies.load_linear_softmax`) on
+    CartPole-v1, MountainCar-v0 or Acrobot-v1 in the compiled twins of :mod:`mcrl.envs._classic_control`
+    (without env options), everything else through Gymnasium's vector API; ``"compiled"`` insists on the first,
+    ``"gymnasium"`` on the second. The two draw different random numbers: the same seed gives other episodes.
     """
     from mcrl._core.checks import check_gamma
     from mcrl.policies._functions import ObservationFunction
@@ -90,7 +96,15 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
     gamma = check_gamma(gamma)
     policy = ObservationFunction.of_callable(policy, role="policy")
     notes = []
-    if precision is None:
+    compiled = runs_compiled(env_id, policy, backend, options)
+    if compiled:
+        notes.append(f"compiled {env_id} (bit for bit Gymnasium's dynamics) with the linear-softmax policy run "
+                     "inside the kernel")
+    if compiled and precision is None:
+        episodes = compiled_rollout(env_id, policy, n_episodes, seed=seed, gamma=gamma)
+        low, high, se = t_interval_of_mean(episodes.returns, confidence_level)
+        method = "t"
+    elif precision is None:
         sizes = block_sizes(n_episodes)
         episodes = rollout_blocks(env_id, policy, sizes, np.random.SeedSequence(seed).spawn(len(sizes)), gamma=gamma,
                                   n_envs=n_envs, options=options, executor=executor)
@@ -99,7 +113,7 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
     else:
         episodes, (low, high), se = sequential_rollout(env_id, policy, n_episodes, precision, seed=seed, gamma=gamma,
                                                        confidence_level=confidence_level, n_envs=n_envs,
-                                                       options=options)
+                                                       options=options, compiled=compiled)
         method = "confidence-sequence"
         n = len(episodes.returns)
         reached = (high - low) / 2 <= precision
@@ -115,15 +129,43 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
                            gamma, episodes, tuple(notes), method)
 
 
+def runs_compiled(env_id: str, policy, backend: str, options: dict | None) -> bool:
+    """Whether the rollout runs in a compiled classic-control twin (see :func:`evaluate_agent`'s ``backend``)."""
+    from mcrl.envs._classic_control import COMPILED_ENVS
+
+    if backend not in ("auto", "compiled", "gymnasium"):
+        raise McrlInputError(f"backend must be auto, compiled or gymnasium, got {backend!r}")
+    possible = getattr(policy, "linear", None) is not None and env_id in COMPILED_ENVS and not options
+    if backend == "compiled" and not possible:
+        raise McrlInputError(f"the compiled backend runs a linear-softmax policy file on {', '.join(COMPILED_ENVS)} "
+                             f"without env options; {policy.name} on {env_id} runs with --backend gymnasium")
+    return possible and backend != "gymnasium"
+
+
+def compiled_rollout(env_id: str, policy, n_episodes: int, *, seed, gamma: float) -> AgentReturns:
+    """The episodes of :func:`mcrl.envs._classic_control.linear_softmax_rollout` as an AgentReturns."""
+    import time
+
+    from mcrl.envs._classic_control import linear_softmax_rollout
+
+    weights, bias = policy.linear
+    start = time.perf_counter()
+    returns, lengths, truncated = linear_softmax_rollout(env_id, weights, bias, n_episodes, seed=seed, gamma=gamma)
+    return AgentReturns(returns, lengths, truncated, weights.shape[0], weights.shape[1], 0,
+                        time.perf_counter() - start)
+
+
 def sequential_rollout(env_id: str, policy, max_episodes: int, precision: float, *, seed: int, gamma: float,
-                       confidence_level: float, n_envs: int, options: dict | None
+                       confidence_level: float, n_envs: int, options: dict | None, compiled: bool = False
                        ) -> tuple[AgentReturns, tuple[float, float], float]:
     """Rounds of episodes until the confidence sequence's half-width is at most ``precision`` (or
     ``max_episodes``, :func:`sequential_rounds`): the episodes, the interval and the standard error of the mean."""
-    parts, half = sequential_rounds(
-        lambda size, round_seed: rollout_blocks(env_id, policy, [size], [round_seed], gamma=gamma, n_envs=n_envs,
-                                                options=options),
-        max_episodes, precision, confidence_level, seed)
+    def run_round(size: int, round_seed) -> AgentReturns:
+        if compiled:
+            return compiled_rollout(env_id, policy, size, seed=round_seed, gamma=gamma)
+        return rollout_blocks(env_id, policy, [size], [round_seed], gamma=gamma, n_envs=n_envs, options=options)
+
+    parts, half = sequential_rounds(run_round, max_episodes, precision, confidence_level, seed)
     episodes = concatenated_returns(parts)
     returns = episodes.returns
     mean = float(returns.mean())
