@@ -232,10 +232,23 @@ def test_cli_table_output(tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (("fig9.9",), "unknown reproduction 'fig9.9'; choose one of fig5.1, fig5.2, fig5.3, fig5.4, racetrack or all"),
+    (("fig9.9",), "unknown reproduction 'fig9.9'; choose one of fig5.1, fig5.2, fig5.3, fig5.4, racetrack, fig9.1 or "
+                  "all"),
     (("fig5.1", "--runs", 3), "--runs applies to fig5.3 and fig5.4, not fig5.1"),
 ])
 def test_cli_bad_input_is_one_error_line(tmp_path, args, message):
     proc = run_cli(*args, "--out", tmp_path)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [f"error: {message}"]
+
+
+def test_fig9_1(tmp_path):
+    result = rep.reproduce_fig9_1(tmp_path, seed=0)
+    assert result.all_hold, [claim for claim in result.claims if not claim.holds]
+    numbers = result.numbers
+    assert numbers["max_abs_from_projection"] < 0.05 and numbers["mu_peak_state"] == 499
+    groups = numbers["group_values"]
+    assert groups == sorted(groups) and groups[0] < -0.7 and groups[-1] > 0.7  # Figure 9.1's staircase
+    assert (tmp_path / "fig9_1.png").exists() and (tmp_path / "fig9_1.json").exists()
+    few = rep.reproduce_fig9_1(tmp_path / "few", episodes=200, seed=0)
+    assert not few.claims[0].holds  # 200 episodes are far from the projection: the claim can fail

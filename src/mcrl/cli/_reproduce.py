@@ -53,7 +53,8 @@ def print_reproduction(console: Console, result) -> None:
 
 
 def reproduce(
-    name: Annotated[str, typer.Argument(metavar="NAME", help="fig5.1, fig5.2, fig5.3, fig5.4, racetrack or all.")],
+    name: Annotated[str, typer.Argument(
+        metavar="NAME", help="fig5.1, fig5.2, fig5.3, fig5.4, racetrack, fig9.1 or all.")],
     out_dir: Annotated[Path, typer.Option("--out", metavar="DIR", help="Folder for the PNG and JSON files.")]
     = Path("mcrl-reproductions"),
     runs: Annotated[int | None, typer.Option(min=1, help="Independent runs of fig5.3 (default 100) and fig5.4 "

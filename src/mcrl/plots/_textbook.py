@@ -1,4 +1,4 @@
-"""The figures of ``mcrl reproduce`` (Sutton & Barto, 2nd ed., Figures 5.1 to 5.5), written as PNG files.
+"""The figures of ``mcrl reproduce`` (Sutton & Barto, 2nd ed., Figures 5.1 to 5.5 and 9.1), written as PNG files.
 
 The Blackjack panels and the racetrack trajectories are drawn by :mod:`mcrl.plots._results`; this module lays them out
 the way the book does and adds the importance-sampling curves of Figures 5.3 and 5.4. matplotlib is imported
@@ -101,4 +101,27 @@ def racetrack_learning_figure(results: dict, references: dict, optimal_values: d
         ax.lines[0].set_label("off-policy MC control (behaviour episodes)")
         ax.legend(fontsize=8, loc="lower right")
     fig.suptitle(f"Exercise 5.12: learning curves ({settings})", fontsize=11)
+    return _plots._save(fig, path)
+
+
+def fig9_1_figure(v_true, v_learned, projection, mu, n_episodes: int, path: Path) -> Path:
+    """Figure 9.1: the true values of the 1000-state walk, gradient MC's approximation with state aggregation and the
+    mu-weighted projection (left axis), and the on-policy distribution mu (right axis)."""
+    fig = _plots._figure(8.0, 4.8)
+    ax = fig.add_subplot()
+    states = np.arange(1, len(v_true) + 1)
+    ax.plot(states, v_true, color="#cb181d", linewidth=1.5, label="true value v_pi")
+    ax.step(states, v_learned, where="mid", color=WEIGHTED_COLOR, linewidth=1.5,
+            label=f"approximate MC value v(s, w), {n_episodes:,} episodes")
+    ax.plot(states, projection, color="black", linewidth=0.8, linestyle="--", label="mu-weighted projection")
+    ax.set_xlabel("state")
+    ax.set_ylabel("value scale")
+    mu_axis = ax.twinx()
+    mu_axis.fill_between(states, mu, color="grey", alpha=0.25, linewidth=0, label="state distribution mu")
+    mu_axis.set_ylabel("distribution scale")
+    mu_axis.set_ylim(0, 3 * mu.max())
+    handles = ax.get_legend_handles_labels()[0] + mu_axis.get_legend_handles_labels()[0]
+    ax.legend(handles=handles, loc="upper left", fontsize=8)
+    ax.set_title("Figure 9.1: gradient Monte Carlo with state aggregation (10 groups), 1000-state random walk",
+                 fontsize=10)
     return _plots._save(fig, path)

@@ -47,7 +47,7 @@ from mcrl.envs._kernel_api import env_observe, env_reset, env_step
 from mcrl.policies._sampling import inverse_cdf_action, policy_tables
 from mcrl.policies._tabular import TabularPolicy, deterministic_policy, uniform_policy
 
-NAMES = ("fig5.1", "fig5.2", "fig5.3", "fig5.4", "racetrack")
+NAMES = ("fig5.1", "fig5.2", "fig5.3", "fig5.4", "racetrack", "fig9.1")
 
 BOOK_FIG5_3_VALUE = -0.27726
 """Example 5.4's value of the state (player 13 with a usable ace, dealer 2) under the stick-on-20 policy, as the book
@@ -653,10 +653,80 @@ def racetrack_claim(track: str, episodes: int, summaries: dict[str, Any]) -> Cla
 # ------------------------------------------------------------------------------------------------------------------
 # By name
 # ------------------------------------------------------------------------------------------------------------------
+# Figure 9.1: gradient Monte Carlo with state aggregation on the 1000-state random walk
+# ------------------------------------------------------------------------------------------------------------------
+
+FIG9_1_EPISODES = 100_000
+FIG9_1_STEP_SIZE = 2e-5
+FIG9_1_GROUPS = 100
+PROJECTION_TOLERANCE = 0.05
+"""The largest distance from the projection, at any state, that still counts as 'converged to it'."""
+
+
+def reproduce_fig9_1(out_dir, *, episodes: int = FIG9_1_EPISODES, seed: SeedLike = 0) -> Reproduction:
+    """Figure 9.1: gradient Monte Carlo (``alpha = 2e-5``) with state aggregation (10 groups of 100 states) on the
+    1000-state random walk (Example 9.1) over ``episodes`` episodes, against the true values and their
+    ``mu``-weighted projection onto the aggregation (the minimiser of VE, eq. 9.1, where gradient MC converges), with
+    the on-policy distribution ``mu``."""
+    from mcrl.envs._registry import make
+    from mcrl.exact._approximate import value_projection
+    from mcrl.exact._solvers import evaluate_policy, expected_visits
+    from mcrl.features import dense_feature_table, parse_features
+    from mcrl.features._tables import table_bounds
+    from mcrl.plots._textbook import fig9_1_figure
+    from mcrl.prediction._approximate import predict_approximate
+
+    started = time.perf_counter()
+    episodes = check_positive_int(episodes, "episodes")
+    out = made_folder(out_dir)
+    env = make("mcrl/RandomWalk1000-v0")
+    policy = uniform_policy(env.state_space, env.n_actions)
+    spec = f"aggregate:{FIG9_1_GROUPS}"
+    result = predict_approximate(env, policy, spec, episodes, algorithm="gradient-mc", step_size=FIG9_1_STEP_SIZE,
+                                 seed=seed)
+    low, high = table_bounds(env.state_space)
+    x = dense_feature_table(parse_features(spec, low=low, high=high), env.state_space)
+    v_true = evaluate_policy(env.model, policy).v
+    visits = np.bincount(env.model.observation_index, weights=expected_visits(env.model, policy, 1.0),
+                         minlength=env.state_space.n)
+    mu = visits / visits.sum()
+    projection = x @ value_projection(env.model, policy, x)
+    distance = float(np.abs(result.values - projection).max())
+    ve = float(np.sum(mu * (result.values - v_true) ** 2))
+    ve_projection = float(np.sum(mu * (projection - v_true) ** 2))
+    start = int(np.argmax(mu))
+    numbers = {
+        "max_abs_from_projection": rounded(distance), "value_error": rounded(ve),
+        "value_error_of_projection": rounded(ve_projection), "mu_peak_state": start,
+        "mu_at_the_ends": [rounded(mu[0]), rounded(mu[-1])], "mu_peak": rounded(mu[start]),
+        "group_values": [rounded(v, 4) for v in result.values[::FIG9_1_GROUPS]],
+        "steps_per_second": rounded(result.n_steps / result.seconds if result.seconds else float("nan"), 0),
+    }
+    claims = [
+        Claim("Gradient Monte Carlo converges to the mu-weighted least-squares approximation of v_pi (linear case: "
+              "the global minimum of VE, section 9.3)",
+              "the staircase of Figure 9.1 is the best approximation the aggregation allows under mu",
+              f"max |v(s, w) - projection(s)| = {distance:.4f} over the 1000 states (tolerance "
+              f"{PROJECTION_TOLERANCE})", distance < PROJECTION_TOLERANCE),
+        Claim("Its VE is close to the smallest the features allow",
+              "VE is minimised by the projection (eq. 9.1)",
+              f"VE {ve:.5f} against the projection's {ve_projection:.5f}", ve < 1.25 * ve_projection),
+        Claim("The on-policy distribution peaks at the start state and is smallest at the ends (Figure 9.1's mu)",
+              "episodes start in the centre, state 500; the ends are rarely visited",
+              f"mu peaks at state index {start} (the book's {start + 1}) with {mu[start]:.5f}; ends "
+              f"{mu[0]:.2e} and {mu[-1]:.2e}", abs(start - 499) <= 1 and max(mu[0], mu[-1]) < 0.1 * mu[start]),
+    ]
+    figure = fig9_1_figure(v_true, result.values, projection, mu, episodes, out / "fig9_1.png")
+    return finished("fig9.1", "Figure 9.1: gradient Monte Carlo with state aggregation on the 1000-state random walk",
+                    numbers, claims, (figure,), out, {"episodes": episodes, "seed": seed,
+                                                      "step_size": FIG9_1_STEP_SIZE, "features": spec}, started)
+
+
+# ------------------------------------------------------------------------------------------------------------------
 
 REPRODUCERS: dict[str, Callable[..., Reproduction]] = {
     "fig5.1": reproduce_fig5_1, "fig5.2": reproduce_fig5_2, "fig5.3": reproduce_fig5_3,
-    "fig5.4": reproduce_fig5_4, "racetrack": reproduce_racetrack,
+    "fig5.4": reproduce_fig5_4, "racetrack": reproduce_racetrack, "fig9.1": reproduce_fig9_1,
 }
 WITH_RUNS = ("fig5.3", "fig5.4")
 
