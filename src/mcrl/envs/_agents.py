@@ -23,7 +23,7 @@ import numpy as np
 
 from mcrl._core.checks import check_positive_int
 from mcrl._core.errors import McrlInputError
-from mcrl.policies._distributions import checked_log_probabilities, sampled_actions
+from mcrl.policies._distributions import first_invalid_row, sampled_actions
 from mcrl.policies._functions import ObservationFunction
 from mcrl.policies._tabular import PROBABILITY_TOLERANCE
 
@@ -108,9 +108,8 @@ def agent_actions(policy: ObservationFunction, observation: np.ndarray, n_action
     if output.shape != (n, n_actions):
         raise McrlInputError(f"policy {policy.name} returned an array of shape {output.shape} for {n} observations; "
                              f"expected [{n}, {n_actions}] probabilities or [{n}] actions")
-    if checked_log_probabilities(output, np.zeros(n, np.int64), PROBABILITY_TOLERANCE) is None:
-        bad = int(np.argmax(~(np.isfinite(output).all(axis=1) & (np.abs(output.sum(axis=1) - 1) <= 1e-6)
-                              & (output >= 0).all(axis=1) & (output <= 1).all(axis=1))))
+    bad = first_invalid_row(output, np.zeros(n, np.int64), PROBABILITY_TOLERANCE)  # action 0: every row holds it
+    if bad >= 0:
         raise McrlInputError(f"policy {policy.name} returned probabilities {output[bad].tolist()} at step {step} "
                              f"(sub-env {bad}): each row must be in [0, 1] and sum to 1 within {PROBABILITY_TOLERANCE}")
     return sampled_actions(output, uniforms)

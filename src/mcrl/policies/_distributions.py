@@ -47,11 +47,16 @@ def taken_log_probabilities(probs: np.ndarray, action: np.ndarray, tolerance: fl
 def checked_log_probabilities(probs: np.ndarray, action: np.ndarray, tolerance: float) -> np.ndarray | None:
     """``log pi(A_t | S_t)`` float64 ``[n]`` of a block whose every row passes, else None (the caller then finds and
     names the rows at fault)."""
-    probs = np.ascontiguousarray(probs, dtype=np.float64)
     logp = np.empty(len(probs))
-    if taken_log_probabilities_kernel(probs, np.ascontiguousarray(action, dtype=np.int64), tolerance, logp) >= 0:
-        return None
-    return logp
+    return None if first_invalid_row(probs, action, tolerance, logp) >= 0 else logp
+
+
+def first_invalid_row(probs: np.ndarray, action: np.ndarray, tolerance: float, logp: np.ndarray | None = None) -> int:
+    """The first row of ``probs`` that is not a distribution or does not hold its ``action``, -1 if none (the
+    logs of the rows before it go into ``logp`` when given)."""
+    probs = np.ascontiguousarray(probs, dtype=np.float64)
+    logp = np.empty(len(probs)) if logp is None else logp
+    return int(taken_log_probabilities_kernel(probs, np.ascontiguousarray(action, dtype=np.int64), tolerance, logp))
 
 
 def sampled_actions(probs: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
