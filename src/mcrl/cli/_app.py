@@ -30,7 +30,8 @@ from mcrl.cli._simulate import simulate
 
 app = typer.Typer(
     name="mcrl",
-    help="Tabular Monte Carlo reinforcement learning (Sutton & Barto, chapter 5).",
+    help="Monte Carlo reinforcement learning: Sutton & Barto chapters 5 and 9, off-policy evaluation of logged "
+         "episodes, and the Monte Carlo values and critic audits of learned agents.",
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
