@@ -91,8 +91,33 @@ def checked_order(order, kind: str) -> int:
     return int(order)
 
 
+class DenseBasis:
+    """What the polynomial and Fourier bases share: bounds scaled onto ``[0, 1]``, an order, the coefficient vectors
+    ``c`` of every feature, and one function of ``(s, c)`` in NumPy (``_reference``) and compiled (``_kernel``)."""
+
+    sparse: ClassVar[bool] = False
+    kind: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        init_basis(self)
+
+    @property
+    def spec(self) -> str:
+        return f"{self.kind}:{self.order}"
+
+    def transform(self, obs) -> np.ndarray:
+        """float64 ``[n, n_features]`` (NumPy)."""
+        x = checked_observations(obs, len(self.low), self.spec)
+        return self._reference(x, self.low, self.high, self.coefficients)
+
+    def transform_compiled(self, obs) -> np.ndarray:
+        """:meth:`transform` by the compiled kernel."""
+        x = checked_observations(obs, len(self.low), self.spec)
+        return self._kernel(x, self.low, self.high, self.coefficients)
+
+
 @dataclass(frozen=True, eq=False)
-class PolynomialBasis:
+class PolynomialBasis(DenseBasis):
     """The polynomial basis ``polynomial:ORDER`` (Sutton & Barto 9.5.1, eq. 9.17): ``(order + 1)^d`` dense features
     ``prod_j s_j^{c_j}`` of the scaled observation.
 
@@ -108,29 +133,13 @@ class PolynomialBasis:
     order: int
     coefficients: np.ndarray = field(init=False)
     n_features: int = field(init=False)
-    sparse: ClassVar[bool] = False
     kind: ClassVar[str] = "polynomial"
-
-    def __post_init__(self) -> None:
-        init_basis(self)
-
-    @property
-    def spec(self) -> str:
-        return f"{self.kind}:{self.order}"
-
-    def transform(self, obs) -> np.ndarray:
-        """float64 ``[n, n_features]`` (NumPy)."""
-        x = checked_observations(obs, len(self.low), self.spec)
-        return polynomial_reference(x, self.low, self.high, self.coefficients)
-
-    def transform_compiled(self, obs) -> np.ndarray:
-        """:meth:`transform` by the compiled kernel."""
-        x = checked_observations(obs, len(self.low), self.spec)
-        return polynomial_kernel(x, self.low, self.high, self.coefficients)
+    _reference: ClassVar = staticmethod(polynomial_reference)
+    _kernel: ClassVar = staticmethod(polynomial_kernel)
 
 
 @dataclass(frozen=True, eq=False)
-class FourierBasis:
+class FourierBasis(DenseBasis):
     """The Fourier cosine basis ``fourier:ORDER`` (Sutton & Barto 9.5.2, eq. 9.18): ``(order + 1)^d`` dense
     features ``cos(pi c . s)`` of the scaled observation.
 
@@ -146,25 +155,9 @@ class FourierBasis:
     order: int
     coefficients: np.ndarray = field(init=False)
     n_features: int = field(init=False)
-    sparse: ClassVar[bool] = False
     kind: ClassVar[str] = "fourier"
-
-    def __post_init__(self) -> None:
-        init_basis(self)
-
-    @property
-    def spec(self) -> str:
-        return f"{self.kind}:{self.order}"
-
-    def transform(self, obs) -> np.ndarray:
-        """float64 ``[n, n_features]`` (NumPy)."""
-        x = checked_observations(obs, len(self.low), self.spec)
-        return fourier_reference(x, self.low, self.high, self.coefficients)
-
-    def transform_compiled(self, obs) -> np.ndarray:
-        """:meth:`transform` by the compiled kernel."""
-        x = checked_observations(obs, len(self.low), self.spec)
-        return fourier_kernel(x, self.low, self.high, self.coefficients)
+    _reference: ClassVar = staticmethod(fourier_reference)
+    _kernel: ClassVar = staticmethod(fourier_kernel)
 
 
 def init_basis(basis: PolynomialBasis | FourierBasis) -> None:

@@ -75,8 +75,27 @@ def cells_across(span: np.ndarray, width: np.ndarray) -> np.ndarray:
                       1).astype(np.int64)
 
 
+class GridCells:
+    """What state aggregation and one-hot share: a grid of cells ``width`` wide from ``low``, ``n_bins`` along each
+    coordinate, one active feature per observation (its cell's flat index)."""
+
+    def active(self, obs) -> np.ndarray:
+        """int64 ``[n, 1]``: the cell of each observation (NumPy)."""
+        return grid_active_reference(checked_observations(obs, len(self.low), self.spec), self.low, self.width,
+                                     self.n_bins)
+
+    def active_compiled(self, obs) -> np.ndarray:
+        """:meth:`active` by the compiled kernel."""
+        return grid_active_kernel(checked_observations(obs, len(self.low), self.spec), self.low, self.width,
+                                  self.n_bins)
+
+    def transform(self, obs) -> np.ndarray:
+        """float64 ``[n, n_features]``: the 0/1 indicator of each observation's cell."""
+        return dense_from_active(self.active(obs), self.n_features)
+
+
 @dataclass(frozen=True, eq=False)
-class StateAggregation:
+class StateAggregation(GridCells):
     """State aggregation ``aggregate:SIZE``: groups of ``size`` consecutive states of a table (or cells ``size``
     wide along each coordinate of a bounded vector), one active feature per observation (Sutton & Barto 9.3).
 
@@ -115,23 +134,10 @@ class StateAggregation:
     def width(self) -> np.ndarray:
         return np.full(len(self.low), self.size)
 
-    def active(self, obs) -> np.ndarray:
-        """int64 ``[n, 1]``: the group of each observation (NumPy)."""
-        return grid_active_reference(checked_observations(obs, len(self.low), self.spec), self.low, self.width,
-                                     self.n_bins)
-
-    def active_compiled(self, obs) -> np.ndarray:
-        """:meth:`active` by the compiled kernel."""
-        return grid_active_kernel(checked_observations(obs, len(self.low), self.spec), self.low, self.width,
-                                  self.n_bins)
-
-    def transform(self, obs) -> np.ndarray:
-        """float64 ``[n, n_features]``: the 0/1 indicator of each observation's group."""
-        return dense_from_active(self.active(obs), self.n_features)
 
 
 @dataclass(frozen=True, eq=False)
-class OneHot:
+class OneHot(GridCells):
     """The table as features, ``onehot``: one feature per table state (a grid of cells one state wide), so
     linear function approximation with it is the tabular method.
 
@@ -167,16 +173,3 @@ class OneHot:
     def width(self) -> np.ndarray:
         return np.ones(len(self.low))
 
-    def active(self, obs) -> np.ndarray:
-        """int64 ``[n, 1]``: the table index of each observation (NumPy)."""
-        return grid_active_reference(checked_observations(obs, len(self.low), self.spec), self.low, self.width,
-                                     self.n_bins)
-
-    def active_compiled(self, obs) -> np.ndarray:
-        """:meth:`active` by the compiled kernel."""
-        return grid_active_kernel(checked_observations(obs, len(self.low), self.spec), self.low, self.width,
-                                  self.n_bins)
-
-    def transform(self, obs) -> np.ndarray:
-        """float64 ``[n, n_features]``: one-hot rows."""
-        return dense_from_active(self.active(obs), self.n_features)
