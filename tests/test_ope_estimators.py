@@ -387,6 +387,22 @@ def test_fitted_q_is_cross_fitted_on_two_seeded_random_folds():
     assert len(episode_contributions(data, "dr", seed=spawn_generators(1, 1)[0])) == 101
 
 
+def test_random_halves_are_exact_halves_and_every_split_is_equally_likely():
+    rng = spawn_generators(5, 1)[0]
+    for n in (2, 3, 8, 101, 100_001):
+        a, b = random_halves(n, rng)
+        assert len(a) == n // 2 and len(b) == n - n // 2
+        np.testing.assert_array_equal(np.sort(np.concatenate([a, b])), np.arange(n))
+        assert np.all(np.diff(a) > 0) and np.all(np.diff(b) > 0)
+    draws = 30_000  # 5 positions: 10 splits of 2, each 1 / 10; its count's standard error is 52
+    counts = {}
+    for _ in range(draws):
+        split = tuple(random_halves(5, rng)[0].tolist())
+        counts[split] = counts.get(split, 0) + 1
+    assert len(counts) == 10
+    assert all(abs(c - draws / 10) < 5 * math.sqrt(draws * 0.1 * 0.9) for c in counts.values()), counts
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Sutton & Barto, Examples 5.4 and 5.5
 # ---------------------------------------------------------------------------------------------------------------

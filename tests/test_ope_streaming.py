@@ -445,6 +445,18 @@ def test_the_dr_corrections_kernel_gives_the_bits_of_its_twin():
     assert dr_corrections_kernel.signatures  # the compiled kernel ran
 
 
+def test_the_dr_corrections_of_two_models_give_each_episode_its_own_model():
+    data, q = random_logs(17, 60)
+    q_b = q[::-1].copy()
+    model = (np.arange(60) % 3 == 0)
+    delta, v_start = dr_corrections(data, np.stack([q, q_b]), 0.9, model=model)
+    np.testing.assert_array_equal(delta, dr_corrections_reference(data, np.stack([q, q_b]), 0.9, model=model)[0])
+    one, other = dr_corrections(data, q, 0.9), dr_corrections(data, q_b, 0.9)
+    step_model = np.repeat(model, data.episodes.lengths)
+    np.testing.assert_array_equal(delta, np.where(step_model, other[0], one[0]))
+    np.testing.assert_array_equal(v_start, np.where(model, other[1], one[1]))
+
+
 # ------------------------------------------------------------------------------------------------------ files
 
 

@@ -476,37 +476,55 @@ def subset(data: OffPolicyBatch, episodes: np.ndarray) -> OffPolicyBatch:
 
 
 @nb.njit(cache=True, nogil=True)
-def dr_corrections_kernel(reward, state, action, offsets, q, v, gamma, delta, v_start):
+def dr_corrections_kernel(reward, state, action, offsets, q, v, model, gamma, delta, v_start):
     """``delta_t = R_{t+1} - Q(S_t, A_t) + gamma V(S_{t+1})`` (``V = 0`` after an episode's last step) into
-    ``delta`` (``[n_steps]``) and ``V(S_0)`` into ``v_start`` (``[n_episodes]``), with ``v[s] = sum_a pi(a | s)
-    Q(s, a)``. Twin: :func:`dr_corrections_reference` (the same operations, so the same bits)."""
+    ``delta`` (``[n_steps]``) and ``V(S_0)`` into ``v_start`` (``[n_episodes]``), with ``v[m, s] = sum_a pi(a | s)
+    Q_m(s, a)``: episode ``i`` is corrected with ``Q_m``, ``m = model[i]`` (``q``: ``[n_models, n_states,
+    n_actions]``; cross-fitting passes two). Twin: :func:`dr_corrections_reference` (the same operations, so the
+    same bits)."""
     for i in range(len(offsets) - 1):
         lo, hi = offsets[i], offsets[i + 1]
-        v_start[i] = v[state[lo]]
+        m = model[i]
+        v_start[i] = v[m, state[lo]]
         for k in range(lo, hi):
-            v_next = v[state[k + 1]] if k + 1 < hi else 0.0
-            delta[k] = reward[k] - q[state[k], action[k]] + gamma * v_next
+            v_next = v[m, state[k + 1]] if k + 1 < hi else 0.0
+            delta[k] = reward[k] - q[m, state[k], action[k]] + gamma * v_next
 
 
-def dr_corrections(data: OffPolicyBatch, q: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+def dr_corrections(data: OffPolicyBatch, q: np.ndarray, gamma: float, model: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """``(delta [n_steps], v_start [n_episodes])`` of a Q model: ``delta_t = R_{t+1} - Q(S_t, A_t) + gamma V(S_{t+1})``
-    with ``V(S_T) = 0`` after the last logged step, and ``V(S_0)`` of each episode (:func:`dr_corrections_kernel`)."""
+    with ``V(S_T) = 0`` after the last logged step, and ``V(S_0)`` of each episode (:func:`dr_corrections_kernel`).
+
+    ``q``: ``[n_states, n_actions]``, or ``[n_models, n_states, n_actions]`` with ``model`` (``[n_episodes]``) the
+    model each episode is corrected with."""
     e = data.episodes
-    q = np.ascontiguousarray(q, dtype=np.float64)
+    q, model = stacked_models(q, model, e.n_episodes)
     delta, v_start = np.empty(e.n_steps), np.empty(e.n_episodes)
-    dr_corrections_kernel(e.reward, e.state, e.action, e.offsets, q, (data.target_probs * q).sum(axis=1), gamma,
-                          delta, v_start)
+    dr_corrections_kernel(e.reward, e.state, e.action, e.offsets, q, (data.target_probs * q).sum(axis=2), model,
+                          gamma, delta, v_start)
     return delta, v_start
 
 
-def dr_corrections_reference(data: OffPolicyBatch, q: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+def stacked_models(q: np.ndarray, model: np.ndarray | None, n_episodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(q [n_models, n_states, n_actions], model [n_episodes])`` of :func:`dr_corrections`'s arguments."""
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    if q.ndim == 2:
+        return q[None], np.zeros(n_episodes, np.intp)
+    return q, np.ascontiguousarray(model, dtype=np.intp)
+
+
+def dr_corrections_reference(data: OffPolicyBatch, q: np.ndarray, gamma: float, model: np.ndarray | None = None
+                             ) -> tuple[np.ndarray, np.ndarray]:
     """NumPy twin of :func:`dr_corrections`."""
     e = data.episodes
-    v = (data.target_probs * q).sum(axis=1)
+    q, model = stacked_models(q, model, e.n_episodes)
+    v = (data.target_probs * q).sum(axis=2)
+    step_model = np.repeat(model, e.lengths)
     v_next = np.zeros(e.n_steps)
-    v_next[:-1] = v[e.state[1:]]
+    v_next[:-1] = v[step_model[:-1], e.state[1:]]
     v_next[e.offsets[1:] - 1] = 0.0
-    return e.reward - q[e.state, e.action] + gamma * v_next, v[e.state[e.offsets[:-1]]]
+    return e.reward - q[step_model, e.state, e.action] + gamma * v_next, v[model, e.state[e.offsets[:-1]]]
 
 
 def step_dr_corrections(data: OffPolicyBatch, gamma: float, values: StepValues | None = None
@@ -680,17 +698,24 @@ def cross_fitted_corrections(data: OffPolicyBatch, folds: tuple[np.ndarray, np.n
     in_a[folds[0]] = True
     q_a = weighted_is_q(data, gamma, np.where(in_a, weights, 0.0))
     q_b = weighted_is_q(data, gamma, np.where(in_a, 0.0, weights))
-    (delta_a, v_a), (delta_b, v_b) = dr_corrections(data, q_a, gamma), dr_corrections(data, q_b, gamma)
-    step_in_a = np.repeat(in_a, data.episodes.lengths)
-    return (np.where(step_in_a, delta_b, delta_a), np.where(in_a, v_b, v_a)), (q_a, q_b)
+    return dr_corrections(data, np.stack([q_a, q_b]), gamma, model=in_a), (q_a, q_b)
 
 
 def random_halves(n_episodes: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Two random folds of the episode positions: ``n // 2`` of them and the rest, each sorted."""
+    """Two random folds of the episode positions: ``n // 2`` of them and the rest, each sorted, every such split
+    equally likely.
+
+    Each position joins the first fold with probability 1/2 (a random bit), then a uniform choice of its surplus
+    leaves it (or of its deficit joins it): a uniform subset of one size, thinned or grown uniformly, is a uniform
+    subset of the other (a permutation of all positions does the same at several times the cost on millions of
+    episodes)."""
     if n_episodes < 2:
         raise McrlInputError("cross-fitting a Q model on two folds of the episodes needs at least 2 episodes")
-    in_first = np.zeros(n_episodes, bool)
-    in_first[rng.permutation(n_episodes)[: n_episodes // 2]] = True  # flatnonzero is sorted: no sort needed
+    in_first = np.unpackbits(np.frombuffer(rng.bytes(-(-n_episodes // 8)), np.uint8), count=n_episodes).view(bool)
+    surplus = int(np.count_nonzero(in_first)) - n_episodes // 2
+    if surplus:
+        movers = np.flatnonzero(in_first if surplus > 0 else ~in_first)
+        in_first[rng.choice(movers, abs(surplus), replace=False)] = surplus < 0
     return np.flatnonzero(in_first), np.flatnonzero(~in_first)
 
 

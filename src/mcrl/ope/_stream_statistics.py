@@ -613,7 +613,8 @@ class ChunkColumns:
         if q is None:
             return np.zeros(0), np.zeros(0)
         delta, v_start = np.empty(self.n_steps), np.empty(self.n_episodes)
-        dr_corrections_kernel(self.reward, self.state, self.action, self.offsets, q, v, gamma, delta, v_start)
+        dr_corrections_kernel(self.reward, self.state, self.action, self.offsets, q[None], v[None],
+                              np.zeros(self.n_episodes, np.intp), gamma, delta, v_start)
         return delta, v_start
 
 
