@@ -41,6 +41,7 @@ def commands(data: Path) -> dict[str, list[str]]:
                                   str(data / "report")],
         "evaluate big, 4 estimators": ["evaluate", str(big), "--target", "stick20", "--estimators",
                                        "ois,wis,pdis,wpdis"],
+        "evaluate big, defaults": ["evaluate", str(big), "--target", "stick20"],
     }
 
 

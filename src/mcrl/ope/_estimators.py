@@ -666,6 +666,16 @@ def weighted_is_q(data: OffPolicyBatch, gamma: float, counts: np.ndarray) -> np.
     shape = (e.state_space.n, e.n_actions)
     q_num, q_den, shift = np.empty(shape), np.empty(shape), np.empty(shape)
     fit_q_kernel(data.log_ratio, e.reward, e.state, e.action, e.offsets, counts, gamma, q_num, q_den, shift)
+    return q_from_sums(q_num, q_den)
+
+
+def q_from_sums(q_num: np.ndarray, q_den: np.ndarray) -> np.ndarray:
+    """``Q = q_num / q_den`` per pair from the sums of :func:`fit_q_kernel` (each pair's shift cancels), 0 where no
+    weight reached the pair.
+
+    Measured and not kept (issue 17): filling such pairs with their state's pooled ratio, or the target-weighted
+    mean of the state's reached actions, cut the variance of ``dr`` on the racetrack by a third at 500 episodes
+    but lowered its coverage on Blackjack logs of 100 and 500 episodes by 1-3 points (docs/ope-estimators.md)."""
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(q_den > 0, q_num / q_den, 0.0)
 

@@ -84,6 +84,7 @@ from mcrl.ope._estimators import (
     check_q_model,
     check_threshold,
     fit_q_kernel,
+    q_from_sums,
 )
 from mcrl.ope._evaluation import Evaluation
 from mcrl.ope._intervals import Estimate
@@ -568,8 +569,7 @@ def streamed_statistics(chunks, estimators, *, gamma: float, clip: float | None,
         if fit_q:
             if stats.n_episodes < 2:
                 raise McrlInputError("cross-fitting a Q model on two folds of the episodes needs at least 2 episodes")
-            with np.errstate(invalid="ignore", divide="ignore"):
-                stats.cross_fitted = tuple(np.where(q_den > 0, q_num / q_den, 0.0) for q_num, q_den, _ in q_sums)
+            stats.cross_fitted = tuple(q_from_sums(q_num, q_den) for q_num, q_den, _ in q_sums)
             stats.q_source = (f"cross-fitted: fitted on the {(stats.n_episodes + 1) // 2} episodes at even positions "
                               f"and on the {stats.n_episodes // 2} at odd positions (every-visit weighted IS), each "
                               "used on the other")
