@@ -88,9 +88,11 @@ def t_interval_of_mean(terms: np.ndarray, confidence_level: float = DEFAULT_CONF
     """``(low, high, standard_error)`` of the mean of independent ``terms``: the :func:`t_interval` with
     ``se = s / sqrt(n)``; NaN for ``n < 2`` or non-finite terms."""
     n = len(terms)
-    if n < 2 or not np.isfinite(terms).all():
+    mean = float(np.mean(terms)) if n else math.nan
+    if n < 2 or not math.isfinite(mean):  # a NaN or infinite term makes the mean so
         return math.nan, math.nan, math.nan
-    mean, se = float(np.mean(terms)), float(np.std(terms, ddof=1) / math.sqrt(n))
+    deviations = terms - mean
+    se = math.sqrt(float(np.dot(deviations, deviations)) / (n - 1) / n)  # np.std's passes, in one (7M terms: 4x)
     return (*t_interval(mean, se, n, confidence_level), se)
 
 

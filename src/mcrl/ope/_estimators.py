@@ -400,13 +400,14 @@ def episode_terms_kernel(log_ratio, reward, delta, v_start, offsets, gamma, log_
 
 
 @nb.njit(cache=True, nogil=True)
-def fit_q_kernel(log_ratio, reward, state, action, offsets, counts, gamma, q_num, q_den, shift):
+def fit_q_kernel(log_ratio, reward, state, action, offsets, counts, model, gamma, q_num, q_den, shift):
     """Every-visit weighted importance sampling of ``q_pi`` (Sutton & Barto section 5.6, for action values).
 
     Each visit of ``(S_t, A_t)`` adds its return ``G_t`` with weight ``c_i W_t``, ``W_t = prod_{k > t} rho_k``
     (unclipped: the action at ``t`` is given, only the rest of the episode is reweighted), walking each episode
-    backwards as the textbook's algorithm box does. ``q_num``, ``q_den``: ``[n_states, n_actions]`` sums, each a
-    multiple of ``exp(shift)`` (log space, as in :func:`weighted_sums_kernel`).
+    backwards as the textbook's algorithm box does. ``q_num``, ``q_den``: ``[n_models, n_states, n_actions]`` sums,
+    each a multiple of ``exp(shift)`` (log space, as in :func:`weighted_sums_kernel`); episode ``i`` adds to those
+    of model ``model[i]`` (cross-fitting fits its two folds in one pass).
     """
     q_num[:] = 0.0
     q_den[:] = 0.0
@@ -415,19 +416,20 @@ def fit_q_kernel(log_ratio, reward, state, action, offsets, counts, gamma, q_num
         c = counts[i]
         if c == 0.0:
             continue
+        m = model[i]
         g = 0.0
         log_w = 0.0
         for k in range(offsets[i + 1] - 1, offsets[i] - 1, -1):
             g = reward[k] + gamma * g
             s, a = state[k], action[k]
-            if log_w > shift[s, a]:
-                scale = exp_nonpositive(shift[s, a] - log_w)
-                q_num[s, a] *= scale
-                q_den[s, a] *= scale
-                shift[s, a] = log_w
-            w = c * exp_nonpositive(log_w - shift[s, a])
-            q_num[s, a] += w * g
-            q_den[s, a] += w
+            if log_w > shift[m, s, a]:
+                scale = exp_nonpositive(shift[m, s, a] - log_w)
+                q_num[m, s, a] *= scale
+                q_den[m, s, a] *= scale
+                shift[m, s, a] = log_w
+            w = c * exp_nonpositive(log_w - shift[m, s, a])
+            q_num[m, s, a] += w * g
+            q_den[m, s, a] += w
             log_w += log_ratio[k]
 
 
@@ -660,13 +662,18 @@ def fit_q_model(data: OffPolicyBatch, *, gamma: float = 1.0, counts: np.ndarray 
     return weighted_is_q(data, check_gamma(gamma), check_counts(counts, data.episodes.n_episodes))
 
 
-def weighted_is_q(data: OffPolicyBatch, gamma: float, counts: np.ndarray) -> np.ndarray:
-    """:func:`fit_q_model` with checked options (``counts`` may be all 0: then Q is 0)."""
+def weighted_is_q(data: OffPolicyBatch, gamma: float, counts: np.ndarray, model: np.ndarray | None = None,
+                  n_models: int = 1) -> np.ndarray:
+    """:func:`fit_q_model` with checked options (``counts`` may be all 0: then Q is 0); with ``model``
+    (``[n_episodes]``, each in ``0 .. n_models - 1``) the ``[n_models, n_states, n_actions]`` fits of the episodes
+    of each model, in one pass."""
     e = data.episodes
-    shape = (e.state_space.n, e.n_actions)
+    shape = (n_models, e.state_space.n, e.n_actions)
     q_num, q_den, shift = np.empty(shape), np.empty(shape), np.empty(shape)
-    fit_q_kernel(data.log_ratio, e.reward, e.state, e.action, e.offsets, counts, gamma, q_num, q_den, shift)
-    return q_from_sums(q_num, q_den)
+    fit_q_kernel(data.log_ratio, e.reward, e.state, e.action, e.offsets, counts,
+                 np.zeros(e.n_episodes, np.intp) if model is None else model, gamma, q_num, q_den, shift)
+    q = q_from_sums(q_num, q_den)
+    return q[0] if model is None else q
 
 
 def q_from_sums(q_num: np.ndarray, q_den: np.ndarray) -> np.ndarray:
@@ -704,11 +711,10 @@ def cross_fitted_corrections(data: OffPolicyBatch, folds: tuple[np.ndarray, np.n
     """``((delta, v_start), (q_a, q_b))`` of cross-fitting (Chernozhukov et al. 2018): Q fitted on each fold (episode
     positions ``folds[0]``, ``folds[1]``; ``weights`` weight the fits) and each episode's corrections from the Q of
     the fold it is not in, so every episode is evaluated and none with a Q fitted on itself."""
-    in_a = np.zeros(data.episodes.n_episodes, bool)
-    in_a[folds[0]] = True
-    q_a = weighted_is_q(data, gamma, np.where(in_a, weights, 0.0))
-    q_b = weighted_is_q(data, gamma, np.where(in_a, 0.0, weights))
-    return dr_corrections(data, np.stack([q_a, q_b]), gamma, model=in_a), (q_a, q_b)
+    in_b = np.ones(data.episodes.n_episodes, np.intp)
+    in_b[folds[0]] = 0
+    q = weighted_is_q(data, gamma, weights, model=in_b, n_models=2)  # q[0] fitted on fold a, q[1] on fold b
+    return dr_corrections(data, q, gamma, model=1 - in_b), (q[0], q[1])
 
 
 def random_halves(n_episodes: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -394,12 +394,11 @@ def later_chunks(source, stats: StreamStatistics):
 def fitted_q_sums(columns: ChunkColumns, stats: StreamStatistics, q_sums: list | None) -> list:
     """The two Q fits' sums (:func:`~mcrl.ope._estimators.fit_q_kernel`) over the episodes at even and at odd
     positions so far, this chunk's added (its first episode is at position ``stats.n_episodes``)."""
-    fits = []
-    for parity in parities(stats.n_episodes, columns.n_episodes):
-        sums = tuple(np.empty((stats.state_space.n, stats.n_actions)) for _ in range(3))
-        fit_q_kernel(columns.log_ratio, columns.reward, columns.state, columns.action, columns.offsets,
-                     parity.astype(np.float64), stats.gamma, *sums)
-        fits.append(sums)
+    odd = parities(stats.n_episodes, columns.n_episodes)[1]
+    sums = tuple(np.empty((2, stats.state_space.n, stats.n_actions)) for _ in range(3))
+    fit_q_kernel(columns.log_ratio, columns.reward, columns.state, columns.action, columns.offsets,
+                 np.ones(columns.n_episodes), odd.astype(np.intp), stats.gamma, *sums)
+    fits = [tuple(x[m] for x in sums) for m in (0, 1)]
     return fits if q_sums is None else [merged_q_sums(a, b) for a, b in zip(q_sums, fits, strict=True)]
 
 
