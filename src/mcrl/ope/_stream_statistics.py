@@ -336,12 +336,9 @@ class StreamStatistics:
         if self.cross_fitted is None:
             v = None if self.q_model is None else (self.target_probs * self.q_model).sum(axis=1)
             return columns.corrections(self.q_model, v, self.gamma)
-        q_even, q_odd = self.cross_fitted
-        from_even, from_odd = (columns.corrections(q, (self.target_probs * q).sum(axis=1), self.gamma)
-                               for q in (q_even, q_odd))
-        even = ~(np.arange(position, position + columns.n_episodes) % 2).astype(bool)
-        step_even = np.repeat(even, np.diff(columns.offsets))
-        return (np.where(step_even, from_odd[0], from_even[0]), np.where(even, from_odd[1], from_even[1]))
+        q = np.stack(self.cross_fitted)  # fitted on the episodes at even positions, then on those at odd ones
+        even = 1 - np.arange(position, position + columns.n_episodes) % 2
+        return columns.corrections(q, (self.target_probs * q).sum(axis=2), self.gamma, model=even)
 
     def values(self) -> dict[str, float]:
         """The point estimates from the tables (the doubly robust ones from the cross-fitted sums when fitted)."""
@@ -608,13 +605,18 @@ class ChunkColumns:
     def max_length(self) -> int:
         return int(np.diff(self.offsets).max())
 
-    def corrections(self, q: np.ndarray | None, v: np.ndarray | None, gamma: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(delta [n_steps], V(S_0) [n_episodes])`` of the Q model (empty arrays without one)."""
+    def corrections(self, q: np.ndarray | None, v: np.ndarray | None, gamma: float, model: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(delta [n_steps], V(S_0) [n_episodes])`` of the Q model (empty arrays without one); with ``model``,
+        ``q`` and ``v`` stack several and episode ``i`` is corrected with ``model[i]``
+        (:func:`~mcrl.ope._estimators.dr_corrections_kernel`)."""
         if q is None:
             return np.zeros(0), np.zeros(0)
         delta, v_start = np.empty(self.n_steps), np.empty(self.n_episodes)
-        dr_corrections_kernel(self.reward, self.state, self.action, self.offsets, q[None], v[None],
-                              np.zeros(self.n_episodes, np.intp), gamma, delta, v_start)
+        if model is None:
+            q, v, model = q[None], v[None], np.zeros(self.n_episodes, np.intp)
+        dr_corrections_kernel(self.reward, self.state, self.action, self.offsets, q, v, model.astype(np.intp), gamma,
+                              delta, v_start)
         return delta, v_start
 
 
