@@ -29,6 +29,13 @@ exact value of the target (:func:`mcrl.evaluate_policy` on ``env.model``). The m
   pseudo-values ``n theta - (n - 1) theta_(i)`` (their standard deviation and skewness), centred on the estimate;
 * ``fieller``: for wis, Fieller's interval of the ratio ``mean(w G) / mean(w)`` (the ``theta`` whose t statistic of
   ``mean(w (G - theta))`` is within ``t_{n-1}``); ``t`` for the others;
+* ``t-kurtosis-df``: ``t-jackknife`` with its quantile from a t of ``nu = 2 / (2 / (n - 1) + k / n)`` degrees of
+  freedom, ``k >= 0`` the terms' excess kurtosis (Satterthwaite's match of the variance of the sample variance,
+  ``Var(s^2) / sigma^4 ~ 2 / (n - 1) + k / n``), on the same scales;
+* ``t-edgeworth``: the linear t interval with its quantile moved by the ``1 / n`` Edgeworth term of two-sided
+  coverage of the studentized mean (Hall 1992, section 3.5): ``z* = z - q(z) / n``, ``q(z) = z (k (z^2 - 3) / 12 -
+  g^2 (z^4 + 2 z^2 - 3) / 18 - (z^2 + 3) / 4)`` with the terms' skewness ``g`` and excess kurtosis ``k`` (never
+  below ``z``);
 * ``auto``: the column of the method ``chosen_interval`` picks for ``ci="auto"`` at that size (recorded per cell).
 
 The resampling-based candidates are computed here in linear space from dense ``[n, max_length]`` arrays (checked
@@ -62,6 +69,7 @@ from mcrl.ope._intervals import (
     jackknife_t_interval,
     logit_range,
     one_sign,
+    scaled_t_interval,
     uses_jackknife,
 )
 from mcrl.ope._names import AUTO_CI, DEFAULT_ESTIMATORS, ESTIMATORS
@@ -71,7 +79,8 @@ RESULTS = Path(__file__).parent / "results"
 ENVS = ("blackjack-stick20", "blackjack-near", "frozenlake", "racetrack")
 """The environments, in the order that numbers their seeds (``SeedSequence([seed, index, episodes])``)."""
 SMALL_METHODS = ("t", "bootstrap-percentile", "bootstrap-bca", "bca-influence", "bootstrap-t", "t-jackknife",
-                 "t-jackknife-linear", "t-jackknife-bc", "fieller", "hall", "auto")
+                 "t-jackknife-linear", "t-jackknife-bc", "fieller", "hall", "t-kurtosis-df", "t-edgeworth",
+                 "auto")
 STEPS_PER_EPISODE = 1.37
 """Mean Blackjack episode length under the uniform behaviour (measured: 27,457 steps in 20,000 episodes)."""
 FROZENLAKE_EPSILONS = (0.4, 0.3)
@@ -251,6 +260,15 @@ def hall_interval(value: float, pseudo: np.ndarray, confidence: float) -> tuple[
     return ends[0], ends[1]
 
 
+def skewness_and_excess_kurtosis(x: np.ndarray) -> tuple[float, float]:
+    """``(g, k)`` of the terms ``x`` (moment estimates; ``(0, 0)`` when they are all equal)."""
+    d = x - x.mean()
+    var = float(np.mean(d * d))
+    if not var > 0:
+        return 0.0, 0.0
+    return float(np.mean(d ** 3)) / var ** 1.5, float(np.mean(d ** 4)) / var ** 2 - 3.0
+
+
 def jackknife_se(leave_one_out: np.ndarray) -> np.ndarray:
     n = leave_one_out.shape[1]
     return np.sqrt((n - 1) / n * ((leave_one_out - leave_one_out.mean(axis=1, keepdims=True)) ** 2).sum(axis=1))
@@ -295,12 +313,21 @@ def one_repetition(env, behaviour, target, n: int, max_steps, child: np.random.S
     reward_sign = one_sign(data.episodes.reward)
     for j, name in enumerate(DEFAULT_ESTIMATORS):
         x = terms.by_estimator[name]
-        out[("t-jackknife", name)] = jackknife_t_interval(name, theta[j], x, jack[j] if small else None, g_lo, g_hi,
-                                                          confidence, reward_sign)[:2]
+        low, high, se = jackknife_t_interval(name, theta[j], x, jack[j] if small else None, g_lo, g_hi, confidence,
+                                             reward_sign)
+        out[("t-jackknife", name)] = (low, high)
         out[("t-jackknife-linear", name)] = t_interval(theta[j], se_j[j], n, confidence)
         out[("t-jackknife-bc", name)] = t_interval(bias_corrected[j], se_j[j], n, confidence)
         out[("fieller", name)] = out[("t", name)]
         out[("hall", name)] = hall_interval(theta[j], n * theta[j] - (n - 1) * jack[j], confidence)
+        g, k = skewness_and_excess_kurtosis(x)
+        nu = 2.0 / (2.0 / (n - 1) + max(k, 0.0) / n)
+        widen = float(t_quantile(confidence, nu) / t_quantile(confidence, n - 1))
+        out[("t-kurtosis-df", name)] = scaled_t_interval(name, theta[j], se * widen, n, g_lo, g_hi, confidence,
+                                                         reward_sign)
+        z = float(t_quantile(confidence, n - 1))
+        q = z * (k * (z * z - 3) / 12 - g * g * (z ** 4 + 2 * z * z - 3) / 18 - (z * z + 3) / 4)
+        out[("t-edgeworth", name)] = t_interval(theta[j], se * max(z - q / n, z) / z, n, confidence)
     out[("fieller", "wis")] = fieller_interval(dense.w, dense.w * dense.g, confidence)
     _, se_hat = dense.estimates_and_ses(np.ones((1, n)))
     alpha = (1.0 - confidence) / 2.0

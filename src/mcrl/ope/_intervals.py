@@ -347,14 +347,21 @@ def jackknife_t_interval(estimator: str, value: float, terms: np.ndarray, leave_
         se = float(np.std(terms, ddof=1) / math.sqrt(n))
     else:
         se = float(jackknife_standard_errors(leave_one_out[None, :])[0])
+    return (*scaled_t_interval(estimator, value, se, n, g_lo, g_hi, confidence_level, reward_sign), se)
+
+
+def scaled_t_interval(estimator: str, value: float, standard_error: float, n: int, g_lo: float, g_hi: float,
+                      confidence_level: float, reward_sign: float = 0.0) -> tuple[float, float]:
+    """The Student t interval of ``t-jackknife`` on the estimator's scale: ``wis`` on the logit scale of
+    ``[g_lo, g_hi]``, ``ONE_SIGNED_ESTIMATORS`` on the log scale when ``reward_sign`` is not 0, else linear."""
     sign = reward_sign if estimator in ONE_SIGNED_ESTIMATORS else 0.0
     if estimator == "wis":
-        low, high = logit_t_interval(value, se, n, g_lo, g_hi, confidence_level)
-    elif sign and sign * value > 0:
-        low, high = sorted(sign * bound for bound in log_t_interval(sign * value, se, n, confidence_level))
-    else:
-        low, high = t_interval(value, se, n, confidence_level)
-    return low, high, se
+        return logit_t_interval(value, standard_error, n, g_lo, g_hi, confidence_level)
+    if sign and sign * value > 0:
+        low, high = sorted(sign * bound for bound in log_t_interval(sign * value, standard_error, n,
+                                                                     confidence_level))
+        return low, high
+    return t_interval(value, standard_error, n, confidence_level)
 
 
 ONE_SIGNED_ESTIMATORS = ("ois", "pdis", "wpdis")
