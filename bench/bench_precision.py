@@ -10,6 +10,9 @@ the half-width is at most EPS. Two rules, each with its own interval at the stop
 
 * ``confidence-sequence`` (mcrl's): the asymptotic confidence sequence of Waudby-Smith et al. (2024), tuned for the
   first round (:func:`mcrl.prediction._agents.sequential_rounds`): valid whatever the stopping rule;
+* ``two-stage`` (mcrl's ``--precision-rule two-stage``, Stein 1945, :func:`mcrl.prediction._agents.two_stage_rounds`):
+  the first round's standard deviation sizes a second stage, whose mean -/+ EPS is the interval (its episodes
+  counted with the first round's);
 * ``t at the stop`` (Chow & Robbins 1965, fixed-width sequential estimation): the t interval, asymptotically exact
   as EPS -> 0 because the rule looks only at the standard deviation, not at the mean.
 
@@ -35,7 +38,7 @@ from scipy import stats
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "src"))
 
-from mcrl.prediction._agents import sequential_rounds  # noqa: E402
+from mcrl.prediction._agents import sequential_rounds, two_stage_rounds  # noqa: E402
 
 CASES = ((0.0139, 0.007), (0.0139, 0.003), (0.05, 0.005), (0.3, 0.01), (0.5, 0.02))
 LEVEL = 0.95
@@ -66,6 +69,12 @@ def confidence_sequence(p: float, eps: float, seed: int) -> tuple[bool, int]:
     return abs(returns.mean() - p) <= half, len(returns)
 
 
+def two_stage(p: float, eps: float, seed: int) -> tuple[bool, int]:
+    first, parts, half = two_stage_rounds(bernoulli_round(p), MAX_N, eps, LEVEL, seed)
+    returns = np.concatenate([part.returns for part in parts])
+    return abs(returns.mean() - p) <= half, len(returns) + len(first.returns)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repetitions", type=int, default=2000)
@@ -74,7 +83,8 @@ def main() -> None:
     start = time.perf_counter()
     print(f"{'p':>7} {'EPS':>6} {'rule':22} {'coverage':>9} {'mean episodes':>14}")
     for p, eps in CASES:
-        for rule, run in (("confidence-sequence", confidence_sequence), ("t at the stop", t_at_the_stop)):
+        for rule, run in (("confidence-sequence", confidence_sequence), ("two-stage", two_stage),
+                          ("t at the stop", t_at_the_stop)):
             outcomes = [run(p, eps, seed) for seed in range(args.repetitions)]
             coverage = float(np.mean([covered for covered, _ in outcomes]))
             episodes = float(np.mean([n for _, n in outcomes]))

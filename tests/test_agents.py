@@ -303,6 +303,57 @@ def test_predict_stops_at_the_precision_asked(frozenlake_values):
     assert "stopped after" in result.notes[0]
 
 
+def test_the_two_stage_rule_covers_near_nominal_with_fewer_episodes(frozenlake_values):
+    from mcrl._core.stats import t_quantile
+    from mcrl.prediction._agents import sequential_rounds, two_stage_rounds
+
+    p = frozenlake_values.start_value
+    covered, sizes, sequence_sizes = [], [], []
+    for rep in range(2000):  # the coverage's binomial SE: 0.5 points
+        first, parts, half = two_stage_rounds(bernoulli_rounds(p), 100_000, 0.007, 0.95, rep)
+        returns = np.concatenate([part.returns for part in parts])
+        assert half == 0.007 and len(first.returns) == 1000
+        covered.append(abs(returns.mean() - p) <= half)
+        sizes.append(len(first.returns) + len(returns))
+        if rep < 200:
+            sequence_sizes.append(sum(len(part.returns) for part in sequential_rounds(
+                bernoulli_rounds(p), 100_000, 0.007, 0.95, rep)[0]))
+    assert abs(np.mean(covered) - 0.95) <= 0.015  # measured 94.0% (the confidence sequence: 98-99.6%)
+    assert np.mean(sizes) < 0.8 * np.mean(sequence_sizes)
+    # the second stage's size follows the first round's standard deviation: (t s_1 / EPS)^2
+    first, parts, _ = two_stage_rounds(bernoulli_rounds(p), 100_000, 0.007, 0.95, 3)
+    s_1 = np.std(first.returns, ddof=1)
+    assert sum(len(part.returns) for part in parts) == math.ceil((float(t_quantile(0.95, 999)) * s_1 / 0.007) ** 2)
+
+
+def test_the_two_stage_rule_stops_short_at_the_episodes_allowed(frozenlake_values):
+    result = evaluate_agent("FrozenLake-v1", uniform4, 1500, seed=4, n_envs=16, precision=0.001,
+                            precision_rule="two-stage", options=NO_TIME_LIMIT)
+    low, high = result.interval
+    assert result.interval_method == "two-stage" and len(result.episodes.returns) == 500
+    assert (high - low) / 2 > 0.001 and "stopped it short" in result.notes[0]
+    done = evaluate_agent("FrozenLake-v1", uniform4, 20_000, seed=4, n_envs=16, precision=0.01,
+                          precision_rule="two-stage", options=NO_TIME_LIMIT)
+    assert done.interval[1] - done.interval[0] == pytest.approx(0.02)
+    assert "the first 1000 episodes sized the run" in done.notes[0]
+    with pytest.raises(McrlInputError, match="precision rule must be one of confidence-sequence, two-stage"):
+        evaluate_agent("FrozenLake-v1", uniform4, 2000, precision=0.01, precision_rule="stein")
+
+
+def test_predict_takes_the_precision_rule(tmp_path):
+    (tmp_path / "agent.py").write_text("import numpy as np\n\n\ndef uniform4(obs):\n"
+                                       "    return np.full((len(obs), 4), 0.25)\n")
+    spec = f"{tmp_path / 'agent.py'}:uniform4"
+    status, stdout, stderr = run_mcrl("predict", "FrozenLake-v1", "--policy", spec, "--episodes", 20000,
+                                      "--precision", 0.01, "--precision-rule", "two-stage", "--json")
+    assert status == 0, stderr
+    document = json.loads(stdout)
+    low, high = document["start_value"]["ci"]
+    assert high - low == pytest.approx(0.02) and document["start_value"]["ci_method"] == "two-stage"
+    status, _, stderr = run_mcrl("predict", "FrozenLake-v1", "--policy", spec, "--precision-rule", "two-stage")
+    assert status == 2 and stderr == "error: --precision-rule applies with --precision\n"
+
+
 def test_the_episodes_are_the_same_on_an_executor(tmp_path):
     from mcrl._core.executors import LocalExecutor
     from mcrl.policies._functions import load_function

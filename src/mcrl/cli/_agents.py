@@ -25,7 +25,8 @@ from mcrl.cli._options import (
 
 
 def predict_agent(env_id: str, spec: str, episodes: int, *, seed: int, gamma: float, env_option: list[str] | None,
-                  n_envs: int, precision: float | None, executor, ray_address: str | None, backend: str,
+                  n_envs: int, precision: float | None, precision_rule: str, executor, ray_address: str | None,
+                  backend: str,
                   json_output: bool, unsupported: Mapping[str, bool]) -> None:
     """Roll out the agent ``spec`` in ``env_id`` and print its start value with an interval."""
     from mcrl._core.executors import make_executor
@@ -43,7 +44,8 @@ def predict_agent(env_id: str, spec: str, episodes: int, *, seed: int, gamma: fl
     with spinner(f"rolling out {spec} in {env_id}"), \
             make_executor(executor.value, ray_address) if executor is not None else nullcontext() as runner:
         result = evaluate_agent(env_id, policy, episodes, seed=seed, gamma=gamma, n_envs=n_envs,
-                                options=parse_env_options(env_option or []), precision=precision, executor=runner,
+                                options=parse_env_options(env_option or []), precision=precision,
+                                precision_rule=precision_rule, executor=runner,
                                 backend=backend)
     document: dict[str, Any] = {"command": "predict", "seed": seed, **result.to_dict()}
     for note in result.notes:  # warnings are printed when the command ends (cli._app.main)

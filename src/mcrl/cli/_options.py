@@ -30,6 +30,11 @@ class PredictionMethod(StrEnum):
     n_step_td = "n-step-td"
 
 
+class PrecisionRule(StrEnum):
+    confidence_sequence = "confidence-sequence"
+    two_stage = "two-stage"
+
+
 class Visit(StrEnum):
     every_visit = "every-visit"
     first_visit = "first-visit"

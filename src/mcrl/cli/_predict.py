@@ -35,6 +35,7 @@ from mcrl.cli._options import (
     MaxSteps,
     PlotDir,
     PolicyOption,
+    PrecisionRule,
     PredictionMethod,
     RayAddress,
     Seed,
@@ -129,7 +130,12 @@ def predict(
     = 64,
     precision: Annotated[float | None, typer.Option(
         metavar="EPS", help="With a policy given as code or ONNX: run rounds of 1,000 episodes until the start "
-                            "value's anytime-valid interval has half-width <= EPS (at most --episodes).")] = None,
+                            "value's interval has half-width <= EPS (at most --episodes), by --precision-rule.")]
+    = None,
+    precision_rule: Annotated[PrecisionRule, typer.Option(
+        help="With --precision: confidence-sequence (anytime-valid: covers at every round, so it runs 2-3x the "
+             "episodes) or two-stage (Stein: the first round sizes the run; about nominal coverage).")]
+    = PrecisionRule.confidence_sequence,
     feature_bounds: Annotated[str | None, typer.Option(
         metavar="LOW:HIGH,...", help="With --features and a policy given as code or ONNX: the features' bounds of "
                                      "each observation coordinate (an empty entry keeps the env's; needed where "
@@ -145,6 +151,8 @@ def predict(
     from mcrl.cli._approximate import ALGORITHMS
     from mcrl.policies._functions import is_function_spec
 
+    if precision is None and precision_rule is not PrecisionRule.confidence_sequence:
+        raise McrlInputError("--precision-rule applies with --precision")
     if is_function_spec(policy) and method.value in ALGORITHMS:  # vector observations: mcrl.cli._approximate
         from mcrl.cli._approximate import predict_agent_approximate_command
 
@@ -168,7 +176,8 @@ def predict(
         if features is not None:
             raise McrlInputError("--features applies to --method gradient-mc, least-squares, td or n-step-td")
         return predict_agent(env_id, policy, episodes, seed=seed, gamma=gamma, env_option=env_option, n_envs=envs,
-                             precision=precision, executor=executor, ray_address=ray_address, backend=backend.value,
+                             precision=precision, precision_rule=precision_rule.value, executor=executor,
+                             ray_address=ray_address, backend=backend.value,
                              json_output=json_output, unsupported={
                                  "--method every-visit": method is not PredictionMethod.first_visit,
                                  "--target q": target is not Target.v, "--step-size": step_size is not None,

@@ -72,7 +72,8 @@ class AgentEvaluation:
 
 def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma: float = 1.0,
                    confidence_level: float = DEFAULT_CONFIDENCE_LEVEL, n_envs: int = DEFAULT_ENVS,
-                   options: dict | None = None, precision: float | None = None, executor=None,
+                   options: dict | None = None, precision: float | None = None,
+                   precision_rule: str = "confidence-sequence", executor=None,
                    backend: str = "auto") -> AgentEvaluation:
     """The Monte Carlo value of ``policy`` (an :class:`~mcrl.policies.ObservationFunction`, or a Python callable
     ``observations [n, d] -> probabilities [n, k] | actions [n]``) in the Gymnasium env ``env_id`` over
@@ -83,6 +84,8 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
     executor and number of workers. With ``precision``, the blocks run one at a time until the half-width of the
     asymptotic confidence sequence (:func:`~mcrl._core.stats.confidence_sequence_half_width`, tuned for the first
     block) is at most ``precision``, or ``n_episodes`` have run: stopping on the interval keeps its coverage.
+    ``precision_rule="two-stage"`` sizes the run from its first block instead (:func:`two_stage_rounds`, Stein
+    1945): an interval of half-width ``precision`` at about nominal coverage, not valid at every ``n``.
 
     ``backend``: ``"auto"`` runs a linear-softmax policy file (:func:`~mcrl.policies.load_linear_softmax`) on
     CartPole-v1, MountainCar-v0 or Acrobot-v1 in the compiled twins of :mod:`mcrl.envs._classic_control`
@@ -94,6 +97,8 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
 
     confidence_level = check_confidence_level(confidence_level)
     gamma = check_gamma(gamma)
+    if precision_rule not in PRECISION_RULES:
+        raise McrlInputError(f"precision rule must be one of {', '.join(PRECISION_RULES)}, got {precision_rule!r}")
     policy = ObservationFunction.of_callable(policy, role="policy")
     notes = []
     table_env = table_environment(env_id, options)
@@ -122,16 +127,24 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
         low, high, se = t_interval_of_mean(episodes.returns, confidence_level)
         method = "t"
     else:
-        episodes, (low, high), se = sequential_rollout(env_id, policy, n_episodes, precision, seed=seed, gamma=gamma,
-                                                       confidence_level=confidence_level, n_envs=n_envs,
-                                                       options=options, compiled=compiled, table_env=table_env)
-        method = "confidence-sequence"
+        episodes, (low, high), se, sizing = sequential_rollout(
+            env_id, policy, n_episodes, precision, rule=precision_rule, seed=seed, gamma=gamma,
+            confidence_level=confidence_level, n_envs=n_envs, options=options, compiled=compiled,
+            table_env=table_env)
+        method = precision_rule
         n = len(episodes.returns)
-        reached = (high - low) / 2 <= precision
-        notes.append("anytime-valid interval (asymptotic confidence sequence, Waudby-Smith et al. 2024): "
-                     + (f"stopped after {n} episodes, when its half-width reached {precision:g}" if reached else
-                        f"its half-width is {(high - low) / 2:.4g} after the {n} episodes allowed, above the "
-                        f"precision {precision:g} asked for"))
+        reached = (high - low) / 2 <= precision * (1 + 1e-12)
+        if precision_rule == "two-stage":
+            notes.append(f"two-stage interval (Stein 1945): the first {sizing} episodes sized the run and are not in "
+                         f"the estimate, the mean of the {n} episodes after them -/+ {precision:g}; its coverage is "
+                         "about nominal, but it is not valid at every n (--precision-rule confidence-sequence is)"
+                         + ("" if reached else f"; the {n_episodes} episodes allowed stopped it short: the t "
+                            f"interval of those {n} has half-width {(high - low) / 2:.4g}"))
+        else:
+            notes.append("anytime-valid interval (asymptotic confidence sequence, Waudby-Smith et al. 2024): "
+                         + (f"stopped after {n} episodes, when its half-width reached {precision:g}" if reached else
+                            f"its half-width is {(high - low) / 2:.4g} after the {n} episodes allowed, above the "
+                            f"precision {precision:g} asked for"))
     n_truncated = int(episodes.truncated.sum())
     if n_truncated:
         notes.append(f"{n_truncated} of {len(episodes.returns)} episodes were truncated by the env's time limit: "
@@ -166,11 +179,13 @@ def compiled_rollout(env_id: str, policy, n_episodes: int, *, seed, gamma: float
                         time.perf_counter() - start)
 
 
-def sequential_rollout(env_id: str, policy, max_episodes: int, precision: float, *, seed: int, gamma: float,
-                       confidence_level: float, n_envs: int, options: dict | None, compiled: bool = False,
-                       table_env=None) -> tuple[AgentReturns, tuple[float, float], float]:
-    """Rounds of episodes until the confidence sequence's half-width is at most ``precision`` (or
-    ``max_episodes``, :func:`sequential_rounds`): the episodes, the interval and the standard error of the mean."""
+def sequential_rollout(env_id: str, policy, max_episodes: int, precision: float, *, rule: str, seed: int,
+                       gamma: float, confidence_level: float, n_envs: int, options: dict | None,
+                       compiled: bool = False, table_env=None
+                       ) -> tuple[AgentReturns, tuple[float, float], float, int]:
+    """Rounds of episodes until the ``rule``'s interval has half-width at most ``precision`` (or ``max_episodes``;
+    :func:`sequential_rounds`, :func:`two_stage_rounds`): the episodes of the estimate, the interval, the standard
+    error of their mean and the episodes run only to size the run (0 for the confidence sequence)."""
     def run_round(size: int, round_seed) -> AgentReturns:
         if table_env is not None:
             from mcrl.envs._table_agents import rollout_table_agent
@@ -180,12 +195,63 @@ def sequential_rollout(env_id: str, policy, max_episodes: int, precision: float,
             return compiled_rollout(env_id, policy, size, seed=round_seed, gamma=gamma)
         return rollout_blocks(env_id, policy, [size], [round_seed], gamma=gamma, n_envs=n_envs, options=options)
 
-    parts, half = sequential_rounds(run_round, max_episodes, precision, confidence_level, seed)
+    sizing = 0
+    if rule == "two-stage":
+        first, parts, half = two_stage_rounds(run_round, max_episodes, precision, confidence_level, seed)
+        sizing = len(first.returns)
+    else:
+        parts, half = sequential_rounds(run_round, max_episodes, precision, confidence_level, seed)
     episodes = concatenated_returns(parts)
     returns = episodes.returns
     mean = float(returns.mean())
     se = float(np.std(returns, ddof=1) / np.sqrt(len(returns))) if len(returns) > 1 else float("nan")
-    return episodes, (mean - half, mean + half), se
+    return episodes, (mean - half, mean + half), se, sizing
+
+
+PRECISION_RULES = ("confidence-sequence", "two-stage")
+"""How ``--precision`` stops: an anytime-valid confidence sequence, or Stein's two stages."""
+
+
+def check_precision(precision) -> float:
+    if not (isinstance(precision, int | float) and not isinstance(precision, bool) and precision > 0
+            and np.isfinite(precision)):
+        raise McrlInputError(f"precision must be a number > 0, got {precision!r}")
+    return float(precision)
+
+
+def two_stage_rounds(run_round, max_n: int, precision: float, confidence_level: float, seed
+                     ) -> tuple[AgentReturns, list, float]:
+    """Stein's (1945) two-stage procedure for an interval of half-width ``precision``: a first round of
+    ``AGENT_BLOCK`` returns gives their standard deviation ``s_1``, then ``n_2 = ceil((t_{n_1 - 1} s_1 /
+    precision)^2)`` (at least 2) more returns are run in rounds (round ``r`` from ``SeedSequence(seed).spawn(...)
+    [r]``, as :func:`sequential_rounds`), and the interval is their mean ``-/+ precision``.
+
+    With normal returns its coverage is exactly the level whatever their variance; the estimate leaves the first
+    round out, so that its size, chosen from the first round, is independent of the returns it averages, which keeps
+    the coverage near the level for skewed returns too (rare successes; ``bench/bench_precision.py``). Not valid
+    at every ``n``: it looks once. Past ``max_n`` returns in all it stops short, with the t interval of the second
+    stage. Returns the first round, the second stage's parts and the half-width."""
+    from mcrl._core.stats import t_quantile
+
+    check_precision(precision)
+    if max_n < 4:
+        raise McrlInputError(f"the two-stage rule needs at least 4 episodes (2 per stage), got {max_n}")
+    first_round = min(AGENT_BLOCK, max_n - 2)
+    rounds = np.random.SeedSequence(seed).spawn(-(-max_n // AGENT_BLOCK) + 1)
+    first = run_round(first_round, rounds[0])
+    s_1 = float(np.std(first.returns, ddof=1))
+    wanted = max(2, math.ceil((float(t_quantile(confidence_level, first_round - 1)) * s_1 / precision) ** 2))
+    n_2 = min(wanted, max_n - first_round)
+    parts, total = [], 0
+    while total < n_2:
+        size = min(AGENT_BLOCK, n_2 - total)
+        parts.append(run_round(size, rounds[len(parts) + 1]))
+        total += size
+    if n_2 < wanted:
+        returns = np.concatenate([part.returns for part in parts])
+        low, high, _ = t_interval_of_mean(returns, confidence_level)
+        return first, parts, (high - low) / 2
+    return first, parts, precision
 
 
 def sequential_rounds(run_round, max_n: int, precision: float, confidence_level: float, seed) -> tuple[list, float]:
@@ -195,9 +261,7 @@ def sequential_rounds(run_round, max_n: int, precision: float, confidence_level:
     that half-width."""
     from mcrl._core.stats import confidence_sequence_half_width, confidence_sequence_rho2
 
-    if not (isinstance(precision, int | float) and not isinstance(precision, bool) and precision > 0
-            and np.isfinite(precision)):
-        raise McrlInputError(f"precision must be a number > 0, got {precision!r}")
+    check_precision(precision)
     first_round = min(AGENT_BLOCK, max_n)
     rho2 = confidence_sequence_rho2(confidence_level, first_round)
     rounds = np.random.SeedSequence(seed).spawn(-(-max_n // first_round))
