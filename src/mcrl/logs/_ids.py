@@ -75,7 +75,12 @@ class EpisodeIds:
         encoded = pc.dictionary_encode(column)  # labels in order of first appearance in the piece
         labels = encoded.dictionary.to_pylist()
         indices = encoded.indices.to_numpy()
-        lookup = np.fromiter((self._codes.get(label, -1) for label in labels), np.int64, len(labels))
+        lookup = np.full(len(labels), -1, np.int64)
+        seen = self._codes.keys() & set(labels)  # mostly empty, or the id of an episode the last piece began
+        if seen:
+            at = np.flatnonzero(pc.is_in(encoded.dictionary, value_set=pa.array(list(seen), encoded.dictionary.type))
+                                .to_numpy(zero_copy_only=False))
+            lookup[at] = [self._codes[labels[k]] for k in at.tolist()]
         new = np.flatnonzero(lookup < 0)
         if len(new):
             starts = np.flatnonzero(np.concatenate([[True], indices[1:] != indices[:-1]]))  # rows that start a run
