@@ -239,8 +239,10 @@ def two_stage_rounds(run_round, max_n: int, precision: float, confidence_level: 
     first_round = min(AGENT_BLOCK, max_n - 2)
     rounds = np.random.SeedSequence(seed).spawn(-(-max_n // AGENT_BLOCK) + 1)
     first = run_round(first_round, rounds[0])
-    s_1 = float(np.std(first.returns, ddof=1))
-    wanted = max(2, math.ceil((float(t_quantile(confidence_level, first_round - 1)) * s_1 / precision) ** 2))
+    with np.errstate(invalid="ignore"):
+        s_1 = float(np.std(first.returns, ddof=1))
+    size_2 = (float(t_quantile(confidence_level, first_round - 1)) * s_1 / precision) ** 2
+    wanted = max(2, math.ceil(size_2)) if math.isfinite(size_2) else max_n  # a non-finite return: run them all
     n_2 = min(wanted, max_n - first_round)
     parts, total = [], 0
     while total < n_2:
