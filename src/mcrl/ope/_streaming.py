@@ -345,12 +345,6 @@ class EmptyStream(McrlInputError):
     """The stream yielded no episode."""
 
 
-def parities(first_position: int, n_episodes: int) -> tuple[np.ndarray, np.ndarray]:
-    """bool ``(even, odd)`` masks of a chunk's episodes by their position in the whole stream."""
-    odd = (np.arange(first_position, first_position + n_episodes) % 2).astype(bool)
-    return ~odd, odd
-
-
 def checked_chunk(data, stats: StreamStatistics, wants_dr: bool) -> OffPolicyBatch:
     """A chunk of the first pass, with the checks the in-memory estimators make (rows counted over the stream)."""
     if not isinstance(data, OffPolicyBatch):
@@ -394,10 +388,10 @@ def later_chunks(source, stats: StreamStatistics):
 def fitted_q_sums(columns: ChunkColumns, stats: StreamStatistics, q_sums: list | None) -> list:
     """The two Q fits' sums (:func:`~mcrl.ope._estimators.fit_q_kernel`) over the episodes at even and at odd
     positions so far, this chunk's added (its first episode is at position ``stats.n_episodes``)."""
-    odd = parities(stats.n_episodes, columns.n_episodes)[1]
+    odd = np.arange(stats.n_episodes, stats.n_episodes + columns.n_episodes) % 2  # the model each episode fits
     sums = tuple(np.empty((2, stats.state_space.n, stats.n_actions)) for _ in range(3))
     fit_q_kernel(columns.log_ratio, columns.reward, columns.state, columns.action, columns.offsets,
-                 np.ones(columns.n_episodes), odd.astype(np.intp), stats.gamma, *sums)
+                 np.ones(columns.n_episodes), odd, stats.gamma, *sums)
     fits = [tuple(x[m] for x in sums) for m in (0, 1)]
     return fits if q_sums is None else [merged_q_sums(a, b) for a, b in zip(q_sums, fits, strict=True)]
 
