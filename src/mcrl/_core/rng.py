@@ -57,3 +57,17 @@ def spawn_generators(seed: SeedLike, n: int) -> list[np.random.Generator]:
 
 DEFAULT_STREAMS = 8
 """Blocks of episodes per run; results depend on this and the seed, not on the thread count."""
+
+
+def random_half(n: int, rng: np.random.Generator) -> np.ndarray:
+    """bool ``[n]`` with ``n // 2`` True, every such subset equally likely.
+
+    Each position is True with probability 1/2 (a random bit), then a uniform choice of the surplus turns False (or
+    of the deficit True): a uniform subset of one size, thinned or grown uniformly, is a uniform subset of the other
+    (a permutation of all positions does the same at several times the cost on millions of positions)."""
+    chosen = np.unpackbits(np.frombuffer(rng.bytes(-(-n // 8)), np.uint8), count=n).view(bool)
+    surplus = int(np.count_nonzero(chosen)) - n // 2
+    if surplus:
+        movers = np.flatnonzero(chosen if surplus > 0 else ~chosen)
+        chosen[rng.choice(movers, abs(surplus), replace=False)] = surplus < 0
+    return chosen

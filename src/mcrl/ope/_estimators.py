@@ -52,7 +52,7 @@ import numpy as np
 
 from mcrl._core.checks import check_gamma, check_threshold
 from mcrl._core.errors import McrlInputError
-from mcrl._core.rng import SeedLike, as_generator
+from mcrl._core.rng import SeedLike, as_generator, random_half
 from mcrl.ope._data import OffPolicyBatch, StepValues
 from mcrl.ope._fitted_q import fitted_step_values
 from mcrl.ope._names import DOUBLY_ROBUST, DR, ESTIMATORS, OIS, ON_POLICY, PDIS, WDR, WIS, WPDIS
@@ -718,20 +718,11 @@ def cross_fitted_corrections(data: OffPolicyBatch, folds: tuple[np.ndarray, np.n
 
 
 def random_halves(n_episodes: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Two random folds of the episode positions: ``n // 2`` of them and the rest, each sorted, every such split
-    equally likely.
-
-    Each position joins the first fold with probability 1/2 (a random bit), then a uniform choice of its surplus
-    leaves it (or of its deficit joins it): a uniform subset of one size, thinned or grown uniformly, is a uniform
-    subset of the other (a permutation of all positions does the same at several times the cost on millions of
-    episodes)."""
+    """Two random folds of the episode positions: ``n // 2`` of them (:func:`~mcrl._core.rng.random_half`, every
+    such split equally likely) and the rest, each sorted."""
     if n_episodes < 2:
         raise McrlInputError("cross-fitting a Q model on two folds of the episodes needs at least 2 episodes")
-    in_first = np.unpackbits(np.frombuffer(rng.bytes(-(-n_episodes // 8)), np.uint8), count=n_episodes).view(bool)
-    surplus = int(np.count_nonzero(in_first)) - n_episodes // 2
-    if surplus:
-        movers = np.flatnonzero(in_first if surplus > 0 else ~in_first)
-        in_first[rng.choice(movers, abs(surplus), replace=False)] = surplus < 0
+    in_first = random_half(n_episodes, rng)
     return np.flatnonzero(in_first), np.flatnonzero(~in_first)
 
 

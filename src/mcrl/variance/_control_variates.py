@@ -35,6 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import random_half
 from mcrl.envs._base import Environment
 from mcrl.envs._tabular import TabularMDP
 from mcrl.episodes._returns import discounted_returns, first_visit_mask
@@ -47,9 +48,7 @@ def random_folds(n_episodes: int, rng: np.random.Generator) -> np.ndarray:
     """int64 ``[n_episodes]``: fold 0 or 1 of each episode, ``n // 2`` episodes in fold 0, at random."""
     if n_episodes < 4:
         raise McrlInputError("control variates fitted on half of the episodes need at least 4 episodes")
-    fold = np.ones(n_episodes, np.int64)
-    fold[rng.permutation(n_episodes)[: n_episodes // 2]] = 0
-    return fold
+    return np.where(random_half(n_episodes, rng), 0, 1)
 
 
 def require_model(env: Environment, what: str) -> TabularMDP:
