@@ -21,7 +21,7 @@ from mcrl.envs._base import Environment
 from mcrl.envs._blackjack import model_state
 from mcrl.envs._tabular import TabularMDP
 from mcrl.ope import _intervals
-from mcrl.ope._bootstrap import BLOCK, bootstrap_estimates, jackknife_estimates
+from mcrl.ope._bootstrap import bootstrap_estimates, jackknife_estimates, resample_counts_reference, resampling_terms
 from mcrl.ope._data import OffPolicyBatch
 from mcrl.ope._estimators import estimate, prepare_estimators, random_halves, subset
 from mcrl.ope._intervals import (
@@ -119,22 +119,6 @@ def test_resampled_values_recompute_every_self_normaliser():
             assert got[j, b] == pytest.approx(want, rel=1e-12), name
 
 
-def resample_counts_reference(n: int, n_resamples: int, rng: np.random.Generator) -> np.ndarray:
-    """The episode counts the compiled bootstrap draws (n <= TWO_PER_UNIFORM): blocks of BLOCK resamples, each block
-    from its own child of ``rng``; each resample's uniforms ``u`` give the draws ``floor(u n)`` and
-    ``floor(frac(u n) n)``, and one more ``floor(u n)`` for an odd ``n``."""
-    rows = []
-    for gen in rng.spawn(len(range(0, n_resamples, BLOCK))):
-        for u in gen.random((min(BLOCK, n_resamples - len(rows)), (n + 1) // 2)):
-            x = u[: n // 2] * n
-            first = np.minimum(x.astype(int), n - 1)
-            draws = [first, np.minimum(((x - first) * n).astype(int), n - 1)]
-            if n % 2:
-                draws.append(np.minimum((u[n // 2:] * n).astype(int), n - 1))
-            rows.append(np.bincount(np.concatenate(draws), minlength=n))
-    return np.array(rows, dtype=float)
-
-
 def test_percentile_interval_is_the_quantiles_of_the_resampled_estimates():
     data = blackjack_logs(200, seed=7)
     prepared = prepare_estimators(data, ("wis", "wpdis"))
@@ -143,7 +127,7 @@ def test_percentile_interval_is_the_quantiles_of_the_resampled_estimates():
     distribution = bootstrap_estimates([prepared.main], n_resamples, seeded(11))[0][:, columns].T
     boot = bootstrap_intervals(distribution, np.array([values["wis"], values["wpdis"]]), [np.zeros(200)] * 2,
                                jackknife=None, method="bootstrap-percentile", confidence_level=0.9)
-    counts = resample_counts_reference(200, n_resamples, seeded(11))
+    counts = resample_counts_reference(resampling_terms(prepared.main)[0], n_resamples, seeded(11))
     manual = np.array([[estimate(data, name, counts=row) for row in counts] for name in ("wis", "wpdis")])
     np.testing.assert_allclose(boot.distribution, manual, rtol=1e-12)
     np.testing.assert_allclose(boot.low, np.quantile(manual, 0.05, axis=1), rtol=1e-12)

@@ -2,10 +2,9 @@
 estimates of each resample from per-step terms computed once, resamples in blocks on threads.
 
 A resample gives episode ``i`` a count ``c_i`` (multinomial: ``n`` draws of an episode, uniformly;
-:func:`draw_counts`). The estimators
-read the per-time-step table of :func:`~mcrl.ope._estimators.weighted_sums_kernel`; with the estimators' clipped and
-truncated log weights ``l_k`` of every step ``k`` (episode ``i``, time ``t``) and ``M_t = max l_k`` over the steps
-at time ``t``, the terms
+:func:`~mcrl._core.rng_kernels.uniform_counts_kernel`). The estimators read the per-time-step table of
+:func:`~mcrl.ope._estimators.weighted_sums_kernel`; with the estimators' clipped and truncated log weights ``l_k`` of
+every step ``k`` (episode ``i``, time ``t``) and ``M_t = max l_k`` over the steps at time ``t``, the terms
 
     s_k = exp(l_k - M_t),   a_k = s_k gamma^t R_{t+1},   b_k = s_k gamma^t delta_t   (doubly robust corrections)
 
@@ -14,9 +13,14 @@ steps at ``t``, plus each episode's end terms (``s`` of its last step, times its
 no exponential and no array of indices per resample. :func:`~mcrl.ope._estimators.values_kernel` reads the seven
 estimates off the table, as for the logs themselves (the same numbers up to the order of float additions).
 
-Resamples run in blocks of :data:`BLOCK` with a generator of their own each (children of one
-:class:`~numpy.random.Generator`), so the distribution is the same for any number of threads. Two targets scored on
-the same logs are resampled in one pass with the same counts (a paired bootstrap).
+The terms are laid out with the episodes relabelled longest first (:func:`resampling_terms_kernel`): the episodes
+with a step at time ``t`` are then the first ``n_t``, and those ending at ``t`` the block ``n_{t+1} .. n_t - 1``, so
+every sum of a row is a dot product of a prefix or a block of the counts with a contiguous array (vectorised, no
+gather). The relabelling changes which episode a count goes to, not the distribution of the counts.
+
+Resamples run in blocks of :data:`BLOCK`, each block with a generator of its own (a xoshiro256** state from a child
+of one :class:`~numpy.random.Generator`), so the distribution is the same for any number of threads. Two targets
+scored on the same logs are resampled in one pass with the same counts (a paired bootstrap).
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from mcrl._core.rng_kernels import kernel_state, uniform_counts_kernel, uniform_counts_reference
 from mcrl._core.threads import run_blocks
 from mcrl.ope._estimators import (
     DELTA,
@@ -44,188 +49,206 @@ from mcrl.ope._estimators import (
 from mcrl.ope._names import ESTIMATORS
 
 BLOCK = 32
-"""Resamples per block of the thread pool at most, each block with its own generator."""
+"""Resamples per block of the thread pool, each block with its own generator."""
 
 
 @nb.njit(cache=True, nogil=True)
-def scaled_steps_kernel(log_ratio, reward, delta, offsets, gamma, log_clip, log_cap, with_dr, max_length):
-    """The terms of the module docstring, time-major: ``shift`` and ``time_starts`` (``[max_length + 1]``: the
-    steps at time ``t`` are ``time_starts[t]:time_starts[t + 1]``); per step, in that order, ``s, a, b`` and the
-    step's episode; per episode, ordered by the time of its last step (``end_starts``, ``[max_length + 1]``), the
-    episode, ``s`` of its last step, ``s G`` and ``G``."""
-    n_steps, n_episodes = len(log_ratio), len(offsets) - 1
+def resampling_terms_kernel(log_ratio, reward, delta, v_start, offsets, gamma, log_clip, log_cap, with_dr,
+                            max_length):
+    """The terms of the module docstring, episodes relabelled longest first (ties in log order).
+
+    Returns ``order`` (``[n]``: the log's episode at each new label), ``at_time`` (``[max_length + 1]``: ``n_t``, the
+    episodes with a step at time ``t``; 0 at the end), ``time_starts`` (its cumulative sum: the steps at time ``t``
+    are ``time_starts[t] + p`` for the episodes ``p < n_t``), ``shift`` (``M_t``), per step ``s, a, b`` (``b`` empty
+    without ``with_dr``), and per episode in the new order ``G`` and ``V(S_0)`` (empty without ``with_dr``). An
+    episode's end terms are its last step's ``s`` (and ``s G``).
+    """
+    n_steps, n = len(log_ratio), len(offsets) - 1
+    at_time = np.zeros(max_length + 1, np.int64)
+    for i in range(n):
+        at_time[offsets[i + 1] - offsets[i] - 1] += 1
+    for t in range(max_length - 2, -1, -1):  # episodes ending at t or later
+        at_time[t] += at_time[t + 1]
+    time_starts = np.zeros(max_length + 1, np.int64)
+    time_starts[1:] = np.cumsum(at_time[:-1])
+    order = np.empty(n, np.int64)
+    fill = at_time[1:].copy()  # episodes of length L take the labels n_L .. n_{L-1} - 1, in log order
+    for i in range(n):
+        length = offsets[i + 1] - offsets[i]
+        order[fill[length - 1]] = i
+        fill[length - 1] += 1
     log_w, shift = np.empty(n_steps), np.full(max_length, NO_WEIGHT)
-    time_starts, end_starts = np.zeros(max_length + 1, np.int64), np.zeros(max_length + 1, np.int64)
-    for i in range(n_episodes):
-        cumulative = 0.0
+    for p in range(n):
+        i, cumulative = order[p], 0.0
         for k in range(offsets[i], offsets[i + 1]):
             cumulative += min(log_ratio[k], log_clip)
-            log_w[k] = min(cumulative, log_cap)
-            t = k - offsets[i]
-            time_starts[t + 1] += 1
-            shift[t] = max(shift[t], log_w[k])
-        end_starts[offsets[i + 1] - offsets[i]] += 1
-    time_starts, end_starts = np.cumsum(time_starts), np.cumsum(end_starts)
-    s, a, b = np.empty(n_steps), np.empty(n_steps), np.zeros(n_steps)
-    step_episode = np.empty(n_steps, np.int64)
-    end_episode = np.empty(n_episodes, np.int64)
-    s_last, weighted_return, g = np.empty(n_episodes), np.empty(n_episodes), np.empty(n_episodes)
-    step_fill, end_fill = time_starts[:-1].copy(), end_starts[:-1].copy()
-    for i in range(n_episodes):
-        discount, g_i, s_k = 1.0, 0.0, 0.0
+            j = time_starts[k - offsets[i]] + p
+            log_w[j] = min(cumulative, log_cap)
+            shift[k - offsets[i]] = max(shift[k - offsets[i]], log_w[j])
+    s, a, b = np.empty(n_steps), np.empty(n_steps), np.zeros(n_steps if with_dr else 0)
+    g = np.empty(n)
+    v_start_sorted = np.empty(n if with_dr else 0)
+    for p in range(n):
+        i, discount, g_i = order[p], 1.0, 0.0
         for k in range(offsets[i], offsets[i + 1]):
             t = k - offsets[i]
-            j = step_fill[t]
-            step_fill[t] += 1
-            s_k = exp_nonpositive(log_w[k] - shift[t])
-            s[j], a[j], step_episode[j] = s_k, s_k * discount * reward[k], i
+            j = time_starts[t] + p
+            s_j = exp_nonpositive(log_w[j] - shift[t])
+            s[j], a[j] = s_j, s_j * discount * reward[k]
             if with_dr:
-                b[j] = s_k * discount * delta[k]
+                b[j] = s_j * discount * delta[k]
             g_i += discount * reward[k]
             discount *= gamma
-        e = end_fill[offsets[i + 1] - offsets[i] - 1]
-        end_fill[offsets[i + 1] - offsets[i] - 1] += 1
-        end_episode[e], s_last[e], weighted_return[e], g[e] = i, s_k, s_k * g_i, g_i
-    return shift, time_starts, s, a, b, step_episode, end_starts, end_episode, s_last, weighted_return, g
+        g[p] = g_i
+        if with_dr:
+            v_start_sorted[p] = v_start[i]
+    return order, at_time, time_starts, shift, s, a, b, g, v_start_sorted
 
 
-@nb.njit(cache=True, inline="always", fastmath={"reassoc", "contract"})
-def fill_table(shift, time_starts, s, a, b, step_episode, end_starts, end_episode, s_last, weighted_return, g,
-               v_start, counts, table, totals):
-    """The table and totals of one resample with episode counts ``counts``: each row's sums in registers, over the
-    steps at its time and the episodes ending there, without a branch on the counts (a count of 0 adds 0)."""
-    for t in range(len(shift)):
-        weight = reward = correction = 0.0
-        for j in range(time_starts[t], time_starts[t + 1]):
-            c = counts[step_episode[j]]
-            weight += c * s[j]
-            reward += c * a[j]
-            correction += c * b[j]
-        end_weight = end_weighted_return = end_return = end_count = 0.0
-        for e in range(end_starts[t], end_starts[t + 1]):
-            c = counts[end_episode[e]]
-            end_weight += c * s_last[e]
-            end_weighted_return += c * weighted_return[e]
-            end_return += c * g[e]
-            end_count += c
-        table[t, SHIFT], table[t, WEIGHT], table[t, REWARD], table[t, DELTA] = shift[t], weight, reward, correction
-        table[t, END_WEIGHT], table[t, END_WEIGHTED_RETURN] = end_weight, end_weighted_return
-        table[t, END_RETURN], table[t, END_COUNT] = end_return, end_count
-    v_start_sum = 0.0
-    for i in range(len(v_start)):
-        v_start_sum += counts[i] * v_start[i]
-    totals[V_START] = v_start_sum
+FAST = {"reassoc", "contract"}
+"""The sums' flags: vectorised, in the compiler's order of additions. The sums are functions of their own (not
+inlined: numba would compile an inlined function with its caller's flags)."""
 
 
-TWO_PER_UNIFORM = 1 << 20
-"""Up to this many episodes a resample takes two of its draws from one uniform (see :func:`draw_counts`)."""
-UNIFORMS_PER_BLOCK = 1 << 20
-"""Uniforms drawn at a time for a block of resamples (8 MiB); a block holds fewer resamples on large logs."""
+@nb.njit(cache=True, fastmath=FAST)
+def dot(c, x):
+    """``sum_i c_i x_i``."""
+    total = 0.0
+    for i in range(len(c)):
+        total += c[i] * x[i]
+    return total
 
 
-def uniforms_per_resample(n: int) -> int:
-    return (n + 1) // 2 if n <= TWO_PER_UNIFORM else n
+@nb.njit(cache=True, fastmath=FAST)
+def step_sums(c, s, a):
+    """``(sum_i c_i s_i, sum_i c_i a_i)`` over the steps of episodes that go on after this time."""
+    weight = reward = 0.0
+    for i in range(len(c)):
+        weight += c[i] * s[i]
+        reward += c[i] * a[i]
+    return weight, reward
+
+
+@nb.njit(cache=True, fastmath=FAST)
+def end_sums(c, s, a, g):
+    """The same sums over the episodes ending at this time, and ``(sum c s G, sum c G, sum c)``, in one pass."""
+    weight = reward = weighted_return = total_return = count = 0.0
+    for i in range(len(c)):
+        c_g = c[i] * g[i]
+        weight += c[i] * s[i]
+        reward += c[i] * a[i]
+        weighted_return += c_g * s[i]
+        total_return += c_g
+        count += c[i]
+    return weight, reward, weighted_return, total_return, count
 
 
 @nb.njit(cache=True, inline="always")
-def draw_counts(counts, u):
-    """Fill ``counts`` (``[n]``) with the multiplicities of ``n`` uniform draws of an episode, with replacement,
-    from the uniforms ``u`` (:func:`uniforms_per_resample` of them).
-
-    A draw is ``floor(u n)``. Up to :data:`TWO_PER_UNIFORM` episodes a uniform gives two draws: ``u n = i + f`` and
-    the second is ``floor(f n)``, ``f`` keeping at least 33 of the uniform's 53 bits, so each episode's chance is
-    ``1 / n`` within a relative ``2^-13``; half the generator's work.
-    """
-    n = len(counts)
-    counts[:] = 0.0
-    if n <= TWO_PER_UNIFORM:
-        for m in range(n // 2):
-            x = u[m] * n
-            first = min(int(x), n - 1)
-            counts[first] += 1.0
-            counts[min(int((x - first) * n), n - 1)] += 1.0
-        if n % 2:
-            counts[min(int(u[n // 2] * n), n - 1)] += 1.0
-    else:
-        for m in range(n):
-            counts[min(int(u[m] * n), n - 1)] += 1.0
+def fill_table(at_time, time_starts, shift, s, a, b, g, v_start, counts, table, totals):
+    """The table and totals of one resample with episode counts ``counts`` (in the terms' labels). Row ``t`` reads
+    the episodes ``p < n_t`` with a step at ``t``, in two contiguous blocks: those that go on (``p < n_{t+1}``) and
+    those that end at ``t`` (a count of 0 adds 0)."""
+    for t in range(len(shift)):
+        m, base, ending = at_time[t], time_starts[t], at_time[t + 1]
+        weight, reward = step_sums(counts[:ending], s[base:base + ending], a[base:base + ending])
+        end_weight, end_reward, end_weighted_return, end_return, end_count = end_sums(
+            counts[ending:m], s[base + ending:base + m], a[base + ending:base + m], g[ending:m])
+        table[t, SHIFT] = shift[t]
+        table[t, WEIGHT], table[t, REWARD] = weight + end_weight, reward + end_reward
+        table[t, DELTA] = dot(counts[:m], b[base:base + m]) if len(b) else 0.0
+        table[t, END_WEIGHT], table[t, END_WEIGHTED_RETURN] = end_weight, end_weighted_return
+        table[t, END_RETURN], table[t, END_COUNT] = end_return, end_count
+    totals[V_START] = dot(counts, v_start) if len(v_start) else 0.0
 
 
 @nb.njit(cache=True, nogil=True)
-def resampled_estimates_kernel(shift, time_starts, s, a, b, step_episode, end_starts, end_episode, s_last,
-                               weighted_return, g, v_start, uniforms, out):
+def resampled_estimates_kernel(at_time, time_starts, shift, s, a, b, g, v_start, state, out):
     """``out[j, r]`` (``[n_targets, n_resamples, 7]``): the seven estimates of target ``j`` in resample ``r``, the
-    counts of resample ``r`` from the row ``uniforms[r]``, the same for every target. The per-target arrays have a
-    first axis of the targets (the steps' order, episodes and times are the logs')."""
-    n = g.shape[1]
-    max_length = shift.shape[1]
+    counts of the resamples drawn one after the other from ``state`` (advanced in place), the same for every target.
+    The per-target arrays have a first axis of the targets (the steps' and episodes' layout is the logs')."""
+    n, max_length = g.shape[1], shift.shape[1]
     counts = np.zeros(n)
     table = np.empty((max_length, N_COLUMNS))
     totals = np.zeros(1)
     log_d, theta, beta = np.empty(max_length), np.empty(max_length), np.empty(max_length)
-    for r in range(uniforms.shape[0]):
-        draw_counts(counts, uniforms[r])
+    for r in range(out.shape[1]):
+        uniform_counts_kernel(counts, state)
         for j in range(shift.shape[0]):
-            fill_table(shift[j], time_starts, s[j], a[j], b[j], step_episode, end_starts, end_episode, s_last[j],
-                       weighted_return[j], g[j], v_start[j], counts, table, totals)
+            fill_table(at_time, time_starts, shift[j], s[j], a[j], b[j], g[j], v_start[j], counts, table, totals)
             values_kernel(table, totals, log_d, theta, beta, out[j, r])
 
 
 @nb.njit(cache=True, nogil=True)
-def jackknife_estimates_kernel(shift, time_starts, s, a, b, step_episode, end_starts, end_episode, s_last,
-                               weighted_return, g, v_start, out):
-    """``out[i]`` = the seven estimates without episode ``i`` (leave-one-out counts), for one target."""
-    n = len(g)
-    max_length = len(shift)
+def jackknife_estimates_kernel(order, at_time, time_starts, shift, s, a, b, g, v_start, out):
+    """``out[i]`` = the seven estimates without the log's episode ``i`` (leave-one-out counts), for one target."""
+    n, max_length = len(g), len(shift)
     counts = np.ones(n)
     table = np.empty((max_length, N_COLUMNS))
     totals = np.zeros(1)
     log_d, theta, beta = np.empty(max_length), np.empty(max_length), np.empty(max_length)
-    for i in range(n):
-        counts[i] = 0.0
-        fill_table(shift, time_starts, s, a, b, step_episode, end_starts, end_episode, s_last, weighted_return, g,
-                   v_start, counts, table, totals)
-        values_kernel(table, totals, log_d, theta, beta, out[i])
-        counts[i] = 1.0
+    for p in range(n):
+        counts[p] = 0.0
+        fill_table(at_time, time_starts, shift, s, a, b, g, v_start, counts, table, totals)
+        values_kernel(table, totals, log_d, theta, beta, out[order[p]])
+        counts[p] = 1.0
 
 
 def resampling_terms(inputs: KernelInputs) -> tuple[np.ndarray, ...]:
-    """The arguments of the resampling kernels for one target (see :func:`scaled_steps_kernel`), and ``v_start``."""
-    terms = scaled_steps_kernel(inputs.log_ratio, inputs.reward, inputs.delta, inputs.offsets, inputs.gamma,
-                                inputs.log_clip, inputs.log_cap, inputs.with_dr, inputs.max_length)
-    return (*terms, inputs.v_start if inputs.with_dr else np.zeros(0))
+    """:func:`resampling_terms_kernel` of one target's inputs."""
+    return resampling_terms_kernel(inputs.log_ratio, inputs.reward, inputs.delta, inputs.v_start, inputs.offsets,
+                                   inputs.gamma, inputs.log_clip, inputs.log_cap, inputs.with_dr, inputs.max_length)
 
 
-PER_TARGET = (0, 2, 3, 4, 8, 9, 10, 11)
-"""The positions in :func:`resampling_terms` of the terms that depend on the target (the others are the logs')."""
+SHARED = 3
+"""The terms before this position (``order``, ``at_time``, ``time_starts``) are the logs'; the others the target's."""
+
+
+def stacked_terms(terms: list[tuple[np.ndarray, ...]]) -> list[np.ndarray]:
+    """The arguments of :func:`resampled_estimates_kernel` for several targets of the same logs: the logs' terms
+    once, each target's stacked on a first axis (an empty ``b`` or ``V(S_0)`` padded with zeros when another target
+    has a Q model)."""
+    stacked = []
+    for k in range(SHARED, len(terms[0])):
+        rows = [t[k] for t in terms]
+        size = max(len(row) for row in rows)
+        stacked.append(np.stack([row if len(row) == size else np.zeros(size) for row in rows]))
+    return [*terms[0][1:SHARED], *stacked]
 
 
 def bootstrap_estimates(targets: list[KernelInputs], n_resamples: int, rng: np.random.Generator,
                         threads: int | None = None) -> np.ndarray:
     """float64 ``[n_targets, n_resamples, 7]``: every estimate (``ESTIMATORS`` order) of each target in each
     resample of the episodes, the targets resampled together; the same for any ``threads``."""
-    terms = [resampling_terms(inputs) for inputs in targets]
-    args = [np.ascontiguousarray(np.stack([t[k] for t in terms])) if k in PER_TARGET else terms[0][k]
-            for k in range(len(terms[0]))]
-    per_resample = uniforms_per_resample(targets[0].n_episodes)
-    block = max(1, min(BLOCK, UNIFORMS_PER_BLOCK // per_resample))
+    args = stacked_terms([resampling_terms(inputs) for inputs in targets])
     out = np.empty((len(targets), n_resamples, len(ESTIMATORS)))
-    starts = list(range(0, n_resamples, block))
+    starts = list(range(0, n_resamples, BLOCK))
 
     def run(job: tuple[int, np.random.Generator]) -> None:
         start, gen = job
-        stop = min(start + block, n_resamples)
-        uniforms = gen.random((stop - start, per_resample))
-        part = np.empty((len(targets), stop - start, len(ESTIMATORS)))
-        resampled_estimates_kernel(*args, uniforms, part)
-        out[:, start:stop] = part
+        part = np.empty((len(targets), min(start + BLOCK, n_resamples) - start, len(ESTIMATORS)))
+        resampled_estimates_kernel(*args, kernel_state(gen), part)
+        out[:, start:start + part.shape[1]] = part
 
     run_blocks(run, list(zip(starts, rng.spawn(len(starts)), strict=True)), threads)
     return out
 
 
+def resample_counts_reference(order: np.ndarray, n_resamples: int, rng: np.random.Generator) -> np.ndarray:
+    """NumPy twin of the counts :func:`bootstrap_estimates` draws: float64 ``[n_resamples, n_episodes]``, in the log's
+    order (``order`` of :func:`resampling_terms_kernel` gives the episode of each label)."""
+    rows = []
+    for gen in rng.spawn(len(range(0, n_resamples, BLOCK))):
+        state = kernel_state(gen)
+        for _ in range(min(BLOCK, n_resamples - len(rows))):
+            counts, state = uniform_counts_reference(len(order), state)
+            row = np.empty(len(order))
+            row[order] = counts
+            rows.append(row)
+    return np.array(rows)
+
+
 def jackknife_estimates(inputs: KernelInputs) -> np.ndarray:
-    """float64 ``[n_episodes, 7]``: every estimate with each episode left out in turn."""
+    """float64 ``[n_episodes, 7]``: every estimate with each episode left out in turn (the log's order)."""
     out = np.empty((inputs.n_episodes, len(ESTIMATORS)))
     jackknife_estimates_kernel(*resampling_terms(inputs), out)
     return out
