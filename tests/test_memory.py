@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from mcrl._core.memory import compaction_stalls, unmark_numpy_hugepages
+from mcrl._core.memory import MALLOC_SWITCHES, compaction_stalls, keep_freed_memory, unmark_numpy_hugepages
 
 
 @pytest.mark.parametrize(("selected", "stalls"), [
@@ -48,3 +48,35 @@ def test_the_program_turns_the_marks_off_where_faults_compact_and_keeps_a_users_
     chosen = subprocess.run([sys.executable, "-c", probe], env={**env, "NUMPY_MADVISE_HUGEPAGE": "1"},
                             capture_output=True, text=True, check=True).stdout
     assert chosen.split()[0] == "1"
+
+
+FAULTS_PROBE = """
+import resource, sys
+import numpy as np
+if sys.argv[1] == "cli":
+    import mcrl.cli  # noqa: F401
+def faults_of_a_fresh_array():
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    np.ones(100 * 2**20 // 8)  # 100 MiB, touched, freed
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+faults_of_a_fresh_array()
+print(faults_of_a_fresh_array())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc only")
+def test_the_program_keeps_freed_memory_so_a_second_large_array_does_not_fault_again():
+    env = {k: v for k, v in os.environ.items() if k not in MALLOC_SWITCHES} | {"NUMPY_MADVISE_HUGEPAGE": "0"}
+
+    def faults(mode: str) -> int:
+        return int(subprocess.run([sys.executable, "-c", FAULTS_PROBE, mode], env=env, capture_output=True,
+                                  text=True, check=True).stdout)
+
+    pages = 100 * 2**20 // 4096
+    assert faults("plain") > pages // 2  # glibc maps the array afresh: a fault per 4 KiB page
+    assert faults("cli") < pages // 20  # the freed memory is reused
+
+
+def test_a_users_malloc_settings_are_kept(monkeypatch):
+    monkeypatch.setenv("MALLOC_MMAP_MAX_", "65536")
+    assert keep_freed_memory() is False

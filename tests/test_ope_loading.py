@@ -201,6 +201,20 @@ def test_chunks_hold_whole_episodes_and_add_up_to_the_whole_load(tmp_path, black
         assert np.concatenate([c.log_ratio for c in chunks]).tobytes() == whole.log_ratio.tobytes()
 
 
+@pytest.mark.parametrize("format_", FORMATS)
+def test_a_log_read_in_many_blocks_is_the_log_read_in_one(tmp_path, blackjack, logged, format_):
+    """The blocks are written in place into one allocation per array (sized by Parquet's row count, grown for the
+    text formats): the same arrays as one block, bit for bit."""
+    path = write_log(episode_table(logged), tmp_path / "log", format_)
+    target = uniform_policy(BLACKJACK, 2)
+    one = load_for_evaluation(path, target, env=blackjack, chunk_rows=10**7).data
+    for chunk_rows in (3, 64):
+        many = load_for_evaluation(path, target, env=blackjack, chunk_rows=chunk_rows).data
+        assert_same_episodes(many.episodes, one.episodes)
+        assert many.target_logp.tobytes() == one.target_logp.tobytes()
+        assert many.log_ratio.tobytes() == one.log_ratio.tobytes()
+
+
 # ------------------------------------------------------------------------------------------- column names
 
 

@@ -7,10 +7,17 @@ stall on that compaction (numpy/numpy#31590): on the 2-core VM of docs/benchmark
 spent twice the system time with the marks than without them. The ``mcrl`` program turns the marks off there,
 with NumPy's own switch ``NUMPY_MADVISE_HUGEPAGE=0``, unless the user has set it; the library leaves its host
 process alone.
+
+The program also keeps the memory it frees for its next arrays (:func:`keep_freed_memory`): glibc's ``malloc``
+maps every block over 32 MiB afresh and unmaps it when freed, so each temporary array of a large log paid a page
+fault per 4 KiB it touched (on the 10M-step evaluation of docs/benchmarks.md, 636k faults and 2 s of system time;
+with the freed memory kept, 395k and 1.2 s). A CLI process is short-lived and its peak memory is what it holds
+either way.
 """
 
 from __future__ import annotations
 
+import ctypes
 import os
 import re
 import sys
@@ -37,3 +44,25 @@ def unmark_numpy_hugepages(defrag: Path = THP_DEFRAG) -> bool:
         return False
     os.environ["NUMPY_MADVISE_HUGEPAGE"] = "0"
     return True
+
+
+M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+"""glibc's ``mallopt`` parameters (malloc.h)."""
+MALLOC_SWITCHES = ("MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TOP_PAD_")
+"""The environment variables by which a user sets glibc's choices instead (then they are kept)."""
+
+
+def keep_freed_memory() -> bool:
+    """Make glibc's ``malloc`` serve every block from its heap (no ``mmap``) and never give freed memory back to
+    the system during the process, unless the user set any of :data:`MALLOC_SWITCHES`; nothing where the C
+    library is not glibc. Whether it was set."""
+    if any(name in os.environ for name in MALLOC_SWITCHES) or not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None)
+        libc.mallopt, libc.gnu_get_libc_version  # noqa: B018 (glibc only)
+    except (OSError, AttributeError):
+        return False
+    mallopt = libc.mallopt
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return bool(mallopt(M_MMAP_MAX, 0)) and bool(mallopt(M_TRIM_THRESHOLD, 2**31 - 1))

@@ -3,9 +3,10 @@
 Each command is a module of its own; they parse options, call the library, and render what it returns.
 """
 
-from mcrl._core.memory import unmark_numpy_hugepages
+from mcrl._core.memory import keep_freed_memory, unmark_numpy_hugepages
 
 unmark_numpy_hugepages()  # before the commands' modules import NumPy, which reads the switch once
+keep_freed_memory()
 
 from mcrl.cli._app import app, main  # noqa: E402
 

@@ -451,7 +451,12 @@ def log_files(path: Path) -> list[Path]:
 
 def parquet_schemas(files: Sequence[Path]) -> list[pa.Schema]:
     """The Arrow schema of each file; McrlInputError for an unreadable or empty file."""
-    schemas = []
+    return [schema for schema, _ in parquet_footers(files)]
+
+
+def parquet_footers(files: Sequence[Path]) -> list[tuple[pa.Schema, int]]:
+    """The Arrow schema and the number of rows of each file; McrlInputError for an unreadable or empty file."""
+    footers = []
     for file in files:
         parquet = _parquet_file(file)
         try:
@@ -461,8 +466,8 @@ def parquet_schemas(files: Sequence[Path]) -> list[pa.Schema]:
             raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
         if n_rows == 0:
             raise McrlInputError(f"{file}: the episode log is empty (no rows)")
-        schemas.append(schema)
-    return schemas
+        footers.append((schema, n_rows))
+    return footers
 
 
 def log_columns(observation_names: Sequence[str]) -> list[str]:

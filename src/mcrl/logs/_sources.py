@@ -42,7 +42,7 @@ from mcrl.logs._parquet import (
     missing_behavior_error,
     missing_column_error,
     parquet_pieces,
-    parquet_schemas,
+    parquet_footers,
     recorded_layout,
 )
 
@@ -87,7 +87,10 @@ class ParquetSource:
 
     def __init__(self, path: Path):
         self.files = tuple(log_files(path))
-        self.schemas = parquet_schemas(self.files)
+        footers = parquet_footers(self.files)
+        self.schemas = [schema for schema, _ in footers]
+        self.n_rows: int | None = sum(n for _, n in footers)
+        """The rows of every file, from their metadata."""
 
     def recorded(self) -> dict[str, Any]:
         return recorded_layout(self.files, self.schemas)
@@ -114,6 +117,8 @@ class TextSource:
     """What CSV and JSON Lines files share: one file, no metadata, column names from the first rows."""
 
     format = ""
+    n_rows: int | None = None
+    """Unknown before the file is read."""
 
     def __init__(self, path: Path):
         self.file = path

@@ -141,18 +141,22 @@ def load_for_evaluation(path: str | Path, target, *, columns: Mapping[str, str] 
         state_space=state_space, n_actions=n_actions, env=env, chunk_rows=chunk_rows, q_model=q_model,
         target_output=target_output,
     )
-    parts = list(chunks.batches_with_policy_codes())
-    if not parts:
+    batches, policy_codes = ConcatenatedBatches(chunks.expected_rows), []
+    for batch, codes in chunks.batches_with_policy_codes():
+        batches.append(batch)
+        policy_codes.append(codes)
+        del batch  # the block's arrays are freed as soon as they are copied
+    if not batches.n_batches:
         raise McrlInputError(
             f"{chunks.path}: no episode is left to evaluate: all {chunks.n_episodes_read} episodes were set aside "
             f"(see {chunks.quarantine_path})"
         )
-    data = concatenated([batch for batch, _ in parts])
+    data = batches.result()
     episode_policy = None
     if chunks.has_policy_ids:
         position = {name: k for k, name in enumerate(chunks.behavior_policy_ids)}
         lookup = np.array([position.get(name, -1) for name in chunks.policy_names], np.int64)
-        episode_policy = lookup[np.concatenate([codes for _, codes in parts])]
+        episode_policy = lookup[np.concatenate(policy_codes)]
     return LoadedLogs(
         data, chunks.n_rows, chunks.n_episodes_read, chunks.skipped, chunks.quarantine_path,
         chunks.behavior_policy_ids, episode_policy, chunks.files, chunks.format,
@@ -294,6 +298,11 @@ class EvaluationChunks:
         that releases the GIL) overlaps the reading. Needs :attr:`policy_tables`."""
         for batch, _ in self.batches_with_policy_codes(scan):
             yield batch
+
+    @property
+    def expected_rows(self) -> int | None:
+        """The log's rows from its metadata (Parquet), before it is read; None when unknown (CSV, JSON Lines)."""
+        return self._source.n_rows
 
     def batches_with_policy_codes(self, scan=None) -> Iterator[tuple[OffPolicyBatch, np.ndarray | None]]:
         """Each chunk with its episodes' behaviour policy codes (indices into ``policy_names``; None without the
@@ -481,35 +490,88 @@ class EvaluationChunks:
         return batch, codes
 
 
-def concatenated(batches: Sequence[OffPolicyBatch]) -> OffPolicyBatch:
-    """One OffPolicyBatch holding ``batches`` in order (episode ids kept). The batches were checked when they were
-    made, so the whole is not checked again: each array is copied once, the offsets shifted by the steps before."""
-    if len(batches) == 1:
-        return batches[0]
-    parts = [batch.episodes for batch in batches]
-    starts = np.cumsum([0] + [part.n_steps for part in parts])
-    offsets = np.concatenate([part.offsets[:-1] + start for part, start in zip(parts, starts, strict=False)]
-                             + [starts[-1:]])
+STEP_COLUMNS = ("state", "action", "reward", "terminated", "truncated", "behavior_logp")
+"""The EpisodeBatch arrays with a row per step."""
 
-    def column(name: str) -> np.ndarray:
-        return np.concatenate([getattr(part, name) for part in parts])
 
-    first = parts[0]
-    episodes = EpisodeBatch.trusted(offsets, column("state"), column("action"), column("reward"),
-                                    column("terminated"), column("truncated"), column("behavior_logp"),
-                                    first.state_space, first.n_actions, column("episode_id"))
-    step_values = None
-    if batches[0].step_values is not None:
-        step_values = StepValues(np.concatenate([batch.step_values.q_taken for batch in batches]),
-                                 np.concatenate([batch.step_values.v for batch in batches]),
-                                 batches[0].step_values.name)
-    observations = None
-    if batches[0].step_observations is not None:
-        observations = StepObservations(np.concatenate([batch.step_observations.observation for batch in batches]),
-                                        np.concatenate([batch.step_observations.probs for batch in batches]),
-                                        batches[0].step_observations.features)
-    return OffPolicyBatch.trusted(episodes, np.concatenate([batch.target_logp for batch in batches]),
-                                  batches[0].target_probs, batches[0].target_name, step_values, observations)
+def step_arrays(batch: OffPolicyBatch) -> dict[str, np.ndarray]:
+    """Every array of ``batch`` with a row per step, by name (the optional ones when present)."""
+    arrays = {name: getattr(batch.episodes, name) for name in STEP_COLUMNS} | {"target_logp": batch.target_logp}
+    if batch.step_values is not None:
+        arrays |= {"q_taken": batch.step_values.q_taken, "v": batch.step_values.v}
+    if batch.step_observations is not None:
+        arrays |= {"observation": batch.step_observations.observation, "probs": batch.step_observations.probs}
+    return arrays
+
+
+class ConcatenatedBatches:
+    """Checked batches appended in order into one allocation per array, sized by the log's row count when it is
+    known (Parquet's metadata): each array is written once, in place, while the blocks it comes from are freed one
+    by one, so the log is never held twice and the memory of the arrays' unused tail is never touched (the rows set
+    aside). Without a row count, or past it, the arrays double. A single batch is returned as it is.
+
+    The batches were checked when they were made, so the whole is not checked again.
+    """
+
+    def __init__(self, expected_steps: int | None):
+        self._expected_steps = expected_steps
+        self._first: OffPolicyBatch | None = None
+        self._steps: dict[str, np.ndarray] = {}
+        self._offsets = self._episode_id = np.zeros(0, np.int64)
+        self.n_steps = self.n_episodes = self.n_batches = 0
+
+    def append(self, batch: OffPolicyBatch) -> None:
+        self.n_batches += 1
+        if self.n_batches == 1:
+            self._first = batch
+            return
+        if self._first is not None:
+            first, self._first = self._first, None
+            self._allocate(first, max(self._expected_steps or 0, 2 * (first.episodes.n_steps + batch.episodes.n_steps)))
+            self._write(first)
+        self._write(batch)
+
+    def result(self) -> OffPolicyBatch:
+        if self._first is not None or self.n_batches == 0:
+            return self._first
+        n, m = self.n_steps, self.n_episodes
+        steps = {name: array[:n] for name, array in self._steps.items()}
+        first = self._template
+        episodes = EpisodeBatch.trusted(self._offsets[:m + 1], *(steps[name] for name in STEP_COLUMNS),
+                                        first.episodes.state_space, first.episodes.n_actions, self._episode_id[:m])
+        step_values = None if first.step_values is None else \
+            StepValues(steps["q_taken"], steps["v"], first.step_values.name)
+        observations = None if first.step_observations is None else \
+            StepObservations(steps["observation"], steps["probs"], first.step_observations.features)
+        return OffPolicyBatch.trusted(episodes, steps["target_logp"], first.target_probs, first.target_name,
+                                      step_values, observations)
+
+    def _allocate(self, first: OffPolicyBatch, capacity: int) -> None:
+        self._template = first
+        self._steps = {name: np.empty((capacity, *a.shape[1:]), a.dtype) for name, a in step_arrays(first).items()}
+        self._offsets = np.zeros(capacity + 1, np.int64)
+        self._episode_id = np.empty(capacity, first.episodes.episode_id.dtype)
+
+    def _write(self, batch: OffPolicyBatch) -> None:
+        n, m = batch.episodes.n_steps, batch.episodes.n_episodes
+        if self.n_steps + n > len(self._offsets) - 1:
+            self._grow(2 * (self.n_steps + n))
+        for name, array in step_arrays(batch).items():
+            self._steps[name][self.n_steps:self.n_steps + n] = array
+        self._offsets[self.n_episodes + 1:self.n_episodes + m + 1] = batch.episodes.offsets[1:] + self.n_steps
+        self._episode_id[self.n_episodes:self.n_episodes + m] = batch.episodes.episode_id
+        self.n_steps += n
+        self.n_episodes += m
+
+    def _grow(self, capacity: int) -> None:
+        def grown(array: np.ndarray, used: int, rows: int) -> np.ndarray:
+            bigger = np.empty((rows, *array.shape[1:]), array.dtype)
+            bigger[:used] = array[:used]
+            return bigger
+
+        self._steps = {name: grown(a, self.n_steps, capacity) for name, a in self._steps.items()}
+        self._offsets = grown(self._offsets, self.n_episodes + 1, capacity + 1)
+        self._episode_id = grown(self._episode_id, self.n_episodes, capacity)
 
 
 # ------------------------------------------------------------------------------------------------- the target
