@@ -41,8 +41,8 @@ from mcrl.logs._parquet import (
     log_files,
     missing_behavior_error,
     missing_column_error,
-    parquet_pieces,
     parquet_footers,
+    parquet_pieces,
     recorded_layout,
 )
 
