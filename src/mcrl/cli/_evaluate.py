@@ -121,8 +121,10 @@ def evaluate(
     diagnostics."""
     import time
 
+    from mcrl._core.compiled import start_numba
     from mcrl.ope._loading import load_for_evaluation
 
+    start_numba()  # numba's own start (0.4-0.5 s) is paid by the process, not timed as the evaluation's
     started = time.perf_counter()
     if (target is None) == (target_column is None):
         raise McrlInputError("give the target policy: either --target P or --target-column COL")
