@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import queue
+import sys
 import threading
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -23,6 +24,27 @@ def default_threads() -> int:
             raise McrlInputError(f"MCRL_THREADS must be a positive integer, got {value!r}")
         return int(value)
     return os.cpu_count() or 1
+
+
+BLAS_THREADS_VARIABLES = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS", "BLIS_NUM_THREADS")
+"""The variables by which a user chooses the threads of NumPy's BLAS (then the program keeps the choice)."""
+
+
+def single_threaded_blas() -> bool:
+    """Give NumPy's BLAS (OpenBLAS in NumPy's wheels, or MKL) one thread for this process and its children, unless
+    the user set any of :data:`BLAS_THREADS_VARIABLES` or NumPy is imported already (the library reads them once,
+    when it loads). Whether it was set.
+
+    mcrl runs its own threads (the compiled blocks, a log's reader beside its kernels); a BLAS that starts a
+    thread per core for every product competes with them for the same cores and spins while it waits. The
+    products mcrl and a target or Q function compute are narrow (``[n, d] @ [d, k]`` with small ``d`` and ``k``),
+    where more BLAS threads do not help: on the 10M-step feature-vector log of docs/benchmarks.md, ``--stream``
+    with a NumPy softmax target took 2.1-3.0 s with OpenBLAS's default threads and 1.6 s with one.
+    """
+    if "numpy" in sys.modules or any(name in os.environ for name in BLAS_THREADS_VARIABLES):
+        return False
+    os.environ["OPENBLAS_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = "1"
+    return True
 
 
 def split_evenly(total: int, parts: int) -> list[int]:
