@@ -515,7 +515,8 @@ class ConcatenatedBatches:
 
     def __init__(self, expected_steps: int | None):
         self._expected_steps = expected_steps
-        self._first: OffPolicyBatch | None = None
+        self._first: OffPolicyBatch | None = None  # the only batch so far, kept as it is
+        self._template: OffPolicyBatch | None = None  # the first batch, whose spaces, target and names the whole has
         self._steps: dict[str, np.ndarray] = {}
         self._offsets = self._episode_id = np.zeros(0, np.int64)
         self.n_steps = self.n_episodes = self.n_batches = 0
@@ -549,7 +550,8 @@ class ConcatenatedBatches:
     def _allocate(self, first: OffPolicyBatch, capacity: int) -> None:
         self._template = first
         self._steps = {name: np.empty((capacity, *a.shape[1:]), a.dtype) for name, a in step_arrays(first).items()}
-        self._offsets = np.zeros(capacity + 1, np.int64)
+        self._offsets = np.empty(capacity + 1, np.int64)  # not zeros: calloc of reused memory would touch it all
+        self._offsets[0] = 0
         self._episode_id = np.empty(capacity, first.episodes.episode_id.dtype)
 
     def _write(self, batch: OffPolicyBatch) -> None:
