@@ -1,4 +1,5 @@
-"""The CLI's choice of how NumPy asks the kernel for memory, made before NumPy is imported.
+"""The CLI's choices of how its process gets memory: NumPy's huge-page marks (decided before NumPy is imported)
+and glibc's reuse of freed blocks.
 
 NumPy marks every array of 4 MiB or more with ``madvise(MADV_HUGEPAGE)``. Where the kernel's transparent huge page
 policy compacts memory synchronously for such regions (``/sys/kernel/mm/transparent_hugepage/defrag`` set to
