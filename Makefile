@@ -12,10 +12,18 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	@touch $(STAMP)
 
-demo: $(STAMP)
+# mcrl's own modules byte-compiled, as `pip install` of a wheel does: an editable install leaves that to the first
+# import, which writes nothing where PYTHONDONTWRITEBYTECODE is set (this VM), and every command then compiled
+# mcrl's modules again (0.13-0.16 s of each process; docs/benchmarks.md). Stale files are compiled again here.
+BYTECODE := $(VENV)/.bytecode
+$(BYTECODE): $(STAMP) $(shell find src -name '*.py')
+	$(BIN)/python -m compileall -q src
+	@touch $(BYTECODE)
+
+demo: $(BYTECODE)
 	$(BIN)/mcrl demo --out mcrl-output
 
-test: $(STAMP)
+test: $(BYTECODE)
 	$(BIN)/python -m pytest -q
 
 # The documentation site (mkdocs, Material theme, API reference from the docstrings) into site/; warnings fail.
@@ -27,7 +35,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check src tests bench examples docs
 	$(BIN)/lint-imports
 
-bench: $(STAMP)
+bench: $(BYTECODE)
 	for script in bench/bench_*.py; do $(BIN)/python $$script || exit 1; done
 
 # numba's cache is keyed on each kernel's own file only: clear it after editing a function a kernel calls.

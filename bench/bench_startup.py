@@ -8,12 +8,15 @@ start-up, imports, loading the compiled kernels and the work. Each is run once f
 ``--repeats`` times, interleaved with the import floor (``python -c "import numpy, numba"``) and a process that loads
 one cached numba kernel (numba's own floor), so every ratio is of figures taken moments apart. With ``--before``
 the same commands run on another checkout too, interleaved with this one. The logs are simulated once into
-``--data`` (a 20,000-episode Blackjack log and a log of ``--big-steps`` steps).
+``--data`` (a 20,000-episode Blackjack log and a log of ``--big-steps`` steps). Each tree's modules are
+byte-compiled first (``compileall``), as installing a wheel does and ``make`` does for the editable install;
+``--compile after`` compiles only this checkout (the other as it is), ``--compile none`` neither.
 """
 
 from __future__ import annotations
 
 import argparse
+import compileall
 import json
 import os
 import platform
@@ -97,12 +100,17 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=Path("/tmp/mcrl-bench-startup"))
     parser.add_argument("--big-steps", type=int, default=10_000_000)
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds before a run counts as not finishing")
+    parser.add_argument("--compile", choices=("both", "after", "none"), default="both",
+                        help="byte-compile the trees' modules first (default both)")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "startup.json")
     args = parser.parse_args()
     simulate_logs(args.data, args.big_steps)
     (args.data / "one_kernel.py").write_text(ONE_KERNEL)
     one_kernel = [sys.executable, str(args.data / "one_kernel.py")]
     trees = {"after": SOURCE} | ({"before": args.before.resolve()} if args.before else {})
+    for tree, source in trees.items():
+        if args.compile == "both" or (args.compile == "after" and tree == "after"):
+            compileall.compile_dir(source, quiet=1)
     chosen = {name: argv for name, argv in commands(args.data).items() if not args.only or name in args.only}
     rows = []
     for name, argv in chosen.items():
@@ -140,7 +148,8 @@ def main() -> None:
         print(line, flush=True)
     document = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0]},
                 "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "repeats": args.repeats,
-                "trees": {tree: str(path) for tree, path in trees.items()}, "rows": rows}
+                "trees": {tree: str(path) for tree, path in trees.items()}, "compiled": args.compile,
+                "rows": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(document, indent=2) + "\n")
 

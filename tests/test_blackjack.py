@@ -461,6 +461,25 @@ def test_model_layout():
     assert (model.observation_index[:N_OBSERVATIONS] == np.arange(N_OBSERVATIONS)).all()
 
 
+def test_model_is_built_when_first_read_and_once():
+    import subprocess
+    import sys
+
+    code = ("import mcrl, mcrl.envs._blackjack as b\n"
+            "env = mcrl.make('Blackjack-v1')\n"
+            "assert callable(env.__dict__['_model'])  # not built yet\n"
+            "assert b.deal.signatures == [] and b.draw_dealer_outcome.signatures == []  # no kernel loaded\n"
+            "model = env.model\n"
+            "assert env.model is model and env.__dict__['_model'] is model\n"
+            "print(model.n_states)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["714"]
+    env = make_blackjack(natural=True, sab=False)
+    built, expected = env.model, blackjack_model(natural=True, sab=False)
+    for name in ("offsets", "prob", "next_state", "reward", "terminated", "initial_probs", "es_states"):
+        np.testing.assert_array_equal(getattr(built, name), getattr(expected, name))
+
+
 def test_model_deal_distribution_equals_enumeration_of_gymnasium_hands():
     expected = np.zeros(N_MODEL_STATES)
     for dealer_card, p_d in CARD_P.items():

@@ -16,6 +16,26 @@ DEFAULT_MAX_STEPS = 100_000
 """Episodes still running after this many steps are cut and flagged truncated (override with ``max_steps``)."""
 
 
+class BuiltOnFirstUse:
+    """A dataclass field given either its value or a zero-argument function, called once when the field is first
+    read; the value then replaces it. Commands that never read the field never pay for it."""
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.slot = f"_{name}"
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return None  # the field's default
+        value = obj.__dict__[self.slot]
+        if callable(value):
+            value = value()
+            obj.__dict__[self.slot] = value
+        return value
+
+    def __set__(self, obj, value) -> None:
+        obj.__dict__[self.slot] = value
+
+
 @dataclass(frozen=True, eq=False)
 class Environment:
     """A finite episodic environment.
@@ -28,7 +48,9 @@ class Environment:
         n_actions: the size of the Discrete action space.
         max_steps: the step limit: the Gymnasium TimeLimit if the env has one, else ``DEFAULT_MAX_STEPS``.
         kernel_params: the parameter namedtuple of the compiled simulator, or None (generic Gymnasium path only).
-        model: the exact tabular model (:class:`~mcrl.envs.TabularMDP`) if one is known, else None.
+        model: the exact tabular model (:class:`~mcrl.envs.TabularMDP`) if one is known, else None. A constructor
+            may give a function that builds it instead, called when ``model`` is first read (Blackjack's takes
+            50-100 ms, which an evaluation that needs only the spaces does not pay).
         gymnasium_factory: makes the real Gymnasium env (for ``backend="gymnasium"``), or None.
         action_names: a label per action, for tables and plots.
         stationary: False when the dynamics change with the episode number (``mcrl/DriftingBandit-v0``); only
@@ -41,7 +63,7 @@ class Environment:
     n_actions: int
     max_steps: int = DEFAULT_MAX_STEPS
     kernel_params: Any = None
-    model: Any = None
+    model: Any = BuiltOnFirstUse()
     gymnasium_factory: Any = None
     action_names: tuple[str, ...] = field(default=())
     stationary: bool = True

@@ -6,8 +6,9 @@ Sutton & Barto, *Reinforcement Learning: An Introduction* (2nd ed.), Example 5.1
 
 A hand is held as ``(raw_sum, has_ace)``: its total counting every ace as 1, and whether it holds an ace. The
 rule functions are named after Gymnasium's (``draw_card``, ``usable_ace``, ``sum_hand``, ``score``,
-``is_natural``, ``cmp``), are compiled with numba, and are also callable from Python; the exact model and the
-compiled simulator are both built on them.
+``is_natural``, ``cmp``); the exact model and the compiled simulator are both built on them. Those without a
+random draw are plain Python where Python calls them (the model, the tables below: no kernel to load at import)
+and compiled into the kernels that call them (``register_jitable``); those with one are numba functions.
 
 Compiled state (an int64)::
 
@@ -30,7 +31,7 @@ from functools import cache, partial
 
 import numba as nb
 import numpy as np
-from numba.extending import overload
+from numba.extending import overload, register_jitable
 
 from mcrl._core.errors import McrlInputError
 from mcrl._core.spaces import StateSpace
@@ -77,7 +78,7 @@ def is_blackjack(env) -> bool:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# The rules (numba; callable from Python too)
+# The rules (plain Python where Python calls them, compiled inside the kernels)
 # ---------------------------------------------------------------------------------------------------------------
 
 @nb.njit(cache=True)
@@ -86,43 +87,43 @@ def draw_card(gen):
     return min(int(draw_uniform(gen) * 13.0) + 1, 10)
 
 
-@nb.njit(cache=True)
+@register_jitable
 def usable_ace(raw_sum, has_ace):
     """Whether the hand's ace can count as 11 without the total passing 21."""
     return has_ace and raw_sum + 10 <= 21
 
 
-@nb.njit(cache=True)
+@register_jitable
 def sum_hand(raw_sum, has_ace):
     """The hand's total: ``raw_sum + 10`` with a usable ace, else ``raw_sum``."""
     return raw_sum + 10 if usable_ace(raw_sum, has_ace) else raw_sum
 
 
-@nb.njit(cache=True)
+@register_jitable
 def score(total):
     """The total a hand scores at the end: 0 if bust (over 21)."""
     return 0 if total > 21 else total
 
 
-@nb.njit(cache=True)
+@register_jitable
 def is_natural(first_card, second_card):
     """Whether two cards are a natural: an ace and a ten-valued card."""
     return first_card + second_card == 11 and (first_card == 1 or second_card == 1)
 
 
-@nb.njit(cache=True)
+@register_jitable
 def cmp(a, b):
     """``+1.0`` if ``a > b``, ``-1.0`` if ``a < b``, else ``0.0``."""
     return float(int(a > b) - int(a < b))
 
 
-@nb.njit(cache=True)
+@register_jitable
 def observation_index(player_sum, dealer_card, usable):
     """The flat index ``player_sum * 22 + dealer_card * 2 + usable`` of an observation."""
     return player_sum * 22 + dealer_card * 2 + usable
 
 
-@nb.njit(cache=True)
+@register_jitable
 def hit_hand(player_sum, usable, card):
     """``(player_sum, usable)`` after drawing ``card``.
 
@@ -134,13 +135,13 @@ def hit_hand(player_sum, usable, card):
     return sum_hand(raw_sum, has_ace), int(usable_ace(raw_sum, has_ace))
 
 
-@nb.njit(cache=True)
+@register_jitable
 def dealer_hits(raw_sum, has_ace):
     """Whether the dealer draws another card: the total is below 17 (a soft 17 is 17, so the dealer stands)."""
     return sum_hand(raw_sum, has_ace) < 17
 
 
-@nb.njit(cache=True)
+@register_jitable
 def stick_reward(player_sum, player_natural, dealer_score, dealer_natural, natural, sab):
     """The reward when the player sticks, as Gymnasium's ``step(0)`` gives it.
 
@@ -156,7 +157,7 @@ def stick_reward(player_sum, player_natural, dealer_score, dealer_natural, natur
     return r
 
 
-@nb.njit(cache=True)
+@register_jitable
 def dealt_state(dealer_card, first, second):
     """The compiled state of the deal: the dealer shows ``dealer_card``, the player holds ``first, second``."""
     raw_sum = first + second
@@ -490,7 +491,7 @@ def make_blackjack(natural: bool = False, sab: bool = True) -> Environment:
         state_space=BLACKJACK_STATE_SPACE,
         n_actions=2,
         kernel_params=BlackjackParams(natural, sab),
-        model=blackjack_model(natural, sab),
+        model=partial(blackjack_model, natural, sab),
         gymnasium_factory=partial(_gymnasium_blackjack, natural, sab),
         action_names=("stick", "hit"),
     )

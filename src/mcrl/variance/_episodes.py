@@ -249,11 +249,11 @@ def step_reference(params, state: int, action: int, source) -> tuple[int, float,
         player_sum = o // 22
         if action == bj.STICK:
             k = bj.draw_dealer_outcome.py_func((o // 2) % 11, source)
-            r = bj.stick_reward.py_func(player_sum, state > bj.OBSERVATION_MASK, bj.DEALER_SCORES[k],
-                                        k == bj.DEALER_NATURAL, params.natural, params.sab)
+            r = bj.stick_reward(player_sum, state > bj.OBSERVATION_MASK, bj.DEALER_SCORES[k],
+                                k == bj.DEALER_NATURAL, params.natural, params.sab)
             return state, float(r), True
         usable = o & 1
-        new_sum, new_usable = bj.hit_hand.py_func(player_sum, usable, bj.draw_card.py_func(source))
+        new_sum, new_usable = bj.hit_hand(player_sum, usable, bj.draw_card.py_func(source))
         bust = new_sum > 21
         return o + 22 * (new_sum - player_sum) + (new_usable - usable), -1.0 if bust else 0.0, bust
     pair = state * int(params.n_actions) + action
