@@ -355,20 +355,21 @@ def test_episode_checks_see_across_record_batches(tmp_path, chunk_rows):
 
 
 @pytest.mark.parametrize("row_group_size", [5, 40, 1000])
-def test_pieces_read_in_batches_equal_those_of_whole_row_groups(tmp_path, row_group_size, monkeypatch):
-    """The fused first pass reads without parallel decode, each row group in batches (never a whole row group:
-    the allocator's pages would be handed back and zeroed again for every one, docs/ope-scale.md); the pieces
-    are the same rows in the same order, at most ``chunk_rows`` at a time."""
+def test_pieces_are_batches_of_the_file_with_or_without_parallel_decode(tmp_path, row_group_size, monkeypatch):
+    """Every reader reads each row group in batches of at most ``chunk_rows`` rows, never a whole row group (two
+    decoded ones were alive, docs/ope-scale.md), the next batch read ahead with parallel decode: the file's rows in
+    its order either way."""
     batch = random_batch(spawn_generators(3, 1)[0], BLACKJACK, 2, np.arange(1, 40) % 7 + 1)
     path = write_episodes(batch, tmp_path / "log.parquet", row_group_size=row_group_size)
     log = open_log(path)
     chunk_rows = 8
-    whole = list(parquet_pieces(log.files, log.columns, chunk_rows))
+    whole = pq.read_table(path, columns=[p for p in log.columns.file_columns()])
     monkeypatch.setattr(pq.ParquetFile, "read_row_group", None)  # would raise if called
-    batched = list(parquet_pieces(log.files, log.columns, chunk_rows, parallel_decode=False))
-    assert all(len(piece) <= chunk_rows for piece in batched)
-    assert pa.concat_tables([p.table for p in batched]).equals(pa.concat_tables([p.table for p in whole]))
-    assert [p.origins[0].first_row for p in batched] == list(np.cumsum([0] + [len(p) for p in batched])[:-1])
+    for parallel_decode in (False, True):
+        batched = list(parquet_pieces(log.files, log.columns, chunk_rows, parallel_decode=parallel_decode))
+        assert all(len(piece) <= chunk_rows for piece in batched)
+        assert pa.concat_tables([p.table for p in batched]).select(whole.column_names).to_pydict() == whole.to_pydict()
+        assert [p.origins[0].first_row for p in batched] == list(np.cumsum([0] + [len(p) for p in batched])[:-1])
 
 
 # ----------------------------------------------------------------------------------------------- write errors

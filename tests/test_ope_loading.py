@@ -215,6 +215,19 @@ def test_a_log_read_in_many_blocks_is_the_log_read_in_one(tmp_path, blackjack, l
         assert many.log_ratio.tobytes() == one.log_ratio.tobytes()
 
 
+def test_a_reader_abandoned_mid_file_returns_and_reads_the_same_batches_again(tmp_path, blackjack, logged):
+    """The next batch is read ahead by a worker: leaving the loop early waits for it and nothing hangs."""
+    path = write_episodes(logged, tmp_path / "log.parquet", row_group_size=40)
+    target = uniform_policy(BLACKJACK, 2)
+    for _ in range(3):
+        chunks = iter(iter_evaluation_chunks(path, target, env=blackjack, chunk_rows=16))
+        first = next(chunks)
+        del chunks
+    whole = load_for_evaluation(path, target, env=blackjack, chunk_rows=16).data
+    n = first.episodes.n_steps
+    assert first.log_ratio.tobytes() == whole.log_ratio[:n].tobytes()
+
+
 # ------------------------------------------------------------------------------------------- column names
 
 

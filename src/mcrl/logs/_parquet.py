@@ -1358,71 +1358,58 @@ def _parquet_file(file: Path) -> pq.ParquetFile:
         raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
 
 
-WHOLE_ROW_GROUP_CHUNKS = 4
-"""A row group of at most this many chunks of rows is decoded whole (its columns in parallel), else in batches."""
-
-
 def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chunk_rows: int,
                     parallel_decode: bool = True) -> Iterator[pa.RecordBatch]:
-    """The file's record batches of at most ``chunk_rows`` rows, pyarrow's errors on a damaged file as one
-    McrlInputError.
+    """The file's record batches of at most ``chunk_rows`` rows, each row group read in batches
+    (``iter_batches``), pyarrow's errors on a damaged file as one McrlInputError.
 
-    With ``parallel_decode`` (the readers whose checks run in NumPy), a row group of at most
-    ``WHOLE_ROW_GROUP_CHUNKS * chunk_rows`` rows is read whole with ``read_row_group``, which decodes its columns in
-    parallel (1.3-1.6 times ``iter_batches`` here, docs/ope-scale.md), then sliced; the next such row group is read
-    meanwhile by a worker of ``mcrl._core.threads.thread_pool(1)``, so decoding overlaps the caller's checks. A larger
-    row group is read in batches, so memory stays bounded by ``chunk_rows``. (A read-ahead thread feeding a queue
-    deadlocked when a caller abandoned the generator mid-file: a future cannot block on its consumer, and an
-    abandoned generator waits for the one read in flight.)
+    With ``parallel_decode`` (the readers whose checks run in NumPy), the next batch is decoded, its columns on
+    pyarrow's threads, by a worker of ``mcrl._core.threads.thread_pool(1)`` while the caller checks this one (and
+    calls a target function on it): as fast as reading whole row groups ahead with ``read_row_group``, which
+    decodes faster but kept two decoded row groups alive (on a 10M-step log of 8-float observations, 855-924
+    against 567-578 MiB peak for ``--stream``, 1.2-1.3 GB against 0.92-0.95 GB in memory; docs/ope-scale.md).
+    A future, not a thread feeding a queue, which deadlocked when a caller abandoned the generator mid-file.
 
     Without (the fused first pass of ``mcrl.ope._streaming``, whose compiled kernel keeps the other core busy and
-    which reads in a thread of its own), every row group is read in batches of ``chunk_rows`` rows, in the calling
-    thread, one column after the other: three whole row groups were alive at a time (the one read ahead, the one
-    sliced, the one in the kernel), and the allocator handed each one's pages back to the system before the next
-    was decoded, to be zeroed again on first touch (9-12 ns of system time per step on the benchmark log, against
-    2-4 ns in batches); in batches the one-pass evaluation is 15-20 % faster and its peak memory 140 MiB smaller
-    (docs/ope-scale.md).
+    which reads in a thread of its own), the batches are decoded in the calling thread, one column after the
+    other.
     """
     from mcrl._core.threads import thread_pool
 
     try:
-        groups = [parquet.metadata.row_group(k).num_rows for k in range(parquet.metadata.num_row_groups)]
+        n_groups = parquet.metadata.num_row_groups
     except (OSError, pa.ArrowException) as error:
         raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
-
-    def whole(k: int) -> bool:
-        return parallel_decode and k < len(groups) and groups[k] <= WHOLE_ROW_GROUP_CHUNKS * chunk_rows
-
-    def read(k: int) -> pa.Table:
-        return parquet.read_row_group(k, columns=columns, use_threads=True)
-
-    pool = thread_pool(1)
-    ahead = pool.submit(read, 0) if whole(0) else None
-    try:
-        for k in range(len(groups)):
-            try:
-                if whole(k):
-                    table, ahead = ahead.result(), pool.submit(read, k + 1) if whole(k + 1) else None
-                    batches = iter(table.to_batches(chunk_rows))
-                    del table
-                else:
-                    batches = parquet.iter_batches(batch_size=chunk_rows, row_groups=[k], columns=columns,
-                                                   use_threads=parallel_decode)
-            except (OSError, pa.ArrowException) as error:
-                raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
+    for k in range(n_groups):
+        try:
+            batches = parquet.iter_batches(batch_size=chunk_rows, row_groups=[k], columns=columns,
+                                           use_threads=parallel_decode)
+            if parallel_decode:
+                batches = _read_ahead(batches, thread_pool(1))
             while True:
-                try:
-                    record_batch = next(batches, None)
-                except (OSError, pa.ArrowException) as error:
-                    raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
+                record_batch = next(batches, None)
                 if record_batch is None:
                     break
                 yield record_batch
-            if whole(k + 1) and ahead is None:
-                ahead = pool.submit(read, k + 1)  # after a row group read in batches
+        except (OSError, pa.ArrowException) as error:
+            raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
+
+
+def _read_ahead(items: Iterator, pool) -> Iterator:
+    """``items``, the next one taken by a worker of ``pool`` while the caller has this one; an abandoned
+    iteration waits for the one in flight."""
+    ahead = pool.submit(next, items, None)
+    try:
+        while True:
+            item = ahead.result()
+            if item is None:
+                ahead = None
+                return
+            ahead = pool.submit(next, items, None)
+            yield item
     finally:
         if ahead is not None:
-            ahead.cancel() or ahead.exception()  # wait for a read in flight: the file is not read after this
+            ahead.cancel() or ahead.exception()
 
 
 def _concatenated(arrays: Sequence[np.ndarray]) -> np.ndarray:
