@@ -40,6 +40,7 @@ def commands(data: Path) -> dict[str, list[str]]:
         "control es 1M": ["control", "Blackjack-v1", "--method", "es", "--episodes", "1000000"],
         "control on-policy 20M": ["control", "Blackjack-v1", "--method", "on-policy", "--episodes", "20000000"],
         "predict RandomWalk19 1k": ["predict", "mcrl/RandomWalk19-v0", "--policy", "uniform", "--episodes", "1000"],
+        "evaluate 20k, no report": ["evaluate", str(small), "--target", "stick20", "--compare", "stick17"],
         "evaluate 20k --report": ["evaluate", str(small), "--target", "stick20", "--compare", "stick17", "--report",
                                   str(data / "report")],
         "evaluate big, 4 estimators": ["evaluate", str(big), "--target", "stick20", "--estimators",
