@@ -768,3 +768,29 @@ def test_the_last_run_start_kernel_is_where_the_last_run_of_equal_ids_starts(val
     ids = np.array(values, np.int64)
     changes = np.flatnonzero(ids[1:] != ids[:-1])
     assert last_run_start_kernel(ids) == (int(changes[-1]) + 1 if changes.size else 0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_string_id_codes_are_a_first_appearance_numbering_across_pieces(seed):
+    """``EpisodeIds.codes`` numbers string ids in order of first appearance over the whole log: a piece that
+    continues the last piece's episode, an id that appears again (an error the reader reports: its code is the old
+    one), and runs of one row; each id's first row is kept for that error's message."""
+    from mcrl.logs._ids import EpisodeIds
+
+    rng = np.random.default_rng(seed)
+    labels = [f"u{k}" for k in range(40)]
+    rows = [labels[k] for k in rng.integers(0, 40, 60) for _ in range(int(rng.integers(1, 5)))]
+    expected_codes, first_rows = {}, {}
+    for i, label in enumerate(rows):
+        first_rows.setdefault(label, i)
+        expected_codes.setdefault(label, len(expected_codes))
+    ids, got, start = EpisodeIds(), [], 0
+    for size in rng.integers(0, 30, 100):
+        piece = rows[start:start + int(size)]
+        got.append(ids.codes(pa.array(piece, pa.string()), start, lambda i: ("log", i)))
+        start += len(piece)
+        if start >= len(rows):
+            break
+    assert np.concatenate(got).tolist() == [expected_codes[label] for label in rows]
+    assert [ids.label(code) for code in range(len(expected_codes))] == list(expected_codes)
+    assert ids._first_rows == [first_rows[label] for label in expected_codes]

@@ -72,9 +72,14 @@ class EpisodeIds:
             raise McrlInputError(f"{file}: column episode_id, row {row}: the id {column[i].as_py()!r} is a string, "
                                  "but the earlier episode ids are integers; a log's ids are all integers or all "
                                  "strings")
-        encoded = pc.dictionary_encode(column)  # labels in order of first appearance in the piece
+        n = len(column)
+        if n == 0:
+            return np.zeros(0, np.int64)
+        changes = pc.not_equal(column.slice(1), column.slice(0, n - 1)).to_numpy(zero_copy_only=False)
+        starts = np.flatnonzero(np.concatenate([[True], changes]))  # the rows that start a run of one id
+        encoded = pc.dictionary_encode(column.take(starts))  # the runs' labels, in order of first appearance
         labels = encoded.dictionary.to_pylist()
-        indices = encoded.indices.to_numpy()
+        run_label = encoded.indices.to_numpy()
         lookup = np.full(len(labels), -1, np.int64)
         seen = self._codes.keys() & set(labels)  # mostly empty, or the id of an episode the last piece began
         if seen:
@@ -83,15 +88,14 @@ class EpisodeIds:
             lookup[at] = [self._codes[labels[k]] for k in at.tolist()]
         new = np.flatnonzero(lookup < 0)
         if len(new):
-            starts = np.flatnonzero(np.concatenate([[True], indices[1:] != indices[:-1]]))  # rows that start a run
-            firsts = starts[np.unique(indices[starts], return_index=True)[1]]  # each label's first row
+            firsts = starts[np.unique(run_label, return_index=True)[1]]  # each label's first row
             codes = np.arange(len(self._labels), len(self._labels) + len(new))
             lookup[new] = codes
             new_labels = [labels[k] for k in new.tolist()]
             self._codes.update(zip(new_labels, codes.tolist(), strict=True))
             self._labels.extend(new_labels)
             self._first_rows.extend((first_global_row + firsts[new]).tolist())
-        return lookup[indices]
+        return np.repeat(lookup[run_label], np.diff(np.append(starts, n)))
 
     def label(self, code: int):
         """The id as the log wrote it (an int, or a string)."""
