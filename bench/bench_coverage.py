@@ -18,7 +18,7 @@ exact value of the target (:func:`mcrl.evaluate_policy` on ``env.model``). The m
 * ``bootstrap-t``: the studentized bootstrap, ``(value - q_{1-a/2} se, value - q_{a/2} se)`` with ``q`` the
   quantiles of ``(theta* - value) / se*`` and ``se*`` the influence-function standard error recomputed in each
   resample (weights, normalisers and estimate of the resample);
-* ``t-jackknife``: the library's (:func:`mcrl.ope._intervals.jackknife_t_interval`): ``value -/+ t_{n-1} se_J`` with
+* ``t-jackknife``: the library's (:func:`mcrl.ope._intervals.jackknife_t_interval`): ``value -/+ t_nu se_J`` with
   the jackknife standard error ``se_J^2 = (n - 1) / n sum_i (theta_(i) - mean theta_(.))^2`` (``s / sqrt(n)`` for the
   means ois, pdis, dr; for the ratio estimators the leave-one-out change is the influence value over ``1 - h_i``,
   ``h_i`` the episode's share of the normaliser: an HC3-type leverage correction), wis on the logit scale of the
@@ -29,9 +29,10 @@ exact value of the target (:func:`mcrl.evaluate_policy` on ``env.model``). The m
   pseudo-values ``n theta - (n - 1) theta_(i)`` (their standard deviation and skewness), centred on the estimate;
 * ``fieller``: for wis, Fieller's interval of the ratio ``mean(w G) / mean(w)`` (the ``theta`` whose t statistic of
   ``mean(w (G - theta))`` is within ``t_{n-1}``); ``t`` for the others;
-* ``t-kurtosis-df``: ``t-jackknife`` with its quantile from a t of ``nu = 2 / (2 / (n - 1) + k / n)`` degrees of
-  freedom, ``k >= 0`` the terms' excess kurtosis (Satterthwaite's match of the variance of the sample variance,
-  ``Var(s^2) / sigma^4 ~ 2 / (n - 1) + k / n``), on the same scales;
+* ``t-jackknife-n-1``: ``t-jackknife`` with its quantile from a t of ``n - 1`` degrees of freedom, the library's
+  until 2026-12-21 (``t-jackknife`` takes ``nu = 2 / (2 / (n - 1) + k / n)``, ``k >= 0`` the terms' excess
+  kurtosis: Satterthwaite's match of the variance of the sample variance, ``Var(s^2) / sigma^4 ~ 2 / (n - 1) +
+  k / n``; :func:`mcrl.ope._intervals.kurtosis_degrees_of_freedom`), on the same scales;
 * ``t-edgeworth``: the linear t interval with its quantile moved by the ``1 / n`` Edgeworth term of two-sided
   coverage of the studentized mean (Hall 1992, section 3.5): ``z* = z - q(z) / n``, ``q(z) = z (k (z^2 - 3) / 12 -
   g^2 (z^4 + 2 z^2 - 3) / 18 - (z^2 + 3) / 4)`` with the terms' skewness ``g`` and excess kurtosis ``k`` (never
@@ -79,7 +80,7 @@ RESULTS = Path(__file__).parent / "results"
 ENVS = ("blackjack-stick20", "blackjack-near", "frozenlake", "racetrack")
 """The environments, in the order that numbers their seeds (``SeedSequence([seed, index, episodes])``)."""
 SMALL_METHODS = ("t", "bootstrap-percentile", "bootstrap-bca", "bca-influence", "bootstrap-t", "t-jackknife",
-                 "t-jackknife-linear", "t-jackknife-bc", "fieller", "hall", "t-kurtosis-df", "t-edgeworth",
+                 "t-jackknife-linear", "t-jackknife-bc", "fieller", "hall", "t-jackknife-n-1", "t-edgeworth",
                  "auto")
 STEPS_PER_EPISODE = 1.37
 """Mean Blackjack episode length under the uniform behaviour (measured: 27,457 steps in 20,000 episodes)."""
@@ -313,18 +314,16 @@ def one_repetition(env, behaviour, target, n: int, max_steps, child: np.random.S
     reward_sign = one_sign(data.episodes.reward)
     for j, name in enumerate(DEFAULT_ESTIMATORS):
         x = terms.by_estimator[name]
-        low, high, se = jackknife_t_interval(name, theta[j], x, jack[j] if small else None, g_lo, g_hi, confidence,
-                                             reward_sign)
+        low, high, se, _ = jackknife_t_interval(name, theta[j], x, jack[j] if small else None, g_lo, g_hi,
+                                                confidence, reward_sign)
         out[("t-jackknife", name)] = (low, high)
         out[("t-jackknife-linear", name)] = t_interval(theta[j], se_j[j], n, confidence)
         out[("t-jackknife-bc", name)] = t_interval(bias_corrected[j], se_j[j], n, confidence)
         out[("fieller", name)] = out[("t", name)]
         out[("hall", name)] = hall_interval(theta[j], n * theta[j] - (n - 1) * jack[j], confidence)
         g, k = skewness_and_excess_kurtosis(x)
-        nu = 2.0 / (2.0 / (n - 1) + max(k, 0.0) / n)
-        widen = float(t_quantile(confidence, nu) / t_quantile(confidence, n - 1))
-        out[("t-kurtosis-df", name)] = scaled_t_interval(name, theta[j], se * widen, n, g_lo, g_hi, confidence,
-                                                         reward_sign)
+        out[("t-jackknife-n-1", name)] = scaled_t_interval(name, theta[j], se, n, g_lo, g_hi, confidence,
+                                                           reward_sign)
         z = float(t_quantile(confidence, n - 1))
         q = z * (k * (z * z - 3) / 12 - g * g * (z ** 4 + 2 * z * z - 3) / 18 - (z * z + 3) / 4)
         out[("t-edgeworth", name)] = t_interval(theta[j], se * max(z - q / n, z) / z, n, confidence)
@@ -417,8 +416,8 @@ def merged(args, document: dict) -> dict:
         old = json.loads(args.out.read_text())
         keys = {(row["env"], row["episodes"], row["method"]) for row in new_rows}
         cells = {(c["env"], c["episodes"]) for c in document["cells"]}
-        new_rows = [row for row in old["rows"] if row["method"] != "auto"
-                    and (row["env"], row["episodes"], row["method"]) not in keys] + new_rows
+        new_rows = [row for row in old["rows"] if row["method"] != "auto" and row["method"] in SMALL_METHODS
+                    and (row["env"], row["episodes"], row["method"]) not in keys] + new_rows  # columns gone: dropped
         document["cells"] = [c for c in old["cells"] if (c["env"], c["episodes"]) not in cells] + document["cells"]
         document["envs"] = {**old["envs"], **document["envs"]}
         document["commands"] = list(dict.fromkeys([*old.get("commands", []), *document["commands"]]))

@@ -25,6 +25,7 @@ from mcrl.ope._intervals import (
     coverage_note,
     evaluate_estimators,
     jackknife_standard_errors,
+    kurtosis_degrees_of_freedom,
     logit_t_interval,
 )
 from mcrl.ope._names import CI_METHODS, ESTIMATORS
@@ -94,6 +95,25 @@ def test_three_episode_jackknife_interval_by_hand():
     half = t_quantile(0.95, 2) * t.standard_error / (6.4 / 3)
     assert ois.ci == pytest.approx((6.4 / 3 * math.exp(-half), 6.4 / 3 * math.exp(half)), rel=1e-12)
     assert ois.ci[0] > 0 and ois.ci[1] - ois.value > ois.value - ois.ci[0]
+
+
+def test_heavy_tailed_terms_take_satterthwaites_degrees_of_freedom_by_hand():
+    # nine terms 0 and one 1: mean 0.1, m2 = (9 * 0.01 + 0.81) / 10 = 0.09, m4 = (9 * 1e-4 + 0.6561) / 10 = 0.0657,
+    # excess kurtosis 0.0657 / 0.0081 - 3 = 46 / 9, so nu = 2 / (2 / 9 + 46 / 90) = 30 / 11
+    x = np.array([0.0] * 9 + [1.0])
+    assert kurtosis_degrees_of_freedom(x) == pytest.approx(30 / 11, rel=1e-12)
+    assert kurtosis_degrees_of_freedom(np.arange(10.0)) == 9  # lighter tails than the normal: n - 1
+    assert kurtosis_degrees_of_freedom(np.ones(10)) == 9
+    # ois of ten one-step episodes, one of them rewarded: its terms w G are x * 1.6, the same kurtosis; every
+    # reward >= 0, so the interval is on the log scale with t_{30/11}
+    data = one_step_episodes([0] * 10, [0.0] * 9 + [1.0])
+    ois = evaluate_estimators(data, ("ois",), ci="t-jackknife")["ois"]
+    se = float(np.std(1.6 * x, ddof=1) / math.sqrt(10))
+    assert ois.standard_error == pytest.approx(se, rel=1e-12)
+    half = t_quantile(0.95, 30 / 11) * se / 0.16
+    assert ois.ci == pytest.approx((0.16 * math.exp(-half), 0.16 * math.exp(half)), rel=1e-12)
+    assert "Student t with 2.7 degrees of freedom, not 9: the terms are heavy tailed (Satterthwaite's degrees of " \
+           "freedom for their excess kurtosis)" in ois.notes
 
 
 def test_one_signed_rewards_put_ois_pdis_and_wpdis_on_the_log_scale_and_mixed_signs_keep_the_t_interval():
@@ -198,7 +218,12 @@ def test_paired_jackknife_comparison():
     jack = [jackknife_estimates(prepare_estimators(d, ("wis",)).main)[:, column] for d in (data_a, data_b)]
     se = jackknife_standard_errors((jack[0] - jack[1])[None, :])[0]
     assert c.standard_error == pytest.approx(se)
-    assert c.ci == pytest.approx((c.difference - t_quantile(0.95, 399) * se, c.difference + t_quantile(0.95, 399) * se))
+    terms = [prepare_estimators(d, ("wis",)).terms().by_estimator["wis"] for d in (data_a, data_b)]
+    df = kurtosis_degrees_of_freedom(terms[0] - terms[1])
+    assert 2 < df < 399  # most episodes have the same term for both targets: heavy tailed differences
+    half = t_quantile(0.95, df) * se
+    assert c.ci == pytest.approx((c.difference - half, c.difference + half))
+    assert any(note.startswith(f"Student t with {df:.1f} degrees of freedom, not 399") for note in c.notes)
     single = evaluate_estimators(data_a, ("wis",), seed=seeded(1))["wis"]
     assert c.a.ci == pytest.approx(single.ci) and c.a.standard_error == pytest.approx(single.standard_error)
     itself = compare_targets(data_a, data_a, "wis", ci="t-jackknife")

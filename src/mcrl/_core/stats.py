@@ -74,12 +74,12 @@ def normal_interval(center, standard_error, confidence_level: float = DEFAULT_CO
 
 
 def t_interval(center: float, standard_error: float, n: int,
-               confidence_level: float = DEFAULT_CONFIDENCE_LEVEL) -> tuple[float, float]:
-    """``center -/+ t_{n-1, (1 + c)/2} se`` of a mean of ``n`` independent terms; NaN for ``n < 2`` or a
-    non-finite center or standard error."""
+               confidence_level: float = DEFAULT_CONFIDENCE_LEVEL, df: float | None = None) -> tuple[float, float]:
+    """``center -/+ t_{df, (1 + c)/2} se`` of a mean of ``n`` independent terms (``df = n - 1`` unless given);
+    NaN for ``n < 2`` or a non-finite center or standard error."""
     if n < 2 or not (math.isfinite(center) and math.isfinite(standard_error)):
         return math.nan, math.nan
-    half = float(t_quantile(confidence_level, n - 1)) * standard_error
+    half = float(t_quantile(confidence_level, n - 1 if df is None else df)) * standard_error
     return center - half, center + half
 
 

@@ -123,10 +123,11 @@ CI_ASSUMPTIONS = {
         "Student t on the per-episode terms (delta-method pseudo-values for self-normalised estimators): needs a "
         "finite variance and enough episodes for the central limit theorem; not valid under infinite variance"),
     "t-jackknife": (
-        "Student t with n - 1 degrees of freedom and the jackknife standard error (s / sqrt(n) for the means ois, "
-        "pdis and dr; for the self-normalised estimators it adds the leverage of episodes holding much of the "
-        "normaliser), wis on the logit scale of its place between the smallest and largest return, ois, pdis and "
-        "wpdis on the log scale when every reward has one sign: approximate, "
+        "Student t with Satterthwaite's degrees of freedom for the terms' excess kurtosis k, "
+        "nu = 2 / (2 / (n - 1) + k / n) (n - 1 when k <= 0), and the jackknife standard error (s / sqrt(n) for the "
+        "means ois, pdis and dr; for the self-normalised estimators it adds the leverage of episodes holding much "
+        "of the normaliser), wis on the logit scale of its place between the smallest and largest return, ois, "
+        "pdis and wpdis on the log scale when every reward has one sign: approximate, "
         "needs a finite variance and enough episodes for the central limit theorem; not valid under infinite "
         "variance"),
     "bernstein": (
@@ -316,7 +317,7 @@ def expit(x: float) -> float:
 
 
 def logit_t_interval(value: float, standard_error: float, n: int, g_lo: float, g_hi: float,
-                     confidence_level: float) -> tuple[float, float]:
+                     confidence_level: float, df: float | None = None) -> tuple[float, float]:
     """The t interval of ``logit(p)``, ``p = (value - g_lo) / (g_hi - g_lo)``, with the delta-method standard error
     ``se / ((g_hi - g_lo) p (1 - p))``, mapped back to the value's scale: inside ``(g_lo, g_hi)`` and wider on the
     side away from the nearer end. ``(value, value)`` when ``value`` is at an end (every weighted return there, so
@@ -329,39 +330,59 @@ def logit_t_interval(value: float, standard_error: float, n: int, g_lo: float, g
     p = (value - g_lo) / span
     if not 0.0 < p < 1.0:
         return value, value
-    half = float(t_quantile(confidence_level, n - 1)) * standard_error / (span * p * (1.0 - p))
+    half = float(t_quantile(confidence_level, n - 1 if df is None else df)) * standard_error / (span * p * (1.0 - p))
     centre = math.log(p / (1.0 - p))
     return g_lo + span * expit(centre - half), g_lo + span * expit(centre + half)
 
 
 def jackknife_t_interval(estimator: str, value: float, terms: np.ndarray, leave_one_out: np.ndarray | None,
                          g_lo: float, g_hi: float, confidence_level: float, reward_sign: float = 0.0
-                         ) -> tuple[float, float, float]:
-    """``(low, high, standard_error)`` of the ``t-jackknife`` method: the jackknife standard error of the
-    ``leave_one_out`` estimates (``[n]``; ``None``: the influence values' ``s / sqrt(n)`` of ``terms``, the same to
-    ``O(1/n)``), Student t with ``n - 1`` degrees of freedom, ``wis`` on the logit scale of ``[g_lo, g_hi]``."""
+                         ) -> tuple[float, float, float, float]:
+    """``(low, high, standard_error, degrees of freedom)`` of the ``t-jackknife`` method: the jackknife standard
+    error of the ``leave_one_out`` estimates (``[n]``; ``None``: the influence values' ``s / sqrt(n)`` of ``terms``,
+    the same to ``O(1/n)``), Student t with :func:`kurtosis_degrees_of_freedom` of ``terms``, ``wis`` on the logit
+    scale of ``[g_lo, g_hi]``."""
     n = len(terms)
     if n < 2 or not np.isfinite(terms).all():
-        return math.nan, math.nan, math.nan
+        return math.nan, math.nan, math.nan, math.nan
     if leave_one_out is None:
         se = float(np.std(terms, ddof=1) / math.sqrt(n))
     else:
         se = float(jackknife_standard_errors(leave_one_out[None, :])[0])
-    return (*scaled_t_interval(estimator, value, se, n, g_lo, g_hi, confidence_level, reward_sign), se)
+    df = kurtosis_degrees_of_freedom(terms)
+    return (*scaled_t_interval(estimator, value, se, n, g_lo, g_hi, confidence_level, reward_sign, df), se, df)
+
+
+def kurtosis_degrees_of_freedom(terms: np.ndarray) -> float:
+    """``nu = 2 / (2 / (n - 1) + k / n)``, ``k`` the excess kurtosis of the ``n`` terms (moment estimate; ``n - 1``
+    when ``k <= 0`` or the terms are all equal).
+
+    Satterthwaite's match of a chi-square to the sample variance: ``Var(s^2) / sigma^4 = 2 / (n - 1) + k / n``,
+    so the studentized mean is nearer a t of ``nu`` degrees of freedom than of ``n - 1`` when the terms are heavy
+    tailed (rare large importance-weighted returns: FrozenLake's kurtosis is about 145 at 2,000 episodes, where
+    ``nu`` is about 27). It moves the quantile only: the estimate and its standard error are unchanged.
+    """
+    n = len(terms)
+    deviations = terms - terms.mean()
+    m2 = float(np.dot(deviations, deviations)) / n
+    k = float(np.dot(deviations ** 2, deviations ** 2)) / n / (m2 * m2) - 3.0 if m2 > 0 else 0.0
+    return 2.0 / (2.0 / (n - 1) + max(k, 0.0) / n)
 
 
 def scaled_t_interval(estimator: str, value: float, standard_error: float, n: int, g_lo: float, g_hi: float,
-                      confidence_level: float, reward_sign: float = 0.0) -> tuple[float, float]:
-    """The Student t interval of ``t-jackknife`` on the estimator's scale: ``wis`` on the logit scale of
-    ``[g_lo, g_hi]``, ``ONE_SIGNED_ESTIMATORS`` on the log scale when ``reward_sign`` is not 0, else linear."""
+                      confidence_level: float, reward_sign: float = 0.0, df: float | None = None
+                      ) -> tuple[float, float]:
+    """The Student t interval of ``t-jackknife`` (``df`` degrees of freedom, ``n - 1`` unless given) on the
+    estimator's scale: ``wis`` on the logit scale of ``[g_lo, g_hi]``, ``ONE_SIGNED_ESTIMATORS`` on the log scale
+    when ``reward_sign`` is not 0, else linear."""
     sign = reward_sign if estimator in ONE_SIGNED_ESTIMATORS else 0.0
     if estimator == "wis":
-        return logit_t_interval(value, standard_error, n, g_lo, g_hi, confidence_level)
+        return logit_t_interval(value, standard_error, n, g_lo, g_hi, confidence_level, df)
     if sign and sign * value > 0:
         low, high = sorted(sign * bound for bound in log_t_interval(sign * value, standard_error, n,
-                                                                     confidence_level))
+                                                                     confidence_level, df))
         return low, high
-    return t_interval(value, standard_error, n, confidence_level)
+    return t_interval(value, standard_error, n, confidence_level, df)
 
 
 ONE_SIGNED_ESTIMATORS = ("ois", "pdis", "wpdis")
@@ -377,13 +398,14 @@ def one_sign(x: np.ndarray) -> float:
     return -1.0 if (x <= 0).all() else 0.0
 
 
-def log_t_interval(value: float, standard_error: float, n: int, confidence_level: float) -> tuple[float, float]:
+def log_t_interval(value: float, standard_error: float, n: int, confidence_level: float,
+                   df: float | None = None) -> tuple[float, float]:
     """The t interval of ``log(value)`` (a positive mean), with the delta-method standard error ``se / value``,
-    mapped back: ``value exp(-/+ t_{n-1} se / value)``, positive and longer on the right. A mean of nonnegative
-    terms that are mostly 0 with a few large ones (rare rewards, heavy importance weights) has a sampling
-    distribution skewed to the right, so the symmetric interval misses high true values when the estimate is low
-    (FrozenLake's rare successes: docs/ope-estimators.md)."""
-    half = float(t_quantile(confidence_level, n - 1)) * standard_error / value
+    mapped back: ``value exp(-/+ t_df se / value)`` (``df = n - 1`` unless given), positive and longer on the
+    right. A mean of nonnegative terms that are mostly 0 with a few large ones (rare rewards, heavy importance
+    weights) has a sampling distribution skewed to the right, so the symmetric interval misses high true values
+    when the estimate is low (FrozenLake's rare successes: docs/ope-estimators.md)."""
+    half = float(t_quantile(confidence_level, n - 1 if df is None else df)) * standard_error / value
     return value * math.exp(-half), value * math.exp(half)
 
 
@@ -610,9 +632,9 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
         reward_sign = one_sign(data.episodes.reward)
         for j, name in enumerate(estimators):
             row = None if leave_one_out is None else leave_one_out[j]
-            low, high, se = jackknife_t_interval(name, values[name], terms[name], row, g_lo, g_hi, confidence_level,
-                                                 reward_sign)
-            notes = [*ci_notes, *jackknife_notes(name, row, prepared.n_episodes, g_lo, g_hi, low,
+            low, high, se, df = jackknife_t_interval(name, values[name], terms[name], row, g_lo, g_hi,
+                                                     confidence_level, reward_sign)
+            notes = [*ci_notes, *jackknife_notes(name, row, prepared.n_episodes, g_lo, g_hi, low, df,
                                                  given_range=return_range is not None)]
             results[name] = make_estimate(name, values[name], se, (low, high), ci, confidence_level, prepared, data,
                                           clipping, notes, gamma)
@@ -652,10 +674,15 @@ def logit_range(return_range, returns: np.ndarray) -> tuple[float, float]:
 
 
 def jackknife_notes(name: str, leave_one_out: np.ndarray | None, n_episodes: int, g_lo: float, g_hi: float,
-                    low: float, given_range: bool = False) -> list[str]:
+                    low: float, df: float, given_range: bool = False) -> list[str]:
     """What a ``t-jackknife`` interval was computed from, and why it is undefined when it is."""
     if n_episodes < 2:
         return ["fewer than 2 episodes: interval undefined"]
+    if math.isfinite(df) and df < n_episodes - 1 - 1e-9:
+        degrees = [f"Student t with {df:.1f} degrees of freedom, not {n_episodes - 1:,}: the terms are heavy tailed "
+                   "(Satterthwaite's degrees of freedom for their excess kurtosis)"]
+    else:
+        degrees = []
     if leave_one_out is None:
         out = [f"standard error from the influence values (s / sqrt(n)): the jackknife of {n_episodes:,} episodes "
                f"is past {JACKKNIFE_MAX_EPISODES:,} episodes or {JACKKNIFE_MAX_WORK:,} episode-steps"]
@@ -668,7 +695,7 @@ def jackknife_notes(name: str, leave_one_out: np.ndarray | None, n_episodes: int
         out.append(f"interval on the logit scale of the return range [{g_lo:.6g}, {g_hi:.6g}] ({source})")
     elif not math.isfinite(low) and leave_one_out is not None and np.isfinite(leave_one_out).all():
         out.append("a per-episode term is not finite: interval undefined")
-    return out
+    return out + degrees
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -691,28 +718,28 @@ SWITCH_EPISODES = 36_496
 # Per (method, estimator), per log size: coverage in % of the nominal-95% interval on each of COVERAGE_LOGS.
 MEASURED_COVERAGE: dict[tuple[str, str], dict[int, tuple[float, ...]]] = {
     ("t-jackknife", "ois"): {
-        100: (95.3, 95.2, 91.5), 200: (94.8, 94.6, 93.0), 500: (96.4, 95.5, 93.6),
-        2000: (94.9, 94.8, 93.8),
+        100: (96.4, 95.4, 98.5), 200: (95.4, 94.6, 96.5), 500: (96.6, 95.5, 96.2),
+        2000: (95.1, 94.8, 95.6),
     },
     ("t-jackknife", "wis"): {
-        100: (95.5, 95.6, 92.0), 200: (95.0, 94.4, 94.1), 500: (95.8, 95.9, 94.2),
-        2000: (95.1, 94.9, 93.6),
+        100: (96.8, 95.9, 98.1), 200: (95.7, 94.6, 96.7), 500: (96.5, 96.2, 96.5),
+        2000: (95.4, 95.0, 95.0),
     },
     ("t-jackknife", "pdis"): {
-        100: (95.3, 95.2, 91.5), 200: (94.8, 94.6, 93.0), 500: (96.4, 95.5, 93.6),
-        2000: (94.9, 94.8, 93.8),
+        100: (96.4, 95.4, 98.5), 200: (95.4, 94.6, 96.5), 500: (96.6, 95.5, 96.2),
+        2000: (95.1, 94.8, 95.6),
     },
     ("t-jackknife", "wpdis"): {
-        100: (94.4, 95.1, 91.8), 200: (94.6, 94.1, 93.9), 500: (95.2, 95.6, 94.1),
-        2000: (94.9, 95.1, 93.5),
+        100: (95.6, 95.2, 98.2), 200: (95.5, 94.2, 96.8), 500: (95.4, 95.6, 96.0),
+        2000: (95.1, 95.1, 95.5),
     },
     ("t-jackknife", "dr"): {
-        100: (96.2, 94.3, 89.7), 200: (95.0, 95.4, 93.1), 500: (95.7, 95.0, 94.3),
-        2000: (94.7, 95.0, 93.5),
+        100: (95.5, 93.9, 91.6), 200: (95.6, 94.9, 94.4), 500: (95.8, 95.1, 95.5),
+        2000: (95.4, 94.0, 94.5),
     },
     ("t-jackknife", "wdr"): {
-        100: (95.2, 94.2, 89.9), 200: (94.5, 95.8, 93.3), 500: (95.7, 95.0, 94.6),
-        2000: (94.8, 94.8, 93.5),
+        100: (94.9, 94.5, 91.6), 200: (95.3, 95.3, 94.7), 500: (95.9, 95.1, 95.5),
+        2000: (95.3, 94.0, 94.1),
     },
     ("bootstrap-bca", "ois"): {
         100: (91.4, 94.2, 89.4), 200: (92.7, 94.1, 91.2), 500: (94.8, 95.3, 92.5),
@@ -755,12 +782,12 @@ MEASURED_COVERAGE: dict[tuple[str, str], dict[int, tuple[float, ...]]] = {
         2000: (94.7, 95.1, 92.9), 36496: (95.1,),
     },
     ("t", "dr"): {
-        100: (96.2, 94.3, 89.7), 200: (95.0, 95.4, 93.1), 500: (95.7, 95.0, 94.3),
-        2000: (94.7, 95.0, 93.5), 36496: (95.2,),
+        100: (94.3, 93.7, 89.7), 200: (94.9, 94.7, 93.1), 500: (95.3, 95.0, 94.3),
+        2000: (95.2, 94.0, 93.5), 36496: (95.2,),
     },
     ("t", "wdr"): {
-        100: (93.7, 93.9, 89.3), 200: (93.3, 95.7, 92.8), 500: (95.5, 95.0, 94.2),
-        2000: (94.8, 94.8, 93.5), 36496: (95.2,),
+        100: (93.0, 94.0, 89.3), 200: (93.9, 94.9, 92.8), 500: (95.0, 95.1, 94.2),
+        2000: (95.0, 93.9, 93.5), 36496: (95.2,),
     },
 }
 
@@ -896,15 +923,15 @@ def jackknife_comparison(estimator: str, pair: list[PreparedEstimators], datas: 
     estimates = []
     for j in (0, 1):
         g_lo, g_hi = logit_range(None, pair[j].terms().returns)
-        low, high, se = jackknife_t_interval(estimator, values[j], terms[j], rows[j], g_lo, g_hi, confidence_level,
-                                             one_sign(datas[j].episodes.reward))
-        notes = [*ci_notes, *jackknife_notes(estimator, rows[j], n, g_lo, g_hi, low)]
+        low, high, se, df = jackknife_t_interval(estimator, values[j], terms[j], rows[j], g_lo, g_hi,
+                                                 confidence_level, one_sign(datas[j].episodes.reward))
+        notes = [*ci_notes, *jackknife_notes(estimator, rows[j], n, g_lo, g_hi, low, df)]
         estimates.append(make_estimate(estimator, values[j], se, (low, high), JACKKNIFE_T, confidence_level, pair[j],
                                        datas[j], clippings[j], notes, gamma))
     difference_rows = None if rows[0] is None else rows[0] - rows[1]
-    low, high, se = jackknife_t_interval("difference", values[0] - values[1], terms[0] - terms[1], difference_rows,
-                                         math.nan, math.nan, confidence_level)
-    notes = [*ci_notes, *jackknife_notes("difference", difference_rows, n, math.nan, math.nan, low)]
+    low, high, se, df = jackknife_t_interval("difference", values[0] - values[1], terms[0] - terms[1],
+                                             difference_rows, math.nan, math.nan, confidence_level)
+    notes = [*ci_notes, *jackknife_notes("difference", difference_rows, n, math.nan, math.nan, low, df)]
     assumptions = (CI_ASSUMPTIONS[JACKKNIFE_T] + "; paired: each leave-one-out estimate leaves the same episode out "
                    "of both targets (the difference on its own scale, not the logit)",)
     return Comparison(estimator, *estimates, values[0] - values[1], se, (low, high), JACKKNIFE_T, confidence_level, n,
