@@ -104,6 +104,7 @@ def test_heavy_tailed_terms_take_satterthwaites_degrees_of_freedom_by_hand():
     assert kurtosis_degrees_of_freedom(x) == pytest.approx(30 / 11, rel=1e-12)
     assert kurtosis_degrees_of_freedom(np.arange(10.0)) == 9  # lighter tails than the normal: n - 1
     assert kurtosis_degrees_of_freedom(np.ones(10)) == 9
+    assert kurtosis_degrees_of_freedom(1e100 * x) == pytest.approx(30 / 11, rel=1e-12)  # no overflow of x^4
     # ois of ten one-step episodes, one of them rewarded: its terms w G are x * 1.6, the same kurtosis; every
     # reward >= 0, so the interval is on the log scale with t_{30/11}
     data = one_step_episodes([0] * 10, [0.0] * 9 + [1.0])

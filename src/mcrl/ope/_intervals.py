@@ -364,8 +364,12 @@ def kurtosis_degrees_of_freedom(terms: np.ndarray) -> float:
     """
     n = len(terms)
     deviations = terms - terms.mean()
-    m2 = float(np.dot(deviations, deviations)) / n
-    k = float(np.dot(deviations ** 2, deviations ** 2)) / n / (m2 * m2) - 3.0 if m2 > 0 else 0.0
+    largest = float(np.max(np.abs(deviations)))
+    if not 0.0 < largest < math.inf:
+        return float(n - 1)
+    z = deviations / largest  # scale-free: the fourth powers of terms like 1e100 stay finite
+    m2 = float(np.dot(z, z)) / n
+    k = float(np.dot(z * z, z * z)) / n / (m2 * m2) - 3.0
     return 2.0 / (2.0 / (n - 1) + max(k, 0.0) / n)
 
 
