@@ -19,7 +19,7 @@ from mcrl.envs import make, simulate
 from mcrl.exact import evaluate_policy
 from mcrl.logs._parquet import write_episodes
 from mcrl.ope._data import StepObservations
-from mcrl.ope._fitted_q import fitted_q_spec, fitted_step_values, lstdq_weights, q_features
+from mcrl.ope._fitted_q import fitted_q_spec, fitted_step_values, lstdq_influence, lstdq_weights, q_features
 from mcrl.ope._intervals import evaluate_estimators
 from mcrl.ope._loading import load_for_evaluation
 
@@ -79,8 +79,9 @@ def test_every_episode_is_valued_by_the_fold_it_did_not_help_fit():
     rng = np.random.default_rng(3)
     offsets, obs, action, reward, probs = random_episodes(rng, 40, 2, 3)
     folds = (np.arange(0, 40, 2), np.arange(1, 40, 2))
-    values, (theta_a, theta_b) = fitted_step_values(StepObservations(obs, probs), action, reward, offsets, folds,
-                                                    0.9, np.ones(40))
+    values, (theta_a, theta_b), influence = fitted_step_values(StepObservations(obs, probs), action, reward, offsets,
+                                                               folds, 0.9, np.ones(40))
+    assert influence is None  # without the estimators' step weights
     x = q_features("linear", obs)
     episode = np.repeat(np.arange(40), np.diff(offsets))
     in_a = episode % 2 == 0
@@ -141,3 +142,39 @@ def test_the_command_line_fits_q_for_a_target_function(blackjack_log, tmp_path):
                         (("--target", f"{target}:policy", "--q-model", "fitted:nonsense:3"), "nonsense")]:
         status, out, err = run_mcrl("evaluate", path, *args)
         assert status == 2 and out == "" and err.count("\n") == 1 and err.startswith("error: ") and named in err
+
+
+@pytest.mark.parametrize("gamma", [1.0, 0.8])
+def test_lstdq_influence_is_the_derivative_of_dr_in_the_episode_s_fit_weight(gamma):
+    """``IF_j = n d dr / d c_j``, ``c_j`` episode j's weight in the fit of its fold (the terms keep unit counts):
+    the central difference of dr refitted, on random episodes with per-decision weights."""
+    rng = np.random.default_rng(11)
+    offsets, obs, action, reward, probs = random_episodes(rng, 30, 2, 2)
+    n, lengths = 30, np.diff(offsets)
+    w_t = np.exp(rng.normal(0.0, 0.3, len(action)).cumsum())  # any positive weights; w_{t-1} from them
+    first = np.zeros(len(action), bool)
+    first[offsets[:-1]] = True
+    w_before = np.where(first, 1.0, np.roll(w_t, 1))
+    x = q_features("linear", obs)
+    fold_a = np.arange(0, n, 2)
+    in_a = np.repeat(np.isin(np.arange(n), fold_a), lengths)
+
+    def dr(weights):  # the terms of the episodes outside fold a, corrected with the Q fitted on fold a
+        theta = lstdq_weights(x, action, reward, probs, offsets, np.where(in_a, np.repeat(weights, lengths), 0.0),
+                              gamma)
+        q = x @ theta.T
+        q_taken, v = q[np.arange(len(action)), action], (probs * q).sum(axis=1)
+        t = np.arange(len(action)) - np.repeat(offsets[:-1], lengths)
+        v_next = np.where(np.r_[~first[1:], False], np.roll(v, -1), 0.0)
+        per_step = gamma ** t * w_t * (reward - q_taken + gamma * v_next)
+        terms = np.add.reduceat(per_step, offsets[:-1]) + v[offsets[:-1]]
+        return terms[~np.isin(np.arange(n), fold_a)].sum() / n
+
+    theta_a = lstdq_weights(x, action, reward, probs, offsets, in_a.astype(float), gamma)
+    influence = lstdq_influence(x, action, reward, probs, offsets, in_a, theta_a, gamma, w_t, w_before)
+    assert np.all(influence[1::2] == 0.0) and abs(influence[fold_a].sum()) < 1e-9 * np.abs(influence).sum()
+    h = 1e-6
+    for j in fold_a[:6]:
+        up, down = np.ones(n), np.ones(n)
+        up[j], down[j] = 1 + h, 1 - h
+        assert influence[j] == pytest.approx(n * (dr(up) - dr(down)) / (2 * h), rel=1e-5, abs=1e-9), j

@@ -455,6 +455,7 @@ STREAM_REFUSALS = {
     "hcope": (["--ci", "hcope", "--estimators", "ois"], "--ci hcope"),
     "compare": (["--compare", "stick17"], "--compare"),
     "report": (["--report", "{out}"], "--report"),
+    "cross-fit-splits": (["--cross-fit-splits", "2"], "--cross-fit-splits"),
 }
 
 
@@ -531,3 +532,27 @@ def test_bad_input_is_one_error_line_and_status_2(case, logs, tmp_path):
     assert len(lines) == 1 and lines[0].startswith("error: ") and len(lines[0]) > len("error: "), proc.stderr
     if case.startswith("bad row in error mode"):
         assert "behavior_prob" in lines[0] and "episode 5" in lines[0]
+
+
+def test_cross_fit_splits_sets_the_splits_of_the_fitted_q(logs):
+    from mcrl._core.rng import spawn_generators
+    from mcrl.envs._policy_specs import policy_from_spec
+    from mcrl.envs._registry import make
+    from mcrl.ope._intervals import evaluate_estimators
+    from mcrl.ope._loading import load_for_evaluation
+
+    data = load_for_evaluation(logs, policy_from_spec("stick20", make("Blackjack-v1"))).data
+    for splits in (1, 3):
+        document = run_json("evaluate", logs, "--target", "stick20", "--estimators", "dr,wdr", "--ci", "t",
+                            "--seed", 4, "--cross-fit-splits", splits)
+        assert document["settings"]["cross_fit_splits"] == splits
+        want = evaluate_estimators(data, ("dr", "wdr"), ci="t", seed=spawn_generators(4, 2)[0],
+                                   cross_fit_splits=splits)
+        for name in ("dr", "wdr"):
+            got = document["estimates"][name]
+            assert got["value"] == pytest.approx(want[name].value, rel=1e-12)
+            assert got["standard_error"] == pytest.approx(want[name].standard_error, rel=1e-12)
+        q_source = [a for a in document["estimates"]["dr"]["assumptions"] if a.startswith("Q cross-fitted")][0]
+        assert ("3 random splits" in q_source) == (splits == 3) and "influence through the Q it fitted" in q_source
+    proc = run_cli("evaluate", logs, "--target", "stick20", "--seeds", 2, "--cross-fit-splits", 2, "--json")
+    assert proc.returncode == 2 and "--cross-fit-splits is not available with --seeds" in proc.stderr

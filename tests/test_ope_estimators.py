@@ -370,9 +370,9 @@ def test_fitted_q_with_target_equal_to_behaviour_is_every_visit_mc():
 
 def test_fitted_q_is_cross_fitted_on_two_seeded_random_folds():
     data = blackjack_logs(101, seed=4, target=mcrl.blackjack_threshold_policy(18))
-    a = prepare_estimators(data, ("dr", "wdr"), seed=spawn_generators(1, 1)[0])
-    b = prepare_estimators(data, ("dr", "wdr"), seed=spawn_generators(1, 1)[0])
-    c = prepare_estimators(data, ("dr", "wdr"), seed=spawn_generators(2, 1)[0])
+    a = prepare_estimators(data, ("dr", "wdr"), seed=spawn_generators(1, 1)[0], cross_fit_splits=1)
+    b = prepare_estimators(data, ("dr", "wdr"), seed=spawn_generators(1, 1)[0], cross_fit_splits=1)
+    c = prepare_estimators(data, ("dr", "wdr"), seed=spawn_generators(2, 1)[0], cross_fit_splits=1)
     assert a.n_episodes == 101 and "cross-fitted" in a.q_source and "50 and 51 episodes" in a.q_source
     assert a.values() == b.values()
     assert not np.array_equal(a.q_models[0], c.q_models[0])
@@ -380,7 +380,7 @@ def test_fitted_q_is_cross_fitted_on_two_seeded_random_folds():
     np.testing.assert_allclose(a.q_models[0], fit_q_model(subset(data, fold_a)), rtol=1e-12)
     np.testing.assert_allclose(a.q_models[1], fit_q_model(subset(data, fold_b)), rtol=1e-12)
     # Every episode counts, each corrected with the Q of the fold it is not in: dr is the mean over both folds of
-    # each fold's dr with the other fold's Q.
+    # each fold's dr with the other fold's Q (the influence through the Qs in the terms sums to 0).
     by_fold = [estimate(subset(data, fold), "dr", q_model=q) for fold, q in ((fold_a, a.q_models[1]),
                                                                               (fold_b, a.q_models[0]))]
     assert a.values()["dr"] == pytest.approx((50 * by_fold[0] + 51 * by_fold[1]) / 101, rel=1e-12)

@@ -23,7 +23,7 @@ from mcrl.envs._tabular import TabularMDP
 from mcrl.ope import _intervals
 from mcrl.ope._bootstrap import bootstrap_estimates, jackknife_estimates, resample_counts_reference, resampling_terms
 from mcrl.ope._data import OffPolicyBatch
-from mcrl.ope._estimators import estimate, prepare_estimators, random_halves, subset
+from mcrl.ope._estimators import estimate, prepare_estimators, subset
 from mcrl.ope._intervals import (
     bernstein_lower_bound,
     bootstrap_intervals,
@@ -103,15 +103,11 @@ def test_resampled_values_recompute_every_self_normaliser():
     prepared = prepare_estimators(data, SIX, seed=seeded(3))
     counts = np.stack([np.bincount(row, minlength=300) for row in seeded(5).integers(0, 300, (4, 300))])
     got = prepared.resampled_values(counts)
-    fold_a, _ = random_halves(300, seeded(3))
-    in_a = np.isin(np.arange(300), fold_a)
-    q_a, q_b = prepared.q_models
+    dr_terms = prepared.terms().by_estimator["dr"]
     for b in range(4):
         for j, name in enumerate(SIX):
-            if name == "dr":  # the Qs stay the folds' fits; each fold's episodes are corrected with the other's Q
-                c_a, c_b = counts[b] * in_a, counts[b] * ~in_a
-                want = (estimate(data, "dr", q_model=q_b, counts=c_a) * c_a.sum()
-                        + estimate(data, "dr", q_model=q_a, counts=c_b) * c_b.sum()) / counts[b].sum()
+            if name == "dr":  # the Qs stay the splits' fits: dr is linear, the resample's mean of the episodes' terms
+                want = counts[b] @ dr_terms / counts[b].sum()
             elif name == "wdr":  # self-normalised over both folds: the single pass with these corrections
                 want = prepared.main.values(counts[b])[ESTIMATORS.index("wdr")]
             else:

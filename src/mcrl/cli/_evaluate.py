@@ -55,6 +55,10 @@ def evaluate(
                           "V(s) from the target's probabilities. 'fitted' or 'fitted:FEATURES' (e.g. "
                           "fitted:polynomial:2) with a target function: a linear Q fitted on the logs (fitted-Q "
                           "evaluation, cross-fitted). Default: Q cross-fitted on the logs (table targets).")] = None,
+    cross_fit_splits: Annotated[int | None, typer.Option(
+        min=1, metavar="K", help="The random two-fold splits a Q cross-fitted on the logs (dr, wdr of table "
+                                 "targets, --q-model fitted) is averaged over. Default: 8 up to 125,000 logged "
+                                 "steps, fewer up to 1,000,000, then 1 (docs/ope-estimators.md).")] = None,
     target_column: Annotated[str | None, typer.Option(
         metavar="COL", help="Instead of --target: the logs' precomputed target probabilities (target_prob) or "
                             "log-probabilities (target_logp) of the logged actions; rename a column with "
@@ -142,14 +146,15 @@ def evaluate(
         from mcrl.cli._evaluate import scaled_evaluate
 
         unsupported = {"--compare": compare, "--report": report, "--quarantine": quarantine, "--stream": stream,
-                       "--on-bad-episode skip": on_bad_episode is BadEpisode.skip}
+                       "--on-bad-episode skip": on_bad_episode is BadEpisode.skip,
+                       "--cross-fit-splits": cross_fit_splits is not None}
         return scaled_evaluate(logs, target=target, target_column=target_column, env_id=env_id, env_option=env_option,
                                names=names, estimators=estimators, ci=ci, confidence_level=confidence_level,
                                gamma=gamma, clip=clip, truncate=truncate, return_range=return_range,
                                resamples=resamples, seed=seed, seeds=seeds, executor=executor,
                                ray_address=ray_address, json_output=json_output, unsupported=unsupported)
     if stream:
-        check_streaming_options(ci, compare, report)
+        check_streaming_options(ci, compare, report, cross_fit_splits)
     ci = ci or (IntervalMethod.t if stream else IntervalMethod.auto)
     chosen = chosen_estimators(estimators, target_column is not None or (function_target and q_model is None),
                                ci.value)
@@ -192,7 +197,7 @@ def evaluate(
         loaded = load_for_evaluation(logs, scored_by, **reading)
     timings = {"load": time.perf_counter() - started}
     options = dict(ci=ci.value, confidence_level=confidence_level, gamma=gamma, clip=clip, truncate=truncate,
-                   n_resamples=resamples)
+                   n_resamples=resamples, cross_fit_splits=cross_fit_splits)
     estimates, comparison, diagnostics = run_evaluation(loaded.data, chosen, options, bounds, policies, seed,
                                                         compare_estimator, timings, (requested, reward_env))
     seconds = time.perf_counter() - started
@@ -231,10 +236,13 @@ STREAMING_REFUSALS = {
                "episode in memory; drop --stream",
     "report": "--report is not available with --stream: its weight figure needs every episode's importance weight, "
               "which streaming does not keep; drop --stream",
+    "cross_fit_splits": "--cross-fit-splits is not available with --stream: the stream fits its Qs on the episodes "
+                        "at even and at odd positions, one split; drop --stream",
 }
 
 
-def check_streaming_options(ci: IntervalMethod | None, compare: str | None, report: Path | None) -> None:
+def check_streaming_options(ci: IntervalMethod | None, compare: str | None, report: Path | None,
+                            cross_fit_splits: int | None = None) -> None:
     """McrlInputError naming the first option ``--stream`` cannot honour (docs/ope-scale.md)."""
     if ci not in (None, IntervalMethod.auto, IntervalMethod.t):
         raise McrlInputError(STREAMING_REFUSALS["ci"].format(ci=ci.value))
@@ -242,6 +250,8 @@ def check_streaming_options(ci: IntervalMethod | None, compare: str | None, repo
         raise McrlInputError(STREAMING_REFUSALS["compare"])
     if report is not None:
         raise McrlInputError(STREAMING_REFUSALS["report"])
+    if cross_fit_splits is not None:
+        raise McrlInputError(STREAMING_REFUSALS["cross_fit_splits"])
 
 
 def stream_evaluation(logs: Path, scored_by, chosen: tuple[str, ...], started: float, reading: dict[str, Any], *,
@@ -261,10 +271,11 @@ def stream_evaluation(logs: Path, scored_by, chosen: tuple[str, ...], started: f
                               confidence_level=confidence_level, **reading)
     timings = {"stream": result.seconds}
     result = dataclasses.replace(result, seconds=time.perf_counter() - started)
+    fitted_q = reading["q_model"] is None and any(name in ("dr", "wdr") for name in chosen)
     settings = {"estimators": list(chosen), "ci": "t", "confidence_level": confidence_level, "gamma": gamma,
                 "clip": clip, "truncate": truncate, "n_resamples": None, "return_range": None, "seed": seed,
                 "on_bad_episode": on_bad_episode, "columns": names, "compare_estimator": None, "stream": True,
-                "reward_model": None}
+                "reward_model": None, "cross_fit_splits": 1 if fitted_q else None}  # one split: even, odd positions
     return evaluation_document(logs, env, result, timings, settings)
 
 

@@ -56,6 +56,7 @@ from mcrl._core.rng import SeedLike, as_generator, random_half
 from mcrl.ope._data import OffPolicyBatch, StepValues
 from mcrl.ope._fitted_q import fitted_step_values
 from mcrl.ope._names import DOUBLY_ROBUST, DR, ESTIMATORS, OIS, ON_POLICY, PDIS, WDR, WIS, WPDIS
+from mcrl.ope._q_influence import q_coefficients, q_influence, used_step_weights
 from mcrl.policies._tabular import PROBABILITY_TOLERANCE
 
 # Columns of the per-time-step table of a kernel pass. Row t holds sums over episodes at step t, each a multiple of
@@ -69,6 +70,14 @@ NO_WEIGHT = -1e300
 
 V_START = 0
 """``totals[V_START] = sum_i c_i V(S_i0)``."""
+
+MAX_CROSS_FIT_SPLITS = 8
+"""The most random splits a cross-fitted Q is averaged over (:func:`repeated_cross_fitted_corrections`)."""
+CROSS_FIT_WORK = 1_000_000
+"""Splits x logged steps the default cross-fitting may take: 8 splits up to 125,000 steps, 1 from 1,000,000."""
+
+Q_INFLUENCE_NOTE = "each episode's influence through the Q it fitted is in its terms (delta method)"
+"""Ends the ``q_source`` of a tabular cross-fitted Q (:mod:`mcrl.ope._q_influence`)."""
 
 ON_POLICY_TOLERANCE = PROBABILITY_TOLERANCE
 """The on-policy estimator refuses logs where some ``|log rho_t|`` exceeds this (target != behaviour)."""
@@ -707,14 +716,60 @@ def check_on_policy(data: OffPolicyBatch) -> None:
 
 
 def cross_fitted_corrections(data: OffPolicyBatch, folds: tuple[np.ndarray, np.ndarray], gamma: float,
-                             weights: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, ...]]:
+                             weights: np.ndarray, log_clip: float = math.inf, log_cap: float = math.inf,
+                             influence: bool | None = None
+                             ) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, ...]]:
     """``((delta, v_start), (q_a, q_b))`` of cross-fitting (Chernozhukov et al. 2018): Q fitted on each fold (episode
     positions ``folds[0]``, ``folds[1]``; ``weights`` weight the fits) and each episode's corrections from the Q of
-    the fold it is not in, so every episode is evaluated and none with a Q fitted on itself."""
-    in_b = np.ones(data.episodes.n_episodes, np.intp)
+    the fold it is not in, so every episode is evaluated and none with a Q fitted on itself.
+
+    With ``influence`` (by default when every weight is 1), ``v_start`` also carries each episode's influence through
+    the Q it fitted (:mod:`mcrl.ope._q_influence`, with the clipping ``log_clip``, ``log_cap`` the estimators use):
+    the estimates are unchanged (the influence sums to 0) and the intervals include the fits' variability."""
+    e = data.episodes
+    in_b = np.ones(e.n_episodes, np.intp)
     in_b[folds[0]] = 0
-    q = weighted_is_q(data, gamma, weights, model=in_b, n_models=2)  # q[0] fitted on fold a, q[1] on fold b
-    return dr_corrections(data, q, gamma, model=1 - in_b), (q[0], q[1])
+    shape = (2, e.state_space.n, e.n_actions)
+    sums = tuple(np.empty(shape) for _ in range(3))  # q_num, q_den, shift; model 0 fitted on fold a, 1 on fold b
+    fit_q_kernel(data.log_ratio, e.reward, e.state, e.action, e.offsets, weights, in_b, gamma, *sums)
+    q = q_from_sums(sums[0], sums[1])
+    delta, v_start = dr_corrections(data, q, gamma, model=1 - in_b)
+    if np.all(weights == 1.0) if influence is None else influence:
+        coefficient = q_coefficients(data.log_ratio, e.state, e.action, e.offsets, 1 - in_b, data.target_probs, 2,
+                                     gamma, log_clip, log_cap)
+        v_start += q_influence(data.log_ratio, e.reward, e.state, e.action, e.offsets, weights, in_b, gamma, sums,
+                               coefficient)
+    return (delta, v_start), (q[0], q[1])
+
+
+def repeated_cross_fitted_corrections(data: OffPolicyBatch, splits: list[tuple[np.ndarray, np.ndarray]],
+                                      gamma: float, weights: np.ndarray, log_clip: float = math.inf,
+                                      log_cap: float = math.inf
+                                      ) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, ...]]:
+    """:func:`cross_fitted_corrections` averaged over ``splits`` (Chernozhukov et al. 2018, section 3.4, repeated
+    cross-fitting): ``(delta, v_start)`` the mean over the splits and every split's two Qs. The doubly robust terms
+    are linear in the corrections, so they are the mean of each split's terms: the same unbiasedness, and the
+    variance the choice of one random split adds is divided by ``len(splits)``."""
+    deltas, v_starts, q_models = [], [], []
+    for folds in splits:
+        (delta, v_start), qs = cross_fitted_corrections(data, folds, gamma, weights, log_clip, log_cap)
+        deltas.append(delta)
+        v_starts.append(v_start)
+        q_models.extend(qs)
+    if len(splits) == 1:
+        return (deltas[0], v_starts[0]), tuple(q_models)
+    return (np.mean(deltas, axis=0), np.mean(v_starts, axis=0)), tuple(q_models)
+
+
+def random_splits(n_episodes: int, n_steps: int, rng: np.random.Generator,
+                     n_splits: int | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n_splits`` random two-fold splits (:func:`random_halves`, drawn one after the other from ``rng``); by default
+    as many as :data:`CROSS_FIT_WORK` allows on ``n_steps``, between 1 and :data:`MAX_CROSS_FIT_SPLITS`."""
+    if n_splits is None:
+        n_splits = min(MAX_CROSS_FIT_SPLITS, max(1, CROSS_FIT_WORK // max(n_steps, 1)))
+    elif isinstance(n_splits, bool) or not isinstance(n_splits, (int, np.integer)) or n_splits < 1:
+        raise McrlInputError(f"cross_fit_splits must be a positive integer, got {n_splits!r}")
+    return [random_halves(n_episodes, rng) for _ in range(int(n_splits))]
 
 
 def random_halves(n_episodes: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -789,12 +844,15 @@ class EpisodeTerms:
 def prepare_estimators(data: OffPolicyBatch, estimators=ESTIMATORS[1:], *, gamma: float = 1.0,
                        clip: float | None = None, truncate: float | None = None, q_model: np.ndarray | None = None,
                        seed: SeedLike | np.random.Generator = 0, split: tuple[np.ndarray, np.ndarray] | None = None,
-                       fit_counts: np.ndarray | None = None) -> PreparedEstimators:
+                       fit_counts: np.ndarray | None = None, splits: list | None = None,
+                       cross_fit_splits: int | None = None) -> PreparedEstimators:
     """Check the options and set up the kernel inputs of ``estimators`` on ``data``.
 
     Without ``q_model``, the doubly robust estimators are cross-fitted: Q is fitted on each of two random folds of
-    the episodes (``split``, or drawn from ``seed``, an int, a SeedSequence or a Generator; ``fit_counts`` weight
-    the fits) and each episode is corrected with the Q of the other fold (:func:`cross_fitted_corrections`).
+    the episodes and each episode is corrected with the Q of the other fold (:func:`cross_fitted_corrections`),
+    averaged over ``cross_fit_splits`` random splits (by default as many as :func:`random_splits` allows; drawn
+    from ``seed``, an int, a SeedSequence or a Generator), or over the given ``splits`` (a list of fold pairs), or
+    the one ``split``; ``fit_counts`` weight the fits.
     """
     estimators = check_estimators(estimators)
     gamma = check_gamma(gamma)
@@ -815,28 +873,43 @@ def prepare_estimators(data: OffPolicyBatch, estimators=ESTIMATORS[1:], *, gamma
         q = check_q_model(q_model, data)
         main = KernelInputs.of(data, gamma, log_clip, log_cap, q)
         return PreparedEstimators(estimators, n, main, (q,), "given")
-    folds = random_halves(n, as_generator(seed)) if split is None else split
+    if split is not None:
+        splits = [split]
+    elif splits is None:
+        splits = random_splits(n, data.episodes.n_steps, as_generator(seed), cross_fit_splits)
     weights = np.ones(n) if fit_counts is None else check_counts(fit_counts, n)
+    folds = splits[0]
+    if len(splits) == 1:
+        how = f"on each of two random folds of {len(folds[0])} and {len(folds[1])} episodes and used on the other"
+    else:
+        how = (f"on each fold of {len(splits)} random splits into two folds of {len(folds[0])} and {len(folds[1])} "
+               f"episodes, each episode corrected with the mean of the {len(splits)} Qs fitted without it")
+    unit = bool(np.all(weights == 1.0))
+    influence_note = f"; {Q_INFLUENCE_NOTE}" if unit else ""
     if data.target_probs is None:  # vector observations: a linear Q fitted on them (mcrl.ope._fitted_q)
         e = data.episodes
-        values, thetas = fitted_step_values(data.step_observations, e.action, e.reward, e.offsets, folds, gamma,
-                                            weights)
-        main = KernelInputs.of(data, gamma, log_clip, log_cap, corrections=step_dr_corrections(data, gamma, values))
-        return PreparedEstimators(estimators, n, main, thetas,
+        step_weights = used_step_weights(data.log_ratio, e.offsets, log_clip, log_cap) if unit else None
+        fits = [fitted_step_values(data.step_observations, e.action, e.reward, e.offsets, f, gamma, weights,
+                                   step_weights=step_weights) for f in splits]
+        delta, v_start = (np.mean(parts, axis=0) for parts in zip(
+            *(step_dr_corrections(data, gamma, values) for values, _, _ in fits), strict=True))
+        if unit:
+            v_start = v_start + np.mean([influence for _, _, influence in fits], axis=0)
+        main = KernelInputs.of(data, gamma, log_clip, log_cap, corrections=(delta, v_start))
+        return PreparedEstimators(estimators, n, main, tuple(theta for _, thetas, _ in fits for theta in thetas),
                                   f"cross-fitted: linear fitted-Q evaluation (LSTD-Q) on "
-                                  f"{data.step_observations.features} features of the observations, fitted on each "
-                                  f"of two random folds of {len(folds[0])} and {len(folds[1])} episodes and used on "
-                                  f"the other")
-    corrections, q_models = cross_fitted_corrections(data, folds, gamma, weights)
+                                  f"{data.step_observations.features} features of the observations, fitted "
+                                  f"{how}{influence_note}")
+    corrections, q_models = repeated_cross_fitted_corrections(data, splits, gamma, weights, log_clip, log_cap)
     main = KernelInputs.of(data, gamma, log_clip, log_cap, corrections=corrections)
     return PreparedEstimators(estimators, n, main, q_models,
-                              f"cross-fitted: fitted on each of two random folds of {len(folds[0])} and "
-                              f"{len(folds[1])} episodes (every-visit weighted IS) and used on the other")
+                              f"cross-fitted: fitted (every-visit weighted IS) {how}{influence_note}")
 
 
 def estimate(data: OffPolicyBatch, estimator: str, *, gamma: float = 1.0, clip: float | None = None,
              truncate: float | None = None, q_model: np.ndarray | None = None, counts: np.ndarray | None = None,
-             seed: SeedLike | np.random.Generator = 0) -> float:
+             seed: SeedLike | np.random.Generator = 0,
+             cross_fit_splits: int | None = None) -> float:
     """The value of ``data``'s target policy by one estimator (see the module docstring for the equations).
 
     Args:
@@ -846,7 +919,8 @@ def estimate(data: OffPolicyBatch, estimator: str, *, gamma: float = 1.0, clip: 
         clip: per-step ratio cap ``c``: ``rho_t <- min(rho_t, c)`` (None: no clipping).
         truncate: cap on the cumulative weights ``w_t`` (and so on the episode weight) (None: none).
         q_model: ``Q[s, a]`` for dr / wdr; None cross-fits one on two random folds of the episodes (drawn from
-            ``seed``), each episode corrected with the Q of the other fold.
+            ``seed``), each episode corrected with the Q of the other fold, averaged over ``cross_fit_splits``
+            random splits (default: :func:`random_splits`' budget).
         counts: episode multiplicities (float64 ``[n_episodes]``, default all 1); with cross-fitted Qs they weight
             the fits and the estimate.
 
@@ -854,22 +928,24 @@ def estimate(data: OffPolicyBatch, estimator: str, *, gamma: float = 1.0, clip: 
     """
     counts = check_counts(counts, data.episodes.n_episodes)
     prepared = prepare_estimators(data, (estimator,), gamma=gamma, clip=clip, truncate=truncate, q_model=q_model,
-                                  seed=seed, fit_counts=counts)
+                                  seed=seed, fit_counts=counts, cross_fit_splits=cross_fit_splits)
     return prepared.values(counts)[estimator]
 
 
 def episode_contributions(data: OffPolicyBatch, estimator: str, *, gamma: float = 1.0, clip: float | None = None,
                           truncate: float | None = None, q_model: np.ndarray | None = None,
-                          seed: SeedLike | np.random.Generator = 0) -> np.ndarray:
+                          seed: SeedLike | np.random.Generator = 0,
+                          cross_fit_splits: int | None = None) -> np.ndarray:
     """Per-episode terms whose mean is the estimate (float64, one per episode the estimate uses).
 
     For on-policy, ois, pdis and dr these are the independent contributions (``w_i G_i`` for ois). For wis, wpdis
     and wdr they are delta-method pseudo-values ``estimate + IF_i`` (see :func:`episode_terms_kernel`): their mean
     is the estimate and their variance / n its large-sample variance, but they depend on the whole sample. With
-    cross-fitted Qs (dr, wdr without ``q_model``) each episode's term uses the Q of the fold it is not in.
+    cross-fitted Qs (dr, wdr without ``q_model``) each episode's term uses the Q of the fold it is not in (the mean
+    over the splits) plus, for tabular Qs, its influence through the Q it fitted (:mod:`mcrl.ope._q_influence`).
     """
     prepared = prepare_estimators(data, (estimator,), gamma=gamma, clip=clip, truncate=truncate, q_model=q_model,
-                                  seed=seed)
+                                  seed=seed, cross_fit_splits=cross_fit_splits)
     return prepared.terms().by_estimator[estimator]
 
 

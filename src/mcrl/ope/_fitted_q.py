@@ -26,8 +26,8 @@ import numpy as np
 from mcrl._core.errors import McrlInputError
 from mcrl.ope._data import StepObservations, StepValues
 
-__all__ = ["DEFAULT_FEATURES", "FITTED_PREFIX", "fitted_q_spec", "fitted_step_values", "lstdq_weights",
-           "q_features"]
+__all__ = ["DEFAULT_FEATURES", "FITTED_PREFIX", "fitted_q_spec", "fitted_step_values", "lstdq_influence",
+           "lstdq_system", "lstdq_weights", "q_features"]
 
 FITTED_PREFIX = "fitted"
 """``--q-model fitted`` or ``fitted:FEATURES``: fit Q on the logs instead of loading a model."""
@@ -80,9 +80,9 @@ def next_step_rows(offsets: np.ndarray, n_steps: int) -> tuple[np.ndarray, np.nd
     return np.minimum(np.arange(1, n_steps + 1), n_steps - 1), has_next
 
 
-def lstdq_weights(x: np.ndarray, action: np.ndarray, reward: np.ndarray, probs: np.ndarray, offsets: np.ndarray,
-                  weight: np.ndarray, gamma: float, ridge: float = 0.0) -> np.ndarray:
-    """float64 ``theta [k, n_features]`` of the linear fitted-Q fixed point (module docstring).
+def lstdq_system(x: np.ndarray, action: np.ndarray, reward: np.ndarray, probs: np.ndarray, offsets: np.ndarray,
+                 weight: np.ndarray, gamma: float, ridge: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(A [k d, k d], b [k d])`` of the linear fitted-Q fixed point ``A theta = b`` (module docstring).
 
     Args:
         x: ``[n_steps, n_features]`` features of ``S_t``; action, reward: ``[n_steps]``; probs: ``[n_steps, k]``
@@ -106,8 +106,49 @@ def lstdq_weights(x: np.ndarray, action: np.ndarray, reward: np.ndarray, probs: 
         for a_next in range(k):
             weighted_next = x_next[rows] * (gamma * wa * p_next[rows, a_next])[:, None]
             a_matrix[block, a_next * d:(a_next + 1) * d] -= xa.T @ weighted_next
+    return a_matrix, b
+
+
+def lstdq_weights(x: np.ndarray, action: np.ndarray, reward: np.ndarray, probs: np.ndarray, offsets: np.ndarray,
+                  weight: np.ndarray, gamma: float, ridge: float = 0.0) -> np.ndarray:
+    """float64 ``theta [k, n_features]``: the least-squares (minimum-norm) solution of :func:`lstdq_system`."""
+    a_matrix, b = lstdq_system(x, action, reward, probs, offsets, weight, gamma, ridge)
     theta, *_ = np.linalg.lstsq(a_matrix, b, rcond=None)
-    return theta.reshape(k, d)
+    return theta.reshape(probs.shape[1], x.shape[1])
+
+
+def lstdq_influence(x: np.ndarray, action: np.ndarray, reward: np.ndarray, probs: np.ndarray, offsets: np.ndarray,
+                    fitted: np.ndarray, theta: np.ndarray, gamma: float, w_t: np.ndarray, w_before: np.ndarray,
+                    ridge: float = 0.0) -> np.ndarray:
+    """float64 ``[n_episodes]``: each episode's influence on the doubly robust estimate through the LSTD-Q weights
+    ``theta`` (``[k, d]``) it helped fit (:mod:`mcrl.ope._q_influence` for the tabular fit); 0 for the episodes
+    outside the fit.
+
+    ``fitted``: bool ``[n_steps]``, the steps of the fit (unit weights); the other steps are those ``theta``
+    corrects, with their weights as the estimators use them, ``w_t`` and ``w_{t-1}`` (``w_before``; 1 at ``t = 0``).
+    Their terms ``T_i = V(S_0) + sum_t gamma^t w_t (R_{t+1} - Q(S_t, A_t) + gamma V(S_{t+1}))`` have the gradient
+    ``g = sum_t gamma^t (w_{t-1} psi_t - w_t phi_t)`` in ``theta``, and ``d theta / dc_j = A^{-1} sum_{t in j} phi_t
+    delta_t`` with ``delta_t`` the fit's own residual ``R_{t+1} + gamma V(S_{t+1}) - Q(S_t, A_t)``, so
+    ``IF_j = sum_{t in j} (u . phi_t) delta_t``, ``A' u = g`` (least squares when ``A`` is singular)."""
+    n_steps, d = x.shape
+    k = probs.shape[1]
+    lengths = np.diff(offsets)
+    t = np.arange(n_steps) - np.repeat(offsets[:-1], lengths)
+    discount = np.asarray(gamma, dtype=np.float64) ** t
+    corrected = ~fitted
+    from_v = np.where(corrected, discount * w_before, 0.0)
+    from_q = np.where(corrected, discount * w_t, 0.0)
+    gradient = (probs * from_v[:, None]).T @ x  # [k, d]: + gamma^t w_{t-1} pi(a | S_t) x_t in every block a
+    for a in range(k):
+        rows = action == a
+        gradient[a] -= from_q[rows] @ x[rows]
+    a_matrix, _ = lstdq_system(x, action, reward, probs, offsets, fitted.astype(np.float64), gamma, ridge)
+    u = np.linalg.lstsq(a_matrix.T, gradient.reshape(-1), rcond=None)[0].reshape(k, d)
+    q_taken, v = step_values_of(theta, x, action, probs)
+    next_row, has_next = next_step_rows(offsets, n_steps)
+    residual = reward + gamma * np.where(has_next, v[next_row], 0.0) - q_taken
+    per_step = np.where(fitted, np.einsum("nd,nd->n", u[action], x) * residual, 0.0)
+    return np.add.reduceat(per_step, offsets[:-1]) if n_steps else np.zeros(len(lengths))
 
 
 def step_values_of(theta: np.ndarray, x: np.ndarray, action: np.ndarray, probs: np.ndarray
@@ -119,10 +160,13 @@ def step_values_of(theta: np.ndarray, x: np.ndarray, action: np.ndarray, probs: 
 
 def fitted_step_values(observations: StepObservations, action: np.ndarray, reward: np.ndarray,
                        offsets: np.ndarray, folds: tuple[np.ndarray, np.ndarray], gamma: float,
-                       weights: np.ndarray, ridge: float = 0.0) -> tuple[StepValues, tuple[np.ndarray, ...]]:
-    """``(step values, (theta_a, theta_b))``: Q fitted by :func:`lstdq_weights` on each fold (episode positions
-    ``folds[0]``, ``folds[1]``, weighted by ``weights [n_episodes]``), each episode's steps valued by the Q of the
-    fold it is not in."""
+                       weights: np.ndarray, ridge: float = 0.0,
+                       step_weights: tuple[np.ndarray, np.ndarray] | None = None
+                       ) -> tuple[StepValues, tuple[np.ndarray, ...], np.ndarray | None]:
+    """``(step values, (theta_a, theta_b), influence)``: Q fitted by :func:`lstdq_weights` on each fold (episode
+    positions ``folds[0]``, ``folds[1]``, weighted by ``weights [n_episodes]``), each episode's steps valued by the Q
+    of the fold it is not in; with ``step_weights`` (the estimators' ``(w_t, w_{t-1})``, unit ``weights``) each
+    episode's influence through the Q it fitted (:func:`lstdq_influence`), else None."""
     probs = observations.probs
     if probs.shape[1] != 0 and action.size and action.max() >= probs.shape[1]:
         raise McrlInputError(f"a logged action ({int(action.max())}) is beyond the target's {probs.shape[1]} actions")
@@ -138,4 +182,8 @@ def fitted_step_values(observations: StepObservations, action: np.ndarray, rewar
     q_b, v_b = step_values_of(theta_b, x, action, probs)
     values = StepValues(np.where(step_in_a, q_b, q_a), np.where(step_in_a, v_b, v_a),
                         f"fitted Q ({observations.features} features)")
-    return values, (theta_a, theta_b)
+    influence = None
+    if step_weights is not None:
+        influence = sum(lstdq_influence(x, action, reward, probs, offsets, fitted, theta, gamma, *step_weights, ridge)
+                        for fitted, theta in ((step_in_a, theta_a), (~step_in_a, theta_b)))
+    return values, (theta_a, theta_b), influence

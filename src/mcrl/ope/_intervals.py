@@ -57,12 +57,13 @@ from mcrl._core.stats import (
 from mcrl.ope._bootstrap import bootstrap_estimates, jackknife_estimates
 from mcrl.ope._data import OffPolicyBatch
 from mcrl.ope._estimators import (
+    Q_INFLUENCE_NOTE,
     ClippingReport,
     PreparedEstimators,
     check_estimators,
     clipping_report,
     prepare_estimators,
-    random_halves,
+    random_splits,
 )
 from mcrl.ope._names import (
     AUTO_CI,
@@ -109,8 +110,11 @@ def q_model_assumption(q_source: str) -> str:
     """What the doubly robust estimates assume of their Q model, given how it was obtained (``q_source``)."""
     if q_source.startswith("given"):
         return f"Q {q_source}; it must not have been fitted on these episodes for the unbiasedness to hold"
-    return (f"Q {q_source}; every episode counts, each corrected with the Q it did not help fit, and the interval "
-            "is conditional on the two fits")
+    if q_source.endswith(Q_INFLUENCE_NOTE):
+        return (f"Q {q_source}; every episode counts, each corrected with Qs it did not help fit, and the interval "
+                "includes the fits' variability to first order")
+    return (f"Q {q_source}; every episode counts, each corrected with Qs it did not help fit, and the interval "
+            "is conditional on the fits")
 
 CI_ASSUMPTIONS = {
     "bootstrap-percentile": (
@@ -568,7 +572,8 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
                         confidence_level: float = 0.95, gamma: float = 1.0, clip: float | None = None,
                         truncate: float | None = None, q_model: np.ndarray | None = None,
                         return_range: tuple[float, float] | None = None, n_resamples: int = DEFAULT_RESAMPLES,
-                        seed: SeedLike | np.random.Generator = 0) -> dict[str, Estimate]:
+                        seed: SeedLike | np.random.Generator = 0, cross_fit_splits: int | None = None
+                        ) -> dict[str, Estimate]:
     """Every requested estimate with its standard error and interval.
 
     Args:
@@ -583,8 +588,10 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
             logs' extremes, flagged in the notes).
         n_resamples: bootstrap resamples.
         seed: an int, a SeedSequence or a Generator (:func:`mcrl._core.rng.as_generator`): the generator's own
-            stream draws the Q split (the same split :func:`~mcrl.ope._estimators.estimate` draws from the same seed),
-            its spawned children the HCOPE split and the bootstrap.
+            stream draws the Q splits (the same splits :func:`~mcrl.ope._estimators.estimate` draws from the same
+            seed), its spawned children the HCOPE split and the bootstrap.
+        cross_fit_splits: the random two-fold splits a cross-fitted Q of dr / wdr is averaged over (default: as
+            many as :func:`~mcrl.ope._estimators.random_splits` allows for the log's size, 1 to 8).
     """
     estimators = check_estimators(estimators)
     n_resamples = check_resamples(n_resamples)
@@ -598,7 +605,7 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
     rng = as_generator(seed)
     hcope_rng, bootstrap_rng = rng.spawn(2)  # spawning leaves rng's own stream, which draws the Q split, as it is
     prepared = prepare_estimators(data, estimators, gamma=gamma, clip=clip, truncate=truncate, q_model=q_model,
-                                  seed=rng)
+                                  seed=rng, cross_fit_splits=cross_fit_splits)
     episode_terms = prepared.terms()
     values = episode_terms.values
     terms, returns = episode_terms.by_estimator, episode_terms.returns
@@ -851,13 +858,13 @@ def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: s
                     ci: str = AUTO_CI, confidence_level: float = 0.95, gamma: float = 1.0,
                     clip: float | None = None, truncate: float | None = None, q_model_a: np.ndarray | None = None,
                     q_model_b: np.ndarray | None = None, n_resamples: int = DEFAULT_RESAMPLES,
-                    seed: SeedLike | np.random.Generator = 0) -> Comparison:
+                    seed: SeedLike | np.random.Generator = 0, cross_fit_splits: int | None = None) -> Comparison:
     """Two targets scored on the same logs: both estimates and a paired interval for ``a - b``.
 
     The paired bootstrap applies the same resampled episodes to both targets (``ci`` a bootstrap method); ``t`` uses
     the differences of the per-episode terms; ``t-jackknife`` leaves the same episode out of both targets; ``auto``
     chooses among ``t-jackknife``, ``bootstrap-bca`` and ``t`` as
-    :func:`evaluate_estimators` does. With cross-fitted Q models both use the same two folds.
+    :func:`evaluate_estimators` does. With cross-fitted Q models both use the same splits.
     """
     (estimator,) = check_estimators((estimator,))
     confidence_level = check_confidence_level(confidence_level)
@@ -871,9 +878,11 @@ def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: s
     n = data_a.episodes.n_episodes
     if (q_model_a is None) != (q_model_b is None):
         raise McrlInputError("compare_targets needs a Q model for both targets or for neither")
-    split = random_halves(n, rng) if estimator in DOUBLY_ROBUST and q_model_a is None else None
+    splits = None
+    if estimator in DOUBLY_ROBUST and q_model_a is None:
+        splits = random_splits(n, data_a.episodes.n_steps, rng, cross_fit_splits)
     pair = [prepare_estimators(data, (estimator,), gamma=gamma, clip=clip, truncate=truncate, q_model=q,
-                               split=split if q is None else None)
+                               splits=splits if q is None else None)
             for data, q in ((data_a, q_model_a), (data_b, q_model_b))]
     term_sets = [p.terms() for p in pair]
     values = [t.values[estimator] for t in term_sets]

@@ -52,6 +52,7 @@ from mcrl.ope._intervals import (
     q_model_assumption,
 )
 from mcrl.ope._names import DOUBLY_ROBUST, DR, ESTIMATORS, WDR
+from mcrl.ope._q_influence import q_influence
 from mcrl.ope._stream_kernels import (
     AFFECTED,
     CLIPPED_STEPS,
@@ -283,6 +284,9 @@ class StreamStatistics:
             the observations that the reader called).
         cross_fitted: ``(Q_even, Q_odd)`` fitted on the episodes at even and at odd positions of the stream, each
             used on the other parity's episodes, when dr / wdr had no Q given; else None.
+        q_fit_sums: the two fits' ``(q_num, q_den, shift)``, each ``[2, n_states, n_actions]`` (with
+            ``cross_fitted``); q_coefficients: ``[2, n_states, n_actions]``, each Q's coefficients in the terms it
+            corrects (:mod:`mcrl.ope._q_influence`; summed in the first pass).
         q_source: how the Q models were obtained (``""`` without one).
         state_space, n_actions, target_probs: of the first chunk (every chunk must agree).
         n_episodes, n_steps: episodes and steps of the stream (every estimator uses every episode).
@@ -316,11 +320,14 @@ class StreamStatistics:
     influence_done: set[str] = field(default_factory=set)
     notes: list[str] = field(default_factory=list)
     step_q: bool = False
+    q_fit_sums: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    q_coefficients: np.ndarray | None = None
 
     @property
     def nbytes(self) -> int:
         """Bytes held by the statistics' arrays: set by the longest episode and the spaces, not the log's size."""
-        extra = [x.nbytes for x in (self.q_model, *(self.cross_fitted or ()), self.target_probs) if x is not None]
+        extra = [x.nbytes for x in (self.q_model, *(self.cross_fitted or ()), *(self.q_fit_sums or ()),
+                                    self.q_coefficients, self.target_probs) if x is not None]
         return self.main.nbytes + (self.dr.nbytes if self.dr else 0) + self.pairs.nbytes + sum(extra)
 
     @property
@@ -330,15 +337,19 @@ class StreamStatistics:
     def corrections(self, columns: ChunkColumns, position: int) -> tuple[np.ndarray, np.ndarray]:
         """``(delta, v_start)`` of a chunk whose first episode is at ``position`` in the stream: of the given Q, or
         cross-fitted (an episode at an even position corrected with the Q fitted on the odd ones, and the other way
-        round); empty arrays without a Q model."""
+        round, ``v_start`` with each episode's influence through the Q it fitted, as in memory:
+        :func:`~mcrl.ope._estimators.cross_fitted_corrections`); empty arrays without a Q model."""
         if self.step_q:
             return columns.step_corrections(self.gamma)
         if self.cross_fitted is None:
             v = None if self.q_model is None else (self.target_probs * self.q_model).sum(axis=1)
             return columns.corrections(self.q_model, v, self.gamma)
         q = np.stack(self.cross_fitted)  # fitted on the episodes at even positions, then on those at odd ones
-        even = 1 - np.arange(position, position + columns.n_episodes) % 2
-        return columns.corrections(q, (self.target_probs * q).sum(axis=2), self.gamma, model=even)
+        odd = np.arange(position, position + columns.n_episodes) % 2  # the model each episode fitted
+        delta, v_start = columns.corrections(q, (self.target_probs * q).sum(axis=2), self.gamma, model=1 - odd)
+        v_start += q_influence(columns.log_ratio, columns.reward, columns.state, columns.action, columns.offsets,
+                               np.ones(columns.n_episodes), odd, self.gamma, self.q_fit_sums, self.q_coefficients)
+        return delta, v_start
 
     def values(self) -> dict[str, float]:
         """The point estimates from the tables (the doubly robust ones from the cross-fitted sums when fitted)."""

@@ -80,6 +80,7 @@ from mcrl.ope._estimators import (
     N_COLUMNS,
     NO_WEIGHT,
     ON_POLICY_TOLERANCE,
+    Q_INFLUENCE_NOTE,
     check_estimators,
     check_q_model,
     check_threshold,
@@ -89,6 +90,7 @@ from mcrl.ope._estimators import (
 from mcrl.ope._evaluation import Evaluation
 from mcrl.ope._intervals import Estimate
 from mcrl.ope._names import DEFAULT_ESTIMATORS, DOUBLY_ROBUST
+from mcrl.ope._q_influence import q_coefficients_kernel
 from mcrl.ope._stream_kernels import (
     LAST_TERMINATED,
     LAST_TRUNCATED,
@@ -387,11 +389,17 @@ def later_chunks(source, stats: StreamStatistics):
 
 def fitted_q_sums(columns: ChunkColumns, stats: StreamStatistics, q_sums: list | None) -> list:
     """The two Q fits' sums (:func:`~mcrl.ope._estimators.fit_q_kernel`) over the episodes at even and at odd
-    positions so far, this chunk's added (its first episode is at position ``stats.n_episodes``)."""
+    positions so far, this chunk's added (its first episode is at position ``stats.n_episodes``); and the chunk's
+    coefficients of each Q in the terms it corrects added to ``stats.q_coefficients``
+    (:func:`~mcrl.ope._q_influence.q_coefficients_kernel`)."""
     odd = np.arange(stats.n_episodes, stats.n_episodes + columns.n_episodes) % 2  # the model each episode fits
     sums = tuple(np.empty((2, stats.state_space.n, stats.n_actions)) for _ in range(3))
     fit_q_kernel(columns.log_ratio, columns.reward, columns.state, columns.action, columns.offsets,
                  np.ones(columns.n_episodes), odd, stats.gamma, *sums)
+    if stats.q_coefficients is None:
+        stats.q_coefficients = np.zeros((2, stats.state_space.n, stats.n_actions))
+    q_coefficients_kernel(columns.log_ratio, columns.state, columns.action, columns.offsets, 1 - odd,
+                          stats.target_probs, stats.gamma, stats.log_clip, stats.log_cap, stats.q_coefficients)
     fits = [tuple(x[m] for x in sums) for m in (0, 1)]
     return fits if q_sums is None else [merged_q_sums(a, b) for a, b in zip(q_sums, fits, strict=True)]
 
@@ -563,9 +571,10 @@ def streamed_statistics(chunks, estimators, *, gamma: float, clip: float | None,
             if stats.n_episodes < 2:
                 raise McrlInputError("cross-fitting a Q model on two folds of the episodes needs at least 2 episodes")
             stats.cross_fitted = tuple(q_from_sums(q_num, q_den) for q_num, q_den, _ in q_sums)
+            stats.q_fit_sums = tuple(np.stack(parts) for parts in zip(*q_sums, strict=True))
             stats.q_source = (f"cross-fitted: fitted on the {(stats.n_episodes + 1) // 2} episodes at even positions "
                               f"and on the {stats.n_episodes // 2} at odd positions (every-visit weighted IS), each "
-                              "used on the other")
+                              f"used on the other; {Q_INFLUENCE_NOTE}")
             dr_pass(later, stats, "wpdis" in influence)
             influence -= stats.influence_done
         if influence:

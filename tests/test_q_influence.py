@@ -1,0 +1,140 @@
+"""Each episode's influence on a cross-fitted doubly robust estimate through the Q it fitted, and repeated
+cross-fitting (mcrl.ope._q_influence, issue 17)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import mcrl
+from mcrl._core.errors import McrlInputError
+from mcrl.ope._data import OffPolicyBatch
+from mcrl.ope._estimators import (
+    CROSS_FIT_WORK,
+    MAX_CROSS_FIT_SPLITS,
+    KernelInputs,
+    cross_fitted_corrections,
+    fit_q_kernel,
+    prepare_estimators,
+    random_halves,
+    random_splits,
+)
+from mcrl.ope._names import ESTIMATORS
+from mcrl.ope._q_influence import (
+    q_coefficients_kernel,
+    q_coefficients_reference,
+    q_influence_kernel,
+    q_influence_reference,
+)
+
+
+@pytest.fixture(scope="module")
+def frozenlake_logs():
+    env = mcrl.make("FrozenLake-v1")
+    q = mcrl.solve_optimal(env.model).q
+    behaviour, target = (mcrl.epsilon_greedy_policy(q, eps, env.state_space) for eps in (0.4, 0.3))
+    return OffPolicyBatch.from_policy(mcrl.simulate(env, behaviour, 120, seed=3), target)
+
+
+def in_fold_b(n: int, folds) -> np.ndarray:
+    in_b = np.ones(n, np.intp)
+    in_b[folds[0]] = 0
+    return in_b
+
+
+@pytest.mark.parametrize(("gamma", "clip"), [(1.0, math.inf), (0.9, math.log(1.5)), (0.5, math.inf)])
+def test_kernels_equal_their_numpy_twins(frozenlake_logs, gamma, clip):
+    data, e = frozenlake_logs, frozenlake_logs.episodes
+    in_b = in_fold_b(e.n_episodes, random_halves(e.n_episodes, np.random.default_rng(1)))
+    coefficients = [np.zeros((2, e.state_space.n, e.n_actions)) for _ in range(2)]
+    for kernel, out in zip((q_coefficients_kernel, q_coefficients_reference), coefficients, strict=True):
+        kernel(data.log_ratio, e.state, e.action, e.offsets, 1 - in_b, data.target_probs, gamma, clip, math.log(4.0),
+               out)
+    np.testing.assert_allclose(coefficients[0], coefficients[1], rtol=1e-12, atol=1e-12)
+    assert np.abs(coefficients[0]).max() > 0
+    sums = tuple(np.empty((2, e.state_space.n, e.n_actions)) for _ in range(3))
+    counts = np.ones(e.n_episodes)
+    counts[[3, 10]] = (0.0, 2.0)
+    fit_q_kernel(data.log_ratio, e.reward, e.state, e.action, e.offsets, counts, in_b, gamma, *sums)
+    influences = [np.empty(e.n_episodes) for _ in range(2)]
+    for kernel, out in zip((q_influence_kernel, q_influence_reference), influences, strict=True):
+        kernel(data.log_ratio, e.reward, e.state, e.action, e.offsets, counts, in_b, gamma, *sums, coefficients[0],
+               out)
+    np.testing.assert_allclose(influences[0], influences[1], rtol=1e-10, atol=1e-13)
+    assert influences[0][3] == 0.0 and np.abs(influences[0]).max() > 0
+
+
+def test_influence_is_the_derivative_of_the_estimate_in_the_episode_s_fit_weight(frozenlake_logs):
+    """``IF_j = n d dr / d c_j`` with ``c_j`` episode j's weight in the Q fits only (the terms keep unit counts):
+    the central difference of the refitted estimate."""
+    data = frozenlake_logs
+    n = data.episodes.n_episodes
+    folds = random_halves(n, np.random.default_rng(7))
+    (_, v_start), _ = cross_fitted_corrections(data, folds, 1.0, np.ones(n))
+    (_, v_plain), _ = cross_fitted_corrections(data, folds, 1.0, np.ones(n), influence=False)
+    influence = v_start - v_plain
+
+    def dr_with_fit_weights(weights):
+        corrections, _ = cross_fitted_corrections(data, folds, 1.0, weights, influence=False)
+        inputs = KernelInputs.of(data, 1.0, math.inf, math.inf, corrections=corrections)
+        return inputs.values(np.ones(n))[ESTIMATORS.index("dr")]
+
+    h = 1e-5
+    moved = [j for j in range(n) if abs(influence[j]) > 1e-3][:6]
+    assert len(moved) >= 3
+    for j in moved:
+        up, down = np.ones(n), np.ones(n)
+        up[j], down[j] = 1 + h, 1 - h
+        derivative = n * (dr_with_fit_weights(up) - dr_with_fit_weights(down)) / (2 * h)
+        assert influence[j] == pytest.approx(derivative, rel=1e-5, abs=1e-9), j
+    for fold in folds:  # each fold's influence values sum to 0: the estimate is unchanged
+        assert abs(influence[fold].sum()) < 1e-9 * np.abs(influence).sum()
+
+
+def test_influence_leaves_the_estimates_and_widens_the_dr_interval(frozenlake_logs):
+    data = frozenlake_logs
+    n = data.episodes.n_episodes
+    folds = random_halves(n, np.random.default_rng(2))
+    with_influence = prepare_estimators(data, ("dr", "wdr"), split=folds)
+    corrections, _ = cross_fitted_corrections(data, folds, 1.0, np.ones(n), influence=False)
+    without = KernelInputs.of(data, 1.0, math.inf, math.inf, corrections=corrections)
+    values, terms, _ = without.terms()
+    got = with_influence.terms()
+    for name in ("dr", "wdr"):
+        j = ESTIMATORS.index(name)
+        assert got.values[name] == pytest.approx(values[j], rel=1e-12)
+        assert got.by_estimator[name].mean() == pytest.approx(terms[j].mean(), rel=1e-12)
+        assert not np.allclose(got.by_estimator[name], terms[j])
+    assert "influence through the Q it fitted" in with_influence.q_source
+
+
+def test_repeated_cross_fitting_is_the_mean_of_its_splits(frozenlake_logs):
+    data = frozenlake_logs
+    n, n_steps = data.episodes.n_episodes, data.episodes.n_steps
+    splits = random_splits(n, n_steps, np.random.default_rng(5), 4)
+    repeated = prepare_estimators(data, ("dr", "wdr"), splits=splits)
+    singles = [prepare_estimators(data, ("dr", "wdr"), split=folds) for folds in splits]
+    for name in ("dr", "wdr"):
+        assert repeated.values()[name] == pytest.approx(np.mean([p.values()[name] for p in singles]), rel=1e-12)
+        np.testing.assert_allclose(repeated.terms().by_estimator["dr"],
+                                   np.mean([p.terms().by_estimator["dr"] for p in singles], axis=0), rtol=1e-12)
+    assert len(repeated.q_models) == 8 and "4 random splits" in repeated.q_source
+    # the default draws its splits from the seed's generator, one after the other
+    default = prepare_estimators(data, ("dr",), seed=np.random.default_rng(5))
+    assert default.values() == prepare_estimators(data, ("dr",), splits=random_splits(
+        n, n_steps, np.random.default_rng(5))).values()
+    assert len(default.q_models) == 2 * MAX_CROSS_FIT_SPLITS
+
+
+def test_default_splits_follow_the_work_budget():
+    rng = np.random.default_rng(0)
+    assert len(random_splits(10, 1000, rng)) == MAX_CROSS_FIT_SPLITS
+    assert len(random_splits(10, CROSS_FIT_WORK // 3, rng)) == 3
+    assert len(random_splits(10, CROSS_FIT_WORK, rng)) == 1
+    assert len(random_splits(10, 10 * CROSS_FIT_WORK, rng)) == 1
+    assert len(random_splits(10, 10 * CROSS_FIT_WORK, rng, 5)) == 5
+    for bad in (0, -1, 2.5, True, "2"):
+        with pytest.raises(McrlInputError, match="cross_fit_splits must be a positive integer"):
+            random_splits(10, 100, rng, bad)
