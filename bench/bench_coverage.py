@@ -8,7 +8,8 @@ At the switch (issue 13): .venv/bin/python bench/bench_coverage.py --switch [--r
 writes bench/results/coverage.json.
 
 Small logs. Each repetition simulates a log of ``n`` episodes of the behaviour, scores the target, evaluates the six
-default estimators (``Q`` of dr and wdr cross-fitted on two random folds) and checks every interval against the
+default estimators (``Q`` of dr and wdr cross-fitted as the library does by default: up to 32 random splits, each
+episode's influence through its fit in its terms) and checks every interval against the
 exact value of the target (:func:`mcrl.evaluate_policy` on ``env.model``). The methods:
 
 * ``t``, ``bootstrap-percentile``, ``bootstrap-bca`` (acceleration from the jackknife up to

@@ -19,7 +19,14 @@ from mcrl.envs import make, simulate
 from mcrl.exact import evaluate_policy
 from mcrl.logs._parquet import write_episodes
 from mcrl.ope._data import StepObservations
-from mcrl.ope._fitted_q import fitted_q_spec, fitted_step_values, lstdq_influence, lstdq_weights, q_features
+from mcrl.ope._fitted_q import (
+    fitted_q_spec,
+    fitted_step_values,
+    lstdq_influence,
+    lstdq_system,
+    lstdq_weights,
+    q_features,
+)
 from mcrl.ope._intervals import evaluate_estimators
 from mcrl.ope._loading import load_for_evaluation
 
@@ -170,8 +177,11 @@ def test_lstdq_influence_is_the_derivative_of_dr_in_the_episode_s_fit_weight(gam
         terms = np.add.reduceat(per_step, offsets[:-1]) + v[offsets[:-1]]
         return terms[~np.isin(np.arange(n), fold_a)].sum() / n
 
-    theta_a = lstdq_weights(x, action, reward, probs, offsets, in_a.astype(float), gamma)
-    influence = lstdq_influence(x, action, reward, probs, offsets, in_a, theta_a, gamma, w_t, w_before)
+    a_matrix, b = lstdq_system(x, action, reward, probs, offsets, in_a.astype(float), gamma)
+    theta_a = np.linalg.solve(a_matrix, b).reshape(2, -1)
+    np.testing.assert_allclose(theta_a, lstdq_weights(x, action, reward, probs, offsets, in_a.astype(float), gamma),
+                               rtol=1e-10)
+    influence = lstdq_influence(x, action, reward, probs, offsets, in_a, theta_a, gamma, w_t, w_before, a_matrix)
     assert np.all(influence[1::2] == 0.0) and abs(influence[fold_a].sum()) < 1e-9 * np.abs(influence).sum()
     h = 1e-6
     for j in fold_a[:6]:

@@ -57,8 +57,9 @@ def evaluate(
                           "evaluation, cross-fitted). Default: Q cross-fitted on the logs (table targets).")] = None,
     cross_fit_splits: Annotated[int | None, typer.Option(
         min=1, metavar="K", help="The random two-fold splits a Q cross-fitted on the logs (dr, wdr of table "
-                                 "targets, --q-model fitted) is averaged over. Default: 8 up to 125,000 logged "
-                                 "steps, fewer up to 1,000,000, then 1 (docs/ope-estimators.md).")] = None,
+                                 "targets, --q-model fitted) is averaged over. Default: for a table target 32 up to "
+                                 "31,250 logged steps, 8 at 125,000, 1 from 1,000,000; 1 for --q-model fitted "
+                                 "(docs/ope-estimators.md).")] = None,
     target_column: Annotated[str | None, typer.Option(
         metavar="COL", help="Instead of --target: the logs' precomputed target probabilities (target_prob) or "
                             "log-probabilities (target_logp) of the logged actions; rename a column with "

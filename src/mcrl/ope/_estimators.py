@@ -54,7 +54,7 @@ from mcrl._core.checks import check_gamma, check_threshold
 from mcrl._core.errors import McrlInputError
 from mcrl._core.rng import SeedLike, as_generator, random_half
 from mcrl.ope._data import OffPolicyBatch, StepValues
-from mcrl.ope._fitted_q import fitted_step_values
+from mcrl.ope._fitted_q import fitted_step_values, q_features
 from mcrl.ope._names import DOUBLY_ROBUST, DR, ESTIMATORS, OIS, ON_POLICY, PDIS, WDR, WIS, WPDIS
 from mcrl.ope._q_influence import q_coefficients, q_influence, used_step_weights
 from mcrl.policies._tabular import PROBABILITY_TOLERANCE
@@ -71,10 +71,11 @@ NO_WEIGHT = -1e300
 V_START = 0
 """``totals[V_START] = sum_i c_i V(S_i0)``."""
 
-MAX_CROSS_FIT_SPLITS = 8
+MAX_CROSS_FIT_SPLITS = 32
 """The most random splits a cross-fitted Q is averaged over (:func:`repeated_cross_fitted_corrections`)."""
 CROSS_FIT_WORK = 1_000_000
-"""Splits x logged steps the default cross-fitting may take: 8 splits up to 125,000 steps, 1 from 1,000,000."""
+"""Splits x logged steps the default cross-fitting may take (about 90 ns each): 32 splits up to 31,250 steps, 8 at
+125,000, 1 from 1,000,000."""
 
 Q_INFLUENCE_NOTE = "each episode's influence through the Q it fitted is in its terms (delta method)"
 """Ends the ``q_source`` of a tabular cross-fitted Q (:mod:`mcrl.ope._q_influence`)."""
@@ -744,7 +745,7 @@ def cross_fitted_corrections(data: OffPolicyBatch, folds: tuple[np.ndarray, np.n
 
 def repeated_cross_fitted_corrections(data: OffPolicyBatch, splits: list[tuple[np.ndarray, np.ndarray]],
                                       gamma: float, weights: np.ndarray, log_clip: float = math.inf,
-                                      log_cap: float = math.inf
+                                      log_cap: float = math.inf, influence: bool | None = None
                                       ) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, ...]]:
     """:func:`cross_fitted_corrections` averaged over ``splits`` (Chernozhukov et al. 2018, section 3.4, repeated
     cross-fitting): ``(delta, v_start)`` the mean over the splits and every split's two Qs. The doubly robust terms
@@ -752,7 +753,7 @@ def repeated_cross_fitted_corrections(data: OffPolicyBatch, splits: list[tuple[n
     variance the choice of one random split adds is divided by ``len(splits)``."""
     deltas, v_starts, q_models = [], [], []
     for folds in splits:
-        (delta, v_start), qs = cross_fitted_corrections(data, folds, gamma, weights, log_clip, log_cap)
+        (delta, v_start), qs = cross_fitted_corrections(data, folds, gamma, weights, log_clip, log_cap, influence)
         deltas.append(delta)
         v_starts.append(v_start)
         q_models.extend(qs)
@@ -762,7 +763,7 @@ def repeated_cross_fitted_corrections(data: OffPolicyBatch, splits: list[tuple[n
 
 
 def random_splits(n_episodes: int, n_steps: int, rng: np.random.Generator,
-                     n_splits: int | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+                  n_splits: int | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """``n_splits`` random two-fold splits (:func:`random_halves`, drawn one after the other from ``rng``); by default
     as many as :data:`CROSS_FIT_WORK` allows on ``n_steps``, between 1 and :data:`MAX_CROSS_FIT_SPLITS`."""
     if n_splits is None:
@@ -850,9 +851,10 @@ def prepare_estimators(data: OffPolicyBatch, estimators=ESTIMATORS[1:], *, gamma
 
     Without ``q_model``, the doubly robust estimators are cross-fitted: Q is fitted on each of two random folds of
     the episodes and each episode is corrected with the Q of the other fold (:func:`cross_fitted_corrections`),
-    averaged over ``cross_fit_splits`` random splits (by default as many as :func:`random_splits` allows; drawn
-    from ``seed``, an int, a SeedSequence or a Generator), or over the given ``splits`` (a list of fold pairs), or
-    the one ``split``; ``fit_counts`` weight the fits.
+    averaged over ``cross_fit_splits`` random splits (by default as many as :func:`random_splits` allows for a
+    tabular Q, 1 for the LSTD-Q fit of vector observations; drawn from ``seed``, an int, a SeedSequence or a
+    Generator), or over the given ``splits`` (a list of fold pairs), or the one ``split``; ``fit_counts`` weight the
+    fits.
     """
     estimators = check_estimators(estimators)
     gamma = check_gamma(gamma)
@@ -876,6 +878,8 @@ def prepare_estimators(data: OffPolicyBatch, estimators=ESTIMATORS[1:], *, gamma
     if split is not None:
         splits = [split]
     elif splits is None:
+        if cross_fit_splits is None and data.target_probs is None:
+            cross_fit_splits = 1  # an LSTD-Q split builds two dense systems (0.09 s on 27,000 steps): one unless asked
         splits = random_splits(n, data.episodes.n_steps, as_generator(seed), cross_fit_splits)
     weights = np.ones(n) if fit_counts is None else check_counts(fit_counts, n)
     folds = splits[0]
@@ -889,8 +893,10 @@ def prepare_estimators(data: OffPolicyBatch, estimators=ESTIMATORS[1:], *, gamma
     if data.target_probs is None:  # vector observations: a linear Q fitted on them (mcrl.ope._fitted_q)
         e = data.episodes
         step_weights = used_step_weights(data.log_ratio, e.offsets, log_clip, log_cap) if unit else None
-        fits = [fitted_step_values(data.step_observations, e.action, e.reward, e.offsets, f, gamma, weights,
-                                   step_weights=step_weights) for f in splits]
+        observations = data.step_observations
+        x = q_features(observations.features, observations.observation, observations.probs.shape[1])
+        fits = [fitted_step_values(observations, e.action, e.reward, e.offsets, f, gamma, weights,
+                                   step_weights=step_weights, x=x) for f in splits]
         delta, v_start = (np.mean(parts, axis=0) for parts in zip(
             *(step_dr_corrections(data, gamma, values) for values, _, _ in fits), strict=True))
         if unit:
@@ -900,7 +906,7 @@ def prepare_estimators(data: OffPolicyBatch, estimators=ESTIMATORS[1:], *, gamma
                                   f"cross-fitted: linear fitted-Q evaluation (LSTD-Q) on "
                                   f"{data.step_observations.features} features of the observations, fitted "
                                   f"{how}{influence_note}")
-    corrections, q_models = repeated_cross_fitted_corrections(data, splits, gamma, weights, log_clip, log_cap)
+    corrections, q_models = repeated_cross_fitted_corrections(data, splits, gamma, weights, log_clip, log_cap, unit)
     main = KernelInputs.of(data, gamma, log_clip, log_cap, corrections=corrections)
     return PreparedEstimators(estimators, n, main, q_models,
                               f"cross-fitted: fitted (every-visit weighted IS) {how}{influence_note}")

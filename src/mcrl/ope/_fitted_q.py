@@ -119,7 +119,7 @@ def lstdq_weights(x: np.ndarray, action: np.ndarray, reward: np.ndarray, probs: 
 
 def lstdq_influence(x: np.ndarray, action: np.ndarray, reward: np.ndarray, probs: np.ndarray, offsets: np.ndarray,
                     fitted: np.ndarray, theta: np.ndarray, gamma: float, w_t: np.ndarray, w_before: np.ndarray,
-                    ridge: float = 0.0) -> np.ndarray:
+                    a_matrix: np.ndarray) -> np.ndarray:
     """float64 ``[n_episodes]``: each episode's influence on the doubly robust estimate through the LSTD-Q weights
     ``theta`` (``[k, d]``) it helped fit (:mod:`mcrl.ope._q_influence` for the tabular fit); 0 for the episodes
     outside the fit.
@@ -129,7 +129,8 @@ def lstdq_influence(x: np.ndarray, action: np.ndarray, reward: np.ndarray, probs
     Their terms ``T_i = V(S_0) + sum_t gamma^t w_t (R_{t+1} - Q(S_t, A_t) + gamma V(S_{t+1}))`` have the gradient
     ``g = sum_t gamma^t (w_{t-1} psi_t - w_t phi_t)`` in ``theta``, and ``d theta / dc_j = A^{-1} sum_{t in j} phi_t
     delta_t`` with ``delta_t`` the fit's own residual ``R_{t+1} + gamma V(S_{t+1}) - Q(S_t, A_t)``, so
-    ``IF_j = sum_{t in j} (u . phi_t) delta_t``, ``A' u = g`` (least squares when ``A`` is singular)."""
+    ``IF_j = sum_{t in j} (u . phi_t) delta_t``, ``A' u = g`` (least squares when ``A`` is singular; ``a_matrix``
+    the fit's :func:`lstdq_system`)."""
     n_steps, d = x.shape
     k = probs.shape[1]
     lengths = np.diff(offsets)
@@ -142,7 +143,6 @@ def lstdq_influence(x: np.ndarray, action: np.ndarray, reward: np.ndarray, probs
     for a in range(k):
         rows = action == a
         gradient[a] -= from_q[rows] @ x[rows]
-    a_matrix, _ = lstdq_system(x, action, reward, probs, offsets, fitted.astype(np.float64), gamma, ridge)
     u = np.linalg.lstsq(a_matrix.T, gradient.reshape(-1), rcond=None)[0].reshape(k, d)
     q_taken, v = step_values_of(theta, x, action, probs)
     next_row, has_next = next_step_rows(offsets, n_steps)
@@ -161,29 +161,36 @@ def step_values_of(theta: np.ndarray, x: np.ndarray, action: np.ndarray, probs: 
 def fitted_step_values(observations: StepObservations, action: np.ndarray, reward: np.ndarray,
                        offsets: np.ndarray, folds: tuple[np.ndarray, np.ndarray], gamma: float,
                        weights: np.ndarray, ridge: float = 0.0,
-                       step_weights: tuple[np.ndarray, np.ndarray] | None = None
+                       step_weights: tuple[np.ndarray, np.ndarray] | None = None, x: np.ndarray | None = None
                        ) -> tuple[StepValues, tuple[np.ndarray, ...], np.ndarray | None]:
     """``(step values, (theta_a, theta_b), influence)``: Q fitted by :func:`lstdq_weights` on each fold (episode
     positions ``folds[0]``, ``folds[1]``, weighted by ``weights [n_episodes]``), each episode's steps valued by the Q
     of the fold it is not in; with ``step_weights`` (the estimators' ``(w_t, w_{t-1})``, unit ``weights``) each
-    episode's influence through the Q it fitted (:func:`lstdq_influence`), else None."""
+    episode's influence through the Q it fitted (:func:`lstdq_influence`), else None. ``x``: the observations'
+    :func:`q_features`, when already computed."""
     probs = observations.probs
     if probs.shape[1] != 0 and action.size and action.max() >= probs.shape[1]:
         raise McrlInputError(f"a logged action ({int(action.max())}) is beyond the target's {probs.shape[1]} actions")
-    x = q_features(observations.features, observations.observation, probs.shape[1])
+    if x is None:
+        x = q_features(observations.features, observations.observation, probs.shape[1])
     lengths = np.diff(offsets)
     in_a = np.zeros(len(lengths), bool)
     in_a[folds[0]] = True
     step_in_a = np.repeat(in_a, lengths)
     step_weight = np.repeat(weights, lengths)
-    theta_a = lstdq_weights(x, action, reward, probs, offsets, np.where(step_in_a, step_weight, 0.0), gamma, ridge)
-    theta_b = lstdq_weights(x, action, reward, probs, offsets, np.where(step_in_a, 0.0, step_weight), gamma, ridge)
+    fits = []
+    for fitted in (step_in_a, ~step_in_a):
+        a_matrix, b = lstdq_system(x, action, reward, probs, offsets, np.where(fitted, step_weight, 0.0), gamma,
+                                   ridge)
+        theta = np.linalg.lstsq(a_matrix, b, rcond=None)[0].reshape(probs.shape[1], x.shape[1])
+        fits.append((fitted, theta, a_matrix))
+    (_, theta_a, _), (_, theta_b, _) = fits
     q_a, v_a = step_values_of(theta_a, x, action, probs)
     q_b, v_b = step_values_of(theta_b, x, action, probs)
     values = StepValues(np.where(step_in_a, q_b, q_a), np.where(step_in_a, v_b, v_a),
                         f"fitted Q ({observations.features} features)")
     influence = None
     if step_weights is not None:
-        influence = sum(lstdq_influence(x, action, reward, probs, offsets, fitted, theta, gamma, *step_weights, ridge)
-                        for fitted, theta in ((step_in_a, theta_a), (~step_in_a, theta_b)))
+        influence = sum(lstdq_influence(x, action, reward, probs, offsets, fitted, theta, gamma, *step_weights,
+                                        a_matrix) for fitted, theta, a_matrix in fits)
     return values, (theta_a, theta_b), influence

@@ -591,7 +591,7 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
             stream draws the Q splits (the same splits :func:`~mcrl.ope._estimators.estimate` draws from the same
             seed), its spawned children the HCOPE split and the bootstrap.
         cross_fit_splits: the random two-fold splits a cross-fitted Q of dr / wdr is averaged over (default: as
-            many as :func:`~mcrl.ope._estimators.random_splits` allows for the log's size, 1 to 8).
+            many as :func:`~mcrl.ope._estimators.random_splits` allows for the log's size, 1 to 32).
     """
     estimators = check_estimators(estimators)
     n_resamples = check_resamples(n_resamples)

@@ -62,15 +62,20 @@ def q_coefficients_kernel(log_ratio, state, action, offsets, model, target_probs
 def used_step_weights(log_ratio: np.ndarray, offsets: np.ndarray, log_clip: float, log_cap: float
                       ) -> tuple[np.ndarray, np.ndarray]:
     """``(w_t, w_{t-1})`` float64 ``[n_steps]`` each: the per-decision weights as the estimators use them (ratios
-    clipped at ``exp(log_clip)``, cumulative weights capped at ``exp(log_cap)``), ``w_{-1} = 1``."""
+    clipped at ``exp(log_clip)``, cumulative weights capped at ``exp(log_cap)``), ``w_{-1} = 1``; 0 from a step the
+    target never takes on."""
     lengths = np.diff(offsets)
+    starts = offsets[:-1][lengths > 0]
     clipped = np.minimum(log_ratio, log_clip)
-    cumulative = np.empty(len(log_ratio))
-    for i in range(len(lengths)):
-        cumulative[offsets[i]:offsets[i + 1]] = np.cumsum(clipped[offsets[i]:offsets[i + 1]])
-    w = np.exp(np.minimum(cumulative, log_cap))
+    never = np.isneginf(clipped)
+    finite = np.where(never, 0.0, clipped)
+    within = np.cumsum(finite)
+    within -= np.repeat(within[starts] - finite[starts], lengths[lengths > 0])  # each episode's own running sum
+    blocked = np.cumsum(never)
+    blocked -= np.repeat(blocked[starts] - never[starts], lengths[lengths > 0])
+    w = np.where(blocked > 0, 0.0, np.exp(np.minimum(within, log_cap)))
     first = np.zeros(len(log_ratio), bool)
-    first[offsets[:-1][lengths > 0]] = True
+    first[starts] = True
     return w, np.where(first, 1.0, np.roll(w, 1))
 
 

@@ -1,0 +1,102 @@
+"""Repeated cross-fitting and the fits' influence in the doubly robust intervals (issue 17).
+
+    .venv/bin/python bench/bench_cross_fitting.py [--envs racetrack,frozenlake,blackjack-stick20]
+        [--sizes 500,2000] [--repetitions 1000] [--seed 5]
+
+Each repetition simulates a log (the environments, policies and exact values of ``bench_coverage.py``), draws 32
+random two-fold splits (:func:`mcrl.ope._estimators.random_splits`) and, for the first 1, 8 and 32 of them, the
+cross-fitted corrections averaged over the splits, with and without each episode's influence through the Q it fitted
+(:func:`mcrl.ope._estimators.cross_fitted_corrections`, ``influence=``). It reports, per estimator (dr, wdr) and
+number of splits: the standard deviation of the estimates over the repetitions (what an interval must cover), the
+mean standard error ``s / sqrt(n)`` of the per-episode terms without and with the influence, and the coverage of
+the 95% Student t interval of each against the exact value. Writes bench/results/cross_fitting.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import mcrl
+from mcrl._core.stats import t_interval_of_mean
+from mcrl.ope._data import OffPolicyBatch
+from mcrl.ope._estimators import KernelInputs, cross_fitted_corrections, random_splits
+from mcrl.ope._names import ESTIMATORS
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_coverage import ENVS, environment  # noqa: E402
+
+RESULTS = Path(__file__).parent / "results"
+SPLITS = (1, 8, 32)
+NAMES = ("dr", "wdr")
+
+
+def one_log(env, behaviour, target, n: int, max_steps, seed: np.random.SeedSequence) -> dict:
+    """``{(splits, influence): {name: (estimate, standard error, low, high)}}`` of one simulated log."""
+    logs_seed, split_seed = seed.spawn(2)
+    data = OffPolicyBatch.from_policy(mcrl.simulate(env, behaviour, n, seed=logs_seed, max_steps=max_steps), target)
+    splits = random_splits(n, data.episodes.n_steps, np.random.default_rng(split_seed), max(SPLITS))
+    ones = np.ones(n)
+    parts = {influence: [cross_fitted_corrections(data, folds, 1.0, ones, influence=influence)[0] for folds in splits]
+             for influence in (False, True)}
+    out = {}
+    for k in SPLITS:
+        for influence, corrections in parts.items():
+            delta = np.mean([c[0] for c in corrections[:k]], axis=0)
+            v_start = np.mean([c[1] for c in corrections[:k]], axis=0)
+            inputs = KernelInputs.of(data, 1.0, np.inf, np.inf, corrections=(delta, v_start))
+            values, terms, _ = inputs.terms()
+            row = {}
+            for name in NAMES:
+                j = ESTIMATORS.index(name)
+                low, high, se = t_interval_of_mean(terms[j], 0.95)
+                row[name] = (float(values[j]), se, low, high)
+            out[(k, influence)] = row
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", default="racetrack,frozenlake,blackjack-stick20")
+    parser.add_argument("--sizes", default="500,2000")
+    parser.add_argument("--repetitions", type=int, default=1000)
+    parser.add_argument("--seed", type=int, default=5)
+    parser.add_argument("--out", type=Path, default=RESULTS / "cross_fitting.json")
+    args = parser.parse_args()
+    rows, started = [], time.perf_counter()
+    for env_name in args.envs.split(","):
+        env, behaviour, target, exact, max_steps, text = environment(env_name)
+        for n in (int(s) for s in args.sizes.split(",")):
+            children = np.random.SeedSequence([args.seed, ENVS.index(env_name), n]).spawn(args.repetitions)
+            logs = [one_log(env, behaviour, target, n, max_steps, child) for child in children]
+            for k in SPLITS:
+                for name in NAMES:
+                    estimates = np.array([log[(k, False)][name][0] for log in logs])
+                    row = {"env": env_name, "episodes": n, "estimator": name, "splits": k,
+                           "sd_of_estimates": float(estimates.std(ddof=1)), "bias": float(estimates.mean() - exact)}
+                    for influence, key in ((False, "without_influence"), (True, "with_influence")):
+                        cells = np.array([log[(k, influence)][name] for log in logs])
+                        row[key] = {"mean_standard_error": float(cells[:, 1].mean()),
+                                    "coverage": float(np.mean((cells[:, 2] <= exact) & (exact <= cells[:, 3])))}
+                    rows.append(row)
+                    print(f"{env_name:18s} {n:5d} {name:4s} splits {k}: sd {row['sd_of_estimates']:.4f}  se "
+                          f"{row['without_influence']['mean_standard_error']:.4f} -> "
+                          f"{row['with_influence']['mean_standard_error']:.4f}  coverage "
+                          f"{100 * row['without_influence']['coverage']:.1f} -> "
+                          f"{100 * row['with_influence']['coverage']:.1f}", flush=True)
+    document = {"machine": {"platform": platform.platform(), "cpus": len(__import__("os").sched_getaffinity(0))},
+                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                "command": "python bench/bench_cross_fitting.py " + " ".join(sys.argv[1:]),
+                "repetitions": args.repetitions, "seed": args.seed, "seconds": time.perf_counter() - started,
+                "rows": rows}
+    args.out.write_text(json.dumps(document, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
