@@ -9,7 +9,9 @@ cross-fitted corrections averaged over the splits, with and without each episode
 (:func:`mcrl.ope._estimators.cross_fitted_corrections`, ``influence=``). It reports, per estimator (dr, wdr) and
 number of splits: the standard deviation of the estimates over the repetitions (what an interval must cover), the
 mean standard error ``s / sqrt(n)`` of the per-episode terms without and with the influence, and the coverage of
-the 95% Student t interval of each against the exact value. Writes bench/results/cross_fitting.json.
+the 95% Student t interval of each against the exact value; and the seconds of the dr / wdr estimates with 1, 8
+and 32 splits on one racetrack log of 2,000 episodes and one Blackjack log of 20,000 (``--costs-only``: only those,
+added to an existing --out). Writes bench/results/cross_fitting.json.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import numpy as np
 import mcrl
 from mcrl._core.stats import t_interval_of_mean
 from mcrl.ope._data import OffPolicyBatch
-from mcrl.ope._estimators import KernelInputs, cross_fitted_corrections, random_splits
+from mcrl.ope._estimators import KernelInputs, cross_fitted_corrections, prepare_estimators, random_splits
 from mcrl.ope._names import ESTIMATORS
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -61,6 +63,28 @@ def one_log(env, behaviour, target, n: int, max_steps, seed: np.random.SeedSeque
     return out
 
 
+def split_costs(repeats: int = 5) -> list[dict]:
+    """Seconds of ``prepare_estimators(...).terms()`` for dr and wdr with 1, 8 and 32 splits (median of
+    ``repeats``): the cost of the splits in a whole evaluation's estimates."""
+    out = []
+    for env_name, n in (("racetrack", 2000), ("blackjack-stick20", 20_000)):
+        env, behaviour, target, _, max_steps, _ = environment(env_name)
+        data = OffPolicyBatch.from_policy(mcrl.simulate(env, behaviour, n, seed=1, max_steps=max_steps), target)
+        row = {"env": env_name, "episodes": n, "steps": int(data.episodes.n_steps), "seconds": {}}
+        for k in SPLITS:
+            prepare_estimators(data, NAMES, cross_fit_splits=k).terms()
+            times = []
+            for _ in range(repeats):
+                start = time.perf_counter()
+                prepare_estimators(data, NAMES, cross_fit_splits=k).terms()
+                times.append(time.perf_counter() - start)
+            row["seconds"][str(k)] = float(np.median(times))
+        print(f"{env_name} {n:,} episodes ({row['steps']:,} steps): "
+              + ", ".join(f"{k} split{'s' if k > 1 else ''} {row['seconds'][str(k)]:.4f} s" for k in SPLITS))
+        out.append(row)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", default="racetrack,frozenlake,blackjack-stick20")
@@ -68,7 +92,14 @@ def main() -> None:
     parser.add_argument("--repetitions", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=5)
     parser.add_argument("--out", type=Path, default=RESULTS / "cross_fitting.json")
+    parser.add_argument("--costs-only", action="store_true", help="time the splits and add them to --out")
     args = parser.parse_args()
+    if args.costs_only:
+        document = json.loads(args.out.read_text())
+        document["split_costs"] = split_costs()
+        document["split_costs_command"] = "python bench/bench_cross_fitting.py " + " ".join(sys.argv[1:])
+        args.out.write_text(json.dumps(document, indent=1) + "\n")
+        return
     rows, started = [], time.perf_counter()
     for env_name in args.envs.split(","):
         env, behaviour, target, exact, max_steps, text = environment(env_name)
@@ -94,7 +125,7 @@ def main() -> None:
                 "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                 "command": "python bench/bench_cross_fitting.py " + " ".join(sys.argv[1:]),
                 "repetitions": args.repetitions, "seed": args.seed, "seconds": time.perf_counter() - started,
-                "rows": rows}
+                "rows": rows, "split_costs": split_costs()}
     args.out.write_text(json.dumps(document, indent=1) + "\n")
 
 

@@ -74,8 +74,8 @@ V_START = 0
 MAX_CROSS_FIT_SPLITS = 32
 """The most random splits a cross-fitted Q is averaged over (:func:`repeated_cross_fitted_corrections`)."""
 CROSS_FIT_WORK = 1_000_000
-"""Splits x logged steps the default cross-fitting may take (about 90 ns each): 32 splits up to 31,250 steps, 8 at
-125,000, 1 from 1,000,000."""
+"""Splits x logged steps the default cross-fitting may take (90-160 ns each, bench/bench_cross_fitting.py): 32 splits
+up to 31,250 steps, 8 at 125,000, 1 from 1,000,000."""
 
 Q_INFLUENCE_NOTE = "each episode's influence through the Q it fitted is in its terms (delta method)"
 """Ends the ``q_source`` of a tabular cross-fitted Q (:mod:`mcrl.ope._q_influence`)."""
