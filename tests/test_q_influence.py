@@ -20,6 +20,7 @@ from mcrl.ope._estimators import (
     prepare_estimators,
     random_halves,
     random_splits,
+    repeated_cross_fitted_corrections,
 )
 from mcrl.ope._names import ESTIMATORS
 from mcrl.ope._q_influence import (
@@ -138,3 +139,12 @@ def test_default_splits_follow_the_work_budget():
     for bad in (0, -1, 2.5, True, "2"):
         with pytest.raises(McrlInputError, match="cross_fit_splits must be a positive integer"):
             random_splits(10, 100, rng, bad)
+
+
+def test_repeated_cross_fitting_gives_the_same_bits_on_one_and_two_threads(frozenlake_logs):
+    data = frozenlake_logs
+    splits = random_splits(data.episodes.n_episodes, data.episodes.n_steps, np.random.default_rng(9), 6)
+    one, q_one = repeated_cross_fitted_corrections(data, splits, 0.9, np.ones(data.episodes.n_episodes), threads=1)
+    two, q_two = repeated_cross_fitted_corrections(data, splits, 0.9, np.ones(data.episodes.n_episodes), threads=2)
+    for a, b in zip((*one, *q_one), (*two, *q_two), strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -745,21 +745,22 @@ def cross_fitted_corrections(data: OffPolicyBatch, folds: tuple[np.ndarray, np.n
 
 def repeated_cross_fitted_corrections(data: OffPolicyBatch, splits: list[tuple[np.ndarray, np.ndarray]],
                                       gamma: float, weights: np.ndarray, log_clip: float = math.inf,
-                                      log_cap: float = math.inf, influence: bool | None = None
+                                      log_cap: float = math.inf, influence: bool | None = None,
+                                      threads: int | None = None
                                       ) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, ...]]:
     """:func:`cross_fitted_corrections` averaged over ``splits`` (Chernozhukov et al. 2018, section 3.4, repeated
     cross-fitting): ``(delta, v_start)`` the mean over the splits and every split's two Qs. The doubly robust terms
     are linear in the corrections, so they are the mean of each split's terms: the same unbiasedness, and the
-    variance the choice of one random split adds is divided by ``len(splits)``."""
-    deltas, v_starts, q_models = [], [], []
-    for folds in splits:
-        (delta, v_start), qs = cross_fitted_corrections(data, folds, gamma, weights, log_clip, log_cap, influence)
-        deltas.append(delta)
-        v_starts.append(v_start)
-        q_models.extend(qs)
-    if len(splits) == 1:
-        return (deltas[0], v_starts[0]), tuple(q_models)
-    return (np.mean(deltas, axis=0), np.mean(v_starts, axis=0)), tuple(q_models)
+    variance the choice of one random split adds is divided by ``len(splits)``. The splits are fitted on
+    ``threads`` (default: every core) and averaged in their order, so the bits do not depend on the threads."""
+    from mcrl._core.threads import run_blocks
+
+    fits = run_blocks(lambda folds: cross_fitted_corrections(data, folds, gamma, weights, log_clip, log_cap,
+                                                             influence), splits, threads)
+    q_models = tuple(q for _, qs in fits for q in qs)
+    if len(fits) == 1:
+        return fits[0][0], q_models
+    return (np.mean([c[0] for c, _ in fits], axis=0), np.mean([c[1] for c, _ in fits], axis=0)), q_models
 
 
 def random_splits(n_episodes: int, n_steps: int, rng: np.random.Generator,
