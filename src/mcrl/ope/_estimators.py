@@ -669,21 +669,20 @@ def fit_q_model(data: OffPolicyBatch, *, gamma: float = 1.0, counts: np.ndarray 
     estimate stays unbiased for any fixed Q; a poor one only costs variance). With target == behaviour every weight
     is 1 and this is every-visit Monte Carlo prediction of ``q``.
     """
-    return weighted_is_q(data, check_gamma(gamma), check_counts(counts, data.episodes.n_episodes))
+    n = data.episodes.n_episodes
+    q_num, q_den, _ = weighted_is_q_sums(data, check_gamma(gamma), check_counts(counts, n), np.zeros(n, np.intp), 1)
+    return q_from_sums(q_num, q_den)[0]
 
 
-def weighted_is_q(data: OffPolicyBatch, gamma: float, counts: np.ndarray, model: np.ndarray | None = None,
-                  n_models: int = 1) -> np.ndarray:
-    """:func:`fit_q_model` with checked options (``counts`` may be all 0: then Q is 0); with ``model``
-    (``[n_episodes]``, each in ``0 .. n_models - 1``) the ``[n_models, n_states, n_actions]`` fits of the episodes
-    of each model, in one pass."""
+def weighted_is_q_sums(data: OffPolicyBatch, gamma: float, counts: np.ndarray, model: np.ndarray,
+                       n_models: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(q_num, q_den, shift)``, each ``[n_models, n_states, n_actions]``: :func:`fit_q_kernel`'s sums of the
+    episodes of each model (``model``: ``[n_episodes]``, each in ``0 .. n_models - 1``), in one pass; ``counts`` may
+    be all 0 (then Q is 0)."""
     e = data.episodes
-    shape = (n_models, e.state_space.n, e.n_actions)
-    q_num, q_den, shift = np.empty(shape), np.empty(shape), np.empty(shape)
-    fit_q_kernel(data.log_ratio, e.reward, e.state, e.action, e.offsets, counts,
-                 np.zeros(e.n_episodes, np.intp) if model is None else model, gamma, q_num, q_den, shift)
-    q = q_from_sums(q_num, q_den)
-    return q[0] if model is None else q
+    sums = tuple(np.empty((n_models, e.state_space.n, e.n_actions)) for _ in range(3))
+    fit_q_kernel(data.log_ratio, e.reward, e.state, e.action, e.offsets, counts, model, gamma, *sums)
+    return sums
 
 
 def q_from_sums(q_num: np.ndarray, q_den: np.ndarray) -> np.ndarray:
@@ -730,9 +729,7 @@ def cross_fitted_corrections(data: OffPolicyBatch, folds: tuple[np.ndarray, np.n
     e = data.episodes
     in_b = np.ones(e.n_episodes, np.intp)
     in_b[folds[0]] = 0
-    shape = (2, e.state_space.n, e.n_actions)
-    sums = tuple(np.empty(shape) for _ in range(3))  # q_num, q_den, shift; model 0 fitted on fold a, 1 on fold b
-    fit_q_kernel(data.log_ratio, e.reward, e.state, e.action, e.offsets, weights, in_b, gamma, *sums)
+    sums = weighted_is_q_sums(data, gamma, weights, in_b, 2)  # model 0 fitted on fold a, 1 on fold b
     q = q_from_sums(sums[0], sums[1])
     delta, v_start = dr_corrections(data, q, gamma, model=1 - in_b)
     if np.all(weights == 1.0) if influence is None else influence:

@@ -27,7 +27,7 @@ from mcrl._core.errors import McrlInputError
 from mcrl.ope._data import StepObservations, StepValues
 
 __all__ = ["DEFAULT_FEATURES", "FITTED_PREFIX", "fitted_q_spec", "fitted_step_values", "lstdq_influence",
-           "lstdq_system", "lstdq_weights", "q_features"]
+           "lstdq_solution", "lstdq_system", "lstdq_weights", "q_features"]
 
 FITTED_PREFIX = "fitted"
 """``--q-model fitted`` or ``fitted:FEATURES``: fit Q on the logs instead of loading a model."""
@@ -112,9 +112,13 @@ def lstdq_system(x: np.ndarray, action: np.ndarray, reward: np.ndarray, probs: n
 def lstdq_weights(x: np.ndarray, action: np.ndarray, reward: np.ndarray, probs: np.ndarray, offsets: np.ndarray,
                   weight: np.ndarray, gamma: float, ridge: float = 0.0) -> np.ndarray:
     """float64 ``theta [k, n_features]``: the least-squares (minimum-norm) solution of :func:`lstdq_system`."""
-    a_matrix, b = lstdq_system(x, action, reward, probs, offsets, weight, gamma, ridge)
+    return lstdq_solution(*lstdq_system(x, action, reward, probs, offsets, weight, gamma, ridge), probs.shape[1])
+
+
+def lstdq_solution(a_matrix: np.ndarray, b: np.ndarray, n_actions: int) -> np.ndarray:
+    """float64 ``theta [n_actions, n_features]`` solving ``A theta = b`` in least squares (minimum norm)."""
     theta, *_ = np.linalg.lstsq(a_matrix, b, rcond=None)
-    return theta.reshape(probs.shape[1], x.shape[1])
+    return theta.reshape(n_actions, -1)
 
 
 def lstdq_influence(x: np.ndarray, action: np.ndarray, reward: np.ndarray, probs: np.ndarray, offsets: np.ndarray,
@@ -182,8 +186,7 @@ def fitted_step_values(observations: StepObservations, action: np.ndarray, rewar
     for fitted in (step_in_a, ~step_in_a):
         a_matrix, b = lstdq_system(x, action, reward, probs, offsets, np.where(fitted, step_weight, 0.0), gamma,
                                    ridge)
-        theta = np.linalg.lstsq(a_matrix, b, rcond=None)[0].reshape(probs.shape[1], x.shape[1])
-        fits.append((fitted, theta, a_matrix))
+        fits.append((fitted, lstdq_solution(a_matrix, b, probs.shape[1]), a_matrix))
     (_, theta_a, _), (_, theta_b, _) = fits
     q_a, v_a = step_values_of(theta_a, x, action, probs)
     q_b, v_b = step_values_of(theta_b, x, action, probs)
