@@ -468,12 +468,16 @@ def markdown(document: dict) -> str:
     return "\n".join(lines)
 
 
-def python_table(document: dict, switch: dict | None, methods=("t-jackknife", "bootstrap-bca", "t")) -> str:
-    """The ``MEASURED_COVERAGE`` literal of :mod:`mcrl.ope._intervals` from a result: per (method, estimator), per
-    log size, the coverage on each environment (in :data:`ENVS` order), and from the ``switch`` result (issue 13,
-    stick20 only) its size for ``bootstrap-bca`` and ``t``."""
+def python_table(documents: list[dict], switch: dict | None, methods=("t-jackknife", "bootstrap-bca", "t")) -> str:
+    """The ``MEASURED_COVERAGE`` and ``COVERAGE_REPETITIONS`` literals of :mod:`mcrl.ope._intervals`: per (method,
+    estimator), per log size, the coverage on each environment (in :data:`ENVS` order) from the first of
+    ``documents`` with rows of that method (the 4,000-log table before the standard one), and from the ``switch``
+    result (issue 13, stick20 only) its size for ``bootstrap-bca`` and ``t``; per method, the logs per size."""
     lines = ["MEASURED_COVERAGE: dict[tuple[str, str], dict[int, tuple[float, ...]]] = {"]
+    repetitions = {}
     for method in methods:
+        document = next(d for d in documents if any(row["method"] == method for row in d["rows"]))
+        repetitions[method] = document["repetitions"]
         for name in DEFAULT_ESTIMATORS:
             by_size: dict[int, list[float]] = {}
             for env_name in ENVS:
@@ -490,6 +494,7 @@ def python_table(document: dict, switch: dict | None, methods=("t-jackknife", "b
                 lines += ["        " + ", ".join(items[k:k + 3]) + "," for k in range(0, len(items), 3)]
                 lines.append("    },")
     lines.append("}")
+    lines.append("COVERAGE_REPETITIONS = {" + ", ".join(f'"{m}": {r}' for m, r in repetitions.items()) + "}")
     return "\n".join(lines)
 
 
@@ -555,7 +560,8 @@ def main() -> None:
     parser.add_argument("--skip", default="", help="groups to leave out: bootstrap, bootstrap-t")
     parser.add_argument("--merge", action="store_true", help="keep the rows of --out this run does not compute")
     parser.add_argument("--python-table", action="store_true",
-                        help="print MEASURED_COVERAGE of mcrl/ope/_intervals.py from --out, run nothing")
+                        help="print MEASURED_COVERAGE of mcrl/ope/_intervals.py from --out (default: the 4,000-log "
+                             "table, then the standard one for the methods it lacks), run nothing")
     args = parser.parse_args()
     args.command = "python bench/bench_coverage.py " + " ".join(os.sys.argv[1:])
     if args.switch:
@@ -564,7 +570,8 @@ def main() -> None:
         at_switch(args)
     elif args.python_table:
         switch = RESULTS / "coverage.json"
-        print(python_table(json.loads((args.out or RESULTS / "coverage-small.json").read_text()),
+        tables = [args.out] if args.out else [RESULTS / "coverage-4000.json", RESULTS / "coverage-small.json"]
+        print(python_table([json.loads(path.read_text()) for path in tables],
                            json.loads(switch.read_text()) if switch.exists() else None))
     else:
         args.repetitions = args.repetitions or 1000

@@ -5,7 +5,9 @@ Hand cases use one state, ``b = (0.5, 0.5)``, ``pi = (0.8, 0.2)`` and one-step e
 estimate is a fraction computed below. Every random quantity comes from fixed seeds.
 """
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +21,7 @@ from mcrl.ope._bootstrap import jackknife_estimates
 from mcrl.ope._data import OffPolicyBatch
 from mcrl.ope._estimators import episode_contributions, prepare_estimators
 from mcrl.ope._intervals import (
+    COVERAGE_REPETITIONS,
     MEASURED_COVERAGE,
     chosen_interval,
     compare_targets,
@@ -253,20 +256,41 @@ def test_paired_dr_comparison_takes_n_minus_1_degrees_of_freedom_as_the_single_e
 # The note
 # ---------------------------------------------------------------------------------------------------------------
 
+@pytest.mark.parametrize(("method", "results"), [("t-jackknife", "coverage-4000.json"), ("t", "coverage-4000.json"),
+                                                   ("bootstrap-bca", "coverage-small.json")])
+def test_measured_coverage_is_the_recorded_experiment(method, results):
+    """The table the notes quote is the benchmark's result file, rounded (bench/bench_coverage.py --python-table):
+    every size of the file, every log in the order of ``COVERAGE_LOGS``."""
+    document = json.loads((Path(__file__).parents[1] / "bench" / "results" / results).read_text())
+    envs = ("blackjack-stick20", "blackjack-near", "frozenlake", "racetrack")
+    assert COVERAGE_REPETITIONS[method] == document["repetitions"]
+    for name in SIX:
+        recorded = {}
+        for env in envs:
+            for row in document["rows"]:
+                if (row["env"], row["method"], row["estimator"]) == (env, method, name):
+                    recorded.setdefault(row["episodes"], []).append(round(100 * row["coverage"], 1))
+        table = {n: v for n, v in MEASURED_COVERAGE[(method, name)].items() if n != _intervals.SWITCH_EPISODES}
+        assert table == {n: tuple(v) for n, v in recorded.items()}
+
+
 def test_coverage_note_at_between_below_and_above_the_sizes_measured():
     table = MEASURED_COVERAGE[("t-jackknife", "wis")]
     sizes = sorted(table)
     first, second = sizes[0], sizes[1]
     at = coverage_note("wis", "t-jackknife", first)
     assert at.startswith(f"measured coverage: at {first:,} episodes this method covered {table[first][0]:.1f}% in "
-                         "our experiment (1,000 seeded logs of stick20 from uniform-behaviour Blackjack; ")
+                         "our experiment (4,000 seeded logs of stick20 from uniform-behaviour Blackjack; ")
     assert f"; {table[first][1]:.1f}% for a target nearer the behaviour" in at
     assert f"; {table[first][2]:.1f}% on FrozenLake logs with rare successes" in at
+    assert f"; {table[first][3]:.1f}% on racetrack logs" in at
+    bca = coverage_note("wis", "bootstrap-bca", first)  # a method of the 1,000-log table, on three logs
+    assert "(1,000 seeded logs of" in bca and "racetrack" not in bca
     assert at.endswith("nominal 95%; bench/bench_coverage.py, docs/ope-estimators.md)")
     between = coverage_note("wis", "t-jackknife", first + 1)
     assert between.startswith(f"measured coverage: this log's {first + 1:,} episodes lie between two sizes measured: "
                               f"at {first:,} and {second:,} episodes this method covered {table[first][0]:.1f}% and "
-                              f"{table[second][0]:.1f}% in our experiment (1,000 seeded logs per size of ")
+                              f"{table[second][0]:.1f}% in our experiment (4,000 seeded logs per size of ")
     below = coverage_note("wis", "t-jackknife", first - 1)
     assert below.startswith(f"measured coverage: at {first:,} episodes")
     assert below.endswith(f"; this log's {first - 1:,} episodes are fewer than the smallest log measured")
