@@ -23,8 +23,9 @@ exact value of the target (:func:`mcrl.evaluate_policy` on ``env.model``). The m
   the jackknife standard error ``se_J^2 = (n - 1) / n sum_i (theta_(i) - mean theta_(.))^2`` (``s / sqrt(n)`` for the
   means ois, pdis, dr; for the ratio estimators the leave-one-out change is the influence value over ``1 - h_i``,
   ``h_i`` the episode's share of the normaliser: an HC3-type leverage correction), wis on the logit scale of the
-  logged return range; dr and wdr whose Q is cross-fitted over several splits take ``n - 1`` degrees of freedom
-  (``t-jackknife-n-1``) on their terms, which carry the repeated-split variance (``SPLIT_VARIANCE_NOTE``);
+  logged return range; dr and wdr whose Q is cross-fitted over several splits take the Edgeworth-corrected quantile
+  (``t-edgeworth``, :func:`mcrl.ope._intervals.edgeworth_t_quantile`) on their terms, which carry the repeated-split
+  variance (``SPLIT_VARIANCE_NOTE``; ``n - 1`` degrees of freedom at stop 25, ``t-jackknife-n-1`` here);
 * ``t-jackknife-linear``: the same with wis on its own scale; ``t-jackknife-bc``: centred on the jackknife's
   bias-corrected estimate ``n theta - (n - 1) mean theta_(.)``;
 * ``hall``: Hall's (1992) transformation that removes the skewness of the t statistic, on the jackknife
@@ -38,7 +39,7 @@ exact value of the target (:func:`mcrl.evaluate_policy` on ``env.model``). The m
 * ``t-edgeworth``: the linear t interval with its quantile moved by the ``1 / n`` Edgeworth term of two-sided
   coverage of the studentized mean (Hall 1992, section 3.5): ``z* = z - q(z) / n``, ``q(z) = z (k (z^2 - 3) / 12 -
   g^2 (z^4 + 2 z^2 - 3) / 18 - (z^2 + 3) / 4)`` with the terms' skewness ``g`` and excess kurtosis ``k`` (never
-  below ``z``);
+  below ``z``; :func:`mcrl.ope._intervals.edgeworth_t_quantile`, the ``t-jackknife`` of dr and wdr);
 * ``auto``: the column of the method ``chosen_interval`` picks for ``ci="auto"`` at that size (recorded per cell).
 
 The resampling-based candidates are computed here in linear space from dense ``[n, max_length]`` arrays (checked
@@ -68,6 +69,7 @@ from mcrl.ope._intervals import (
     DEFAULT_RESAMPLES,
     bootstrap_intervals,
     chosen_interval,
+    edgeworth_t_quantile,
     evaluate_estimators,
     jackknife_t_interval,
     logit_range,
@@ -263,15 +265,6 @@ def hall_interval(value: float, pseudo: np.ndarray, confidence: float) -> tuple[
     return ends[0], ends[1]
 
 
-def skewness_and_excess_kurtosis(x: np.ndarray) -> tuple[float, float]:
-    """``(g, k)`` of the terms ``x`` (moment estimates; ``(0, 0)`` when they are all equal)."""
-    d = x - x.mean()
-    var = float(np.mean(d * d))
-    if not var > 0:
-        return 0.0, 0.0
-    return float(np.mean(d ** 3)) / var ** 1.5, float(np.mean(d ** 4)) / var ** 2 - 3.0
-
-
 def jackknife_se(leave_one_out: np.ndarray) -> np.ndarray:
     n = leave_one_out.shape[1]
     return np.sqrt((n - 1) / n * ((leave_one_out - leave_one_out.mean(axis=1, keepdims=True)) ** 2).sum(axis=1))
@@ -323,14 +316,12 @@ def one_repetition(env, behaviour, target, n: int, max_steps, child: np.random.S
         out[("t-jackknife-bc", name)] = t_interval(bias_corrected[j], se_j[j], n, confidence)
         out[("fieller", name)] = out[("t", name)]
         out[("hall", name)] = hall_interval(theta[j], n * theta[j] - (n - 1) * jack[j], confidence)
-        g, k = skewness_and_excess_kurtosis(x)
         out[("t-jackknife-n-1", name)] = scaled_t_interval(name, theta[j], se, n, g_lo, g_hi, confidence,
                                                            reward_sign)
-        if name in DOUBLY_ROBUST and prepared.split_variance:  # as the library: n - 1 on the widened terms
-            out[("t-jackknife", name)] = out[("t-jackknife-n-1", name)]
-        z = float(t_quantile(confidence, n - 1))
-        q = z * (k * (z * z - 3) / 12 - g * g * (z ** 4 + 2 * z * z - 3) / 18 - (z * z + 3) / 4)
-        out[("t-edgeworth", name)] = t_interval(theta[j], se * max(z - q / n, z) / z, n, confidence)
+        half = se * edgeworth_t_quantile(x, confidence) if np.isfinite(x).all() and n > 1 else math.nan
+        out[("t-edgeworth", name)] = (theta[j] - half, theta[j] + half)
+        if name in DOUBLY_ROBUST and prepared.split_variance:  # as the library: Edgeworth on the widened terms
+            out[("t-jackknife", name)] = out[("t-edgeworth", name)]
     out[("fieller", "wis")] = fieller_interval(dense.w, dense.w * dense.g, confidence)
     _, se_hat = dense.estimates_and_ses(np.ones((1, n)))
     alpha = (1.0 - confidence) / 2.0

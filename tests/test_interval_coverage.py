@@ -100,6 +100,22 @@ def test_three_episode_jackknife_interval_by_hand():
     assert ois.ci[0] > 0 and ois.ci[1] - ois.value > ois.value - ois.ci[0]
 
 
+def test_edgeworths_quantile_by_hand_and_never_below_students():
+    z = float(t_quantile(0.95, 99))
+    rng = seeded(3)
+    skewed = rng.exponential(size=100)  # right-skewed: the interval widens beyond Student's
+    n, g, k = 100, *_intervals.skewness_and_excess_kurtosis(skewed)
+    d = skewed - skewed.mean()
+    m2 = np.mean(d ** 2)
+    assert (g, k) == pytest.approx((np.mean(d ** 3) / m2 ** 1.5, np.mean(d ** 4) / m2 ** 2 - 3))
+    q = z * (k * (z * z - 3) / 12 - g * g * (z ** 4 + 2 * z * z - 3) / 18 - (z * z + 3) / 4)
+    assert _intervals.edgeworth_t_quantile(skewed, 0.95) == pytest.approx(z - q / n) and z - q / n > z
+    equal = np.full(100, 0.25)  # no skewness or kurtosis: only the normal-to-t part, (z^2 + 3) / (4 n) wider
+    assert _intervals.edgeworth_t_quantile(equal, 0.95) == pytest.approx(z * (1 + (z * z + 3) / 400))
+    symmetric_heavy = np.r_[-10.0, 10.0, np.zeros(98)]  # kurtosis 47, no skewness: q > 0, kept at Student's
+    assert _intervals.edgeworth_t_quantile(symmetric_heavy, 0.95) == z
+
+
 def test_heavy_tailed_terms_take_satterthwaites_degrees_of_freedom_by_hand():
     # nine terms 0 and one 1: mean 0.1, m2 = (9 * 0.01 + 0.81) / 10 = 0.09, m4 = (9 * 1e-4 + 0.6561) / 10 = 0.0657,
     # excess kurtosis 0.0657 / 0.0081 - 3 = 46 / 9, so nu = 2 / (2 / 9 + 46 / 90) = 30 / 11
@@ -184,6 +200,18 @@ def test_auto_gives_t_jackknife_on_small_logs_and_keeps_the_big_log_choice():
     assert chosen_interval("t-jackknife", 10**9, 2000, 10**6) == ("t-jackknife", [])
 
 
+def edgeworth_interval_by_hand(x: np.ndarray, confidence: float = 0.95) -> tuple[float, float]:
+    """``mean -/+ (s / sqrt(n)) max(z - q(z) / n, z)``, Hall (1992) section 3.5's two-sided term about the t
+    quantile, the moments written out."""
+    n, mean = len(x), float(np.mean(x))
+    m2, m3, m4 = (float(np.mean((x - mean) ** r)) for r in (2, 3, 4))
+    g, k = m3 / m2 ** 1.5, m4 / m2 ** 2 - 3
+    z = float(t_quantile(confidence, n - 1))
+    q = z * (k * (z ** 2 - 3) / 12 - g ** 2 * (z ** 4 + 2 * z ** 2 - 3) / 18 - (z ** 2 + 3) / 4)
+    half = float(np.std(x, ddof=1)) / math.sqrt(n) * max(z - q / n, z)
+    return mean - half, mean + half
+
+
 def test_the_default_on_a_small_log_is_t_jackknife_with_its_reason_and_measured_coverage():
     data = blackjack_logs(200, seed=5)
     auto = evaluate_estimators(data, SIX, seed=seeded(9))
@@ -194,11 +222,12 @@ def test_the_default_on_a_small_log_is_t_jackknife_with_its_reason_and_measured_
         assert e.notes[0].startswith("interval chosen by log size (ci auto): t-jackknife, as 200 episodes")
         assert e.notes[1:] == forced[name].notes
         assert "standard error from the jackknife (200 leave-one-out estimates)" in e.notes
-        if name in ("dr", "wdr"):  # their terms carry the variance of the mean of 32 splits: Student t, n - 1
+        if name in ("dr", "wdr"):  # their terms carry the variance of the mean of 32 splits: Edgeworth's t
             assert _intervals.SPLIT_VARIANCE_NOTE in e.notes
-            if name == "dr":  # a mean: its jackknife standard error is s / sqrt(n), the t interval
+            if name == "dr":  # a mean: its jackknife standard error is s / sqrt(n)
                 terms = episode_contributions(data, name, seed=seeded(9))
-                assert e.ci == pytest.approx(t_interval_of_mean(terms, 0.95)[:2], rel=1e-9)
+                assert e.ci == pytest.approx(edgeworth_interval_by_hand(terms), rel=1e-9)
+                assert e.ci[0] < t_interval_of_mean(terms, 0.95)[0]  # never narrower than the t interval
         assert CI_METHODS and _intervals.CI_ASSUMPTIONS["t-jackknife"] in e.assumptions
         measured = MEASURED_COVERAGE[("t-jackknife", name)][200][0]
         assert e.notes[-1].startswith(f"measured coverage: at 200 episodes this method covered {measured:.1f}% in "
@@ -239,17 +268,17 @@ def test_paired_jackknife_comparison():
     assert itself.difference == 0.0 and itself.ci == (0.0, 0.0)
 
 
-def test_paired_dr_comparison_takes_n_minus_1_degrees_of_freedom_as_the_single_estimates_do():
+def test_paired_dr_comparison_takes_edgeworths_t_as_the_single_estimates_do():
     data_a = blackjack_logs(400, seed=6)
     data_b = blackjack_logs(400, seed=6, target=mcrl.blackjack_threshold_policy(18))
     c = compare_targets(data_a, data_b, "dr", seed=seeded(1))
     assert c.ci_method == "t-jackknife"
     assert _intervals.SPLIT_VARIANCE_NOTE in c.notes and _intervals.SPLIT_VARIANCE_NOTE in c.a.notes
-    for estimate in (c.a, c.b):  # a mean: the jackknife standard error is s / sqrt(n), so the interval is t's
-        half = t_quantile(0.95, 399) * estimate.standard_error
-        assert estimate.ci == pytest.approx((estimate.value - half, estimate.value + half), rel=1e-12)
-    half = t_quantile(0.95, 399) * c.standard_error
-    assert c.ci == pytest.approx((c.difference - half, c.difference + half), rel=1e-12)
+    # the same splits for both targets (one seed), so the difference's terms are the difference of theirs
+    terms = [episode_contributions(data, "dr", seed=seeded(1)) for data in (data_a, data_b)]
+    assert c.a.ci == pytest.approx(edgeworth_interval_by_hand(terms[0]), rel=1e-12)
+    assert c.b.ci == pytest.approx(edgeworth_interval_by_hand(terms[1]), rel=1e-12)
+    assert c.ci == pytest.approx(edgeworth_interval_by_hand(terms[0] - terms[1]), rel=1e-12)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -341,11 +341,12 @@ def logit_t_interval(value: float, standard_error: float, n: int, g_lo: float, g
 
 def jackknife_t_interval(estimator: str, value: float, terms: np.ndarray, leave_one_out: np.ndarray | None,
                          g_lo: float, g_hi: float, confidence_level: float, reward_sign: float = 0.0,
-                         satterthwaite: bool = True) -> tuple[float, float, float, float]:
+                         edgeworth: bool = False) -> tuple[float, float, float, float]:
     """``(low, high, standard_error, degrees of freedom)`` of the ``t-jackknife`` method: the jackknife standard
     error of the ``leave_one_out`` estimates (``[n]``; ``None``: the influence values' ``s / sqrt(n)`` of ``terms``,
-    the same to ``O(1/n)``), Student t with :func:`kurtosis_degrees_of_freedom` of ``terms`` (``n - 1`` without
-    ``satterthwaite``), ``wis`` on the logit scale of ``[g_lo, g_hi]``."""
+    the same to ``O(1/n)``), Student t with :func:`kurtosis_degrees_of_freedom` of ``terms``, ``wis`` on the logit
+    scale of ``[g_lo, g_hi]``; with ``edgeworth`` (dr, wdr and their differences, on their own scale), ``value -/+
+    se z*`` with :func:`edgeworth_t_quantile` of ``terms`` (its base has ``n - 1`` degrees of freedom)."""
     n = len(terms)
     if n < 2 or not np.isfinite(terms).all():
         return math.nan, math.nan, math.nan, math.nan
@@ -353,8 +354,25 @@ def jackknife_t_interval(estimator: str, value: float, terms: np.ndarray, leave_
         se = float(np.std(terms, ddof=1) / math.sqrt(n))
     else:
         se = float(jackknife_standard_errors(leave_one_out[None, :])[0])
-    df = kurtosis_degrees_of_freedom(terms) if satterthwaite else n - 1.0
+    if edgeworth:
+        half = se * edgeworth_t_quantile(terms, confidence_level)
+        return value - half, value + half, se, n - 1.0
+    df = kurtosis_degrees_of_freedom(terms)
     return (*scaled_t_interval(estimator, value, se, n, g_lo, g_hi, confidence_level, reward_sign, df), se, df)
+
+
+def skewness_and_excess_kurtosis(terms: np.ndarray) -> tuple[float, float]:
+    """``(g, k)``: the moment estimates ``m3 / m2^{3/2}`` and ``m4 / m2^2 - 3`` of the ``n`` terms (``m_r`` the mean
+    ``r``-th power of their deviations); ``(0, 0)`` when they are all equal."""
+    n = len(terms)
+    deviations = terms - terms.mean()
+    largest = float(np.max(np.abs(deviations)))
+    if not 0.0 < largest < math.inf:
+        return 0.0, 0.0
+    z = deviations / largest  # scale-free: the fourth powers of terms like 1e100 stay finite
+    m2 = float(np.dot(z, z)) / n
+    squares = z * z
+    return float(np.dot(squares, z)) / n / m2 ** 1.5, float(np.dot(squares, squares)) / n / (m2 * m2) - 3.0
 
 
 def kurtosis_degrees_of_freedom(terms: np.ndarray) -> float:
@@ -367,14 +385,27 @@ def kurtosis_degrees_of_freedom(terms: np.ndarray) -> float:
     ``nu`` is about 27). It moves the quantile only: the estimate and its standard error are unchanged.
     """
     n = len(terms)
-    deviations = terms - terms.mean()
-    largest = float(np.max(np.abs(deviations)))
-    if not 0.0 < largest < math.inf:
-        return float(n - 1)
-    z = deviations / largest  # scale-free: the fourth powers of terms like 1e100 stay finite
-    m2 = float(np.dot(z, z)) / n
-    k = float(np.dot(z * z, z * z)) / n / (m2 * m2) - 3.0
+    k = skewness_and_excess_kurtosis(terms)[1]
     return 2.0 / (2.0 / (n - 1) + max(k, 0.0) / n)
+
+
+def edgeworth_t_quantile(terms: np.ndarray, confidence_level: float) -> float:
+    """``z* = max(z - q(z) / n, z)``: the quantile ``z = t_{n-1, (1 + c) / 2}`` moved by the ``1 / n`` term of the
+    Edgeworth expansion of the studentized mean's two-sided coverage (Hall 1992, *The Bootstrap and Edgeworth
+    Expansion*, section 3.5): ``P(|T| <= x) = 2 Phi(x) - 1 + 2 q(x) phi(x) / n + O(n^-2)`` with ``q(x) = x (k (x^2 -
+    3) / 12 - g^2 (x^4 + 2 x^2 - 3) / 18 - (x^2 + 3) / 4)``, ``g`` and ``k`` the terms' skewness and excess kurtosis
+    (:func:`skewness_and_excess_kurtosis`); never narrower than ``z``.
+
+    Hall's expansion is about the normal quantile, whose ``-(x^2 + 3) / 4`` part is what Student's t adds for normal
+    terms; taken about the t quantile, as here, it widens by a further ``(z^2 + 3) / (4 n)`` of the half-width (1.7 %
+    at 100 terms, 0.35 % at 500). That is the variant measured in the coverage experiment (``t-edgeworth`` in
+    bench/bench_coverage.py), the default of dr and wdr over several splits (issue 17).
+    """
+    n = len(terms)
+    g, k = skewness_and_excess_kurtosis(terms)
+    z = float(t_quantile(confidence_level, n - 1))
+    q = z * (k * (z * z - 3) / 12 - g * g * (z ** 4 + 2 * z * z - 3) / 18 - (z * z + 3) / 4)
+    return max(z - q / n, z)
 
 
 def scaled_t_interval(estimator: str, value: float, standard_error: float, n: int, g_lo: float, g_hi: float,
@@ -645,7 +676,7 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
             row = None if leave_one_out is None else leave_one_out[j]
             split_variance = name in DOUBLY_ROBUST and prepared.split_variance
             low, high, se, df = jackknife_t_interval(name, values[name], terms[name], row, g_lo, g_hi,
-                                                     confidence_level, reward_sign, satterthwaite=not split_variance)
+                                                     confidence_level, reward_sign, edgeworth=split_variance)
             notes = [*ci_notes, *jackknife_notes(name, row, prepared.n_episodes, g_lo, g_hi, low, df,
                                                  given_range=return_range is not None),
                      *([SPLIT_VARIANCE_NOTE] if split_variance else [])]
@@ -686,9 +717,10 @@ def logit_range(return_range, returns: np.ndarray) -> tuple[float, float]:
     return float(returns.min()), float(returns.max())
 
 
-SPLIT_VARIANCE_NOTE = ("Student t with n - 1 degrees of freedom, not Satterthwaite's: the terms carry the variance of "
-                       "the mean of the random splits, the larger of two estimates, which already guards it against "
-                       "its noise")
+SPLIT_VARIANCE_NOTE = ("Student t of n - 1 degrees of freedom with its quantile moved by the 1/n Edgeworth term for "
+                       "the terms' skewness and kurtosis (Hall 1992; never narrower), not Satterthwaite's degrees of "
+                       "freedom: the terms carry the variance of the mean of the random splits, the larger of two "
+                       "estimates, which already guards it against its noise")
 """The ``t-jackknife`` note of dr and wdr whose Q was cross-fitted over several splits (issue 17)."""
 
 
@@ -758,12 +790,12 @@ MEASURED_COVERAGE: dict[tuple[str, str], dict[int, tuple[float, ...]]] = {
         2000: (95.4, 95.3, 94.9, 95.4),
     },
     ("t-jackknife", "dr"): {
-        100: (94.5, 95.2, 93.4, 95.1), 200: (95.1, 94.3, 95.5, 94.7), 500: (94.4, 94.8, 95.1, 94.5),
-        2000: (95.4, 95.9, 95.1, 95.5),
+        100: (95.2, 95.5, 94.7, 95.7), 200: (95.7, 94.6, 96.2, 94.9), 500: (94.5, 95.1, 95.7, 94.6),
+        2000: (95.4, 95.9, 95.4, 95.6),
     },
     ("t-jackknife", "wdr"): {
-        100: (93.5, 94.9, 93.5, 95.1), 200: (94.4, 94.4, 95.4, 94.7), 500: (94.4, 95.0, 95.1, 94.5),
-        2000: (95.3, 95.9, 95.1, 95.6),
+        100: (94.2, 95.4, 94.7, 95.7), 200: (94.9, 94.5, 96.2, 95.0), 500: (94.5, 95.1, 95.6, 94.7),
+        2000: (95.4, 95.9, 95.5, 95.6),
     },
     ("bootstrap-bca", "ois"): {
         100: (91.6, 94.2, 89.4), 200: (92.8, 94.4, 91.2), 500: (94.9, 94.8, 92.5),
@@ -954,7 +986,7 @@ def jackknife_comparison(estimator: str, pair: list[PreparedEstimators], datas: 
         g_lo, g_hi = logit_range(None, pair[j].terms().returns)
         low, high, se, df = jackknife_t_interval(estimator, values[j], terms[j], rows[j], g_lo, g_hi,
                                                  confidence_level, one_sign(datas[j].episodes.reward),
-                                                 satterthwaite=not split_variance[j])
+                                                 edgeworth=split_variance[j])
         notes = [*ci_notes, *jackknife_notes(estimator, rows[j], n, g_lo, g_hi, low, df),
                  *([SPLIT_VARIANCE_NOTE] if split_variance[j] else [])]
         estimates.append(make_estimate(estimator, values[j], se, (low, high), JACKKNIFE_T, confidence_level, pair[j],
@@ -962,7 +994,7 @@ def jackknife_comparison(estimator: str, pair: list[PreparedEstimators], datas: 
     difference_rows = None if rows[0] is None else rows[0] - rows[1]
     low, high, se, df = jackknife_t_interval("difference", values[0] - values[1], terms[0] - terms[1],
                                              difference_rows, math.nan, math.nan, confidence_level,
-                                             satterthwaite=not any(split_variance))
+                                             edgeworth=any(split_variance))
     notes = [*ci_notes, *jackknife_notes("difference", difference_rows, n, math.nan, math.nan, low, df),
              *([SPLIT_VARIANCE_NOTE] if any(split_variance) else [])]
     assumptions = (CI_ASSUMPTIONS[JACKKNIFE_T] + "; paired: each leave-one-out estimate leaves the same episode out "
