@@ -556,3 +556,6 @@ def test_cross_fit_splits_sets_the_splits_of_the_fitted_q(logs):
         assert ("3 random splits" in q_source) == (splits == 3) and "influence through the Q it fitted" in q_source
     proc = run_cli("evaluate", logs, "--target", "stick20", "--seeds", 2, "--cross-fit-splits", 2, "--json")
     assert proc.returncode == 2 and "--cross-fit-splits is not available with --seeds" in proc.stderr
+    proc = run_cli("evaluate", logs, "--target", "stick20", "--estimators", "dr", "--cross-fit-splits", 10 ** 9)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.startswith("error: cross_fit_splits (--cross-fit-splits) 1,000,000,000 would hold ")

@@ -14,10 +14,12 @@ from mcrl.ope._data import OffPolicyBatch
 from mcrl.ope._estimators import (
     CROSS_FIT_WORK,
     MAX_CROSS_FIT_SPLITS,
+    SPLITS_MEMORY,
     KernelInputs,
     cross_fitted_corrections,
     dr_terms_of_splits,
     fit_q_kernel,
+    fit_size,
     prepare_estimators,
     random_halves,
     random_splits,
@@ -184,6 +186,20 @@ def test_default_splits_follow_the_work_budget():
     for bad in (0, -1, 2.5, True, "2"):
         with pytest.raises(McrlInputError, match="cross_fit_splits must be a positive integer"):
             random_splits(10, 100, rng, bad)
+
+
+def test_splits_that_would_outgrow_the_memory_bound_are_refused_before_any_is_drawn(frozenlake_logs):
+    data = frozenlake_logs
+    n, n_steps = data.episodes.n_episodes, data.episodes.n_steps
+    per_split = 8 * (2 * n + 2 * n_steps + 2 * 16 * 4)  # FrozenLake 4x4: two Q tables of 16 states x 4 actions
+    most = SPLITS_MEMORY // per_split
+    assert fit_size(data) == 2 * 16 * 4
+    assert len(random_splits(n, n_steps, np.random.default_rng(0), 3, fit_size(data))) == 3
+    with pytest.raises(McrlInputError, match=f"cross_fit_splits \\(--cross-fit-splits\\) {most + 1:,} would hold "
+                                             f".* GiB .*; at most {most:,} splits fit in 1 GiB"):
+        prepare_estimators(data, ("dr",), cross_fit_splits=most + 1)
+    with pytest.raises(McrlInputError, match="at most"):
+        mcrl.compare_targets(data, data, "dr", cross_fit_splits=10 ** 9)
 
 
 def test_repeated_cross_fitting_gives_the_same_bits_on_one_and_two_threads(frozenlake_logs):

@@ -77,6 +77,9 @@ CROSS_FIT_WORK = 1_000_000
 """Splits x logged steps the default cross-fitting may take (90-160 ns each, bench/bench_cross_fitting.py): 32 splits
 up to 31,250 steps, 8 at 125,000, 1 from 1,000,000."""
 
+SPLITS_MEMORY = 2 ** 30
+"""The most bytes the per-split fits of a cross-fitted Q may hold at once (:func:`check_split_memory`)."""
+
 Q_INFLUENCE_NOTE = "each episode's influence through the Q it fitted is in its terms (delta method)"
 """Ends the ``q_source`` of a tabular cross-fitted Q (:mod:`mcrl.ope._q_influence`)."""
 
@@ -804,15 +807,37 @@ def split_variance_correction(split_terms: np.ndarray) -> np.ndarray:
     return (math.sqrt(repeated / spread) - 1.0) * (averaged - averaged.mean())
 
 
-def random_splits(n_episodes: int, n_steps: int, rng: np.random.Generator,
-                  n_splits: int | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+def random_splits(n_episodes: int, n_steps: int, rng: np.random.Generator, n_splits: int | None = None,
+                  fit_values: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
     """``n_splits`` random two-fold splits (:func:`random_halves`, drawn one after the other from ``rng``); by default
-    as many as :data:`CROSS_FIT_WORK` allows on ``n_steps``, between 1 and :data:`MAX_CROSS_FIT_SPLITS`."""
+    as many as :data:`CROSS_FIT_WORK` allows on ``n_steps``, between 1 and :data:`MAX_CROSS_FIT_SPLITS`. A given
+    ``n_splits`` whose fits (``fit_values`` values each, :func:`fit_size`) would outgrow :data:`SPLITS_MEMORY` is
+    refused (:func:`check_split_memory`)."""
     if n_splits is None:
         n_splits = min(MAX_CROSS_FIT_SPLITS, max(1, CROSS_FIT_WORK // max(n_steps, 1)))
     elif isinstance(n_splits, bool) or not isinstance(n_splits, (int, np.integer)) or n_splits < 1:
         raise McrlInputError(f"cross_fit_splits must be a positive integer, got {n_splits!r}")
+    check_split_memory(int(n_splits), n_episodes, n_steps, fit_values)
     return [random_halves(n_episodes, rng) for _ in range(int(n_splits))]
+
+
+def fit_size(data: OffPolicyBatch) -> int:
+    """The values one split's two fits of a Q hold: two tables ``[n_states, n_actions]``, or (vector observations,
+    the LSTD-Q fit) the fitted value of every step."""
+    e = data.episodes
+    return 2 * e.state_space.n * e.n_actions if data.target_probs is not None else e.n_steps
+
+
+def check_split_memory(n_splits: int, n_episodes: int, n_steps: int, fit_values: int) -> None:
+    """Refuse ``n_splits`` splits whose fits would hold more than :data:`SPLITS_MEMORY` bytes: each split keeps its
+    folds' positions and its corrections (``n_episodes`` and ``n_steps`` values each, about) and the ``fit_values``
+    of its two fits until they are averaged."""
+    per_split = 8 * (2 * n_episodes + 2 * n_steps + fit_values)
+    if n_splits * per_split > SPLITS_MEMORY:
+        raise McrlInputError(
+            f"cross_fit_splits (--cross-fit-splits) {n_splits:,} would hold {n_splits * per_split / 2 ** 30:.1f} GiB "
+            f"of per-split fits on these logs ({n_episodes:,} episodes, {n_steps:,} steps); at most "
+            f"{max(1, SPLITS_MEMORY // per_split):,} splits fit in {SPLITS_MEMORY / 2 ** 30:.0f} GiB")
 
 
 def random_halves(n_episodes: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -925,7 +950,7 @@ def prepare_estimators(data: OffPolicyBatch, estimators=ESTIMATORS[1:], *, gamma
     elif splits is None:
         if cross_fit_splits is None and data.target_probs is None:
             cross_fit_splits = 1  # an LSTD-Q split builds two dense systems (0.09 s on 27,000 steps): one unless asked
-        splits = random_splits(n, data.episodes.n_steps, as_generator(seed), cross_fit_splits)
+        splits = random_splits(n, data.episodes.n_steps, as_generator(seed), cross_fit_splits, fit_size(data))
     weights = np.ones(n) if fit_counts is None else check_counts(fit_counts, n)
     folds = splits[0]
     if len(splits) == 1:

@@ -62,6 +62,7 @@ from mcrl.ope._estimators import (
     PreparedEstimators,
     check_estimators,
     clipping_report,
+    fit_size,
     prepare_estimators,
     random_splits,
 )
@@ -927,7 +928,7 @@ def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: s
         raise McrlInputError("compare_targets needs a Q model for both targets or for neither")
     splits = None
     if estimator in DOUBLY_ROBUST and q_model_a is None:
-        splits = random_splits(n, data_a.episodes.n_steps, rng, cross_fit_splits)
+        splits = random_splits(n, data_a.episodes.n_steps, rng, cross_fit_splits, fit_size(data_a))
     pair = [prepare_estimators(data, (estimator,), gamma=gamma, clip=clip, truncate=truncate, q_model=q,
                                splits=splits if q is None else None)
             for data, q in ((data_a, q_model_a), (data_b, q_model_b))]
