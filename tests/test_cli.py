@@ -401,3 +401,21 @@ def test_predict_warns_when_truncated_episodes_are_compared_with_exact_values():
     document = json.loads(completed.stdout)
     assert document["n_truncated"] > 0
     assert "cut at the step limit" in completed.stderr and completed.stderr.startswith("warning:")
+
+
+def test_running_out_of_memory_is_one_error_line_and_status_2(monkeypatch, capsys, tmp_path):
+    import mcrl.envs._rollouts as rollouts
+    from mcrl.cli._app import run
+
+    def too_big(*args, **kwargs):
+        raise MemoryError("Unable to allocate 93.1 GiB for an array with shape (12500000001,) and data type int64")
+
+    monkeypatch.setattr(rollouts, "simulate", too_big)
+    with pytest.raises(SystemExit) as exit_info:
+        run(["simulate", "Blackjack-v1", "--behavior", "uniform", "--episodes", "100000000000",
+             "--out", str(tmp_path / "huge.parquet")])
+    assert exit_info.value.code == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert lines == ["error: out of memory: Unable to allocate 93.1 GiB for an array with shape (12500000001,) and "
+                     "data type int64; ask for less (fewer episodes, seeds or resamples) or use a machine with more "
+                     "memory"]

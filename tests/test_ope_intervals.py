@@ -381,6 +381,8 @@ def test_bad_interval_options_raise_one_line_errors():
         (lambda: evaluate(data, "wis", ci="jackknife"), "unknown interval method"),
         (lambda: evaluate(data, "wis", confidence_level=1.0), "confidence must be in"),
         (lambda: evaluate(data, "wis", n_resamples=10), "n_resamples must be an integer >= 100"),
+        (lambda: evaluate(data, "wis", n_resamples=10 ** 9), "n_resamples \\(--resamples\\) 1,000,000,000 is more than "
+                                                               "10,000,000: .* \\(52.2 GiB for one\\)"),
         (lambda: evaluate(data, "wis", ci="bernstein"), "bernstein needs per-episode terms of known range"),
         (lambda: evaluate(data, "ois", ci="bernstein"), "unbounded without clip or truncate"),
         (lambda: evaluate(data, "ois", ci="hcope", return_range=(0.0, 1.0)), "lies outside return_range"),

@@ -62,6 +62,9 @@ def run(argv: list[str] | None) -> int:
     except typer.Abort:
         sys.stderr.write("aborted\n")
         raise SystemExit(INTERRUPTED_STATUS) from None
+    except MemoryError as error:  # options that ask for more than the machine holds (episodes, seeds, ...)
+        fail(f"out of memory: {error or 'an allocation failed'}; ask for less (fewer episodes, seeds or resamples) "
+             "or use a machine with more memory")
     return status if isinstance(status, int) else 0
 
 

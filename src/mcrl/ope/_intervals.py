@@ -78,6 +78,9 @@ from mcrl.ope._names import (
 )
 
 DEFAULT_RESAMPLES = 2000
+MAX_RESAMPLES = 10_000_000
+"""The most bootstrap resamples asked for (:func:`check_resamples`): their estimates alone hold 0.5 GiB per target
+(seven float64 each), and Monte Carlo error of the interval's ends is far below the sampling error by then."""
 JACKKNIFE_MAX_EPISODES = 2000
 JACKKNIFE_MAX_WORK = 50_000_000
 """BCa takes its acceleration from the jackknife when ``n_episodes <= JACKKNIFE_MAX_EPISODES`` and
@@ -552,8 +555,13 @@ def chosen_interval(ci: str, n_steps: int, n_resamples: int, n_episodes: int | N
 
 
 def check_resamples(n_resamples: int) -> int:
+    """``n_resamples`` as an int: at least 100, at most :data:`MAX_RESAMPLES`."""
     if isinstance(n_resamples, bool) or not isinstance(n_resamples, int | np.integer) or n_resamples < 100:
         raise McrlInputError(f"n_resamples must be an integer >= 100, got {n_resamples!r}")
+    if n_resamples > MAX_RESAMPLES:
+        raise McrlInputError(f"n_resamples (--resamples) {n_resamples:,} is more than {MAX_RESAMPLES:,}: the bootstrap "
+                             f"keeps every resample's {len(ESTIMATORS)} estimates of each target "
+                             f"({n_resamples * len(ESTIMATORS) * 8 / 2 ** 30:.1f} GiB for one)")
     return int(n_resamples)
 
 
