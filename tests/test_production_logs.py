@@ -59,6 +59,11 @@ def raises(obs):
 
 def half(obs):
     return np.full((len(obs), 3), 0.3)
+
+
+def first_feature(obs):
+    assert obs.shape[1] == 1
+    return policy(np.pad(obs, ((0, 0), (0, 3))))
 '''
 
 
@@ -202,6 +207,17 @@ def test_numbered_observation_columns_of_a_csv_are_one_vector(folder, rows):
     document = run_json("evaluate", folder / "sessions.csv", "--target", f"{folder / 'target.py'}:policy",
                         *RLLIB_COLUMNS, "--ci", "t", "--estimators", "wis")
     assert values(document)["wis"] == pytest.approx(reference(rows)["wis"], rel=1e-9)
+
+
+def test_a_plain_column_named_as_the_observation_is_a_vector_of_one(folder, rows, tmp_path):
+    one = [row | {"obs": [row["obs"][0], 0.0, 0.0, 0.0]} for row in rows]  # what the target sees, for the reference
+    table = pa.table({key: [row[key][0] if key == "obs" else row[key] for row in rows] for key in rows[0]})
+    pa_csv.write_csv(table, tmp_path / "scalar.csv")
+    document = run_json("evaluate", tmp_path / "scalar.csv", "--target", f"{folder / 'target.py'}:first_feature",
+                        *RLLIB_COLUMNS, "--ci", "t", "--estimators", "ois,wis,pdis")
+    expected = reference(one)
+    for estimator in ("ois", "wis", "pdis"):
+        assert values(document)[estimator] == pytest.approx(expected[estimator], rel=1e-9)
 
 
 def test_a_log_without_observations_is_evaluated_from_its_target_probabilities(tmp_path, rows):

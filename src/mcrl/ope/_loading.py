@@ -964,7 +964,8 @@ def vector_columns(source, names: Mapping[str, str], file_columns: Sequence[str]
         if match and match.group(1) == name:
             numbered[int(match.group(2))] = column
     if not numbered:
-        return None
+        # a plain column the user named as the observation (--column observation=NAME): a vector of one component
+        return (name,) if OBSERVATION in names and name in file_columns else None
     if sorted(numbered) != list(range(len(numbered))):
         missing = min(set(range(max(numbered) + 1)) - set(numbered))
         raise McrlInputError(f"{source.files[0]}: the logs have observation columns {name}_<j> for j in "
