@@ -69,7 +69,6 @@ from mcrl.ope._intervals import (
     DEFAULT_RESAMPLES,
     bootstrap_intervals,
     chosen_interval,
-    edgeworth_t_quantile,
     evaluate_estimators,
     jackknife_t_interval,
     logit_range,
@@ -318,8 +317,8 @@ def one_repetition(env, behaviour, target, n: int, max_steps, child: np.random.S
         out[("hall", name)] = hall_interval(theta[j], n * theta[j] - (n - 1) * jack[j], confidence)
         out[("t-jackknife-n-1", name)] = scaled_t_interval(name, theta[j], se, n, g_lo, g_hi, confidence,
                                                            reward_sign)
-        half = se * edgeworth_t_quantile(x, confidence) if np.isfinite(x).all() and n > 1 else math.nan
-        out[("t-edgeworth", name)] = (theta[j] - half, theta[j] + half)
+        out[("t-edgeworth", name)] = jackknife_t_interval(name, theta[j], x, jack[j] if small else None, g_lo, g_hi,
+                                                         confidence, reward_sign, edgeworth=True)[:2]
         if name in DOUBLY_ROBUST and prepared.split_variance:  # as the library: Edgeworth on the widened terms
             out[("t-jackknife", name)] = out[("t-edgeworth", name)]
     out[("fieller", "wis")] = fieller_interval(dense.w, dense.w * dense.g, confidence)
