@@ -135,9 +135,10 @@ CI_ASSUMPTIONS = {
         "nu = 2 / (2 / (n - 1) + k / n) (n - 1 when k <= 0), and the jackknife standard error (s / sqrt(n) for the "
         "means ois, pdis and dr; for the self-normalised estimators it adds the leverage of episodes holding much "
         "of the normaliser), wis on the logit scale of its place between the smallest and largest return, ois, "
-        "pdis and wpdis on the log scale when every reward has one sign: approximate, "
-        "needs a finite variance and enough episodes for the central limit theorem; not valid under infinite "
-        "variance"),
+        "pdis and wpdis on the log scale when every reward has one sign, dr and wdr over several random splits "
+        "with the t quantile of n - 1 degrees of freedom moved by Hall's 1/n Edgeworth term for the terms' skewness "
+        "and kurtosis instead: approximate, needs a finite variance and enough episodes for the central limit "
+        "theorem; not valid under infinite variance"),
     "bernstein": (
         "empirical Bernstein bound (Maurer & Pontil 2009, Thm 4), one side each at (1 - confidence)/2: "
         "finite-sample and distribution-free given independent episodes, coverage (E[w] = 1) and returns within "
