@@ -718,6 +718,12 @@ def check_on_policy(data: OffPolicyBatch) -> None:
         )
 
 
+def carries_influence(weights: np.ndarray, influence: bool | None) -> bool:
+    """Whether cross-fitted terms carry each episode's influence through the Q it fitted: ``influence`` if given,
+    else when every fit weight is 1 (fits weighted by episode multiplicities do not)."""
+    return bool(np.all(weights == 1.0)) if influence is None else bool(influence)
+
+
 def cross_fitted_corrections(data: OffPolicyBatch, folds: tuple[np.ndarray, np.ndarray], gamma: float,
                              weights: np.ndarray, log_clip: float = math.inf, log_cap: float = math.inf,
                              influence: bool | None = None
@@ -735,7 +741,7 @@ def cross_fitted_corrections(data: OffPolicyBatch, folds: tuple[np.ndarray, np.n
     sums = weighted_is_q_sums(data, gamma, weights, in_b, 2)  # model 0 fitted on fold a, 1 on fold b
     q = q_from_sums(sums[0], sums[1])
     delta, v_start = dr_corrections(data, q, gamma, model=1 - in_b)
-    if np.all(weights == 1.0) if influence is None else influence:
+    if carries_influence(weights, influence):
         coefficient = q_coefficients(data.log_ratio, e.state, e.action, e.offsets, 1 - in_b, data.target_probs, 2,
                                      gamma, log_clip, log_cap)
         v_start += q_influence(data.log_ratio, e.reward, e.state, e.action, e.offsets, weights, in_b, gamma, sums,
@@ -757,7 +763,7 @@ def repeated_cross_fitted_corrections(data: OffPolicyBatch, splits: list[tuple[n
 
     fits = run_blocks(lambda folds: cross_fitted_corrections(data, folds, gamma, weights, log_clip, log_cap,
                                                              influence), splits, threads)
-    with_influence = bool(np.all(weights == 1.0)) if influence is None else influence
+    with_influence = carries_influence(weights, influence)
     return (mean_of_splits(data, [c for c, _ in fits], gamma, log_clip, log_cap, with_influence),
             tuple(q for _, qs in fits for q in qs))
 
