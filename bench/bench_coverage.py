@@ -23,9 +23,9 @@ exact value of the target (:func:`mcrl.evaluate_policy` on ``env.model``). The m
   the jackknife standard error ``se_J^2 = (n - 1) / n sum_i (theta_(i) - mean theta_(.))^2`` (``s / sqrt(n)`` for the
   means ois, pdis, dr; for the ratio estimators the leave-one-out change is the influence value over ``1 - h_i``,
   ``h_i`` the episode's share of the normaliser: an HC3-type leverage correction), wis on the logit scale of the
-  logged return range; dr and wdr whose Q is cross-fitted over several splits take the Edgeworth-corrected quantile
-  (``t-edgeworth``, :func:`mcrl.ope._intervals.edgeworth_t_quantile`) on their terms, which carry the repeated-split
-  variance (``SPLIT_VARIANCE_NOTE``; ``n - 1`` degrees of freedom at stop 25, ``t-jackknife-n-1`` here);
+  logged return range, ois / pdis / wpdis on the log scale when the rewards have one sign, with Satterthwaite's
+  degrees of freedom there; on the linear scale (dr, wdr, and the others on rewards of both signs) the
+  Edgeworth-corrected quantile (``t-edgeworth``: since stop 27 the same intervals there);
 * ``t-jackknife-linear``: the same with wis on its own scale; ``t-jackknife-bc``: centred on the jackknife's
   bias-corrected estimate ``n theta - (n - 1) mean theta_(.)``;
 * ``hall``: Hall's (1992) transformation that removes the skewness of the t statistic, on the jackknife
@@ -39,7 +39,7 @@ exact value of the target (:func:`mcrl.evaluate_policy` on ``env.model``). The m
 * ``t-edgeworth``: the linear t interval with its quantile moved by the ``1 / n`` Edgeworth term of two-sided
   coverage of the studentized mean (Hall 1992, section 3.5): ``z* = z - q(z) / n``, ``q(z) = z (k (z^2 - 3) / 12 -
   g^2 (z^4 + 2 z^2 - 3) / 18 - (z^2 + 3) / 4)`` with the terms' skewness ``g`` and excess kurtosis ``k`` (never
-  below ``z``; :func:`mcrl.ope._intervals.edgeworth_t_quantile`, the ``t-jackknife`` of dr and wdr);
+  below ``z``; :func:`mcrl.ope._intervals.edgeworth_t_quantile`), on the linear scale for every estimator;
 * ``auto``: the column of the method ``chosen_interval`` picks for ``ci="auto"`` at that size (recorded per cell).
 
 The resampling-based candidates are computed here in linear space from dense ``[n, max_length]`` arrays (checked
@@ -69,6 +69,7 @@ from mcrl.ope._intervals import (
     DEFAULT_RESAMPLES,
     bootstrap_intervals,
     chosen_interval,
+    edgeworth_t_quantile,
     evaluate_estimators,
     jackknife_t_interval,
     logit_range,
@@ -76,7 +77,7 @@ from mcrl.ope._intervals import (
     scaled_t_interval,
     uses_jackknife,
 )
-from mcrl.ope._names import AUTO_CI, DEFAULT_ESTIMATORS, DOUBLY_ROBUST, ESTIMATORS
+from mcrl.ope._names import AUTO_CI, DEFAULT_ESTIMATORS, ESTIMATORS
 from mcrl.policies._tabular import TabularPolicy
 
 RESULTS = Path(__file__).parent / "results"
@@ -317,10 +318,8 @@ def one_repetition(env, behaviour, target, n: int, max_steps, child: np.random.S
         out[("hall", name)] = hall_interval(theta[j], n * theta[j] - (n - 1) * jack[j], confidence)
         out[("t-jackknife-n-1", name)] = scaled_t_interval(name, theta[j], se, n, g_lo, g_hi, confidence,
                                                            reward_sign)
-        out[("t-edgeworth", name)] = jackknife_t_interval(name, theta[j], x, jack[j] if small else None, g_lo, g_hi,
-                                                         confidence, reward_sign, edgeworth=True)[:2]
-        if name in DOUBLY_ROBUST and prepared.split_variance:  # as the library: Edgeworth on the widened terms
-            out[("t-jackknife", name)] = out[("t-edgeworth", name)]
+        half = se * edgeworth_t_quantile(x, confidence)
+        out[("t-edgeworth", name)] = (theta[j] - half, theta[j] + half)
     out[("fieller", "wis")] = fieller_interval(dense.w, dense.w * dense.g, confidence)
     _, se_hat = dense.estimates_and_ses(np.ones((1, n)))
     alpha = (1.0 - confidence) / 2.0

@@ -136,18 +136,23 @@ def test_heavy_tailed_terms_take_satterthwaites_degrees_of_freedom_by_hand():
            "freedom for their excess kurtosis)" in ois.notes
 
 
-def test_one_signed_rewards_put_ois_pdis_and_wpdis_on_the_log_scale_and_mixed_signs_keep_the_t_interval():
+def test_one_signed_rewards_put_ois_pdis_and_wpdis_on_the_log_scale_and_mixed_signs_take_edgeworths_t():
     positive = one_step_episodes([0, 0, 1, 1], [1.0, 0.0, 2.0, 0.0])
     negative = one_step_episodes([0, 0, 1, 1], [-1.0, 0.0, -2.0, 0.0])
     mixed = one_step_episodes([0, 0, 1, 1], [1.0, 0.0, -2.0, 0.0])
     names = ("ois", "pdis", "wpdis")
     up, down, both = (evaluate_estimators(d, names, ci="t-jackknife") for d in (positive, negative, mixed))
+    terms = prepare_estimators(mixed, names).terms().by_estimator
     for name in names:
         assert up[name].ci == pytest.approx(tuple(-x for x in reversed(down[name].ci)), rel=1e-12)  # mirrored
         assert up[name].ci[0] > 0
-        e = both[name]
-        half = t_quantile(0.95, 3) * e.standard_error
-        assert e.ci == pytest.approx((e.value - half, e.value + half), rel=1e-12)
+        e = both[name]  # the linear scale: Student's quantile moved by Edgeworth's term, here wider than t_3's
+        quantile = edgeworth_quantile_by_hand(terms[name])
+        assert quantile > t_quantile(0.95, 3)
+        assert e.ci == pytest.approx((e.value - quantile * e.standard_error, e.value + quantile * e.standard_error),
+                                     rel=1e-12)
+        assert f"t quantile {quantile:.3f}, not Student's {t_quantile(0.95, 3):.3f} for 3 degrees of freedom: moved " \
+               "by Hall's 1/n Edgeworth term for the terms' skewness and kurtosis" in e.notes
 
 
 def test_jackknife_standard_errors_match_the_leave_one_out_kernel_and_the_mean_case():
@@ -200,15 +205,20 @@ def test_auto_gives_t_jackknife_on_small_logs_and_keeps_the_big_log_choice():
     assert chosen_interval("t-jackknife", 10**9, 2000, 10**6) == ("t-jackknife", [])
 
 
-def edgeworth_interval_by_hand(x: np.ndarray, confidence: float = 0.95) -> tuple[float, float]:
-    """``mean -/+ (s / sqrt(n)) max(z - q(z) / n, z)``, Hall (1992) section 3.5's two-sided term about the t
-    quantile, the moments written out."""
+def edgeworth_quantile_by_hand(x: np.ndarray, confidence: float = 0.95) -> float:
+    """``max(z - q(z) / n, z)``, Hall (1992) section 3.5's two-sided term about the t quantile, the moments written
+    out."""
     n, mean = len(x), float(np.mean(x))
     m2, m3, m4 = (float(np.mean((x - mean) ** r)) for r in (2, 3, 4))
     g, k = m3 / m2 ** 1.5, m4 / m2 ** 2 - 3
     z = float(t_quantile(confidence, n - 1))
     q = z * (k * (z ** 2 - 3) / 12 - g ** 2 * (z ** 4 + 2 * z ** 2 - 3) / 18 - (z ** 2 + 3) / 4)
-    half = float(np.std(x, ddof=1)) / math.sqrt(n) * max(z - q / n, z)
+    return max(z - q / n, z)
+
+
+def edgeworth_interval_by_hand(x: np.ndarray, confidence: float = 0.95) -> tuple[float, float]:
+    """``mean -/+ (s / sqrt(n)) max(z - q(z) / n, z)``: the linear-scale interval of a mean's terms."""
+    mean, half = float(np.mean(x)), float(np.std(x, ddof=1)) / math.sqrt(len(x)) * edgeworth_quantile_by_hand(x)
     return mean - half, mean + half
 
 
@@ -222,12 +232,12 @@ def test_the_default_on_a_small_log_is_t_jackknife_with_its_reason_and_measured_
         assert e.notes[0].startswith("interval chosen by log size (ci auto): t-jackknife, as 200 episodes")
         assert e.notes[1:] == forced[name].notes
         assert "standard error from the jackknife (200 leave-one-out estimates)" in e.notes
-        if name in ("dr", "wdr"):  # their terms carry the variance of the mean of 32 splits: Edgeworth's t
+        if name in ("dr", "wdr"):  # their terms carry the variance of the mean of 32 splits
             assert _intervals.SPLIT_VARIANCE_NOTE in e.notes
-            if name == "dr":  # a mean: its jackknife standard error is s / sqrt(n)
-                terms = episode_contributions(data, name, seed=seeded(9))
-                assert e.ci == pytest.approx(edgeworth_interval_by_hand(terms), rel=1e-9)
-                assert e.ci[0] < t_interval_of_mean(terms, 0.95)[0]  # never narrower than the t interval
+        if name in ("ois", "dr"):  # means (jackknife standard error s / sqrt(n)) on the linear scale: Edgeworth's t
+            terms = episode_contributions(data, name, seed=seeded(9))
+            assert e.ci == pytest.approx(edgeworth_interval_by_hand(terms), rel=1e-9)
+            assert e.ci[0] < t_interval_of_mean(terms, 0.95)[0]  # never narrower than the t interval
         assert CI_METHODS and _intervals.CI_ASSUMPTIONS["t-jackknife"] in e.assumptions
         measured = MEASURED_COVERAGE[("t-jackknife", name)][200][0]
         assert e.notes[-1].startswith(f"measured coverage: at 200 episodes this method covered {measured:.1f}% in "
@@ -257,11 +267,11 @@ def test_paired_jackknife_comparison():
     se = jackknife_standard_errors((jack[0] - jack[1])[None, :])[0]
     assert c.standard_error == pytest.approx(se)
     terms = [prepare_estimators(d, ("wis",)).terms().by_estimator["wis"] for d in (data_a, data_b)]
-    df = kurtosis_degrees_of_freedom(terms[0] - terms[1])
-    assert 2 < df < 399  # most episodes have the same term for both targets: heavy tailed differences
-    half = t_quantile(0.95, df) * se
+    quantile = edgeworth_quantile_by_hand(terms[0] - terms[1])  # the difference is on the linear scale
+    assert quantile > t_quantile(0.95, 399)  # most episodes have the same term for both targets: skewed differences
+    half = quantile * se
     assert c.ci == pytest.approx((c.difference - half, c.difference + half))
-    assert any(note.startswith(f"Student t with {df:.1f} degrees of freedom, not 399") for note in c.notes)
+    assert any(note.startswith(f"t quantile {quantile:.3f}, not Student's") for note in c.notes)
     single = evaluate_estimators(data_a, ("wis",), seed=seeded(1))["wis"]
     assert c.a.ci == pytest.approx(single.ci) and c.a.standard_error == pytest.approx(single.standard_error)
     itself = compare_targets(data_a, data_a, "wis", ci="t-jackknife")
@@ -279,6 +289,18 @@ def test_paired_dr_comparison_takes_edgeworths_t_as_the_single_estimates_do():
     assert c.a.ci == pytest.approx(edgeworth_interval_by_hand(terms[0]), rel=1e-12)
     assert c.b.ci == pytest.approx(edgeworth_interval_by_hand(terms[1]), rel=1e-12)
     assert c.ci == pytest.approx(edgeworth_interval_by_hand(terms[0] - terms[1]), rel=1e-12)
+
+
+def test_dr_with_one_split_or_a_given_q_takes_edgeworths_t_without_the_split_note():
+    data = blackjack_logs(300, seed=8)
+    one_split = evaluate_estimators(data, ("dr",), seed=seeded(2), cross_fit_splits=1)["dr"]
+    terms = episode_contributions(data, "dr", seed=seeded(2), cross_fit_splits=1)
+    assert one_split.ci == pytest.approx(edgeworth_interval_by_hand(terms), rel=1e-9)
+    q = np.zeros((data.episodes.state_space.n, 2))  # a given Q: dr's terms are a plain mean
+    given = evaluate_estimators(data, ("dr",), q_model=q)["dr"]
+    assert given.ci == pytest.approx(edgeworth_interval_by_hand(episode_contributions(data, "dr", q_model=q)),
+                                     rel=1e-9)
+    assert _intervals.SPLIT_VARIANCE_NOTE not in one_split.notes + given.notes
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -131,14 +131,14 @@ CI_ASSUMPTIONS = {
         "Student t on the per-episode terms (delta-method pseudo-values for self-normalised estimators): needs a "
         "finite variance and enough episodes for the central limit theorem; not valid under infinite variance"),
     "t-jackknife": (
-        "Student t with Satterthwaite's degrees of freedom for the terms' excess kurtosis k, "
-        "nu = 2 / (2 / (n - 1) + k / n) (n - 1 when k <= 0), and the jackknife standard error (s / sqrt(n) for the "
-        "means ois, pdis and dr; for the self-normalised estimators it adds the leverage of episodes holding much "
-        "of the normaliser), wis on the logit scale of its place between the smallest and largest return, ois, "
-        "pdis and wpdis on the log scale when every reward has one sign, dr and wdr over several random splits "
-        "with the t quantile of n - 1 degrees of freedom moved by Hall's 1/n Edgeworth term for the terms' skewness "
-        "and kurtosis instead: approximate, needs a finite variance and enough episodes for the central limit "
-        "theorem; not valid under infinite variance"),
+        "Student t with the jackknife standard error (s / sqrt(n) for the means ois, pdis and dr; for the "
+        "self-normalised estimators it adds the leverage of episodes holding much of the normaliser); on the linear "
+        "scale (dr, wdr, and ois, pdis and wpdis when the rewards have both signs) the quantile of n - 1 degrees of "
+        "freedom moved by Hall's 1/n Edgeworth term for the terms' skewness and kurtosis (never narrower); wis on "
+        "the logit scale of its place between the smallest and largest return, and ois, pdis and wpdis on the log "
+        "scale when every reward has one sign, with Satterthwaite's degrees of freedom for the terms' excess "
+        "kurtosis k, nu = 2 / (2 / (n - 1) + k / n) (n - 1 when k <= 0): approximate, needs a finite variance and "
+        "enough episodes for the central limit theorem; not valid under infinite variance"),
     "bernstein": (
         "empirical Bernstein bound (Maurer & Pontil 2009, Thm 4), one side each at (1 - confidence)/2: "
         "finite-sample and distribution-free given independent episodes, coverage (E[w] = 1) and returns within "
@@ -345,25 +345,36 @@ def logit_t_interval(value: float, standard_error: float, n: int, g_lo: float, g
 
 
 def jackknife_t_interval(estimator: str, value: float, terms: np.ndarray, leave_one_out: np.ndarray | None,
-                         g_lo: float, g_hi: float, confidence_level: float, reward_sign: float = 0.0,
-                         edgeworth: bool = False) -> tuple[float, float, float, float]:
-    """``(low, high, standard_error, degrees of freedom)`` of the ``t-jackknife`` method: the jackknife standard
-    error of the ``leave_one_out`` estimates (``[n]``; ``None``: the influence values' ``s / sqrt(n)`` of ``terms``,
-    the same to ``O(1/n)``), Student t with :func:`kurtosis_degrees_of_freedom` of ``terms``, ``wis`` on the logit
-    scale of ``[g_lo, g_hi]``; with ``edgeworth`` (dr, wdr and their differences, on their own scale), ``value -/+
-    se z*`` with :func:`edgeworth_t_quantile` of ``terms`` (its base has ``n - 1`` degrees of freedom)."""
+                         g_lo: float, g_hi: float, confidence_level: float, reward_sign: float = 0.0
+                         ) -> tuple[float, float, float, str]:
+    """``(low, high, standard_error, quantile_note)`` of the ``t-jackknife`` method.
+
+    The standard error is the jackknife's of the ``leave_one_out`` estimates (``[n]``; ``None``: the influence
+    values' ``s / sqrt(n)`` of ``terms``, the same to ``O(1/n)``). The interval is on the estimator's scale
+    (:func:`interval_scale`): on the linear scale ``value -/+ se z*`` with Hall's Edgeworth-corrected quantile
+    (:func:`edgeworth_t_quantile`); on the log and logit scales Student t with Satterthwaite's
+    :func:`kurtosis_degrees_of_freedom` of ``terms``, the transformation taking the skewness. ``quantile_note`` says
+    how the quantile departs from Student's ``n - 1`` degrees of freedom ("" where it does not).
+    """
     n = len(terms)
     if n < 2 or not np.isfinite(terms).all():
-        return math.nan, math.nan, math.nan, math.nan
+        return math.nan, math.nan, math.nan, ""
     if leave_one_out is None:
         se = float(np.std(terms, ddof=1) / math.sqrt(n))
     else:
         se = float(jackknife_standard_errors(leave_one_out[None, :])[0])
-    if edgeworth:
-        half = se * edgeworth_t_quantile(terms, confidence_level)
-        return value - half, value + half, se, n - 1.0
+    students = float(t_quantile(confidence_level, n - 1))
+    if interval_scale(estimator, value, reward_sign) == "linear":
+        quantile = edgeworth_t_quantile(terms, confidence_level)
+        note = "" if quantile <= students else (
+            f"t quantile {quantile:.3f}, not Student's {students:.3f} for {n - 1:,} degrees of freedom: moved by "
+            "Hall's 1/n Edgeworth term for the terms' skewness and kurtosis")
+        return value - se * quantile, value + se * quantile, se, note
     df = kurtosis_degrees_of_freedom(terms)
-    return (*scaled_t_interval(estimator, value, se, n, g_lo, g_hi, confidence_level, reward_sign, df), se, df)
+    note = "" if df >= n - 1 - 1e-9 else (
+        f"Student t with {df:.1f} degrees of freedom, not {n - 1:,}: the terms are heavy tailed (Satterthwaite's "
+        "degrees of freedom for their excess kurtosis)")
+    return (*scaled_t_interval(estimator, value, se, n, g_lo, g_hi, confidence_level, reward_sign, df), se, note)
 
 
 def skewness_and_excess_kurtosis(terms: np.ndarray) -> tuple[float, float]:
@@ -404,7 +415,7 @@ def edgeworth_t_quantile(terms: np.ndarray, confidence_level: float) -> float:
     Hall's expansion is about the normal quantile, whose ``-(x^2 + 3) / 4`` part is what Student's t adds for normal
     terms; taken about the t quantile, as here, it widens by a further ``(z^2 + 3) / (4 n)`` of the half-width (1.7 %
     at 100 terms, 0.35 % at 500). That is the variant measured in the coverage experiment (``t-edgeworth`` in
-    bench/bench_coverage.py), the default of dr and wdr over several splits (issue 17).
+    bench/bench_coverage.py), the ``t-jackknife`` quantile on the linear scale (issue 17).
     """
     n = len(terms)
     g, k = skewness_and_excess_kurtosis(terms)
@@ -413,18 +424,27 @@ def edgeworth_t_quantile(terms: np.ndarray, confidence_level: float) -> float:
     return max(z - q / n, z)
 
 
+def interval_scale(estimator: str, value: float, reward_sign: float = 0.0) -> str:
+    """The scale of the ``t-jackknife`` interval: ``"logit"`` for ``wis`` (of its return range), ``"log"`` for the
+    ``ONE_SIGNED_ESTIMATORS`` when every reward has one sign (``reward_sign``) and so has ``value``, else
+    ``"linear"`` (dr, wdr, a difference of two targets, rewards of both signs)."""
+    if estimator == "wis":
+        return "logit"
+    sign = reward_sign if estimator in ONE_SIGNED_ESTIMATORS else 0.0
+    return "log" if sign and sign * value > 0 else "linear"
+
+
 def scaled_t_interval(estimator: str, value: float, standard_error: float, n: int, g_lo: float, g_hi: float,
                       confidence_level: float, reward_sign: float = 0.0, df: float | None = None
                       ) -> tuple[float, float]:
-    """The Student t interval of ``t-jackknife`` (``df`` degrees of freedom, ``n - 1`` unless given) on the
-    estimator's scale: ``wis`` on the logit scale of ``[g_lo, g_hi]``, ``ONE_SIGNED_ESTIMATORS`` on the log scale
-    when ``reward_sign`` is not 0, else linear."""
-    sign = reward_sign if estimator in ONE_SIGNED_ESTIMATORS else 0.0
-    if estimator == "wis":
+    """The Student t interval (``df`` degrees of freedom, ``n - 1`` unless given) on the estimator's
+    :func:`interval_scale`."""
+    scale = interval_scale(estimator, value, reward_sign)
+    if scale == "logit":
         return logit_t_interval(value, standard_error, n, g_lo, g_hi, confidence_level, df)
-    if sign and sign * value > 0:
-        low, high = sorted(sign * bound for bound in log_t_interval(sign * value, standard_error, n,
-                                                                     confidence_level, df))
+    if scale == "log":
+        low, high = sorted(reward_sign * bound for bound in log_t_interval(reward_sign * value, standard_error, n,
+                                                                           confidence_level, df))
         return low, high
     return t_interval(value, standard_error, n, confidence_level, df)
 
@@ -685,9 +705,9 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
         for j, name in enumerate(estimators):
             row = None if leave_one_out is None else leave_one_out[j]
             split_variance = name in DOUBLY_ROBUST and prepared.split_variance
-            low, high, se, df = jackknife_t_interval(name, values[name], terms[name], row, g_lo, g_hi,
-                                                     confidence_level, reward_sign, edgeworth=split_variance)
-            notes = [*ci_notes, *jackknife_notes(name, row, prepared.n_episodes, g_lo, g_hi, low, df,
+            low, high, se, quantile_note = jackknife_t_interval(name, values[name], terms[name], row, g_lo, g_hi,
+                                                                confidence_level, reward_sign)
+            notes = [*ci_notes, *jackknife_notes(name, row, prepared.n_episodes, g_lo, g_hi, low, quantile_note,
                                                  given_range=return_range is not None),
                      *([SPLIT_VARIANCE_NOTE] if split_variance else [])]
             results[name] = make_estimate(name, values[name], se, (low, high), ci, confidence_level, prepared, data,
@@ -727,23 +747,17 @@ def logit_range(return_range, returns: np.ndarray) -> tuple[float, float]:
     return float(returns.min()), float(returns.max())
 
 
-SPLIT_VARIANCE_NOTE = ("Student t of n - 1 degrees of freedom with its quantile moved by the 1/n Edgeworth term for "
-                       "the terms' skewness and kurtosis (Hall 1992; never narrower), not Satterthwaite's degrees of "
-                       "freedom: the terms carry the variance of the mean of the random splits, the larger of two "
-                       "estimates, which already guards it against its noise")
+SPLIT_VARIANCE_NOTE = ("the terms carry the variance of the mean of the random cross-fitting splits (the larger of "
+                       "two estimates of it)")
 """The ``t-jackknife`` note of dr and wdr whose Q was cross-fitted over several splits (issue 17)."""
 
 
 def jackknife_notes(name: str, leave_one_out: np.ndarray | None, n_episodes: int, g_lo: float, g_hi: float,
-                    low: float, df: float, given_range: bool = False) -> list[str]:
-    """What a ``t-jackknife`` interval was computed from, and why it is undefined when it is."""
+                    low: float, quantile_note: str, given_range: bool = False) -> list[str]:
+    """What a ``t-jackknife`` interval was computed from (``quantile_note`` from :func:`jackknife_t_interval`), and
+    why it is undefined when it is."""
     if n_episodes < 2:
         return ["fewer than 2 episodes: interval undefined"]
-    if math.isfinite(df) and df < n_episodes - 1 - 1e-9:
-        degrees = [f"Student t with {df:.1f} degrees of freedom, not {n_episodes - 1:,}: the terms are heavy tailed "
-                   "(Satterthwaite's degrees of freedom for their excess kurtosis)"]
-    else:
-        degrees = []
     if leave_one_out is None:
         out = [f"standard error from the influence values (s / sqrt(n)): the jackknife of {n_episodes:,} episodes "
                f"is past {JACKKNIFE_MAX_EPISODES:,} episodes or {JACKKNIFE_MAX_WORK:,} episode-steps"]
@@ -756,7 +770,7 @@ def jackknife_notes(name: str, leave_one_out: np.ndarray | None, n_episodes: int
         out.append(f"interval on the logit scale of the return range [{g_lo:.6g}, {g_hi:.6g}] ({source})")
     elif not math.isfinite(low) and leave_one_out is not None and np.isfinite(leave_one_out).all():
         out.append("a per-episode term is not finite: interval undefined")
-    return out + degrees
+    return out + ([quantile_note] if quantile_note else [])
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -784,20 +798,20 @@ SWITCH_REPETITIONS = 2000
 # COVERAGE_REPETITIONS: the seeded logs per size behind each method's figures.
 MEASURED_COVERAGE: dict[tuple[str, str], dict[int, tuple[float, ...]]] = {
     ("t-jackknife", "ois"): {
-        100: (95.8, 95.1, 98.0, 94.5), 200: (96.1, 95.5, 96.3, 94.8), 500: (95.3, 95.5, 94.6, 95.0),
-        2000: (95.1, 95.9, 94.8, 94.9),
+        100: (95.9, 95.4, 98.0, 94.5), 200: (95.7, 95.6, 96.3, 94.8), 500: (95.2, 95.5, 94.6, 95.0),
+        2000: (95.0, 95.9, 94.8, 94.9),
     },
     ("t-jackknife", "wis"): {
         100: (96.5, 96.0, 97.8, 94.9), 200: (95.8, 95.7, 96.5, 94.2), 500: (95.3, 95.2, 94.8, 94.7),
         2000: (95.6, 95.6, 94.8, 95.4),
     },
     ("t-jackknife", "pdis"): {
-        100: (95.8, 95.1, 98.0, 95.0), 200: (96.1, 95.5, 96.3, 94.8), 500: (95.3, 95.5, 94.6, 95.9),
-        2000: (95.1, 95.9, 94.8, 95.0),
+        100: (95.9, 95.4, 98.0, 95.0), 200: (95.7, 95.6, 96.3, 94.8), 500: (95.2, 95.5, 94.6, 95.9),
+        2000: (95.0, 95.9, 94.8, 95.0),
     },
     ("t-jackknife", "wpdis"): {
-        100: (94.9, 95.1, 97.8, 94.6), 200: (95.2, 95.3, 96.2, 94.7), 500: (95.2, 94.8, 94.5, 95.0),
-        2000: (95.4, 95.3, 94.9, 95.4),
+        100: (94.4, 95.5, 97.8, 94.6), 200: (94.8, 95.5, 96.2, 94.7), 500: (95.0, 94.8, 94.5, 95.0),
+        2000: (95.2, 95.4, 94.9, 95.4),
     },
     ("t-jackknife", "dr"): {
         100: (95.2, 95.5, 94.7, 95.7), 200: (95.7, 94.6, 96.2, 94.9), 500: (94.5, 95.1, 95.7, 94.6),
@@ -994,18 +1008,16 @@ def jackknife_comparison(estimator: str, pair: list[PreparedEstimators], datas: 
     estimates = []
     for j in (0, 1):
         g_lo, g_hi = logit_range(None, pair[j].terms().returns)
-        low, high, se, df = jackknife_t_interval(estimator, values[j], terms[j], rows[j], g_lo, g_hi,
-                                                 confidence_level, one_sign(datas[j].episodes.reward),
-                                                 edgeworth=split_variance[j])
-        notes = [*ci_notes, *jackknife_notes(estimator, rows[j], n, g_lo, g_hi, low, df),
+        low, high, se, quantile_note = jackknife_t_interval(estimator, values[j], terms[j], rows[j], g_lo, g_hi,
+                                                            confidence_level, one_sign(datas[j].episodes.reward))
+        notes = [*ci_notes, *jackknife_notes(estimator, rows[j], n, g_lo, g_hi, low, quantile_note),
                  *([SPLIT_VARIANCE_NOTE] if split_variance[j] else [])]
         estimates.append(make_estimate(estimator, values[j], se, (low, high), JACKKNIFE_T, confidence_level, pair[j],
                                        datas[j], clippings[j], notes, gamma))
     difference_rows = None if rows[0] is None else rows[0] - rows[1]
-    low, high, se, df = jackknife_t_interval("difference", values[0] - values[1], terms[0] - terms[1],
-                                             difference_rows, math.nan, math.nan, confidence_level,
-                                             edgeworth=any(split_variance))
-    notes = [*ci_notes, *jackknife_notes("difference", difference_rows, n, math.nan, math.nan, low, df),
+    low, high, se, quantile_note = jackknife_t_interval("difference", values[0] - values[1], terms[0] - terms[1],
+                                                        difference_rows, math.nan, math.nan, confidence_level)
+    notes = [*ci_notes, *jackknife_notes("difference", difference_rows, n, math.nan, math.nan, low, quantile_note),
              *([SPLIT_VARIANCE_NOTE] if any(split_variance) else [])]
     assumptions = (CI_ASSUMPTIONS[JACKKNIFE_T] + "; paired: each leave-one-out estimate leaves the same episode out "
                    "of both targets (the difference on its own scale, not the logit)",)
