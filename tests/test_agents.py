@@ -249,6 +249,8 @@ def test_truncated_tails_can_be_left_out():
     cut = audit_critic("CartPole-v1", always_up, lambda obs: np.zeros(len(obs)), 8, exclude_truncated_tail=100)
     assert full.truncated_steps == 8 * 500 and cut.truncated_steps == 8 * 400
     assert full.bias.value == pytest.approx(-250.5) and cut.bias.value == pytest.approx(-300.5)  # G_t = 500 - t
+    with pytest.raises(McrlInputError, match="exclude_truncated_tail .* 500 leaves no step to audit: all 8 episodes"):
+        audit_critic("CartPole-v1", always_up, lambda obs: np.zeros(len(obs)), 8, exclude_truncated_tail=500)
 
 
 def test_audit_exits_1_beyond_max_bias_and_2_for_a_bad_critic(tmp_path):

@@ -323,8 +323,9 @@ def bad_policy_files(directory: Path) -> dict[str, Path]:
         "malformed": "{not json",
         "probabilities": json.dumps({**header, "states": [{"state": [20, 10, 0], "probs": [0.5, 0.4]}]}),
         "unknown_state": json.dumps({**header, "states": [{"state": [40, 10, 0], "action": 0}]}),
+        "one_state": json.dumps({**header, "states": [{"state": [20, 10, 0], "action": 0}]}),
     }
-    paths = {"out": directory / "never-written.parquet"}
+    paths = {"out": directory / "never-written.parquet", "csv": directory / "never-written.csv"}
     for name, text in files.items():
         paths[name] = directory / f"{name}.json"
         paths[name].write_text(text)
@@ -351,6 +352,16 @@ ERROR_CASES = {
     "probabilities not summing to 1": ["exact", "Blackjack-v1", "--policy", "{probabilities}"],
     "unknown state in policy": ["simulate", "Blackjack-v1", "--policy", "{unknown_state}", "--out", "{out}"],
     "missing option": ["simulate", "Blackjack-v1", "--policy", "stick20"],
+    "episodes past any machine": ["simulate", "Blackjack-v1", "--policy", "stick20", "--episodes",
+                                  "99999999999999999999", "--out", "{out}"],
+    "n past int64": ["predict", "mcrl/RandomWalk1000-v0", "--policy", "uniform", "--method", "n-step-td",
+                     "--features", "aggregate:10", "--step-size", "0.1", "--n", "9223372036854775807"],
+    "too many seeds": ["predict", "Blackjack-v1", "--policy", "stick20", "--seeds", "9223372036854775808"],
+    "too many streams": ["control", "Blackjack-v1", "--episodes", "100", "--streams", "9223372036854775808"],
+    "a log named .csv written as Parquet": ["simulate", "Blackjack-v1", "--policy", "stick20", "--out", "{csv}"],
+    "figures into a file": ["control", "Blackjack-v1", "--episodes", "10", "--plot", "{malformed}"],
+    "a policy compared where it is not defined": ["compare", "Blackjack-v1", "--policies", "stick20,{one_state}",
+                                                  "--episodes", "100"],
 }
 
 
@@ -364,6 +375,29 @@ def test_bad_input_is_one_error_line_and_status_2(case, tmp_path):
     assert "Traceback" not in proc.stderr
     lines = proc.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and len(lines[0]) > len("error: "), proc.stderr
+
+
+def test_a_run_is_never_recorded_into_a_folder_holding_other_files(tmp_path):
+    folder = tmp_path / "results"
+    folder.mkdir()
+    (folder / "metrics.parquet").write_text("precious")
+    proc = run_cli("control", "Blackjack-v1", "--episodes", "1000", "--run-dir", str(folder))
+    assert proc.returncode == 2 and proc.stderr.splitlines() == [
+        f"error: run folder {folder} is not empty (it holds metrics.parquet); a run is recorded in a new or empty "
+        "folder"]
+    assert sorted(p.name for p in folder.iterdir()) == ["metrics.parquet"]
+    assert (folder / "metrics.parquet").read_text() == "precious"
+
+
+def test_a_resumed_run_with_an_unknown_method_is_one_error_line(tmp_path):
+    run_dir = tmp_path / "run"
+    assert run_cli("control", "Blackjack-v1", "--episodes", "1000", "--run-dir", str(run_dir), "--json").returncode == 0
+    config = json.loads((run_dir / "config.json").read_text())
+    config["method"] = "foo"
+    (run_dir / "config.json").write_text(json.dumps(config))
+    proc = run_cli("control", "--resume", str(run_dir))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.splitlines()[-1].startswith(f"error: {run_dir}: malformed configuration: method 'foo'")
 
 
 # ------------------------------------------------------------------------------ output helpers, in process

@@ -89,9 +89,9 @@ def test_a_recorded_control_run_is_diagnosed_with_its_lengths_and_return_varianc
     from mcrl.runs._learners import mc_on_policy
 
     run = tmp_path / "run"
-    (run / "figures").mkdir(parents=True)
-    (run / "figures" / "learning_curve.png").write_bytes(b"the control command's own figure")
     result = mc_on_policy(make("Blackjack-v1"), 40_000, seed=3, n_streams=2, round_size=2000, run_dir=run)
+    (run / "figures").mkdir(exist_ok=True)
+    (run / "figures" / "learning_curve.png").write_bytes(b"the control command's own figure")
     document = diagnose_json(capsys, run)
     d = document["diagnostics"]
     assert d["lengths"]["max"] == result.max_length and d["lengths"]["n_episodes"] == 40_000

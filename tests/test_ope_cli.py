@@ -369,6 +369,11 @@ def test_skip_mode_without_a_report_writes_the_quarantine_beside_the_logs(logs, 
     doc = run_json("evaluate", path, "--target", "stick20", "--on-bad-episode", "skip", "--quarantine", chosen,
                    "--estimators", "wis", "--ci", "t")
     assert doc["skipped"]["quarantine"] == str(chosen) and chosen.is_file()
+    for wrong, problem in ((tmp_path, "is a folder"), (tmp_path / "q.txt", "it is written as Parquet")):
+        proc = run_cli("evaluate", path, "--target", "stick20", "--on-bad-episode", "skip", "--quarantine", wrong)
+        assert proc.returncode == 2 and proc.stderr.splitlines() == [
+            next(line for line in proc.stderr.splitlines() if line.startswith(f"error: quarantine file {wrong}"))]
+        assert problem in proc.stderr and not wrong.with_name(wrong.name + ".partial").exists()
 
 
 # ------------------------------------------------------------------------------------------------- --stream

@@ -12,6 +12,7 @@ import typer
 from mcrl._core.errors import McrlInputError
 from mcrl.cli._console import emit_json, rich_console, say, spinner, warn
 from mcrl.cli._options import (
+    MAX_COUNT,
     CriticKind,
     EnvArgument,
     EnvOptions,
@@ -75,7 +76,7 @@ def audit(
                           "-> state values [n], or action values [n, k] with --critic-kind q).")],
     critic_kind: Annotated[CriticKind, typer.Option(
         help="v: the critic gives V(s); q: Q(s, a), read at the action taken.")] = CriticKind.v,
-    episodes: Annotated[int, typer.Option(min=1, help="Episodes to roll out.")] = 3000,
+    episodes: Annotated[int, typer.Option(min=1, max=MAX_COUNT, help="Episodes to roll out.")] = 3000,
     seed: Seed = 0,
     gamma: Gamma = 1.0,
     confidence_level: Annotated[float, typer.Option("--confidence", help="Level of the intervals, in (0, 1).")]
@@ -84,8 +85,8 @@ def audit(
         metavar="X", help="Exit with status 1 when the pooled bias's interval lies beyond +/- X (for CI "
                           "pipelines).")] = None,
     exclude_truncated_tail: Annotated[int, typer.Option(
-        min=0, metavar="K", help="Leave out the last K steps of each truncated episode, whose returns stop at the "
-                                 "cut.")] = 0,
+        min=0, max=MAX_COUNT, metavar="K",
+        help="Leave out the last K steps of each truncated episode, whose returns stop at the cut.")] = 0,
     env_option: EnvOptions = None,
     envs: Annotated[int, typer.Option(min=1, help="Sub-envs stepped together by Gymnasium's vector API.")] = 64,
     executor: ExecutorOption = None,

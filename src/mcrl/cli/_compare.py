@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 
 from mcrl.cli._options import (
+    MAX_COUNT,
     EnvArgument,
     EnvOptions,
     Gamma,
@@ -24,7 +25,7 @@ from mcrl.cli._options import (
 def compare(
     env_id: EnvArgument,
     policies: Annotated[str, typer.Option(metavar="A,B", help="Two policies, e.g. stick20,stick17.")],
-    episodes: Annotated[int, typer.Option(min=2, help="Episodes per policy.")] = 100_000,
+    episodes: Annotated[int, typer.Option(min=2, max=MAX_COUNT, help="Episodes per policy.")] = 100_000,
     crn: Annotated[bool, typer.Option(help="Common random numbers (paired episodes) or independent streams.")] = True,
     seed: Seed = 0,
     gamma: Gamma = 1.0,

@@ -29,6 +29,7 @@ from mcrl.cli._console import (
     write_figures,
 )
 from mcrl.cli._options import (
+    MAX_COUNT,
     Backend,
     BackendOption,
     ControlMethod,
@@ -128,7 +129,7 @@ def control(
     method: Annotated[ControlMethod, typer.Option(
         help="es: exploring starts (S&B 5.3); on-policy: epsilon-soft (5.4); off-policy: weighted importance "
              "sampling (5.7).")] = ControlMethod.es,
-    episodes: Annotated[int, typer.Option(min=1, help="Episodes to learn from.")] = 100_000,
+    episodes: Annotated[int, typer.Option(min=1, max=MAX_COUNT, help="Episodes to learn from.")] = 100_000,
     seed: Seed = 0,
     gamma: Gamma = 1.0,
     epsilon: Annotated[float | None, typer.Option(
@@ -152,8 +153,9 @@ def control(
         metavar="DIR", help="Record the run in this new folder: config.json, metrics.parquet, result.npz, figures, "
                             "diagnostics and checkpoints (docs/run-records.md).")] = None,
     checkpoint_every: Annotated[int | None, typer.Option(
-        min=1, metavar="N", help="With --run-dir: a checkpoint at the first round boundary after every N "
-                                 "episodes (the last two are kept).")] = None,
+        min=1, max=MAX_COUNT, metavar="N",
+        help="With --run-dir: a checkpoint at the first round boundary after every N episodes (the last two are "
+             "kept).")] = None,
     resume: Annotated[Path | None, typer.Option(
         metavar="DIR", help="Continue the run recorded in DIR from its last checkpoint, with its recorded "
                             "configuration (--episodes N may extend it).")] = None,
@@ -180,6 +182,9 @@ def control(
     check_run_options(env_id, run_dir, checkpoint_every, resume, seeds > 1 or executor is not None, tensorboard)
     if resume is not None:
         env_id, env_option, method, seed, gamma, episodes = resumed_cli_options(ctx, resume, env_id)
+        if method not in set(ControlMethod):
+            raise McrlInputError(f"{resume}: malformed configuration: method {method!r} is none of "
+                                 f"{', '.join(m.value for m in ControlMethod)}")
         method = ControlMethod(method)
     env = make_env(env_id, env_option, backend)
     schedule_used = epsilon_schedule(method, schedule, epsilon, schedule_scale, epsilon_floor)

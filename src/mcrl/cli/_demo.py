@@ -12,7 +12,7 @@ import typer
 from mcrl.cli import _render as out
 from mcrl.cli._console import emit_json, print_figures, rich_console, spinner, write_figures
 from mcrl.cli._control import control_exact, print_control, run_control
-from mcrl.cli._options import Backend, ControlMethod, JsonFlag, Seed, make_env
+from mcrl.cli._options import MAX_COUNT, Backend, ControlMethod, JsonFlag, Seed, figure_folder, make_env
 from mcrl.cli._predict import prediction_exact, print_prediction
 
 DEMO_CONTROL_EPISODES = 1_000_000
@@ -25,11 +25,12 @@ DEMO_POLICY = "stick20"
 
 
 def demo(
-    out_dir: Annotated[Path, typer.Option("--out", metavar="DIR", help="Folder for the figures.")]
+    out_dir: Annotated[Path, typer.Option("--out", metavar="DIR", help="Folder for the figures.",
+                                          callback=figure_folder)]
     = Path("mcrl-output"),
-    episodes: Annotated[int, typer.Option(min=1, help="Episodes of MC exploring starts.")]
+    episodes: Annotated[int, typer.Option(min=1, max=MAX_COUNT, help="Episodes of MC exploring starts.")]
     = DEMO_CONTROL_EPISODES,
-    prediction_episodes: Annotated[int, typer.Option(min=1, help="Episodes of first-visit prediction.")]
+    prediction_episodes: Annotated[int, typer.Option(min=1, max=MAX_COUNT, help="Episodes of first-visit prediction.")]
     = DEMO_PREDICTION_EPISODES,
     seed: Seed = 0,
     json_output: JsonFlag = False,

@@ -13,6 +13,13 @@ import typer
 from mcrl._core.errors import McrlInputError
 
 DEFAULT_EPSILON = 0.1
+MAX_COUNT = 10 ** 15
+"""The largest count an option takes (episodes, steps, checkpoints, the n of n-step TD): beyond any machine's
+memory or patience, and far inside int64, so sums of them never overflow in a kernel."""
+MAX_SEEDS = 100_000
+"""The most independent seeds (``--seeds``) a command runs: each is a whole run."""
+MAX_STREAMS = 65_536
+"""The most random streams (``--streams``): each is a block of episodes with its own generator."""
 
 
 class ControlMethod(StrEnum):
@@ -108,11 +115,11 @@ BackendOption = Annotated[Backend, typer.Option(
 
 
 MaxSteps = Annotated[int | None, typer.Option(
-    min=1, help="Cut episodes after this many steps (flagged truncated, counted in n_truncated).")]
+    min=1, max=MAX_COUNT, help="Cut episodes after this many steps (flagged truncated, counted in n_truncated).")]
 
 
 Streams = Annotated[int | None, typer.Option(
-    min=1, help="Independent random streams (blocks of episodes); results depend on it. Default 8.")]
+    min=1, max=MAX_STREAMS, help="Independent random streams (blocks of episodes); results depend on it. Default 8.")]
 
 
 Seed = Annotated[int, typer.Option(min=0, help="Seed of every random stream.")]
@@ -125,7 +132,18 @@ JsonFlag = Annotated[bool, typer.Option(
     "--json", help="Print one JSON document on stdout instead of tables.")]
 
 
-PlotDir = Annotated[Path | None, typer.Option(metavar="DIR", help="Write PNG figures into this folder.")]
+def figure_folder(path: Path | None) -> Path | None:
+    """The ``--plot`` / ``--out`` folder, made as the options are read: a folder that cannot be written fails
+    before the work, not after it."""
+    from mcrl._core.files import made_folder
+
+    if path is not None and path.exists() and not path.is_dir():
+        raise McrlInputError(f"figure folder {path} is a file; give a folder")
+    return None if path is None else made_folder(path, "figure folder")
+
+
+PlotDir = Annotated[Path | None, typer.Option(metavar="DIR", help="Write PNG figures into this folder.",
+                                              callback=figure_folder)]
 
 
 PolicyOption = Annotated[str, typer.Option(
@@ -134,8 +152,9 @@ PolicyOption = Annotated[str, typer.Option(
 
 
 SeedsOption = Annotated[int, typer.Option(
-    "--seeds", min=1, metavar="K", help="Run K independent seeds (children of --seed) in parallel; report the mean "
-                                        "and a Student t interval across seeds (docs/scaling.md).")]
+    "--seeds", min=1, max=MAX_SEEDS, metavar="K",
+    help="Run K independent seeds (children of --seed) in parallel; report the mean and a Student t interval across "
+         "seeds (docs/scaling.md).")]
 
 
 class ExecutorName(StrEnum):

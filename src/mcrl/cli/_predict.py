@@ -25,6 +25,7 @@ from mcrl.cli._console import (
     write_figures,
 )
 from mcrl.cli._options import (
+    MAX_COUNT,
     Backend,
     BackendOption,
     EnvArgument,
@@ -98,9 +99,9 @@ def predict(
     visit: Annotated[Visit, typer.Option(
         help="Gradient and least-squares Monte Carlo: update on every visit's return or the first's.")]
     = Visit.every_visit,
-    n: Annotated[int, typer.Option("--n", min=1, help="The steps of --method n-step-td.")] = 1,
+    n: Annotated[int, typer.Option("--n", min=1, max=MAX_COUNT, help="The steps of --method n-step-td.")] = 1,
     ridge: Annotated[float, typer.Option(min=0.0, help="Ridge penalty of --method least-squares.")] = 0.0,
-    episodes: Annotated[int, typer.Option(min=1, help="Episodes to simulate.")] = 100_000,
+    episodes: Annotated[int, typer.Option(min=1, max=MAX_COUNT, help="Episodes to simulate.")] = 100_000,
     seed: Seed = 0,
     gamma: Gamma = 1.0,
     target: Annotated[Target, typer.Option(help="Estimate state values v or action values q.")] = Target.v,

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from mcrl.cli._console import emit_json, rich_console, spinner
-from mcrl.cli._options import JsonFlag, Seed
+from mcrl.cli._options import MAX_COUNT, JsonFlag, Seed
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -60,8 +60,8 @@ def reproduce(
     runs: Annotated[int | None, typer.Option(min=1, help="Independent runs of fig5.3 (default 100), fig5.4 "
                                                          "(default 10), fig9.2's right panel (default 100), fig9.5 "
                                                          "and fig9.10 (default 30).")] = None,
-    episodes: Annotated[int | None, typer.Option(min=1, help="Episode budget (per run; racetrack: per track; "
-                                                             "fig9.2: TD(0)'s, left panel).")]
+    episodes: Annotated[int | None, typer.Option(
+        min=1, max=MAX_COUNT, help="Episode budget (per run; racetrack: per track; fig9.2: TD(0)'s, left panel).")]
     = None,
     seed: Seed = 0,
     json_output: JsonFlag = False,

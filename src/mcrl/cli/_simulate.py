@@ -12,6 +12,7 @@ import typer
 from mcrl._core.errors import McrlInputError
 from mcrl.cli._console import emit_json, rich_console, say, spinner
 from mcrl.cli._options import (
+    MAX_COUNT,
     Backend,
     BackendOption,
     EnvArgument,
@@ -33,7 +34,7 @@ def simulate(
              "built-in (uniform, random, stick12..stick21) or a .json/.parquet policy file. --policy is an "
              "alias.")],
     out_path: Annotated[Path, typer.Option("--out", metavar="FILE.parquet", help="Episode log to write.")],
-    episodes: Annotated[int, typer.Option(min=1, help="Episodes to simulate.")] = 1000,
+    episodes: Annotated[int, typer.Option(min=1, max=MAX_COUNT, help="Episodes to simulate.")] = 1000,
     seed: Seed = 0,
     env_option: EnvOptions = None,
     backend: BackendOption = Backend.auto,
@@ -46,6 +47,9 @@ def simulate(
     from mcrl.envs._rollouts import simulate as simulate_episodes
     from mcrl.logs._parquet import write_episodes
 
+    if not out_path.name.lower().endswith(".parquet"):
+        raise McrlInputError(f"--out {out_path}: the log is written as Parquet; name it FILE.parquet, which mcrl "
+                             "evaluate reads as Parquet")
     env = make_env(env_id, env_option, backend)
     pi = policy_from_spec(policy, env)
     with spinner(f"simulating {policy} on {env.id}"):

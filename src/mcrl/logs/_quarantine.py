@@ -31,6 +31,11 @@ def checked_quarantine_path(quarantine_path, on_bad_episode: str, path: Path, fi
                              f"as part of the log next time")
     if not quarantine.parent.is_dir():
         raise McrlInputError(f"quarantine file {quarantine}: the folder {quarantine.parent} does not exist")
+    if quarantine.is_dir():
+        raise McrlInputError(f"quarantine file {quarantine} is a folder; give a file path such as "
+                             f"{quarantine / 'quarantine.parquet'}")
+    if not quarantine.name.lower().endswith(".parquet"):
+        raise McrlInputError(f"quarantine file {quarantine}: it is written as Parquet; name it FILE.parquet")
     return quarantine
 
 

@@ -408,6 +408,10 @@ def audit_critic(env_id: str, policy, critic, n_episodes: int, *, critic_kind: s
     offsets = e.offsets
     position = np.arange(e.n_steps) - np.repeat(offsets[:-1], e.lengths)  # t within the episode
     keep = ~(np.repeat(e.truncated, e.lengths) & (position >= np.repeat(e.lengths, e.lengths) - exclude_truncated_tail))
+    if not keep.any():
+        raise McrlInputError(f"exclude_truncated_tail (--exclude-truncated-tail) {exclude_truncated_tail:,} leaves no "
+                             f"step to audit: all {len(e.lengths):,} episodes were truncated within that many steps; "
+                             "ask for fewer steps left out or longer episodes")
     difference = e.critic_t - e.g_t
     kept_lengths = np.add.reduceat(keep.astype(np.int64), offsets[:-1])
     has_steps = kept_lengths > 0

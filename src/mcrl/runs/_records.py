@@ -127,6 +127,21 @@ def check_checkpoint_every(checkpoint_every: int | None, config: ControlConfig) 
 # ------------------------------------------------------------------------------------------------ recording
 
 
+def check_new_run_folder(run_dir: Path, hint: str = "choose a new folder") -> None:
+    """McrlInputError unless ``run_dir`` is missing or holds no file (empty folders, such as a ``--plot`` folder
+    made inside it, are fine): a record never writes beside, or moves, files it did not make."""
+    if (run_dir / CONFIG).exists():
+        raise McrlInputError(f"{run_dir} already holds a run ({CONFIG}); {hint}")
+    if run_dir.exists() and not run_dir.is_dir():
+        raise McrlInputError(f"run folder {run_dir} is a file; choose a new folder")
+    if run_dir.is_dir():
+        held = sorted(str(entry.relative_to(run_dir)) for entry in run_dir.rglob("*") if not entry.is_dir())
+        if held:
+            shown = ", ".join(held[:3]) + (f" and {len(held) - 3} more" if len(held) > 3 else "")
+            raise McrlInputError(f"run folder {run_dir} is not empty (it holds {shown}); a run is recorded in a new "
+                                 "or empty folder")
+
+
 def record_new_run(env, config: ControlConfig, run_dir, *, checkpoint_every: int | None = None,
                    threads: int | None = None, progress: Callable[[int], None] | None = None,
                    on_round: RoundHook | None = None, command: str | None = None,
@@ -136,9 +151,7 @@ def record_new_run(env, config: ControlConfig, run_dir, *, checkpoint_every: int
     run_dir = Path(run_dir)
     config = seeded(config)
     checkpoint_every = check_checkpoint_every(checkpoint_every, config)
-    if (run_dir / CONFIG).exists():
-        raise McrlInputError(f"{run_dir} already holds a run ({CONFIG}); continue it with --resume {run_dir} "
-                             "or choose a new folder")
+    check_new_run_folder(run_dir, f"continue it with --resume {run_dir} or choose a new folder")
     try:
         json.dumps(config.env_options, allow_nan=False)
     except (TypeError, ValueError):
@@ -457,8 +470,7 @@ def check_prediction_record(run_dir, scaled: bool) -> None:
     if scaled:
         raise McrlInputError("--run-dir records one run: it does not apply with --seeds, --executor or "
                              "--variance-reduction")
-    if (Path(run_dir) / CONFIG).exists():
-        raise McrlInputError(f"{run_dir} already holds a run ({CONFIG}); choose a new folder")
+    check_new_run_folder(Path(run_dir))
 
 
 def record_prediction(run_dir, env, policy_spec: str, policy, result, solution, *, seed: int, n_episodes: int,

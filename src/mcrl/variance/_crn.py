@@ -103,6 +103,7 @@ def start_returns_of(env, policy, seqs, counts, d_env, max_steps, gamma, threads
         u = independent_uniforms(np.random.Generator(np.random.PCG64(uniform_seq)), count, d_env + d_policy)
         episodes = simulate_uniform(env, policy, u[:, :d_env], u[:, d_env:], np.random.Generator(np.random.PCG64(
             env_seq)), np.random.Generator(np.random.PCG64(policy_seq)), max_steps)
+        policy.require_defined(episodes.obs, f" (visited while simulating {env.id})")
         return episodes.start_returns(gamma)
 
     return np.concatenate(run_blocks(block, [(s, c) for s, c in zip(seqs, counts, strict=True) if c > 0], threads))
