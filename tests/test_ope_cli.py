@@ -491,6 +491,7 @@ def bad_inputs(logs: Path, directory: Path) -> dict[str, Path]:
 EVALUATE_ERRORS = {
     "no target": ["{logs}"],
     "target and target column": ["{logs}", "--target", "stick20", "--target-column", "target_prob"],
+    "quarantine without skip": ["{logs}", "--target", "stick20", "--quarantine", "{out}"],
     "unknown policy": ["{logs}", "--target", "stick99"],
     "unknown estimator": ["{logs}", "--target", "stick20", "--estimators", "wis,magic"],
     "empty estimator list": ["{logs}", "--target", "stick20", "--estimators", "wis,,ois"],

@@ -131,8 +131,12 @@ def evaluate(
 
     start_numba()  # numba's own start (0.4-0.5 s) is paid by the process, not timed as the evaluation's
     started = time.perf_counter()
-    if (target is None) == (target_column is None):
+    if target is None and target_column is None:
         raise McrlInputError("give the target policy: either --target P or --target-column COL")
+    if target is not None and target_column is not None:
+        raise McrlInputError("--target and --target-column both give the target policy: give one of them")
+    if quarantine is not None and on_bad_episode is not BadEpisode.skip:
+        raise McrlInputError("--quarantine names the file of --on-bad-episode skip; give that too, or leave it out")
     names = column_mapping(column or [])
     function_target = target is not None and is_function_spec(target)
     check_function_options(function_target, target_output, q_model, target_column, compare=compare,

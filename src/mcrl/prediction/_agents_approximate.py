@@ -489,7 +489,7 @@ def predict_agent_approximate(env_id: str, policy, features, n_episodes: int, *,
         step_size = None
     else:
         if step_size is None:
-            raise McrlInputError(f"{algorithm} needs a step size (alpha)")
+            raise McrlInputError(f"{algorithm} needs a step size alpha (step_size, --step-size)")
         step_size = check_step_size(step_size)
         ridge = None
     n = check_positive_int(n, "n (TD steps)") if algorithm == "semi-gradient-td" else None

@@ -591,7 +591,7 @@ def check_options(algorithm: str, features, state_space: StateSpace, step_size, 
         options["standard_errors"] = bool(standard_errors)
     else:
         if step_size is None:
-            raise McrlInputError(f"{algorithm} needs a step size (alpha)")
+            raise McrlInputError(f"{algorithm} needs a step size alpha (step_size, --step-size)")
         options["step_size"] = check_step_size(step_size)
     if algorithm == "semi-gradient-td":
         options["n"] = check_positive_int(n, "n (TD steps)")
