@@ -66,6 +66,8 @@ def made_folder(path, what: str = "output folder") -> Path:
     """``path`` as a folder that exists (made with its parents); McrlInputError naming it as ``what`` when it
     cannot be made."""
     folder = Path(path)
+    if folder.exists() and not folder.is_dir():
+        raise McrlInputError(f"{what} {folder} is a file; give a folder")
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as error:

@@ -137,8 +137,6 @@ def figure_folder(path: Path | None) -> Path | None:
     before the work, not after it."""
     from mcrl._core.files import made_folder
 
-    if path is not None and path.exists() and not path.is_dir():
-        raise McrlInputError(f"figure folder {path} is a file; give a folder")
     return None if path is None else made_folder(path, "figure folder")
 
 
