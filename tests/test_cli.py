@@ -362,6 +362,10 @@ ERROR_CASES = {
     "figures into a file": ["control", "Blackjack-v1", "--episodes", "10", "--plot", "{malformed}"],
     "a policy compared where it is not defined": ["compare", "Blackjack-v1", "--policies", "stick20,{one_state}",
                                                   "--episodes", "100"],
+    "options of another method, approximate": ["predict", "mcrl/RandomWalk1000-v0", "--policy", "uniform",
+                                               "--method", "least-squares", "--features", "aggregate:100", "--seeds",
+                                               "2"],
+    "options of another method, table": ["predict", "Blackjack-v1", "--policy", "stick20", "--ridge", "0.5"],
 }
 
 

@@ -132,6 +132,14 @@ JsonFlag = Annotated[bool, typer.Option(
     "--json", help="Print one JSON document on stdout instead of tables.")]
 
 
+def refuse_options(what: str, given: dict[str, bool]) -> None:
+    """McrlInputError naming the options (``{option: whether it was given}``) that do not apply with ``what``,
+    rather than ignoring them."""
+    refused = [option for option, was_given in given.items() if was_given]
+    if refused:
+        raise McrlInputError(f"{', '.join(refused)} {'does' if len(refused) == 1 else 'do'} not apply with {what}")
+
+
 def figure_folder(path: Path | None) -> Path | None:
     """The ``--plot`` / ``--out`` folder, made as the options are read: a folder that cannot be written fails
     before the work, not after it."""

@@ -45,6 +45,7 @@ from mcrl.cli._options import (
     Target,
     Visit,
     make_env,
+    refuse_options,
     streams_argument,
 )
 
@@ -192,6 +193,12 @@ def predict(
         from mcrl.cli._approximate import predict_approximate_command
         from mcrl.envs._policy_specs import policy_from_spec
 
+        refuse_options(f"--method {method.value}", {
+            "--target q": target is not Target.v, "--streams": streams is not None, "--plot": plot is not None,
+            "--seeds": seeds > 1, "--run-dir": run_dir is not None, "--executor": executor is not None,
+            "--variance-reduction": variance_reduction != "none",
+            "--step-size": step_size is not None and method is PredictionMethod.least_squares,
+            "--ridge": ridge != 0.0 and method is not PredictionMethod.least_squares})
         env = make_env(env_id, env_option, backend)
         return predict_approximate_command(env, policy_from_spec(policy, env), policy, method.value, features,
                                            episodes, seed=seed, gamma=gamma, step_size=step_size, visit=visit.value,
@@ -199,6 +206,8 @@ def predict(
                                            json_output=json_output, standard_errors=standard_errors)
     if features is not None:
         raise McrlInputError("--features applies to --method gradient-mc, least-squares, td or n-step-td")
+    refuse_options(f"--method {method.value}", {"--n": n != 1, "--ridge": ridge != 0.0,
+                                                "--no-standard-errors": not standard_errors})
     from mcrl.envs._policy_specs import policy_from_spec
     from mcrl.prediction._tabular import predict_policy
 
