@@ -381,6 +381,51 @@ def test_bad_input_is_one_error_line_and_status_2(case, tmp_path):
     assert len(lines) == 1 and lines[0].startswith("error: ") and len(lines[0]) > len("error: "), proc.stderr
 
 
+BJ_ON_POLICY = ["control", "Blackjack-v1", "--episodes", "10", "--method", "on-policy"]
+RW = ["predict", "mcrl/RandomWalk19-v0", "--policy", "uniform", "--episodes", "10"]
+REFUSED_WITH_THEIR_REASON = {
+    "nan gamma": ([*RW, "--gamma", "nan"], "Invalid value for '--gamma': must be a number in [0, 1], got nan"),
+    "nan epsilon": ([*BJ_ON_POLICY, "--epsilon", "nan"],
+                    "Invalid value for '--epsilon': must be a number in [0, 1], got nan"),
+    "negative ridge": ([*RW, "--method", "least-squares", "--features", "onehot", "--ridge", "-1"],
+                       "Invalid value for '--ridge': must be a number >= 0, got -1.0"),
+    "a floor without the exponential schedule": (
+        [*BJ_ON_POLICY, "--schedule", "inverse", "--epsilon-floor", "0.05"],
+        "--epsilon-floor applies to --schedule exponential, not --schedule inverse (it has no floor)"),
+    "a scale for the constant schedule": (
+        [*BJ_ON_POLICY, "--schedule-scale", "100"],
+        "--schedule-scale applies to --schedule inverse or exponential, not --schedule constant"),
+    "a Ray address without Ray, control": ([*BJ_ON_POLICY, "--ray-address", "auto"],
+                                           "--ray-address needs --executor ray"),
+    "a Ray address without Ray, predict": ([*RW, "--ray-address", "auto"], "--ray-address needs --executor ray"),
+    "a Ray address without Ray, audit": (["audit", "CartPole-v1", "--policy", "agent.py:policy", "--critic",
+                                          "agent.py:value", "--ray-address", "auto"],
+                                         "--ray-address needs --executor ray"),
+    "a Ray address without Ray, evaluate": (["evaluate", "logs.parquet", "--target", "stick20", "--ray-address",
+                                             "auto"], "--ray-address needs --executor ray"),
+    "a comparison's estimator without a comparison": (
+        ["evaluate", "logs.parquet", "--target", "stick20", "--compare-estimator", "pdis"],
+        "--compare-estimator is the estimator of --compare P2; give that too, or leave it out"),
+    "a truthy number for a Gymnasium flag": (
+        ["control", "FrozenLake-v1", "--episodes", "10", "--env-option", "is_slippery=5"],
+        "FrozenLake-v1: option is_slippery must be true or false (default true), got 5"),
+}
+
+
+@pytest.mark.parametrize("case", list(REFUSED_WITH_THEIR_REASON))
+def test_an_option_that_would_change_nothing_or_mean_nothing_is_refused_with_its_reason(case):
+    args, message = REFUSED_WITH_THEIR_REASON[case]
+    proc = run_cli(*args, "--json")
+    assert (proc.returncode, proc.stdout, proc.stderr) == (2, "", f"error: {message}\n")
+
+
+def test_the_exponential_floor_and_the_inverse_scale_still_apply():
+    for schedule in (["--schedule", "exponential", "--epsilon-floor", "0.05"], ["--schedule", "inverse",
+                                                                                 "--schedule-scale", "100"]):
+        proc = run_cli(*BJ_ON_POLICY, *schedule, "--json")
+        assert proc.returncode == 0, proc.stderr
+
+
 def test_a_run_is_never_recorded_into_a_folder_holding_other_files(tmp_path):
     folder = tmp_path / "results"
     folder.mkdir()

@@ -436,6 +436,8 @@ def test_wrong_column_type(tmp_path, table, column, values, type_, expected):
     ("behavior_logp", 3, -float("inf"), "log-probability -inf is not finite and <= 0"),
     ("reward", 5, float("nan"), "reward nan is not finite"),
     ("reward", 3, float("inf"), "reward inf is not finite"),
+    ("reward", 4, -1e300, "reward -1e+300 is beyond +-1e+100, where the estimators' sums of squares overflow "
+                          "float64: rescale the rewards"),
     ("action", 2, 2, "action 2 is outside [0, 1]"),
     ("action", 4, -1, "action -1 is outside [0, 1]"),
     ("player_sum", 3, 32, "value 32 is outside [0, 31]"),

@@ -407,6 +407,8 @@ ROW_CASES = [  # (column, row, value, the message after "column 'X', episode E, 
     ("behavior_logp", 0, NAN, "log-probability nan is not finite and <= 0"),
     ("reward", 5, NAN, "reward nan is not finite"),
     ("reward", 3, INF, "reward inf is not finite"),
+    ("reward", 4, -1e300, "reward -1e+300 is beyond +-1e+100, where the estimators' sums of squares overflow "
+                          "float64: rescale the rewards"),
     ("reward", 2, None, "value is missing (null)"),
     ("action", 2, 2, "action 2 is outside [0, 1]"),
     ("player_sum", 3, 32, "value 32 is outside [0, 31]"),

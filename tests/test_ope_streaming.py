@@ -504,7 +504,7 @@ def test_evaluate_log_sets_bad_episodes_aside_and_counts_them(tmp_path, logged_f
     path, policy, _ = logged_file
     table = pq.read_table(path)
     reward = table.column("reward").to_numpy().copy()
-    reward[[10, 11, 500]] = np.nan  # episodes holding rows 10, 11 and 500
+    reward[[10, 11]], reward[500] = np.nan, 1e300  # episodes holding rows 10, 11 and 500 (a reward too large)
     bad = tmp_path / "bad.parquet"
     broken = table.set_column(table.schema.get_field_index("reward"), "reward", pa.chunked_array([reward]))
     pq.write_table(broken.replace_schema_metadata(table.schema.metadata), bad)

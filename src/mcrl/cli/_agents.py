@@ -22,6 +22,7 @@ from mcrl.cli._options import (
     PlotDir,
     RayAddress,
     Seed,
+    check_executor_options,
 )
 
 
@@ -101,6 +102,7 @@ def audit(
     from mcrl.policies._functions import load_function
     from mcrl.prediction._agents import audit_critic
 
+    check_executor_options(executor, ray_address)
     if max_bias is not None and not max_bias >= 0:
         raise McrlInputError(f"--max-bias must be >= 0, got {max_bias}")
     policy_function = load_function(policy, role="policy")

@@ -46,8 +46,10 @@ from mcrl.cli._options import (
     Seed,
     SeedsOption,
     Streams,
+    check_executor_options,
     epsilon_schedule,
     make_env,
+    number_in,
     streams_argument,
 )
 
@@ -133,13 +135,14 @@ def control(
     seed: Seed = 0,
     gamma: Gamma = 1.0,
     epsilon: Annotated[float | None, typer.Option(
-        min=0.0, max=1.0, help="Exploration rate epsilon_0 of on-policy and of the off-policy behaviour. "
+        callback=number_in(0.0, 1.0), help="Exploration rate epsilon_0 of on-policy and of the off-policy behaviour. "
                                "Default 0.1.")] = None,
     schedule: Annotated[Schedule, typer.Option(
         help="How epsilon_k changes with the episode number k.")] = Schedule.constant,
-    schedule_scale: Annotated[float, typer.Option(help="The schedule's scale in episodes, > 0.")] = 1.0,
+    schedule_scale: Annotated[float | None, typer.Option(
+        help="The scale in episodes, > 0, of the inverse and exponential schedules. Default 1.")] = None,
     epsilon_floor: Annotated[float | None, typer.Option(
-        min=0.0, max=1.0, help="Lower bound of the exponential schedule. Default 0.")] = None,
+        callback=number_in(0.0, 1.0), help="Lower bound of the exponential schedule. Default 0.")] = None,
     env_option: EnvOptions = None,
     backend: BackendOption = Backend.auto,
     max_steps: MaxSteps = None,
@@ -179,6 +182,7 @@ def control(
         "--ucb-c", metavar="C", help="Adaptive learner: the UCB constant c > 0. Default 2.")] = None,
 ) -> None:
     """Learn a policy by Monte Carlo control and compare it with the exact optimum."""
+    check_executor_options(executor, ray_address)
     check_run_options(env_id, run_dir, checkpoint_every, resume, seeds > 1 or executor is not None, tensorboard)
     if resume is not None:
         env_id, env_option, method, seed, gamma, episodes = resumed_cli_options(ctx, resume, env_id)

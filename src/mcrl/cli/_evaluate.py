@@ -29,6 +29,7 @@ from mcrl.cli._options import (
     Seed,
     SeedsOption,
     TargetOutput,
+    check_executor_options,
     make_env,
 )
 from mcrl.ope._names import EXPECTED_ESTIMATORS
@@ -101,8 +102,8 @@ def evaluate(
     resamples: Annotated[int, typer.Option(min=100, help="Bootstrap resamples.")] = 2000,
     compare: Annotated[str | None, typer.Option(
         metavar="P2", help="A second target policy: both values and a paired interval of target - P2.")] = None,
-    compare_estimator: Annotated[str, typer.Option(
-        metavar="E", help="The estimator of the comparison.")] = "wis",
+    compare_estimator: Annotated[str | None, typer.Option(
+        metavar="E", help="The estimator of the --compare comparison. Default wis.")] = None,
     on_bad_episode: Annotated[BadEpisode, typer.Option(
         help="error: stop at the first bad row; skip: set bad episodes aside in a quarantine file and count "
              "them.")] = BadEpisode.error,
@@ -137,6 +138,10 @@ def evaluate(
         raise McrlInputError("--target and --target-column both give the target policy: give one of them")
     if quarantine is not None and on_bad_episode is not BadEpisode.skip:
         raise McrlInputError("--quarantine names the file of --on-bad-episode skip; give that too, or leave it out")
+    if compare_estimator is not None and compare is None:
+        raise McrlInputError("--compare-estimator is the estimator of --compare P2; give that too, or leave it out")
+    compare_estimator = compare_estimator or "wis"
+    check_executor_options(executor, ray_address)
     names = column_mapping(column or [])
     function_target = target is not None and is_function_spec(target)
     check_function_options(function_target, target_output, q_model, target_column, compare=compare,

@@ -4,6 +4,7 @@ them into library arguments.
 
 from __future__ import annotations
 
+import math
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
@@ -125,7 +126,20 @@ Streams = Annotated[int | None, typer.Option(
 Seed = Annotated[int, typer.Option(min=0, help="Seed of every random stream.")]
 
 
-Gamma = Annotated[float, typer.Option(min=0.0, max=1.0, help="Discount factor in [0, 1].")]
+def number_in(low: float, high: float = math.inf):
+    """A typer callback refusing a number outside ``[low, high]``, NaN included: typer's own ``min`` / ``max``
+    answer NaN with a message about the bound it did not pass."""
+
+    def checked(value: float | None) -> float | None:
+        if value is not None and not low <= value <= high:
+            bounds = f"in [{low:g}, {high:g}]" if math.isfinite(high) else f">= {low:g}"
+            raise typer.BadParameter(f"must be a number {bounds}, got {value}")
+        return value
+
+    return checked
+
+
+Gamma = Annotated[float, typer.Option(callback=number_in(0.0, 1.0), help="Discount factor in [0, 1].")]
 
 
 JsonFlag = Annotated[bool, typer.Option(
@@ -174,6 +188,12 @@ ExecutorOption = Annotated[ExecutorName | None, typer.Option(
                        "--seeds.")]
 
 
+def check_executor_options(executor: ExecutorName | None, ray_address: str | None) -> None:
+    """McrlInputError for ``--ray-address`` without ``--executor ray`` (it would be ignored)."""
+    if ray_address is not None and executor is not ExecutorName.ray:
+        raise McrlInputError("--ray-address needs --executor ray")
+
+
 RayAddress = Annotated[str | None, typer.Option(
     "--ray-address", metavar="ADDRESS", help="A running Ray cluster (host:port, ray://host:10001, auto); without it "
                                              "--executor ray starts a local Ray instance.")]
@@ -189,9 +209,10 @@ def streams_argument(streams: int | None) -> dict[str, int]:
     return {} if streams is None else {"n_streams": streams}
 
 
-def epsilon_schedule(method: ControlMethod, schedule: Schedule, epsilon: float | None, scale: float,
+def epsilon_schedule(method: ControlMethod, schedule: Schedule, epsilon: float | None, scale: float | None,
                      floor: float | None):
-    """The exploration schedule of ``method``; McrlInputError if epsilon options are given to ``es``."""
+    """The exploration schedule of ``method``; McrlInputError if epsilon options are given to ``es``, or a
+    schedule's option to a schedule without it."""
     from mcrl.control._schedules import EpsilonSchedule
 
     if method is ControlMethod.es:
@@ -199,8 +220,14 @@ def epsilon_schedule(method: ControlMethod, schedule: Schedule, epsilon: float |
             raise McrlInputError("--epsilon, --schedule and --epsilon-floor apply to on-policy and "
                                  "off-policy, not es (exploring starts acts greedily)")
         return None
-    return EpsilonSchedule(schedule.value, DEFAULT_EPSILON if epsilon is None else epsilon, scale,
-                           0.0 if floor is None else floor)
+    if floor is not None and schedule is not Schedule.exponential:
+        raise McrlInputError(f"--epsilon-floor applies to --schedule exponential, not --schedule {schedule.value} "
+                             "(it has no floor)")
+    if scale is not None and schedule is Schedule.constant:
+        raise McrlInputError("--schedule-scale applies to --schedule inverse or exponential, not --schedule "
+                             "constant")
+    return EpsilonSchedule(schedule.value, DEFAULT_EPSILON if epsilon is None else epsilon,
+                           1.0 if scale is None else scale, 0.0 if floor is None else floor)
 
 
 class RewardModel(StrEnum):

@@ -44,7 +44,9 @@ from mcrl.cli._options import (
     Streams,
     Target,
     Visit,
+    check_executor_options,
     make_env,
+    number_in,
     refuse_options,
     streams_argument,
 )
@@ -101,7 +103,8 @@ def predict(
         help="Gradient and least-squares Monte Carlo: update on every visit's return or the first's.")]
     = Visit.every_visit,
     n: Annotated[int, typer.Option("--n", min=1, max=MAX_COUNT, help="The steps of --method n-step-td.")] = 1,
-    ridge: Annotated[float, typer.Option(min=0.0, help="Ridge penalty of --method least-squares.")] = 0.0,
+    ridge: Annotated[float, typer.Option(
+        callback=number_in(0.0), help="Ridge penalty of --method least-squares, >= 0.")] = 0.0,
     episodes: Annotated[int, typer.Option(min=1, max=MAX_COUNT, help="Episodes to simulate.")] = 100_000,
     seed: Seed = 0,
     gamma: Gamma = 1.0,
@@ -153,6 +156,7 @@ def predict(
     from mcrl.cli._approximate import ALGORITHMS
     from mcrl.policies._functions import is_function_spec
 
+    check_executor_options(executor, ray_address)
     if precision is None and precision_rule is not PrecisionRule.confidence_sequence:
         raise McrlInputError("--precision-rule applies with --precision")
     if is_function_spec(policy) and method.value in ALGORITHMS:  # vector observations: mcrl.cli._approximate

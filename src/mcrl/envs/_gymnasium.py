@@ -89,6 +89,10 @@ def gymnasium_make(env_id: str, options: dict[str, Any]):
     import gymnasium
     from gymnasium import error
 
+    for key, default in boolean_option_defaults(env_id).items():
+        if key in options and not isinstance(options[key], bool):
+            raise McrlInputError(f"{env_id}: option {key} must be true or false (default {str(default).lower()}), "
+                                 f"got {options[key]!r}")
     try:
         return gymnasium.make(env_id, **options)
     except (error.UnregisteredEnv, error.DeprecatedEnv) as exc:
@@ -99,6 +103,26 @@ def gymnasium_make(env_id: str, options: dict[str, Any]):
         if not options:
             raise
         raise McrlInputError(rejected_options_message(env_id, options, exc)) from None
+
+
+def boolean_option_defaults(env_id: str) -> dict[str, bool]:
+    """``{option: default}`` of the env's options whose default is a bool (``is_slippery``, ``sab``), from its
+    registration and its constructor: ``gymnasium.make`` passes any value on and the env reads its truth, so
+    ``is_slippery=5`` would be a slippery lake without a word. Empty for an id Gymnasium does not know."""
+    import inspect
+
+    import gymnasium
+    from gymnasium.envs.registration import load_env_creator
+
+    try:
+        spec = gymnasium.spec(env_id)
+        creator = load_env_creator(spec.entry_point) if isinstance(spec.entry_point, str) else spec.entry_point
+        parameters = inspect.signature(creator).parameters.values()
+    except (gymnasium.error.Error, ImportError, AttributeError, TypeError, ValueError):
+        return {}  # an unknown id or entry point: gymnasium.make says what is wrong
+    defaults = {p.name: p.default for p in parameters if p.default is not inspect.Parameter.empty}
+    defaults.update(spec.kwargs)
+    return {key: value for key, value in defaults.items() if isinstance(value, bool)}
 
 
 def unknown_environment_message(env_id: str, detail: str = "") -> str:

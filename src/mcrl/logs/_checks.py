@@ -10,7 +10,8 @@ kernel's first failures are theirs on random and corrupted blocks.
 The checks, by slot of the ``first`` array (``m`` observation components):
 
 * ``0 .. m-1``: component ``k`` outside ``[starts[k], starts[k] + sizes[k])``;
-* :data:`ACTION` ``= m``: ``A_t`` outside ``[0, n_actions)``; :data:`REWARD`: ``R_{t+1}`` not finite;
+* :data:`ACTION` ``= m``: ``A_t`` outside ``[0, n_actions)``; :data:`REWARD`: ``|R_{t+1}|`` not within
+  :data:`REWARD_LIMIT` (NaN and infinities included);
 * :data:`PROB`: ``behavior_prob`` not in ``(0, 1]``; :data:`LOGP`: ``behavior_logp`` not finite and ``<= 0``;
   :data:`DISAGREE`: ``|exp(behavior_logp) - behavior_prob| > PROBABILITY_TOLERANCE``;
 * :data:`UNDEFINED`: the target policy does not define ``S_t``;
@@ -29,6 +30,10 @@ from mcrl.policies._tabular import PROBABILITY_TOLERANCE
 ACTION, REWARD, PROB, LOGP, DISAGREE, UNDEFINED, ORDER, START_T, AFTER_END, DUPLICATE_T, T_STEP, UNENDED = range(12)
 """Slots after the ``m`` observation slots: check ``c`` is slot ``m + c``."""
 N_CHECKS = 12
+
+REWARD_LIMIT = 1e100
+"""The largest ``|R_{t+1}|`` a log may hold. The estimators square sums of weighted returns, so a finite reward
+near float64's 1.8e308 would overflow into inf and NaN: a reward past this is a unit to rescale, not data."""
 
 AGREED_SLOTS = 1 << 16
 """Largest table of (log-probability, probability) pairs :func:`scan_rows` remembers as agreeing."""
@@ -163,7 +168,7 @@ def scan_rows(episode, t, components, sizes, starts, action, n_actions, reward, 
         bad_action = (a < 0) | (a >= n_actions)
         a = 0 if bad_action else a
         r = reward[j]
-        bad_reward = not np.isfinite(r)
+        bad_reward = not abs(r) <= REWARD_LIMIT
         b = np.nan
         bad_prob = bad_logp = disagree = False
         if has_prob:

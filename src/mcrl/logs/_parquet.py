@@ -6,7 +6,7 @@ The format (``mcrl.episodes/1``, described in ``docs/log-format.md``) has the co
     t           int64    0, 1, ..., len - 1 within the episode
     <obs ...>   int64    one column per observation component, named by ``StateSpace.names``
     action      int64    A_t in [0, n_actions)
-    reward      float64  R_{t+1}, finite
+    reward      float64  R_{t+1}, finite, |R| <= REWARD_LIMIT (1e100)
     terminated  bool     set on the last step of an episode that reached a terminal state
     truncated   bool     set on the last step of an episode that was cut off
     behavior_prob  float64  b(A_t | S_t) in (0, 1]; null where unknown
@@ -48,7 +48,16 @@ from mcrl._core.checks import check_positive_int
 from mcrl._core.errors import McrlInputError, error_first_line
 from mcrl._core.spaces import StateSpace
 from mcrl.episodes._batch import EpisodeBatch
-from mcrl.logs._checks import LARGEST, N_CHECKS, N_RUNS, UNENDED, last_run_start_kernel, new_carry, scan_rows
+from mcrl.logs._checks import (
+    LARGEST,
+    N_CHECKS,
+    N_RUNS,
+    REWARD_LIMIT,
+    UNENDED,
+    last_run_start_kernel,
+    new_carry,
+    scan_rows,
+)
 from mcrl.policies._tabular import PROBABILITY_TOLERANCE
 
 FORMAT = "mcrl.episodes/1"
@@ -935,8 +944,8 @@ def decode_rows(piece: Piece, columns: LogColumns, state_space: StateSpace, n_ac
     checks.append(Check(columns.label("action"), outside & ~_nulls(table.column("action")),
                         lambda i: f"action {action[i]} is outside [0, {n_actions - 1}]"))
     reward = table.column("reward").to_numpy()
-    checks.append(Check(columns.label("reward"), ~np.isfinite(reward) & ~_nulls(table.column("reward")),
-                        lambda i: f"reward {reward[i]} is not finite"))
+    checks.append(Check(columns.label("reward"), ~(np.abs(reward) <= REWARD_LIMIT) & ~_nulls(table.column("reward")),
+                        lambda i: reward_problem(reward[i])))
     behavior_logp, behavior_checks = behavior_log_probabilities(table, columns)
     checks += behavior_checks
     decoded = {
@@ -947,6 +956,13 @@ def decode_rows(piece: Piece, columns: LogColumns, state_space: StateSpace, n_ac
     if observation is not None:
         decoded["observation"] = observation
     return StepRows(piece.origins, decoded, table, tuple(checks), first_failed(checks, n))
+
+
+def reward_problem(reward: float) -> str:
+    if not math.isfinite(reward):
+        return f"reward {reward} is not finite"
+    return (f"reward {reward:g} is beyond +-{REWARD_LIMIT:g}, where the estimators' sums of squares overflow "
+            "float64: rescale the rewards")
 
 
 def vector_observations(column, d: int, label: str) -> tuple[np.ndarray, list[Check]]:

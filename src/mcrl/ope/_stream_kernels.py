@@ -11,7 +11,15 @@ import math
 import numba as nb
 import numpy as np
 
-from mcrl.logs._checks import agreed_slots, episode_flags, flat_state, loaded_scan, record_failures, stored_scan
+from mcrl.logs._checks import (
+    REWARD_LIMIT,
+    agreed_slots,
+    episode_flags,
+    flat_state,
+    loaded_scan,
+    record_failures,
+    stored_scan,
+)
 from mcrl.ope._estimators import (
     DELTA,
     END_WEIGHT,
@@ -378,7 +386,7 @@ def scan_stream_kernel(episode, t, components, sizes, starts, action, n_actions,
         bad_action = (a < 0) | (a >= n_actions)
         a = 0 if bad_action else a
         r = reward[j]
-        bad_reward = not np.isfinite(r)
+        bad_reward = not abs(r) <= REWARD_LIMIT
         b = np.nan
         bad_prob = bad_logp = disagree = False
         if has_prob:
