@@ -43,11 +43,26 @@ def proportion_intervals(k: int, n: int) -> dict[str, tuple[float, float]]:
     }
 
 
+def blaker_coverage(n: int, p: float) -> float:
+    """The coverage at ``p`` of Blaker's exact interval: the mass of the counts ``k`` that its test accepts at
+    ``p``, those whose smaller tail ``min(P(K <= k), P(K >= k))`` is not among the least likely (total mass of the
+    counts with a tail as small or smaller above ``1 - LEVEL``)."""
+    counts = np.arange(n + 1)
+    pmf = stats.binom.pmf(counts, n, p)
+    tail = np.minimum(stats.binom.cdf(counts, n, p), stats.binom.sf(counts - 1, n, p))
+    order = np.argsort(tail, kind="stable")
+    at_most = np.cumsum(pmf[order])  # the mass of the counts with a tail no larger, in increasing tail
+    last_tie = np.searchsorted(tail[order], tail[order] * (1 + 1e-9), side="right") - 1
+    p_value = np.empty(n + 1)
+    p_value[order] = at_most[last_tie]
+    return float(pmf[p_value > 1 - LEVEL].sum())
+
+
 def coverage_curves(n: int, grid: np.ndarray) -> dict[str, np.ndarray]:
     """``{method: coverage at each p of grid}``: the binomial mass of the counts whose interval contains ``p``."""
     counts = np.arange(n + 1)
     bounds = [proportion_intervals(int(k), n) for k in counts]
-    curves = {}
+    curves = {"blaker": np.array([blaker_coverage(n, p) for p in grid])}
     for method in bounds[0]:
         low = np.array([b[method][0] for b in bounds])
         high = np.array([b[method][1] for b in bounds])
