@@ -50,6 +50,24 @@ def test_constant_step_size_by_hand():
     assert predict(batch, step_size=0.5).values[0] == pytest.approx(2.5)
 
 
+def test_constant_step_updates_an_episode_in_time_order_as_gradient_mc_does():
+    # one state visited twice: rewards 0 then 2, gamma 0.5, so G_0 = 1 and G_1 = 2; alpha 0.5 in time order:
+    # V = 0 -> 0.5 (G_0) -> 1.25 (G_1); the other order would give 1.0
+    batch = batch_of([[(0, 0, 0.0), (0, 0, 2.0)]])
+    assert predict(batch, method="every-visit", gamma=0.5, step_size=0.5).values[0] == pytest.approx(1.25)
+    assert predict(batch, method="first-visit", gamma=0.5, step_size=0.5).values[0] == pytest.approx(0.5)
+    from mcrl import gradient_mc
+
+    rng = np.random.default_rng(5)
+    data = [[(int(s), 0, float(r)) for s, r in zip(rng.integers(0, 3, n), rng.normal(size=n), strict=True)]
+            for n in rng.integers(1, 8, 20)]
+    batch = batch_of(data, n_states=3)
+    for method in ("every-visit", "first-visit"):
+        table = predict(batch, method=method, gamma=0.9, step_size=0.1).values
+        one_hot = gradient_mc(batch, "onehot", step_size=0.1, method=method, gamma=0.9).weights
+        np.testing.assert_allclose(table, one_hot, rtol=1e-12, atol=1e-15)
+
+
 def test_action_values_by_hand():
     batch = batch_of([[(0, 1, 1.0), (1, 0, 2.0)], [(0, 0, -1.0)]], n_states=2, n_actions=2)
     q = predict(batch, target="q").values

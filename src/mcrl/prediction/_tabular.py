@@ -2,8 +2,9 @@
 
 First-visit MC averages ``G_t`` over the first visit of each state (or state-action pair) in each episode;
 every-visit MC over all visits. With a constant step size ``alpha`` the estimate is updated as
-``V(S_t) <- V(S_t) + alpha * (G_t - V(S_t))`` (eq. 6.1's constant-alpha MC), visiting steps from the last to
-the first as in the textbook's algorithm box.
+``V(S_t) <- V(S_t) + alpha * (G_t - V(S_t))`` (eq. 6.1's constant-alpha MC) after the episode, in time order
+``t = 0, 1, ..., T - 1`` as in gradient MC's box (S&B 9.3), whose one-hot case this is: of two visits to a state in
+one episode the later weighs more, as later episodes do.
 
 Standard errors treat the *episode* as the independent unit, since every-visit returns within one episode are
 correlated. For a key ``x`` let ``S_e`` be the sum of the returns counted in episode ``e`` and ``N_e`` their number;
@@ -108,8 +109,9 @@ class PredictionResult:
 
 @nb.njit(cache=True, inline="always")
 def accumulate_episode(key, reward, first_flag, lo, hi, gamma, first_visit, episode_no, stamp, s_e, n_e,
-                       touched, acc, v, alpha):
-    """Count the returns of the episode in rows ``lo:hi`` into the per-key accumulators ``acc`` (and ``v``)."""
+                       touched, acc):
+    """Count the returns of the episode in rows ``lo:hi`` into the per-key accumulators ``acc``; set
+    ``first_flag[lo:hi]`` to whether each row is its key's first visit in the episode."""
     n_touched = 0
     for k in range(lo, hi):
         x = key[k]
@@ -131,8 +133,6 @@ def accumulate_episode(key, reward, first_flag, lo, hi, gamma, first_visit, epis
         s_e[x] += g
         n_e[x] += 1.0
         acc[x, 6] += g * g
-        if alpha > 0.0:
-            v[x] += alpha * (g - v[x])
     for j in range(n_touched):
         x = touched[j]
         acc[x, 0] += 1.0
@@ -141,6 +141,21 @@ def accumulate_episode(key, reward, first_flag, lo, hi, gamma, first_visit, epis
         acc[x, 3] += s_e[x] * s_e[x]
         acc[x, 4] += n_e[x] * n_e[x]
         acc[x, 5] += s_e[x] * n_e[x]
+
+
+@nb.njit(cache=True, inline="always")
+def constant_step_episode(key, reward, first_flag, returns, lo, hi, gamma, first_visit, v, alpha):
+    """``v[S_t] += alpha * (G_t - v[S_t])`` for the counted steps of the episode in rows ``lo:hi``, in time order
+    (``returns`` a buffer for its ``G_t``; ``first_flag`` as :func:`accumulate_episode` left it)."""
+    g = 0.0
+    for k in range(hi - 1, lo - 1, -1):
+        g = reward[k] + gamma * g
+        returns[k] = g
+    for k in range(lo, hi):
+        if first_visit and not first_flag[k]:
+            continue
+        x = key[k]
+        v[x] += alpha * (returns[k] - v[x])
 
 
 @nb.njit(cache=True, inline="always")
@@ -172,9 +187,13 @@ def accumulate_batch_kernel(key, reward, offsets, n_keys, gamma, first_visit, al
     n_e = np.zeros(n_keys, np.float64)
     touched = np.empty(n_keys, np.int64)
     first_flag = np.empty(len(key), np.bool_)
+    returns = np.empty(len(key) if alpha > 0.0 else 0, np.float64)
     for i in range(len(offsets) - 1):
         accumulate_episode(key, reward, first_flag, offsets[i], offsets[i + 1], gamma, first_visit, i, stamp,
-                           s_e, n_e, touched, acc, v, alpha)
+                           s_e, n_e, touched, acc)
+        if alpha > 0.0:
+            constant_step_episode(key, reward, first_flag, returns, offsets[i], offsets[i + 1], gamma, first_visit,
+                                  v, alpha)
     return acc, v
 
 
@@ -183,23 +202,23 @@ EveryVisit = namedtuple("EveryVisit", ["first_visit"])
 """How a fused kernel counts returns. The kernel is compiled once per type, so the choice costs nothing per step."""
 
 
-def count_returns(counting, key, reward, first_flag, length, gamma, episode_no, stamp, s_e, n_e, touched, acc,
-                  v):  # pragma: no cover - numba overloads replace it
+def count_returns(counting, key, reward, first_flag, length, gamma, episode_no, stamp, s_e, n_e, touched,
+                  acc):  # pragma: no cover - numba overloads replace it
     raise NotImplementedError("count_returns is only callable from numba kernels")
 
 
 @overload(count_returns, inline="always")
-def _count_returns(counting, key, reward, first_flag, length, gamma, episode_no, stamp, s_e, n_e, touched, acc, v):
+def _count_returns(counting, key, reward, first_flag, length, gamma, episode_no, stamp, s_e, n_e, touched, acc):
     if is_params_of(counting, FirstVisits):
         def first_visits(counting, key, reward, first_flag, length, gamma, episode_no, stamp, s_e, n_e, touched,
-                         acc, v):
+                         acc):
             accumulate_first_visits(key, reward, first_flag, 0, length, gamma, episode_no, stamp, acc)
         return first_visits
     if is_params_of(counting, EveryVisit):
         def every_visit(counting, key, reward, first_flag, length, gamma, episode_no, stamp, s_e, n_e, touched,
-                        acc, v):
+                        acc):
             accumulate_episode(key, reward, first_flag, 0, length, gamma, False, episode_no, stamp, s_e, n_e,
-                               touched, acc, v, 0.0)
+                               touched, acc)
         return every_visit
 
 
@@ -216,7 +235,6 @@ def predict_env_kernel(params, cum_policy, deterministic_action, n_episodes, max
     larger buffers holding the same contents, see :func:`mcrl._core.buffers.run_growing`), True when done.
     """
     capacity = len(key)
-    no_constant_step = np.zeros(0)
     n_steps = 0
     n_truncated = 0
     for i in range(progress[NEXT_EPISODE], n_episodes):
@@ -248,8 +266,7 @@ def predict_env_kernel(params, cum_policy, deterministic_action, n_episodes, max
                 break
         n_truncated += not done
         n_steps += length
-        count_returns(counting, key, reward, first_flag, length, gamma, i, stamp, s_e, n_e, touched, acc,
-                      no_constant_step)
+        count_returns(counting, key, reward, first_flag, length, gamma, i, stamp, s_e, n_e, touched, acc)
     progress[NEXT_EPISODE] = n_episodes
     progress[N_STEPS] += n_steps
     progress[N_TRUNCATED] += n_truncated
@@ -402,17 +419,21 @@ def accumulate_batch_reference(key: np.ndarray, reward: np.ndarray, offsets: np.
         first_row = {}
         for k in rows:
             first_row.setdefault(int(key[k]), k)
-        s_e, n_e, g = {}, {}, 0.0
+        s_e, n_e, g, returns = {}, {}, 0.0, {}
         for k in reversed(rows):
             g = reward[k] + gamma * g
+            returns[k] = g
             x = int(key[k])
             if first_visit and first_row[x] != k:
                 continue
             s_e[x] = s_e.get(x, 0.0) + g
             n_e[x] = n_e.get(x, 0.0) + 1.0
             acc[x, GG] += g * g
-            if alpha > 0.0:
-                v[x] += alpha * (g - v[x])
+        if alpha > 0.0:
+            for k in rows:
+                x = int(key[k])
+                if not first_visit or first_row[x] == k:
+                    v[x] += alpha * (returns[k] - v[x])
         for x in first_row:
             acc[x] += [1.0, s_e[x], n_e[x], s_e[x] ** 2, n_e[x] ** 2, s_e[x] * n_e[x], 0.0]
     return acc, v
