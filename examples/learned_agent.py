@@ -9,7 +9,7 @@ Barto section 9.8) of transitions of the policy, with gamma 0.99. A second criti
 Monte Carlo returns by least squares instead. ``mcrl.audit_critic`` rolls the policy out again and measures each
 critic's bias against fresh Monte Carlo returns: the TD fixed point is biased where the features cannot represent
 the value (the bootstrapped targets carry the approximation error from step to step: here it overestimates by about
-7); the Monte Carlo fit's bias is only what fitting on 100 episodes leaves (about 1).
+8); the Monte Carlo fit's bias is only what fitting on 100 episodes leaves (about 2).
 """
 
 from __future__ import annotations
