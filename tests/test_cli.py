@@ -406,6 +406,9 @@ REFUSED_WITH_THEIR_REASON = {
     "a comparison's estimator without a comparison": (
         ["evaluate", "logs.parquet", "--target", "stick20", "--compare-estimator", "pdis"],
         "--compare-estimator is the estimator of --compare P2; give that too, or leave it out"),
+    "more streams than episodes": (["control", "Blackjack-v1", "--episodes", "100", "--streams", "101"],
+                                   "--streams 101 is more than the 100 episodes: each stream plays a block of at "
+                                   "least one episode"),
     "a truthy number for a Gymnasium flag": (
         ["control", "FrozenLake-v1", "--episodes", "10", "--env-option", "is_slippery=5"],
         "FrozenLake-v1: option is_slippery must be true or false (default true), got 5"),

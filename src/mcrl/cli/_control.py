@@ -190,6 +190,9 @@ def control(
             raise McrlInputError(f"{resume}: malformed configuration: method {method!r} is none of "
                                  f"{', '.join(m.value for m in ControlMethod)}")
         method = ControlMethod(method)
+    if streams is not None and streams > episodes:
+        raise McrlInputError(f"--streams {streams:,} is more than the {episodes:,} episodes: each stream plays a block "
+                             "of at least one episode")
     env = make_env(env_id, env_option, backend)
     schedule_used = epsilon_schedule(method, schedule, epsilon, schedule_scale, epsilon_floor)
     from mcrl.control import _adaptive
