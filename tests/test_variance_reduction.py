@@ -261,4 +261,5 @@ def test_cli_refuses_options_variance_reduction_cannot_honour(capsys, extra, nam
     code, stdout, stderr = run_cli(capsys, "predict", "Blackjack-v1", "--policy", "stick20", "--episodes", "100",
                                    "--variance-reduction", "antithetic", *extra)
     assert code == 2 and stdout == ""
-    assert stderr.count("\n") == 1 and named in stderr and "cannot be combined" in stderr
+    assert stderr == (f"error: {named} does not apply with --variance-reduction antithetic: it estimates first-visit v "
+                      "on the compiled simulator in one run\n")

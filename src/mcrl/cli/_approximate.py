@@ -10,6 +10,7 @@ import numpy as np
 
 from mcrl._core.errors import McrlInputError
 from mcrl.cli._console import emit_json, rich_console, say, spinner, warn
+from mcrl.cli._options import refuse_options
 
 ALGORITHMS = {"gradient-mc": "gradient-mc", "least-squares": "least-squares-mc", "td": "semi-gradient-td",
               "n-step-td": "semi-gradient-td"}
@@ -103,10 +104,7 @@ def predict_agent_approximate_command(env_id: str, spec: str, method: str, featu
     from mcrl.policies._functions import load_function
     from mcrl.prediction._agents_approximate import parse_feature_bounds, predict_agent_approximate
 
-    for option, given in unsupported.items():
-        if given:
-            raise McrlInputError(f"{option} is not available with --method {method} and a policy given as code or "
-                                 f"ONNX ({spec})")
+    refuse_options(f"--method {method} and a policy given as code or ONNX ({spec})", unsupported)
     if features is None:
         raise McrlInputError(f"--method {method} needs --features F ({FEATURE_HELP})")
     if method == "td" and n != 1:

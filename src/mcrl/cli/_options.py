@@ -146,12 +146,13 @@ JsonFlag = Annotated[bool, typer.Option(
     "--json", help="Print one JSON document on stdout instead of tables.")]
 
 
-def refuse_options(what: str, given: dict[str, bool]) -> None:
-    """McrlInputError naming the options (``{option: whether it was given}``) that do not apply with ``what``,
-    rather than ignoring them."""
+def refuse_options(what: str, given: dict[str, bool], why: str = "") -> None:
+    """McrlInputError naming the options (``{option: whether it was given}``) that do not apply with ``what``
+    (and ``why``, when given), rather than ignoring them."""
     refused = [option for option, was_given in given.items() if was_given]
     if refused:
-        raise McrlInputError(f"{', '.join(refused)} {'does' if len(refused) == 1 else 'do'} not apply with {what}")
+        raise McrlInputError(f"{', '.join(refused)} {'does' if len(refused) == 1 else 'do'} not apply with {what}"
+                             + (f": {why}" if why else ""))
 
 
 def figure_folder(path: Path | None) -> Path | None:

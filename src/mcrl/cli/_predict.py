@@ -222,13 +222,13 @@ def predict(
 
         check_prediction_record(run_dir, seeds > 1 or executor is not None or variance_reduction != "none")
     if variance_reduction != "none":  # mcrl.cli._variance (docs/variance-reduction.md)
-        from mcrl.cli._variance import refuse_unsupported_options, run_variance_reduced_prediction
+        from mcrl.cli._variance import run_variance_reduced_prediction
 
-        refuse_unsupported_options(variance_reduction, {
+        refuse_options(f"--variance-reduction {variance_reduction}", {
             "--method every-visit": method is not PredictionMethod.first_visit, "--target q": target is not Target.v,
             "--step-size": step_size is not None, "--plot": plot is not None,
             "--backend gymnasium": backend is Backend.gymnasium, "--seeds": seeds > 1,
-            "--executor": executor is not None})
+            "--executor": executor is not None}, why="it estimates first-visit v on the compiled simulator in one run")
         return run_variance_reduced_prediction(env, pi, policy, variance_reduction, episodes, seed=seed, gamma=gamma,
                                                max_steps=max_steps, streams=streams_argument(streams),
                                                replications=replications, exact=exact, json_output=json_output)

@@ -31,15 +31,6 @@ def exact_start_value(env, policy, gamma: float) -> float | None:
         return None
 
 
-def refuse_unsupported_options(method: str, given: dict[str, bool]) -> None:
-    """McrlInputError naming the ``predict`` options (``{option: whether it was given}``) that
-    ``--variance-reduction METHOD`` cannot honour, rather than ignoring them."""
-    unsupported = [option for option, was_given in given.items() if was_given]
-    if unsupported:
-        raise McrlInputError(f"--variance-reduction {method} estimates first-visit v on the compiled simulator in "
-                             f"one run; it cannot be combined with {', '.join(unsupported)}")
-
-
 def run_variance_reduced_prediction(env, policy, policy_spec: str, method: str, episodes: int, *, seed: int,
                                     gamma: float, max_steps: int | None, streams: dict[str, int],
                                     replications: int, exact: bool, json_output: bool) -> None:
