@@ -422,6 +422,17 @@ def test_an_option_that_would_change_nothing_or_mean_nothing_is_refused_with_its
     assert (proc.returncode, proc.stdout, proc.stderr) == (2, "", f"error: {message}\n")
 
 
+def test_a_refused_command_leaves_no_folder_its_options_made(tmp_path):
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    for plot in (tmp_path / "new" / "figures", kept / "figures", kept):
+        proc = run_cli("control", "Blackjack-v1", "--episodes", "10", "--plot", plot, "--epsilon", "0.2")
+        assert proc.returncode == 2 and proc.stderr.startswith("error: --epsilon")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept"] and not any(kept.iterdir())
+    proc = run_cli("control", "Blackjack-v1", "--episodes", "10", "--plot", tmp_path / "new" / "figures", "--json")
+    assert proc.returncode == 0 and any((tmp_path / "new" / "figures").iterdir())
+
+
 def test_the_exponential_floor_and_the_inverse_scale_still_apply():
     for schedule in (["--schedule", "exponential", "--epsilon-floor", "0.05"], ["--schedule", "inverse",
                                                                                  "--schedule-scale", "100"]):

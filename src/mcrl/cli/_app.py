@@ -26,6 +26,7 @@ from mcrl.cli._diagnose import diagnose_command
 from mcrl.cli._envs import envs
 from mcrl.cli._evaluate import evaluate
 from mcrl.cli._exact import exact_command
+from mcrl.cli._options import FOLDERS_MADE, remove_empty_folders_made
 from mcrl.cli._predict import predict
 from mcrl.cli._reproduce import reproduce
 from mcrl.cli._simulate import simulate
@@ -51,21 +52,29 @@ for name, command in (("control", control), ("predict", predict), ("compare", co
 def run(argv: list[str] | None) -> int:
     """Run one command; its exit status, or SystemExit(2) after the ``error:`` line for bad input."""
     command = typer.main.get_command(app)
+    FOLDERS_MADE.clear()
     try:
         status = command.main(args=argv, prog_name="mcrl", standalone_mode=False)
     except McrlInputError as error:
-        fail(str(error))
+        refuse(str(error))
     except typer.TyperException as error:  # click's usage errors (typer vendors click)
         if type(error).__name__ == "NoArgsIsHelpError":  # the help was printed already
             raise SystemExit(INPUT_ERROR_STATUS) from None
-        fail(error.format_message())
+        refuse(error.format_message())
     except typer.Abort:
         sys.stderr.write("aborted\n")
         raise SystemExit(INTERRUPTED_STATUS) from None
     except MemoryError as error:  # options that ask for more than the machine holds (episodes, seeds, ...)
-        fail(f"out of memory: {error or 'an allocation failed'}; ask for less (fewer episodes, seeds or resamples) "
+        refuse(f"out of memory: {error or 'an allocation failed'}; ask for less (fewer episodes, seeds or resamples) "
              "or use a machine with more memory")
     return status if isinstance(status, int) else 0
+
+
+def refuse(message: str) -> None:
+    """The ``error:`` line and status 2, after removing the folders the options made for a command that did not
+    run."""
+    remove_empty_folders_made()
+    fail(message)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -155,12 +155,31 @@ def refuse_options(what: str, given: dict[str, bool], why: str = "") -> None:
                              + (f": {why}" if why else ""))
 
 
+FOLDERS_MADE: list[Path] = []
+"""The folders :func:`figure_folder` made for the running command, deepest first: a refused command removes those
+still empty (:func:`remove_empty_folders_made`), so bad input leaves nothing behind."""
+
+
 def figure_folder(path: Path | None) -> Path | None:
     """The ``--plot`` / ``--out`` folder, made as the options are read: a folder that cannot be written fails
     before the work, not after it."""
     from mcrl._core.files import made_folder
 
-    return None if path is None else made_folder(path, "figure folder")
+    if path is None:
+        return None
+    missing = [folder for folder in (Path(path), *Path(path).parents) if not folder.exists()]
+    made = made_folder(path, "figure folder")
+    FOLDERS_MADE.extend(missing)
+    return made
+
+
+def remove_empty_folders_made() -> None:
+    """Remove the folders :data:`FOLDERS_MADE` lists that are still empty (a refused command wrote nothing)."""
+    while FOLDERS_MADE:
+        try:
+            FOLDERS_MADE.pop(0).rmdir()
+        except OSError:  # something was written into it, or it is gone
+            pass
 
 
 PlotDir = Annotated[Path | None, typer.Option(metavar="DIR", help="Write PNG figures into this folder.",
