@@ -422,6 +422,16 @@ def test_an_option_that_would_change_nothing_or_mean_nothing_is_refused_with_its
     assert (proc.returncode, proc.stdout, proc.stderr) == (2, "", f"error: {message}\n")
 
 
+def test_what_user_code_prints_goes_to_stderr_and_the_json_stays_whole(tmp_path):
+    agent = tmp_path / "agent.py"
+    agent.write_text("import numpy as np\nprint('loading the agent')\n\ndef policy(obs):\n"
+                     "    print('called on', len(obs))\n    return np.full((len(obs), 2), 0.5)\n")
+    proc = run_cli("predict", "CartPole-v1", "--policy", f"{agent}:policy", "--episodes", "8", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["n_episodes"] == 8
+    assert proc.stderr.startswith("loading the agent\ncalled on ")
+
+
 def test_a_refused_command_leaves_no_folder_its_options_made(tmp_path):
     kept = tmp_path / "kept"
     kept.mkdir()

@@ -9,9 +9,11 @@ gymnasium) are imported inside the commands, so ``mcrl --help`` starts fast. See
 
 from __future__ import annotations
 
+import functools
 import shlex
 import sys
 import warnings
+from collections.abc import Callable
 
 import typer
 
@@ -19,7 +21,7 @@ from mcrl._core.errors import McrlInputError
 from mcrl._core.invocation import invoked_as
 from mcrl.cli._agents import audit
 from mcrl.cli._compare import compare
-from mcrl.cli._console import INPUT_ERROR_STATUS, INTERRUPTED_STATUS, fail, show_warnings
+from mcrl.cli._console import INPUT_ERROR_STATUS, INTERRUPTED_STATUS, fail, show_warnings, user_prints_on_stderr
 from mcrl.cli._control import control
 from mcrl.cli._demo import demo
 from mcrl.cli._diagnose import diagnose_command
@@ -40,10 +42,22 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
+def with_user_prints_on_stderr(command: Callable) -> Callable:
+    """``command`` running inside :func:`user_prints_on_stderr` (after its options are parsed: ``--help`` still
+    prints on stdout)."""
+
+    @functools.wraps(command)
+    def run_command(*args, **kwargs):
+        with user_prints_on_stderr():
+            return command(*args, **kwargs)
+
+    return run_command
+
+
 for name, command in (("control", control), ("predict", predict), ("compare", compare), ("exact", exact_command),
                       ("simulate", simulate), ("evaluate", evaluate), ("demo", demo), ("reproduce", reproduce),
                       ("envs", envs), ("diagnose", diagnose_command), ("audit", audit)):
-    app.command(name)(command)
+    app.command(name)(with_user_prints_on_stderr(command))
 
 
 # --------------------------------------------------------------------------------------------------- entry

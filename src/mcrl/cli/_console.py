@@ -26,11 +26,35 @@ INPUT_ERROR_STATUS = 2
 INTERRUPTED_STATUS = 130
 
 
+COMMAND_STDOUT: list = []
+"""The stdout of the running command (:func:`user_prints_on_stderr`), innermost last."""
+
+
+def command_stdout():
+    """Where a command's own output goes: the stdout it was started with."""
+    return COMMAND_STDOUT[-1] if COMMAND_STDOUT else sys.stdout
+
+
+@contextmanager
+def user_prints_on_stderr() -> Iterator[None]:
+    """Send ``sys.stdout`` to stderr while a command runs, so that what the user's code prints (a target, a policy, a
+    critic, at import or when called) never mixes with the command's tables or its JSON document, which go to
+    :func:`command_stdout`."""
+    from contextlib import redirect_stdout
+
+    COMMAND_STDOUT.append(sys.stdout)
+    try:
+        with redirect_stdout(sys.stderr):
+            yield
+    finally:
+        COMMAND_STDOUT.pop()
+
+
 def rich_console(*, stderr: bool = False) -> Console:
     """A rich console on stdout (or stderr) for a command's tables."""
     from rich.console import Console
 
-    return Console(stderr=stderr)
+    return Console(stderr=True) if stderr else Console(file=command_stdout())
 
 
 @functools.cache
@@ -59,8 +83,9 @@ def warn(message: str) -> None:
 
 
 def emit_json(document: dict[str, Any]) -> None:
-    sys.stdout.write(out.json_text(document) + "\n")
-    sys.stdout.flush()
+    stdout = command_stdout()
+    stdout.write(out.json_text(document) + "\n")
+    stdout.flush()
 
 
 @contextmanager

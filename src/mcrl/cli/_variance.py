@@ -9,8 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from mcrl._core.errors import McrlInputError
-from mcrl.cli import _render as out
-from mcrl.cli._console import rich_console, say
+from mcrl.cli._console import emit_json, rich_console, say
 
 
 def vrf_text(vrf: float | None, interval, level: float) -> str:
@@ -43,9 +42,7 @@ def run_variance_reduced_prediction(env, policy, policy_spec: str, method: str, 
     document: dict[str, Any] = {"command": "predict", "env": env.id, "policy": policy_spec, "seed": seed,
                                 "variance_reduction": result.to_dict(), "exact_start_value": exact_value}
     if json_output:
-        import sys
-
-        sys.stdout.write(out.json_text(document) + "\n")
+        emit_json(document)
         return
     console = rich_console()
     low, high = result.confidence_interval()
@@ -83,9 +80,7 @@ def run_comparison(env, policies: str, episodes: int, *, crn: bool, seed: int, g
     document = {"command": "compare", "env": env.id, "policies": specs, "seed": seed,
                 "comparison": result.to_dict(), "exact_difference": exact_difference}
     if json_output:
-        import sys
-
-        sys.stdout.write(out.json_text(document) + "\n")
+        emit_json(document)
         return
     console = rich_console()
     low, high = result.confidence_interval()
