@@ -510,6 +510,21 @@ def test_predict_warns_when_truncated_episodes_are_compared_with_exact_values():
     assert "cut at the step limit" in completed.stderr and completed.stderr.startswith("warning:")
 
 
+def test_a_file_system_error_on_a_named_file_is_one_error_line(monkeypatch, capsys, tmp_path):
+    import mcrl.envs._rollouts as rollouts
+    from mcrl.cli._app import run
+
+    def folder_in_the_way(*args, **kwargs):
+        raise IsADirectoryError(21, "Is a directory", str(tmp_path / "log.parquet"))
+
+    monkeypatch.setattr(rollouts, "simulate", folder_in_the_way)
+    with pytest.raises(SystemExit) as exit_info:
+        run(["simulate", "Blackjack-v1", "--behavior", "uniform", "--episodes", "10", "--out",
+             str(tmp_path / "log.parquet")])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.splitlines() == [f"error: {tmp_path / 'log.parquet'}: Is a directory"]
+
+
 def test_running_out_of_memory_is_one_error_line_and_status_2(monkeypatch, capsys, tmp_path):
     import mcrl.envs._rollouts as rollouts
     from mcrl.cli._app import run

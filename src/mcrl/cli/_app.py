@@ -78,6 +78,11 @@ def run(argv: list[str] | None) -> int:
     except typer.Abort:
         sys.stderr.write("aborted\n")
         raise SystemExit(INTERRUPTED_STATUS) from None
+    except OSError as error:  # a file the command reads or writes: a folder where a file is wanted, no permission
+        if error.filename is None:
+            raise
+        names = " -> ".join(str(name) for name in (error.filename, error.filename2) if name is not None)
+        refuse(f"{names}: {error.strerror or error}")
     except MemoryError as error:  # options that ask for more than the machine holds (episodes, seeds, ...)
         refuse(f"out of memory: {error or 'an allocation failed'}; ask for less (fewer episodes, seeds or resamples) "
              "or use a machine with more memory")
