@@ -443,6 +443,35 @@ def test_a_refused_command_leaves_no_folder_its_options_made(tmp_path):
     assert proc.returncode == 0 and any((tmp_path / "new" / "figures").iterdir())
 
 
+def test_an_output_onto_the_commands_own_files_is_refused_before_the_work(tmp_path):
+    policy = tmp_path / "policy.parquet"
+    assert run_cli("control", "Blackjack-v1", "--episodes", "1000", "--save-policy", policy, "--json").returncode == 0
+    saved = policy.read_bytes()
+    run_dir = tmp_path / "run"
+    assert run_cli("control", "Blackjack-v1", "--episodes", "1000", "--run-dir", run_dir, "--json").returncode == 0
+    config = (run_dir / "config.json").read_text()
+    cases = {
+        ("simulate", "Blackjack-v1", "--policy", policy, "--out", policy, "--episodes", "10"):
+            f"--out {policy} is the behaviour policy's file: writing there would destroy it; give another path",
+        ("control", "--resume", run_dir, "--save-policy", run_dir / "config.json"):
+            f"--save-policy {run_dir / 'config.json'} is inside the run folder: writing there would destroy it; give "
+            "another path",
+        ("control", "Blackjack-v1", "--episodes", "10", "--save-policy", tmp_path / "no" / "p.json"):
+            f"--save-policy {tmp_path / 'no' / 'p.json'}: its folder {tmp_path / 'no'} does not exist",
+        ("control", "Blackjack-v1", "--episodes", "10", "--save-policy", tmp_path / "p.txt"):
+            f"--save-policy {tmp_path / 'p.txt'}: a policy file must end in .json or .parquet",
+        ("control", "Blackjack-v1", "--episodes", "10", "--save-policy", tmp_path / "y.json", "--plot",
+         tmp_path / "y.json"):
+            f"--plot {tmp_path / 'y.json'} is the --save-policy file: writing there would destroy it; give another "
+            "path",
+    }
+    for args, message in cases.items():
+        proc = run_cli(*args)
+        assert (proc.returncode, proc.stderr) == (2, f"error: {message}\n"), args
+    assert policy.read_bytes() == saved and (run_dir / "config.json").read_text() == config
+    assert not (tmp_path / "y.json").exists()
+
+
 def test_the_exponential_floor_and_the_inverse_scale_still_apply():
     for schedule in (["--schedule", "exponential", "--epsilon-floor", "0.05"], ["--schedule", "inverse",
                                                                                  "--schedule-scale", "100"]):

@@ -47,6 +47,8 @@ from mcrl.cli._options import (
     SeedsOption,
     Streams,
     check_executor_options,
+    check_not_an_input,
+    check_policy_output,
     epsilon_schedule,
     make_env,
     number_in,
@@ -183,6 +185,9 @@ def control(
 ) -> None:
     """Learn a policy by Monte Carlo control and compare it with the exact optimum."""
     check_executor_options(executor, ray_address)
+    check_not_an_input(plot, "--plot", {"the --save-policy file": save_policy})
+    check_policy_output(save_policy)
+    check_not_an_input(save_policy, "--save-policy", {"the run folder": resume or run_dir})
     check_run_options(env_id, run_dir, checkpoint_every, resume, seeds > 1 or executor is not None, tensorboard)
     if resume is not None:
         env_id, env_option, method, seed, gamma, episodes = resumed_cli_options(ctx, resume, env_id)

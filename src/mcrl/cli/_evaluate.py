@@ -30,6 +30,7 @@ from mcrl.cli._options import (
     SeedsOption,
     TargetOutput,
     check_executor_options,
+    check_not_an_input,
     make_env,
 )
 from mcrl.ope._names import EXPECTED_ESTIMATORS
@@ -142,6 +143,9 @@ def evaluate(
         raise McrlInputError("--compare-estimator is the estimator of --compare P2; give that too, or leave it out")
     compare_estimator = compare_estimator or "wis"
     check_executor_options(executor, ray_address)
+    check_not_an_input(quarantine, "--quarantine", {"the logs": logs, "the target policy's file": target,
+                                                    "the --compare policy's file": compare,
+                                                    "the Q model's file": q_model})
     names = column_mapping(column or [])
     function_target = target is not None and is_function_spec(target)
     check_function_options(function_target, target_output, q_model, target_column, compare=compare,

@@ -155,6 +155,38 @@ def refuse_options(what: str, given: dict[str, bool], why: str = "") -> None:
                              + (f": {why}" if why else ""))
 
 
+def check_not_an_input(output: Path | None, option: str, inputs: dict[str, str | Path | None]) -> None:
+    """McrlInputError when the file ``output`` (of ``option``) is one of the command's other files (``{what it is:
+    its path or spec}``: its inputs, another output; a policy spec ``FILE.py:FUNCTION`` counts as its file) or lies
+    inside such a folder (a run's record): writing it would destroy that file."""
+    if output is None:
+        return
+    written = Path(output).resolve()
+    for what, given in inputs.items():
+        if given is None:
+            continue
+        path = Path(str(given).rsplit(":", 1)[0] if ".py:" in str(given) else given)
+        if not path.exists():
+            continue
+        path = path.resolve()
+        if written == path or (path.is_dir() and path in written.parents):
+            where = "is" if written == path else "is inside"
+            raise McrlInputError(f"{option} {output} {where} {what}: writing there would destroy it; give another "
+                                 "path")
+
+
+def check_policy_output(path: Path | None) -> None:
+    """McrlInputError, before any work, for a ``--save-policy`` file that could not be written after it."""
+    if path is None:
+        return
+    if path.suffix.lower() not in (".json", ".parquet"):
+        raise McrlInputError(f"--save-policy {path}: a policy file must end in .json or .parquet")
+    if path.is_dir():
+        raise McrlInputError(f"--save-policy {path} is a folder; give a file")
+    if not path.parent.is_dir():
+        raise McrlInputError(f"--save-policy {path}: its folder {path.parent} does not exist")
+
+
 FOLDERS_MADE: list[Path] = []
 """The folders :func:`figure_folder` made for the running command, deepest first: a refused command removes those
 still empty (:func:`remove_empty_folders_made`), so bad input leaves nothing behind."""

@@ -21,6 +21,7 @@ from mcrl.cli._options import (
     MaxSteps,
     Seed,
     Streams,
+    check_not_an_input,
     make_env,
     streams_argument,
 )
@@ -50,6 +51,7 @@ def simulate(
     if not out_path.name.lower().endswith(".parquet"):
         raise McrlInputError(f"--out {out_path}: the log is written as Parquet; name it FILE.parquet, which mcrl "
                              "evaluate reads as Parquet")
+    check_not_an_input(out_path, "--out", {"the behaviour policy's file": policy})
     env = make_env(env_id, env_option, backend)
     pi = policy_from_spec(policy, env)
     with spinner(f"simulating {policy} on {env.id}"):
