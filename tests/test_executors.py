@@ -209,6 +209,61 @@ def test_an_episode_straddling_two_files_is_refused_naming_both(tmp_path):
         evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(1))
 
 
+def relabel_partitions(folder, label):
+    """Rewrite every ``part-i.parquet`` of ``folder`` with its episode ids replaced by ``label(id)``."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    for file in sorted(folder.glob("part-*.parquet")):
+        table = pq.read_table(file)
+        ids = [label(i) for i in table.column("episode_id").to_pylist()]
+        pq.write_table(table.set_column(0, "episode_id", pa.array(ids)), file)
+
+
+def test_partitions_with_string_ids_equal_the_single_machine_stream(tmp_path):
+    from mcrl.ope._partitioned import evaluate_partitioned
+    from mcrl.ope._streaming import evaluate_log
+
+    target, _ = write_partitions(tmp_path, [300, 900])
+    relabel_partitions(tmp_path, lambda i: f"u{i:04d}")
+    single = evaluate_log(tmp_path, target, ESTIMATORS)
+    parts = evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(1))
+    assert parts.episodes_per_file == (300, 600, 300) and parts.n_episodes == single.n_episodes == 1200
+    for name in ESTIMATORS:
+        a, s = parts.estimates[name], single.estimates[name]
+        assert a.value == pytest.approx(s.value, rel=1e-12)
+        assert a.standard_error == pytest.approx(s.standard_error, rel=1e-9)
+
+
+def test_partitions_with_string_ids_refuse_a_straddling_episode(tmp_path):
+    from mcrl.ope._partitioned import evaluate_partitioned
+
+    target, _ = write_partitions(tmp_path, [500], rows_past_cut=2)
+    relabel_partitions(tmp_path, lambda i: f"u{i}")
+    with pytest.raises(McrlInputError, match=r"^episode 'u500' straddles partitions part-0.parquet and part-1"):
+        evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(1))
+
+
+def test_partitions_mixing_integer_and_string_ids_are_refused_as_by_the_stream(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from mcrl.ope._partitioned import evaluate_partitioned
+    from mcrl.ope._streaming import evaluate_log
+
+    target, _ = write_partitions(tmp_path, [500])
+    second = pq.read_table(tmp_path / "part-1.parquet")
+    ids = pa.array([str(i) for i in second.column("episode_id").to_pylist()])
+    pq.write_table(second.set_column(0, "episode_id", ids), tmp_path / "part-1.parquet")
+    with pytest.raises(McrlInputError) as streamed:
+        evaluate_log(tmp_path, target, ESTIMATORS)
+    with pytest.raises(McrlInputError) as partitioned:
+        evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(1))
+    assert str(partitioned.value) == str(streamed.value)
+    assert str(partitioned.value).startswith(f"{tmp_path / 'part-1.parquet'}: column episode_id, row 0: the id "
+                                             "'500' is a string, but the earlier episode ids are integers")
+
+
 def test_partitioned_doubly_robust_needs_a_given_q(tmp_path):
     from mcrl.ope._partitioned import evaluate_partitioned
     from mcrl.ope._streaming import evaluate_log

@@ -295,6 +295,58 @@ def test_files_of_a_folder_must_share_their_metadata(tmp_path):
     assert "b.parquet" in message and "env_id" in message and "FrozenLake-v1" in message
 
 
+def test_a_file_without_metadata_beside_files_with_it_is_refused(tmp_path):
+    batch = tiny_batch()
+    write_episodes(batch.select([0]), tmp_path / "a.parquet", env_id="Blackjack-v1")
+    write_table(episode_table(batch.select([1])).replace_schema_metadata(None), tmp_path / "b.parquet")
+    assert error_of(tmp_path) == (f"{tmp_path / 'b.parquet'}: has no 'mcrl' schema metadata, but "
+                                  f"{tmp_path / 'a.parquet'} has; all files of a log must have the same metadata "
+                                  "(write them with the same tool)")
+
+
+def test_a_folder_reads_its_parquet_files_of_any_case_and_ignores_hidden_and_underscore_entries(tmp_path):
+    batch = tiny_batch()
+    write_episodes(batch.select([0]), tmp_path / "part-0.parquet")
+    write_episodes(batch.select([1]), tmp_path / "part-1.PARQUET")
+    write_episodes(batch.select([2]), tmp_path / "part-2.Parquet")
+    write_episodes(batch.select([1]), tmp_path / ".part-1.parquet")  # hidden: ignored, as Arrow datasets do
+    (tmp_path / "_SUCCESS").write_text("")
+    (tmp_path / "_tmp").mkdir()
+    (tmp_path / "notes.md").write_text("not data")
+    assert [f.name for f in open_log(tmp_path).files] == ["part-0.parquet", "part-1.PARQUET", "part-2.Parquet"]
+    assert_identical(read_episodes(tmp_path), batch)
+
+
+@pytest.mark.parametrize("entry", ["part-1.csv", "part-1.jsonl", "part-1.json.gz", "sub", "part-1.parquet/",
+                                   "part-1"])
+def test_a_folder_entry_that_looks_like_data_but_is_not_read_is_an_error_naming_it(tmp_path, entry):
+    batch = tiny_batch()
+    write_episodes(batch.select([0]), tmp_path / "part-0.parquet")
+    if entry == "sub":
+        (tmp_path / "sub").mkdir()
+        write_episodes(batch.select([1]), tmp_path / "sub" / "part-1.parquet")
+    elif entry.endswith("/"):
+        (tmp_path / entry).mkdir()
+    elif entry == "part-1":  # Parquet without the suffix
+        write_episodes(batch.select([1]), tmp_path / "x.parquet")
+        (tmp_path / "x.parquet").rename(tmp_path / entry)
+    else:
+        (tmp_path / entry).write_text("episode_id\n")
+    message = error_of(tmp_path)
+    assert message.startswith(f"{tmp_path / entry.rstrip('/')}: ")
+    assert ("a subfolder of the log folder" if entry in ("sub", "part-1.parquet/") else "not a .parquet file") \
+        in message
+
+
+def test_a_duplicated_column_name_is_one_error_naming_it(tmp_path):
+    table = episode_table(tiny_batch())
+    doubled = pa.Table.from_arrays([*table.columns, table.column("reward")], names=[*table.column_names, "reward"])
+    path = write_table(doubled.replace_schema_metadata(table.schema.metadata), tmp_path / "log.parquet")
+    position = table.column_names.index("reward")
+    assert error_of(path) == (f"{path}: column 'reward' appears twice (columns {position} and {len(table.columns)}); "
+                              "every column name must be unique")
+
+
 def test_reader_prefers_logp_uses_prob_alone_and_checks_that_they_agree(tmp_path):
     table = episode_table(tiny_batch())
     logp = np.log([0.5, 0.25, 1.0, 0.3, 0.7, 0.1])

@@ -530,6 +530,29 @@ def test_a_parquet_column_of_the_wrong_type(tmp_path):
                              f"int64"
 
 
+def test_a_duplicated_parquet_column_is_one_line_naming_it_in_every_reader(tmp_path):
+    table = episode_table(tiny_batch())
+    doubled = pa.Table.from_arrays([*table.columns, table.column("reward")], names=[*table.column_names, "reward"])
+    path = write_log(doubled.replace_schema_metadata(table.schema.metadata), tmp_path / "doubled", "parquet")
+    expected = f"{path}: column 'reward' appears twice (columns {table.column_names.index('reward')} and " \
+               f"{len(table.columns)}); every column name must be unique"
+    assert error_of(path) == expected
+    with pytest.raises(McrlInputError, match=r"appears twice"):
+        list(iter_evaluation_chunks(path, uniform_policy(BLACKJACK, 2)))
+
+
+def test_a_folder_with_data_it_would_not_read_is_refused_naming_the_entry(tmp_path):
+    table = episode_table(tiny_batch())
+    (tmp_path / "log").mkdir()
+    pq.write_table(table.slice(0, 2), tmp_path / "log" / "part-0.parquet")
+    text = tmp_path / "log" / "part-1.csv"
+    pa_csv.write_csv(table.slice(2), text)
+    assert error_of(tmp_path / "log").startswith(f"{text}: not a .parquet file, in the log folder")
+    text.unlink()
+    pq.write_table(table.slice(2), tmp_path / "log" / "part-1.PARQUET")
+    assert load_for_evaluation(tmp_path / "log", uniform_policy(BLACKJACK, 2)).n_rows == 6
+
+
 @pytest.mark.parametrize("format_", FORMATS)
 @pytest.mark.parametrize("column", ["episode_id", "t", "player_sum", "action", "reward", "terminated", "truncated"])
 def test_a_missing_column(tmp_path, blackjack, format_, column):
@@ -691,6 +714,8 @@ def test_skip_mode_needs_a_safe_quarantine_path_and_some_good_episodes(tmp_path,
     pq.write_table(table, tmp_path / "folder" / "part-0.parquet")
     assert "inside the log folder" in error_of(tmp_path / "folder", on_bad_episode="skip",
                                                quarantine_path=tmp_path / "folder" / "q.parquet")
+    assert "inside the log folder" in error_of(tmp_path / "folder", on_bad_episode="skip",
+                                               quarantine_path=tmp_path / "folder" / "q.PARQUET")  # read too
     assert "'error' or 'skip'" in error_of(path, on_bad_episode="drop")
     clean = load_for_evaluation(path, uniform_policy(BLACKJACK, 2), on_bad_episode="skip",
                                 quarantine_path=tmp_path / "clean.parquet")

@@ -154,9 +154,30 @@ def test_unreadable_and_malformed_json(tmp_path):
      "starts [0, 0, 0])"),
     ({"state_space": {"sizes": [32, 0, 2]}}, "'state_space' must hold \"sizes\" (positive integers)"),
     ({"state_space": [32, 11, 2]}, "'state_space' must hold"),
+    ({"n_actions": 2.0}, "'n_actions' is 2.0, expected an integer (the number of actions)"),
+    ({"n_actions": True}, "'n_actions' is true, expected an integer"),
+    ({"policy": "greedy"}, 'unknown key "policy"; the valid keys are "format", "env", "n_actions", "state_names", '
+                           '"state_space", "states"'),
+    ({"state_space": {"sizes": [32, 11, 2], "starts": [0, 0, 0], "names": ["player_sum", "dealer_card",
+                                                                         "usable_ace"], "is_tuple": True,
+                      "size": 3}},
+     "'state_space': unknown key \"size\"; the valid keys are \"sizes\", \"starts\", \"names\", \"is_tuple\""),
 ])
 def test_bad_header(tmp_path, changes, expected):
     assert expected in load_error(write_json(tmp_path / "p.json", header(**{"states": [], **changes})))
+
+
+@pytest.mark.parametrize("text, key", [
+    ('{"format": "mcrl.policy/1", "n_actions": 2, "states": [], "states": [{"state": [20, 10, 0], "action": 0}]}',
+     "states"),
+    ('{"format": "mcrl.policy/1", "format": "mcrl.policy/1", "n_actions": 2, "states": []}', "format"),
+    ('{"format": "mcrl.policy/1", "n_actions": 2, "states": [{"state": [20, 10, 0], "action": 0, "action": 1}]}',
+     "action"),
+])
+def test_a_key_given_twice_is_refused_naming_it(tmp_path, text, key):
+    (tmp_path / "p.json").write_text(text)
+    assert load_error(tmp_path / "p.json") == \
+        f"{tmp_path / 'p.json'}: the key \"{key}\" appears twice in one JSON object; each key must appear once"
 
 
 def test_a_policy_for_another_environment_is_refused(tmp_path):
@@ -187,6 +208,9 @@ def test_a_policy_for_another_environment_is_refused(tmp_path):
      "states[1] (state [13, 2, 1]): duplicate state, first listed at states[0]"),
     ({"state": [12, 2, 1], "action": 1, "probs": [0.5, 0.5]}, "states[1] must be an object with \"state\""),
     ({"action": 1}, "states[1] must be an object"),
+    ({"state": [12, 2, 1], "probs ": [0.5, 0.5]},
+     'states[1]: unknown key "probs "; the valid keys are "state", "probs", "action"'),
+    ({"state": [12, 2, 1], "action": 1, "weight": 2}, 'states[1]: unknown key "weight"'),
 ])
 def test_bad_state_entry_names_the_state_and_its_position(tmp_path, entry, expected):
     path = write_json(tmp_path / "p.json", header(states=[{"state": [13, 2, 1], "action": 0}, entry]))
@@ -232,11 +256,21 @@ def test_bad_parquet_policy(tmp_path, columns, expected):
     assert parquet_error(tmp_path, columns).startswith(f"{tmp_path / 'p.parquet'}: {expected}")
 
 
+def test_a_duplicated_parquet_column_is_named(tmp_path):
+    table = pa.Table.from_arrays([pa.array([1, 2]), pa.array([0, 1]), pa.array([1, 0])],
+                                 names=["state", "action", "action"])
+    pq.write_table(table, tmp_path / "p.parquet")
+    assert load_error(tmp_path / "p.parquet", WALK, 2) == \
+        f"{tmp_path / 'p.parquet'}: column 'action' appears twice; every column name must be unique"
+
+
 def test_parquet_header_is_checked(tmp_path):
     assert "'format' is 'other', expected" in parquet_error(tmp_path, {"state": [1], "action": [0]},
                                                             {"format": "other"})
     assert "'n_actions' is 4" in parquet_error(tmp_path, {"state": [1], "action": [0]},
                                                {"format": "mcrl.policy/1", "n_actions": 4})
+    assert "the 'mcrl' schema metadata: unknown key \"states\"" in parquet_error(
+        tmp_path, {"state": [1], "action": [0]}, {"format": "mcrl.policy/1", "states": []})
 
 
 def test_corrupt_parquet_policy(tmp_path):

@@ -446,16 +446,49 @@ def open_log(path: str | Path, *, state_space: StateSpace | None = None,
                       columns)
 
 
+LOG_FILE_SUFFIX = ".parquet"
+
+OTHER_LOG_SUFFIXES = (".csv", ".jsonl", ".ndjson", ".json", ".gz", ".bz2", ".zst")
+"""Suffixes of the other log formats (and of compressed files): in a log folder such a file is an error, not
+data silently left unread."""
+
+PARQUET_MAGIC = b"PAR1"
+
+
 def log_files(path: Path) -> list[Path]:
-    """``[path]`` for a file, or the ``.parquet`` files of a folder sorted by name."""
+    """``[path]`` for a file, or the log files of a folder sorted by name: its files whose name ends in
+    ``.parquet`` (any case). Entries whose name starts with ``.`` or ``_`` are ignored (as Arrow datasets do:
+    ``_SUCCESS``, ``_metadata``, ``.crc`` files); any other subfolder, file of another log format or Parquet file
+    under another name is an error naming it, so that no data in the folder is silently left unread."""
     if path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.suffix == ".parquet" and p.is_file())
+        files = []
+        for entry in sorted(path.iterdir()):
+            if entry.name.startswith((".", "_")):
+                continue
+            if entry.is_dir():
+                raise McrlInputError(f"{entry}: a subfolder of the log folder {path}; a log folder holds only "
+                                     f"{LOG_FILE_SUFFIX} files (subfolders are not read): move it out, or name it "
+                                     "with a leading '_' to have it ignored")
+            if entry.name.lower().endswith(LOG_FILE_SUFFIX):
+                files.append(entry)
+            elif entry.name.lower().endswith(OTHER_LOG_SUFFIXES) or _starts_with_parquet_magic(entry):
+                raise McrlInputError(f"{entry}: not a {LOG_FILE_SUFFIX} file, in the log folder {path} whose "
+                                     f"{LOG_FILE_SUFFIX} files are the log; move it out (or, if it is part of "
+                                     f"the log, convert it to Parquet named *{LOG_FILE_SUFFIX})")
         if not files:
             raise McrlInputError(f"{path}: the folder holds no .parquet files")
         return files
     if not path.exists():
         raise McrlInputError(f"{path}: no such file or folder")
     return [path]
+
+
+def _starts_with_parquet_magic(file: Path) -> bool:
+    try:
+        with open(file, "rb") as stream:
+            return stream.read(len(PARQUET_MAGIC)) == PARQUET_MAGIC
+    except OSError:
+        return False
 
 
 def parquet_schemas(files: Sequence[Path]) -> list[pa.Schema]:
@@ -473,10 +506,21 @@ def parquet_footers(files: Sequence[Path]) -> list[tuple[pa.Schema, int]]:
             schema.names  # noqa: B018 (decodes the names: a damaged footer fails here)
         except (OSError, pa.ArrowException, UnicodeDecodeError) as error:
             raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
+        check_unique_columns(schema.names, file)
         if n_rows == 0:
             raise McrlInputError(f"{file}: the episode log is empty (no rows)")
         footers.append((schema, n_rows))
     return footers
+
+
+def check_unique_columns(names: Sequence[str], file: Path) -> None:
+    """McrlInputError naming the first column name that appears twice (which of the two to read is undefined)."""
+    seen = set()
+    for k, name in enumerate(names):
+        if name in seen:
+            raise McrlInputError(f"{file}: column {name!r} appears twice (columns {names.index(name)} and {k}); "
+                                 "every column name must be unique")
+        seen.add(name)
 
 
 def log_columns(observation_names: Sequence[str]) -> list[str]:
@@ -515,10 +559,15 @@ def check_chunk_rows(chunk_rows) -> int:
 def recorded_layout(files: Sequence[Path], schemas: Sequence[pa.Schema]) -> dict[str, Any]:
     """What the files' ``mcrl`` metadata records (``{}`` if none has any); McrlInputError if two disagree."""
     layouts = [(file, parsed_metadata(schema, file)) for file, schema in zip(files, schemas, strict=True)]
-    layouts = [(file, layout) for file, layout in layouts if layout is not None]
-    if not layouts:
+    with_metadata = [(file, layout) for file, layout in layouts if layout is not None]
+    if not with_metadata:
         return {}
-    first_file, first = layouts[0]
+    first_file, first = with_metadata[0]
+    without = next((file for file, layout in layouts if layout is None), None)
+    if without is not None:
+        raise McrlInputError(f"{without}: has no 'mcrl' schema metadata, but {first_file} has; all files of a log "
+                             "must have the same metadata (write them with the same tool)")
+    layouts = with_metadata
     for file, layout in layouts[1:]:
         for key in ("state_space", "n_actions", "env_id", "env_options", "observation_dim"):
             if layout[key] != first[key]:

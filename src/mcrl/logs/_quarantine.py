@@ -26,7 +26,8 @@ def checked_quarantine_path(quarantine_path, on_bad_episode: str, path: Path, fi
     quarantine = Path(quarantine_path)
     if any(quarantine.resolve() == file.resolve() for file in files):
         raise McrlInputError(f"quarantine file {quarantine} is one of the log's files")
-    if path.is_dir() and quarantine.resolve().parent == path.resolve() and quarantine.suffix == ".parquet":
+    if path.is_dir() and quarantine.resolve().parent == path.resolve() \
+            and quarantine.name.lower().endswith(".parquet") and not quarantine.name.startswith((".", "_")):
         raise McrlInputError(f"quarantine file {quarantine} is inside the log folder {path}, where it would be read "
                              f"as part of the log next time")
     if not quarantine.parent.is_dir():

@@ -13,9 +13,10 @@ driver adds them.
 
 Partitions must hold whole episodes. Before any work is sent, the driver reads the first and last ``episode_id``
 of every file (one column of two row groups per file): an episode whose rows continue into the next file is
-refused with one line naming the episode and both files, and ids that do not increase from file to file (which the
-single-machine reader refuses too) likewise. Regrouping such episodes would need the rows of neighbouring files on
-one worker, which is what partitioning avoids: write each episode into one file.
+refused with one line naming the episode and both files, integer ids that do not increase from file to file
+likewise, and string ids after integer ids with the single-machine reader's message (ids are compared as that
+reader compares them: string ids need not increase). Regrouping such episodes would need the rows of
+neighbouring files on one worker, which is what partitioning avoids: write each episode into one file.
 
 Not available here, with a clear error: ``--on-bad-episode skip`` (one quarantine file for the whole log), dr and
 wdr with a Q model cross-fitted on the episodes (the folds are the even and odd positions of the whole log, and
@@ -74,9 +75,10 @@ class PartitionStatistics:
 # Partition boundaries
 
 
-def first_and_last_id(file: Path, column: str) -> tuple[int, int] | None:
-    """The first and last ``episode_id`` of a Parquet file (None if it has no rows), reading one column of its
-    first and last non-empty row groups."""
+def first_and_last_id(file: Path, column: str) -> tuple[Any, Any] | None:
+    """The first and last ``episode_id`` of a Parquet file as the log wrote them (ints or strings; None for a
+    null, which the file's worker reports), or None if it has no rows, reading one column of its first and last
+    non-empty row groups."""
     import pyarrow as pa
 
     from mcrl.logs._parquet import _parquet_file
@@ -92,25 +94,40 @@ def first_and_last_id(file: Path, column: str) -> tuple[int, int] | None:
         last = first if groups[-1] == groups[0] else reader.read_row_group(groups[-1], columns=[column]).column(0)
     except (OSError, pa.ArrowException, UnicodeDecodeError) as error:
         raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
-    return int(first[0].as_py()), int(last[len(last) - 1].as_py())
+    return first[0].as_py(), last[len(last) - 1].as_py()
 
 
 def check_partition_boundaries(files: Sequence[Path], column: str = "episode_id") -> None:
-    """McrlInputError if an episode continues from one file into the next, or ids do not increase across files."""
+    """McrlInputError if an episode continues from one file into the next, or integer ids do not increase across
+    files, or string ids come after integer ids.
+
+    Ids are compared as the single-machine reader compares them (:class:`~mcrl.logs._ids.EpisodeIds`): the first
+    file's kind rules; string ids after integer ids are refused at the first row of their file (the reader's
+    message), integer ids after string ids are read as strings. String ids need not increase. A null id is left
+    to the file's worker, which reports its row.
+    """
     previous = None
+    strings = None  # True / False once a file's first id settles the kind
     for file in files:
         ids = first_and_last_id(file, column)
-        if ids is None:
+        if ids is None or ids[0] is None:
+            previous = None if ids is not None else previous
             continue
+        if strings is None:
+            strings = isinstance(ids[0], str)
+        elif not strings and isinstance(ids[0], str):
+            raise McrlInputError(f"{file}: column episode_id, row 0: the id {ids[0]!r} is a string, but the earlier "
+                                 "episode ids are integers; a log's ids are all integers or all strings")
+        first_id, last_id = (str(i) if strings and i is not None else i for i in ids)
         if previous is not None:
-            (last_file, last_id), first_id = previous, ids[0]
-            if first_id == last_id:
-                raise McrlInputError(f"episode {first_id} straddles partitions {last_file.name} and {file.name}: "
+            last_file, previous_last = previous
+            if first_id == previous_last:
+                raise McrlInputError(f"episode {first_id!r} straddles partitions {last_file.name} and {file.name}: "
                                      "each episode's rows must be in one file to evaluate the partitions apart")
-            if first_id < last_id:
+            if not strings and first_id < previous_last:
                 raise McrlInputError(f"episode ids must increase from file to file: {file.name} starts at episode "
-                                     f"{first_id}, but {last_file.name} ended at episode {last_id}")
-        previous = (file, ids[1])
+                                     f"{first_id}, but {last_file.name} ended at episode {previous_last}")
+        previous = None if last_id is None else (file, last_id)
 
 
 # ---------------------------------------------------------------------------------------------------------------

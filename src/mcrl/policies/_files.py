@@ -15,6 +15,7 @@ metadata. Nothing is ever unpickled or evaluated.
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 from collections.abc import Callable
@@ -31,6 +32,20 @@ from mcrl.policies._tabular import PROBABILITY_TOLERANCE, TabularPolicy
 
 FORMAT = "mcrl.policy/1"
 METADATA_KEY = b"mcrl"
+
+HEADER_KEYS = ("format", "env", "n_actions", "state_names", "state_space")
+"""The keys of a policy file's header (a JSON file's top level also has ``"states"``)."""
+STATE_KEYS = ("state", "probs", "action")
+STATE_SPACE_KEYS = ("sizes", "starts", "names", "is_tuple")
+
+
+def check_keys(document: dict[str, Any], valid: tuple[str, ...], where: str) -> None:
+    """McrlInputError naming the keys of ``document`` that are not in ``valid`` (a typo is not ignored)."""
+    unknown = [key for key in document if key not in valid]
+    if unknown:
+        names = ", ".join(json.dumps(key) for key in unknown)
+        raise McrlInputError(f"{where}: unknown key{'s' if len(unknown) > 1 else ''} {names}; the valid keys are "
+                             f"{', '.join(json.dumps(key) for key in valid)}")
 
 # ----------------------------------------------------------------------------------------------------- saving
 
@@ -106,6 +121,8 @@ def header_state_space(header: dict[str, Any], path: Path) -> StateSpace | None:
     space = header.get("state_space")
     if space is None:
         return None
+    if isinstance(space, dict):
+        check_keys(space, STATE_SPACE_KEYS, f"{path}: 'state_space'")
     try:
         sizes, starts, names, is_tuple = space["sizes"], space["starts"], space["names"], space["is_tuple"]
         if not (all(map(_is_int, [*sizes, *starts])) and all(isinstance(n, str) for n in names)
@@ -174,6 +191,8 @@ def json_policy_rows(path: Path, state_space: StateSpace, n_actions: int, env_id
     first_position: dict[int, int] = {}
     for i, entry in enumerate(entries):
         where = f"{path}: states[{i}]"
+        if isinstance(entry, dict):
+            check_keys(entry, STATE_KEYS, where)
         if not isinstance(entry, dict) or "state" not in entry or ("probs" in entry) == ("action" in entry):
             raise McrlInputError(f"{where} must be an object with \"state\" and one of \"probs\", \"action\"")
         s = json_state_index(entry["state"], state_space, where)
@@ -198,7 +217,7 @@ def json_document(path: Path) -> dict[str, Any]:
     except OSError as error:
         raise McrlInputError(f"{path}: cannot read the policy file ({error.strerror or error})") from None
     try:
-        document = json.loads(text)
+        document = json.loads(text, object_pairs_hook=functools.partial(_object_without_repeated_keys, path))
     except json.JSONDecodeError as error:
         raise McrlInputError(
             f"{path}: not valid JSON ({error.msg} at line {error.lineno}, column {error.colno})"
@@ -206,6 +225,18 @@ def json_document(path: Path) -> dict[str, Any]:
     if not isinstance(document, dict):
         found = type(document).__name__
         raise McrlInputError(f"{path}: a policy file must hold a JSON object, found {found}")
+    check_keys(document, (*HEADER_KEYS, "states"), str(path))
+    return document
+
+
+def _object_without_repeated_keys(path: Path, pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object, or McrlInputError naming a key it has twice (json.loads would keep the last silently)."""
+    document: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in document:
+            raise McrlInputError(f"{path}: the key {json.dumps(key)} appears twice in one JSON object; each key "
+                                 "must appear once")
+        document[key] = value
     return document
 
 
@@ -216,7 +247,10 @@ def check_header(header: dict[str, Any], path: Path, state_space: StateSpace, n_
         raise McrlInputError(f"{path}: 'format' is {header.get('format')!r}, expected {FORMAT!r}")
     if "n_actions" in header or required:
         found = header.get("n_actions")
-        if found != n_actions or isinstance(found, bool):
+        if found is not None and not _is_int(found):
+            raise McrlInputError(f"{path}: 'n_actions' is {json.dumps(found)}, expected an integer (the number of "
+                                 "actions)")
+        if found != n_actions:
             raise McrlInputError(
                 f"{path}: 'n_actions' is {found!r}, but the environment has {n_actions} actions"
             )
@@ -308,6 +342,10 @@ def read_parquet_policy(path: Path, read: Callable):
     if not path.exists():
         raise McrlInputError(f"{path}: cannot read the policy file (no such file)")
     try:
+        names = pq.read_schema(path).names
+        repeated = next((name for k, name in enumerate(names) if name in names[:k]), None)
+        if repeated is not None:
+            raise McrlInputError(f"{path}: column {repeated!r} appears twice; every column name must be unique")
         return read(path)
     except (OSError, pa.ArrowException, UnicodeDecodeError) as error:
         raise McrlInputError(f"{path}: not a readable Parquet file ({str(error).strip().splitlines()[0]})") \
@@ -320,11 +358,12 @@ def parquet_header(path: Path, schema: pa.Schema) -> dict[str, Any] | None:
     if raw is None:
         return None
     try:
-        header = json.loads(raw)
+        header = json.loads(raw, object_pairs_hook=functools.partial(_object_without_repeated_keys, path))
     except (ValueError, UnicodeDecodeError):
         raise McrlInputError(f"{path}: the 'mcrl' schema metadata is not valid JSON") from None
     if not isinstance(header, dict):
         raise McrlInputError(f"{path}: the 'mcrl' schema metadata must be a JSON object")
+    check_keys(header, HEADER_KEYS, f"{path}: the 'mcrl' schema metadata")
     return header
 
 
