@@ -207,6 +207,23 @@ def test_human_output_shows_the_estimates_and_the_warnings(logs):
 # ---------------------------------------------------------------------------------- other ways to give input
 
 
+def test_a_q_model_given_with_a_policy_table_is_the_one_dr_uses(logs, tmp_path):
+    # Jiang & Li's per-step dr with Q = 0 is pdis; a Q of the player's sum per action moves dr off it
+    q_file = tmp_path / "q.py"
+    q_file.write_text("import numpy as np\n\ndef zero(obs):\n    return np.zeros((len(obs), 2))\n\n"
+                      "def by_sum(obs):\n    return np.stack([obs[:, 0] / 21 - 0.5, 0.4 - obs[:, 0] / 30], axis=1)\n\n"
+                      "def nan(obs):\n    return np.full((len(obs), 2), np.nan)\n")
+    zero = run_json("evaluate", logs, "--target", "stick20", "--q-model", f"{q_file}:zero", "--estimators", "dr,pdis",
+                    "--ci", "t")["estimates"]
+    assert zero["dr"]["value"] == pytest.approx(zero["pdis"]["value"], rel=1e-12)
+    fitted = run_json("evaluate", logs, "--target", "stick20", "--estimators", "dr", "--ci", "t")["estimates"]
+    by_sum = run_json("evaluate", logs, "--target", "stick20", "--q-model", f"{q_file}:by_sum", "--estimators", "dr",
+                      "--ci", "t")["estimates"]
+    assert len({zero["dr"]["value"], fitted["dr"]["value"], by_sum["dr"]["value"]}) == 3
+    proc = run_cli("evaluate", logs, "--target", "stick20", "--q-model", f"{q_file}:nan", "--estimators", "dr")
+    assert proc.returncode == 2 and proc.stderr.startswith(f"error: {logs}: q-model {q_file}:nan, episode ")
+
+
 def with_target_columns(logs: Path, directory: Path) -> tuple[Path, Path]:
     """The log with the target's probabilities in a renamed column (``score``), and as CSV without metadata with
     ``target_logp`` and the episode id under another name."""

@@ -342,7 +342,7 @@ class EvaluationChunks:
         else:
             pieces = self._source.pieces(self.columns, self.chunk_rows)
         policy_tables = (self._target.policy.defined, self._target.log_probs) \
-            if isinstance(self._target, PolicyTarget) and not self.has_policy_ids else None
+            if isinstance(self._target, PolicyTarget) and not self.has_policy_ids and self._q_model is None else None
         blocks = ((piece, next_id, None) for piece, next_id in
                   complete_episode_blocks(pieces, self.columns, self.chunk_rows, self._ids))
         if scan is not None:  # a worker thread reads and prepares the next block while ``scan`` takes this one
