@@ -224,6 +224,25 @@ def test_a_q_model_given_with_a_policy_table_is_the_one_dr_uses(logs, tmp_path):
     assert proc.returncode == 2 and proc.stderr.startswith(f"error: {logs}: q-model {q_file}:nan, episode ")
 
 
+def test_q_options_without_an_estimator_that_uses_a_q_are_refused(logs, tmp_path):
+    q_file = tmp_path / "q.py"
+    q_file.write_text("import numpy as np\n\ndef zero(obs):\n    return np.zeros((len(obs), 2))\n")
+    cases = {
+        ("--estimators", "ois", "--q-model", f"{q_file}:zero"):
+            "--q-model does not apply with --estimators ois: only dr and wdr use a Q",
+        ("--estimators", "ois,wis", "--cross-fit-splits", "4"):
+            "--cross-fit-splits does not apply with --estimators ois,wis: only dr and wdr use a Q",
+        ("--estimators", "dr", "--q-model", f"{q_file}:zero", "--cross-fit-splits", "4"):
+            f"--cross-fit-splits does not apply with --q-model {q_file}:zero: that Q is given, not fitted on the logs",
+    }
+    for options, message in cases.items():
+        proc = run_cli("evaluate", logs, "--target", "stick20", *options)
+        assert (proc.returncode, proc.stderr) == (2, f"error: {message}\n")
+    compared = run_json("evaluate", logs, "--target", "stick20", "--estimators", "ois", "--compare", "stick17",
+                        "--compare-estimator", "dr", "--cross-fit-splits", "2", "--ci", "t")
+    assert compared["settings"]["cross_fit_splits"] == 2
+
+
 def with_target_columns(logs: Path, directory: Path) -> tuple[Path, Path]:
     """The log with the target's probabilities in a renamed column (``score``), and as CSV without metadata with
     ``target_logp`` and the episode id under another name."""

@@ -32,6 +32,7 @@ from mcrl.cli._options import (
     check_executor_options,
     check_not_an_input,
     make_env,
+    refuse_options,
 )
 from mcrl.ope._names import EXPECTED_ESTIMATORS
 from mcrl.policies._functions import is_function_spec
@@ -175,6 +176,15 @@ def evaluate(
     bounds = parsed_return_range(return_range)
     check_evaluation_options(chosen, ci, confidence_level, clip, truncate, target_column is not None,
                              compare_estimator if compare is not None else None)
+    from mcrl.ope._names import DOUBLY_ROBUST
+
+    fits_q = set(chosen + ((compare_estimator,) if compare is not None else ())) & set(DOUBLY_ROBUST)
+    refuse_options(f"--estimators {','.join(chosen)}", {"--q-model": q_model is not None and not fits_q,
+                                                         "--cross-fit-splits": cross_fit_splits is not None
+                                                         and not fits_q}, why="only dr and wdr use a Q")
+    if cross_fit_splits is not None and q_model is not None and not fitted_q:
+        raise McrlInputError(f"--cross-fit-splits does not apply with --q-model {q_model}: that Q is given, not fitted "
+                             "on the logs")
     if compare is not None and target is None:
         raise McrlInputError("--compare needs --target (a policy), not --target-column")
     env, recorded = evaluation_env(logs, env_id, env_option, needed=target is not None and not function_target)
