@@ -3,6 +3,7 @@ or mismatched checkpoints are refused, never loaded; a failed write leaves nothi
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -346,3 +347,81 @@ def test_leftovers_of_a_killed_write_are_removed_on_resume(ended_run):
     assert sorted(p.name for p in ended_run.glob("checkpoint-*")) == [
         "checkpoint-000000000020000.json", "checkpoint-000000000020000.npz",
         "checkpoint-000000000030000.json", "checkpoint-000000000030000.npz"]
+
+
+# ------------------------------------------------------------------------------------------------ damaged records
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("seed", "zero", "field 'seed' must be an integer >= 0, got \"zero\""),
+    ("n_episodes", 2.5, "field 'n_episodes' must be an integer >= 1, got 2.5"),
+    ("gamma", "one", "field 'gamma' must be a number in [0, 1], got \"one\""),
+    ("env_options", [], "field 'env_options' must be a JSON object, got []"),
+    ("schedule", {"kind": "constant"}, "field 'schedule' must be an object with kind, epsilon, scale and floor"),
+    ("round_size", True, "field 'round_size' must be an integer >= 1, got true"),
+    ("checkpoint_every", "often", "field 'checkpoint_every' must be null or an integer >= 1, got \"often\""),
+])
+def test_a_config_field_of_the_wrong_type_is_one_error_line(ended_run, capsys, field, value, message):
+    config = json.loads((ended_run / "config.json").read_text())
+    config[field] = value
+    (ended_run / "config.json").write_text(json.dumps(config))
+    status, stdout, stderr = mcrl_in_process(capsys, "control", "--resume", str(ended_run))
+    assert status == 2 and stdout == ""
+    assert stderr.startswith(f"error: {ended_run / 'config.json'}: {message}") and stderr.count("\n") == 1, stderr
+
+
+@pytest.fixture
+def interrupted_run(tmp_path) -> Path:
+    """A run killed after 6 of its 12 rounds, a checkpoint after each round: metrics in 6 parts, one per round."""
+    with pytest.raises(Killed):
+        learn_with_hook(mc_on_policy, make("Blackjack-v1"), 24_000, tmp_path / "run", kill_after(6), seed=1,
+                        n_streams=2, round_size=1000, checkpoint_every=2000, threads=1)
+    assert len(list((tmp_path / "run" / "metrics").glob("*.parquet"))) == 6
+    return tmp_path / "run"
+
+
+def make_folder(path: Path) -> None:
+    if path.exists():
+        path.unlink()
+    path.mkdir(parents=True)
+    (path / "inside").write_text("x")
+
+
+DAMAGES = {
+    "garbage part": (lambda run: (run / "metrics" / "rounds-0000002-0000002.parquet").write_bytes(b"garbage"),
+                     "metrics/rounds-0000002-0000002.parquet: cannot read the run's metrics"),
+    "truncated part": (lambda run: (run / "metrics" / "rounds-0000002-0000002.parquet").write_bytes(
+        (run / "metrics" / "rounds-0000002-0000002.parquet").read_bytes()[:200]),
+        "metrics/rounds-0000002-0000002.parquet: cannot read the run's metrics"),
+    "metrics folder is a file": (lambda run: (shutil.rmtree(run / "metrics"), (run / "metrics").write_text("x")),
+                                 "metrics: a file where the run writes its folder metrics/"),
+    "metrics.parquet is a folder": (lambda run: make_folder(run / "metrics.parquet"),
+                                    "metrics.parquet: a folder where the run writes its file metrics.parquet"),
+    "result.npz is a folder": (lambda run: make_folder(run / "result.npz"),
+                               "result.npz: a folder where the run writes its file result.npz"),
+    "a figure is a folder": (lambda run: make_folder(run / "figures" / "learning_curve.png"),
+                             "figures/learning_curve.png: a folder where the run writes a figure"),
+    "a part missing": (lambda run: (run / "metrics" / "rounds-0000003-0000003.parquet").unlink(),
+                       "metrics: no row for round 3 (the checkpoint covers rounds 0 to 5, one row each)"),
+    "two parts missing": (lambda run: [(run / "metrics" / f"rounds-000000{k}-000000{k}.parquet").unlink()
+                                       for k in (0, 4)], "metrics: no row for rounds 0, 4"),
+}
+
+
+@pytest.mark.parametrize("damage", DAMAGES)
+def test_a_damaged_record_is_refused_before_the_run_continues(interrupted_run, capsys, damage):
+    change, message = DAMAGES[damage]
+    change(interrupted_run)
+    before = sorted(p.name for p in interrupted_run.rglob("*"))
+    status, stdout, stderr = mcrl_in_process(capsys, "control", "--resume", str(interrupted_run), "--no-exact")
+    assert status == 2 and stdout == ""
+    assert stderr.startswith(f"error: {interrupted_run / message.split(':')[0]}: ") and stderr.count("\n") == 1
+    assert message in stderr, stderr
+    assert sorted(p.name for p in interrupted_run.rglob("*")) == before  # nothing played, nothing written
+
+
+def test_a_result_npz_folder_of_an_ended_run_is_refused_too(ended_run):
+    (ended_run / "result.npz").unlink()
+    make_folder(ended_run / "result.npz")
+    with pytest.raises(McrlInputError, match="result.npz: a folder where the run writes its file result.npz"):
+        plan_resume(ended_run)

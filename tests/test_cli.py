@@ -499,7 +499,8 @@ def test_a_resumed_run_with_an_unknown_method_is_one_error_line(tmp_path):
     (run_dir / "config.json").write_text(json.dumps(config))
     proc = run_cli("control", "--resume", str(run_dir))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert proc.stderr.splitlines()[-1].startswith(f"error: {run_dir}: malformed configuration: method 'foo'")
+    assert proc.stderr.splitlines()[-1] == (f"error: {run_dir / 'config.json'}: field 'method' must be one of es, "
+                                            'on-policy, off-policy, got "foo"')
 
 
 # ------------------------------------------------------------------------------ output helpers, in process

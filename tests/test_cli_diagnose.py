@@ -192,8 +192,8 @@ def test_return_variance_may_be_missing_only_for_rounds_of_one_episode(tmp_path,
     pq.write_table(pa.table({"episodes": [1, 501], "mean_return": [0.0, 0.5], "return_variance": [1.0, None]}),
                    run / "metrics.parquet")
     status, _, err = diagnose(capsys, run)
-    assert status == 2 and err == f"error: {run / 'metrics.parquet'}: return_variance: value 1 is not a finite " \
-                                  f"number >= 0\n"
+    assert status == 2 and err == f"error: {run / 'metrics.parquet'}: column 'return_variance', row 1: value nan is " \
+                                  "not a finite number >= 0 (NaN only for a round of one episode)\n"
 
 
 def test_coverage_grid_of_a_hand_made_table():
@@ -252,3 +252,91 @@ def test_the_return_variance_legend_names_states_as_the_recorded_environment_doe
               return_variance_figure(moments, np.array([10, 20]), observation=lambda s: ("cell", s)).axes[0].lines]
     assert labels[0] == "state ('cell', 2), action 1"
     assert return_variance_figure(moments, np.array([10, 20])).axes[0].lines[0].get_label() == "state 2, action 1"
+
+
+@pytest.fixture
+def control_run(tmp_path) -> Path:
+    """A small recorded Blackjack run (8 rounds), as ``mcrl control --run-dir`` writes it."""
+    from mcrl.envs._registry import make
+    from mcrl.runs._learners import mc_on_policy
+
+    mc_on_policy(make("Blackjack-v1"), 8000, seed=3, n_streams=2, round_size=500, threads=1, run_dir=tmp_path / "r")
+    return tmp_path / "r"
+
+
+def rewrite_result(run: Path, change) -> None:
+    with np.load(run / "result.npz") as npz:
+        arrays = dict(npz)
+    change(arrays)
+    np.savez(run / "result.npz", **arrays)
+
+
+def rewrite_metrics(run: Path, name: str, values) -> None:
+    table = pq.read_table(run / "metrics.parquet")
+    pq.write_table(table.set_column(table.column_names.index(name), name, pa.array(values)), run / "metrics.parquet")
+
+
+def nan_q(arrays):
+    arrays["q"][:] = np.nan
+
+
+def variance_of_round_2_negative(run):
+    variances = pq.read_table(run / "metrics.parquet").column("return_variance").to_numpy().copy()
+    variances[2] = -1.0
+    rewrite_metrics(run, "return_variance", variances)
+
+
+RECORD_DAMAGES = {
+    "no config.json": (lambda run: (run / "config.json").unlink(), "r: no config.json; diagnose reads the folder "
+                       "of a control run written by mcrl control --run-dir"),
+    "a config field of the wrong type": (
+        lambda run: (run / "config.json").write_text(
+            json.dumps({**json.loads((run / "config.json").read_text()), "seed": "zero"})),
+        "r/config.json: field 'seed' must be an integer >= 0, got \"zero\""),
+    "no q": (lambda run: rewrite_result(run, lambda a: a.pop("q")), "r/result.npz: no array 'q'"),
+    "q of the wrong shape": (lambda run: rewrite_result(run, lambda a: a.update(q=a["q"][:5])),
+                             "r/result.npz: 'q' must be floats of shape [704, 2] like 'visits', got float64 (5, 2)"),
+    "tables of another env's shape": (
+        lambda run: rewrite_result(run, lambda a: [a.update({k: a[k][:5]}) for k in ("q", "visits")]),
+        "r/result.npz: 'visits' must be counts >= 0 of shape [704, 2] (the recorded environment's), got int64 (5, 2)"),
+    "q all NaN": (lambda run: rewrite_result(run, nan_q), "r/result.npz: 'q' is NaN everywhere"),
+    "q of strings": (lambda run: rewrite_result(run, lambda a: a.update(q=a["q"].astype(str))),
+                     "r/result.npz: 'q' must be floats of shape [704, 2] like 'visits', got <U32 (704, 2)"),
+    "metrics without rows": (lambda run: pq.write_table(pq.read_table(run / "metrics.parquet").slice(0, 0),
+                                                        run / "metrics.parquet"),
+                             "r/metrics.parquet: no rows (a run writes one row per round)"),
+    "mean_return of strings": (lambda run: rewrite_metrics(run, "mean_return", ["0.5"] * 8),
+                               "r/metrics.parquet: column 'mean_return' holds string values, not numbers"),
+    "mean_return all NaN": (lambda run: rewrite_metrics(run, "mean_return", [math.nan] * 8),
+                            "r/metrics.parquet: column 'mean_return' has no finite value (every one of its 8 rows is "
+                            "nan)"),
+    "a negative return variance": (
+        variance_of_round_2_negative,
+        "r/metrics.parquet: column 'return_variance', row 2 (round 2): value -1.0 is not a finite number >= 0"),
+    "a figure's name taken by a folder": (
+        lambda run: (run / "figures" / "convergence_curve.png").mkdir(parents=True),
+        "r/figures/convergence_curve.png: a folder where diagnose writes a figure"),
+    "an unfinished run": (lambda run: [(run / name).unlink() for name in ("metrics.parquet", "result.npz")],
+                          "r: an unfinished control run (no metrics.parquet and result.npz: they are written when it "
+                          "ends); diagnose needs a run that ended: finish it with mcrl control --resume"),
+}
+
+
+@pytest.mark.parametrize("damage", RECORD_DAMAGES)
+def test_diagnose_checks_what_it_reads(control_run, capsys, damage):
+    change, message = RECORD_DAMAGES[damage]
+    change(control_run)
+    status, out, err = diagnose(capsys, control_run)
+    assert status == 2 and out == ""
+    assert err.startswith(f"error: {control_run.parent / message}") and err.count("\n") == 1, err
+
+
+def test_diagnose_of_a_prediction_run_says_what_it_needs(tmp_path, capsys):
+    run = tmp_path / "p"  # as mcrl predict --run-dir writes it: config.json, result.npz, no rounds
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"kind": "mcrl-prediction-run", "env_id": "Blackjack-v1"}))
+    np.savez(run / "result.npz", values=np.zeros(704), visits=np.ones(704, np.int64))
+    status, out, err = diagnose(capsys, run)
+    assert status == 2 and out == "" and err.count("\n") == 1
+    assert err.startswith(f"error: {run}: the record of a prediction run (mcrl predict --run-dir), which has no "
+                          "rounds; diagnose needs a control run's folder (mcrl control --run-dir)")

@@ -191,10 +191,7 @@ def control(
     check_run_options(env_id, run_dir, checkpoint_every, resume, seeds > 1 or executor is not None, tensorboard)
     if resume is not None:
         env_id, env_option, method, seed, gamma, episodes = resumed_cli_options(ctx, resume, env_id)
-        if method not in set(ControlMethod):
-            raise McrlInputError(f"{resume}: malformed configuration: method {method!r} is none of "
-                                 f"{', '.join(m.value for m in ControlMethod)}")
-        method = ControlMethod(method)
+        method = ControlMethod(method)  # config.json's fields are checked as it is read (mcrl.runs._records)
     if streams is not None and streams > episodes:
         raise McrlInputError(f"--streams {streams:,} is more than the {episodes:,} episodes: each stream plays a block "
                              "of at least one episode")

@@ -6,8 +6,10 @@ A run directory (written by ``--run-dir``) holds ``config.json`` (the run's conf
 ``length_histogram`` with ``max_length`` (a control run's: its last bin counts the longer episodes), and the
 per-pair return moments ``pair_return_moments`` with ``checkpoint_episodes``), ``diagnostics.json`` and
 ``figures/``. The report is recomputed from ``metrics.parquet`` and
-``result.npz``, so it works on a run killed mid-way. ``config.json`` is optional here (it gives the step limit and
-the title). A missing or unreadable file is one ``error:`` line naming it (exit status 2). See docs/convergence.md.
+``result.npz`` of a run that ended (an unfinished run is refused: finish it with ``mcrl control --resume``).
+``config.json`` is required (it gives the step limit, the title and, for a control run's record, the environment
+whose shape the tables must have). A missing, unreadable or malformed file is one ``error:`` line naming it and the
+field, array, column or row (exit status 2). See docs/run-records.md and docs/convergence.md.
 """
 
 from __future__ import annotations
@@ -28,7 +30,11 @@ from mcrl.diagnostics._convergence import (
     length_summary_from_rounds,
     return_variance_trend,
 )
-from mcrl.runs._records import CONFIG, METRICS, RESULT
+from mcrl.runs._checkpoints import checkpoints
+from mcrl.runs._records import CONFIG, FIGURES, KIND, METRIC_PARTS, METRICS, PREDICTION_KIND, RESULT, config_from_record
+
+FIGURE_NAMES = ("convergence_curve.png", "coverage.png", "episode_lengths.png", "return_variance.png")
+"""The figures :func:`mcrl.plots._convergence.write_diagnostic_figures` writes."""
 
 REQUIRED_COLUMNS = ("episodes", "mean_return")
 
@@ -59,16 +65,62 @@ class RunRecords:
 
 
 def read_config(path: Path) -> dict[str, Any]:
-    """The run's configuration, ``{}`` if the file is absent."""
-    if not path.exists():
-        return {}
+    """The run's configuration; McrlInputError when it is missing, unreadable, or the record of another kind of
+    run (a prediction run's, or not mcrl's); a control run's record (``kind`` ``mcrl-control-run``) has its fields
+    checked as ``mcrl control --resume`` checks them."""
+    run_dir = path.parent
+    if not path.is_file():
+        raise McrlInputError(f"{run_dir}: no {CONFIG}; diagnose reads the folder of a control run written by "
+                             f"mcrl control --run-dir ({CONFIG}, {METRICS}, {RESULT})")
     try:
         config = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise McrlInputError(f"{path}: cannot read the run configuration ({error})") from None
     if not isinstance(config, dict):
         raise McrlInputError(f"{path}: the run configuration must be a JSON object")
+    kind = config.get("kind")
+    if kind == PREDICTION_KIND:
+        raise McrlInputError(f"{run_dir}: the record of a prediction run (mcrl predict --run-dir), which has no "
+                             f"rounds; diagnose needs a control run's folder (mcrl control --run-dir) with {METRICS} "
+                             f"and {RESULT}")
+    if kind is not None and kind != KIND:
+        raise McrlInputError(f"{path}: not the record of an mcrl control run (kind {kind!r})")
+    if kind == KIND:
+        config_from_record(path, config)
     return config
+
+
+def check_finished(run_dir: Path, config: dict[str, Any]) -> None:
+    """McrlInputError for a control run that has not ended (its metrics still in parts, no result)."""
+    if (run_dir / METRICS).exists() and (run_dir / RESULT).exists():
+        return
+    if config.get("kind") == KIND or (run_dir / METRIC_PARTS).is_dir() or checkpoints(run_dir):
+        missing = " and ".join(name for name in (METRICS, RESULT) if not (run_dir / name).exists())
+        raise McrlInputError(f"{run_dir}: an unfinished control run (no {missing}: they are written when it ends); "
+                             f"diagnose needs a run that ended: finish it with mcrl control --resume {run_dir}, "
+                             "then diagnose it")
+
+
+def recorded_shape(path: Path, config: dict[str, Any]) -> tuple[int, int] | None:
+    """``(n_obs, n_actions)`` of the recorded environment; None when the configuration names none the registry
+    knows (a hand-made record). A control run's record must name one that can be made here."""
+    from mcrl.envs._registry import is_known_environment, make
+
+    env_id, options = config.get("env_id"), config.get("env_options") or {}
+    if config.get("kind") != KIND and (not isinstance(env_id, str) or not isinstance(options, dict)
+                                       or not is_known_environment(env_id)):
+        return None
+    try:
+        env = make(env_id, **options)
+    except McrlInputError as error:
+        raise McrlInputError(f"{path}: fields 'env_id', 'env_options': {error}") from None
+    return env.state_space.n, env.n_actions
+
+
+def numeric_type(column) -> bool:
+    import pyarrow as pa
+
+    return pa.types.is_integer(column.type) or pa.types.is_floating(column.type) or pa.types.is_null(column.type)
 
 
 def read_metrics(path: Path) -> dict[str, np.ndarray | None]:
@@ -82,32 +134,60 @@ def read_metrics(path: Path) -> dict[str, np.ndarray | None]:
         table = pq.read_table(path)
     except (OSError, pa.ArrowException, UnicodeDecodeError) as error:
         raise McrlInputError(f"{path}: cannot read the metrics ({error})") from None
+    if len(table) == 0:
+        raise McrlInputError(f"{path}: no rows (a run writes one row per round)")
     columns: dict[str, np.ndarray | None] = {}
+    rounds = table.column("round").to_numpy(zero_copy_only=False) if "round" in table.column_names \
+        and numeric_type(table.column("round")) else None
+
+    def where(row: int) -> str:
+        return f"row {row}" + (f" (round {rounds[row]})" if rounds is not None else "")
+
     for name in REQUIRED_COLUMNS + OPTIONAL_COLUMNS:
         if name not in table.column_names:
             if name in REQUIRED_COLUMNS:
                 raise McrlInputError(f"{path}: no column {name!r}")
             columns[name] = None
             continue
-        try:
-            values = table.column(name).to_numpy().astype(np.float64)
-        except (pa.ArrowException, TypeError, ValueError):
-            raise McrlInputError(f"{path}: column {name!r} is not numeric") from None
-        # return_variance is NaN for a round of one episode; convergence_report checks it against the round sizes.
-        # A NaN mean return (a NaN reward) is a finding that convergence_report warns about, not a broken file.
-        if name == "mean_return" and table.column(name).null_count:
-            raise McrlInputError(f"{path}: column 'mean_return' has a missing value")
-        if name not in ("return_variance", "mean_return") and not np.isfinite(values).all():
-            raise McrlInputError(f"{path}: column {name!r} has a missing or non-finite value in row "
-                                 f"{int(np.flatnonzero(~np.isfinite(values))[0])}")
+        if not numeric_type(table.column(name)):
+            raise McrlInputError(f"{path}: column {name!r} holds {table.column(name).type} values, not numbers")
+        values = table.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
+        # return_variance is NaN only for a round of one episode (checked below against the round sizes).
+        # A NaN mean return in some rounds (a NaN reward) is a finding that convergence_report warns about; a
+        # column without any finite mean return is no learning curve.
+        if name == "mean_return":
+            if table.column(name).null_count:
+                row = int(np.flatnonzero(np.isnan(values))[0])
+                raise McrlInputError(f"{path}: column 'mean_return' has a missing value in {where(row)}")
+            if not np.isfinite(values).any():
+                raise McrlInputError(f"{path}: column 'mean_return' has no finite value (every one of its "
+                                     f"{len(values)} rows is {values[0]})")
+        elif name != "return_variance":
+            bad = ~np.isfinite(values) | (values < 0)
+            if bad.any():
+                row = int(np.flatnonzero(bad)[0])
+                raise McrlInputError(f"{path}: column {name!r}, {where(row)}: value {values[row]} is not a finite "
+                                     "number >= 0")
         columns[name] = values
-    if (np.diff(columns["episodes"], prepend=0.0) <= 0).any():
-        raise McrlInputError(f"{path}: column 'episodes' must be increasing cumulative counts")
+    sizes = np.diff(columns["episodes"], prepend=0.0)
+    if (sizes <= 0).any():
+        row = int(np.flatnonzero(sizes <= 0)[0])
+        raise McrlInputError(f"{path}: column 'episodes' must be increasing cumulative counts; {where(row)} holds "
+                             f"{columns['episodes'][row]:g}"
+                             + (f" after {columns['episodes'][row - 1]:g}" if row else ""))
+    variance = columns["return_variance"]
+    if variance is not None:
+        bad = (~np.isfinite(variance) | (variance < 0)) & ~(np.isnan(variance) & (sizes <= 1))
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise McrlInputError(f"{path}: column 'return_variance', {where(row)}: value {variance[row]} is not a "
+                                 "finite number >= 0 (NaN only for a round of one episode)")
     return columns
 
 
-def read_result(path: Path) -> dict[str, Any]:
-    """``visits`` and the optional ``valid_pairs``, ``length_histogram``, ``max_length``, ``pair_return_moments``,
+def read_result(path: Path, shape: tuple[int, int] | None = None) -> dict[str, Any]:
+    """``visits`` (with ``q``, checked and not returned; both of ``shape`` when given) and the optional
+    ``valid_pairs``, ``length_histogram``, ``max_length``, ``pair_return_moments``,
     ``checkpoint_episodes`` (None when absent) from ``result.npz`` (no pickles), their shapes checked."""
     if not path.is_file():
         raise McrlInputError(f"{path}: missing (the run's tables)")
@@ -116,12 +196,25 @@ def read_result(path: Path) -> dict[str, Any]:
             contents = {name: arrays[name] for name in arrays.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
         raise McrlInputError(f"{path}: cannot read the run's tables ({error})") from None
-    visits = contents.get("visits")
-    if visits is None:
-        raise McrlInputError(f"{path}: no array 'visits'")
-    if visits.ndim not in (1, 2) or not np.issubdtype(visits.dtype, np.integer) or (visits < 0).any():
-        raise McrlInputError(f"{path}: 'visits' must be counts >= 0 of shape [n_states, n_actions], got "
+    for name in ("q", "visits"):
+        if name not in contents:
+            raise McrlInputError(f"{path}: no array {name!r}")
+    visits, q = contents["visits"], contents["q"]
+    expected = "[n_states, n_actions]" if shape is None else f"{list(shape)} (the recorded environment's)"
+    if visits.ndim not in (1, 2) or not np.issubdtype(visits.dtype, np.integer) or (visits < 0).any() \
+            or (shape is not None and visits.shape != shape):
+        raise McrlInputError(f"{path}: 'visits' must be counts >= 0 of shape {expected}, got "
                              f"{visits.dtype} {visits.shape}")
+    if not np.issubdtype(q.dtype, np.floating) or q.shape != visits.shape:
+        raise McrlInputError(f"{path}: 'q' must be floats of shape {list(visits.shape)} like 'visits', got "
+                             f"{q.dtype} {q.shape}")
+    if q.size and np.isnan(q).all():
+        raise McrlInputError(f"{path}: 'q' is NaN everywhere: no pair was ever updated, not the table of a run")
+    for name in ("q_standard_error", "policy"):
+        other = contents.get(name)
+        if other is not None and (not np.issubdtype(other.dtype, np.floating) or other.shape != visits.shape):
+            raise McrlInputError(f"{path}: {name!r} must be floats of shape {list(visits.shape)}, got "
+                                 f"{other.dtype} {other.shape}")
     valid = contents.get("valid_pairs")
     if valid is not None and (valid.dtype != np.bool_ or valid.shape != visits.shape):
         raise McrlInputError(f"{path}: 'valid_pairs' must be a bool mask of shape {visits.shape}, got "
@@ -151,8 +244,10 @@ def read_run(run_dir: Path) -> RunRecords:
     if not run_dir.is_dir():
         raise McrlInputError(f"{run_dir}: not a run directory")
     config = read_config(run_dir / CONFIG)
+    check_finished(run_dir, config)
+    shape = recorded_shape(run_dir / CONFIG, config)
     columns = read_metrics(run_dir / METRICS)
-    return RunRecords(config, columns, **read_result(run_dir / RESULT))
+    return RunRecords(config, columns, **read_result(run_dir / RESULT, shape))
 
 
 def recorded_step_limit(config: dict[str, Any]) -> int | None:
@@ -216,22 +311,34 @@ def recorded_observation(config: dict[str, Any]):
         return None
 
 
+def check_figure_folder(out: Path) -> None:
+    """McrlInputError before any work when the figures cannot be written into ``out``."""
+    if out.exists() and not out.is_dir():
+        raise McrlInputError(f"{out}: a file where diagnose writes its figures' folder; move it away or give --out")
+    for name in FIGURE_NAMES:
+        if (out / name).exists() and not (out / name).is_file():
+            raise McrlInputError(f"{out / name}: a folder where diagnose writes a figure; move it away or give --out")
+
+
 def diagnose_run(run_dir: Path, out_dir: Path | None = None) -> dict[str, Any]:
     """Read ``run_dir``, recompute its report and write its figures; the ``--json`` document."""
     from mcrl.plots._convergence import write_diagnostic_figures
 
     records = read_run(run_dir)
+    out = out_dir if out_dir is not None else run_dir / FIGURES
+    check_figure_folder(out)
     try:
         report = run_report(records)
     except McrlInputError as error:  # the tables were checked on reading: what is left is in the metrics
         raise McrlInputError(f"{run_dir / METRICS}: {error}") from None
     c = records.columns
-    figures = write_diagnostic_figures(out_dir if out_dir is not None else run_dir / "figures", report,
-                                       curve_episodes=c["episodes"], curve_return=c["mean_return"],
-                                       return_variance=c["return_variance"], visits=records.visits,
-                                       valid_pairs=records.valid_pairs, length_histogram=records.length_histogram,
-                                       pair_return_moments=records.pair_return_moments,
-                                       checkpoint_episodes=records.checkpoint_episodes, weighted=records.weighted,
-                                       title=run_title(run_dir, records.config),
-                                       observation=recorded_observation(records.config))
+    try:
+        figures = write_diagnostic_figures(
+            out, report, curve_episodes=c["episodes"], curve_return=c["mean_return"],
+            return_variance=c["return_variance"], visits=records.visits, valid_pairs=records.valid_pairs,
+            length_histogram=records.length_histogram, pair_return_moments=records.pair_return_moments,
+            checkpoint_episodes=records.checkpoint_episodes, weighted=records.weighted,
+            title=run_title(run_dir, records.config), observation=recorded_observation(records.config))
+    except OSError as error:
+        raise McrlInputError(f"{error.filename or out}: cannot write the figure ({error.strerror or error})") from None
     return {"run_dir": str(run_dir), "diagnostics": report.to_dict(), "figures": [str(p) for p in figures]}

@@ -20,6 +20,7 @@ import dataclasses
 import datetime
 import io
 import json
+import math
 import platform
 import shutil
 from collections.abc import Callable
@@ -42,6 +43,8 @@ from mcrl._core.invocation import command_line
 from mcrl._core.rng import DEFAULT_STREAMS
 from mcrl._core.threads import default_threads
 from mcrl.control._rounds import ControlConfig, RoundHook, RoundMetrics, RunState, continue_control, control_result
+from mcrl.control._schedules import EpsilonSchedule
+from mcrl.control._tabular import METHODS as CONTROL_METHODS
 from mcrl.control._tabular import ControlResult
 from mcrl.runs._checkpoints import checkpoints, load_checkpoint, save_checkpoint
 from mcrl.runs._tensorboard import TensorBoardWriter
@@ -99,10 +102,69 @@ def read_recorded_config(run_dir: Path) -> dict[str, Any]:
 
 
 def config_from_record(path: Path, recorded: dict[str, Any]) -> ControlConfig:
+    """The :class:`ControlConfig` of a run's ``config.json`` (at ``path``), every field's type and range checked:
+    McrlInputError ``PATH: field 'NAME' must be ..., got VALUE`` naming the first wrong field."""
+    check_recorded_fields(path, recorded)
     try:
-        return ControlConfig.from_dict(recorded)
-    except (KeyError, TypeError, ValueError) as error:
-        raise McrlInputError(f"{path}: malformed configuration ({type(error).__name__}: {error})") from None
+        schedule = EpsilonSchedule(**recorded["schedule"])
+    except McrlInputError as error:
+        raise McrlInputError(f"{path}: field 'schedule': {error}") from None
+    return ControlConfig(recorded["env_id"], dict(recorded["env_options"]), recorded["method"],
+                         int(recorded["n_episodes"]), int(recorded["seed"]), float(recorded["gamma"]), schedule,
+                         int(recorded["max_steps"]), recorded["backend"], int(recorded["n_streams"]),
+                         int(recorded["round_size"]))
+
+
+def is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def is_number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+RECORDED_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
+    "env_id": ("a non-empty string", lambda v: isinstance(v, str) and v != ""),
+    "env_options": ("a JSON object", lambda v: isinstance(v, dict)),
+    "method": (f"one of {', '.join(CONTROL_METHODS)}", lambda v: v in CONTROL_METHODS),
+    "n_episodes": ("an integer >= 1", lambda v: is_int(v) and v >= 1),
+    "seed": ("an integer >= 0", lambda v: is_int(v) and v >= 0),
+    "gamma": ("a number in [0, 1]", lambda v: is_number(v) and 0 <= v <= 1),
+    "schedule": ("an object with kind, epsilon, scale and floor",
+                 lambda v: isinstance(v, dict) and set(v) == {"kind", "epsilon", "scale", "floor"}
+                 and isinstance(v["kind"], str) and all(is_number(v[k]) for k in ("epsilon", "scale", "floor"))),
+    "max_steps": ("an integer >= 1", lambda v: is_int(v) and v >= 1),
+    "backend": ("compiled or gymnasium", lambda v: v in ("compiled", "gymnasium")),
+    "n_streams": ("an integer >= 1", lambda v: is_int(v) and v >= 1),
+    "round_size": ("an integer >= 1", lambda v: is_int(v) and v >= 1),
+}
+"""The fields of ``config.json`` a run's result depends on: what each must be, and the check."""
+OPTIONAL_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
+    "checkpoint_every": ("null or an integer >= 1", lambda v: v is None or (is_int(v) and v >= 1)),
+    "tensorboard": ("true or false", lambda v: isinstance(v, bool)),
+    "resumed": ("a list", lambda v: isinstance(v, list)),
+}
+
+
+def check_recorded_fields(path: Path, recorded: dict[str, Any]) -> None:
+    """McrlInputError naming ``path`` and the first field of ``config.json`` that is missing or wrong."""
+    for name, (expected, valid) in RECORDED_FIELDS.items():
+        if name not in recorded:
+            raise McrlInputError(f"{path}: field {name!r} is missing")
+        if not valid(recorded[name]):
+            raise McrlInputError(f"{path}: field {name!r} must be {expected}, got {shown(recorded[name])}")
+    for name, (expected, valid) in OPTIONAL_FIELDS.items():
+        if name in recorded and not valid(recorded[name]):
+            raise McrlInputError(f"{path}: field {name!r} must be {expected}, got {shown(recorded[name])}")
+
+
+def shown(value) -> str:
+    """A recorded value as JSON, shortened to 60 characters."""
+    try:
+        text = json.dumps(value, allow_nan=True)
+    except (TypeError, ValueError):
+        text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def seeded(config: ControlConfig) -> ControlConfig:
@@ -389,12 +451,17 @@ def plan_resume(run_dir, n_episodes: int | None = None) -> ResumePlan:
     if config.backend != "compiled":
         raise McrlInputError(f"{run_dir}: the run used the {config.backend} backend, whose environments' random "
                              "state is not checkpointed, so it cannot be resumed")
-    env = make(config.env_id, backend=config.backend, **config.env_options)
+    try:
+        env = make(config.env_id, backend=config.backend, **config.env_options)
+    except McrlInputError as error:
+        raise McrlInputError(f"{run_dir / CONFIG}: fields 'env_id', 'env_options': {error}") from None
+    check_write_targets(run_dir, recorded)
     remove_leftovers(run_dir)
     manifests = checkpoints(run_dir)
     state = None
     if manifests:
         state = load_checkpoint(manifests[-1], recorded, (env.state_space.n, env.n_actions))
+    check_metrics_on_disk(run_dir, 0 if state is None else state.next_round)
     target = config.n_episodes if n_episodes is None else check_positive_int(n_episodes, "episodes")
     if target < config.n_episodes:
         raise McrlInputError(f"--episodes {target:,} is fewer than the {config.n_episodes:,} episodes {run_dir} "
@@ -403,6 +470,73 @@ def plan_resume(run_dir, n_episodes: int | None = None) -> ResumePlan:
     if state is not None:
         check_same_rounds(manifests[-1], config, extended, state)
     return ResumePlan(run_dir, env, extended, recorded, state, manifests[-1] if manifests else None)
+
+
+def check_write_targets(run_dir: Path, recorded: dict[str, Any]) -> None:
+    """McrlInputError, before a resumed run plays a round, when a path the run writes to is taken by the wrong
+    kind of entry (a folder where a file goes, a file where a folder goes): found now, not after the run."""
+    files = [CONFIG, METRICS, RESULT, DIAGNOSTICS]
+    folders = [METRIC_PARTS, FIGURES] + (["tensorboard"] if recorded.get("tensorboard") else [])
+    for name in files:
+        path = run_dir / name
+        if path.exists() and not path.is_file():
+            raise McrlInputError(f"{path}: a folder where the run writes its file {name}; move it away and resume "
+                                 "again")
+    for name in folders:
+        path = run_dir / name
+        if path.exists() and not path.is_dir():
+            raise McrlInputError(f"{path}: a file where the run writes its folder {name}/; move it away and resume "
+                                 "again")
+    figures = run_dir / FIGURES
+    if figures.is_dir():
+        for path in sorted(figures.glob("*.png")):
+            if not path.is_file():
+                raise McrlInputError(f"{path}: a folder where the run writes a figure; move it away and resume "
+                                     "again")
+
+
+def read_metrics_file(path: Path):
+    """The table of a metrics file (``metrics.parquet`` or a part), McrlInputError naming it unless it reads
+    whole with the columns and types of :func:`metrics_table`."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowException, ValueError) as error:
+        raise McrlInputError(f"{path}: cannot read the run's metrics, the file is corrupted or truncated "
+                             f"({str(error).splitlines()[0] if str(error) else type(error).__name__})") from None
+    if not table.schema.equals(metrics_table([]).schema, check_metadata=False):
+        raise McrlInputError(f"{path}: not the run's metrics: columns {', '.join(table.schema.names)} of types "
+                             f"{', '.join(str(t) for t in table.schema.types)}, expected "
+                             f"{', '.join(METRIC_COLUMNS)} (int64 round, episodes, n_truncated; float64 the rest)")
+    return table
+
+
+def check_metrics_on_disk(run_dir: Path, next_round: int) -> None:
+    """McrlInputError unless the metrics on disk (``metrics.parquet`` when present, else the parts in
+    ``metrics/``) are readable and hold each round ``0..next_round - 1`` once: a resumed run's metrics never
+    silently lack a round."""
+    merged = run_dir / METRICS
+    sources = [merged] if merged.is_file() else sorted((run_dir / METRIC_PARTS).glob("*.parquet")) \
+        if (run_dir / METRIC_PARTS).is_dir() else []
+    for path in sources:
+        if not path.is_file():
+            raise McrlInputError(f"{path}: a folder where the run keeps a metrics file; move it away and resume "
+                                 "again")
+    counts = np.zeros(next_round, np.int64)
+    for path in sources:
+        rounds = read_metrics_file(path).column("round").to_numpy()
+        rounds = rounds[(rounds >= 0) & (rounds < next_round)]
+        np.add.at(counts, rounds, 1)
+    where = merged if merged.is_file() else run_dir / METRIC_PARTS
+    for problem, rounds in (("no row", np.flatnonzero(counts == 0)), ("more than one row",
+                                                                       np.flatnonzero(counts > 1))):
+        if len(rounds):
+            listed = ", ".join(map(str, rounds[:10])) + (f" and {len(rounds) - 10} more" if len(rounds) > 10 else "")
+            raise McrlInputError(f"{where}: {problem} for round{'s' if len(rounds) > 1 else ''} {listed} (the "
+                                 f"checkpoint covers rounds 0 to {next_round - 1}, one row each); not resumed, as "
+                                 "its metrics.parquet would silently lack or repeat rounds")
 
 
 def check_same_rounds(path: Path, recorded: ControlConfig, extended: ControlConfig, state: RunState) -> None:
