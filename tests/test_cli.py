@@ -409,6 +409,12 @@ REFUSED_WITH_THEIR_REASON = {
     "more streams than episodes": (["control", "Blackjack-v1", "--episodes", "100", "--streams", "101"],
                                    "--streams 101 is more than the 100 episodes: each stream plays a block of at "
                                    "least one episode"),
+    "replications without qmc": ([*RW, "--replications", "5"],
+                                 "--replications does not apply with --variance-reduction none: it sets the "
+                                 "scramblings of qmc"),
+    "sub-envs of a table env": ([*RW, "--envs", "4"], "--envs does not apply with --method first-visit"),
+    "the visit rule of the approximate methods": ([*RW, "--visit", "first-visit"],
+                                                  "--visit does not apply with --method first-visit"),
     "a truthy number for a Gymnasium flag": (
         ["control", "FrozenLake-v1", "--episodes", "10", "--env-option", "is_slippery=5"],
         "FrozenLake-v1: option is_slippery must be true or false (default true), got 5"),

@@ -99,9 +99,9 @@ def predict(
     features: Annotated[str | None, typer.Option(
         metavar="F", help="Features of the approximate methods: aggregate:SIZE, polynomial:ORDER, fourier:ORDER, "
                           "tiles:TILINGS:TILES_PER_DIM[:HASH], onehot.")] = None,
-    visit: Annotated[Visit, typer.Option(
-        help="Gradient and least-squares Monte Carlo: update on every visit's return or the first's.")]
-    = Visit.every_visit,
+    visit: Annotated[Visit | None, typer.Option(
+        help="Gradient and least-squares Monte Carlo: update on every visit's return or the first's. Default "
+             "every-visit.")] = None,
     n: Annotated[int, typer.Option("--n", min=1, max=MAX_COUNT, help="The steps of --method n-step-td.")] = 1,
     ridge: Annotated[float, typer.Option(
         callback=number_in(0.0), help="Ridge penalty of --method least-squares, >= 0.")] = 0.0,
@@ -128,11 +128,11 @@ def predict(
     variance_reduction: Annotated[str, typer.Option(
         metavar="{none,antithetic,qmc,baseline,td}", help="Estimate the start value and first-visit v with a "
         "variance-reduction method and report its VRF against plain MC (docs/variance-reduction.md).")] = "none",
-    replications: Annotated[int, typer.Option(
-        min=2, help="With --variance-reduction qmc: independent Sobol scramblings.")] = 32,
-    envs: Annotated[int, typer.Option(
-        min=1, help="With a policy given as code or ONNX: sub-envs stepped together by Gymnasium's vector API.")]
-    = 64,
+    replications: Annotated[int | None, typer.Option(
+        min=2, help="With --variance-reduction qmc: independent Sobol scramblings. Default 32.")] = None,
+    envs: Annotated[int | None, typer.Option(
+        min=1, help="With a policy given as code or ONNX: sub-envs stepped together by Gymnasium's vector API. "
+                    "Default 64.")] = None,
     precision: Annotated[float | None, typer.Option(
         metavar="EPS", help="With a policy given as code or ONNX: run rounds of 1,000 episodes until the start "
                             "value's interval has half-width <= EPS (at most --episodes), by --precision-rule.")]
@@ -159,6 +159,11 @@ def predict(
     check_executor_options(executor, ray_address)
     if precision is None and precision_rule is not PrecisionRule.confidence_sequence:
         raise McrlInputError("--precision-rule applies with --precision")
+    refuse_options(f"--variance-reduction {variance_reduction}",
+                   {"--replications": replications is not None and variance_reduction != "qmc"},
+                   why="it sets the scramblings of qmc")
+    given = {"--envs": envs is not None, "--visit": visit is not None}
+    envs, visit = 64 if envs is None else envs, Visit.every_visit if visit is None else visit
     if is_function_spec(policy) and method.value in ALGORITHMS:  # vector observations: mcrl.cli._approximate
         from mcrl.cli._approximate import predict_agent_approximate_command
 
@@ -189,7 +194,7 @@ def predict(
                                  "--target q": target is not Target.v, "--step-size": step_size is not None,
                                  "--max-steps": max_steps is not None,
                                  "--streams": streams is not None, "--plot": plot is not None, "--seeds": seeds > 1,
-                                 "--run-dir": run_dir is not None,
+                                 "--run-dir": run_dir is not None, "--visit": given["--visit"],
                                  "--variance-reduction": variance_reduction != "none"})
     if precision is not None:
         raise McrlInputError("--precision applies to a policy given as code or ONNX (--policy agent.py:policy)")
@@ -198,6 +203,7 @@ def predict(
         from mcrl.envs._policy_specs import policy_from_spec
 
         refuse_options(f"--method {method.value}", {
+            "--envs": given["--envs"],
             "--target q": target is not Target.v, "--streams": streams is not None, "--plot": plot is not None,
             "--seeds": seeds > 1, "--run-dir": run_dir is not None, "--executor": executor is not None,
             "--variance-reduction": variance_reduction != "none",
@@ -211,7 +217,7 @@ def predict(
     if features is not None:
         raise McrlInputError("--features applies to --method gradient-mc, least-squares, td or n-step-td")
     refuse_options(f"--method {method.value}", {"--n": n != 1, "--ridge": ridge != 0.0,
-                                                "--no-standard-errors": not standard_errors})
+                                                "--no-standard-errors": not standard_errors, **given})
     from mcrl.envs._policy_specs import policy_from_spec
     from mcrl.prediction._tabular import predict_policy
 

@@ -32,12 +32,13 @@ def exact_start_value(env, policy, gamma: float) -> float | None:
 
 def run_variance_reduced_prediction(env, policy, policy_spec: str, method: str, episodes: int, *, seed: int,
                                     gamma: float, max_steps: int | None, streams: dict[str, int],
-                                    replications: int, exact: bool, json_output: bool) -> None:
+                                    replications: int | None, exact: bool, json_output: bool) -> None:
     """``mcrl predict --variance-reduction METHOD``: the estimate, plain MC on the same budget, the VRF."""
     from mcrl.variance._prediction import predict_variance_reduced
 
     result = predict_variance_reduced(env, policy, episodes, method=method, gamma=gamma, seed=seed,
-                                      max_steps=max_steps, replications=replications, **streams)
+                                      max_steps=max_steps,
+                                      **({} if replications is None else {"replications": replications}), **streams)
     exact_value = exact_start_value(env, policy, gamma) if exact else None
     document: dict[str, Any] = {"command": "predict", "env": env.id, "policy": policy_spec, "seed": seed,
                                 "variance_reduction": result.to_dict(), "exact_start_value": exact_value}
