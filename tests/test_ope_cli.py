@@ -243,6 +243,13 @@ def test_q_options_without_an_estimator_that_uses_a_q_are_refused(logs, tmp_path
     assert compared["settings"]["cross_fit_splits"] == 2
 
 
+def test_one_column_of_the_logs_cannot_be_read_as_two(logs):
+    for extra in ((), ("--stream",)):
+        proc = run_cli("evaluate", logs, "--target", "stick20", "--column", "reward=action", *extra)
+        assert (proc.returncode, proc.stderr) == (2, "error: the logs' column 'action' would be read as both action "
+                                                     "and reward; give each its own column (--column CANON=NAME)\n")
+
+
 def with_target_columns(logs: Path, directory: Path) -> tuple[Path, Path]:
     """The log with the target's probabilities in a renamed column (``score``), and as CSV without metadata with
     ``target_logp`` and the episode id under another name."""

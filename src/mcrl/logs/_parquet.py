@@ -320,7 +320,14 @@ class LogColumns:
         kinds |= {name: PROBABILITY for name in BEHAVIOR_COLUMNS if name in behavior}
         kinds |= extra or {}
         names = names or {}
-        return cls(kinds, {column: names.get(column, column) for column in kinds}, tuple(observations))
+        file_names = {column: names.get(column, column) for column in kinds}
+        read_as: dict[str, str] = {}
+        for column, name in file_names.items():
+            if name in read_as:
+                raise McrlInputError(f"the logs' column {name!r} would be read as both {read_as[name]} and {column}; "
+                                     "give each its own column (--column CANON=NAME)")
+            read_as[name] = column
+        return cls(kinds, file_names, tuple(observations))
 
     def subset(self, columns: Sequence[str]) -> LogColumns:
         """The same names restricted to ``columns`` (for a pass that needs only some of them)."""
