@@ -415,6 +415,9 @@ REFUSED_WITH_THEIR_REASON = {
     "sub-envs of a table env": ([*RW, "--envs", "4"], "--envs does not apply with --method first-visit"),
     "the visit rule of the approximate methods": ([*RW, "--visit", "first-visit"],
                                                   "--visit does not apply with --method first-visit"),
+    "a policy compared with itself": (["compare", "Blackjack-v1", "--policies", "stick20,stick20", "--episodes",
+                                       "100"], "--policies stick20 and stick20 act the same in every state: their "
+                                               "difference is 0 without an episode"),
     "a truthy number for a Gymnasium flag": (
         ["control", "FrozenLake-v1", "--episodes", "10", "--env-option", "is_slippery=5"],
         "FrozenLake-v1: option is_slippery must be true or false (default true), got 5"),

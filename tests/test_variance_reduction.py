@@ -263,3 +263,17 @@ def test_cli_refuses_options_variance_reduction_cannot_honour(capsys, extra, nam
     assert code == 2 and stdout == ""
     assert stderr == (f"error: {named} does not apply with --variance-reduction antithetic: it estimates first-visit v "
                       "on the compiled simulator in one run\n")
+
+
+def test_runs_cut_at_the_step_limit_are_counted_and_warned_of_beside_exact_values(capsys):
+    code, stdout, stderr = run_cli(capsys, "compare", "Blackjack-v1", "--policies", "stick20,stick17", "--episodes",
+                                   "1000", "--max-steps", "1", "--json")
+    comparison = json.loads(stdout)["comparison"]
+    assert code == 0 and comparison["n_truncated"] > 0
+    assert stderr.startswith(f"warning: {comparison['n_truncated']:,} of 4,000 episodes were cut at the step limit")
+    code, stdout, stderr = run_cli(capsys, "compare", "Blackjack-v1", "--policies", "stick20,stick17", "--episodes",
+                                   "1000", "--json")
+    assert json.loads(stdout)["comparison"]["n_truncated"] == 0 and "cut at the step limit" not in stderr
+    code, stdout, stderr = run_cli(capsys, "predict", "Blackjack-v1", "--policy", "stick20", "--variance-reduction",
+                                   "td", "--max-steps", "1", "--episodes", "1000", "--json")
+    assert code == 0 and "of 1,000 episodes were cut at the step limit" in stderr

@@ -82,6 +82,14 @@ def warn(message: str) -> None:
     warnings.warn(message, CliWarning, stacklevel=2)
 
 
+def warn_if_cut(n_truncated: int, n_episodes: int) -> None:
+    """The warning of a run compared with exact values when some of its episodes were cut at the step limit."""
+    if n_truncated:
+        warn(f"{n_truncated:,} of {n_episodes:,} episodes were cut at the step limit: their returns are partial, "
+             "while the exact values assume episodes run to the end (raise --max-steps or the env's "
+             "max_episode_steps to compare)")
+
+
 def emit_json(document: dict[str, Any]) -> None:
     stdout = command_stdout()
     stdout.write(out.json_text(document) + "\n")

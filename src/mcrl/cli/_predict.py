@@ -22,6 +22,7 @@ from mcrl.cli._console import (
     say,
     spinner,
     warn,
+    warn_if_cut,
     write_figures,
 )
 from mcrl.cli._options import (
@@ -82,10 +83,7 @@ def prediction_exact(env, policy, result, gamma: float, enabled: bool):
     if solution is None:
         return None, None, None
     exact_values = solution.v if result.target == "v" else solution.q
-    if result.n_truncated:
-        warn(f"{result.n_truncated:,} of {result.n_episodes:,} episodes were cut at the step limit: their returns are "
-             "partial, while the exact values assume episodes run to the end (raise --max-steps or the env's "
-             "max_episode_steps to compare)")
+    warn_if_cut(result.n_truncated, result.n_episodes)
     return solution, exact_values, out.prediction_errors(result.values, result.standard_error, exact_values)
 
 

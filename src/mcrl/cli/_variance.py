@@ -8,8 +8,10 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from mcrl._core.errors import McrlInputError
-from mcrl.cli._console import emit_json, rich_console, say
+from mcrl.cli._console import emit_json, rich_console, say, warn_if_cut
 
 
 def vrf_text(vrf: float | None, interval, level: float) -> str:
@@ -40,6 +42,8 @@ def run_variance_reduced_prediction(env, policy, policy_spec: str, method: str, 
                                       max_steps=max_steps,
                                       **({} if replications is None else {"replications": replications}), **streams)
     exact_value = exact_start_value(env, policy, gamma) if exact else None
+    if exact_value is not None:
+        warn_if_cut(result.n_truncated, result.n_episodes)
     document: dict[str, Any] = {"command": "predict", "env": env.id, "policy": policy_spec, "seed": seed,
                                 "variance_reduction": result.to_dict(), "exact_start_value": exact_value}
     if json_output:
@@ -74,10 +78,17 @@ def run_comparison(env, policies: str, episodes: int, *, crn: bool, seed: int, g
     if len(specs) != 2 or not all(specs):
         raise McrlInputError(f"--policies needs two policies separated by a comma, got {policies!r}")
     pi_a, pi_b = (policy_from_spec(spec, env) for spec in specs)
+    same_states = np.array_equal(pi_a.defined, pi_b.defined)
+    if same_states and np.array_equal(pi_a.probs[pi_a.defined], pi_b.probs[pi_b.defined]):
+        raise McrlInputError(f"--policies {specs[0]} and {specs[1]} act the same in every state: their difference is "
+                             "0 without an episode")
     result = compare_policies(env, pi_a, pi_b, episodes, crn=crn, gamma=gamma, seed=seed, max_steps=max_steps,
                               **streams)
     exact_a, exact_b = (exact_start_value(env, pi, gamma) if exact else None for pi in (pi_a, pi_b))
     exact_difference = None if exact_a is None or exact_b is None else exact_a - exact_b
+    if exact_difference is not None:
+        runs = 4 if result.independent_difference is not None and result.crn else 2
+        warn_if_cut(result.n_truncated, runs * result.n_episodes)
     document = {"command": "compare", "env": env.id, "policies": specs, "seed": seed,
                 "comparison": result.to_dict(), "exact_difference": exact_difference}
     if json_output:

@@ -69,6 +69,8 @@ class PolicyComparison:
     dimension: int
     seconds: float
     confidence_level: float = 0.95
+    n_truncated: int = 0
+    """Episodes cut at the step limit, over every run of both policies (their returns are partial)."""
 
     def confidence_interval(self, confidence_level: float = 0.95) -> tuple[float, float]:
         """Normal interval of the difference ``v_A - v_B``."""
@@ -88,13 +90,14 @@ class PolicyComparison:
             "variance_reduction": self.variance_reduction,
             "variance_reduction_interval": self.variance_reduction_interval,
             "variance_reduction_interval_method": "delta method on log(se_independent^2 / se_crn^2)",
-            "n_episodes": self.n_episodes, "gamma": self.gamma, "dimension": self.dimension, "seconds": self.seconds,
+            "n_episodes": self.n_episodes, "n_truncated": self.n_truncated, "gamma": self.gamma,
+            "dimension": self.dimension, "seconds": self.seconds,
         })
 
 
-def start_returns_of(env, policy, seqs, counts, d_env, max_steps, gamma, threads) -> np.ndarray:
-    """float64 ``[n]``: ``G_0`` of episodes of ``policy``, block ``b`` driven by uniforms and generators from
-    ``seqs[b]`` (so two policies given the same ``seqs`` share their random numbers)."""
+def start_returns_of(env, policy, seqs, counts, d_env, max_steps, gamma, threads) -> tuple[np.ndarray, int]:
+    """``(G_0 [n], episodes cut at the step limit)`` of episodes of ``policy``, block ``b`` driven by uniforms and
+    generators from ``seqs[b]`` (so two policies given the same ``seqs`` share their random numbers)."""
     d_policy = 0 if policy.is_deterministic else d_env
 
     def block(job):
@@ -104,9 +107,10 @@ def start_returns_of(env, policy, seqs, counts, d_env, max_steps, gamma, threads
         episodes = simulate_uniform(env, policy, u[:, :d_env], u[:, d_env:], np.random.Generator(np.random.PCG64(
             env_seq)), np.random.Generator(np.random.PCG64(policy_seq)), max_steps)
         policy.require_defined(episodes.obs, f" (visited while simulating {env.id})")
-        return episodes.start_returns(gamma)
+        return episodes.start_returns(gamma), episodes.n_truncated
 
-    return np.concatenate(run_blocks(block, [(s, c) for s, c in zip(seqs, counts, strict=True) if c > 0], threads))
+    parts = run_blocks(block, [(s, c) for s, c in zip(seqs, counts, strict=True) if c > 0], threads)
+    return np.concatenate([returns for returns, _ in parts]), sum(cut for _, cut in parts)
 
 
 def paired_terms_interval(a: np.ndarray, b: np.ndarray, d: np.ndarray, confidence_level: float
@@ -153,8 +157,13 @@ def compare_policies(env: Environment, policy_a: TabularPolicy, policy_b: Tabula
 
     shared_blocks, a_blocks, b_blocks = (seq.spawn(n_blocks) for seq in (shared_seq, a_seq, b_seq))
 
+    n_truncated = 0
+
     def run(policy: TabularPolicy, blocks: list[np.random.SeedSequence]) -> np.ndarray:
-        return start_returns_of(env, policy, blocks, counts, d_env, max_steps, gamma, threads)
+        nonlocal n_truncated
+        returns, cut = start_returns_of(env, policy, blocks, counts, d_env, max_steps, gamma, threads)
+        n_truncated += cut
+        return returns
 
     independent = None
     if not crn or measure_reduction:
@@ -182,4 +191,4 @@ def compare_policies(env: Environment, policy_a: TabularPolicy, policy_b: Tabula
     return PolicyComparison(
         (policy_a.name, policy_b.name), crn, float(g_a.mean()), float(g_b.mean()), se_a, se_b,
         float(g_a.mean() - g_b.mean()), se, correlation, ind_diff, ind_se, vrf, interval, n_episodes, gamma, d_env,
-        time.perf_counter() - start, confidence_level)
+        time.perf_counter() - start, confidence_level, n_truncated)
