@@ -250,6 +250,14 @@ def test_one_column_of_the_logs_cannot_be_read_as_two(logs):
                                                      "and reward; give each its own column (--column CANON=NAME)\n")
 
 
+def test_env_options_that_contradict_the_logs_recorded_ones_are_refused(logs):
+    proc = run_cli("evaluate", logs, "--env", "Blackjack-v1", "--env-option", "sab=false", "--target", "stick20",
+                   "--estimators", "epdis", "--reward-model", "env")
+    assert proc.returncode == 2
+    assert proc.stderr == (f"error: --env-option sab=false contradicts the options Blackjack-v1 was played with in "
+                           f"{logs} (natural=false, sab=true); leave them out\n")
+
+
 def with_target_columns(logs: Path, directory: Path) -> tuple[Path, Path]:
     """The log with the target's probabilities in a renamed column (``score``), and as CSV without metadata with
     ``target_logp`` and the episode id under another name."""

@@ -4,6 +4,7 @@ partitioned (``--executor``) or over seeds (``--seeds``), with the report (``--r
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -393,7 +394,13 @@ def evaluation_env(logs: Path, env_id: str | None, env_option: list[str] | None,
     if this machine knows it, else None; and the spaces that metadata records (None without it), which a policy is
     read over when there is no env (:func:`policy_spaces`)."""
     if env_id is not None:
-        return make_env(env_id, env_option), None
+        env = make_env(env_id, env_option)
+        recorded = recorded_spaces(logs) if env_option else None
+        if recorded is not None and recorded.id == env.id and (recorded.options or {}) != env.options:
+            played = ", ".join(f"{key}={json.dumps(value)}" for key, value in (recorded.options or {}).items())
+            raise McrlInputError(f"--env-option {' '.join(env_option)} contradicts the options {env.id} was played "
+                                 f"with in {logs} ({played or 'none'}); leave them out")
+        return env, None
     if env_option:
         raise McrlInputError("--env-option needs --env")
     if not needed:
