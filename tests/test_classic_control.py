@@ -304,6 +304,9 @@ def test_linear_softmax_file_loads_and_runs_in_the_compiled_rollout(tmp_path):
     ({"kind": "linear-softmax", "weights": [[1.0]]}, 'no "bias"'),
     ([1, 2], "must hold a JSON object, it holds an array"),
     ('{"kind": "linear-softmax", "weights": [[1.0]', "not valid JSON"),
+    ('{"kind": "linear-softmax", "weights": [[1.0]], "bias": [0.0], "bias": [1.0]}',
+     'the key "bias" appears twice in one JSON object'),
+    ({"kind": "linear-softmax", "weights": [[1.0]], "bias": [0.0], "biases": [1.0]}, 'unknown key "biases"'),
 ])
 def test_bad_linear_softmax_files_are_one_line_naming_the_file(tmp_path, document, problem):
     path = write(tmp_path, "policy.json", document)

@@ -605,7 +605,8 @@ def test_corrupted_files(tmp_path, blackjack):
     assert error_of(latin, env=blackjack) == f"{latin}: line 2: not valid JSON Lines (the text is not UTF-8)"
     twice = tmp_path / "twice.jsonl"
     twice.write_text(lines[0] + "\n" + lines[1].replace('{"episode_id": 3,', '{"episode_id": 3, "t": 1,') + "\n")
-    assert error_of(twice, env=blackjack) == f"{twice}: row 1 (line 2): key 't' appears twice in the object"
+    assert error_of(twice, env=blackjack) == (f'{twice}: row 1 (line 2): the key "t" appears twice in one JSON object; '
+                                                "each key must appear once")
     gz = tmp_path / "log.csv.gz"
     gz.write_bytes(gzip.compress(write_log(table, tmp_path / "log", "csv").read_bytes())[:-30])
     assert error_of(gz, env=blackjack).startswith(f"{gz}: ")

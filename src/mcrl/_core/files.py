@@ -6,7 +6,7 @@ import json
 import os
 from collections.abc import Callable
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 from mcrl._core.errors import McrlInputError
 
@@ -73,3 +73,21 @@ def made_folder(path, what: str = "output folder") -> Path:
     except OSError as error:
         raise McrlInputError(f"{what} {folder}: {error.strerror or error}") from None
     return folder
+
+
+class RepeatedKeyError(ValueError):
+    """A JSON object holds a key twice (``json.loads`` would keep the last value silently)."""
+
+    def __init__(self, key: str):
+        super().__init__(f"the key {json.dumps(key)} appears twice in one JSON object; each key must appear once")
+        self.key = key
+
+
+def object_without_repeated_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """``object_pairs_hook`` of ``json.loads``: the object, or :class:`RepeatedKeyError` for a key it holds twice."""
+    document: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in document:
+            raise RepeatedKeyError(key)
+        document[key] = value
+    return document

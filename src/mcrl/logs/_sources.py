@@ -19,6 +19,7 @@ import pyarrow.csv as pa_csv
 import pyarrow.json as pa_json
 
 from mcrl._core.errors import McrlInputError, error_first_line
+from mcrl._core.files import object_without_repeated_keys
 from mcrl.logs._parquet import (
     ARROW_TYPES,
     BEHAVIOR_COLUMNS,
@@ -343,7 +344,7 @@ def json_records(chunk: bytes, first_row: int, first_line: int, file: Path) -> l
     except UnicodeDecodeError as error:
         line = first_line + chunk[:error.start].count(b"\n")
         raise McrlInputError(f"{file}: line {line}: not valid JSON Lines (the text is not UTF-8)") from None
-    decoder = json.JSONDecoder(object_pairs_hook=_object_without_repeated_keys)
+    decoder = json.JSONDecoder(object_pairs_hook=object_without_repeated_keys)
     records, i = [], WHITESPACE.match(text, 0).end()
     while i < len(text):
         row = first_row + len(records)
@@ -360,14 +361,6 @@ def json_records(chunk: bytes, first_row: int, first_line: int, file: Path) -> l
         records.append(value)
         i = WHITESPACE.match(text, i).end()
     return records
-
-
-def _object_without_repeated_keys(pairs: list[tuple[str, Any]]) -> dict:
-    keys = [key for key, _ in pairs]
-    repeated = next((key for key in keys if keys.count(key) > 1), None)
-    if repeated is not None:
-        raise ValueError(f"key {repeated!r} appears twice in the object")
-    return dict(pairs)
 
 
 INT64_RANGE = (-(2**63), 2**63)

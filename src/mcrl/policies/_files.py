@@ -15,7 +15,6 @@ metadata. Nothing is ever unpickled or evaluated.
 
 from __future__ import annotations
 
-import functools
 import json
 import re
 from collections.abc import Callable
@@ -27,6 +26,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from mcrl._core.errors import McrlInputError
+from mcrl._core.files import RepeatedKeyError, object_without_repeated_keys
 from mcrl._core.spaces import StateSpace
 from mcrl.policies._tabular import PROBABILITY_TOLERANCE, TabularPolicy
 
@@ -217,7 +217,9 @@ def json_document(path: Path) -> dict[str, Any]:
     except OSError as error:
         raise McrlInputError(f"{path}: cannot read the policy file ({error.strerror or error})") from None
     try:
-        document = json.loads(text, object_pairs_hook=functools.partial(_object_without_repeated_keys, path))
+        document = json.loads(text, object_pairs_hook=object_without_repeated_keys)
+    except RepeatedKeyError as error:
+        raise McrlInputError(f"{path}: {error}") from None
     except json.JSONDecodeError as error:
         raise McrlInputError(
             f"{path}: not valid JSON ({error.msg} at line {error.lineno}, column {error.colno})"
@@ -226,17 +228,6 @@ def json_document(path: Path) -> dict[str, Any]:
         found = type(document).__name__
         raise McrlInputError(f"{path}: a policy file must hold a JSON object, found {found}")
     check_keys(document, (*HEADER_KEYS, "states"), str(path))
-    return document
-
-
-def _object_without_repeated_keys(path: Path, pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    """A JSON object, or McrlInputError naming a key it has twice (json.loads would keep the last silently)."""
-    document: dict[str, Any] = {}
-    for key, value in pairs:
-        if key in document:
-            raise McrlInputError(f"{path}: the key {json.dumps(key)} appears twice in one JSON object; each key "
-                                 "must appear once")
-        document[key] = value
     return document
 
 
@@ -358,7 +349,9 @@ def parquet_header(path: Path, schema: pa.Schema) -> dict[str, Any] | None:
     if raw is None:
         return None
     try:
-        header = json.loads(raw, object_pairs_hook=functools.partial(_object_without_repeated_keys, path))
+        header = json.loads(raw, object_pairs_hook=object_without_repeated_keys)
+    except RepeatedKeyError as error:
+        raise McrlInputError(f"{path}: the 'mcrl' schema metadata: {error}") from None
     except (ValueError, UnicodeDecodeError):
         raise McrlInputError(f"{path}: the 'mcrl' schema metadata is not valid JSON") from None
     if not isinstance(header, dict):

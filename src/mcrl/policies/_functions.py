@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from mcrl._core.errors import McrlInputError, first_line
+from mcrl._core.files import RepeatedKeyError, object_without_repeated_keys
 
 __all__ = ["FUNCTION_SPEC_HELP", "LINEAR_SOFTMAX_KIND", "ObservationFunction", "is_function_spec",
            "is_linear_softmax_file", "load_function", "load_linear_softmax", "softmax"]
@@ -182,7 +183,9 @@ def read_linear_softmax(path: Path, label: str) -> tuple[np.ndarray, np.ndarray]
     if not path.is_file():
         raise McrlInputError(f"{label}: no such file {path}")
     try:
-        document = json.loads(path.read_text(encoding="utf-8"))
+        document = json.loads(path.read_text(encoding="utf-8"), object_pairs_hook=object_without_repeated_keys)
+    except RepeatedKeyError as error:
+        raise McrlInputError(f"{label}: {error}") from None
     except UnicodeDecodeError:
         raise McrlInputError(f"{label}: not a JSON file (it is not UTF-8 text)") from None
     except json.JSONDecodeError as error:
@@ -196,6 +199,10 @@ def read_linear_softmax(path: Path, label: str) -> tuple[np.ndarray, np.ndarray]
         raise McrlInputError(f'{label}: no "kind"; a linear-softmax policy file has "kind": "{LINEAR_SOFTMAX_KIND}"')
     if document["kind"] != LINEAR_SOFTMAX_KIND:
         raise McrlInputError(f'{label}: "kind" is {json.dumps(document["kind"])}, not "{LINEAR_SOFTMAX_KIND}"')
+    unknown = sorted(set(document) - {"kind", "weights", "bias"})
+    if unknown:
+        raise McrlInputError(f'{label}: unknown key {json.dumps(unknown[0])}; a linear-softmax file has "kind", '
+                             '"weights" and "bias"')
     for key in ("weights", "bias"):
         if key not in document:
             raise McrlInputError(f'{label}: no "{key}" (a linear-softmax file has "weights", one row of numbers per '
