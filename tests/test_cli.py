@@ -481,6 +481,28 @@ def test_an_output_onto_the_commands_own_files_is_refused_before_the_work(tmp_pa
     assert not (tmp_path / "y.json").exists()
 
 
+def test_a_bad_recorded_environment_is_named_with_the_file_that_records_it(tmp_path):
+    run_dir = tmp_path / "run"
+    assert run_cli("control", "Blackjack-v1", "--episodes", "1000", "--run-dir", run_dir, "--json").returncode == 0
+    config = json.loads((run_dir / "config.json").read_text())
+    (run_dir / "config.json").write_text(json.dumps({**config, "env_options": {"bogus": 1}}))
+    proc = run_cli("control", "--resume", run_dir)
+    assert proc.returncode == 2 and proc.stderr.startswith(f"error: {run_dir / 'config.json'}: ")
+    assert "unknown option 'bogus'" in proc.stderr
+    import pyarrow.parquet as pq
+
+    logs = tmp_path / "logs.parquet"
+    assert run_cli("simulate", "Blackjack-v1", "--policy", "uniform", "--episodes", "50", "--out", logs).returncode == 0
+    table = pq.read_table(logs)
+    layout = json.loads(table.schema.metadata[b"mcrl"])
+    pq.write_table(table.replace_schema_metadata({b"mcrl": json.dumps({**layout, "env_options": {"bogus": 1}})}),
+                   logs)
+    proc = run_cli("evaluate", logs, "--target", "stick20")
+    assert proc.returncode == 2 and proc.stderr == (
+        f"error: {logs}: the environment its metadata records: Blackjack-v1: unknown option 'bogus'; valid options: "
+        "natural, sab\n")
+
+
 def test_the_exponential_floor_and_the_inverse_scale_still_apply():
     for schedule in (["--schedule", "exponential", "--epsilon-floor", "0.05"], ["--schedule", "inverse",
                                                                                  "--schedule-scale", "100"]):

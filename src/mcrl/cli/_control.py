@@ -195,7 +195,12 @@ def control(
     if streams is not None and streams > episodes:
         raise McrlInputError(f"--streams {streams:,} is more than the {episodes:,} episodes: each stream plays a block "
                              "of at least one episode")
-    env = make_env(env_id, env_option, backend)
+    try:
+        env = make_env(env_id, env_option, backend)
+    except McrlInputError as error:
+        if resume is None:
+            raise
+        raise McrlInputError(f"{resume / 'config.json'}: the recorded environment: {error}") from None
     schedule_used = epsilon_schedule(method, schedule, epsilon, schedule_scale, epsilon_floor)
     from mcrl.control import _adaptive
 

@@ -411,9 +411,9 @@ def evaluation_env(logs: Path, env_id: str | None, env_option: list[str] | None,
     if recorded is not None and recorded.id is not None:
         try:
             return make(recorded.id, **(recorded.options or {})), recorded
-        except McrlInputError:
-            if is_known_environment(recorded.id):
-                raise  # a known env with bad options
+        except McrlInputError as error:
+            if is_known_environment(recorded.id):  # a known env with bad options
+                raise McrlInputError(f"{logs}: the environment its metadata records: {error}") from None
     return None, recorded
 
 
