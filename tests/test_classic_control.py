@@ -307,6 +307,8 @@ def test_linear_softmax_file_loads_and_runs_in_the_compiled_rollout(tmp_path):
     ('{"kind": "linear-softmax", "weights": [[1.0]], "bias": [0.0], "bias": [1.0]}',
      'the key "bias" appears twice in one JSON object'),
     ({"kind": "linear-softmax", "weights": [[1.0]], "bias": [0.0], "biases": [1.0]}, 'unknown key "biases"'),
+    ({"kind": "linear-softmax", "weights": [[1e308]], "bias": [0.0]},
+     '"weights" row 0 entry 0 is 1e+308, beyond +-1e+100, where the logits overflow float64'),
 ])
 def test_bad_linear_softmax_files_are_one_line_naming_the_file(tmp_path, document, problem):
     path = write(tmp_path, "policy.json", document)

@@ -235,8 +235,14 @@ def read_linear_softmax(path: Path, label: str) -> tuple[np.ndarray, np.ndarray]
     return weights, bias
 
 
+LOGIT_PART_LIMIT = 1e100
+"""The largest ``|w|`` or ``|b|`` of a linear-softmax file: past it ``w . obs + b`` overflows float64 on ordinary
+observations, and a softmax of infinite logits is NaN."""
+
+
 def finite_number(value: Any, where: str, label: str) -> float:
-    """``value`` as a float; McrlInputError unless it is a finite JSON number (not a boolean)."""
+    """``value`` as a float; McrlInputError unless it is a finite JSON number (not a boolean) within
+    :data:`LOGIT_PART_LIMIT`."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise McrlInputError(f"{label}: {where} is {json.dumps(value)[:40]}, not a number")
     try:
@@ -246,6 +252,9 @@ def finite_number(value: Any, where: str, label: str) -> float:
     if not math.isfinite(number):
         raise McrlInputError(f"{label}: {where} is {value if isinstance(value, float) else 'too large'}, not a "
                              "finite number")
+    if abs(number) > LOGIT_PART_LIMIT:
+        raise McrlInputError(f"{label}: {where} is {number:g}, beyond +-{LOGIT_PART_LIMIT:g}, where the logits "
+                             "overflow float64")
     return number
 
 
