@@ -61,16 +61,40 @@ def td_critic(walk):
 
 def test_a_policy_function_becomes_the_table_it_describes():
     env = make("Blackjack-v1")
-    table = policy_table(ObservationFunction.of_callable(stick20, role="policy"), env)
+    table, problems = policy_table(ObservationFunction.of_callable(stick20, role="policy"), env)
     np.testing.assert_array_equal(table.probs, blackjack_threshold_policy(20).probs)
-    halves = policy_table(ObservationFunction.of_callable(lambda obs: np.full((len(obs), 2), 0.5), role="policy"),
-                          env)
+    assert problems == [None] * env.state_space.n
+    halves, _ = policy_table(ObservationFunction.of_callable(lambda obs: np.full((len(obs), 2), 0.5),
+                                                             role="policy"), env)
     np.testing.assert_array_equal(halves.probs, uniform_policy(env.state_space, 2).probs)
     n = env.state_space.n
     with pytest.raises(McrlInputError, match=rf"returned an array of shape \({n}, 3\) for the {n} states"):
         policy_table(ObservationFunction.of_callable(lambda obs: np.full((len(obs), 3), 1 / 3), role="policy"), env)
-    with pytest.raises(McrlInputError, match=r"action 2 in state \[[0-9., ]+\]; actions are integers in \[0, 1\]"):
-        policy_table(ObservationFunction.of_callable(lambda obs: np.full(len(obs), 2), role="policy"), env)
+    _, problems = policy_table(ObservationFunction.of_callable(lambda obs: np.full(len(obs), 2), role="policy"), env)
+    assert problems[0] == "returned action 2; actions are integers in [0, 1]"
+
+
+def test_a_policy_or_critic_may_answer_anything_where_the_episodes_never_go():
+    # Blackjack never deals a player sum below 4: NaN there is fine; NaN at a sum of 19, which episodes reach, is not
+    def nan_where(sums):
+        def policy(obs):
+            probs = np.where((obs[:, 0] < 20)[:, None], [0.0, 1.0], [1.0, 0.0])
+            probs[np.isin(obs[:, 0], sums)] = np.nan
+            return probs
+        return ObservationFunction.of_callable(policy, role="policy")
+
+    env = make("Blackjack-v1")
+    critic = ObservationFunction.of_callable(lambda obs: np.where(obs[:, 0] < 4, np.nan, 0.0), role="critic")
+    unreachable = rollout_table_agent(env, nan_where([0, 1, 2, 3]), 2000, seed=4, critic=critic)
+    plain = rollout_table_agent(env, ObservationFunction.of_callable(stick20, role="policy"), 2000, seed=4)
+    np.testing.assert_array_equal(unreachable.returns, plain.returns)
+    with pytest.raises(McrlInputError, match=r", in state \[19\.0, [0-9.]+, [01]\.0\] \(which the episodes visit\), "
+                                             r"returned probabilities \[nan, nan\]"):
+        rollout_table_agent(env, nan_where([19]), 2000, seed=4)
+    inf_at_19 = ObservationFunction.of_callable(lambda obs: np.where(obs[:, 0] == 19, np.inf, 0.0), role="critic")
+    with pytest.raises(McrlInputError, match=r"returned inf: values must be finite"):
+        rollout_table_agent(env, ObservationFunction.of_callable(stick20, role="policy"), 2000, seed=4,
+                            critic=inf_at_19)
 
 
 def test_the_episodes_are_those_of_simulate_with_the_table(walk):

@@ -22,11 +22,10 @@ from mcrl.envs._agents import AgentReturns
 from mcrl.envs._base import Environment
 from mcrl.envs._rollouts import simulate
 from mcrl.episodes._returns import discounted_returns
-from mcrl.policies._distributions import first_invalid_row
 from mcrl.policies._functions import ObservationFunction
-from mcrl.policies._tabular import PROBABILITY_TOLERANCE, TabularPolicy
+from mcrl.policies._tabular import PROBABILITY_TOLERANCE, TabularPolicy, distribution_rows
 
-__all__ = ["critic_table", "policy_table", "rollout_table_agent", "state_observations"]
+__all__ = ["critic_table", "policy_table", "refuse_visited", "rollout_table_agent", "state_observations"]
 
 
 def state_observations(env: Environment) -> np.ndarray:
@@ -35,32 +34,43 @@ def state_observations(env: Environment) -> np.ndarray:
     return np.stack(space.components(np.arange(space.n)), axis=1).astype(np.float64)
 
 
-def policy_table(policy: ObservationFunction, env: Environment) -> TabularPolicy:
-    """The table ``pi(a | s)`` of a policy function called on the observations of every state: its probabilities
-    ``[n_states, k]``, or its actions ``[n_states]`` as a deterministic table; McrlInputError naming the policy and
-    the state for output of another shape or invalid values."""
+def policy_table(policy: ObservationFunction, env: Environment) -> tuple[TabularPolicy, list[str | None]]:
+    """The table ``pi(a | s)`` of a policy function called on the observations of every state (its probabilities
+    ``[n_states, k]``, or its actions ``[n_states]`` as a deterministic table), and for each state what is wrong
+    with its output (None where nothing is): such a state is refused only if an episode visits it
+    (:func:`refuse_visited`; a function need not answer for states the env never reaches, Blackjack's sums below 4).
+    McrlInputError for output of another shape."""
     observation = state_observations(env)
     output = policy(observation)
     n, k = env.state_space.n, env.n_actions
+    problems: list[str | None] = [None] * n
     if output.shape == (n,):
-        actions = output.astype(np.int64)
-        bad = np.flatnonzero(~((actions == output) & (actions >= 0) & (actions < k)))
-        if bad.size:
-            raise McrlInputError(f"policy {policy.name} returned action {output[bad[0]]:g} in state "
-                                 f"{observation[bad[0]].tolist()}; actions are integers in [0, {k - 1}]")
+        with np.errstate(invalid="ignore"):
+            actions = output.astype(np.int64)
+        bad = ~((actions == output) & (actions >= 0) & (actions < k))
+        for i in np.flatnonzero(bad):
+            problems[i] = f"returned action {output[i]:g}; actions are integers in [0, {k - 1}]"
         probs = np.zeros((n, k))
-        probs[np.arange(n), actions] = 1.0
+        probs[np.arange(n), np.where(bad, 0, actions)] = 1.0
     elif output.shape == (n, k):
-        bad = first_invalid_row(output, np.zeros(n, np.int64), PROBABILITY_TOLERANCE)
-        if bad >= 0:
-            raise McrlInputError(f"policy {policy.name} returned probabilities {output[bad].tolist()} in state "
-                                 f"{observation[bad].tolist()}: each row must be in [0, 1] and sum to 1 within "
-                                 f"{PROBABILITY_TOLERANCE}")
-        probs = output / output.sum(axis=1, keepdims=True)
+        bad = ~distribution_rows(output)
+        for i in np.flatnonzero(bad):
+            problems[i] = (f"returned probabilities {output[i].tolist()}: each row must be in [0, 1] and sum to 1 "
+                           f"within {PROBABILITY_TOLERANCE}")
+        probs = np.where(bad[:, None], 1.0 / k, output)
     else:
         raise McrlInputError(f"policy {policy.name} returned an array of shape {output.shape} for the {n} states of "
                              f"{env.id}; expected [{n}, {k}] probabilities or [{n}] actions")
-    return TabularPolicy(probs, np.ones(n, bool), env.state_space, policy.name)
+    # a row that is not a distribution is played uniformly: an episode that reaches it is refused afterwards
+    return TabularPolicy(probs, np.ones(n, bool), env.state_space, policy.name), problems
+
+
+def refuse_visited(what: str, problems: list[str | None], visited: np.ndarray, env: Environment) -> None:
+    """McrlInputError for the first state of ``visited`` (flat indices, in visiting order) with a problem."""
+    for state in visited:
+        if problems[state] is not None:
+            observation = state_observations(env)[state].tolist()
+            raise McrlInputError(f"{what}, in state {observation} (which the episodes visit), {problems[state]}")
 
 
 def rollout_table_agent(env: Environment, policy: ObservationFunction, n_episodes: int, *,
@@ -70,12 +80,19 @@ def rollout_table_agent(env: Environment, policy: ObservationFunction, n_episode
     and the returns ``G_t`` of every step when ``critic`` is given."""
     check_positive_int(n_episodes, "episodes")
     start = time.perf_counter()
-    batch = simulate(env, policy_table(policy, env), n_episodes, seed=seed)
+    table, problems = policy_table(policy, env)
+    batch = simulate(env, table, n_episodes, seed=seed)
+    refuse_visited(f"policy {policy.name}", problems, batch.state, env)
     g_t = discounted_returns(batch.reward, batch.offsets, gamma)
     critic_t = None
     if critic is not None:
-        table = critic_table(critic, critic_kind, env)
-        critic_t = table[batch.state] if critic_kind == "v" else table[batch.state, batch.action]
+        values = critic_table(critic, critic_kind, env)
+        critic_t = values[batch.state] if critic_kind == "v" else values[batch.state, batch.action]
+        finite = np.isfinite(critic_t)
+        if not finite.all():
+            state = int(batch.state[np.argmin(finite)])
+            raise McrlInputError(f"critic {critic.name}, in state {state_observations(env)[state].tolist()} (which "
+                                 f"the episodes visit), returned {values[state]}: values must be finite")
     lengths = np.diff(batch.offsets)
     return AgentReturns(g_t[batch.offsets[:-1]], lengths, batch.truncated[batch.offsets[1:] - 1].copy(),
                         env.n_actions, state_observations(env).shape[1], 1, time.perf_counter() - start,
@@ -84,8 +101,8 @@ def rollout_table_agent(env: Environment, policy: ObservationFunction, n_episode
 
 def critic_table(critic: ObservationFunction, kind: str, env: Environment) -> np.ndarray:
     """float64 ``[n_states]`` (``kind="v"``) or ``[n_states, k]`` (``"q"``): the critic called on the observations
-    of every state; McrlInputError naming the critic and the state for another shape or a value that is not
-    finite."""
+    of every state; McrlInputError naming the critic for another shape (its values are checked where the episodes
+    read them: a state they never visit may hold anything)."""
     observation = state_observations(env)
     output = critic(observation)
     n = len(observation)
@@ -94,9 +111,4 @@ def critic_table(critic: ObservationFunction, kind: str, env: Environment) -> np
         raise McrlInputError(f"critic {critic.name} returned an array of shape {output.shape} for the {n} states "
                              f"of {env.id}; expected {list(expected)} "
                              f"({'state values' if kind == 'v' else 'action values'})")
-    finite = np.isfinite(output) if kind == "v" else np.isfinite(output).all(axis=1)
-    if not finite.all():
-        bad = int(np.argmin(finite))
-        raise McrlInputError(f"critic {critic.name} returned {output[bad]} in state {observation[bad].tolist()}: "
-                             "values must be finite")
     return output

@@ -18,6 +18,14 @@ PROBABILITY_TOLERANCE = 1e-6
 """How far a row of action probabilities may be from summing to 1."""
 
 
+def distribution_rows(probs: np.ndarray) -> np.ndarray:
+    """bool ``[n]``: which rows of ``probs`` (``[n, k]``) are distributions: finite, in [0, 1], summing to 1 within
+    :data:`PROBABILITY_TOLERANCE`."""
+    with np.errstate(invalid="ignore"):
+        return (np.isfinite(probs).all(axis=1) & (probs >= 0).all(axis=1) & (probs <= 1).all(axis=1)
+                & (np.abs(probs.sum(axis=1) - 1.0) <= PROBABILITY_TOLERANCE))
+
+
 @dataclass(frozen=True, eq=False)
 class TabularPolicy:
     """``probs[s, a] = pi(a | s)`` over a finite state space.
