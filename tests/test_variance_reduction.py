@@ -277,3 +277,15 @@ def test_runs_cut_at_the_step_limit_are_counted_and_warned_of_beside_exact_value
     code, stdout, stderr = run_cli(capsys, "predict", "Blackjack-v1", "--policy", "stick20", "--variance-reduction",
                                    "td", "--max-steps", "1", "--episodes", "1000", "--json")
     assert code == 0 and "of 1,000 episodes were cut at the step limit" in stderr
+
+
+def test_the_start_interval_is_student_t_on_the_independent_units():
+    import mcrl
+    from mcrl.variance._prediction import predict_variance_reduced
+
+    env = mcrl.make("Blackjack-v1")
+    result = predict_variance_reduced(env, mcrl.blackjack_threshold_policy(20), 400, method="qmc", replications=2,
+                                      seed=3)
+    low, high = result.confidence_interval(0.95)
+    assert result.n_units == 2
+    assert (high - low) / 2 == pytest.approx(12.706204736 * result.start_standard_error, rel=1e-9)

@@ -26,7 +26,7 @@ from mcrl._core.errors import McrlInputError
 from mcrl._core.jsonable import json_ready
 from mcrl._core.rng import DEFAULT_STREAMS, SeedLike, as_seed_sequence
 from mcrl._core.spaces import StateSpace
-from mcrl._core.stats import mean_and_standard_error, normal_quantile, variance_reduction_factor
+from mcrl._core.stats import mean_and_standard_error, normal_quantile, t_quantile, variance_reduction_factor
 from mcrl._core.threads import run_blocks, split_evenly
 from mcrl.envs._base import Environment, check_max_steps, check_policy_fits
 from mcrl.envs._blackjack import BlackjackParams
@@ -103,9 +103,11 @@ class VarianceReducedPrediction:
     confidence_level: float = 0.95
 
     def confidence_interval(self, confidence_level: float = 0.95) -> tuple[float, float]:
-        """Normal interval of the start value, ``start_value -/+ z * start_standard_error``."""
-        z = normal_quantile(confidence_level)
-        return self.start_value - z * self.start_standard_error, self.start_value + z * self.start_standard_error
+        """Student t interval of the start value, ``start_value -/+ t * start_standard_error`` with ``n_units - 1``
+        degrees of freedom: the standard error is the spread of that many independent units (episodes, antithetic
+        pairs, or QMC's ``R`` scramblings, where ``R = 2`` gives ``t = 12.7``, not 1.96)."""
+        t = float(t_quantile(confidence_level, self.n_units - 1)) if self.n_units > 1 else float("nan")
+        return self.start_value - t * self.start_standard_error, self.start_value + t * self.start_standard_error
 
     def state_confidence_interval(self, confidence_level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
         """Normal intervals of the per-state values."""
