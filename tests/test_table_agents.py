@@ -155,3 +155,14 @@ def test_the_start_value_of_a_policy_function_on_a_table_env(walk):
     stopped = evaluate_agent(WALK, uniform, 50_000, seed=5, precision=0.05)
     assert stopped.interval_method == "confidence-sequence" and (stopped.interval[1] - stopped.interval[0]) / 2 <= 0.05
     assert len(stopped.episodes.returns) % 1000 == 0 and len(stopped.episodes.returns) < 50_000
+
+
+def test_an_audit_on_a_table_env_says_it_ran_in_this_process_without_the_executor():
+    from mcrl._core.executors import LocalExecutor
+    from mcrl.prediction._agents import audit_critic
+
+    critic = lambda obs: np.zeros(len(obs))  # noqa: E731
+    with LocalExecutor(1) as executor:
+        audit = audit_critic("Blackjack-v1", stick20, critic, 500, seed=1, executor=executor)
+    assert audit.evaluation.notes[-1].startswith("Blackjack-v1 is one of mcrl's table envs")
+    assert audit.evaluation.notes[-1].endswith("(no vector env, and the executor was not used)")

@@ -107,9 +107,7 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
         notes.append(f"compiled {env_id} (bit for bit Gymnasium's dynamics) with the linear-softmax policy run "
                      "inside the kernel")
     if table_env is not None:
-        notes.append(f"{env_id} is one of mcrl's table envs: the policy was called on every state's observation "
-                     "and simulated as that table by the compiled kernel, in this process"
-                     + (" (the executor was not used)" if executor is not None else ""))
+        notes.append(table_env_note(env_id, executor is not None))
     if table_env is not None and precision is None:
         from mcrl.envs._table_agents import rollout_table_agent
 
@@ -403,6 +401,8 @@ def audit_critic(env_id: str, policy, critic, n_episodes: int, *, critic_kind: s
     notes = [] if not e.truncated.any() else [
         f"{int(e.truncated.sum())} of {len(e.returns)} episodes were truncated by the env's time limit: their "
         "returns G_t stop at the cut and understate the value, most near the cut"]
+    if table_env is not None:
+        notes.append(table_env_note(env_id, executor is not None))
     evaluation = AgentEvaluation(env_id, policy.name, float(e.returns.mean()), se, confidence_level, (low, high),
                                  gamma, e, tuple(notes))
     offsets = e.offsets
@@ -432,6 +432,13 @@ def audit_critic(env_id: str, policy, critic, n_episodes: int, *, critic_kind: s
     truncated_steps = int(np.repeat(e.truncated, e.lengths)[keep].sum())
     return CriticAudit(env_id, policy.name, critic.name, critic_kind, bias, start, tuple(by_time), calibration,
                        verdict, truncated_steps, exclude_truncated_tail, evaluation)
+
+
+def table_env_note(env_id: str, executor_given: bool) -> str:
+    """The note of a run on one of mcrl's table envs (no vector env, no executor)."""
+    return (f"{env_id} is one of mcrl's table envs: the policy was called on every state's observation and simulated "
+            "as that table by the compiled kernel, in this process (no vector env"
+            + (", and the executor was not used)" if executor_given else ")"))
 
 
 def table_environment(env_id: str, options: dict | None):
