@@ -251,6 +251,8 @@ def parquet_error(tmp_path, columns: dict, metadata: dict | None = None) -> str:
     ({"cell": [1], "action": [0]}, "missing column 'state'"),
     ({"state": [1.0], "action": [0]}, "column 'state' has type double, expected an integer or bool column"),
     ({"state": pa.array([1, None]), "action": [0, 1]}, "row 1: column 'state' is missing (null)"),
+    ({"state": [1], "prob_0": [0.5], "prob_1": [0.5], "probs_0": [0.9]},
+     "unknown column 'probs_0'; a policy file has the observation columns state and 'action' or prob_0 .. prob_1"),
 ])
 def test_bad_parquet_policy(tmp_path, columns, expected):
     assert parquet_error(tmp_path, columns).startswith(f"{tmp_path / 'p.parquet'}: {expected}")

@@ -378,6 +378,11 @@ def parquet_policy_rows(path: Path, state_space: StateSpace, n_actions: int, env
             f"{path}: row {row} (state {shown}): duplicate state, first listed at row {original}"
         )
     rows = parquet_probability_rows(table, n_actions, path)
+    known = {*state_space.names, "action", *(f"prob_{a}" for a in range(n_actions))}
+    unknown = [name for name in table.column_names if name not in known]
+    if unknown:
+        raise McrlInputError(f"{path}: unknown column {unknown[0]!r}; a policy file has the observation columns "
+                             f"{', '.join(state_space.names)} and 'action' or prob_0 .. prob_{n_actions - 1}")
     check_probability_rows(
         rows, lambda i: f"{path}: row {i} (state {json.dumps(state_space.to_json(int(states[i])))})"
     )
