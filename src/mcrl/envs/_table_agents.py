@@ -67,10 +67,12 @@ def policy_table(policy: ObservationFunction, env: Environment) -> tuple[Tabular
 
 def refuse_visited(what: str, problems: list[str | None], visited: np.ndarray, env: Environment) -> None:
     """McrlInputError for the first state of ``visited`` (flat indices, in visiting order) with a problem."""
-    for state in visited:
-        if problems[state] is not None:
-            observation = state_observations(env)[state].tolist()
-            raise McrlInputError(f"{what}, in state {observation} (which the episodes visit), {problems[state]}")
+    has_problem = np.array([problem is not None for problem in problems])
+    hit = has_problem[visited]
+    if hit.any():
+        state = int(visited[np.argmax(hit)])
+        observation = state_observations(env)[state].tolist()
+        raise McrlInputError(f"{what}, in state {observation} (which the episodes visit), {problems[state]}")
 
 
 def rollout_table_agent(env: Environment, policy: ObservationFunction, n_episodes: int, *,
