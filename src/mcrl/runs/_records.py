@@ -43,7 +43,6 @@ from mcrl._core.invocation import command_line
 from mcrl._core.rng import DEFAULT_STREAMS
 from mcrl._core.threads import default_threads
 from mcrl.control._rounds import ControlConfig, RoundHook, RoundMetrics, RunState, continue_control, control_result
-from mcrl.control._schedules import EpsilonSchedule
 from mcrl.control._tabular import METHODS as CONTROL_METHODS
 from mcrl.control._tabular import ControlResult
 from mcrl.runs._checkpoints import checkpoints, load_checkpoint, save_checkpoint
@@ -106,13 +105,9 @@ def config_from_record(path: Path, recorded: dict[str, Any]) -> ControlConfig:
     McrlInputError ``PATH: field 'NAME' must be ..., got VALUE`` naming the first wrong field."""
     check_recorded_fields(path, recorded)
     try:
-        schedule = EpsilonSchedule(**recorded["schedule"])
-    except McrlInputError as error:
+        return ControlConfig.from_dict(recorded)
+    except McrlInputError as error:  # the schedule's own checks (its fields' types are checked above)
         raise McrlInputError(f"{path}: field 'schedule': {error}") from None
-    return ControlConfig(recorded["env_id"], dict(recorded["env_options"]), recorded["method"],
-                         int(recorded["n_episodes"]), int(recorded["seed"]), float(recorded["gamma"]), schedule,
-                         int(recorded["max_steps"]), recorded["backend"], int(recorded["n_streams"]),
-                         int(recorded["round_size"]))
 
 
 def is_int(value) -> bool:
