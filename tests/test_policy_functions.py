@@ -391,8 +391,8 @@ def test_softmax_rows_sum_to_one_and_match_the_formula():
 def test_softmax_is_stable_for_large_logits():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        probabilities = softmax(np.array([[1000.0, 1000.0], [1000.0, -1000.0]]))
-    np.testing.assert_array_equal(probabilities, [[0.5, 0.5], [1.0, 0.0]])
+        probabilities = softmax(np.array([[1000.0, 1000.0], [1000.0, -1000.0], [1e308, -1e308]]))
+    np.testing.assert_array_equal(probabilities, [[0.5, 0.5], [1.0, 0.0], [1.0, 0.0]])
 
 
 def test_softmax_gives_nan_rows_for_nan_or_infinite_logits_without_a_warning():

@@ -448,7 +448,7 @@ def softmax(logits: np.ndarray) -> np.ndarray:
     logit -inf, gives a row of NaN, without a warning.
     """
     logits = np.asarray(logits, dtype=np.float64)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore", over="ignore"):  # logits of +-1e308: their difference overflows to -inf, e^ 0
         exponentials = np.exp(logits - logits.max(axis=-1, keepdims=True))
         return exponentials / exponentials.sum(axis=-1, keepdims=True)
 
