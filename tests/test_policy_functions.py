@@ -172,6 +172,19 @@ def test_a_missing_file_is_named(tmp_path):
     assert load_error(f"{missing}:policy") == f"target {missing}:policy: no such file {missing}"
 
 
+def test_a_path_that_is_not_a_python_file_says_so(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "agent.txt").write_text("def policy(obs):\n    return obs\n")
+    (tmp_path / "code.py").mkdir()
+    (tmp_path / "model.onnx").mkdir()
+    assert load_error("agent.txt:policy") == ("target agent.txt:policy: agent.txt is not a .py file; code is given as "
+                                              "FILE.py:FUNCTION, package.module:FUNCTION or MODEL.onnx")
+    folder = tmp_path / "code.py"
+    assert load_error(f"{folder}:policy") == f"target {folder}:policy: {folder} is a folder, not a .py file"
+    model = tmp_path / "model.onnx"
+    assert load_error(str(model)) == f"target {model}: {model} is a folder, not a model file"
+
+
 def test_a_syntax_error_names_the_file_and_line(tmp_path):
     path = write(tmp_path / "broken.py", "import numpy\n\ndef policy(x)\n    return x\n")
     message = load_error(f"{path}:policy")

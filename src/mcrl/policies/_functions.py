@@ -129,6 +129,8 @@ def load_function(spec: str, *, role: str = "target") -> ObservationFunction:
         raise McrlInputError(f"{role} {name}: {function_name!r} is not a function name; use {FUNCTION_SPEC_HELP}")
     if source.lower().endswith(".py"):
         module = import_file(Path(source), name, role)
+    elif Path(source).exists():  # a path, not a module name: t.txt:policy, a folder
+        raise McrlInputError(f"{role} {name}: {source} is not a .py file; code is given as {FUNCTION_SPEC_HELP}")
     else:
         module = import_module(source, name, role)
     function = module_function(module, source, function_name, name, role)
@@ -281,7 +283,8 @@ def import_file(path: Path, spec: str, role: str) -> ModuleType:
     """The module the Python file ``path`` defines, executed under a private module name that stays in
     ``sys.modules``. The file's folder is on ``sys.path`` only while it runs, so that it can import its neighbours."""
     if not path.is_file():
-        raise McrlInputError(f"{role} {spec}: no such file {path}")
+        raise McrlInputError(f"{role} {spec}: {path} is a folder, not a .py file" if path.is_dir() else
+                             f"{role} {spec}: no such file {path}")
     module_name = f"_mcrl_user_code_{next(_USER_MODULE_NUMBERS)}_{_NON_IDENTIFIER.sub('_', path.stem)}"
     loader = importlib.machinery.SourceFileLoader(module_name, str(path))
     module = importlib.util.module_from_spec(importlib.util.spec_from_loader(module_name, loader))
@@ -352,7 +355,8 @@ def load_onnx_function(spec: str, role: str) -> ObservationFunction:
     """The ONNX model file ``spec``: one float input ``[batch, d]`` and one output, run by onnxruntime on the CPU."""
     path = Path(spec)
     if not path.is_file():
-        raise McrlInputError(f"{role} {spec}: no such file {path}")
+        raise McrlInputError(f"{role} {spec}: {path} is a folder, not a model file" if path.is_dir() else
+                             f"{role} {spec}: no such file {path}")
     onnxruntime = import_onnxruntime(spec, role)
     options = onnxruntime.SessionOptions()
     options.log_severity_level = 3  # errors only: onnxruntime's warnings would be printed past the CLI
