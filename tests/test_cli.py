@@ -510,6 +510,15 @@ def test_the_exponential_floor_and_the_inverse_scale_still_apply():
         assert proc.returncode == 0, proc.stderr
 
 
+def test_a_new_run_folder_with_a_folder_where_a_figure_goes_is_refused_before_the_run(tmp_path):
+    taken = tmp_path / "run" / "figures" / "learning_curve.png"
+    taken.mkdir(parents=True)
+    proc = run_cli("control", "Blackjack-v1", "--episodes", "1000", "--run-dir", tmp_path / "run")
+    assert (proc.returncode, proc.stderr) == (2, f"error: {taken}: a folder where the run writes a figure; move it "
+                                                 "away and run again\n")
+    assert not (tmp_path / "run" / "config.json").exists()
+
+
 def test_a_run_is_never_recorded_into_a_folder_holding_other_files(tmp_path):
     folder = tmp_path / "results"
     folder.mkdir()

@@ -197,6 +197,7 @@ def check_new_run_folder(run_dir: Path, hint: str = "choose a new folder") -> No
             shown = ", ".join(held[:3]) + (f" and {len(held) - 3} more" if len(held) > 3 else "")
             raise McrlInputError(f"run folder {run_dir} is not empty (it holds {shown}); a run is recorded in a new "
                                  "or empty folder")
+        check_write_targets(run_dir, {}, then="run again")  # an empty folder where a file goes (figures/x.png/)
 
 
 def record_new_run(env, config: ControlConfig, run_dir, *, checkpoint_every: int | None = None,
@@ -467,7 +468,7 @@ def plan_resume(run_dir, n_episodes: int | None = None) -> ResumePlan:
     return ResumePlan(run_dir, env, extended, recorded, state, manifests[-1] if manifests else None)
 
 
-def check_write_targets(run_dir: Path, recorded: dict[str, Any]) -> None:
+def check_write_targets(run_dir: Path, recorded: dict[str, Any], then: str = "resume again") -> None:
     """McrlInputError, before a resumed run plays a round, when a path the run writes to is taken by the wrong
     kind of entry (a folder where a file goes, a file where a folder goes): found now, not after the run."""
     files = [CONFIG, METRICS, RESULT, DIAGNOSTICS]
@@ -475,19 +476,16 @@ def check_write_targets(run_dir: Path, recorded: dict[str, Any]) -> None:
     for name in files:
         path = run_dir / name
         if path.exists() and not path.is_file():
-            raise McrlInputError(f"{path}: a folder where the run writes its file {name}; move it away and resume "
-                                 "again")
+            raise McrlInputError(f"{path}: a folder where the run writes its file {name}; move it away and {then}")
     for name in folders:
         path = run_dir / name
         if path.exists() and not path.is_dir():
-            raise McrlInputError(f"{path}: a file where the run writes its folder {name}/; move it away and resume "
-                                 "again")
+            raise McrlInputError(f"{path}: a file where the run writes its folder {name}/; move it away and {then}")
     figures = run_dir / FIGURES
     if figures.is_dir():
         for path in sorted(figures.glob("*.png")):
             if not path.is_file():
-                raise McrlInputError(f"{path}: a folder where the run writes a figure; move it away and resume "
-                                     "again")
+                raise McrlInputError(f"{path}: a folder where the run writes a figure; move it away and {then}")
 
 
 def read_metrics_file(path: Path):
