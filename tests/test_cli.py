@@ -519,6 +519,16 @@ def test_a_new_run_folder_with_a_folder_where_a_figure_goes_is_refused_before_th
     assert not (tmp_path / "run" / "config.json").exists()
 
 
+def test_a_config_json_that_is_not_text_is_one_line_for_resume_and_diagnose(tmp_path):
+    run_dir = tmp_path / "run"
+    assert run_cli("control", "Blackjack-v1", "--episodes", "1000", "--run-dir", run_dir, "--json").returncode == 0
+    (run_dir / "config.json").write_bytes(b"\xff\xfe{}")
+    for args in (("control", "--resume", run_dir), ("diagnose", run_dir)):
+        proc = run_cli(*args)
+        assert (proc.returncode, proc.stderr) == (2, f"error: {run_dir / 'config.json'}: not valid JSON (the file is "
+                                                     "not UTF-8 text)\n")
+
+
 def test_a_run_is_never_recorded_into_a_folder_holding_other_files(tmp_path):
     folder = tmp_path / "results"
     folder.mkdir()

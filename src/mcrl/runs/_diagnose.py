@@ -14,7 +14,6 @@ field, array, column or row (exit status 2). See docs/run-records.md and docs/co
 
 from __future__ import annotations
 
-import json
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,7 +30,17 @@ from mcrl.diagnostics._convergence import (
     return_variance_trend,
 )
 from mcrl.runs._checkpoints import checkpoints
-from mcrl.runs._records import CONFIG, FIGURES, KIND, METRIC_PARTS, METRICS, PREDICTION_KIND, RESULT, config_from_record
+from mcrl.runs._records import (
+    CONFIG,
+    FIGURES,
+    KIND,
+    METRIC_PARTS,
+    METRICS,
+    PREDICTION_KIND,
+    RESULT,
+    config_document,
+    config_from_record,
+)
 
 FIGURE_NAMES = ("convergence_curve.png", "coverage.png", "episode_lengths.png", "return_variance.png")
 """The figures :func:`mcrl.plots._convergence.write_diagnostic_figures` writes."""
@@ -72,12 +81,7 @@ def read_config(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise McrlInputError(f"{run_dir}: no {CONFIG}; diagnose reads the folder of a control run written by "
                              f"mcrl control --run-dir ({CONFIG}, {METRICS}, {RESULT})")
-    try:
-        config = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise McrlInputError(f"{path}: cannot read the run configuration ({error})") from None
-    if not isinstance(config, dict):
-        raise McrlInputError(f"{path}: the run configuration must be a JSON object")
+    config = config_document(path)
     kind = config.get("kind")
     if kind == PREDICTION_KIND:
         raise McrlInputError(f"{run_dir}: the record of a prediction run (mcrl predict --run-dir), which has no "

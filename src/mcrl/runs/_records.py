@@ -33,7 +33,9 @@ import numpy as np
 from mcrl._core.checks import check_positive_int
 from mcrl._core.errors import McrlInputError
 from mcrl._core.files import (
+    RepeatedKeyError,
     fsync_directory,
+    object_without_repeated_keys,
     remove_leftovers,
     write_atomically,
     write_bytes_atomically,
@@ -87,16 +89,26 @@ def recorded_config(config: ControlConfig, *, checkpoint_every: int | None, thre
 def read_recorded_config(run_dir: Path) -> dict[str, Any]:
     """``config.json`` of a run folder; McrlInputError if it is missing or not an mcrl control run's."""
     path = Path(run_dir) / CONFIG
+    if not path.exists():
+        raise McrlInputError(f"{run_dir} is not a run folder: it has no {CONFIG}")
+    document = config_document(path)
+    if document.get("kind") != KIND:
+        raise McrlInputError(f"{path}: not the record of an mcrl control run")
+    return document
+
+
+def config_document(path: Path) -> dict[str, Any]:
+    """The JSON object of a run's ``config.json``; McrlInputError saying why there is none."""
     try:
-        document = json.loads(path.read_bytes())
-    except FileNotFoundError:
-        raise McrlInputError(f"{run_dir} is not a run folder: it has no {CONFIG}") from None
+        document = json.loads(path.read_text(encoding="utf-8"), object_pairs_hook=object_without_repeated_keys)
     except OSError as error:
         raise McrlInputError(f"{path}: cannot read it ({error.strerror or error})") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+    except UnicodeDecodeError:
+        raise McrlInputError(f"{path}: not valid JSON (the file is not UTF-8 text)") from None
+    except (json.JSONDecodeError, RepeatedKeyError) as error:
         raise McrlInputError(f"{path}: not valid JSON ({error})") from None
-    if not isinstance(document, dict) or document.get("kind") != KIND:
-        raise McrlInputError(f"{path}: not the record of an mcrl control run")
+    if not isinstance(document, dict):
+        raise McrlInputError(f"{path}: the run configuration must be a JSON object")
     return document
 
 
