@@ -586,6 +586,17 @@ def test_empty_files(tmp_path, blackjack):
         assert error_of(path, env=blackjack) == f"{path}: the episode log is empty (no rows)"
 
 
+def test_a_csv_cell_that_is_not_text_is_named_by_its_column(tmp_path, blackjack):
+    csv = write_log(episode_table(tiny_batch()), tmp_path / "log", "csv")
+    lines = csv.read_bytes().split(b"\n")
+    cells = lines[3].split(b",")
+    cells[2] = b"\xff\xfe"  # player_sum, the file's third column
+    lines[3] = b",".join(cells)
+    csv.write_bytes(b"\n".join(lines))
+    assert error_of(csv, env=blackjack) == (f"{csv}: not a readable CSV file (In column 'player_sum': CSV conversion "
+                                            "error to string: invalid UTF8 data, in its first block of rows)")
+
+
 def test_corrupted_files(tmp_path, blackjack):
     table = episode_table(tiny_batch())
     good = write_log(table, tmp_path / "good", "parquet").read_bytes()

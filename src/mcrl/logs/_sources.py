@@ -197,6 +197,16 @@ class CsvSource(TextSource):
             reader.close()
         return names
 
+    def _named(self, message: str) -> str:
+        """Arrow's message with its ``CSV column #k`` (the file's k-th column, from 0) named by the header."""
+        names = getattr(self, "names", [])  # unknown while the header itself is read
+
+        def name(match: re.Match) -> str:
+            k = int(match.group(1))
+            return f"column {names[k]!r}" if k < len(names) else match.group(0)
+
+        return re.sub(r"CSV column #(\d+)", name, message)
+
     def _reader(self, include: list[str] | None) -> pa_csv.CSVStreamingReader:
         convert = pa_csv.ConvertOptions(
             column_types=dict.fromkeys(include or [], pa.string()), include_columns=include or [],
@@ -205,7 +215,8 @@ class CsvSource(TextSource):
         try:
             return pa_csv.open_csv(self.input_stream(), convert_options=convert)
         except (OSError, pa.ArrowException) as error:
-            raise McrlInputError(f"{self.file}: not a readable CSV file ({error_first_line(error)})") from None
+            raise McrlInputError(f"{self.file}: not a readable CSV file ({self._named(error_first_line(error))}, in "
+                                 "its first block of rows)") from None
 
     def pieces(self, columns: LogColumns, chunk_rows: int) -> Iterator[Piece]:
         wanted = [name for name in columns.file_columns() if name in self.names]
@@ -217,7 +228,8 @@ class CsvSource(TextSource):
             except StopIteration:
                 return
             except (OSError, pa.ArrowException) as error:
-                raise McrlInputError(f"{self.file}: not a readable CSV file ({error_first_line(error)})") from None
+                raise McrlInputError(f"{self.file}: not a readable CSV file ({self._named(error_first_line(error))}, "
+                                     f"at or after row {first_row})") from None
             for lo in range(0, record_batch.num_rows, chunk_rows):
                 part = record_batch.slice(lo, chunk_rows)
                 yield converted_piece(part, columns, self.file, first_row + lo, csv_column)
