@@ -161,7 +161,11 @@ def predict(
                    {"--replications": replications is not None and variance_reduction != "qmc"},
                    why="it sets the scramblings of qmc")
     given = {"--envs": envs is not None, "--visit": visit is not None}
-    envs, visit = 64 if envs is None else envs, Visit.every_visit if visit is None else visit
+    visit = Visit.every_visit if visit is None else visit
+    if is_function_spec(policy):  # only code steps vector envs: a policy table's run never imports them
+        from mcrl.envs._agents import DEFAULT_ENVS
+
+        envs = DEFAULT_ENVS if envs is None else envs
     if is_function_spec(policy) and method.value in ALGORITHMS:  # vector observations: mcrl.cli._approximate
         from mcrl.cli._approximate import predict_agent_approximate_command
 
