@@ -195,12 +195,14 @@ def control(
     if streams is not None and streams > episodes:
         raise McrlInputError(f"--streams {streams:,} is more than the {episodes:,} episodes: each stream plays a block "
                              "of at least one episode")
-    try:
+    if resume is None:
         env = make_env(env_id, env_option, backend)
-    except McrlInputError as error:
-        if resume is None:
-            raise
-        raise McrlInputError(f"{resume / 'config.json'}: the recorded environment: {error}") from None
+    else:
+        from mcrl.envs._registry import parse_env_options
+        from mcrl.runs._records import CONFIG, recorded_environment
+
+        env = recorded_environment(Path(resume) / CONFIG, env_id, parse_env_options(env_option),
+                                   backend=backend.value)
     schedule_used = epsilon_schedule(method, schedule, epsilon, schedule_scale, epsilon_floor)
     from mcrl.control import _adaptive
 

@@ -40,6 +40,7 @@ from mcrl.runs._records import (
     RESULT,
     config_document,
     config_from_record,
+    recorded_environment,
 )
 
 FIGURE_NAMES = ("convergence_curve.png", "coverage.png", "episode_lengths.png", "return_variance.png")
@@ -108,16 +109,13 @@ def check_finished(run_dir: Path, config: dict[str, Any]) -> None:
 def recorded_shape(path: Path, config: dict[str, Any]) -> tuple[int, int] | None:
     """``(n_obs, n_actions)`` of the recorded environment; None when the configuration names none the registry
     knows (a hand-made record). A control run's record must name one that can be made here."""
-    from mcrl.envs._registry import is_known_environment, make
+    from mcrl.envs._registry import is_known_environment
 
     env_id, options = config.get("env_id"), config.get("env_options") or {}
     if config.get("kind") != KIND and (not isinstance(env_id, str) or not isinstance(options, dict)
                                        or not is_known_environment(env_id)):
         return None
-    try:
-        env = make(env_id, **options)
-    except McrlInputError as error:
-        raise McrlInputError(f"{path}: fields 'env_id', 'env_options': {error}") from None
+    env = recorded_environment(path, env_id, options)
     return env.state_space.n, env.n_actions
 
 

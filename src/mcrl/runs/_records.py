@@ -451,18 +451,13 @@ def plan_resume(run_dir, n_episodes: int | None = None) -> ResumePlan:
     ``n_episodes`` (default: the recorded number) may extend the run when the extended run's rounds begin with
     the rounds done, i.e. when the result equals a run of ``n_episodes`` with the recorded round size.
     """
-    from mcrl.envs._registry import make
-
     run_dir = Path(run_dir)
     recorded = read_recorded_config(run_dir)
     config = config_from_record(run_dir / CONFIG, recorded)
     if config.backend != "compiled":
         raise McrlInputError(f"{run_dir}: the run used the {config.backend} backend, whose environments' random "
                              "state is not checkpointed, so it cannot be resumed")
-    try:
-        env = make(config.env_id, backend=config.backend, **config.env_options)
-    except McrlInputError as error:
-        raise McrlInputError(f"{run_dir / CONFIG}: fields 'env_id', 'env_options': {error}") from None
+    env = recorded_environment(run_dir / CONFIG, config.env_id, config.env_options, backend=config.backend)
     check_write_targets(run_dir, recorded)
     remove_leftovers(run_dir)
     manifests = checkpoints(run_dir)
@@ -478,6 +473,17 @@ def plan_resume(run_dir, n_episodes: int | None = None) -> ResumePlan:
     if state is not None:
         check_same_rounds(manifests[-1], config, extended, state)
     return ResumePlan(run_dir, env, extended, recorded, state, manifests[-1] if manifests else None)
+
+
+def recorded_environment(path: Path, env_id: str, options: dict[str, Any], **make_options):
+    """The environment a run's ``config.json`` (at ``path``) records; McrlInputError naming the file's fields when
+    it cannot be made here."""
+    from mcrl.envs._registry import make
+
+    try:
+        return make(env_id, **make_options, **options)
+    except McrlInputError as error:
+        raise McrlInputError(f"{path}: fields 'env_id', 'env_options': {error}") from None
 
 
 def check_write_targets(run_dir: Path, recorded: dict[str, Any], then: str = "resume again") -> None:
