@@ -13,6 +13,11 @@ import numpy as np
 from mcrl._core.errors import McrlInputError
 
 
+def is_int(value) -> bool:
+    """Whether ``value`` is a Python integer (a bool is not one here: ``true`` in JSON is not a count)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def check_positive_int(value, name: str) -> int:
     """``value`` as an int; McrlInputError unless it is an integer >= 1 (a bool is not an integer here)."""
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:

@@ -25,6 +25,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from mcrl._core.checks import is_int
 from mcrl._core.errors import McrlInputError
 from mcrl._core.files import RepeatedKeyError, object_without_repeated_keys
 from mcrl._core.spaces import StateSpace
@@ -125,7 +126,7 @@ def header_state_space(header: dict[str, Any], path: Path) -> StateSpace | None:
         check_keys(space, STATE_SPACE_KEYS, f"{path}: 'state_space'")
     try:
         sizes, starts, names, is_tuple = space["sizes"], space["starts"], space["names"], space["is_tuple"]
-        if not (all(map(_is_int, [*sizes, *starts])) and all(isinstance(n, str) for n in names)
+        if not (all(map(is_int, [*sizes, *starts])) and all(isinstance(n, str) for n in names)
                 and isinstance(is_tuple, bool) and min(sizes) >= 1):
             raise ValueError
         return StateSpace(tuple(sizes), tuple(starts), tuple(names), is_tuple)
@@ -145,7 +146,7 @@ def recorded_policy_spaces(spec: str) -> tuple[StateSpace, int, str | None] | No
     else:
         header = parquet_header(path, read_parquet_policy(path, pq.read_schema)) or {}
     space, n_actions = header_state_space(header, path), header.get("n_actions")
-    if space is None or not _is_int(n_actions) or n_actions < 1:
+    if space is None or not is_int(n_actions) or n_actions < 1:
         return None
     env = header.get("env")
     return space, int(n_actions), env if isinstance(env, str) else None
@@ -238,7 +239,7 @@ def check_header(header: dict[str, Any], path: Path, state_space: StateSpace, n_
         raise McrlInputError(f"{path}: 'format' is {header.get('format')!r}, expected {FORMAT!r}")
     if "n_actions" in header or required:
         found = header.get("n_actions")
-        if found is not None and not _is_int(found):
+        if found is not None and not is_int(found):
             raise McrlInputError(f"{path}: 'n_actions' is {json.dumps(found)}, expected an integer (the number of "
                                  "actions)")
         if found != n_actions:
@@ -269,12 +270,12 @@ def json_state_index(value: Any, state_space: StateSpace, where: str) -> int:
     shown = json.dumps(value)
     if state_space.is_tuple:
         k = len(state_space.sizes)
-        if not isinstance(value, list) or len(value) != k or not all(map(_is_int, value)):
+        if not isinstance(value, list) or len(value) != k or not all(map(is_int, value)):
             raise McrlInputError(
                 f"{where}: state {shown} is not a state of the environment "
                 f"(expected a list of {k} integers {list(state_space.names)})"
             )
-    elif not _is_int(value):
+    elif not is_int(value):
         raise McrlInputError(
             f"{where}: state {shown} is not a state of the environment (expected an integer)"
         )
@@ -285,7 +286,7 @@ def json_state_index(value: Any, state_space: StateSpace, where: str) -> int:
 
 
 def one_hot(action: Any, n_actions: int, where: str) -> np.ndarray:
-    if not _is_int(action) or not 0 <= action < n_actions:
+    if not is_int(action) or not 0 <= action < n_actions:
         raise McrlInputError(
             f"{where}: action {json.dumps(action)} is not an integer in [0, {n_actions - 1}]"
         )
@@ -461,10 +462,6 @@ def _is_integer_or_bool(arrow_type: pa.DataType) -> bool:
 
 def _is_number(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
 
 
 # -------------------------------------------------------------------------------------------------- built-ins

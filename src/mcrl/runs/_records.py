@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from mcrl._core.checks import check_positive_int
+from mcrl._core.checks import check_positive_int, is_int
 from mcrl._core.errors import McrlInputError
 from mcrl._core.files import (
     RepeatedKeyError,
@@ -120,10 +120,6 @@ def config_from_record(path: Path, recorded: dict[str, Any]) -> ControlConfig:
         return ControlConfig.from_dict(recorded)
     except McrlInputError as error:  # the schedule's own checks (its fields' types are checked above)
         raise McrlInputError(f"{path}: field 'schedule': {error}") from None
-
-
-def is_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def is_number(value) -> bool:
