@@ -89,7 +89,7 @@ def gymnasium_make(env_id: str, options: dict[str, Any]):
     import gymnasium
     from gymnasium import error
 
-    for key, default in boolean_option_defaults(env_id).items():
+    for key, default in (boolean_option_defaults(env_id) if options else {}).items():
         if key in options and not isinstance(options[key], bool):
             raise McrlInputError(f"{env_id}: option {key} must be true or false (default {str(default).lower()}), "
                                  f"got {options[key]!r}")
