@@ -95,9 +95,10 @@ def audit(
     plot: PlotDir = None,
     json_output: JsonFlag = False,
 ) -> int:
-    """Audit a critic (a TD-trained value function, say) against the Monte Carlo returns of its policy: the bias
-    C(S_t) - G_t pooled over every visited step with an interval, at the start states, by time step, and a
-    calibration table (docs/learned-agents.md)."""
+    """Audit a critic (a TD-trained value function, say) against the Monte Carlo returns of its policy.
+
+    The bias C(S_t) - G_t pooled over every visited step with an interval, at the start states, by time step, and
+    a calibration table (docs/learned-agents.md)."""
     from mcrl.envs._registry import parse_env_options
     from mcrl.policies._functions import load_function
     from mcrl.prediction._agents import audit_critic

@@ -10,6 +10,7 @@ gymnasium) are imported inside the commands, so ``mcrl --help`` starts fast. See
 from __future__ import annotations
 
 import functools
+import inspect
 import shlex
 import sys
 import warnings
@@ -54,10 +55,16 @@ def with_user_prints_on_stderr(command: Callable) -> Callable:
     return run_command
 
 
+def one_line_summary(command: Callable) -> str:
+    """The first paragraph of a command's docstring on one line: the list of commands in ``mcrl --help`` (typer's
+    rich mode keeps a docstring's line breaks there)."""
+    return " ".join(inspect.cleandoc(command.__doc__ or "").split("\n\n")[0].split())
+
+
 for name, command in (("control", control), ("predict", predict), ("compare", compare), ("exact", exact_command),
                       ("simulate", simulate), ("evaluate", evaluate), ("demo", demo), ("reproduce", reproduce),
                       ("envs", envs), ("diagnose", diagnose_command), ("audit", audit)):
-    app.command(name)(with_user_prints_on_stderr(command))
+    app.command(name, short_help=one_line_summary(command))(with_user_prints_on_stderr(command))
 
 
 # --------------------------------------------------------------------------------------------------- entry

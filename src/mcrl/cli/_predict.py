@@ -147,10 +147,13 @@ def predict(
         help="--method least-squares: the episode-clustered standard errors (for a policy given as code or ONNX, "
              "a replay of the episodes).")] = True,
 ) -> None:
-    """Estimate a policy's values by Monte Carlo prediction and compare them with the exact values; or, for a policy
-    given as code or ONNX (--policy agent.py:policy), its value from the env's start distribution with an
-    interval, in any Gymnasium env with Box or Discrete observations (with --method least-squares|gradient-mc|td|
-    n-step-td --features F, a linear approximation of its values: the weights and the start value)."""
+    """Estimate a policy's values by Monte Carlo prediction: a table compared with the exact values, a learned
+    agent's start value with an interval, or a linear approximation over features.
+
+    A table policy's values are compared with the exact ones. A policy given as code or ONNX (--policy
+    agent.py:policy) gets its value from the env's start distribution with an interval, in any Gymnasium env with
+    Box or Discrete observations. With --method least-squares, gradient-mc, td or n-step-td and --features F, a
+    linear approximation of its values: the weights and the start value."""
     from mcrl.cli._approximate import ALGORITHMS
     from mcrl.policies._functions import is_function_spec
 
