@@ -24,7 +24,7 @@ demo: $(BYTECODE)
 	$(BIN)/mcrl demo --out mcrl-output
 
 test: $(BYTECODE)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 
 # The documentation site (mkdocs, Material theme, API reference from the docstrings) into site/; warnings fail.
 docs: $(STAMP)

@@ -263,7 +263,7 @@ def test_a_duplicated_parquet_column_is_named(tmp_path):
                                  names=["state", "action", "action"])
     pq.write_table(table, tmp_path / "p.parquet")
     assert load_error(tmp_path / "p.parquet", WALK, 2) == \
-        f"{tmp_path / 'p.parquet'}: column 'action' appears twice; every column name must be unique"
+        f"{tmp_path / 'p.parquet'}: column 'action' appears twice (columns 1 and 2); every column name must be unique"
 
 
 def test_parquet_header_is_checked(tmp_path):

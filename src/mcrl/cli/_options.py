@@ -177,14 +177,10 @@ def check_not_an_input(output: Path | None, option: str, inputs: dict[str, str |
 
 def check_policy_output(path: Path | None) -> None:
     """McrlInputError, before any work, for a ``--save-policy`` file that could not be written after it."""
-    if path is None:
-        return
-    if path.suffix.lower() not in (".json", ".parquet"):
-        raise McrlInputError(f"--save-policy {path}: a policy file must end in .json or .parquet")
-    if path.is_dir():
-        raise McrlInputError(f"--save-policy {path} is a folder; give a file")
-    if not path.parent.is_dir():
-        raise McrlInputError(f"--save-policy {path}: its folder {path.parent} does not exist")
+    if path is not None:
+        from mcrl.policies._files import check_policy_path  # pyarrow: saving the policy imports it anyway
+
+        check_policy_path(path, "--save-policy")
 
 
 FOLDERS_MADE: list[Path] = []

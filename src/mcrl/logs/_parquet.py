@@ -44,6 +44,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from mcrl._core.arrow_columns import check_unique_columns, is_integer_or_bool
 from mcrl._core.checks import check_positive_int
 from mcrl._core.errors import McrlInputError, error_first_line
 from mcrl._core.spaces import StateSpace
@@ -246,10 +247,6 @@ ARROW_TYPES = {
 }
 
 
-def _is_integer_or_bool(arrow_type: pa.DataType) -> bool:
-    return pa.types.is_integer(arrow_type) or pa.types.is_boolean(arrow_type)
-
-
 def _is_number(arrow_type: pa.DataType) -> bool:
     return pa.types.is_floating(arrow_type) or pa.types.is_integer(arrow_type)
 
@@ -282,7 +279,7 @@ PARQUET_TYPES = {
     INTEGER: ("integer", pa.types.is_integer),
     EPISODE: ("integer or string", _is_episode_id),
     VECTOR: ("list of numbers", is_list_of_numbers),
-    OBSERVATION: ("integer or bool", _is_integer_or_bool),
+    OBSERVATION: ("integer or bool", is_integer_or_bool),
     NUMBER: ("floating-point or integer", _is_number),
     FLAG: ("bool", pa.types.is_boolean),
     PROBABILITY: ("floating-point", pa.types.is_floating),
@@ -518,16 +515,6 @@ def parquet_footers(files: Sequence[Path]) -> list[tuple[pa.Schema, int]]:
             raise McrlInputError(f"{file}: the episode log is empty (no rows)")
         footers.append((schema, n_rows))
     return footers
-
-
-def check_unique_columns(names: Sequence[str], file: Path) -> None:
-    """McrlInputError naming the first column name that appears twice (which of the two to read is undefined)."""
-    seen = set()
-    for k, name in enumerate(names):
-        if name in seen:
-            raise McrlInputError(f"{file}: column {name!r} appears twice (columns {names.index(name)} and {k}); "
-                                 "every column name must be unique")
-        seen.add(name)
 
 
 def log_columns(observation_names: Sequence[str]) -> list[str]:

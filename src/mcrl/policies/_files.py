@@ -25,6 +25,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from mcrl._core.arrow_columns import check_unique_columns, is_integer_or_bool
 from mcrl._core.checks import is_int
 from mcrl._core.errors import McrlInputError
 from mcrl._core.files import RepeatedKeyError, object_without_repeated_keys
@@ -50,6 +51,8 @@ def check_keys(document: dict[str, Any], valid: tuple[str, ...], where: str) -> 
 
 # ----------------------------------------------------------------------------------------------------- saving
 
+POLICY_FILE_SUFFIXES = (".json", ".parquet")
+
 
 def save_policy(policy: TabularPolicy, path: str | Path, env_id: str | None = None) -> Path:
     """Write the states ``policy`` defines to ``path`` (``.json`` or ``.parquet``); returns the path.
@@ -57,10 +60,8 @@ def save_policy(policy: TabularPolicy, path: str | Path, env_id: str | None = No
     JSON rows with a single action of probability 1 are written as ``"action"``, the others as ``"probs"``;
     Parquet uses an ``action`` column if every defined row is one-hot, else ``prob_0 .. prob_{k-1}``.
     """
-    path = Path(path)
+    path = check_policy_path(Path(path))
     suffix = path.suffix.lower()
-    if suffix not in (".json", ".parquet"):
-        raise McrlInputError(f"{path}: a policy file must end in .json or .parquet")
     if env_id is not None and not isinstance(env_id, str):
         raise McrlInputError(f"env_id must be a string, got {env_id!r}")
     try:
@@ -70,6 +71,19 @@ def save_policy(policy: TabularPolicy, path: str | Path, env_id: str | None = No
             pq.write_table(policy_table(policy, env_id), path)
     except (OSError, pa.ArrowException) as error:
         raise McrlInputError(f"{path}: cannot write the policy file ({error})") from None
+    return path
+
+
+def check_policy_path(path: Path, option: str | None = None) -> Path:
+    """``path`` if a policy file can be written there; else McrlInputError naming it (and ``option``, the CLI's
+    ``--save-policy``): a suffix other than ``.json`` or ``.parquet``, a folder, a missing parent folder."""
+    name = f"{option} {path}" if option else str(path)
+    if path.suffix.lower() not in POLICY_FILE_SUFFIXES:
+        raise McrlInputError(f"{name}: a policy file must end in {' or '.join(POLICY_FILE_SUFFIXES)}")
+    if path.is_dir():
+        raise McrlInputError(f"{name} is a folder; give a file")
+    if not path.parent.is_dir():
+        raise McrlInputError(f"{name}: its folder {path.parent} does not exist")
     return path
 
 
@@ -174,7 +188,7 @@ def load_policy(path: str | Path, state_space: StateSpace, n_actions: int, *,
     elif suffix == ".parquet":
         probs, defined = parquet_policy_rows(path, state_space, n_actions, env_id)
     else:
-        raise McrlInputError(f"{path}: a policy file must end in .json or .parquet")
+        raise McrlInputError(f"{path}: a policy file must end in {' or '.join(POLICY_FILE_SUFFIXES)}")
     return TabularPolicy(probs, defined, state_space, path.name)
 
 
@@ -334,10 +348,7 @@ def read_parquet_policy(path: Path, read: Callable):
     if not path.exists():
         raise McrlInputError(f"{path}: cannot read the policy file (no such file)")
     try:
-        names = pq.read_schema(path).names
-        repeated = next((name for k, name in enumerate(names) if name in names[:k]), None)
-        if repeated is not None:
-            raise McrlInputError(f"{path}: column {repeated!r} appears twice; every column name must be unique")
+        check_unique_columns(pq.read_schema(path).names, path)
         return read(path)
     except (OSError, pa.ArrowException, UnicodeDecodeError) as error:
         raise McrlInputError(f"{path}: not a readable Parquet file ({str(error).strip().splitlines()[0]})") \
@@ -398,7 +409,7 @@ def parquet_state_indices(table: pa.Table, state_space: StateSpace, path: Path) 
     """int64 ``[n_rows]``: the flat state index of each row of a Parquet policy."""
     flat = np.zeros(table.num_rows, np.int64)
     for name, size, start in zip(state_space.names, state_space.sizes, state_space.starts, strict=True):
-        column = _column(table, name, path, "an integer or bool", _is_integer_or_bool)
+        column = _column(table, name, path, "an integer or bool", is_integer_or_bool)
         values = column.cast(pa.int64()).to_numpy()
         outside = np.flatnonzero((values < start) | (values >= start + size))
         if outside.size:
@@ -454,10 +465,6 @@ def _column(table: pa.Table, name: str, path: Path, kind: str, accepts) -> pa.Ch
         row = int(np.flatnonzero(column.is_null().to_numpy())[0])
         raise McrlInputError(f"{path}: row {row}: column {name!r} is missing (null)")
     return column
-
-
-def _is_integer_or_bool(arrow_type: pa.DataType) -> bool:
-    return pa.types.is_integer(arrow_type) or pa.types.is_boolean(arrow_type)
 
 
 def _is_number(value: Any) -> bool:
