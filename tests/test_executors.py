@@ -264,6 +264,108 @@ def test_partitions_mixing_integer_and_string_ids_are_refused_as_by_the_stream(t
                                              "'500' is a string, but the earlier episode ids are integers")
 
 
+def first_row(table, episode, start_episode=0) -> int:
+    """The row where ``episode`` starts in the file whose first episode is ``start_episode``."""
+    ids = table.column("episode_id").to_numpy()
+    return int(np.searchsorted(ids, episode) - np.searchsorted(ids, start_episode))
+
+
+@pytest.mark.parametrize("reused", [800, 1199])  # part-2's first episode (caught before the work) or its last
+def test_an_integer_id_in_two_files_is_refused_naming_the_id_and_both_files(capsys, tmp_path, reused):
+    from mcrl.ope._partitioned import evaluate_partitioned
+
+    target, table = write_partitions(tmp_path, [400, 800])
+    relabel_partitions(tmp_path, lambda i: 100 if i == reused else i)  # part-2 has episode 100 of part-0 again
+    message = (f"episode 100 appears in part-0.parquet (row {first_row(table, 100)}) and again in part-2.parquet "
+               f"(row {first_row(table, reused, 800)}); each file's episode ids must lie above every id of the files "
+               "before it")
+    with pytest.raises(McrlInputError) as refused:
+        evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(2))
+    assert str(refused.value) == message
+    status, stdout, stderr = run_cli(capsys, "evaluate", tmp_path, "--target", "uniform", "--executor", "local")
+    assert (status, stdout, stderr) == (2, "", f"error: {message}\n")
+
+
+def test_an_integer_id_in_adjacent_files_with_unsorted_ids_is_refused(tmp_path):
+    """Each file starts above the previous one's last id, so comparing the boundaries alone let this log through."""
+    from mcrl.ope._partitioned import evaluate_partitioned
+
+    target, table = write_partitions(tmp_path, [400, 800])
+    relabel_partitions(tmp_path, lambda i: 397 if i == 600 else i)  # an episode in the middle of part-1
+    with pytest.raises(McrlInputError, match=(
+            rf"^episode 397 appears in part-0.parquet \(row {first_row(table, 397)}\) and again in part-1.parquet "
+            rf"\(row {first_row(table, 600, 400)}\); each file's episode ids must lie above every id of the files "
+            r"before it$")):
+        evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(1))
+
+
+def test_integer_ids_must_lie_above_every_id_of_the_earlier_files(tmp_path):
+    """No id is in two files, but part-2's ids are not all above part-1's: a stronger rule than the reader's."""
+    from mcrl.ope._partitioned import evaluate_partitioned
+
+    target, _ = write_partitions(tmp_path, [400, 800])
+    relabel_partitions(tmp_path, lambda i: 5000 if i == 600 else i)
+    with pytest.raises(McrlInputError, match=r"^episode ids must increase from file to file: part-2.parquet's "
+                                             r"smallest id 800 is not above part-1.parquet's largest 5000$"):
+        evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(1))
+
+
+def test_a_string_id_in_two_files_is_refused_naming_the_id_and_both_files(tmp_path):
+    from mcrl.ope._partitioned import evaluate_partitioned
+
+    target, table = write_partitions(tmp_path, [400, 800])
+    relabel_partitions(tmp_path, lambda i: "u0100" if i == 1000 else f"u{i:04d}")
+    with pytest.raises(McrlInputError, match=(
+            rf"^episode 'u0100' appears in part-0.parquet \(row {first_row(table, 100)}\) and again in "
+            rf"part-2.parquet \(row {first_row(table, 1000, 800)}\); the rows of each episode must be contiguous, "
+            r"in one file$")):
+        evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(2))
+
+
+def test_valid_string_ids_are_not_refused_when_their_digests_collide(tmp_path, monkeypatch):
+    """Equal digests only make the driver read the two files' ids; distinct ids are then evaluated."""
+    import mcrl.logs._ids as ids
+    from mcrl.ope._partitioned import evaluate_partitioned
+    from mcrl.ope._streaming import evaluate_log
+
+    target, _ = write_partitions(tmp_path, [400, 800])
+    relabel_partitions(tmp_path, lambda i: f"s{(i * 7919) % 1200:05d}")  # distinct, in no order across files
+    single = evaluate_log(tmp_path, target, ESTIMATORS)
+    honest = evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(2))
+    monkeypatch.setattr(ids, "label_digests", lambda labels: np.zeros(len(labels), np.uint64))
+    colliding = evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(1))
+    assert colliding.n_episodes == honest.n_episodes == single.n_episodes == 1200
+    for name in ESTIMATORS:
+        a, b, s = colliding.estimates[name], honest.estimates[name], single.estimates[name]
+        assert (a.value, a.standard_error, a.ci) == (b.value, b.standard_error, b.ci)
+        assert a.value == pytest.approx(s.value, rel=1e-12)
+        assert a.standard_error == pytest.approx(s.standard_error, rel=1e-9)
+
+
+def test_valid_unsorted_integer_ids_give_the_single_machine_estimates(tmp_path):
+    """Ids out of order inside each file, all above those of the earlier files: each worker reports its file's
+    smallest and largest id, and the estimates are those of the single-machine stream."""
+    from mcrl.ope._partitioned import PartitionTask, evaluate_partitioned, reduce_partition
+    from mcrl.ope._stream_statistics import DEFAULT_THRESHOLDS
+    from mcrl.ope._streaming import evaluate_log
+
+    target, _ = write_partitions(tmp_path, [400, 800])
+    relabel_partitions(tmp_path, lambda i: 2 * (i // 400 * 400 + (i * 173) % 400))  # a permutation inside each file
+    single = evaluate_log(tmp_path, target, ESTIMATORS)
+    one = evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(1))
+    two = evaluate_partitioned(tmp_path, target, ESTIMATORS, executor=LocalExecutor(2))
+    assert one.episodes_per_file == (400, 400, 400)
+    for name in ESTIMATORS:
+        a, b, s = one.estimates[name], two.estimates[name], single.estimates[name]
+        assert (a.value, a.standard_error, a.ci) == (b.value, b.standard_error, b.ci)
+        assert a.value == pytest.approx(s.value, rel=1e-12)
+        assert a.standard_error == pytest.approx(s.standard_error, rel=1e-9)
+    task = PartitionTask(str(tmp_path / "part-1.parquet"), target, None, target.state_space, 4, ("ois",), 1.0, None,
+                         None, None, 1 << 16, DEFAULT_THRESHOLDS)
+    ids = reduce_partition(task).ids
+    assert (ids.smallest, ids.largest, ids.digests) == (800, 1598, None)
+
+
 def test_partitioned_doubly_robust_needs_a_given_q(tmp_path):
     from mcrl.ope._partitioned import evaluate_partitioned
     from mcrl.ope._streaming import evaluate_log

@@ -848,3 +848,22 @@ def test_string_id_codes_are_a_first_appearance_numbering_across_pieces(seed):
     assert np.concatenate(got).tolist() == [expected_codes[label] for label in rows]
     assert [ids.label(code) for code in range(len(expected_codes))] == list(expected_codes)
     assert ids._first_rows == [first_rows[label] for label in expected_codes]
+
+
+def test_the_digest_kernel_equals_its_twin_and_is_fixed():
+    from mcrl.logs._ids import digest_kernel, digest_reference, label_digests
+
+    labels = ["", "u0", "u1", "session-123", "é漢字", "x" * 300, "u0"]
+    text = pa.array(labels, pa.large_string())
+    offsets = np.frombuffer(text.buffers()[1], np.int64)[:len(labels) + 1]
+    data = np.frombuffer(text.buffers()[2], np.uint8)
+    digests = label_digests(labels)
+    np.testing.assert_array_equal(digest_kernel(offsets, data), digest_reference(offsets, data))
+    np.testing.assert_array_equal(digests, digest_reference(offsets, data))
+    assert digests[1] == digests[6] and len(set(digests.tolist())) == 6
+    # the same in every process and on every machine: FNV-1a of b"" is its offset basis, then the length and
+    # murmur3's finaliser (computed here by hand)
+    h = 0xCBF29CE484222325
+    for multiplier in (0xFF51AFD7ED558CCD, 0xC4CEB9FE1A85EC53):
+        h = ((h ^ (h >> 33)) * multiplier) % 2**64
+    assert int(digests[0]) == h ^ (h >> 33)

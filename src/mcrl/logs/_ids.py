@@ -7,14 +7,19 @@ An id that appears again after another episode started is an error naming the id
 
 Memory: string ids keep each id and the row of its first appearance (about 100 bytes per episode); integer ids
 keep ranges of consecutive ids (one range for ids 0, 1, 2, ..., so constant memory for such logs).
+
+A pass over one partition of a log ends with what the driver compares across partitions
+(:mod:`mcrl.ope._partitioned`): the smallest and largest integer id (:meth:`EpisodeIds.extremes`), or the sorted
+8-byte digests of the ids (:meth:`EpisodeIds.digests`, :func:`label_digests`), the same in every process.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba as nb
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -172,3 +177,77 @@ class EpisodeIds:
         if code == hi:
             return f"its first rows start at {self.place(row_hi)}"
         return f"its first rows are among those of episodes {lo}..{hi}, {self.place(row_lo)} to {self.place(row_hi)}"
+
+    # ------------------------------------------------------------------------------------ across partitions
+
+    def extremes(self) -> tuple[int, int] | None:
+        """The smallest and largest integer id recorded, or None for string ids or none recorded."""
+        ranges = self._merge()
+        if self.kind != INTEGER_IDS or not len(ranges):
+            return None
+        return int(ranges[0, 0]), self._largest
+
+    def digests(self) -> np.ndarray:
+        """uint64 ``[m]``, sorted and distinct: the :func:`label_digests` of every id seen, an integer id digested
+        as its decimal text (as the reader compares integer ids that come after string ids)."""
+        if self.kind == STRING_IDS:
+            return sorted_distinct(label_digests(self._labels))
+        ranges = self._merge()
+        lengths = ranges[:, 1] - ranges[:, 0] + 1
+        ids = np.repeat(ranges[:, 0] - np.cumsum(lengths) + lengths, lengths) + np.arange(int(lengths.sum()))
+        return sorted_distinct(label_digests([str(i) for i in ids.tolist()]))
+
+
+def sorted_distinct(values: np.ndarray) -> np.ndarray:
+    """The distinct values, sorted: ``np.unique``, which takes ten times as long on 500,000 uint64 digests."""
+    values = np.sort(values)
+    keep = np.ones(len(values), bool)
+    keep[1:] = values[1:] != values[:-1]
+    return values[keep]
+
+
+def label_digests(labels: Sequence[str]) -> np.ndarray:
+    """uint64 ``[n]``: a stable 8-byte digest of each label's UTF-8 bytes, the same in every process and on every
+    machine (64-bit FNV-1a, then the length and murmur3's finaliser mixed in). Distinct labels rarely share one:
+    equal digests say only that two labels may be equal."""
+    text = pa.array(labels, pa.large_string())
+    _, offsets, data = text.buffers()
+    if offsets is None:
+        return np.zeros(0, np.uint64)
+    offsets = np.frombuffer(offsets, np.int64)[text.offset:text.offset + len(text) + 1]
+    return digest_kernel(offsets, np.zeros(0, np.uint8) if data is None else np.frombuffer(data, np.uint8))
+
+
+@nb.njit(cache=True, nogil=True)
+def digest_kernel(offsets, data):
+    """uint64 ``[n]``: the digest of bytes ``data[offsets[i]:offsets[i + 1]]`` for each ``i``
+    (:func:`label_digests`)."""
+    out = np.empty(len(offsets) - 1, np.uint64)
+    prime = np.uint64(0x100000001B3)
+    for i in range(len(out)):
+        h = np.uint64(0xCBF29CE484222325)
+        for k in range(offsets[i], offsets[i + 1]):
+            h = (h ^ np.uint64(data[k])) * prime
+        h ^= np.uint64(offsets[i + 1] - offsets[i])
+        h ^= h >> np.uint64(33)
+        h *= np.uint64(0xFF51AFD7ED558CCD)
+        h ^= h >> np.uint64(33)
+        h *= np.uint64(0xC4CEB9FE1A85EC53)
+        h ^= h >> np.uint64(33)
+        out[i] = h
+    return out
+
+
+def digest_reference(offsets: np.ndarray, data: np.ndarray) -> np.ndarray:
+    """Plain-Python twin of :func:`digest_kernel` (64-bit arithmetic as integers masked to 64 bits)."""
+    mask = (1 << 64) - 1
+    out = []
+    for start, stop in zip(offsets[:-1].tolist(), offsets[1:].tolist(), strict=True):
+        h = 0xCBF29CE484222325
+        for byte in data[start:stop].tolist():
+            h = ((h ^ byte) * 0x100000001B3) & mask
+        h ^= stop - start
+        for multiplier in (0xFF51AFD7ED558CCD, 0xC4CEB9FE1A85EC53):
+            h = ((h ^ (h >> 33)) * multiplier) & mask
+        out.append(h ^ (h >> 33))
+    return np.array(out, np.uint64)

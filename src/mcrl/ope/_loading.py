@@ -220,6 +220,7 @@ class EvaluationChunks:
 
     Attributes (complete after an iteration):
         n_rows, n_episodes_read, skipped, behavior_policy_ids: as in :class:`LoadedLogs`.
+        episode_ids: the ids read (:class:`~mcrl.logs._ids.EpisodeIds`).
     """
 
     def __init__(self, path: Path, target, *, columns: Mapping[str, str] | None, on_bad_episode: str,
@@ -263,6 +264,11 @@ class EvaluationChunks:
     def observation_dim(self) -> int:
         """The length of a feature-vector observation (0 for logs of table states)."""
         return self.columns.observation_dim
+
+    @property
+    def episode_ids(self) -> EpisodeIds:
+        """The episode ids of the last iteration, complete once it ends (what a partition's worker reports)."""
+        return self._ids
 
     def _restart(self) -> None:
         self.policy_names: list[str] = []
