@@ -104,7 +104,7 @@ def test_a_recorded_control_run_is_diagnosed_with_its_lengths_and_return_varianc
         assert_png(Path(figure))
     assert (run / "figures" / "learning_curve.png").read_bytes() == b"the control command's own figure"
     status, out, _ = diagnose(capsys, run)
-    assert status == 0 and "mean return after the burn-in" in out and "return variance" in out
+    assert status == 0 and "after burn-in: rounds " in out and "return variance" in out
 
 
 def test_a_nan_mean_return_is_a_warning(tmp_path, capsys):
@@ -234,8 +234,9 @@ def test_learning_curve_bands():
     assert top == pytest.approx(1.0 + Z_95 * math.sqrt(4.0 / 100))
     span = next(p for p in ax.patches if p.get_gid() == "batch-means-band")  # y in data coordinates
     se = math.sqrt(sum(100 * (y - 0.5) ** 2 for y in returns) / (3 * 400))
-    assert span.get_y() == pytest.approx(0.5 - Z_95 * se)
-    assert span.get_y() + span.get_height() == pytest.approx(0.5 + Z_95 * se)
+    t_3 = 3.182446  # Student t, 4 rounds' batch means
+    assert span.get_y() == pytest.approx(0.5 - t_3 * se)
+    assert span.get_y() + span.get_height() == pytest.approx(0.5 + t_3 * se)
 
 
 def test_the_return_variance_legend_names_states_as_the_recorded_environment_does():

@@ -376,8 +376,33 @@ def test_report_ess_by_hand():
     assert report.ess == pytest.approx(2.0)
     assert report.mean_return_se == pytest.approx(0.5)
     assert any(w.startswith("ess:") for w in report.warnings)
-    low, high = report.confidence_interval(0.95)
-    assert (low, high) == pytest.approx((0.5 - 1.959964 * 0.5, 0.5 + 1.959964 * 0.5), rel=1e-6)
+    low, high = report.confidence_interval(0.95)  # two batch means: Student t with 1 degree of freedom
+    assert (low, high) == pytest.approx((0.5 - 12.706205 * 0.5, 0.5 + 12.706205 * 0.5), rel=1e-6)
+
+
+def test_batch_means_intervals_are_student_t_with_one_degree_of_freedom_fewer_than_the_rounds():
+    means = [0.0, 2.0, 1.0, 3.0, 1.0, 2.0, 0.0, 3.0]  # 8 equal rounds of 10 episodes; the burn-in is the first 4
+    report = convergence_report(means, curve_episodes=np.arange(1, 9) * 10)
+    assert report.burn_in_rounds == 4
+    se = math.sqrt(np.var(means, ddof=1) / 8)
+    assert report.confidence_interval(0.9) == pytest.approx((1.5 - 1.894579 * se, 1.5 + 1.894579 * se), rel=1e-6)
+    late = means[4:]  # t_3, 97.5 %: 3.182446 (1.96 would cover 86 %)
+    se_late = math.sqrt(np.var(late, ddof=1) / 4)
+    assert report.post_burn_in_mean_return_se == pytest.approx(se_late)
+    assert report.post_burn_in_confidence_interval() == pytest.approx(
+        (np.mean(late) - 3.182446 * se_late, np.mean(late) + 3.182446 * se_late), rel=1e-6)
+    one_round = convergence_report([1.0], curve_episodes=[100], return_variance=[4.0])  # many episodes: normal
+    assert one_round.confidence_interval() == pytest.approx((1.0 - 1.959964 * 0.2, 1.0 + 1.959964 * 0.2), rel=1e-6)
+
+
+def test_batch_means_intervals_over_few_rounds_cover_95_percent():
+    # 4,000 runs of 5 rounds of i.i.d. normal means: the t_4 interval covers 95 %; 1.96 standard errors would
+    # cover 88 %. 4,000 runs: the coverage's standard error is 0.34 points; the bounds are 3 of them.
+    gen = np.random.default_rng(2029)
+    covered = [convergence_report(gen.normal(0.0, 1.0, 5), curve_episodes=np.arange(1, 6) * 100)
+               .confidence_interval() for _ in range(4000)]
+    coverage = np.mean([low <= 0.0 <= high for low, high in covered])
+    assert 0.94 <= coverage <= 0.96
 
 
 def test_report_to_dict_is_strict_json():

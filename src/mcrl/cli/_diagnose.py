@@ -29,7 +29,7 @@ def summary_table(d: dict[str, Any]):
                   f"{number(d['mean_return'])} [{number(low)}, {number(high)}]")
     table.add_row("Monte Carlo standard error", number(d["mean_return_se"], 3))
     low, high = d["post_burn_in_confidence_interval"]
-    table.add_row(f"mean return after the burn-in ({d['burn_in_rounds']} rounds), 95% CI",
+    table.add_row(f"after burn-in: rounds {d['burn_in_rounds']}-{d['n_rounds'] - 1}, 95% CI",
                   f"{number(d['post_burn_in_mean_return'])} [{number(low)}, {number(high)}]")
     table.add_row("its Monte Carlo standard error", number(d["post_burn_in_mean_return_se"], 3))
     table.add_row("effective sample size (episodes)", number(d["ess"], 4))

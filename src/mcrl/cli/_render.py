@@ -135,7 +135,7 @@ def mean_return_text(record: dict[str, Any]) -> str:
     """One line: the post-burn-in mean return with its standard error and interval."""
     first, last = record["rounds"]
     low, high = record["confidence_interval"]
-    return (f"mean return of rounds {first + 1}-{last} ({record['episodes']:,} episodes, after the burn-in): "
+    return (f"mean return of rounds {first}-{last} of 0-{last} ({record['episodes']:,} episodes, after the burn-in): "
             f"{format_number(record['mean'])} ± {standard_error_text(record['standard_error'])} (Monte Carlo standard "
             f"error; 95% CI [{format_number(low)}, {format_number(high)}])")
 
@@ -151,7 +151,7 @@ def mean_return_record(result) -> dict[str, Any]:
     return {
         "mean": report.post_burn_in_mean_return, "standard_error": report.post_burn_in_mean_return_se,
         "confidence_interval": list(report.post_burn_in_confidence_interval()),
-        "rounds": [report.burn_in_rounds, report.n_rounds], "episodes": int(sizes[report.burn_in_rounds:].sum()),
+        "rounds": [report.burn_in_rounds, report.n_rounds - 1], "episodes": int(sizes[report.burn_in_rounds:].sum()),
         "all_rounds": {"mean": report.mean_return, "standard_error": report.mean_return_se,
                        "confidence_interval": list(report.confidence_interval())},
     }

@@ -32,7 +32,7 @@ import numpy as np
 
 from mcrl._core.errors import McrlInputError
 from mcrl._core.jsonable import json_ready
-from mcrl._core.stats import DEFAULT_CONFIDENCE_LEVEL, normal_interval
+from mcrl._core.stats import DEFAULT_CONFIDENCE_LEVEL, normal_interval, t_interval
 
 GEWEKE_Z_MAX = 2.0
 """Warn when ``|z| > 2``: the first and last parts of the learning curve have different means."""
@@ -638,13 +638,16 @@ class ConvergenceReport:
     return_variance: ReturnVarianceTrend | None = None
 
     def confidence_interval(self, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL) -> tuple[float, float]:
-        """Normal interval ``mean_return -/+ z * mean_return_se`` (NaN when the standard error is unknown)."""
-        return normal_interval(self.mean_return, self.mean_return_se, confidence_level)
+        """Student t interval ``mean_return -/+ t_{K-1} mean_return_se`` over the ``K`` rounds' batch means (a run
+        of one round: the normal interval of its within-round standard error); NaN when the SE is unknown."""
+        return batch_means_interval(self.mean_return, self.mean_return_se, self.n_rounds, confidence_level)
 
     def post_burn_in_confidence_interval(self, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL
                                          ) -> tuple[float, float]:
-        """Normal interval of ``post_burn_in_mean_return`` from its batch-means standard error."""
-        return normal_interval(self.post_burn_in_mean_return, self.post_burn_in_mean_return_se, confidence_level)
+        """Student t interval of ``post_burn_in_mean_return``, ``t`` with one degree of freedom fewer than the
+        rounds after the burn-in (one round: normal, from its within-round standard error)."""
+        return batch_means_interval(self.post_burn_in_mean_return, self.post_burn_in_mean_return_se,
+                                    self.n_rounds - self.burn_in_rounds, confidence_level)
 
     def to_dict(self) -> dict:
         """Plain JSON data: NaN and infinities become None, the thresholds are included."""
@@ -756,6 +759,16 @@ def curve_statistics(means: np.ndarray, sizes: np.ndarray, variances: np.ndarray
     return _CurveStatistics(n_episodes, mean, se, ess, nan_to_none(geweke_z_of_batches(
         means[late], sizes[late], late_variances)), nan_to_none(geweke_z_of_batches(means, sizes, variances)),
         post_mean, post_se)
+
+
+def batch_means_interval(mean: float, standard_error: float, n_batches: int,
+                         confidence_level: float = DEFAULT_CONFIDENCE_LEVEL) -> tuple[float, float]:
+    """``mean -/+ t_{a-1, (1 + c)/2} SE`` for a batch-means SE over ``a = n_batches >= 2`` batches (its ``a - 1``
+    degrees of freedom: 4 rounds take 3.18 standard errors at 95 %, not 1.96); for one batch, whose SE comes from
+    the variance of its many episodes, the normal interval. NaN when the SE or the mean is not finite."""
+    if n_batches >= 2:
+        return t_interval(mean, standard_error, n_batches, confidence_level)
+    return normal_interval(mean, standard_error, confidence_level)
 
 
 def within_round_standard_error(sizes: np.ndarray, variances: np.ndarray | None) -> float:
