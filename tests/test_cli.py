@@ -266,14 +266,15 @@ def test_envs_lists_blackjack_through_python_dash_m_mcrl():
     assert "Blackjack-v1" in [e["id"] for e in doc["environments"]]
 
 
-def test_the_list_of_commands_gives_each_one_summary_on_one_line():
-    listing = mcrl_process("--help", columns=250).stdout  # wide enough for every summary on one line
-    rows = [line.strip("│ ").split(None, 1) for line in listing.splitlines() if line.startswith("│ ")]
-    summaries = {row[0]: row[1] for row in rows if len(row) == 2 and not row[0].startswith("-")}
-    assert set(summaries) >= {"control", "predict", "evaluate", "audit", "diagnose"}
-    assert all(line.strip("│ ").split(None, 1)[0] in summaries for line in listing.splitlines()
-               if line.startswith("│ ") and "--help" not in line)  # no line continues a summary
-    assert summaries["predict"].startswith("Estimate a policy's values by Monte Carlo prediction")
+def test_help_is_readable_at_80_columns():
+    listing = mcrl_process("--help", columns=80).stdout
+    assert "Commands:" in listing and max(map(len, listing.splitlines())) <= 80
+    assert "  predict    Estimate a policy's values by Monte Carlo prediction: a table" in listing
+    predict = mcrl_process("predict", "--help", columns=80).stdout
+    assert max(map(len, predict.splitlines())) <= 80 and "…" not in predict  # no name or example cut off
+    # a paragraph of the docstring is reflowed, not kept with its source line breaks
+    assert "code or ONNX (--policy agent.py:policy) gets its value from the env's start" in predict
+    assert "  --variance-reduction" in predict and "  --standard-errors / --no-standard-errors" in predict
 
 
 def test_importing_the_cli_loads_no_heavy_library():
