@@ -139,6 +139,23 @@ def test_control_human_output_shows_the_textbook_tables():
     assert cells.count("21") == 4 and sorted(set(cells)) == ["21", "S"] and len(cells) == 44
 
 
+def test_a_table_of_nine_actions_fits_80_columns_with_the_greedy_actions_value_and_counted_ties():
+    proc = mcrl_process("control", "mcrl/Racetrack-v0", "--env-option", "track=a", "--method", "off-policy",
+                        "--epsilon", "0.05", "--max-steps", "300", "--episodes", "20000", columns=80)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    header = next(line for line in lines if "action" in line and "visits" in line).split("┃")
+    assert [cell.strip() for cell in header[1:4]] == ["state", "action", "Q"] and "Q((-1,-1))" not in proc.stdout
+    table = [line for line in lines if line[:1] in "┏┃┡│└"]
+    assert "…" not in proc.stdout and max(map(len, table)) <= 80
+    assert any(line.rstrip(" │").endswith("│ any") for line in table)  # every action optimal: not 9 listed
+
+
+def test_exact_blackjack_prints_each_grid_once():
+    text = run_cli("exact", "Blackjack-v1").stdout
+    assert text.count("v, usable ace") == 1 and text.count("v, no usable ace") == 1 and "estimate" not in text
+
+
 # ---------------------------------------------------------------------------------------------- prediction
 
 

@@ -47,7 +47,5 @@ def exact_command(
     if is_blackjack(env):
         for row in out.blackjack_exact_tables(solution):
             console.print(row)
-        for row in out.blackjack_value_tables(solution.v, None):
-            console.print(row)
     else:
         print_rows(console, out.exact_table(env, solution, states))

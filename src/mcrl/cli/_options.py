@@ -216,7 +216,9 @@ PlotDir = Annotated[Path | None, typer.Option(metavar="DIR", help="Write PNG fig
 
 PolicyOption = Annotated[str, typer.Option(
     "--policy", metavar="P",
-    help="A built-in policy (uniform, random, stick12..stick21) or a .json/.parquet policy file.")]
+    help="A built-in policy (uniform, random, stick12..stick21), a .json/.parquet policy file, or a learned agent: "
+         "code FILE.py:FUNCTION or package.module:FUNCTION, an ONNX model MODEL.onnx, or a linear-softmax .json "
+         "file (docs/learned-agents.md).")]
 
 
 SeedsOption = Annotated[int, typer.Option(

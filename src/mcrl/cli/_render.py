@@ -135,7 +135,11 @@ def mean_return_text(record: dict[str, Any]) -> str:
     """One line: the post-burn-in mean return with its standard error and interval."""
     first, last = record["rounds"]
     low, high = record["confidence_interval"]
-    return (f"mean return of rounds {first}-{last} of 0-{last} ({record['episodes']:,} episodes, after the burn-in): "
+    if last == 0:
+        rounds = f"the only round ({record['episodes']:,} episodes)"
+    else:
+        rounds = f"rounds {first}-{last} of 0-{last} ({record['episodes']:,} episodes, after the burn-in)"
+    return (f"mean return of {rounds}: "
             f"{format_number(record['mean'])} ± {standard_error_text(record['standard_error'])} (Monte Carlo standard "
             f"error; 95% CI [{format_number(low)}, {format_number(high)}])")
 
@@ -291,34 +295,54 @@ def first_rows(states: np.ndarray) -> tuple[np.ndarray, int]:
     return states[:MAX_TABLE_ROWS], max(0, len(states) - MAX_TABLE_ROWS)
 
 
+MAX_ACTION_COLUMNS = 4
+"""Tables show a column per action up to this many actions; beyond (the racetrack's 9), only the chosen action's
+value, so that the table fits a terminal (``--json`` has every action's)."""
+
+MAX_ACTIONS_LISTED = 3
+"""The optimal actions of a state are listed up to this many; beyond, counted (``5 of 9``)."""
+
+
 def control_table(env, result, optimal) -> tuple[Any, int]:
-    """A table of the updated states: greedy action, ``Q`` per action, visits, optimal actions if known."""
+    """A table of the updated states: greedy action, ``Q`` per action (or of the greedy action only, for more than
+    :data:`MAX_ACTION_COLUMNS` actions), visits, optimal actions if known."""
     from rich.table import Table
 
     states, left_out = first_rows(updated_states(result.visits))
     greedy = result.policy.greedy_actions()
+    every_action = env.n_actions <= MAX_ACTION_COLUMNS
     table = Table(title=f"greedy policy learned by {result.method}")
     table.add_column("state")
     table.add_column("action")
-    for a in range(env.n_actions):
+    for a in range(env.n_actions) if every_action else ():
         table.add_column(f"Q({action_label(env, a)})", justify="right")
+    if not every_action:
+        table.add_column("Q", justify="right")  # of the greedy action
     q_se = getattr(result, "q_standard_error", None)
     if q_se is not None:
         table.add_column("SE", justify="right")  # the Monte Carlo standard error of Q(s, action)
     table.add_column("visits", justify="right")
     if optimal is not None:
-        table.add_column("optimal", no_wrap=True)
+        table.add_column("optimal")
     for s in states:
         row = [observation_text(env.state_space, s), action_label(env, greedy[s])]
-        row += [format_number(result.q[s, a]) for a in range(env.n_actions)]
+        row += [format_number(result.q[s, a]) for a in (range(env.n_actions) if every_action else [greedy[s]])]
         if q_se is not None:
             row.append(format_number(q_se[s, greedy[s]]))
         row.append(str(int(result.visits[s].sum())))
         if optimal is not None:
-            best = ", ".join(action_label(env, a) for a in np.flatnonzero(optimal.optimal_actions[s]))
+            best = optimal_actions_text(env, optimal.optimal_actions[s])
             row.append(best if optimal.optimal_actions[s, greedy[s]] else f"{best} {DISAGREEMENT_MARK}")
         table.add_row(*row)
     return table, left_out
+
+
+def optimal_actions_text(env, optimal: np.ndarray) -> str:
+    """A state's optimal actions (a boolean row): listed up to :data:`MAX_ACTIONS_LISTED`, else counted."""
+    best = np.flatnonzero(optimal)
+    if len(best) > MAX_ACTIONS_LISTED:
+        return "any" if len(best) == env.n_actions else f"{len(best)} of {env.n_actions}"
+    return ", ".join(action_label(env, a) for a in best)
 
 
 def prediction_table(env, result, exact_values: np.ndarray | None) -> tuple[Any, int]:
@@ -353,15 +377,16 @@ def exact_table(env, solution, states: np.ndarray) -> tuple[Any, int]:
 
     shown, left_out = first_rows(states)
     actions = np.argmax(solution.policy, axis=1)
+    every_action = env.n_actions <= MAX_ACTION_COLUMNS  # else v is the chosen action's q
     table = Table(title="exact values")
     table.add_column("state")
     table.add_column("v", justify="right")
-    for a in range(env.n_actions):
+    for a in range(env.n_actions) if every_action else ():
         table.add_column(f"q({action_label(env, a)})", justify="right")
     table.add_column("action")
     for s in shown:
         row = [observation_text(env.state_space, s), format_number(solution.v[s])]
-        row += [format_number(solution.q[s, a]) for a in range(env.n_actions)]
+        row += [format_number(solution.q[s, a]) for a in range(env.n_actions) if every_action]
         row.append(action_label(env, actions[s]))
         table.add_row(*row)
     return table, left_out
