@@ -348,8 +348,8 @@ def one_line_error(function, *args, **kwargs) -> str:
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "MountainCar-v0"])
 def test_continuous_observations_are_refused(env_id):
     message = one_line_error(make, env_id)
-    assert message.startswith(f"{env_id}: observation space Box(")
-    assert "mcrl needs Discrete or a Tuple of Discrete" in message
+    assert message.startswith(f"{env_id}: observations are Box of shape (")
+    assert "need Discrete or a Tuple of Discrete" in message and f"mcrl predict {env_id} --policy agent.py" in message
 
 
 def test_continuous_actions_are_refused():

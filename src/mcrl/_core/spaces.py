@@ -64,8 +64,11 @@ class StateSpace:
                 [f"obs_{k}" for k in range(len(space.spaces))],
                 [int(s.start) for s in space.spaces],
             )
+        shape = f" of shape {space.shape}" if getattr(space, "shape", None) else ""
         raise McrlInputError(
-            f"{env_id}: observation space {space} is not supported; mcrl needs Discrete or a Tuple of Discrete"
+            f"{env_id}: observations are {type(space).__name__}{shape}, not finite: tables (control, exact values, "
+            "table policies) need Discrete or a Tuple of Discrete; a learned policy given as code or ONNX is "
+            f"evaluated in any env (mcrl predict {env_id} --policy agent.py:policy, docs/learned-agents.md)"
         )
 
     @property
