@@ -280,7 +280,9 @@ def test_demo_writes_its_figures(tmp_path):
 
 def test_envs_lists_blackjack_through_python_dash_m_mcrl():
     doc = run_json("envs", module="mcrl")
-    assert "Blackjack-v1" in [e["id"] for e in doc["environments"]]
+    ids = [e["id"] for e in doc["environments"]]
+    assert "Blackjack-v1" in ids and "CartPole-v1, MountainCar-v0, Acrobot-v1" in ids  # learned agents' envs too
+    assert "any other Gymnasium id" in ids
 
 
 def test_help_is_readable_at_80_columns():

@@ -6,6 +6,9 @@ from typing import Any, NamedTuple
 
 MCRL_PREFIX = "mcrl/"
 
+COMPILED_ENVS = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1")
+"""The Gymnasium ids with a compiled twin in :mod:`mcrl.envs._classic_control`."""
+
 
 class BuiltinEnv(NamedTuple):
     """A built-in id: the factory (``"module:function"``, imported on first use), options the id fixes, a summary."""

@@ -59,9 +59,7 @@ from mcrl._core.checks import check_gamma
 from mcrl._core.errors import McrlInputError
 from mcrl._core.rng import SeedLike, spawn_generators
 from mcrl._core.threads import run_blocks
-
-COMPILED_ENVS = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1")
-"""The Gymnasium ids with a compiled twin here."""
+from mcrl.envs._builtins import COMPILED_ENVS
 
 TIME_LIMITS = {"CartPole-v1": 500, "MountainCar-v0": 200, "Acrobot-v1": 500}
 """The ``max_episode_steps`` of each id's TimeLimit in Gymnasium's registry."""

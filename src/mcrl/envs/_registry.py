@@ -20,7 +20,7 @@ from typing import Any
 
 from mcrl._core.errors import McrlInputError
 from mcrl.envs._base import Environment
-from mcrl.envs._builtins import BUILTINS, canonical_id
+from mcrl.envs._builtins import BUILTINS, COMPILED_ENVS, canonical_id
 
 
 def make(env_id: str, *, backend: str = "auto", **options) -> Environment:
@@ -123,4 +123,8 @@ def list_environments() -> list[tuple[str, str]]:
         "any Gymnasium id with Discrete or Tuple-of-Discrete observations and Discrete actions "
         "(compiled from the P table when the env has one)",
     ))
+    entries.append((", ".join(COMPILED_ENVS), "learned agents (predict, audit with --policy given as code or ONNX): "
+                    "compiled twins of Gymnasium's classic control, the same episodes bit for bit"))
+    entries.append(("any other Gymnasium id", "learned agents, through Gymnasium's vector API (Box or Discrete "
+                    "observations, Discrete actions)"))
     return entries
