@@ -145,6 +145,32 @@ def test_a_parquet_folder_and_compressed_text_logs(tmp_path, blackjack, logged):
         assert_same_episodes(load_for_evaluation(path, target, env=blackjack).data.episodes, logged)
 
 
+def test_the_files_of_a_folder_may_differ_in_integer_width_and_in_id_kind(tmp_path, logged):
+    table = episode_table(logged)
+    split = int(np.flatnonzero(np.diff(table.column("episode_id").to_numpy()))[40]) + 1  # between two episodes
+    first, second = table.slice(0, split), table.slice(split)
+    (tmp_path / "widths").mkdir()
+    pq.write_table(first, tmp_path / "widths" / "part-0.parquet")
+    narrow = second.set_column(second.column_names.index("action"), "action",
+                               second.column("action").cast(pa.int8()))
+    pq.write_table(narrow, tmp_path / "widths" / "part-1.parquet")  # int8 actions beside int64 ones
+    target = uniform_policy(BLACKJACK, 2)
+    assert_same_episodes(load_for_evaluation(tmp_path / "widths", target).data.episodes, logged)
+    (tmp_path / "kinds").mkdir()
+    labels = pa.array([f"s{i}" for i in first.column("episode_id").to_pylist()])
+    pq.write_table(first.set_column(0, "episode_id", labels), tmp_path / "kinds" / "part-0.parquet")
+    pq.write_table(second, tmp_path / "kinds" / "part-1.parquet")  # integer ids after string ids: read as strings
+    loaded = load_for_evaluation(tmp_path / "kinds", target)
+    assert loaded.data.episodes.n_episodes == logged.n_episodes
+    (tmp_path / "clash").mkdir()
+    pq.write_table(first, tmp_path / "clash" / "part-0.parquet")
+    words = second.set_column(second.column_names.index("terminated"), "terminated",
+                              pa.array([1.5] * len(second)))
+    pq.write_table(words, tmp_path / "clash" / "part-1.parquet")
+    with pytest.raises(McrlInputError, match="terminated"):
+        load_for_evaluation(tmp_path / "clash", target)
+
+
 def test_logs_without_metadata_infer_spaces_or_take_them_from_env(tmp_path, blackjack):
     path = write_log(table_of(tiny_batch(), target_prob=np.full(6, 0.5)), tmp_path / "log", "csv")
     inferred = load_for_evaluation(path, {"column": "target_prob"}).data.episodes

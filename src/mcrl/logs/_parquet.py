@@ -774,7 +774,36 @@ class Piece:
         for column in dict.fromkeys(column for piece in pieces for column in piece.unreadable):
             unreadable[column] = _joined_check(pieces, starts, column)
         ids = None if any(piece.ids is None for piece in pieces) else np.concatenate([p.ids for p in pieces])
-        return Piece(tuple(origins), pa.concat_tables([piece.table for piece in pieces]), unreadable, ids)
+        return Piece(tuple(origins), concatenated_tables(pieces), unreadable, ids)
+
+
+def concatenated_tables(pieces: Sequence[Piece]) -> pa.Table:
+    """The pieces' tables one after the other, their files' column types unified: numbers promoted (int32 and
+    int64, integers and floats), and a column of integers in one file and strings in another read as strings (the
+    episode ids' rule, :mod:`mcrl.logs._ids`; a reward of strings is then a bad value of its rows). McrlInputError
+    naming the column and two files for types nothing unifies."""
+    tables = [piece.table for piece in pieces]
+    try:
+        return pa.concat_tables(tables, promote_options="permissive")
+    except (pa.ArrowTypeError, pa.ArrowInvalid):
+        pass
+    for name in dict.fromkeys(name for table in tables for name in table.column_names):
+        types = [table.schema.field(name).type for table in tables if name in table.column_names]
+        if any(pa.types.is_string(t) or pa.types.is_large_string(t) for t in types) and \
+                all(pa.types.is_string(t) or pa.types.is_large_string(t) or is_integer_or_bool(t) for t in types):
+            tables = [table.set_column(table.column_names.index(name), name, table.column(name).cast(pa.string()))
+                      if name in table.column_names else table for table in tables]
+    try:
+        return pa.concat_tables(tables, promote_options="permissive")
+    except (pa.ArrowTypeError, pa.ArrowInvalid):
+        for name in tables[0].column_names:
+            kinds = {str(table.schema.field(name).type): piece.origins[0].file
+                     for table, piece in zip(tables, pieces, strict=True) if name in table.column_names}
+            if len(kinds) > 1:
+                (first, file_a), (second, file_b) = list(kinds.items())[:2]
+                raise McrlInputError(f"{file_b}: column {name!r} is {second}, but in {file_a} it is {first}; "
+                                     "the files of a log must agree on their columns' types") from None
+        raise
 
 
 def _joined_check(pieces: Sequence[Piece], starts: np.ndarray, column: str) -> Check:
