@@ -94,6 +94,9 @@ def test_a_recorded_control_run_is_diagnosed_with_its_lengths_and_return_varianc
     (run / "figures" / "learning_curve.png").write_bytes(b"the control command's own figure")
     document = diagnose_json(capsys, run)
     d = document["diagnostics"]
+    import mcrl
+
+    assert mcrl.run_diagnostics(str(run)).to_dict() == d  # the Python API's report is the command's
     assert d["lengths"]["max"] == result.max_length and d["lengths"]["n_episodes"] == 40_000
     assert d["lengths"]["mean"] == pytest.approx(result.n_steps / 40_000)
     assert d["return_variance"]["n_snapshots"] == 10 and d["return_variance"]["last_episodes"] == 40_000

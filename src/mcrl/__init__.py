@@ -126,6 +126,7 @@ _PUBLIC = {
     # run records and checkpoints
     "resume_control": "mcrl.runs",
     "write_run_figures": "mcrl.runs",
+    "run_diagnostics": "mcrl.runs",
     "CheckpointError": "mcrl.runs",
     # randomness and errors
     "spawn_streams": "mcrl._core.rng",
@@ -238,6 +239,7 @@ if TYPE_CHECKING:  # pragma: no cover
         mc_on_policy,
         predict_seeds,
         resume_control,
+        run_diagnostics,
         run_seeds,
         write_run_figures,
     )

@@ -7,6 +7,7 @@ from mcrl._core.lazy import exports_by_module, lazy_exports
 _EXPORTS = exports_by_module(__name__, {
     "_learners": ("learn", "mc_exploring_starts", "mc_on_policy", "mc_off_policy"),
     "_records": ("resume_control", "write_run_figures"),
+    "_diagnose": ("run_diagnostics",),
     "_checkpoints": ("CheckpointError",),
     "_multiseed": ("run_seeds", "predict_seeds", "control_seeds", "evaluate_seeds", "MultiSeedResult"),
 })

@@ -322,6 +322,24 @@ def check_figure_folder(out: Path) -> None:
             raise McrlInputError(f"{out / name}: a folder where diagnose writes a figure; move it away or give --out")
 
 
+def run_diagnostics(run_dir: str | Path) -> ConvergenceReport:
+    """The :class:`~mcrl.diagnostics._convergence.ConvergenceReport` of a finished run folder (``--run-dir``),
+    recomputed from its records: what ``mcrl diagnose RUN_DIR`` prints, without the figures.
+
+    Raises McrlInputError, one line naming the folder or file, for a folder that is not a finished run's or
+    records that do not read."""
+    run_dir = Path(run_dir)
+    return records_report(run_dir, read_run(run_dir))
+
+
+def records_report(run_dir: Path, records: RunRecords) -> ConvergenceReport:
+    """:func:`run_report`, a failure named with the run's metrics file."""
+    try:
+        return run_report(records)
+    except McrlInputError as error:  # the tables were checked on reading: what is left is in the metrics
+        raise McrlInputError(f"{run_dir / METRICS}: {error}") from None
+
+
 def diagnose_run(run_dir: Path, out_dir: Path | None = None) -> dict[str, Any]:
     """Read ``run_dir``, recompute its report and write its figures; the ``--json`` document."""
     from mcrl.plots._convergence import write_diagnostic_figures
@@ -329,10 +347,7 @@ def diagnose_run(run_dir: Path, out_dir: Path | None = None) -> dict[str, Any]:
     records = read_run(run_dir)
     out = out_dir if out_dir is not None else run_dir / FIGURES
     check_figure_folder(out)
-    try:
-        report = run_report(records)
-    except McrlInputError as error:  # the tables were checked on reading: what is left is in the metrics
-        raise McrlInputError(f"{run_dir / METRICS}: {error}") from None
+    report = records_report(run_dir, records)
     c = records.columns
     try:
         figures = write_diagnostic_figures(
