@@ -79,8 +79,7 @@ def on_policy_value(n: int, rng: np.random.Generator) -> tuple[float, float]:
 
 
 def main(n_sessions: int) -> None:
-    from mcrl.ope._intervals import evaluate_estimators
-    from mcrl.ope._loading import load_for_evaluation
+    from mcrl import evaluate_estimators, load_for_evaluation
 
     rng = np.random.default_rng(2026)
     folder = Path(tempfile.mkdtemp(prefix="mcrl-production-"))

@@ -11,6 +11,6 @@ _EXPORTS = exports_by_module(__name__, {
     "_tabular": ("ControlResult", "METHODS"),
     "_schedules": ("EpsilonSchedule",),
     "_rounds": ("ControlConfig", "RunState", "RoundMetrics", "control_config", "continue_control", "control_result"),
-    "_adaptive": ("run_adaptive_control", "AdaptiveControlResult"),
+    "_adaptive": ("run_adaptive_control", "AdaptiveControlResult", "drift_experiment"),
 })
 __all__, __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

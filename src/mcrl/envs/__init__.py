@@ -15,7 +15,7 @@ _EXPORTS = exports_by_module(__name__, {
     "_random_walk": ("make_random_walk",),
     "_random_walk_1000": ("make_random_walk_1000",),
     "_blackjack": ("make_blackjack", "blackjack_model", "blackjack_threshold_policy"),
-    "_racetrack": ("make_racetrack",),
+    "_racetrack": ("make_racetrack", "racetrack_trajectory", "render_track"),
     "_drifting": ("make_drifting_bandit",),
     "_gymnasium": (
         "make_gymnasium_env", "model_from_p_table", "rollout_gymnasium", "GymnasiumEpisodeSource", "Episode",

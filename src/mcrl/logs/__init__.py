@@ -5,6 +5,6 @@ episode checks every reader applies, and the quarantine file of the episodes set
 from mcrl._core.lazy import exports_by_module, lazy_exports
 
 _EXPORTS = exports_by_module(__name__, {
-    "_parquet": ("read_episodes", "write_episodes", "write_observation_log"),
+    "_parquet": ("open_log", "read_episodes", "write_episodes", "write_observation_log"),
 })
 __all__, __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
