@@ -442,7 +442,10 @@ REFUSED_WITH_THEIR_REASON = {
     "replications without qmc": ([*RW, "--replications", "5"],
                                  "--replications does not apply with --variance-reduction none: it sets the "
                                  "scramblings of qmc"),
-    "sub-envs of a table env": ([*RW, "--envs", "4"], "--envs does not apply with --method first-visit"),
+    "sub-envs of a table env": ([*RW, "--envs", "4"], "--envs does not apply with the table policy uniform: --envs "
+                                                      "sets the sub-envs of Gymnasium's vector API that a policy "
+                                                      "given as code or ONNX is stepped in; a table policy runs in "
+                                                      "mcrl's own simulator"),
     "the visit rule of the approximate methods": ([*RW, "--visit", "first-visit"],
                                                   "--visit does not apply with --method first-visit"),
     "a policy compared with itself": (["compare", "Blackjack-v1", "--policies", "stick20,stick20", "--episodes",

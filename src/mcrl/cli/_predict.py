@@ -136,7 +136,7 @@ def predict(
                             "value's interval has half-width <= EPS (at most --episodes), by --precision-rule.")]
     = None,
     precision_rule: Annotated[PrecisionRule, typer.Option(
-        help="With --precision: confidence-sequence (anytime-valid: covers at every round, so it runs 2-3x the "
+        help="With --precision: confidence-sequence (anytime-valid: covers at every round, so it runs 2-3.5x the "
              "episodes) or two-stage (Stein: the first round sizes the run; about nominal coverage).")]
     = PrecisionRule.confidence_sequence,
     feature_bounds: Annotated[str | None, typer.Option(
@@ -201,6 +201,9 @@ def predict(
                                  "--streams": streams is not None, "--plot": plot is not None, "--seeds": seeds > 1,
                                  "--run-dir": run_dir is not None, "--visit": given["--visit"],
                                  "--variance-reduction": variance_reduction != "none"})
+    refuse_options(f"the table policy {policy}", {"--envs": given["--envs"]},  # from here on, a table policy
+                   why="--envs sets the sub-envs of Gymnasium's vector API that a policy given as code or ONNX is "
+                       "stepped in; a table policy runs in mcrl's own simulator")
     if precision is not None:
         raise McrlInputError("--precision applies to a policy given as code or ONNX (--policy agent.py:policy)")
     if method.value in ALGORITHMS:  # linear function approximation: mcrl.cli._approximate
@@ -208,7 +211,6 @@ def predict(
         from mcrl.envs._policy_specs import policy_from_spec
 
         refuse_options(f"--method {method.value}", {
-            "--envs": given["--envs"],
             "--target q": target is not Target.v, "--streams": streams is not None, "--plot": plot is not None,
             "--seeds": seeds > 1, "--run-dir": run_dir is not None, "--executor": executor is not None,
             "--variance-reduction": variance_reduction != "none",
@@ -222,7 +224,8 @@ def predict(
     if features is not None:
         raise McrlInputError("--features applies to --method gradient-mc, least-squares, td or n-step-td")
     refuse_options(f"--method {method.value}", {"--n": n != 1, "--ridge": ridge != 0.0,
-                                                "--no-standard-errors": not standard_errors, **given})
+                                                "--no-standard-errors": not standard_errors,
+                                                "--visit": given["--visit"]})
     from mcrl.envs._policy_specs import policy_from_spec
     from mcrl.prediction._tabular import predict_policy
 
