@@ -136,11 +136,21 @@ def test_predict_takes_a_policy_file(tmp_path):
     assert set(document["returns"]["quantiles"]) == {"0.05", "0.25", "0.5", "0.75", "0.95"}
 
 
+def test_predict_refuses_the_approximate_methods_options_without_one(tmp_path):
+    (tmp_path / "agent.py").write_text(AGENT.format(weak=WEAK.tolist()))
+    spec = f"{tmp_path / 'agent.py'}:policy"
+    status, stdout, stderr = run_mcrl("predict", "CartPole-v1", "--policy", spec, "--ridge", "1", "--json")
+    assert (status, stdout) == (2, "") and stderr == (
+        f"error: --ridge does not apply with the start value of a policy given as code or ONNX ({spec}) without "
+        "--method least-squares, gradient-mc, td or n-step-td: it is the penalty of --method least-squares\n")
+
+
 @pytest.mark.parametrize("function, message", [
-    ("wrong_shape", "returned an array of shape (64, 3) for 64 observations; expected [64, 2] probabilities or "
-                    "[64] actions"),
+    ("wrong_shape", "returned an array of shape (64, 3) for 64 observations at step 0; expected [64, 2] "
+                    "probabilities or [64] actions"),
     ("nan", "returned probabilities [nan, nan] at step 0 (sub-env 0)"),
-    ("raises", "raised RuntimeError: the model server is down"),
+    ("raises", "raised RuntimeError: the model server is down (at step 0, called on the observations of all 64 "
+               "sub-envs together)"),
     ("bad_action", "returned action 2 at step 0 (sub-env 0); actions are integers in [0, 1]"),
     ("missing", "has no function 'missing'"),
 ])
@@ -262,10 +272,11 @@ def test_audit_exits_1_beyond_max_bias_and_2_for_a_bad_critic(tmp_path):
     assert status == 1 and document["max_bias"]["exceeded"] and document["verdict"] == "overestimates"
     status, _, stderr = run_mcrl(*common, "--critic", f"{agent}:critic", "--max-bias", 1000)
     assert status == 0, stderr
-    for name, message in (("critic_wrong_shape", "returned an array of shape (64, 5) for 64 observations; "
-                                                 "expected [64] (state values)"),
+    for name, message in (("critic_wrong_shape", "returned an array of shape (64, 5) for 64 observations at step "
+                                                 "0; expected [64] (state values)"),
                           ("critic_nan", "returned nan at step 0 (sub-env 0): values must be finite"),
-                          ("critic_raises", "raised KeyError: 'weights'")):
+                          ("critic_raises", "raised KeyError: 'weights' (at step 0, called on the observations of "
+                                            "all 64 sub-envs together)")):
         status, stdout, stderr = run_mcrl(*common, "--critic", f"{agent}:{name}")
         lines = stderr.strip().splitlines()
         assert status == 2 and stdout == "" and len(lines) == 1, stderr
@@ -412,3 +423,158 @@ def test_a_linear_softmax_file_runs_compiled_and_agrees_with_the_gymnasium_path(
     assert abs(compiled.value - generic.value) < 4 * math.hypot(compiled.standard_error, generic.standard_error)
     with pytest.raises(McrlInputError, match="the compiled backend runs a linear-softmax policy file"):
         evaluate_agent("CartPole-v1", weak_policy, 10, backend="compiled")
+
+
+# ------------------------------------------------------------------------------------ review fixes (2026-12)
+
+
+def test_an_audit_needs_two_episodes_and_an_undetermined_interval_fails_the_gate(tmp_path):
+    from mcrl.prediction._agents import bias_verdict
+
+    (tmp_path / "agent.py").write_text(AGENT.format(weak=WEAK.tolist()))
+    agent = tmp_path / "agent.py"
+    for episodes in (1, 0):
+        status, stdout, stderr = run_mcrl("audit", "CartPole-v1", "--policy", f"{agent}:policy", "--critic",
+                                          f"{agent}:critic", "--episodes", episodes, "--max-bias", 1, "--json")
+        assert status == 2 and stdout == "" and stderr == (
+            f"error: --episodes must be at least 2 for an audit, got {episodes}: the bias's interval (its verdict "
+            "and --max-bias) needs two episodes\n")
+    # one episode through the library: no interval, so no verdict, and a gate that cannot pass
+    audit = audit_critic("CartPole-v1", weak_policy, linear_critic, 1, seed=1)
+    assert math.isnan(audit.bias.interval[0]) and audit.verdict == "undetermined"
+    assert audit.exceeds(1e9) and audit.to_dict()["verdict"] == "undetermined"
+    assert [bias_verdict(ci) for ci in ((0.1, 0.3), (-0.3, -0.1), (-0.1, 0.1), (math.nan, math.nan),
+                                        (-math.inf, 1.0))] == ["overestimates", "underestimates", "consistent",
+                                                               "undetermined", "undetermined"]
+
+
+def test_the_calibration_gives_distinct_critic_values_distinct_rows():
+    from scipy import stats
+
+    from mcrl.prediction._agents import calibration_rows
+
+    # a critic giving only 10 or 20: two rows, with their returns' means and t intervals by hand
+    critic_t = np.array([10.0, 20.0, 10.0, 20.0, 20.0])
+    g_t = np.array([1.0, 5.0, 3.0, 7.0, 9.0])
+    rows = calibration_rows(critic_t, g_t, 0.95)
+    assert [(row["critic_mean"], row["return_mean"], row["n"]) for row in rows] == [(10.0, 2.0, 2), (20.0, 7.0, 3)]
+    half_10 = stats.t.ppf(0.975, 1) * np.std([1.0, 3.0], ddof=1) / math.sqrt(2)
+    half_20 = stats.t.ppf(0.975, 2) * np.std([5.0, 7.0, 9.0], ddof=1) / math.sqrt(3)
+    np.testing.assert_allclose(rows[0]["return_ci"], [2.0 - half_10, 2.0 + half_10], rtol=1e-12)
+    np.testing.assert_allclose(rows[1]["return_ci"], [7.0 - half_20, 7.0 + half_20], rtol=1e-12)
+    # ten distinct values: ten rows; many: the deciles, 100 steps each of 1,000 distinct values
+    values = np.repeat(np.arange(10.0), 3)
+    assert [row["critic_mean"] for row in calibration_rows(values, values, 0.95)] == list(np.arange(10.0))
+    spread = np.random.default_rng(0).random(1000)
+    assert [row["n"] for row in calibration_rows(spread, spread, 0.95)] == [100] * 10
+
+
+def test_the_start_values_interval_at_another_level():
+    from scipy import stats
+
+    result = evaluate_agent("CartPole-v1", weak_policy, 300, seed=2, confidence_level=0.95)
+    returns = result.episodes.returns
+    half = stats.t.ppf(0.995, 299) * np.std(returns, ddof=1) / math.sqrt(300)  # by hand, at 0.99
+    np.testing.assert_allclose(result.confidence_interval(0.99), (returns.mean() - half, returns.mean() + half),
+                               rtol=1e-12)
+    assert result.confidence_interval() == result.interval  # the default is the level it ran at, here 0.95
+    assert evaluate_agent("CartPole-v1", weak_policy, 300, seed=2, confidence_level=0.99).interval == \
+        pytest.approx(result.confidence_interval(0.99), rel=1e-12)
+    stopped = evaluate_agent("FrozenLake-v1", uniform4, 2000, seed=4, n_envs=16, precision=0.05)
+    with pytest.raises(McrlInputError, match="the confidence-sequence interval was computed at confidence 0.95"):
+        stopped.confidence_interval(0.99)
+
+
+def test_long_runs_report_their_progress_block_by_block(tmp_path):
+    from mcrl._core.executors import LocalExecutor
+    from mcrl.policies._functions import load_function
+
+    calls: list[int] = []
+    evaluate_agent("CartPole-v1", weak_policy, 2500, seed=1, progress=calls.append)
+    assert calls == [1000, 1000, 500]
+    calls.clear()
+    audit_critic("CartPole-v1", weak_policy, linear_critic, 1200, seed=1, progress=calls.append)
+    assert calls == [1000, 200]
+    calls.clear()
+    evaluate_agent("FrozenLake-v1", uniform4, 20_000, seed=4, n_envs=16, precision=0.01, options=NO_TIME_LIMIT,
+                   progress=calls.append)
+    assert calls and set(calls) == {1000} and sum(calls) < 20_000  # one call per round, stopped early
+    calls.clear()
+    evaluate_agent("mcrl/RandomWalk1000-v0", lambda obs: np.ones((len(obs), 1)), 300, progress=calls.append)
+    assert calls == [300]  # a table env's run: all at the end
+    calls.clear()
+    (tmp_path / "agent.py").write_text(AGENT.format(weak=WEAK.tolist()))
+    policy = load_function(f"{tmp_path / 'agent.py'}:policy", role="policy")
+    here = evaluate_agent("CartPole-v1", policy, 2100, seed=1)
+    with LocalExecutor(2) as executor:  # two workers: rounds of two blocks
+        there = evaluate_agent("CartPole-v1", policy, 2100, seed=1, executor=executor, progress=calls.append)
+    assert calls == [2000, 100]
+    np.testing.assert_array_equal(here.episodes.returns, there.episodes.returns)  # the rounds change no episode
+
+
+def test_a_progress_bar_is_drawn_on_a_terminal_only(tmp_path):
+    termios = pytest.importorskip("termios")  # a pseudo-terminal: POSIX
+    import fcntl
+    import os
+    import pty
+    import struct
+    import subprocess
+    import sys
+
+    (tmp_path / "agent.py").write_text(AGENT.format(weak=WEAK.tolist()))
+    args = [sys.executable, "-m", "mcrl", "predict", "CartPole-v1", "--policy", f"{tmp_path / 'agent.py'}:policy",
+            "--episodes", 3000, "--json"]
+    controller, terminal = pty.openpty()
+    fcntl.ioctl(terminal, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 200, 0, 0))  # room for "1000/3000"
+    env = {**os.environ, "TERM": "xterm"}
+    env.pop("NO_COLOR", None)
+    process = subprocess.run([str(a) for a in args], stdout=subprocess.PIPE, stderr=terminal, env=env, timeout=300)
+    os.close(terminal)
+    drawn = b""
+    while True:
+        try:
+            chunk = os.read(controller, 65536)
+        except OSError:
+            break
+        if not chunk:
+            break
+        drawn += chunk
+    os.close(controller)
+    assert process.returncode == 0
+    assert json.loads(process.stdout)["n_episodes"] == 3000  # stdout, a pipe, holds the JSON alone
+    assert b"/3000" in drawn and b"rolling out" in drawn, drawn[-400:]
+    status, _, stderr = run_mcrl("predict", "CartPole-v1", "--policy", f"{tmp_path / 'agent.py'}:policy",
+                                 "--episodes", 3000, "--json")
+    assert status == 0 and "3000" not in stderr and "\x1b" not in stderr  # no bar into a pipe
+
+
+def test_the_start_value_of_one_episode_is_worded_in_the_singular(tmp_path):
+    (tmp_path / "agent.py").write_text(AGENT.format(weak=WEAK.tolist()))
+    status, stdout, stderr = run_mcrl("predict", "CartPole-v1", "--policy", f"{tmp_path / 'agent.py'}:policy",
+                                      "--episodes", 1)
+    assert status == 0, stderr
+    assert " over 1 episode, " in stdout and "1 episodes" not in stdout
+    greedy = lambda obs: (obs[:, 2] + 0.5 * obs[:, 3] > 0).astype(np.int64)  # noqa: E731 (500 steps: truncated)
+    assert evaluate_agent("CartPole-v1", greedy, 1).notes[0].startswith("1 of 1 episode was truncated by the env's")
+    assert evaluate_agent("CartPole-v1", greedy, 2).notes[0].startswith("2 of 2 episodes were truncated")
+
+
+@pytest.mark.parametrize("option, why", [
+    ({"n": 3}, "--n does not apply with the start value of a policy given as code or ONNX (agent.py:policy) "
+               "without --method least-squares, gradient-mc, td or n-step-td: it sets the steps of --method "
+               "n-step-td"),
+    ({"ridge": 0.5}, "--ridge does not apply with the start value of a policy given as code or ONNX "
+                     "(agent.py:policy) without --method least-squares, gradient-mc, td or n-step-td: it is the "
+                     "penalty of --method least-squares"),
+    ({"standard_errors": False}, "--no-standard-errors does not apply with the start value of a policy given as "
+                                 "code or ONNX (agent.py:policy) without --method least-squares, gradient-mc, td or "
+                                 "n-step-td: only --method least-squares computes standard errors"),
+])
+def test_options_of_the_approximate_methods_are_refused_without_one(option, why):
+    from mcrl.cli._agents import refuse_approximation_options
+
+    settings = {"n": 1, "ridge": 0.0, "standard_errors": True}
+    refuse_approximation_options("agent.py:policy", **settings)  # the defaults: nothing given, nothing refused
+    with pytest.raises(McrlInputError) as info:
+        refuse_approximation_options("agent.py:policy", **{**settings, **option})
+    assert str(info.value) == why

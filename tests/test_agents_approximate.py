@@ -10,6 +10,7 @@ sandwich one episode at a time, gradient MC and TD one step at a time) on the sa
 from __future__ import annotations
 
 import json
+import math
 
 import gymnasium
 import numpy as np
@@ -274,7 +275,18 @@ def test_predict_prints_the_weights_and_the_start_value(agent_file):
      "feature bounds give 2 coordinate(s); the observations of McrlTest/Stay-v0 have 1"),
     (["--method", "least-squares", "--features", "polynomial:1", "--feature-bounds", "1:0"],
      "--feature-bounds entry 0"),
-    (["--method", "gradient-mc", "--features", "polynomial:1"], "needs a step size"),
+    (["--method", "gradient-mc", "--features", "polynomial:1"],
+     "error: --method gradient-mc needs --step-size ALPHA, a constant step size > 0"),
+    (["--method", "td", "--features", "polynomial:1"], "error: --method td needs --step-size ALPHA"),
+    (["--method", "td", "--features", "polynomial:1", "--step-size", "0.1", "--ridge", "1"],
+     "error: --ridge does not apply with --method td: it is the penalty of --method least-squares"),
+    (["--method", "gradient-mc", "--features", "polynomial:1", "--step-size", "0.1", "--n", "3"],
+     "error: --n does not apply with --method gradient-mc: it sets the steps of --method n-step-td"),
+    (["--method", "least-squares", "--features", "polynomial:1", "--n", "3"],
+     "error: --n does not apply with --method least-squares"),
+    (["--method", "n-step-td", "--n", "2", "--features", "polynomial:1", "--step-size", "0.1",
+      "--no-standard-errors"], "error: --no-standard-errors does not apply with --method n-step-td: only --method "
+                               "least-squares computes standard errors"),
     (["--method", "gradient-mc", "--features", "polynomial:1", "--step-size", "-1"], "step size must be a number > 0"),
     (["--method", "td", "--features", "polynomial:1", "--step-size", "0.1", "--n", "3"], "one-step TD"),
     (["--method", "gradient-mc", "--features", "polynomial:1", "--step-size", "0.1", "--visit", "first-visit"],
@@ -289,6 +301,27 @@ def test_bad_input_is_one_error_line(agent_file, extra, message):
     lines = stderr.strip().splitlines()
     assert status == 2 and stdout == "" and "Traceback" not in stderr
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], stderr
+    assert "semi-gradient-td" not in stderr and "step_size" not in stderr  # the options as the user typed them
+
+
+def test_the_start_values_interval_at_another_level_and_the_progress_of_both_passes():
+    from scipy import stats
+
+    calls: list[int] = []
+    result = predict_agent_approximate("McrlTest/Stay-v0", uniform, "polynomial:1", 1300, seed=3, n_envs=16,
+                                       progress=calls.append)
+    assert calls == [1000, 300, 1000, 300]  # the first pass, then the replay of the standard errors
+    half = stats.t.ppf(0.995, 1299) * result.start_standard_error  # by hand, at 0.99 with K - 1 = 1299
+    np.testing.assert_allclose(result.confidence_interval(0.99),
+                               (result.start_value - half, result.start_value + half), rtol=1e-12)
+    assert result.confidence_interval() == result.start_interval  # its own level, 0.95
+    at_99 = predict_agent_approximate("McrlTest/Stay-v0", uniform, "polynomial:1", 1300, seed=3, n_envs=16,
+                                      confidence_level=0.99)
+    np.testing.assert_allclose(at_99.start_interval, result.confidence_interval(0.99), rtol=1e-12)
+    calls.clear()
+    td = predict_agent_approximate("McrlTest/Stay-v0", uniform, "polynomial:1", 1300, algorithm="semi-gradient-td",
+                                   step_size=0.05, seed=3, n_envs=16, progress=calls.append)
+    assert calls == [1000, 300] and all(math.isnan(end) for end in td.confidence_interval(0.99))
 
 
 def test_unbounded_coordinates_and_a_random_policy_are_refused(agent_file):

@@ -75,6 +75,62 @@ def test_the_td_fixed_point_solves_eq_9_12(walk, exact):
     assert np.abs(exact["td"] - exact["projection"]).max() > 0.1
 
 
+def chain_by_hand(model) -> tuple[np.ndarray, np.ndarray]:
+    """``(P, r)`` of a one-action model straight from its outcomes: transitions between non-terminal states (the
+    mass of a jump past an end is lost) and the expected reward of a step."""
+    n = model.n_states
+    p, r = np.zeros((n, n)), np.zeros(n)
+    for s in range(n):
+        rows = model.outcomes(s, 0)
+        r[s] = model.prob[rows] @ model.reward[rows]
+        live = ~model.terminated[rows]
+        np.add.at(p[s], model.next_state[rows][live], model.prob[rows][live])
+    return p, r
+
+
+@pytest.mark.parametrize("gamma", [1.0, 0.9])
+@pytest.mark.parametrize("spec", ["aggregate:3", "polynomial:2"])
+def test_the_n_step_td_fixed_point_solves_its_equations_on_a_small_walk(gamma, spec):
+    from mcrl.exact._approximate import n_step_td_fixed_point
+
+    env = make_random_walk_1000(10, 3)
+    policy = uniform_policy(env.state_space, 1)
+    _, x = small_features(env, spec)
+    p, r = chain_by_hand(env.model)
+    # independently of mcrl's solvers: the visits eta = mu0 + P' eta, v = (I - gamma P)^-1 r, and
+    # sum_{k<n} (gamma P)^k r = (I - (gamma P)^n) v (a geometric sum), with numpy's matrix powers
+    eta = np.linalg.solve(np.eye(10) - p.T, env.model.initial_probs)
+    v = np.linalg.solve(np.eye(10) - gamma * p, r)
+    d = np.diag(eta)
+    for n in (1, 2, 3, 7):
+        m = np.linalg.matrix_power(gamma * p, n)
+        a = x.T @ d @ (x - m @ x)
+        b = x.T @ d @ (v - m @ v)
+        want = np.linalg.lstsq(a, b, rcond=None)[0]
+        np.testing.assert_allclose(n_step_td_fixed_point(env.model, policy, x, gamma, n), want, rtol=1e-10,
+                                   atol=1e-12)
+    # n = 1 is TD(0)'s fixed point to rounding; a long n is Monte Carlo's projection
+    np.testing.assert_allclose(n_step_td_fixed_point(env.model, policy, x, gamma, 1),
+                               td_fixed_point(env.model, policy, x, gamma), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(n_step_td_fixed_point(env.model, policy, x, gamma, 100_000),
+                               value_projection(env.model, policy, x, gamma), rtol=1e-9, atol=1e-12)
+
+
+def test_the_n_step_td_fixed_point_lies_between_td_and_the_projection(walk, exact):
+    from mcrl.exact._approximate import n_step_td_fixed_point
+
+    env, policy = walk
+    distances = []
+    for n in (1, 2, 4, 8):
+        w = n_step_td_fixed_point(env.model, policy, exact["x"], 1.0, n)
+        distances.append((np.abs(w - exact["td"]).max(), np.abs(w - exact["projection"]).max()))
+    assert distances[0] == (0.0, pytest.approx(np.abs(exact["td"] - exact["projection"]).max()))
+    from_td, from_projection = zip(*distances, strict=True)
+    assert list(from_td) == sorted(from_td) and list(from_projection) == sorted(from_projection, reverse=True)
+    with pytest.raises(McrlInputError, match="n \\(TD steps\\) must be a positive"):
+        n_step_td_fixed_point(env.model, policy, exact["x"], 1.0, 0)
+
+
 # -------------------------------------------------------------------------------------------- accuracy on the walk
 
 
@@ -125,6 +181,19 @@ def test_semi_gradient_td_settles_on_its_own_fixed_point(walk, exact):
     assert np.abs(result.weights - exact["td"]).max() < 0.05
     assert np.abs(result.weights - exact["projection"]).max() > 0.1
     assert result.n == 1 and result.method is None
+
+
+def test_n_step_td_settles_on_the_n_step_fixed_point_not_on_td_zeros(walk, exact):
+    from mcrl.exact._approximate import n_step_td_fixed_point
+
+    env, policy = walk
+    # 4-step TD with alpha 5e-4: the max deviation from its fixed point is 0.011-0.026 over seeds 0-4; that fixed
+    # point is 0.126 from TD(0)'s and 0.048 from the projection, so 0.04 tells the three apart
+    fixed = n_step_td_fixed_point(env.model, policy, exact["x"], 1.0, 4)
+    result = predict_approximate(env, policy, "aggregate:100", 30_000, algorithm="semi-gradient-td", step_size=5e-4,
+                                 n=4, seed=4)
+    assert np.abs(result.weights - fixed).max() < 0.04
+    assert np.abs(result.weights - exact["td"]).max() > 0.08
 
 
 # ------------------------------------------------------------------------------------------- twins on small cases

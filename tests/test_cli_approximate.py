@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -54,13 +55,83 @@ def test_td_settles_at_its_own_fixed_point_not_at_the_projection():
     assert document["exact"]["max_abs_error_projection"] > 0.1
 
 
+def test_n_step_td_is_compared_with_the_n_step_fixed_point():
+    from mcrl.exact import td_fixed_point
+
+    document = run_json("predict", WALK, "--policy", "uniform", "--method", "n-step-td", "--n", 4, "--features",
+                        "aggregate:100", "--step-size", "5e-4", "--episodes", 30_000)
+    exact = document["exact"]
+    assert "max_abs_error_td_fixed_point" not in exact and "td_fixed_point" not in exact  # TD(0)'s: not this one
+    assert exact["max_abs_error_n_step_td_fixed_point"] < 0.04  # measured 0.011-0.026 over seeds 0-4
+    values, fixed = np.array([entry["value"] for entry in document["values"]]), np.array(exact["n_step_td_fixed_point"])
+    assert exact["max_abs_error_n_step_td_fixed_point"] == pytest.approx(np.abs(values - fixed).max())
+    # the 4-step fixed point is not TD(0)'s (0.126 apart in the end groups), and the values are near the first
+    import mcrl
+    from mcrl.features import dense_feature_table, parse_features, table_bounds
+
+    env = mcrl.make(WALK)
+    low, high = table_bounds(env.state_space)
+    x = dense_feature_table(parse_features("aggregate:100", low=low, high=high), env.state_space)
+    td_zero = x @ td_fixed_point(env.model, mcrl.uniform_policy(env.state_space, env.n_actions), x)
+    assert np.abs(values - td_zero).max() > 0.08 and np.abs(fixed - td_zero).max() > 0.1
+    status, stdout, stderr = run_mcrl("predict", WALK, "--policy", "uniform", "--method", "n-step-td", "--n", 4,
+                                      "--features", "aggregate:100", "--step-size", "5e-4", "--episodes", 3000)
+    assert status == 0 and "vs the 4-step TD fixed point: max |error|" in stdout, stderr
+
+
+def test_episodes_cut_at_max_steps_give_a_warning():
+    status, stdout, stderr = run_mcrl("predict", WALK, "--policy", "uniform", "--method", "least-squares",
+                                      "--features", "aggregate:100", "--episodes", 2000, "--max-steps", 20, "--json")
+    assert status == 0, stderr
+    cut = json.loads(stdout)["n_truncated"]
+    assert cut > 1000  # about 1,825: most walks from the middle need more than 20 steps
+    assert stderr.strip().splitlines() == [
+        f"warning: {cut:,} of 2,000 episodes were cut at the step limit: their returns are partial, while the exact "
+        "values assume episodes run to the end (raise --max-steps or the env's max_episode_steps to compare)"]
+    status, _, stderr = run_mcrl("predict", WALK, "--policy", "uniform", "--method", "least-squares", "--features",
+                                 "aggregate:100", "--episodes", 2000, "--max-steps", 20, "--no-exact", "--json")
+    assert status == 0 and f"warning: {cut:,} of 2,000 episodes were cut at the step limit" in stderr, stderr
+    status, _, stderr = run_mcrl("predict", WALK, "--policy", "uniform", "--method", "least-squares", "--features",
+                                 "aggregate:100", "--episodes", 200, "--json")
+    assert status == 0 and "warning" not in stderr, stderr
+
+
+def test_small_value_errors_keep_their_digits():
+    # groups of 10 states: the projection's VE is 2.9e-5 (exact, whatever the seed), the learned values' about
+    # 1e-4; a fixed 5-decimal format printed 0.00003 and 0.00012, 2-3% off
+    args = ("predict", WALK, "--policy", "uniform", "--method", "least-squares", "--features", "aggregate:10",
+            "--episodes", 20_000)
+    document = run_json(*args)
+    status, stdout, stderr = run_mcrl(*args)
+    assert status == 0, stderr
+    printed = re.search(r"VE (\S+) \(the projection's (\S+)\)", stdout)
+    learned, projection = float(printed.group(1)), float(printed.group(2))
+    assert 1e-5 < document["exact"]["projection_value_error"] < 1e-4
+    assert projection == pytest.approx(document["exact"]["projection_value_error"], rel=5e-3)
+    assert learned == pytest.approx(document["exact"]["value_error"], rel=5e-3)
+
+
 @pytest.mark.parametrize("args, message", [
     (("--method", "gradient-mc", "--step-size", "2e-5"), "--method gradient-mc needs --features F"),
     (("--features", "aggregate:100"), "--features applies to --method gradient-mc, least-squares, td or n-step-td"),
     (("--method", "td", "--features", "aggregate:100", "--step-size", "1e-3", "--n", "3"), "use --method n-step-td"),
     (("--method", "gradient-mc", "--features", "aggregate:0", "--step-size", "2e-5"), "aggregate:0"),
+    (("--method", "td", "--features", "aggregate:100"),
+     "error: --method td needs --step-size ALPHA, a constant step size > 0"),
+    (("--method", "n-step-td", "--n", "3", "--features", "aggregate:100"),
+     "error: --method n-step-td needs --step-size"),
+    (("--method", "gradient-mc", "--features", "aggregate:100", "--step-size", "2e-5", "--n", "3"),
+     "error: --n does not apply with --method gradient-mc: it sets the steps of --method n-step-td"),
+    (("--method", "least-squares", "--features", "aggregate:100", "--n", "3"),
+     "error: --n does not apply with --method least-squares"),
+    (("--method", "gradient-mc", "--features", "aggregate:100", "--step-size", "2e-5", "--no-standard-errors"),
+     "error: --no-standard-errors does not apply with --method gradient-mc: only --method least-squares computes "
+     "standard errors"),
+    (("--method", "td", "--features", "aggregate:100", "--step-size", "2e-5", "--no-standard-errors"),
+     "error: --no-standard-errors does not apply with --method td"),
 ])
 def test_bad_options_are_one_line(args, message):
     status, stdout, stderr = run_mcrl("predict", WALK, "--policy", "uniform", *args, "--episodes", 10)
     assert status == 2 and stdout == "" and "Traceback" not in stderr
     assert len(stderr.strip().splitlines()) == 1 and message in stderr, stderr
+    assert "semi-gradient-td" not in stderr and "step_size" not in stderr  # the options as the user typed them

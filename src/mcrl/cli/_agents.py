@@ -10,7 +10,7 @@ from typing import Annotated, Any
 import typer
 
 from mcrl._core.errors import McrlInputError
-from mcrl.cli._console import emit_json, rich_console, say, spinner, warn
+from mcrl.cli._console import emit_json, episode_progress, rich_console, say, warn
 from mcrl.cli._options import (
     MAX_COUNT,
     CriticKind,
@@ -24,6 +24,24 @@ from mcrl.cli._options import (
     Seed,
     check_executor_options,
 )
+
+AUDIT_MIN_EPISODES = 2
+"""The audit's intervals (of the pooled bias, the verdict and ``--max-bias``) need two episodes."""
+
+
+def counted(n: int, noun: str) -> str:
+    """``"1 episode"``, ``"3,000 episodes"``: ``n`` with ``noun`` in the singular or the plural."""
+    return f"{n:,} {noun}" if n == 1 else f"{n:,} {noun}s"
+
+
+def refuse_approximation_options(spec: str, *, n: int, ridge: float, standard_errors: bool) -> None:
+    """McrlInputError naming ``--n``, ``--ridge`` or ``--no-standard-errors`` given for the plain Monte Carlo start
+    value of the policy ``spec`` (no approximate ``--method``), which uses none of them; else nothing."""
+    from mcrl.cli._approximate import refuse_unused_method_options
+
+    refuse_unused_method_options(f"the start value of a policy given as code or ONNX ({spec}) without --method "
+                                 "least-squares, gradient-mc, td or n-step-td", None, n=n, ridge=ridge,
+                                 standard_errors=standard_errors)
 
 
 def predict_agent(env_id: str, spec: str, episodes: int, *, seed: int, gamma: float, env_option: list[str] | None,
@@ -43,12 +61,12 @@ def predict_agent(env_id: str, spec: str, episodes: int, *, seed: int, gamma: fl
     if executor is not None and precision is not None:
         raise McrlInputError("--precision runs its blocks one after the other, in this process: drop --executor")
     policy = load_function(spec, role="policy")
-    with spinner(f"rolling out {spec} in {env_id}"), \
+    with episode_progress(f"rolling out {spec} in {env_id}", episodes) as progress, \
             make_executor(executor.value, ray_address) if executor is not None else nullcontext() as runner:
         result = evaluate_agent(env_id, policy, episodes, seed=seed, gamma=gamma, n_envs=n_envs,
                                 options=parse_env_options(env_option or []), precision=precision,
                                 precision_rule=precision_rule, executor=runner,
-                                backend=backend)
+                                backend=backend, progress=progress)
     document: dict[str, Any] = {"command": "predict", "seed": seed, **result.to_dict()}
     for note in result.notes:  # warnings are printed when the command ends (cli._app.main)
         warn(note)
@@ -60,8 +78,8 @@ def predict_agent(env_id: str, spec: str, episodes: int, *, seed: int, gamma: fl
     low, high = value["ci"]
     say(console, f"{spec} in {env_id}: start value {value['value']:.4f} (standard error "
                  f"{value['standard_error']:.4f}, {100 * value['confidence_level']:.0f}% interval [{low:.4f}, "
-                 f"{high:.4f}]) over {document['n_episodes']:,} episodes, {document['n_steps']:,} steps at "
-                 f"{document['steps_per_second']:,.0f} steps/s")
+                 f"{high:.4f}]) over {counted(document['n_episodes'], 'episode')}, "
+                 f"{counted(document['n_steps'], 'step')} at {document['steps_per_second']:,.0f} steps/s")
     lengths = document["lengths"]
     say(console, f"episode lengths: mean {lengths['mean']:.1f}, min {lengths['min']}, max {lengths['max']}; "
                  f"{document['n_truncated']:,} truncated ({100 * document['truncated_share']:.1f}%)")
@@ -77,14 +95,15 @@ def audit(
                           "-> state values [n], or action values [n, k] with --critic-kind q).")],
     critic_kind: Annotated[CriticKind, typer.Option(
         help="v: the critic gives V(s); q: Q(s, a), read at the action taken.")] = CriticKind.v,
-    episodes: Annotated[int, typer.Option(min=1, max=MAX_COUNT, help="Episodes to roll out.")] = 3000,
+    episodes: Annotated[int, typer.Option(
+        max=MAX_COUNT, help="Episodes to roll out, at least 2 (the intervals need two).")] = 3000,
     seed: Seed = 0,
     gamma: Gamma = 1.0,
     confidence_level: Annotated[float, typer.Option("--confidence", help="Level of the intervals, in (0, 1).")]
     = 0.95,
     max_bias: Annotated[float | None, typer.Option(
-        metavar="X", help="Exit with status 1 when the pooled bias's interval lies beyond +/- X (for CI "
-                          "pipelines).")] = None,
+        metavar="X", help="Exit with status 1 when the pooled bias's interval lies beyond +/- X, or cannot be "
+                          "computed (for CI pipelines).")] = None,
     exclude_truncated_tail: Annotated[int, typer.Option(
         min=0, max=MAX_COUNT, metavar="K",
         help="Leave out the last K steps of each truncated episode, whose returns stop at the cut.")] = 0,
@@ -104,18 +123,21 @@ def audit(
     from mcrl.prediction._agents import audit_critic
 
     check_executor_options(executor, ray_address)
+    if episodes < AUDIT_MIN_EPISODES:
+        raise McrlInputError(f"--episodes must be at least {AUDIT_MIN_EPISODES} for an audit, got {episodes}: the "
+                             "bias's interval (its verdict and --max-bias) needs two episodes")
     if max_bias is not None and not max_bias >= 0:
         raise McrlInputError(f"--max-bias must be >= 0, got {max_bias}")
     policy_function = load_function(policy, role="policy")
     critic_function = load_function(critic, role="critic")
     from mcrl._core.executors import make_executor
 
-    with spinner(f"rolling out {policy} in {env_id} and reading {critic}"), \
+    with episode_progress(f"rolling out {policy} in {env_id} and reading {critic}", episodes) as progress, \
             make_executor(executor.value, ray_address) if executor is not None else nullcontext() as runner:
         result = audit_critic(env_id, policy_function, critic_function, episodes, critic_kind=critic_kind.value,
                               seed=seed, gamma=gamma, confidence_level=confidence_level, n_envs=envs,
                               exclude_truncated_tail=exclude_truncated_tail,
-                              options=parse_env_options(env_option or []), executor=runner)
+                              options=parse_env_options(env_option or []), executor=runner, progress=progress)
     document: dict[str, Any] = {"command": "audit", "seed": seed, **result.to_dict()}
     if plot is not None:
         from mcrl.plots._agents import write_audit_figures
@@ -123,7 +145,8 @@ def audit(
         document["figures"] = [str(path) for path in write_audit_figures(result, plot)]
     failed = max_bias is not None and result.exceeds(max_bias)
     if max_bias is not None:
-        document["max_bias"] = {"threshold": max_bias, "exceeded": failed}
+        document["max_bias"] = {"threshold": max_bias, "exceeded": failed,  # the gate: fails when undetermined
+                                "undetermined": result.verdict == "undetermined"}
     for note in result.evaluation.notes:  # warnings are printed when the command ends (cli._app.main)
         warn(note)
     if json_output:
@@ -131,15 +154,18 @@ def audit(
         return 1 if failed else 0
     console = rich_console()
     bias, start = document["bias"], document["start_bias"]
-    say(console, f"critic {critic} against Monte Carlo returns of {policy} in {env_id} ({document['n_episodes']:,} "
-                 f"episodes, {document['n_steps']:,} steps): {result.verdict}")
+    say(console, f"critic {critic} against Monte Carlo returns of {policy} in {env_id} "
+                 f"({counted(document['n_episodes'], 'episode')}, {counted(document['n_steps'], 'step')}): "
+                 f"{result.verdict}")
     say(console, f"bias C - G pooled over every step: {bias['value']:+.4f} (standard error "
                  f"{bias['standard_error']:.4f}, interval [{bias['ci'][0]:+.4f}, {bias['ci'][1]:+.4f}]); at the start "
                  f"states {start['value']:+.4f} [{start['ci'][0]:+.4f}, {start['ci'][1]:+.4f}]")
-    say(console, "calibration (critic deciles): " + "; ".join(
+    say(console, "calibration (critic deciles, or its distinct values): " + "; ".join(
         f"{row['critic_mean']:.3g} -> {row['return_mean']:.3g}" for row in document["calibration"]))
     for path in document.get("figures", []):
         say(console, f"wrote {path}")
     if failed:
-        warn(f"the bias's interval lies beyond +/- {max_bias}: exit status 1")
+        warn(f"the bias's interval lies beyond +/- {max_bias}: exit status 1" if result.verdict != "undetermined" else
+             f"the bias's interval could not be computed, so it is not known to lie within +/- {max_bias}: exit "
+             "status 1")
     return 1 if failed else 0

@@ -1,6 +1,6 @@
 """``mcrl predict ENV --policy P --method gradient-mc | least-squares | td | n-step-td --features F``: Monte Carlo
 (and TD, for comparison) with linear function approximation, against the exact values, their ``mu``-weighted
-projection onto the features and the TD fixed point (docs/function-approximation.md)."""
+projection onto the features and the TD fixed point of the method's ``n`` (docs/function-approximation.md)."""
 
 from __future__ import annotations
 
@@ -9,12 +9,48 @@ from typing import Any
 import numpy as np
 
 from mcrl._core.errors import McrlInputError
-from mcrl.cli._console import emit_json, rich_console, say, spinner, warn
+from mcrl.cli._console import emit_json, episode_progress, rich_console, say, spinner, warn, warn_if_cut
 from mcrl.cli._options import refuse_options
 
 ALGORITHMS = {"gradient-mc": "gradient-mc", "least-squares": "least-squares-mc", "td": "semi-gradient-td",
               "n-step-td": "semi-gradient-td"}
 """The command line's ``--method`` names of the approximate methods, and the library's algorithm names."""
+
+METHOD_OPTIONS = {
+    "--n": ("n-step-td", "it sets the steps of --method n-step-td"),
+    "--ridge": ("least-squares", "it is the penalty of --method least-squares"),
+    "--no-standard-errors": ("least-squares", "only --method least-squares computes standard errors"),
+}
+"""The options of one approximate method: ``{option: (the --method that uses it, why another refuses it)}``."""
+
+
+def refuse_unused_method_options(what: str, method: str | None, *, n: int, ridge: float,
+                                 standard_errors: bool) -> None:
+    """McrlInputError naming ``--n``, ``--ridge`` or ``--no-standard-errors`` when given with ``what`` (``--method
+    method``, or None for a run without an approximate method), which does not use it, and why; else nothing."""
+    given = {"--n": n != 1, "--ridge": ridge != 0.0, "--no-standard-errors": not standard_errors}
+    for option, (owner, why) in METHOD_OPTIONS.items():
+        refuse_options(what, {option: given[option] and method != owner}, why=why)
+
+
+def check_method_settings(method: str, *, n: int, step_size: float | None) -> None:
+    """McrlInputError, naming the options as typed, for ``--method td`` with ``--n`` and for a gradient method
+    without ``--step-size``; else nothing."""
+    if method == "td" and n != 1:
+        raise McrlInputError("--method td is one-step TD; use --method n-step-td --n N")
+    if method != "least-squares" and step_size is None:
+        raise McrlInputError(f"--method {method} needs --step-size ALPHA, a constant step size > 0 (least squares "
+                             "needs none: --method least-squares)")
+
+
+def warn_if_truncated(n_truncated: int, n_episodes: int, compared: bool) -> None:
+    """The warning of a run some of whose episodes were cut at ``--max-steps``: :func:`warn_if_cut`'s when the
+    values were compared with the exact ones, else a note that their returns are partial."""
+    if compared:
+        warn_if_cut(n_truncated, n_episodes)
+    elif n_truncated:
+        warn(f"{n_truncated:,} of {n_episodes:,} episodes were cut at the step limit: their returns are partial "
+             "(raise --max-steps or the env's max_episode_steps)")
 
 
 def predict_approximate_command(env, pi, policy: str, method: str, features: str | None, episodes: int, *, seed: int,
@@ -27,15 +63,17 @@ def predict_approximate_command(env, pi, policy: str, method: str, features: str
     if features is None:
         raise McrlInputError(f"--method {method} needs --features F (aggregate:SIZE, polynomial:ORDER, fourier:ORDER, "
                              "tiles:TILINGS:TILES_PER_DIM, onehot)")
-    if method == "td" and n != 1:
-        raise McrlInputError("--method td is one-step TD; use --method n-step-td --n N")
+    check_method_settings(method, n=n, step_size=step_size)
+    refuse_unused_method_options(f"--method {method}", method, n=n, ridge=ridge, standard_errors=standard_errors)
     with spinner(f"{method} with {features} on {env.id}"):
         result = predict_approximate(env, pi, features, episodes, algorithm=ALGORITHMS[method], step_size=step_size,
                                      method=visit, n=n, gamma=gamma, ridge=ridge, seed=seed, max_steps=max_steps,
                                      standard_errors=standard_errors)
     document: dict[str, Any] = {"env": env.id, "policy": policy, "seed": seed, **result.to_dict()}
-    if exact and env.model is not None:
+    compared = exact and env.model is not None
+    if compared:
         document["exact"] = exact_comparison(env, pi, result, gamma)
+    warn_if_truncated(result.n_truncated, result.n_episodes, compared)  # printed when the command ends
     if json_output:
         emit_json(document)
         return
@@ -48,17 +86,21 @@ def predict_approximate_command(env, pi, policy: str, method: str, features: str
     if comparison:
         say(console, f"vs the mu-weighted projection of the true values: max |error| "
                      f"{comparison['max_abs_error_projection']:.4f}, rmse {comparison['rmse_projection']:.4f}; vs the "
-                     f"true values: VE {comparison['value_error']:.5f} (the projection's "
-                     f"{comparison['projection_value_error']:.5f})")
+                     f"true values: VE {comparison['value_error']:.3g} (the projection's "
+                     f"{comparison['projection_value_error']:.3g})")
         if "max_abs_error_td_fixed_point" in comparison:
             say(console, f"vs the TD fixed point: max |error| {comparison['max_abs_error_td_fixed_point']:.4f}")
+        if "max_abs_error_n_step_td_fixed_point" in comparison:
+            say(console, f"vs the {result.n}-step TD fixed point: max |error| "
+                         f"{comparison['max_abs_error_n_step_td_fixed_point']:.4f}")
 
 
 def exact_comparison(env, pi, result, gamma: float) -> dict[str, Any]:
     """The learned values against the true values ``v_pi``, their ``mu``-weighted projection onto the features
-    (where Monte Carlo converges) and, for TD, the TD fixed point (eq. 9.12): max absolute and root-mean-square
-    errors over the states, and ``VE = sum_s mu(s) [v(s) - v_pi(s)]^2`` (eq. 9.1)."""
-    from mcrl.exact._approximate import td_fixed_point, value_projection
+    (where Monte Carlo converges) and, for TD, the fixed point of TD with its ``n`` (``td_fixed_point``, eq. 9.12,
+    for TD(0); ``n_step_td_fixed_point`` for ``n > 1``): max absolute and root-mean-square errors over the states,
+    and ``VE = sum_s mu(s) [v(s) - v_pi(s)]^2`` (eq. 9.1)."""
+    from mcrl.exact._approximate import n_step_td_fixed_point, value_projection
     from mcrl.exact._solvers import evaluate_policy, expected_visits
     from mcrl.features import dense_feature_table, parse_features
     from mcrl.features._tables import table_bounds
@@ -78,9 +120,10 @@ def exact_comparison(env, pi, result, gamma: float) -> dict[str, Any]:
         "true_values": v_true.tolist(), "projection": projection.tolist(),
     }
     if result.algorithm == "semi-gradient-td":
-        td = x @ td_fixed_point(env.model, pi, x, gamma)
-        out["max_abs_error_td_fixed_point"] = float(np.abs(result.values - td).max())
-        out["td_fixed_point"] = td.tolist()
+        td = x @ n_step_td_fixed_point(env.model, pi, x, gamma, result.n)
+        key = "td_fixed_point" if result.n == 1 else "n_step_td_fixed_point"
+        out[f"max_abs_error_{key}"] = float(np.abs(result.values - td).max())
+        out[key] = td.tolist()
     return out
 
 
@@ -107,26 +150,27 @@ def predict_agent_approximate_command(env_id: str, spec: str, method: str, featu
     refuse_options(f"--method {method} and a policy given as code or ONNX ({spec})", unsupported)
     if features is None:
         raise McrlInputError(f"--method {method} needs --features F ({FEATURE_HELP})")
-    if method == "td" and n != 1:
-        raise McrlInputError("--method td is one-step TD; use --method n-step-td --n N")
+    if method == "least-squares" and step_size is not None:
+        raise McrlInputError("--step-size applies to --method gradient-mc, td and n-step-td; least squares solves "
+                             "for the weights")
+    check_method_settings(method, n=n, step_size=step_size)
+    refuse_unused_method_options(f"--method {method}", method, n=n, ridge=ridge, standard_errors=standard_errors)
     if visit != "every-visit":
         raise McrlInputError(f"--visit {visit} applies to table envs: observations of a vector env do not repeat, so "
                              f"--method {method} updates on every visit")
     if backend == "compiled":
         raise McrlInputError(f"--method {method} needs every step's observation, which the compiled twins do not "
                              "keep: it runs through Gymnasium's vector API (--backend auto or gymnasium)")
-    if method == "least-squares" and step_size is not None:
-        raise McrlInputError("--step-size applies to --method gradient-mc, td and n-step-td; least squares solves "
-                             "for the weights")
     bounds = parse_feature_bounds(feature_bounds) if feature_bounds is not None else None
     policy = load_function(spec, role="policy")
-    with spinner(f"{method} with {features} on {spec} in {env_id}"), \
+    passes = 2 if method == "least-squares" and standard_errors and episodes > 1 else 1  # the replay
+    with episode_progress(f"{method} with {features} on {spec} in {env_id}", passes * episodes) as progress, \
             make_executor(executor.value, ray_address) if executor is not None else nullcontext() as runner:
         result = predict_agent_approximate(env_id, policy, features, episodes, algorithm=ALGORITHMS[method],
                                            step_size=step_size, n=n, gamma=gamma, ridge=ridge,
                                            standard_errors=standard_errors, seed=seed, bounds=bounds,
                                            n_envs=n_envs, options=parse_env_options(env_option or []),
-                                           executor=runner)
+                                           executor=runner, progress=progress)
     document: dict[str, Any] = {"command": "predict", "seed": seed, **result.to_dict()}
     for note in result.notes:  # warnings are printed when the command ends (cli._app.main)
         warn(note)

@@ -187,10 +187,11 @@ def predict(
         raise McrlInputError("--feature-bounds applies to --features with a policy given as code or ONNX (the "
                              "bounds of a table env are its states)")
     if is_function_spec(policy):  # a learned agent: mcrl.cli._agents (docs/learned-agents.md)
-        from mcrl.cli._agents import predict_agent
+        from mcrl.cli._agents import predict_agent, refuse_approximation_options
 
         if features is not None:
             raise McrlInputError("--features applies to --method gradient-mc, least-squares, td or n-step-td")
+        refuse_approximation_options(policy, n=n, ridge=ridge, standard_errors=standard_errors)
         return predict_agent(env_id, policy, episodes, seed=seed, gamma=gamma, env_option=env_option, n_envs=envs,
                              precision=precision, precision_rule=precision_rule.value, executor=executor,
                              ray_address=ray_address, backend=backend.value,

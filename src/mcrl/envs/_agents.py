@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -97,11 +98,23 @@ def observation_rows(obs) -> np.ndarray:
     return obs.reshape(len(obs), -1)
 
 
+def called_at_step(function: ObservationFunction, observation: np.ndarray, step: int) -> np.ndarray:
+    """``function(observation)``; what it raises (an exception of the user's code, an output that is not an array
+    of numbers) as McrlInputError naming the step too (the sub-envs' observations are passed together, so no one
+    sub-env is at fault)."""
+    try:
+        return function(observation)
+    except McrlInputError as error:
+        raise McrlInputError(f"{error} (at step {step}, called on the observations of all {len(observation)} "
+                             "sub-envs together)") from None
+
+
 def agent_actions(policy: ObservationFunction, observation: np.ndarray, n_actions: int, uniforms: np.ndarray,
                   step: int) -> np.ndarray:
     """The actions ``[n_envs]`` the agent takes: drawn from its probabilities ``[n_envs, k]``, or its own actions
-    ``[n_envs]``; McrlInputError naming the policy and the step for output of another shape or invalid values."""
-    output = policy(observation)
+    ``[n_envs]``; McrlInputError naming the policy and the step (and the sub-env, for a bad row or action) for an
+    exception, output of another shape or invalid values."""
+    output = called_at_step(policy, observation, step)
     n = len(observation)
     if output.shape == (n,):
         actions = output.astype(np.int64)
@@ -111,8 +124,8 @@ def agent_actions(policy: ObservationFunction, observation: np.ndarray, n_action
                                  f"{bad}); actions are integers in [0, {n_actions - 1}]")
         return actions
     if output.shape != (n, n_actions):
-        raise McrlInputError(f"policy {policy.name} returned an array of shape {output.shape} for {n} observations; "
-                             f"expected [{n}, {n_actions}] probabilities or [{n}] actions")
+        raise McrlInputError(f"policy {policy.name} returned an array of shape {output.shape} for {n} observations at "
+                             f"step {step}; expected [{n}, {n_actions}] probabilities or [{n}] actions")
     bad = first_invalid_row(output, np.zeros(n, np.int64), PROBABILITY_TOLERANCE)  # action 0: every row holds it
     if bad >= 0:
         raise McrlInputError(f"policy {policy.name} returned probabilities {output[bad].tolist()} at step {step} "
@@ -123,14 +136,15 @@ def agent_actions(policy: ObservationFunction, observation: np.ndarray, n_action
 def critic_values(critic: ObservationFunction, kind: str, observation: np.ndarray, actions: np.ndarray,
                   n_actions: int, step: int) -> np.ndarray:
     """float64 ``[n_envs]``: a state-value critic's ``C(S_t)`` (output ``[n]``) or an action-value critic's
-    ``Q(S_t, A_t)`` (output ``[n, k]`` read at the actions taken); McrlInputError for another shape or a value
-    that is not finite."""
-    output = critic(observation)
+    ``Q(S_t, A_t)`` (output ``[n, k]`` read at the actions taken); McrlInputError naming the step (and the
+    sub-env, for a value) for an exception, another shape or a value that is not finite."""
+    output = called_at_step(critic, observation, step)
     n = len(observation)
     expected = (n,) if kind == "v" else (n, n_actions)
     if output.shape != expected:
-        raise McrlInputError(f"critic {critic.name} returned an array of shape {output.shape} for {n} observations; "
-                             f"expected {list(expected)} ({'state values' if kind == 'v' else 'action values'})")
+        raise McrlInputError(f"critic {critic.name} returned an array of shape {output.shape} for {n} observations at "
+                             f"step {step}; expected {list(expected)} "
+                             f"({'state values' if kind == 'v' else 'action values'})")
     values = output if kind == "v" else output[np.arange(n), actions]
     if not np.isfinite(values).all():
         bad = int(np.argmax(~np.isfinite(values)))
@@ -283,14 +297,21 @@ def concatenated_returns(parts: list[AgentReturns]) -> AgentReturns:
 
 def rollout_blocks(env_id: str, policy: ObservationFunction, sizes: list[int], seeds: list, *, gamma: float,
                    n_envs: int, options: dict | None, critic: ObservationFunction | None = None,
-                   critic_kind: str = "v", executor=None, keep_observations: bool = False) -> AgentReturns:
+                   critic_kind: str = "v", executor=None, keep_observations: bool = False,
+                   progress: Callable[[int], None] | None = None) -> AgentReturns:
     """Blocks of episodes (``sizes[b]`` from ``seeds[b]``), in this process or on ``executor`` (a
-    :class:`~mcrl._core.executors.LocalExecutor`'s processes or Ray's workers): the same episodes either way."""
+    :class:`~mcrl._core.executors.LocalExecutor`'s processes or Ray's workers): the same episodes either way.
+    ``progress`` (if given) is called with the episodes of each block as it ends (on an executor, of each round of
+    ``executor.workers`` blocks)."""
     if executor is None:
-        return concatenated_returns([
-            rollout_agent(env_id, policy, size, seed=block_seed, gamma=gamma, n_envs=n_envs, options=options,
-                          critic=critic, critic_kind=critic_kind, keep_observations=keep_observations)
-            for size, block_seed in zip(sizes, seeds, strict=True)])
+        parts = []
+        for size, block_seed in zip(sizes, seeds, strict=True):
+            parts.append(rollout_agent(env_id, policy, size, seed=block_seed, gamma=gamma, n_envs=n_envs,
+                                       options=options, critic=critic, critic_kind=critic_kind,
+                                       keep_observations=keep_observations))
+            if progress is not None:
+                progress(size)
+        return concatenated_returns(parts)
     from mcrl.policies._functions import is_function_spec
 
     for function in (policy, critic):
@@ -300,7 +321,19 @@ def rollout_blocks(env_id: str, policy: ObservationFunction, sizes: list[int], s
     tasks = [RolloutTask(env_id, absolute_spec(policy.name), size, block_seed, gamma, n_envs, options,
                          None if critic is None else absolute_spec(critic.name), critic_kind, keep_observations)
              for size, block_seed in zip(sizes, seeds, strict=True)]
-    return concatenated_returns(executor.map(run_rollout_task, tasks, holds_gil=True))
+    if progress is None:
+        return concatenated_returns(executor.map(run_rollout_task, tasks, holds_gil=True))
+    parts = []
+    for group in executor_rounds(tasks, executor):
+        parts.extend(executor.map(run_rollout_task, group, holds_gil=True))
+        progress(sum(task.size for task in group))
+    return concatenated_returns(parts)
+
+
+def executor_rounds(tasks: list, executor) -> list[list]:
+    """``tasks`` in rounds of ``executor.workers`` (at least 1), in order: one round runs at a time."""
+    step = max(1, int(getattr(executor, "workers", 1) or 1))
+    return [tasks[start:start + step] for start in range(0, len(tasks), step)]
 
 
 def absolute_spec(spec: str) -> str:

@@ -11,7 +11,13 @@ distribution ``mu = eta / sum eta`` of eq. 9.3 up to its normalisation):
 * :func:`td_fixed_point` gives the TD fixed point ``w_TD = A^+ b`` (eq. 9.12) with
   ``A = sum_s eta(s) x(s) [x(s) - gamma sum_s' P_pi(s, s') x(s')]'`` and ``b = sum_s eta(s) r_pi(s) x(s)``
   (the expectations of eq. 9.11 under ``mu``; terminal states have features 0), where semi-gradient TD(0)
-  settles.
+  settles;
+* :func:`n_step_td_fixed_point` gives the fixed point of n-step semi-gradient TD (eq. 7.1's target in eq. 9.15),
+  where the expected update ``sum_s eta(s) x(s) [E G_{t:t+n} - x(s) . w]`` is 0: ``A w = b`` with
+  ``A = X' D (X - gamma^n P_pi^n X)`` and ``b = X' D sum_{k<n} gamma^k P_pi^k r_pi``, ``P_pi`` the transitions
+  between non-terminal states (an episode that ends loses its mass, so bootstrapping past the end counts 0 and its
+  rewards stop there); ``n = 1`` is :func:`td_fixed_point`, and as ``n`` grows it tends to :func:`value_projection`
+  (the n-step return becomes the Monte Carlo return).
 
 Both use undiscounted visits (the steps every-visit methods update on), so the policy must end every episode
 from the start distribution (McrlInputError otherwise). ``^+`` is the pseudo-inverse (the minimum-norm weights
@@ -62,3 +68,41 @@ def td_fixed_point(model: TabularMDP, probs, features: np.ndarray, gamma: float 
     a = weighted.T @ (x - gamma * (chain.transition @ x))
     b = weighted.T @ chain.reward
     return np.linalg.pinv(a) @ b
+
+
+def n_step_td_fixed_point(model: TabularMDP, probs, features: np.ndarray, gamma: float = 1.0, n: int = 1
+                          ) -> np.ndarray:
+    """float64 ``[n_features]``: the n-step TD fixed point ``A^+ b`` (module docstring), where n-step semi-gradient
+    TD with a small constant step size settles; ``n = 1`` gives :func:`td_fixed_point`'s weights.
+
+    ``P_pi^k [X, r_pi]`` is applied one sparse step at a time, and the sums stop early once the terms left are
+    below rounding (the chain has ended from every state by then, to float64's precision)."""
+    from mcrl._core.checks import check_positive_int
+
+    gamma = check_gamma(gamma)
+    n = check_positive_int(n, "n (TD steps)")
+    x = model_features(model, features)
+    eta = expected_visits(model, probs, 1.0)
+    pi_obs, _ = checked_policy(model, probs)
+    chain = policy_chain(pair_dynamics(model), pi_obs[model.observation_index])
+    reward_sum, ahead = n_step_sums(chain.transition, chain.reward, x, gamma, n)
+    weighted = x * eta[:, None]
+    return np.linalg.pinv(weighted.T @ (x - ahead)) @ (weighted.T @ reward_sum)
+
+
+def n_step_sums(transition, reward: np.ndarray, x: np.ndarray, gamma: float, n: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """``(sum_{k<n} gamma^k P^k r, gamma^n P^n X)`` for the (sub-stochastic) transitions ``P`` between model
+    states: the expected discounted rewards of the next ``n`` steps and the discounted features ``n`` steps ahead
+    (0 once the episode has ended). Stops early when ``gamma^k P^k [X, r]`` falls below ``1e-17`` of its start
+    (the remaining terms do not change a float64 sum)."""
+    scale = max(float(np.abs(x).max(initial=0.0)), float(np.abs(reward).max(initial=0.0)), 1e-300)
+    reward_sum = np.zeros_like(reward)
+    ahead_r, ahead_x = reward.copy(), x.copy()
+    for _ in range(n):
+        reward_sum += ahead_r
+        ahead_r = gamma * (transition @ ahead_r)
+        ahead_x = gamma * (transition @ ahead_x)
+        if max(float(np.abs(ahead_x).max(initial=0.0)), float(np.abs(ahead_r).max(initial=0.0))) < 1e-17 * scale:
+            return reward_sum, np.zeros_like(x)
+    return reward_sum, ahead_x

@@ -10,12 +10,13 @@ estimate is the value of the time-limited task, not of the unlimited one (the no
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from mcrl._core.errors import McrlInputError
-from mcrl._core.stats import DEFAULT_CONFIDENCE_LEVEL, check_confidence_level, t_interval_of_mean
+from mcrl._core.stats import DEFAULT_CONFIDENCE_LEVEL, check_confidence_level, t_interval, t_interval_of_mean
 from mcrl.envs._agents import AGENT_BLOCK, DEFAULT_ENVS, AgentReturns, block_sizes, concatenated_returns, rollout_blocks
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -45,8 +46,17 @@ class AgentEvaluation:
     notes: tuple[str, ...]
     interval_method: str = "t"
 
-    def confidence_interval(self) -> tuple[float, float]:
-        return self.interval
+    def confidence_interval(self, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL) -> tuple[float, float]:
+        """``(low, high)`` of the start value at ``confidence_level``: :attr:`interval` at its own level, else the
+        Student t interval ``value -/+ t_{n-1} standard_error`` of the same episodes (NaN below 2 episodes);
+        McrlInputError for a ``--precision`` run's interval (confidence sequence, two-stage), which is not
+        recomputed from the standard error: evaluate again at that level."""
+        if check_confidence_level(confidence_level) == self.confidence_level:
+            return self.interval
+        if self.interval_method != "t":
+            raise McrlInputError(f"the {self.interval_method} interval was computed at confidence "
+                                 f"{self.confidence_level}; evaluate again with confidence_level={confidence_level}")
+        return t_interval(self.value, self.standard_error, len(self.episodes.returns), confidence_level)
 
     def to_dict(self) -> dict:
         e = self.episodes
@@ -74,7 +84,7 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
                    confidence_level: float = DEFAULT_CONFIDENCE_LEVEL, n_envs: int = DEFAULT_ENVS,
                    options: dict | None = None, precision: float | None = None,
                    precision_rule: str = "confidence-sequence", executor=None,
-                   backend: str = "auto") -> AgentEvaluation:
+                   backend: str = "auto", progress: Callable[[int], None] | None = None) -> AgentEvaluation:
     """The Monte Carlo value of ``policy`` (an :class:`~mcrl.policies.ObservationFunction`, or a Python callable
     ``observations [n, d] -> probabilities [n, k] | actions [n]``) in the Gymnasium env ``env_id`` over
     ``n_episodes`` episodes (:func:`~mcrl.envs._agents.rollout_agent`), with a Student t interval.
@@ -91,6 +101,9 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
     CartPole-v1, MountainCar-v0 or Acrobot-v1 in the compiled twins of :mod:`mcrl.envs._classic_control`
     (without env options), everything else through Gymnasium's vector API; ``"compiled"`` insists on the first,
     ``"gymnasium"`` on the second. The two draw different random numbers: the same seed gives other episodes.
+
+    ``progress``, if given, is called with the number of episodes each block (or round) just finished; a compiled
+    run and a run on one of mcrl's table envs report all of theirs at the end. The library never prints.
     """
     from mcrl._core.checks import check_gamma
     from mcrl.policies._functions import ObservationFunction
@@ -111,24 +124,24 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
     if table_env is not None and precision is None:
         from mcrl.envs._table_agents import rollout_table_agent
 
-        episodes = rollout_table_agent(table_env, policy, n_episodes, seed=seed, gamma=gamma)
+        episodes = reported(rollout_table_agent(table_env, policy, n_episodes, seed=seed, gamma=gamma), progress)
         low, high, se = t_interval_of_mean(episodes.returns, confidence_level)
         method = "t"
     elif compiled and precision is None:
-        episodes = compiled_rollout(env_id, policy, n_episodes, seed=seed, gamma=gamma)
+        episodes = reported(compiled_rollout(env_id, policy, n_episodes, seed=seed, gamma=gamma), progress)
         low, high, se = t_interval_of_mean(episodes.returns, confidence_level)
         method = "t"
     elif precision is None:
         sizes = block_sizes(n_episodes)
         episodes = rollout_blocks(env_id, policy, sizes, np.random.SeedSequence(seed).spawn(len(sizes)), gamma=gamma,
-                                  n_envs=n_envs, options=options, executor=executor)
+                                  n_envs=n_envs, options=options, executor=executor, progress=progress)
         low, high, se = t_interval_of_mean(episodes.returns, confidence_level)
         method = "t"
     else:
         episodes, (low, high), se, sizing = sequential_rollout(
             env_id, policy, n_episodes, precision, rule=precision_rule, seed=seed, gamma=gamma,
             confidence_level=confidence_level, n_envs=n_envs, options=options, compiled=compiled,
-            table_env=table_env)
+            table_env=table_env, progress=progress)
         method = precision_rule
         n = len(episodes.returns)
         reached = (high - low) / 2 <= precision * (1 + 1e-12)
@@ -145,10 +158,23 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
                             f"precision {precision:g} asked for"))
     n_truncated = int(episodes.truncated.sum())
     if n_truncated:
-        notes.append(f"{n_truncated} of {len(episodes.returns)} episodes were truncated by the env's time limit: "
-                     "their returns stop at the cut, so this is the value of the time-limited task")
+        notes.append(f"{some_of(n_truncated, len(episodes.returns))} truncated by the env's time limit: a truncated "
+                     "return stops at the cut, so this is the value of the time-limited task")
     return AgentEvaluation(env_id, policy.name, float(episodes.returns.mean()), se, confidence_level, (low, high),
                            gamma, episodes, tuple(notes), method)
+
+
+def some_of(k: int, n: int, noun: str = "episode") -> str:
+    """``"1 of 1 episode was"``, ``"1 of 3 episodes was"``, ``"2 of 3 episodes were"``: ``k`` of ``n`` things with
+    the verb agreeing, the start of a note."""
+    return f"{k:,} of {n:,} {noun}{'' if n == 1 else 's'} {'was' if k == 1 else 'were'}"
+
+
+def reported(episodes: AgentReturns, progress: Callable[[int], None] | None) -> AgentReturns:
+    """``episodes``, after telling ``progress`` (if given) how many they are."""
+    if progress is not None:
+        progress(len(episodes.returns))
+    return episodes
 
 
 def runs_compiled(env_id: str, policy, backend: str, options: dict | None) -> bool:
@@ -179,19 +205,21 @@ def compiled_rollout(env_id: str, policy, n_episodes: int, *, seed, gamma: float
 
 def sequential_rollout(env_id: str, policy, max_episodes: int, precision: float, *, rule: str, seed: int,
                        gamma: float, confidence_level: float, n_envs: int, options: dict | None,
-                       compiled: bool = False, table_env=None
+                       compiled: bool = False, table_env=None, progress: Callable[[int], None] | None = None
                        ) -> tuple[AgentReturns, tuple[float, float], float, int]:
     """Rounds of episodes until the ``rule``'s interval has half-width at most ``precision`` (or ``max_episodes``;
     :func:`sequential_rounds`, :func:`two_stage_rounds`): the episodes of the estimate, the interval, the standard
-    error of their mean and the episodes run only to size the run (0 for the confidence sequence)."""
+    error of their mean and the episodes run only to size the run (0 for the confidence sequence). ``progress``
+    (if given) is called with each round's episodes."""
     def run_round(size: int, round_seed) -> AgentReturns:
         if table_env is not None:
             from mcrl.envs._table_agents import rollout_table_agent
 
-            return rollout_table_agent(table_env, policy, size, seed=round_seed, gamma=gamma)
+            return reported(rollout_table_agent(table_env, policy, size, seed=round_seed, gamma=gamma), progress)
         if compiled:
-            return compiled_rollout(env_id, policy, size, seed=round_seed, gamma=gamma)
-        return rollout_blocks(env_id, policy, [size], [round_seed], gamma=gamma, n_envs=n_envs, options=options)
+            return reported(compiled_rollout(env_id, policy, size, seed=round_seed, gamma=gamma), progress)
+        return rollout_blocks(env_id, policy, [size], [round_seed], gamma=gamma, n_envs=n_envs, options=options,
+                              progress=progress)
 
     sizing = 0
     if rule == "two-stage":
@@ -328,8 +356,10 @@ class CriticAudit:
         bias: ``C - G`` pooled over every visited step (episode-clustered standard error).
         start_bias: ``C(S_0) - G_0`` over the episodes' first steps.
         by_time_step: ``(t, Bias)`` for the first ``BY_TIME_STEPS`` steps.
-        calibration: rows ``{critic_mean, return_mean, return_ci, n}`` of the critic's value deciles.
-        verdict: ``"overestimates"``, ``"underestimates"`` or ``"consistent"`` (the interval holds 0).
+        calibration: rows ``{critic_mean, return_mean, return_ci, n}`` of the critic's value deciles (of each of
+            its distinct values when it takes at most ``CALIBRATION_BINS``).
+        verdict: ``"overestimates"``, ``"underestimates"``, ``"consistent"`` (the interval holds 0) or
+            ``"undetermined"`` (the interval is not finite: fewer than 2 episodes with steps, say).
         truncated_steps: steps of truncated episodes in the pooled bias (their ``G_t`` understate the value);
         excluded_tail: the last steps of each truncated episode left out (``exclude_truncated_tail``).
         evaluation: the rollout's start value (:class:`AgentEvaluation`).
@@ -349,8 +379,11 @@ class CriticAudit:
     evaluation: AgentEvaluation
 
     def exceeds(self, max_bias: float) -> bool:
-        """Whether the pooled bias's interval lies beyond ``+/- max_bias`` (a CI pipeline's failure)."""
+        """Whether the pooled bias fails the gate ``+/- max_bias`` (a CI pipeline's failure): True when its interval
+        lies beyond it, and when the interval is not finite (undetermined: not shown to be within it)."""
         low, high = self.bias.interval
+        if not (math.isfinite(low) and math.isfinite(high)):
+            return True
         return low > max_bias or high < -max_bias
 
     def to_dict(self) -> dict:
@@ -368,12 +401,14 @@ class CriticAudit:
 
 def audit_critic(env_id: str, policy, critic, n_episodes: int, *, critic_kind: str = "v", seed: int = 0,
                  gamma: float = 1.0, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL, n_envs: int = DEFAULT_ENVS,
-                 exclude_truncated_tail: int = 0, options: dict | None = None, executor=None) -> CriticAudit:
+                 exclude_truncated_tail: int = 0, options: dict | None = None, executor=None,
+                 progress: Callable[[int], None] | None = None) -> CriticAudit:
     """Roll out ``policy`` and compare ``critic`` (observations -> ``[n]`` state values, or ``[n, k]`` action
     values with ``critic_kind="q"``) with the Monte Carlo return ``G_t`` at every visited step: Monte Carlo
     returns are unbiased for ``v_pi(S_t)`` (and ``q_pi(S_t, A_t)``), so a bias of ``C - G`` is the critic's.
     ``exclude_truncated_tail`` leaves out the last K steps of each truncated episode, whose returns stop at the
-    cut."""
+    cut. ``progress`` (if given) is called with the episodes each block just finished (as :func:`evaluate_agent`).
+    With fewer than 2 episodes (with steps left) the intervals are NaN and the verdict ``"undetermined"``."""
     from mcrl._core.checks import check_gamma
     from mcrl.policies._functions import ObservationFunction
 
@@ -390,17 +425,17 @@ def audit_critic(env_id: str, policy, critic, n_episodes: int, *, critic_kind: s
     if table_env is not None:  # one of mcrl's table envs: compiled, in this process (mcrl.envs._table_agents)
         from mcrl.envs._table_agents import rollout_table_agent
 
-        e = rollout_table_agent(table_env, policy, n_episodes, seed=seed, gamma=gamma, critic=critic,
-                                critic_kind=critic_kind)
+        e = reported(rollout_table_agent(table_env, policy, n_episodes, seed=seed, gamma=gamma, critic=critic,
+                                         critic_kind=critic_kind), progress)
     else:
         sizes = block_sizes(n_episodes)
         e = rollout_blocks(env_id, policy, sizes, np.random.SeedSequence(seed).spawn(len(sizes)), gamma=gamma,
                            n_envs=n_envs, options=options, critic=critic, critic_kind=critic_kind,
-                           executor=executor)
+                           executor=executor, progress=progress)
     low, high, se = t_interval_of_mean(e.returns, confidence_level)
     notes = [] if not e.truncated.any() else [
-        f"{int(e.truncated.sum())} of {len(e.returns)} episodes were truncated by the env's time limit: their "
-        "returns G_t stop at the cut and understate the value, most near the cut"]
+        f"{some_of(int(e.truncated.sum()), len(e.returns))} truncated by the env's time limit: a truncated "
+        "episode's returns G_t stop at the cut and understate the value, most near the cut"]
     if table_env is not None:
         notes.append(table_env_note(env_id, executor is not None))
     evaluation = AgentEvaluation(env_id, policy.name, float(e.returns.mean()), se, confidence_level, (low, high),
@@ -424,14 +459,23 @@ def audit_critic(env_id: str, policy, critic, n_episodes: int, *, critic_kind: s
         if len(at_t) > 1:
             by_time.append((t, mean_bias(at_t, confidence_level)))
     calibration = calibration_rows(e.critic_t[keep], e.g_t[keep], confidence_level)
-    verdict = "consistent"
-    if bias.interval[0] > 0:
-        verdict = "overestimates"
-    elif bias.interval[1] < 0:
-        verdict = "underestimates"
+    verdict = bias_verdict(bias.interval)
     truncated_steps = int(np.repeat(e.truncated, e.lengths)[keep].sum())
     return CriticAudit(env_id, policy.name, critic.name, critic_kind, bias, start, tuple(by_time), calibration,
                        verdict, truncated_steps, exclude_truncated_tail, evaluation)
+
+
+def bias_verdict(interval: tuple[float, float]) -> str:
+    """``"overestimates"`` (the interval of ``C - G`` lies above 0), ``"underestimates"`` (below), ``"consistent"``
+    (it holds 0) or ``"undetermined"`` (it is not finite)."""
+    low, high = interval
+    if not (math.isfinite(low) and math.isfinite(high)):
+        return "undetermined"
+    if low > 0:
+        return "overestimates"
+    if high < 0:
+        return "underestimates"
+    return "consistent"
 
 
 def table_env_note(env_id: str, executor_given: bool) -> str:
@@ -452,13 +496,25 @@ def table_environment(env_id: str, options: dict | None):
     return make(env_id, **(options or {}))
 
 
-def calibration_rows(critic_t: np.ndarray, g_t: np.ndarray, confidence_level: float) -> tuple[dict, ...]:
-    """The critic's value deciles: each bin's mean critic value, mean return with a t interval (over its steps,
-    which ignores the correlation of steps within an episode: an indication, not a test), and size."""
+def calibration_bins(critic_t: np.ndarray) -> tuple[np.ndarray, int]:
+    """``(bin of each step, number of bins)``: the critic's value deciles (``CALIBRATION_BINS`` bins between
+    quantiles, ties merged), or one bin per distinct value when it takes at most ``CALIBRATION_BINS`` of them."""
     edges = np.unique(np.quantile(critic_t, np.linspace(0, 1, CALIBRATION_BINS + 1)))
+    if len(edges) <= CALIBRATION_BINS:  # quantiles tied: maybe few distinct values (np.unique sorts only then)
+        distinct = np.unique(critic_t)
+        if len(distinct) <= CALIBRATION_BINS:
+            return np.searchsorted(distinct, critic_t), len(distinct)
     bins = np.clip(np.searchsorted(edges, critic_t, side="right") - 1, 0, max(len(edges) - 2, 0))
+    return bins, max(len(edges) - 1, 1)
+
+
+def calibration_rows(critic_t: np.ndarray, g_t: np.ndarray, confidence_level: float) -> tuple[dict, ...]:
+    """The critic's value deciles (or its distinct values, :func:`calibration_bins`): each bin's mean critic value,
+    mean return with a t interval (over its steps, which ignores the correlation of steps within an episode: an
+    indication, not a test), and size; bins of fewer than 2 steps are left out."""
+    bins, n_bins = calibration_bins(critic_t)
     rows = []
-    for b in range(max(len(edges) - 1, 1)):
+    for b in range(n_bins):
         inside = bins == b
         if inside.sum() < 2:
             continue

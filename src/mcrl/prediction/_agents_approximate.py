@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -67,6 +68,7 @@ from mcrl.envs._agents import (
     RolloutTask,
     absolute_spec,
     block_sizes,
+    executor_rounds,
     make_vector_env,
     rollout_agent,
     run_rollout_task,
@@ -329,13 +331,17 @@ def run_block_job(job: BlockJob):
 
 
 def blocks(stage: str, env_id: str, policy, features, sizes: list[int], seeds: list, *, gamma: float, n_envs: int,
-           options: dict | None, executor, solution: dict | None = None):
+           options: dict | None, executor, solution: dict | None = None,
+           progress: Callable[[int], None] | None = None):
     """The blocks' reductions in block order, one block at a time in this process, or ``executor.workers``
-    blocks at a time on the executor (memory: that many blocks' episodes)."""
+    blocks at a time on the executor (memory: that many blocks' episodes); ``progress`` (if given) is called with
+    the episodes of each block (or round of blocks) rolled out."""
     if executor is None:
         for size, block_seed in zip(sizes, seeds, strict=True):
             episodes = rollout_agent(env_id, policy, size, seed=block_seed, gamma=gamma, n_envs=n_envs,
                                      options=options, keep_observations=True)
+            if progress is not None:
+                progress(size)
             yield reduced(stage, episodes, features, solution)
         return
     from mcrl.policies._functions import is_function_spec
@@ -346,9 +352,11 @@ def blocks(stage: str, env_id: str, policy, features, sizes: list[int], seeds: l
     jobs = [BlockJob(RolloutTask(env_id, absolute_spec(policy.name), size, block_seed, gamma, n_envs, options,
                                  keep_observations=True), stage, features, solution)
             for size, block_seed in zip(sizes, seeds, strict=True)]
-    step = max(1, int(getattr(executor, "workers", 1) or 1))
-    for start in range(0, len(jobs), step):
-        yield from executor.map(run_block_job, jobs[start:start + step], holds_gil=True)
+    for group in executor_rounds(jobs, executor):
+        done = executor.map(run_block_job, group, holds_gil=True)
+        if progress is not None:
+            progress(sum(job.task.size for job in group))
+        yield from done
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -409,9 +417,12 @@ class AgentApproximation:
     notes: tuple[str, ...]
     feature_map: Any = field(repr=False, default=None)
 
-    def confidence_interval(self) -> tuple[float, float]:
-        """The start value's interval (least squares; NaN otherwise)."""
-        return self.start_interval
+    def confidence_interval(self, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL) -> tuple[float, float]:
+        """The start value's Student t interval at ``confidence_level``: :attr:`start_interval` at its own level,
+        else ``start_value -/+ t_{K-1} start_standard_error`` (least squares; NaN without a standard error)."""
+        if check_confidence_level(confidence_level) == self.confidence_level:
+            return self.start_interval
+        return t_interval(self.start_value, self.start_standard_error, self.n_episodes, confidence_level)
 
     def values(self, observations) -> np.ndarray:
         """``v(s, w) = x(s) . w`` of observations float64 ``[n, d]``."""
@@ -458,7 +469,7 @@ def predict_agent_approximate(env_id: str, policy, features, n_episodes: int, *,
                               initial_weights=None, standard_errors: bool = True, seed: int = 0,
                               confidence_level: float = DEFAULT_CONFIDENCE_LEVEL, bounds=None,
                               n_envs: int = DEFAULT_ENVS, options: dict | None = None,
-                              executor=None) -> AgentApproximation:
+                              executor=None, progress: Callable[[int], None] | None = None) -> AgentApproximation:
     """Roll out ``policy`` in the Gymnasium env ``env_id`` and learn ``v(s, w) = w . x(s)`` over ``features`` of
     its observations (module docstring: the algorithms, the bounds, the standard errors and the start value).
 
@@ -474,9 +485,12 @@ def predict_agent_approximate(env_id: str, policy, features, n_episodes: int, *,
         confidence_level: of the intervals.
         bounds: the features' bounds where the env's are infinite or not wanted: a sequence of ``(low, high)`` or
             None per coordinate, or the string ``"LOW:HIGH,,LOW:HIGH"`` (:func:`parse_feature_bounds`).
+        progress: called, if given, with the episodes of each block rolled out; least squares' replay rolls them
+            out again, so with standard errors (and 2 episodes or more) the calls add up to ``2 n_episodes``.
     """
     from mcrl._core.compiled import start_numba
     from mcrl.policies._functions import ObservationFunction
+    from mcrl.prediction._agents import some_of
 
     if algorithm not in ALGORITHMS:
         raise McrlInputError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {algorithm!r}")
@@ -506,7 +520,7 @@ def predict_agent_approximate(env_id: str, policy, features, n_episodes: int, *,
     start = time.perf_counter()
     sizes = block_sizes(n_episodes)
     seeds = block_seeds(seed, len(sizes))
-    run = dict(gamma=gamma, n_envs=n_envs, options=options, executor=executor)
+    run = dict(gamma=gamma, n_envs=n_envs, options=options, executor=executor, progress=progress)
     if least_squares:
         fit = least_squares_fit(env_id, policy, feature_map, sizes, seeds, ridge=ridge,
                                 standard_errors=standard_errors, confidence_level=confidence_level, **run)
@@ -521,8 +535,8 @@ def predict_agent_approximate(env_id: str, policy, features, n_episodes: int, *,
                      "(least squares gives intervals)")
     n_truncated = int(truncated.sum())
     if n_truncated:
-        notes.append(f"{n_truncated} of {n_episodes} episodes were truncated by the env's time limit: their "
-                     "returns stop at the cut, so this is the value of the time-limited task"
+        notes.append(f"{some_of(n_truncated, n_episodes)} truncated by the env's time limit: a truncated return "
+                     "stops at the cut, so this is the value of the time-limited task"
                      + ("; TD does not bootstrap past the cut either" if algorithm == "semi-gradient-td" else ""))
     n_steps = int(lengths.sum())
     if fit["clipped"]:
@@ -552,14 +566,14 @@ def block_seeds(seed, n_blocks: int):
 
 
 def iterative_fit(env_id: str, policy, features, sizes, seeds, *, algorithm: str, w: np.ndarray, step_size: float,
-                  n: int, gamma: float, n_envs: int, options, executor) -> dict:
+                  n: int, gamma: float, n_envs: int, options, executor, progress=None) -> dict:
     """Gradient MC or n-step semi-gradient TD over the blocks in order (the tabular kernel, step ``t`` its own
     row of features): the final weights and the start value ``mean x(S_0) . w``."""
     x0 = np.zeros(features.n_features)
     seen = np.zeros(features.n_features, bool)
     returns, lengths, truncated, clipped = [], [], [], 0
     for episodes in blocks("steps", env_id, policy, features, sizes, seeds(), gamma=gamma, n_envs=n_envs,
-                           options=options, executor=executor):
+                           options=options, executor=executor, progress=progress):
         offsets = episodes.offsets
         for first, end in episode_chunks(episodes.lengths, features.n_features, features.sparse):
             lo, hi = offsets[first], offsets[end]
@@ -592,7 +606,7 @@ def iterative_fit(env_id: str, policy, features, sizes, seeds, *, algorithm: str
 
 
 def least_squares_fit(env_id: str, policy, features, sizes, seeds, *, ridge: float, standard_errors: bool,
-                      confidence_level: float, gamma: float, n_envs: int, options, executor) -> dict:
+                      confidence_level: float, gamma: float, n_envs: int, options, executor, progress=None) -> dict:
     """Least-squares MC: the first pass sums ``X'X``, ``X'G`` and the start features; the solve; the replay sums
     the clustered scores at the final ``w`` (module docstring)."""
     xtx = None
@@ -601,7 +615,7 @@ def least_squares_fit(env_id: str, policy, features, sizes, seeds, *, ridge: flo
     parts: list[BlockSums] = []
     clipped = 0
     for part in blocks("sums", env_id, policy, features, sizes, seeds(), gamma=gamma, n_envs=n_envs, options=options,
-                       executor=executor):
+                       executor=executor, progress=progress):
         xtx = part.xtx if xtx is None else xtx + part.xtx
         xtg += part.xtg
         x0 += part.x0
@@ -636,7 +650,7 @@ def least_squares_fit(env_id: str, policy, features, sizes, seeds, *, ridge: flo
     meat = np.zeros((len(seen), len(seen)))
     start_square = difference_square = 0.0
     replay = blocks("scores", env_id, policy, features, sizes, seeds(), gamma=gamma, n_envs=n_envs, options=options,
-                    executor=executor, solution=solution)
+                    executor=executor, solution=solution, progress=progress)
     for b, (first, again) in enumerate(zip(parts, replay, strict=True)):
         if not (np.array_equal(first.returns, again.returns) and np.array_equal(first.lengths, again.lengths)):
             raise McrlInputError(f"policy {policy.name} gave other episodes when block {b} was replayed with the same "
