@@ -18,7 +18,7 @@ from mcrl.control._schedules import EpsilonSchedule
 from mcrl.envs._registry import make
 from mcrl.runs._checkpoints import checkpoints, load_checkpoint, read_manifest, save_checkpoint
 from mcrl.runs._learners import learn, mc_exploring_starts, mc_off_policy, mc_on_policy
-from mcrl.runs._records import plan_resume, read_recorded_config, resume_control
+from mcrl.runs._records import new_run_folder, plan_resume, read_recorded_config, resume_control, run_lock
 
 MCRL = [sys.executable, "-m", "mcrl"]
 
@@ -360,6 +360,7 @@ def test_leftovers_of_a_killed_write_are_removed_on_resume(ended_run):
     ("schedule", {"kind": "constant"}, "field 'schedule' must be an object with kind, epsilon, scale and floor"),
     ("round_size", True, "field 'round_size' must be an integer >= 1, got true"),
     ("checkpoint_every", "often", "field 'checkpoint_every' must be null or an integer >= 1, got \"often\""),
+    ("threads", 1.5, "field 'threads' must be an integer >= 1, got 1.5"),
 ])
 def test_a_config_field_of_the_wrong_type_is_one_error_line(ended_run, capsys, field, value, message):
     config = json.loads((ended_run / "config.json").read_text())
@@ -425,3 +426,124 @@ def test_a_result_npz_folder_of_an_ended_run_is_refused_too(ended_run):
     make_folder(ended_run / "result.npz")
     with pytest.raises(McrlInputError, match="result.npz: a folder where the run writes its file result.npz"):
         plan_resume(ended_run)
+
+
+# ------------------------------------------------------------------------------------------------ one writer
+
+
+def wait_for(condition, process: subprocess.Popen, what: str, seconds: float = 240) -> None:
+    deadline = time.monotonic() + seconds
+    while not condition():
+        assert process.poll() is None, process.stderr.read().decode()
+        assert time.monotonic() < deadline, f"no {what} appeared"
+        time.sleep(0.005)
+
+
+def test_a_second_writer_is_refused_until_the_first_dies_then_resume_succeeds(tmp_path, capsys):
+    run_dir = tmp_path / "conc"
+    episodes = 48_000_000  # ~6 s on one thread: the run lasts while the second writers are refused in this process
+    process = subprocess.Popen([*MCRL, "control", "Blackjack-v1", "--episodes", str(episodes), "--seed", "3",
+                                "--run-dir", str(run_dir), "--checkpoint-every", "20000000", "--no-exact", "--json"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                               env={**os.environ, "MCRL_THREADS": "1"})
+    try:
+        wait_for(lambda: (run_dir / "run.lock").exists() and (run_dir / "config.json").exists(), process, "lock")
+        assert (run_dir / "run.lock").read_text() == f"{process.pid}\n"
+        busy = (f"error: run folder {run_dir} is being written by another process (pid {process.pid}); wait for it "
+                "or use another --run-dir\n")
+        for args in (["--resume", str(run_dir)], ["Blackjack-v1", "--run-dir", str(run_dir)]):
+            assert mcrl_in_process(capsys, "control", *args, "--no-exact", "--json") == (2, "", busy)
+        with pytest.raises(McrlInputError, match=f"being written by another process \\(pid {process.pid}\\)"):
+            resume_control(run_dir)
+        assert process.poll() is None, "the first run ended before the second writers were refused"
+    finally:
+        os.kill(process.pid, signal.SIGKILL)  # the kernel drops its flock with it
+    assert process.wait(timeout=60) == -signal.SIGKILL
+    assert not (run_dir / "result.npz").exists() and (run_dir / "run.lock").exists()  # a stale file, no lock
+    status, stdout, stderr = mcrl_in_process(capsys, "control", "--resume", str(run_dir), "--no-exact", "--json")
+    assert status == 0, stderr
+    assert json.loads(stdout)["episodes"] == episodes
+    assert (run_dir / "run.lock").read_text() == f"{os.getpid()}\n"  # the resuming process's pid
+
+
+def test_the_lock_is_reentrant_in_a_thread_and_refused_to_another_thread(tmp_path):
+    import threading
+
+    errors = []
+
+    def other_thread() -> None:
+        try:
+            with run_lock(tmp_path):
+                pass
+        except McrlInputError as error:
+            errors.append(str(error))
+
+    with run_lock(tmp_path), run_lock(tmp_path):
+        assert (tmp_path / "run.lock").read_text() == f"{os.getpid()}\n"
+        thread = threading.Thread(target=other_thread)
+        thread.start()
+        thread.join()
+    assert errors == [f"run folder {tmp_path} is being written by another process (pid {os.getpid()}); wait for "
+                      "it or use another --run-dir"]
+    with run_lock(tmp_path):  # released at the end of the block
+        pass
+
+
+def test_a_new_run_refused_before_writing_leaves_no_folder_or_lock(tmp_path):
+    with pytest.raises(McrlInputError, match="refused"), new_run_folder(tmp_path / "a" / "b"):
+        assert (tmp_path / "a" / "b" / "run.lock").exists()
+        raise McrlInputError("refused")
+    assert not (tmp_path / "a").exists()
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(McrlInputError, match="refused"), new_run_folder(tmp_path / "empty"):
+        raise McrlInputError("refused")
+    assert (tmp_path / "empty").is_dir() and not any((tmp_path / "empty").iterdir())  # it was there before
+
+
+def test_a_folder_holding_only_a_stale_lock_file_takes_a_new_run(tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "run.lock").write_text("99999999\n")  # left by a run killed before it wrote config.json
+    ended = mc_exploring_starts(make("Blackjack-v1"), 5000, seed=1, run_dir=tmp_path / "run")
+    assert ended.n_episodes == 5000 and (tmp_path / "run" / "run.lock").read_text() == f"{os.getpid()}\n"
+
+
+# ------------------------------------------------------------------------------------------------ Gymnasium runs
+
+
+@pytest.fixture
+def gymnasium_run(tmp_path) -> tuple[Path, object]:
+    env = make("Blackjack-v1", backend="gymnasium")
+    result = mc_on_policy(env, 3000, seed=4, backend="gymnasium", n_streams=2, round_size=500,
+                          run_dir=tmp_path / "gym")
+    return tmp_path / "gym", result
+
+
+def test_resuming_an_ended_gymnasium_run_returns_its_recorded_result(gymnasium_run):
+    run_dir, ended = gymnasium_run
+    before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in run_dir.iterdir() if p.is_file()}
+    again = resume_control(run_dir)
+    assert_same_run(again, ended)
+    assert again.seconds == ended.seconds and again.settings == ended.settings
+    np.testing.assert_array_equal(again.policy.probs, ended.policy.probs)
+    assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in run_dir.iterdir() if p.is_file()} == before
+
+
+def test_the_cli_resumes_an_ended_gymnasium_run(gymnasium_run, capsys):
+    run_dir, ended = gymnasium_run
+    status, stdout, stderr = mcrl_in_process(capsys, "control", "--resume", str(run_dir), "--no-exact", "--json")
+    assert status == 0, stderr
+    document = json.loads(stdout)
+    assert (document["episodes"], document["n_steps"], document["settings"]["backend"]) == (
+        3000, ended.n_steps, "gymnasium")
+
+
+def test_an_unfinished_or_extended_gymnasium_run_is_refused(gymnasium_run):
+    run_dir, _ = gymnasium_run
+    with pytest.raises(McrlInputError, match="records 3,000 episodes and the run used the gymnasium backend, whose "
+                                             "environments' random state is not checkpointed, so it cannot be "
+                                             "extended"):
+        plan_resume(run_dir, 6000)
+    (run_dir / "result.npz").unlink()
+    with pytest.raises(McrlInputError, match="the run used the gymnasium backend, whose environments' random state "
+                                             "is not checkpointed, so a run that did not end cannot be resumed"):
+        resume_control(run_dir)

@@ -200,3 +200,114 @@ def test_weighted_q_standard_error_by_hand():
     # The same returns unweighted (n = 2, sum 4, sum of squares 10): s^2 = 2, SE = 1.
     sums = _Sums(np.array([[4.0]]), np.array([[2.0]]), np.array([[2]]), np.array([[[10.0, 0.0]]]))
     assert sums.q_standard_error(weighted=False)[0, 0] == pytest.approx(1.0)
+
+
+# ------------------------------------------------------------------------------ schedules, threads and seeds refused
+
+
+def test_an_exponential_floor_above_the_starting_epsilon_is_refused():
+    with pytest.raises(McrlInputError) as refused:
+        EpsilonSchedule("exponential", 0.1, 1.0, 0.5)
+    assert str(refused.value) == ("epsilon floor 0.5 is above the starting epsilon 0.1: the exponential schedule "
+                                  "would stay at the floor from the first episode; give a floor <= epsilon")
+    assert EpsilonSchedule("exponential", 0.5, 1.0, 0.5)(10**6) == 0.5  # a floor equal to epsilon is a constant
+    assert EpsilonSchedule("constant", 0.1, floor=0.5)(0) == 0.1  # other kinds have no floor to hold them
+
+
+ON_POLICY_GREEDY = ("on-policy control learns an epsilon-soft policy: epsilon must be > 0, got 0.0 (with 0 the "
+                    "policy is greedy and stops exploring); use exploring starts (method es) for greedy control, or a "
+                    "positive epsilon")
+
+
+@pytest.mark.parametrize("schedule", [EpsilonSchedule("constant", 0.0), EpsilonSchedule("inverse", 0.0, 10.0),
+                                      EpsilonSchedule("exponential", 0.0, 10.0)])
+def test_on_policy_control_refuses_a_schedule_starting_at_epsilon_zero(corridor_env, tmp_path, schedule):
+    with pytest.raises(McrlInputError) as refused:
+        mc_on_policy(corridor_env, 100, schedule=schedule, run_dir=tmp_path / "run")
+    assert str(refused.value) == ON_POLICY_GREEDY
+    assert not (tmp_path / "run").exists()
+    assert mc_on_policy(corridor_env, 100, schedule=EpsilonSchedule("inverse", 0.01, 10.0)).n_episodes == 100
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--schedule", "exponential", "--epsilon", "0.1", "--epsilon-floor", "0.5"],
+     "epsilon floor 0.5 is above the starting epsilon 0.1: the exponential schedule would stay at the floor from the "
+     "first episode; give a floor <= epsilon"),
+    (["--schedule", "exponential", "--epsilon-floor", "0.5"],  # above the default epsilon 0.1
+     "epsilon floor 0.5 is above the starting epsilon 0.1"),
+    (["--epsilon", "0"], "--epsilon 0 with --method on-policy is not epsilon-soft: the policy would be greedy and "
+                         "stop exploring; use --method es (greedy, with exploring starts) or a positive --epsilon"),
+    (["--epsilon", "0", "--schedule", "inverse"], "--epsilon 0 with --method on-policy is not epsilon-soft"),
+    (["--epsilon", "0", "--step-size", "0.1"], "--epsilon 0 with --method on-policy is not epsilon-soft"),
+])
+def test_the_cli_refuses_on_policy_epsilons_that_do_not_explore(tmp_path, args, message):
+    from conftest import mcrl_process
+
+    proc = mcrl_process("control", "FrozenLake-v1", "--method", "on-policy", "--episodes", "100", *args,
+                        "--run-dir", tmp_path / "run")
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.startswith(f"error: {message}") and proc.stderr.count("\n") == 1, proc.stderr
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("threads", [-3, 0, 1.5, "two", True])
+@pytest.mark.parametrize("learner", [mc_exploring_starts, mc_on_policy, mc_off_policy])
+def test_threads_must_be_a_positive_integer(corridor_env, tmp_path, learner, threads):
+    with pytest.raises(McrlInputError) as refused:
+        learner(corridor_env, 100, threads=threads, run_dir=tmp_path / "run")
+    assert str(refused.value) == f"threads must be a positive integer, got {threads!r}"
+    assert not (tmp_path / "run").exists()  # 1.5 was written to config.json
+
+
+def test_a_resume_checks_threads_too(tmp_path):
+    from mcrl.envs._registry import make
+    from mcrl.runs._records import resume_control
+
+    mc_exploring_starts(make("Blackjack-v1"), 1000, run_dir=tmp_path / "run")
+    with pytest.raises(McrlInputError, match=r"threads must be a positive integer, got 1\.5"):
+        resume_control(tmp_path / "run", threads=1.5)
+
+
+def test_a_generator_seed_draws_the_int_seed_of_the_run(corridor_env):
+    from_generator = mc_on_policy(corridor_env, 500, seed=np.random.default_rng(5), n_streams=2)
+    seed = int(np.random.default_rng(5).integers(0, 2**63 - 1))
+    from_int = mc_on_policy(corridor_env, 500, seed=seed, n_streams=2)
+    np.testing.assert_array_equal(from_generator.q, from_int.q)
+    np.testing.assert_array_equal(from_generator.visits, from_int.visits)
+
+
+@pytest.mark.parametrize("seed", ["zero", -1, 1.5, True])
+def test_a_bad_seed_names_what_is_accepted(corridor_env, seed):
+    with pytest.raises(McrlInputError) as refused:
+        mc_exploring_starts(corridor_env, 100, seed=seed)
+    assert str(refused.value) == ("seed must be a non-negative integer, a numpy SeedSequence or Generator, or None, "
+                                  f"got {seed!r}")
+
+
+def test_a_recorded_run_of_a_generator_seed_records_the_drawn_int(tmp_path):
+    from mcrl.envs._registry import make
+    from mcrl.runs._records import read_recorded_config
+
+    mc_exploring_starts(make("Blackjack-v1"), 1000, seed=np.random.default_rng(2), run_dir=tmp_path / "run")
+    assert read_recorded_config(tmp_path / "run")["seed"] == int(np.random.default_rng(2).integers(0, 2**63 - 1))
+
+
+# ------------------------------------------------------------------------------ the summary's agreement line
+
+
+def test_the_agreement_line_names_the_states_compared():
+    from mcrl.cli._control import agreement_text
+
+    exact = {"states_agreeing": 843, "states_compared": 1897}
+    assert agreement_text("es", exact) == "agrees with the optimal policy in 843 of 1897 exploring-start states"
+    for method in ("on-policy", "off-policy"):
+        assert agreement_text(method, exact) == ("agrees with the optimal policy in 843 of 1897 updated states "
+                                                 "compared (those where an exploring start could begin)")
+
+
+def test_an_on_policy_summary_does_not_speak_of_exploring_starts():
+    from conftest import mcrl_process
+
+    proc = mcrl_process("control", "FrozenLake-v1", "--method", "on-policy", "--episodes", "3000")
+    assert proc.returncode == 0, proc.stderr
+    assert "updated states compared" in proc.stdout and "exploring-start states" not in proc.stdout

@@ -194,3 +194,26 @@ def test_evaluate_seeds_with_bootstrap_threads_inside_does_not_deadlock():
     assert "result" in finished, "evaluate_seeds did not finish: the executor and the bootstrap share a pool"
     high = finished["result"].samples["high"][:, 0]
     assert high[0] != high[1]  # each seed its own resamples
+
+
+@pytest.mark.parametrize("threads", [0, -3, 1.5, "two"])
+def test_multi_seed_runs_refuse_threads_that_are_not_positive_integers(corridor_env, random_walk_env, threads):
+    message = f"threads must be a positive integer, got {threads!r}"
+    with pytest.raises(McrlInputError) as refused:
+        control_seeds(corridor_env, "on-policy", 100, seeds=2, threads=threads)
+    assert str(refused.value) == message  # 0 was replaced by the default, -3 and 1.5 went to each run
+    with pytest.raises(McrlInputError) as refused:
+        predict_seeds(random_walk_env, uniform_policy(random_walk_env.state_space, 1), 100, seeds=2, threads=threads)
+    assert str(refused.value) == message
+
+
+def test_scaling_md_gives_the_signature_of_confidence_interval():
+    import inspect
+    from pathlib import Path
+
+    parameters = inspect.signature(MultiSeedResult.confidence_interval).parameters
+    assert [(p.name, p.kind) for p in parameters.values()][1:] == [
+        ("confidence_level", inspect.Parameter.POSITIONAL_OR_KEYWORD), ("name", inspect.Parameter.KEYWORD_ONLY)]
+    text = (Path(__file__).parents[1] / "docs" / "scaling.md").read_text()
+    assert "`confidence_interval(confidence_level=0.95, *, name=None)`" in text
+    assert "confidence_interval(level, name)" not in text

@@ -252,3 +252,44 @@ def test_fig9_1(tmp_path):
     assert (tmp_path / "fig9_1.png").exists() and (tmp_path / "fig9_1.json").exists()
     few = rep.reproduce_fig9_1(tmp_path / "few", episodes=200, seed=0)
     assert not few.claims[0].holds  # 200 episodes are far from the projection: the claim can fail
+
+
+# ------------------------------------------------------------------------------------------------ one run
+
+
+FIG5_3_ONE_RUN = ("--runs 1: fig5.3 needs at least 2 runs (its unbiasedness claim compares the mean over the runs "
+                  "with its standard error across them)")
+
+
+@pytest.mark.parametrize("name", ["fig5.3", "all"])
+def test_one_run_of_fig5_3_is_refused_before_anything_runs(tmp_path, name):
+    with pytest.raises(mcrl.McrlInputError) as refused:
+        rep.reproduce(name, tmp_path / "out", runs=1)
+    assert str(refused.value) == FIG5_3_ONE_RUN
+    assert not (tmp_path / "out").exists()  # not even fig5.1 ran first
+    with pytest.raises(mcrl.McrlInputError, match="at least 2 runs"):
+        rep.reproduce_fig5_3(tmp_path / "out", runs=1, episodes=10)
+
+
+def test_the_cli_refuses_one_run_of_fig5_3_with_one_line(tmp_path):
+    proc = run_cli("fig5.3", "--runs", 1, "--episodes", 100, "--out", tmp_path)
+    assert (proc.returncode, proc.stdout, proc.stderr) == (2, "", f"error: {FIG5_3_ONE_RUN}\n")
+
+
+def test_fig5_4_with_one_run_says_run(tmp_path):
+    result = rep.reproduce_fig5_4(tmp_path, runs=1, episodes=2000, seed=0)
+    measured = [claim.measured for claim in result.claims]
+    assert measured[0].endswith("after the first consistent episode in the 1 run")
+    assert measured[1].startswith("after 2,000 episodes the 1 run ends at ")
+    assert not any("1 runs" in text for text in measured)
+    assert rep.in_all_runs(3, True) == "in all 3 runs" and rep.in_all_runs(3, False) == "in not all 3 runs"
+    assert rep.in_all_runs(1, False) == "not in the 1 run"
+    assert rep.where_runs_end(np.array([0.5, 1.25])) == "the 2 runs lie in [0.500, 1.250]"
+
+
+def test_a_standard_error_across_one_run_is_unavailable():
+    mean, se = rep.mean_and_se(np.array([[1.0, 4.0]]))
+    np.testing.assert_array_equal(mean, [1.0, 4.0])
+    assert np.isnan(se).all() and [rep.rounded(x) for x in se] == [None, None]  # null in the JSON, not 0
+    mean, se = rep.mean_and_se(np.array([[1.0], [3.0]]))  # s = sqrt(2), se = s / sqrt(2) = 1
+    np.testing.assert_allclose([mean[0], se[0]], [2.0, 1.0], rtol=1e-15)

@@ -202,7 +202,7 @@ def test_the_cli_writes_the_run_record_and_prints_the_diagnostics_warnings(tmp_p
     assert sorted(p.name for p in run_dir.iterdir()) == [
         "checkpoint-000000000032768.json", "checkpoint-000000000032768.npz",
         "checkpoint-000000000040000.json", "checkpoint-000000000040000.npz",
-        "config.json", "diagnostics.json", "figures", "metrics.parquet", "result.npz"]
+        "config.json", "diagnostics.json", "figures", "metrics.parquet", "result.npz", "run.lock"]
     assert {p.name for p in (run_dir / "figures").iterdir()} == {"learning_curve.png", "blackjack_policy.png"}
     assert "control Blackjack-v1 --episodes 40000" in read_recorded_config(run_dir)["command"]
     warnings = document["run_dir"]["warnings"]

@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 from collections.abc import Callable
@@ -116,14 +117,22 @@ def print_control(console: Console, env, result, optimal, exact: dict[str, Any] 
     else:
         print_rows(console, out.control_table(env, result, optimal))
     if exact is not None:
-        say(console, f"agrees with the optimal policy in {exact['states_agreeing']} of "
-                     f"{exact['states_compared']} exploring-start states")
+        say(console, agreement_text(result.method, exact))
         learned = exact["learned_start_value"]
         learned_text = "undefined (it may never end an episode)" if learned is None else f"{learned:+.4f}"
         exploring = exact["start_distribution"] == "exploring-starts"
         starts = "the exploring starts" if exploring else "the start states"
         say(console, f"exact expected return from {starts}: learned policy {learned_text}, "
                      f"optimal {exact['optimal_start_value']:+.4f}")
+
+
+def agreement_text(method: str, exact: dict[str, Any]) -> str:
+    """The line saying in how many of the states compared (:func:`mcrl.cli._render.compared_states`: the
+    exploring-start states the learner updated) the learned greedy action is optimal, worded by what they are to
+    the method: exploring starts begin in them; on-policy and off-policy runs begin at the env's start states."""
+    what = ("exploring-start states" if method == "es"
+            else "updated states compared (those where an exploring start could begin)")
+    return f"agrees with the optimal policy in {exact['states_agreeing']} of {exact['states_compared']} {what}"
 
 
 def control(
@@ -208,6 +217,8 @@ def control(
 
     adaptive = {"step_size": step_size, "window": window, "normalise_returns": normalise_returns,
                 "exploration": exploration, "ucb_c": ucb_c}
+    if resume is None:  # a resumed run keeps its recorded schedule
+        check_on_policy_epsilon(method, schedule_used, adaptive)
     from mcrl.runs._multiseed import ADAPTIVE
 
     if _adaptive.adaptive_requested(env, adaptive):
@@ -236,15 +247,16 @@ def control(
     elif method_name == ADAPTIVE:
         with episode_progress(f"adaptive on-policy on {env.id}", episodes) as progress:
             result = _adaptive.run_adaptive_control(env, episodes, seed=seed, progress=progress, **learner_options)
-    else:
-        result = run_control(env, method, episodes, seed=seed, gamma=gamma, schedule=schedule_used,
-                             max_steps=max_steps, backend=backend, streams=streams,
-                             progress_label=f"{method.value} on {env.id}", run_dir=run_dir,
-                             checkpoint_every=checkpoint_every, resume=resume, tensorboard=tensorboard)
-    optimal, summary = control_exact(env, result, gamma, exact)
-    document = out.control_document(env, result, seed, summary)
-    if run_dir is not None or resume is not None:  # the record's figures; its diagnostics' warnings on stderr
-        document["run_dir"] = finish_cli_record(resume or run_dir, env, result, optimal, warn)
+    with record_lock(run_dir, resume):  # a recorded run holds its folder's lock from its start to its figures
+        if seeds == 1 and executor is None and method_name != ADAPTIVE:
+            result = run_control(env, method, episodes, seed=seed, gamma=gamma, schedule=schedule_used,
+                                 max_steps=max_steps, backend=backend, streams=streams,
+                                 progress_label=f"{method.value} on {env.id}", run_dir=run_dir,
+                                 checkpoint_every=checkpoint_every, resume=resume, tensorboard=tensorboard)
+        optimal, summary = control_exact(env, result, gamma, exact)
+        document = out.control_document(env, result, seed, summary)
+        if run_dir is not None or resume is not None:  # the record's figures; its diagnostics' warnings on stderr
+            document["run_dir"] = finish_cli_record(resume or run_dir, env, result, optimal, warn)
     if save_policy is not None:
         from mcrl.policies._files import save_policy as write_policy
 
@@ -280,6 +292,32 @@ def typed_options(ctx) -> dict[str, tuple[str, Any]]:
     flags = {p.name: (p.opts[0] if p.opts else p.name) for p in ctx.command.params}
     return {name: (flags.get(name, name), value) for name, value in ctx.params.items()
             if ctx.get_parameter_source(name) == commandline}
+
+
+def record_lock(run_dir: Path | None, resume: Path | None):
+    """The context that holds the lock of the run folder a command records into
+    (:func:`mcrl.runs._records.run_lock`): for ``--run-dir``, the new folder checked, made and locked (removed
+    again if the run is refused before it writes anything); for ``--resume``, the recorded folder locked; without
+    either, nothing."""
+    if run_dir is None and resume is None:
+        return contextlib.nullcontext()
+    from mcrl.runs._records import new_run_folder, run_lock
+
+    if resume is not None:
+        return run_lock(resume)
+    return new_run_folder(run_dir, f"continue it with --resume {run_dir} or choose a new folder")
+
+
+def check_on_policy_epsilon(method: ControlMethod, schedule: EpsilonSchedule | None, adaptive: dict) -> None:
+    """McrlInputError for ``--method on-policy`` with a schedule that starts at epsilon 0 (greedy, so not
+    epsilon-soft), unless the adaptive learner explores some other way (``--exploration ucb`` or ``variance``)."""
+    if method is not ControlMethod.on_policy or schedule is None or schedule(0) > 0.0:
+        return
+    if adaptive.get("exploration") not in (None, "epsilon"):
+        return
+    raise McrlInputError(f"--epsilon {schedule.epsilon:g} with --method on-policy is not epsilon-soft: the policy "
+                         "would be greedy and stop exploring; use --method es (greedy, with exploring starts) or a "
+                         "positive --epsilon")
 
 
 def check_run_options(env_id: str | None, run_dir, checkpoint_every, resume, scaled: bool,

@@ -154,12 +154,33 @@ class ControlConfig:
         return round_plan(self.n_episodes, self.n_streams, self.round_size)
 
 
-def control_config(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSchedule, seed: SeedLike,
-                   gamma: float, max_steps: int | None, backend: str, n_streams: int,
-                   round_size: int | None) -> ControlConfig:
+def check_threads(threads) -> int | None:
+    """``threads`` as an int, or None (the default, :func:`mcrl._core.threads.default_threads`); McrlInputError
+    unless it is None or an integer >= 1."""
+    return None if threads is None else check_positive_int(threads, "threads")
+
+
+def control_seed(seed: SeedLike | np.random.Generator) -> SeedLike:
+    """The seed a control run spawns its streams from: ``seed`` itself when it is an int >= 0, a SeedSequence or
+    None (OS entropy); for a NumPy Generator, an int drawn from it (the same generator state gives the same run, and
+    a recorded run records that int). McrlInputError naming what is accepted otherwise."""
+    if isinstance(seed, np.random.Generator):
+        return int(seed.integers(0, 2**63 - 1))
+    if seed is None or isinstance(seed, np.random.SeedSequence):
+        return seed
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise McrlInputError(f"seed must be a non-negative integer, a numpy SeedSequence or Generator, or None, "
+                             f"got {seed!r}")
+    return int(seed)
+
+
+def control_config(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSchedule,
+                   seed: SeedLike | np.random.Generator, gamma: float, max_steps: int | None, backend: str,
+                   n_streams: int, round_size: int | None) -> ControlConfig:
     """The checked, resolved configuration of a run; McrlInputError naming the first bad option."""
     if method not in METHODS:
         raise McrlInputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    seed = control_seed(seed)
     n_episodes = check_positive_int(n_episodes, "episodes")
     gamma = check_gamma(gamma)
     max_steps = check_max_steps(max_steps, env)
@@ -243,7 +264,9 @@ def continue_control(env: Environment, config: ControlConfig, state: RunState | 
     """Play the rounds of ``config`` from ``state`` (None: from the start) to the end; the run's result.
 
     ``state`` is updated in place round by round, so ``on_round`` sees (and may save) the state at each boundary.
+    ``threads``: None (the default) or an integer >= 1 (McrlInputError otherwise); results do not depend on it.
     """
+    threads = check_threads(threads)
     algorithm = METHODS.index(config.method)
     if config.backend == "compiled":
         runner = compiled_block_runner(env, algorithm, config.schedule, config.gamma, config.max_steps)
@@ -342,17 +365,32 @@ def moments_over_time(state: RunState) -> tuple[np.ndarray, np.ndarray]:
 
 def control_result(env: Environment, config: ControlConfig, state: RunState) -> ControlResult:
     """The :class:`ControlResult` of a run whose rounds are all merged into ``state``."""
-    q = state.sums.q()
-    updated = state.sums.visits.sum(axis=1) > 0
+    return tables_result(env, config, state.sums.q(), state.sums.visits, state.curve_episodes, state.curve_return,
+                         state.curve_return_variance, n_episodes=state.n_episodes_done, n_steps=state.n_steps,
+                         n_truncated=state.n_truncated, seconds=state.seconds,
+                         length_histogram=state.length_histogram.copy(),
+                         max_length=longest(state.length_histogram, state.longest_overflow),
+                         moments=moments_over_time(state),
+                         q_standard_error=state.sums.q_standard_error(weighted=config.method == "off-policy"))
+
+
+def tables_result(env: Environment, config: ControlConfig, q: np.ndarray, visits: np.ndarray, curve_episodes,
+                  curve_return, curve_return_variance, *, n_episodes: int, n_steps: int, n_truncated: int,
+                  seconds: float, length_histogram: np.ndarray | None, max_length: int | None,
+                  moments: tuple[np.ndarray, np.ndarray] | tuple[None, None],
+                  q_standard_error: np.ndarray | None) -> ControlResult:
+    """The :class:`ControlResult` of a run of ``config`` with these tables and counters: the greedy policy of
+    ``q`` (over the updated pairs, ties to the lowest action) and the settings of ``config`` (what
+    :func:`control_result` and a recorded run's ``result.npz`` share)."""
+    updated = visits.sum(axis=1) > 0
     policy = deterministic_policy(env.state_space, np.argmax(np.nan_to_num(q, nan=-np.inf), axis=1), env.n_actions,
                                   f"{config.method} greedy", defined=updated)
     schedule = config.schedule
     settings = {"epsilon": schedule.epsilon, "schedule": schedule.kind, "schedule_scale": schedule.scale,
                 "epsilon_floor": schedule.floor, "max_steps": config.max_steps, "n_streams": config.n_streams,
                 "round_size": config.round_size, "backend": config.backend}
-    return ControlResult(q, policy, state.sums.visits, np.asarray(state.curve_episodes, np.int64),
-                         np.asarray(state.curve_return, np.float64), state.n_episodes_done, state.n_steps,
-                         state.n_truncated, config.method, config.gamma, env.state_space, state.seconds, settings,
-                         np.asarray(state.curve_return_variance, np.float64), state.length_histogram.copy(),
-                         longest(state.length_histogram, state.longest_overflow), *moments_over_time(state),
-                         state.sums.q_standard_error(weighted=config.method == "off-policy"))
+    return ControlResult(q, policy, visits, np.asarray(curve_episodes, np.int64),
+                         np.asarray(curve_return, np.float64), n_episodes, n_steps, n_truncated, config.method,
+                         config.gamma, env.state_space, seconds, settings,
+                         np.asarray(curve_return_variance, np.float64), length_histogram, max_length, *moments,
+                         q_standard_error)

@@ -24,7 +24,11 @@ SCHEDULES = ("constant", "inverse", "exponential")
 
 @dataclass(frozen=True)
 class EpsilonSchedule:
-    """How the exploration rate of an epsilon-soft policy changes with the episode number."""
+    """How the exploration rate of an epsilon-soft policy changes with the episode number.
+
+    McrlInputError unless ``kind`` is one of :data:`SCHEDULES`, ``epsilon`` and ``floor`` are in [0, 1], ``scale``
+    is positive and, for ``exponential``, ``floor <= epsilon`` (a higher floor would hold epsilon at the floor).
+    """
 
     kind: str = "constant"
     epsilon: float = 0.1
@@ -40,6 +44,10 @@ class EpsilonSchedule:
             raise McrlInputError(f"epsilon floor must be in [0, 1], got {self.floor}")
         if not self.scale > 0.0:
             raise McrlInputError(f"schedule scale must be positive, got {self.scale}")
+        if self.kind == "exponential" and self.floor > self.epsilon:
+            raise McrlInputError(f"epsilon floor {self.floor} is above the starting epsilon {self.epsilon}: the "
+                                 "exponential schedule would stay at the floor from the first episode; give a floor "
+                                 "<= epsilon")
 
     @property
     def code(self) -> int:

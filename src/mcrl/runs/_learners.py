@@ -7,28 +7,48 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
+
 from mcrl._core.errors import McrlInputError
 from mcrl._core.rng import DEFAULT_STREAMS, SeedLike
-from mcrl.control._rounds import RoundHook, continue_control, control_config
+from mcrl.control._rounds import RoundHook, check_threads, continue_control, control_config
 from mcrl.control._schedules import EpsilonSchedule
 from mcrl.control._tabular import ControlResult
 from mcrl.envs._base import Environment
 from mcrl.runs._records import record_new_run
 
+Seed = SeedLike | np.random.Generator
+"""What the learners take as ``seed`` (:func:`mcrl.control._rounds.control_seed`)."""
 
-def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSchedule, seed: SeedLike,
-          gamma: float, max_steps: int | None, backend: str, n_streams: int, round_size: int | None,
-          threads: int | None, progress: Callable[[int], None] | None = None, run_dir=None,
-          checkpoint_every: int | None = None, on_round: RoundHook | None = None,
-          command: str | None = None, tensorboard: bool = False) -> ControlResult:
+
+def check_soft_schedule(method: str, schedule: EpsilonSchedule) -> EpsilonSchedule:
+    """``schedule``; McrlInputError when ``method`` needs a soft policy and ``schedule`` starts at epsilon 0
+    (on-policy control learns an epsilon-soft policy, off-policy control needs a soft behaviour policy)."""
+    if method == "on-policy" and schedule(0) <= 0.0:
+        raise McrlInputError(f"on-policy control learns an epsilon-soft policy: epsilon must be > 0, got "
+                             f"{schedule.epsilon} (with 0 the policy is greedy and stops exploring); use exploring "
+                             "starts (method es) for greedy control, or a positive epsilon")
+    if method == "off-policy" and schedule(0) <= 0.0:
+        raise McrlInputError("off-policy control needs a soft behaviour policy: epsilon must be > 0")
+    return schedule
+
+
+def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSchedule, seed: Seed, gamma: float,
+          max_steps: int | None, backend: str, n_streams: int, round_size: int | None, threads: int | None,
+          progress: Callable[[int], None] | None = None, run_dir=None, checkpoint_every: int | None = None,
+          on_round: RoundHook | None = None, command: str | None = None, tensorboard: bool = False) -> ControlResult:
     """Run a control method in rounds of stream blocks (:mod:`mcrl.control._tabular` says how).
 
     With ``run_dir`` the run is recorded there (:mod:`mcrl.runs._records`: configuration, metrics per round,
     final tables, diagnostics) with a checkpoint at the first round boundary after every ``checkpoint_every``
     episodes and one at the end; :func:`mcrl.runs._records.resume_control` continues it. ``tensorboard`` adds
-    TensorBoard event files of the per-round metrics to the record.
+    TensorBoard event files of the per-round metrics to the record. ``seed``: an int >= 0, a SeedSequence, a
+    Generator (an int seed is drawn from it, :func:`mcrl.control._rounds.control_seed`) or None; ``threads``: None
+    or an integer >= 1. McrlInputError for any bad option, before anything runs or is written.
     """
     env.require_stationary("the additive control learners")
+    check_soft_schedule(method, schedule)
+    threads = check_threads(threads)
     config = control_config(env, method, n_episodes, schedule=schedule, seed=seed, gamma=gamma,
                             max_steps=max_steps, backend=backend, n_streams=n_streams, round_size=round_size)
     if run_dir is None:
@@ -39,7 +59,7 @@ def learn(env: Environment, method: str, n_episodes: int, *, schedule: EpsilonSc
                           progress=progress, on_round=on_round, command=command, tensorboard=tensorboard)
 
 
-def mc_exploring_starts(env: Environment, n_episodes: int, *, seed: SeedLike = 0, gamma: float = 1.0,
+def mc_exploring_starts(env: Environment, n_episodes: int, *, seed: Seed = 0, gamma: float = 1.0,
                         max_steps: int | None = None, backend: str = "auto", n_streams: int = DEFAULT_STREAMS,
                         round_size: int | None = None, threads: int | None = None,
                         progress: Callable[[int], None] | None = None, run_dir=None,
@@ -54,14 +74,16 @@ def mc_exploring_starts(env: Environment, n_episodes: int, *, seed: SeedLike = 0
                  progress=progress, run_dir=run_dir, checkpoint_every=checkpoint_every, tensorboard=tensorboard)
 
 
-def mc_on_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedule | None = None, seed: SeedLike = 0,
+def mc_on_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedule | None = None, seed: Seed = 0,
                  gamma: float = 1.0, max_steps: int | None = None, backend: str = "auto",
                  n_streams: int = DEFAULT_STREAMS, round_size: int | None = None, threads: int | None = None,
                  progress: Callable[[int], None] | None = None, run_dir=None,
                  checkpoint_every: int | None = None, tensorboard: bool = False) -> ControlResult:
     """On-policy first-visit MC control of epsilon-soft policies (Sutton & Barto 5.4); default epsilon 0.1.
 
-    ``run_dir``, ``checkpoint_every``, ``tensorboard``: see :func:`learn`.
+    The schedule must start at epsilon > 0 (McrlInputError otherwise: epsilon 0 is greedy, not epsilon-soft; use
+    :func:`mc_exploring_starts` for greedy control). ``run_dir``, ``checkpoint_every``, ``tensorboard``: see
+    :func:`learn`.
     """
     return learn(env, "on-policy", n_episodes, schedule=schedule or EpsilonSchedule(), seed=seed, gamma=gamma,
                  max_steps=max_steps, backend=backend, n_streams=n_streams, round_size=round_size, threads=threads,
@@ -69,7 +91,7 @@ def mc_on_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedule
 
 
 def mc_off_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedule | None = None,
-                  seed: SeedLike = 0, gamma: float = 1.0, max_steps: int | None = None, backend: str = "auto",
+                  seed: Seed = 0, gamma: float = 1.0, max_steps: int | None = None, backend: str = "auto",
                   n_streams: int = DEFAULT_STREAMS, round_size: int | None = None, threads: int | None = None,
                   progress: Callable[[int], None] | None = None, run_dir=None,
                   checkpoint_every: int | None = None, tensorboard: bool = False) -> ControlResult:
@@ -81,9 +103,6 @@ def mc_off_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedul
     played (the module docstring says how this differs from the book's box). ``run_dir``, ``checkpoint_every``,
     ``tensorboard``: see :func:`learn`.
     """
-    schedule = schedule or EpsilonSchedule()
-    if schedule(0) <= 0.0:
-        raise McrlInputError("off-policy control needs a soft behaviour policy: epsilon must be > 0")
-    return learn(env, "off-policy", n_episodes, schedule=schedule, seed=seed, gamma=gamma, max_steps=max_steps,
-                 backend=backend, n_streams=n_streams, round_size=round_size, threads=threads, progress=progress,
-                 run_dir=run_dir, checkpoint_every=checkpoint_every, tensorboard=tensorboard)
+    return learn(env, "off-policy", n_episodes, schedule=schedule or EpsilonSchedule(), seed=seed, gamma=gamma,
+                 max_steps=max_steps, backend=backend, n_streams=n_streams, round_size=round_size, threads=threads,
+                 progress=progress, run_dir=run_dir, checkpoint_every=checkpoint_every, tensorboard=tensorboard)

@@ -220,6 +220,12 @@ def threads_per_run(executor, k: int) -> int:
     return 1
 
 
+def run_threads(threads: int | None, executor, k: int) -> int:
+    """Threads each of ``k`` runs uses: ``threads`` when given (McrlInputError unless it is an integer >= 1), else
+    :func:`threads_per_run`."""
+    return threads_per_run(executor, k) if threads is None else check_positive_int(threads, "threads")
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Prediction, control and evaluation over seeds
 
@@ -243,7 +249,7 @@ def predict_seeds(env, policy, n_episodes: int, *, seeds: int, seed: SeedLike = 
     from mcrl.envs._base import resolve_backend
 
     seeds = check_seed_count(seeds)
-    options = {**options, "threads": options.get("threads") or threads_per_run(executor, seeds)}
+    options = {**options, "threads": run_threads(options.get("threads"), executor, seeds)}
     run = functools.partial(_predict_run, env, policy, n_episodes, options)
     gymnasium = resolve_backend(env, options.get("backend", "auto")) == "gymnasium"
     return run_seeds(run, seed, seeds, executor=executor, summarize=prediction_summary, holds_gil=gymnasium)
@@ -294,7 +300,7 @@ def control_seeds(env, method: str, n_episodes: int, *, seeds: int, seed: SeedLi
         raise McrlInputError(f"method must be one of {', '.join([*CONTROL_LEARNERS, ADAPTIVE])}, got {method!r}")
     seeds = check_seed_count(seeds)
     if method != ADAPTIVE:  # the adaptive learner plays one ordered stream in one thread
-        options = {**options, "threads": options.get("threads") or threads_per_run(executor, seeds)}
+        options = {**options, "threads": run_threads(options.get("threads"), executor, seeds)}
     run = functools.partial(_control_run, env, method, n_episodes, options)
     gymnasium = resolve_backend(env, options.get("backend", "auto")) == "gymnasium"
     return run_seeds(run, seed, seeds, executor=executor, summarize=control_summary, holds_gil=gymnasium)

@@ -9,21 +9,28 @@ Layout of a run folder (docs/run-records.md)::
     diagnostics.json     the convergence report (mcrl.diagnostics._convergence), when that module is installed
     figures/             the control figures (written by the CLI, or :func:`write_run_figures`)
     checkpoint-*.json/.npz  the last two checkpoints (mcrl.runs._checkpoints)
+    run.lock             the lock of the process writing the folder (:func:`run_lock`), with its pid
 
 :func:`record_new_run` starts a recorded run, :func:`resume_control` continues one from its newest checkpoint
-(or from the start when it has none) and ends with bit-identical tables to a run never interrupted.
+(or from the start when it has none) and ends with bit-identical tables to a run never interrupted. Both hold the
+folder's lock for the whole run: a second process writing the same folder is refused.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import io
 import json
 import math
+import os
 import platform
 import shutil
-from collections.abc import Callable
+import threading
+import time
+import zipfile
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,15 +51,24 @@ from mcrl._core.files import (
 from mcrl._core.invocation import command_line
 from mcrl._core.rng import DEFAULT_STREAMS
 from mcrl._core.threads import default_threads
-from mcrl.control._rounds import ControlConfig, RoundHook, RoundMetrics, RunState, continue_control, control_result
+from mcrl.control._rounds import (
+    ControlConfig,
+    RoundHook,
+    RoundMetrics,
+    RunState,
+    check_threads,
+    continue_control,
+    control_result,
+    tables_result,
+)
 from mcrl.control._tabular import METHODS as CONTROL_METHODS
 from mcrl.control._tabular import ControlResult
 from mcrl.runs._checkpoints import checkpoints, load_checkpoint, save_checkpoint
 from mcrl.runs._tensorboard import TensorBoardWriter
 
 KIND = "mcrl-control-run"
-CONFIG, METRICS, RESULT, DIAGNOSTICS, FIGURES, METRIC_PARTS = (
-    "config.json", "metrics.parquet", "result.npz", "diagnostics.json", "figures", "metrics")
+CONFIG, METRICS, RESULT, DIAGNOSTICS, FIGURES, METRIC_PARTS, LOCK = (
+    "config.json", "metrics.parquet", "result.npz", "diagnostics.json", "figures", "metrics", "run.lock")
 METRIC_COLUMNS = ("round", "episodes", "seconds", "mean_return", "return_variance", "mean_length", "n_truncated",
                   "epsilon")
 ROWS_PER_PART = 64
@@ -90,6 +106,8 @@ def read_recorded_config(run_dir: Path) -> dict[str, Any]:
     """``config.json`` of a run folder; McrlInputError if it is missing or not an mcrl control run's."""
     path = Path(run_dir) / CONFIG
     if not path.exists():
+        if Path(run_dir).is_dir():
+            check_not_locked(Path(run_dir))  # a run starting there has not written it yet
         raise McrlInputError(f"{run_dir} is not a run folder: it has no {CONFIG}")
     document = config_document(path)
     if document.get("kind") != KIND:
@@ -146,6 +164,7 @@ OPTIONAL_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "checkpoint_every": ("null or an integer >= 1", lambda v: v is None or (is_int(v) and v >= 1)),
     "tensorboard": ("true or false", lambda v: isinstance(v, bool)),
     "resumed": ("a list", lambda v: isinstance(v, list)),
+    "threads": ("an integer >= 1", lambda v: is_int(v) and v >= 1),
 }
 
 
@@ -189,18 +208,168 @@ def check_checkpoint_every(checkpoint_every: int | None, config: ControlConfig) 
     return int(checkpoint_every)
 
 
+# ------------------------------------------------------------------------------------------------ the lock
+
+
+_HELD: dict[str, list] = {}
+"""The run folders' locks this process holds: the lock file's real path -> [descriptor, depth, thread id]."""
+_HELD_GUARD = threading.Lock()
+
+
+def busy_error(run_dir: Path, pid: int | None) -> McrlInputError:
+    """The refusal of a second writer of ``run_dir``, naming the holder's ``pid`` when it is known."""
+    return McrlInputError(f"run folder {run_dir} is being written by another process "
+                          f"(pid {'unknown' if pid is None else pid}); wait for it or use another --run-dir")
+
+
+def recorded_pid(fd: int, attempts: int = 20) -> int | None:
+    """The pid in the lock file open as ``fd``, or None when it holds none (the holder writes it right after it
+    takes the lock, so an empty file is read again a few times, 5 ms apart)."""
+    for attempt in range(attempts):
+        text = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+        if text.isdigit():
+            return int(text)
+        if attempt + 1 < attempts:
+            time.sleep(0.005)
+    return None
+
+
+def held_here(path: Path) -> bool:
+    """Whether this process holds the lock file ``path``; McrlInputError when another thread of it does."""
+    key = os.path.realpath(path)
+    with _HELD_GUARD:
+        held = _HELD.get(key)
+    if held is not None and held[2] != threading.get_ident():
+        raise busy_error(path.parent, os.getpid())
+    return held is not None
+
+
+def check_not_locked(run_dir: Path) -> None:
+    """McrlInputError (:func:`busy_error`) when another process holds the lock of ``run_dir``; creates nothing."""
+    try:
+        import fcntl
+    except ImportError:  # no flock (Windows): runs are not locked
+        return
+    path = Path(run_dir) / LOCK
+    if held_here(path):
+        return
+    try:
+        fd = os.open(path, os.O_RDWR)
+    except OSError:  # no lock file: no writer
+        return
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise busy_error(Path(run_dir), recorded_pid(fd)) from None
+        fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def run_lock(run_dir) -> Iterator[None]:
+    """Hold the lock of the run folder ``run_dir`` (which must exist) while the block runs.
+
+    The lock is ``fcntl.flock`` (exclusive, non-blocking) on ``run_dir/run.lock``, which then holds this process's
+    pid: McrlInputError :func:`busy_error` when another process (or another thread of this one) holds it. The
+    kernel releases a flock with the last descriptor of its file, so the lock ends with the block or with the
+    process, also on SIGKILL; a crash leaves the file but no lock. The file stays (deleting it would let a third
+    process lock a new file while a second still holds the old one). Re-entrant in one thread. Without fcntl
+    (Windows) nothing is locked.
+    """
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    run_dir = Path(run_dir)
+    path = run_dir / LOCK
+    key = os.path.realpath(path)
+    if held_here(path):
+        with _HELD_GUARD:
+            _HELD[key][1] += 1
+        try:
+            yield
+        finally:
+            with _HELD_GUARD:
+                _HELD[key][1] -= 1
+        return
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as error:
+        raise McrlInputError(f"run folder {run_dir}: cannot create its lock file {LOCK} "
+                             f"({error.strerror or error})") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise busy_error(run_dir, recorded_pid(fd)) from None
+        pid = f"{os.getpid()}\n".encode()
+        if os.pread(fd, 64, 0) != pid:  # unchanged when this process took it last: resuming an ended run
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, pid, 0)
+        with _HELD_GUARD:
+            _HELD[key] = [fd, 1, threading.get_ident()]
+        try:
+            yield
+        finally:
+            with _HELD_GUARD:
+                del _HELD[key]
+    finally:
+        os.close(fd)  # releases the flock
+
+
+@contextlib.contextmanager
+def new_run_folder(run_dir, hint: str = "choose a new folder") -> Iterator[Path]:
+    """``run_dir`` checked (:func:`check_new_run_folder`), made and locked (:func:`run_lock`) while the block
+    runs. When the block raises before anything but the lock file is in the folder, the lock file and the folders
+    made here are removed again: a refused run leaves nothing behind."""
+    run_dir = Path(run_dir)
+    check_new_run_folder(run_dir, hint)
+    made = [folder for folder in (run_dir, *run_dir.parents) if not folder.exists()]
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise McrlInputError(f"run folder {run_dir}: {error.strerror or error}") from None
+    try:
+        with run_lock(run_dir):
+            check_new_run_folder(run_dir, hint)  # again, under the lock: another run may have started meanwhile
+            try:
+                yield run_dir
+            except BaseException:
+                if not folder_files(run_dir, ignore=(LOCK,)):
+                    (run_dir / LOCK).unlink(missing_ok=True)
+                raise
+    except BaseException:
+        for folder in made:  # the innermost first
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # only when empty
+        raise
+
+
+def folder_files(folder: Path, ignore: tuple[str, ...] = ()) -> list[str]:
+    """The files under ``folder`` (paths relative to it, sorted), but those named in ``ignore`` at its top."""
+    return sorted(str(entry.relative_to(folder)) for entry in folder.rglob("*")
+                  if not entry.is_dir() and str(entry.relative_to(folder)) not in ignore)
+
+
 # ------------------------------------------------------------------------------------------------ recording
 
 
 def check_new_run_folder(run_dir: Path, hint: str = "choose a new folder") -> None:
     """McrlInputError unless ``run_dir`` is missing or holds no file (empty folders, such as a ``--plot`` folder
-    made inside it, are fine): a record never writes beside, or moves, files it did not make."""
+    made inside it, are fine, and so is the lock file of a run that wrote nothing): a record never writes beside,
+    or moves, files it did not make. A folder another process is writing is refused first (:func:`busy_error`)."""
+    run_dir = Path(run_dir)
+    if run_dir.is_dir():
+        check_not_locked(run_dir)
     if (run_dir / CONFIG).exists():
         raise McrlInputError(f"{run_dir} already holds a run ({CONFIG}); {hint}")
     if run_dir.exists() and not run_dir.is_dir():
         raise McrlInputError(f"run folder {run_dir} is a file; choose a new folder")
     if run_dir.is_dir():
-        held = sorted(str(entry.relative_to(run_dir)) for entry in run_dir.rglob("*") if not entry.is_dir())
+        held = folder_files(run_dir, ignore=(LOCK,))
         if held:
             shown = ", ".join(held[:3]) + (f" and {len(held) - 3} more" if len(held) > 3 else "")
             raise McrlInputError(f"run folder {run_dir} is not empty (it holds {shown}); a run is recorded in a new "
@@ -212,28 +381,28 @@ def record_new_run(env, config: ControlConfig, run_dir, *, checkpoint_every: int
                    threads: int | None = None, progress: Callable[[int], None] | None = None,
                    on_round: RoundHook | None = None, command: str | None = None,
                    tensorboard: bool = False) -> ControlResult:
-    """Run ``config`` from the start, recording it in the new folder ``run_dir`` (see the module docstring);
-    with ``tensorboard``, also TensorBoard event files of the per-round metrics."""
+    """Run ``config`` from the start, recording it in the new folder ``run_dir`` (see the module docstring) under
+    the folder's lock (:func:`new_run_folder`); with ``tensorboard``, also TensorBoard event files of the per-round
+    metrics. The run's result."""
     run_dir = Path(run_dir)
     config = seeded(config)
     checkpoint_every = check_checkpoint_every(checkpoint_every, config)
-    check_new_run_folder(run_dir, f"continue it with --resume {run_dir} or choose a new folder")
+    threads = check_threads(threads)
+    hint = f"continue it with --resume {run_dir} or choose a new folder"
+    check_new_run_folder(run_dir, hint)
     try:
         json.dumps(config.env_options, allow_nan=False)
     except (TypeError, ValueError):
         raise McrlInputError(f"a recorded run needs JSON-able env options, got {config.env_options!r}") from None
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise McrlInputError(f"run folder {run_dir}: {error.strerror or error}") from None
     threads = 1 if config.backend != "compiled" else default_threads() if threads is None else threads
-    write_json_atomically(run_dir / CONFIG, recorded_config(config, checkpoint_every=checkpoint_every,
-                                                            threads=threads, command=command,
-                                                            tensorboard=tensorboard))
-    recorder = RunRecorder(run_dir, env, config, checkpoint_every, next_round=0, tensorboard=tensorboard)
-    result = continue_control(env, config, None, threads=threads, progress=progress,
-                              on_round=recorder.hook(on_round))
-    recorder.finish(result)
+    with new_run_folder(run_dir, hint):
+        write_json_atomically(run_dir / CONFIG, recorded_config(config, checkpoint_every=checkpoint_every,
+                                                                threads=threads, command=command,
+                                                                tensorboard=tensorboard))
+        recorder = RunRecorder(run_dir, env, config, checkpoint_every, next_round=0, tensorboard=tensorboard)
+        result = continue_control(env, config, None, threads=threads, progress=progress,
+                                  on_round=recorder.hook(on_round))
+        recorder.finish(result)
     return result
 
 
@@ -423,7 +592,8 @@ def metrics_table(rows: list[RoundMetrics]):
 
 @dataclass
 class ResumePlan:
-    """A recorded run about to be continued: its env, configuration (with the episodes to reach) and state."""
+    """A recorded run about to be continued: its env, configuration (with the episodes to reach) and state, or
+    for a run that ended without a checkpoint (the Gymnasium backend) its recorded result."""
 
     run_dir: Path
     env: Any
@@ -431,9 +601,12 @@ class ResumePlan:
     recorded: dict[str, Any]
     state: RunState | None
     checkpoint: Path | None
+    ended: ControlResult | None = None
 
     @property
     def episodes_done(self) -> int:
+        if self.ended is not None:
+            return self.ended.n_episodes
         return 0 if self.state is None else self.state.n_episodes_done
 
     @property
@@ -442,33 +615,88 @@ class ResumePlan:
 
 
 def plan_resume(run_dir, n_episodes: int | None = None) -> ResumePlan:
-    """Read a run folder and its newest checkpoint (checked whole, see :func:`mcrl.runs._checkpoints.load_checkpoint`).
+    """Read a run folder and its newest checkpoint (checked whole, see :func:`mcrl.runs._checkpoints.load_checkpoint`),
+    holding the folder's lock (:func:`run_lock`; hold it across this and :func:`run_resume`, as
+    :func:`resume_control` does, so that no other process starts writing the folder in between).
 
     ``n_episodes`` (default: the recorded number) may extend the run when the extended run's rounds begin with
-    the rounds done, i.e. when the result equals a run of ``n_episodes`` with the recorded round size.
+    the rounds done, i.e. when the result equals a run of ``n_episodes`` with the recorded round size. A run of
+    the Gymnasium backend has no checkpoints: once it ended, its plan holds the recorded result
+    (:func:`recorded_result`); before, it cannot be resumed.
     """
     run_dir = Path(run_dir)
     recorded = read_recorded_config(run_dir)
     config = config_from_record(run_dir / CONFIG, recorded)
-    if config.backend != "compiled":
-        raise McrlInputError(f"{run_dir}: the run used the {config.backend} backend, whose environments' random "
-                             "state is not checkpointed, so it cannot be resumed")
+    with run_lock(run_dir):
+        if config.backend != "compiled":
+            return ended_run_plan(run_dir, recorded, config, n_episodes)
+        env = recorded_environment(run_dir / CONFIG, config.env_id, config.env_options, backend=config.backend)
+        check_write_targets(run_dir, recorded)
+        remove_leftovers(run_dir)
+        manifests = checkpoints(run_dir)
+        state = None
+        if manifests:
+            state = load_checkpoint(manifests[-1], recorded, (env.state_space.n, env.n_actions))
+        check_metrics_on_disk(run_dir, 0 if state is None else state.next_round)
+        target = config.n_episodes if n_episodes is None else check_positive_int(n_episodes, "episodes")
+        if target < config.n_episodes:
+            raise McrlInputError(f"--episodes {target:,} is fewer than the {config.n_episodes:,} episodes {run_dir} "
+                                 "records; a run can be extended, not shortened")
+        extended = dataclasses.replace(config, n_episodes=target)
+        if state is not None:
+            check_same_rounds(manifests[-1], config, extended, state)
+        return ResumePlan(run_dir, env, extended, recorded, state, manifests[-1] if manifests else None)
+
+
+def ended_run_plan(run_dir: Path, recorded: dict[str, Any], config: ControlConfig,
+                   n_episodes: int | None) -> ResumePlan:
+    """The plan of a run without checkpoints (its backend's environments keep a random state that is not saved):
+    its recorded result when it ended; McrlInputError when it did not, or when ``n_episodes`` would extend it."""
+    reason = (f"the run used the {config.backend} backend, whose environments' random state is not "
+              "checkpointed")
+    if not (run_dir / RESULT).is_file() or not (run_dir / METRICS).is_file():
+        raise McrlInputError(f"{run_dir}: {reason}, so a run that did not end cannot be resumed; start it again in "
+                             "a new folder")
+    target = config.n_episodes if n_episodes is None else check_positive_int(n_episodes, "episodes")
+    if target != config.n_episodes:
+        raise McrlInputError(f"--episodes {target:,}: {run_dir} records {config.n_episodes:,} episodes and {reason}, "
+                             "so it cannot be extended or shortened")
     env = recorded_environment(run_dir / CONFIG, config.env_id, config.env_options, backend=config.backend)
     check_write_targets(run_dir, recorded)
-    remove_leftovers(run_dir)
-    manifests = checkpoints(run_dir)
-    state = None
-    if manifests:
-        state = load_checkpoint(manifests[-1], recorded, (env.state_space.n, env.n_actions))
-    check_metrics_on_disk(run_dir, 0 if state is None else state.next_round)
-    target = config.n_episodes if n_episodes is None else check_positive_int(n_episodes, "episodes")
-    if target < config.n_episodes:
-        raise McrlInputError(f"--episodes {target:,} is fewer than the {config.n_episodes:,} episodes {run_dir} "
-                             "records; a run can be extended, not shortened")
-    extended = dataclasses.replace(config, n_episodes=target)
-    if state is not None:
-        check_same_rounds(manifests[-1], config, extended, state)
-    return ResumePlan(run_dir, env, extended, recorded, state, manifests[-1] if manifests else None)
+    check_metrics_on_disk(run_dir, len(config.rounds()))
+    return ResumePlan(run_dir, env, config, recorded, None, None, ended=recorded_result(run_dir, env, config))
+
+
+def recorded_result(run_dir: Path, env, config: ControlConfig) -> ControlResult:
+    """The :class:`ControlResult` an ended run returned, from its ``result.npz`` (the tables) and
+    ``metrics.parquet`` (the learning curve, the counters: ``n_steps`` is the sum of each round's mean length times
+    its episodes, exact in float64, and ``seconds`` the last round's); McrlInputError naming the file when either
+    does not fit ``env``."""
+    path = run_dir / RESULT
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {name: npz[name] for name in npz.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
+        raise McrlInputError(f"{path}: cannot read the run's result, the file is corrupted or truncated "
+                             f"({error})") from None
+    shape = (env.state_space.n, env.n_actions)
+    for name in ("q", "visits"):
+        if name not in arrays or arrays[name].shape != shape:
+            raise McrlInputError(f"{path}: no {name} array of the environment's shape {shape}")
+    rows = read_metrics_file(run_dir / METRICS).sort_by("round").to_pydict()
+    n = len(rows["round"])
+    if n == 0 or rows["episodes"][-1] != config.n_episodes:
+        raise McrlInputError(f"{run_dir / METRICS}: its rounds do not reach the {config.n_episodes:,} episodes "
+                             f"{run_dir / CONFIG} records")
+    played = np.diff([0, *rows["episodes"]])
+    n_steps = sum(round(length * count) for length, count in zip(rows["mean_length"], played, strict=True))
+    moments = (arrays.get("pair_return_moments"), arrays.get("checkpoint_episodes"))
+    return tables_result(env, config, arrays["q"], arrays["visits"], rows["episodes"], rows["mean_return"],
+                         rows["return_variance"], n_episodes=config.n_episodes, n_steps=int(n_steps),
+                         n_truncated=int(sum(rows["n_truncated"])), seconds=float(rows["seconds"][-1]),
+                         length_histogram=arrays.get("length_histogram"),
+                         max_length=int(arrays["max_length"]) if "max_length" in arrays else None,
+                         moments=moments, q_standard_error=arrays.get("q_standard_error"))
 
 
 def recorded_environment(path: Path, env_id: str, options: dict[str, Any], **make_options):
@@ -561,8 +789,19 @@ def check_same_rounds(path: Path, recorded: ControlConfig, extended: ControlConf
 
 def run_resume(plan: ResumePlan, *, threads: int | None = None, progress: Callable[[int], None] | None = None,
                on_round: RoundHook | None = None, command: str | None = None) -> ControlResult:
-    """Continue the run of ``plan`` to its end; a run already ended returns its result and changes nothing."""
+    """Continue the run of ``plan`` to its end, holding the folder's lock (:func:`run_lock`); the run's result. A
+    run already ended returns its result and changes nothing."""
+    threads = check_threads(threads)
+    with run_lock(plan.run_dir):
+        return continue_resumed(plan, threads, progress, on_round, command)
+
+
+def continue_resumed(plan: ResumePlan, threads: int | None, progress: Callable[[int], None] | None,
+                     on_round: RoundHook | None, command: str | None) -> ControlResult:
+    """:func:`run_resume` once the lock is held."""
     run_dir, config, state = plan.run_dir, plan.config, plan.state
+    if plan.ended is not None:
+        return plan.ended
     if plan.finished:
         result = control_result(plan.env, config, state)
         if not (run_dir / RESULT).exists() or not (run_dir / METRICS).exists():  # killed while finishing
@@ -587,14 +826,19 @@ def run_resume(plan: ResumePlan, *, threads: int | None = None, progress: Callab
 def resume_control(run_dir, *, n_episodes: int | None = None, threads: int | None = None,
                    progress: Callable[[int], None] | None = None) -> ControlResult:
     """Continue the recorded control run in ``run_dir`` from its newest checkpoint to its end (or to
-    ``n_episodes``, extending it); its :class:`~mcrl.ControlResult`, with ``q`` bit-identical to a run never
-    interrupted. A run that ended is returned as it is.
+    ``n_episodes``, extending it), holding the folder's lock throughout; its :class:`~mcrl.ControlResult`, with
+    ``q`` bit-identical to a run never interrupted. A run that ended is returned as it is, whatever its backend.
 
     Raises:
-        McrlInputError: not a run folder, a corrupted or mismatched checkpoint (never loaded), or an extension
-            that would not be deterministic.
+        McrlInputError: not a run folder, a folder another process is writing, a corrupted or mismatched
+            checkpoint (never loaded), an unfinished run of the Gymnasium backend, bad ``threads``, or an
+            extension that would not be deterministic.
     """
-    return run_resume(plan_resume(run_dir, n_episodes), threads=threads, progress=progress)
+    threads = check_threads(threads)
+    run_dir = Path(run_dir)
+    read_recorded_config(run_dir)  # a run folder, before its lock file is made
+    with run_lock(run_dir):
+        return run_resume(plan_resume(run_dir, n_episodes), threads=threads, progress=progress)
 
 
 # ------------------------------------------------------------------------------------------------ the CLI
@@ -618,15 +862,19 @@ def record_prediction(run_dir, env, policy_spec: str, policy, result, solution, 
                       options: dict[str, Any], warn: Callable[[str], None]) -> dict:
     """The record of a prediction run (no rounds, so no metrics or checkpoints): config.json, result.npz
     (``values``, ``standard_error``, ``visits``, ``episodes_visiting``, ``policy``), figures/ and diagnostics.json;
-    the ``run_dir`` entry of the JSON document."""
-    from mcrl.plots._results import write_prediction_figures
-
+    the ``run_dir`` entry of the JSON document. Written under the folder's lock (:func:`new_run_folder`)."""
     run_dir = Path(run_dir)
     check_prediction_record(run_dir, False)
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise McrlInputError(f"run folder {run_dir}: {error.strerror or error}") from None
+    with new_run_folder(run_dir):
+        return write_prediction_record(run_dir, env, policy_spec, policy, result, solution, seed=seed,
+                                       n_episodes=n_episodes, options=options, warn=warn)
+
+
+def write_prediction_record(run_dir: Path, env, policy_spec: str, policy, result, solution, *, seed: int,
+                            n_episodes: int, options: dict[str, Any], warn: Callable[[str], None]) -> dict:
+    """The files of :func:`record_prediction` in the locked folder ``run_dir``; the ``run_dir`` entry."""
+    from mcrl.plots._results import write_prediction_figures
+
     write_json_atomically(run_dir / CONFIG, {
         "kind": PREDICTION_KIND, "command": command_line(), "env_id": env.id, "env_options": env.options,
         "policy": policy_spec, "n_episodes": n_episodes, "seed": seed, "n_streams": DEFAULT_STREAMS, **options,

@@ -416,16 +416,26 @@ def example_5_4_environment() -> Environment:
                                kernel_params=model.kernel_params(), model=model, gymnasium_factory=None)
 
 
+def check_fig5_3_runs(runs: int) -> int:
+    """``runs``; McrlInputError below 2: Figure 5.3's unbiasedness claim compares the mean over the runs with its
+    standard error across them, which one run does not have."""
+    if runs < 2:
+        raise McrlInputError(f"--runs {runs}: fig5.3 needs at least 2 runs (its unbiasedness claim compares the "
+                             "mean over the runs with its standard error across them)")
+    return runs
+
+
 def reproduce_fig5_3(out_dir, *, runs: int = FIG5_3_RUNS, episodes: int = FIG5_3_EPISODES,
                      seed: SeedLike = 0) -> Reproduction:
     """Figure 5.3: mean squared error of ordinary and weighted importance sampling of Example 5.4's state, target
-    stick-on-20, behaviour uniform random, over 1..``episodes`` episodes averaged over ``runs`` independent runs."""
+    stick-on-20, behaviour uniform random, over 1..``episodes`` episodes averaged over ``runs`` independent runs
+    (at least 2, :func:`check_fig5_3_runs`)."""
     from mcrl.envs._blackjack import blackjack_threshold_policy
     from mcrl.exact._solvers import evaluate_policy
     from mcrl.plots._textbook import fig5_3_figure
 
     started = time.perf_counter()
-    runs, episodes = check_positive_int(runs, "runs"), check_positive_int(episodes, "episodes")
+    runs, episodes = check_fig5_3_runs(check_positive_int(runs, "runs")), check_positive_int(episodes, "episodes")
     out = made_folder(out_dir)
     env = example_5_4_environment()
     target, behaviour = blackjack_threshold_policy(20), uniform_policy(env.state_space, env.n_actions)
@@ -436,7 +446,7 @@ def reproduce_fig5_3(out_dir, *, runs: int = FIG5_3_RUNS, episodes: int = FIG5_3
     mse_ois, mse_wis = squared[:, :, OIS].mean(axis=0), squared[:, :, WIS].mean(axis=0)
     early = min(10, episodes)
     final_ois = estimates[:, -1, OIS]
-    se_final = final_ois.std(ddof=1) / np.sqrt(runs) if runs > 1 else np.nan
+    se_final = final_ois.std(ddof=1) / np.sqrt(runs)
     marks = [m for m in (1, 10, 100, 1000, 10_000, 100_000) if m <= episodes]
     numbers = {
         "true_value": rounded(v_true), "book_true_value": BOOK_FIG5_3_VALUE,
@@ -456,7 +466,7 @@ def reproduce_fig5_3(out_dir, *, runs: int = FIG5_3_RUNS, episodes: int = FIG5_3
               bool(mse_wis[-1] < mse_wis[early - 1] / 10 and mse_ois[-1] < mse_ois[early - 1] / 10)),
         Claim("Ordinary importance sampling is unbiased", "unbiased (section 5.5)",
               f"mean over {runs} runs after {episodes:,} episodes {final_ois.mean():+.4f} +- {se_final:.4f} (SE) vs "
-              f"{v_true:+.4f}", bool(runs > 1 and abs(final_ois.mean() - v_true) < 3 * se_final)),
+              f"{v_true:+.4f}", bool(abs(final_ois.mean() - v_true) < 3 * se_final)),
     ]
     figure = fig5_3_figure(n, mse_ois, mse_wis, runs, out / "fig5_3.png")
     return finished("fig5.3", "Figure 5.3: ordinary vs weighted importance sampling on one Blackjack state",
@@ -470,6 +480,20 @@ def reproduce_fig5_3(out_dir, *, runs: int = FIG5_3_RUNS, episodes: int = FIG5_3
 FIG5_4_EPISODES, FIG5_4_RUNS = 10_000_000, 10
 FAR_FROM_ONE = 0.05
 """Ordinary IS 'has not converged' when some run ends further than this from the true value 1."""
+
+
+def in_all_runs(runs: int, holds: bool) -> str:
+    """``"in all N runs"`` / ``"in not all N runs"``, or for one run ``"in the 1 run"`` / ``"not in the 1 run"``."""
+    if runs == 1:
+        return "in the 1 run" if holds else "not in the 1 run"
+    return f"in {'all' if holds else 'not all'} {runs} runs"
+
+
+def where_runs_end(final: np.ndarray) -> str:
+    """``"the N runs lie in [lo, hi]"``, or for one run ``"the 1 run ends at x"``."""
+    if len(final) == 1:
+        return f"the 1 run ends at {final[0]:.3f}"
+    return f"the {len(final)} runs lie in [{final.min():.3f}, {final.max():.3f}]"
 
 
 def reproduce_fig5_4(out_dir, *, runs: int = FIG5_4_RUNS, episodes: int = FIG5_4_EPISODES,
@@ -506,12 +530,11 @@ def reproduce_fig5_4(out_dir, *, runs: int = FIG5_4_RUNS, episodes: int = FIG5_4
     claims = [
         Claim("Weighted importance sampling is exactly 1 from the first episode that ends with left",
               "weighted IS gives exactly 1 once an episode consistent with the target has been seen",
-              f"weighted estimate == 1.0 at every checkpoint after the first consistent episode in "
-              f"{'all' if wis_exact else 'not all'} {runs} runs", wis_exact),
+              f"weighted estimate == 1.0 at every checkpoint after the first consistent episode "
+              f"{in_all_runs(runs, wis_exact)}", wis_exact),
         Claim("Ordinary importance sampling fails to converge to 1 within the budget",
               "the ordinary IS estimates are still erratic and away from 1 after millions of episodes",
-              f"after {episodes:,} episodes the {runs} runs lie in [{final.min():.3f}, {final.max():.3f}], up to "
-              f"{worst:.3f} from 1", worst > FAR_FROM_ONE),
+              f"after {episodes:,} episodes {where_runs_end(final)}, up to {worst:.3f} from 1", worst > FAR_FROM_ONE),
     ]
     figure = fig5_4_figure(checkpoints, ois, wis, out / "fig5_4.png")
     return finished("fig5.4", "Figure 5.4: ordinary importance sampling on Example 5.5 (infinite variance)",
@@ -751,9 +774,10 @@ def curve_checkpoints(episodes: int, points: int) -> np.ndarray:
 
 
 def mean_and_se(per_run: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The mean over runs (axis 0) and its standard error (0 for one run)."""
+    """The mean over runs (axis 0) and its standard error across them (NaN for one run, which has none: null in
+    the JSON, :func:`rounded`)."""
     runs = len(per_run)
-    se = per_run.std(axis=0, ddof=1) / np.sqrt(runs) if runs > 1 else np.zeros(per_run.shape[1:])
+    se = per_run.std(axis=0, ddof=1) / np.sqrt(runs) if runs > 1 else np.full(per_run.shape[1:], np.nan)
     return per_run.mean(axis=0), se
 
 
@@ -1098,7 +1122,8 @@ def reproduce(name: str, out_dir, *, runs: int | None = None, episodes: int | No
               seed: SeedLike = 0) -> list[Reproduction]:
     """Run the reproduction ``name`` (one of :data:`NAMES`, or ``"all"``) into ``out_dir``.
 
-    ``runs`` (independent runs) applies to fig5.3, fig5.4, fig9.2 (its right panel), fig9.5 and fig9.10;
+    ``runs`` (independent runs) applies to fig5.3 (at least 2), fig5.4, fig9.2 (its right panel), fig9.5 and
+    fig9.10 (with one run, their standard errors across runs are NaN, null in the JSON);
     ``episodes`` replaces the episode budget (fig5.1: the larger of its two budgets; fig5.3, fig5.4, fig9.5,
     fig9.10: per run; racetrack: per track and method; fig9.2: TD(0)'s episodes in the left panel, the right panel
     keeps its first 10 episodes).
@@ -1107,6 +1132,8 @@ def reproduce(name: str, out_dir, *, runs: int | None = None, episodes: int | No
         raise McrlInputError(f"unknown reproduction {name!r}; choose one of {', '.join(NAMES)} or all")
     if runs is not None and name not in (*WITH_RUNS, "all"):
         raise McrlInputError(f"--runs applies to {', '.join(WITH_RUNS[:-1])} and {WITH_RUNS[-1]}, not {name}")
+    if runs is not None and name in ("fig5.3", "all"):
+        check_fig5_3_runs(check_positive_int(runs, "runs"))  # before any reproduction runs
     results = []
     for each in NAMES if name == "all" else (name,):
         options: dict[str, Any] = {"seed": seed}
