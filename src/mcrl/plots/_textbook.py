@@ -51,7 +51,7 @@ def fig5_3_figure(episodes, mse_ordinary, mse_weighted, runs: int, path: Path) -
     ax.set_xscale("log")
     ax.set_ylim(bottom=0.0, top=max(5.0, 1.05 * float(np.nanmax(mse_weighted))))
     ax.set_xlabel("episodes (log scale)")
-    ax.set_ylabel(f"mean square error\n(average over {runs} runs)")
+    ax.set_ylabel(f"mean square error\n(average over {runs} run{'s' if runs != 1 else ''})")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=9)
     ax.set_title("Figure 5.3: player 13 with a usable ace vs dealer 2, target stick-on-20, behaviour random",
@@ -77,7 +77,7 @@ def fig5_4_figure(checkpoints, ordinary, weighted, path: Path) -> Path:
     ax.set_ylabel("Monte Carlo estimate of v\u03c0(s)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=9, loc="upper right")
-    ax.set_title(f"Figure 5.4: {len(ordinary)} runs on Example 5.5 (true value 1)", fontsize=10)
+    ax.set_title(f"Figure 5.4: {len(ordinary)} run{'s' if len(ordinary) != 1 else ''} on Example 5.5 (true value 1)", fontsize=10)
     return _plots._save(fig, path)
 
 
@@ -152,7 +152,7 @@ def fig9_2_figure(v_true, v_td, fixed_point, projection, n_episodes: int, alphas
     right.set_ylim(0.25, 0.55)
     right.set_xlim(0.0, 1.0)
     right.set_xlabel("alpha")
-    right.set_ylabel(f"average RMS error over 1000 states\nand first 10 episodes ({runs} runs)")
+    right.set_ylabel(f"average RMS error over 1000 states\nand first 10 episodes ({runs} run{'s' if runs != 1 else ''})")
     right.grid(alpha=0.3)
     right.legend(fontsize=7, ncol=2, loc="lower right")
     right.set_title("n-step semi-gradient TD, 20 groups of 50 states", fontsize=10)
@@ -173,7 +173,7 @@ def root_ve_figure(episodes, curves: dict, runs: int, title: str, path: Path) ->
     ax.set_ylim(bottom=0.0)
     ax.set_xlim(0, episodes[-1])
     ax.set_xlabel("episodes")
-    ax.set_ylabel(f"\u221aVE averaged over {runs} runs")
+    ax.set_ylabel(f"\u221aVE averaged over {runs} run{'s' if runs != 1 else ''}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=10)
