@@ -153,7 +153,8 @@ def control(
     schedule_scale: Annotated[float | None, typer.Option(
         help="The scale in episodes, > 0, of the inverse and exponential schedules. Default 1.")] = None,
     epsilon_floor: Annotated[float | None, typer.Option(
-        callback=number_in(0.0, 1.0), help="Lower bound of the exponential schedule, at most --epsilon. Default 0.")] = None,
+        callback=number_in(0.0, 1.0),
+        help="Lower bound of the exponential schedule, at most --epsilon. Default 0.")] = None,
     env_option: EnvOptions = None,
     backend: BackendOption = Backend.auto,
     max_steps: MaxSteps = None,

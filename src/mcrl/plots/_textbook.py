@@ -77,7 +77,8 @@ def fig5_4_figure(checkpoints, ordinary, weighted, path: Path) -> Path:
     ax.set_ylabel("Monte Carlo estimate of v\u03c0(s)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=9, loc="upper right")
-    ax.set_title(f"Figure 5.4: {len(ordinary)} run{'s' if len(ordinary) != 1 else ''} on Example 5.5 (true value 1)", fontsize=10)
+    runs = f"{len(ordinary)} run{'s' if len(ordinary) != 1 else ''}"
+    ax.set_title(f"Figure 5.4: {runs} on Example 5.5 (true value 1)", fontsize=10)
     return _plots._save(fig, path)
 
 
@@ -152,7 +153,8 @@ def fig9_2_figure(v_true, v_td, fixed_point, projection, n_episodes: int, alphas
     right.set_ylim(0.25, 0.55)
     right.set_xlim(0.0, 1.0)
     right.set_xlabel("alpha")
-    right.set_ylabel(f"average RMS error over 1000 states\nand first 10 episodes ({runs} run{'s' if runs != 1 else ''})")
+    plural = "s" if runs != 1 else ""
+    right.set_ylabel(f"average RMS error over 1000 states\nand first 10 episodes ({runs} run{plural})")
     right.grid(alpha=0.3)
     right.legend(fontsize=7, ncol=2, loc="lower right")
     right.set_title("n-step semi-gradient TD, 20 groups of 50 states", fontsize=10)
