@@ -166,3 +166,17 @@ def test_an_audit_on_a_table_env_says_it_ran_in_this_process_without_the_executo
         audit = audit_critic("Blackjack-v1", stick20, critic, 500, seed=1, executor=executor)
     assert audit.evaluation.notes[-1].startswith("Blackjack-v1 is one of mcrl's table envs")
     assert audit.evaluation.notes[-1].endswith("(no vector env, and the executor was not used)")
+
+
+def test_the_gymnasium_backend_is_not_ignored_on_a_table_env():
+    """--backend gymnasium asks for Gymnasium's own env: a table env's code policy is then not simulated as the
+    table (it was, silently); Blackjack's Tuple observations are refused by the vector path, saying why."""
+    from mcrl.prediction._agents import evaluate_agent
+
+    def stick20(obs):
+        return (obs[:, 0] < 20).astype(np.int64)
+
+    assert evaluate_agent("Blackjack-v1", stick20, 50, backend="auto").notes  # the table path, with its note
+    with pytest.raises(McrlInputError, match=r"Tuple of Discrete is a table env's observation: run it without "
+                                             r"--backend gymnasium"):
+        evaluate_agent("Blackjack-v1", stick20, 50, backend="gymnasium")

@@ -88,7 +88,11 @@ def make_vector_env(env_id: str, n_envs: int, options: dict | None = None):
         raise McrlInputError(f"environment {env_id!r}: action space {actions} is not Discrete")
     if not isinstance(observations, gymnasium.spaces.Box | gymnasium.spaces.Discrete):
         env.close()
-        raise McrlInputError(f"environment {env_id!r}: observation space {observations} is not a Box or Discrete")
+        tuple_hint = ("; a Tuple of Discrete is a table env's observation: run it without --backend gymnasium, as "
+                      "the table of every state's observation" if isinstance(observations, gymnasium.spaces.Tuple)
+                      else "")
+        raise McrlInputError(f"environment {env_id!r}: observation space {observations} is not a Box or Discrete "
+                             f"(Gymnasium's vector path){tuple_hint}")
     return env
 
 

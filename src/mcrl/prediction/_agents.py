@@ -114,7 +114,7 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
         raise McrlInputError(f"precision rule must be one of {', '.join(PRECISION_RULES)}, got {precision_rule!r}")
     policy = ObservationFunction.of_callable(policy, role="policy")
     notes = []
-    table_env = table_environment(env_id, options)
+    table_env = None if backend == "gymnasium" else table_environment(env_id, options)
     compiled = table_env is None and runs_compiled(env_id, policy, backend, options)
     if compiled:
         notes.append(f"compiled {env_id} (bit for bit Gymnasium's dynamics) with the linear-softmax policy run "
