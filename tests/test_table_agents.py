@@ -180,3 +180,11 @@ def test_the_gymnasium_backend_is_not_ignored_on_a_table_env():
     with pytest.raises(McrlInputError, match=r"Tuple of Discrete is a table env's observation: run it without "
                                              r"--backend gymnasium"):
         evaluate_agent("Blackjack-v1", stick20, 50, backend="gymnasium")
+
+
+def test_how_a_table_env_ran_the_policy_is_a_note_not_a_warning(tmp_path):
+    (tmp_path / "agent.py").write_text("import numpy as np\n\n\ndef stick20(obs):\n"
+                                       "    return (obs[:, 0] < 20).astype(np.int64)\n")
+    status, _, stderr = run_mcrl("predict", "Blackjack-v1", "--policy", f"{tmp_path / 'agent.py'}:stick20",
+                                 "--episodes", 100, "--json")
+    assert status == 0 and stderr.startswith("note: Blackjack-v1 is one of mcrl's table envs") and "warning" not in stderr

@@ -10,7 +10,7 @@ from typing import Annotated, Any
 import typer
 
 from mcrl._core.errors import McrlInputError
-from mcrl.cli._console import emit_json, episode_progress, rich_console, say, warn
+from mcrl.cli._console import emit_json, episode_progress, note, rich_console, say, warn
 from mcrl.cli._options import (
     MAX_COUNT,
     CriticKind,
@@ -68,8 +68,8 @@ def predict_agent(env_id: str, spec: str, episodes: int, *, seed: int, gamma: fl
                                 precision_rule=precision_rule, executor=runner,
                                 backend=backend, progress=progress)
     document: dict[str, Any] = {"command": "predict", "seed": seed, **result.to_dict()}
-    for note in result.notes:  # warnings are printed when the command ends (cli._app.main)
-        warn(note)
+    for text in result.notes:  # printed as note: lines when the command ends (cli._app.main)
+        note(text)
     if json_output:
         emit_json(document)
         return
@@ -147,8 +147,8 @@ def audit(
     if max_bias is not None:
         document["max_bias"] = {"threshold": max_bias, "exceeded": failed,  # the gate: fails when undetermined
                                 "undetermined": result.verdict == "undetermined"}
-    for note in result.evaluation.notes:  # warnings are printed when the command ends (cli._app.main)
-        warn(note)
+    for text in result.evaluation.notes:  # printed as note: lines when the command ends (cli._app.main)
+        note(text)
     if json_output:
         emit_json(document)
         return 1 if failed else 0

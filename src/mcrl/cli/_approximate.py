@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from mcrl._core.errors import McrlInputError
-from mcrl.cli._console import emit_json, episode_progress, rich_console, say, spinner, warn, warn_if_cut
+from mcrl.cli._console import emit_json, episode_progress, note, rich_console, say, spinner, warn, warn_if_cut
 from mcrl.cli._options import refuse_options
 
 ALGORITHMS = {"gradient-mc": "gradient-mc", "least-squares": "least-squares-mc", "td": "semi-gradient-td",
@@ -172,8 +172,8 @@ def predict_agent_approximate_command(env_id: str, spec: str, method: str, featu
                                            n_envs=n_envs, options=parse_env_options(env_option or []),
                                            executor=runner, progress=progress)
     document: dict[str, Any] = {"command": "predict", "seed": seed, **result.to_dict()}
-    for note in result.notes:  # warnings are printed when the command ends (cli._app.main)
-        warn(note)
+    for text in result.notes:  # printed as note: lines when the command ends (cli._app.main)
+        note(text)
     if json_output:
         emit_json(document)
         return

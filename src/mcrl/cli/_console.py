@@ -78,8 +78,17 @@ class CliWarning(UserWarning):
     """A note for the user; :func:`main` prints it as a ``warning:`` line on stderr when the command ends."""
 
 
+class CliNote(CliWarning):
+    """What a result says of itself (how it was computed, what it leaves out); printed as a ``note:`` line."""
+
+
 def warn(message: str) -> None:
     warnings.warn(message, CliWarning, stacklevel=2)
+
+
+def note(message: str) -> None:
+    """A ``note:`` line on stderr when the command ends (beside the ``warning:`` lines, in order)."""
+    warnings.warn(message, CliNote, stacklevel=2)
 
 
 def warn_if_cut(n_truncated: int, n_episodes: int) -> None:
@@ -174,4 +183,5 @@ def fail(message: str) -> None:
 
 def show_warnings(caught: list[warnings.WarningMessage]) -> None:
     for message in caught:
-        say_on_stderr(f"warning: {one_line(str(message.message))}")
+        kind = "note" if issubclass(message.category, CliNote) else "warning"
+        say_on_stderr(f"{kind}: {one_line(str(message.message))}")
