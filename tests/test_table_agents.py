@@ -187,4 +187,5 @@ def test_how_a_table_env_ran_the_policy_is_a_note_not_a_warning(tmp_path):
                                        "    return (obs[:, 0] < 20).astype(np.int64)\n")
     status, _, stderr = run_mcrl("predict", "Blackjack-v1", "--policy", f"{tmp_path / 'agent.py'}:stick20",
                                  "--episodes", 100, "--json")
-    assert status == 0 and stderr.startswith("note: Blackjack-v1 is one of mcrl's table envs") and "warning" not in stderr
+    assert status == 0 and "warning" not in stderr
+    assert stderr.startswith("note: Blackjack-v1 is one of mcrl's table envs")
