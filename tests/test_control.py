@@ -276,6 +276,19 @@ def test_a_generator_seed_draws_the_int_seed_of_the_run(corridor_env):
     np.testing.assert_array_equal(from_generator.visits, from_int.visits)
 
 
+def test_a_run_without_a_seed_keeps_the_one_it_drew_and_repeats_from_it(corridor_env):
+    fresh = mc_on_policy(corridor_env, 500, seed=None, n_streams=2)
+    seed = fresh.settings["seed"]
+    assert isinstance(seed, int) and seed >= 0
+    again = mc_on_policy(corridor_env, 500, seed=seed, n_streams=2)
+    np.testing.assert_array_equal(fresh.q, again.q)
+    child = np.random.SeedSequence(5).spawn(3)[2]  # a spawned stream: entropy and spawn key
+    spawned = mc_on_policy(corridor_env, 500, seed=child, n_streams=2)
+    assert spawned.settings["seed"] == {"entropy": 5, "spawn_key": [2]}
+    kept = np.random.SeedSequence(5, spawn_key=(2,))
+    np.testing.assert_array_equal(mc_on_policy(corridor_env, 500, seed=kept, n_streams=2).q, spawned.q)
+
+
 @pytest.mark.parametrize("seed", ["zero", -1, 1.5, True])
 def test_a_bad_seed_names_what_is_accepted(corridor_env, seed):
     with pytest.raises(McrlInputError) as refused:

@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -161,12 +162,15 @@ def check_threads(threads) -> int | None:
 
 
 def control_seed(seed: SeedLike | np.random.Generator) -> SeedLike:
-    """The seed a control run spawns its streams from: ``seed`` itself when it is an int >= 0, a SeedSequence or
-    None (OS entropy); for a NumPy Generator, an int drawn from it (the same generator state gives the same run, and
-    a recorded run records that int). McrlInputError naming what is accepted otherwise."""
+    """The seed a control run spawns its streams from: ``seed`` itself when it is an int >= 0 or a SeedSequence;
+    for None, the int entropy of a fresh ``SeedSequence()`` (OS entropy, kept in the result's settings so that
+    the run can be repeated); for a NumPy Generator, an int drawn from it (the same generator state gives the same
+    run, and a recorded run records that int). McrlInputError naming what is accepted otherwise."""
     if isinstance(seed, np.random.Generator):
         return int(seed.integers(0, 2**63 - 1))
-    if seed is None or isinstance(seed, np.random.SeedSequence):
+    if seed is None:
+        return int(np.random.SeedSequence().entropy)
+    if isinstance(seed, np.random.SeedSequence):
         return seed
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise McrlInputError(f"seed must be a non-negative integer, a numpy SeedSequence or Generator, or None, "
@@ -374,6 +378,14 @@ def control_result(env: Environment, config: ControlConfig, state: RunState) -> 
                          q_standard_error=state.sums.q_standard_error(weighted=config.method == "off-policy"))
 
 
+def seed_setting(seed: int | np.random.SeedSequence) -> int | dict[str, Any]:
+    """The seed as the result's settings keep it (JSON): the int, or a SeedSequence's entropy and spawn key
+    (``SeedSequence(entropy, spawn_key=tuple(spawn_key))`` gives it back)."""
+    if isinstance(seed, np.random.SeedSequence):
+        return {"entropy": int(seed.entropy), "spawn_key": [int(k) for k in seed.spawn_key]}
+    return int(seed)
+
+
 def tables_result(env: Environment, config: ControlConfig, q: np.ndarray, visits: np.ndarray, curve_episodes,
                   curve_return, curve_return_variance, *, n_episodes: int, n_steps: int, n_truncated: int,
                   seconds: float, length_histogram: np.ndarray | None, max_length: int | None,
@@ -388,7 +400,7 @@ def tables_result(env: Environment, config: ControlConfig, q: np.ndarray, visits
     schedule = config.schedule
     settings = {"epsilon": schedule.epsilon, "schedule": schedule.kind, "schedule_scale": schedule.scale,
                 "epsilon_floor": schedule.floor, "max_steps": config.max_steps, "n_streams": config.n_streams,
-                "round_size": config.round_size, "backend": config.backend}
+                "round_size": config.round_size, "backend": config.backend, "seed": seed_setting(config.seed)}
     return ControlResult(q, policy, visits, np.asarray(curve_episodes, np.int64),
                          np.asarray(curve_return, np.float64), n_episodes, n_steps, n_truncated, config.method,
                          config.gamma, env.state_space, seconds, settings,
