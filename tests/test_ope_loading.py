@@ -171,6 +171,20 @@ def test_the_files_of_a_folder_may_differ_in_integer_width_and_in_id_kind(tmp_pa
         load_for_evaluation(tmp_path / "clash", target)
 
 
+def test_zero_padded_csv_ids_stay_the_strings_they_are(tmp_path, blackjack, logged):
+    table = episode_table(logged)
+    ids = table.column("episode_id").to_numpy()
+    reward = table.column("reward").to_numpy().copy()
+    reward[np.flatnonzero(ids == ids[0])[0]] = np.nan  # the first episode is set aside, named by its id
+    table = table.set_column(table.column_names.index("reward"), "reward", pa.array(reward))
+    for name, written in (("padded", [f"{i:06d}" for i in ids.tolist()]), ("plain", ids.tolist())):
+        path = write_log(table.set_column(0, "episode_id", pa.array(written)), tmp_path / name, "csv")
+        loaded = load_for_evaluation(path, uniform_policy(BLACKJACK, 2), env=blackjack, on_bad_episode="skip",
+                                     quarantine_path=tmp_path / f"_{name}.quarantine.parquet")
+        assert loaded.data.episodes.n_episodes == logged.n_episodes - 1
+        assert loaded.skipped.episodes[0][0] == written[0]  # '000000' as written (it was 0), or the int 0
+
+
 def test_logs_without_metadata_infer_spaces_or_take_them_from_env(tmp_path, blackjack):
     path = write_log(table_of(tiny_batch(), target_prob=np.full(6, 0.5)), tmp_path / "log", "csv")
     inferred = load_for_evaluation(path, {"column": "target_prob"}).data.episodes

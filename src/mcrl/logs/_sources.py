@@ -163,6 +163,11 @@ class TextSource:
 INTEGER_PATTERN = r"^-?[0-9]{1,18}$"
 
 
+ID_INTEGER_PATTERN = r"^(?:0|-?[1-9][0-9]{0,17})$"
+"""An episode id read as an integer: written as Python writes one (no leading zero, no ``-0``), so that ``000005``
+stays the string it is, as written, and cannot meet the ``5`` of another session."""
+
+
 FLOAT_PATTERN = r"^[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|(?i:nan|inf|infinity))$"
 
 
@@ -179,9 +184,10 @@ KIND_WORDS = {INTEGER: "an integer", OBSERVATION: "an integer", NUMBER: "a numbe
 
 class CsvSource(TextSource):
     """A CSV file with a header row; every value is read as text and converted by the grammar of its kind:
-    integers ``-?[0-9]{1,18}``; numbers as in C (``1``, ``-0.5``, ``1e-3``, ``nan``, ``inf``); flags ``true``,
-    ``false`` (any case as written: ``True``, ``FALSE``) or ``1``, ``0``; observations also take ``true``/``false``.
-    An empty cell is null."""
+    integers ``-?[0-9]{1,18}`` (episode ids only as Python writes integers, :data:`ID_INTEGER_PATTERN`, else
+    they are strings: ``000005`` stays ``'000005'``); numbers as in C (``1``, ``-0.5``, ``1e-3``, ``nan``,
+    ``inf``); flags ``true``, ``false`` (any case as written: ``True``, ``FALSE``) or ``1``, ``0``; observations
+    also take ``true``/``false``. An empty cell is null."""
 
     format = "csv"
 
@@ -240,8 +246,8 @@ def csv_column(text: pa.Array, kind: str, label: str) -> tuple[pa.Array, Check |
     """A column of CSV text as its kind's type, and the check reporting values its grammar does not accept."""
     if kind == LABEL:
         return text, None
-    if kind == EPISODE:  # integers if every id of the piece is one, else strings (session ids, UUIDs)
-        integers = pc.all(pc.match_substring_regex(text, INTEGER_PATTERN)).as_py() is not False
+    if kind == EPISODE:  # integers if every id of the piece is one as written, else strings (session ids, UUIDs)
+        integers = pc.all(pc.match_substring_regex(text, ID_INTEGER_PATTERN)).as_py() is not False
         return (text.cast(pa.int64()) if integers else text), None
     if kind == FLAG:
         true, false = pc.is_in(text, pa.array(TRUE_WORDS)), pc.is_in(text, pa.array(FALSE_WORDS))
