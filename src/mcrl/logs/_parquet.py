@@ -1070,8 +1070,8 @@ def vector_observations(column, d: int, label: str) -> tuple[np.ndarray, list[Ch
     def bad_value(i: int) -> str:
         j = int(np.argmax(bad_values[i]))
         if component_missing[i, j]:
-            return f"observation value {j} is missing (null)"
-        return f"observation value {j} is {flat[starts_of(i) + j]}, not finite"
+            return f"component {j} of the observation (from 0) is missing (null)"
+        return f"component {j} of the observation (from 0) is {flat[starts_of(i) + j]}, not finite"
 
     def starts_of(i: int) -> int:
         return int(array.offsets[i].as_py() - array.offsets[0].as_py())
