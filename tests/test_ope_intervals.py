@@ -287,7 +287,7 @@ def two_episodes():
 def test_clipping_report_by_hand():
     e = evaluate(two_episodes(), "ois", ci="t", clip=1.5)
     report = e.clipping
-    assert report.steps_clipped == pytest.approx(2 / 3) and report.episodes_affected == pytest.approx(0.5)
+    assert report.steps_clipped_share == pytest.approx(2 / 3) and report.episodes_affected_share == pytest.approx(0.5)
     assert report.removed_weight_share == pytest.approx((2.56 - 2.25) / 2.96)
     assert report.mean_removed_weight == pytest.approx((2.56 - 2.25) / 2)
     assert report.ois_bias_bound == pytest.approx((2.56 - 2.25) / 2 * 4)

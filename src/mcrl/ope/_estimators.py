@@ -1041,8 +1041,8 @@ class ClippingReport:
     Attributes:
         clip: the per-step ratio cap (``rho_t <- min(rho_t, clip)``), or None.
         truncate: the cap on the cumulative weights ``w_t``, or None.
-        steps_clipped: share of the steps whose ratio exceeded ``clip``.
-        episodes_affected: share of the episodes with a clipped step or a truncated weight.
+        steps_clipped_share: share of the steps whose ratio exceeded ``clip``.
+        episodes_affected_share: share of the episodes with a clipped step or a truncated weight.
         removed_weight_share: ``sum_i (w_i - w~_i) / sum_i w_i``, the share of the total episode weight removed
             (``w`` unclipped, ``w~`` as used).
         mean_removed_weight: ``(1/n) sum_i (w_i - w~_i)``, an estimate of ``E[w - w~]``.
@@ -1053,8 +1053,8 @@ class ClippingReport:
 
     clip: float | None
     truncate: float | None
-    steps_clipped: float
-    episodes_affected: float
+    steps_clipped_share: float
+    episodes_affected_share: float
     removed_weight_share: float
     mean_removed_weight: float
     ois_bias_bound: float
