@@ -135,3 +135,12 @@ def test_bad_options_are_one_line(args, message):
     assert status == 2 and stdout == "" and "Traceback" not in stderr
     assert len(stderr.strip().splitlines()) == 1 and message in stderr, stderr
     assert "semi-gradient-td" not in stderr and "step_size" not in stderr  # the options as the user typed them
+
+
+def test_the_json_names_the_visit_rule_visit_as_the_option_does():
+    status, stdout, stderr = run_mcrl("predict", WALK, "--policy", "uniform", "--method", "gradient-mc", "--features",
+                                      "aggregate:100", "--step-size", "2e-5", "--visit", "first-visit",
+                                      "--episodes", 50, "--no-exact", "--json")
+    assert status == 0, stderr
+    document = json.loads(stdout)
+    assert document["visit"] == "first-visit" and document["algorithm"] == "gradient-mc" and "method" not in document

@@ -443,7 +443,7 @@ class AgentApproximation:
             "env": self.env_id, "policy": self.policy, "algorithm": self.algorithm, "features": self.features,
             "n_features": self.n_features, "features_seen": self.features_seen,
             "bounds": {"low": self.low, "high": self.high, "source": list(self.bounds_source)},
-            "method": "every-visit" if self.algorithm != "semi-gradient-td" else None, "n": self.n,
+            "visit": "every-visit" if self.algorithm != "semi-gradient-td" else None, "n": self.n,
             "step_size": self.step_size, "ridge": self.ridge, "gamma": self.gamma,
             "start_value": {"value": self.start_value, "standard_error": self.start_standard_error,
                             "ci": list(self.start_interval), "confidence_level": self.confidence_level,
