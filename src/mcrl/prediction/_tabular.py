@@ -350,6 +350,25 @@ def predict_policy(env: Environment, policy: TabularPolicy, n_episodes: int, *, 
     block (nothing is stored). It draws the same random numbers as ``predict(simulate(...))`` with the same seed
     and streams, so the two agree exactly with one stream and up to float summation order with several.
     A constant ``step_size`` depends on the order of all episodes, so it runs as one stream.
+
+    Args:
+        env: a finite :class:`~mcrl.Environment`.
+        policy: a :class:`~mcrl.TabularPolicy` over ``env``'s states and actions (``mcrl.uniform_policy``,
+            ``mcrl.blackjack_threshold_policy``, a policy file).
+        n_episodes: episodes to simulate (>= 1).
+        method: ``"first-visit"`` or ``"every-visit"`` (Sutton & Barto 5.1).
+        target: ``"v"`` (state values) or ``"q"`` (action values).
+        gamma: discount factor in [0, 1].
+        step_size: a constant step size alpha in (0, 1] instead of sample averages (None).
+        seed: an int >= 0, a ``SeedSequence`` or None; same seed, same bits, whatever ``threads``.
+        max_steps, backend, n_streams, threads: the step limit (None: the env's), the simulator (``"auto"``,
+            ``"compiled"``, ``"gymnasium"``), the independent random streams (results depend on it), the worker
+            threads (results do not).
+
+    Returns:
+        :class:`~mcrl.prediction._tabular.PredictionResult`: ``values`` ``[n_states]`` (or ``[n_states,
+        n_actions]`` for ``"q"``; NaN where never visited), ``visits``, ``standard_error`` (clustered by episode),
+        counts and ``seconds``.
     """
     env.require_stationary("prediction")
     check_prediction_options(method, target, gamma, step_size)

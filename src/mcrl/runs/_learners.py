@@ -67,7 +67,27 @@ def mc_exploring_starts(env: Environment, n_episodes: int, *, seed: Seed = 0, ga
     """Monte Carlo ES (Sutton & Barto 5.3): exploring starts, greedy policy, first-visit sample averages.
 
     The greedy policy of a deterministic env can loop forever; such episodes are cut at ``max_steps`` and counted
-    in ``n_truncated``. ``run_dir``, ``checkpoint_every``, ``tensorboard``: see :func:`learn`.
+    in ``n_truncated``.
+
+    Args:
+        env: a finite :class:`~mcrl.Environment` (``mcrl.make("Blackjack-v1")``, any finite Gymnasium env).
+        n_episodes: episodes to learn from (>= 1).
+        seed: an int >= 0, a ``SeedSequence``, a ``Generator`` (an int seed is drawn from it) or None (OS
+            entropy); the seed used is kept in ``settings["seed"]``. Same seed, same bits, whatever ``threads``.
+        gamma: discount factor in [0, 1].
+        max_steps: cut episodes after this many steps (None: the env's limit).
+        backend: ``"auto"``, ``"compiled"`` or ``"gymnasium"`` (the env's own ``step``; slower, not resumable).
+        n_streams: independent random streams (blocks of episodes per round); results depend on it.
+        round_size: episodes per round (None: chosen from ``n_episodes``); the learning curve has one point per
+            round.
+        threads: worker threads (None: every core); results do not depend on it.
+        progress: called with the episodes done after each round (the library never prints).
+        run_dir, checkpoint_every, tensorboard: record the run in a folder, with checkpoints and TensorBoard
+            events (see :func:`learn` and docs/run-records.md).
+
+    Returns:
+        :class:`~mcrl.control._tabular.ControlResult`: ``q`` and ``visits`` ``[n_states, n_actions]``, the greedy
+        ``policy``, the learning curve (``curve_episodes``, ``curve_return``), counts and ``settings``.
     """
     return learn(env, "es", n_episodes, schedule=EpsilonSchedule("constant", 0.0), seed=seed, gamma=gamma,
                  max_steps=max_steps, backend=backend, n_streams=n_streams, round_size=round_size, threads=threads,
@@ -82,8 +102,17 @@ def mc_on_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedule
     """On-policy first-visit MC control of epsilon-soft policies (Sutton & Barto 5.4); default epsilon 0.1.
 
     The schedule must start at epsilon > 0 (McrlInputError otherwise: epsilon 0 is greedy, not epsilon-soft; use
-    :func:`mc_exploring_starts` for greedy control). ``run_dir``, ``checkpoint_every``, ``tensorboard``: see
-    :func:`learn`.
+    :func:`mc_exploring_starts` for greedy control).
+
+    Args:
+        schedule: the exploration rate of each round, an :class:`~mcrl.control.EpsilonSchedule` (constant,
+            inverse or exponential, with a floor; None: a constant 0.1).
+        env, n_episodes, seed, gamma, max_steps, backend, n_streams, round_size, threads, progress, run_dir,
+            checkpoint_every, tensorboard: as in :func:`mc_exploring_starts`.
+
+    Returns:
+        :class:`~mcrl.control._tabular.ControlResult`, as :func:`mc_exploring_starts` (``curve_return`` is the
+        return of the epsilon-soft policy played).
     """
     return learn(env, "on-policy", n_episodes, schedule=schedule or EpsilonSchedule(), seed=seed, gamma=gamma,
                  max_steps=max_steps, backend=backend, n_streams=n_streams, round_size=round_size, threads=threads,
@@ -100,8 +129,17 @@ def mc_off_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedul
     The behaviour policy is epsilon-greedy in the current ``Q`` with ``epsilon_k`` from ``schedule`` (default a
     constant 0.1; ``EpsilonSchedule("constant", 1.0)`` is the uniform random behaviour); the target is greedy in
     the ``Q`` each step was played with, so each backward trace stops at the first step that was not greedy when
-    played (the module docstring says how this differs from the book's box). ``run_dir``, ``checkpoint_every``,
-    ``tensorboard``: see :func:`learn`.
+    played (the module docstring says how this differs from the book's box).
+
+    Args:
+        schedule: the behaviour's exploration rate, an :class:`~mcrl.control.EpsilonSchedule` (None: a constant
+            0.1).
+        env, n_episodes, seed, gamma, max_steps, backend, n_streams, round_size, threads, progress, run_dir,
+            checkpoint_every, tensorboard: as in :func:`mc_exploring_starts`.
+
+    Returns:
+        :class:`~mcrl.control._tabular.ControlResult`, as :func:`mc_exploring_starts` (``curve_return`` is the
+        behaviour's return; ``q_standard_error`` from the weighted variance).
     """
     return learn(env, "off-policy", n_episodes, schedule=schedule or EpsilonSchedule(), seed=seed, gamma=gamma,
                  max_steps=max_steps, backend=backend, n_streams=n_streams, round_size=round_size, threads=threads,
