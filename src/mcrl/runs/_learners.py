@@ -102,13 +102,12 @@ def mc_on_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedule
     """On-policy first-visit MC control of epsilon-soft policies (Sutton & Barto 5.4); default epsilon 0.1.
 
     The schedule must start at epsilon > 0 (McrlInputError otherwise: epsilon 0 is greedy, not epsilon-soft; use
-    :func:`mc_exploring_starts` for greedy control).
+    :func:`mc_exploring_starts` for greedy control). The arguments but ``schedule`` are those of
+    :func:`mc_exploring_starts`.
 
     Args:
         schedule: the exploration rate of each round, an :class:`~mcrl.control.EpsilonSchedule` (constant,
             inverse or exponential, with a floor; None: a constant 0.1).
-        env, n_episodes, seed, gamma, max_steps, backend, n_streams, round_size, threads, progress, run_dir,
-            checkpoint_every, tensorboard: as in :func:`mc_exploring_starts`.
 
     Returns:
         :class:`~mcrl.control._tabular.ControlResult`, as :func:`mc_exploring_starts` (``curve_return`` is the
@@ -129,13 +128,12 @@ def mc_off_policy(env: Environment, n_episodes: int, *, schedule: EpsilonSchedul
     The behaviour policy is epsilon-greedy in the current ``Q`` with ``epsilon_k`` from ``schedule`` (default a
     constant 0.1; ``EpsilonSchedule("constant", 1.0)`` is the uniform random behaviour); the target is greedy in
     the ``Q`` each step was played with, so each backward trace stops at the first step that was not greedy when
-    played (the module docstring says how this differs from the book's box).
+    played (the module docstring says how this differs from the book's box). The arguments but ``schedule`` are
+    those of :func:`mc_exploring_starts`.
 
     Args:
         schedule: the behaviour's exploration rate, an :class:`~mcrl.control.EpsilonSchedule` (None: a constant
             0.1).
-        env, n_episodes, seed, gamma, max_steps, backend, n_streams, round_size, threads, progress, run_dir,
-            checkpoint_every, tensorboard: as in :func:`mc_exploring_starts`.
 
     Returns:
         :class:`~mcrl.control._tabular.ControlResult`, as :func:`mc_exploring_starts` (``curve_return`` is the
