@@ -61,7 +61,8 @@ def test_fig9_2(tmp_path):
     left, right = result.numbers["left"], result.numbers["right"]
     assert left["max_abs_from_td_fixed_point"] < 0.05 < left["max_abs_from_projection"]
     errors = np.array(right["rms_error"])
-    assert errors.shape == (10, 10) and np.isfinite(errors).all()
+    assert errors.shape == (10, 13) and np.isfinite(errors).all()
+    assert np.allclose(errors[:, 0], errors[0, 0]) and right["alpha"][0] == 0.0  # alpha 0: the zero weights' error
     assert right["best"]["rms_error"] == errors.min() < 0.35
     assert result.settings["runs"] == 4 and result.settings["episodes"] == rep.FIG9_2_EPISODES
     assert (tmp_path / "fig9_2.png").stat().st_size > 10_000
@@ -75,6 +76,9 @@ def test_fig9_2_claims_fail_on_the_other_outcomes():
     assert all(claim.holds for claim in holding)
     failing = rep.fig9_2_claims(0.002, 0.003, 0.01, 0.005, 1, 0.8, 0.35, [0.6, 0.8] + [0.1] * 8)
     assert not any(claim.holds for claim in failing)
+    far = rep.fig9_2_claims(0.01, 0.003, 0.01, 0.2, 64, 0.05, 0.29, [0.1] * 10)  # passed the old, looser claims
+    assert not far[2].holds and not far[3].holds
+    assert not rep.fig9_2_claims(0.01, 0.003, 0.01, 0.2, 4, 0.4, 0.40, [0.8] * 10)[2].holds  # the error too high
 
 
 def test_fig9_5(tmp_path):

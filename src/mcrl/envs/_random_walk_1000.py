@@ -10,8 +10,8 @@ neighbour on that side goes to the terminal exit, so index 0 (the book's state 1
 The compiled simulator draws one uniform per step, ``j = floor(2 jump u)``, and moves by ``j - jump`` when
 ``j < jump`` and by ``j - jump + 1`` otherwise (a constant-time step; the generic tabular simulator would scan up
 to 200 outcomes). The exact model (:func:`jump_walk_model`) is a :class:`~mcrl.envs.TabularMDP` with the same
-probabilities, so :mod:`mcrl.exact` gives the true values (the book's Figure 9.1: from about -0.85 at the left
-to +0.85 at the right, nearly 0 in the middle, with small steps at the edges of each jump range) and the expected
+probabilities, so :mod:`mcrl.exact` gives the true values (the book's Figure 9.1: from about -0.92 at the left
+to +0.92 at the right, nearly 0 in the middle, with small steps at the edges of each jump range) and the expected
 visits (the on-policy distribution ``mu`` of eq. 9.2 once normalised).
 """
 

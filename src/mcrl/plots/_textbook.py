@@ -121,7 +121,7 @@ def fig9_1_figure(v_true, v_learned, projection, mu, n_episodes: int, path: Path
     mu_axis = ax.twinx()
     mu_axis.fill_between(states, mu, color="grey", alpha=0.25, linewidth=0, label="state distribution mu")
     mu_axis.set_ylabel("distribution scale")
-    mu_axis.set_ylim(0, 3 * mu.max())
+    mu_axis.set_ylim(0, 1.1 * mu.max())  # as in the book: the spike at the start state near the top
     handles = ax.get_legend_handles_labels()[0] + mu_axis.get_legend_handles_labels()[0]
     ax.legend(handles=handles, loc="upper left", fontsize=8)
     ax.set_title("Figure 9.1: gradient Monte Carlo with state aggregation (10 groups), 1000-state random walk",

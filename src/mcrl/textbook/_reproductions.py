@@ -855,7 +855,12 @@ FIG9_2_FIRST_EPISODES = 10
 FIG9_2_GROUP_SIZE = 50
 """The right panel's aggregation: 20 groups of 50 states, 'quantitatively close to the 19 states' of Figure 7.2."""
 FIG9_2_NS = tuple(2 ** k for k in range(10))
-FIG9_2_ALPHAS = tuple(round(0.1 * k, 1) for k in range(1, 11))
+FIG9_2_ALPHAS = (0.0, 0.025, 0.05) + tuple(round(0.1 * k, 1) for k in range(1, 11))
+"""The book's axis runs from alpha 0 (every curve starts at the zero weights' error) to 1; 0.025 and 0.05 hold the
+minima of the largest n, which lie below 0.1."""
+FIG9_2_PUBLISHED_BEST = (4, (0.25, 0.31))
+"""Figure 9.2 (right), read off the book's figure: n = 4 does best, its lowest RMS error between about 0.25 and
+0.3 (at alpha near 0.4)."""
 
 
 def n_step_errors(truth: WalkTruth, seed: SeedLike, ns=FIG9_2_NS, alphas=FIG9_2_ALPHAS,
@@ -870,6 +875,9 @@ def n_step_errors(truth: WalkTruth, seed: SeedLike, ns=FIG9_2_NS, alphas=FIG9_2_
     out = np.empty((len(ns), len(alphas)))
     for i, n in enumerate(ns):
         for j, alpha in enumerate(alphas):
+            if alpha == 0:  # nothing is learned: the zero weights' error after every episode
+                out[i, j] = float(truth.rms_error(np.zeros_like(truth.v)))
+                continue
             w = weights_at(truth.env, truth.policy, spec, checkpoints, step_size=alpha, algorithm="semi-gradient-td",
                            n=n, seed=seed)
             out[i, j] = truth.rms_error(w @ x.T).mean()
@@ -882,7 +890,8 @@ def reproduce_fig9_2(out_dir, *, runs: int = FIG9_2_RUNS, episodes: int = FIG9_2
     over ``episodes`` episodes, against the true values, the TD fixed point (eq. 9.12) and the projection where
     Monte Carlo converges. Right: n-step semi-gradient TD with 20 groups of 50 states, the RMS error over the 1000
     states averaged over the first 10 episodes and ``runs`` runs, for ``n = 1, 2, 4, ..., 512`` and
-    ``alpha = 0.1, 0.2, ..., 1``."""
+    ``alpha = 0, 0.025, 0.05, 0.1, 0.2, ..., 1``. The left panel's TD(0) is compared with a gradient MC run of
+    Figure 9.1 on the same episodes' budget (not with the projection, which no run can beat)."""
     from mcrl.exact._approximate import td_fixed_point
     from mcrl.plots._textbook import fig9_2_figure
 
@@ -890,14 +899,16 @@ def reproduce_fig9_2(out_dir, *, runs: int = FIG9_2_RUNS, episodes: int = FIG9_2
     runs, episodes = check_positive_int(runs, "runs"), check_positive_int(episodes, "episodes")
     out = made_folder(out_dir)
     truth = walk_truth()
-    left_seed, right_seed = np.random.SeedSequence(seed).spawn(2)
+    left_seed, right_seed, mc_seed = np.random.SeedSequence(seed).spawn(3)
     spec = f"aggregate:{FIG9_1_GROUPS}"
     x = truth.features(spec)
     (w_td,) = weights_at(truth.env, truth.policy, spec, [episodes], step_size=FIG9_2_STEP_SIZE,
                          algorithm="semi-gradient-td", seed=left_seed)
     v_td, fixed = x @ w_td, x @ td_fixed_point(truth.env.model, truth.policy, x)
+    (w_mc,) = weights_at(truth.env, truth.policy, spec, [episodes], step_size=FIG9_1_STEP_SIZE, seed=mc_seed)
     projection = truth.projection(spec)
-    ve_td, ve_fixed, ve_mc = (float(truth.root_ve(v) ** 2) for v in (v_td, fixed, projection))
+    ve_td, ve_fixed, ve_mc, ve_projection = (float(truth.root_ve(v) ** 2) for v in (v_td, fixed, x @ w_mc,
+                                                                                     projection))
     from_fixed = float(np.abs(v_td - fixed).max())
     from_projection = float(np.abs(v_td - projection).max())
     per_run = np.stack(run_blocks(lambda child: n_step_errors(truth, child), right_seed.spawn(runs)))
@@ -907,7 +918,8 @@ def reproduce_fig9_2(out_dir, *, runs: int = FIG9_2_RUNS, episodes: int = FIG9_2
     best_alphas = [FIG9_2_ALPHAS[j] for j in np.argmin(errors, axis=1)]
     numbers = {
         "left": {"value_error_td": rounded(ve_td), "value_error_td_fixed_point": rounded(ve_fixed),
-                 "value_error_projection": rounded(ve_mc), "max_abs_from_td_fixed_point": rounded(from_fixed),
+                 "value_error_gradient_mc": rounded(ve_mc), "value_error_projection": rounded(ve_projection),
+                 "max_abs_from_td_fixed_point": rounded(from_fixed),
                  "max_abs_from_projection": rounded(from_projection),
                  "group_values": [rounded(v, 4) for v in v_td[::FIG9_1_GROUPS]]},
         "right": {"n": list(FIG9_2_NS), "alpha": list(FIG9_2_ALPHAS),
@@ -931,25 +943,30 @@ def reproduce_fig9_2(out_dir, *, runs: int = FIG9_2_RUNS, episodes: int = FIG9_2
 
 def fig9_2_claims(ve_td: float, ve_mc: float, from_fixed: float, from_projection: float, best_n: int,
                   best_alpha: float, best_error: float, best_alphas: list[float]) -> list[Claim]:
-    """The claims of Figure 9.2 from its measured numbers (separate so that a test can feed numbers that fail)."""
+    """The claims of Figure 9.2 from its measured numbers (separate so that a test can feed numbers that fail):
+    ``ve_mc`` is a gradient MC run's VE on the same features and budget, ``best_alphas`` the best alpha of each n
+    (alpha 0 left out: it learns nothing)."""
+    published_n, (low, high) = FIG9_2_PUBLISHED_BEST
+    near = {published_n // 2, published_n, 2 * published_n}  # the book's n, or one power of 2 either side
     return [
         Claim("Semi-gradient TD(0)'s asymptotic values are farther from the true values than Monte Carlo's "
               "(Example 9.2)",
               "the near-asymptotic TD approximation of Figure 9.2 (left) is farther from v_pi than Figure 9.1's MC one",
-              f"VE {ve_td:.5f} (TD(0)) against {ve_mc:.5f} (the projection, where gradient MC converges): "
+              f"VE {ve_td:.5f} (TD(0)) against {ve_mc:.5f} (gradient MC, the same features and episodes): "
               f"{ve_td / ve_mc:.1f} times", ve_td > ve_mc),
         Claim("Semi-gradient TD(0) converges to the TD fixed point (eq. 9.12), not to the minimum of VE",
               "linear semi-gradient TD(0) converges to w_TD (section 9.4)",
               f"max |v(s, w) - v(s, w_TD)| = {from_fixed:.4f} (tolerance {PROJECTION_TOLERANCE}); from the "
               f"projection {from_projection:.4f}", from_fixed < PROJECTION_TOLERANCE and from_fixed < from_projection),
         Claim("An intermediate n does best, as with the tabular 19-state walk (Figure 7.2)",
-              "n-step TD with state aggregation is 'strikingly similar' to Figure 7.2, where n = 4 does best",
-              f"lowest RMS error {best_error:.4f} at n = {best_n}, alpha = {best_alpha}",
-              1 < best_n < FIG9_2_NS[-1]),
+              f"n = {published_n} does best, its lowest RMS error about {low:g}-{high:g} (read off the figure)",
+              f"lowest RMS error {best_error:.4f} at n = {best_n}, alpha = {best_alpha} (accepted: n in "
+              f"{sorted(near)}, error in [{low:g}, {high:g}])",
+              best_n in near and low <= best_error <= high),
         Claim("The larger n, the smaller the best alpha (the minima move left, as in Figure 7.2)",
               "the curves for larger n have their minimum at smaller alpha",
               "best alpha for n = " + ", ".join(f"{n}: {a}" for n, a in zip(FIG9_2_NS, best_alphas, strict=True)),
-              all(b <= a for a, b in itertools.pairwise(best_alphas))),
+              all(b <= a for a, b in itertools.pairwise(best_alphas)) and best_alphas[0] > best_alphas[-1]),
     ]
 
 
