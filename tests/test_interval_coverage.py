@@ -338,10 +338,11 @@ def test_coverage_note_at_between_below_and_above_the_sizes_measured():
     bca = coverage_note("wis", "bootstrap-bca", first)  # a method of the 1,000-log table, on three logs
     assert "(1,000 seeded logs of" in bca and "racetrack" not in bca
     assert at.endswith("nominal 95%; bench/bench_coverage.py, docs/ope-estimators.md)")
-    between = coverage_note("wis", "t-jackknife", first + 1)
-    assert between.startswith(f"measured coverage: this log's {first + 1:,} episodes lie between two sizes measured: "
-                              f"at {first:,} and {second:,} episodes this method covered {table[first][0]:.1f}% and "
-                              f"{table[second][0]:.1f}% in our experiment (4,000 seeded logs per size of ")
+    between = coverage_note("wis", "t-jackknife", first + 1)  # each log kind at the size nearest in ratio
+    assert between.startswith(f"measured coverage: at {first:,} episodes this method covered {table[first][0]:.1f}% "
+                              "in our experiment (4,000 seeded logs of ")
+    assert between.endswith(f"nearest (in ratio) to this log's {first + 1:,} episodes")
+    assert coverage_note("wis", "t-jackknife", second - 1).startswith(f"measured coverage: at {second:,} episodes")
     below = coverage_note("wis", "t-jackknife", first - 1)
     assert below.startswith(f"measured coverage: at {first:,} episodes")
     assert below.endswith(f"; this log's {first - 1:,} episodes are fewer than the smallest log measured")

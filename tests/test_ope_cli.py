@@ -156,6 +156,22 @@ def test_compare_gives_a_paired_interval_of_the_difference(evaluation):
     assert comparison["confidence_level"] == LEVEL and "paired" in " ".join(comparison["assumptions"])
 
 
+def test_the_comparison_row_of_the_target_is_its_estimate(evaluation):
+    # one interval per estimate in a run: the comparison draws from the estimates' streams (the same resamples)
+    estimate, row = evaluation["estimates"]["wis"], evaluation["comparison"]["a"]
+    assert evaluation["comparison"]["ci_method"] == estimate["ci_method"] == "bootstrap-bca"
+    assert (row["value"], row["standard_error"], row["ci"]) == (estimate["value"], estimate["standard_error"],
+                                                               estimate["ci"])
+
+
+def test_settings_record_the_cross_fit_splits_used(evaluation, logs):
+    # 27,000-odd logged steps: the default is the most splits, 32 (1,000,000 split-steps allow 36)
+    assert evaluation["settings"]["cross_fit_splits"] == 32
+    assert "each fold of 32 random splits" in " ".join(evaluation["estimates"]["dr"]["assumptions"])
+    without_q = run_json("evaluate", logs, "--target", "stick20", "--estimators", "ois,wis", "--ci", "t")
+    assert without_q["settings"]["cross_fit_splits"] is None
+
+
 def test_report_files_are_written_and_listed(evaluation):
     report = evaluation["report"]
     index = Path(report["index"])
@@ -200,8 +216,10 @@ def test_human_output_shows_the_estimates_and_the_warnings(logs):
     proc = run_cli("evaluate", logs, "--target", "stick20", "--estimators", "wis", "--ci", "t")
     assert proc.returncode == 0, proc.stderr
     assert "wis" in proc.stdout and "Kish effective sample size" in proc.stdout
-    assert "many_zero_weights" in proc.stdout
-    assert "Traceback" not in proc.stderr
+    assert "many_zero_weights" in proc.stdout  # the report lists them beside the diagnostics
+    warnings = run_json("evaluate", logs, "--target", "stick20", "--estimators", "wis", "--ci", "t")["warnings"]
+    # and stderr has each as the one warning: line every command gives, as with --json
+    assert proc.stderr.splitlines() == [f"warning: {item['message']}" for item in warnings] != []
 
 
 # ---------------------------------------------------------------------------------- other ways to give input
@@ -414,8 +432,8 @@ def test_skip_mode_without_a_report_writes_the_quarantine_beside_the_logs(logs, 
     path, bad_rows = corrupted_log(logs, tmp_path)
     doc = run_json("evaluate", path, "--target", "stick20", "--on-bad-episode", "skip", "--estimators", "wis",
                    "--ci", "t")
-    assert doc["skipped"]["quarantine"] == str(tmp_path / "corrupted.quarantine.parquet")
-    assert pq.read_metadata(tmp_path / "corrupted.quarantine.parquet").num_rows == sum(bad_rows.values())
+    assert doc["skipped"]["quarantine"] == str(tmp_path / "_corrupted.parquet.quarantine.parquet")
+    assert pq.read_metadata(tmp_path / "_corrupted.parquet.quarantine.parquet").num_rows == sum(bad_rows.values())
     chosen = tmp_path / "elsewhere.parquet"
     doc = run_json("evaluate", path, "--target", "stick20", "--on-bad-episode", "skip", "--quarantine", chosen,
                    "--estimators", "wis", "--ci", "t")
@@ -425,6 +443,25 @@ def test_skip_mode_without_a_report_writes_the_quarantine_beside_the_logs(logs, 
         assert proc.returncode == 2 and proc.stderr.splitlines() == [
             next(line for line in proc.stderr.splitlines() if line.startswith(f"error: quarantine file {wrong}"))]
         assert problem in proc.stderr and not wrong.with_name(wrong.name + ".partial").exists()
+
+
+def test_the_default_quarantine_of_a_file_leaves_its_folder_readable_as_a_log(logs, tmp_path):
+    from mcrl.cli._evaluate import default_quarantine
+
+    folder = tmp_path / "fold"
+    folder.mkdir()
+    path, bad_rows = corrupted_log(logs, folder)
+    common = ("--target", "stick20", "--on-bad-episode", "skip", "--estimators", "wis", "--ci", "t")
+    one_file = run_json("evaluate", path, *common)
+    assert Path(one_file["skipped"]["quarantine"]) == folder / "_corrupted.parquet.quarantine.parquet"
+    whole_folder = run_json("evaluate", folder, *common)  # the quarantine beside the file is not read as a log
+    assert whole_folder["files"] == [str(path)] and whole_folder["n_rows"] == one_file["n_rows"]
+    assert whole_folder["skipped"]["quarantine"] == str(tmp_path / "_fold.quarantine.parquet")
+    # one quarantine per log, even for logs of one name in several formats
+    names = {default_quarantine(tmp_path / name).name for name in ("sessions.csv", "sessions.jsonl",
+                                                                  "sessions.csv.gz", "sessions.parquet")}
+    assert names == {"_sessions.csv.quarantine.parquet", "_sessions.jsonl.quarantine.parquet",
+                     "_sessions.csv.gz.quarantine.parquet", "_sessions.parquet.quarantine.parquet"}
 
 
 # ------------------------------------------------------------------------------------------------- --stream
@@ -589,6 +626,61 @@ def test_bad_input_is_one_error_line_and_status_2(case, logs, tmp_path):
     assert len(lines) == 1 and lines[0].startswith("error: ") and len(lines[0]) > len("error: "), proc.stderr
     if case.startswith("bad row in error mode"):
         assert "behavior_prob" in lines[0] and "episode 5" in lines[0]
+
+
+RESAMPLES_WHY = ("only the bootstrap resamples episodes (--ci bootstrap-bca or bootstrap-percentile, or auto, which "
+                 "may choose it)")
+RETURN_RANGE_WHY = ("it bounds the returns of --ci bernstein and hcope, and the logit scale of wis under t-jackknife "
+                    "(or auto, which may choose it)")
+
+
+UNUSED_INTERVAL_OPTIONS = {
+    ("--resamples", "500", "--ci", "t"): "--resamples does not apply with --ci t: " + RESAMPLES_WHY,
+    ("--resamples", "500", "--ci", "t-jackknife"): "--resamples does not apply with --ci t-jackknife: "
+                                                   + RESAMPLES_WHY,
+    ("--resamples", "500", "--stream"): "--resamples does not apply with --stream (Student t intervals only): "
+                                        + RESAMPLES_WHY,
+    ("--resamples", "500", "--estimators", "epdis"): "--resamples does not apply with --estimators epdis: epdis and "
+                                                     "wepdis give normal intervals; nothing is resampled",
+    ("--return-range=-5,5", "--ci", "t"): "--return-range does not apply with --ci t: " + RETURN_RANGE_WHY,
+    ("--return-range=-5,5", "--ci", "bootstrap-bca"): "--return-range does not apply with --ci bootstrap-bca: "
+                                                      + RETURN_RANGE_WHY,
+    ("--return-range=-5,5", "--ci", "t-jackknife", "--estimators", "ois,dr"):
+        "--return-range does not apply with --ci t-jackknife without wis: " + RETURN_RANGE_WHY,
+    ("--return-range=-5,5", "--estimators", "ois"): "--return-range does not apply with --ci auto without wis: "
+                                                    + RETURN_RANGE_WHY,
+}
+@pytest.mark.parametrize("options", list(UNUSED_INTERVAL_OPTIONS))
+def test_interval_options_the_interval_would_not_use_are_refused(logs, options):
+    proc = run_cli("evaluate", logs, "--target", "stick20", *options)
+    assert (proc.returncode, proc.stdout, proc.stderr) == (2, "", f"error: {UNUSED_INTERVAL_OPTIONS[options]}\n")
+
+
+def test_interval_options_are_recorded_where_the_interval_uses_them(logs):
+    auto = run_json("evaluate", logs, "--target", "stick20", "--estimators", "wis", "--resamples", 300)
+    assert auto["settings"]["n_resamples"] == 300 and "300 resamples" in auto["estimates"]["wis"]["notes"]
+    assert run_json("evaluate", logs, "--target", "stick20", "--estimators", "wis", "--ci", "t")["settings"][
+        "n_resamples"] is None  # nothing resampled
+    ranged = run_json("evaluate", logs, "--target", "stick20", "--estimators", "wis", "--ci", "t-jackknife",
+                      "--return-range=-5,5")
+    assert ranged["settings"]["return_range"] == [-5.0, 5.0]
+    assert "interval on the logit scale of the return range [-5, 5] (given)" in ranged["estimates"]["wis"]["notes"]
+    bound = run_json("evaluate", logs, "--target", "stick20", "--estimators", "ois", "--ci", "hcope",
+                     "--return-range=-5,5")
+    assert bound["settings"]["return_range"] == [-5.0, 5.0]
+
+
+def test_dr_of_a_target_function_without_a_q_model_names_both_ways_to_give_one(logs, tmp_path):
+    target = f"{tmp_path / 'target.py'}:probs"  # refused before the function is loaded
+    proc = run_cli("evaluate", logs, "--target", target, "--estimators", "wis,dr")
+    assert (proc.returncode, proc.stderr) == (2, "error: dr with a target function needs a Q model: add --q-model "
+                                                 "fitted (a linear Q fitted on the logs) or --q-model "
+                                                 "FILE.py:FUNCTION (observations -> action values [n, k])\n")
+    proc = run_cli("evaluate", logs, "--target", target, "--estimators", "dr,wdr", "--stream")
+    assert (proc.returncode, proc.stderr) == (2, "error: dr and wdr with a target function need a Q model: add "
+                                                 "--q-model FILE.py:FUNCTION (observations -> action values [n, k]), "
+                                                 "or drop --stream for --q-model fitted (a linear Q fitted on the "
+                                                 "logs)\n")
 
 
 def test_cross_fit_splits_sets_the_splits_of_the_fitted_q(logs):

@@ -370,6 +370,64 @@ def test_paired_comparison_with_fitted_q_uses_the_same_folds():
     assert c.standard_error < math.hypot(c.a.standard_error, c.b.standard_error)
 
 
+@pytest.mark.parametrize("ci", ["bootstrap-bca", "bootstrap-percentile", "t", "t-jackknife"])
+def test_from_the_same_seed_the_comparisons_target_row_is_its_estimate(ci):
+    # one interval per estimate in a run: the same Q splits and resamples, so the same value, error and interval
+    data_a = blackjack_logs(600, seed=13)
+    data_b = OffPolicyBatch.from_policy(data_a.episodes, mcrl.blackjack_threshold_policy(17))
+    return_range = (-1.5, 1.5) if ci == "t-jackknife" else None  # wis's logit scale, given to both
+    estimates = evaluate_estimators(data_a, SIX, ci=ci, n_resamples=300, seed=seeded(4), return_range=return_range)
+    for name in ("wis", "dr"):
+        row = compare_targets(data_a, data_b, name, ci=ci, n_resamples=300, seed=seeded(4),
+                              return_range=return_range).a
+        assert (row.value, row.standard_error, row.ci) == (estimates[name].value, estimates[name].standard_error,
+                                                           estimates[name].ci), name
+
+
+def test_cross_fit_splits_used_is_the_count_the_q_was_averaged_over(monkeypatch):
+    from mcrl.ope import _estimators
+
+    data = blackjack_logs(300, seed=5)
+    for work, splits in ((10 ** 6, 32), (5 * data.episodes.n_steps + 1, 5)):  # the most splits, then fewer
+        monkeypatch.setattr(_estimators, "CROSS_FIT_WORK", work)  # one rule for the fit and for the record
+        q_source = [a for a in evaluate(data, "dr", ci="t").assumptions if a.startswith("Q cross-fitted")][0]
+        assert f"each fold of {splits} random splits" in q_source
+        assert _intervals.cross_fit_splits_used(data, ("wis", "dr")) == splits
+    assert _intervals.cross_fit_splits_used(data, ("dr",), cross_fit_splits=3) == 3
+    assert _intervals.cross_fit_splits_used(data, ("ois", "wis")) is None  # no Q
+    assert _intervals.cross_fit_splits_used(data, ("dr",), q_model=np.zeros((704, 2))) is None  # a given Q
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Measured coverage in the notes
+# ---------------------------------------------------------------------------------------------------------------
+
+def test_coverage_note_quotes_every_log_kind_at_its_nearest_size():
+    table = _intervals.MEASURED_COVERAGE[("bootstrap-bca", "wis")]
+    # 3,000 episodes: 2,000 is nearer than 36,496 (in ratio) for every kind; FrozenLake's undercoverage is not hidden
+    note = _intervals.coverage_note("wis", "bootstrap-bca", 3000)
+    assert note.startswith(f"measured coverage: at 2,000 episodes this method covered {table[2000][0]:.1f}% in our "
+                           "experiment (1,000 seeded logs of stick20")
+    assert f"; {table[2000][2]:.1f}% on FrozenLake logs with rare successes" in note
+    assert note.endswith("; each figure is at the size measured nearest (in ratio) to this log's 3,000 episodes")
+    # 20,000: stick20 was measured at 36,496 too; the other kinds only up to 2,000, quoted with their size
+    note = _intervals.coverage_note("wis", "bootstrap-bca", 20_000)
+    assert note.startswith(f"measured coverage: at 36,496 episodes this method covered {table[36_496][0]:.1f}% in our "
+                           "experiment (2,000 seeded logs of stick20")
+    assert (f"; {table[2000][1]:.1f}% at 2,000 episodes (1,000 seeded logs) for a target nearer the behaviour"
+            in note)
+    assert f"; {table[2000][2]:.1f}% at 2,000 episodes (1,000 seeded logs) on FrozenLake logs" in note
+    t_note = _intervals.coverage_note("wis", "t", 3000)  # four kinds; FrozenLake's 92.2% at 2,000
+    assert "; 92.2% on FrozenLake logs" in t_note and "on racetrack logs" in t_note
+
+
+def test_of_two_sizes_as_near_the_note_takes_the_worse_coverage():
+    table = {100: (95.0, 96.0), 400: (93.0, 97.0)}  # 200 episodes: a factor 2 from both
+    assert _intervals.nearest_measured_size(table, 0, 200) == 400
+    assert _intervals.nearest_measured_size(table, 1, 200) == 100
+    assert _intervals.nearest_measured_size(table, 0, 150) == 100
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Bad input
 # ---------------------------------------------------------------------------------------------------------------

@@ -73,6 +73,19 @@ def test_ten_thousand_step_weights_stay_in_log_space():
     assert len(fig.axes) == 2
 
 
+def test_the_difference_axis_always_shows_the_zero_line():
+    # a difference clearly below 0 (stick20 - stick17): the line the decision is made against stays in view
+    side = {"value": -0.3, "ci": [-0.33, -0.27], "confidence_level": 0.95}
+    comparison = {"estimator": "wis", "a": side | {"target": "stick20"},
+                  "b": side | {"target": "stick17", "value": -0.03, "ci": [-0.05, -0.01]},
+                  "difference": -0.275, "ci": [-0.30, -0.25], "confidence_level": 0.95}
+    difference_ax = _report.comparison_figure(comparison, "stick20 against stick17").axes[1]
+    low, high = difference_ax.get_xlim()
+    assert low < -0.30 and 0.0 < high  # the interval and 0, with a margin
+    zero_lines = [line for line in difference_ax.lines if list(line.get_xdata()) == [0.0, 0.0]]
+    assert len(zero_lines) == 1
+
+
 # ------------------------------------------------------------------------------------------------- the page
 
 

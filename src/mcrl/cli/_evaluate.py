@@ -100,9 +100,11 @@ def evaluate(
         metavar="W", help="Cap the cumulative importance weights at W > 0 (bias stated in the output).")] = None,
     return_range: Annotated[str | None, typer.Option(
         metavar="LOW,HIGH", help="Bounds of an episode's return for --ci bernstein / hcope and for the logit "
-                                 "scale of wis under t-jackknife (default: the logs' smallest and largest "
+                                 "scale of wis under t-jackknife or auto (default: the logs' smallest and largest "
                                  "return).")] = None,
-    resamples: Annotated[int, typer.Option(min=100, help="Bootstrap resamples.")] = 2000,
+    resamples: Annotated[int | None, typer.Option(
+        min=100, metavar="N", help="Bootstrap resamples (default 2000): with --ci bootstrap-bca, bootstrap-percentile "
+                                   "or auto (which may choose the bootstrap).")] = None,
     compare: Annotated[str | None, typer.Option(
         metavar="P2", help="A second target policy: both values and a paired interval of target - P2.")] = None,
     compare_estimator: Annotated[str | None, typer.Option(
@@ -112,7 +114,9 @@ def evaluate(
              "them.")] = BadEpisode.error,
     quarantine: Annotated[Path | None, typer.Option(
         metavar="FILE.parquet", help="Quarantine file of --on-bad-episode skip (default: quarantine.parquet in the "
-                                     "--report folder, else LOGS.quarantine.parquet beside the logs).")] = None,
+                                     "--report folder, else _NAME.quarantine.parquet beside the logs, NAME the "
+                                     "log's file or folder name: a log folder's reader skips names starting with "
+                                     "_).")] = None,
     report: Annotated[Path | None, typer.Option(
         metavar="DIR", help="Write PNG plots and an index.html report into this folder.")] = None,
     stream: Annotated[bool, typer.Option(
@@ -151,7 +155,7 @@ def evaluate(
     names = column_mapping(column or [])
     function_target = target is not None and is_function_spec(target)
     check_function_options(function_target, target_output, q_model, target_column, compare=compare,
-                           scaled=seeds > 1 or executor is not None, estimators=estimators)
+                           scaled=seeds > 1 or executor is not None, estimators=estimators, stream=stream)
     fitted_q = fitted_q_option(q_model, function_target, stream)
     expected = check_expected_options(estimators, column_target=target_column is not None, stream=stream,
                                           scaled=seeds > 1 or executor is not None,
@@ -174,6 +178,8 @@ def evaluate(
     ci = ci or (IntervalMethod.t if stream else IntervalMethod.auto)
     chosen = chosen_estimators(estimators, target_column is not None or (function_target and q_model is None),
                                ci.value)
+    check_interval_options(ci.value, "--stream (Student t intervals only)" if stream else f"--ci {ci.value}", chosen,
+                           compare_estimator if compare is not None else None, resamples, return_range)
     bounds = parsed_return_range(return_range)
     check_evaluation_options(chosen, ci, confidence_level, clip, truncate, target_column is not None,
                              compare_estimator if compare is not None else None)
@@ -221,15 +227,18 @@ def evaluate(
     with spinner(f"reading {logs}"):
         loaded = load_for_evaluation(logs, scored_by, **reading)
     timings = {"load": time.perf_counter() - started}
+    from mcrl.ope._intervals import DEFAULT_RESAMPLES
+
     options = dict(ci=ci.value, confidence_level=confidence_level, gamma=gamma, clip=clip, truncate=truncate,
-                   n_resamples=resamples, cross_fit_splits=cross_fit_splits)
+                   n_resamples=resamples or DEFAULT_RESAMPLES, cross_fit_splits=cross_fit_splits)
     estimates, comparison, diagnostics = run_evaluation(loaded.data, chosen, options, bounds, policies, seed,
                                                         compare_estimator, timings, (requested, reward_env))
     seconds = time.perf_counter() - started
     settings = {"estimators": list(chosen), **options, "return_range": bounds, "seed": seed,
                 "on_bad_episode": on_bad_episode.value, "columns": names,
                 "compare_estimator": compare_estimator if compare is not None else None, "stream": False,
-                "reward_model": requested}
+                "reward_model": requested,
+                **used_settings(loaded.data, chosen, options, compare_estimator if compare is not None else None)}
     from mcrl.ope._evaluation import Evaluation
 
     standard = {name: estimate for name, estimate in estimates.items() if not isinstance(estimate, dict)}
@@ -245,13 +254,57 @@ def evaluate(
 
 
 def print_or_emit_evaluation(document: dict[str, Any], json_output: bool) -> None:
-    """The JSON document on stdout (warnings on stderr), or the tables."""
+    """The JSON document, or the tables (whose report lists the warnings too), on stdout; then each warning as a
+    ``warning:`` line on stderr."""
     if json_output:
-        for item in document["warnings"]:
-            say_on_stderr(f"warning: {item['message']}")
         emit_json(document)
-        return
-    print_evaluation(rich_console(), document)
+    else:
+        print_evaluation(rich_console(), document)
+    warnings_on_stderr(document)
+
+
+def warnings_on_stderr(document: dict[str, Any]) -> None:
+    """One ``warning: MESSAGE`` line on stderr per warning of the document, as every command gives them."""
+    for item in document["warnings"]:
+        say_on_stderr(f"warning: {item['message']}")
+
+
+RESAMPLING_INTERVALS = ("auto", "bootstrap-bca", "bootstrap-percentile")
+"""The ``--ci`` methods that may resample episodes (``auto`` may choose the bootstrap): those ``--resamples`` is
+for."""
+RESAMPLES_WHY = ("only the bootstrap resamples episodes (--ci bootstrap-bca or bootstrap-percentile, or auto, "
+                 "which may choose it)")
+RETURN_RANGE_WHY = ("it bounds the returns of --ci bernstein and hcope, and the logit scale of wis under t-jackknife "
+                    "(or auto, which may choose it)")
+
+
+def check_interval_options(ci: str, what: str, chosen: Sequence[str], compare_estimator: str | None,
+                           resamples: int | None, return_range: str | None) -> None:
+    """McrlInputError for ``--resamples`` or ``--return-range`` given where the interval ``ci`` (``what`` names the
+    option that fixed it) of the estimators ``chosen`` and of ``compare_estimator`` (None without ``--compare``)
+    would not use it."""
+    standard, _ = split_estimators(chosen)
+    interval_of = (*standard, *(() if compare_estimator is None else (compare_estimator,)))
+    refuse_options(what, {"--resamples": resamples is not None and ci not in RESAMPLING_INTERVALS}, RESAMPLES_WHY)
+    refuse_options(f"--estimators {','.join(chosen)}", {"--resamples": resamples is not None and not interval_of},
+                   "epdis and wepdis give normal intervals; nothing is resampled")
+    bounded = ci in ("bernstein", "hcope") or (ci in ("t-jackknife", "auto") and "wis" in interval_of)
+    without = " without wis" if ci in ("t-jackknife", "auto") else ""
+    refuse_options(what + without, {"--return-range": return_range is not None and not bounded}, RETURN_RANGE_WHY)
+
+
+def used_settings(data, chosen: Sequence[str], options: dict[str, Any], compare_estimator: str | None
+                  ) -> dict[str, Any]:
+    """The ``settings`` entries of what the run used: ``n_resamples`` (None when its interval cannot resample) and
+    ``cross_fit_splits``, the splits its cross-fitted Q was averaged over (the default when not given; None when no
+    Q was cross-fitted)."""
+    from mcrl.ope._intervals import cross_fit_splits_used
+
+    standard, _ = split_estimators(chosen)
+    interval_of = (*standard, *(() if compare_estimator is None else (compare_estimator,)))
+    resampled = options["ci"] in RESAMPLING_INTERVALS and bool(interval_of)
+    return {"n_resamples": options["n_resamples"] if resampled else None,
+            "cross_fit_splits": cross_fit_splits_used(data, interval_of, options["cross_fit_splits"])}
 
 
 STREAMING_REFUSALS = {
@@ -335,7 +388,9 @@ def check_evaluation_options(chosen: tuple[str, ...], ci: IntervalMethod, confid
 def run_evaluation(data, chosen, options, bounds, policies, seed, compare_estimator, timings,
                    reward_model=(None, None)):
     """``(estimates, comparison or None, diagnostics)`` of the loaded logs; adds the stages' seconds to ``timings``.
-    ``reward_model``: ``(--reward-model, the env whose model gives rbar or None)`` of the expected estimators."""
+    The comparison draws from the estimates' streams (the same Q splits and resamples), so its row of the target is
+    the estimate of that estimator in ``estimates``. ``reward_model``: ``(--reward-model, the env whose model gives
+    rbar or None)`` of the expected estimators."""
     import time
 
     from mcrl._core.rng import spawn_generators
@@ -343,7 +398,7 @@ def run_evaluation(data, chosen, options, bounds, policies, seed, compare_estima
     from mcrl.ope._diagnostics import diagnose
     from mcrl.ope._intervals import compare_targets, evaluate_estimators
 
-    estimates_rng, compare_rng = spawn_generators(seed, 2)
+    estimates_rng = spawn_generators(seed, 2)[0]
     standard, expected = split_estimators(chosen)
     start = time.perf_counter()
     estimates = {}
@@ -359,7 +414,9 @@ def run_evaluation(data, chosen, options, bounds, policies, seed, compare_estima
         start = time.perf_counter()
         with spinner(f"comparing {policies['target'].name} with {policies['compare'].name}"):
             other = OffPolicyBatch.from_policy(data.episodes, policies["compare"])
-            comparison = compare_targets(data, other, compare_estimator, seed=compare_rng, **options)
+            same_streams = spawn_generators(seed, 2)[0]  # the estimates' again: the target's row is its estimate
+            comparison = compare_targets(data, other, compare_estimator, seed=same_streams, return_range=bounds,
+                                         **options)
         timings["comparison"] = time.perf_counter() - start
     start = time.perf_counter()
     with spinner("diagnostics"):
@@ -435,7 +492,8 @@ def policy_spaces(logs: Path, env, recorded, spec: str):
 
 
 def quarantine_file(logs: Path, given: Path | None, report: Path | None) -> Path:
-    """Where skipped episodes go: ``given``, else ``quarantine.parquet`` in the report folder, else beside the logs."""
+    """Where skipped episodes go: ``given``, else ``quarantine.parquet`` in the report folder, else
+    :func:`default_quarantine` beside the logs."""
     if given is not None:
         return given
     if report is not None:
@@ -444,7 +502,15 @@ def quarantine_file(logs: Path, given: Path | None, report: Path | None) -> Path
         except OSError as error:
             raise McrlInputError(f"report folder {report}: {error.strerror or error}") from None
         return report / "quarantine.parquet"
-    return logs.parent / f"{log_stem(logs)}.quarantine.parquet"
+    return default_quarantine(logs)
+
+
+def default_quarantine(logs: Path) -> Path:
+    """``_NAME.quarantine.parquet`` beside ``logs`` (a file or a folder), NAME its whole name
+    (``sessions.csv.gz``): one per log, and a name a log folder's reader skips (it ignores names starting with
+    ``_`` or ``.``), so the file never joins the folder it lies in when that folder is read as a log."""
+    name = logs.name or logs.resolve().name or "logs"
+    return logs.parent / f"_{name}.quarantine.parquet"
 
 
 def write_evaluation_report(report: Path, document: dict[str, Any], data, clip, truncate) -> dict[str, Any]:
@@ -499,7 +565,7 @@ EXPECTED_COVERAGE = ("under coverage (the behaviour gives positive probability t
 
 
 def check_function_options(function_target: bool, target_output, q_model: str | None, target_column: str | None, *,
-                           compare: str | None, scaled: bool, estimators: str | None) -> None:
+                           compare: str | None, scaled: bool, estimators: str | None, stream: bool = False) -> None:
     """McrlInputError for the options a target or Q model given as a function of the observations cannot take."""
     if target_output.value != "probs" and not function_target:
         raise McrlInputError("--target-output applies to a target given as a function or an ONNX model "
@@ -520,8 +586,16 @@ def check_function_options(function_target: bool, target_output, q_model: str | 
         raise McrlInputError(f"{', '.join(expected)} need a policy table over a finite state space, not {what}")
     doubly_robust = [name.strip() for name in (estimators or "").split(",") if name.strip() in ("dr", "wdr")]
     if function_target and q_model is None and doubly_robust:
-        raise McrlInputError(f"{' and '.join(doubly_robust)} with a target function need its Q model: add --q-model "
-                             "FILE.py:FUNCTION (observations -> action values [n, k])")
+        raise McrlInputError(missing_q_model_message(doubly_robust, stream))
+
+
+def missing_q_model_message(doubly_robust: Sequence[str], stream: bool) -> str:
+    """The refusal of ``dr`` / ``wdr`` (``doubly_robust``) asked of a target function without ``--q-model``."""
+    given = "--q-model FILE.py:FUNCTION (observations -> action values [n, k])"
+    add = (f"add {given}, or drop --stream for --q-model fitted (a linear Q fitted on the logs)" if stream else
+           f"add --q-model fitted (a linear Q fitted on the logs) or {given}")
+    needs = "need" if len(doubly_robust) > 1 else "needs"
+    return f"{' and '.join(doubly_robust)} with a target function {needs} a Q model: {add}"
 
 
 def fitted_q_option(q_model: str | None, function_target: bool, stream: bool) -> bool:
@@ -670,16 +744,6 @@ def recorded_spaces(logs: Path) -> RecordedSpaces | None:
                           layout.get("env_options"))
 
 
-def log_stem(logs: Path) -> str:
-    """The name of a log without its format and compression suffixes (``sessions.csv.gz`` -> ``sessions``)."""
-    name = logs.name
-    for suffix in (".gz", ".bz2", ".zst"):
-        name = name.removesuffix(suffix)
-    for suffix in (".parquet", ".csv", ".jsonl", ".ndjson", ".json"):
-        name = name.removesuffix(suffix)
-    return name or "logs"
-
-
 def comparison_record(comparison, name_a: str, name_b: str) -> dict[str, Any]:
     """``Comparison.to_dict()`` with each side's target named."""
     record = comparison.to_dict()
@@ -772,7 +836,7 @@ def evaluation_document(logs: Path, env, evaluation, timings: dict[str, float], 
 def scaled_evaluate(logs: Path, *, target: str | None, target_column: str | None, env_id: str | None,
                     env_option: list[str] | None, names: dict[str, str], estimators: str | None, ci,
                     confidence_level: float, gamma: float, clip: float | None, truncate: float | None,
-                    return_range: str | None, resamples: int, seed: int, seeds: int, executor,
+                    return_range: str | None, resamples: int | None, seed: int, seeds: int, executor,
                     ray_address: str | None, json_output: bool, unsupported: Mapping[str, Any]) -> None:
     """``--seeds K``: the in-memory evaluation with each of the K child seeds
     (:func:`~mcrl.runs._multiseed.evaluate_seeds`); ``--executor`` alone: the partitions of a folder reduced on the
@@ -791,17 +855,21 @@ def scaled_evaluate(logs: Path, *, target: str | None, target_column: str | None
     else:
         scored_by = target_column_spec(target_column)
     ci_name = None if ci is None else str(ci.value if hasattr(ci, "value") else ci)
+    if seeds == 1 and ci_name not in (None, "auto", "t"):
+        raise McrlInputError(f"--executor evaluates the partitions apart from sums of fixed size: Student t "
+                             f"intervals only, not --ci {ci_name} (use --ci t)")
+    interval = (ci_name or "auto") if seeds > 1 else "t"
+    check_interval_options(interval, f"--ci {interval}" if seeds > 1 else "--executor (Student t intervals only)",
+                           chosen_estimators(estimators, target_column is not None, interval), None, resamples,
+                           return_range)  # before an executor starts
     with make_executor(executor, ray_address) as runner:
         if seeds > 1:
             multiseed_evaluation(logs, scored_by, env, runner, names=names, estimators=estimators,
                                  column_target=target_column is not None, ci=ci_name or "auto",
                                  confidence_level=confidence_level, gamma=gamma, clip=clip, truncate=truncate,
-                                 return_range=parsed_return_range(return_range), resamples=resamples, seed=seed,
+                                 return_range=return_range, resamples=resamples, seed=seed,
                                  seeds=seeds, json_output=json_output)
             return
-        if ci_name not in (None, "auto", "t"):
-            raise McrlInputError(f"--executor evaluates the partitions apart from sums of fixed size: Student t "
-                                 f"intervals only, not --ci {ci_name} (use --ci t)")
         chosen = chosen_estimators(estimators, target_column is not None, "t")
         if estimators is None:  # the defaults, less those this mode cannot do without a given Q
             chosen = tuple(name for name in chosen if name not in DOUBLY_ROBUST)
@@ -814,11 +882,10 @@ def scaled_evaluate(logs: Path, *, target: str | None, target_column: str | None
                                                            "confidence_level": confidence_level, "gamma": gamma,
                                                            "clip": clip, "truncate": truncate, "columns": names})
     if json_output:
-        for item in document["warnings"]:
-            say_on_stderr(f"warning: {item['message']}")
         emit_json(document)
-        return
-    print_partitioned(document)
+    else:
+        print_partitioned(document)
+    warnings_on_stderr(document)
 
 
 def print_partitioned(document: dict[str, Any]) -> None:
@@ -840,14 +907,16 @@ def multiseed_evaluation(logs: Path, scored_by, env, runner, *, names, estimator
                          confidence_level, gamma, clip, truncate, return_range, resamples, seed, seeds,
                          json_output) -> None:
     from mcrl.cli._seeds import evaluate_command
+    from mcrl.ope._intervals import DEFAULT_RESAMPLES
     from mcrl.ope._loading import load_for_evaluation
 
     chosen = chosen_estimators(estimators, column_target, ci)
     check_evaluation_options(chosen, IntervalMethod(ci), confidence_level, clip, truncate, column_target, None)
+    bounds = parsed_return_range(return_range)
     with spinner(f"reading {logs}"):
         loaded = load_for_evaluation(logs, scored_by, columns=names or None, env=env)
     header = {"logs": str(logs), "env": None if env is None else env.id, "target": loaded.data.target_name,
               "n_episodes": loaded.data.episodes.n_episodes, "n_steps": loaded.data.episodes.n_steps}
     evaluate_command(loaded.data, chosen, seeds=seeds, executor=runner, seed=seed, json_output=json_output,
                      header=header, confidence_level=confidence_level, ci=ci, gamma=gamma, clip=clip, truncate=truncate,
-                     n_resamples=resamples, return_range=return_range)
+                     n_resamples=resamples or DEFAULT_RESAMPLES, return_range=bounds)

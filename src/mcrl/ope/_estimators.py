@@ -813,6 +813,12 @@ def split_variance_correction(split_terms: np.ndarray) -> np.ndarray:
     return (math.sqrt(repeated / spread) - 1.0) * (averaged - averaged.mean())
 
 
+def default_cross_fit_splits(n_steps: int) -> int:
+    """The random two-fold splits a cross-fitted Q is averaged over by default: as many as :data:`CROSS_FIT_WORK`
+    allows on ``n_steps`` logged steps, between 1 and :data:`MAX_CROSS_FIT_SPLITS`."""
+    return min(MAX_CROSS_FIT_SPLITS, max(1, CROSS_FIT_WORK // max(n_steps, 1)))
+
+
 def random_splits(n_episodes: int, n_steps: int, rng: np.random.Generator, n_splits: int | None = None,
                   fit_values: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
     """``n_splits`` random two-fold splits (:func:`random_halves`, drawn one after the other from ``rng``); by default
@@ -820,7 +826,7 @@ def random_splits(n_episodes: int, n_steps: int, rng: np.random.Generator, n_spl
     ``n_splits`` whose fits (``fit_values`` values each, :func:`fit_size`) would outgrow :data:`SPLITS_MEMORY` is
     refused (:func:`check_split_memory`)."""
     if n_splits is None:
-        n_splits = min(MAX_CROSS_FIT_SPLITS, max(1, CROSS_FIT_WORK // max(n_steps, 1)))
+        n_splits = default_cross_fit_splits(n_steps)
     elif isinstance(n_splits, bool) or not isinstance(n_splits, (int, np.integer)) or n_splits < 1:
         raise McrlInputError(f"cross_fit_splits must be a positive integer, got {n_splits!r}")
     check_split_memory(int(n_splits), n_episodes, n_steps, fit_values)

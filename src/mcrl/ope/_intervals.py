@@ -62,6 +62,7 @@ from mcrl.ope._estimators import (
     PreparedEstimators,
     check_estimators,
     clipping_report,
+    default_cross_fit_splits,
     fit_size,
     prepare_estimators,
     random_splits,
@@ -736,6 +737,22 @@ def evaluate_estimators(data: OffPolicyBatch, estimators=DEFAULT_ESTIMATORS, *, 
     return results
 
 
+def cross_fit_splits_used(data: OffPolicyBatch, estimators, cross_fit_splits: int | None = None,
+                          q_model: np.ndarray | None = None) -> int | None:
+    """The random two-fold splits the Q of ``estimators`` cross-fitted on ``data`` is averaged over:
+    ``cross_fit_splits`` when given, else the default of :func:`~mcrl.ope._estimators.prepare_estimators` (1 for
+    the LSTD-Q of vector observations, else :func:`~mcrl.ope._estimators.default_cross_fit_splits`); None when no
+    estimator is doubly robust or their Q is given (``q_model``, or a Q model of the observations that scored
+    ``data``)."""
+    if not set(estimators) & set(DOUBLY_ROBUST) or q_model is not None or data.step_values is not None:
+        return None
+    if cross_fit_splits is not None:
+        return int(cross_fit_splits)
+    if data.target_probs is None:
+        return 1
+    return default_cross_fit_splits(data.episodes.n_steps)
+
+
 def logit_range(return_range, returns: np.ndarray) -> tuple[float, float]:
     """The ends of the logit scale of ``wis`` under ``t-jackknife``: ``return_range`` when given (checked), else the
     smallest and largest logged return (a weighted average of the returns cannot leave them)."""
@@ -874,33 +891,53 @@ COVERAGE_REPETITIONS = {"t-jackknife": 4000, "bootstrap-bca": 1000, "t": 4000}
 
 
 def coverage_note(estimator: str, method: str, n_episodes: int, confidence_level: float = 0.95) -> str | None:
-    """What the coverage experiment measured for ``method`` on ``estimator`` at (or next to) ``n_episodes``: one
-    sentence for the notes ("at 200 episodes this method covered 95.0% in our experiment (...)"), or None where
-    nothing was measured (another method or estimator, or a level other than 95%)."""
+    """What the coverage experiment measured for ``method`` on ``estimator`` near ``n_episodes``: one sentence for
+    the notes, quoting every log kind of :data:`COVERAGE_LOGS` measured for the method at the size nearest the log's
+    in ratio (:func:`nearest_measured_size`; each figure with its size where that is not the first kind's), e.g.
+    "measured coverage: at 200 episodes this method covered 95.8% in our experiment (4,000 seeded logs of stick20
+    ...; 95.7% for a target nearer the behaviour ...; nominal 95%; ...)"; None where nothing was measured (another
+    method or estimator, or a level other than 95%)."""
     table = MEASURED_COVERAGE.get((method, estimator))
     if table is None or confidence_level != 0.95:
         return None
-    sizes = sorted(table)
-    if n_episodes in table:
-        chosen, where = [n_episodes], ""
-    elif n_episodes < sizes[0]:
-        chosen, where = [sizes[0]], f"; this log's {n_episodes:,} episodes are fewer than the smallest log measured"
-    elif n_episodes > sizes[-1]:
-        chosen, where = [sizes[-1]], f"; this log's {n_episodes:,} episodes are more than the largest log measured"
-    else:
-        chosen = [max(size for size in sizes if size < n_episodes), min(size for size in sizes if size > n_episodes)]
-        where = ""
-    first = " and ".join(f"{table[size][0]:.1f}%" for size in chosen)
-    at = " and ".join(f"{size:,}" for size in chosen)
-    counts = list(dict.fromkeys(f"{SWITCH_REPETITIONS if size == SWITCH_EPISODES else COVERAGE_REPETITIONS[method]:,}"
-                                for size in chosen))
-    logs = " and ".join(counts) + " seeded logs" + (" per size" if len(chosen) > len(counts) else "")
-    others = [f"{' and '.join(f'{table[size][k]:.1f}%' for size in chosen)} {COVERAGE_LOGS[k]}"
-              for k in range(1, min(len(table[size]) for size in chosen))]
-    detail = "; ".join([f"{logs} of {COVERAGE_LOGS[0]}", *others, COVERAGE_SOURCE])
-    lead = (f"this log's {n_episodes:,} episodes lie between two sizes measured: " if len(chosen) > 1 else "")
-    return (f"measured coverage: {lead}at {at} episodes this method covered {first} in our experiment "
-            f"({detail}){where}")
+    n_kinds = max(len(row) for row in table.values())
+    chosen = [nearest_measured_size(table, kind, n_episodes) for kind in range(n_kinds)]
+    lead = chosen[0]
+    others = []
+    for kind, size in enumerate(chosen[1:], start=1):
+        at = "" if size == lead else f" at {size:,} episodes"
+        logs = "" if repetitions_at(method, size) == repetitions_at(method, lead) else (
+            f" ({repetitions_at(method, size):,} seeded logs)")
+        others.append(f"{table[size][kind]:.1f}%{at}{logs} {COVERAGE_LOGS[kind]}")
+    detail = "; ".join([f"{repetitions_at(method, lead):,} seeded logs of {COVERAGE_LOGS[0]}", *others,
+                        COVERAGE_SOURCE])
+    return (f"measured coverage: at {lead:,} episodes this method covered {table[lead][0]:.1f}% in our experiment "
+            f"({detail}){size_note(sorted(table), chosen, n_episodes)}")
+
+
+def nearest_measured_size(table: dict[int, tuple[float, ...]], kind: int, n_episodes: int) -> int:
+    """The log size measured for log kind ``kind`` (its index in :data:`COVERAGE_LOGS`) nearest ``n_episodes`` in
+    ratio (``|log(size / n)|``); of two as near, the one where the method covered less, so no worse case is hidden."""
+    sizes = [size for size, row in table.items() if len(row) > kind]
+    n = max(n_episodes, 1)
+    return min(sizes, key=lambda size: (abs(math.log(size / n)), table[size][kind]))
+
+
+def repetitions_at(method: str, size: int) -> int:
+    """The seeded logs behind ``method``'s coverage figures at log size ``size``."""
+    return SWITCH_REPETITIONS if size == SWITCH_EPISODES else COVERAGE_REPETITIONS[method]
+
+
+def size_note(sizes: list[int], chosen: list[int], n_episodes: int) -> str:
+    """The end of :func:`coverage_note`: how the sizes quoted (``chosen``, of the measured ``sizes``) stand to the
+    log's ``n_episodes`` ("" when every figure is at that size)."""
+    if all(size == n_episodes for size in chosen):
+        return ""
+    if n_episodes < sizes[0]:
+        return f"; this log's {n_episodes:,} episodes are fewer than the smallest log measured"
+    if n_episodes > sizes[-1]:
+        return f"; this log's {n_episodes:,} episodes are more than the largest log measured"
+    return f"; each figure is at the size measured nearest (in ratio) to this log's {n_episodes:,} episodes"
 
 
 def make_estimate(name: str, value: float, se: float, interval: tuple[float, float], ci: str, confidence_level: float,
@@ -929,13 +966,17 @@ def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: s
                     ci: str = AUTO_CI, confidence_level: float = 0.95, gamma: float = 1.0,
                     clip: float | None = None, truncate: float | None = None, q_model_a: np.ndarray | None = None,
                     q_model_b: np.ndarray | None = None, n_resamples: int = DEFAULT_RESAMPLES,
-                    seed: SeedLike | np.random.Generator = 0, cross_fit_splits: int | None = None) -> Comparison:
+                    seed: SeedLike | np.random.Generator = 0, cross_fit_splits: int | None = None,
+                    return_range: tuple[float, float] | None = None) -> Comparison:
     """Two targets scored on the same logs: both estimates and a paired interval for ``a - b``.
 
     The paired bootstrap applies the same resampled episodes to both targets (``ci`` a bootstrap method); ``t`` uses
-    the differences of the per-episode terms; ``t-jackknife`` leaves the same episode out of both targets; ``auto``
-    chooses among ``t-jackknife``, ``bootstrap-bca`` and ``t`` as
-    :func:`evaluate_estimators` does. With cross-fitted Q models both use the same splits.
+    the differences of the per-episode terms; ``t-jackknife`` leaves the same episode out of both targets (``wis``
+    on the logit scale of ``return_range``, else of the logged returns); ``auto`` chooses among ``t-jackknife``,
+    ``bootstrap-bca`` and ``t`` as :func:`evaluate_estimators` does. With cross-fitted Q models both use the same
+    splits. ``seed`` feeds the streams :func:`evaluate_estimators` draws from (the Q splits from the generator's own
+    stream, the resamples from its second child), so from the same seed ``a`` is the estimate
+    ``evaluate_estimators`` gives for target ``a``, to the bit: one interval per estimate in a run.
     """
     (estimator,) = check_estimators((estimator,))
     confidence_level = check_confidence_level(confidence_level)
@@ -945,7 +986,7 @@ def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: s
     if not same_logs(data_a, data_b):
         raise McrlInputError("compare_targets needs both targets scored on the same logs")
     rng = as_generator(seed)
-    (bootstrap_rng,) = rng.spawn(1)
+    _, bootstrap_rng = rng.spawn(2)  # evaluate_estimators's streams: its hcope child, then the bootstrap
     n = data_a.episodes.n_episodes
     if (q_model_a is None) != (q_model_b is None):
         raise McrlInputError("compare_targets needs a Q model for both targets or for neither")
@@ -963,7 +1004,7 @@ def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: s
     used = pair[0].n_episodes
     if ci == JACKKNIFE_T:
         return jackknife_comparison(estimator, pair, (data_a, data_b), values, terms, clippings, ci_notes,
-                                    confidence_level, gamma)
+                                    confidence_level, gamma, return_range)
     if ci == "t":
         singles = [t_interval_of_mean(x, confidence_level) for x in terms]
         low, high, se = t_interval_of_mean(terms[0] - terms[1], confidence_level)
@@ -996,9 +1037,11 @@ def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: s
 
 def jackknife_comparison(estimator: str, pair: list[PreparedEstimators], datas: tuple[OffPolicyBatch, OffPolicyBatch],
                          values: list[float], terms: list[np.ndarray], clippings: list[ClippingReport],
-                         ci_notes: list[str], confidence_level: float, gamma: float) -> Comparison:
+                         ci_notes: list[str], confidence_level: float, gamma: float,
+                         return_range: tuple[float, float] | None = None) -> Comparison:
     """The paired ``t-jackknife`` comparison: the jackknife of ``a - b`` leaves the same episode out of both targets
-    (influence values past the jackknife's size); each target's own interval as :func:`evaluate_estimators` gives."""
+    (influence values past the jackknife's size); each target's own interval as :func:`evaluate_estimators` gives
+    (``return_range``: the ends of wis's logit scale, as there)."""
     n, n_steps = pair[0].n_episodes, datas[0].episodes.n_steps
     column = ESTIMATORS.index(estimator)
     rows = [None, None]
@@ -1007,10 +1050,11 @@ def jackknife_comparison(estimator: str, pair: list[PreparedEstimators], datas: 
     split_variance = [estimator in DOUBLY_ROBUST and p.split_variance for p in pair]
     estimates = []
     for j in (0, 1):
-        g_lo, g_hi = logit_range(None, pair[j].terms().returns)
+        g_lo, g_hi = logit_range(return_range, pair[j].terms().returns)
         low, high, se, quantile_note = jackknife_t_interval(estimator, values[j], terms[j], rows[j], g_lo, g_hi,
                                                             confidence_level, one_sign(datas[j].episodes.reward))
-        notes = [*ci_notes, *jackknife_notes(estimator, rows[j], n, g_lo, g_hi, low, quantile_note),
+        notes = [*ci_notes, *jackknife_notes(estimator, rows[j], n, g_lo, g_hi, low, quantile_note,
+                                             given_range=return_range is not None),
                  *([SPLIT_VARIANCE_NOTE] if split_variance[j] else [])]
         estimates.append(make_estimate(estimator, values[j], se, (low, high), JACKKNIFE_T, confidence_level, pair[j],
                                        datas[j], clippings[j], notes, gamma))

@@ -210,7 +210,7 @@ def comparison_figure(comparison: dict[str, Any], title: str):
     values_ax.set_xlabel("expected return")
     values_ax.set_title(f"values by {comparison.get('estimator', '')}", fontsize=10)
     _interval_rows(difference_ax, [("difference", comparison.get("difference"), *_interval(comparison))],
-                   [DIFFERENCE_COLOR])
+                   [DIFFERENCE_COLOR], include=(0.0,))  # the zero line the decision is made against, always in view
     difference_ax.axvline(0.0, color="black", linewidth=1.0)
     difference_ax.set_xlabel(f"{rows[0][0]} \u2212 {rows[1][0]}")
     level = _level_text({comparison.get("confidence_level")} - {None})
@@ -220,12 +220,13 @@ def comparison_figure(comparison: dict[str, Any], title: str):
 
 
 def _interval_rows(ax, rows: Sequence[tuple[str, float | None, float | None, float | None]],
-                   colors: Sequence[str]) -> None:
-    """Rows ``(label, value, low, high)`` top to bottom: a point and its interval, the numbers on the right.
+                   colors: Sequence[str], include: Sequence[float] = ()) -> None:
+    """Rows ``(label, value, low, high)`` top to bottom: a point and its interval, the numbers on the right; the
+    x-axis spans them and the values ``include`` (a reference line drawn afterwards).
 
     A missing end (a one-sided bound) is drawn as an arrow running to the edge of the axes.
     """
-    span = [x for _, value, low, high in rows for x in (value, low, high) if x is not None] or [0.0]
+    span = [x for _, value, low, high in rows for x in (value, low, high) if x is not None] + list(include) or [0.0]
     x_min, x_max = min(span), max(span)
     pad = 0.08 * (x_max - x_min) if x_max > x_min else max(abs(x_min) * 0.1, 0.1)
     left, right = x_min - pad, x_max + pad
