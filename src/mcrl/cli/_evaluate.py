@@ -5,6 +5,7 @@ partitioned (``--executor``) or over seeds (``--seeds``), with the report (``--r
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -260,11 +261,14 @@ def print_or_emit_evaluation(document: dict[str, Any], json_output: bool) -> Non
         emit_json(document)
     else:
         print_evaluation(rich_console(), document)
-    warnings_on_stderr(document)
+    warnings_on_stderr(document, json_output)
 
 
-def warnings_on_stderr(document: dict[str, Any]) -> None:
-    """One ``warning: MESSAGE`` line on stderr per warning of the document, as every command gives them."""
+def warnings_on_stderr(document: dict[str, Any], json_output: bool) -> None:
+    """One ``warning: MESSAGE`` line on stderr per warning of the document, as every command gives them; not when
+    the tables, which list them, went to the terminal (a person would read each twice)."""
+    if not json_output and sys.stdout.isatty():
+        return
     for item in document["warnings"]:
         say_on_stderr(f"warning: {item['message']}")
 
@@ -885,7 +889,7 @@ def scaled_evaluate(logs: Path, *, target: str | None, target_column: str | None
         emit_json(document)
     else:
         print_partitioned(document)
-    warnings_on_stderr(document)
+    warnings_on_stderr(document, json_output)
 
 
 def print_partitioned(document: dict[str, Any]) -> None:
