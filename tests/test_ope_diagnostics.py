@@ -11,9 +11,12 @@ from hypothesis import strategies as st
 from mcrl._core.errors import McrlInputError
 from mcrl._core.spaces import StateSpace
 from mcrl.episodes._batch import EpisodeBatch
-from mcrl.ope._data import OffPolicyBatch
+from mcrl.ope._data import OffPolicyBatch, StepObservations, target_action_mass
 from mcrl.ope._diagnostics import (
+    NO_TABLE_STATE,
+    SUPPORT_STEP_MASS,
     DiagnosticThresholds,
+    action_support_summary,
     behavior_pairs_kernel,
     behavior_pairs_reference,
     diagnose,
@@ -25,11 +28,12 @@ from mcrl.ope._diagnostics import (
 from mcrl.policies._tabular import TabularPolicy
 
 
-def off_policy_log(episodes, n_states=4, n_actions=2, target=None, truncated=()):
+def off_policy_log(episodes, n_states=4, n_actions=2, target=None, truncated=(), state_space=None):
     """A batch from episodes given as lists of steps ``(s, a, b(a|s), pi(a|s))``.
 
     ``target``: a ``[n_states, n_actions]`` probability table (then the ``pi`` entries are ignored and the target
     log-probabilities come from the table). ``truncated``: episodes cut off rather than terminated.
+    ``state_space``: instead of ``StateSpace.discrete(n_states)``.
     """
     steps = [step for episode in episodes for step in episode]
     offsets = np.concatenate([[0], np.cumsum([len(episode) for episode in episodes])])
@@ -39,13 +43,30 @@ def off_policy_log(episodes, n_states=4, n_actions=2, target=None, truncated=())
     terminated[last[list(truncated)]] = False
     cut[last[list(truncated)]] = True
     batch = EpisodeBatch(offsets, [s for s, _, _, _ in steps], [a for _, a, _, _ in steps], np.zeros(len(steps)),
-                         terminated, cut, np.log([b for _, _, b, _ in steps]), StateSpace.discrete(n_states),
-                         n_actions)
+                         terminated, cut, np.log([b for _, _, b, _ in steps]),
+                         state_space or StateSpace.discrete(n_states), n_actions)
     if target is not None:
         policy = TabularPolicy(np.asarray(target, float), np.ones(n_states, bool), batch.state_space, "target")
         return OffPolicyBatch.from_policy(batch, policy)
     with np.errstate(divide="ignore"):
         return OffPolicyBatch(batch, np.log([pi for _, _, _, pi in steps]))
+
+
+def feature_log(episodes, probs):
+    """A batch of feature-vector logs (one placeholder state, as the loader makes them) from episodes given as lists
+    of steps ``(a, b(a|s))``, with the target's probabilities ``probs`` ``[n_steps, k]`` at the steps (kept as a Q
+    fitted on the logs keeps them)."""
+    probs = np.asarray(probs, float)
+    steps = [step for episode in episodes for step in episode]
+    offsets = np.concatenate([[0], np.cumsum([len(episode) for episode in episodes])])
+    terminated = np.zeros(len(steps), bool)
+    terminated[offsets[1:] - 1] = True
+    action = np.array([a for a, _ in steps])
+    batch = EpisodeBatch(offsets, np.zeros(len(steps), np.int64), action, np.zeros(len(steps)), terminated,
+                         np.zeros(len(steps), bool), np.log([b for _, b in steps]), NO_TABLE_STATE, probs.shape[1])
+    with np.errstate(divide="ignore"):
+        target_logp = np.log(probs[np.arange(len(steps)), action])
+    return OffPolicyBatch(batch, target_logp, None, "target", None, StepObservations(np.zeros((len(steps), 2)), probs))
 
 
 def one_step_log(ratios):
@@ -101,7 +122,9 @@ def test_support_violations_by_hand():
     data = off_policy_log([[(0, 0, 1.0, None), (1, 0, 0.5, None)], [(1, 0, 0.5, None), (2, 0, 0.5, None),
                                                                       (2, 1, 0.5, None)]], target=target)
     d = diagnose(data)
-    assert d.support_checked
+    assert d.support_checked and d.support_check == "states"
+    assert d.support_unlogged_actions == ()  # action 1 is logged in state 2
+    assert d.support_violation_step_share == pytest.approx(3 / 5)  # states 0 and 1, visited 1 + 2 of 5 steps
     assert d.support_violation_states == 2 and d.support_violation_states_certain == 1
     assert d.support_violation_states_uncertain == 1
     assert d.support_violation_mass == pytest.approx((1 * 0.3 + 2 * 0.5) / 5)
@@ -131,9 +154,73 @@ def test_unlogged_actions_that_may_not_have_been_drawn_yet_are_counted_but_not_w
 
 def test_no_support_check_without_a_target_table():
     d = diagnose(off_policy_log([[(0, 0, 1.0, 0.7)]]))
-    assert not d.support_checked and d.support_violation_states is None
-    assert d.support_violation_states_uncertain is None
+    assert not d.support_checked and d.support_check is None and d.support_violation_states is None
+    assert d.support_violation_states_uncertain is None and d.support_unlogged_actions is None
+    assert d.support_violation_mass is None and d.support_violation_step_share is None
+    assert not {"support_violation", "unlogged_actions"} & codes(d)
+
+
+# --- support without states: the target's probabilities at the logged steps --------------------------------------
+
+
+def test_action_support_by_hand():
+    # 4 actions, 0 and 1 logged; the target's mass on the unlogged 2 and 3 at the four steps: 0, 0.5, 0.0005, 1
+    probs = [[0.5, 0.5, 0.0, 0.0], [0.2, 0.3, 0.5, 0.0], [0.9, 0.0995, 0.0005, 0.0], [0.0, 0.0, 1.0, 0.0]]
+    mass = target_action_mass(np.array(probs))
+    np.testing.assert_allclose(mass, [[1.6, 0.8995, 1.5005, 0.0], [3, 3, 2, 0]])  # sums; steps above 1e-3
+    halves = target_action_mass(np.array(probs[:2])) + target_action_mass(np.array(probs[2:]))
+    np.testing.assert_allclose(halves, mass)  # blocks of a log add up
+    summary = action_support_summary(mass, np.array([True, True, False, False]), 4)
+    assert summary["support_check"] == "actions" and summary["support_unlogged_actions"] == (2, 3)
+    assert summary["support_violation_mass"] == pytest.approx((0 + 0.5 + 0.0005 + 1) / 4)
+    assert summary["support_violation_step_share"] == pytest.approx(2 / 4)  # 0.0005 is below SUPPORT_STEP_MASS
+    (example,) = summary["support_violation_examples"]  # action 3 has no target mass: not an example
+    assert example == {"action": 2, "target_mass": pytest.approx(1.5005 / 4), "step_share": 0.5}
+    assert summary["support_violation_states"] is None
+    assert SUPPORT_STEP_MASS == 1e-3
+
+
+def test_action_support_refuses_sums_of_the_wrong_width():
+    with pytest.raises(McrlInputError, match="one column per action"):
+        action_support_summary(np.full((2, 2), 0.5), np.array([True, True, False]), 2)
+
+
+def test_target_mass_on_never_logged_actions_warns_without_states():
+    # two 1- and 2-step episodes taking actions 0 and 1 only (of 3); target (0.25, 0.25, 0.5) everywhere
+    episodes = [[(0, 0.6), (1, 0.3)], [(1, 0.4)]]
+    d = diagnose(feature_log(episodes, [[0.25, 0.25, 0.5]] * 3))
+    assert d.support_checked and d.support_check == "actions" and d.support_unlogged_actions == (2,)
+    assert d.support_violation_mass == pytest.approx(0.5) and d.support_violation_step_share == 1.0
+    (warned,) = [w for w in d.warnings if w["code"] == "unlogged_actions"]
+    assert warned["value"] == pytest.approx(0.5) and warned["threshold"] == 0.01
+    assert warned["message"] == ("the target puts 50% of its probability on actions the log never contains (2): "
+                                 "the estimates cannot see their rewards (mean over the 3 logged steps; on 100% of "
+                                 "them one such action gets more than 0.001)")
     assert "support_violation" not in codes(d)
+    assert d.to_dict()["support_violation_examples"] == [{"action": 2, "target_mass": 0.5, "step_share": 1.0}]
+
+
+def test_small_target_mass_on_never_logged_actions_is_reported_not_warned_about():
+    episodes = [[(0, 0.6), (1, 0.3)], [(1, 0.4)]]
+    probs = [[0.5, 0.5, 0.0], [0.5, 0.476, 0.024], [0.5, 0.5, 0.0]]  # mean mass 0.008 on action 2: below 1%
+    d = diagnose(feature_log(episodes, probs))
+    assert d.support_violation_mass == pytest.approx(0.008) and d.support_violation_step_share == pytest.approx(1 / 3)
+    assert "unlogged_actions" not in codes(d)
+    strict = diagnose(feature_log(episodes, probs), thresholds=DiagnosticThresholds(unlogged_action_mass_max=0.005))
+    assert "unlogged_actions" in codes(strict)
+    covered = diagnose(feature_log(episodes, [[0.5, 0.5, 0.0]] * 3))
+    assert covered.support_violation_mass == 0.0 and covered.support_violation_examples == ()
+    assert not {"unlogged_actions", "support_violation"} & codes(covered)
+
+
+def test_a_policy_table_keeps_the_per_state_check():
+    # a table target and step probabilities: the per-state check runs, not the per-action one
+    data = off_policy_log([[(0, 0, 1.0, None)]], n_states=1, target=[[0.5, 0.5]])
+    with_steps = OffPolicyBatch(data.episodes, data.target_logp, data.target_probs, "target", None,
+                                StepObservations(np.zeros((1, 2)), np.array([[0.5, 0.5]])))
+    d = diagnose(with_steps)
+    assert d.support_check == "states" and d.support_violation_states_certain == 1
+    assert codes(d) >= {"support_violation"} and "unlogged_actions" not in codes(d)
 
 
 def test_clipping_caps_each_step_ratio():
@@ -356,6 +443,23 @@ def test_varying_behavior_probability():
     assert codes(d) == {"varying_behavior_prob"}
     assert d.varying_behavior_prob_pairs == 1 and d.max_behavior_prob_spread == pytest.approx(0.1)
     assert d.varying_behavior_prob_examples[0]["min_prob"] == pytest.approx(0.4)
+    assert d.varying_behavior_prob_checked
+
+
+def test_varying_behavior_probability_is_not_checked_without_table_states():
+    # the same two probabilities of action 0, once in one table state (a bandit: a drifting logger) and once in
+    # feature-vector logs (one placeholder state: b may depend on the features)
+    steps = [(0, 0, 0.4, 0.4), (0, 0, 0.5, 0.5), (0, 1, 0.5, 0.5)]
+    table = diagnose(off_policy_log([[step] for step in steps], n_states=1))
+    assert table.varying_behavior_prob_checked and "varying_behavior_prob" in codes(table)
+    assert table.max_behavior_prob_spread == pytest.approx(0.1)
+    vectors = diagnose(off_policy_log([[step] for step in steps], state_space=NO_TABLE_STATE))
+    assert not vectors.varying_behavior_prob_checked and "varying_behavior_prob" not in codes(vectors)
+    assert vectors.varying_behavior_prob_pairs is None and vectors.max_behavior_prob_spread is None
+    assert vectors.varying_behavior_prob_examples == ()
+    assert vectors.to_dict()["max_behavior_prob_spread"] is None
+    # the probability sums are still checked: pooled minima 0.4 + 0.5 do not exceed 1
+    assert vectors.inconsistent_prob_sum_states == 0
 
 
 @pytest.mark.parametrize("b0, b1", [(0.7, 0.6), (0.3, 0.3)])
@@ -386,3 +490,69 @@ def test_bad_options_raise_one_line(options):
 def test_negative_threshold_is_refused():
     with pytest.raises(McrlInputError, match="ess_min"):
         DiagnosticThresholds(ess_min=-1)
+
+
+# --- feature-vector logs read from a file ------------------------------------------------------------------------
+
+
+def write_two_action_log(path, n_sessions=300, seed=7):
+    """JSON Lines sessions of 1 to 3 steps with 2-feature observations; the behaviour takes action 1 with
+    probability ``sigmoid(2 x_0 - x_1)`` and action 0 otherwise, never action 2."""
+    rng = np.random.default_rng(seed)
+    with open(path, "w") as out:
+        for session in range(n_sessions):
+            length = int(rng.integers(1, 4))
+            for t in range(length):
+                x = rng.uniform(-1, 1, 2)
+                p1 = 1 / (1 + math.exp(-(2 * x[0] - x[1])))
+                action = int(rng.random() < p1)
+                row = {"session": f"s{session}", "t": t, "observation": x.tolist(), "action": action,
+                       "reward": float(rng.normal(action)), "terminated": t == length - 1, "truncated": False,
+                       "behavior_prob": p1 if action else 1 - p1}
+                out.write(json.dumps(row) + "\n")
+
+
+def half_on_two(obs):
+    """A target of 3 actions that puts half its probability on action 2 everywhere."""
+    return np.tile([0.25, 0.25, 0.5], (len(obs), 1))
+
+
+def on_logged_actions(obs):
+    return np.tile([0.5, 0.5, 0.0], (len(obs), 1))
+
+
+def test_feature_vector_logs_are_one_placeholder_state():
+    from mcrl.ope._loading import NO_STATE
+
+    assert NO_TABLE_STATE == NO_STATE
+
+
+def test_a_feature_vector_log_gets_the_action_support_check_and_no_varying_probability_warning(tmp_path):
+    from mcrl.ope._loading import load_for_evaluation
+
+    path = tmp_path / "two.jsonl"
+    write_two_action_log(path)
+    # a Q fitted on the logs keeps the target's probabilities of every action at every step
+    loaded = load_for_evaluation(path, half_on_two, columns={"episode_id": "session"}, q_model="fitted")
+    d = diagnose(loaded.data)
+    assert loaded.data.episodes.state_space == NO_TABLE_STATE and loaded.data.episodes.n_actions == 3
+    assert d.support_check == "actions" and d.support_unlogged_actions == (2,)
+    assert d.support_violation_mass == pytest.approx(0.5) and d.support_violation_step_share == 1.0
+    assert "unlogged_actions" in codes(d)
+    assert not d.varying_behavior_prob_checked and "varying_behavior_prob" not in codes(d)
+    assert d.n_logged_pairs == 2  # the behaviour's probabilities vary with the features: no warning for it
+    covered = diagnose(load_for_evaluation(path, on_logged_actions, columns={"episode_id": "session"},
+                                           q_model="fitted").data)
+    assert covered.support_violation_mass == 0.0 and "unlogged_actions" not in codes(covered)
+
+
+def test_a_target_function_alone_gets_the_action_support_check(tmp_path):
+    from mcrl.ope._loading import load_for_evaluation
+
+    path = tmp_path / "two.jsonl"
+    write_two_action_log(path)
+    loaded = load_for_evaluation(path, half_on_two, columns={"episode_id": "session"})
+    assert loaded.data.step_observations is None
+    d = diagnose(loaded.data)
+    assert d.support_check == "actions" and d.support_violation_mass == pytest.approx(0.5)
+    assert "unlogged_actions" in codes(d) and "varying_behavior_prob" not in codes(d)

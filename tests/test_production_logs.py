@@ -308,7 +308,8 @@ BAD_ROWS = [
     ("ragged", lambda row: row | {"obs": row["obs"][:3]}, "column 'obs' (observation), episode 'session-0003', "
                                                          "row {row}: the observation has 3 values, expected 4"),
     ("nan", lambda row: row | {"obs": [0.1, float("nan"), 0.2, 0.3]},
-     "column 'obs' (observation), episode 'session-0003', row {row}: component 1 of the observation (from 0) is nan, not finite"),
+     "column 'obs' (observation), episode 'session-0003', row {row}: component 1 of the observation (from 0) is nan, "
+     "not finite"),
     ("null", lambda row: row | {"obs": None}, "column 'obs' (observation), episode 'session-0003', row {row}: value "
                                               "is missing (null)"),
 ]

@@ -484,9 +484,13 @@ def diagnostics_table(d: dict[str, Any]):
         rows.append(("episodes whose weight was capped", f"{d['capped_episodes']:,}"))
     if d["ess_t_collapse_step"] is not None:
         rows.append(("per-decision ESS collapses at step", str(d["ess_t_collapse_step"])))
-    if d["support_checked"]:
+    if d["support_check"] == "states":
         rows.append(("states outside the behaviour's support", str(d["support_violation_states_certain"])))
         rows.append(("... other states, target actions unlogged", str(d["support_violation_states_uncertain"])))
+    elif d["support_check"] == "actions":
+        rows.append(("target mass on never-logged actions", share(d["support_violation_mass"])))
+    else:
+        rows.append(("support of the target", "not checked (a target column gives no other actions)"))
     rows.append(("smallest behaviour probability", format_number(d["min_behavior_prob"])))
     for label, value in rows:
         table.add_row(label, value)

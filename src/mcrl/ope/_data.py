@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mcrl._core.errors import McrlInputError
+from mcrl._core.spaces import StateSpace
 from mcrl.episodes._batch import EpisodeBatch
 from mcrl.policies._tabular import TabularPolicy
 
@@ -56,6 +57,23 @@ class StepObservations:
         return StepObservations(self.observation[rows], self.probs[rows], self.features)
 
 
+NO_STATE = StateSpace.discrete(1, name="observation")
+"""The state space of logs whose observations are feature vectors, or absent: one state (its steps' ``state`` is
+0; the estimators of the importance-sampling family never look at it, a Q model of the observations gives the
+doubly robust ones, and the diagnostics check no per-state rule on it)."""
+
+SUPPORT_STEP_MASS = 1e-3
+"""A logged step counts in the support check's step shares when the target puts more than this on an action."""
+
+
+def target_action_mass(probs: np.ndarray) -> np.ndarray:
+    """float64 ``[2, n_actions]`` of a target's probabilities ``[n_steps, n_actions]`` at logged steps: row 0 the
+    sum over the steps of ``pi(a | S_t)``, row 1 the steps where ``pi(a | S_t) > SUPPORT_STEP_MASS``. Blocks of a
+    log add up (the diagnostics divide by the steps)."""
+    probs = np.asarray(probs, dtype=np.float64)
+    return np.stack([probs.sum(axis=0), (probs > SUPPORT_STEP_MASS).sum(axis=0).astype(np.float64)])
+
+
 @dataclass(frozen=True, eq=False)
 class OffPolicyBatch:
     """Logged episodes and the target policy's log-probability of each logged action.
@@ -72,6 +90,8 @@ class OffPolicyBatch:
         step_observations: the observations and the target's probabilities at every step
             (:class:`StepObservations`) when the doubly robust estimators fit their Q on the
             logs, else None.
+        target_action_mass: float64 ``[2, n_actions]`` when the target is a function of the observations (the
+            diagnostics' support check without states, :func:`target_action_mass`), else None.
     """
 
     episodes: EpisodeBatch
@@ -80,6 +100,7 @@ class OffPolicyBatch:
     target_name: str = "target"
     step_values: StepValues | None = None
     step_observations: StepObservations | None = None
+    target_action_mass: np.ndarray | None = None
     log_ratio: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
@@ -99,19 +120,23 @@ class OffPolicyBatch:
             raise McrlInputError(f"the Q model's step values need one value per step ({self.episodes.n_steps})")
         if self.step_observations is not None and len(self.step_observations.observation) != self.episodes.n_steps:
             raise McrlInputError(f"the step observations need one row per step ({self.episodes.n_steps})")
+        if self.target_action_mass is not None and np.shape(self.target_action_mass) != (2, self.episodes.n_actions):
+            raise McrlInputError(f"the target's action mass needs shape [2, {self.episodes.n_actions}], got "
+                                 f"{np.shape(self.target_action_mass)}")
         object.__setattr__(self, "target_logp", target_logp)
         object.__setattr__(self, "log_ratio", target_logp - behavior)
 
     @classmethod
     def trusted(cls, episodes: EpisodeBatch, target_logp: np.ndarray, target_probs: np.ndarray | None,
                 target_name: str, step_values: StepValues | None = None,
-                step_observations: StepObservations | None = None) -> OffPolicyBatch:
+                step_observations: StepObservations | None = None,
+                target_action_mass: np.ndarray | None = None) -> OffPolicyBatch:
         """A batch of already checked arrays (contiguous float64 ``target_logp`` in ``[-inf, 0]``, finite
         ``behavior_logp``: the log reader's compiled scan checked them): only ``log_ratio`` is computed."""
         batch = object.__new__(cls)
         for name, value in (("episodes", episodes), ("target_logp", target_logp), ("target_probs", target_probs),
                             ("target_name", target_name), ("step_values", step_values),
-                            ("step_observations", step_observations),
+                            ("step_observations", step_observations), ("target_action_mass", target_action_mass),
                             ("log_ratio", target_logp - episodes.behavior_logp)):
             object.__setattr__(batch, name, value)
         return batch

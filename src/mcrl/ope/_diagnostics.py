@@ -11,8 +11,11 @@ episodes of 10,000 steps with ratio 2 per step (weights ``2^10000``) give finite
 * Per-decision weights ``rho_{0:t}`` (Sutton & Barto section 5.9): ``ESS_t`` over the episodes still running at
   step ``t``, and ``S_t = (1/n) sum_e rho_{0:t, e} [T_e > t]``, an unbiased estimate (under support) of the
   target's probability of still running at ``t``.
-* The logged behaviour probabilities of each ``(s, a)`` pair: support of the target, probabilities that vary,
-  probabilities near 0, and per-state sums no single stationary policy could produce.
+* Support of the target: with a policy table, per visited state, the actions never logged there (``"states"``);
+  with the target's probabilities ``pi(. | S_t)`` at the logged steps (a target given as a function of feature-vector
+  observations), the actions never logged anywhere and the target's mean mass on them (``"actions"``).
+* The logged behaviour probabilities of each ``(s, a)`` pair: probabilities that vary (only where the logs have
+  table states), probabilities near 0, and per-state sums no single stationary policy could produce.
 
 With the estimators' options ``clip`` (``rho_t -> min(rho_t, clip)``) and ``truncate`` (``rho_{0:t} ->
 min(rho_{0:t}, truncate)``) the weight diagnostics describe the clipped and capped weights the estimators use.
@@ -32,7 +35,7 @@ from mcrl._core.checks import check_gamma, check_threshold
 from mcrl._core.errors import McrlInputError
 from mcrl._core.jsonable import json_ready
 from mcrl._core.spaces import StateSpace
-from mcrl.ope._data import OffPolicyBatch
+from mcrl.ope._data import NO_STATE, SUPPORT_STEP_MASS, OffPolicyBatch, target_action_mass
 
 WEIGHT_QUANTILES = (0.5, 0.9, 0.99, 0.999)
 """Levels of the reported quantiles of the episode weights (relative to their mean)."""
@@ -42,6 +45,10 @@ LENGTH_QUANTILES = (0.5, 0.9, 0.99)
 
 MAX_EXAMPLES = 5
 """How many example states a diagnostic lists (the most visited first)."""
+
+NO_TABLE_STATE = NO_STATE
+"""The state space of feature-vector logs (:data:`~mcrl.ope._data.NO_STATE`): pairs ``(s, a)`` pool every
+observation, so probabilities that vary with the features are no sign of a drifting logger."""
 
 
 @dataclass(frozen=True)
@@ -56,6 +63,8 @@ class DiagnosticThresholds:
         support_violations_max: warn if more visited states than this certainly have target mass outside the
             behaviour's support (target mass on never-logged actions, and the logged probabilities already sum to
             1); states where the unlogged actions may just not have been drawn yet are counted, not warned about.
+        unlogged_action_mass_max: without a policy table, warn if the target's probability on actions never logged
+            anywhere, averaged over the logged steps, is above this (the ``"actions"`` support check).
         ess_t_fraction_min: warn at the first step ``t`` where ``ESS_t / n_episodes`` is below this ...
         ess_t_relevance_min: ... among the steps with ``gamma^t S_t`` at least this (steps the value depends on).
         small_behavior_prob: warn if a behaviour probability below this meets a positive target probability.
@@ -69,6 +78,7 @@ class DiagnosticThresholds:
     max_weight_share: float = 0.5
     zero_weight_share: float = 0.5
     support_violations_max: int = 0
+    unlogged_action_mass_max: float = 0.01
     ess_t_fraction_min: float = 0.10
     ess_t_relevance_min: float = 0.01
     small_behavior_prob: float = 1e-3
@@ -99,19 +109,29 @@ class Diagnostics:
     Lengths: ``length_min``, ``length_mean``, ``length_quantiles``, ``length_max``, ``n_terminated``,
     ``n_truncated`` (from the flags of each episode's last step).
 
-    Support (only with a target policy table, else None): ``support_violation_states`` (visited states where the
-    target puts mass on actions never logged there), ``support_violation_states_certain`` (those whose logged
-    behaviour probabilities already sum to 1, so the unlogged actions have ``b = 0``: the ``support_violation``
-    warning counts these), ``support_violation_states_uncertain`` (the others, where the actions may only not have
-    been drawn yet: information), ``support_violation_mass`` (the target's mass on unlogged actions, averaged over
-    logged steps), ``support_violation_examples``.
+    Support: ``support_check`` says which check ran: ``"states"`` (a target policy table), ``"actions"`` (no table,
+    but the target's probabilities at every logged step) or None (neither: the other fields None, no examples);
+    ``support_checked`` is ``support_check is not None``. Both checks give ``support_unlogged_actions`` (the actions
+    never logged anywhere in the log), ``support_violation_mass`` (the target's mass on unlogged actions, averaged
+    over logged steps: actions unlogged in the step's state for ``"states"``, unlogged anywhere for ``"actions"``),
+    ``support_violation_step_share`` (``"states"``: the share of logged steps where that mass exceeds
+    SUPPORT_STEP_MASS; ``"actions"``: the largest share of logged steps on which one unlogged action gets more than
+    it, a lower bound of the same) and
+    ``support_violation_examples`` (states for ``"states"``, actions for ``"actions"``). Only ``"states"``:
+    ``support_violation_states`` (visited states where the target puts mass on actions never logged there),
+    ``support_violation_states_certain`` (those whose logged behaviour probabilities already sum to 1, so the
+    unlogged actions have ``b = 0``: the ``support_violation`` warning counts these),
+    ``support_violation_states_uncertain`` (the others, where the actions may only not have been drawn yet:
+    information). ``"actions"`` warns (``unlogged_actions``) on ``support_violation_mass``.
 
     Logged probabilities: ``n_logged_pairs``, ``min_behavior_prob``, ``small_behavior_prob_steps`` (``b`` below
     the threshold), ``small_behavior_prob_steps_target_positive`` (of those, where ``pi > 0``),
     ``min_behavior_prob_target_positive`` (the smallest ``b`` of a step with ``pi > 0``; NaN if none),
-    ``varying_behavior_prob_pairs``, ``max_behavior_prob_spread`` (largest ``max b - min b`` of one pair),
-    ``varying_behavior_prob_examples``, ``inconsistent_prob_sum_states``, ``max_prob_sum_error`` (how far the
-    worst state's sum is outside the possible range), ``inconsistent_prob_sum_examples``.
+    ``varying_behavior_prob_checked`` (False for logs without table states, :data:`NO_TABLE_STATE`: the next three
+    are then None, None and empty), ``varying_behavior_prob_pairs``, ``max_behavior_prob_spread`` (largest
+    ``max b - min b`` of one pair), ``varying_behavior_prob_examples``, ``inconsistent_prob_sum_states``,
+    ``max_prob_sum_error`` (how far the worst state's sum is outside the possible range),
+    ``inconsistent_prob_sum_examples``.
 
     ``warnings``: dicts ``{"code", "message", "value", "threshold"}``.
     """
@@ -142,18 +162,22 @@ class Diagnostics:
     n_terminated: int
     n_truncated: int
     support_checked: bool
+    support_check: str | None
+    support_unlogged_actions: tuple[int, ...] | None
+    support_violation_mass: float | None
+    support_violation_step_share: float | None
     support_violation_states: int | None
     support_violation_states_certain: int | None
     support_violation_states_uncertain: int | None
-    support_violation_mass: float | None
     support_violation_examples: tuple[dict, ...]
     n_logged_pairs: int
     min_behavior_prob: float
     small_behavior_prob_steps: int
     small_behavior_prob_steps_target_positive: int
     min_behavior_prob_target_positive: float
-    varying_behavior_prob_pairs: int
-    max_behavior_prob_spread: float
+    varying_behavior_prob_checked: bool
+    varying_behavior_prob_pairs: int | None
+    max_behavior_prob_spread: float | None
     varying_behavior_prob_examples: tuple[dict, ...]
     inconsistent_prob_sum_states: int
     max_prob_sum_error: float
@@ -450,18 +474,47 @@ def most_visited(mask: np.ndarray, visits: np.ndarray) -> np.ndarray:
     return candidates[order[:MAX_EXAMPLES]]
 
 
+def has_table_states(state_space: StateSpace) -> bool:
+    """Whether the logs' states are table states (False for :data:`NO_TABLE_STATE`, feature-vector logs)."""
+    return state_space != NO_TABLE_STATE
+
+
+def support_action_mass(data: OffPolicyBatch) -> np.ndarray | None:
+    """The sums of the target's probabilities at the logged steps: the batch's ``target_action_mass`` (a target
+    function), else from the probabilities a Q fitted on the logs keeps, else None."""
+    if data.target_action_mass is not None:
+        return data.target_action_mass
+    if data.step_observations is not None:
+        return target_action_mass(data.step_observations.probs)
+    return None
+
+
 def support_summary(target_probs: np.ndarray | None, count: np.ndarray, logp_min: np.ndarray,
-                    state_space: StateSpace, thresholds: DiagnosticThresholds) -> dict:
-    """Visited states where the target puts probability on actions never logged there.
+                    state_space: StateSpace, thresholds: DiagnosticThresholds,
+                    action_mass: np.ndarray | None = None) -> dict:
+    """The support fields of :class:`Diagnostics`: :func:`state_support_summary` with a target policy table
+    (``target_probs``, ``[n_states, n_actions]``), else :func:`action_support_summary` with the sums of the
+    target's probabilities at the logged steps (``action_mass``, :func:`~mcrl.ope._data.target_action_mass`), else
+    every field None. ``count`` and ``logp_min`` are ``[n_states, n_actions]``."""
+    if target_probs is not None:
+        return state_support_summary(target_probs, count, logp_min, state_space, thresholds)
+    if action_mass is not None:
+        return action_support_summary(action_mass, count.sum(axis=0) > 0, int(count.sum()))
+    return {"support_checked": False, "support_check": None, "support_unlogged_actions": None,
+            "support_violation_mass": None, "support_violation_step_share": None, "support_violation_states": None,
+            "support_violation_states_certain": None, "support_violation_states_uncertain": None,
+            "support_violation_examples": ()}
+
+
+def state_support_summary(target_probs: np.ndarray, count: np.ndarray, logp_min: np.ndarray,
+                          state_space: StateSpace, thresholds: DiagnosticThresholds) -> dict:
+    """The ``"states"`` support check: visited states where the target puts probability on actions never logged
+    there.
 
     A state's unlogged actions certainly have ``b(a | s) = 0`` (for one stationary behaviour policy) when the
     smallest logged probabilities of its logged actions already sum to ``1 - probability_sum_tolerance`` or more.
-    ``count`` and ``logp_min`` are ``[n_states, n_actions]``.
+    Every array is ``[n_states, n_actions]``.
     """
-    if target_probs is None:
-        return {"support_checked": False, "support_violation_states": None, "support_violation_states_certain": None,
-                "support_violation_states_uncertain": None, "support_violation_mass": None,
-                "support_violation_examples": ()}
     logged = count > 0
     visits = count.sum(axis=1)
     unlogged_mass = np.where(logged, 0.0, target_probs).sum(axis=1)
@@ -476,11 +529,51 @@ def support_summary(target_probs: np.ndarray | None, count: np.ndarray, logp_min
         for s in most_visited(violating, visits)
     )
     return {
-        "support_checked": True, "support_violation_states": int(violating.sum()),
-        "support_violation_states_certain": int(certain.sum()),
-        "support_violation_states_uncertain": int((violating & ~certain).sum()),
+        "support_checked": True, "support_check": "states",
+        "support_unlogged_actions": tuple(np.flatnonzero(~logged.any(axis=0)).tolist()),
         "support_violation_mass": float((visits * np.where(violating, unlogged_mass, 0.0)).sum() / visits.sum()),
+        "support_violation_step_share": float(visits[unlogged_mass > SUPPORT_STEP_MASS].sum() / visits.sum()),
+        "support_violation_states": int(violating.sum()), "support_violation_states_certain": int(certain.sum()),
+        "support_violation_states_uncertain": int((violating & ~certain).sum()),
         "support_violation_examples": examples,
+    }
+
+
+def action_support_summary(action_mass: np.ndarray, logged_actions: np.ndarray, n_steps: int) -> dict:
+    """The ``"actions"`` support check, which needs no states: the target's mass on the actions never logged
+    anywhere in the log, from the sums of its probabilities at the logged steps (kept block by block, so the check
+    costs ``2 n_actions`` numbers, not a row per step).
+
+    Args:
+        action_mass: float64 ``[2, n_actions]``, :func:`~mcrl.ope._data.target_action_mass` of the logged steps:
+            ``sum_t pi(a | S_t)`` and the steps where ``pi(a | S_t) > SUPPORT_STEP_MASS``.
+        logged_actions: bool ``[n_actions]``, whether each action occurs in the log.
+        n_steps: the logged steps.
+
+    Returns:
+        The support fields of :class:`Diagnostics`: ``support_violation_mass`` is ``(1/n) sum_t sum_{a unlogged}
+        pi(a | S_t)``, ``support_violation_step_share`` the largest share of the steps on which one unlogged
+        action gets more than SUPPORT_STEP_MASS (at least that share of steps put more than it on unlogged
+        actions); ``support_violation_examples`` are the unlogged actions the target gives mass, the most mass
+        first (``action``, ``target_mass`` averaged over the steps, ``step_share``); the per-state fields are None.
+    """
+    action_mass = np.asarray(action_mass, dtype=np.float64)
+    if action_mass.shape != (2, len(logged_actions)):
+        raise McrlInputError(f"the target's action mass has shape {action_mass.shape}, not [2, {len(logged_actions)}] "
+                             "(one column per action)")
+    unlogged = np.flatnonzero(~logged_actions)
+    steps = max(n_steps, 1)
+    action_mean, action_share = action_mass[0, unlogged] / steps, action_mass[1, unlogged] / steps
+    order = np.lexsort((unlogged, -action_mean))
+    examples = tuple({"action": int(unlogged[j]), "target_mass": float(action_mean[j]),
+                      "step_share": float(action_share[j])}
+                     for j in order[:MAX_EXAMPLES] if action_mean[j] > 0.0)
+    return {
+        "support_checked": True, "support_check": "actions", "support_unlogged_actions": tuple(unlogged.tolist()),
+        "support_violation_mass": float(action_mean.sum()),
+        "support_violation_step_share": float(action_share.max()) if len(unlogged) else 0.0,
+        "support_violation_states": None, "support_violation_states_certain": None,
+        "support_violation_states_uncertain": None, "support_violation_examples": examples,
     }
 
 
@@ -490,13 +583,16 @@ def probability_checks(count: np.ndarray, logp_min: np.ndarray, logp_max: np.nda
 
     A state's sum is inconsistent if the smallest logged probabilities of its logged actions sum to more than
     ``1 + tol``, or if every action was logged and the largest logged probabilities sum to less than ``1 - tol``.
-    Arrays are ``[n_states, n_actions]``.
+    Arrays are ``[n_states, n_actions]``. Without table states (:func:`has_table_states`) the varying-probability
+    check is not made (``varying_behavior_prob_checked`` False, its counts None): one pair then pools every
+    observation. The sums stay valid there: pooled minima sum to at most 1 and pooled maxima to at least 1.
     """
     logged = count > 0
     b_min = np.where(logged, np.exp(logp_min), 0.0)
     b_max = np.where(logged, np.exp(logp_max), 0.0)
     spread = b_max - b_min
-    varying = spread > thresholds.behavior_prob_spread
+    checked = has_table_states(state_space)
+    varying = (spread > thresholds.behavior_prob_spread) & checked
     pair_visits = count.ravel()
     n_actions = count.shape[1]
     varying_examples = tuple(
@@ -518,7 +614,9 @@ def probability_checks(count: np.ndarray, logp_min: np.ndarray, logp_max: np.nda
     )
     return {
         "n_logged_pairs": int(logged.sum()), "min_behavior_prob": float(np.exp(logp_min.min())),
-        "varying_behavior_prob_pairs": int(varying.sum()), "max_behavior_prob_spread": float(spread.max()),
+        "varying_behavior_prob_checked": checked,
+        "varying_behavior_prob_pairs": int(varying.sum()) if checked else None,
+        "max_behavior_prob_spread": float(spread.max()) if checked else None,
         "varying_behavior_prob_examples": varying_examples,
         "inconsistent_prob_sum_states": int(inconsistent.sum()),
         "max_prob_sum_error": max(float(np.maximum(excess, shortfall).max()), 0.0),
@@ -565,7 +663,7 @@ def warnings_of(d: dict, t: DiagnosticThresholds) -> tuple[dict, ...]:
         message = (f"at step t={step} (gamma^t S_t = {exp_text(relevance)}) the per-decision ESS "
                    f"{d['ess_t'][step]:.3g} is below {100 * t.ess_t_fraction_min:g}% of the {n} episodes")
         out.append(warning("ess_t_collapse", message, d["ess_t"][step] / n, t.ess_t_fraction_min))
-    if d["support_checked"] and d["support_violation_states_certain"] > t.support_violations_max:
+    if d["support_check"] == "states" and d["support_violation_states_certain"] > t.support_violations_max:
         message = (f"in {d['support_violation_states_certain']} visited states the target puts probability on "
                    f"actions outside the behaviour's support (never logged there, and the logged actions' "
                    f"probabilities sum to 1; {d['support_violation_states_uncertain']} more states have unlogged "
@@ -574,13 +672,23 @@ def warnings_of(d: dict, t: DiagnosticThresholds) -> tuple[dict, ...]:
                    "actions)")
         out.append(warning("support_violation", message, d["support_violation_states_certain"],
                            t.support_violations_max))
+    if d["support_check"] == "actions" and d["support_violation_mass"] > t.unlogged_action_mass_max:
+        listed = ", ".join(str(example["action"]) for example in d["support_violation_examples"])
+        n_unlogged = len(d["support_unlogged_actions"])
+        if n_unlogged > len(d["support_violation_examples"]):
+            listed += f"; {n_unlogged} actions are never logged"
+        message = (f"the target puts {100 * d['support_violation_mass']:.3g}% of its probability on actions the log "
+                   f"never contains ({listed}): the estimates cannot see their rewards "
+                   f"(mean over the {d['n_steps']:,} logged steps; on {100 * d['support_violation_step_share']:.3g}% "
+                   f"of them one such action gets more than {SUPPORT_STEP_MASS:g})")
+        out.append(warning("unlogged_actions", message, d["support_violation_mass"], t.unlogged_action_mass_max))
     if d["min_behavior_prob_target_positive"] < t.small_behavior_prob:
         message = (f"{d['small_behavior_prob_steps_target_positive']} steps have a behaviour probability below "
                    f"{t.small_behavior_prob:g} for an action the target takes (per-step ratios up to "
                    f"{exp_text(d['max_log_step_ratio'])})")
         out.append(warning("small_behavior_prob", message, d["min_behavior_prob_target_positive"],
                            t.small_behavior_prob))
-    if d["max_behavior_prob_spread"] > t.behavior_prob_spread:
+    if d["varying_behavior_prob_checked"] and d["max_behavior_prob_spread"] > t.behavior_prob_spread:
         message = (f"{d['varying_behavior_prob_pairs']} state-action pairs are logged with probabilities up to "
                    f"{d['max_behavior_prob_spread']:.3g} apart: several behaviour policies or a non-stationary logger")
         out.append(warning("varying_behavior_prob", message, d["max_behavior_prob_spread"], t.behavior_prob_spread))
@@ -634,7 +742,8 @@ def diagnose(data: OffPolicyBatch, *, gamma: float = 1.0, clip: float | None = N
         "ess_t": ess_t, "n_running_t": running_counts(length_counts), "log_target_survival_t": log_target_survival_t,
         "ess_t_collapse_step": ess_collapse_step(ess_t, log_relevance(log_target_survival_t, gamma), n, thresholds),
         **length_summary(length_counts), "n_terminated": int(n_terminated), "n_truncated": int(n_truncated),
-        **support_summary(data.target_probs, count, logp_min, episodes.state_space, thresholds),
+        **support_summary(data.target_probs, count, logp_min, episodes.state_space, thresholds,
+                          support_action_mass(data)),
         "small_behavior_prob_steps": int(n_small),
         "small_behavior_prob_steps_target_positive": int(n_small_target_positive),
         "min_behavior_prob_target_positive": math.exp(min_logp_target_positive)

@@ -66,7 +66,7 @@ from mcrl.logs._parquet import (
 )
 from mcrl.logs._quarantine import QUARANTINE_REASON, SKIPPED_LISTED, Quarantine, Skipped, checked_quarantine_path
 from mcrl.logs._sources import _nulls, open_source
-from mcrl.ope._data import OffPolicyBatch, StepObservations, StepValues
+from mcrl.ope._data import NO_STATE, OffPolicyBatch, StepObservations, StepValues, target_action_mass
 from mcrl.ope._fitted_q import fitted_q_spec
 from mcrl.policies._distributions import checked_log_probabilities
 from mcrl.policies._functions import ObservationFunction, softmax
@@ -82,9 +82,6 @@ TARGET_OUTPUTS = ("probs", "logits")
 OBSERVATION = "observation"
 """The canonical name of a feature-vector observation: one list column, or numbered columns ``observation_<j>``."""
 OBSERVATION_COMPONENT = re.compile(r"(.+)_(\d+)")
-NO_STATE = StateSpace.discrete(1, name=OBSERVATION)
-"""The state space of logs whose observations are feature vectors, or absent: one state (the estimators of the
-importance-sampling family never look at it; a Q model of the observations gives the doubly robust ones)."""
 
 ANY_NUMBER_OF_ACTIONS = np.iinfo(np.int64).max
 """What the row checks take as the number of actions before a target function's first block says it."""
@@ -413,6 +410,7 @@ class EvaluationChunks:
             if self.n_actions is None:  # the first block scored: the function's width is the number of actions
                 self.n_actions = probs.shape[1]
                 self._target = dataclasses.replace(self._target, n_actions=self.n_actions)
+            extra["step_target_probs"] = probs  # this block's only: its kept rows' sums go to the batch
             if self._fitted_q is not None:
                 extra |= {"fit_observation": observation, "fit_probs": probs}
         else:
@@ -476,16 +474,17 @@ class EvaluationChunks:
         parts = (np.concatenate([[0], np.cumsum(lengths[keep])]), columns["state"][rows], columns["action"][rows],
                  columns["reward"][rows], columns["terminated"][rows], columns["truncated"][rows],
                  columns["behavior_logp"][rows], self.state_space, self.n_actions, block.run_ids[keep])
+        mass = target_action_mass(columns["step_target_probs"][rows]) if "step_target_probs" in columns else None
         if isinstance(block, CleanBlock) and self._target.log_probs_in_range:  # every value passed the scan
             batch = OffPolicyBatch.trusted(EpisodeBatch.trusted(*parts), columns["target_logp"], self._target.probs,
-                                           self.target_name)
+                                           self.target_name, target_action_mass=mass)
         else:
             step_values = None if self._q_model is None else \
                 StepValues(columns["q_taken"][rows], columns["v"][rows], self._q_model.name)
             observations = None if self._fitted_q is None else \
                 StepObservations(columns["fit_observation"][rows], columns["fit_probs"][rows], self._fitted_q)
             batch = OffPolicyBatch(EpisodeBatch(*parts), columns["target_logp"][rows], self._target.probs,
-                                   self.target_name, step_values, observations)
+                                   self.target_name, step_values, observations, mass)
         if not self.has_policy_ids:
             return batch, None
         codes = columns["behavior_policy"][block.run_offsets[:-1][keep]]
@@ -525,6 +524,7 @@ class ConcatenatedBatches:
         self._template: OffPolicyBatch | None = None  # the first batch, whose spaces, target and names the whole has
         self._steps: dict[str, np.ndarray] = {}
         self._offsets = self._episode_id = np.zeros(0, np.int64)
+        self._mass: np.ndarray | None = None  # the batches' target_action_mass, added up
         self.n_steps = self.n_episodes = self.n_batches = 0
 
     def append(self, batch: OffPolicyBatch) -> None:
@@ -551,7 +551,7 @@ class ConcatenatedBatches:
         observations = None if first.step_observations is None else \
             StepObservations(steps["observation"], steps["probs"], first.step_observations.features)
         return OffPolicyBatch.trusted(episodes, steps["target_logp"], first.target_probs, first.target_name,
-                                      step_values, observations)
+                                      step_values, observations, self._mass)
 
     def _allocate(self, first: OffPolicyBatch, capacity: int) -> None:
         self._template = first
@@ -568,6 +568,8 @@ class ConcatenatedBatches:
             self._steps[name][self.n_steps:self.n_steps + n] = array
         self._offsets[self.n_episodes + 1:self.n_episodes + m + 1] = batch.episodes.offsets[1:] + self.n_steps
         self._episode_id[self.n_episodes:self.n_episodes + m] = batch.episodes.episode_id
+        if batch.target_action_mass is not None:
+            self._mass = batch.target_action_mass if self._mass is None else self._mass + batch.target_action_mass
         self.n_steps += n
         self.n_episodes += m
 

@@ -360,10 +360,14 @@ DIAGNOSTIC_GROUPS: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
         ("n_truncated", "episodes cut off (truncated)"),
     )),
     ("Support of the target", (
-        ("support_checked", "checked (needs a target policy table)"),
+        ("support_checked", "checked (needs a target policy table or a target function)"),
+        ("support_check", "which check: per state (\"states\") or per action (\"actions\")"),
+        ("support_unlogged_actions", "actions never logged anywhere"),
         ("support_violation_states", "visited states where the target uses actions never logged there"),
         ("support_violation_states_certain", "... of which certainly outside the behaviour's support"),
+        ("support_violation_states_uncertain", "... the others (their unlogged actions may just not be drawn yet)"),
         ("support_violation_mass", "target mass on unlogged actions per logged step"),
+        ("support_violation_step_share", "share of logged steps with more than 0.001 on unlogged actions"),
         ("support_violation_examples", "examples"),
     )),
     ("Logged behaviour probabilities", (
@@ -372,6 +376,7 @@ DIAGNOSTIC_GROUPS: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
         ("small_behavior_prob_steps", "steps with a small behaviour probability"),
         ("small_behavior_prob_steps_target_positive", "... of which the target takes the action"),
         ("min_behavior_prob_target_positive", "smallest behaviour probability of an action the target takes"),
+        ("varying_behavior_prob_checked", "checked (needs table states, not feature vectors)"),
         ("varying_behavior_prob_pairs", "pairs logged with different probabilities"),
         ("max_behavior_prob_spread", "largest spread of one pair's probabilities"),
         ("varying_behavior_prob_examples", "examples"),
