@@ -217,3 +217,12 @@ def test_scaling_md_gives_the_signature_of_confidence_interval():
     text = (Path(__file__).parents[1] / "docs" / "scaling.md").read_text()
     assert "`confidence_interval(confidence_level=0.95, *, name=None)`" in text
     assert "confidence_interval(level, name)" not in text
+
+
+def test_a_generator_seed_of_run_seeds_is_refused_saying_what_to_pass():
+    from mcrl._core.errors import McrlInputError
+    from mcrl.runs._multiseed import run_seeds
+
+    with pytest.raises(McrlInputError, match=r"a non-negative integer, a numpy SeedSequence, or None, got Generator"
+                                             r".*draw an int from it"):
+        run_seeds(lambda child: 0, np.random.default_rng(1), 2)

@@ -21,7 +21,9 @@ def as_seed_sequence(seed: SeedLike) -> np.random.SeedSequence:
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0):
         from mcrl._core.errors import McrlInputError
 
-        raise McrlInputError(f"seed must be a non-negative integer, got {seed!r}")
+        raise McrlInputError(f"seed must be a non-negative integer, a numpy SeedSequence, or None, got {seed!r}"
+                             + (" (a Generator seeds the control learners and the evaluation; here draw an int from "
+                                "it: int(rng.integers(2**63)))" if isinstance(seed, np.random.Generator) else ""))
     return np.random.SeedSequence(None if seed is None else int(seed))
 
 
