@@ -296,6 +296,12 @@ def test_help_is_readable_at_80_columns():
     assert "  --variance-reduction" in predict and "  --standard-errors / --no-standard-errors" in predict
 
 
+def test_mcrl_alone_prints_the_help_and_exits_with_status_2():
+    proc = run_cli(module="mcrl")
+    assert proc.returncode == 2 and proc.stdout.startswith("Usage: mcrl [OPTIONS] COMMAND") and "predict" in proc.stdout
+    assert "\\[" not in mcrl_process("control", "--help", columns=200).stdout  # no markup escapes in plain help
+
+
 def test_importing_the_cli_loads_no_heavy_library():
     heavy = ("numba", "scipy", "matplotlib", "pyarrow", "gymnasium")
     code = f"import sys, mcrl.cli; print(' '.join(m for m in {heavy!r} if m in sys.modules))"

@@ -222,6 +222,42 @@ def test_human_output_shows_the_estimates_and_the_warnings(logs):
     assert proc.stderr.splitlines() == [f"warning: {item['message']}" for item in warnings] != []
 
 
+def test_warnings_reach_a_terminal_once_wherever_the_tables_go(logs, tmp_path):
+    """The tables list the warnings: on a terminal they are not repeated on stderr; with the tables in a file, the
+    terminal still gets them as warning: lines (whether it is a terminal is asked of the command's own stdout)."""
+    pytest.importorskip("termios")
+    import os
+    import pty
+    import sys
+
+    args = [sys.executable, "-m", "mcrl", "evaluate", str(logs), "--target", "stick20", "--estimators", "wis",
+            "--ci", "t"]
+
+    def on_a_terminal(stream: str) -> tuple[bytes, bytes]:
+        controller, terminal = pty.openpty()
+        other = open(tmp_path / f"{stream}.txt", "wb")  # noqa: SIM115 - closed below
+        streams = {"stdout": terminal, "stderr": other} if stream == "stdout" else {"stdout": other, "stderr": terminal}
+        subprocess.run(args, **streams, timeout=300, check=True)
+        os.close(terminal)
+        other.close()
+        shown = b""
+        while True:
+            try:
+                chunk = os.read(controller, 65536)
+            except OSError:
+                break
+            if not chunk:
+                break
+            shown += chunk
+        os.close(controller)
+        return shown, (tmp_path / f"{stream}.txt").read_bytes()
+
+    terminal, stderr = on_a_terminal("stdout")  # tables on the terminal: they list the warnings, stderr stays quiet
+    assert b"many_zero_weights" in terminal and b"warning:" not in stderr
+    terminal, stdout = on_a_terminal("stderr")  # tables into a file: the terminal gets the warning: lines
+    assert b"many_zero_weights" in stdout and b"warning: " in terminal
+
+
 # ---------------------------------------------------------------------------------- other ways to give input
 
 

@@ -80,7 +80,8 @@ def run(argv: list[str] | None) -> int:
     except McrlInputError as error:
         refuse(str(error))
     except typer.TyperException as error:  # click's usage errors (typer vendors click)
-        if type(error).__name__ == "NoArgsIsHelpError":  # the help was printed already
+        if type(error).__name__ == "NoArgsIsHelpError":  # `mcrl` alone, or a group without its command
+            sys.stdout.write(error.ctx.get_help() + "\n")
             raise SystemExit(INPUT_ERROR_STATUS) from None
         refuse(error.format_message())
     except typer.Abort:

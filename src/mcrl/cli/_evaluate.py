@@ -5,7 +5,6 @@ partitioned (``--executor``) or over seeds (``--seeds``), with the report (``--r
 from __future__ import annotations
 
 import json
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +17,7 @@ from mcrl._core.errors import McrlInputError
 from mcrl._core.jsonable import json_ready
 from mcrl._core.spaces import StateSpace
 from mcrl.cli import _render as out
-from mcrl.cli._console import emit_json, rich_console, say, say_on_stderr, spinner
+from mcrl.cli._console import command_stdout, emit_json, rich_console, say, say_on_stderr, spinner
 from mcrl.cli._options import (
     BadEpisode,
     EnvOptions,
@@ -128,7 +127,7 @@ def evaluate(
     seeds: SeedsOption = 1,
     executor: Annotated[ExecutorName | None, typer.Option(
         "--executor", help="Evaluate the files of a Parquet folder as partitions on local (this machine's cores) or "
-                           "ray (pip install 'mcrl\\[ray]'); with --seeds, where the seeds run.")] = None,
+                           "ray (pip install 'mcrl[ray]'); with --seeds, where the seeds run.")] = None,
     ray_address: RayAddress = None,
 ) -> None:
     """Off-policy evaluation: estimate a target policy's value from logged episodes, with intervals and
@@ -267,7 +266,7 @@ def print_or_emit_evaluation(document: dict[str, Any], json_output: bool) -> Non
 def warnings_on_stderr(document: dict[str, Any], json_output: bool) -> None:
     """One ``warning: MESSAGE`` line on stderr per warning of the document, as every command gives them; not when
     the tables, which list them, went to the terminal (a person would read each twice)."""
-    if not json_output and sys.stdout.isatty():
+    if not json_output and command_stdout().isatty():  # sys.stdout is stderr while a command runs
         return
     for item in document["warnings"]:
         say_on_stderr(f"warning: {item['message']}")

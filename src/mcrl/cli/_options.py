@@ -234,7 +234,7 @@ class ExecutorName(StrEnum):
 
 ExecutorOption = Annotated[ExecutorName | None, typer.Option(
     "--executor", help="Where parallel work runs: local (this machine's cores: threads for compiled envs, processes "
-                       "for Gymnasium envs) or ray (pip install 'mcrl\\[ray]'). Default: this process; local with "
+                       "for Gymnasium envs) or ray (pip install 'mcrl[ray]'). Default: this process; local with "
                        "--seeds.")]
 
 
