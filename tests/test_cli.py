@@ -452,6 +452,10 @@ REFUSED_WITH_THEIR_REASON = {
                                                       "sets the sub-envs of Gymnasium's vector API that a policy "
                                                       "given as code or ONNX is stepped in; a table policy runs in "
                                                       "mcrl's own simulator"),
+    "the visit rule with TD": (["predict", "mcrl/RandomWalk1000-v0", "--policy", "uniform", "--method", "td",
+                                "--step-size", "5e-4", "--features", "aggregate:100", "--visit", "first-visit"],
+                               "--visit does not apply with --method td: TD bootstraps from the next values; the "
+                               "visit rule is Monte Carlo's (gradient-mc, least-squares)"),
     "the visit rule of the approximate methods": ([*RW, "--visit", "first-visit"],
                                                   "--visit does not apply with --method first-visit"),
     "a policy compared with itself": (["compare", "Blackjack-v1", "--policies", "stick20,stick20", "--episodes",

@@ -189,3 +189,18 @@ def test_how_a_table_env_ran_the_policy_is_a_note_not_a_warning(tmp_path):
                                  "--episodes", 100, "--json")
     assert status == 0 and "warning" not in stderr
     assert stderr.startswith("note: Blackjack-v1 is one of mcrl's table envs")
+
+
+def test_sub_envs_on_a_table_env_are_refused_with_the_reason(tmp_path):
+    (tmp_path / "agent.py").write_text("import numpy as np\n\n\ndef stick20(obs):\n"
+                                       "    return (obs[:, 0] < 20).astype(np.int64)\n\n\n"
+                                       "def zero(obs):\n    return np.zeros(len(obs))\n")
+    policy, critic = f"{tmp_path / 'agent.py'}:stick20", f"{tmp_path / 'agent.py'}:zero"
+    why = ("--envs does not apply with Blackjack-v1, one of mcrl's table envs: the policy is read as a table at every "
+           "state and simulated by the compiled kernel, in no vector env")
+    for args in (["predict", "Blackjack-v1", "--policy", policy], ["audit", "Blackjack-v1", "--policy", policy,
+                                                                    "--critic", critic]):
+        status, stdout, stderr = run_mcrl(*args, "--envs", 4, "--episodes", 50, "--json")
+        assert (status, stdout, stderr) == (2, "", f"error: {why}\n")
+    status, _, _ = run_mcrl("audit", "Blackjack-v1", "--policy", policy, "--critic", critic, "--episodes", 50, "--json")
+    assert status == 0  # without --envs: the table path

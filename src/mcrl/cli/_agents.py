@@ -23,6 +23,7 @@ from mcrl.cli._options import (
     RayAddress,
     Seed,
     check_executor_options,
+    refuse_options,
 )
 
 AUDIT_MIN_EPISODES = 2
@@ -42,6 +43,16 @@ def refuse_approximation_options(spec: str, *, n: int, ridge: float, standard_er
     refuse_unused_method_options(f"the start value of a policy given as code or ONNX ({spec}) without --method "
                                  "least-squares, gradient-mc, td or n-step-td", None, n=n, ridge=ridge,
                                  standard_errors=standard_errors)
+
+
+def refuse_envs_on_a_table_env(env_id: str, envs_given: bool, backend: str) -> None:
+    """McrlInputError for ``--envs`` with one of mcrl's table envs, where a policy given as code is read as a table
+    and run in the compiled simulator (no vector env), unless ``--backend gymnasium`` asks for Gymnasium's env."""
+    from mcrl.envs._builtins import BUILTINS, canonical_id
+
+    refuse_options(f"{env_id}, one of mcrl's table envs", {
+        "--envs": envs_given and backend != "gymnasium" and canonical_id(env_id) in BUILTINS},
+        why="the policy is read as a table at every state and simulated by the compiled kernel, in no vector env")
 
 
 def predict_agent(env_id: str, spec: str, episodes: int, *, seed: int, gamma: float, env_option: list[str] | None,
@@ -108,7 +119,8 @@ def audit(
         min=0, max=MAX_COUNT, metavar="K",
         help="Leave out the last K steps of each truncated episode, whose returns stop at the cut.")] = 0,
     env_option: EnvOptions = None,
-    envs: Annotated[int, typer.Option(min=1, help="Sub-envs stepped together by Gymnasium's vector API.")] = 64,
+    envs: Annotated[int | None, typer.Option(
+        min=1, help="Sub-envs stepped together by Gymnasium's vector API. Default 64.")] = None,
     executor: ExecutorOption = None,
     ray_address: RayAddress = None,
     plot: PlotDir = None,
@@ -118,11 +130,14 @@ def audit(
 
     The bias C(S_t) - G_t pooled over every visited step with an interval, at the start states, by time step, and
     a calibration table (docs/learned-agents.md)."""
+    from mcrl.envs._agents import DEFAULT_ENVS
     from mcrl.envs._registry import parse_env_options
     from mcrl.policies._functions import load_function
     from mcrl.prediction._agents import audit_critic
 
     check_executor_options(executor, ray_address)
+    refuse_envs_on_a_table_env(env_id, envs is not None, "auto")
+    envs = DEFAULT_ENVS if envs is None else envs
     if episodes < AUDIT_MIN_EPISODES:
         raise McrlInputError(f"--episodes must be at least {AUDIT_MIN_EPISODES} for an audit, got {episodes}: the "
                              "bias's interval (its verdict and --max-bias) needs two episodes")

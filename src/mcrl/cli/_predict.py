@@ -87,6 +87,10 @@ def prediction_exact(env, policy, result, gamma: float, enabled: bool):
     return solution, exact_values, out.prediction_errors(result.values, result.standard_error, exact_values)
 
 
+TD_METHODS = ("td", "n-step-td")
+"""The approximate methods that bootstrap: they have no visit rule (--visit is Monte Carlo's)."""
+
+
 def predict(
     env_id: EnvArgument,
     policy: PolicyOption,
@@ -164,6 +168,9 @@ def predict(
                    {"--replications": replications is not None and variance_reduction != "qmc"},
                    why="it sets the scramblings of qmc")
     given = {"--envs": envs is not None, "--visit": visit is not None}
+    refuse_options(f"--method {method.value}", {"--visit": given["--visit"] and method.value in TD_METHODS},
+                   why="TD bootstraps from the next values; the visit rule is Monte Carlo's (gradient-mc, "
+                       "least-squares)")
     visit = Visit.every_visit if visit is None else visit
     if is_function_spec(policy):  # only code steps vector envs: a policy table's run never imports them
         from mcrl.envs._agents import DEFAULT_ENVS
@@ -187,11 +194,12 @@ def predict(
         raise McrlInputError("--feature-bounds applies to --features with a policy given as code or ONNX (the "
                              "bounds of a table env are its states)")
     if is_function_spec(policy):  # a learned agent: mcrl.cli._agents (docs/learned-agents.md)
-        from mcrl.cli._agents import predict_agent, refuse_approximation_options
+        from mcrl.cli._agents import predict_agent, refuse_approximation_options, refuse_envs_on_a_table_env
 
         if features is not None:
             raise McrlInputError("--features applies to --method gradient-mc, least-squares, td or n-step-td")
         refuse_approximation_options(policy, n=n, ridge=ridge, standard_errors=standard_errors)
+        refuse_envs_on_a_table_env(env_id, given["--envs"], backend.value)
         return predict_agent(env_id, policy, episodes, seed=seed, gamma=gamma, env_option=env_option, n_envs=envs,
                              precision=precision, precision_rule=precision_rule.value, executor=executor,
                              ray_address=ray_address, backend=backend.value,
