@@ -127,6 +127,14 @@ def test_control_max_steps_truncates_every_episode_that_cannot_end():
     assert doc["settings"]["max_steps"] == 1
 
 
+def test_control_warns_of_episodes_cut_at_the_step_limit():
+    proc = run_cli("control", "FrozenLake-v1", "--episodes", 20_000, "--max-steps", 20, "--json")
+    cut = json.loads(proc.stdout)["n_truncated"]
+    assert proc.returncode == 0 and cut > 0
+    assert f"warning: {cut:,} of 20,000 episodes were cut at the step limit" in proc.stderr
+    assert "warning" not in run_cli("control", "Blackjack-v1", "--episodes", 20_000, "--json").stderr
+
+
 def test_control_human_output_shows_the_textbook_tables():
     proc = run_cli("control", "Blackjack-v1", "--episodes", 50_000)
     assert proc.returncode == 0, proc.stderr

@@ -258,6 +258,9 @@ def control(
         document = out.control_document(env, result, seed, summary)
         if run_dir is not None or resume is not None:  # the record's figures; its diagnostics' warnings on stderr
             document["run_dir"] = finish_cli_record(resume or run_dir, env, result, optimal, warn)
+        elif getattr(result, "n_truncated", 0):  # a record's diagnostics say it as their step-limit warning
+            warn(f"{result.n_truncated:,} of {result.n_episodes:,} episodes were cut at the step limit: their "
+                 "partial returns went into Q (raise --max-steps, or the env's max_episode_steps)")
     if save_policy is not None:
         from mcrl.policies._files import save_policy as write_policy
 

@@ -123,8 +123,10 @@ def list_environments() -> list[tuple[str, str]]:
         "any Gymnasium id with Discrete or Tuple-of-Discrete observations and Discrete actions "
         "(compiled from the P table when the env has one)",
     ))
-    entries.append((", ".join(COMPILED_ENVS), "learned agents (predict, audit with --policy given as code or ONNX): "
-                    "compiled twins of Gymnasium's classic control, the same episodes bit for bit"))
+    entries.append((", ".join(COMPILED_ENVS),
+                    "learned agents (predict, audit with --policy given as code or ONNX): compiled twins of "
+                    "Gymnasium's classic control (its steps bit for bit; resets drawn otherwise, so one seed gives "
+                    "other episodes)"))
     entries.append(("any other Gymnasium id", "learned agents, through Gymnasium's vector API (Box or Discrete "
                     "observations, Discrete actions)"))
     return entries

@@ -531,7 +531,9 @@ def predict_agent_approximate(env_id: str, policy, features, n_episodes: int, *,
     mc_low, mc_high, mc_se = t_interval_of_mean(returns, confidence_level)
     notes = []
     if not least_squares:
-        notes.append(f"{algorithm} gives no standard errors: the start value is x(S_0) . w with the final w "
+        named = {"gradient-mc": "gradient Monte Carlo", "semi-gradient-td": "semi-gradient TD" if (n or 1) == 1
+                 else f"{n}-step semi-gradient TD"}.get(algorithm, algorithm)
+        notes.append(f"{named} gives no standard errors: the start value is x(S_0) . w with the final w "
                      "(least squares gives intervals)")
     n_truncated = int(truncated.sum())
     if n_truncated:
