@@ -157,6 +157,11 @@ def test_a_table_of_nine_actions_fits_80_columns_with_the_greedy_actions_value_a
     table = [line for line in lines if line[:1] in "┏┃┡│└"]
     assert "…" not in proc.stdout and max(map(len, table)) <= 80
     assert any(line.rstrip(" │").endswith("│ any") for line in table)  # every action optimal: not 9 listed
+    four = mcrl_process("control", "FrozenLake-v1", "--episodes", "20000", columns=80).stdout.splitlines()
+    header = next(line for line in four if "visits" in line).split("┃")  # four actions: a Q column each, by name
+    assert [cell.strip() for cell in header[1:-1]] == ["state", "action", "left", "down", "right", "up", "SE",
+                                                       "visits", "best"]
+    assert "…" not in "\n".join(four) and max(len(line) for line in four if line[:1] in "┏┃┡│└") <= 80
 
 
 def test_exact_blackjack_prints_each_grid_once():

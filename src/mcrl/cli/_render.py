@@ -311,11 +311,12 @@ def control_table(env, result, optimal) -> tuple[Any, int]:
     states, left_out = first_rows(updated_states(result.visits))
     greedy = result.policy.greedy_actions()
     every_action = env.n_actions <= MAX_ACTION_COLUMNS
-    table = Table(title=f"greedy policy learned by {result.method}")
+    title = f"greedy policy learned by {result.method}" + (", Q of every action" if every_action else "")
+    table = Table(title=title)
     table.add_column("state")
     table.add_column("action")
     for a in range(env.n_actions) if every_action else ():
-        table.add_column(f"Q({action_label(env, a)})", justify="right")
+        table.add_column(action_label(env, a), justify="right")  # Q's column of the action
     if not every_action:
         table.add_column("Q", justify="right")  # of the greedy action
     q_se = getattr(result, "q_standard_error", None)
@@ -323,7 +324,7 @@ def control_table(env, result, optimal) -> tuple[Any, int]:
         table.add_column("SE", justify="right")  # the Monte Carlo standard error of Q(s, action)
     table.add_column("visits", justify="right")
     if optimal is not None:
-        table.add_column("optimal")
+        table.add_column("best", overflow="fold")  # the exact optimal actions
     for s in states:
         row = [observation_text(env.state_space, s), action_label(env, greedy[s])]
         row += [format_number(result.q[s, a]) for a in (range(env.n_actions) if every_action else [greedy[s]])]
@@ -382,7 +383,7 @@ def exact_table(env, solution, states: np.ndarray) -> tuple[Any, int]:
     table.add_column("state")
     table.add_column("v", justify="right")
     for a in range(env.n_actions) if every_action else ():
-        table.add_column(f"q({action_label(env, a)})", justify="right")
+        table.add_column(f"q({action_label(env, a)})", justify="right", overflow="fold")
     table.add_column("action")
     for s in shown:
         row = [observation_text(env.state_space, s), format_number(solution.v[s])]
