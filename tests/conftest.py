@@ -88,3 +88,19 @@ def mcrl_process(*args, columns: int = 120) -> subprocess.CompletedProcess:
         else:
             os.environ["COLUMNS"] = saved
     return subprocess.CompletedProcess(["mcrl", *map(str, args)], status, stdout, stderr)
+
+
+def read_terminal(controller: int) -> bytes:
+    """Everything written to a pseudo-terminal (``pty.openpty()``'s controller end, whose other end the writer has
+    closed); closes the controller."""
+    shown = b""
+    while True:
+        try:
+            chunk = os.read(controller, 65536)
+        except OSError:  # the writer's end is closed: all was read
+            break
+        if not chunk:
+            break
+        shown += chunk
+    os.close(controller)
+    return shown

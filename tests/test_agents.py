@@ -13,7 +13,7 @@ import gymnasium
 import numpy as np
 import pytest
 
-from conftest import run_mcrl
+from conftest import read_terminal, run_mcrl
 from mcrl._core.errors import McrlInputError
 from mcrl.prediction._agents import audit_critic, evaluate_agent
 
@@ -530,16 +530,7 @@ def test_a_progress_bar_is_drawn_on_a_terminal_only(tmp_path):
     env.pop("NO_COLOR", None)
     process = subprocess.run([str(a) for a in args], stdout=subprocess.PIPE, stderr=terminal, env=env, timeout=300)
     os.close(terminal)
-    drawn = b""
-    while True:
-        try:
-            chunk = os.read(controller, 65536)
-        except OSError:
-            break
-        if not chunk:
-            break
-        drawn += chunk
-    os.close(controller)
+    drawn = read_terminal(controller)
     assert process.returncode == 0
     assert json.loads(process.stdout)["n_episodes"] == 3000  # stdout, a pipe, holds the JSON alone
     assert b"/3000" in drawn and b"rolling out" in drawn, drawn[-400:]

@@ -21,7 +21,7 @@ import pyarrow.csv as pa_csv
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import mcrl_process
+from conftest import mcrl_process, read_terminal
 
 N_EPISODES = 20_000
 SEED = 11
@@ -240,17 +240,7 @@ def test_warnings_reach_a_terminal_once_wherever_the_tables_go(logs, tmp_path):
         subprocess.run(args, **streams, timeout=300, check=True)
         os.close(terminal)
         other.close()
-        shown = b""
-        while True:
-            try:
-                chunk = os.read(controller, 65536)
-            except OSError:
-                break
-            if not chunk:
-                break
-            shown += chunk
-        os.close(controller)
-        return shown, (tmp_path / f"{stream}.txt").read_bytes()
+        return read_terminal(controller), (tmp_path / f"{stream}.txt").read_bytes()
 
     terminal, stderr = on_a_terminal("stdout")  # tables on the terminal: they list the warnings, stderr stays quiet
     assert b"many_zero_weights" in terminal and b"warning:" not in stderr
