@@ -190,9 +190,8 @@ def shown(value) -> str:
 
 
 def seeded(config: ControlConfig) -> ControlConfig:
-    """``config`` with an integer seed: OS entropy when the seed is None (recorded, so a resume draws the same)."""
-    if config.seed is None:
-        return dataclasses.replace(config, seed=int(np.random.SeedSequence().entropy))
+    """``config`` with its seed as a plain int (a seed of None became the int of its OS entropy in
+    :func:`~mcrl.control._rounds.control_seed`, so a resume draws the same); a SeedSequence cannot be recorded."""
     if isinstance(config.seed, bool) or not isinstance(config.seed, int | np.integer):
         raise McrlInputError(f"a recorded run needs an integer seed (or None), got {config.seed!r}")
     return dataclasses.replace(config, seed=int(config.seed))
