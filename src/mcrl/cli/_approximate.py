@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from mcrl._core.errors import McrlInputError
-from mcrl.cli._console import emit_json, episode_progress, note, rich_console, say, spinner, warn, warn_if_cut
+from mcrl.cli._console import emit_json, episode_progress, note, rich_console, say, spinner, warn_if_cut
 from mcrl.cli._options import refuse_options
 
 ALGORITHMS = {"gradient-mc": "gradient-mc", "least-squares": "least-squares-mc", "td": "semi-gradient-td",
@@ -48,9 +48,9 @@ def warn_if_truncated(n_truncated: int, n_episodes: int, compared: bool) -> None
     values were compared with the exact ones, else a note that their returns are partial."""
     if compared:
         warn_if_cut(n_truncated, n_episodes)
-    elif n_truncated:
-        warn(f"{n_truncated:,} of {n_episodes:,} episodes were cut at the step limit: their returns are partial "
-             "(raise --max-steps or the env's max_episode_steps)")
+    else:
+        warn_if_cut(n_truncated, n_episodes, "their returns are partial (raise --max-steps or the env's "
+                                             "max_episode_steps)")
 
 
 def predict_approximate_command(env, pi, policy: str, method: str, features: str | None, episodes: int, *, seed: int,

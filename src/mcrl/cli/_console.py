@@ -91,12 +91,16 @@ def note(message: str) -> None:
     warnings.warn(message, CliNote, stacklevel=2)
 
 
-def warn_if_cut(n_truncated: int, n_episodes: int) -> None:
-    """The warning of a run compared with exact values when some of its episodes were cut at the step limit."""
+CUT_BESIDE_EXACT = ("their returns are partial, while the exact values assume episodes run to the end (raise "
+                    "--max-steps or the env's max_episode_steps to compare)")
+"""What episodes cut at the step limit mean for a run compared with exact values (:func:`warn_if_cut`'s default)."""
+
+
+def warn_if_cut(n_truncated: int, n_episodes: int, consequence: str = CUT_BESIDE_EXACT) -> None:
+    """The one warning of a run some of whose episodes were cut at the step limit, saying what it means for the
+    run (``consequence``; by default, for a run compared with exact values); nothing when none were cut."""
     if n_truncated:
-        warn(f"{n_truncated:,} of {n_episodes:,} episodes were cut at the step limit: their returns are partial, "
-             "while the exact values assume episodes run to the end (raise --max-steps or the env's "
-             "max_episode_steps to compare)")
+        warn(f"{n_truncated:,} of {n_episodes:,} episodes were cut at the step limit: {consequence}")
 
 
 def emit_json(document: dict[str, Any]) -> None:

@@ -27,6 +27,7 @@ from mcrl.cli._console import (
     say,
     spinner,
     warn,
+    warn_if_cut,
     write_figures,
 )
 from mcrl.cli._options import (
@@ -259,8 +260,8 @@ def control(
         if run_dir is not None or resume is not None:  # the record's figures; its diagnostics' warnings on stderr
             document["run_dir"] = finish_cli_record(resume or run_dir, env, result, optimal, warn)
         elif getattr(result, "n_truncated", 0):  # a record's diagnostics say it as their step-limit warning
-            warn(f"{result.n_truncated:,} of {result.n_episodes:,} episodes were cut at the step limit: their "
-                 "partial returns went into Q (raise --max-steps, or the env's max_episode_steps)")
+            warn_if_cut(result.n_truncated, result.n_episodes, "their partial returns went into Q (raise "
+                                                               "--max-steps, or the env's max_episode_steps)")
     if save_policy is not None:
         from mcrl.policies._files import save_policy as write_policy
 
