@@ -48,10 +48,10 @@ def refuse_approximation_options(spec: str, *, n: int, ridge: float, standard_er
 def refuse_envs_on_a_table_env(env_id: str, envs_given: bool, backend: str) -> None:
     """McrlInputError for ``--envs`` with one of mcrl's table envs, where a policy given as code is read as a table
     and run in the compiled simulator (no vector env), unless ``--backend gymnasium`` asks for Gymnasium's env."""
-    from mcrl.envs._builtins import BUILTINS, canonical_id
+    from mcrl.envs._builtins import is_builtin
 
     refuse_options(f"{env_id}, one of mcrl's table envs", {
-        "--envs": envs_given and backend != "gymnasium" and canonical_id(env_id) in BUILTINS},
+        "--envs": envs_given and backend != "gymnasium" and is_builtin(env_id)},
         why="the policy is read as a table at every state and simulated by the compiled kernel, in no vector env")
 
 

@@ -59,6 +59,11 @@ def builtin_ids() -> list[str]:
     return list(BUILTINS)
 
 
+def is_builtin(env_id: str) -> bool:
+    """Whether ``env_id`` (with or without its ``mcrl/`` prefix) names one of mcrl's own (table) environments."""
+    return canonical_id(env_id) in BUILTINS
+
+
 def canonical_id(env_id: str) -> str:
     """``env_id`` with the ``mcrl/`` prefix added when it names a built-in without it."""
     if env_id not in BUILTINS and MCRL_PREFIX + env_id in BUILTINS:

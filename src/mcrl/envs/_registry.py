@@ -20,7 +20,7 @@ from typing import Any
 
 from mcrl._core.errors import McrlInputError
 from mcrl.envs._base import Environment
-from mcrl.envs._builtins import BUILTINS, COMPILED_ENVS, canonical_id
+from mcrl.envs._builtins import BUILTINS, COMPILED_ENVS, canonical_id, is_builtin
 
 
 def make(env_id: str, *, backend: str = "auto", **options) -> Environment:
@@ -56,7 +56,7 @@ def is_known_environment(env_id: str) -> bool:
     """Whether :func:`make` knows ``env_id``: a built-in or a registered Gymnasium id."""
     import gymnasium
 
-    return canonical_id(env_id) in BUILTINS or env_id in gymnasium.registry
+    return is_builtin(env_id) or env_id in gymnasium.registry
 
 
 def make_builtin(env_id: str, options: dict[str, Any]) -> Environment:

@@ -487,9 +487,9 @@ def table_env_note(env_id: str, executor_given: bool) -> str:
 
 def table_environment(env_id: str, options: dict | None):
     """The environment when ``env_id`` names one of mcrl's own (table) environments, else None (a Gymnasium id)."""
-    from mcrl.envs._builtins import BUILTINS, canonical_id
+    from mcrl.envs._builtins import is_builtin
 
-    if canonical_id(env_id) not in BUILTINS:
+    if not is_builtin(env_id):
         return None
     from mcrl.envs._registry import make
 
