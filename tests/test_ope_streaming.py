@@ -721,6 +721,45 @@ def test_prefetching_keeps_the_order_raises_the_readers_errors_and_stops_when_le
     assert threading.active_count() == before and len(reads) <= 3
 
 
+ABANDONED_IN_A_CYCLE = """
+import faulthandler, gc, sys, time
+from mcrl._core.threads import prefetched, read_ahead, thread_pool
+
+def items(collect_at):
+    for i in range(10):
+        if i == collect_at:
+            time.sleep(0.3)   # the consumer has abandoned the iteration by now
+            gc.collect()      # the cyclic collector runs on the pool's worker, as it may at any allocation
+        yield i
+
+def abandoned(iteration, steps):
+    for _ in range(steps):
+        next(iteration)
+    cycle = [iteration]
+    cycle.append(cycle)   # only the cyclic collector can free it
+
+gc.disable()
+if sys.argv[1] == "prefetched":  # the reader thread waits for an item the pool's worker would close it on
+    abandoned(prefetched(read_ahead(items(3), thread_pool(1))), 1)
+else:  # the pool's worker closes the read-ahead whose item it is taking
+    abandoned(read_ahead(items(2), thread_pool(1)), 2)
+faulthandler.dump_traceback_later(30, exit=True)  # a deadlock exits 1 with every thread's stack
+time.sleep(1)
+print(thread_pool(1).submit(lambda: "the pool is free").result())
+"""
+
+
+@pytest.mark.parametrize("reader", ["prefetched", "read_ahead"])
+def test_an_iteration_abandoned_in_a_cycle_never_deadlocks_the_reading_pool(reader):
+    """The suite once hung in test_logs' property tests: a reader abandoned mid-file in a reference cycle, closed
+    by the garbage collector on the pool worker, waited for that worker (tests/test_ope_streaming.py)."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", ABANDONED_IN_A_CYCLE, reader], capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.strip() == "the pool is free", done.stderr[-2000:]
+
+
 def test_the_streaming_api_is_exported_from_mcrl_and_mcrl_ope():
     import mcrl.ope
     from mcrl.ope import _streaming

@@ -84,7 +84,8 @@ _END = object()
 def prefetched(chunks: Iterable, depth: int = 1) -> Iterator:
     """``chunks`` read ahead by a worker thread, at most ``depth`` chunks waiting: the reader fills the next chunk
     while the kernels (which release the GIL) work on this one. The reader's exceptions are raised here; leaving
-    the loop early stops the worker after the chunk it is reading."""
+    the loop early stops the worker after the chunk it is reading (see :func:`read_ahead` for an abandoned
+    iteration closed on another thread)."""
     buffer: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()
 
@@ -114,6 +115,7 @@ def prefetched(chunks: Iterable, depth: int = 1) -> Iterator:
 
     worker = threading.Thread(target=produce, name="mcrl-prefetch", daemon=True)
     worker.start()
+    consumer = threading.current_thread()
     try:
         while True:
             item, error = buffer.get()
@@ -125,4 +127,28 @@ def prefetched(chunks: Iterable, depth: int = 1) -> Iterator:
             del item
     finally:
         stop.set()
-        worker.join()
+        if threading.current_thread() is consumer:
+            worker.join()
+
+
+def read_ahead(items: Iterator, pool: ThreadPoolExecutor) -> Iterator:
+    """``items``, the next one taken by a worker of ``pool`` while the caller has this one.
+
+    Leaving the loop early waits for the item in flight, but only on the thread that iterated: an abandoned
+    iteration in a reference cycle is closed by the garbage collector on whichever thread it runs, and on the
+    pool's worker (which may be taking that very item) or on a :func:`prefetched` reader waiting for it, waiting
+    would deadlock the pool.
+    """
+    consumer = threading.current_thread()
+    ahead = pool.submit(next, items, None)
+    try:
+        while True:
+            item = ahead.result()
+            if item is None:
+                ahead = None
+                return
+            ahead = pool.submit(next, items, None)
+            yield item
+    finally:
+        if ahead is not None and not ahead.cancel() and threading.current_thread() is consumer:
+            ahead.exception()

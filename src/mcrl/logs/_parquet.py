@@ -1463,7 +1463,7 @@ def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chu
     which reads in a thread of its own), the batches are decoded in the calling thread, one column after the
     other.
     """
-    from mcrl._core.threads import thread_pool
+    from mcrl._core.threads import read_ahead, thread_pool
 
     try:
         n_groups = parquet.metadata.num_row_groups
@@ -1474,7 +1474,7 @@ def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chu
             batches = parquet.iter_batches(batch_size=chunk_rows, row_groups=[k], columns=columns,
                                            use_threads=parallel_decode)
             if parallel_decode:
-                batches = _read_ahead(batches, thread_pool(1))
+                batches = read_ahead(batches, thread_pool(1))
             while True:
                 record_batch = next(batches, None)
                 if record_batch is None:
@@ -1482,23 +1482,6 @@ def _record_batches(parquet: pq.ParquetFile, file: Path, columns: list[str], chu
                 yield record_batch
         except (OSError, pa.ArrowException) as error:
             raise McrlInputError(f"{file}: not a readable Parquet file ({error_first_line(error)})") from None
-
-
-def _read_ahead(items: Iterator, pool) -> Iterator:
-    """``items``, the next one taken by a worker of ``pool`` while the caller has this one; an abandoned
-    iteration waits for the one in flight."""
-    ahead = pool.submit(next, items, None)
-    try:
-        while True:
-            item = ahead.result()
-            if item is None:
-                ahead = None
-                return
-            ahead = pool.submit(next, items, None)
-            yield item
-    finally:
-        if ahead is not None:
-            ahead.cancel() or ahead.exception()
 
 
 def _concatenated(arrays: Sequence[np.ndarray]) -> np.ndarray:
