@@ -164,7 +164,7 @@ def test_predict_refuses_the_approximate_methods_options_without_one(tmp_path):
 @pytest.mark.parametrize("function, message", [
     ("wrong_shape", "returned an array of shape (64, 3) for 64 observations at step 0; expected [64, 2] "
                     "probabilities or [64] actions"),
-    ("nan", "returned probabilities [nan, nan] at step 0 (sub-env 0)"),
+    ("nan", "at step 0 (sub-env 0): the probabilities [nan, nan] are not finite"),
     ("raises", "raised RuntimeError: the model server is down (at step 0, called on the observations of all 64 "
                "sub-envs together)"),
     ("bad_action", "returned action 2 at step 0 (sub-env 0); actions are integers in [0, 1]"),

@@ -360,8 +360,8 @@ def test_aliased_error_names_model_state_and_observation():
 
 def test_bad_inputs_raise_one_line_errors():
     model = example_5_5()
-    for probs, pattern in (([[1.0]], "shape"), ([[0.7, 0.7]], "sum to 1.4"), ([[np.nan, 1.0]], "non-finite"),
-                           ([[-0.5, 1.5]], "negative")):
+    for probs, pattern in (([[1.0]], "shape"), ([[0.7, 0.7]], "sum to 1.4"), ([[np.nan, 1.0]], "are not finite"),
+                           ([[-0.5, 1.5]], r"are not all in \[0, 1\]")):
         with pytest.raises(McrlInputError, match=pattern):
             evaluate_policy(model, probs)
     with pytest.raises(McrlInputError, match="gamma"):

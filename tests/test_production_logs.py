@@ -429,3 +429,20 @@ def test_the_compiled_probability_pass_equals_its_numpy_twin(broken):
     stop = 1000 if first < 0 else first
     np.testing.assert_array_equal(logp[:stop], twin_logp[:stop])
     assert np.isneginf(logp[:stop]).any()  # the rows with probability 0 of the logged action
+
+
+@pytest.mark.parametrize("row, problem", [
+    ([0.25, 0.75], None),
+    ([1.0, 0.0, 0.0], None),
+    ([0.5, 0.5 + 9e-7], None),  # within the tolerance
+    ([0.5, 0.5 + 2e-6], "the probabilities [0.5, 0.500002] sum to 1.000002, not 1 (within 1e-06)"),
+    ([0.7, 0.7], "the probabilities [0.7, 0.7] sum to 1.4, not 1 (within 1e-06)"),
+    ([np.nan, 1.0], "the probabilities [nan, 1] are not finite"),
+    ([np.inf, 0.0], "the probabilities [inf, 0] are not finite"),
+    ([1.5, -0.5], "the probabilities [1.5, -0.5] are not all in [0, 1]"),  # sums to 1, yet no distribution
+])
+def test_one_wording_says_why_a_row_is_not_a_distribution_and_the_mask_agrees(row, problem):
+    from mcrl.policies._distributions import distribution_problem, distribution_rows
+
+    assert distribution_problem(np.array(row)) == problem
+    assert distribution_rows(np.array([row]))[0] == (problem is None)

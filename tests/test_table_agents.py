@@ -71,7 +71,7 @@ def test_a_policy_function_becomes_the_table_it_describes():
     with pytest.raises(McrlInputError, match=rf"returned an array of shape \({n}, 3\) for the {n} states"):
         policy_table(ObservationFunction.of_callable(lambda obs: np.full((len(obs), 3), 1 / 3), role="policy"), env)
     _, problems = policy_table(ObservationFunction.of_callable(lambda obs: np.full(len(obs), 2), role="policy"), env)
-    assert problems[0] == "returned action 2; actions are integers in [0, 1]"
+    assert problems[0] == "it returned action 2; actions are integers in [0, 1]"
 
 
 def test_a_policy_or_critic_may_answer_anything_where_the_episodes_never_go():
@@ -88,8 +88,8 @@ def test_a_policy_or_critic_may_answer_anything_where_the_episodes_never_go():
     unreachable = rollout_table_agent(env, nan_where([0, 1, 2, 3]), 2000, seed=4, critic=critic)
     plain = rollout_table_agent(env, ObservationFunction.of_callable(stick20, role="policy"), 2000, seed=4)
     np.testing.assert_array_equal(unreachable.returns, plain.returns)
-    with pytest.raises(McrlInputError, match=r", in state \[19\.0, [0-9.]+, [01]\.0\] \(which the episodes visit\), "
-                                             r"returned probabilities \[nan, nan\]"):
+    with pytest.raises(McrlInputError, match=r", in state \[19\.0, [0-9.]+, [01]\.0\] \(which the episodes visit\): "
+                                             r"the probabilities \[nan, nan\] are not finite"):
         rollout_table_agent(env, nan_where([19]), 2000, seed=4)
     inf_at_19 = ObservationFunction.of_callable(lambda obs: np.where(obs[:, 0] == 19, np.inf, 0.0), role="critic")
     with pytest.raises(McrlInputError, match=r"returned inf: values must be finite"):

@@ -24,9 +24,8 @@ import numpy as np
 
 from mcrl._core.checks import check_positive_int
 from mcrl._core.errors import McrlInputError
-from mcrl.policies._distributions import first_invalid_row, sampled_actions
+from mcrl.policies._distributions import PROBABILITY_TOLERANCE, distribution_problem, first_invalid_row, sampled_actions
 from mcrl.policies._functions import ObservationFunction
-from mcrl.policies._tabular import PROBABILITY_TOLERANCE
 
 DEFAULT_ENVS = 64
 """Sub-envs stepped together: a batch the agent is called on at every step."""
@@ -132,8 +131,7 @@ def agent_actions(policy: ObservationFunction, observation: np.ndarray, n_action
                              f"step {step}; expected [{n}, {n_actions}] probabilities or [{n}] actions")
     bad = first_invalid_row(output, np.zeros(n, np.int64), PROBABILITY_TOLERANCE)  # action 0: every row holds it
     if bad >= 0:
-        raise McrlInputError(f"policy {policy.name} returned probabilities {output[bad].tolist()} at step {step} "
-                             f"(sub-env {bad}): each row must be in [0, 1] and sum to 1 within {PROBABILITY_TOLERANCE}")
+        raise McrlInputError(f"policy {policy.name} at step {step} (sub-env {bad}): {distribution_problem(output[bad])}")
     return sampled_actions(output, uniforms)
 
 

@@ -22,8 +22,9 @@ from mcrl.envs._agents import AgentReturns
 from mcrl.envs._base import Environment
 from mcrl.envs._rollouts import simulate
 from mcrl.episodes._returns import discounted_returns
+from mcrl.policies._distributions import distribution_problem, distribution_rows
 from mcrl.policies._functions import ObservationFunction
-from mcrl.policies._tabular import PROBABILITY_TOLERANCE, TabularPolicy, distribution_rows
+from mcrl.policies._tabular import TabularPolicy
 
 __all__ = ["critic_table", "policy_table", "refuse_visited", "rollout_table_agent", "state_observations"]
 
@@ -49,14 +50,13 @@ def policy_table(policy: ObservationFunction, env: Environment) -> tuple[Tabular
             actions = output.astype(np.int64)
         bad = ~((actions == output) & (actions >= 0) & (actions < k))
         for i in np.flatnonzero(bad):
-            problems[i] = f"returned action {output[i]:g}; actions are integers in [0, {k - 1}]"
+            problems[i] = f"it returned action {output[i]:g}; actions are integers in [0, {k - 1}]"
         probs = np.zeros((n, k))
         probs[np.arange(n), np.where(bad, 0, actions)] = 1.0
     elif output.shape == (n, k):
         bad = ~distribution_rows(output)
         for i in np.flatnonzero(bad):
-            problems[i] = (f"returned probabilities {output[i].tolist()}: each row must be in [0, 1] and sum to 1 "
-                           f"within {PROBABILITY_TOLERANCE}")
+            problems[i] = distribution_problem(output[i])
         probs = np.where(bad[:, None], 1.0 / k, output)
     else:
         raise McrlInputError(f"policy {policy.name} returned an array of shape {output.shape} for the {n} states of "
@@ -72,7 +72,7 @@ def refuse_visited(what: str, problems: list[str | None], visited: np.ndarray, e
     if hit.any():
         state = int(visited[np.argmax(hit)])
         observation = state_observations(env)[state].tolist()
-        raise McrlInputError(f"{what}, in state {observation} (which the episodes visit), {problems[state]}")
+        raise McrlInputError(f"{what}, in state {observation} (which the episodes visit): {problems[state]}")
 
 
 def rollout_table_agent(env: Environment, policy: ObservationFunction, n_episodes: int, *,

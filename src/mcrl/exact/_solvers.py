@@ -26,7 +26,8 @@ from mcrl._core.checks import check_gamma
 from mcrl._core.errors import McrlInputError
 from mcrl._core.spaces import StateSpace
 from mcrl.envs._tabular import TabularMDP
-from mcrl.policies._tabular import PROBABILITY_TOLERANCE, TabularPolicy
+from mcrl.policies._distributions import distribution_problem, distribution_rows
+from mcrl.policies._tabular import TabularPolicy
 
 OPTIMAL_ACTION_TOLERANCE = 1e-9
 """An action is optimal when its ``q*`` is within this of the best action's (absolute)."""
@@ -177,15 +178,11 @@ def checked_policy(model: TabularMDP, probs) -> tuple[np.ndarray, StateSpace | N
             f"policy probabilities have shape {table.shape}, expected [{model.n_observations}, {model.n_actions}]"
             " (observations x actions)"
         )
-    bad = np.flatnonzero(~(np.isfinite(table) & (table >= 0)).all(axis=1))
-    if bad.size:
-        raise McrlInputError(f"policy row of observation {int(bad[0])} has a negative or non-finite probability")
-    sums = table.sum(axis=1)
-    bad = np.flatnonzero(np.abs(sums - 1.0) > PROBABILITY_TOLERANCE)
+    bad = np.flatnonzero(~distribution_rows(table))
     if bad.size:
         o = int(bad[0])
-        raise McrlInputError(f"policy probabilities of observation {o} sum to {sums[o]:.6g}, not 1")
-    return table / sums[:, None], state_space
+        raise McrlInputError(f"policy row of observation {o}: {distribution_problem(table[o])}")
+    return table / table.sum(axis=1)[:, None], state_space
 
 
 def describe_state(model: TabularMDP, s: int, state_space: StateSpace | None = None) -> str:

@@ -68,9 +68,15 @@ from mcrl.logs._quarantine import QUARANTINE_REASON, SKIPPED_LISTED, Quarantine,
 from mcrl.logs._sources import _nulls, open_source
 from mcrl.ope._data import NO_STATE, OffPolicyBatch, StepObservations, StepValues, target_action_mass
 from mcrl.ope._fitted_q import fitted_q_spec
-from mcrl.policies._distributions import checked_log_probabilities
+from mcrl.policies._distributions import (
+    PROBABILITY_TOLERANCE,
+    checked_log_probabilities,
+    distribution_problem,
+    distribution_rows,
+    row_text,
+)
 from mcrl.policies._functions import ObservationFunction, softmax
-from mcrl.policies._tabular import PROBABILITY_TOLERANCE, TabularPolicy
+from mcrl.policies._tabular import TabularPolicy
 
 POLICY_ID = "behavior_policy_id"
 TARGET_COLUMNS = ("target_prob", "target_logp")
@@ -708,19 +714,11 @@ class FunctionTarget:
 
 def probability_checks(label: str, probs: np.ndarray, output: np.ndarray, kind: str) -> list[Check]:
     """The row checks of a target function's probabilities ``[n, k]`` (``output``: what it returned,
-    probabilities or logits): each row finite, in [0, 1] and summing to 1 within 1e-6."""
-    sums = probs.sum(axis=1)
-    off = np.abs(sums - 1) > PROBABILITY_TOLERANCE
-    finite = np.isfinite(probs).all(axis=1)
+    probabilities or logits): each row a distribution (:func:`~mcrl.policies._distributions.distribution_problem`)."""
     if kind == "logits":
-        return [Check(label, ~finite, lambda i: f"the logits {row_text(output[i])} are not finite")]
-    in_range = ((probs >= 0) & (probs <= 1)).all(axis=1)
-    return [
-        Check(label, ~finite, lambda i: f"the probabilities {row_text(probs[i])} are not finite"),
-        Check(label, finite & ~in_range, lambda i: f"the probabilities {row_text(probs[i])} are not all in [0, 1]"),
-        Check(label, finite & in_range & off, lambda i: (
-            f"the probabilities {row_text(probs[i])} sum to {sums[i]:.10g}, not 1 (within {PROBABILITY_TOLERANCE})")),
-    ]
+        return [Check(label, ~np.isfinite(output).all(axis=1),
+                      lambda i: f"the logits {row_text(output[i])} are not finite")]
+    return [Check(label, ~distribution_rows(probs), lambda i: distribution_problem(probs[i]))]
 
 
 def checked_q_function(q_model, target) -> ObservationFunction | None:
@@ -770,10 +768,6 @@ def block_rows(rows: StepRows) -> str:
     if first_file == last_file:
         return f"rows {first}-{last} of {first_file}"
     return f"rows {first} of {first_file} to {last} of {last_file}"
-
-
-def row_text(values: np.ndarray) -> str:
-    return "[" + ", ".join(f"{value:.6g}" for value in values[:8]) + (", ..." if len(values) > 8 else "") + "]"
 
 
 def target_column_checks(table: pa.Table, column: str, columns: LogColumns) -> tuple[list[Check], np.ndarray]:

@@ -30,7 +30,8 @@ from mcrl._core.checks import is_int
 from mcrl._core.errors import McrlInputError
 from mcrl._core.files import RepeatedKeyError, object_without_repeated_keys
 from mcrl._core.spaces import StateSpace
-from mcrl.policies._tabular import PROBABILITY_TOLERANCE, TabularPolicy
+from mcrl.policies._distributions import distribution_problem, distribution_rows
+from mcrl.policies._tabular import TabularPolicy
 
 FORMAT = "mcrl.policy/1"
 METADATA_KEY = b"mcrl"
@@ -321,26 +322,11 @@ def probability_row(probs: Any, n_actions: int, where: str) -> np.ndarray:
 
 
 def check_probability_rows(probs: np.ndarray, where: Callable[[int], str]) -> None:
-    """McrlInputError naming the first row that is non-finite, negative or does not sum to 1 within 1e-6.
-
-    ``where(i)`` names row ``i`` in the message.
-    """
-    not_finite = ~np.isfinite(probs).all(axis=1)
-    negative = (probs < 0).any(axis=1)
-    sums = probs.sum(axis=1)
-    off = np.abs(sums - 1.0) > PROBABILITY_TOLERANCE
-    bad = np.flatnonzero(not_finite | negative | off)
-    if not bad.size:
-        return
-    i = int(bad[0])
-    row = ", ".join(repr(float(p)) for p in probs[i])
-    if not_finite[i]:
-        problem = f"probabilities [{row}] are not all finite"
-    elif negative[i]:
-        problem = f"probabilities [{row}] include a negative value"
-    else:
-        problem = f"probabilities [{row}] sum to {sums[i]:.10g}, not 1 (within {PROBABILITY_TOLERANCE})"
-    raise McrlInputError(f"{where(i)}: {problem}")
+    """McrlInputError naming the first row of ``probs`` that is not a distribution (``where(i)`` names row ``i``)."""
+    bad = np.flatnonzero(~distribution_rows(probs))
+    if bad.size:
+        i = int(bad[0])
+        raise McrlInputError(f"{where(i)}: {distribution_problem(probs[i])}")
 
 
 def read_parquet_policy(path: Path, read: Callable):

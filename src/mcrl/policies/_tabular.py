@@ -13,17 +13,10 @@ import numpy as np
 
 from mcrl._core.errors import McrlInputError
 from mcrl._core.spaces import StateSpace
+from mcrl.policies._distributions import PROBABILITY_TOLERANCE, distribution_problem, distribution_rows
 
-PROBABILITY_TOLERANCE = 1e-6
-"""How far a row of action probabilities may be from summing to 1."""
-
-
-def distribution_rows(probs: np.ndarray) -> np.ndarray:
-    """bool ``[n]``: which rows of ``probs`` (``[n, k]``) are distributions: finite, in [0, 1], summing to 1 within
-    :data:`PROBABILITY_TOLERANCE`."""
-    with np.errstate(invalid="ignore"):
-        return (np.isfinite(probs).all(axis=1) & (probs >= 0).all(axis=1) & (probs <= 1).all(axis=1)
-                & (np.abs(probs.sum(axis=1) - 1.0) <= PROBABILITY_TOLERANCE))
+__all__ = ["PROBABILITY_TOLERANCE", "TabularPolicy", "deterministic_policy", "epsilon_greedy_policy", "greedy_policy",
+           "uniform_policy"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -49,19 +42,13 @@ class TabularPolicy:
             raise McrlInputError(f"policy {self.name}: probabilities must have shape [{self.state_space.n}, n_actions]")
         if defined.shape != (self.state_space.n,):
             raise McrlInputError(f"policy {self.name}: 'defined' must have one entry per state")
-        bad = np.flatnonzero(defined & ~(np.isfinite(probs).all(axis=1) & (probs >= 0).all(axis=1)))
-        if bad.size:
-            raise McrlInputError(
-                f"policy {self.name}: state {self.state_space.to_json(int(bad[0]))} "
-                "has a negative or non-finite probability"
-            )
-        sums = probs.sum(axis=1)
-        bad = np.flatnonzero(defined & (np.abs(sums - 1.0) > PROBABILITY_TOLERANCE))
+        bad = np.flatnonzero(defined & ~distribution_rows(probs))
         if bad.size:
             s = int(bad[0])
             raise McrlInputError(
-                f"policy {self.name}: probabilities of state {self.state_space.to_json(s)} sum to {sums[s]:.6g}, not 1"
+                f"policy {self.name}: state {self.state_space.to_json(s)}: {distribution_problem(probs[s])}"
             )
+        sums = probs.sum(axis=1)
         probs = np.where(defined[:, None], probs / np.where(defined, sums, 1.0)[:, None], 1.0 / probs.shape[1])
         object.__setattr__(self, "probs", probs)
         object.__setattr__(self, "defined", defined)
