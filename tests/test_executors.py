@@ -430,6 +430,10 @@ def test_cli_evaluate_partitions_and_seeds(capsys, tmp_path):
     assert "note: dr and wdr left out of the default estimators" in stderr  # said, not silently dropped
     assert document["passes"] == 2 and "partitioned: 3 files reduced apart, 2 passes over each" in \
         document["estimates"]["wpdis"]["notes"]  # the notes said "streaming: 1 pass" of each file's first
+    status, _, stderr = run_cli(capsys, "evaluate", tmp_path, "--target", "uniform", "--executor", "local",
+                                "--estimators", "ois,dr")
+    assert status == 2 and stderr.startswith("error: --estimators dr with --executor: ") and \
+        "leave them out, or evaluate the log without --executor" in stderr  # not "give a Q model", refused here
     one_file = sorted(tmp_path.glob("*.parquet"))[0]
     status, _, stderr = run_cli(capsys, "evaluate", one_file, "--target", "uniform", "--executor", "local")
     assert status == 2 and stderr.startswith(f"error: --executor evaluates the files of a Parquet folder as "

@@ -155,6 +155,21 @@ def test_one_signed_rewards_put_ois_pdis_and_wpdis_on_the_log_scale_and_mixed_si
                "by Hall's 1/n Edgeworth term for the terms' skewness and kurtosis" in e.notes
 
 
+def test_on_policy_and_ois_of_the_same_terms_get_the_same_interval():
+    """A log whose target is its behaviour: ois's terms are on-policy's returns, and so is the interval (on-policy
+    once took the linear scale and Edgeworth's quantile, ois the log scale)."""
+    n = 30
+    rewards = seeded(12).integers(0, 4, n).astype(float)  # skewed enough that the two scales differ
+    rewards[:3] = 40.0
+    episodes = mcrl.EpisodeBatch(np.arange(n + 1), np.zeros(n, int), np.zeros(n, int), rewards, np.ones(n, bool),
+                                 np.zeros(n, bool), np.log(np.full(n, 0.5)), StateSpace.discrete(1), 2)
+    data = OffPolicyBatch(episodes, episodes.behavior_logp)
+    result = evaluate_estimators(data, ("on-policy", "ois"), ci="t-jackknife")
+    assert result["on-policy"].value == pytest.approx(result["ois"].value, rel=1e-12)
+    assert result["on-policy"].ci == pytest.approx(result["ois"].ci, rel=1e-12)
+    assert result["on-policy"].ci[0] > 0  # the log scale: a mean of nonnegative returns keeps its sign
+
+
 def test_jackknife_standard_errors_match_the_leave_one_out_kernel_and_the_mean_case():
     x = np.array([[1.0, 2.0, 4.0, 7.0]])
     loo = (x.sum() - x) / 3

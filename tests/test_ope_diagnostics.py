@@ -411,6 +411,16 @@ def test_one_heavy_episode_dominates():
     assert "dominant_episode" in codes(d)
 
 
+def test_two_episodes_of_equal_weight_up_to_rounding_do_not_dominate():
+    """Weights 2^5000 2^-5000 = 1 each, summed in log space: each holds half the weight within 2e-13, which once
+    warned that one holds more than 50%."""
+    k = 5000
+    up = [(0, 0, 0.5, 1.0)] * k + [(0, 1, 0.5, 0.25)] * k  # ratio 2, then 1/2
+    d = diagnose(off_policy_log([up, up[::-1]]))
+    assert d.max_weight == pytest.approx(0.5, rel=1e-9)
+    assert "dominant_episode" not in codes(d)
+
+
 def test_mostly_zero_weights():
     d = diagnose(one_step_log([0.0] * 600 + [1.0] * 400))
     assert codes(d) == {"many_zero_weights"}

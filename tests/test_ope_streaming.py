@@ -157,6 +157,33 @@ def test_episodes_of_10000_steps_with_weights_beyond_float64():
 # --------------------------------------------------------------------------------------------------- intervals
 
 
+def test_a_weight_that_passes_e745_and_comes_back_keeps_its_episodes_term_in_the_stream():
+    """Episode 0: ``rho = 2`` for K steps then ``1/2`` for K (weight 2^K midway, 1 at the end), reward 7 at the
+    end; episode 1 the other way round, reward 1; episode 2: 3 steps of weight 1/2, reward 2. Its pdis terms are
+    [7, 1, 1] (by hand): the estimate 3, the standard error sqrt(12 / 3). The stream once kept each episode's sum
+    at its largest weight's shift, e^-762 under it, so 7 became 0 and the standard error 1/3."""
+    k = 1100
+    log_ratio = np.concatenate([np.full(k, math.log(2)), np.full(k, -math.log(2)),
+                                np.full(k, -math.log(2)), np.full(k, math.log(2)), [-math.log(2), 0.0, 0.0]])
+    reward = np.zeros(len(log_ratio))
+    reward[[2 * k - 1, 4 * k - 1, 4 * k + 2]] = 7.0, 1.0, 2.0
+    offsets = np.array([0, 2 * k, 4 * k, 4 * k + 3])
+    n = len(log_ratio)
+    terminated = np.zeros(n, bool)
+    terminated[offsets[1:] - 1] = True
+    behavior_logp = np.full(n, math.log(0.5))
+    episodes = EpisodeBatch(offsets, np.zeros(n, np.int64), np.zeros(n, np.int64), reward, terminated,
+                            np.zeros(n, bool), behavior_logp, StateSpace.discrete(1), 2)
+    data = OffPolicyBatch(episodes, behavior_logp + log_ratio)
+    memory = evaluate_estimators(data, ("pdis",), ci="t")
+    for chunks in ([data], chunked(data, 2)):
+        streamed = evaluate_stream(chunks, ("pdis",))
+        assert streamed["pdis"].value == pytest.approx(3.0, rel=1e-9)
+        assert streamed["pdis"].standard_error == pytest.approx(2.0, rel=1e-9)
+        assert memory["pdis"].standard_error == pytest.approx(2.0, rel=1e-9)
+
+
+
 @pytest.mark.parametrize("options", [{}, {"gamma": 0.8, "clip": 2.0}])
 def test_t_intervals_equal_the_in_memory_t_intervals_with_a_given_q(options):
     data, q = random_logs(4, 300)

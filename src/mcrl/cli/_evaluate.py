@@ -877,6 +877,12 @@ def scaled_evaluate(logs: Path, *, target: str | None, target_column: str | None
             if left_out:
                 note(f"{' and '.join(left_out)} left out of the default estimators: their Q is cross-fitted over "
                      "positions in the whole log, which partitions evaluated apart do not have")
+        asked = [name for name in chosen if name in DOUBLY_ROBUST]
+        if asked:  # the library's advice, a Q table, is not an option of the command line with --executor
+            raise McrlInputError(f"--estimators {','.join(asked)} with --executor: their Q is cross-fitted over "
+                                 "positions in the whole log, which partitions evaluated apart do not have, and "
+                                 "--q-model needs one process; leave them out, or evaluate the log without "
+                                 "--executor (--stream for logs larger than memory)")
         check_evaluation_options(chosen, IntervalMethod.t, confidence_level, clip, truncate,
                                      target_column is not None, None)
         with spinner(f"evaluating the partitions of {logs} on {runner.name}"):

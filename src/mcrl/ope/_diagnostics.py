@@ -390,6 +390,12 @@ def below(value: float, threshold: float) -> bool:
     return value < threshold * (1.0 - 1e-9)
 
 
+def above(value: float, threshold: float) -> bool:
+    """``value > threshold`` by more than the rounding of log space (:func:`below`): two episodes of weight
+    ``2^5000 2^-5000 = 1`` each hold half the weight within 2e-13, and must not warn that one holds more."""
+    return value > threshold * (1.0 + 1e-9)
+
+
 def kish_ess(log_sum: np.ndarray, log_sum_sq: np.ndarray) -> np.ndarray:
     """``ESS = (sum w)^2 / sum w^2`` from ``log sum w`` and ``log sum w^2``, elementwise; 0 where every w is 0."""
     finite = log_sum > -np.inf
@@ -649,7 +655,7 @@ def warnings_of(d: dict, t: DiagnosticThresholds) -> tuple[dict, ...]:
         message = (f"Kish effective sample size is {100 * d['ess_fraction']:.3g}% of the {n} episodes, "
                    f"below {100 * t.ess_fraction_min:g}%")
         out.append(warning("low_ess_fraction", message, d["ess_fraction"], t.ess_fraction_min))
-    if d["max_weight"] > t.max_weight_share:
+    if above(d["max_weight"], t.max_weight_share):
         message = (f"one episode holds {100 * d['max_weight']:.3g}% of the total weight, "
                    f"more than {100 * t.max_weight_share:g}%")
         out.append(warning("dominant_episode", message, d["max_weight"], t.max_weight_share))

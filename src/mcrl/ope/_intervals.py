@@ -451,10 +451,11 @@ def scaled_t_interval(estimator: str, value: float, standard_error: float, n: in
     return t_interval(value, standard_error, n, confidence_level, df)
 
 
-ONE_SIGNED_ESTIMATORS = ("ois", "pdis", "wpdis")
-"""The estimators that are sums of weighted rewards with nonnegative weights: when every logged reward has one sign
-so do they, and ``t-jackknife`` puts their interval on the log scale (:func:`log_t_interval`; wis has its logit
-scale, and dr / wdr add a Q model's values, of any sign)."""
+ONE_SIGNED_ESTIMATORS = ("on-policy", "ois", "pdis", "wpdis")
+"""The estimators that are sums of weighted rewards with nonnegative weights (on-policy's weights are 1): when every
+logged reward has one sign so do they, and ``t-jackknife`` puts their interval on the log scale
+(:func:`log_t_interval`; wis has its logit scale, and dr / wdr add a Q model's values, of any sign). On a log whose
+target is its behaviour, on-policy and ois have the same terms, so the same interval."""
 
 
 def one_sign(x: np.ndarray) -> float:

@@ -157,9 +157,13 @@ def clipped_step(x, log_clip, log_cap, running):
 @nb.njit(cache=True, inline="always")
 def returns_step(w, r, d, gamma, with_dr, running):
     """The running sums after the return part of a step (``w`` its weight at the table row's shift, ``r = R_{t+1}``,
-    ``d = delta_t``): pdis and dr at the episode's shift, ``G``, ``gamma^{t+1}``."""
+    ``d = delta_t``): pdis and dr at the episode's shift, ``G``, ``gamma^{t+1}``.
+
+    The shift is the largest ``log w_t`` of the steps that added something (``r`` or ``d`` not 0), as the in-memory
+    kernel adds only those: a weight that rises by more than ``e^745`` over steps of reward 0 and comes back down
+    would otherwise leave the later rewards below the smallest float at its peak's shift, and the term 0."""
     log_w, log_raw, log_w_t, _, discount, g, shift, pdis, dr, n_clipped, capped = running
-    if log_w_t > -np.inf:
+    if log_w_t > -np.inf and discount != 0.0 and (r != 0.0 or (with_dr and d != 0.0)):
         if log_w_t > shift:
             scale = exp_nonpositive(shift - log_w_t)
             pdis *= scale
