@@ -113,10 +113,11 @@ def test_accumulator_kernel_matches_twin(data, gamma, first_visit, alpha):
     key = np.array([k for ep in data for k, _ in ep])
     reward = np.array([float(r) for ep in data for _, r in ep])
     offsets = np.concatenate([[0], np.cumsum([len(ep) for ep in data])]).astype(np.int64)
-    acc, v = accumulate_batch_kernel(key, reward, offsets, 4, gamma, first_visit, alpha)
-    acc_twin, v_twin = accumulate_batch_reference(key, reward, offsets, 4, gamma, first_visit, alpha)
+    acc, v, steady = accumulate_batch_kernel(key, reward, offsets, 4, gamma, first_visit, alpha)
+    acc_twin, v_twin, steady_twin = accumulate_batch_reference(key, reward, offsets, 4, gamma, first_visit, alpha)
     np.testing.assert_allclose(acc, acc_twin, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(v, v_twin, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(steady, steady_twin, rtol=1e-12, atol=1e-9)
 
 
 def test_truncated_episodes_are_counted(random_walk_env):
@@ -152,3 +153,22 @@ def test_a_policy_that_does_not_cover_a_visited_state_is_refused(random_walk_env
         predict_policy(random_walk_env, policy, 100, seed=0)
     with pytest.raises(McrlInputError, match="does not define state 3"):
         simulate(random_walk_env, policy, 100, seed=0)
+
+
+@pytest.mark.parametrize("method", ["first-visit", "every-visit"])
+def test_constant_step_standard_errors_match_the_spread_over_seeds(method):
+    """19-state walk, alpha = 0.05, 500 episodes, 200 seeds. Every-visit's returns of one episode are alike (a walk's
+    visits to a state share its exit), so the episode moves the estimate together: the standard errors once treated
+    each return as independent and were 2-4 times too small in the middle (coverage 28-40 %)."""
+    from mcrl import make, uniform_policy
+
+    env = make("mcrl/RandomWalk19-v0")
+    policy = uniform_policy(env.state_space, 1)
+    runs = [predict_policy(env, policy, 500, method=method, step_size=0.05, seed=seed) for seed in range(200)]
+    values = np.array([run.values for run in runs])
+    errors = np.array([run.standard_error for run in runs])
+    middle = [4, 9, 14]
+    spread = values.std(axis=0, ddof=1)[middle]
+    np.testing.assert_allclose(errors.mean(axis=0)[middle], spread, rtol=0.15)  # 200 seeds: spread known to 5 %
+    covered = (np.abs(values - np.linspace(-0.9, 0.9, 19)) <= 1.96 * errors).mean(axis=0)[middle]
+    assert (covered > 0.9).all() and (covered < 0.99).all(), covered

@@ -12,9 +12,19 @@ the estimate is the ratio ``v = sum_e S_e / sum_e N_e`` and its standard error (
 
     se(v) = sqrt(k / (k - 1) * sum_e (S_e - v N_e)^2) / sum_e N_e
 
-over the ``k`` episodes that visit ``x``. For first-visit MC (``N_e = 1``) this is the usual ``s / sqrt(k)``. For
-constant ``alpha`` it is the steady-state standard deviation of the exponentially weighted average,
-``sqrt(alpha / (2 - alpha)) * s``, with ``s`` the standard deviation of the counted returns.
+over the ``k`` episodes that visit ``x``. For first-visit MC (``N_e = 1``) this is the usual ``s / sqrt(k)``.
+
+For constant ``alpha`` the estimate after ``n`` counted returns is the weighted sum ``sum_j alpha (1 - alpha)^(n - j)
+G_j`` (plus ``(1 - alpha)^n`` of the initial 0), and an episode's returns, counted one after the other, weigh
+``alpha (1 - alpha)^(n - end_e) C_e`` with ``C_e = sum_i (1 - alpha)^(m_e - 1 - i) G_{e,i}`` over its ``m_e``
+counted returns. With episodes independent and alike, clustered by episode as above,
+
+    se(v)^2 = alpha^2 D sum_e (C_e - g B_e)^2 / (k - 1),   D = sum_e (1 - alpha)^(2 (n - end_e)),
+
+``B_e`` the ``C_e`` of returns all 1 and ``g = sum_e S_e / sum_e N_e`` the mean counted return. For first-visit MC
+(``m_e = 1``) this tends to the steady-state ``sqrt(alpha / (2 - alpha)) * s``; for every-visit MC it keeps that
+an episode's visits move the estimate together (by about ``1 - (1 - alpha)^m_e`` when their returns are alike, as in
+a random walk), which treating each return as independent understated 2-4 times.
 """
 
 from __future__ import annotations
@@ -61,6 +71,9 @@ TARGETS = ("v", "q")
 # and the sum of squared counted returns.
 K, S, N, SS, NN, SN, GG = range(7)
 N_ACCUMULATORS = 7
+# Columns of the constant-step accumulator: sum C_e^2, sum C_e B_e, sum B_e^2 and D (module docstring).
+CC, CB, BB, D = range(4)
+N_CONSTANT_STEP_ACCUMULATORS = 4
 
 
 @dataclass(frozen=True, eq=False)
@@ -144,18 +157,34 @@ def accumulate_episode(key, reward, first_flag, lo, hi, gamma, first_visit, epis
 
 
 @nb.njit(cache=True, inline="always")
-def constant_step_episode(key, reward, first_flag, returns, lo, hi, gamma, first_visit, v, alpha):
+def constant_step_episode(key, reward, first_flag, returns, lo, hi, gamma, first_visit, v, alpha, c_e, b_e,
+                          steady):
     """``v[S_t] += alpha * (G_t - v[S_t])`` for the counted steps of the episode in rows ``lo:hi``, in time order
-    (``returns`` a buffer for its ``G_t``; ``first_flag`` as :func:`accumulate_episode` left it)."""
+    (``returns`` a buffer for its ``G_t``; ``first_flag`` as :func:`accumulate_episode` left it), and the
+    episode's ``C_e``, ``B_e`` and each key's ``D`` added to ``steady`` (``[n_keys, 4]``, columns ``CC, CB, BB,
+    D``; ``c_e``, ``b_e``: zeroed scratch ``[n_keys]``, left zeroed)."""
     g = 0.0
     for k in range(hi - 1, lo - 1, -1):
         g = reward[k] + gamma * g
         returns[k] = g
+    decay = 1.0 - alpha
     for k in range(lo, hi):
         if first_visit and not first_flag[k]:
             continue
         x = key[k]
         v[x] += alpha * (returns[k] - v[x])
+        c_e[x] = decay * c_e[x] + returns[k]
+        b_e[x] = decay * b_e[x] + 1.0
+        steady[x, 3] *= decay * decay
+    for k in range(lo, hi):
+        x = key[k]
+        if b_e[x] > 0.0:
+            steady[x, 0] += c_e[x] * c_e[x]
+            steady[x, 1] += c_e[x] * b_e[x]
+            steady[x, 2] += b_e[x] * b_e[x]
+            steady[x, 3] += 1.0
+            c_e[x] = 0.0
+            b_e[x] = 0.0
 
 
 @nb.njit(cache=True, inline="always")
@@ -179,7 +208,8 @@ def accumulate_first_visits(key, reward, first_flag, lo, hi, gamma, episode_no, 
 
 @nb.njit(cache=True, nogil=True)
 def accumulate_batch_kernel(key, reward, offsets, n_keys, gamma, first_visit, alpha):
-    """Accumulators ``[n_keys, 7]`` and constant-step values ``[n_keys]`` over every episode of a batch."""
+    """Accumulators ``[n_keys, 7]``, and with a constant step (``alpha > 0``) the values ``[n_keys]`` and the
+    constant-step accumulators ``[n_keys, 4]`` (else empty), over every episode of a batch."""
     acc = np.zeros((n_keys, N_ACCUMULATORS), np.float64)
     v = np.zeros(n_keys, np.float64)
     stamp = np.full(n_keys, -1, np.int64)
@@ -188,13 +218,17 @@ def accumulate_batch_kernel(key, reward, offsets, n_keys, gamma, first_visit, al
     touched = np.empty(n_keys, np.int64)
     first_flag = np.empty(len(key), np.bool_)
     returns = np.empty(len(key) if alpha > 0.0 else 0, np.float64)
+    n_constant = n_keys if alpha > 0.0 else 0
+    steady = np.zeros((n_constant, N_CONSTANT_STEP_ACCUMULATORS), np.float64)
+    c_e = np.zeros(n_constant, np.float64)
+    b_e = np.zeros(n_constant, np.float64)
     for i in range(len(offsets) - 1):
         accumulate_episode(key, reward, first_flag, offsets[i], offsets[i + 1], gamma, first_visit, i, stamp,
                            s_e, n_e, touched, acc)
         if alpha > 0.0:
             constant_step_episode(key, reward, first_flag, returns, offsets[i], offsets[i + 1], gamma, first_visit,
-                                  v, alpha)
-    return acc, v
+                                  v, alpha, c_e, b_e, steady)
+    return acc, v, steady
 
 
 FirstVisits = namedtuple("FirstVisits", ["first_visit"])
@@ -289,7 +323,8 @@ def check_prediction_options(method: str, target: str, gamma: float, step_size: 
         raise McrlInputError(f"step size must be in (0, 1], got {step_size}")
 
 
-def result_from_accumulators(acc: np.ndarray, v_const: np.ndarray | None, shape: tuple[int, ...], *,
+def result_from_accumulators(acc: np.ndarray, v_const: np.ndarray | None, steady: np.ndarray | None,
+                             shape: tuple[int, ...], *,
                              n_episodes: int, n_steps: int, n_truncated: int, method: str, target: str,
                              gamma: float, step_size: float | None, state_space: StateSpace,
                              seconds: float) -> PredictionResult:
@@ -302,8 +337,8 @@ def result_from_accumulators(acc: np.ndarray, v_const: np.ndarray | None, shape:
             se = np.sqrt(k / (k - 1.0) * residual) / sum_n
             values = mean
         else:
-            variance = np.maximum(acc[:, GG] - sum_n * mean * mean, 0.0) / (sum_n - 1.0)
-            se = np.sqrt(step_size / (2.0 - step_size) * variance)
+            residual = np.maximum(steady[:, CC] - 2.0 * mean * steady[:, CB] + mean * mean * steady[:, BB], 0.0)
+            se = step_size * np.sqrt(steady[:, D] * residual / (k - 1.0))
             values = np.where(sum_n > 0, v_const, np.nan)
     se = np.where(k >= 2, se, np.nan)
     return PredictionResult(
@@ -330,11 +365,12 @@ def predict(batch: EpisodeBatch, *, method: str = "first-visit", target: str = "
     n_obs = batch.state_space.n
     key = batch.state if target == "v" else batch.state * batch.n_actions + batch.action
     n_keys = n_obs if target == "v" else n_obs * batch.n_actions
-    acc, v_const = accumulate_batch_kernel(key, batch.reward, batch.offsets, n_keys, float(gamma),
-                                           method == "first-visit", 0.0 if step_size is None else float(step_size))
+    acc, v_const, steady = accumulate_batch_kernel(key, batch.reward, batch.offsets, n_keys, float(gamma),
+                                                   method == "first-visit",
+                                                   0.0 if step_size is None else float(step_size))
     shape = (n_obs,) if target == "v" else (n_obs, batch.n_actions)
     return result_from_accumulators(
-        acc, v_const, shape, n_episodes=batch.n_episodes, n_steps=batch.n_steps, n_truncated=batch.n_truncated,
+        acc, v_const, steady, shape, n_episodes=batch.n_episodes, n_steps=batch.n_steps, n_truncated=batch.n_truncated,
         method=method, target=target, gamma=float(gamma), step_size=step_size, state_space=batch.state_space,
         seconds=time.perf_counter() - start,
     )
@@ -416,7 +452,7 @@ def predict_policy(env: Environment, policy: TabularPolicy, n_episodes: int, *, 
     policy.require_defined(np.flatnonzero(visited if target == "v" else visited.any(axis=1)),
                            f" (visited while simulating {env.id})")
     return result_from_accumulators(
-        acc, None, shape, n_episodes=n_episodes, n_steps=sum(p[1] for p in parts),
+        acc, None, None, shape, n_episodes=n_episodes, n_steps=sum(p[1] for p in parts),
         n_truncated=sum(p[2] for p in parts), method=method, target=target, gamma=float(gamma), step_size=None,
         state_space=env.state_space, seconds=time.perf_counter() - start,
     )
@@ -429,10 +465,11 @@ def _with_seconds(result: PredictionResult, seconds: float) -> PredictionResult:
 
 
 def accumulate_batch_reference(key: np.ndarray, reward: np.ndarray, offsets: np.ndarray, n_keys: int, gamma: float,
-                               first_visit: bool, alpha: float) -> tuple[np.ndarray, np.ndarray]:
+                               first_visit: bool, alpha: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Plain-Python twin of :func:`accumulate_batch_kernel` (used by the tests)."""
     acc = np.zeros((n_keys, N_ACCUMULATORS))
     v = np.zeros(n_keys)
+    steady = np.zeros((n_keys if alpha > 0.0 else 0, N_CONSTANT_STEP_ACCUMULATORS))
     for i in range(len(offsets) - 1):
         rows = range(offsets[i], offsets[i + 1])
         first_row = {}
@@ -449,13 +486,19 @@ def accumulate_batch_reference(key: np.ndarray, reward: np.ndarray, offsets: np.
             n_e[x] = n_e.get(x, 0.0) + 1.0
             acc[x, GG] += g * g
         if alpha > 0.0:
-            for k in rows:
+            counted = [k for k in rows if not first_visit or first_row[int(key[k])] == k]
+            for k in counted:
                 x = int(key[k])
-                if not first_visit or first_row[x] == k:
-                    v[x] += alpha * (returns[k] - v[x])
+                v[x] += alpha * (returns[k] - v[x])
+            for x in first_row:  # C_e, B_e: the episode's returns of x weighted as its last one will be
+                mine = [k for k in counted if int(key[k]) == x]
+                c = sum((1 - alpha) ** (len(mine) - 1 - i) * returns[k] for i, k in enumerate(mine))
+                b = sum((1 - alpha) ** (len(mine) - 1 - i) for i in range(len(mine)))
+                steady[x, D] = steady[x, D] * (1 - alpha) ** (2 * len(mine)) + 1.0
+                steady[x, [CC, CB, BB]] += [c * c, c * b, b * b]
         for x in first_row:
             acc[x] += [1.0, s_e[x], n_e[x], s_e[x] ** 2, n_e[x] ** 2, s_e[x] * n_e[x], 0.0]
-    return acc, v
+    return acc, v, steady
 
 
 def value_records(result) -> list[dict[str, Any]]:
