@@ -131,7 +131,8 @@ def agent_actions(policy: ObservationFunction, observation: np.ndarray, n_action
                              f"step {step}; expected [{n}, {n_actions}] probabilities or [{n}] actions")
     bad = first_invalid_row(output, np.zeros(n, np.int64), PROBABILITY_TOLERANCE)  # action 0: every row holds it
     if bad >= 0:
-        raise McrlInputError(f"policy {policy.name} at step {step} (sub-env {bad}): {distribution_problem(output[bad])}")
+        problem = distribution_problem(output[bad])
+        raise McrlInputError(f"policy {policy.name} at step {step} (sub-env {bad}): {problem}")
     return sampled_actions(output, uniforms)
 
 
