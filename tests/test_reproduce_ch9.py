@@ -50,6 +50,18 @@ def test_walk_projection_is_value_projection(truth, spec):
     assert truth.root_ve(truth.projection(spec)) < truth.root_ve(x @ np.ones(x.shape[1]) * 0.01)
 
 
+def test_the_projection_onto_order_20_polynomials_is_the_best_fit_of_their_span(truth):
+    """``s^0 .. s^20`` on [0, 1] and the shifted Chebyshev polynomials ``T_0 .. T_20`` span the same functions; the
+    latter are well conditioned, so their weighted least squares is the minimiser. The normal equations of the
+    powers (``cond`` about 1e30) once gave a sqrt(VE) 40 % above it."""
+    x = truth.features("polynomial:20")
+    s = x[:, 1]  # the state scaled to [0, 1]
+    chebyshev = np.polynomial.chebyshev.chebvander(2 * s - 1, 20)
+    best = chebyshev @ np.linalg.lstsq(chebyshev * np.sqrt(truth.mu)[:, None], truth.v * np.sqrt(truth.mu),
+                                       rcond=None)[0]
+    assert truth.root_ve(truth.projection("polynomial:20")) == pytest.approx(truth.root_ve(best), rel=0.01)
+
+
 def test_curve_checkpoints():
     assert list(rep.curve_checkpoints(5000, 100))[:3] == [50, 100, 150]
     assert list(rep.curve_checkpoints(3, 100)) == [1, 2, 3]

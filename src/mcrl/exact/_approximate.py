@@ -7,7 +7,9 @@ distribution ``mu = eta / sum eta`` of eq. 9.3 up to its normalisation):
 
 * :func:`value_projection` gives the weights every-visit Monte Carlo converges to, the ``mu``-weighted
   least-squares projection of ``v_pi`` onto the features, ``argmin_w sum_s mu(s) [v_pi(s) - x(s) . w]^2``
-  (the minimiser of ``VE``, eq. 9.1): ``w = (X' D X)^+ X' D v`` with ``D = diag(eta)``;
+  (the minimiser of ``VE``, eq. 9.1): ``w = (X' D X)^+ X' D v`` with ``D = diag(eta)``, solved as the least
+  squares of ``D^(1/2) X w = D^(1/2) v`` (:func:`weighted_least_squares`: the polynomials of order 20 on [0, 1] have
+  ``cond(D^(1/2) X)`` about 1e15, so ``X' D X`` is past float64 and its pseudo-inverse drops directions);
 * :func:`td_fixed_point` gives the TD fixed point ``w_TD = A^+ b`` (eq. 9.12) with
   ``A = sum_s eta(s) x(s) [x(s) - gamma sum_s' P_pi(s, s') x(s')]'`` and ``b = sum_s eta(s) r_pi(s) x(s)``
   (the expectations of eq. 9.11 under ``mu``; terminal states have features 0), where semi-gradient TD(0)
@@ -52,8 +54,18 @@ def value_projection(model: TabularMDP, probs, features: np.ndarray, gamma: floa
     eta = expected_visits(model, probs, 1.0)
     v = evaluate_policy(model, probs, gamma).v_model
     live = eta > 0
-    weighted = x[live] * eta[live, None]
-    return np.linalg.pinv(weighted.T @ x[live], hermitian=True) @ (weighted.T @ v[live])
+    return weighted_least_squares(x[live], v[live], eta[live])
+
+
+def weighted_least_squares(x: np.ndarray, y: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """float64 ``[n_features]``: the minimum-norm ``argmin_w sum_s weights(s) (y(s) - x(s) . w)^2`` (``x`` ``[S,
+    n_features]``, ``y`` and ``weights >= 0`` ``[S]``), by an SVD of ``diag(weights)^(1/2) x``, which keeps the
+    condition number that the normal equations square. Singular values under float64's epsilon relative to the
+    largest count as 0 (exactly collinear features); NumPy's default cut, ``S`` times higher, dropped a direction
+    of the order-20 polynomials on the 1000-state walk (smallest relative singular value 9e-16: sqrt(VE) 0.000241
+    against the 0.000230 of the shifted Chebyshev basis of the same span)."""
+    root = np.sqrt(weights)
+    return np.linalg.lstsq(x * root[:, None], y * root, rcond=np.finfo(np.float64).eps)[0]
 
 
 def td_fixed_point(model: TabularMDP, probs, features: np.ndarray, gamma: float = 1.0) -> np.ndarray:

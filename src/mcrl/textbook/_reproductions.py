@@ -765,9 +765,10 @@ class WalkTruth:
         """float64 ``[1000]``: the ``mu``-weighted projection of ``v`` onto ``spec``'s features (the minimiser of
         VE, where gradient MC converges): :func:`mcrl.exact.value_projection`'s weights, computed from ``mu`` and
         ``v`` held here instead of solving the model again for every basis (a test checks they agree)."""
+        from mcrl.exact._approximate import weighted_least_squares
+
         x = self.features(spec)
-        weighted = x * self.mu[:, None]
-        return x @ (np.linalg.pinv(weighted.T @ x, hermitian=True) @ (weighted.T @ self.v))
+        return x @ weighted_least_squares(x, self.v, self.mu)
 
     def root_ve(self, values: np.ndarray) -> np.ndarray:
         """``sqrt(VE)`` (eq. 9.1, weighted by ``mu``) of ``values`` ``[..., 1000]``, one per row."""
