@@ -165,7 +165,7 @@ def test_predict_refuses_the_approximate_methods_options_without_one(tmp_path):
     ("wrong_shape", "returned an array of shape (64, 3) for 64 observations at step 0; expected [64, 2] "
                     "probabilities or [64] actions"),
     ("nan", "at step 0 (sub-env 0): the probabilities [nan, nan] are not finite"),
-    ("raises", "raised RuntimeError: the model server is down (at step 0, called on the observations of all 64 "
+    ("raises", "raised RuntimeError: the model server is down (at step 0, called on the observations of 64 "
                "sub-envs together)"),
     ("bad_action", "returned action 2 at step 0 (sub-env 0); actions are integers in [0, 1]"),
     ("missing", "has no function 'missing'"),
@@ -285,14 +285,17 @@ def test_audit_exits_1_beyond_max_bias_and_2_for_a_bad_critic(tmp_path):
     common = ("audit", "CartPole-v1", "--policy", f"{agent}:policy", "--episodes", 300)
     status, stdout, stderr = run_mcrl(*common, "--critic", f"{agent}:critic", "--max-bias", 0.5, "--json")
     document = json.loads(stdout)
-    assert status == 1 and document["max_bias"]["exceeded"] and document["verdict"] == "overestimates"
+    assert status == 1 and not document["max_bias"]["within"] and document["verdict"] == "overestimates"
     status, _, stderr = run_mcrl(*common, "--critic", f"{agent}:critic", "--max-bias", 1000)
     assert status == 0, stderr
+    low, high = document["bias"]["ci"]  # a threshold the interval straddles: not shown within it, so it fails
+    status, _, stderr = run_mcrl(*common, "--critic", f"{agent}:critic", "--max-bias", (low + high) / 2)
+    assert status == 1 and f"is not within +/- {(low + high) / 2:g}: exit status 1" in stderr, stderr
     for name, message in (("critic_wrong_shape", "returned an array of shape (64, 5) for 64 observations at step "
                                                  "0; expected [64] (state values)"),
                           ("critic_nan", "returned nan at step 0 (sub-env 0): values must be finite"),
                           ("critic_raises", "raised KeyError: 'weights' (at step 0, called on the observations of "
-                                            "all 64 sub-envs together)")):
+                                            "64 sub-envs together)")):
         status, stdout, stderr = run_mcrl(*common, "--critic", f"{agent}:{name}")
         lines = stderr.strip().splitlines()
         assert status == 2 and stdout == "" and len(lines) == 1, stderr
@@ -585,3 +588,29 @@ def test_options_of_the_approximate_methods_are_refused_without_one(option, why)
     with pytest.raises(McrlInputError) as info:
         refuse_approximation_options("agent.py:policy", **{**settings, **option})
     assert str(info.value) == why
+
+
+def test_the_policy_and_critic_see_only_the_steps_of_counted_episodes():
+    """A function may be undefined where no episode needs it: at the last observation of an episode (CartPole's pole
+    past 12 degrees, whose action Gymnasium's autoreset step ignores) and on sub-envs whose episodes are all run.
+    They were called there too (a policy that refused a terminal observation stopped the run); the episodes are
+    the same bits either way."""
+    def terminal(obs):
+        return np.abs(obs[:, 2]) > 0.2095
+
+    def strict_policy(obs):
+        if terminal(obs).any():
+            raise ValueError("a terminal observation")
+        return weak_policy(obs)
+
+    def strict_critic(obs):
+        values = linear_critic(obs)
+        values[terminal(obs)] = np.nan
+        return values
+
+    plain = audit_critic("CartPole-v1", weak_policy, linear_critic, 100, seed=3, n_envs=16)
+    strict = audit_critic("CartPole-v1", strict_policy, strict_critic, 100, seed=3, n_envs=16)
+    episodes, strict_episodes = plain.evaluation.episodes, strict.evaluation.episodes
+    np.testing.assert_array_equal(strict_episodes.returns, episodes.returns)
+    np.testing.assert_array_equal(strict_episodes.critic_t, episodes.critic_t)
+    assert strict.bias.value == plain.bias.value

@@ -139,7 +139,7 @@ def test_the_command_line_audits_a_table_env(walk, tmp_path):
     status, out, err = run_mcrl("audit", WALK, "--policy", f"{tmp_path / 'agent.py'}:policy", "--critic",
                                 f"{tmp_path / 'agent.py'}:critic", "--episodes", 3000, "--max-bias", 0.05, "--json")
     document = json.loads(out)
-    assert status == 1 and document["verdict"] == "overestimates" and document["max_bias"]["exceeded"], err
+    assert status == 1 and document["verdict"] == "overestimates" and not document["max_bias"]["within"], err
     assert abs(document["bias"]["value"] - 0.2) < 4 * document["bias"]["standard_error"]
     status, out, err = run_mcrl("audit", WALK, "--policy", f"{tmp_path / 'agent.py'}:policy", "--critic",
                                 f"{tmp_path / 'agent.py'}:nothing", "--episodes", 10)

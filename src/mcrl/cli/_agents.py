@@ -160,7 +160,7 @@ def audit(
         document["figures"] = [str(path) for path in write_audit_figures(result, plot)]
     failed = max_bias is not None and result.exceeds(max_bias)
     if max_bias is not None:
-        document["max_bias"] = {"threshold": max_bias, "exceeded": failed,  # the gate: fails when undetermined
+        document["max_bias"] = {"threshold": max_bias, "within": not failed,  # passes only when shown within
                                 "undetermined": result.verdict == "undetermined"}
     for text in result.evaluation.notes:  # printed as note: lines when the command ends (cli._app.main)
         note(text)
@@ -180,7 +180,10 @@ def audit(
     for path in document.get("figures", []):
         say(console, f"wrote {path}")
     if failed:
-        warn(f"the bias's interval lies beyond +/- {max_bias}: exit status 1" if result.verdict != "undetermined" else
-             f"the bias's interval could not be computed, so it is not known to lie within +/- {max_bias}: exit "
+        low, high = bias["ci"]
+        warn(f"the bias's interval [{low:+.4g}, {high:+.4g}] is not within +/- {max_bias:g}: exit status 1 (the gate "
+             "passes a critic shown to be that close; more episodes narrow the interval)"
+             if result.verdict != "undetermined" else
+             f"the bias's interval could not be computed, so it is not known to lie within +/- {max_bias:g}: exit "
              "status 1")
     return 1 if failed else 0

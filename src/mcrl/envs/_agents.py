@@ -108,23 +108,24 @@ def called_at_step(function: ObservationFunction, observation: np.ndarray, step:
     try:
         return function(observation)
     except McrlInputError as error:
-        raise McrlInputError(f"{error} (at step {step}, called on the observations of all {len(observation)} "
+        raise McrlInputError(f"{error} (at step {step}, called on the observations of {len(observation)} "
                              "sub-envs together)") from None
 
 
 def agent_actions(policy: ObservationFunction, observation: np.ndarray, n_actions: int, uniforms: np.ndarray,
-                  step: int) -> np.ndarray:
-    """The actions ``[n_envs]`` the agent takes: drawn from its probabilities ``[n_envs, k]``, or its own actions
-    ``[n_envs]``; McrlInputError naming the policy and the step (and the sub-env, for a bad row or action) for an
-    exception, output of another shape or invalid values."""
+                  step: int, sub_envs: np.ndarray | None = None) -> np.ndarray:
+    """The actions ``[n]`` the agent takes on ``n`` observations: drawn from its probabilities ``[n, k]``, or its
+    own actions ``[n]``; McrlInputError naming the policy and the step (and the sub-env, ``sub_envs[i]`` for row
+    ``i`` when given, for a bad row or action) for an exception, output of another shape or invalid values."""
     output = called_at_step(policy, observation, step)
     n = len(observation)
+    sub_envs = np.arange(n) if sub_envs is None else sub_envs
     if output.shape == (n,):
         actions = output.astype(np.int64)
         if not ((actions == output) & (actions >= 0) & (actions < n_actions)).all():
             bad = int(np.argmax(~((actions == output) & (actions >= 0) & (actions < n_actions))))
             raise McrlInputError(f"policy {policy.name} returned action {output[bad]:g} at step {step} (sub-env "
-                                 f"{bad}); actions are integers in [0, {n_actions - 1}]")
+                                 f"{sub_envs[bad]}); actions are integers in [0, {n_actions - 1}]")
         return actions
     if output.shape != (n, n_actions):
         raise McrlInputError(f"policy {policy.name} returned an array of shape {output.shape} for {n} observations at "
@@ -132,17 +133,19 @@ def agent_actions(policy: ObservationFunction, observation: np.ndarray, n_action
     bad = first_invalid_row(output, np.zeros(n, np.int64), PROBABILITY_TOLERANCE)  # action 0: every row holds it
     if bad >= 0:
         problem = distribution_problem(output[bad])
-        raise McrlInputError(f"policy {policy.name} at step {step} (sub-env {bad}): {problem}")
+        raise McrlInputError(f"policy {policy.name} at step {step} (sub-env {sub_envs[bad]}): {problem}")
     return sampled_actions(output, uniforms)
 
 
 def critic_values(critic: ObservationFunction, kind: str, observation: np.ndarray, actions: np.ndarray,
-                  n_actions: int, step: int) -> np.ndarray:
-    """float64 ``[n_envs]``: a state-value critic's ``C(S_t)`` (output ``[n]``) or an action-value critic's
+                  n_actions: int, step: int, sub_envs: np.ndarray | None = None) -> np.ndarray:
+    """float64 ``[n]``: a state-value critic's ``C(S_t)`` (output ``[n]``) or an action-value critic's
     ``Q(S_t, A_t)`` (output ``[n, k]`` read at the actions taken); McrlInputError naming the step (and the
-    sub-env, for a value) for an exception, another shape or a value that is not finite."""
+    sub-env, ``sub_envs[i]`` for row ``i`` when given, for a value) for an exception, another shape or a value that
+    is not finite."""
     output = called_at_step(critic, observation, step)
     n = len(observation)
+    sub_envs = np.arange(n) if sub_envs is None else sub_envs
     expected = (n,) if kind == "v" else (n, n_actions)
     if output.shape != expected:
         raise McrlInputError(f"critic {critic.name} returned an array of shape {output.shape} for {n} observations at "
@@ -151,8 +154,8 @@ def critic_values(critic: ObservationFunction, kind: str, observation: np.ndarra
     values = output if kind == "v" else output[np.arange(n), actions]
     if not np.isfinite(values).all():
         bad = int(np.argmax(~np.isfinite(values)))
-        raise McrlInputError(f"critic {critic.name} returned {values[bad]} at step {step} (sub-env {bad}): values "
-                             "must be finite")
+        raise McrlInputError(f"critic {critic.name} returned {values[bad]} at step {step} (sub-env "
+                             f"{sub_envs[bad]}): values must be finite")
     return values
 
 
@@ -192,9 +195,20 @@ def rollout_agent(env_id: str, policy: ObservationFunction, n_episodes: int, *,
         keep_steps = critic is not None or keep_observations
         while running.any():
             observation = observation_rows(obs)
-            actions = agent_actions(policy, observation, n_actions, rng.random(n_envs), step)
+            # The policy and the critic see the steps of counted episodes only: not the last observation of an
+            # episode, whose action Gymnasium's autoreset step ignores, nor a sub-env whose episodes are all run.
+            playing = np.flatnonzero(running & ~resetting)
+            uniforms = rng.random(n_envs)  # drawn for every sub-env, so a sub-env's actions never depend on others
+            actions = np.zeros(n_envs, np.int64)
+            values = np.full(n_envs, np.nan)
+            if playing.size:
+                actions[playing] = agent_actions(policy, observation[playing], n_actions, uniforms[playing], step,
+                                                 playing)
+                if critic is not None:
+                    values[playing] = critic_values(critic, critic_kind, observation[playing], actions[playing],
+                                                    n_actions, step, playing)
             if critic is not None:
-                values_by_step.append(critic_values(critic, critic_kind, observation, actions, n_actions, step))
+                values_by_step.append(values)
             if keep_observations:
                 observations_by_step.append(observation)
             obs, reward, terminated, cut, _ = env.step(actions)

@@ -365,7 +365,8 @@ class CriticAudit:
             its distinct values when it takes at most ``CALIBRATION_BINS``).
         verdict: ``"overestimates"``, ``"underestimates"``, ``"consistent"`` (the interval holds 0) or
             ``"undetermined"`` (the interval is not finite: fewer than 2 episodes with steps, say).
-        truncated_steps: steps of truncated episodes in the pooled bias (their ``G_t`` understate the value);
+        truncated_steps: steps of truncated episodes in the pooled bias (their ``G_t`` leave out the rewards
+            after the cut);
         excluded_tail: the last steps of each truncated episode left out (``exclude_truncated_tail``).
         evaluation: the rollout's start value (:class:`AgentEvaluation`).
     """
@@ -384,12 +385,13 @@ class CriticAudit:
     evaluation: AgentEvaluation
 
     def exceeds(self, max_bias: float) -> bool:
-        """Whether the pooled bias fails the gate ``+/- max_bias`` (a CI pipeline's failure): True when its interval
-        lies beyond it, and when the interval is not finite (undetermined: not shown to be within it)."""
+        """Whether the pooled bias fails the gate ``+/- max_bias`` (a CI pipeline's failure): True unless its whole
+        interval lies within it, so the gate passes only a critic shown to be that close (a test of equivalence); a
+        run too short to show it fails, as an undetermined one (an interval that is not finite) does."""
         low, high = self.bias.interval
         if not (math.isfinite(low) and math.isfinite(high)):
             return True
-        return low > max_bias or high < -max_bias
+        return low < -max_bias or high > max_bias
 
     def to_dict(self) -> dict:
         return {
@@ -440,7 +442,8 @@ def audit_critic(env_id: str, policy, critic, n_episodes: int, *, critic_kind: s
     low, high, se = t_interval_of_mean(e.returns, confidence_level)
     notes = [] if not e.truncated.any() else [
         f"{some_of(int(e.truncated.sum()), len(e.returns))} truncated by the env's time limit: a truncated "
-        "episode's returns G_t stop at the cut and understate the value, most near the cut"]
+        "episode's returns G_t stop at the cut and leave out the rewards after it (low where rewards are "
+        "positive, as CartPole's; high where they are negative, as MountainCar's), most near the cut"]
     if table_env is not None:
         notes.append(table_env_note(env_id, executor is not None))
     evaluation = AgentEvaluation(env_id, policy.name, float(e.returns.mean()), se, confidence_level, (low, high),
