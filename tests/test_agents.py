@@ -367,7 +367,7 @@ def test_the_two_stage_rule_stops_short_at_the_episodes_allowed(frozenlake_value
     done = evaluate_agent("FrozenLake-v1", uniform4, 20_000, seed=4, n_envs=16, precision=0.01,
                           precision_rule="two-stage", options=NO_TIME_LIMIT)
     assert done.interval[1] - done.interval[0] == pytest.approx(0.02)
-    assert "the first 1000 episodes sized the run" in done.notes[0]
+    assert "the first 1,000 episodes sized the run" in done.notes[0]
     with pytest.raises(McrlInputError, match="precision rule must be one of confidence-sequence, two-stage"):
         evaluate_agent("FrozenLake-v1", uniform4, 2000, precision=0.01, precision_rule="stein")
 
@@ -394,7 +394,12 @@ def test_the_episodes_are_the_same_on_an_executor(tmp_path):
     policy = load_function(f"{tmp_path / 'agent.py'}:policy", role="policy")
     here = evaluate_agent("CartPole-v1", policy, 2500, seed=8)
     with LocalExecutor(2) as executor:
+        import time
+
+        start = time.perf_counter()
         there = evaluate_agent("CartPole-v1", policy, 2500, seed=8, executor=executor)
+        wall = time.perf_counter() - start
+    assert there.episodes.seconds <= wall  # the wall time of the blocks, not the sum of the workers' (was 2x)
     np.testing.assert_array_equal(here.episodes.returns, there.episodes.returns)
     np.testing.assert_array_equal(here.episodes.lengths, there.episodes.lengths)
     with pytest.raises(McrlInputError, match="give it as FILE.py:FUNCTION"):
@@ -614,3 +619,10 @@ def test_the_policy_and_critic_see_only_the_steps_of_counted_episodes():
     np.testing.assert_array_equal(strict_episodes.returns, episodes.returns)
     np.testing.assert_array_equal(strict_episodes.critic_t, episodes.critic_t)
     assert strict.bias.value == plain.bias.value
+
+
+def test_returns_that_never_vary_say_that_their_interval_has_no_width():
+    """MountainCar's uniform policy never reaches the flag in 200 steps: every return is -200."""
+    result = evaluate_agent("MountainCar-v0", lambda obs: np.full((len(obs), 3), 1 / 3), 20, seed=0)
+    assert result.standard_error == 0 and result.interval == (-200.0, -200.0)
+    assert "all 20 returns are -200: the standard error is 0 and the interval has no width" in " ".join(result.notes)

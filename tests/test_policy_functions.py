@@ -347,6 +347,13 @@ def test_a_model_whose_input_is_not_a_matrix_is_refused(tmp_path, onnxruntime):
     assert load_error(spec).endswith("has shape [None, 2, 2]; it must be [batch, d]")
 
 
+def test_a_model_with_a_fixed_batch_size_is_refused_when_loaded(tmp_path, onnxruntime):
+    spec = linear_softmax_model(tmp_path / "batch1.onnx", "float", batch_dim=1)
+    assert load_error(spec).endswith("has a fixed batch size of 1 (shape [1, 4]); mcrl calls it on blocks of any "
+                                     "number of rows: export it with a dynamic first axis (torch.onnx.export's "
+                                     "dynamic_axes)")
+
+
 def test_a_float32_output_becomes_float64(tmp_path, onnxruntime):
     spec = identity_model(tmp_path / "floats.onnx", "float", ["batch", 4])
     output = load_function(spec)(OBSERVATIONS)

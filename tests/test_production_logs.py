@@ -446,3 +446,17 @@ def test_one_wording_says_why_a_row_is_not_a_distribution_and_the_mask_agrees(ro
 
     assert distribution_problem(np.array(row)) == problem
     assert distribution_rows(np.array([row]))[0] == (problem is None)
+
+
+def test_an_action_of_probability_zero_is_never_drawn_from_a_row_summing_just_under_one():
+    """A float32 softmax with a masked last action sums to 1 - 2e-7 (accepted, within 1e-6); a uniform past that
+    sum once drew the last action, whose probability is 0."""
+    from mcrl.policies._distributions import sampled_actions
+
+    third = float(np.float32(1 / 3))
+    row = np.array([third, third, third - 2e-7, 0.0])
+    uniforms = np.array([0.0, 0.3, 0.5, 0.9999999, 1 - 2 ** -53])
+    actions = sampled_actions(np.repeat(row[None], len(uniforms), axis=0), uniforms)
+    assert actions.tolist() == [0, 0, 1, 2, 2]
+    exact = np.array([[0.25, 0.25, 0.5]] * 4)  # rows summing to 1: the bits of the plain inverse CDF
+    assert sampled_actions(exact, np.array([0.0, 0.25, 0.5, 0.99])).tolist() == [0, 1, 2, 2]

@@ -237,8 +237,8 @@ class ExecutorName(StrEnum):
 
 ExecutorOption = Annotated[ExecutorName | None, typer.Option(
     "--executor", help="Where parallel work runs: local (this machine's cores: threads for compiled envs, processes "
-                       "for Gymnasium envs) or ray (pip install 'mcrl[ray]'). Default: this process; local with "
-                       "--seeds.")]
+                       "for Gymnasium envs) or ray (pip install 'mcrl[ray]'). Default: this process (local with "
+                       "--seeds, where a command has it).")]
 
 
 def check_executor_options(executor: ExecutorName | None, ray_address: str | None) -> None:

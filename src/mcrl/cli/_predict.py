@@ -161,7 +161,8 @@ def predict(
     A table policy's values are compared with the exact ones. A policy given as code or ONNX (--policy
     agent.py:policy) gets its value from the env's start distribution with an interval, in any Gymnasium env with
     Box or Discrete observations. With --method least-squares, gradient-mc, td or n-step-td and --features F, a
-    linear approximation of its values: the weights and the start value."""
+    linear approximation of its values: its weights (in the JSON), compared with the exact values on a table env,
+    and for a policy given as code its start value. --seeds applies to table policies only."""
     from mcrl.cli._approximate import ALGORITHMS
     from mcrl.policies._functions import is_function_spec
 

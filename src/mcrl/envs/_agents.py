@@ -18,7 +18,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -40,7 +40,8 @@ class AgentReturns:
         lengths: int64 ``[n_episodes]``, steps of each episode.
         truncated: bool ``[n_episodes]``, the episodes the env cut off (their return is not the value).
         n_actions: the env's number of actions; observation_dim: ``d``.
-        n_envs: sub-envs stepped together; seconds: time spent stepping and calling the agent (and the critic).
+        n_envs: sub-envs stepped together; seconds: time spent stepping and calling the agent (and the critic);
+            on an executor, the wall time of its blocks (not the sum of the workers' times).
         critic_t, g_t: with a critic, float64 ``[n_steps]``: its value ``C(S_t)`` (or ``Q(S_t, A_t)``) and the
             Monte Carlo return ``G_t`` at every step, episode after episode (``offsets``, int64
             ``[n_episodes + 1]``); else None.
@@ -338,13 +339,15 @@ def rollout_blocks(env_id: str, policy: ObservationFunction, sizes: list[int], s
     tasks = [RolloutTask(env_id, absolute_spec(policy.name), size, block_seed, gamma, n_envs, options,
                          None if critic is None else absolute_spec(critic.name), critic_kind, keep_observations)
              for size, block_seed in zip(sizes, seeds, strict=True)]
+    start = time.perf_counter()
     if progress is None:
-        return concatenated_returns(executor.map(run_rollout_task, tasks, holds_gil=True))
-    parts = []
-    for group in executor_rounds(tasks, executor):
-        parts.extend(executor.map(run_rollout_task, group, holds_gil=True))
-        progress(sum(task.size for task in group))
-    return concatenated_returns(parts)
+        parts = executor.map(run_rollout_task, tasks, holds_gil=True)
+    else:
+        parts = []
+        for group in executor_rounds(tasks, executor):
+            parts.extend(executor.map(run_rollout_task, group, holds_gil=True))
+            progress(sum(task.size for task in group))
+    return replace(concatenated_returns(parts), seconds=time.perf_counter() - start)
 
 
 def executor_rounds(tasks: list, executor) -> list[list]:

@@ -33,13 +33,14 @@ def calibration_figure(audit):
     mean = np.array([row["return_mean"] for row in rows])
     low = np.array([row["return_ci"][0] for row in rows])
     high = np.array([row["return_ci"][1] for row in rows])
+    level = f"{100 * audit.evaluation.confidence_level:g}%"
     ax.errorbar(critic, mean, yerr=[mean - low, high - mean], fmt="o", color=POINT_COLOR, capsize=3,
-                label="mean Monte Carlo return, 95% interval")
+                label=f"mean Monte Carlo return, {level} interval\n(the steps of a decile taken as independent)")
     span = [min(critic.min(), low.min()), max(critic.max(), high.max())]
     ax.plot(span, span, color="grey", linestyle="--", linewidth=1, label="calibrated: return = critic")
     ax.set_xlabel(f"critic {'V(s)' if audit.critic_kind == 'v' else 'Q(s, a)'} (decile mean)")
     ax.set_ylabel("mean return G_t")
-    ax.set_title(f"{audit.critic} against Monte Carlo returns: {audit.verdict}", fontsize=9)
+    ax.set_title(f"{Path(audit.critic).name} against Monte Carlo returns:\n{audit.verdict}", fontsize=9)
     ax.legend(fontsize=8)
     return fig
 
@@ -52,9 +53,10 @@ def bias_by_step_figure(audit):
     low = np.array([bias.interval[0] for _, bias in audit.by_time_step])
     high = np.array([bias.interval[1] for _, bias in audit.by_time_step])
     ax.fill_between(steps, low, high, color=POINT_COLOR, alpha=0.25, linewidth=0)
-    ax.plot(steps, value, color=POINT_COLOR, label="C(S_t) - G_t at step t, 95% interval")
+    level = f"{100 * audit.evaluation.confidence_level:g}%"
+    ax.plot(steps, value, color=POINT_COLOR, label=f"C(S_t) - G_t at step t, {level} interval")
     pooled_low, pooled_high = audit.bias.interval
-    ax.axhspan(pooled_low, pooled_high, color=BAND_COLOR, alpha=0.3, label="pooled bias, 95% interval")
+    ax.axhspan(pooled_low, pooled_high, color=BAND_COLOR, alpha=0.3, label=f"pooled bias, {level} interval")
     ax.axhline(0.0, color="grey", linewidth=1)
     ax.set_xlabel("time step t")
     ax.set_ylabel("bias")

@@ -93,8 +93,9 @@ def first_invalid_row(probs: np.ndarray, action: np.ndarray, tolerance: float, l
 
 
 def sampled_actions(probs: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
-    """int64 ``[n]``: the action of each row of ``probs`` (``[n, k]``) drawn by inverse CDF from ``uniforms``
-    (``[n]`` in [0, 1)): the first ``a`` with ``u < sum_{b <= a} pi(b)``, the last action where rounding leaves the
-    sum below ``u``."""
+    """int64 ``[n]``: the action of each row of ``probs`` (``[n, k]``, rows summing to 1 within the tolerance)
+    drawn by inverse CDF from ``uniforms`` (``[n]`` in [0, 1)): the first ``a`` with ``u sum_b pi(b) < sum_{b <= a}
+    pi(b)``. Scaling ``u`` by the row's sum never draws an action of probability 0, which a row summing to 1 - 2e-7
+    (a float32 softmax) once gave the last action for ``u`` past its sum."""
     cumulative = np.cumsum(probs, axis=1)
-    return np.minimum((uniforms[:, None] >= cumulative).sum(axis=1), probs.shape[1] - 1)
+    return np.minimum((uniforms[:, None] * cumulative[:, -1:] >= cumulative).sum(axis=1), probs.shape[1] - 1)

@@ -402,6 +402,10 @@ def single_input(session: Any, spec: str, role: str) -> Any:
     if len(model_input.shape) != 2:
         raise McrlInputError(f"{role} {spec}: the model's input {model_input.name!r} has shape {model_input.shape}; "
                              "it must be [batch, d]")
+    if isinstance(model_input.shape[0], int):
+        raise McrlInputError(f"{role} {spec}: the model's input {model_input.name!r} has a fixed batch size of "
+                             f"{model_input.shape[0]} (shape {model_input.shape}); mcrl calls it on blocks of any "
+                             "number of rows: export it with a dynamic first axis (torch.onnx.export's dynamic_axes)")
     return model_input
 
 

@@ -118,7 +118,7 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
     compiled = table_env is None and runs_compiled(env_id, policy, backend, options)
     if compiled:
         notes.append(f"compiled {env_id} (bit for bit Gymnasium's dynamics) with the linear-softmax policy run "
-                     "inside the kernel")
+                     "inside the kernel, in this process" + (" (the executor was not used)" if executor else ""))
     if table_env is not None:
         notes.append(table_env_note(env_id, executor is not None))
     if table_env is not None and precision is None:
@@ -146,19 +146,23 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
         n = len(episodes.returns)
         reached = (high - low) / 2 <= precision * (1 + 1e-12)
         if precision_rule == "two-stage":
-            notes.append(f"two-stage interval (Stein 1945): the first {sizing} episodes sized the run and are not in "
-                         f"the estimate, the mean of the {n} episodes after them -/+ {precision:g}; its coverage is "
-                         "about nominal, but it is not valid at every n (--precision-rule confidence-sequence is)"
-                         + ("" if reached else f"; the {n_episodes} episodes allowed stopped it short: the t "
-                            f"interval of those {n} has half-width {(high - low) / 2:.4g}"))
+            notes.append(f"two-stage interval (Stein 1945): the first {sizing:,} episodes sized the run and are not "
+                         f"in the estimate, the mean of the {n:,} episodes after them -/+ {precision:g}; its coverage "
+                         "is about nominal, but it is not valid at every n (--precision-rule confidence-sequence is)"
+                         + ("" if reached else f"; the {n_episodes:,} episodes allowed stopped it short: the t "
+                            f"interval of those {n:,} has half-width {(high - low) / 2:.4g}"))
         else:
             notes.append("anytime-valid interval (asymptotic confidence sequence, Waudby-Smith et al. 2024): "
-                         + (f"stopped after {n} episodes, when its half-width reached {precision:g}" if reached else
-                            f"its half-width is {(high - low) / 2:.4g} after the {n} episodes allowed, above the "
+                         + (f"stopped after {n:,} episodes, its half-width {(high - low) / 2:.4g} within the "
+                            f"precision {precision:g} asked for" if reached else
+                            f"its half-width is {(high - low) / 2:.4g} after the {n:,} episodes allowed, above the "
                             f"precision {precision:g} asked for"))
     n_truncated = int(episodes.truncated.sum())
     if n_truncated:
         notes.append(time_limit_note(n_truncated, len(episodes.returns)))
+    if len(episodes.returns) >= 2 and se == 0:
+        notes.append(f"all {len(episodes.returns):,} returns are {episodes.returns[0]:g}: the standard error is 0 and "
+                     "the interval has no width, which says only that these episodes did not vary")
     return AgentEvaluation(env_id, policy.name, float(episodes.returns.mean()), se, confidence_level, (low, high),
                            gamma, episodes, tuple(notes), method)
 
