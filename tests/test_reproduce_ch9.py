@@ -91,6 +91,8 @@ def test_fig9_2_claims_fail_on_the_other_outcomes():
     far = rep.fig9_2_claims(0.01, 0.003, 0.01, 0.2, 64, 0.05, 0.29, [0.1] * 10)  # passed the old, looser claims
     assert not far[2].holds and not far[3].holds
     assert not rep.fig9_2_claims(0.01, 0.003, 0.01, 0.2, 4, 0.4, 0.40, [0.8] * 10)[2].holds  # the error too high
+    unconverged = rep.fig9_2_claims(0.144, 0.103, 0.57, 0.6, 4, 0.4, 0.29, [0.8] * 10)  # 2,000 episodes: TD far
+    assert not unconverged[0].holds and not unconverged[1].holds  # from its asymptote, so not its asymptotic values
 
 
 def test_fig9_5(tmp_path):

@@ -887,8 +887,9 @@ def reproduce_fig9_1(out_dir, *, episodes: int = FIG9_1_EPISODES, seed: SeedLike
               f"VE {ve:.5f} against the projection's {ve_projection:.5f}", ve < 1.25 * ve_projection),
         Claim("The on-policy distribution peaks at the start state and is smallest at the ends (Figure 9.1's mu)",
               "episodes start in the centre, state 500; the ends are rarely visited",
-              f"mu peaks at state index {start} (the book's {start + 1}) with {mu[start]:.5f}; ends "
-              f"{mu[0]:.2e} and {mu[-1]:.2e}", abs(start - 499) <= 1 and max(mu[0], mu[-1]) < 0.1 * mu[start]),
+              f"the exact mu of the model (a check of the solver the other claims rest on, not of this run) peaks "
+              f"at state index {start} (the book's {start + 1}) with {mu[start]:.5f}; ends {mu[0]:.2e} and "
+              f"{mu[-1]:.2e}", abs(start - 499) <= 1 and max(mu[0], mu[-1]) < 0.1 * mu[start]),
     ]
     figure = fig9_1_figure(v_true, result.values, projection, mu, episodes, out / "fig9_1.png")
     return finished("fig9.1", "Figure 9.1: gradient Monte Carlo with state aggregation on the 1000-state random walk",
@@ -1008,7 +1009,8 @@ def fig9_2_claims(ve_td: float, ve_mc: float, from_fixed: float, from_projection
               "(Example 9.2)",
               "the near-asymptotic TD approximation of Figure 9.2 (left) is farther from v_pi than Figure 9.1's MC one",
               f"VE {ve_td:.5f} (TD(0)) against {ve_mc:.5f} (gradient MC, the same features and episodes): "
-              f"{ve_td / ve_mc:.1f} times", ve_td > ve_mc),
+              f"{ve_td / ve_mc:.1f} times; TD(0) {from_fixed:.4f} from its fixed point (asymptotic below "
+              f"{PROJECTION_TOLERANCE})", ve_td > ve_mc and from_fixed < PROJECTION_TOLERANCE),
         Claim("Semi-gradient TD(0) converges to the TD fixed point (eq. 9.12), not to the minimum of VE",
               "linear semi-gradient TD(0) converges to w_TD (section 9.4)",
               f"max |v(s, w) - v(s, w_TD)| = {from_fixed:.4f} (tolerance {PROJECTION_TOLERANCE}); from the "
