@@ -442,7 +442,7 @@ def test_the_compiled_probability_pass_equals_its_numpy_twin(broken):
     ([1.5, -0.5], "the probabilities [1.5, -0.5] are not all in [0, 1]"),  # sums to 1, yet no distribution
 ])
 def test_one_wording_says_why_a_row_is_not_a_distribution_and_the_mask_agrees(row, problem):
-    from mcrl.policies._distributions import distribution_problem, distribution_rows
+    from mcrl.policies._tabular import distribution_problem, distribution_rows
 
     assert distribution_problem(np.array(row)) == problem
     assert distribution_rows(np.array([row]))[0] == (problem is None)

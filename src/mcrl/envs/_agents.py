@@ -24,8 +24,9 @@ import numpy as np
 
 from mcrl._core.checks import check_positive_int
 from mcrl._core.errors import McrlInputError
-from mcrl.policies._distributions import PROBABILITY_TOLERANCE, distribution_problem, first_invalid_row, sampled_actions
+from mcrl.policies._distributions import first_invalid_row, sampled_actions
 from mcrl.policies._functions import ObservationFunction
+from mcrl.policies._tabular import PROBABILITY_TOLERANCE, distribution_problem
 
 DEFAULT_ENVS = 64
 """Sub-envs stepped together: a batch the agent is called on at every step."""

@@ -22,9 +22,8 @@ from mcrl.envs._agents import AgentReturns
 from mcrl.envs._base import Environment
 from mcrl.envs._rollouts import simulate
 from mcrl.episodes._returns import discounted_returns
-from mcrl.policies._distributions import distribution_problem, distribution_rows
 from mcrl.policies._functions import ObservationFunction
-from mcrl.policies._tabular import TabularPolicy
+from mcrl.policies._tabular import TabularPolicy, distribution_problem, distribution_rows
 
 __all__ = ["critic_table", "policy_table", "refuse_visited", "rollout_table_agent", "state_observations"]
 

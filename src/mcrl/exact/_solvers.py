@@ -26,8 +26,7 @@ from mcrl._core.checks import check_gamma
 from mcrl._core.errors import McrlInputError
 from mcrl._core.spaces import StateSpace
 from mcrl.envs._tabular import TabularMDP
-from mcrl.policies._distributions import distribution_problem, distribution_rows
-from mcrl.policies._tabular import TabularPolicy
+from mcrl.policies._tabular import TabularPolicy, distribution_problem, distribution_rows
 
 OPTIMAL_ACTION_TOLERANCE = 1e-9
 """An action is optimal when its ``q*`` is within this of the best action's (absolute)."""

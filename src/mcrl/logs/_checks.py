@@ -25,7 +25,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from mcrl.policies._distributions import PROBABILITY_TOLERANCE
+from mcrl.policies._tabular import PROBABILITY_TOLERANCE
 
 ACTION, REWARD, PROB, LOGP, DISAGREE, UNDEFINED, ORDER, START_T, AFTER_END, DUPLICATE_T, T_STEP, UNENDED = range(12)
 """Slots after the ``m`` observation slots: check ``c`` is slot ``m + c``."""

@@ -60,7 +60,7 @@ from mcrl.logs._checks import (
     new_carry,
     scan_rows,
 )
-from mcrl.policies._distributions import PROBABILITY_TOLERANCE
+from mcrl.policies._tabular import PROBABILITY_TOLERANCE
 
 FORMAT = "mcrl.episodes/1"
 """The format tag written to, and required in, the ``mcrl`` schema metadata."""

@@ -57,7 +57,7 @@ from mcrl.ope._data import OffPolicyBatch, StepValues
 from mcrl.ope._fitted_q import fitted_step_values, q_features
 from mcrl.ope._names import DOUBLY_ROBUST, DR, ESTIMATORS, OIS, ON_POLICY, PDIS, WDR, WIS, WPDIS
 from mcrl.ope._q_influence import q_coefficients, q_influence, used_step_weights
-from mcrl.policies._distributions import PROBABILITY_TOLERANCE
+from mcrl.policies._tabular import PROBABILITY_TOLERANCE
 
 # Columns of the per-time-step table of a kernel pass. Row t holds sums over episodes at step t, each a multiple of
 # exp(SHIFT): WEIGHT = sum c w_t, REWARD = sum c w_t gamma^t R, DELTA = sum c w_t gamma^t delta_t; over the episodes

@@ -68,15 +68,15 @@ from mcrl.logs._quarantine import QUARANTINE_REASON, SKIPPED_LISTED, Quarantine,
 from mcrl.logs._sources import _nulls, open_source
 from mcrl.ope._data import NO_STATE, OffPolicyBatch, StepObservations, StepValues, target_action_mass
 from mcrl.ope._fitted_q import fitted_q_spec
-from mcrl.policies._distributions import (
+from mcrl.policies._distributions import checked_log_probabilities
+from mcrl.policies._functions import ObservationFunction, softmax
+from mcrl.policies._tabular import (
     PROBABILITY_TOLERANCE,
-    checked_log_probabilities,
+    TabularPolicy,
     distribution_problem,
     distribution_rows,
     row_text,
 )
-from mcrl.policies._functions import ObservationFunction, softmax
-from mcrl.policies._tabular import TabularPolicy
 
 POLICY_ID = "behavior_policy_id"
 TARGET_COLUMNS = ("target_prob", "target_logp")

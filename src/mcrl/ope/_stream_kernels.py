@@ -34,7 +34,7 @@ from mcrl.ope._estimators import (
     exp_any,
     exp_nonpositive,
 )
-from mcrl.policies._distributions import PROBABILITY_TOLERANCE
+from mcrl.policies._tabular import PROBABILITY_TOLERANCE
 
 # Rows of the moments table: the per-episode terms whose count, mean and squared deviations the t intervals read.
 # Unbiased estimators: their contributions; wpdis, wdr: influence values (their pseudo-values minus the estimate).

@@ -8,8 +8,8 @@ from mcrl._core.lazy import exports_by_module, lazy_exports
 _EXPORTS = exports_by_module(__name__, {
     "_tabular": (
         "TabularPolicy", "uniform_policy", "deterministic_policy", "greedy_policy", "epsilon_greedy_policy",
+        "PROBABILITY_TOLERANCE",
     ),
-    "_distributions": ("PROBABILITY_TOLERANCE",),
     "_files": ("load_policy", "save_policy"),
     "_functions": ("load_function", "ObservationFunction", "load_linear_softmax", "is_linear_softmax_file"),
 })

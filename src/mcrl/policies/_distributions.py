@@ -1,6 +1,6 @@
-"""Action distributions: what a row of action probabilities must be (:data:`PROBABILITY_TOLERANCE`,
-:func:`distribution_rows`, and :func:`distribution_problem`, the one wording of a row that is not one), the
-one-pass test of a block's rows, the log-probabilities of the actions taken, and sampling actions from them.
+"""Action distributions a function of observations returns for a block of steps: the one-pass test that each row is
+a distribution (as :func:`mcrl.policies._tabular.distribution_rows` defines one), the log-probabilities of the actions
+taken, and sampling actions from them.
 
 A target or a policy given as code returns every action's probability ``pi(. | S_t)``, float64 ``[n, k]``, for a
 block of observations. Every row must be a distribution (each value in [0, 1], summing to 1 within a tolerance)
@@ -13,38 +13,6 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
-
-PROBABILITY_TOLERANCE = 1e-6
-"""How far a row of action probabilities may be from summing to 1."""
-
-
-def distribution_rows(probs: np.ndarray) -> np.ndarray:
-    """bool ``[n]``: which rows of ``probs`` (``[n, k]``) are distributions: finite, in [0, 1], summing to 1 within
-    :data:`PROBABILITY_TOLERANCE`."""
-    with np.errstate(invalid="ignore"):
-        return (np.isfinite(probs).all(axis=1) & (probs >= 0).all(axis=1) & (probs <= 1).all(axis=1)
-                & (np.abs(probs.sum(axis=1) - 1.0) <= PROBABILITY_TOLERANCE))
-
-
-def row_text(values: np.ndarray) -> str:
-    """``[0.7, 0.7]``: a row of numbers for a message, its first 8 values."""
-    return "[" + ", ".join(f"{value:.6g}" for value in values[:8]) + (", ..." if len(values) > 8 else "") + "]"
-
-
-def distribution_problem(row: np.ndarray) -> str | None:
-    """Why ``row`` (float ``[k]``) is not a distribution, None if it is: ``the probabilities [0.7, 0.7] sum to 1.4,
-    not 1 (within 1e-06)``, ``... are not finite`` or ``... are not all in [0, 1]``. Every check of action
-    probabilities words its message with this, after the row's name and a colon."""
-    row = np.asarray(row, dtype=np.float64)
-    values = f"the probabilities {row_text(row)}"
-    if not np.isfinite(row).all():
-        return f"{values} are not finite"
-    if not ((row >= 0) & (row <= 1)).all():
-        return f"{values} are not all in [0, 1]"
-    total = float(row.sum())
-    if abs(total - 1.0) > PROBABILITY_TOLERANCE:
-        return f"{values} sum to {total:.10g}, not 1 (within {PROBABILITY_TOLERANCE})"
-    return None
 
 
 @nb.njit(cache=True, nogil=True)

@@ -30,8 +30,7 @@ from mcrl._core.checks import is_int
 from mcrl._core.errors import McrlInputError
 from mcrl._core.files import RepeatedKeyError, object_without_repeated_keys
 from mcrl._core.spaces import StateSpace
-from mcrl.policies._distributions import distribution_problem, distribution_rows
-from mcrl.policies._tabular import TabularPolicy
+from mcrl.policies._tabular import TabularPolicy, distribution_problem, distribution_rows
 
 FORMAT = "mcrl.policy/1"
 METADATA_KEY = b"mcrl"

@@ -13,10 +13,41 @@ import numpy as np
 
 from mcrl._core.errors import McrlInputError
 from mcrl._core.spaces import StateSpace
-from mcrl.policies._distributions import PROBABILITY_TOLERANCE, distribution_problem, distribution_rows
 
-__all__ = ["PROBABILITY_TOLERANCE", "TabularPolicy", "deterministic_policy", "epsilon_greedy_policy", "greedy_policy",
-           "uniform_policy"]
+__all__ = ["PROBABILITY_TOLERANCE", "TabularPolicy", "deterministic_policy", "distribution_problem",
+           "distribution_rows", "epsilon_greedy_policy", "greedy_policy", "row_text", "uniform_policy"]
+
+PROBABILITY_TOLERANCE = 1e-6
+"""How far a row of action probabilities may be from summing to 1."""
+
+
+def distribution_rows(probs: np.ndarray) -> np.ndarray:
+    """bool ``[n]``: which rows of ``probs`` (``[n, k]``) are distributions: finite, in [0, 1], summing to 1 within
+    :data:`PROBABILITY_TOLERANCE`."""
+    with np.errstate(invalid="ignore"):
+        return (np.isfinite(probs).all(axis=1) & (probs >= 0).all(axis=1) & (probs <= 1).all(axis=1)
+                & (np.abs(probs.sum(axis=1) - 1.0) <= PROBABILITY_TOLERANCE))
+
+
+def row_text(values: np.ndarray) -> str:
+    """``[0.7, 0.7]``: a row of numbers for a message, its first 8 values."""
+    return "[" + ", ".join(f"{value:.6g}" for value in values[:8]) + (", ..." if len(values) > 8 else "") + "]"
+
+
+def distribution_problem(row: np.ndarray) -> str | None:
+    """Why ``row`` (float ``[k]``) is not a distribution, None if it is: ``the probabilities [0.7, 0.7] sum to 1.4,
+    not 1 (within 1e-06)``, ``... are not finite`` or ``... are not all in [0, 1]``. Every check of action
+    probabilities words its message with this, after the row's name and a colon."""
+    row = np.asarray(row, dtype=np.float64)
+    values = f"the probabilities {row_text(row)}"
+    if not np.isfinite(row).all():
+        return f"{values} are not finite"
+    if not ((row >= 0) & (row <= 1)).all():
+        return f"{values} are not all in [0, 1]"
+    total = float(row.sum())
+    if abs(total - 1.0) > PROBABILITY_TOLERANCE:
+        return f"{values} sum to {total:.10g}, not 1 (within {PROBABILITY_TOLERANCE})"
+    return None
 
 
 @dataclass(frozen=True, eq=False)
