@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import mcrl
-from conftest import mcrl_process
+from conftest import mcrl_process, run_mcrl
 from mcrl.cli import _render as out
 
 TEXTBOOK_STATES = [[p, d, u] for p in range(12, 22) for d in range(1, 11) for u in (0, 1)]
@@ -720,3 +720,30 @@ def test_confidence_sets_the_level_of_control_compare_and_variance_reduced_inter
     status, _, stderr = run_mcrl("predict", "Blackjack-v1", "--policy", "stick20", "--episodes", 100,
                                  "--confidence", 0.9)
     assert status == 2 and stderr.startswith("error: --confidence sets the level of intervals, and a table's values")
+
+
+def test_json_nested_past_any_parser_is_one_line_wherever_it_is_read(tmp_path):
+    """A policy file, a run's config.json and JSON Lines logs nested deeper than Python's recursion limit raised
+    RecursionError tracebacks, and pyarrow's JSON reader ended the process (a segmentation fault) on a row 100,000
+    deep; a run's diagnostics.json was read unchecked."""
+    deep = "[" * 100_000 + "]" * 100_000
+    (tmp_path / "policy.json").write_text(deep)
+    status, _, stderr = run_mcrl("predict", "FrozenLake-v1", "--policy", tmp_path / "policy.json", "--episodes", 10)
+    assert status == 2 and stderr == f"error: {tmp_path / 'policy.json'}: not valid JSON (nested too deeply at line 1, " \
+                                     "column 1)\n"
+    log = tmp_path / "deep.jsonl"
+    log.write_text('{"episode_id": 0, "t": 0, "state": 0, "action": 0, "reward": 0.0, "terminated": true, '
+                   f'"truncated": false, "behavior_prob": 0.25, "extra": {deep}}}\n')
+    done = run_cli("evaluate", log, "--target", "uniform", "--env", "FrozenLake-v1", module="mcrl")  # a process
+    assert done.returncode == 2 and done.stderr == f"error: {log}: row 0 (line 1): not valid JSON Lines (nested too " \
+                                                   "deeply)\n", done.stderr[-500:]
+    run_dir = tmp_path / "run"
+    assert run_mcrl("control", "FrozenLake-v1", "--episodes", 200, "--run-dir", run_dir, "--json")[0] == 0
+    for written, expected in (("{oops", "not valid JSON"), ("[1]", "the run's diagnostics must be a JSON object"),
+                              ('{"warnings": "abc"}', "'warnings' must be a list of strings")):
+        (run_dir / "diagnostics.json").write_text(written)
+        status, _, stderr = run_mcrl("control", "--resume", run_dir)
+        assert status == 2 and stderr.startswith(f"error: {run_dir / 'diagnostics.json'}: {expected}"), stderr
+    (run_dir / "config.json").write_text(deep)
+    status, _, stderr = run_mcrl("control", "--resume", run_dir)
+    assert status == 2 and "config.json: not valid JSON (nested too deeply" in stderr and stderr.count("\n") == 1

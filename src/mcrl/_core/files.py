@@ -83,6 +83,16 @@ class RepeatedKeyError(ValueError):
         self.key = key
 
 
+def parsed_json(text: str | bytes) -> Any:
+    """``json.loads(text)`` of a file or option the user gave, each object's keys checked
+    (:func:`object_without_repeated_keys`); a document nested past Python's recursion limit raises
+    ``json.JSONDecodeError`` ("nested too deeply") as other invalid JSON does, never RecursionError."""
+    try:
+        return json.loads(text, object_pairs_hook=object_without_repeated_keys)
+    except RecursionError:
+        raise json.JSONDecodeError("nested too deeply", text if isinstance(text, str) else "", 0) from None
+
+
 def object_without_repeated_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     """``object_pairs_hook`` of ``json.loads``: the object, or :class:`RepeatedKeyError` for a key it holds twice."""
     document: dict[str, Any] = {}

@@ -427,16 +427,14 @@ def finish_cli_record(run_dir: Path, env, result: ControlResult, optimal, warn: 
     """Write the record's figures (unless they are newer than its result, as after resuming an ended run), pass
     the diagnostics' warnings to ``warn``; the ``run_dir`` entry of the JSON document."""
     from mcrl.runs._checkpoints import checkpoints
-    from mcrl.runs._records import DIAGNOSTICS, FIGURES, RESULT, write_run_figures
+    from mcrl.runs._records import DIAGNOSTICS, FIGURES, RESULT, recorded_warnings, write_run_figures
 
     run_dir = Path(run_dir)
     figures_dir, result_path = run_dir / FIGURES, run_dir / RESULT
     figures = sorted(figures_dir.glob("*.png")) if figures_dir.exists() else []
     if not figures or min(p.stat().st_mtime for p in figures) < result_path.stat().st_mtime:
         figures = write_run_figures(run_dir, env, result, optimal)
-    warnings = []
-    if (run_dir / DIAGNOSTICS).exists():
-        warnings = json.loads((run_dir / DIAGNOSTICS).read_text()).get("warnings", [])
+    warnings = recorded_warnings(run_dir / DIAGNOSTICS)
     for line in warnings:
         warn(f"diagnostics: {line}")
     return {"path": str(run_dir), "figures": [str(p) for p in figures], "warnings": warnings,

@@ -143,13 +143,18 @@ def unknown_environment_message(env_id: str, detail: str = "") -> str:
 
 def rejected_options_message(env_id: str, options: dict[str, Any], exc: Exception) -> str:
     """Name the option ``gymnasium.make`` rejected (all of them when the error does not say which)."""
-    text = one_line(exc)
+    text = clipped(one_line(exc))
     unexpected = re.search(r"unexpected keyword argument '([^']+)'", text)
     if unexpected:
         return f"{env_id}: unknown option {unexpected.group(1)!r}"
     named = [key for key in options if key in text] or list(options)
-    shown = ", ".join(f"{key}={options[key]!r}" for key in named)
+    shown = ", ".join(f"{key}={clipped(repr(options[key]))}" for key in named)
     return f"{env_id}: gymnasium.make rejected option {shown}: {type(exc).__name__}: {text}"
+
+
+def clipped(text: str, limit: int = 200) -> str:
+    """``text``, or its first ``limit`` characters and how many more there were (a message stays one line)."""
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text) - limit:,} more characters)"
 
 
 def one_line(exc: Exception) -> str:

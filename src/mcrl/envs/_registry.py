@@ -118,7 +118,7 @@ def option_value(text: str) -> Any:
         return PYTHON_LITERALS[text]
     try:
         return json.loads(text)
-    except ValueError:
+    except (ValueError, RecursionError):  # not JSON, or nested too deeply to be an option's value: the text
         return text
 
 

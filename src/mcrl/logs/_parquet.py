@@ -47,7 +47,7 @@ import pyarrow.parquet as pq
 from mcrl._core.arrow_columns import check_unique_columns, is_integer_or_bool
 from mcrl._core.checks import check_positive_int
 from mcrl._core.errors import McrlInputError, error_first_line
-from mcrl._core.files import object_without_repeated_keys
+from mcrl._core.files import parsed_json
 from mcrl._core.spaces import StateSpace
 from mcrl.episodes._batch import EpisodeBatch
 from mcrl.logs._checks import (
@@ -579,7 +579,7 @@ def parsed_metadata(schema: pa.Schema, file: Path) -> dict[str, Any] | None:
     if raw is None:
         return None
     try:
-        document = json.loads(raw, object_pairs_hook=object_without_repeated_keys)
+        document = parsed_json(raw)
     except (ValueError, UnicodeDecodeError) as error:
         raise McrlInputError(f"{file}: the 'mcrl' schema metadata is not valid JSON ({error})") from None
     if not isinstance(document, dict) or document.get("format") != FORMAT:

@@ -55,6 +55,22 @@ FORMAT_SUFFIXES = {".parquet": "parquet", ".csv": "csv", ".jsonl": "jsonl", ".nd
 
 JSON_BLOCK_BYTES = 1 << 22
 
+MAX_JSON_DEPTH = 64
+"""Blocks of JSON Lines nested deeper than this (a log's rows are 2 or 3 deep) are parsed by Python, whose errors
+name the row: pyarrow's reader ends the process with a segmentation fault on a row 100,000 deep."""
+
+
+def nested_deeper_than(chunk: bytes, depth: int) -> bool:
+    """Whether the brackets of ``chunk`` (``[``, ``{`` against ``]``, ``}``, strings not told apart: an over-count
+    only sends the block to Python's parser) open more than ``depth`` deep."""
+    if chunk.count(b"[") + chunk.count(b"{") <= depth:
+        return False
+    data = np.frombuffer(chunk, dtype=np.uint8)
+    opens = (data == ord("[")) | (data == ord("{"))
+    closes = (data == ord("]")) | (data == ord("}"))
+    steps = opens.astype(np.int32) - closes
+    return int(np.cumsum(steps[opens | closes]).max()) > depth
+
 
 def log_format(path: Path) -> str:
     """``"parquet"``, ``"csv"`` or ``"jsonl"`` from the path's suffix (a folder is Parquet)."""
@@ -312,6 +328,8 @@ class JsonLinesSource(TextSource):
             first_line += chunk.count(b"\n")
 
     def parsed(self, chunk: bytes, first_row: int, first_line: int) -> pa.Table | list[dict]:
+        if nested_deeper_than(chunk, MAX_JSON_DEPTH):  # pyarrow's reader crashes the process past about 10^5
+            return json_records(chunk, first_row, first_line, self.file)
         try:
             table = pa_json.read_json(pa.py_buffer(chunk), read_options=pa_json.ReadOptions(block_size=len(chunk) + 1))
             table.validate(full=True)  # pyarrow does not check that keys and strings are UTF-8
@@ -371,6 +389,8 @@ def json_records(chunk: bytes, first_row: int, first_line: int, file: Path) -> l
             value, i = decoder.raw_decode(text, i)
         except json.JSONDecodeError as error:
             raise McrlInputError(f"{file}: row {row} (line {line}): not valid JSON ({error.msg})") from None
+        except RecursionError:
+            raise McrlInputError(f"{file}: row {row} (line {line}): not valid JSON Lines (nested too deeply)") from None
         except ValueError as error:
             raise McrlInputError(f"{file}: row {row} (line {line}): {error}") from None
         if not isinstance(value, dict):

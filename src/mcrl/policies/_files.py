@@ -28,7 +28,7 @@ import pyarrow.parquet as pq
 from mcrl._core.arrow_columns import check_unique_columns, is_integer_or_bool
 from mcrl._core.checks import is_int
 from mcrl._core.errors import McrlInputError
-from mcrl._core.files import RepeatedKeyError, object_without_repeated_keys
+from mcrl._core.files import RepeatedKeyError, parsed_json
 from mcrl._core.spaces import StateSpace
 from mcrl.policies._tabular import TabularPolicy, distribution_problem, distribution_rows
 
@@ -232,7 +232,7 @@ def json_document(path: Path) -> dict[str, Any]:
     except OSError as error:
         raise McrlInputError(f"{path}: cannot read the policy file ({error.strerror or error})") from None
     try:
-        document = json.loads(text, object_pairs_hook=object_without_repeated_keys)
+        document = parsed_json(text)
     except RepeatedKeyError as error:
         raise McrlInputError(f"{path}: {error}") from None
     except json.JSONDecodeError as error:
@@ -346,7 +346,7 @@ def parquet_header(path: Path, schema: pa.Schema) -> dict[str, Any] | None:
     if raw is None:
         return None
     try:
-        header = json.loads(raw, object_pairs_hook=object_without_repeated_keys)
+        header = parsed_json(raw)
     except RepeatedKeyError as error:
         raise McrlInputError(f"{path}: the 'mcrl' schema metadata: {error}") from None
     except (ValueError, UnicodeDecodeError):

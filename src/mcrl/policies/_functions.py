@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from mcrl._core.errors import McrlInputError, first_line
-from mcrl._core.files import RepeatedKeyError, object_without_repeated_keys
+from mcrl._core.files import RepeatedKeyError, parsed_json
 
 __all__ = ["FUNCTION_SPEC_HELP", "LINEAR_SOFTMAX_KIND", "ObservationFunction", "is_function_spec",
            "is_linear_softmax_file", "load_function", "load_linear_softmax", "softmax"]
@@ -185,7 +185,7 @@ def read_linear_softmax(path: Path, label: str) -> tuple[np.ndarray, np.ndarray]
     if not path.is_file():
         raise McrlInputError(f"{label}: no such file {path}")
     try:
-        document = json.loads(path.read_text(encoding="utf-8"), object_pairs_hook=object_without_repeated_keys)
+        document = parsed_json(path.read_text(encoding="utf-8"))
     except RepeatedKeyError as error:
         raise McrlInputError(f"{label}: {error}") from None
     except UnicodeDecodeError:

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from mcrl._core.errors import McrlInputError
-from mcrl._core.files import RepeatedKeyError, object_without_repeated_keys, write_bytes_atomically
+from mcrl._core.files import RepeatedKeyError, parsed_json, write_bytes_atomically
 from mcrl.control._rounds import ControlConfig, RunState
 from mcrl.control._tabular import ReturnSums
 
@@ -172,7 +172,7 @@ def load_checkpoint(path: Path, recorded: dict, shape: tuple[int, int]) -> RunSt
 def read_manifest(path: Path) -> dict:
     """The manifest at ``path`` with its format, version and body checksum checked."""
     try:
-        manifest = json.loads(path.read_bytes(), object_pairs_hook=object_without_repeated_keys)
+        manifest = parsed_json(path.read_bytes())
     except OSError as error:
         raise CheckpointError(f"checkpoint {path}: cannot read it ({error.strerror or error})") from None
     except (json.JSONDecodeError, UnicodeDecodeError, RepeatedKeyError) as error:

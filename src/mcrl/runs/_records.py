@@ -42,7 +42,7 @@ from mcrl._core.errors import McrlInputError
 from mcrl._core.files import (
     RepeatedKeyError,
     fsync_directory,
-    object_without_repeated_keys,
+    parsed_json,
     remove_leftovers,
     write_atomically,
     write_bytes_atomically,
@@ -115,10 +115,11 @@ def read_recorded_config(run_dir: Path) -> dict[str, Any]:
     return document
 
 
-def config_document(path: Path) -> dict[str, Any]:
-    """The JSON object of a run's ``config.json``; McrlInputError saying why there is none."""
+def config_document(path: Path, what: str = "the run configuration") -> dict[str, Any]:
+    """The JSON object of a run's ``config.json`` (or another of its JSON files, ``what``); McrlInputError saying
+    why there is none."""
     try:
-        document = json.loads(path.read_text(encoding="utf-8"), object_pairs_hook=object_without_repeated_keys)
+        document = parsed_json(path.read_text(encoding="utf-8"))
     except OSError as error:
         raise McrlInputError(f"{path}: cannot read it ({error.strerror or error})") from None
     except UnicodeDecodeError:
@@ -126,8 +127,20 @@ def config_document(path: Path) -> dict[str, Any]:
     except (json.JSONDecodeError, RepeatedKeyError) as error:
         raise McrlInputError(f"{path}: not valid JSON ({error})") from None
     if not isinstance(document, dict):
-        raise McrlInputError(f"{path}: the run configuration must be a JSON object")
+        raise McrlInputError(f"{path}: {what} must be a JSON object")
     return document
+
+
+def recorded_warnings(path: Path) -> list[str]:
+    """The ``warnings`` of a run's ``diagnostics.json`` (none if the file is absent); McrlInputError for a file
+    that is not the diagnostics' JSON object with a list of strings there."""
+    if not path.exists():
+        return []
+    warnings = config_document(path, "the run's diagnostics").get("warnings", [])
+    if not isinstance(warnings, list) or not all(isinstance(line, str) for line in warnings):
+        raise McrlInputError(f"{path}: 'warnings' must be a list of strings (the diagnostics' own warnings); "
+                             "mcrl diagnose DIR writes them again")
+    return warnings
 
 
 def config_from_record(path: Path, recorded: dict[str, Any]) -> ControlConfig:
