@@ -729,8 +729,8 @@ def test_json_nested_past_any_parser_is_one_line_wherever_it_is_read(tmp_path):
     deep = "[" * 100_000 + "]" * 100_000
     (tmp_path / "policy.json").write_text(deep)
     status, _, stderr = run_mcrl("predict", "FrozenLake-v1", "--policy", tmp_path / "policy.json", "--episodes", 10)
-    assert status == 2 and stderr == f"error: {tmp_path / 'policy.json'}: not valid JSON (nested too deeply at line 1, " \
-                                     "column 1)\n"
+    assert status == 2 and stderr == f"error: {tmp_path / 'policy.json'}: not valid JSON (nested too deeply at " \
+                                     "line 1, column 1)\n"
     log = tmp_path / "deep.jsonl"
     log.write_text('{"episode_id": 0, "t": 0, "state": 0, "action": 0, "reward": 0.0, "terminated": true, '
                    f'"truncated": false, "behavior_prob": 0.25, "extra": {deep}}}\n')
