@@ -772,6 +772,15 @@ def test_skip_mode_needs_a_safe_quarantine_path_and_some_good_episodes(tmp_path,
     clean = load_for_evaluation(path, uniform_policy(BLACKJACK, 2), on_bad_episode="skip",
                                 quarantine_path=tmp_path / "clean.parquet")
     assert clean.skipped.n_episodes == 0 and pq.read_table(tmp_path / "clean.parquet").num_rows == 0
+    again = load_for_evaluation(path, uniform_policy(BLACKJACK, 2), on_bad_episode="skip",
+                                quarantine_path=tmp_path / "clean.parquet")  # a quarantine file is replaced
+    assert again.skipped.n_episodes == 0
+    other = tmp_path / "other.parquet"  # any other file is kept: it was once replaced by an empty quarantine
+    pq.write_table(table, other)
+    assert error_of(path, on_bad_episode="skip", quarantine_path=other) == (
+        f"quarantine file {other} exists and is not a quarantine file (it has no 'quarantine_reason' column), so it "
+        "would be lost; give another path or remove it")
+    assert pq.read_table(other).equals(table)
     hopeless = write_log(with_column(table, "reward", [NAN] * 6, pa.float64()), tmp_path / "hopeless", "parquet")
     message = error_of(hopeless, on_bad_episode="skip", quarantine_path=tmp_path / "all.parquet")
     assert message == f"{hopeless}: no episode is left to evaluate: all 3 episodes were set aside (see " \

@@ -37,7 +37,19 @@ def checked_quarantine_path(quarantine_path, on_bad_episode: str, path: Path, fi
                              f"{quarantine / 'quarantine.parquet'}")
     if not quarantine.name.lower().endswith(".parquet"):
         raise McrlInputError(f"quarantine file {quarantine}: it is written as Parquet; name it FILE.parquet")
+    if quarantine.exists() and not is_quarantine_file(quarantine):
+        raise McrlInputError(f"quarantine file {quarantine} exists and is not a quarantine file (it has no "
+                             f"{QUARANTINE_REASON!r} column), so it would be lost; give another path or remove it")
     return quarantine
+
+
+def is_quarantine_file(path: Path) -> bool:
+    """Whether ``path`` is a Parquet file with a ``quarantine_reason`` column (one an earlier read wrote, which a
+    new read may replace)."""
+    try:
+        return QUARANTINE_REASON in pq.read_schema(path).names
+    except (OSError, pa.ArrowException):
+        return False
 
 
 class Quarantine:
