@@ -355,7 +355,8 @@ def test_leftovers_of_a_killed_write_are_removed_on_resume(ended_run):
 
 @pytest.mark.parametrize("field, value, message", [
     ("seed", "zero", "field 'seed' must be an integer >= 0, got \"zero\""),
-    ("n_episodes", 2.5, "field 'n_episodes' must be an integer >= 1, got 2.5"),
+    ("n_episodes", 2.5, "field 'n_episodes' must be an integer in [1, 1e+15], got 2.5"),
+    ("n_episodes", 10 ** 15 + 1, "field 'n_episodes' must be an integer in [1, 1e+15], got 1000000000000001"),
     ("gamma", "one", "field 'gamma' must be a number in [0, 1], got \"one\""),
     ("env_options", [], "field 'env_options' must be a JSON object, got []"),
     ("schedule", {"kind": "constant"}, "field 'schedule' must be an object with kind, epsilon, scale and floor"),

@@ -324,3 +324,23 @@ def test_an_on_policy_summary_does_not_speak_of_exploring_starts():
     proc = mcrl_process("control", "FrozenLake-v1", "--method", "on-policy", "--episodes", "3000")
     assert proc.returncode == 0, proc.stderr
     assert "decision states it updated" in proc.stdout and "exploring" not in proc.stdout
+
+
+@pytest.mark.parametrize("n_episodes, n_streams, round_size", [(1, 1, 5), (1000, 8, 7), (999_999, 8, 4096),
+                                                               (17, 3, 2)])
+def test_the_round_plan_by_hand_and_for_an_allowed_size_that_no_list_would_hold(n_episodes, n_streams, round_size):
+    """Rounds of n_streams x round_size episodes split evenly over the streams, the last one what is left; the
+    plan once was a list of every round, which for 10^15 episodes (allowed) filled the memory before a step."""
+    from mcrl._core.threads import split_evenly
+    from mcrl.control._rounds import round_plan
+
+    plan, done, expected = round_plan(n_episodes, n_streams, round_size), 0, []
+    while done < n_episodes:
+        counts = split_evenly(min(n_streams * round_size, n_episodes - done), n_streams)
+        expected.append((counts, [done + sum(counts[:j]) for j in range(n_streams)]))
+        done += sum(counts)
+    assert list(plan) == expected and len(plan) == len(expected)
+    assert list(plan[1:]) == expected[1:] and plan[:2] == expected[:2] and plan[1:] != expected
+    huge = round_plan(10 ** 15, 8, 262_144)
+    assert len(huge) == 476_837_159 and huge[-1] == ([53_248] * 8, [10 ** 15 - 8 * 53_248 + 53_248 * j
+                                                                   for j in range(8)])

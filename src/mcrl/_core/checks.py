@@ -12,6 +12,10 @@ import numpy as np
 
 from mcrl._core.errors import McrlInputError
 
+MAX_COUNT = 10 ** 15
+"""The largest count an option takes (episodes, steps, checkpoints, the n of n-step TD): beyond any machine's
+memory or patience, and far inside int64, so sums of them never overflow in a kernel."""
+
 
 def is_int(value) -> bool:
     """Whether ``value`` is a Python integer (a bool is not one here: ``true`` in JSON is not a count)."""

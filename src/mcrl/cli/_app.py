@@ -113,8 +113,10 @@ def run(argv: list[str] | None) -> int:
         names = " -> ".join(str(name) for name in (error.filename, error.filename2) if name is not None)
         refuse(f"{names}: {error.strerror or error}")
     except MemoryError as error:  # options that ask for more than the machine holds (episodes, seeds, ...)
-        refuse(f"out of memory: {error or 'an allocation failed'}; ask for less (fewer episodes, seeds or resamples) "
-             "or use a machine with more memory")
+        reason = str(error) or "an allocation failed"
+        error.__traceback__ = None  # its frames hold what was allocated: free it before the message is made
+        refuse(f"out of memory: {reason}; ask for less (fewer episodes, seeds or resamples) or use a machine with "
+               "more memory")
     return status if isinstance(status, int) else 0
 
 

@@ -11,12 +11,10 @@ from typing import Annotated
 
 import typer
 
+from mcrl._core.checks import MAX_COUNT
 from mcrl._core.errors import McrlInputError
 
 DEFAULT_EPSILON = 0.1
-MAX_COUNT = 10 ** 15
-"""The largest count an option takes (episodes, steps, checkpoints, the n of n-step TD): beyond any machine's
-memory or patience, and far inside int64, so sums of them never overflow in a kernel."""
 MAX_SEEDS = 100_000
 """The most independent seeds (``--seeds``) a command runs: each is a whole run."""
 MAX_STREAMS = 65_536

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any
@@ -51,15 +51,39 @@ def snapshot_capacity(n_obs: int, n_actions: int) -> int:
     return max(4, min(MAX_SNAPSHOTS, fit - fit % 2))
 
 
-def round_plan(n_episodes: int, n_streams: int, round_size: int) -> list[tuple[list[int], list[int]]]:
-    """For each round, the episodes of each stream block and the global number of each block's first episode."""
-    rounds, done = [], 0
-    while done < n_episodes:
-        counts = split_evenly(min(n_streams * round_size, n_episodes - done), n_streams)
+class RoundPlan(Sequence):
+    """For each round, ``(counts, firsts)``: the episodes of each stream block and the global number of each
+    block's first episode. Round ``k`` plays ``n_streams x round_size`` episodes from episode ``k n_streams
+    round_size`` (the last one what is left), split evenly over the streams; a round is computed when asked for,
+    so a plan of 10^15 episodes costs nothing (a list of its 4.8 x 10^8 rounds did not fit in memory). Slices
+    are plans of their rounds; two plans are equal when their rounds are."""
+
+    def __init__(self, n_episodes: int, n_streams: int, round_size: int, indices: range | None = None):
+        self.n_episodes, self.n_streams, self.round_size = n_episodes, n_streams, round_size
+        per_round = n_streams * round_size
+        self.indices = range(-(-n_episodes // per_round)) if indices is None else indices
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return RoundPlan(self.n_episodes, self.n_streams, self.round_size, self.indices[k])
+        done = self.indices[k] * self.n_streams * self.round_size
+        counts = split_evenly(min(self.n_streams * self.round_size, self.n_episodes - done), self.n_streams)
         firsts = (done + np.concatenate([[0], np.cumsum(counts)[:-1]])).astype(int).tolist()
-        rounds.append((counts, firsts))
-        done += sum(counts)
-    return rounds
+        return counts, firsts
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Sequence) and len(self) == len(other) \
+            and all(a == b for a, b in zip(self, other, strict=True))
+
+    __hash__ = None
+
+
+def round_plan(n_episodes: int, n_streams: int, round_size: int) -> RoundPlan:
+    """The rounds of a run (:class:`RoundPlan`)."""
+    return RoundPlan(n_episodes, n_streams, round_size)
 
 
 def play_rounds(runner: BlockRunner, sums: ReturnSums, streams: list[Stream], rounds: list, threads: int | None,
@@ -151,7 +175,7 @@ class ControlConfig:
                    float(d["gamma"]), EpsilonSchedule(**d["schedule"]), int(d["max_steps"]), d["backend"],
                    int(d["n_streams"]), int(d["round_size"]))
 
-    def rounds(self) -> list[tuple[list[int], list[int]]]:
+    def rounds(self) -> RoundPlan:
         return round_plan(self.n_episodes, self.n_streams, self.round_size)
 
 

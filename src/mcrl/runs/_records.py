@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from mcrl._core.checks import check_positive_int, is_int
+from mcrl._core.checks import MAX_COUNT, check_positive_int, is_int
 from mcrl._core.errors import McrlInputError
 from mcrl._core.files import (
     RepeatedKeyError,
@@ -161,7 +161,7 @@ RECORDED_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "env_id": ("a non-empty string", lambda v: isinstance(v, str) and v != ""),
     "env_options": ("a JSON object", lambda v: isinstance(v, dict)),
     "method": (f"one of {', '.join(CONTROL_METHODS)}", lambda v: v in CONTROL_METHODS),
-    "n_episodes": ("an integer >= 1", lambda v: is_int(v) and v >= 1),
+    "n_episodes": (f"an integer in [1, {MAX_COUNT:.0e}]", lambda v: is_int(v) and 1 <= v <= MAX_COUNT),
     "seed": ("an integer >= 0", lambda v: is_int(v) and v >= 0),
     "gamma": ("a number in [0, 1]", lambda v: is_number(v) and 0 <= v <= 1),
     "schedule": ("an object with kind, epsilon, scale and floor",
