@@ -260,6 +260,27 @@ def test_arrays_of_another_shape_are_refused(ended_run):
         load_checkpoint(manifest, recorded, (5, 2))
 
 
+@pytest.mark.parametrize("name, forged", [("num", np.nan), ("den", -1.0), ("visits", -3)])
+def test_arrays_no_run_makes_are_refused_even_with_their_checksums(ended_run, name, forged):
+    """A checkpoint whose arrays were edited and checksummed again (NaN sums, negative visits) resumed and played
+    on; the arrays' own checks refuse it (``read_arrays``, which load_checkpoint calls after the checksums)."""
+    import io
+
+    from mcrl.runs._checkpoints import read_arrays
+
+    _, arrays_path = newest(ended_run)
+    with np.load(arrays_path, allow_pickle=False) as npz:
+        arrays = {key: npz[key] for key in npz.files}
+    shape = arrays["num"].shape
+    assert read_arrays(arrays_path, arrays_path.read_bytes(), shape)["num"].shape == shape  # as written: loaded
+    arrays[name] = arrays[name].copy()
+    arrays[name].flat[0] = forged
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    with pytest.raises(McrlInputError, match=f"{name} holds values no run makes"):
+        read_arrays(arrays_path, buffer.getvalue(), shape)
+
+
 @pytest.mark.parametrize("args, message", [
     (["--seed", "5"], "--seed 5 contradicts the run's recorded 1"),
     (["--method", "es"], "--method es contradicts"),

@@ -226,4 +226,11 @@ def read_arrays(path: Path, data: bytes, shape: tuple[int, int]) -> dict[str, np
     if arrays["visits"].dtype != np.int64 or arrays["length_histogram"].dtype != np.int64 \
             or any(arrays[n].dtype != np.float64 for n in ("num", "den", "sq", "pair_return_moments")):
         raise CheckpointError(f"checkpoint {path}: arrays of the wrong type; not loaded")
+    sums = ("num", "den", "previous_num", "previous_den", "sq")
+    bad = next((name for name in sums if not np.isfinite(arrays[name]).all()), None)
+    bad = bad or next((name for name in ("den", "previous_den", "visits", "length_histogram")
+                       if (arrays[name] < 0).any()), None)
+    if bad is not None:  # a checksum recomputed over edited arrays: the run would go on from numbers no run makes
+        raise CheckpointError(f"checkpoint {path}: {bad} holds values no run makes (not finite, or counts and "
+                              "weights below 0); not loaded")
     return arrays
