@@ -529,7 +529,8 @@ def test_a_value_of_the_wrong_type_in_a_text_log(tmp_path, blackjack, format_, c
     path.write_text("\n".join(lines) + "\n")
     message = error_of(path, env=blackjack)
     if problem is None:
-        assert message.startswith(f"{path}: not a readable CSV file (CSV parse error: Expected 11 columns, got 12")
+        assert message.startswith(f"{path}: row {row}: not a readable CSV row (CSV parse error: Expected 11 columns, "
+                                  "got 12")
     else:
         assert message == f"{path}: column {column!r}, episode {TINY_EPISODE[row]}, row {row}: {problem}"
         skipped = load_for_evaluation(path, uniform_policy(BLACKJACK, 2), env=blackjack, on_bad_episode="skip",

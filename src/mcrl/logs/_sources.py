@@ -237,8 +237,35 @@ class CsvSource(TextSource):
         try:
             return pa_csv.open_csv(self.input_stream(), convert_options=convert)
         except (OSError, pa.ArrowException) as error:
-            raise McrlInputError(f"{self.file}: not a readable CSV file ({self._named(error_first_line(error))}, in "
-                                 "its first block of rows)") from None
+            raise McrlInputError(self._unreadable(error, "in its first block of rows")) from None
+
+    def _unreadable(self, error: Exception, otherwise: str) -> str:
+        """The message of a file Arrow cannot parse: naming the first row whose fields do not fit the header
+        (:meth:`_first_unreadable_row`), else saying where it failed (``otherwise``)."""
+        reason = self._named(error_first_line(error))
+        row = self._first_unreadable_row()
+        if row is None:
+            return f"{self.file}: not a readable CSV file ({reason}, {otherwise})"
+        return f"{self.file}: row {row}: not a readable CSV row ({reason})"
+
+    def _first_unreadable_row(self) -> int | None:
+        """The first row (from 0, after the header) whose fields do not fit the header, found by reading the file
+        again on one thread (Arrow numbers rows only then; a log that reads is read on all of them)."""
+        rows: list[int] = []
+
+        def note(row) -> str:
+            if row.number is not None:
+                rows.append(row.number)
+            return "error"
+
+        try:
+            reader = pa_csv.open_csv(self.input_stream(), read_options=pa_csv.ReadOptions(use_threads=False),
+                                     parse_options=pa_csv.ParseOptions(invalid_row_handler=note))
+            for _ in reader:
+                pass
+        except (OSError, pa.ArrowException, UnicodeDecodeError):
+            pass
+        return rows[0] - 2 if rows else None  # Arrow counts from 1, the header first
 
     def pieces(self, columns: LogColumns, chunk_rows: int) -> Iterator[Piece]:
         wanted = [name for name in columns.file_columns() if name in self.names]
@@ -250,8 +277,7 @@ class CsvSource(TextSource):
             except StopIteration:
                 return
             except (OSError, pa.ArrowException) as error:
-                raise McrlInputError(f"{self.file}: not a readable CSV file ({self._named(error_first_line(error))}, "
-                                     f"at or after row {first_row})") from None
+                raise McrlInputError(self._unreadable(error, f"at or after row {first_row}")) from None
             for lo in range(0, record_batch.num_rows, chunk_rows):
                 part = record_batch.slice(lo, chunk_rows)
                 yield converted_piece(part, columns, self.file, first_row + lo, csv_column)
