@@ -112,7 +112,7 @@ def test_control_is_deterministic_and_saves_its_policy(tmp_path):
     first = run_json(*args, "--save-policy", tmp_path / "policy.json")
     second = run_json(*args)
     assert without_timing(first) == without_timing(second)
-    other_seed = run_json(*args[:-4], "--seed", 4)
+    other_seed = run_json(*args[:6], "--seed", 4, *args[8:])
     assert other_seed["q"] != first["q"]
     env = make("Blackjack-v1")
     saved = load_policy(first["policy_file"], env.state_space, env.n_actions, env_id="Blackjack-v1")
@@ -747,3 +747,26 @@ def test_json_nested_past_any_parser_is_one_line_wherever_it_is_read(tmp_path):
     (run_dir / "config.json").write_text(deep)
     status, _, stderr = run_mcrl("control", "--resume", run_dir)
     assert status == 2 and "config.json: not valid JSON (nested too deeply" in stderr and stderr.count("\n") == 1
+
+
+@pytest.mark.parametrize("args, message", [
+    (["evaluate", ""], "the argument after 'evaluate' is empty: give a value"),
+    (["control", "--resume", ""], "--resume is empty: give it a value"),
+    (["simulate", "Blackjack-v1", "--out", ""], "--out is empty: give it a value"),
+])
+def test_an_empty_argument_is_refused_not_read_as_the_current_folder(args, message):
+    """``evaluate ''`` read the folder ``.`` as a log, ``--resume ''`` said ``. is not a run folder``."""
+    assert run_mcrl(*args)[::2] == (2, f"error: {message}\n")
+
+
+@pytest.mark.parametrize("args, message", [
+    (["simulate", "Blackjack-v1", "--policy", "uniform", "--behavior", "stick20", "--out", "x.parquet"],
+     "--policy and --behavior are one option, given twice: give it once"),
+    (["control", "Blackjack-v1", "--episodes", "10", "--episodes", "20"], "--episodes is given twice: give it once"),
+    (["predict", "Blackjack-v1", "--standard-errors", "--no-standard-errors"],
+     "--standard-errors and --no-standard-errors are one option, given twice"),
+])
+def test_an_option_of_one_value_given_twice_is_refused(args, message):
+    """click keeps the last value silently: simulate --policy uniform --behavior stick20 logged stick20."""
+    status, stdout, stderr = run_mcrl(*args)
+    assert status == 2 and stdout == "" and stderr.startswith(f"error: {message}")

@@ -96,6 +96,8 @@ def run(argv: list[str] | None) -> int:
     command = typer.main.get_command(app)
     FOLDERS_MADE.clear()
     try:
+        refuse_empty_arguments(argv or [])
+        refuse_repeated_options(command, argv or [])
         status = command.main(args=argv, prog_name="mcrl", standalone_mode=False)
     except McrlInputError as error:
         refuse(str(error))
@@ -118,6 +120,44 @@ def run(argv: list[str] | None) -> int:
         refuse(f"out of memory: {reason}; ask for less (fewer episodes, seeds or resamples) or use a machine with "
                "more memory")
     return status if isinstance(status, int) else 0
+
+
+def refuse_empty_arguments(argv: list[str]) -> None:
+    """McrlInputError for an empty argument: no option or argument of mcrl takes one, and a path given as ``''``
+    would be read as the current folder (``evaluate ''`` read the folder ``.`` as a log)."""
+    for i, arg in enumerate(argv):
+        if arg == "":
+            option = argv[i - 1] if i > 0 and argv[i - 1].startswith("-") else None
+            raise McrlInputError(f"{option} is empty: give it a value" if option else
+                                 f"the argument after {argv[i - 1]!r} is empty: give a value" if i else
+                                 "the command is empty: give one (mcrl --help lists them)")
+
+
+def refuse_repeated_options(group, argv: list[str]) -> None:
+    """McrlInputError for an option that takes one value given twice, under one name or two (``simulate
+    --behavior stick20 --policy uniform``; ``--stream --no-stream``): click keeps the last one silently."""
+    command = group.commands.get(argv[0]) if argv and hasattr(group, "commands") else None
+    if command is None:
+        return
+    single = {name: param for param in command.params  # typer's options (its own click's, so no isinstance)
+              if param.param_type_name == "option" and not param.multiple and not param.count
+              for name in (*param.opts, *param.secondary_opts)}
+    given: dict[str, str] = {}
+    args = iter(argv[1:])
+    for arg in args:
+        if arg == "--":
+            return
+        name, has_value = arg.split("=", 1)[0], "=" in arg
+        param = single.get(name)
+        if param is None:
+            continue
+        if param.name in given:
+            first = given[param.name]
+            raise McrlInputError(f"{first} and {name} are one option, given twice: give it once" if first != name
+                                 else f"{name} is given twice: give it once")
+        given[param.name] = name
+        if not param.is_flag and not has_value:
+            next(args, None)  # its value, which may look like an option
 
 
 def refuse(message: str) -> None:
