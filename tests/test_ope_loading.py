@@ -504,6 +504,7 @@ TYPE_CASES = [  # (format, column, row, the file's text for the value, the probl
     ("csv", "t", 4, "1.0", "value '1.0' is not an integer"),
     ("csv", "action", 0, "+1", "value '+1' is not an integer"),
     ("csv", "terminated", 1, "yes", "value 'yes' is not true or false"),
+    ("csv", "terminated", 1, "", "value is missing (null)"),  # as Parquet and JSON Lines say; was "value None is"
     ("csv", "behavior_prob", 2, "0,5", None),  # an extra field: the row cannot be read at all
     ("jsonl", "reward", 3, '"abc"', 'value "abc" is not a number'),
     ("jsonl", "t", 4, "1.5", "value 1.5 is not an integer"),

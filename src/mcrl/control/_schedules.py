@@ -42,8 +42,8 @@ class EpsilonSchedule:
             raise McrlInputError(f"epsilon must be in [0, 1], got {self.epsilon}")
         if not 0.0 <= self.floor <= 1.0:
             raise McrlInputError(f"epsilon floor must be in [0, 1], got {self.floor}")
-        if not self.scale > 0.0:
-            raise McrlInputError(f"schedule scale must be positive, got {self.scale}")
+        if not 0.0 < self.scale < math.inf:  # an infinite scale is the constant schedule under another name
+            raise McrlInputError(f"schedule scale must be positive and finite, got {self.scale}")
         if self.kind == "exponential" and self.floor > self.epsilon:
             raise McrlInputError(f"epsilon floor {self.floor} is above the starting epsilon {self.epsilon}: the "
                                  "exponential schedule would stay at the floor from the first episode; give a floor "

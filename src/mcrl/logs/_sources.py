@@ -294,7 +294,7 @@ def csv_column(text: pa.Array, kind: str, label: str) -> tuple[pa.Array, Check |
     if kind == FLAG:
         true, false = pc.is_in(text, pa.array(TRUE_WORDS)), pc.is_in(text, pa.array(FALSE_WORDS))
         values = pc.if_else(true, True, pc.if_else(false, False, pa.scalar(None, pa.bool_())))
-        readable = pc.or_(true, false)
+        readable = pc.if_else(pc.is_null(text), pa.scalar(None, pa.bool_()), pc.or_(true, false))  # empty: null
     else:
         if kind == OBSERVATION:
             text = pc.if_else(pc.is_in(text, pa.array(TRUE_WORDS[:3])), "1",

@@ -600,7 +600,7 @@ def return_bounds(return_range, returns: np.ndarray) -> tuple[float, float, str]
     except (TypeError, ValueError):
         raise McrlInputError(f"return_range must be two numbers (low, high), got {return_range!r}") from None
     if not (math.isfinite(g_lo) and math.isfinite(g_hi) and g_lo < g_hi):
-        raise McrlInputError(f"return_range must be finite with low < high, got {return_range!r}")
+        raise McrlInputError(f"return_range (--return-range) must be finite with low < high, got {return_range!r}")
     if returns.min() < g_lo or returns.max() > g_hi:
         raise McrlInputError(f"a logged return ({returns.min():.6g} .. {returns.max():.6g}) lies outside "
                              f"return_range [{g_lo:.6g}, {g_hi:.6g}]")
