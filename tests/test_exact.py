@@ -412,3 +412,19 @@ def test_fifteen_thousand_states_solve_exactly():
     np.testing.assert_allclose(best.v_model[away], -distance[away] / 0.9, rtol=1e-10)
     np.testing.assert_allclose(uniform.v_model, (uniform.policy * uniform.q_model).sum(axis=1), rtol=1e-9)
     assert uniform.start_value < best.start_value
+
+
+def test_a_policy_that_loops_only_where_no_episode_starts_has_a_start_value():
+    """FrozenLake without slipping: the shortest path from state 0 to the goal, but 'up' in the corner state 3
+    (off the path), which never leaves it. On-policy control's episodes start in state 0 only, so its learned
+    policy has the value 1 there; with exploring starts, state 3 starts episodes that never end."""
+    from mcrl.envs._registry import make
+
+    model = make("FrozenLake-v1", is_slippery=False).model
+    path = {0: 1, 4: 1, 8: 2, 9: 1, 13: 2, 14: 2}  # down, down, right, down, right, right
+    probs = np.full((16, 4), 0.25)
+    for state, action in {**path, 3: 3}.items():
+        probs[state] = np.eye(4)[action]
+    assert evaluate_policy(model, probs, exploring_starts=False).start_value == 1.0
+    with pytest.raises(McrlInputError, match="state 3, which never ends"):
+        evaluate_policy(model, probs)

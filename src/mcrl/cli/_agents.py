@@ -113,8 +113,8 @@ def audit(
     gamma: Gamma = 1.0,
     confidence_level: ConfidenceLevel = 0.95,
     max_bias: Annotated[float | None, typer.Option(
-        metavar="X", help="Exit with status 1 when the pooled bias's interval lies beyond +/- X, or cannot be "
-                          "computed (for CI pipelines).")] = None,
+        metavar="X", help="Exit with status 0 only when the pooled bias's whole interval lies within +/- X (a "
+                          "critic shown to be that close; for CI pipelines), else 1.")] = None,
     exclude_truncated_tail: Annotated[int, typer.Option(
         min=0, max=MAX_COUNT, metavar="K",
         help="Leave out the last K steps of each truncated episode, whose returns stop at the cut.")] = 0,

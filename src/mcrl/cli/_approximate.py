@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from mcrl._core.errors import McrlInputError
-from mcrl.cli._console import emit_json, episode_progress, note, rich_console, say, spinner, warn_if_cut
+from mcrl.cli._console import emit_json, episode_progress, note, rich_console, say, spinner, warn_if_truncated
 from mcrl.cli._options import refuse_options
 
 ALGORITHMS = {"gradient-mc": "gradient-mc", "least-squares": "least-squares-mc", "td": "semi-gradient-td",
@@ -41,16 +41,6 @@ def check_method_settings(method: str, *, n: int, step_size: float | None) -> No
     if method != "least-squares" and step_size is None:
         raise McrlInputError(f"--method {method} needs --step-size ALPHA, a constant step size > 0 (least squares "
                              "needs none: --method least-squares)")
-
-
-def warn_if_truncated(n_truncated: int, n_episodes: int, compared: bool) -> None:
-    """The warning of a run some of whose episodes were cut at ``--max-steps``: :func:`warn_if_cut`'s when the
-    values were compared with the exact ones, else a note that their returns are partial."""
-    if compared:
-        warn_if_cut(n_truncated, n_episodes)
-    else:
-        warn_if_cut(n_truncated, n_episodes, "their returns are partial (raise --max-steps or the env's "
-                                             "max_episode_steps)")
 
 
 def predict_approximate_command(env, pi, policy: str, method: str, features: str | None, episodes: int, *, seed: int,

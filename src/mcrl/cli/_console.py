@@ -104,6 +104,16 @@ def warn_if_cut(n_truncated: int, n_episodes: int, consequence: str = CUT_BESIDE
         warn(f"{n_truncated:,} of {n_episodes:,} episodes were cut at the step limit: {consequence}")
 
 
+def warn_if_truncated(n_truncated: int, n_episodes: int, compared: bool) -> None:
+    """The warning of a run some of whose episodes were cut at ``--max-steps``: :func:`warn_if_cut`'s when the
+    values were compared with the exact ones, else a note that their returns are partial."""
+    if compared:
+        warn_if_cut(n_truncated, n_episodes)
+    else:
+        warn_if_cut(n_truncated, n_episodes, "their returns are partial (raise --max-steps or the env's "
+                                             "max_episode_steps)")
+
+
 def emit_json(document: dict[str, Any]) -> None:
     """Print the command's one JSON document on stdout, with the ``mcrl_version`` that computed it."""
     stdout = command_stdout()

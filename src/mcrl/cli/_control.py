@@ -99,7 +99,7 @@ def control_exact(env, result, gamma: float, enabled: bool):
         if optimal is None:
             return None, None
         try:
-            learned = evaluate_policy(env.model, result.policy.probs, gamma)
+            learned = evaluate_policy(env.model, result.policy.probs, gamma, exploring_starts=result.method == "es")
         except McrlInputError:
             learned = None  # a greedy policy may loop forever with gamma = 1: it has no value
     return optimal, out.control_exact_summary(env, result, optimal, learned)

@@ -23,7 +23,7 @@ from mcrl.cli._console import (
     say,
     spinner,
     warn,
-    warn_if_cut,
+    warn_if_truncated,
     write_figures,
 )
 from mcrl.cli._options import (
@@ -84,7 +84,6 @@ def prediction_exact(env, policy, result, gamma: float, enabled: bool):
     if solution is None:
         return None, None, None
     exact_values = solution.v if result.target == "v" else solution.q
-    warn_if_cut(result.n_truncated, result.n_episodes)
     return solution, exact_values, out.prediction_errors(result.values, result.standard_error, exact_values)
 
 
@@ -141,8 +140,8 @@ def predict(
                             "value's interval has half-width <= EPS (at most --episodes), by --precision-rule.")]
     = None,
     precision_rule: Annotated[PrecisionRule, typer.Option(
-        help="With --precision: confidence-sequence (anytime-valid: covers at every round, so it runs 2-3.5x the "
-             "episodes) or two-stage (Stein: the first round sizes the run; about nominal coverage).")]
+        help="With --precision: confidence-sequence (anytime-valid: covers at every round, so it runs 1.5-2.7x the "
+             "episodes of two-stage) or two-stage (Stein: the first round sizes the run; about nominal coverage).")]
     = PrecisionRule.confidence_sequence,
     feature_bounds: Annotated[str | None, typer.Option(
         metavar="LOW:HIGH,...", help="With --features and a policy given as code or ONNX: the features' bounds of "
@@ -285,6 +284,7 @@ def predict(
             result = predict_policy(env, pi, episodes, seed=seed, **options)
     require_visited_defined(pi, result.visits)
     solution, exact_values, errors = prediction_exact(env, pi, result, gamma, exact)
+    warn_if_truncated(result.n_truncated, result.n_episodes, solution is not None)  # printed when the command ends
     document = out.prediction_document(env, policy, seed, result, errors)
     if run_dir is not None:
         from mcrl.runs._records import record_prediction

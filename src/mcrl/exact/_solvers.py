@@ -317,7 +317,8 @@ def observation_average(model: TabularMDP, values: np.ndarray, weights: np.ndarr
     return out.reshape((n_obs,) + values.shape[1:])
 
 
-def evaluate_policy(model: TabularMDP, probs, gamma: float = 1.0) -> ExactSolution:
+def evaluate_policy(model: TabularMDP, probs, gamma: float = 1.0, *,
+                    exploring_starts: bool = True) -> ExactSolution:
     """Exact ``v_pi`` and ``q_pi`` of a policy over observations (Sutton & Barto eq. 4.4, solved directly).
 
     Args:
@@ -325,9 +326,11 @@ def evaluate_policy(model: TabularMDP, probs, gamma: float = 1.0) -> ExactSoluti
         probs: float ``[O, A]`` action probabilities per observation, or a :class:`~mcrl.TabularPolicy`; model
             state ``s`` acts with ``probs[observation_index[s]]``.
         gamma: discount factor in ``[0, 1]``.
+        exploring_starts: whether episodes may also start in the exploring-starts states (as Monte Carlo ES's
+            do), or only from the start distribution (on- and off-policy control, a policy's start value).
 
     With ``gamma = 1`` the policy must end the episode with probability 1 from every state reachable under it
-    from the start distribution or an exploring-starts state; otherwise McrlInputError names such a state.
+    from the start distribution (or an exploring-starts state); otherwise McrlInputError names such a state.
     Unreachable states from which it never ends get NaN values.
     """
     gamma = check_gamma(gamma)
@@ -335,13 +338,14 @@ def evaluate_policy(model: TabularMDP, probs, gamma: float = 1.0) -> ExactSoluti
     pi_model = pi_obs[model.observation_index]
     dynamics = pair_dynamics(model)
     chain = policy_chain(dynamics, pi_model)
-    starts = start_states(model)
+    starts = start_states(model) if exploring_starts else model.initial_probs > 0
     if isinstance(probs, TabularPolicy):
         relevant = reachable(edge_pattern(chain.transition), starts)
         probs.require_defined(np.unique(model.observation_index[relevant]), " (reachable under it)")
     ending = surely_ending(chain)
     if gamma == 1.0:
-        require_proper(model, chain, ending, starts, state_space, "a start or exploring-starts state")
+        require_proper(model, chain, ending, starts, state_space,
+                       "a start or exploring-starts state" if exploring_starts else "a start state")
     system = chain_system(chain, gamma, ending if gamma == 1.0 else np.ones(model.n_states, bool))
     v_model = chain_values(model, chain, system)
     q_model = action_values(dynamics, v_model, gamma)

@@ -381,7 +381,8 @@ def reproduce_fig5_2(out_dir, *, episodes: int = FIG5_2_EPISODES, seed: SeedLike
     learned = result.policy.greedy_actions()[states]
     agrees = optimal.optimal_actions[states, learned]
     gap = np.abs(optimal.q_model[states, 0] - optimal.q_model[states, 1])
-    v_learned = np.nanmax(np.where(result.visits[states] > 0, result.q[states], np.nan), axis=1)
+    tried = result.visits[states] > 0  # max over the actions tried; NaN for a state no episode visited
+    v_learned = np.where(tried.any(axis=1), np.where(tried, result.q[states], -np.inf).max(axis=1), np.nan)
     v_error = np.abs(v_learned - optimal.v_model[states])
     player, dealer, ace = env.state_space.components(states)
     usable = ace == 1
