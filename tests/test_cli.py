@@ -770,3 +770,12 @@ def test_an_option_of_one_value_given_twice_is_refused(args, message):
     """click keeps the last value silently: simulate --policy uniform --behavior stick20 logged stick20."""
     status, stdout, stderr = run_mcrl(*args)
     assert status == 2 and stdout == "" and stderr.startswith(f"error: {message}")
+
+
+def test_control_gives_the_values_within_the_step_limit_where_it_binds():
+    status, stdout, _ = run_mcrl("control", "FrozenLake8x8-v1", "--method", "on-policy", "--episodes", 5000, "--json")
+    limit = json.loads(stdout)["exact"]["time_limit"]
+    assert status == 0 and limit["max_steps"] == 200 and 0.91 < limit["best_start_value"] < 0.92
+    assert limit["optimal_policy_start_value"] < 0.05  # the untruncated optimum (1.0) is too slow for the limit
+    status, stdout, _ = run_mcrl("control", "Blackjack-v1", "--method", "on-policy", "--episodes", 5000, "--json")
+    assert status == 0 and "time_limit" not in json.loads(stdout)["exact"]  # no TimeLimit

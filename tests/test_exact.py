@@ -11,7 +11,7 @@ import pytest
 from mcrl._core.errors import McrlInputError
 from mcrl._core.spaces import StateSpace
 from mcrl.envs._tabular import TabularMDP
-from mcrl.exact._solvers import evaluate_policy, expected_visits, solve_optimal
+from mcrl.exact._solvers import evaluate_policy, expected_visits, solve_optimal, time_limited_start_values
 from mcrl.policies._tabular import TabularPolicy, uniform_policy
 
 # ---------------------------------------------------------------- twins: plain loops over P[s][a] outcome lists
@@ -428,3 +428,25 @@ def test_a_policy_that_loops_only_where_no_episode_starts_has_a_start_value():
     assert evaluate_policy(model, probs, exploring_starts=False).start_value == 1.0
     with pytest.raises(McrlInputError, match="state 3, which never ends"):
         evaluate_policy(model, probs)
+
+
+def test_time_limited_start_values_equal_backward_induction_on_gymnasiums_own_table():
+    """FrozenLake8x8's TimeLimit cuts episodes at 200 steps: with gamma = 1 the untruncated optimum (1.0: never
+    fall, however slowly) is not the best within the limit. Backward induction written here on Gymnasium's P."""
+    from mcrl.envs._registry import make
+
+    table = gym.make("FrozenLake8x8-v1").unwrapped.P
+    horizon, n = 200, len(table)
+    v = np.zeros(n)
+    for _ in range(horizon):
+        v = np.array([max(sum(p * (r + (0.0 if done else v[s2])) for p, s2, r, done in table[s][a])
+                          for a in table[s]) for s in range(n)])
+    model = make("FrozenLake8x8-v1").model
+    optimal = solve_optimal(model)
+    best, policy_within = time_limited_start_values(model, optimal.policy, horizon)
+    assert optimal.start_value == pytest.approx(1.0)
+    assert best == pytest.approx(v[0], rel=1e-12) and 0.91 < best < 0.92
+    assert policy_within < 0.05  # the untruncated optimum is slow: most of its episodes are cut
+    uniform = np.full((n, 4), 0.25)
+    assert time_limited_start_values(model, uniform, 10_000)[1] == pytest.approx(
+        evaluate_policy(model, uniform).start_value, abs=1e-9)  # a limit that never binds changes nothing

@@ -102,7 +102,8 @@ def control_exact(env, result, gamma: float, enabled: bool):
             learned = evaluate_policy(env.model, result.policy.probs, gamma, exploring_starts=result.method == "es")
         except McrlInputError:
             learned = None  # a greedy policy may loop forever with gamma = 1: it has no value
-    return optimal, out.control_exact_summary(env, result, optimal, learned)
+    horizon = result.settings.get("max_steps", env.max_steps)
+    return optimal, out.control_exact_summary(env, result, optimal, learned, horizon)
 
 
 def print_control(console: Console, env, result, optimal, exact: dict[str, Any] | None,
@@ -127,6 +128,12 @@ def print_control(console: Console, env, result, optimal, exact: dict[str, Any] 
         starts = "the exploring starts" if exploring else "the start states"
         say(console, f"exact expected return from {starts}: learned policy {learned_text}, "
                      f"optimal {exact['optimal_start_value']:+.4f}")
+        if "time_limit" in exact:
+            limit = exact["time_limit"]
+            say(console, f"within the {limit['max_steps']:,}-step limit, which the exact values above ignore: "
+                         f"learned policy {limit['learned_start_value']:+.4f}, best possible "
+                         f"{limit['best_start_value']:+.4f} (a policy that may depend on the step), the untruncated "
+                         f"optimum's {limit['optimal_policy_start_value']:+.4f}")
 
 
 def agreement_text(method: str, exact: dict[str, Any]) -> str:

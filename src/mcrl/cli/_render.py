@@ -80,20 +80,40 @@ def start_value(model, solution, method: str) -> float:
     return float(solution.start_value)
 
 
-def control_exact_summary(env, result, optimal, learned) -> dict[str, Any]:
+TIME_LIMIT_HORIZON_MAX = 10_000
+"""Step limits up to which ``mcrl control`` also solves the time-limited task (``horizon`` backward steps; the
+envs without a TimeLimit have 100,000, where it would cost seconds)."""
+
+
+def control_exact_summary(env, result, optimal, learned, horizon: int | None = None) -> dict[str, Any]:
     """The ``"exact"`` block of ``mcrl control``: start values and agreement with the optimal policy.
 
     ``optimal`` is the solution of :func:`~mcrl.exact._solvers.solve_optimal`; ``learned`` is the exact evaluation of
-    the learned greedy policy, or None if it has none (with ``gamma = 1`` a greedy policy may loop forever).
+    the learned greedy policy, or None if it has none (with ``gamma = 1`` a greedy policy may loop forever). Both
+    ignore the step limit; with ``horizon`` (the run's limit, at most :data:`TIME_LIMIT_HORIZON_MAX`) where the
+    limit changes a start value, ``time_limit`` gives the values within it
+    (:func:`~mcrl.exact._solvers.time_limited_start_values`).
     """
     states = compared_states(env, updated_states(result.visits))
-    return {
+    summary = {
         "start_distribution": "exploring-starts" if result.method == "es" else "environment",
         "optimal_start_value": start_value(env.model, optimal, result.method),
         "learned_start_value": None if learned is None else start_value(env.model, learned, result.method),
         "states_agreeing": states_agreeing(result.policy.greedy_actions(), optimal.optimal_actions, states),
         "states_compared": int(states.size),
     }
+    if horizon is not None and horizon <= TIME_LIMIT_HORIZON_MAX and result.method != "es":
+        from mcrl.exact._solvers import time_limited_start_values
+
+        best, learned_within = time_limited_start_values(env.model, result.policy.probs, horizon, optimal.gamma)
+        _, optimal_within = time_limited_start_values(env.model, optimal.policy, horizon, optimal.gamma)
+        untruncated = (summary["optimal_start_value"], summary["learned_start_value"])
+        if any(value is None or abs(value - within) > 1e-9 for value, within in
+               zip(untruncated, (optimal_within, learned_within), strict=True)) or abs(best - optimal_within) > 1e-9:
+            summary["time_limit"] = {"max_steps": horizon, "best_start_value": best,
+                                     "learned_start_value": learned_within,
+                                     "optimal_policy_start_value": optimal_within}
+    return summary
 
 
 def prediction_errors(estimate: np.ndarray, standard_error: np.ndarray, exact: np.ndarray) -> dict[str, Any]:

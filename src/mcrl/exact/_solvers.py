@@ -22,7 +22,7 @@ import scipy.sparse as sp
 from scipy.sparse import csgraph
 from scipy.sparse.linalg import splu
 
-from mcrl._core.checks import check_gamma
+from mcrl._core.checks import check_gamma, check_positive_int
 from mcrl._core.errors import McrlInputError
 from mcrl._core.spaces import StateSpace
 from mcrl.envs._tabular import TabularMDP
@@ -351,6 +351,27 @@ def evaluate_policy(model: TabularMDP, probs, gamma: float = 1.0, *,
     q_model = action_values(dynamics, v_model, gamma)
     visits = weighting_visits(model, chain, gamma, ending, system)
     return solution(model, v_model, q_model, pi_obs, gamma, visits)
+
+
+def time_limited_start_values(model: TabularMDP, probs, horizon: int, gamma: float = 1.0) -> tuple[float, float]:
+    """``(best, policy's)``: start values when every episode is cut after ``horizon`` steps (Gymnasium's
+    TimeLimit), by ``horizon`` steps of backward induction: ``v_k = max_a [r + gamma P v_{k-1}]``, ``v_0 = 0``, for
+    the best (a policy that may depend on the step: no stationary policy does better), and ``v_k = r_pi + gamma
+    P_pi v_{k-1}`` for ``probs`` (as :func:`evaluate_policy` takes it). Without the limit a slow policy that
+    never fails is as good as a fast one when ``gamma = 1``; within it, it is cut first (FrozenLake8x8: 1.0
+    against 0.913 for the best within 200 steps)."""
+    gamma = check_gamma(gamma)
+    horizon = check_positive_int(horizon, "horizon")
+    pi_obs, _ = checked_policy(model, probs)
+    dynamics = pair_dynamics(model)
+    chain = policy_chain(dynamics, pi_obs[model.observation_index])
+    best, policy = np.zeros(model.n_states), np.zeros(model.n_states)
+    for _ in range(horizon):
+        best = (dynamics.reward + gamma * (dynamics.transition @ best)).reshape(model.n_states, -1).max(axis=1)
+        policy = chain.reward + gamma * (chain.transition @ policy)
+    started = model.initial_probs > 0
+    weights = model.initial_probs[started]
+    return float(weights @ best[started]), float(weights @ policy[started])
 
 
 def expected_visits(model: TabularMDP, probs, gamma: float = 1.0) -> np.ndarray:
