@@ -163,8 +163,9 @@ def mean_return_text(record: dict[str, Any]) -> str:
     else:
         rounds = f"rounds {first}-{last} of 0-{last} ({record['n_episodes']:,} episodes, after the burn-in)"
     return (f"mean return of {rounds}: "
-            f"{format_number(record['mean'])} ± {standard_error_text(record['standard_error'])} (Monte Carlo standard "
-            f"error; {100 * record['confidence_level']:g}% CI [{format_number(low)}, {format_number(high)}])")
+            f"{format_number(record['mean'])} ± {standard_error_text(record['standard_error'])} (this run's standard "
+            f"error, from its rounds; {100 * record['confidence_level']:g}% CI [{format_number(low)}, "
+            f"{format_number(high)}]; while the policy still learns, runs of other seeds differ by more: --seeds K)")
 
 
 def mean_return_record(result, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL) -> dict[str, Any]:
