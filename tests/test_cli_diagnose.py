@@ -239,7 +239,7 @@ def test_learning_curve_bands():
     from matplotlib.figure import Figure
 
     from mcrl.diagnostics._convergence import convergence_report
-    from mcrl.plots._convergence import Z_95, plot_curve_with_bands
+    from mcrl.plots._convergence import plot_curve_with_bands
 
     episodes, returns, variances = [100, 200, 300, 400], [0.0, 1.0, 0.5, 0.5], [4.0, 4.0, 1.0, 1.0]
     report = convergence_report(returns, curve_episodes=episodes, return_variance=variances)
@@ -247,7 +247,7 @@ def test_learning_curve_bands():
     plot_curve_with_bands(ax, episodes, returns, report, variances)
     band = next(c for c in ax.collections if c.get_gid() == "round-band")
     top = band.get_paths()[0].vertices[:, 1].max()
-    assert top == pytest.approx(1.0 + Z_95 * math.sqrt(4.0 / 100))
+    assert top == pytest.approx(1.0 + 1.959963984540054 * math.sqrt(4.0 / 100))
     span = next(p for p in ax.patches if p.get_gid() == "batch-means-band")  # y in data coordinates
     se = math.sqrt(sum(100 * (y - 0.5) ** 2 for y in returns) / (3 * 400))
     t_3 = 3.182446  # Student t, 4 rounds' batch means

@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
+from mcrl._core.stats import DEFAULT_CONFIDENCE_LEVEL, normal_quantile
 from mcrl.diagnostics._convergence import ConvergenceReport, most_visited_pairs, round_sizes, variance_from_moments
 from mcrl.plots._figures import new_figure, output_folder, save_figure
 from mcrl.plots._results import DISAGREE_COLOR, MISSING_COLOR
 
-Z_95 = 1.959963984540054
 CURVE_COLOR = "#2171b5"
 MEAN_COLOR = "#d94801"
 NEVER_COLOR = "white"
@@ -46,7 +46,8 @@ def plot_curve_with_bands(ax, curve_episodes, curve_return, report: ConvergenceR
     ax.plot(episodes, returns, marker="o" if len(episodes) <= 50 else None, markersize=3.5, linewidth=1.5,
             color=CURVE_COLOR, label="mean return per round")
     if return_variance is not None:
-        half = Z_95 * np.sqrt(np.asarray(return_variance, dtype=np.float64) / round_sizes(curve_episodes))
+        z = normal_quantile(DEFAULT_CONFIDENCE_LEVEL)
+        half = z * np.sqrt(np.asarray(return_variance, dtype=np.float64) / round_sizes(curve_episodes))
         ax.fill_between(episodes, returns - half, returns + half, color=CURVE_COLOR, alpha=0.2, linewidth=0,
                         label="95% band of each round", gid="round-band")
     if np.isfinite(report.mean_return):
