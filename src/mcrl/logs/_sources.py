@@ -55,21 +55,26 @@ FORMAT_SUFFIXES = {".parquet": "parquet", ".csv": "csv", ".jsonl": "jsonl", ".nd
 
 JSON_BLOCK_BYTES = 1 << 22
 
-MAX_JSON_DEPTH = 64
-"""Blocks of JSON Lines nested deeper than this (a log's rows are 2 or 3 deep) are parsed by Python, whose errors
-name the row: pyarrow's reader ends the process with a segmentation fault on a row 100,000 deep."""
+MAX_JSON_DEPTH = 1000
+"""Blocks of JSON Lines nested deeper than this (a log's rows are 2 or 3 deep; pyarrow reads 10,000 deep) are parsed
+by Python, whose errors name the row: pyarrow's reader ends the process with a segmentation fault on a row 100,000
+deep."""
+
+NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
 
 
 def nested_deeper_than(chunk: bytes, depth: int) -> bool:
     """Whether the brackets of ``chunk`` (``[``, ``{`` against ``]``, ``}``, strings not told apart: an over-count
-    only sends the block to Python's parser) open more than ``depth`` deep."""
-    if chunk.count(b"[") + chunk.count(b"{") <= depth:
-        return False
+    only sends the block to Python's parser) open more than ``depth`` deep. A row that deep is longer than
+    ``2 depth`` bytes, so a block of shorter lines is let through after finding its newlines (about 4 ms for 5.6
+    MiB, against 90 for pyarrow's parse)."""
     data = np.frombuffer(chunk, dtype=np.uint8)
-    opens = (data == ord("[")) | (data == ord("{"))
-    closes = (data == ord("]")) | (data == ord("}"))
-    steps = opens.astype(np.int32) - closes
-    return int(np.cumsum(steps[opens | closes]).max()) > depth
+    newlines = np.flatnonzero(data == ord("\n"))
+    if np.diff(newlines, prepend=-1, append=len(data)).max() <= 2 * depth:
+        return False
+    brackets = np.frombuffer(chunk.translate(None, NOT_BRACKETS), dtype=np.uint8)
+    steps = np.where((brackets == ord("[")) | (brackets == ord("{")), 1, -1)
+    return len(steps) > depth and int(np.cumsum(steps).max()) > depth
 
 
 def log_format(path: Path) -> str:
