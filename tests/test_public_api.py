@@ -1,5 +1,7 @@
 import importlib
 
+import pytest
+
 import mcrl
 
 
@@ -37,3 +39,50 @@ def test_the_docs_python_examples_import_public_names_only():
         module = importlib.import_module(line[0])
         names = [name.strip(" ()") for name in line[1].split("#")[0].split(",") if name.strip(" ()")]
         assert all(name.split(" as ")[0] in module.__all__ for name in names), line
+
+
+def _bad_calls():
+    import numpy as np
+
+    env = mcrl.make("Blackjack-v1")
+    uniform = mcrl.uniform_policy(env.state_space, 2)
+    states = mcrl.make("FrozenLake-v1").state_space
+    cartpole = lambda obs: np.full((len(obs), 2), 0.5)  # noqa: E731
+    return {
+        "evaluate_agent n_episodes -1": lambda: mcrl.evaluate_agent("CartPole-v1", cartpole, -1),
+        "audit_critic n_episodes 0": lambda: mcrl.audit_critic("CartPole-v1", cartpole, lambda o: o[:, 0], 0),
+        "evaluate_agent seed -1": lambda: mcrl.evaluate_agent("CartPole-v1", cartpole, 10, seed=-1),
+        "simulate policy None": lambda: mcrl.simulate(env, None, 10),
+        "simulate env id": lambda: mcrl.simulate("Blackjack-v1", uniform, 10),
+        "simulate threads 0": lambda: mcrl.simulate(env, uniform, 10, threads=0),
+        "simulate n_streams 0": lambda: mcrl.simulate(env, uniform, 10, n_streams=0),
+        "predict_policy threads 0": lambda: mcrl.predict_policy(env, uniform, 10, threads=0),
+        "uniform_policy 0 actions": lambda: mcrl.uniform_policy(states, 0),
+        "deterministic_policy action 7": lambda: mcrl.deterministic_policy(states, np.full(16, 7), 4),
+        "greedy_policy all NaN": lambda: mcrl.greedy_policy(np.full((16, 4), np.nan), states),
+        "epsilon_greedy_policy inf": lambda: mcrl.epsilon_greedy_policy(np.full((16, 4), np.inf), 0.1, states),
+        "mc_on_policy schedule 0.1": lambda: mcrl.mc_on_policy(env, 10, schedule=0.1),
+        "effective_sample_size text": lambda: mcrl.effective_sample_size(["a"]),
+        "control_seeds unknown option": lambda: mcrl.control_seeds(env, "on-policy", 10, seeds=2,
+                                                                   confidence_level=0.9),
+    }
+
+
+@pytest.mark.parametrize("name", list(_bad_calls()))
+def test_bad_arguments_raise_one_mcrl_input_error(name):
+    """Each raised something else (IndexError, ZeroDivisionError, TypeError, AttributeError, numpy's ValueError)
+    or was accepted (threads 0, n_streams 0, a greedy policy of NaN)."""
+    with pytest.raises(mcrl.McrlInputError) as raised:
+        _bad_calls()[name]()
+    assert "\n" not in str(raised.value)
+
+
+def test_multi_seed_results_are_strict_json():
+    """States a seed never visits are NaN in the summaries: to_dict() wrote them as NaN, not null."""
+    import json
+
+    env = mcrl.make("Blackjack-v1")
+    result = mcrl.control_seeds(env, "on-policy", 500, seeds=3)
+    json.dumps(result.to_dict(), allow_nan=False)
+    json.dumps(mcrl.predict_seeds(env, mcrl.uniform_policy(env.state_space, 2), 200, seeds=3).to_dict(),
+               allow_nan=False)

@@ -34,6 +34,19 @@ def check_optional_positive_int(value, name: str) -> int | None:
     return None if value is None else check_positive_int(value, name)
 
 
+def check_keyword_options(options: dict, function, what: str) -> dict:
+    """``options``; McrlInputError naming the first that ``function`` takes by no keyword (``what`` names the
+    function in the message), before a run that would fail on it in a worker."""
+    import inspect
+
+    parameters = inspect.signature(function).parameters
+    keywords = [name for name, p in parameters.items() if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    unknown = [name for name in options if name not in keywords]
+    if unknown:
+        raise McrlInputError(f"{what} takes no option {unknown[0]!r}; its options: {', '.join(keywords)}")
+    return options
+
+
 def check_gamma(gamma) -> float:
     """The discount as a float; McrlInputError unless it is a number in [0, 1]."""
     if isinstance(gamma, bool) or not isinstance(gamma, int | float | np.integer | np.floating) \

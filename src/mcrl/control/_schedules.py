@@ -77,7 +77,11 @@ def epsilon_at(kind, epsilon, scale, floor, k):
 
 def check_soft_schedule(method: str, schedule: EpsilonSchedule) -> EpsilonSchedule:
     """``schedule``; McrlInputError when ``method`` needs a soft policy and ``schedule`` starts at epsilon 0
-    (on-policy control learns an epsilon-soft policy, off-policy control needs a soft behaviour policy)."""
+    (on-policy control learns an epsilon-soft policy, off-policy control needs a soft behaviour policy), or when it
+    is not an EpsilonSchedule."""
+    if not isinstance(schedule, EpsilonSchedule):
+        raise McrlInputError(f"schedule must be an EpsilonSchedule (mcrl.EpsilonSchedule('inverse', 1.0, scale=1000), "
+                             f"...), got {type(schedule).__name__} {schedule!r}")
     if method == "on-policy" and schedule(0) <= 0.0:
         raise McrlInputError(f"on-policy control learns an epsilon-soft policy: epsilon must be > 0, got "
                              f"{schedule.epsilon} (with 0 the policy is greedy and stops exploring); use exploring "

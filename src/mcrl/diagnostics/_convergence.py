@@ -61,7 +61,10 @@ VARIANCE_CHANGE = 0.1
 
 def as_series(x, what: str = "series") -> np.ndarray:
     """``x`` as a 1-D float64 array of finite numbers; McrlInputError otherwise."""
-    x = np.asarray(x, dtype=np.float64)
+    try:
+        x = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise McrlInputError(f"{what}: expected numbers") from None
     if x.ndim != 1:
         raise McrlInputError(f"{what}: expected a 1-D array, got shape {x.shape}")
     if not np.isfinite(x).all():

@@ -24,6 +24,7 @@ import numpy as np
 
 from mcrl._core.checks import check_positive_int
 from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import as_seed_sequence
 from mcrl.policies._distributions import first_invalid_row, sampled_actions
 from mcrl.policies._functions import ObservationFunction
 from mcrl.policies._tabular import PROBABILITY_TOLERANCE, distribution_problem
@@ -177,7 +178,7 @@ def rollout_agent(env_id: str, policy: ObservationFunction, n_episodes: int, *,
     check_positive_int(n_episodes, "episodes")
     check_positive_int(n_envs, "n_envs")
     n_envs = min(n_envs, n_episodes)
-    root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    root = seed if isinstance(seed, np.random.SeedSequence) else as_seed_sequence(seed)
     env_stream, action_stream = root.spawn(2)
     rng = np.random.default_rng(action_stream)
     env = make_vector_env(env_id, n_envs, options)

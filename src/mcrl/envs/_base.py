@@ -100,6 +100,12 @@ def check_max_steps(max_steps: int | None, env: Environment) -> int:
 
 
 def check_policy_fits(policy: TabularPolicy, env: Environment) -> None:
+    """McrlInputError unless ``env`` is an Environment (``mcrl.make``) and ``policy`` a TabularPolicy of its spaces."""
+    if not isinstance(env, Environment):
+        raise McrlInputError(f"env must be an mcrl Environment (mcrl.make(env_id)), got {type(env).__name__}")
+    if not isinstance(policy, TabularPolicy):
+        raise McrlInputError(f"policy must be a TabularPolicy (mcrl.uniform_policy, mcrl.load_policy, ...), got "
+                             f"{type(policy).__name__}")
     if policy.state_space != env.state_space or policy.n_actions != env.n_actions:
         raise McrlInputError(
             f"policy {policy.name} is over {policy.state_space.n} states x {policy.n_actions} actions, "

@@ -21,7 +21,7 @@ from mcrl._core.buffers import (
     new_progress,
     run_growing,
 )
-from mcrl._core.checks import check_positive_int
+from mcrl._core.checks import check_optional_positive_int, check_positive_int
 from mcrl._core.executors import Executor
 from mcrl._core.rng import DEFAULT_STREAMS, SeedLike, Stream, spawn_streams
 from mcrl._core.threads import run_blocks, split_evenly
@@ -124,12 +124,13 @@ def simulate(
         n_streams: blocks of episodes with their own random streams (the result depends on it).
         threads: worker threads (default: all cores); never changes the result.
     """
+    check_policy_fits(policy, env)
     env.require_stationary("simulate")
     n_episodes = check_positive_int(n_episodes, "episodes")
     max_steps = check_max_steps(max_steps, env)
-    check_policy_fits(policy, env)
+    threads = check_optional_positive_int(threads, "threads")
     use_compiled = resolve_backend(env, backend) == "compiled"
-    n_streams = max(1, min(n_streams, n_episodes))
+    n_streams = min(check_positive_int(n_streams, "n_streams"), n_episodes)
     streams = spawn_streams(seed, n_streams)
     counts = split_evenly(n_episodes, n_streams)
     if use_compiled:

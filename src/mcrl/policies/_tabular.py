@@ -117,6 +117,9 @@ class TabularPolicy:
 
 def uniform_policy(state_space: StateSpace, n_actions: int) -> TabularPolicy:
     """``pi(a | s) = 1 / n_actions`` everywhere."""
+    from mcrl._core.checks import check_positive_int
+
+    n_actions = check_positive_int(n_actions, "n_actions")
     n = state_space.n
     return TabularPolicy(np.full((n, n_actions), 1.0 / n_actions), np.ones(n, bool), state_space, "uniform")
 
@@ -124,7 +127,15 @@ def uniform_policy(state_space: StateSpace, n_actions: int) -> TabularPolicy:
 def deterministic_policy(state_space: StateSpace, actions: np.ndarray, n_actions: int, name: str = "deterministic",
                          defined: np.ndarray | None = None) -> TabularPolicy:
     """The policy that takes ``actions[s]`` in state ``s`` with probability 1."""
-    actions = np.asarray(actions, dtype=np.int64)
+    from mcrl._core.checks import check_positive_int
+
+    n_actions = check_positive_int(n_actions, "n_actions")
+    actions = np.asarray(actions)
+    if actions.shape != (state_space.n,) or not np.issubdtype(actions.dtype, np.integer) \
+            or ((actions < 0) | (actions >= n_actions)).any():
+        raise McrlInputError(f"policy {name}: actions must be {state_space.n} integers in [0, {n_actions - 1}], one "
+                             "per state")
+    actions = actions.astype(np.int64)
     probs = np.zeros((state_space.n, n_actions))
     probs[np.arange(state_space.n), actions] = 1.0
     defined = np.ones(state_space.n, bool) if defined is None else defined
@@ -132,8 +143,16 @@ def deterministic_policy(state_space: StateSpace, actions: np.ndarray, n_actions
 
 
 def greedy_policy(q: np.ndarray, state_space: StateSpace, name: str = "greedy") -> TabularPolicy:
-    """The greedy policy of an action-value table ``q[s, a]`` (ties go to the lowest action)."""
-    return deterministic_policy(state_space, np.argmax(q, axis=1), q.shape[1], name)
+    """The greedy policy of an action-value table ``q[s, a]`` (ties go to the lowest action; a row may hold NaN for
+    actions never tried, not only NaN)."""
+    q = np.asarray(q, dtype=np.float64)
+    if q.ndim != 2 or q.shape[0] != state_space.n or q.shape[1] < 1:
+        raise McrlInputError(f"policy {name}: q must have shape [{state_space.n}, n_actions], got {q.shape}")
+    tried = ~np.isnan(q)
+    if not tried.any(axis=1).all() or np.isinf(q).any():
+        raise McrlInputError(f"policy {name}: every row of q needs a finite value (state "
+                             f"{state_space.to_json(int(np.argmax(~tried.any(axis=1) | np.isinf(q).any(axis=1))))})")
+    return deterministic_policy(state_space, np.argmax(np.where(tried, q, -np.inf), axis=1), q.shape[1], name)
 
 
 def epsilon_greedy_policy(q: np.ndarray, epsilon: float, state_space: StateSpace, name: str = "epsilon-greedy"
@@ -141,7 +160,7 @@ def epsilon_greedy_policy(q: np.ndarray, epsilon: float, state_space: StateSpace
     """``pi(a | s) = epsilon / |A| + (1 - epsilon) [a = argmax_b q(s, b)]`` (Sutton & Barto eq. 5.2's soft policy)."""
     if not 0.0 <= epsilon <= 1.0:
         raise McrlInputError(f"epsilon must be in [0, 1], got {epsilon}")
-    n_states, n_actions = q.shape
-    probs = np.full((n_states, n_actions), epsilon / n_actions)
-    probs[np.arange(n_states), np.argmax(q, axis=1)] += 1.0 - epsilon
-    return TabularPolicy(probs, np.ones(n_states, bool), state_space, name)
+    greedy = greedy_policy(q, state_space, name)  # q's checks, and the argmax of the actions tried
+    n_actions = greedy.n_actions
+    return TabularPolicy(epsilon / n_actions + (1.0 - epsilon) * greedy.probs, np.ones(state_space.n, bool),
+                         state_space, name)

@@ -15,7 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mcrl._core.checks import check_positive_int
 from mcrl._core.errors import McrlInputError
+from mcrl._core.rng import as_seed_sequence
 from mcrl._core.stats import DEFAULT_CONFIDENCE_LEVEL, check_confidence_level, t_interval, t_interval_of_mean
 from mcrl.envs._agents import AGENT_BLOCK, DEFAULT_ENVS, AgentReturns, block_sizes, concatenated_returns, rollout_blocks
 
@@ -109,6 +111,7 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
     from mcrl.policies._functions import ObservationFunction
 
     confidence_level = check_confidence_level(confidence_level)
+    n_episodes = check_positive_int(n_episodes, "n_episodes")
     gamma = check_gamma(gamma)
     if precision_rule not in PRECISION_RULES:
         raise McrlInputError(f"precision rule must be one of {', '.join(PRECISION_RULES)}, got {precision_rule!r}")
@@ -133,7 +136,7 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
         method = "t"
     elif precision is None:
         sizes = block_sizes(n_episodes)
-        episodes = rollout_blocks(env_id, policy, sizes, np.random.SeedSequence(seed).spawn(len(sizes)), gamma=gamma,
+        episodes = rollout_blocks(env_id, policy, sizes, as_seed_sequence(seed).spawn(len(sizes)), gamma=gamma,
                                   n_envs=n_envs, options=options, executor=executor, progress=progress)
         low, high, se = t_interval_of_mean(episodes.returns, confidence_level)
         method = "t"
@@ -272,7 +275,7 @@ def two_stage_rounds(run_round, max_n: int, precision: float, confidence_level: 
     if max_n < 4:
         raise McrlInputError(f"the two-stage rule needs at least 4 episodes (2 per stage), got {max_n}")
     first_round = min(AGENT_BLOCK, max_n - 2)
-    rounds = np.random.SeedSequence(seed).spawn(-(-max_n // AGENT_BLOCK) + 1)
+    rounds = as_seed_sequence(seed).spawn(-(-max_n // AGENT_BLOCK) + 1)
     first = run_round(first_round, rounds[0])
     with np.errstate(invalid="ignore"):
         s_1 = float(np.std(first.returns, ddof=1))
@@ -301,7 +304,7 @@ def sequential_rounds(run_round, max_n: int, precision: float, confidence_level:
     check_precision(precision)
     first_round = min(AGENT_BLOCK, max_n)
     rho2 = confidence_sequence_rho2(confidence_level, first_round)
-    rounds = np.random.SeedSequence(seed).spawn(-(-max_n // first_round))
+    rounds = as_seed_sequence(seed).spawn(-(-max_n // first_round))
     parts, total, half = [], 0, float("nan")
     while total < max_n:
         size = min(first_round, max_n - total)
@@ -429,6 +432,7 @@ def audit_critic(env_id: str, policy, critic, n_episodes: int, *, critic_kind: s
             or exclude_truncated_tail < 0:
         raise McrlInputError(f"exclude_truncated_tail must be an integer >= 0, got {exclude_truncated_tail!r}")
     confidence_level = check_confidence_level(confidence_level)
+    n_episodes = check_positive_int(n_episodes, "n_episodes")
     gamma = check_gamma(gamma)
     policy = ObservationFunction.of_callable(policy, role="policy")
     critic = ObservationFunction.of_callable(critic, role="critic")
@@ -440,7 +444,7 @@ def audit_critic(env_id: str, policy, critic, n_episodes: int, *, critic_kind: s
                                          critic_kind=critic_kind), progress)
     else:
         sizes = block_sizes(n_episodes)
-        e = rollout_blocks(env_id, policy, sizes, np.random.SeedSequence(seed).spawn(len(sizes)), gamma=gamma,
+        e = rollout_blocks(env_id, policy, sizes, as_seed_sequence(seed).spawn(len(sizes)), gamma=gamma,
                            n_envs=n_envs, options=options, critic=critic, critic_kind=critic_kind,
                            executor=executor, progress=progress)
     low, high, se = t_interval_of_mean(e.returns, confidence_level)

@@ -61,6 +61,7 @@ import numpy as np
 from mcrl._core.checks import check_gamma, check_positive_int
 from mcrl._core.errors import McrlInputError
 from mcrl._core.jsonable import json_ready
+from mcrl._core.rng import as_seed_sequence
 from mcrl._core.stats import DEFAULT_CONFIDENCE_LEVEL, check_confidence_level, t_interval, t_interval_of_mean
 from mcrl.envs._agents import (
     DEFAULT_ENVS,
@@ -563,7 +564,7 @@ def block_seeds(seed, n_blocks: int):
     """A function returning the blocks' seeds, fresh each call: ``SeedSequence(seed).spawn(n_blocks)``, as
     :func:`mcrl.evaluate_agent` spawns them (a rollout spawns from its block's SeedSequence, which changes its
     state, so a replay needs new objects with the same entropy)."""
-    return lambda: np.random.SeedSequence(seed).spawn(n_blocks)
+    return lambda: as_seed_sequence(seed).spawn(n_blocks)
 
 
 def iterative_fit(env_id: str, policy, features, sizes, seeds, *, algorithm: str, w: np.ndarray, step_size: float,

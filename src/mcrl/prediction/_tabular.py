@@ -47,7 +47,7 @@ from mcrl._core.buffers import (
     new_progress,
     run_growing,
 )
-from mcrl._core.checks import check_gamma, check_positive_int
+from mcrl._core.checks import check_gamma, check_optional_positive_int, check_positive_int
 from mcrl._core.compiled import start_numba
 from mcrl._core.errors import McrlInputError
 from mcrl._core.jsonable import json_ready
@@ -406,11 +406,13 @@ def predict_policy(env: Environment, policy: TabularPolicy, n_episodes: int, *, 
         n_actions]`` for ``"q"``; NaN where never visited), ``visits``, ``standard_error`` (clustered by episode),
         counts and ``seconds``.
     """
+    check_policy_fits(policy, env)
     env.require_stationary("prediction")
     check_prediction_options(method, target, gamma, step_size)
     n_episodes = check_positive_int(n_episodes, "episodes")
     max_steps = check_max_steps(max_steps, env)
-    check_policy_fits(policy, env)
+    n_streams = check_positive_int(n_streams, "n_streams")
+    threads = check_optional_positive_int(threads, "threads")
     if step_size is not None:
         n_streams = 1
     if resolve_backend(env, backend) != "compiled" or step_size is not None:
@@ -422,7 +424,7 @@ def predict_policy(env: Environment, policy: TabularPolicy, n_episodes: int, *, 
         return _with_seconds(result, time.perf_counter() - start)
     start_numba()
     start = time.perf_counter()
-    n_streams = max(1, min(n_streams, n_episodes))
+    n_streams = min(n_streams, n_episodes)
     cum_policy, deterministic_action = policy_tables(policy)
     q_actions = 0 if target == "v" else env.n_actions
 

@@ -25,8 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from mcrl._core.checks import check_positive_int
+from mcrl._core.checks import check_keyword_options, check_positive_int
 from mcrl._core.errors import McrlInputError
+from mcrl._core.jsonable import json_ready
 from mcrl._core.rng import SeedLike, as_seed_sequence, spawn_generators
 from mcrl._core.stats import DEFAULT_CONFIDENCE_LEVEL, t_intervals_of_means
 
@@ -130,7 +131,8 @@ class MultiSeedResult:
                 "n_seeds": seed_counts(samples)}
 
     def to_dict(self, confidence_level: float = DEFAULT_CONFIDENCE_LEVEL) -> dict[str, Any]:
-        """JSON-ready: the seeds, and per set of run-level values the mean, std and interval across seeds."""
+        """JSON-ready (NaN and infinities, of states a seed never visited, become None): the seeds, and per set of
+        run-level values the mean, std and interval across seeds."""
         summaries = {}
         for name in self.samples:
             entry = {key: value.tolist() for key, value in self.summary(name, confidence_level).items()}
@@ -138,9 +140,10 @@ class MultiSeedResult:
             if name in self.labels:
                 entry["labels"] = list(self.labels[name])
             summaries[name] = entry
-        return {"seed": self.seed, "n_seeds": self.n_seeds, "child_seeds": child_seed_records(self.seed, self.n_seeds),
-                "executor": self.executor, "workers": self.workers, "seconds": self.seconds,
-                "confidence_level": confidence_level, "ci_method": "student-t over seeds", "summaries": summaries}
+        return json_ready({"seed": self.seed, "n_seeds": self.n_seeds,
+                           "child_seeds": child_seed_records(self.seed, self.n_seeds), "executor": self.executor,
+                           "workers": self.workers, "seconds": self.seconds, "confidence_level": confidence_level,
+                           "ci_method": "student-t over seeds", "summaries": summaries})
 
 
 def child_seed_records(seed: SeedLike, k: int) -> list[dict[str, Any]]:
@@ -248,8 +251,10 @@ def predict_seeds(env, policy, n_episodes: int, *, seeds: int, seed: SeedLike = 
     ``[K, n_states]`` (or ``[K, n_states, n_actions]``). ``options`` go to ``predict_policy`` (``threads`` is set
     per run)."""
     from mcrl.envs._base import resolve_backend
+    from mcrl.prediction._tabular import predict_policy
 
     seeds = check_seed_count(seeds)
+    check_keyword_options(options, predict_policy, "predict_policy")
     options = {**options, "threads": run_threads(options.get("threads"), executor, seeds)}
     run = functools.partial(_predict_run, env, policy, n_episodes, options)
     gymnasium = resolve_backend(env, options.get("backend", "auto")) == "gymnasium"
@@ -300,6 +305,13 @@ def control_seeds(env, method: str, n_episodes: int, *, seeds: int, seed: SeedLi
     if method not in CONTROL_LEARNERS and method != ADAPTIVE:
         raise McrlInputError(f"method must be one of {', '.join([*CONTROL_LEARNERS, ADAPTIVE])}, got {method!r}")
     seeds = check_seed_count(seeds)
+    if method == ADAPTIVE:
+        from mcrl.control._adaptive import run_adaptive_control as learner
+    else:
+        from mcrl.runs import _learners
+
+        learner = getattr(_learners, CONTROL_LEARNERS[method])
+    check_keyword_options(options, learner, learner.__name__)
     if method != ADAPTIVE:  # the adaptive learner plays one ordered stream in one thread
         options = {**options, "threads": run_threads(options.get("threads"), executor, seeds)}
     run = functools.partial(_control_run, env, method, n_episodes, options)
@@ -346,7 +358,10 @@ def evaluate_seeds(data, estimators, *, seeds: int, seed: SeedLike = 0, executor
     answer depends on those draws; each run's interval is still the data's uncertainty. ``samples``:
     ``"estimate"``, ``"low"``, ``"high"``, each ``[K, n_estimators]`` (``labels`` name the estimators).
     """
+    from mcrl.ope._intervals import evaluate_estimators
+
     seeds = check_seed_count(seeds)
+    check_keyword_options(options, evaluate_estimators, "evaluate_estimators")
     estimators = tuple(estimators)
     run = functools.partial(_evaluate_run, data, estimators, options)
     labels = {name: estimators for name in ("estimate", "low", "high")}
