@@ -7,7 +7,9 @@ Gradient and least-squares Monte Carlo settle at the mu-weighted projection of t
 (the best the features allow); semi-gradient TD(0) settles at its fixed point, farther from the truth at both ends
 of the walk. Both targets come from dynamic programming on the walk's model. The audit then treats the TD weights
 as a critic and compares them with the Monte Carlo returns of fresh episodes, as one would check a critic trained
-elsewhere.
+elsewhere: its pooled bias is near 0 and its verdict "consistent", because the critic is too shallow at both ends
+(above the returns at the left end, below them at the right) and the two cancel; the calibration deciles printed
+last show the ends, outside their intervals. A pooled bias alone does not clear a critic.
 """
 
 import sys
