@@ -34,3 +34,21 @@ def test_kernels_match_twins(data, gamma):
     np.testing.assert_array_equal(first_visit_mask(keys, offsets, 5), first_visit_mask_reference(keys, offsets))
     np.testing.assert_allclose(discounted_returns(rewards, offsets, gamma),
                                discounted_returns_reference(rewards, offsets, gamma), rtol=1e-12, atol=1e-12)
+
+
+def test_the_public_kernels_refuse_what_would_index_past_their_tables():
+    """first_visit_mask indexed a table of n_keys by each key (an out-of-range key wrote past it); offsets past
+    the rewards, and gamma 2, were taken."""
+    import numpy as np
+    import pytest
+
+    from mcrl._core.errors import McrlInputError
+    from mcrl.episodes._returns import discounted_returns, first_visit_mask
+
+    with pytest.raises(McrlInputError, match=r"keys must be in \[0, 1\]"):
+        first_visit_mask(np.array([5]), [0, 1], 2)
+    with pytest.raises(McrlInputError, match="offsets must run from 0 to the 3 steps"):
+        discounted_returns(np.ones(3), [0, 5])
+    with pytest.raises(McrlInputError, match="gamma must be in"):
+        discounted_returns(np.ones(3), [0, 3], gamma=2.0)
+    assert discounted_returns(np.ones(3), [0, 3], 0.5).tolist() == [1.75, 1.5, 1.0]

@@ -9,9 +9,6 @@ from pathlib import Path
 from mcrl._core.errors import McrlInputError
 from mcrl.policies._tabular import TabularPolicy, uniform_policy
 
-STICK_THRESHOLDS = range(12, 22)
-"""Blackjack's ``stickN`` built-ins: stick on a sum of N or more, else hit."""
-
 BUILTINS = "uniform, random (= uniform), stick12 .. stick21 (Blackjack: stick on N or more)"
 
 
@@ -45,13 +42,13 @@ def stick_policy(threshold: int, env) -> TabularPolicy:
     if env.id is None or not env.id.startswith("Blackjack"):
         raise McrlInputError(f"policy stick{threshold} is for Blackjack, not "
                              f"{env.id or 'an environment the logs do not name'}")
+    from mcrl.envs._blackjack import STICK_THRESHOLDS, blackjack_threshold_policy
+
     if threshold not in STICK_THRESHOLDS:
         raise McrlInputError(
             f"policy stick{threshold}: the threshold must be in "
             f"{STICK_THRESHOLDS.start}..{STICK_THRESHOLDS.stop - 1}"
         )
-    from mcrl.envs._blackjack import blackjack_threshold_policy
-
     policy = blackjack_threshold_policy(threshold)
     if policy.state_space != env.state_space or policy.n_actions != env.n_actions:
         raise McrlInputError(f"policy stick{threshold} needs mcrl's Blackjack-v1 observations and actions")

@@ -10,6 +10,9 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from mcrl._core.checks import check_gamma, check_positive_int
+from mcrl._core.errors import McrlInputError
+
 
 @nb.njit(cache=True, nogil=True)
 def discounted_returns_kernel(reward, offsets, gamma):
@@ -58,11 +61,25 @@ def first_visit_mask_reference(key: np.ndarray, offsets: np.ndarray) -> np.ndarr
 
 def discounted_returns(reward: np.ndarray, offsets: np.ndarray, gamma: float = 1.0) -> np.ndarray:
     """``G_t`` for every step of a batch (see the module docstring)."""
-    return discounted_returns_kernel(np.ascontiguousarray(reward, np.float64),
-                                     np.ascontiguousarray(offsets, np.int64), float(gamma))
+    reward = np.ascontiguousarray(reward, np.float64)
+    return discounted_returns_kernel(reward, checked_offsets(offsets, len(reward)), check_gamma(gamma))
 
 
 def first_visit_mask(key: np.ndarray, offsets: np.ndarray, n_keys: int) -> np.ndarray:
     """True at the first occurrence of each key within each episode."""
-    return first_visit_mask_kernel(np.ascontiguousarray(key, np.int64), np.ascontiguousarray(offsets, np.int64),
-                                   int(n_keys))
+    key = np.ascontiguousarray(key, np.int64)
+    n_keys = check_positive_int(n_keys, "n_keys")
+    if len(key) and (key.min() < 0 or key.max() >= n_keys):  # the kernel indexes a table of n_keys by them
+        raise McrlInputError(f"keys must be in [0, {n_keys - 1}], got {int(key.min())} to {int(key.max())}")
+    return first_visit_mask_kernel(key, checked_offsets(offsets, len(key)), n_keys)
+
+
+def checked_offsets(offsets, n_steps: int) -> np.ndarray:
+    """int64 ``offsets``: episode ``i`` is rows ``offsets[i]:offsets[i+1]``; McrlInputError unless they run from 0
+    to ``n_steps`` without decreasing."""
+    offsets = np.ascontiguousarray(offsets, np.int64)
+    if offsets.ndim != 1 or len(offsets) < 1 or offsets[0] != 0 or offsets[-1] != n_steps \
+            or (np.diff(offsets) < 0).any():
+        raise McrlInputError(f"offsets must run from 0 to the {n_steps} steps without decreasing, got "
+                             f"{offsets[:4].tolist()}{' ...' if len(offsets) > 4 else ''}")
+    return offsets
