@@ -428,6 +428,8 @@ def test_cli_evaluate_partitions_and_seeds(capsys, tmp_path):
     assert [p["n_episodes"] for p in document["partitions"]] == [400, 400, 400]
     assert set(document["estimates"]) == {"ois", "wis", "pdis", "wpdis"}  # the defaults without a fitted Q
     assert "note: dr and wdr left out of the default estimators" in stderr  # said, not silently dropped
+    _, single, _ = run_mcrl("evaluate", sorted(tmp_path.glob("*.parquet"))[0], "--target", "uniform", "--json")
+    assert set(document["settings"]) == set(json.loads(single)["settings"])  # it lacked seed, stream and six more
     assert document["passes"] == 2 and "partitioned: 3 files reduced apart, 2 passes over each" in \
         document["estimates"]["wpdis"]["notes"]  # the notes said "streaming: 1 pass" of each file's first
     status, _, stderr = run_cli(capsys, "evaluate", tmp_path, "--target", "uniform", "--executor", "local",

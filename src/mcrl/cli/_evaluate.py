@@ -888,9 +888,11 @@ def scaled_evaluate(logs: Path, *, target: str | None, target_column: str | None
         with spinner(f"evaluating the partitions of {logs} on {runner.name}"):
             result = evaluate_partitioned(logs, scored_by, chosen, executor=runner, columns=names or None, env=env,
                                           gamma=gamma, clip=clip, truncate=truncate, confidence_level=confidence_level)
-    document = evaluation_document(logs, env, result, {}, {"estimators": list(chosen), "ci": "t",
-                                                           "confidence_level": confidence_level, "gamma": gamma,
-                                                           "clip": clip, "truncate": truncate, "columns": names})
+    document = evaluation_document(logs, env, result, {}, {
+        "estimators": list(chosen), "ci": "t", "confidence_level": confidence_level, "gamma": gamma, "clip": clip,
+        "truncate": truncate, "n_resamples": None, "cross_fit_splits": None, "return_range": None, "seed": seed,
+        "on_bad_episode": "error", "columns": names, "compare_estimator": None, "stream": False,
+        "reward_model": None})  # the keys of the other modes; what partitions cannot do is None
     if json_output:
         emit_json(document)
     else:
