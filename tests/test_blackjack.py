@@ -624,16 +624,3 @@ def test_same_seed_same_episodes_other_seed_other_episodes():
     for column in ("offsets", "state", "action", "reward", "behavior_logp"):
         np.testing.assert_array_equal(getattr(a, column), getattr(b, column))
     assert len(a.state) != len(c.state) or not np.array_equal(a.state, c.state)
-
-
-def test_a_stick_threshold_outside_12_to_21_is_refused():
-    """stick50 (always hit, under a misleading name) and stick-3 were returned."""
-    import pytest
-
-    from mcrl._core.errors import McrlInputError
-    from mcrl.envs._blackjack import blackjack_threshold_policy
-
-    for threshold in (50, -3, 11, 22):
-        with pytest.raises(McrlInputError, match=r"must be an integer in 12\.\.21"):
-            blackjack_threshold_policy(threshold)
-    assert blackjack_threshold_policy(12).name == "stick12" and blackjack_threshold_policy(21).name == "stick21"

@@ -60,7 +60,7 @@ def _bad_calls():
         "uniform_policy 0 actions": lambda: mcrl.uniform_policy(states, 0),
         "deterministic_policy action 7": lambda: mcrl.deterministic_policy(states, np.full(16, 7), 4),
         "greedy_policy all NaN": lambda: mcrl.greedy_policy(np.full((16, 4), np.nan), states),
-        "epsilon_greedy_policy inf": lambda: mcrl.epsilon_greedy_policy(np.full((16, 4), np.inf), 0.1, states),
+        "epsilon_greedy_policy all NaN": lambda: mcrl.epsilon_greedy_policy(np.full((16, 4), np.nan), 0.1, states),
         "mc_on_policy schedule 0.1": lambda: mcrl.mc_on_policy(env, 10, schedule=0.1),
         "effective_sample_size text": lambda: mcrl.effective_sample_size(["a"]),
         "control_seeds unknown option": lambda: mcrl.control_seeds(env, "on-policy", 10, seeds=2,

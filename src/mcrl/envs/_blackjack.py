@@ -498,7 +498,8 @@ def make_blackjack(natural: bool = False, sab: bool = True) -> Environment:
 
 
 STICK_THRESHOLDS = range(12, 22)
-"""The thresholds of the stick-at-N policies (``stick12`` .. ``stick21``)."""
+"""The thresholds of the built-in policies ``stick12`` .. ``stick21`` (the function takes any: 0 always sticks, 22
+always hits)."""
 
 
 def blackjack_threshold_policy(threshold: int, name: str | None = None) -> TabularPolicy:
@@ -506,10 +507,8 @@ def blackjack_threshold_policy(threshold: int, name: str | None = None) -> Tabul
 
     ``blackjack_threshold_policy(20)`` is Example 5.1's policy ("stick20").
     """
-    if isinstance(threshold, bool) or not isinstance(threshold, int | np.integer) or threshold not in STICK_THRESHOLDS:
-        raise McrlInputError(f"blackjack threshold must be an integer in {STICK_THRESHOLDS.start}.."
-                             f"{STICK_THRESHOLDS.stop - 1} (below 12 a hit never busts, 21 is the most), got "
-                             f"{threshold!r}")
+    if isinstance(threshold, bool) or not isinstance(threshold, int | np.integer):
+        raise McrlInputError(f"blackjack threshold must be an integer, got {threshold!r}")
     player_sum = BLACKJACK_STATE_SPACE.components(np.arange(N_OBSERVATIONS))[0]
     actions = np.where(player_sum >= threshold, STICK, HIT)
     return deterministic_policy(BLACKJACK_STATE_SPACE, actions, 2, f"stick{int(threshold)}" if name is None else name)

@@ -143,16 +143,16 @@ def deterministic_policy(state_space: StateSpace, actions: np.ndarray, n_actions
 
 
 def greedy_policy(q: np.ndarray, state_space: StateSpace, name: str = "greedy") -> TabularPolicy:
-    """The greedy policy of an action-value table ``q[s, a]`` (ties go to the lowest action; a row may hold NaN for
-    actions never tried, not only NaN)."""
+    """The greedy policy of an action-value table ``q[s, a]``: in each state the best action with a value (NaN:
+    never tried, or a state the solver did not reach), ties and states without any value going to the lowest
+    action; McrlInputError for a table with no value at all."""
     q = np.asarray(q, dtype=np.float64)
     if q.ndim != 2 or q.shape[0] != state_space.n or q.shape[1] < 1:
         raise McrlInputError(f"policy {name}: q must have shape [{state_space.n}, n_actions], got {q.shape}")
-    tried = ~np.isnan(q)
-    if not tried.any(axis=1).all() or np.isinf(q).any():
-        raise McrlInputError(f"policy {name}: every row of q needs a finite value (state "
-                             f"{state_space.to_json(int(np.argmax(~tried.any(axis=1) | np.isinf(q).any(axis=1))))})")
-    return deterministic_policy(state_space, np.argmax(np.where(tried, q, -np.inf), axis=1), q.shape[1], name)
+    valued = ~np.isnan(q)
+    if not valued.any():
+        raise McrlInputError(f"policy {name}: q holds no value (every entry is NaN)")
+    return deterministic_policy(state_space, np.argmax(np.where(valued, q, -np.inf), axis=1), q.shape[1], name)
 
 
 def epsilon_greedy_policy(q: np.ndarray, epsilon: float, state_space: StateSpace, name: str = "epsilon-greedy"
