@@ -760,7 +760,7 @@ def test_an_empty_argument_is_refused_not_read_as_the_current_folder(args, messa
 
 
 @pytest.mark.parametrize("args, message", [
-    (["simulate", "Blackjack-v1", "--policy", "uniform", "--behavior", "stick20", "--out", "x.parquet"],
+    (["simulate", "Blackjack-v1", "--policy", "uniform", "--behavior", "stick20", "--out", "/nonexistent/x.parquet"],
      "--policy and --behavior are one option, given twice: give it once"),
     (["control", "Blackjack-v1", "--episodes", "10", "--episodes", "20"], "--episodes is given twice: give it once"),
     (["predict", "Blackjack-v1", "--standard-errors", "--no-standard-errors"],

@@ -194,11 +194,16 @@ def test_q_standard_error_by_hand(infinite_variance_env):
 
 
 def test_weighted_q_standard_error_by_hand():
-    # Two returns 1 and 3 with weights 1 and 3: Q = 10 / 4, sigma_w^2 = 28 / 4 - 2.5^2 = 0.75, sum W^2 = 10.
-    sums = _Sums(np.array([[10.0]]), np.array([[4.0]]), np.array([[2]]), np.array([[[28.0, 10.0]]]))
-    assert sums.q_standard_error(weighted=True)[0, 0] == pytest.approx(np.sqrt(0.75 * 10.0) / 4.0)
+    # Returns 1 and 3 with weights 1 and 3 in two episodes: a = (1, 9), b = (1, 3), Q = 10 / 4 = 2.5,
+    # sum_e (a_e - Q b_e)^2 = 1.5^2 + 1.5^2 = 4.5, k / (k - 1) = 2: SE = sqrt(9) / 4 (columns: sum W G^2,
+    # sum b^2, sum a b, sum a^2, episodes).
+    sums = _Sums(np.array([[10.0]]), np.array([[4.0]]), np.array([[2]]), np.array([[[28.0, 10.0, 28.0, 82.0, 2.0]]]))
+    assert sums.q_standard_error(weighted=True)[0, 0] == pytest.approx(0.75)
+    # The same two visits in one episode: one cluster, no standard error.
+    sums = _Sums(np.array([[10.0]]), np.array([[4.0]]), np.array([[2]]), np.array([[[28.0, 16.0, 40.0, 100.0, 1.0]]]))
+    assert np.isnan(sums.q_standard_error(weighted=True)[0, 0])
     # The same returns unweighted (n = 2, sum 4, sum of squares 10): s^2 = 2, SE = 1.
-    sums = _Sums(np.array([[4.0]]), np.array([[2.0]]), np.array([[2]]), np.array([[[10.0, 0.0]]]))
+    sums = _Sums(np.array([[4.0]]), np.array([[2.0]]), np.array([[2]]), np.array([[[10.0, 0.0, 0.0, 0.0, 0.0]]]))
     assert sums.q_standard_error(weighted=False)[0, 0] == pytest.approx(1.0)
 
 
@@ -344,3 +349,29 @@ def test_the_round_plan_by_hand_and_for_an_allowed_size_that_no_list_would_hold(
     huge = round_plan(10 ** 15, 8, 262_144)
     assert len(huge) == 476_837_159 and huge[-1] == ([53_248] * 8, [10 ** 15 - 8 * 53_248 + 53_248 * j
                                                                    for j in range(8)])
+
+
+THREE_STATES = [  # per state, per action: (probability, next state, reward, terminates); state 1's action 1 loops
+    [[(0.7, 1, -1.0, False), (0.3, 0, 0.0, False)], [(1.0, 2, -2.0, False)],
+     [(0.5, 0, 1.0, True), (0.5, 1, -3.0, False)]],
+    [[(0.6, 2, 2.0, False), (0.4, 0, -1.0, False)], [(1.0, 1, -0.5, False)],
+     [(0.9, 1, 0.0, True), (0.1, 2, 5.0, False)]],
+    [[(1.0, 0, 1.0, True)], [(0.5, 2, -1.0, False), (0.5, 1, 3.0, True)],
+     [(0.2, 0, 0.5, False), (0.8, 2, -0.2, True)]],
+]
+
+
+def test_off_policy_standard_errors_match_the_spread_over_seeds():
+    """The control review's MDP, where pairs recur within an episode: the standard errors treated each visit as
+    independent and left out the weights' correlation with the returns, 1.5-5x too small (0.0031 against a spread
+    of 0.0156 for Q(0, 0)). Clustered by episode they are within the spread's noise (20 seeds: about 16 %)."""
+    from conftest import tabular_env
+
+    env = tabular_env(THREE_STATES, [0.6, 0.4, 0.0], max_steps=200)
+    runs = [mc_off_policy(env, 100_000, seed=seed, gamma=0.9, schedule=EpsilonSchedule("constant", 0.3))
+            for seed in range(20)]
+    q = np.array([run.q for run in runs])
+    errors = np.array([run.q_standard_error for run in runs])
+    pairs = [(0, 0), (0, 1), (1, 0), (1, 1), (2, 1)]  # those every seed updates often
+    ratio = np.array([errors[:, s, a].mean() / q[:, s, a].std(ddof=1) for s, a in pairs])
+    assert (ratio > 0.6).all() and (ratio < 1.6).all(), ratio

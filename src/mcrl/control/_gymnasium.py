@@ -12,7 +12,7 @@ import numpy as np
 from mcrl._core.errors import McrlInputError
 from mcrl._core.rng import Stream
 from mcrl.control._schedules import EpsilonSchedule
-from mcrl.control._tabular import length_bins
+from mcrl.control._tabular import CROSS_SUMS, EPISODES, N_SQUARES, SQUARED_SUMS, SQUARED_WEIGHTS, SQUARES, length_bins
 
 
 def _greedy(num, den, dnum, dden, obs, n_actions):
@@ -33,7 +33,7 @@ def play_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, alg
     n_obs, n_actions = num.shape
     dnum, dden = np.zeros_like(num), np.zeros_like(den)
     dvisits = np.zeros(num.shape, np.int64)
-    dsq, lengths = np.zeros((n_obs, n_actions, 2)), np.zeros(length_bins(max_steps), np.int64)
+    dsq, lengths = np.zeros((n_obs, n_actions, N_SQUARES)), np.zeros(length_bins(max_steps), np.int64)
     sum_of_returns, sum_of_squares, n_steps, n_truncated, longest_overflow = 0.0, 0.0, 0, 0, 0
     for i in range(n_episodes):
         eps = schedule(first_episode + i)
@@ -61,13 +61,21 @@ def play_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, alg
             longest_overflow = max(longest_overflow, len(episode))
         g, w = 0.0, 1.0
         if algorithm == 2:
+            sums_of_episode = {}  # (s, a) -> the episode's (sum W G, sum W) of the pair so far
             for s, a, r, rho in reversed(episode):
                 g = r + gamma * g
                 if w > 0.0:
                     dden[s, a] += w
                     dnum[s, a] += w * g
-                    dsq[s, a, 0] += w * g * g
-                    dsq[s, a, 1] += w * w
+                    wg = w * g
+                    dsq[s, a, SQUARES] += wg * g
+                    if (s, a) not in sums_of_episode:
+                        dsq[s, a, EPISODES] += 1.0
+                    x, y = sums_of_episode.get((s, a), (0.0, 0.0))
+                    dsq[s, a, SQUARED_SUMS] += (2.0 * x + wg) * wg
+                    dsq[s, a, CROSS_SUMS] += x * w + y * wg + wg * w
+                    dsq[s, a, SQUARED_WEIGHTS] += (2.0 * y + w) * w
+                    sums_of_episode[s, a] = (x + wg, y + w)
                     dvisits[s, a] += 1
                     w *= rho
         else:
@@ -80,7 +88,7 @@ def play_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, alg
                 if first[(s, a)] == t:
                     dnum[s, a] += g
                     dden[s, a] += 1.0
-                    dsq[s, a, 0] += g * g
+                    dsq[s, a, SQUARES] += g * g
                     dvisits[s, a] += 1
         sum_of_returns += g
         sum_of_squares += g * g

@@ -51,9 +51,12 @@ MAX_LENGTH = 6  # progress[6]: the longest episode of the block in the overflow 
 SUM_OF_RETURNS, PENDING_RATIO, SUM_OF_SQUARES = 0, 1, 2  # totals[0..2]
 EXACT_LENGTHS = 4096
 """Episode lengths counted exactly, one bin each, up to ``min(max_steps, 4096)``; longer ones share one overflow bin."""
-SQUARES, SQUARED_WEIGHTS = 0, 1
-"""The last axis of the per-pair squares ``sq``: ``sum G^2`` (``sum W G^2`` off-policy) and ``sum W^2`` (off-policy
-only; the count for the first-visit learners)."""
+SQUARES, SQUARED_WEIGHTS, CROSS_SUMS, SQUARED_SUMS, EPISODES = range(5)
+N_SQUARES = 5
+"""The last axis of the per-pair squares ``sq``: ``sum G^2`` (``sum W G^2`` off-policy) and, off-policy only, over
+the episodes ``e`` that update the pair, of its per-episode sums ``b_e = sum W`` and ``a_e = sum W G`` (its visits
+of one episode together): ``sum_e b_e^2``, ``sum_e a_e b_e``, ``sum_e a_e^2`` and the number of those episodes, the
+clustered standard error's (:meth:`ReturnSums.q_standard_error`)."""
 FIRST_BUFFER = 4096
 """Steps the per-episode buffers hold before they grow. Large enough that two threads' hot buffers never share a
 cache line (small arrays come from a shared allocator cache and may sit side by side)."""
@@ -100,10 +103,11 @@ class ControlResult:
             ending at ``checkpoint_episodes`` (int64 ``[C]``), the last one the run's end (see
             :func:`keep_moment_snapshot` for which rounds are kept).
         q_standard_error: float64 ``[n_obs, n_actions]``, the standard error of each ``Q(s, a)`` as a mean of
-            returns: ``sqrt(s^2 / n)`` with ``s^2`` the sample variance of its returns; off-policy
-            ``sqrt(sigma_w^2 sum W^2) / sum W`` with ``sigma_w^2`` their weighted variance (the Kish effective
-            sample size ``(sum W)^2 / sum W^2``). NaN with fewer than 2 returns. Returns of a policy still changing
-            are not identically distributed, so it measures noise, not distance to ``q*``.
+            returns: ``sqrt(s^2 / n)`` with ``s^2`` the sample variance of its returns; off-policy the sandwich
+            of the weighted mean clustered by episode, ``sqrt(k / (k - 1) sum_e (a_e - Q b_e)^2) / sum W`` with
+            ``a_e``, ``b_e`` the sums of ``W G`` and ``W`` of the pair's visits in episode ``e`` (``k`` such
+            episodes; NaN below 2). NaN with fewer than 2 returns. Returns of a policy still changing are not
+            identically distributed, so it measures noise, not distance to ``q*``.
     """
 
     q: np.ndarray
@@ -149,7 +153,9 @@ class ControlResult:
         return self.n_episodes / self.seconds if self.seconds > 0 else float("inf")
 
 
-NUM, DEN, DNUM, DDEN = range(4)
+NUM, DEN, DNUM, DDEN, EPISODE_WG, EPISODE_W = range(6)
+"""The columns of a block's per-pair workspace ``table``: the sums before the block, the block's increments, and
+(off-policy) the current episode's ``a_e``, ``b_e`` of the pair so far."""
 """The last axis of a control kernel's table: the round's snapshot ``num``, ``den`` and the block's increments."""
 
 
@@ -238,16 +244,29 @@ def _update_from_episode(method, table, dvisits, dsq, obs_t, a_t, r_t, rho_t, fi
     if is_params_of(method, OffPolicy):
         def weighted_importance_sampling(method, table, dvisits, dsq, obs_t, a_t, r_t, rho_t, first_t,
                                          length, gamma, stamp, episode_no):
+            n_actions = table.shape[1]
             g = 0.0
             w = 1.0
             for t in range(length - 1, -1, -1):
                 g = r_t[t] + gamma * g
                 if w > 0.0:
                     s, a = obs_t[t], a_t[t]
+                    wg = w * g
                     table[s, a, DDEN] += w
-                    table[s, a, DNUM] += w * g
-                    dsq[s, a, SQUARES] += w * g * g
-                    dsq[s, a, SQUARED_WEIGHTS] += w * w
+                    table[s, a, DNUM] += wg
+                    dsq[s, a, SQUARES] += wg * g
+                    key = s * n_actions + a
+                    if stamp[key] != episode_no:  # the pair's first visit of this episode
+                        stamp[key] = episode_no
+                        table[s, a, EPISODE_WG] = 0.0
+                        table[s, a, EPISODE_W] = 0.0
+                        dsq[s, a, EPISODES] += 1.0
+                    x, y = table[s, a, EPISODE_WG], table[s, a, EPISODE_W]  # a_e, b_e before this visit
+                    dsq[s, a, SQUARED_SUMS] += (2.0 * x + wg) * wg  # (a + wg)^2 - a^2
+                    dsq[s, a, CROSS_SUMS] += x * w + y * wg + wg * w  # (a + wg)(b + w) - a b
+                    dsq[s, a, SQUARED_WEIGHTS] += (2.0 * y + w) * w  # (b + w)^2 - b^2
+                    table[s, a, EPISODE_WG] = x + wg
+                    table[s, a, EPISODE_W] = y + w
                     dvisits[s, a] += 1
                     w *= rho_t[t]
             return g
@@ -363,7 +382,7 @@ class ReturnSums:
     @classmethod
     def zeros(cls, n_obs: int, n_actions: int) -> ReturnSums:
         return cls(np.zeros((n_obs, n_actions)), np.zeros((n_obs, n_actions)), np.zeros((n_obs, n_actions), np.int64),
-                   np.zeros((n_obs, n_actions, 2)))
+                   np.zeros((n_obs, n_actions, N_SQUARES)))
 
     def q(self) -> np.ndarray:
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -378,9 +397,12 @@ class ReturnSums:
         """float64 ``[n_obs, n_actions]``: see :attr:`ControlResult.q_standard_error`."""
         n, total, squares = self.den, self.num, self.sq[:, :, SQUARES]
         with np.errstate(invalid="ignore", divide="ignore"):
-            if weighted:
-                variance = np.maximum(squares / n - (total / n) ** 2, 0.0)
-                se = np.sqrt(variance * self.sq[:, :, SQUARED_WEIGHTS]) / n
+            if weighted:  # sum_e (a_e - Q b_e)^2 / (sum W)^2: the sandwich of the ratio, clustered by episode
+                q = total / n
+                residual = np.maximum(self.sq[:, :, SQUARED_SUMS] - 2.0 * q * self.sq[:, :, CROSS_SUMS]
+                                      + q * q * self.sq[:, :, SQUARED_WEIGHTS], 0.0)
+                k = self.sq[:, :, EPISODES]  # the clusters: episodes that updated the pair
+                se = np.where(k >= 2, np.sqrt(residual * k / (k - 1.0)) / n, np.nan)
             else:
                 se = np.sqrt(np.maximum(squares - total * total / n, 0.0) / (n - 1) / n)
         return np.where(self.visits >= 2, se, np.nan)
@@ -404,7 +426,7 @@ def compiled_block_runner(env: Environment, algorithm: int, schedule: EpsilonSch
     def run(sums: ReturnSums, stream: Stream, n_episodes: int, first_episode: int) -> tuple:
         if id(stream) not in workspaces:
             workspaces[id(stream)] = [
-                np.zeros((n_obs, n_actions, 4)), np.full(n_obs * n_actions, -1, np.int64),
+                np.zeros((n_obs, n_actions, 6)), np.full(n_obs * n_actions, -1, np.int64),
                 [np.zeros(FIRST_BUFFER, dtype) for dtype in (np.int64, np.int64, np.float64, np.float64, np.bool_)],
             ]
         workspace = workspaces[id(stream)]
@@ -412,7 +434,7 @@ def compiled_block_runner(env: Environment, algorithm: int, schedule: EpsilonSch
         table[:, :, NUM], table[:, :, DEN], table[:, :, DNUM:] = sums.num, sums.den, 0.0
         stamp[:] = -1
         dvisits, progress, totals = np.zeros((n_obs, n_actions), np.int64), np.zeros(8, np.int64), np.zeros(8)
-        dsq, lengths = np.zeros((n_obs, n_actions, 2)), np.zeros(length_bins(max_steps), np.int64)
+        dsq, lengths = np.zeros((n_obs, n_actions, N_SQUARES)), np.zeros(length_bins(max_steps), np.int64)
         workspace[2] = run_growing(
             lambda b: control_block_kernel(env.kernel_params, method, table, n_episodes, first_episode, kind, epsilon,
                                            scale, floor, gamma, max_steps, stream.env, stream.policy, dvisits, dsq,

@@ -32,7 +32,7 @@ import numpy as np
 from mcrl._core.errors import McrlInputError
 from mcrl._core.files import RepeatedKeyError, parsed_json, write_bytes_atomically
 from mcrl.control._rounds import ControlConfig, RunState
-from mcrl.control._tabular import ReturnSums
+from mcrl.control._tabular import N_SQUARES, ReturnSums
 
 FORMAT = "mcrl-control-checkpoint"
 VERSION = 2
@@ -219,7 +219,10 @@ def read_arrays(path: Path, data: bytes, shape: tuple[int, int]) -> dict[str, np
             raise CheckpointError(f"checkpoint {path}: {name} has shape {arrays[name].shape}, the environment "
                                   f"{shape}; not loaded")
     moments = arrays["pair_return_moments"]
-    if arrays["sq"].shape != (*shape, 2) or moments.shape[1:] != (*shape, 3) \
+    if arrays["sq"].shape[:-1] == shape and arrays["sq"].shape[-1] == 2:  # written before the clustered squares
+        raise CheckpointError(f"checkpoint {path}: written by an earlier mcrl, before the clustered standard errors "
+                              f"(its sq has 2 columns, not {N_SQUARES}); start the run again; not loaded")
+    if arrays["sq"].shape != (*shape, N_SQUARES) or moments.shape[1:] != (*shape, 3) \
             or len(arrays["checkpoint_episodes"]) != len(moments):
         raise CheckpointError(f"checkpoint {path}: sq {arrays['sq'].shape} or pair_return_moments {moments.shape} "
                               f"do not fit the environment's {shape}; not loaded")
