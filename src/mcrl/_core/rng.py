@@ -36,7 +36,16 @@ class Stream:
 
 
 def spawn_streams(seed: SeedLike, n_streams: int) -> list[Stream]:
-    """``n_streams`` independent (environment, policy) generator pairs, the same for the same seed."""
+    """``n_streams`` independent (environment, policy) generator pairs, the same for the same seed.
+
+    Args:
+        seed: an int >= 0, a SeedSequence, or None (OS entropy: not repeatable); McrlInputError otherwise.
+        n_streams: the number of streams, an integer >= 0 (not checked: 0 gives an empty list, a negative one
+            OverflowError).
+
+    Returns:
+        ``n_streams`` :class:`Stream` (block ``i`` from ``SeedSequence(seed).spawn(n_streams)[i]``, split in two).
+    """
     blocks = as_seed_sequence(seed).spawn(n_streams)
     streams = []
     for block in blocks:

@@ -357,6 +357,10 @@ def variance_from_moments(moments, weighted: bool = False) -> np.ndarray:
     under the importance-weighted empirical distribution, i.e. an estimate of the variance of the return the
     greedy target policy would see from the pair (not the variance of the estimate); NaN for ``W = 0``.
     Rounding below 0 is clipped to 0.
+
+    Args:
+        moments: float ``[..., 3]``; McrlInputError unless the last axis has 3 entries.
+        weighted: False for first-visit moments ``(n, S1, S2)``, True for weighted ones ``(W, S1, S2)``.
     """
     moments = np.asarray(moments, dtype=np.float64)
     if moments.ndim < 1 or moments.shape[-1] != 3:
@@ -862,6 +866,12 @@ def control_diagnostics(result, *, max_steps: int | None = None, valid_pairs=Non
     lengths (:func:`control_lengths`), the per-pair return moments over time (``pair_return_moments``) and the step
     limit (``max_steps``, else ``settings["max_steps"]``). Per-round return variances, when the result carries
     ``curve_return_variance``, give the ESS and a Geweke z with within-round variances.
+
+    Args:
+        result: a :class:`~mcrl.ControlResult`.
+        max_steps: the step limit that cut episodes, or None for ``result.settings["max_steps"]``.
+        valid_pairs: bool ``[n_states, n_actions]``, True where a pair can be tried, or None for every pair of the
+            visited states (see :func:`state_action_coverage`).
     """
     if max_steps is None:
         max_steps = result.settings.get("max_steps")
@@ -877,7 +887,15 @@ def control_diagnostics(result, *, max_steps: int | None = None, valid_pairs=Non
 
 def prediction_diagnostics(result, *, max_steps: int | None = None, valid_pairs=None) -> ConvergenceReport:
     """The :class:`ConvergenceReport` of a :class:`~mcrl.PredictionResult`: coverage of ``visits`` and the
-    episodes cut at the step limit (a prediction result has no learning curve)."""
+    episodes cut at the step limit (a prediction result has no learning curve).
+
+    Args:
+        result: a :class:`~mcrl.PredictionResult`.
+        max_steps: the step limit that cut episodes, or None (not read from the result, unlike
+            :func:`control_diagnostics`).
+        valid_pairs: bool of ``visits``' shape, True where an entry can be visited, or None for every entry of the
+            visited states (see :func:`state_action_coverage`).
+    """
     lengths = None
     if result.n_episodes:
         lengths = LengthSummary(int(result.n_episodes), result.n_steps / result.n_episodes, {}, None,

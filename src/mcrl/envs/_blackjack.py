@@ -506,6 +506,12 @@ def blackjack_threshold_policy(threshold: int, name: str | None = None) -> Tabul
     """Stick when the player's sum is at least ``threshold``, else hit (all 704 observations).
 
     ``blackjack_threshold_policy(20)`` is Example 5.1's policy ("stick20").
+
+    Args:
+        threshold: an integer (not a bool; McrlInputError otherwise): the smallest player's sum that sticks. 0 or
+            less always sticks, more than 31 always hits; the built-in ``stickN`` policies take ``STICK_THRESHOLDS``
+            (12..21).
+        name: the policy's name; None for ``"stick{threshold}"``.
     """
     if isinstance(threshold, bool) or not isinstance(threshold, int | np.integer):
         raise McrlInputError(f"blackjack threshold must be an integer, got {threshold!r}")

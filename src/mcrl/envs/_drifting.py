@@ -112,6 +112,15 @@ def make_drifting_bandit(switch_at: int = DEFAULT_SWITCH_AT, p_before: Sequence[
     ``p_before``, ``p_after``: the arms' success probabilities in each phase, equally long lists of at least 2
     numbers in [0, 1] (default ``[0.8, 0.2]`` and ``[0.2, 0.8]``).
     ``reward_scale``: the reward of a success, a finite number > 0 (default 1).
+
+    Args:
+        switch_at: an integer >= 0 (not a bool); McrlInputError otherwise.
+        p_before: a sequence of at least 2 probabilities in ``[0, 1]``; McrlInputError otherwise.
+        p_after: the same, as long as ``p_before``.
+        reward_scale: a finite number > 0; McrlInputError otherwise.
+
+    Returns:
+        The :class:`~mcrl.envs.Environment` ``mcrl/DriftingBandit-v0`` (not stationary).
     """
     switch_at = checked_switch(switch_at)
     before, after = drifting_bandit_models(p_before, p_after, reward_scale)

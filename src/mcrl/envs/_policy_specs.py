@@ -17,6 +17,11 @@ def policy_from_spec(spec: str, env) -> TabularPolicy:
 
     ``env`` is an :class:`~mcrl.envs.Environment`; a file is loaded over its state space and actions and must
     not name another environment.
+
+    Args:
+        spec: ``"uniform"`` or ``"random"`` (the same uniform policy, named as given), ``"stickN"`` (Blackjack only,
+            ``N`` in 12..21), or a ``.json`` / ``.parquet`` path; McrlInputError for anything else.
+        env: the :class:`~mcrl.envs.Environment` whose state space and actions the policy is over.
     """
     if not isinstance(spec, str):
         raise McrlInputError(f"a policy is a built-in name or a file path, got {spec!r}")

@@ -165,6 +165,18 @@ def simulate_parallel(env, policy, n_episodes: int, executor: Executor, *, seed=
     from its block's stream and plays its block; the blocks are concatenated in block order. What is sent per
     block: the Environment (id, options, spaces), the policy table, the episode count and the block's two
     generators; what comes back: the block's columns.
+
+    Args:
+        env: an :class:`~mcrl.envs.Environment` with a Gymnasium factory.
+        policy: a :class:`~mcrl.TabularPolicy` over ``env``'s states and actions; McrlInputError otherwise.
+        n_episodes: the episodes to simulate, an integer >= 1.
+        executor: the executor the blocks run on (:class:`~mcrl._core.executors.LocalExecutor` or ``RayExecutor``).
+        seed: an int >= 0, a SeedSequence, or None (OS entropy).
+        max_steps: the step limit, an integer >= 1 (capped at the env's TimeLimit), or None for the env's.
+        n_streams: the stream blocks, None for ``DEFAULT_STREAMS`` (8); at most ``n_episodes``, below 1 counts as 1.
+
+    Returns:
+        The :class:`~mcrl.episodes.EpisodeBatch` of all blocks.
     """
     from mcrl._core.checks import check_positive_int
     from mcrl._core.rng import DEFAULT_STREAMS, spawn_streams

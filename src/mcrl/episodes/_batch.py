@@ -139,7 +139,12 @@ class EpisodeBatch:
 
 
 def concatenate(batches: list[EpisodeBatch]) -> EpisodeBatch:
-    """One batch holding the episodes of ``batches`` in order; episode ids are renumbered 0..n-1."""
+    """One batch holding the episodes of ``batches`` in order; episode ids are renumbered 0..n-1.
+
+    Args:
+        batches: a non-empty list of :class:`EpisodeBatch` over one state space and number of actions;
+            McrlInputError for an empty list or batches over different spaces.
+    """
     if not batches:
         raise McrlInputError("no episode batches to concatenate")
     first = batches[0]

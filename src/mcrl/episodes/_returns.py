@@ -60,13 +60,33 @@ def first_visit_mask_reference(key: np.ndarray, offsets: np.ndarray) -> np.ndarr
 
 
 def discounted_returns(reward: np.ndarray, offsets: np.ndarray, gamma: float = 1.0) -> np.ndarray:
-    """``G_t`` for every step of a batch (see the module docstring)."""
+    """``G_t`` for every step of a batch (see the module docstring).
+
+    Args:
+        reward: float ``[n_steps]``, the rewards ``R_{t+1}`` of the steps, episode after episode.
+        offsets: int ``[n_episodes + 1]``: episode ``i`` is rows ``offsets[i]:offsets[i+1]``; McrlInputError unless
+            they run from 0 to ``n_steps`` without decreasing.
+        gamma: discount in ``[0, 1]``.
+
+    Returns:
+        float64 ``[n_steps]``: ``G_t`` of every step, each episode's returns stopping at its end.
+    """
     reward = np.ascontiguousarray(reward, np.float64)
     return discounted_returns_kernel(reward, checked_offsets(offsets, len(reward)), check_gamma(gamma))
 
 
 def first_visit_mask(key: np.ndarray, offsets: np.ndarray, n_keys: int) -> np.ndarray:
-    """True at the first occurrence of each key within each episode."""
+    """True at the first occurrence of each key within each episode.
+
+    Args:
+        key: integer ``[n_steps]`` keys (states, or ``s * n_actions + a``), each in ``[0, n_keys - 1]``;
+            McrlInputError otherwise.
+        offsets: int ``[n_episodes + 1]`` episode boundaries, as for :func:`discounted_returns`.
+        n_keys: the number of keys, an integer >= 1.
+
+    Returns:
+        bool ``[n_steps]``.
+    """
     key = np.ascontiguousarray(key, np.int64)
     n_keys = check_positive_int(n_keys, "n_keys")
     if len(key) and (key.min() < 0 or key.max() >= n_keys):  # the kernel indexes a table of n_keys by them

@@ -48,7 +48,16 @@ def model_features(model: TabularMDP, features: np.ndarray) -> np.ndarray:
 
 def value_projection(model: TabularMDP, probs, features: np.ndarray, gamma: float = 1.0) -> np.ndarray:
     """float64 ``[n_features]``: the weights of the ``mu``-weighted projection of ``v_pi`` onto the features
-    (module docstring), where every-visit gradient and least-squares Monte Carlo converge."""
+    (module docstring), where every-visit gradient and least-squares Monte Carlo converge.
+
+    Args:
+        model: the MDP.
+        probs: float ``[O, A]`` action probabilities per observation, or a :class:`~mcrl.TabularPolicy`, as for
+            :func:`~mcrl.exact.evaluate_policy`.
+        features: float ``[O, n_features]``, one finite row per observation; McrlInputError otherwise.
+        gamma: discount in ``[0, 1]`` of ``v_pi``. The visit weights are undiscounted whatever it is, so the policy
+            must end every episode from the start distribution even with ``gamma < 1`` (McrlInputError).
+    """
     gamma = check_gamma(gamma)
     x = model_features(model, features)
     eta = expected_visits(model, probs, 1.0)
@@ -70,7 +79,16 @@ def weighted_least_squares(x: np.ndarray, y: np.ndarray, weights: np.ndarray) ->
 
 def td_fixed_point(model: TabularMDP, probs, features: np.ndarray, gamma: float = 1.0) -> np.ndarray:
     """float64 ``[n_features]``: the TD fixed point ``w_TD`` of eq. 9.12 (module docstring), where semi-gradient
-    TD(0) with a small constant step size settles."""
+    TD(0) with a small constant step size settles.
+
+    Args:
+        model: the MDP.
+        probs: float ``[O, A]`` action probabilities per observation, or a :class:`~mcrl.TabularPolicy`, as for
+            :func:`~mcrl.exact.evaluate_policy`.
+        features: float ``[O, n_features]``, one finite row per observation; McrlInputError otherwise.
+        gamma: discount in ``[0, 1]`` of the TD target. The visit weights are undiscounted whatever it is, so the
+            policy must end every episode from the start distribution even with ``gamma < 1`` (McrlInputError).
+    """
     gamma = check_gamma(gamma)
     x = model_features(model, features)
     eta = expected_visits(model, probs, 1.0)

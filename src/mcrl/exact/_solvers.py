@@ -380,6 +380,12 @@ def expected_visits(model: TabularMDP, probs, gamma: float = 1.0) -> np.ndarray:
 
     With ``gamma = 1`` the policy must end every episode started from the start distribution (McrlInputError
     names a state otherwise); states it never reaches get 0.
+
+    Args:
+        model: the MDP.
+        probs: float ``[O, A]`` action probabilities per observation, or a :class:`~mcrl.TabularPolicy`, as for
+            :func:`evaluate_policy`; McrlInputError for another shape or rows that are not distributions.
+        gamma: discount factor in ``[0, 1]``.
     """
     gamma = check_gamma(gamma)
     pi_obs, state_space = checked_policy(model, probs)
@@ -522,6 +528,12 @@ def solve_optimal(model: TabularMDP, gamma: float = 1.0, tol: float = 1e-12) -> 
     with ``gamma = 1``, that would loop forever (see :func:`proper_greedy_actions`). With aliased observations,
     ``v*`` and ``q*`` are the optimum of the fully observed MDP; McrlInputError if no single action is optimal for
     all model states of an observation.
+
+    Args:
+        model: the MDP.
+        gamma: discount factor in ``[0, 1]``.
+        tol: a state's action changes only for an action better by more than ``tol * max(1, |q|)``; a finite number
+            >= 0 (McrlInputError otherwise).
     """
     gamma = check_gamma(gamma)
     if not np.isfinite(tol) or tol < 0:

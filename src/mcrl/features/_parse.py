@@ -25,6 +25,11 @@ def parse_features(spec: str, *, low, high) -> Features:
     (:class:`PolynomialBasis`), ``fourier:ORDER`` (:class:`FourierBasis`), ``tiles:TILINGS:TILES_PER_DIM`` or
     ``tiles:TILINGS:TILES_PER_DIM:HASH_SIZE`` (:class:`TileCoding`), ``onehot`` (:class:`OneHot`, the table).
 
+    Args:
+        spec: one of the forms above (case and surrounding spaces ignored).
+        low: float ``[d]``, the observations' lower bounds.
+        high: float ``[d]``, the observations' upper bounds.
+
     Raises:
         McrlInputError: one line naming the spec and the valid forms, or the bad bound.
     """

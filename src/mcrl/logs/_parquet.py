@@ -99,6 +99,13 @@ def write_episodes(batch: EpisodeBatch, path: str | Path, *, env_id: str | None 
     ``behavior_logp`` is written as is and ``behavior_prob`` as ``exp(behavior_logp)``; steps whose
     log-probability is unknown (NaN) are null in both. Episode ids must strictly increase (batches from
     :func:`mcrl.simulate` and :func:`~mcrl.episodes._batch.concatenate` number them 0..n-1).
+
+    Args:
+        batch: a non-empty :class:`~mcrl.episodes.EpisodeBatch`; McrlInputError for an empty one.
+        path: the Parquet file to write; McrlInputError if it cannot be written.
+        env_id: the environment id recorded in the ``mcrl`` metadata, or None.
+        env_options: the env's options recorded with it, or None.
+        row_group_size: rows per Parquet row group, an integer >= 1.
     """
     check_positive_int(row_group_size, "row_group_size")
     table = episode_table(batch, env_id=env_id, env_options=env_options)
@@ -182,6 +189,23 @@ def write_observation_log(path: str | Path, *, episode_id, t, observation, actio
     are ``[n_steps]`` as in :func:`write_episodes`'s format, and ``extra`` adds columns (``target_prob``, ...). The
     ``mcrl`` metadata records ``observation_dim`` (``d``) and ``n_actions`` (default ``max(action) + 1``), so a
     reader knows both before it reads a row. Values are written as given: the reader checks them.
+
+    Args:
+        path: the Parquet file to write; McrlInputError if it cannot be written.
+        episode_id: ``[n_steps]`` integers or strings, the episode of each step.
+        t: integer ``[n_steps]``, the step's time within its episode.
+        observation: float ``[n_steps, d]``, ``d >= 1``; McrlInputError otherwise.
+        action: integer ``[n_steps]``, the logged actions.
+        reward: float ``[n_steps]``.
+        terminated: bool ``[n_steps]``.
+        truncated: bool ``[n_steps]``.
+        behavior_prob: float ``[n_steps]``, the behaviour policy's probability of the logged action.
+        n_actions: recorded in the metadata; None for ``max(action) + 1`` (a given value is not checked).
+        extra: column name -> ``[n_steps]`` values, or None.
+        env_id: the environment id recorded in the metadata, or None.
+        row_group_size: rows per Parquet row group, an integer >= 1.
+
+    McrlInputError unless every column has ``n_steps`` values.
     """
     check_positive_int(row_group_size, "row_group_size")
     observation = np.ascontiguousarray(observation, dtype=np.float64)
@@ -411,6 +435,12 @@ def read_episodes(path: str | Path, *, state_space: StateSpace | None = None, n_
     either, the observation columns are the columns that are not standard log columns, each with start 0 and
     size ``max + 1``, and ``n_actions`` is ``max(action) + 1``. Every failed check raises one McrlInputError
     naming the file, column, episode and row.
+
+    Args:
+        path: a Parquet file, or a folder of ``.parquet`` files.
+        state_space: the :class:`~mcrl.StateSpace` for a log without ``mcrl`` metadata, or None.
+        n_actions: the number of actions for a log without ``mcrl`` metadata, or None.
+        chunk_rows: rows read per block (default 2^20).
     """
     log = open_log(path, state_space=state_space, n_actions=n_actions)
     blocks = list(log.blocks(chunk_rows))

@@ -979,6 +979,29 @@ def compare_targets(data_a: OffPolicyBatch, data_b: OffPolicyBatch, estimator: s
     splits. ``seed`` feeds the streams :func:`evaluate_estimators` draws from (the Q splits from the generator's own
     stream, the resamples from its second child), so from the same seed ``a`` is the estimate
     ``evaluate_estimators`` gives for target ``a``, to the bit: one interval per estimate in a run.
+
+    Args:
+        data_a: the logs scored with target ``a`` (an :class:`~mcrl.ope.OffPolicyBatch`).
+        data_b: the same logs scored with target ``b``; McrlInputError if the logs are not the same.
+        estimator: one name of :data:`mcrl.ope._names.ESTIMATORS` (default ``"wis"``).
+        ci: ``"auto"``, ``"bootstrap-bca"``, ``"bootstrap-percentile"``, ``"t"`` or ``"t-jackknife"`` (not
+            ``bernstein`` or ``hcope``); McrlInputError otherwise.
+        confidence_level: the intervals' level in (0, 1).
+        gamma: discount in ``[0, 1]``.
+        clip: as for :func:`mcrl.ope._estimators.estimate` (None: no clipping).
+        truncate: as for :func:`mcrl.ope._estimators.estimate` (None: no truncation).
+        q_model_a: float ``[n_states, n_actions]`` ``Q[s, a]`` of target ``a`` for dr / wdr, or None to cross-fit;
+            give both Q models or neither (McrlInputError).
+        q_model_b: the same for target ``b``.
+        n_resamples: paired bootstrap resamples, an integer from 100 to ``MAX_RESAMPLES`` (default 2000).
+        seed: an int, a SeedSequence or a Generator, as for :func:`evaluate_estimators`.
+        cross_fit_splits: as for :func:`evaluate_estimators` (used only for dr / wdr without Q models).
+        return_range: ``(g_lo, g_hi)`` bounds of an episode's return for ``t-jackknife``'s logit scale of wis, or None
+            for the logged returns' extremes.
+
+    Returns:
+        A :class:`Comparison`: each target's estimate and the difference ``a - b`` with its standard error and paired
+        interval.
     """
     (estimator,) = check_estimators((estimator,))
     confidence_level = check_confidence_level(confidence_level)

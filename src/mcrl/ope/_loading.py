@@ -138,6 +138,24 @@ def load_for_evaluation(path: str | Path, target, *, columns: Mapping[str, str] 
     """Read a log for off-policy evaluation (see :func:`iter_evaluation_chunks` for the arguments).
 
     Raises McrlInputError at the first bad row (``on_bad_episode="error"``), or if every episode was set aside.
+
+    Args:
+        path: the log: a Parquet file or folder, a CSV or a JSON Lines file.
+        target: a :class:`~mcrl.TabularPolicy`, a ``{"column": ...}`` mapping, or a function of the observations.
+        columns: canonical column name -> the log's column name, or None.
+        on_bad_episode: ``"error"`` or ``"skip"`` (set bad episodes aside).
+        quarantine_path: the Parquet file for the episodes set aside; required with ``"skip"``.
+        state_space: the log's state space, or None (from the metadata, ``env`` or the target, else inferred).
+        n_actions: the number of actions, or None (as for ``state_space``).
+        env: an :class:`~mcrl.envs.Environment` giving both spaces, or None.
+        chunk_rows: rows per chunk read (whole episodes; default 2^18).
+        q_model: a function of the observations returning ``[n, k]`` action values, ``"fitted"`` /
+            ``"fitted:FEATURES"``, or None.
+        target_output: ``"probs"`` or ``"logits"`` (a function target's output is softmaxed).
+
+    Returns:
+        :class:`LoadedLogs`: the whole log as one OffPolicyBatch, with the counts read and set aside, the behaviour
+        policy ids (and each episode's), the files and their format.
     """
     chunks = iter_evaluation_chunks(
         path, target, columns=columns, on_bad_episode=on_bad_episode, quarantine_path=quarantine_path,

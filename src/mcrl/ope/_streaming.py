@@ -517,6 +517,21 @@ def stream_statistics(chunks: Iterable[OffPolicyBatch], estimators=DEFAULT_ESTIM
     system's temporary folder when ``chunks`` is a one-shot iterator; otherwise (``spill_dir`` None and ``chunks``
     re-iterable, e.g. a list) they iterate ``chunks`` again, which must then yield the same episodes.
     ``thresholds.small_behavior_prob`` sets what the logged-probability checks count as small.
+
+    Args:
+        chunks: OffPolicyBatch chunks of whole episodes (one target, one state and action space): a list or iterator.
+        estimators: names of :data:`~mcrl.ope._names.ESTIMATORS` (default all but ``on-policy``).
+        gamma: discount in ``[0, 1]``.
+        clip: as for :func:`~mcrl.ope._estimators.estimate` (None: no clipping).
+        truncate: as for :func:`~mcrl.ope._estimators.estimate` (None: no truncation).
+        q_model: float ``Q[s, a]`` for dr / wdr, or None to cross-fit it.
+        self_normalised_intervals: whether wpdis and wdr get their interval from a further pass (else NaN).
+        spill_dir: the folder for the spill, or None (above).
+        thresholds: the :class:`DiagnosticThresholds`.
+
+    Returns:
+        The :class:`StreamStatistics`; its ``estimates(confidence_level)`` and ``diagnostics(thresholds)`` give the
+        results.
     """
     return streamed_statistics(chunks, estimators, gamma=gamma, clip=clip, truncate=truncate, q_model=q_model,
                                self_normalised_intervals=self_normalised_intervals, spill_dir=spill_dir,
@@ -626,6 +641,33 @@ def evaluate_log(path: str | Path, target, estimators=DEFAULT_ESTIMATORS, *, col
     once, one chunk ahead in a worker thread (:func:`prefetched`); passes after the first (a fitted Q, the wpdis /
     wdr intervals) read a spill of the columns they need in ``spill_dir`` (default: the system's temporary
     folder; about 19 bytes per step, deleted at the end).
+
+    Args:
+        path: the log: a Parquet file or folder, a CSV or a JSON Lines file (see ``iter_evaluation_chunks``).
+        target: a :class:`~mcrl.TabularPolicy`, a ``{"column": ...}`` mapping, or a function of the observations.
+        estimators: names of :data:`~mcrl.ope._names.ESTIMATORS` (default all but ``on-policy``).
+        columns: canonical column name -> the log's column name, or None.
+        on_bad_episode: ``"error"`` (McrlInputError at the first bad row) or ``"skip"`` (set the episode aside).
+        quarantine_path: the Parquet file for the episodes set aside; required with ``"skip"``.
+        state_space: the log's state space, or None (from the metadata, ``env`` or the target, else inferred).
+        n_actions: the number of actions, or None (as for ``state_space``).
+        env: an :class:`~mcrl.envs.Environment` giving both spaces, or None.
+        chunk_rows: about how many rows each chunk holds (whole episodes; default 2^18).
+        gamma: discount in ``[0, 1]``.
+        clip: as for :func:`~mcrl.ope._estimators.estimate` (None: no clipping).
+        truncate: as for :func:`~mcrl.ope._estimators.estimate` (None: no truncation).
+        q_model: float ``Q[s, a]``, a function of the observations returning ``[n, k]``, or None to cross-fit dr / wdr.
+        confidence_level: the intervals' level in (0, 1).
+        self_normalised_intervals: whether wpdis and wdr get their interval from a further pass (else NaN).
+        spill_dir: the folder for the spill, or None for the system's temporary folder.
+        thresholds: the :class:`DiagnosticThresholds` the diagnostics and logged-probability checks use.
+        target_output: ``"probs"`` or ``"logits"`` (a function target's output is softmaxed).
+
+    Returns:
+        An :class:`~mcrl.ope._evaluation.Evaluation`: the estimates, diagnostics, counts read and set aside, and the
+        passes made.
+
+    McrlInputError if every episode was set aside.
     """
     from mcrl.ope._loading import iter_evaluation_chunks
 

@@ -59,6 +59,12 @@ def save_policy(policy: TabularPolicy, path: str | Path, env_id: str | None = No
 
     JSON rows with a single action of probability 1 are written as ``"action"``, the others as ``"probs"``;
     Parquet uses an ``action`` column if every defined row is one-hot, else ``prob_0 .. prob_{k-1}``.
+
+    Args:
+        policy: the :class:`~mcrl.TabularPolicy` to write.
+        path: a ``.json`` or ``.parquet`` file in a folder that exists; McrlInputError for another suffix, a folder,
+            a missing parent folder, or a write that fails.
+        env_id: the environment id recorded in the file, or None; McrlInputError unless a string or None.
     """
     path = check_policy_path(Path(path))
     suffix = path.suffix.lower()
@@ -180,6 +186,15 @@ def load_policy(path: str | Path, state_space: StateSpace, n_actions: int, *,
 
     States the file does not list are undefined. If the file and ``env_id`` both name an environment they must
     agree. Every problem raises one McrlInputError naming the file and the state or position at fault.
+
+    Args:
+        path: a ``.json`` or ``.parquet`` policy file; McrlInputError for another suffix.
+        state_space: the :class:`~mcrl.StateSpace` the file's states are read in.
+        n_actions: the number of actions of each row.
+        env_id: the environment the caller expects, or None to accept whatever the file names.
+
+    Returns:
+        A :class:`~mcrl.TabularPolicy` named after the file.
     """
     path = Path(path)
     suffix = path.suffix.lower()

@@ -112,6 +112,13 @@ def load_function(spec: str, *, role: str = "target") -> ObservationFunction:
     ``role`` (``"target"``, ``"policy"``, ``"q-model"`` or ``"critic"``) is the word messages use. Raises
     McrlInputError, one line naming the role and the spec, if the file or module is missing, does not import, has no
     such function, or the ONNX model is unreadable or not ``[batch, d] -> one output``.
+
+    Args:
+        spec: the string above; McrlInputError for a non-string or a spec of none of these forms.
+        role: the word messages use; ValueError (a caller's bug, not McrlInputError) for another.
+
+    Returns:
+        An :class:`ObservationFunction` of float64 ``[n, d]`` observations.
     """
     if role not in ROLES:
         raise ValueError(f"role must be one of {ROLES}, got {role!r}")

@@ -116,7 +116,12 @@ class TabularPolicy:
 
 
 def uniform_policy(state_space: StateSpace, n_actions: int) -> TabularPolicy:
-    """``pi(a | s) = 1 / n_actions`` everywhere."""
+    """``pi(a | s) = 1 / n_actions`` everywhere.
+
+    Args:
+        state_space: the :class:`~mcrl.StateSpace` of the policy.
+        n_actions: the number of actions, an integer >= 1.
+    """
     from mcrl._core.checks import check_positive_int
 
     n_actions = check_positive_int(n_actions, "n_actions")
@@ -126,7 +131,15 @@ def uniform_policy(state_space: StateSpace, n_actions: int) -> TabularPolicy:
 
 def deterministic_policy(state_space: StateSpace, actions: np.ndarray, n_actions: int, name: str = "deterministic",
                          defined: np.ndarray | None = None) -> TabularPolicy:
-    """The policy that takes ``actions[s]`` in state ``s`` with probability 1."""
+    """The policy that takes ``actions[s]`` in state ``s`` with probability 1.
+
+    Args:
+        state_space: the :class:`~mcrl.StateSpace` of the policy.
+        actions: integer ``[state_space.n]``, each in ``[0, n_actions - 1]``; McrlInputError otherwise.
+        n_actions: the number of actions, an integer >= 1.
+        name: the policy's name (also in messages).
+        defined: bool ``[state_space.n]``, True for the states the policy covers, or None for all of them.
+    """
     from mcrl._core.checks import check_positive_int
 
     n_actions = check_positive_int(n_actions, "n_actions")
@@ -145,7 +158,14 @@ def deterministic_policy(state_space: StateSpace, actions: np.ndarray, n_actions
 def greedy_policy(q: np.ndarray, state_space: StateSpace, name: str = "greedy") -> TabularPolicy:
     """The greedy policy of an action-value table ``q[s, a]``: in each state the best action with a value (NaN:
     never tried, or a state the solver did not reach), ties and states without any value going to the lowest
-    action; McrlInputError for a table with no value at all."""
+    action; McrlInputError for a table with no value at all.
+
+    Args:
+        q: float ``[state_space.n, n_actions]`` with ``n_actions >= 1``, NaN where there is no value; McrlInputError
+            for another shape.
+        state_space: the :class:`~mcrl.StateSpace` of ``q``'s rows.
+        name: the policy's name (also in messages).
+    """
     q = np.asarray(q, dtype=np.float64)
     if q.ndim != 2 or q.shape[0] != state_space.n or q.shape[1] < 1:
         raise McrlInputError(f"policy {name}: q must have shape [{state_space.n}, n_actions], got {q.shape}")
@@ -157,7 +177,14 @@ def greedy_policy(q: np.ndarray, state_space: StateSpace, name: str = "greedy") 
 
 def epsilon_greedy_policy(q: np.ndarray, epsilon: float, state_space: StateSpace, name: str = "epsilon-greedy"
                           ) -> TabularPolicy:
-    """``pi(a | s) = epsilon / |A| + (1 - epsilon) [a = argmax_b q(s, b)]`` (Sutton & Barto eq. 5.2's soft policy)."""
+    """``pi(a | s) = epsilon / |A| + (1 - epsilon) [a = argmax_b q(s, b)]`` (Sutton & Barto eq. 5.2's soft policy).
+
+    Args:
+        q: float ``[state_space.n, n_actions]``, NaN where there is no value; checked as for :func:`greedy_policy`.
+        epsilon: the exploration probability, in ``[0, 1]``; McrlInputError otherwise.
+        state_space: the :class:`~mcrl.StateSpace` of ``q``'s rows.
+        name: the policy's name (also in messages).
+    """
     if not 0.0 <= epsilon <= 1.0:
         raise McrlInputError(f"epsilon must be in [0, 1], got {epsilon}")
     greedy = greedy_policy(q, state_space, name)  # q's checks, and the argmax of the actions tried

@@ -106,6 +106,27 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
 
     ``progress``, if given, is called with the number of episodes each block (or round) just finished; a compiled
     run and a run on one of mcrl's table envs report all of theirs at the end. The library never prints.
+
+    Args:
+        env_id: a Gymnasium id, or the id of one of mcrl's table envs (rolled out compiled, in this process).
+        policy: an :class:`~mcrl.policies.ObservationFunction` or a Python callable, as above.
+        n_episodes: the episodes to run (with ``precision``, the most to run), an integer >= 1.
+        seed: the run's seed, an int >= 0.
+        gamma: discount in ``[0, 1]`` of the returns.
+        confidence_level: the interval's level in (0, 1) (default 0.95).
+        n_envs: Gymnasium vector envs per block (default 64); not used by compiled or table-env runs.
+        options: keyword options of the env (``gymnasium.make``'s, or ``mcrl.make``'s for a table env), or None; any
+            option rules out the compiled backend.
+        precision: None to run ``n_episodes``, or the half-width to stop at, a finite number > 0.
+        precision_rule: ``"confidence-sequence"`` or ``"two-stage"``; McrlInputError otherwise.
+        executor: None (this process) or an executor the blocks run on; not used by compiled or table-env runs, nor
+            with ``precision`` (the blocks then run one at a time here).
+        backend: ``"auto"``, ``"compiled"`` or ``"gymnasium"``; McrlInputError otherwise, or for ``"compiled"`` where
+            no compiled twin applies.
+        progress: None, or a callable given the number of episodes each block just finished.
+
+    Returns:
+        An :class:`AgentEvaluation`: the mean return, its standard error and interval, the episodes and notes.
     """
     from mcrl._core.checks import check_gamma
     from mcrl.policies._functions import ObservationFunction
@@ -422,7 +443,29 @@ def audit_critic(env_id: str, policy, critic, n_episodes: int, *, critic_kind: s
     returns are unbiased for ``v_pi(S_t)`` (and ``q_pi(S_t, A_t)``), so a bias of ``C - G`` is the critic's.
     ``exclude_truncated_tail`` leaves out the last K steps of each truncated episode, whose returns stop at the
     cut. ``progress`` (if given) is called with the episodes each block just finished (as :func:`evaluate_agent`).
-    With fewer than 2 episodes (with steps left) the intervals are NaN and the verdict ``"undetermined"``."""
+    With fewer than 2 episodes (with steps left) the intervals are NaN and the verdict ``"undetermined"``.
+
+    Args:
+        env_id: a Gymnasium id, or the id of one of mcrl's table envs (then rolled out compiled, in this process).
+        policy: an :class:`~mcrl.policies.ObservationFunction` or a Python callable, as for :func:`evaluate_agent`.
+        critic: an ObservationFunction or a callable of float ``[n, d]`` observations returning float ``[n]`` state
+            values (``critic_kind="v"``) or ``[n, k]`` action values (``"q"``).
+        n_episodes: the episodes to roll out, an integer >= 1.
+        critic_kind: ``"v"`` or ``"q"``; McrlInputError for anything else.
+        seed: the run's seed, an int >= 0, spawned into one child per block of episodes.
+        gamma: discount in ``[0, 1]`` of the returns ``G_t``.
+        confidence_level: the intervals' level in (0, 1) (default 0.95).
+        n_envs: Gymnasium vector envs per block (default 64); not used on mcrl's table envs.
+        exclude_truncated_tail: ``K``, an integer >= 0 (default 0: every step is audited); McrlInputError if it
+            leaves no step.
+        options: keyword options of the env (``gymnasium.make``'s, or ``mcrl.make``'s for a table env), or None.
+        executor: None (this process) or an executor the blocks run on; not used on mcrl's table envs (a note says so).
+        progress: None, or a callable given the number of episodes each block just finished.
+
+    Returns:
+        A :class:`CriticAudit`: the pooled bias ``C - G`` with its interval, the bias at the start and at each of the
+        first ``t``, calibration rows, the verdict, and the rollout's :class:`AgentEvaluation`.
+    """
     from mcrl._core.checks import check_gamma
     from mcrl.policies._functions import ObservationFunction
 

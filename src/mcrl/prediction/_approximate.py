@@ -736,7 +736,16 @@ def least_squares_mc(batch: EpisodeBatch, features, *, method: str = "every-visi
 def semi_gradient_td(batch: EpisodeBatch, features, *, step_size: float, n: int = 1, gamma: float = 1.0,
                      initial_weights=None) -> ApproximatePrediction:
     """n-step semi-gradient TD (Sutton & Barto eq. 9.15; ``n = 1`` is TD(0), p. 203) over the episodes of
-    ``batch``, in order; the weights are exactly the online algorithm's. Arguments as for :func:`gradient_mc`."""
+    ``batch``, in order; the weights are exactly the online algorithm's. Arguments as for :func:`gradient_mc`.
+
+    Args:
+        batch: episodes of the policy being evaluated.
+        features: a feature object, or a spec parsed over the table's bounds, as for :func:`gradient_mc`.
+        step_size: ``alpha`` > 0 (required).
+        n: the steps before bootstrapping, an integer >= 1 (1: TD(0)).
+        gamma: the discount in [0, 1].
+        initial_weights: ``[n_features]`` (default zeros).
+    """
     return learn_from_batch("semi-gradient-td", batch, features, step_size=step_size, n=n, gamma=gamma,
                             initial_weights=initial_weights)
 

@@ -328,7 +328,11 @@ def run_diagnostics(run_dir: str | Path) -> ConvergenceReport:
     recomputed from its records: what ``mcrl diagnose RUN_DIR`` prints, without the figures.
 
     Raises McrlInputError, one line naming the folder or file, for a folder that is not a finished run's or
-    records that do not read."""
+    records that do not read.
+
+    Args:
+        run_dir: the finished run's folder, a str or Path.
+    """
     run_dir = Path(run_dir)
     return records_report(run_dir, read_run(run_dir))
 

@@ -249,7 +249,20 @@ def predict_seeds(env, policy, n_episodes: int, *, seeds: int, seed: SeedLike = 
                   **options) -> MultiSeedResult:
     """:func:`~mcrl.predict_policy` with each of the K children of ``seed``; ``samples["values"]`` is
     ``[K, n_states]`` (or ``[K, n_states, n_actions]``). ``options`` go to ``predict_policy`` (``threads`` is set
-    per run)."""
+    per run).
+
+    Args:
+        env: the environment, as ``predict_policy`` takes it.
+        policy: the policy, as ``predict_policy`` takes it.
+        n_episodes: the episodes of each run.
+        seeds: ``K``, the number of runs, an integer >= 1.
+        seed: the parent seed (an int >= 0, a SeedSequence or None) whose K children seed the runs.
+        executor: None for a local executor, or an executor (local processes or Ray) the runs go to.
+        **options: keyword options of ``predict_policy``; McrlInputError for one it does not take.
+
+    Returns:
+        A :class:`MultiSeedResult`.
+    """
     from mcrl.envs._base import resolve_backend
     from mcrl.prediction._tabular import predict_policy
 
@@ -299,6 +312,19 @@ def control_seeds(env, method: str, n_episodes: int, *, seeds: int, seed: SeedLi
     :func:`policy_agreement`) and ``"curve_return"`` ``[K, n_rounds]`` (every run has the same rounds: they
     depend on the episodes and streams only); adaptive: also ``"curve_optimal_fraction"`` ``[K, n_points]`` when
     the env has exact models. ``options`` go to the learner (``schedule``, ``gamma``, ...).
+
+    Args:
+        env: the environment, as the learner takes it (an :class:`~mcrl.envs.Environment`).
+        method: ``"es"``, ``"on-policy"``, ``"off-policy"`` or ``"adaptive"``; McrlInputError otherwise.
+        n_episodes: the episodes of each run.
+        seeds: ``K``, the number of runs, an integer >= 1.
+        seed: the parent seed (an int >= 0, a SeedSequence or None) whose K children seed the runs.
+        executor: None for a local executor, or an executor (local processes or Ray) the runs go to.
+        **options: keyword options of the learner; McrlInputError for one it does not take. ``threads`` (not for
+            ``"adaptive"``) defaults to a share of the cores per run.
+
+    Returns:
+        A :class:`MultiSeedResult` with the ``samples`` above.
     """
     from mcrl.envs._base import resolve_backend
 
@@ -357,6 +383,18 @@ def evaluate_seeds(data, estimators, *, seeds: int, seed: SeedLike = 0, executor
     that cross-fit dr / wdr's Q, the bootstrap resamples, HCOPE's split. The spread across seeds says how much the
     answer depends on those draws; each run's interval is still the data's uncertainty. ``samples``:
     ``"estimate"``, ``"low"``, ``"high"``, each ``[K, n_estimators]`` (``labels`` name the estimators).
+
+    Args:
+        data: the :class:`~mcrl.ope.OffPolicyBatch` every run evaluates.
+        estimators: an iterable of estimator names, as for :func:`~mcrl.evaluate_estimators`.
+        seeds: ``K``, the number of runs, an integer >= 1.
+        seed: the parent seed (an int >= 0, a SeedSequence or None) whose K children seed the runs.
+        executor: None for a local executor, or an executor (local processes or Ray) the runs go to.
+        **options: keyword options of ``evaluate_estimators`` (``ci``, ``n_resamples``, ...); McrlInputError for one
+            it does not take.
+
+    Returns:
+        A :class:`MultiSeedResult` with the ``samples`` above.
     """
     from mcrl.ope._intervals import evaluate_estimators
 

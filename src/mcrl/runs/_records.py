@@ -518,7 +518,17 @@ def write_diagnostics(path: Path, result: ControlResult, max_steps: int, pairs: 
 
 
 def write_run_figures(run_dir, env, result: ControlResult, exact=None) -> list[Path]:
-    """The control figures (:func:`mcrl.plots._results.write_control_figures`) in ``run_dir/figures``."""
+    """The control figures (:func:`mcrl.plots._results.write_control_figures`) in ``run_dir/figures``.
+
+    Args:
+        run_dir: the run folder, a str or Path.
+        env: the run's :class:`~mcrl.envs.Environment`.
+        result: its :class:`~mcrl.ControlResult`.
+        exact: None, or the env's exact solution (marks the optimal actions where a figure shows them).
+
+    Returns:
+        The paths written.
+    """
     from mcrl.plots._results import write_control_figures
 
     return [Path(p) for p in write_control_figures(env, result, Path(run_dir) / FIGURES, exact=exact)]
@@ -840,6 +850,12 @@ def resume_control(run_dir, *, n_episodes: int | None = None, threads: int | Non
     """Continue the recorded control run in ``run_dir`` from its newest checkpoint to its end (or to
     ``n_episodes``, extending it), holding the folder's lock throughout; its :class:`~mcrl.ControlResult`, with
     ``q`` bit-identical to a run never interrupted. A run that ended is returned as it is, whatever its backend.
+
+    Args:
+        run_dir: the run folder (``--run-dir``), a str or Path.
+        n_episodes: None to finish the recorded run, or a larger total to extend it to.
+        threads: the threads to run on, an integer >= 1, or None for the default.
+        progress: None, or a callable given the number of episodes each round just finished.
 
     Raises:
         McrlInputError: not a run folder, a folder another process is writing, a corrupted or mismatched

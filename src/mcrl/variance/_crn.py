@@ -148,6 +148,28 @@ def compare_policies(env: Environment, policy_a: TabularPolicy, policy_b: Tabula
     With ``crn`` both policies share their random numbers episode by episode (module docstring); with
     ``measure_reduction`` an independent-streams comparison on the same budget is run too and the VRF reported.
     ``dimension``: uniforms per episode shared by row (default as for prediction); ``seed``: the run's seed.
+
+    Args:
+        env: an :class:`~mcrl.envs.Environment` whose compiled simulator uniforms can drive (Blackjack or a tabular
+            model, stationary); McrlInputError otherwise.
+        policy_a: a :class:`~mcrl.TabularPolicy` over ``env``'s states and actions.
+        policy_b: likewise; the difference is ``v_A - v_B``.
+        n_episodes: episodes per policy in each comparison, an integer >= 2.
+        crn: whether both policies play the same random numbers (False: independent streams).
+        measure_reduction: with ``crn``, also run the independent comparison (twice the episodes again) and report
+            the VRF with its interval; ignored without ``crn``.
+        gamma: discount in ``[0, 1]``.
+        seed: an int >= 0, a SeedSequence, or None (OS entropy).
+        max_steps: the step limit per episode, an integer >= 1; None for the env's.
+        dimension: an integer >= 1, or None for :func:`default_dimension`.
+        n_streams: the blocks the episodes are split into (default 8, at most ``n_episodes``; below 1 counts as 1).
+        threads: threads the blocks run on, or None for the default.
+        confidence_level: the level of the VRF's interval, in (0, 1) (default 0.95).
+
+    Returns:
+        A :class:`PolicyComparison`: both start values with their standard errors, the difference and its standard
+        error, and with ``crn`` the correlation of the paired returns (and, measured, the independent difference and
+        the VRF).
     """
     n_episodes = check_positive_int(n_episodes, "episodes")
     gamma = check_gamma(gamma)
