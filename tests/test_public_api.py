@@ -63,6 +63,9 @@ def _bad_calls():
         "epsilon_greedy_policy all NaN": lambda: mcrl.epsilon_greedy_policy(np.full((16, 4), np.nan), 0.1, states),
         "mc_on_policy schedule 0.1": lambda: mcrl.mc_on_policy(env, 10, schedule=0.1),
         "effective_sample_size text": lambda: mcrl.effective_sample_size(["a"]),
+        "spawn_streams 0": lambda: mcrl.spawn_streams(0, 0),
+        "compare_policies n_streams 0": lambda: mcrl.compare_policies(env, uniform, uniform, 100, n_streams=0),
+        "epsilon_greedy_policy epsilon text": lambda: mcrl.epsilon_greedy_policy(np.zeros((16, 4)), "a", states),
         "control_seeds unknown option": lambda: mcrl.control_seeds(env, "on-policy", 10, seeds=2,
                                                                    confidence_level=0.9),
     }

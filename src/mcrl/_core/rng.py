@@ -40,13 +40,14 @@ def spawn_streams(seed: SeedLike, n_streams: int) -> list[Stream]:
 
     Args:
         seed: an int >= 0, a SeedSequence, or None (OS entropy: not repeatable); McrlInputError otherwise.
-        n_streams: the number of streams, an integer >= 0 (not checked: 0 gives an empty list, a negative one
-            OverflowError).
+        n_streams: the number of streams, an integer >= 1; McrlInputError otherwise.
 
     Returns:
         ``n_streams`` :class:`Stream` (block ``i`` from ``SeedSequence(seed).spawn(n_streams)[i]``, split in two).
     """
-    blocks = as_seed_sequence(seed).spawn(n_streams)
+    from mcrl._core.checks import check_positive_int
+
+    blocks = as_seed_sequence(seed).spawn(check_positive_int(n_streams, "n_streams"))
     streams = []
     for block in blocks:
         env_seq, policy_seq = block.spawn(2)

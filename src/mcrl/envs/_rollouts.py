@@ -173,7 +173,7 @@ def simulate_parallel(env, policy, n_episodes: int, executor: Executor, *, seed=
         executor: the executor the blocks run on (:class:`~mcrl._core.executors.LocalExecutor` or ``RayExecutor``).
         seed: an int >= 0, a SeedSequence, or None (OS entropy).
         max_steps: the step limit, an integer >= 1 (capped at the env's TimeLimit), or None for the env's.
-        n_streams: the stream blocks, None for ``DEFAULT_STREAMS`` (8); at most ``n_episodes``, below 1 counts as 1.
+        n_streams: the stream blocks, None for ``DEFAULT_STREAMS`` (8); at most ``n_episodes``, an integer >= 1.
 
     Returns:
         The :class:`~mcrl.episodes.EpisodeBatch` of all blocks.
@@ -188,7 +188,7 @@ def simulate_parallel(env, policy, n_episodes: int, executor: Executor, *, seed=
     max_steps = check_max_steps(max_steps, env)
     check_policy_fits(policy, env)
     resolve_backend(env, "gymnasium")
-    n_streams = max(1, min(DEFAULT_STREAMS if n_streams is None else n_streams, n_episodes))
+    n_streams = min(check_positive_int(DEFAULT_STREAMS if n_streams is None else n_streams, "n_streams"), n_episodes)
     streams = spawn_streams(seed, n_streams)
     counts = split_evenly(n_episodes, n_streams)
     jobs = [(env, policy, count, stream, max_steps) for stream, count in zip(streams, counts, strict=True)]

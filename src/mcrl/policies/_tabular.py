@@ -185,8 +185,9 @@ def epsilon_greedy_policy(q: np.ndarray, epsilon: float, state_space: StateSpace
         state_space: the :class:`~mcrl.StateSpace` of ``q``'s rows.
         name: the policy's name (also in messages).
     """
-    if not 0.0 <= epsilon <= 1.0:
-        raise McrlInputError(f"epsilon must be in [0, 1], got {epsilon}")
+    if isinstance(epsilon, bool) or not isinstance(epsilon, int | float | np.integer | np.floating) \
+            or not 0.0 <= epsilon <= 1.0:
+        raise McrlInputError(f"epsilon must be in [0, 1], got {epsilon!r}")
     greedy = greedy_policy(q, state_space, name)  # q's checks, and the argmax of the actions tried
     n_actions = greedy.n_actions
     return TabularPolicy(epsilon / n_actions + (1.0 - epsilon) * greedy.probs, np.ones(state_space.n, bool),

@@ -162,7 +162,7 @@ def compare_policies(env: Environment, policy_a: TabularPolicy, policy_b: Tabula
         seed: an int >= 0, a SeedSequence, or None (OS entropy).
         max_steps: the step limit per episode, an integer >= 1; None for the env's.
         dimension: an integer >= 1, or None for :func:`default_dimension`.
-        n_streams: the blocks the episodes are split into (default 8, at most ``n_episodes``; below 1 counts as 1).
+        n_streams: the blocks the episodes are split into (default 8, at most ``n_episodes``; an integer >= 1).
         threads: threads the blocks run on, or None for the default.
         confidence_level: the level of the VRF's interval, in (0, 1) (default 0.95).
 
@@ -183,7 +183,7 @@ def compare_policies(env: Environment, policy_a: TabularPolicy, policy_b: Tabula
     start_numba()
     start = time.perf_counter()
     shared_seq, a_seq, b_seq = as_seed_sequence(seed).spawn(3)
-    n_blocks = max(1, min(n_streams, n_episodes))
+    n_blocks = min(check_positive_int(n_streams, "n_streams"), n_episodes)
     counts = split_evenly(n_episodes, n_blocks)
 
     shared_blocks, a_blocks, b_blocks = (seq.spawn(n_blocks) for seq in (shared_seq, a_seq, b_seq))
