@@ -626,3 +626,15 @@ def test_returns_that_never_vary_say_that_their_interval_has_no_width():
     result = evaluate_agent("MountainCar-v0", lambda obs: np.full((len(obs), 3), 1 / 3), 20, seed=0)
     assert result.standard_error == 0 and result.interval == (-200.0, -200.0)
     assert "all 20 returns are -200: the standard error is 0 and the interval has no width" in " ".join(result.notes)
+
+
+def test_precision_says_that_it_does_not_use_the_executor(tmp_path):
+    """--precision plays its rounds in this process: an executor given with it was ignored without a word."""
+    from mcrl._core.executors import LocalExecutor
+    from mcrl.policies._functions import load_function
+
+    (tmp_path / "agent.py").write_text(AGENT.format(weak=WEAK.tolist()))
+    policy = load_function(f"{tmp_path / 'agent.py'}:policy", role="policy")
+    with LocalExecutor(2) as executor:
+        result = evaluate_agent("CartPole-v1", policy, 2000, seed=8, precision=50.0, executor=executor)
+    assert any(note.startswith("the executor was not used: --precision") for note in result.notes), result.notes

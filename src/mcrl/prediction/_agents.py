@@ -145,6 +145,8 @@ def evaluate_agent(env_id: str, policy, n_episodes: int, *, seed: int = 0, gamma
                      "inside the kernel, in this process" + (" (the executor was not used)" if executor else ""))
     if table_env is not None:
         notes.append(table_env_note(env_id, executor is not None))
+    elif precision is not None and executor is not None and not compiled:
+        notes.append("the executor was not used: --precision plays its rounds one after the other in this process")
     if table_env is not None and precision is None:
         from mcrl.envs._table_agents import rollout_table_agent
 
