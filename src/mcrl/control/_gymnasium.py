@@ -69,9 +69,10 @@ def play_block(sums, stream: Stream, n_episodes: int, first_episode: int, *, alg
                     dnum[s, a] += w * g
                     wg = w * g
                     dsq[s, a, SQUARES] += wg * g
-                    if (s, a) not in sums_of_episode:
+                    if (s, a) not in sums_of_episode:  # the pair's first visit of this episode
                         dsq[s, a, EPISODES] += 1.0
-                    x, y = sums_of_episode.get((s, a), (0.0, 0.0))
+                        sums_of_episode[s, a] = (0.0, 0.0)
+                    x, y = sums_of_episode[s, a]
                     dsq[s, a, SQUARED_SUMS] += (2.0 * x + wg) * wg
                     dsq[s, a, CROSS_SUMS] += x * w + y * wg + wg * w
                     dsq[s, a, SQUARED_WEIGHTS] += (2.0 * y + w) * w

@@ -154,9 +154,9 @@ class ControlResult:
 
 
 NUM, DEN, DNUM, DDEN, EPISODE_WG, EPISODE_W = range(6)
-"""The columns of a block's per-pair workspace ``table``: the sums before the block, the block's increments, and
-(off-policy) the current episode's ``a_e``, ``b_e`` of the pair so far."""
-"""The last axis of a control kernel's table: the round's snapshot ``num``, ``den`` and the block's increments."""
+N_TABLE_COLUMNS = 6
+"""The last axis of a control kernel's per-pair table: the round's snapshot ``num``, ``den``, the block's increments,
+and (off-policy) the current episode's ``a_e``, ``b_e`` of the pair so far."""
 
 
 @nb.njit(cache=True, inline="always")
@@ -426,7 +426,7 @@ def compiled_block_runner(env: Environment, algorithm: int, schedule: EpsilonSch
     def run(sums: ReturnSums, stream: Stream, n_episodes: int, first_episode: int) -> tuple:
         if id(stream) not in workspaces:
             workspaces[id(stream)] = [
-                np.zeros((n_obs, n_actions, 6)), np.full(n_obs * n_actions, -1, np.int64),
+                np.zeros((n_obs, n_actions, N_TABLE_COLUMNS)), np.full(n_obs * n_actions, -1, np.int64),
                 [np.zeros(FIRST_BUFFER, dtype) for dtype in (np.int64, np.int64, np.float64, np.float64, np.bool_)],
             ]
         workspace = workspaces[id(stream)]

@@ -18,6 +18,16 @@ from mcrl._core.errors import McrlInputError
 from mcrl._core.spaces import StateSpace
 
 
+def checked_offsets(offsets, n_steps: int) -> np.ndarray:
+    """int64 ``offsets``: episode ``i`` is rows ``offsets[i]:offsets[i+1]``; McrlInputError unless they run from 0
+    to ``n_steps`` without decreasing."""
+    offsets = np.ascontiguousarray(offsets, np.int64)
+    if offsets.ndim != 1 or len(offsets) < 1 or offsets[0] != 0 or offsets[-1] != n_steps \
+            or (np.diff(offsets) < 0).any():
+        raise McrlInputError(f"offsets must run from 0 to the {n_steps} steps without decreasing, got "
+                             f"{offsets[:4].tolist()}{' ...' if len(offsets) > 4 else ''}")
+    return offsets
+
 @dataclass(frozen=True, eq=False)
 class EpisodeBatch:
     """A batch of variable-length episodes over a finite state space.
@@ -74,8 +84,7 @@ class EpisodeBatch:
 
     def _check(self) -> None:
         n_steps = len(self.state)
-        if self.offsets.ndim != 1 or len(self.offsets) < 1 or self.offsets[0] != 0 or self.offsets[-1] != n_steps:
-            raise McrlInputError("episode offsets must start at 0 and end at the number of steps")
+        checked_offsets(self.offsets, n_steps)
         lengths = np.diff(self.offsets)
         if (lengths < 1).any():
             raise McrlInputError(f"episode {int(self.episode_id[np.argmax(lengths < 1)])} has no steps")

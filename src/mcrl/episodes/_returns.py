@@ -12,6 +12,7 @@ import numpy as np
 
 from mcrl._core.checks import check_gamma, check_positive_int
 from mcrl._core.errors import McrlInputError
+from mcrl.episodes._batch import checked_offsets
 
 
 @nb.njit(cache=True, nogil=True)
@@ -93,13 +94,3 @@ def first_visit_mask(key: np.ndarray, offsets: np.ndarray, n_keys: int) -> np.nd
         raise McrlInputError(f"keys must be in [0, {n_keys - 1}], got {int(key.min())} to {int(key.max())}")
     return first_visit_mask_kernel(key, checked_offsets(offsets, len(key)), n_keys)
 
-
-def checked_offsets(offsets, n_steps: int) -> np.ndarray:
-    """int64 ``offsets``: episode ``i`` is rows ``offsets[i]:offsets[i+1]``; McrlInputError unless they run from 0
-    to ``n_steps`` without decreasing."""
-    offsets = np.ascontiguousarray(offsets, np.int64)
-    if offsets.ndim != 1 or len(offsets) < 1 or offsets[0] != 0 or offsets[-1] != n_steps \
-            or (np.diff(offsets) < 0).any():
-        raise McrlInputError(f"offsets must run from 0 to the {n_steps} steps without decreasing, got "
-                             f"{offsets[:4].tolist()}{' ...' if len(offsets) > 4 else ''}")
-    return offsets
