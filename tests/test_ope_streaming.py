@@ -378,6 +378,17 @@ def test_bad_streams():
         evaluate_stream([column_target], ("dr",))
     with pytest.raises(McrlInputError, match="q_model must have shape"):
         evaluate_stream([data], ("dr",), q_model=np.zeros((2, 2)))
+    with pytest.raises(McrlInputError, match="q_model must be a table of numbers"):  # was numpy's ValueError
+        evaluate_stream([data], ("dr",), q_model="bogus")
+
+
+def test_evaluate_log_refuses_a_fitted_q_which_needs_the_logs_in_memory(tmp_path):
+    """``q_model="fitted"`` (load_for_evaluation's word for a Q fitted on the logs) reached the estimators as a
+    table: numpy's ValueError "could not convert string to float"."""
+    from mcrl.ope import evaluate_log
+
+    with pytest.raises(McrlInputError, match="needs the logs in memory.*load_for_evaluation"):
+        evaluate_log(tmp_path / "never-read.parquet", lambda observations: observations, q_model="fitted")
 
 
 # ----------------------------------------------------------------------------------------- kernels and twins

@@ -52,6 +52,7 @@ def _bad_calls():
         "evaluate_agent n_episodes -1": lambda: mcrl.evaluate_agent("CartPole-v1", cartpole, -1),
         "audit_critic n_episodes 0": lambda: mcrl.audit_critic("CartPole-v1", cartpole, lambda o: o[:, 0], 0),
         "evaluate_agent seed -1": lambda: mcrl.evaluate_agent("CartPole-v1", cartpole, 10, seed=-1),
+        "policy_from_spec env None": lambda: mcrl.policy_from_spec("stick20", None),
         "simulate policy None": lambda: mcrl.simulate(env, None, 10),
         "simulate env id": lambda: mcrl.simulate("Blackjack-v1", uniform, 10),
         "simulate threads 0": lambda: mcrl.simulate(env, uniform, 10, threads=0),

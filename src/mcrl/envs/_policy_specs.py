@@ -7,6 +7,7 @@ import re
 from pathlib import Path
 
 from mcrl._core.errors import McrlInputError
+from mcrl.envs._base import check_environment
 from mcrl.policies._tabular import TabularPolicy, uniform_policy
 
 BUILTINS = "uniform, random (= uniform), stick12 .. stick21 (Blackjack: stick on N or more)"
@@ -25,6 +26,7 @@ def policy_from_spec(spec: str, env) -> TabularPolicy:
     """
     if not isinstance(spec, str):
         raise McrlInputError(f"a policy is a built-in name or a file path, got {spec!r}")
+    check_environment(env)
     name = spec.strip()
     if name in ("uniform", "random"):
         return dataclasses.replace(uniform_policy(env.state_space, env.n_actions), name=name)

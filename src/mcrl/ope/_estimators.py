@@ -701,7 +701,11 @@ def q_from_sums(q_num: np.ndarray, q_den: np.ndarray) -> np.ndarray:
 
 def check_q_model(q_model, data: OffPolicyBatch) -> np.ndarray:
     shape = (data.episodes.state_space.n, data.episodes.n_actions)
-    q = np.asarray(q_model, dtype=np.float64)
+    try:
+        q = np.asarray(q_model, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise McrlInputError(f"q_model must be a table of numbers [n_states, n_actions] = {list(shape)}, got "
+                             f"{type(q_model).__name__} {q_model!r:.60}") from None
     if q.shape != shape:
         raise McrlInputError(f"q_model must have shape [n_states, n_actions] = {list(shape)}, got {list(q.shape)}")
     if not np.isfinite(q).all():

@@ -669,8 +669,12 @@ def evaluate_log(path: str | Path, target, estimators=DEFAULT_ESTIMATORS, *, col
 
     McrlInputError if every episode was set aside.
     """
+    from mcrl.ope._fitted_q import fitted_q_spec
     from mcrl.ope._loading import iter_evaluation_chunks
 
+    if fitted_q_spec(q_model) is not None:
+        raise McrlInputError(f"q_model={q_model!r} needs the logs in memory (the fit reads all of them before the "
+                             "evaluation): load_for_evaluation(path, target, q_model=...), then evaluate_estimators")
     start_numba()
     start = time.perf_counter()
     q_function = q_model if callable(q_model) else None
