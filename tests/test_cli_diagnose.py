@@ -255,6 +255,21 @@ def test_learning_curve_bands():
     assert span.get_y() + span.get_height() == pytest.approx(0.5 + t_3 * se)
 
 
+def test_a_one_round_curve_names_its_band_for_what_it_is():
+    """One round has no batch means: its band is the interval of that round's episodes ("1 rounds" before)."""
+    from matplotlib.figure import Figure
+
+    from mcrl.diagnostics._convergence import convergence_report
+    from mcrl.plots._convergence import plot_curve_with_bands
+
+    report = convergence_report([0.5], curve_episodes=[100], return_variance=[4.0])
+    ax = Figure().add_subplot(1, 1, 1)
+    plot_curve_with_bands(ax, [100], [0.5], report, [4.0])
+    assert ax.get_title().startswith("learning curve (1 round,")
+    labels = ax.get_legend_handles_labels()[1]
+    assert not any("batch-means" in label for label in labels), labels
+
+
 def test_the_return_variance_legend_names_states_as_the_recorded_environment_does():
     from mcrl.envs._registry import make
     from mcrl.plots._convergence import return_variance_figure

@@ -115,10 +115,44 @@ def test_ess_of_an_alternating_series_is_held_at_the_floor():
     assert effective_sample_size([1.0, -1.0] * 10) == pytest.approx(20 * math.log10(20))
 
 
-def test_constant_series_has_ess_n_and_no_monte_carlo_error():
-    assert effective_sample_size(np.full(7, 3.0)) == 7.0
-    assert monte_carlo_standard_error(np.full(7, 3.0)) == 0.0
+@pytest.mark.parametrize("value", [3.0, 0.3, 1 / 3, 0.7, -0.08])
+def test_constant_series_has_ess_n_and_no_monte_carlo_error(value):
+    """A mean of 0.3s is not exactly 0.3: the deviations of about 1e-17 were taken for a fluctuation (ESS 1 of a
+    1,000-point series, Geweke z 1.41 for a constant one)."""
+    assert effective_sample_size(np.full(1000, value)) == 1000.0
+    assert monte_carlo_standard_error(np.full(1000, value)) == 0.0
     assert batch_means_standard_error(np.full(9, 3.0)) == 0.0
+    assert math.isnan(geweke_z(np.full(100, value)))
+    assert geweke_z(np.r_[np.full(50, value), np.full(50, value + 1)]) == -math.inf
+
+
+def test_series_near_the_largest_float_keep_their_autocorrelation():
+    """ESS and Geweke's z do not depend on the scale; at 1e300 the FFT overflowed to NaN and z to inf."""
+    x = np.random.default_rng(3).normal(size=5000)
+    assert effective_sample_size(x * 1e300) == pytest.approx(effective_sample_size(x), rel=1e-12)
+    assert geweke_z(x * 1e300) == pytest.approx(geweke_z(x), rel=1e-12)
+    assert monte_carlo_standard_error(x * 1e300) / 1e300 == pytest.approx(monte_carlo_standard_error(x), rel=1e-12)
+    for function in (monte_carlo_standard_error, long_run_variance, effective_sample_size):
+        with pytest.raises(McrlInputError, match="at least 2 points"):  # was IndexError for the first two
+            function([])
+
+
+def test_fft_length_is_the_least_product_of_2_3_and_5_that_holds_the_series():
+    """A power of two made the FFT of 2^24 + 1 points 2.8 GB (21x the series) and twice as slow."""
+    from mcrl.diagnostics._convergence import smooth_size
+
+    def brute(n):
+        m = n
+        while True:
+            k = m
+            for p in (2, 3, 5):
+                while k % p == 0:
+                    k //= p
+            if k == 1:
+                return m
+            m += 1
+
+    assert [smooth_size(n) for n in range(1, 2000)] == [brute(n) for n in range(1, 2000)]
 
 
 def test_ess_of_independent_draws_is_near_n():

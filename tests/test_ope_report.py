@@ -89,6 +89,30 @@ def test_the_difference_axis_always_shows_the_zero_line():
     assert len(zero_lines) == 1
 
 
+def test_targets_with_dollar_signs_are_drawn_as_written(tmp_path):
+    """matplotlib reads text between two ``$`` as TeX: a target ``pay_$5_to_$10`` stopped the report with a parse
+    error (and the JSON of the evaluation was never written); ``a$b$c`` was drawn in math italics."""
+    side = {"value": -0.3, "ci": [-0.33, -0.27], "confidence_level": 0.95}
+    comparison = {"estimator": "wis", "a": side | {"target": "pay_$5_to_$10"}, "b": side | {"target": "a$b$c"},
+                  "difference": 0.0, "ci": [-0.02, 0.02], "confidence_level": 0.95}
+    document = hand_document() | {"target": "pay_$5_to_$10", "comparison": comparison}
+    paths = _report.write_report(tmp_path, document, np.log(np.array([0.5, 1.0, 2.0])))
+    assert paths["comparison"].stat().st_size > 0 and paths["weights"].stat().st_size > 0
+    figure = _report.comparison_figure(comparison, "comparison")
+    labels = [label.get_text() for label in figure.axes[0].get_yticklabels()]
+    assert labels == [r"pay_\$5_to_\$10", r"a\$b\$c"]  # escaped: drawn as the user wrote them
+
+
+def test_steps_where_every_weight_is_zero_are_marked_not_dropped_off_the_log_axis():
+    """ESS_t = 0 has no place on a log axis: the line fell off it, reading as "ESS reaches 0 a step earlier"."""
+    diagnostics = {"ess_t": [400.0, 100.0, 0.0, 0.0], "n_running_t": [500, 200, 50, 10], "n_episodes": 500}
+    ax = _report.ess_figure(diagnostics, "ESS").axes[0]
+    ess_line = next(line for line in ax.lines if line.get_label().startswith("Kish ESS"))
+    assert np.isnan(ess_line.get_ydata()[2:]).all() and list(ess_line.get_ydata()[:2]) == [400.0, 100.0]
+    marks = next(line for line in ax.lines if line.get_gid() == "ess-zero")
+    assert list(marks.get_xdata()) == [2, 3] and (marks.get_ydata() > ax.get_ylim()[0]).all()
+
+
 # ------------------------------------------------------------------------------------------------- the page
 
 

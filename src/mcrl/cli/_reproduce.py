@@ -64,9 +64,9 @@ def reproduce(
         metavar="NAME", help="fig5.1, fig5.2, fig5.3, fig5.4, racetrack, fig9.1, fig9.2, fig9.5, fig9.10 or all.")],
     out_dir: Annotated[Path, typer.Option("--out", metavar="DIR", help="Folder for the PNG and JSON files.")]
     = Path("mcrl-reproductions"),
-    runs: Annotated[int | None, typer.Option(min=1, help="Independent runs of fig5.3 (default 100, at least 2), "
-                                                         "fig5.4 (default 10), fig9.2's right panel (default 100), "
-                                                         "fig9.5 and fig9.10 (default 30).")] = None,
+    runs: Annotated[int | None, typer.Option(
+        min=1, max=MAX_COUNT, help="Independent runs of fig5.3 (default 100, at least 2), fig5.4 (default 10), "
+                                   "fig9.2's right panel (default 100), fig9.5 and fig9.10 (default 30).")] = None,
     episodes: Annotated[int | None, typer.Option(
         min=1, max=MAX_COUNT, help="Episode budget (per run; racetrack: per track; fig9.2: TD(0)'s, left panel).")]
     = None,

@@ -76,14 +76,47 @@ def autocovariance(x) -> np.ndarray:
     """float64 ``[n]``: ``gamma_k = (1/n) sum_{t<n-k} (x_t - x_bar)(x_{t+k} - x_bar)`` for ``k = 0..n-1``, by FFT.
 
     The ``1/n`` (not ``1/(n-k)``) estimator, whose sequence is positive semi-definite (Geyer 1992, section 3.3).
+    A constant series has ``gamma = 0`` exactly (its mean's rounding is not taken for a fluctuation).
     """
-    x = as_series(x)
-    n = len(x)
+    scaled, scale = scaled_deviations(as_series(x))
+    with np.errstate(over="ignore"):  # inf where gamma is beyond float64 (|x| near 1e154 and above)
+        return scaled_autocovariance(scaled) * scale * scale
+
+
+def scaled_deviations(x: np.ndarray) -> tuple[np.ndarray, float]:
+    """``((x - x_bar) / c, c)`` with ``c`` the largest ``|x - x_bar|`` (``c = 0`` and zeros for a constant or empty
+    series): the autocorrelations of series near float64's largest numbers are computed without overflow."""
+    if len(x) == 0 or x.min() == x.max():
+        return np.zeros(len(x)), 0.0
+    top = float(np.abs(x).max())
+    deviations = x / top - np.mean(x / top)
+    scale = float(np.abs(deviations).max())
+    return deviations / scale, scale * top
+
+
+def scaled_autocovariance(deviations: np.ndarray) -> np.ndarray:
+    """:func:`autocovariance` of a centred series, by an FFT of length ``>= 2n - 1`` with factors 2, 3 and 5 only
+    (a power of two could be 1.9x longer: 21 bytes of work per byte of series)."""
+    n = len(deviations)
     if n == 0:
         return np.zeros(0)
-    size = 1 << (2 * n - 1).bit_length()
-    spectrum = np.fft.rfft(x - x.mean(), size)
+    size = smooth_size(2 * n - 1)
+    spectrum = np.fft.rfft(deviations, size)
     return np.fft.irfft(spectrum * np.conj(spectrum), size)[:n] / n
+
+
+def smooth_size(n: int) -> int:
+    """The smallest ``2^a 3^b 5^c >= n`` (an FFT length pocketfft computes at full speed)."""
+    best = 1 << max(n - 1, 0).bit_length()
+    power5 = 1
+    while power5 < best:
+        power35 = power5
+        while power35 < best:
+            size = power35 << max(0, (n - 1) // power35).bit_length()  # the least power35 * 2^a >= n
+            best = min(best, size)
+            power35 *= 3
+        power5 *= 5
+    return best
 
 
 def integrated_autocorrelation_time(x) -> float:
@@ -99,10 +132,11 @@ def integrated_autocorrelation_time(x) -> float:
     Args:
         x: float ``[n]`` with ``n >= 2``.
     """
-    gamma = autocovariance(x)
-    n = len(gamma)
+    x = as_series(x)
+    n = len(x)
     if n < 2:
         raise McrlInputError(f"autocorrelation time: needs at least 2 points, got {n}")
+    gamma = scaled_autocovariance(scaled_deviations(x)[0])
     if gamma[0] <= 0.0:
         return 1.0
     rho = gamma / gamma[0]
@@ -128,9 +162,14 @@ def effective_sample_size(x) -> float:
 
 
 def long_run_variance(x) -> float:
-    """``sigma^2_LR = gamma_0 * tau``, the spectral density at frequency 0 times ``2 pi`` (Geyer 1992)."""
+    """``sigma^2_LR = gamma_0 * tau``, the spectral density at frequency 0 times ``2 pi`` (Geyer 1992).
+
+    Args:
+        x: float ``[n]``, ``n >= 2``, in time order.
+    """
     x = as_series(x)
-    return float(autocovariance(x)[0]) * integrated_autocorrelation_time(x)
+    tau = integrated_autocorrelation_time(x)
+    return float(autocovariance(x)[0]) * tau
 
 
 def monte_carlo_standard_error(x) -> float:
@@ -140,7 +179,9 @@ def monte_carlo_standard_error(x) -> float:
         x: float ``[n]``, ``n >= 2``, in time order.
     """
     x = as_series(x)
-    return math.sqrt(long_run_variance(x) / len(x))
+    tau = integrated_autocorrelation_time(x)
+    scaled, scale = scaled_deviations(x)
+    return scale * math.sqrt(float(scaled_autocovariance(scaled)[0]) * tau / len(x))
 
 
 def default_batch_count(n: int) -> int:
@@ -215,7 +256,8 @@ def geweke_z(x, first: float = GEWEKE_FIRST, last: float = GEWEKE_LAST) -> float
     ``z = (x_bar_A - x_bar_B) / sqrt(S_A(0) / n_A + S_B(0) / n_B)`` with ``A`` the first ``floor(first n)`` and
     ``B`` the last ``floor(last n)`` points, and ``S(0)`` each segment's spectral density at zero (times ``2 pi``),
     i.e. its long-run variance, estimated by Geyer's initial monotone sequence (:func:`long_run_variance`). For a
-    stationary series ``z`` is approximately standard normal.
+    stationary series ``z`` is approximately standard normal when segment ``A`` holds about 40 effective draws
+    or more; with 10 or fewer ``|z| > 2`` is 2.5 to 7 times as frequent (``bench/bench_geweke.py``).
 
     Args:
         x: float ``[n]`` in time order.
@@ -228,8 +270,12 @@ def geweke_z(x, first: float = GEWEKE_FIRST, last: float = GEWEKE_LAST) -> float
     n_a, n_b = geweke_segments(len(x), first, last)
     if min(n_a, n_b) < GEWEKE_MIN_SEGMENT:
         return math.nan
+    top = float(np.abs(x).max())
+    x = x / top if top > 0.0 else x  # z does not change with the scale; near float64's largest it stays finite
     a, b = x[:n_a], x[len(x) - n_b:]
     variance = long_run_variance(a) / n_a + long_run_variance(b) / n_b
+    if variance == 0.0:  # both segments constant: their means, rounded, could differ in the last bit
+        return _z(float(a[0] - b[0]), variance)
     return _z(a.mean() - b.mean(), variance)
 
 

@@ -23,7 +23,7 @@ def plot_optimal_action_fraction(results: dict[str, AdaptiveControlResult], path
         switch_at: the episode the optimal action changes, drawn as a vertical line, or None.
         title: the figure title.
     """
-    from mcrl.plots._figures import new_figure, output_folder, save_figure
+    from mcrl.plots._figures import new_figure, output_folder, plain_text, save_figure
 
     path = output_folder(Path(path).parent) / Path(path).name
     fig = new_figure(7.2, 4.2)
@@ -37,7 +37,7 @@ def plot_optimal_action_fraction(results: dict[str, AdaptiveControlResult], path
     ax.set_ylabel("fraction of optimal actions per curve point")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="center right")
-    ax.set_title(title or "Fraction of optimal actions", fontsize=10)
+    ax.set_title(plain_text(title or "Fraction of optimal actions"), fontsize=10)
     return save_figure(fig, path)
 
 

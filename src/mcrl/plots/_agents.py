@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mcrl.plots._figures import new_figure, output_folder, save_figure
+from mcrl.plots._figures import new_figure, output_folder, plain_text, save_figure
 
 POINT_COLOR = "#2171b5"
 BAND_COLOR = "#d94801"
@@ -40,7 +40,7 @@ def calibration_figure(audit):
     ax.plot(span, span, color="grey", linestyle="--", linewidth=1, label="calibrated: return = critic")
     ax.set_xlabel(f"critic {'V(s)' if audit.critic_kind == 'v' else 'Q(s, a)'} (decile mean)")
     ax.set_ylabel("mean return G_t")
-    ax.set_title(f"{Path(audit.critic).name} against Monte Carlo returns:\n{audit.verdict}", fontsize=9)
+    ax.set_title(f"{plain_text(Path(audit.critic).name)} against Monte Carlo returns:\n{audit.verdict}", fontsize=9)
     ax.legend(fontsize=8)
     return fig
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from mcrl._core.stats import DEFAULT_CONFIDENCE_LEVEL, normal_quantile
 from mcrl.diagnostics._convergence import ConvergenceReport, most_visited_pairs, round_sizes, variance_from_moments
-from mcrl.plots._figures import new_figure, output_folder, save_figure
+from mcrl.plots._figures import new_figure, output_folder, plain_text, save_figure
 from mcrl.plots._results import DISAGREE_COLOR, MISSING_COLOR
 
 CURVE_COLOR = "#2171b5"
@@ -54,15 +54,17 @@ def plot_curve_with_bands(ax, curve_episodes, curve_return, report: ConvergenceR
         ax.axhline(report.mean_return, color=MEAN_COLOR, linewidth=1.2, label=f"mean {report.mean_return:.4g}")
     if np.isfinite(report.mean_return_se):
         low, high = report.confidence_interval()
+        kind = "batch-means band" if report.n_rounds >= 2 else "interval of the one round's episodes"
         ax.axhspan(low, high, color=MEAN_COLOR, alpha=0.15, linewidth=0, gid="batch-means-band",
-                   label=f"95% batch-means band (SE {report.mean_return_se:.3g})")
+                   label=f"95% {kind} (SE {report.mean_return_se:.3g})")
     ax.set_xlabel("episodes")
     ax.set_ylabel("mean return")
     ax.grid(alpha=0.3)
     ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
     ax.legend(fontsize=8, loc="best")
     z = "n/a" if report.geweke_z is None else f"{report.geweke_z:.2f}"
-    ax.set_title(f"learning curve ({report.n_rounds} rounds, Geweke z after burn-in = {z})", fontsize=10)
+    rounds = f"{report.n_rounds} round{'' if report.n_rounds == 1 else 's'}"
+    ax.set_title(f"learning curve ({rounds}, Geweke z after burn-in = {z})", fontsize=10)
 
 
 def coverage_grid(visits, valid_pairs=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -189,10 +191,11 @@ def write_diagnostic_figures(out_dir, report: ConvergenceReport, *, curve_episod
         fig = new_figure(7.2, 4.0)
         plot_curve_with_bands(fig.add_subplot(1, 1, 1), curve_episodes, curve_return, report, return_variance)
         if title:
-            fig.suptitle(title, fontsize=11)
+            fig.suptitle(plain_text(title), fontsize=11)
         paths.append(save_figure(fig, out / "convergence_curve.png"))
     if visits is not None:
-        paths.append(save_figure(coverage_figure(visits, valid_pairs, title or "coverage"), out / "coverage.png"))
+        figure = coverage_figure(visits, valid_pairs, plain_text(title or "coverage"))
+        paths.append(save_figure(figure, out / "coverage.png"))
     if length_histogram is not None and np.sum(length_histogram) > 0:
         figure = length_histogram_figure(length_histogram, report.max_steps)
         paths.append(save_figure(figure, out / "episode_lengths.png"))

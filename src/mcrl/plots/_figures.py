@@ -7,7 +7,7 @@ from pathlib import Path
 
 from mcrl._core.files import made_folder
 
-__all__ = ["DPI", "new_figure", "save_figure", "output_folder"]
+__all__ = ["DPI", "new_figure", "output_folder", "plain_text", "save_figure"]
 
 DPI = 120
 
@@ -17,6 +17,13 @@ def new_figure(width: float, height: float):
     from matplotlib.figure import Figure
 
     return Figure(figsize=(width, height), dpi=DPI, layout="constrained")
+
+
+def plain_text(text) -> str:
+    """``text`` drawn as written: matplotlib reads text between two ``$`` as TeX (a target named ``pay_$5_to_$10``
+    stopped the report with a parse error), so every ``$`` of a user's string (a target, a file, an env id) is
+    escaped."""
+    return str(text).replace("$", r"\$")
 
 
 def save_figure(fig, path: Path) -> Path:

@@ -9,7 +9,7 @@ def write_curve_band(curve: dict, n_seeds: int, directory, confidence_level: flo
 
     ``curve`` is :func:`mcrl.runs._multiseed.curve_record` of the run: ``episodes``, ``mean``, ``low``, ``high`` and
     optionally ``optimal_action_fraction`` (``mean``, ``low``, ``high``)."""
-    from mcrl.plots._figures import new_figure, output_folder, save_figure
+    from mcrl.plots._figures import new_figure, output_folder, plain_text, save_figure
 
     directory = output_folder(directory)
     fraction = curve.get("optimal_action_fraction")
@@ -22,7 +22,7 @@ def write_curve_band(curve: dict, n_seeds: int, directory, confidence_level: flo
                       label=f"{100 * confidence_level:g}% interval")
     left.set_xlabel("episodes")
     left.set_ylabel("mean return of the round")
-    left.set_title(title)
+    left.set_title(plain_text(title))
     left.legend()
     if fraction is not None:
         right = axes[0, 1]

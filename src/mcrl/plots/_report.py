@@ -32,7 +32,7 @@ import numpy as np
 
 from mcrl._core.errors import McrlInputError
 from mcrl._core.version import __version__
-from mcrl.plots._figures import new_figure, save_figure
+from mcrl.plots._figures import new_figure, plain_text, save_figure
 
 INDEX = "index.html"
 FIGURE_FILES = {
@@ -160,7 +160,8 @@ def ess_figure(diagnostics: dict[str, Any], title: str):
     marker = "o" if ess_t.size <= 30 else None
     ax.plot(t, running_t, color=RUNNING_COLOR, linewidth=1.4, marker=marker, markersize=3.5,
             label="episodes still running at t")
-    ax.plot(t, ess_t, color=WEIGHT_COLOR, linewidth=1.8, marker=marker, markersize=4,
+    zero = ess_t == 0.0  # off a log axis: drawn as marks at its foot, the line broken there
+    ax.plot(t, np.where(zero, np.nan, ess_t), color=WEIGHT_COLOR, linewidth=1.8, marker=marker, markersize=4,
             label="Kish ESS of $\\rho_{0:t}$ over them")
     fraction = _threshold(diagnostics, "ess_t_fraction_min")
     n = diagnostics.get("n_episodes")
@@ -173,7 +174,11 @@ def ess_figure(diagnostics: dict[str, Any], title: str):
     positive = np.concatenate([ess_t[ess_t > 0], running_t[running_t > 0]])
     if positive.size:
         ax.set_yscale("log")
-        ax.set_ylim(max(positive.min() / 2.0, 0.5), positive.max() * 2.0)
+        bottom = max(positive.min() / 2.0, 0.5)
+        ax.set_ylim(bottom, positive.max() * 2.0)
+        if zero.any():
+            ax.plot(t[zero], np.full(int(zero.sum()), bottom * 1.25), "v", color=WEIGHT_COLOR, markersize=6,
+                    linestyle="none", gid="ess-zero", label="ESS 0: every running episode's weight is 0")
     if t.size <= 1:
         ax.set_xlim(-0.5, 0.5)
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
@@ -205,7 +210,8 @@ def comparison_figure(comparison: dict[str, Any], title: str):
     """Both targets' values with their intervals, beside the difference ``a - b`` and its paired interval."""
     fig = new_figure(10.0, 2.6)
     values_ax, difference_ax = fig.subplots(1, 2)
-    rows = [(str(comparison[side].get("target", side)), comparison[side].get("value"), *_interval(comparison[side]))
+    rows = [(plain_text(comparison[side].get("target", side)), comparison[side].get("value"),
+             *_interval(comparison[side]))
             for side in ("a", "b")]
     _interval_rows(values_ax, rows, ["C0", "C1"])
     values_ax.set_xlabel("expected return")
@@ -669,7 +675,7 @@ def write_report(out_dir: str | Path, document: dict[str, Any], episode_log_weig
     except OSError as error:
         raise McrlInputError(f"report folder {out}: {error.strerror or error}") from None
     diagnostics = document.get("diagnostics") or {}
-    target = document.get("target", "target")
+    target = plain_text(document.get("target", "target"))
     figures = {
         "weights": weights_figure(episode_log_weights, diagnostics, f"Importance weights of {target}"),
         "ess": ess_figure(diagnostics, f"Effective sample size over time steps ({target})"),

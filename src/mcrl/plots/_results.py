@@ -32,7 +32,7 @@ import numpy as np
 
 from mcrl._core.errors import McrlInputError
 from mcrl.envs._blackjack import BLACKJACK_STATE_SPACE, is_blackjack
-from mcrl.plots._figures import new_figure, output_folder, save_figure
+from mcrl.plots._figures import new_figure, output_folder, plain_text, save_figure
 
 BLACKJACK_SIZES = BLACKJACK_STATE_SPACE.sizes
 PLAYER_SUMS = np.arange(12, 22)
@@ -347,8 +347,8 @@ def write_prediction_figures(env, result, out_dir, exact=None, title: str | None
             raise McrlInputError(f"exact values have shape {exact_values.shape}, the estimates "
                                  f"{values.shape}")
     symbol = "v" if values.ndim == 1 else "q"
-    title = title or (f"{env.id}: {result.method} MC prediction of {symbol}\u03c0, "
-                      f"{_episode_count(result)}")
+    title = plain_text(title or f"{env.id}: {result.method} MC prediction of {symbol}\u03c0, "
+                                f"{_episode_count(result)}")
     paths = []
     if is_blackjack(env):
         if values.ndim == 1:
@@ -397,7 +397,7 @@ def write_control_figures(env, result, out_dir, exact=None, title: str | None = 
     if exact is not None and np.shape(exact.optimal_actions) != q.shape:
         raise McrlInputError(f"exact optimal actions have shape {np.shape(exact.optimal_actions)}, Q has "
                              f"{q.shape}")
-    title = title or f"{env.id}: MC control ({result.method}), {_episode_count(result)}"
+    title = plain_text(title or f"{env.id}: MC control ({result.method}), {_episode_count(result)}")
     v_star = learned_state_values(q, result.visits)
     actions = result.policy.greedy_actions()
     defined = np.asarray(result.policy.defined, dtype=bool)
