@@ -160,6 +160,74 @@ def test_extending_a_run_equals_the_longer_run(tmp_path):
     assert read_recorded_config(tmp_path / "run")["n_episodes"] == 12 * 8192
 
 
+def test_an_extension_killed_while_finishing_leaves_no_result_of_the_shorter_run(tmp_path, monkeypatch):
+    """An extension killed between metrics.parquet and result.npz kept the shorter run's result.npz (and
+    diagnostics.json): resuming returned the longer run but left the old tables on disk, and ``diagnose`` mixed
+    them. The ended run's final files go when the extension starts and are written again when it ends."""
+    import mcrl.runs._records as records
+
+    env, options = make("Blackjack-v1"), dict(seed=8, n_streams=2, round_size=4096)
+    run_dir = tmp_path / "run"
+    mc_exploring_starts(env, 4 * 8192, run_dir=run_dir, **options)
+    original = records.write_final_files
+
+    def killed(*args):
+        raise Killed
+
+    monkeypatch.setattr(records, "write_final_files", killed)
+    with pytest.raises(Killed):
+        resume_control(run_dir, n_episodes=8 * 8192)
+    assert not (run_dir / "result.npz").exists() and not (run_dir / "diagnostics.json").exists()
+    monkeypatch.setattr(records, "write_final_files", original)
+    resumed = resume_control(run_dir)
+    longer = mc_exploring_starts(env, 8 * 8192, **options)
+    assert_same_run(resumed, longer)
+    with np.load(run_dir / "result.npz", allow_pickle=False) as record:
+        np.testing.assert_array_equal(record["visits"], longer.visits)
+    assert (run_dir / "diagnostics.json").is_file()
+
+
+def test_a_run_killed_before_its_diagnostics_writes_them_when_resumed(tmp_path):
+    """Killed after result.npz, before diagnostics.json: resuming found result.npz and never wrote the
+    diagnostics (their warnings were lost)."""
+    env = make("Blackjack-v1")
+    run_dir = tmp_path / "run"
+    mc_exploring_starts(env, 2 * 8192, seed=8, n_streams=2, round_size=4096, run_dir=run_dir)
+    expected = (run_dir / "diagnostics.json").read_bytes()
+    (run_dir / "diagnostics.json").unlink()
+    resume_control(run_dir)
+    assert (run_dir / "diagnostics.json").read_bytes() == expected
+
+
+def test_figures_of_a_record_are_replaced_whole(tmp_path, monkeypatch):
+    """Killed while drawing, a record kept a truncated learning_curve.png and no blackjack_policy.png, and the
+    resume took them for its figures. Figures are drawn into a draft folder that replaces the old one."""
+    import mcrl.plots._results as results
+    from mcrl.runs._records import write_run_figures
+
+    env = make("Blackjack-v1")
+    run_dir = tmp_path / "run"
+    result = mc_exploring_starts(env, 8192, seed=8, n_streams=2, round_size=4096, run_dir=run_dir)
+    first = write_run_figures(run_dir, env, result)
+    before = {p.name: p.read_bytes() for p in first}
+    assert sorted(before) == ["blackjack_policy.png", "learning_curve.png"]
+    original = results.save_figure
+    calls = []
+
+    def dies_on_the_second(fig, path):
+        calls.append(path)
+        if len(calls) == 2:
+            raise Killed
+        return original(fig, path)
+
+    monkeypatch.setattr(results, "save_figure", dies_on_the_second)
+    longer = mc_exploring_starts(env, 4 * 8192, seed=8, n_streams=2, round_size=4096)  # other figures
+    with pytest.raises(Killed):
+        write_run_figures(run_dir, env, longer)
+    assert {p.name: p.read_bytes() for p in (run_dir / "figures").iterdir()} == before
+    assert sorted(p.name for p in run_dir.iterdir() if "figures" in p.name) == ["figures"]
+
+
 def test_extending_a_run_whose_last_round_was_partial_is_refused(tmp_path):
     env = make("Blackjack-v1")
     mc_exploring_starts(env, 10_000, seed=8, n_streams=2, round_size=4096, run_dir=tmp_path / "run")
@@ -281,6 +349,43 @@ def test_arrays_no_run_makes_are_refused_even_with_their_checksums(ended_run, na
         read_arrays(arrays_path, buffer.getvalue(), shape)
 
 
+@pytest.mark.parametrize("field, forged, message", [
+    ("generator_states", lambda s: s.generator_states[:1], "1 generator state entries for the run's 2 streams"),
+    ("generator_states", lambda s: [[{"state": 0}, p[1]] for p in s.generator_states], "PCG64 does not take"),
+    ("snapshot_stride", lambda s: 0, "snapshot_stride 0"),
+    ("n_steps", lambda s: -5, "n_steps -5"),
+    ("n_truncated", lambda s: s.n_episodes_done + 1, "truncated"),
+    ("curve_return", lambda s: s.curve_return[:-1], "a learning curve of"),
+    ("length_histogram", lambda s: s.length_histogram[:3], "a length histogram of 3 bins"),
+])
+def test_a_body_no_run_makes_is_refused_even_with_its_checksum(ended_run, field, forged, message):
+    """Checkpoints edited with their checksums recomputed: two generator states for four streams, a garbage state
+    or a stride of 0 crashed with zip's ValueError, TypeError or ZeroDivisionError (after a round was played); a
+    shorter curve was used and pruned the good checkpoints; -5 steps were reported as a result."""
+    import dataclasses
+
+    from mcrl.runs._checkpoints import state_problem
+
+    manifest, _ = newest(ended_run)
+    recorded = read_recorded_config(ended_run)
+    state = load_checkpoint(manifest, recorded, (704, 2))
+    assert state_problem(state, 2, recorded["max_steps"]) is None
+    problem = state_problem(dataclasses.replace(state, **{field: forged(state)}), 2, recorded["max_steps"])
+    assert problem is not None and message in problem
+
+
+def test_resume_refuses_a_forged_body_naming_the_checkpoint(ended_run):
+    from mcrl.runs._checkpoints import canonical_json, sha256
+
+    manifest_path, _ = newest(ended_run)
+    manifest = json.loads(manifest_path.read_text())
+    manifest["body"]["n_steps"] = -5
+    manifest["body_sha256"] = sha256(canonical_json(manifest["body"]))
+    manifest_path.write_text(json.dumps(manifest))
+    with pytest.raises(McrlInputError, match=f"checkpoint {manifest_path}: n_steps -5, which no run makes"):
+        resume_control(ended_run)
+
+
 @pytest.mark.parametrize("args, message", [
     (["--seed", "5"], "--seed 5 contradicts the run's recorded 1"),
     (["--method", "es"], "--method es contradicts"),
@@ -298,8 +403,11 @@ def test_the_cli_refuses_options_that_contradict_the_record(ended_run, capsys, a
 
 
 def test_the_cli_accepts_options_that_agree_with_the_record(ended_run, capsys):
+    """``--env-option sab=true`` is the recorded value (the record fills in the defaults: it was refused as
+    "contradicting" {'natural': False, 'sab': True}); ``--confidence`` changes only the printed interval."""
     status, stdout, stderr = mcrl_in_process(capsys, "control", "--resume", str(ended_run), "--seed", "1",
-                                             "--method", "on-policy", "--no-exact", "--json")
+                                             "--method", "on-policy", "--env-option", "sab=true",
+                                             "--confidence", "0.9", "--no-exact", "--json")
     assert status == 0, stderr
     assert json.loads(stdout)["n_episodes"] == 30_000
 

@@ -348,6 +348,20 @@ RECORD_DAMAGES = {
     "a figure's name taken by a folder": (
         lambda run: (run / "figures" / "convergence_curve.png").mkdir(parents=True),
         "r/figures/convergence_curve.png: a folder where diagnose writes a figure"),
+    # each of these was diagnosed without a word (a cut share of 500000000%, a report mixing two runs' counts)
+    "more episodes cut than played": (
+        lambda run: rewrite_metrics(run, "n_truncated", pa.array([10 ** 12] + [0] * 7, pa.int64())),
+        "r/metrics.parquet: column 'n_truncated', row 0 (round 0): 1e+12 episodes cut at the step limit in a round "
+        "of 1000"),
+    "metrics of another length of run": (
+        lambda run: rewrite_metrics(run, "episodes", pa.array([2000 * (k + 1) for k in range(8)], pa.int64())),
+        "r/metrics.parquet: its rounds end at 16,000 episodes, config.json beside it records n_episodes 8,000"),
+    "a histogram of another run": (
+        lambda run: rewrite_result(run, lambda a: a.update(length_histogram=a["length_histogram"] * 2)),
+        "r/result.npz: its length_histogram counts 16,000 episodes, metrics.parquet beside it 8,000"),
+    "NaN moments": (lambda run: rewrite_result(run, lambda a: a["pair_return_moments"].__setitem__((0, 0, 0, 1),
+                                                                                                   np.nan)),
+                    "r/result.npz: 'pair_return_moments' must be finite"),
     "an unfinished run": (lambda run: [(run / name).unlink() for name in ("metrics.parquet", "result.npz")],
                           "r: an unfinished control run (no metrics.parquet and result.npz: they are written when it "
                           "ends); diagnose needs a run that ended: finish it with mcrl control --resume"),

@@ -308,7 +308,7 @@ CLI_IDENTITY = {"method": "method", "seed": "seed", "gamma": "gamma", "max_steps
 CLI_SCHEDULE = {"epsilon": "epsilon", "schedule": "kind", "schedule_scale": "scale", "epsilon_floor": "floor"}
 
 
-CLI_FREE = {"resume", "episodes", "json_output", "plot", "exact", "save_policy"}
+CLI_FREE = {"resume", "episodes", "json_output", "plot", "exact", "save_policy", "confidence_level"}
 """Options ``--resume`` accepts freely (output and the extension of a run); the rest must agree with the record."""
 
 
@@ -404,10 +404,10 @@ def check_resume_options(config: ControlConfig, recorded: dict[str, Any], run_di
             expected = recorded_schedule[CLI_SCHEDULE[name]]
             same = value == expected
         elif name == "env_option":
-            from mcrl.envs._registry import parse_env_options
+            from mcrl.envs._registry import make, parse_env_options
 
             value, expected = parse_env_options(value or []), config.env_options
-            same = value == expected
+            same = make(config.env_id, backend=config.backend, **value).options == expected  # defaults filled in
         elif name == "run_dir":
             same, expected = Path(value).resolve() == run_dir.resolve(), run_dir
         elif name in ("checkpoint_every", "tensorboard"):

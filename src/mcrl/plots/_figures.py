@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mcrl._core.files import made_folder
+from mcrl._core.files import made_folder, write_atomically
 
 __all__ = ["DPI", "new_figure", "output_folder", "plain_text", "save_figure"]
 
@@ -27,9 +27,9 @@ def plain_text(text) -> str:
 
 
 def save_figure(fig, path: Path) -> Path:
-    """``fig`` written as a PNG at ``path`` (white background); the path."""
-    fig.savefig(path, dpi=DPI, facecolor="white")
-    return path
+    """``fig`` written as a PNG at ``path`` (white background), whole or not at all (a temporary file renamed over
+    it: a process killed while drawing leaves no truncated figure); the path."""
+    return write_atomically(Path(path), lambda f: fig.savefig(f, format="png", dpi=DPI, facecolor="white"))
 
 
 def output_folder(out_dir) -> Path:

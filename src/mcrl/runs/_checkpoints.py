@@ -32,7 +32,7 @@ import numpy as np
 from mcrl._core.errors import McrlInputError
 from mcrl._core.files import RepeatedKeyError, parsed_json, write_bytes_atomically
 from mcrl.control._rounds import ControlConfig, RunState
-from mcrl.control._tabular import N_SQUARES, ReturnSums
+from mcrl.control._tabular import N_SQUARES, ReturnSums, length_bins
 
 FORMAT = "mcrl-control-checkpoint"
 VERSION = 2
@@ -156,7 +156,7 @@ def load_checkpoint(path: Path, recorded: dict, shape: tuple[int, int]) -> RunSt
                               f"({len(data):,} bytes); not loaded")
     arrays = read_arrays(arrays_path, data, shape)
     try:
-        return RunState(
+        state = RunState(
             ReturnSums(arrays["num"], arrays["den"], arrays["visits"], arrays["sq"]),
             ReturnSums(arrays["previous_num"], arrays["previous_den"], arrays["visits"]),
             [list(pair) for pair in body["generator_states"]], int(body["next_round"]), int(body["n_episodes_done"]),
@@ -167,6 +167,43 @@ def load_checkpoint(path: Path, recorded: dict, shape: tuple[int, int]) -> RunSt
             snapshot_episodes=arrays["checkpoint_episodes"].tolist(), snapshot_stride=int(body["snapshot_stride"]))
     except (KeyError, TypeError, ValueError) as error:
         raise CheckpointError(f"checkpoint {path}: malformed body ({error}); not loaded") from None
+    problem = state_problem(state, int(recorded["n_streams"]), int(recorded["max_steps"]))
+    if problem is not None:  # a checksum recomputed over an edited body: the run would crash or play on from it
+        raise CheckpointError(f"checkpoint {path}: {problem}, which no run makes; not loaded")
+    return state
+
+
+def state_problem(state: RunState, n_streams: int, max_steps: int) -> str | None:
+    """What in ``state`` disagrees with itself or with a run of ``n_streams`` streams and step limit
+    ``max_steps`` (the generator states, the counters, the learning curve, the length histogram), or None."""
+    pairs = state.generator_states
+    if len(pairs) != n_streams or any(len(pair) != 2 for pair in pairs):
+        return f"{len(pairs)} generator state entries for the run's {n_streams} streams of [env, policy]"
+    try:
+        for pair in pairs:
+            for generator_state in pair:
+                np.random.PCG64().state = generator_state
+    except (TypeError, ValueError, KeyError, AttributeError) as error:
+        return f"a generator state PCG64 does not take ({error})"
+    counters = {"next_round": state.next_round, "n_episodes_done": state.n_episodes_done, "n_steps": state.n_steps,
+                "n_truncated": state.n_truncated, "longest_overflow": state.longest_overflow}
+    negative = next((name for name, value in counters.items() if value < 0), None)
+    if negative is not None or state.snapshot_stride < 1:
+        return f"{negative} {counters[negative]}" if negative else f"snapshot_stride {state.snapshot_stride}"
+    if state.n_truncated > state.n_episodes_done or state.n_steps < state.n_episodes_done:
+        return (f"{state.n_episodes_done:,} episodes of {state.n_steps:,} steps, {state.n_truncated:,} of them "
+                "truncated")
+    curve = (state.curve_episodes, state.curve_return, state.curve_return_variance)
+    if any(len(column) != state.next_round for column in curve) \
+            or (state.next_round and state.curve_episodes[-1] != state.n_episodes_done):
+        return (f"a learning curve of {[len(column) for column in curve]} entries ending at "
+                f"{state.curve_episodes[-1] if state.curve_episodes else 0:,} episodes for {state.next_round} rounds "
+                f"and {state.n_episodes_done:,} episodes")
+    bins = length_bins(max_steps) if state.next_round else 0
+    if len(state.length_histogram) != bins or int(state.length_histogram.sum()) != state.n_episodes_done:
+        return (f"a length histogram of {len(state.length_histogram)} bins counting "
+                f"{int(state.length_histogram.sum()):,} episodes, for {bins} bins and {state.n_episodes_done:,}")
+    return None
 
 
 def read_manifest(path: Path) -> dict:
@@ -227,7 +264,9 @@ def read_arrays(path: Path, data: bytes, shape: tuple[int, int]) -> dict[str, np
         raise CheckpointError(f"checkpoint {path}: sq {arrays['sq'].shape} or pair_return_moments {moments.shape} "
                               f"do not fit the environment's {shape}; not loaded")
     if arrays["visits"].dtype != np.int64 or arrays["length_histogram"].dtype != np.int64 \
-            or any(arrays[n].dtype != np.float64 for n in ("num", "den", "sq", "pair_return_moments")):
+            or any(arrays[n].dtype != np.float64 for n in ("num", "den", "previous_num", "previous_den", "sq",
+                                                            "pair_return_moments", "curve_return",
+                                                            "curve_return_variance")):
         raise CheckpointError(f"checkpoint {path}: arrays of the wrong type; not loaded")
     sums = ("num", "den", "previous_num", "previous_den", "sq")
     bad = next((name for name in sums if not np.isfinite(arrays[name]).all()), None)

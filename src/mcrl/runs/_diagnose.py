@@ -177,6 +177,16 @@ def read_metrics(path: Path) -> dict[str, np.ndarray | None]:
         raise McrlInputError(f"{path}: column 'episodes' must be increasing cumulative counts; {where(row)} holds "
                              f"{columns['episodes'][row]:g}"
                              + (f" after {columns['episodes'][row - 1]:g}" if row else ""))
+    truncated = columns["n_truncated"]
+    if truncated is not None and (truncated > sizes).any():
+        row = int(np.flatnonzero(truncated > sizes)[0])
+        raise McrlInputError(f"{path}: column 'n_truncated', {where(row)}: {truncated[row]:g} episodes cut at the step "
+                             f"limit in a round of {sizes[row]:g} (column 'episodes')")
+    lengths = columns["mean_length"]
+    if lengths is not None and (lengths < 1).any():
+        row = int(np.flatnonzero(lengths < 1)[0])
+        raise McrlInputError(f"{path}: column 'mean_length', {where(row)}: {lengths[row]:g} is below 1 (every "
+                             "episode has a step)")
     variance = columns["return_variance"]
     if variance is not None:
         unknown = np.isnan(variance) & ((sizes <= 1) | ~np.isfinite(columns["mean_return"]))
@@ -238,6 +248,10 @@ def read_result(path: Path, shape: tuple[int, int] | None = None) -> dict[str, A
         shape = ", ".join(map(str, visits.shape))
         raise McrlInputError(f"{path}: 'pair_return_moments' must be floats of shape [C, {shape}, 3] with C "
                              f"'checkpoint_episodes', got {moments.shape} and {episodes.shape}")
+    if moments is not None and (not np.isfinite(moments).all() or (moments[..., 0] < 0).any()
+                                or (moments[..., 2] < 0).any() or (np.diff(episodes) <= 0).any()):
+        raise McrlInputError(f"{path}: 'pair_return_moments' must be finite (count >= 0, mean, M2 >= 0) at "
+                             "increasing 'checkpoint_episodes'")
     return {"visits": visits, "valid_pairs": valid, "length_histogram": histogram,
             "max_length": None if max_length is None else int(max_length), "pair_return_moments": moments,
             "checkpoint_episodes": episodes}
@@ -250,7 +264,25 @@ def read_run(run_dir: Path) -> RunRecords:
     check_finished(run_dir, config)
     shape = recorded_shape(run_dir / CONFIG, config)
     columns = read_metrics(run_dir / METRICS)
-    return RunRecords(config, columns, **read_result(run_dir / RESULT, shape))
+    result = read_result(run_dir / RESULT, shape)
+    check_records_agree(run_dir, config, columns, result)
+    return RunRecords(config, columns, **result)
+
+
+def check_records_agree(run_dir: Path, config: dict[str, Any], columns: dict, result: dict) -> None:
+    """McrlInputError when the metrics, the configuration and the tables of an mcrl run count different episodes
+    (files of two runs, or of one run and its extension, in one folder). Other tools' records may count otherwise."""
+    if config.get("kind") != KIND:
+        return
+    episodes = int(columns["episodes"][-1])
+    recorded = config.get("n_episodes")
+    if isinstance(recorded, int) and not isinstance(recorded, bool) and recorded != episodes:
+        raise McrlInputError(f"{run_dir / METRICS}: its rounds end at {episodes:,} episodes, {CONFIG} beside it "
+                             f"records n_episodes {recorded:,}")
+    histogram = result["length_histogram"]
+    if histogram is not None and histogram.sum() and int(histogram.sum()) != episodes:
+        raise McrlInputError(f"{run_dir / RESULT}: its length_histogram counts {int(histogram.sum()):,} episodes, "
+                             f"{METRICS} beside it {episodes:,}")
 
 
 def recorded_max_steps(config: dict[str, Any]) -> int | None:

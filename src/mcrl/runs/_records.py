@@ -6,7 +6,7 @@ Layout of a run folder (docs/run-records.md)::
     metrics.parquet      one row per round (written at the end; meanwhile rows go to metrics/ in parts)
     result.npz           q, q_standard_error, visits, policy probabilities, valid_pairs (when the env has a model),
                          length_histogram, max_length, pair_return_moments, checkpoint_episodes
-    diagnostics.json     the convergence report (mcrl.diagnostics._convergence), when that module is installed
+    diagnostics.json     the convergence report (mcrl.diagnostics._convergence)
     figures/             the control figures (written by the CLI, or :func:`write_run_figures`)
     checkpoint-*.json/.npz  the last two checkpoints (mcrl.runs._checkpoints)
     run.lock             the lock of the process writing the folder (:func:`run_lock`), with its pid
@@ -472,6 +472,19 @@ def write_final_files(run_dir: Path, env, config: ControlConfig, result: Control
     return write_diagnostics(run_dir / DIAGNOSTICS, result, config.max_steps, pairs)
 
 
+def final_files_hold(run_dir: Path, result: ControlResult) -> bool:
+    """Whether ``diagnostics.json`` is there and ``result.npz`` holds ``result``'s tables, bit for bit (a run
+    killed between its final files, or while it extended an ended run, left them missing or of fewer episodes)."""
+    if not (run_dir / DIAGNOSTICS).is_file():
+        return False
+    try:
+        with np.load(run_dir / RESULT, allow_pickle=False) as npz:
+            return "q" in npz.files and "visits" in npz.files and np.array_equal(npz["visits"], result.visits) \
+                and np.array_equal(npz["q"], result.q, equal_nan=True)  # NaN: pairs never updated
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+        return False
+
+
 def valid_pairs(env, method: str) -> np.ndarray | None:
     """bool ``[n_obs, n_actions]``: the pairs a run can try, every action in the observations some policy reaches
     from where ``method`` starts episodes (the exploring-start states for ``es``, else the start distribution);
@@ -505,13 +518,9 @@ def write_result(path: Path, result: ControlResult, pairs: np.ndarray | None) ->
 
 
 def write_diagnostics(path: Path, result: ControlResult, max_steps: int, pairs: np.ndarray | None) -> list[str]:
-    """``diagnostics.json`` from :func:`mcrl.diagnostics._convergence.control_diagnostics` and its warnings; nothing
-    (and no
-    warnings) while that module is not installed."""
-    try:
-        from mcrl.diagnostics._convergence import control_diagnostics
-    except ImportError:
-        return []
+    """``diagnostics.json`` from :func:`mcrl.diagnostics._convergence.control_diagnostics`; its warnings."""
+    from mcrl.diagnostics._convergence import control_diagnostics
+
     report = control_diagnostics(result, max_steps=max_steps, valid_pairs=pairs)
     write_json_atomically(path, report.to_dict())
     return [str(w) for w in report.warnings]
@@ -531,7 +540,31 @@ def write_run_figures(run_dir, env, result: ControlResult, exact=None) -> list[P
     """
     from mcrl.plots._results import write_control_figures
 
-    return [Path(p) for p in write_control_figures(env, result, Path(run_dir) / FIGURES, exact=exact)]
+    figures = Path(run_dir) / FIGURES
+    with replaced_folder(figures) as drafts:
+        written = write_control_figures(env, result, drafts, exact=exact)
+    return [figures / Path(p).name for p in written]
+
+
+@contextlib.contextmanager
+def replaced_folder(folder: Path) -> Iterator[Path]:
+    """A fresh draft folder beside ``folder`` that replaces it when the block ends: a process killed while
+    drawing leaves the old figures (or none), never some old and some new or a truncated one."""
+    draft = folder.with_name(f"{folder.name}.draft")
+    shutil.rmtree(draft, ignore_errors=True)
+    draft.mkdir()
+    try:
+        yield draft
+    except BaseException:
+        shutil.rmtree(draft, ignore_errors=True)
+        raise
+    old = folder.with_name(f"{folder.name}.old")
+    shutil.rmtree(old, ignore_errors=True)
+    if folder.exists():
+        os.replace(folder, old)
+    os.replace(draft, folder)
+    shutil.rmtree(old, ignore_errors=True)
+    fsync_directory(folder.parent)
 
 
 class MetricsLog:
@@ -826,10 +859,13 @@ def continue_resumed(plan: ResumePlan, threads: int | None, progress: Callable[[
         return plan.ended
     if plan.finished:
         result = control_result(plan.env, config, state)
-        if not (run_dir / RESULT).exists() or not (run_dir / METRICS).exists():  # killed while finishing
+        if not (run_dir / METRICS).exists():  # killed while finishing
             MetricsLog(run_dir, state.next_round).finish()
+        if not final_files_hold(run_dir, result):  # killed while finishing, or while extending an ended run
             write_final_files(run_dir, plan.env, config, result)
         return result
+    for name in (RESULT, DIAGNOSTICS):  # an ended run's, now extended: gone until the extension ends
+        (run_dir / name).unlink(missing_ok=True)
     recorded = dict(plan.recorded)
     recorded["n_episodes"] = config.n_episodes
     recorded["resumed"] = [*recorded.get("resumed", []), {"time": now(), "command": command or command_line(),
@@ -914,15 +950,11 @@ def write_prediction_record(run_dir: Path, env, policy_spec: str, policy, result
     np.savez(buffer, **arrays)
     write_bytes_atomically(run_dir / RESULT, buffer.getvalue())
     figures = [Path(p) for p in write_prediction_figures(env, result, run_dir / FIGURES, exact=solution)]
-    warnings = []
-    try:
-        from mcrl.diagnostics._convergence import prediction_diagnostics
-    except ImportError:
-        prediction_diagnostics = None
-    if prediction_diagnostics is not None:
-        report = prediction_diagnostics(result, max_steps=options.get("max_steps"))
-        write_json_atomically(run_dir / DIAGNOSTICS, report.to_dict())
-        warnings = [str(w) for w in report.warnings]
+    from mcrl.diagnostics._convergence import prediction_diagnostics
+
+    report = prediction_diagnostics(result, max_steps=options.get("max_steps"))
+    write_json_atomically(run_dir / DIAGNOSTICS, report.to_dict())
+    warnings = [str(w) for w in report.warnings]
     for line in warnings:
         warn(f"diagnostics: {line}")
     return {"path": str(run_dir), "figures": [str(p) for p in figures], "warnings": warnings}
