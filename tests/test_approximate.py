@@ -17,10 +17,12 @@ from mcrl.envs import make, simulate
 from mcrl.envs._random_walk_1000 import make_random_walk_1000
 from mcrl.exact import evaluate_policy, expected_visits, td_fixed_point, value_projection
 from mcrl.features import dense_feature_table, parse_features, table_bounds
+from mcrl.features._tables import used_feature_table
 from mcrl.policies import uniform_policy
 from mcrl.prediction import ApproximatePrediction, gradient_mc, least_squares_mc, predict_approximate, semi_gradient_td
 from mcrl.prediction._approximate import (
     MAX_CLUSTER_CELLS,
+    MAX_SOLVED_FEATURES,
     check_options,
     gradient_mc_reference,
     least_squares_mc_reference,
@@ -255,7 +257,7 @@ def test_only_partitions_of_the_states_take_the_diagonal_sums(small, spec, disjo
     env, _, _ = small
     options = check_options("least-squares-mc", spec, env.state_space, None, "every-visit", 1, 1.0, 0.0, True)
     learner = new_learner("least-squares-mc", options, env.state_space, None)
-    n_cells = len(options["cells"][0])
+    n_cells = options["cells"][0].shape[0]
     assert options["disjoint"] is disjoint
     assert learner.pairs.shape == ((n_cells, 4) if disjoint else (n_cells * (n_cells + 1) // 2, 4))
 
@@ -278,6 +280,31 @@ def test_features_never_counted_have_no_standard_error(small):
     unseen = np.isnan(got.weight_standard_error)
     assert unseen.any() and np.abs(got.weights[unseen]).max() < 1e-12  # the minimum-norm solution
     assert np.isfinite(got.standard_error).all()
+
+
+def test_hashed_tiles_solve_over_the_features_in_use(small):
+    # 2^22 hashed weights, of which the 10 states use at most 12: the dense [10, 2^22] table and the 2^22 x 2^22
+    # normal matrix are never formed; the solution is the twin's over the features in use, 0 elsewhere
+    env, _, batch = small
+    low, high = table_bounds(env.state_space)
+    f = parse_features("tiles:4:2:4194304", low=low, high=high)
+    x, used = used_feature_table(f, env.state_space)
+    got = least_squares_mc(batch, f, gamma=0.9)
+    w, cov = least_squares_mc_reference(batch.state, batch.reward, batch.offsets, x, 0.9, False, 0.0)
+    np.testing.assert_allclose(got.weights[used], w, rtol=1e-8, atol=1e-10)
+    assert not np.delete(got.weights, used).any() and np.isnan(np.delete(got.weight_standard_error, used)).all()
+    np.testing.assert_allclose(got.values, x @ w, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(got.standard_error, np.sqrt(np.einsum("ij,jk,ik->i", x, cov, x)), rtol=1e-7)
+    got = gradient_mc(batch, f, step_size=0.05, gamma=0.9)
+    want = gradient_mc_reference(batch.state, batch.reward, batch.offsets, x, np.zeros(len(used)), 0.05, 0.9, False)
+    np.testing.assert_allclose(got.values, x @ want, rtol=1e-12, atol=1e-14)
+
+
+def test_least_squares_refuses_more_solved_features_than_its_cap(small):
+    env, _, batch = small
+    message = f"fourier:{MAX_SOLVED_FEATURES} has {MAX_SOLVED_FEATURES + 1} of them, more than {MAX_SOLVED_FEATURES}"
+    with pytest.raises(McrlInputError, match=message):  # before any pseudo-inverse of 4097 x 4097
+        least_squares_mc(batch, f"fourier:{MAX_SOLVED_FEATURES}")
 
 
 @pytest.mark.parametrize("algorithm, options", [

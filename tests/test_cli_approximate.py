@@ -112,7 +112,13 @@ def test_small_value_errors_keep_their_digits():
 
 
 @pytest.mark.parametrize("args, message", [
-    (("--method", "gradient-mc", "--step-size", "2e-5"), "--method gradient-mc needs --features F"),
+    (("--method", "gradient-mc", "--step-size", "2e-5"), "--method gradient-mc needs --features F (aggregate:SIZE, "
+     "polynomial:ORDER, fourier:ORDER, tiles:TILINGS:TILES_PER_DIM[:HASH], onehot)"),
+    (("--method", "least-squares", "--features", "aggregate:1e-300"),  # 1e303 cells wrapped in int64
+     "error: aggregate:1e-300 has 1e+303 features, more than 16777216; use a larger SIZE"),
+    (("--method", "least-squares", "--features", "tiles:8:99999999999999999999:4096"), "past int64 (2^63)"),
+    (("--method", "least-squares", "--features", "fourier:99999"), "has 100000 of them, more than 4096"),
+    (("--method", "least-squares", "--features", "tiles:+8:5"), "TILINGS must be an integer >= 1, got '+8'"),
     (("--features", "aggregate:100"), "--features applies to --method gradient-mc, least-squares, td or n-step-td"),
     (("--method", "td", "--features", "aggregate:100", "--step-size", "1e-3", "--n", "3"), "use --method n-step-td"),
     (("--method", "gradient-mc", "--features", "aggregate:0", "--step-size", "2e-5"), "aggregate:0"),

@@ -23,6 +23,7 @@ from mcrl.features import (
     table_bounds,
     table_observations,
 )
+from mcrl.features._tables import MAX_DENSE_ENTRIES, used_feature_table
 from mcrl.features._tiles import mix64_reference
 
 UNIT = {"low": [0.0], "high": [1.0]}
@@ -159,6 +160,10 @@ def test_each_kernel_equals_its_numpy_twin(spec, n_dims):
     ("fourier:1.5", "ORDER must be an integer >= 0"),
     ("polynomial:2:3", "polynomial takes 1 parameter, got 2"),
     ("onehot:3", "onehot takes no parameters"),
+    ("aggregate:1_0", "SIZE must be a number > 0, got '1_0'"),  # float() and int() take these: plain digits only
+    ("aggregate:+5", "SIZE must be a number > 0, got '+5'"),
+    ("tiles:+8:5", "TILINGS must be an integer >= 1, got '+8'"),
+    ("tiles:\u0668:5", "TILINGS must be an integer >= 1, got '\u0668'"),  # ARABIC-INDIC DIGIT EIGHT
 ])
 def test_bad_specs_name_the_spec_and_the_forms(spec, reason):
     message = one_line_error(parse_features, spec, **UNIT)
@@ -177,3 +182,46 @@ def test_bad_bounds_and_observations():
     f = parse_features("tiles:4:2", **UNIT2)
     assert "observations must have shape [n, 2]" in one_line_error(f.active, np.zeros((3, 3)))
     assert "observation row 1 holds NaN" in one_line_error(f.active, [[0, 0], [np.nan, 0]])
+
+
+def test_counts_past_int64_are_refused_before_any_cast_wraps():
+    # ceil(1000 / 1e-16) = 1e19 cells wrapped to -2^63 in int64, and 2^32 x 2^32 cells to 0: both got past the cap
+    assert "aggregate:1e-16 has 1e+19 features, more than 16777216" in one_line_error(
+        parse_features, "aggregate:1e-16", **WALK)
+    assert "has 1.845e+19 features" in one_line_error(StateAggregation, [0, 0], [1, 1], 2 ** -32)
+    assert "has inf features" in one_line_error(parse_features, "aggregate:5e-324", low=[0], high=[1e300])
+    assert "onehot has 1e+300 features" in one_line_error(OneHot, [0], [1e300])
+    # hashed tiles are numbered t (P + 1)^d + flat in int64 before the hash: 8 (10^6 + 1)^4 is past 2^63
+    assert "tiles:8:1000000 over 4 coordinates numbers its tiles up to T (P + 1)^d = 8e+24, past int64" in \
+        one_line_error(TileCoding, np.zeros(4), np.ones(4), 8, 1_000_000, 4096)
+    assert "past int64" in one_line_error(parse_features, "tiles:8:99999999999999999999:4096", **WALK)
+    assert "past int64" in one_line_error(TileCoding, np.zeros(3), np.ones(3), 8, 2 ** 20 - 1, 64)  # 8 2^60 = 2^63
+    f = TileCoding(np.zeros(3), np.ones(3), 8, 2 ** 20 - 2, 64)  # the largest below: the twins still agree
+    obs = np.random.default_rng(0).uniform(-0.1, 1.1, (500, 3))
+    np.testing.assert_array_equal(f.active_compiled(obs), f.active(obs))
+    assert f.active(obs).min() >= 0 and f.active(obs).max() < 64
+
+
+def test_bounds_whose_span_overflows_are_refused():
+    # -1e308 .. 1e308 spans inf: tiles gave indices near INT64_MIN, fourier NaN
+    for spec in ("tiles:8:4", "fourier:2", "aggregate:1e307", "onehot"):
+        assert "bounds of coordinate 0 must be finite with low < high and a finite span high - low" in \
+            one_line_error(parse_features, spec, low=[-1e308], high=[1e308])
+
+
+def test_dense_tables_are_capped_and_sparse_ones_keep_the_features_in_use():
+    space = StateSpace.discrete(1000)
+    hashed = parse_features("tiles:8:4:1000000", **WALK)  # 40 tiles of the table hashed into 10^6 weights
+    message = one_line_error(dense_feature_table, hashed, space)
+    assert f"tiles:8:4:1000000 needs a dense table of features [1000, 1000000] (7.45 GiB), more than " \
+           f"{MAX_DENSE_ENTRIES:,} numbers (1 GiB)" in message
+    x, used = used_feature_table(hashed, space)
+    active = feature_table(hashed, space)
+    np.testing.assert_array_equal(used, np.unique(active))
+    assert x.shape == (1000, len(used)) and len(used) <= 40
+    w = np.random.default_rng(1).normal(size=hashed.n_features)
+    np.testing.assert_allclose(x @ w[used], w[active].sum(axis=1), rtol=1e-13)
+    small = parse_features("tiles:4:2:64", **UNIT2)
+    grid = StateSpace.tuple_of([1, 1], ["a", "b"])
+    x, used = used_feature_table(small, grid)
+    np.testing.assert_array_equal(x, dense_feature_table(small, grid)[:, used])

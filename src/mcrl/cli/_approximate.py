@@ -15,6 +15,8 @@ from mcrl.cli._options import refuse_options
 ALGORITHMS = {"gradient-mc": "gradient-mc", "least-squares": "least-squares-mc", "td": "semi-gradient-td",
               "n-step-td": "semi-gradient-td"}
 """The command line's ``--method`` names of the approximate methods, and the library's algorithm names."""
+FEATURE_HELP = "aggregate:SIZE, polynomial:ORDER, fourier:ORDER, tiles:TILINGS:TILES_PER_DIM[:HASH], onehot"
+"""The feature forms as a missing ``--features`` lists them."""
 
 METHOD_OPTIONS = {
     "--n": ("n-step-td", "it sets the steps of --method n-step-td"),
@@ -51,8 +53,7 @@ def predict_approximate_command(env, pi, policy: str, method: str, features: str
     from mcrl.prediction._approximate import predict_approximate
 
     if features is None:
-        raise McrlInputError(f"--method {method} needs --features F (aggregate:SIZE, polynomial:ORDER, fourier:ORDER, "
-                             "tiles:TILINGS:TILES_PER_DIM, onehot)")
+        raise McrlInputError(f"--method {method} needs --features F ({FEATURE_HELP})")
     check_method_settings(method, n=n, step_size=step_size)
     refuse_unused_method_options(f"--method {method}", method, n=n, ridge=ridge, standard_errors=standard_errors)
     with spinner(f"{method} with {features} on {env.id}"):
@@ -92,11 +93,13 @@ def exact_comparison(env, pi, result, gamma: float) -> dict[str, Any]:
     and ``VE = sum_s mu(s) [v(s) - v_pi(s)]^2`` (eq. 9.1)."""
     from mcrl.exact._approximate import n_step_td_fixed_point, value_projection
     from mcrl.exact._solvers import evaluate_policy, expected_visits
-    from mcrl.features import dense_feature_table, parse_features
-    from mcrl.features._tables import table_bounds
+    from mcrl.features import parse_features
+    from mcrl.features._tables import table_bounds, used_feature_table
 
     low, high = table_bounds(env.state_space)
-    x = dense_feature_table(parse_features(result.features, low=low, high=high), env.state_space)
+    # over the features some state has: the same fitted values, and hashed tiles of a small table stay small
+    x, _ = used_feature_table(parse_features(result.features, low=low, high=high), env.state_space,
+                              "pass --no-exact to skip the comparison with the exact values")
     v_true = evaluate_policy(env.model, pi, gamma).v
     eta = expected_visits(env.model, pi, 1.0)
     mu = np.bincount(env.model.observation_index, weights=eta, minlength=env.state_space.n)
@@ -117,7 +120,6 @@ def exact_comparison(env, pi, result, gamma: float) -> dict[str, Any]:
     return out
 
 
-FEATURE_HELP = ("aggregate:SIZE, polynomial:ORDER, fourier:ORDER, tiles:TILINGS:TILES_PER_DIM[:HASH], onehot")
 PRINTED_WEIGHTS = 16
 """The human output lists the weights (with their intervals) of at most this many features; the JSON lists all."""
 

@@ -16,7 +16,8 @@ MAX_FEATURES = 1 << 24
 
 def checked_bounds(low, high, what: str) -> tuple[np.ndarray, np.ndarray]:
     """``(low, high)`` as contiguous float64 ``[d]``; McrlInputError unless both are finite, equally long and
-    ``low < high`` in every coordinate. ``what`` names the feature kind in the message."""
+    ``low < high`` with a finite span ``high - low`` in every coordinate (``-1e308, 1e308`` spans past float64).
+    ``what`` names the feature kind in the message."""
     try:
         lo = np.ascontiguousarray(np.atleast_1d(np.asarray(low, dtype=np.float64)))
         hi = np.ascontiguousarray(np.atleast_1d(np.asarray(high, dtype=np.float64)))
@@ -25,11 +26,12 @@ def checked_bounds(low, high, what: str) -> tuple[np.ndarray, np.ndarray]:
     if lo.ndim != 1 or hi.ndim != 1 or len(lo) != len(hi) or not len(lo):
         raise McrlInputError(f"{what}: bounds low and high must be 1-d arrays of the same length >= 1, got shapes "
                              f"{lo.shape} and {hi.shape}")
-    bad = np.flatnonzero(~(np.isfinite(lo) & np.isfinite(hi) & (lo < hi)))
+    with np.errstate(over="ignore", invalid="ignore"):
+        bad = np.flatnonzero(~(np.isfinite(lo) & np.isfinite(hi) & (lo < hi) & np.isfinite(hi - lo)))
     if bad.size:
         k = int(bad[0])
-        raise McrlInputError(f"{what}: bounds of coordinate {k} must be finite with low < high, got "
-                             f"low={lo[k]!r}, high={hi[k]!r}")
+        raise McrlInputError(f"{what}: bounds of coordinate {k} must be finite with low < high and a finite span "
+                             f"high - low, got low={float(lo[k])!r}, high={float(hi[k])!r}")
     return lo, hi
 
 
@@ -52,10 +54,12 @@ def scaled_reference(obs: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.n
     return np.clip((obs - low) / (high - low), 0.0, 1.0)
 
 
-def check_count(n_features: int, what: str, hint: str) -> int:
-    """``n_features``, or McrlInputError if it exceeds :data:`MAX_FEATURES` (``hint`` says what to change)."""
+def check_count(n_features: int | float, what: str, hint: str) -> int:
+    """``n_features`` as an int, or McrlInputError if it exceeds :data:`MAX_FEATURES` (``hint`` says what to
+    change). A count may be a float, computed before any cast to int64 could wrap (``inf`` past float64)."""
     if n_features > MAX_FEATURES:
-        raise McrlInputError(f"{what} has {n_features} features, more than {MAX_FEATURES}; {hint}")
+        shown = n_features if isinstance(n_features, int) else f"{n_features:.4g}"
+        raise McrlInputError(f"{what} has {shown} features, more than {MAX_FEATURES}; {hint}")
     return int(n_features)
 
 

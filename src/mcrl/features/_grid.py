@@ -68,11 +68,20 @@ def number_text(x: float) -> str:
 
 
 def cells_across(span: np.ndarray, width: np.ndarray) -> np.ndarray:
-    """int64: how many cells of ``width`` cover ``span`` (a whole number of widths, within the tolerance, is exact)."""
-    q = span / width
-    whole = np.round(q)
-    return np.maximum(np.where(np.abs(q - whole) <= SPAN_TOLERANCE * np.maximum(1.0, whole), whole, np.ceil(q)),
-                      1).astype(np.int64)
+    """float64 ``[d]``: how many cells of ``width`` cover ``span``, whole numbers (a whole number of widths, within
+    the tolerance, is exact), as floats so that a count past int64 (or ``inf``) reaches the size check unwrapped."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        q = span / width
+        whole = np.round(q)
+        return np.maximum(np.where(np.abs(q - whole) <= SPAN_TOLERANCE * np.maximum(1.0, whole), whole,
+                                   np.ceil(q)), 1.0)
+
+
+def grid_bins(cells: np.ndarray, what: str, hint: str) -> tuple[np.ndarray, int]:
+    """``(n_bins, n_features)``: the whole-number float cell counts ``cells`` (``[d]``) as int64 and their product,
+    McrlInputError (:func:`check_count`) when that exceeds the cap, checked before the cast could wrap."""
+    n_features = check_count(math.prod(cells.tolist()), what, hint)
+    return cells.astype(np.int64), n_features
 
 
 class GridCells:
@@ -119,12 +128,13 @@ class StateAggregation(GridCells):
         if isinstance(self.size, bool) or not isinstance(self.size, int | float | np.integer | np.floating) \
                 or not (math.isfinite(self.size) and self.size > 0):
             raise McrlInputError(f"aggregate: SIZE must be a number > 0, got {self.size!r}")
-        n_bins = cells_across(high - low, np.full(len(low), float(self.size)))
+        object.__setattr__(self, "size", float(self.size))
+        n_bins, n_features = grid_bins(cells_across(high - low, np.full(len(low), self.size)), self.spec,
+                                       "use a larger SIZE")
         object.__setattr__(self, "low", low)
         object.__setattr__(self, "high", high)
-        object.__setattr__(self, "size", float(self.size))
         object.__setattr__(self, "n_bins", n_bins)
-        object.__setattr__(self, "n_features", check_count(int(np.prod(n_bins)), self.spec, "use a larger SIZE"))
+        object.__setattr__(self, "n_features", n_features)
 
     @property
     def spec(self) -> str:
@@ -162,12 +172,11 @@ class OneHot(GridCells):
         if (np.abs(span - np.round(span)) > SPAN_TOLERANCE * np.maximum(1.0, span)).any():
             raise McrlInputError(f"onehot: the bounds must span a whole number of table states in every coordinate, "
                                  f"got high - low = {span.tolist()}")
-        n_bins = np.round(span).astype(np.int64)
+        n_bins, n_features = grid_bins(np.round(span), "onehot", "use aggregate:SIZE or tiles")
         object.__setattr__(self, "low", low)
         object.__setattr__(self, "high", high)
         object.__setattr__(self, "n_bins", n_bins)
-        object.__setattr__(self, "n_features", check_count(int(np.prod(n_bins)), "onehot",
-                                                           "use aggregate:SIZE or tiles"))
+        object.__setattr__(self, "n_features", n_features)
 
     @property
     def width(self) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 from mcrl._core.errors import McrlInputError
 from mcrl.features._bases import FourierBasis, PolynomialBasis
@@ -67,21 +68,25 @@ def expect_fields(spec: str, fields: list[str], n: int) -> list[str]:
     return fields
 
 
+INTEGER = re.compile(r"[0-9]+")
+"""A spec's integer: plain ASCII digits (``int`` would also take ``+8``, ``1_0`` and other scripts' digits)."""
+NUMBER = re.compile(r"([0-9]+\.?[0-9]*|\.[0-9]+)(e[+-]?[0-9]+)?")
+"""A spec's number: ASCII decimal digits with an optional point and exponent (``100``, ``0.5``, ``1e-3``)."""
+
+
 def integer(spec: str, text: str, name: str, low: int) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise bad_spec(spec, f"{name} must be an integer >= {low}, got {text!r}") from None
+    if not INTEGER.fullmatch(text):
+        raise bad_spec(spec, f"{name} must be an integer >= {low}, got {text!r}")
+    value = int(text)
     if value < low:
         raise bad_spec(spec, f"{name} must be an integer >= {low}, got {value}")
     return value
 
 
 def positive_number(spec: str, text: str, name: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise bad_spec(spec, f"{name} must be a number > 0, got {text!r}") from None
+    if not NUMBER.fullmatch(text):
+        raise bad_spec(spec, f"{name} must be a number > 0, got {text!r}")
+    value = float(text)
     if not (math.isfinite(value) and value > 0):
         raise bad_spec(spec, f"{name} must be a number > 0, got {text!r}")
     return value

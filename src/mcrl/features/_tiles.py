@@ -13,7 +13,8 @@ active (value 1) for every observation, one per tiling. For the 1000-state walk,
 has tiles 200 states wide offset by 4 states, as in the book's Figure 9.10.
 
 With a hash size ``H`` (``tiles:T:P:H``) the feature is ``mix(index) mod H`` instead, ``mix`` the 64-bit finaliser
-of splitmix64 (Steele, Lea & Flood 2014): any number of coordinates fits in ``H`` weights, at the cost of
+of splitmix64 (Steele, Lea & Flood 2014) of that int64 index (so ``T (P + 1)^d`` must be below 2^63, else the
+spec is refused): any number of coordinates fits in ``H`` weights, at the cost of
 collisions (two tiles sharing a weight; a collision within one observation's tiles lists that weight twice, as a
 feature of value 2 in ``transform``).
 """
@@ -34,6 +35,8 @@ MIX_ADD = np.uint64(0x9E3779B97F4A7C15)
 MIX_1 = np.uint64(0xBF58476D1CE4E5B9)
 MIX_2 = np.uint64(0x94D049BB133111EB)
 S30, S27, S31 = np.uint64(30), np.uint64(27), np.uint64(31)
+INDEX_LIMIT = 1 << 63
+"""The unhashed tile index ``t (P + 1)^d + flat`` is int64 in both twins: ``T (P + 1)^d`` must stay below this."""
 
 
 @nb.njit(cache=True, inline="always")
@@ -137,6 +140,10 @@ class TileCoding:
         if hash_size > MAX_FEATURES:
             raise McrlInputError(f"tiles: HASH_SIZE must be at most {MAX_FEATURES}, got {hash_size}")
         unhashed = n_tilings * (tiles + 1) ** len(low)
+        if unhashed >= INDEX_LIMIT:
+            raise McrlInputError(
+                f"tiles:{n_tilings}:{tiles} over {len(low)} coordinates numbers its tiles up to T (P + 1)^d = "
+                f"{unhashed:.4g}, past int64 (2^63), before hashing; use fewer TILINGS or TILES_PER_DIM")
         if hash_size == 0 and unhashed > MAX_FEATURES:
             raise McrlInputError(
                 f"tiles:{n_tilings}:{tiles} over {len(low)} coordinates has {unhashed} tiles, more than "

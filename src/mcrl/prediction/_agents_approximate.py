@@ -75,6 +75,7 @@ from mcrl.envs._agents import (
     run_rollout_task,
 )
 from mcrl.prediction._approximate import (
+    MAX_SOLVED_FEATURES,
     DenseRows,
     GradientMC,
     SemiGradientTD,
@@ -88,8 +89,6 @@ from mcrl.prediction._approximate import (
 ALGORITHMS = ("gradient-mc", "least-squares-mc", "semi-gradient-td")
 UNBOUNDED = float(np.finfo(np.float32).max)
 """A Box bound at or beyond this (float32's largest number, what Gymnasium writes for "unbounded") is infinite."""
-MAX_SOLVED_FEATURES = 4096
-"""Least squares solves a ``d x d`` system over the features some step activated: at most this many (128 MB)."""
 DENSE_FLOATS = 1 << 22
 """Dense feature rows are computed this many floats (32 MB) at a time, whole episodes per chunk."""
 EMPTY_STAMP = np.full(0, -1, np.int64)  # first-visit's stamps, unused (every visit)

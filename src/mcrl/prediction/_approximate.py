@@ -54,7 +54,7 @@ from __future__ import annotations
 import time
 from collections import namedtuple
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numba as nb
 import numpy as np
@@ -83,9 +83,12 @@ from mcrl.envs._rollouts import simulate
 from mcrl.episodes._batch import EpisodeBatch
 from mcrl.episodes._returns import discounted_returns_reference
 from mcrl.features._parse import parse_features
-from mcrl.features._tables import dense_feature_table, feature_table, table_bounds
+from mcrl.features._tables import feature_table, table_bounds
 from mcrl.policies._sampling import inverse_cdf_action, policy_tables
 from mcrl.policies._tabular import TabularPolicy
+
+if TYPE_CHECKING:
+    from scipy import sparse
 
 ALGORITHMS = ("gradient-mc", "least-squares-mc", "semi-gradient-td")
 METHODS = ("every-visit", "first-visit")
@@ -93,6 +96,9 @@ MAX_CLUSTER_CELLS = 2048
 """Least-squares MC's standard errors keep 4 sums per pair of distinct feature vectors (cells) per stream block,
 ``16 n_cells^2`` bytes (64 MB at this size); more cells need ``standard_errors=False``, unless the cells are
 disjoint (aggregation, one-hot), which keep 4 sums per cell."""
+MAX_SOLVED_FEATURES = 4096
+"""Least-squares MC solves one equation per feature some counted step has (the others get weight 0): a dense
+``[n, n]`` pseudo-inverse, at most this many (128 MB, about 20 s)."""
 FIRST_BUFFER = 4096
 
 
@@ -552,7 +558,7 @@ def new_learner(algorithm: str, options: dict[str, Any], state_space: StateSpace
     gamma, first_visit = options["gamma"], options["first_visit"]
     if algorithm == "least-squares-mc":
         x_cells, cell = options["cells"]
-        n_cells = len(x_cells)
+        n_cells = x_cells.shape[0]
         disjoint = options["disjoint"]
         size = 0 if not options["standard_errors"] else n_cells if disjoint else n_cells * (n_cells + 1) // 2
         return LeastSquaresMC(gamma, first_visit, np.full(state_space.n, -1, np.int64), cell, np.int64(n_cells),
@@ -575,15 +581,17 @@ def check_options(algorithm: str, features, state_space: StateSpace, step_size, 
     features = resolved_features(features, state_space)
     options: dict[str, Any] = {"features": features, "gamma": check_gamma(gamma), "first_visit": False, "n": 1,
                                "step_size": None, "ridge": None, "method": None, "standard_errors": False,
-                               "x": dense_feature_table(features, state_space), "cells": None, "disjoint": False}
+                               "cells": None, "disjoint": False}
     if algorithm != "semi-gradient-td":
         options["first_visit"] = check_method(method)
         options["method"] = method
     if algorithm == "least-squares-mc":
         options["ridge"] = check_ridge(ridge)
-        options["cells"] = feature_cells(options["x"])
+        if not features.sparse and features.n_features > MAX_SOLVED_FEATURES:
+            raise too_many_solved(features.spec, features.n_features)
+        options["cells"] = feature_cells(features, state_space)
         options["disjoint"] = disjoint_cells(options["cells"][0])
-        n_cells = len(options["cells"][0])
+        n_cells = options["cells"][0].shape[0]
         if standard_errors and n_cells > MAX_CLUSTER_CELLS and not options["disjoint"]:
             raise McrlInputError(f"least-squares MC's standard errors are limited to {MAX_CLUSTER_CELLS} distinct "
                                  f"feature vectors ({n_cells} here, {features.spec} over {state_space.n} states); "
@@ -601,21 +609,22 @@ def check_options(algorithm: str, features, state_space: StateSpace, step_size, 
 def finished(algorithm: str, learners: list, options: dict[str, Any], state_space: StateSpace, *, n_episodes: int,
              n_steps: int, n_truncated: int, seconds: float) -> ApproximatePrediction:
     """The result from the learners' final state (one learner, or one per stream block for least squares)."""
-    features, x = options["features"], options["x"]
+    features = options["features"]
     weight_se = value_se = None
     if algorithm == "least-squares-mc":
-        x_cells, _ = options["cells"]
+        x_cells, cell = options["cells"]
         w, cov, seen = least_squares_solution(learners, x_cells, options["ridge"], n_episodes,
-                                              options["standard_errors"])
+                                              options["standard_errors"], features.spec)
+        values = (x_cells @ w)[cell]
         if cov is not None:
-            weight_se = np.where(seen, np.sqrt(np.maximum(np.diag(cov), 0.0)), np.nan)
-            value_var = np.maximum(((x @ cov) * x).sum(axis=1), 0.0)
-            touches_unseen = (x != 0) @ (~seen).astype(np.float64) > 0
-            value_se = np.where(touches_unseen, np.nan, np.sqrt(value_var))
+            weight_se = np.full(features.n_features, np.nan)
+            weight_se[seen] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+            value_se = cell_standard_errors(x_cells, cov, seen)[cell]
     else:
         w = learners[0].w.copy()
+        values = rows_values(learners[0].rows, w)
     return ApproximatePrediction(
-        weights=w, values=x @ w, weight_standard_error=weight_se, standard_error=value_se, algorithm=algorithm,
+        weights=w, values=values, weight_standard_error=weight_se, standard_error=value_se, algorithm=algorithm,
         features=features.spec, n_features=features.n_features, method=options["method"],
         n=options["n"] if algorithm == "semi-gradient-td" else None, step_size=options["step_size"],
         ridge=options["ridge"], gamma=options["gamma"], n_episodes=n_episodes, n_steps=n_steps,
@@ -623,17 +632,50 @@ def finished(algorithm: str, learners: list, options: dict[str, Any], state_spac
     )
 
 
-def feature_cells(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(x_cells, cell)``: the distinct rows of the state features ``x`` (``[n_cells, n_features]``) and the
-    cell of each state (int64 ``[n_states]``)."""
-    x_cells, cell = np.unique(x, axis=0, return_inverse=True)
-    return np.ascontiguousarray(x_cells), np.ascontiguousarray(cell.reshape(-1), dtype=np.int64)
+def rows_values(rows: SparseRows | DenseRows, w: np.ndarray) -> np.ndarray:
+    """float64 ``[n_states]``: ``x(s) . w`` of every table state from the kernels' feature rows."""
+    return w[rows.active].sum(axis=1) if isinstance(rows, SparseRows) else rows.values @ w
 
 
-def disjoint_cells(x_cells: np.ndarray) -> bool:
+def feature_cells(features, state_space: StateSpace) -> tuple[sparse.csr_matrix, np.ndarray]:
+    """``(x_cells, cell)``: the distinct feature vectors of the table states, a sparse float64 ``[n_cells,
+    n_features]`` matrix, and the cell of each state (int64 ``[n_states]``). A sparse kind's cells are its distinct
+    sorted rows of active indices (never a dense ``[n_states, n_features]`` table); a dense kind's the distinct
+    rows of its table."""
+    from scipy import sparse  # least squares only: the other learners and commands do not pay its import
+
+    table = feature_table(features, state_space)
+    if features.sparse:
+        table = np.sort(table, axis=1)
+    unique, cell = np.unique(table, axis=0, return_inverse=True)
+    if features.sparse:  # a hash collision lists an index twice: the coo -> csr conversion sums it to 2
+        rows = np.repeat(np.arange(len(unique)), unique.shape[1])
+        x_cells = sparse.csr_matrix((np.ones(unique.size), (rows, unique.ravel())),
+                                    shape=(len(unique), features.n_features))
+    else:
+        x_cells = sparse.csr_matrix(unique)
+    return x_cells, np.ascontiguousarray(cell.reshape(-1), dtype=np.int64)
+
+
+def disjoint_cells(x_cells: sparse.csr_matrix) -> bool:
     """Whether each cell has at most one nonzero feature and no two cells share one (then ``X'X`` is diagonal)."""
-    nonzero = x_cells != 0
-    return bool((nonzero.sum(axis=1) <= 1).all() and (nonzero.sum(axis=0) <= 1).all())
+    nonzero = (x_cells != 0).tocsr()
+    return bool(np.diff(nonzero.indptr).max(initial=0) <= 1
+                and np.bincount(nonzero.indices, minlength=1).max() <= 1)
+
+
+def too_many_solved(spec: str, n_solved: int) -> McrlInputError:
+    return McrlInputError(f"least squares solves one equation per feature the counted steps have: {spec} has "
+                          f"{n_solved} of them, more than {MAX_SOLVED_FEATURES}; use fewer features (or gradient-mc)")
+
+
+def cell_standard_errors(x_cells: sparse.csr_matrix, cov: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """float64 ``[n_cells]``: ``sqrt(x' Cov(w) x)`` of each cell, ``Cov(w)`` over the features ``seen`` (int64
+    ``[n_seen]``); NaN for a cell with a feature outside them."""
+    xs = x_cells[:, seen]
+    variance = np.maximum(np.asarray(xs.multiply(xs @ cov).sum(axis=1)).reshape(-1), 0.0)
+    touches_unseen = np.diff(xs.indptr) < np.diff((x_cells != 0).tocsr().indptr)
+    return np.where(touches_unseen, np.nan, np.sqrt(variance))
 
 
 def unpacked_pairs(pairs: np.ndarray, n_cells: int, disjoint: bool = False
@@ -652,26 +694,32 @@ def unpacked_pairs(pairs: np.ndarray, n_cells: int, disjoint: bool = False
     return out[0], out[1], out[2]
 
 
-def least_squares_solution(learners: list, x_cells: np.ndarray, ridge: float, n_episodes: int, clustered: bool
-                           ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-    """``(w, Cov(w) or None, seen)`` from the per-cell sums of the blocks (summed in block order); ``seen``
-    (bool ``[n_features]``) marks the features of some counted step (module docstring for the equations). For
+def least_squares_solution(learners: list, x_cells: sparse.csr_matrix, ridge: float, n_episodes: int,
+                           clustered: bool, spec: str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """``(w, Cov(w) or None, seen)`` from the per-cell sums of the blocks (summed in block order), solved over
+    ``seen`` (int64 ``[n_seen]``), the features some counted step has: ``w`` (``[n_features]``) is 0 elsewhere, the
+    minimum-norm solution, and ``Cov(w)`` is ``[n_seen, n_seen]`` (module docstring for the equations; NaN for
+    one episode). McrlInputError past :data:`MAX_SOLVED_FEATURES` seen features (``spec`` names them). For
     disjoint cells ``Cov(w)`` holds its diagonal alone (zeros elsewhere), all the standard errors read of it."""
     count = sum_blocks([learner.count for learner in learners])
     total = sum_blocks([learner.total for learner in learners])
-    a = x_cells.T @ (count[:, None] * x_cells) + ridge * np.eye(x_cells.shape[1])
-    seen = (x_cells != 0).T @ (count > 0).astype(np.float64) > 0
+    seen = np.flatnonzero(abs(x_cells).T @ (count > 0).astype(np.float64) > 0)
+    if len(seen) > MAX_SOLVED_FEATURES:
+        raise too_many_solved(spec, len(seen))
+    xs = x_cells[:, seen]
+    a = (xs.T @ (xs.multiply(count[:, None]))).toarray() + ridge * np.eye(len(seen))
     a_pinv = np.linalg.pinv(a, hermitian=True)
-    w = a_pinv @ (x_cells.T @ total)
+    w = np.zeros(x_cells.shape[1])
+    w[seen] = a_pinv @ (xs.T @ total)
     if not clustered:
         return w, None, seen
     if n_episodes < 2:
         return w, np.full_like(a, np.nan), seen
     v = x_cells @ w
-    pss, psn, pnn = unpacked_pairs(sum_blocks([learner.pairs for learner in learners]), len(x_cells),
+    pss, psn, pnn = unpacked_pairs(sum_blocks([learner.pairs for learner in learners]), x_cells.shape[0],
                                    learners[0].disjoint)
     residual_products = pss - psn * v[None, :] - v[:, None] * psn.T + v[:, None] * pnn * v[None, :]
-    meat = x_cells.T @ residual_products @ x_cells
+    meat = (xs.T @ (xs.T @ residual_products).T).T  # X' R X as (X' (X' R)')'
     return w, n_episodes / (n_episodes - 1) * a_pinv @ meat @ a_pinv, seen
 
 
