@@ -114,7 +114,7 @@ def test_antithetic_pairs_cancel_exactly_on_a_two_outcome_step():
     env = one_step_env([0.0, 1.0])  # G(u) = [u >= 1/2], G(1 - u) = 1 - G(u)
     result = predict_variance_reduced(env, single_action(env), 400, method="antithetic", seed=4)
     assert result.start_value == 0.5 and result.start_standard_error == 0.0
-    assert result.variance_reduction == np.inf
+    assert result.variance_reduction == np.inf and "are bounds, not measurements" in result.notes[0]
 
 
 def test_antithetic_uniforms_are_mirrored_pairs():
@@ -258,7 +258,7 @@ def test_crn_is_deterministic(blackjack, stick20):
 
 
 def test_bad_input_is_one_line():
-    with pytest.raises(mcrl.McrlInputError, match="variance reduction must be one of"):
+    with pytest.raises(mcrl.McrlInputError, match=r"variance reduction \(--variance-reduction\) must be one of"):
         predict_variance_reduced(mcrl.make("Blackjack-v1"), mcrl.blackjack_threshold_policy(20), 10, method="x")
 
 
@@ -319,6 +319,37 @@ def test_the_start_interval_is_student_t_on_the_independent_units():
     low, high = result.confidence_interval(0.95)
     assert result.n_units == 2
     assert (high - low) / 2 == pytest.approx(12.706204736 * result.start_standard_error, rel=1e-9)
+
+
+def test_unit_means_that_agree_though_the_returns_vary_give_no_standard_error():
+    """FrozenLake, 2 QMC replications (seed 9000): both replications succeeded in 2 of 128 episodes, and the run
+    printed "+0.01562 +/- 0.00000" with a VRF of inf (exact 0.01394): 76 of 400 seeds did so."""
+    env = mcrl.make("FrozenLake-v1")
+    policy = uniform_policy(env.state_space, env.n_actions)
+    result = predict_variance_reduced(env, policy, 256, method="qmc", replications=2, seed=9000)
+    assert math.isnan(result.start_standard_error) and math.isnan(result.variance_reduction)
+    assert all(math.isnan(x) for x in result.confidence_interval())
+    assert "the standard error and the VRF are not known" in result.notes[0]
+    assert result.to_dict()["notes"] == list(result.notes)
+    measured = predict_variance_reduced(env, policy, 256, method="qmc", replications=8, seed=9000)
+    assert measured.start_standard_error > 0 and measured.notes == ()
+
+
+def test_per_state_intervals_are_student_t_on_the_units():
+    """A normal interval over 2 QMC replications covered 70 % of Blackjack's states."""
+    env = mcrl.make("Blackjack-v1")
+    result = predict_variance_reduced(env, mcrl.blackjack_threshold_policy(20), 400, method="qmc", replications=2,
+                                      seed=3)
+    low, high = result.state_confidence_interval(0.95)
+    seen = np.isfinite(result.standard_error) & (result.standard_error > 0)
+    np.testing.assert_allclose(((high - low) / 2)[seen], 12.706204736 * result.standard_error[seen], rtol=1e-9)
+
+
+def test_the_paired_vrf_interval_says_what_it_is_conditional_on(blackjack, stick20):
+    document = predict_variance_reduced(blackjack, stick20, 2000, method="td", seed=1).to_dict()
+    assert "given this run's V and folds" in document["variance_reduction_interval_method"]
+    assert predict_variance_reduced(blackjack, stick20, 200, method="none").to_dict()[
+        "variance_reduction_interval_method"] is None
 
 
 @pytest.mark.parametrize("options, message", [

@@ -37,7 +37,7 @@ def run_variance_reduced_prediction(env, policy, policy_spec: str, method: str, 
                                     replications: int | None, exact: bool, json_output: bool,
                                     confidence_level: float = 0.95) -> None:
     """``mcrl predict --variance-reduction METHOD``: the estimate, plain MC on the same budget, the VRF."""
-    from mcrl.variance._prediction import predict_variance_reduced
+    from mcrl.variance._prediction import PAIRED_INTERVAL_NOTE, predict_variance_reduced
 
     result = predict_variance_reduced(env, policy, episodes, method=method, gamma=gamma, seed=seed,
                                       max_steps=max_steps, confidence_level=confidence_level,
@@ -69,6 +69,10 @@ def run_variance_reduced_prediction(env, policy, policy_spec: str, method: str, 
                      f"({(result.start_value - exact_value) / result.start_standard_error:+.2f} standard errors)"
             if result.start_standard_error > 0 else f"exact start value {exact_value:+.5f}")
     say(console, f"unbiased: {result.unbiased_by}")
+    if result.paired and result.variance_reduction is not None:
+        say(console, f"the VRF interval is {PAIRED_INTERVAL_NOTE}")
+    for note in result.notes:
+        say(console, f"note: {note}")
 
 
 def run_comparison(env, policies: str, episodes: int, *, crn: bool, seed: int, gamma: float,

@@ -216,9 +216,8 @@ def compare_policies(env: Environment, policy_a: TabularPolicy, policy_b: Tabula
         ia, ib = independent
         ind_diff = float(ia.mean() - ib.mean())
         ind_se = float(np.hypot(np.std(ia, ddof=1), np.std(ib, ddof=1)) / np.sqrt(n_episodes))
-        if crn:
-            vrf, low, high = crn_factor_interval(ia, ib, g_a - g_b, confidence_level)
-            interval = (low, high)
+        vrf, low, high = crn_factor_interval(ia, ib, g_a - g_b, confidence_level)
+        interval = (low, high)
     return PolicyComparison(
         (policy_a.name, policy_b.name), crn, float(g_a.mean()), float(g_b.mean()), se_a, se_b,
         float(g_a.mean() - g_b.mean()), se, correlation, ind_diff, ind_se, vrf, interval, n_episodes, gamma, d_env,

@@ -11,11 +11,9 @@ is the delta method clustered by unit, as in :mod:`mcrl.prediction._tabular`::
 
     se(v) = sqrt(k / (k - 1) * sum_u (S_u - v N_u)^2) / sum_u N_u        (k units visiting x)
 
-Variance reduction factor (VRF) on the same episode budget: ``VRF = se_plain^2 / se_method^2``. Its interval is the
-delta method on ``log VRF``: with ``z_i = (y_i - ybar)^2 / s^2`` for each sample's unit terms,
-``Var(log s^2) ~ Var(z) / K`` (the large-sample variance of a sample variance, ``(kurtosis - 1) / K``); for two
-independent samples the variances add, for paired samples (the same episodes, as for control variates) ``z`` is the
-difference of the two ``z``'s, which accounts for their correlation.
+The variance reduction factor ``VRF = se_plain^2 / se_method^2`` on the same episode budget and its interval are
+:func:`mcrl._core.stats.variance_reduction_factor` (the F interval for independent samples, the delta method on
+``log VRF`` for paired ones).
 """
 
 from __future__ import annotations

@@ -26,7 +26,7 @@ from mcrl._core.errors import McrlInputError
 from mcrl._core.jsonable import json_ready
 from mcrl._core.rng import DEFAULT_STREAMS, SeedLike, as_seed_sequence
 from mcrl._core.spaces import StateSpace
-from mcrl._core.stats import mean_and_standard_error, normal_quantile, t_quantile, variance_reduction_factor
+from mcrl._core.stats import check_confidence_level, mean_and_standard_error, t_quantile, variance_reduction_factor
 from mcrl._core.threads import run_blocks, split_evenly
 from mcrl.envs._base import Environment, check_max_steps, check_policy_fits
 from mcrl.envs._blackjack import BlackjackParams
@@ -40,7 +40,9 @@ METHODS = ("none", "antithetic", "qmc", "baseline", "td")
 DEFAULT_REPLICATIONS = 32
 """Scramblings of randomised QMC: its standard error has ``R - 1`` degrees of freedom."""
 BLACKJACK_DIMENSION = 12
-"""Uniforms per Blackjack episode: the deal, at most 10 hits (a hand of 4 reaches 21 in fewer), the dealer."""
+"""Uniforms per Blackjack episode: the deal, the player's hits and the dealer's cards, for most episodes (stick20
+plays at most 17 steps, soft hands falling back to hard totals, but rarely past 10; past the row an episode draws
+from its generators, which keeps it unbiased and only loses the pairing or the low discrepancy)."""
 TABULAR_DIMENSION = 32
 UNBIASED_BY = {
     "none": "plain Monte Carlo",
@@ -64,8 +66,11 @@ class VarianceReducedPrediction:
             where never visited) and their standard errors clustered by unit.
         plain_start_value, plain_start_standard_error, plain_values, plain_standard_error: plain Monte Carlo on
             the same budget (the same episodes when ``paired``).
-        variance_reduction: ``VRF = plain se^2 / method se^2`` of the start value (None for ``none``).
-        variance_reduction_interval: its ``(low, high)`` at ``confidence_level`` (delta method on log VRF).
+        variance_reduction: ``VRF = plain se^2 / method se^2`` of the start value (None for ``none``, NaN when the
+            method's standard error is not known: see ``notes``).
+        variance_reduction_interval: its ``(low, high)`` at ``confidence_level``: the F interval of two
+            independent samples (antithetic, QMC) or the delta method on log VRF for paired ones (baseline, td),
+            the latter *given the V and the folds of this run* (:data:`PAIRED_INTERVAL_NOTE`).
         per_state_variance_reduction: the median over states of the per-state VRF (None if undefined).
         n_episodes: episodes of the method (and of the plain run); n_units: independent units; unit: their kind.
         paired: the plain comparison used the same episodes.
@@ -73,6 +78,7 @@ class VarianceReducedPrediction:
         unbiased_by: why the estimate is unbiased.
         n_steps, n_truncated: of the method's episodes; seconds, plain_seconds: wall times.
         state_space: the observation space.
+        notes: facts about this run that qualify its standard errors and intervals.
     """
 
     method: str
@@ -101,6 +107,7 @@ class VarianceReducedPrediction:
     plain_seconds: float
     state_space: StateSpace
     confidence_level: float = 0.95
+    notes: tuple[str, ...] = ()
 
     def confidence_interval(self, confidence_level: float = 0.95) -> tuple[float, float]:
         """Student t interval of the start value, ``start_value -/+ t * start_standard_error`` with ``n_units - 1``
@@ -110,9 +117,11 @@ class VarianceReducedPrediction:
         return self.start_value - t * self.start_standard_error, self.start_value + t * self.start_standard_error
 
     def state_confidence_interval(self, confidence_level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
-        """Normal intervals of the per-state values."""
-        z = normal_quantile(confidence_level)
-        return self.values - z * self.standard_error, self.values + z * self.standard_error
+        """Student t intervals of the per-state values with ``n_units - 1`` degrees of freedom (a state's standard
+        error is clustered over the units that visit it, at most ``n_units``: with QMC's ``R = 2`` a normal
+        interval covered 70 % of the states)."""
+        t = float(t_quantile(confidence_level, self.n_units - 1)) if self.n_units > 1 else float("nan")
+        return self.values - t * self.standard_error, self.values + t * self.standard_error
 
     def to_dict(self) -> dict:
         """A JSON-ready summary (per-state arrays as lists, non-finite numbers as None)."""
@@ -123,9 +132,10 @@ class VarianceReducedPrediction:
             "plain_start_standard_error": self.plain_start_standard_error,
             "variance_reduction": self.variance_reduction,
             "variance_reduction_interval": self.variance_reduction_interval,
-            "variance_reduction_interval_method": "delta method on log(se_plain^2 / se_method^2)" if self.paired
+            "variance_reduction_interval_method": None if self.method == "none"
+            else f"delta method on log(se_plain^2 / se_method^2), {PAIRED_INTERVAL_NOTE}" if self.paired
             else "F(nu_plain, nu_method) of se_plain^2 / se_method^2, Satterthwaite's nu (at most K - 1)",
-            "confidence_level": self.confidence_level,
+            "confidence_level": self.confidence_level, "notes": self.notes,
             "per_state_variance_reduction_median": self.per_state_variance_reduction,
             "n_episodes": self.n_episodes, "n_units": self.n_units, "unit": self.unit, "paired": self.paired,
             "gamma": self.gamma, "dimension": self.dimension, "unbiased_by": self.unbiased_by,
@@ -136,6 +146,26 @@ class VarianceReducedPrediction:
         })
 
 
+PAIRED_INTERVAL_NOTE = (
+    "given this run's V and folds: it leaves out how the VRF moves with them (Blackjack stick20, td, 200,000 "
+    "episodes: the VRF spread across 16 seeds 7x as wide as the interval says)")
+"""What the paired VRF interval of ``baseline`` and ``td`` is conditional on (docs/variance-reduction.md)."""
+
+
+FEW_UNITS = 30
+"""Up to this many units, unit means that agree while the returns vary (rare binary returns over QMC's ``R = 2``
+replications: 76 of 400 FrozenLake seeds) leave the standard error unknown (NaN), not 0; from more, a spread of 0
+stands (antithetic pairs that cancel exactly) and is noted as a bound."""
+
+
+def equal_unit_means_note(n_units: int, unit: str) -> str:
+    if n_units <= FEW_UNITS:
+        return (f"all {n_units} {unit} means are equal though the returns vary: the standard error and the VRF are "
+                "not known from so few (more units: --replications, --episodes)")
+    return (f"all {n_units} {unit} means are equal though the returns vary: the method's variance is below what "
+            f"{n_units} units resolve, so the standard error 0 and the VRF inf are bounds, not measurements")
+
+
 def default_dimension(env: Environment) -> int:
     """Uniforms given per episode: ``BLACKJACK_DIMENSION`` for Blackjack, ``TABULAR_DIMENSION`` otherwise."""
     return BLACKJACK_DIMENSION if isinstance(env.kernel_params, BlackjackParams) else TABULAR_DIMENSION
@@ -143,7 +173,8 @@ def default_dimension(env: Environment) -> int:
 
 def check_method(method: str) -> str:
     if method not in METHODS:
-        raise McrlInputError(f"variance reduction must be one of {', '.join(METHODS)}, got {method!r}")
+        raise McrlInputError(f"variance reduction (--variance-reduction) must be one of {', '.join(METHODS)}, got "
+                             f"{method!r}")
     return method
 
 
@@ -225,11 +256,11 @@ def predict_variance_reduced(env: Environment, policy: TabularPolicy, n_episodes
         baseline: for ``baseline``, a fixed ``b`` over model states or observations; None learns ``V``.
         n_streams: blocks of plain / antithetic episodes (the result depends on it, not on ``threads``); QMC's
             blocks are its replications, so there it sets the plain comparison's only.
+        threads: worker threads.
+        confidence_level: of the start value's interval and the VRF's.
 
     Each of ``dimension``, ``replications``, ``value`` and ``baseline`` given to a method that does not use it is
     McrlInputError, as are ``n_streams`` and ``threads`` that are not positive integers.
-        threads: worker threads.
-        confidence_level: of the VRF interval.
     """
     method = check_method(method)
     unused = {"dimension": dimension is not None and method not in ("antithetic", "qmc"),
@@ -248,7 +279,7 @@ def predict_variance_reduced(env: Environment, policy: TabularPolicy, n_episodes
     max_steps = check_max_steps(max_steps, env)
     d_env = default_dimension(env) if dimension is None else check_positive_int(dimension, "dimension")
     d_policy = 0 if policy.is_deterministic else d_env
-    normal_quantile(confidence_level)
+    confidence_level = check_confidence_level(confidence_level)
     method_seq, plain_seq, fold_seq = as_seed_sequence(seed).spawn(3)
     n_obs = env.state_space.n
     start_numba()
@@ -275,15 +306,15 @@ def predict_variance_reduced(env: Environment, policy: TabularPolicy, n_episodes
         if method == "antithetic":
             n_pairs = n_episodes // 2
             if n_pairs < 2:
-                raise McrlInputError("antithetic variates need at least 4 episodes (2 pairs)")
+                raise McrlInputError(f"episodes {n_episodes}: antithetic variates need at least 4 (2 pairs)")
             n_blocks = max(1, min(n_streams, n_pairs))
             seqs, counts = method_seq.spawn(n_blocks), [2 * c for c in split_evenly(n_pairs, n_blocks)]
             unit_size, unit = 2, "antithetic pair"
         else:
             replications = check_positive_int(replications, "replications")
             if replications < 2 or n_episodes // replications < 1:
-                raise McrlInputError(f"QMC needs at least 2 replications of at least 1 episode; got {replications} "
-                                     f"replications for {n_episodes} episodes")
+                raise McrlInputError(f"replications {replications} for episodes {n_episodes}: QMC needs at least 2 "
+                                     "replications of at least 1 episode each")
             unit_size = n_episodes // replications
             seqs, counts, unit = method_seq.spawn(replications), [unit_size] * replications, "QMC replication"
         episodes = run_episode_blocks(env, policy, method, seqs, counts, d_env, d_policy, max_steps, threads)
@@ -299,6 +330,7 @@ def predict_variance_reduced(env: Environment, policy: TabularPolicy, n_episodes
         paired = False
     value_mean, value_se = mean_and_standard_error(unit_terms)
     plain_mean, plain_se = mean_and_standard_error(plain_terms)
+    notes: tuple[str, ...] = ()
     if method == "none":
         vrf, interval, per_state_vrf = None, None, None
     else:
@@ -306,9 +338,13 @@ def predict_variance_reduced(env: Environment, policy: TabularPolicy, n_episodes
                                                    confidence_level=confidence_level)
         interval = (low, high)
         per_state_vrf = median_ratio(plain_state[1] ** 2, method_state[1] ** 2)
+        if value_se == 0.0 and np.ptp(terms) > 0.0:  # the returns vary, the unit means agree: see FEW_UNITS
+            notes = (equal_unit_means_note(len(unit_terms), unit),)
+            if len(unit_terms) <= FEW_UNITS:
+                value_se, vrf, interval = float("nan"), float("nan"), (float("nan"), float("nan"))
     return VarianceReducedPrediction(
         method, value_mean, value_se, method_state[0], method_state[1], method_state[2], plain_mean, plain_se,
         plain_state[0], plain_state[1], vrf, interval, per_state_vrf, episodes.n_episodes, len(unit_terms), unit,
         paired, gamma, d_env if method in ("antithetic", "qmc") else 0, UNBIASED_BY[method], episodes.n_steps,
-        episodes.n_truncated, seconds, plain_seconds, env.state_space, confidence_level)
+        episodes.n_truncated, seconds, plain_seconds, env.state_space, confidence_level, notes)
 
