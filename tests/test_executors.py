@@ -7,13 +7,12 @@ import functools
 import json
 import os
 import sys
-from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from mcrl._core.errors import McrlInputError
+from mcrl._core.errors import McrlInputError, WorkersLost
 from mcrl._core.executors import LocalExecutor, make_executor
 from mcrl.envs import make
 from mcrl.envs._rollouts import simulate, simulate_parallel
@@ -69,10 +68,29 @@ def test_a_killed_worker_process_is_replaced_and_its_tasks_rerun(tmp_path):
     assert set(attempts) == {str(x) for x in range(6)}
     # A task that kills its worker in every attempt fails the job, saying so; here one retry is allowed.
     (tmp_path / "always").mkdir()
-    with pytest.raises(BrokenProcessPool, match="died in each of 2 attempts"):
+    with pytest.raises(WorkersLost, match="died in each of 2 attempts"):
         LocalExecutor(2, max_retries=1).map(functools.partial(square_or_die, str(tmp_path / "always"), 99),
                                             range(6), holds_gil=True)
     assert LocalExecutor(2).map(square, range(4), holds_gil=True) == [0, 1, 4, 9]  # the next job: a fresh pool
+
+
+class TwoArguments(Exception):
+    """An exception pickle cannot rebuild in the parent (its ``__init__`` takes two arguments)."""
+
+    def __init__(self, a, b):
+        super().__init__(f"{a} and {b}")
+
+
+def raises_what_cannot_be_read_back(x: int) -> int:
+    raise TwoArguments(x, "b")
+
+
+def test_an_error_that_cannot_be_read_back_is_raised_once_not_taken_for_a_death():
+    """The pool breaks reading such an error back: that was taken for a dead worker, rerun in four fresh pools
+    (14 s) and reported as "a worker process died in each of 4 attempts"."""
+    with pytest.raises(RuntimeError, match=r"task \d: its result or error could not be read back .*TwoArguments"):
+        LocalExecutor(2).map(raises_what_cannot_be_read_back, [1, 2], holds_gil=True)
+    assert LocalExecutor(2).map(square, range(3), holds_gil=True) == [0, 1, 4]
 
 
 def test_a_task_that_raises_in_a_process_is_not_retried():
@@ -476,3 +494,107 @@ def test_an_address_where_no_cluster_listens_is_one_line_at_once():
         listening.bind(("127.0.0.1", 0))
         listening.listen()
         check_reachable(f"127.0.0.1:{listening.getsockname()[1]}")  # something answers: Ray takes it from there
+
+
+# ------------------------------------------------------------------------------------------------ signals
+
+
+def child_processes(pid: int) -> list[int]:
+    """The pids whose parent is ``pid`` (from /proc)."""
+    children = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                children.append(int(entry.name))
+    return children
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_sigterm_ends_a_command_and_its_worker_processes(tmp_path):
+    """SIGTERM to a command whose Gymnasium episodes ran on spawned processes: the command died, its workers
+    lived on with no parent (150 s later still running), holding its stderr open."""
+    import signal
+    import subprocess
+    import time
+
+    command = [sys.executable, "-m", "mcrl", "predict", "FrozenLake-v1", "--policy", "uniform", "--backend",
+               "gymnasium", "--episodes", "2000000", "--executor", "local", "--json"]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                               env={**os.environ, "MCRL_THREADS": "2"})
+    deadline = time.monotonic() + 120
+    workers: list[int] = []
+    while len(workers) < 2:  # the spawned workers (and multiprocessing's resource tracker)
+        assert process.poll() is None, process.stderr.read().decode()
+        assert time.monotonic() < deadline, "no worker processes appeared"
+        time.sleep(0.2)
+        workers = [pid for pid in child_processes(process.pid)
+                   if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+    time.sleep(1.0)  # the workers have tasks
+    process.send_signal(signal.SIGTERM)
+    try:
+        assert process.wait(timeout=60) == 143
+        assert process.stderr.read().decode() == "terminated\n"
+        deadline = time.monotonic() + 30
+        while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(alive(pid) for pid in workers)
+    finally:
+        for pid in workers:
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+KILLED_ENV = '''
+import multiprocessing
+import os
+
+import gymnasium as gym
+from gymnasium import spaces
+
+
+class DiesInWorkers(gym.Env):
+    """Two steps to the end; the step kills the process whenever it runs in a spawned worker."""
+
+    observation_space = spaces.Discrete(3)
+    action_space = spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return 0, {}
+
+    def step(self, action):
+        if multiprocessing.parent_process() is not None:
+            os._exit(1)
+        self.t += 1
+        return self.t, 0.0, self.t == 2, False, {}
+
+
+gym.register("DiesInWorkers-v0", entry_point=DiesInWorkers)
+'''
+
+
+def test_workers_that_die_in_every_attempt_end_the_command_with_one_line(tmp_path):
+    """47 lines of BrokenProcessPool traceback and exit 1 before."""
+    import subprocess
+
+    (tmp_path / "dies_in_workers.py").write_text(KILLED_ENV)
+    done = subprocess.run([sys.executable, "-m", "mcrl", "predict", "dies_in_workers:DiesInWorkers-v0", "--policy",
+                           "uniform", "--backend", "gymnasium", "--episodes", "200", "--executor", "local"],
+                          capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "MCRL_THREADS": "2", "PYTHONPATH": str(tmp_path)})
+    assert done.returncode == 1 and done.stdout == ""
+    assert done.stderr.startswith("error: a worker process died in each of 4 attempts at ") \
+        and done.stderr.endswith("(killed, or out of memory)\n") and done.stderr.count("\n") == 1, done.stderr

@@ -1,4 +1,4 @@
-"""The one exception type users see: a single line that names what is wrong and where."""
+"""The exceptions users see: a single line that names what is wrong and where."""
 
 
 class McrlInputError(ValueError):
@@ -7,6 +7,11 @@ class McrlInputError(ValueError):
     The message is one line that names the thing at fault (option, column, row, episode, state). The CLI prints it
     as ``error: <message>`` and exits with status 2, without a traceback.
     """
+
+
+class WorkersLost(RuntimeError):
+    """The worker processes of a parallel run died in every attempt at a task (killed, out of memory): not bad
+    input, and not a bug of the task. The CLI prints it as ``error: <message>`` and exits with status 1."""
 
 
 def first_line(error: BaseException) -> str:

@@ -26,7 +26,7 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Protocol
 
 from mcrl._core.checks import check_optional_positive_int
-from mcrl._core.errors import McrlInputError
+from mcrl._core.errors import McrlInputError, WorkersLost
 from mcrl._core.threads import thread_pool
 
 EXECUTORS = ("local", "ray")
@@ -75,16 +75,44 @@ def run_in_processes(function: Callable[[Any], Any], tasks: list, workers: int, 
             error = future.exception()
             if isinstance(error, BrokenProcessPool):
                 died = True
+                unreadable = error.__cause__  # the pool broke reading a result back, not for a death: no retry
+                if unreadable is not None:
+                    drop_pool(workers)
+                    raise RuntimeError(f"task {i}: its result or error could not be read back from its worker "
+                                       f"process ({last_line(unreadable)})"
+                                       ) from unreadable
             elif error is not None:
                 raise error
             else:
                 results[i] = future.result()
         if not died:
             return [results[i] for i in range(len(tasks))]
-        _PROCESS_POOLS.pop(workers, None)  # a worker died: the pool is broken, the next attempt starts a fresh one
+        drop_pool(workers)  # a worker died: the pool is broken, the next attempt starts a fresh one
+    raise WorkersLost(f"a worker process died in each of {max_retries + 1} attempts at {len(tasks) - len(results)} "
+                      f"of {len(tasks)} tasks (killed, or out of memory)")
+
+
+def last_line(error: BaseException) -> str:
+    """The last non-blank line of a remote traceback: the exception that could not be read back."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip().strip("'")]
+    return lines[-1] if lines else type(error).__name__
+
+
+def drop_pool(workers: int) -> None:
+    """Forget the pool of ``workers`` processes and let it go without waiting for its tasks."""
+    pool = _PROCESS_POOLS.pop(workers, None)
+    if pool is not None:
         pool.shutdown(wait=False, cancel_futures=True)
-    raise BrokenProcessPool(f"a worker process died in each of {max_retries + 1} attempts at "
-                            f"{len(tasks) - len(results)} of {len(tasks)} tasks")
+
+
+def terminate_process_pools() -> None:
+    """Stop every worker process of this process's pools at once (a command ended by a signal must not leave
+    them running: they would hold its stdout and stderr open, with no parent)."""
+    for workers, pool in list(_PROCESS_POOLS.items()):
+        for process in list((getattr(pool, "_processes", None) or {}).values()):  # no public way before 3.14
+            process.terminate()
+        _PROCESS_POOLS.pop(workers, None)
+        pool.shutdown(wait=True, cancel_futures=True)  # its queues closed: no semaphore left to the tracker
 
 
 class LocalExecutor:

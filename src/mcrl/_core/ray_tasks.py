@@ -13,7 +13,7 @@ import os
 from collections.abc import Callable
 from typing import Any
 
-from mcrl._core.errors import McrlInputError
+from mcrl._core.errors import McrlInputError, WorkersLost
 
 INSTALL_HINT = "pip install 'mcrl[ray]'"
 
@@ -36,6 +36,7 @@ def connect(address: str | None, workers: int | None) -> bool:
     ray = import_ray()
     if ray.is_initialized():
         return False
+    address = address or os.environ.get("RAY_ADDRESS") or None  # Ray joins RAY_ADDRESS's cluster in any case
     if address is not None:
         check_reachable(address)
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -134,4 +135,9 @@ def run_tasks(function: Callable[[Any], Any], tasks: list, workers: int, max_ret
         if isinstance(error.cause, McrlInputError):
             raise McrlInputError(str(error.cause)) from None
         raise
+    except ray.exceptions.WorkerCrashedError:
+        for ref in in_flight:
+            ray.cancel(ref)
+        raise WorkersLost(f"a Ray worker died in each of {max_retries + 1} attempts at a task (killed, or out of "
+                          "memory)") from None
     return results

@@ -20,7 +20,7 @@ def default_threads() -> int:
     """Worker threads for compiled blocks: ``MCRL_THREADS`` or the machine's cores."""
     value = os.environ.get("MCRL_THREADS")
     if value is not None:
-        if not value.isdigit() or int(value) < 1:
+        if not (value.isascii() and value.isdigit()) or int(value) < 1:  # isdigit alone takes "²"
             raise McrlInputError(f"MCRL_THREADS must be a positive integer, got {value!r}")
         return int(value)
     return os.cpu_count() or 1

@@ -9,17 +9,19 @@ gymnasium) are imported inside the commands, so ``mcrl --help`` starts fast. See
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import inspect
 import os
 import shlex
+import signal
 import sys
 import warnings
 from collections.abc import Callable
 
 import typer
 
-from mcrl._core.errors import McrlInputError
+from mcrl._core.errors import McrlInputError, WorkersLost
 from mcrl._core.invocation import invoked_as
 from mcrl.cli._agents import audit
 from mcrl.cli._compare import compare
@@ -54,26 +56,40 @@ def with_user_prints_on_stderr(name: str, command: Callable) -> Callable:
         try:
             with user_prints_on_stderr():
                 return command(*args, **kwargs)
-        except KeyboardInterrupt:
-            interrupted(name, kwargs)
+        except KeyboardInterrupt as stop:
+            interrupted(name, kwargs, terminated=isinstance(stop, Terminated))
 
     return run_command
 
 
-def interrupted(name: str, options: dict) -> None:
-    """The end of a command stopped by Ctrl-C (SIGINT): one line on stderr and status 130 at once, without waiting
-    for the compiled kernels' worker threads to finish their blocks (the interpreter's exit would join them, and a
-    second Ctrl-C there printed a traceback). Nothing is lost by not waiting: run records and checkpoints are
-    written atomically, so a run folder keeps its last checkpoint; a Ray instance this command started is shut
-    down first."""
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, a job scheduler's stop), which ends a command as Ctrl-C does."""
+
+
+def raise_terminated(signum, frame) -> None:
+    raise Terminated
+
+
+TERMINATED_STATUS = 128 + signal.SIGTERM
+
+
+def interrupted(name: str, options: dict, *, terminated: bool = False) -> None:
+    """The end of a command stopped by Ctrl-C (SIGINT, status 130) or SIGTERM (143): one line on stderr and the
+    status at once, without waiting for the compiled kernels' worker threads to finish their blocks (the
+    interpreter's exit would join them, and a second Ctrl-C there printed a traceback). Nothing is lost by not
+    waiting: run records and checkpoints are written atomically, so a run folder keeps its last checkpoint. The
+    worker processes of the command's pools are stopped and a Ray instance it started is shut down first (left
+    running, the workers outlived the command, holding its stderr open)."""
     run_dir = options.get("resume") or options.get("run_dir")
     hint = f"; resume it with mcrl control --resume {run_dir}" if name == "control" and run_dir is not None else ""
-    sys.stderr.write(f"interrupted{hint}\n")
+    sys.stderr.write(f"{'terminated' if terminated else 'interrupted'}{hint}\n")
     sys.stderr.flush()
     sys.stdout.flush()
+    if "mcrl._core.executors" in sys.modules:
+        sys.modules["mcrl._core.executors"].terminate_process_pools()
     if "ray" in sys.modules:
         sys.modules["ray"].shutdown()
-    os._exit(INTERRUPTED_STATUS)
+    os._exit(TERMINATED_STATUS if terminated else INTERRUPTED_STATUS)
 
 
 def one_line_summary(command: Callable) -> str:
@@ -114,6 +130,10 @@ def run(argv: list[str] | None) -> int:
             raise
         names = " -> ".join(str(name) for name in (error.filename, error.filename2) if name is not None)
         refuse(f"{names}: {error.strerror or error}")
+    except WorkersLost as error:  # not bad input: the machine lost the worker processes
+        remove_empty_folders_made()
+        sys.stderr.write(f"error: {error}\n")
+        raise SystemExit(1) from None
     except MemoryError as error:  # options that ask for more than the machine holds (episodes, seeds, ...)
         reason = str(error) or "an allocation failed"
         error.__traceback__ = None  # its frames hold what was allocated: free it before the message is made
@@ -167,6 +187,21 @@ def refuse(message: str) -> None:
     fail(message)
 
 
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """SIGTERM raises :class:`Terminated` in the main thread while a command runs (the handler is put back after)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: list[str] | None = None) -> None:
     """The ``mcrl`` program: bad input exits with status 2 and one ``error:`` line; bugs keep their traceback.
 
@@ -174,7 +209,8 @@ def main(argv: list[str] | None = None) -> None:
     as ``warning:`` lines at the end, except after bad input, whose output is the ``error:`` line alone.
     """
     args = sys.argv[1:] if argv is None else [str(a) for a in argv]
-    with warnings.catch_warnings(record=True) as caught, invoked_as(shlex.join(["mcrl", *args])):
+    with warnings.catch_warnings(record=True) as caught, invoked_as(shlex.join(["mcrl", *args])), \
+            sigterm_as_interrupt():
         try:
             status = run(args)
         except SystemExit as exit_request:

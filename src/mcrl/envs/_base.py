@@ -99,16 +99,10 @@ def check_max_steps(max_steps: int | None, env: Environment) -> int:
     return min(max_steps, env.max_steps) if env.gymnasium_factory is not None else max_steps
 
 
-def check_environment(env) -> Environment:
-    """``env``, or McrlInputError unless it is an Environment (``mcrl.make``)."""
-    if not isinstance(env, Environment):
-        raise McrlInputError(f"env must be an mcrl Environment (mcrl.make(env_id)), got {type(env).__name__}")
-    return env
-
-
 def check_policy_fits(policy: TabularPolicy, env: Environment) -> None:
     """McrlInputError unless ``env`` is an Environment (``mcrl.make``) and ``policy`` a TabularPolicy of its spaces."""
-    check_environment(env)
+    if not isinstance(env, Environment):
+        raise McrlInputError(f"env must be an mcrl Environment (mcrl.make(env_id)), got {type(env).__name__}")
     if not isinstance(policy, TabularPolicy):
         raise McrlInputError(f"policy must be a TabularPolicy (mcrl.uniform_policy, mcrl.load_policy, ...), got "
                              f"{type(policy).__name__}")

@@ -105,7 +105,7 @@ def make_drifting_bandit(switch_at: int = DEFAULT_SWITCH_AT, p_before: Sequence[
     ## Episode End
     Every episode terminates after one step. The phase is the episode number's: only a learner that counts
     episodes (:func:`mcrl.run_adaptive_control`, and ``mcrl control`` on this env) sees the switch; simulation
-    and prediction play phase 0.
+    and prediction refuse the env (they would play phase 0 alone).
 
     ## Arguments
     ``switch_at``: the first episode of phase 1, an integer >= 0 (default 1000).

@@ -7,7 +7,6 @@ import re
 from pathlib import Path
 
 from mcrl._core.errors import McrlInputError
-from mcrl.envs._base import check_environment
 from mcrl.policies._tabular import TabularPolicy, uniform_policy
 
 BUILTINS = "uniform, random (= uniform), stick12 .. stick21 (Blackjack: stick on N or more)"
@@ -22,11 +21,13 @@ def policy_from_spec(spec: str, env) -> TabularPolicy:
     Args:
         spec: ``"uniform"`` or ``"random"`` (the same uniform policy, named as given), ``"stickN"`` (Blackjack only,
             ``N`` in 12..21), or a ``.json`` / ``.parquet`` path; McrlInputError for anything else.
-        env: the :class:`~mcrl.envs.Environment` whose state space and actions the policy is over.
+        env: the :class:`~mcrl.envs.Environment` whose state space and actions the policy is over (or an object
+            with its ``state_space``, ``n_actions`` and ``id``, as a log's recorded spaces).
     """
     if not isinstance(spec, str):
         raise McrlInputError(f"a policy is a built-in name or a file path, got {spec!r}")
-    check_environment(env)
+    if not all(hasattr(env, name) for name in ("state_space", "n_actions", "id")):
+        raise McrlInputError(f"env must be an mcrl Environment (mcrl.make(env_id)), got {type(env).__name__}")
     name = spec.strip()
     if name in ("uniform", "random"):
         return dataclasses.replace(uniform_policy(env.state_space, env.n_actions), name=name)
