@@ -53,6 +53,17 @@ def policy(obs):
     return z
 
 
+def policy_by_columns(obs):
+    """The same softmax, each action's scores a contiguous row: no reduction over rows of 4 (production-logs.md)."""
+    start = time.perf_counter()
+    z = WEIGHTS @ obs.T
+    z -= np.maximum(np.maximum(z[0], z[1]), np.maximum(z[2], z[3]))
+    np.exp(z, out=z)
+    z /= z[0] + z[1] + z[2] + z[3]
+    SECONDS[0] += time.perf_counter() - start
+    return z.T
+
+
 @atexit.register
 def _report():
     path = os.environ.get("MCRL_BENCH_TARGET_SECONDS")
@@ -66,7 +77,8 @@ import sys
 import pyarrow.parquet as pq
 import numpy as np
 sys.path.insert(0, sys.argv[2])
-from target import policy
+import target
+policy = getattr(target, sys.argv[3])
 
 n = 0
 for batch in pq.ParquetFile(sys.argv[1]).iter_batches(batch_size=1 << 18, columns=["observation", "action"]):
@@ -142,13 +154,20 @@ def main() -> None:
                                       "--stream", "--json"] for kind, path in logs.items()}
     commands["in memory, integer ids, --ci t"] = [sys.executable, "-m", "mcrl.cli", "evaluate",
                                                   str(logs["integer ids"]), "--target", target, "--ci", "t", "--json"]
-    floor = [sys.executable, "-c", FLOOR, str(logs["integer ids"]), str(args.data)]
-    for argv in [*commands.values(), floor]:
+    commands["--stream, integer ids, target by columns"] = [
+        sys.executable, "-m", "mcrl.cli", "evaluate", str(logs["integer ids"]), "--target",
+        f"{args.data / 'target.py'}:policy_by_columns", "--stream", "--json"]
+    floors = {"floor: read + target": [sys.executable, "-c", FLOOR, str(logs["integer ids"]), str(args.data),
+                                       "policy"],
+              "floor: read + target by columns": [sys.executable, "-c", FLOOR, str(logs["integer ids"]),
+                                                  str(args.data), "policy_by_columns"]}
+    for argv in [*commands.values(), *floors.values()]:
         run(argv, env)  # numba's caches and the page cache warm
-    samples: dict[str, list[dict]] = {name: [] for name in [*commands, "floor: read + target"]}
+    samples: dict[str, list[dict]] = {name: [] for name in [*commands, *floors]}
     for _ in range(args.repeats):
-        wall, rss, _ = run(floor, env)
-        samples["floor: read + target"].append({"wall": wall, "rss": rss, "target": float(seconds_file.read_text())})
+        for name, floor in floors.items():
+            wall, rss, _ = run(floor, env)
+            samples[name].append({"wall": wall, "rss": rss, "target": float(seconds_file.read_text())})
         for name, argv in commands.items():
             wall, rss, stdout = run(argv, env)
             document = json.loads(stdout)
@@ -164,10 +183,10 @@ def main() -> None:
                      "steps_per_second_whole": args.steps / wall, "steps_per_second_reported": args.steps / reported,
                      "peak_rss_mib": max(s["rss"] for s in runs) / 2**20, "target_seconds": target_seconds,
                      "target_share_of_reported": target_seconds / reported, "x_floor_whole": wall / floor_wall})
-    print(f"{'command':34} {'whole s':>8} {'reported s':>10} {'M steps/s':>10} {'whole M/s':>10} {'RSS MiB':>8} "
+    print(f"{'command':42} {'whole s':>8} {'reported s':>10} {'M steps/s':>10} {'whole M/s':>10} {'RSS MiB':>8} "
           f"{'target s':>8} {'share':>6} {'x floor':>7}")
     for row in rows:
-        print(f"{row['command']:34} {row['wall_seconds']:8.2f} {row['reported_seconds']:10.2f} "
+        print(f"{row['command']:42} {row['wall_seconds']:8.2f} {row['reported_seconds']:10.2f} "
               f"{row['steps_per_second_reported'] / 1e6:10.2f} {row['steps_per_second_whole'] / 1e6:10.2f} "
               f"{row['peak_rss_mib']:8.0f} {row['target_seconds']:8.2f} {row['target_share_of_reported']:6.1%} "
               f"{row['x_floor_whole']:7.2f}")
