@@ -238,6 +238,7 @@ def test_predict_records_its_run(tmp_path, capsys):
     config = read_recorded_config_of_prediction(run_dir)
     assert (config["policy"], config["seed"], config["n_episodes"], config["method"]) == ("stick20", 3, 20_000,
                                                                                           "first-visit")
+    assert (config["backend"], config["max_steps"]) == ("compiled", env.max_steps)  # resolved: "auto", null before
     assert (run_dir / "figures" / "blackjack_values.png").exists() and (run_dir / "diagnostics.json").exists()
 
 

@@ -937,8 +937,11 @@ def record_prediction(run_dir, env, policy_spec: str, policy, result, solution, 
 def write_prediction_record(run_dir: Path, env, policy_spec: str, policy, result, solution, *, seed: int,
                             n_episodes: int, options: dict[str, Any], warn: Callable[[str], None]) -> dict:
     """The files of :func:`record_prediction` in the locked folder ``run_dir``; the ``run_dir`` entry."""
+    from mcrl.envs._base import check_max_steps, resolve_backend
     from mcrl.plots._results import write_prediction_figures
 
+    options = options | {"backend": resolve_backend(env, options.get("backend", "auto")),  # as a control record
+                         "max_steps": check_max_steps(options.get("max_steps"), env)}
     write_json_atomically(run_dir / CONFIG, {
         "kind": PREDICTION_KIND, "command": command_line(), "env_id": env.id, "env_options": env.options,
         "policy": policy_spec, "n_episodes": n_episodes, "seed": seed, "n_streams": DEFAULT_STREAMS, **options,
