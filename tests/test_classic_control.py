@@ -334,3 +334,13 @@ def test_is_linear_softmax_file_never_raises(tmp_path):
     assert not is_linear_softmax_file(None)
     with pytest.raises(McrlInputError, match="no such file"):
         load_linear_softmax(str(tmp_path / "missing.json"))
+
+
+def test_a_file_of_another_kind_is_refused_as_a_linear_softmax_file(tmp_path):
+    """``"kind": "linear"`` (a typo) was not taken for a linear-softmax file and went on to the policy tables,
+    whose message was about the env's observations."""
+    from mcrl.policies import load_function
+
+    path = write(tmp_path, "policy.json", {"kind": "linear", "weights": [[1.0]], "bias": [0.0]})
+    with pytest.raises(McrlInputError, match='"kind" is "linear", not "linear-softmax"'):
+        load_function(path, role="policy")

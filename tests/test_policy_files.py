@@ -72,6 +72,56 @@ def test_round_trip_keeps_probabilities_and_coverage(tmp_path, suffix):
 
 
 @pytest.mark.parametrize("suffix", [".json", ".parquet"])
+def test_an_epsilon_greedy_policy_loads_back_bit_for_bit(tmp_path, suffix):
+    """Rows were divided by their sums whenever a policy was made, which is not idempotent: FrozenLake's 1/3-greedy
+    policy came back with 0.08333333333333333 for 0.08333333333333331 (49 % of the entries moved by an ulp)."""
+    from mcrl.policies._tabular import epsilon_greedy_policy
+
+    states = StateSpace.discrete(16)
+    policy = epsilon_greedy_policy(np.random.default_rng(0).normal(size=(16, 4)), 1 / 3, states)
+    loaded = load_policy(save_policy(policy, tmp_path / f"p{suffix}"), states, 4)
+    np.testing.assert_array_equal(loaded.probs, policy.probs)
+    rebuilt = TabularPolicy(policy.probs, policy.defined, states)
+    np.testing.assert_array_equal(rebuilt.probs, policy.probs)
+
+
+def test_rows_are_rescaled_only_beyond_rounding():
+    states = StateSpace.discrete(2)
+    policy = TabularPolicy(np.array([[0.5, 0.5 + 4e-7], [0.3, 0.7 - 1e-16]]), np.ones(2, bool), states)
+    assert policy.probs[0].sum() == pytest.approx(1.0, abs=1e-15) and policy.probs[0, 0] != 0.5  # rescaled
+    assert policy.probs[1, 1] == 0.7 - 1e-16  # kept: its sum is 1 to rounding
+
+
+def test_an_action_of_probability_zero_after_the_last_positive_one_is_never_drawn():
+    """cumsum of [0.59..., 0.40..., 0.0] could be [..., 0.9999999999999999, 0.9999999999999999] with only the last
+    entry forced to 1.0: a uniform u = 1 - 2^-53 drew action 2, of probability 0."""
+    states = StateSpace.discrete(1)
+    rng = np.random.default_rng(0)
+    policy = None
+    while policy is None or np.cumsum(policy.probs[0])[1] == 1.0:  # a row whose two sums round below 1
+        policy = TabularPolicy(np.r_[rng.dirichlet([1, 1]), 0.0][None, :], np.ones(1, bool), states)
+    cum = policy.cumulative()
+    assert cum[0, 1] == 1.0 and cum[0, 2] == 1.0
+    u = np.nextafter(1.0, 0.0)
+    assert int(np.argmax(u < cum[0])) == 1
+
+
+def test_numbers_beyond_float64_and_int64_are_refused_naming_them(tmp_path):
+    """OverflowError and ArrowInvalid tracebacks before."""
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps({"format": "mcrl.policy/1", "n_actions": 2,
+                                "states": [{"state": 0, "probs": [10 ** 400, 0]}]}))
+    with pytest.raises(McrlInputError, match="'probs' holds a number beyond float64"):
+        load_policy(path, StateSpace.discrete(2), 2)
+    for column in ("state", "action"):
+        values = {"state": pa.array([0], pa.uint64()), "action": pa.array([0], pa.uint64())}
+        values[column] = pa.array([2 ** 64 - 1], pa.uint64())
+        pq.write_table(pa.table(values), tmp_path / f"{column}.parquet")
+        with pytest.raises(McrlInputError, match=f"row 0: column '{column}' holds 18446744073709551615, beyond int64"):
+            load_policy(tmp_path / f"{column}.parquet", StateSpace.discrete(2), 2)
+
+
+@pytest.mark.parametrize("suffix", [".json", ".parquet"])
 def test_round_trip_of_a_deterministic_policy_on_a_discrete_space(tmp_path, suffix):
     policy = deterministic_policy(WALK, np.array([0, 1, 1, 0, 1]), 2, "walk",
                                   defined=np.array([True, True, False, True, True]))
@@ -307,6 +357,8 @@ def test_stick_n_sticks_on_n_or_more():
             policy_from_spec(spec, blackjack)
     with pytest.raises(McrlInputError, match="policy stick20 is for Blackjack, not FrozenLake-v1"):
         policy_from_spec("stick20", env("FrozenLake-v1", StateSpace.discrete(16), 4))
+    with pytest.raises(McrlInputError, match="unknown policy 'stick012'"):  # was stick12
+        policy_from_spec("stick012", blackjack)
 
 
 def test_unknown_names_list_the_built_ins(tmp_path):

@@ -131,6 +131,44 @@ def test_a_file_can_import_its_neighbours_without_staying_on_sys_path(tmp_path):
         sys.modules.pop("mcrl_test_helpers", None)
 
 
+def test_two_files_each_import_their_own_neighbour_of_one_name(tmp_path):
+    """Each folder's helper.py: the second file got the first one's from sys.modules (a DR estimate with another
+    file's Q, silently)."""
+    for folder, factor in (("a", 2), ("b", 3)):
+        (tmp_path / folder).mkdir()
+        write(tmp_path / folder / "mcrl_test_helper.py", f"FACTOR = {factor}\n")
+        write(tmp_path / folder / "code.py",
+              "import mcrl_test_helper\n\ndef f(x):\n    return mcrl_test_helper.FACTOR * x\n")
+    first = load_function(f"{tmp_path / 'a' / 'code.py'}:f")
+    second = load_function(f"{tmp_path / 'b' / 'code.py'}:f")
+    np.testing.assert_array_equal(first(OBSERVATIONS), 2 * OBSERVATIONS)
+    np.testing.assert_array_equal(second(OBSERVATIONS), 3 * OBSERVATIONS)
+    assert "mcrl_test_helper" not in sys.modules
+
+
+def test_a_missing_file_named_like_one_is_not_imported_as_a_module(tmp_path, monkeypatch):
+    """``ghost.txt:policy`` without a ghost.txt imported module ``txt`` of package ``ghost``: ghost.py ran."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    write(tmp_path / "ghost.py", "import pathlib\npathlib.Path('ran').write_text('yes')\n")
+    assert load_error("ghost.txt:policy") == (
+        "target ghost.txt:policy: ghost.txt is no such file (and names a file, not a module); code is given as "
+        "FILE.py:FUNCTION, package.module:FUNCTION or MODEL.onnx")
+    assert not (tmp_path / "ran").exists()
+
+
+def test_a_package_in_the_current_folder_is_imported(tmp_path, monkeypatch):
+    """Its folder exists, so it was refused as "not a .py file"."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    (tmp_path / "mcrl_test_package").mkdir()
+    write(tmp_path / "mcrl_test_package" / "__init__.py", "def f(x):\n    return x + 1\n")
+    try:
+        np.testing.assert_array_equal(load_function("mcrl_test_package:f")(OBSERVATIONS), OBSERVATIONS + 1)
+    finally:
+        sys.modules.pop("mcrl_test_package", None)
+
+
 def test_a_file_may_define_dataclasses(tmp_path):
     source = """
         from dataclasses import dataclass

@@ -31,7 +31,7 @@ def policy_from_spec(spec: str, env) -> TabularPolicy:
     name = spec.strip()
     if name in ("uniform", "random"):
         return dataclasses.replace(uniform_policy(env.state_space, env.n_actions), name=name)
-    stick = re.fullmatch(r"stick(\d+)", name)
+    stick = re.fullmatch(r"stick([1-9][0-9]*)", name)  # not stick012
     if stick:
         return stick_policy(int(stick.group(1)), env)
     path = Path(name)

@@ -330,7 +330,10 @@ def probability_row(probs: Any, n_actions: int, where: str) -> np.ndarray:
         raise McrlInputError(f"{where}: 'probs' must be a list of {n_actions} numbers")
     if len(probs) != n_actions:
         raise McrlInputError(f"{where}: 'probs' has {len(probs)} probabilities, expected {n_actions}")
-    row = np.array(probs, dtype=np.float64)
+    try:
+        row = np.array(probs, dtype=np.float64)
+    except OverflowError:  # an integer of hundreds of digits
+        raise McrlInputError(f"{where}: 'probs' holds a number beyond float64") from None
     check_probability_rows(row[None, :], lambda i: where)
     return row
 
@@ -410,7 +413,7 @@ def parquet_state_indices(table: pa.Table, state_space: StateSpace, path: Path) 
     flat = np.zeros(table.num_rows, np.int64)
     for name, size, start in zip(state_space.names, state_space.sizes, state_space.starts, strict=True):
         column = _column(table, name, path, "an integer or bool", is_integer_or_bool)
-        values = column.cast(pa.int64()).to_numpy()
+        values = int64_values(column, name, path)
         outside = np.flatnonzero((values < start) | (values >= start + size))
         if outside.size:
             row = int(outside[0])
@@ -430,7 +433,7 @@ def parquet_probability_rows(table: pa.Table, n_actions: int, path: Path) -> np.
         raise McrlInputError(f"{path}: has both an 'action' column and probability columns; keep one")
     if "action" in table.column_names:
         actions = _column(table, "action", path, "an integer", pa.types.is_integer)
-        actions = actions.cast(pa.int64()).to_numpy()
+        actions = int64_values(actions, "action", path)
         outside = np.flatnonzero((actions < 0) | (actions >= n_actions))
         if outside.size:
             row = int(outside[0])
@@ -465,6 +468,16 @@ def _column(table: pa.Table, name: str, path: Path, kind: str, accepts) -> pa.Ch
         row = int(np.flatnonzero(column.is_null().to_numpy())[0])
         raise McrlInputError(f"{path}: row {row}: column {name!r} is missing (null)")
     return column
+
+
+def int64_values(column: pa.ChunkedArray, name: str, path: Path) -> np.ndarray:
+    """int64 values of an integer or bool column; McrlInputError naming the row when one is beyond int64 (uint64)."""
+    try:
+        return column.cast(pa.int64()).to_numpy()
+    except pa.ArrowInvalid:
+        values = column.to_numpy()
+        row = int(np.flatnonzero(values > np.iinfo(np.int64).max)[0])
+        raise McrlInputError(f"{path}: row {row}: column {name!r} holds {values[row]}, beyond int64") from None
 
 
 def _is_number(value: Any) -> bool:

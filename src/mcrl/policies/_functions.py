@@ -136,9 +136,10 @@ def load_function(spec: str, *, role: str = "target") -> ObservationFunction:
         raise McrlInputError(f"{role} {name}: {function_name!r} is not a function name; use {FUNCTION_SPEC_HELP}")
     if source.lower().endswith(".py"):
         module = import_file(Path(source), name, role)
-    elif Path(source).exists():  # a path, not a module name: t.txt:policy, a folder
-        raise McrlInputError(f"{role} {name}: {source} is not a .py file; code is given as {FUNCTION_SPEC_HELP}")
-    else:
+    elif Path(source).is_file() or looks_like_a_file(source):  # t.txt:policy: a file's name, not a module's
+        problem = "is not a .py file" if Path(source).is_file() else "is no such file (and names a file, not a module)"
+        raise McrlInputError(f"{role} {name}: {source} {problem}; code is given as {FUNCTION_SPEC_HELP}")
+    else:  # a module or package, importable (a package's folder in the current one included)
         module = import_module(source, name, role)
     function = module_function(module, source, function_name, name, role)
     return ObservationFunction(name, "code", None, lambda observations: call_code(function, observations, name, role))
@@ -148,8 +149,9 @@ def load_function(spec: str, *, role: str = "target") -> ObservationFunction:
 
 
 def is_linear_softmax_file(spec: str) -> bool:
-    """Whether ``spec`` is the path of a ``.json`` file holding a JSON object with ``"kind": "linear-softmax"``.
-    False for anything else (another kind, no such file, unreadable or invalid JSON, not a string); never raises."""
+    """Whether ``spec`` is the path of a ``.json`` file holding a JSON object with a ``"kind"`` (a linear-softmax
+    file, or one meant to be: ``"kind": "linear"`` is then refused as such, not read as a policy table). False for
+    anything else (no such file, unreadable or invalid JSON, not a string); never raises."""
     try:
         if not isinstance(spec, str | os.PathLike):
             return False
@@ -157,7 +159,7 @@ def is_linear_softmax_file(spec: str) -> bool:
         if path.suffix.lower() != ".json" or not path.is_file():
             return False
         document = json.loads(path.read_text(encoding="utf-8"))
-        return isinstance(document, dict) and document.get("kind") == LINEAR_SOFTMAX_KIND
+        return isinstance(document, dict) and "kind" in document
     except Exception:  # anything at all: this only asks whether the file is one
         return False
 
@@ -286,9 +288,20 @@ def json_type(value: Any) -> str:
 # ------------------------------------------------------------------------------------------------------------ code
 
 
+FILE_SUFFIXES = ("pyc", "pyo", "txt", "json", "jsonl", "csv", "parquet", "npz", "npy", "onnx", "pkl", "so")
+"""The last part of ``X.SUFFIX:NAME`` that makes it a file's name: ``ghost.txt:policy`` imported module ``txt`` of
+package ``ghost`` (running ``ghost.py``) when no such file existed."""
+
+
+def looks_like_a_file(source: str) -> bool:
+    return source.rpartition(".")[2].lower() in FILE_SUFFIXES and "." in source
+
+
 def import_file(path: Path, spec: str, role: str) -> ModuleType:
     """The module the Python file ``path`` defines, executed under a private module name that stays in
-    ``sys.modules``. The file's folder is on ``sys.path`` only while it runs, so that it can import its neighbours."""
+    ``sys.modules``. The file's folder is on ``sys.path`` only while it runs, so that it can import its neighbours;
+    the neighbours it imported are then taken out of ``sys.modules`` (the file keeps them), so that another file's
+    ``import helper`` finds its own ``helper.py``, not this one's."""
     if not path.is_file():
         raise McrlInputError(f"{role} {spec}: {path} is a folder, not a .py file" if path.is_dir() else
                              f"{role} {spec}: no such file {path}")
@@ -298,6 +311,7 @@ def import_file(path: Path, spec: str, role: str) -> ModuleType:
     folder = str(path.resolve().parent)
     sys.modules[module_name] = module
     sys.path.insert(0, folder)
+    before = set(sys.modules)
     try:
         loader.exec_module(module)
     except SyntaxError as error:
@@ -309,7 +323,20 @@ def import_file(path: Path, spec: str, role: str) -> ModuleType:
     finally:
         if folder in sys.path:  # the user's code may have taken it out itself
             sys.path.remove(folder)
+        for name in set(sys.modules) - before:
+            if in_folder(getattr(sys.modules[name], "__file__", None), folder):
+                del sys.modules[name]
     return module
+
+
+def in_folder(file: str | None, folder: str) -> bool:
+    """Whether the module file ``file`` lies in ``folder`` or below it."""
+    if file is None:
+        return False
+    try:
+        return Path(file).resolve().is_relative_to(folder)
+    except (OSError, ValueError):
+        return False
 
 
 def import_module(module_name: str, spec: str, role: str) -> ModuleType:

@@ -50,12 +50,20 @@ def distribution_problem(row: np.ndarray) -> str | None:
     return None
 
 
+ROW_SUM_ROUNDING = 1e-12
+"""A row of probabilities whose sum is this close to 1 differs from 1 by rounding alone and is not rescaled:
+dividing by such a sum is not idempotent (it moved 49 % of an epsilon-greedy policy's entries by an ulp each time a
+policy was rebuilt from its own ``probs``, so a saved policy did not load back bit for bit)."""
+
+
 @dataclass(frozen=True, eq=False)
 class TabularPolicy:
     """``probs[s, a] = pi(a | s)`` over a finite state space.
 
     Attributes:
-        probs: float64 ``[n_states, n_actions]``; every defined row is non-negative and sums to 1.
+        probs: float64 ``[n_states, n_actions]``; every defined row is non-negative and sums to 1: within
+            :data:`ROW_SUM_ROUNDING` it is kept as given (so a policy saved and loaded is the same bits), beyond
+            (up to the 1e-6 a distribution is allowed) it is divided by its sum.
         defined: bool ``[n_states]``; False for states the policy does not cover (their rows are uniform).
         state_space: the observation space the rows are indexed by.
         name: a label for output (``"stick20"``, a file name, ``"greedy"``).
@@ -80,7 +88,9 @@ class TabularPolicy:
                 f"policy {self.name}: state {self.state_space.to_json(s)}: {distribution_problem(probs[s])}"
             )
         sums = probs.sum(axis=1)
-        probs = np.where(defined[:, None], probs / np.where(defined, sums, 1.0)[:, None], 1.0 / probs.shape[1])
+        rescale = defined & (np.abs(sums - 1.0) > ROW_SUM_ROUNDING)
+        probs = np.where(rescale[:, None], probs / np.where(rescale, sums, 1.0)[:, None], probs)
+        probs = np.where(defined[:, None], probs, 1.0 / probs.shape[1])
         object.__setattr__(self, "probs", probs)
         object.__setattr__(self, "defined", defined)
 
@@ -102,9 +112,12 @@ class TabularPolicy:
             return np.log(self.probs[state, action])
 
     def cumulative(self) -> np.ndarray:
-        """float64 ``[n_states, n_actions]``: row-wise cumulative probabilities for inverse-CDF sampling."""
+        """float64 ``[n_states, n_actions]``: row-wise cumulative probabilities for inverse-CDF sampling, 1.0 from
+        each row's last action of positive probability on (a sum rounded to 0.9999999999999999 before a trailing
+        action of probability 0 let ``u`` near 1 draw it)."""
         cum = np.cumsum(self.probs, axis=1)
-        cum[:, -1] = 1.0
+        last_positive = self.probs.shape[1] - 1 - np.argmax(self.probs[:, ::-1] > 0.0, axis=1)
+        cum[np.arange(self.probs.shape[1])[None, :] >= last_positive[:, None]] = 1.0
         return cum
 
     def require_defined(self, states: np.ndarray, where: str = "") -> None:
