@@ -779,3 +779,17 @@ def test_control_gives_the_values_within_the_step_limit_where_it_binds():
     assert limit["optimal_policy_start_value"] < 0.05  # the untruncated optimum (1.0) is too slow for the limit
     status, stdout, _ = run_mcrl("control", "Blackjack-v1", "--method", "on-policy", "--episodes", 5000, "--json")
     assert status == 0 and "time_limit" not in json.loads(stdout)["exact"]  # no TimeLimit
+
+
+@pytest.mark.parametrize("method, whose", [("es", "greedy after an exploring start"),
+                                           ("on-policy", "the epsilon-soft policy as it learned"),
+                                           ("off-policy", "the behaviour policy, not the learned one")])
+def test_the_mean_return_line_says_whose_returns_it_is(method, whose):
+    """Off-policy control printed the uniform behaviour's -0.39 as "mean return", two lines above the learned
+    policy's -0.04."""
+    from conftest import run_mcrl
+
+    status, stdout, stderr = run_mcrl("control", "Blackjack-v1", "--method", method, "--episodes", "20000",
+                                      "--no-exact")
+    assert status == 0, stderr
+    assert f"mean return of the episodes played ({whose}), " in stdout

@@ -87,7 +87,8 @@ def test_episodes_cut_at_max_steps_give_a_warning():
     assert cut > 1000  # about 1,825: most walks from the middle need more than 20 steps
     assert stderr.strip().splitlines() == [
         f"warning: {cut:,} of 2,000 episodes were cut at the step limit: their returns are partial, while the exact "
-        "values assume episodes run to the end (raise --max-steps or the env's max_episode_steps to compare)"]
+        "values assume episodes run to the end (to compare, raise --max-steps; a Gymnasium env's own TimeLimit caps "
+        "it, raised by --env-option max_episode_steps=N)"]
     status, _, stderr = run_mcrl("predict", WALK, "--policy", "uniform", "--method", "least-squares", "--features",
                                  "aggregate:100", "--episodes", 2000, "--max-steps", 20, "--no-exact", "--json")
     assert status == 0 and f"warning: {cut:,} of 2,000 episodes were cut at the step limit" in stderr, stderr

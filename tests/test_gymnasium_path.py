@@ -388,3 +388,21 @@ def test_max_steps_above_the_time_limit_is_capped_on_both_backends():
     for backend in ("compiled", "gymnasium"):
         batch = simulate(env, policy, 200, seed=1, backend=backend, max_steps=10_000)
         assert batch.lengths.max() <= env.max_steps == 100
+
+
+class NeedsAMissingModule(gymnasium.Env):
+    """An env whose constructor imports what is not installed (as tabular/Blackjack-v0 imports jax)."""
+
+    def __init__(self):
+        import mcrl_test_module_that_is_not_installed  # noqa: F401
+
+
+def test_an_env_whose_dependency_is_missing_is_one_line():
+    """tabular/Blackjack-v0, which mcrl suggests for a misspelled Blackjack, gave ModuleNotFoundError: jax."""
+    gymnasium.register("mcrl-test/NeedsAMissingModule-v0", entry_point=NeedsAMissingModule)
+    try:
+        with pytest.raises(McrlInputError, match="mcrl-test/NeedsAMissingModule-v0: Gymnasium cannot make it here: "
+                                                 "it needs the module 'mcrl_test_module_that_is_not_installed'"):
+            make("mcrl-test/NeedsAMissingModule-v0")
+    finally:
+        gymnasium.registry.pop("mcrl-test/NeedsAMissingModule-v0", None)

@@ -92,8 +92,11 @@ def note(message: str) -> None:
     warnings.warn(message, CliNote, stacklevel=2)
 
 
-CUT_BESIDE_EXACT = ("their returns are partial, while the exact values assume episodes run to the end (raise "
-                    "--max-steps or the env's max_episode_steps to compare)")
+RAISE_THE_LIMIT = ("raise --max-steps; a Gymnasium env's own TimeLimit caps it, raised by --env-option "
+                   "max_episode_steps=N")
+"""How to let episodes run longer: the step limit is the smaller of ``--max-steps`` and a Gymnasium env's own."""
+CUT_BESIDE_EXACT = ("their returns are partial, while the exact values assume episodes run to the end (to compare, "
+                    f"{RAISE_THE_LIMIT})")
 """What episodes cut at the step limit mean for a run compared with exact values (:func:`warn_if_cut`'s default)."""
 
 
@@ -110,8 +113,7 @@ def warn_if_truncated(n_truncated: int, n_episodes: int, compared: bool) -> None
     if compared:
         warn_if_cut(n_truncated, n_episodes)
     else:
-        warn_if_cut(n_truncated, n_episodes, "their returns are partial (raise --max-steps or the env's "
-                                             "max_episode_steps)")
+        warn_if_cut(n_truncated, n_episodes, f"their returns are partial ({RAISE_THE_LIMIT})")
 
 
 def emit_json(document: dict[str, Any]) -> None:

@@ -17,6 +17,7 @@ import typer
 from mcrl._core.errors import McrlInputError
 from mcrl.cli import _render as out
 from mcrl.cli._console import (
+    RAISE_THE_LIMIT,
     emit_json,
     episode_progress,
     exact_or_warning,
@@ -110,7 +111,7 @@ def print_control(console: Console, env, result, optimal, exact: dict[str, Any] 
                   confidence_level: float = 0.95) -> None:
     say(console, f"{result.method} on {env.id}: {rate_text(result.n_episodes, result.seconds)}, "
                  f"{result.n_truncated:,} truncated")
-    say(console, out.mean_return_text(out.mean_return_record(result, confidence_level)))
+    say(console, out.mean_return_text(out.mean_return_record(result, confidence_level), result.method))
     from mcrl.envs._blackjack import is_blackjack
 
     if is_blackjack(env):
@@ -281,8 +282,8 @@ def control(
         if run_dir is not None or resume is not None:  # the record's figures; its diagnostics' warnings on stderr
             document["run_dir"] = finish_cli_record(resume or run_dir, env, result, optimal, warn)
         elif getattr(result, "n_truncated", 0):  # a record's diagnostics say it as their step-limit warning
-            warn_if_cut(result.n_truncated, result.n_episodes, "their partial returns went into Q (raise "
-                                                               "--max-steps, or the env's max_episode_steps)")
+            warn_if_cut(result.n_truncated, result.n_episodes,
+                        f"their partial returns went into Q ({RAISE_THE_LIMIT})")
     if save_policy is not None:
         from mcrl.policies._files import save_policy as write_policy
 

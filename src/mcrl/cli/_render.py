@@ -154,15 +154,22 @@ def standard_error_text(se: float | None) -> str:
     return "-" if se is None or not math.isfinite(se) else f"{se:.2g}"
 
 
-def mean_return_text(record: dict[str, Any]) -> str:
-    """One line: the post-burn-in mean return with its standard error and interval."""
+PLAYED_BY = {"es": "greedy after an exploring start", "on-policy": "the epsilon-soft policy as it learned",
+             "off-policy": "the behaviour policy, not the learned one"}
+"""Whose returns a control run's mean return is, by method (the episodes it played)."""
+
+
+def mean_return_text(record: dict[str, Any], method: str | None = None) -> str:
+    """One line: the post-burn-in mean return of the episodes a run of ``method`` played, with its standard error
+    and interval."""
     first, last = record["rounds"]
     low, high = record["ci"]
     if last == 0:
         rounds = f"the only round ({record['n_episodes']:,} episodes)"
     else:
         rounds = f"rounds {first}-{last} of 0-{last} ({record['n_episodes']:,} episodes, after the burn-in)"
-    return (f"mean return of {rounds}: "
+    who = f" ({PLAYED_BY[method]})" if method in PLAYED_BY else ""
+    return (f"mean return of the episodes played{who}, {rounds}: "
             f"{format_number(record['mean'])} ± {standard_error_text(record['standard_error'])} (this run's standard "
             f"error, from its rounds; {100 * record['confidence_level']:g}% CI [{format_number(low)}, "
             f"{format_number(high)}]; while the policy still learns, runs of other seeds differ by more: --seeds K)")

@@ -99,6 +99,10 @@ def gymnasium_make(env_id: str, options: dict[str, Any]):
         raise McrlInputError(unknown_environment_message(env_id, one_line(exc))) from None
     except error.Error as exc:
         raise McrlInputError(f"{env_id}: {one_line(exc)}") from None
+    except ImportError as exc:  # the env's own dependency (jax for tabular/Blackjack-v0, pygame, mujoco, ...)
+        missing = f"the module {exc.name!r}" if getattr(exc, "name", None) else "a module"
+        raise McrlInputError(f"{env_id}: Gymnasium cannot make it here: it needs {missing}, which is not installed "
+                             f"({one_line(exc)})") from None
     except (TypeError, ValueError, KeyError, AssertionError) as exc:
         if not options:
             raise
