@@ -1,7 +1,7 @@
 """Judge a new policy from a service's logs before shipping it: feature-vector observations, session ids, a target
 policy and a Q model given as code (docs/production-logs.md).
 
-Run: python examples/production_logs.py [N_SESSIONS]
+Run: python examples/production_logs.py [N_SESSIONS [LOG_PATH]]   (default 5000 sessions, a temporary folder)
 
 A toy service: each step of a session shows 4 features, the policy picks one of 3 actions, the reward is a linear
 function of the features for that action plus noise, and a session goes on with probability 0.8 (at most 20
@@ -78,12 +78,12 @@ def on_policy_value(n: int, rng: np.random.Generator) -> tuple[float, float]:
     return float(returns.mean()), float(returns.std(ddof=1) / np.sqrt(n))
 
 
-def main(n_sessions: int) -> None:
+def main(n_sessions: int, logs: Path | None = None) -> None:
     from mcrl import evaluate_estimators, load_for_evaluation
 
     rng = np.random.default_rng(2026)
-    folder = Path(tempfile.mkdtemp(prefix="mcrl-production-"))
-    logs = folder / "sessions.jsonl"
+    if logs is None:
+        logs = Path(tempfile.mkdtemp(prefix="mcrl-production-")) / "sessions.jsonl"
     logs.write_text("".join(json.dumps(row) + "\n" for row in sessions(BEHAVIOR_WEIGHTS, n_sessions, rng)))
     truth, truth_se = on_policy_value(200_000, rng)
     print(f"logged {n_sessions} sessions of the deployed policy to {logs}")
@@ -101,8 +101,8 @@ def main(n_sessions: int) -> None:
               f"z against the on-policy value {z:+.2f}")
     print("the same from the command line:")
     print(f"  mcrl evaluate {logs} --target {__file__}:target_policy --q-model {__file__}:q_model "
-          "--column episode_id=eps_id --column behavior_prob=action_prob --column observation=obs")
+          "--column episode_id=eps_id --column behavior_prob=action_prob --column observation=obs --ci t")
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 5_000)
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 5_000, Path(sys.argv[2]) if len(sys.argv) > 2 else None)

@@ -793,3 +793,21 @@ def test_the_mean_return_line_says_whose_returns_it_is(method, whose):
                                       "--no-exact")
     assert status == 0, stderr
     assert f"mean return of the episodes played ({whose}), " in stdout
+
+
+@pytest.mark.parametrize("args, message", [
+    (["control", "Blackjack-v1", "--episodes", "1e6"],
+     "error: Invalid value for '--episodes': expected an integer written in full (1000000, not 1e6 or 1.5)"),
+    (["control", "Blackjack-v1", "--gamma", "abc"], "error: Invalid value for '--gamma': expected a number"),
+    (["evaluate", "x.parquet", "--target", "stick20", "--ci", "boostrap"],
+     "error: Invalid value for '--ci': 'boostrap' is not one of 'auto',"),
+    (["control", "Blackjack-v1", "--confidence", "95"],
+     "error: the confidence level (--confidence, confidence_level) must be in (0, 1), got 95.0; for 95% give 0.95"),
+])
+def test_usage_errors_speak_plainly(args, message):
+    """pydantic's wording leaked through typer ("Value error, ...", "unable to parse string as an integer"), and a
+    confidence of 95 did not say to give 0.95."""
+    from conftest import run_mcrl
+
+    status, stdout, stderr = run_mcrl(*args)
+    assert status == 2 and stdout == "" and stderr.startswith(message) and stderr.count("\n") == 1, stderr

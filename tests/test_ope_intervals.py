@@ -437,7 +437,7 @@ def test_bad_interval_options_raise_one_line_errors():
     other = blackjack_logs(50, seed=10)
     cases = [
         (lambda: evaluate(data, "wis", ci="jackknife"), "unknown interval method"),
-        (lambda: evaluate(data, "wis", confidence_level=1.0), "confidence must be in"),
+        (lambda: evaluate(data, "wis", confidence_level=1.0), r"must be in \(0, 1\)"),
         (lambda: evaluate(data, "wis", n_resamples=10), "n_resamples must be an integer >= 100"),
         (lambda: evaluate(data, "wis", n_resamples=10 ** 9), "n_resamples \\(--resamples\\) 1,000,000,000 is more than "
                                                                "10,000,000: .* \\(52.2 GiB for one\\)"),

@@ -36,8 +36,11 @@ def check_confidence_level(confidence_level) -> float:
     """The level as a float; McrlInputError unless it is a number in (0, 1)."""
     if isinstance(confidence_level, bool) or not isinstance(confidence_level, int | float | np.integer | np.floating) \
             or not 0.0 < confidence_level < 1.0:
-        raise McrlInputError(f"confidence must be in (0, 1), got {confidence_level!r} (the confidence level of an "
-                             "interval)")
+        percent = isinstance(confidence_level, int | float | np.integer | np.floating) \
+            and not isinstance(confidence_level, bool) and 50.0 <= confidence_level < 100.0
+        hint = f"; for {confidence_level:g}% give {confidence_level / 100:g}" if percent else ""
+        raise McrlInputError(f"the confidence level (--confidence, confidence_level) must be in (0, 1), got "
+                             f"{confidence_level!r}{hint}")
     return float(confidence_level)
 
 

@@ -121,7 +121,7 @@ def run(argv: list[str] | None) -> int:
         if type(error).__name__ == "NoArgsIsHelpError":  # `mcrl` alone, or a group without its command
             sys.stdout.write(error.ctx.get_help() + "\n")
             raise SystemExit(INPUT_ERROR_STATUS) from None
-        refuse(error.format_message())
+        refuse(usage_message(error.format_message()))
     except typer.Abort:
         sys.stderr.write("aborted\n")
         raise SystemExit(INTERRUPTED_STATUS) from None
@@ -140,6 +140,22 @@ def run(argv: list[str] | None) -> int:
         refuse(f"out of memory: {reason}; ask for less (fewer episodes, seeds or resamples) or use a machine with "
                "more memory")
     return status if isinstance(status, int) else 0
+
+
+PYDANTIC_WORDING = {
+    "Value error, ": "",
+    "Input should be a valid integer, unable to parse string as an integer":
+        "expected an integer written in full (1000000, not 1e6 or 1.5)",
+    "Input should be a valid number, unable to parse string as a number": "expected a number",
+}
+"""What typer's parameter coercion (pydantic) says, and what the ``error:`` line says instead."""
+
+
+def usage_message(message: str) -> str:
+    """A usage error's message without pydantic's wording (:data:`PYDANTIC_WORDING`)."""
+    for wording, plain in PYDANTIC_WORDING.items():
+        message = message.replace(wording, plain)
+    return message
 
 
 def refuse_empty_arguments(argv: list[str]) -> None:

@@ -242,8 +242,8 @@ def interval_at(result: Estimate | Comparison, center: float, confidence_level: 
     """``result.ci`` when ``confidence_level`` is its level, else the t interval ``center -/+ t se`` of the same
     standard error and episodes (what a ``t`` interval at that level is); McrlInputError for other methods, whose
     interval cannot be had from the standard error."""
-    if check_confidence_level(confidence_level) == result.confidence_level:
-        return result.ci
+    if check_confidence_level(confidence_level) == result.confidence_level:  # as Python floats, not np.float64
+        return tuple(x if x is None else float(x) for x in result.ci)
     if result.ci_method != "t":
         raise McrlInputError(f"the {result.ci_method} interval was computed at confidence {result.confidence_level}; "
                              f"evaluate again with confidence_level={confidence_level}")
