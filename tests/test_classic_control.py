@@ -322,7 +322,8 @@ def test_is_linear_softmax_file_never_raises(tmp_path):
     good = {"kind": "linear-softmax", "weights": [[1.0]], "bias": [0.0]}
     assert is_linear_softmax_file(write(tmp_path, "good.JSON", good))
     assert not is_linear_softmax_file(write(tmp_path, "good.txt", good))  # not a .json path
-    assert not is_linear_softmax_file(write(tmp_path, "other.json", {"kind": "tabular"}))
+    assert is_linear_softmax_file(write(tmp_path, "other.json", {"kind": "tabular"}))  # load_ says what is wrong
+    assert not is_linear_softmax_file(write(tmp_path, "table.json", {"format": "mcrl.policy/1"}))
     assert not is_linear_softmax_file(write(tmp_path, "list.json", [good]))
     assert not is_linear_softmax_file(write(tmp_path, "broken.json", "{not json"))
     (tmp_path / "binary.json").write_bytes(b"\xff\xfe\x00")
