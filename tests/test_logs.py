@@ -596,6 +596,12 @@ def test_bad_metadata(tmp_path, table):
     document["state_space"]["sizes"] = [32, "eleven", 2]
     malformed = with_metadata(json.dumps(document).encode(), "c.parquet")
     assert "malformed 'mcrl' schema metadata" in error_of(malformed)
+    # sizes whose product wrapped int64 (to 64 states: the reader then segfaulted), or beyond any table
+    huge_spaces = [([32, 2 ** 59 + 1, 2], 2), ([2 ** 40] * 3, 2), ([10 ** 30, 1, 1], 2), ([32, 11, 2], 10 ** 30)]
+    for sizes, n_actions in huge_spaces:
+        document["state_space"]["sizes"], document["n_actions"] = sizes, n_actions
+        huge = with_metadata(json.dumps(document).encode(), "huge.parquet")
+        assert "state-action pairs, more than tables can hold" in error_of(huge)
 
 
 # --------------------------------------------------------------------------------------- property-based tests
@@ -869,3 +875,15 @@ def test_the_digest_kernel_equals_its_twin_and_is_fixed():
     for multiplier in (0xFF51AFD7ED558CCD, 0xC4CEB9FE1A85EC53):
         h = ((h ^ (h >> 33)) * multiplier) % 2**64
     assert int(digests[0]) == h ^ (h >> 33)
+
+
+def test_ids_that_increase_across_the_whole_int64_range_are_written(tmp_path):
+    """np.diff of [-2^63, 0, 2^63 - 1] overflows: the writer said "episode ids must strictly increase"."""
+    from mcrl.episodes._batch import EpisodeBatch
+
+    ids = np.array([np.iinfo(np.int64).min, 0, np.iinfo(np.int64).max])
+    batch = EpisodeBatch(offsets=[0, 1, 2, 3], state=[0, 0, 0], action=[0, 0, 0], reward=[0.0, 1.0, 0.0],
+                         terminated=[True] * 3, truncated=[False] * 3, behavior_logp=np.zeros(3),
+                         state_space=StateSpace.discrete(1), n_actions=1, episode_id=ids)
+    read = read_episodes(write_episodes(batch, tmp_path / "ids.parquet"))
+    np.testing.assert_array_equal(read.episode_id, ids)

@@ -299,7 +299,24 @@ def test_env_options_that_contradict_the_logs_recorded_ones_are_refused(logs):
                    "--estimators", "epdis", "--reward-model", "env")
     assert proc.returncode == 2
     assert proc.stderr == (f"error: --env-option sab=false contradicts the options Blackjack-v1 was played with in "
-                           f"{logs} (natural=false, sab=true); leave them out\n")
+                           f"{logs} (natural=false, sab=true); leave out --env and --env-option: the recorded "
+                           "environment is then used\n")
+
+
+def test_an_env_without_options_is_checked_against_the_logs_recorded_options(tmp_path):
+    """Logs of sab=false, natural=true evaluated with --env Blackjack-v1 used the default rules' reward model
+    without a word (epdis -0.347 against -0.331)."""
+    logs = tmp_path / "natural.parquet"
+    assert run_cli("simulate", "Blackjack-v1", "--behavior", "uniform", "--episodes", "500", "--out", logs,
+                   "--env-option", "sab=false", "--env-option", "natural=true").returncode == 0
+    proc = run_cli("evaluate", logs, "--env", "Blackjack-v1", "--target", "stick20", "--estimators", "epdis",
+                   "--reward-model", "env")
+    assert proc.returncode == 2
+    assert proc.stderr == (f"error: --env Blackjack-v1 (its default options) contradicts the options Blackjack-v1 was "
+                           f"played with in {logs} (natural=true, sab=false); leave out --env: the recorded "
+                           "environment is then used\n")
+    assert run_cli("evaluate", logs, "--target", "stick20", "--estimators", "epdis", "--reward-model", "env",
+                   "--json").returncode == 0
 
 
 def with_target_columns(logs: Path, directory: Path) -> tuple[Path, Path]:
@@ -452,6 +469,24 @@ def test_skip_mode_quarantines_bad_episodes_beside_the_report(logs, tmp_path):
     assert "skipped_episodes" in [w["code"] for w in doc["warnings"]]
     page = (report / "index.html").read_text()
     assert 'href="quarantine.parquet"' in page and "episodes (" in page
+
+
+def test_a_quarantine_named_with_an_underscore_may_sit_in_the_logs_folder(logs, tmp_path):
+    """ope-input.md allows it (the folder's reader skips _ names) and the library did; the CLI refused it."""
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    path, _ = corrupted_log(logs, folder)
+    doc = run_json("evaluate", folder, "--target", "stick20", "--on-bad-episode", "skip", "--quarantine",
+                   folder / "_quarantine.parquet", "--estimators", "ois", "--ci", "t")
+    assert doc["skipped"]["n_episodes"] == 2 and doc["skipped"]["quarantine"] == str(folder / "_quarantine.parquet")
+    again = run_json("evaluate", folder, "--target", "stick20", "--on-bad-episode", "skip", "--quarantine",
+                     folder / "_quarantine.parquet", "--estimators", "ois", "--ci", "t")
+    assert again["n_episodes_read"] == doc["n_episodes_read"]  # the quarantine is not read as a part of the log
+    proc = run_cli("evaluate", folder, "--target", "stick20", "--on-bad-episode", "skip", "--quarantine",
+                   folder / "quarantine.parquet")
+    assert proc.returncode == 2 and proc.stderr.endswith(
+        "writing there would destroy it; give another path, or a name starting with _ in that folder, which its "
+        "reader skips\n")
 
 
 def test_skip_mode_without_a_report_writes_the_quarantine_beside_the_logs(logs, tmp_path):

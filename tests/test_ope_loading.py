@@ -958,3 +958,30 @@ def test_the_json_fast_path_reads_values_as_the_python_path_does(values, kind):
             assert fast[k].as_py() == pytest.approx(value, rel=1e-15)
         elif readable:
             assert fast[k].as_py() == value
+
+
+def test_inferred_state_columns_beyond_any_table_are_refused_naming_them(tmp_path):
+    """A timestamp column, taken for a state component in a log without metadata, asked for 1.7e12 states and ran
+    out of memory on a 50-episode log ("ask for fewer episodes")."""
+    table = table_of(tiny_batch(), target_prob=np.full(6, 0.5))
+    table = table.append_column("timestamp", pa.array(1_700_000_000_000 + np.arange(6)))
+    path = write_log(table, tmp_path / "log", "csv")
+    message = error_of(path, {"column": "target_prob"})
+    assert "the columns no other role uses were taken for the state's components" in message
+    assert "timestamp 1,700,000,000,006 values" in message
+
+
+def test_a_non_integer_id_in_a_later_csv_block_is_named_at_its_row(tmp_path):
+    """pyarrow reads a CSV in blocks of about 1 MB; a block with one id written 'nan' is read as text, and the
+    message named that block's first row and its integer id '18850' instead of the row of 'nan'."""
+    n = 80_000
+    lines = ["episode_id,t,state,action,reward,terminated,truncated,behavior_prob,target_prob"]
+    ids = [str(i) for i in range(n)]
+    ids[n - 5] = "nan"
+    lines += [f"{episode},0,0,0,1.0,true,false,0.5,0.5" for episode in ids]
+    path = tmp_path / "log.csv"
+    path.write_text("\n".join(lines) + "\n")
+    assert path.stat().st_size > 2 * 2 ** 20  # more than one block
+    message = error_of(path, {"column": "target_prob"})
+    assert message == (f"{path}: column episode_id, row {n - 5}: the id 'nan' is not an integer, but the earlier "
+                       "episode ids are integers; a log's ids are all integers or all strings")

@@ -11,6 +11,7 @@ so Blackjack's ``Tuple(Discrete(32), Discrete(11), Discrete(2))`` has 704 indice
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -18,6 +19,10 @@ from typing import Any
 import numpy as np
 
 from mcrl._core.errors import McrlInputError
+
+MAX_STATE_ACTION_PAIRS = 1 << 40
+"""The most state-action pairs of a space read from a file (8 TiB per float64 table): past this, metadata cannot be
+of a log any table could be made for (sizes of 10^30, or products that wrapped int64, crashed the reader)."""
 
 
 @dataclass(frozen=True)
@@ -74,7 +79,7 @@ class StateSpace:
     @property
     def n(self) -> int:
         """The number of flat indices."""
-        return int(np.prod(self.sizes))
+        return math.prod(self.sizes)  # Python's integers: np.prod wrapped past int64 (2^59 + 1 x 32 x 2 gave 64)
 
     @property
     def _strides(self) -> np.ndarray:

@@ -151,7 +151,7 @@ def evaluate(
     check_executor_options(executor, ray_address)
     check_not_an_input(quarantine, "--quarantine", {"the logs": logs, "the target policy's file": target,
                                                     "the --compare policy's file": compare,
-                                                    "the Q model's file": q_model})
+                                                    "the Q model's file": q_model}, hidden_in_logs="the logs")
     names = column_mapping(column or [])
     function_target = target is not None and is_function_spec(target)
     check_function_options(function_target, target_output, q_model, target_column, compare=compare,
@@ -451,11 +451,14 @@ def evaluation_env(logs: Path, env_id: str | None, env_option: list[str] | None,
     read over when there is no env (:func:`policy_spaces`)."""
     if env_id is not None:
         env = make_env(env_id, env_option)
-        recorded = recorded_spaces(logs) if env_option else None
-        if recorded is not None and recorded.id == env.id and (recorded.options or {}) != env.options:
+        recorded = recorded_spaces(logs)
+        if recorded is not None and recorded.id == env.id and (recorded.options is not None or env_option) \
+                and (recorded.options or {}) != env.options:
             played = ", ".join(f"{key}={json.dumps(value)}" for key, value in (recorded.options or {}).items())
-            raise McrlInputError(f"--env-option {' '.join(env_option)} contradicts the options {env.id} was played "
-                                 f"with in {logs} ({played or 'none'}); leave them out")
+            given = f"--env-option {' '.join(env_option)}" if env_option else f"--env {env.id} (its default options)"
+            raise McrlInputError(f"{given} contradicts the options {env.id} was played with in {logs} "
+                                 f"({played or 'none'}); leave out --env{' and --env-option' if env_option else ''}: "
+                                 "the recorded environment is then used")
         return env, None
     if env_option:
         raise McrlInputError("--env-option needs --env")

@@ -156,13 +156,19 @@ def refuse_options(what: str, given: dict[str, bool], why: str = "") -> None:
                              + (f": {why}" if why else ""))
 
 
-def check_not_an_input(output: Path | None, option: str, inputs: dict[str, str | Path | None]) -> None:
+def check_not_an_input(output: Path | None, option: str, inputs: dict[str, str | Path | None], *,
+                       hidden_in_logs: str | None = None) -> None:
     """McrlInputError when the file ``output`` (of ``option``) is one of the command's other files (``{what it is:
     its path or spec}``: its inputs, another output; a policy spec ``FILE.py:FUNCTION`` counts as its file) or lies
-    inside such a folder (a run's record): writing it would destroy that file."""
+    inside such a folder (a run's record): writing it would destroy that file. A file named ``_...`` or ``.. .``
+    directly in the folder of ``inputs[hidden_in_logs]`` is allowed: the logs' reader skips such names."""
     if output is None:
         return
     written = Path(output).resolve()
+    logs = inputs.get(hidden_in_logs) if hidden_in_logs is not None else None
+    if logs is not None and Path(logs).is_dir() and written.parent == Path(logs).resolve() \
+            and written.name.startswith(("_", ".")):
+        inputs = {what: given for what, given in inputs.items() if what != hidden_in_logs}
     for what, given in inputs.items():
         if given is None:
             continue
@@ -172,8 +178,10 @@ def check_not_an_input(output: Path | None, option: str, inputs: dict[str, str |
         path = path.resolve()
         if written == path or (path.is_dir() and path in written.parents):
             where = "is" if written == path else "is inside"
+            hidden = ", or a name starting with _ in that folder, which its reader skips" \
+                if hidden_in_logs == what and written != path else ""
             raise McrlInputError(f"{option} {output} {where} {what}: writing there would destroy it; give another "
-                                 "path")
+                                 f"path{hidden}")
 
 
 def check_policy_output(path: Path | None) -> None:

@@ -71,12 +71,13 @@ class EpisodeIds:
             if self.kind == INTEGER_IDS:
                 return column.to_numpy()
             column = column.cast(pa.string())
-        elif self.kind == INTEGER_IDS:
-            i = int(np.argmax(pc.is_valid(column).to_numpy(zero_copy_only=False)))
+        elif self.kind == INTEGER_IDS:  # a CSV block read as text because one of its ids is not an integer
+            integer_text = pc.match_substring_regex(column, r"^\s*[+-]?[0-9]+\s*$").to_numpy(zero_copy_only=False)
+            i = 0 if integer_text.all() else int(np.argmin(integer_text))  # the value that made the block text
             file, row = where(i)
-            raise McrlInputError(f"{file}: column episode_id, row {row}: the id {column[i].as_py()!r} is a string, "
-                                 "but the earlier episode ids are integers; a log's ids are all integers or all "
-                                 "strings")
+            what = "is a string" if integer_text.all() else "is not an integer"
+            raise McrlInputError(f"{file}: column episode_id, row {row}: the id {column[i].as_py()!r} {what}, but "
+                                 "the earlier episode ids are integers; a log's ids are all integers or all strings")
         n = len(column)
         if n == 0:
             return np.zeros(0, np.int64)

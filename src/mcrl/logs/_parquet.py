@@ -47,8 +47,8 @@ import pyarrow.parquet as pq
 from mcrl._core.arrow_columns import check_unique_columns, is_integer_or_bool
 from mcrl._core.checks import check_positive_int
 from mcrl._core.errors import McrlInputError, error_first_line
-from mcrl._core.files import parsed_json
-from mcrl._core.spaces import StateSpace
+from mcrl._core.files import parsed_json, write_atomically
+from mcrl._core.spaces import MAX_STATE_ACTION_PAIRS, StateSpace
 from mcrl.episodes._batch import EpisodeBatch
 from mcrl.logs._checks import (
     LARGEST,
@@ -110,8 +110,9 @@ def write_episodes(batch: EpisodeBatch, path: str | Path, *, env_id: str | None 
     check_positive_int(row_group_size, "row_group_size")
     table = episode_table(batch, env_id=env_id, env_options=env_options)
     path = Path(path)
-    try:
-        pq.write_table(table, path, row_group_size=row_group_size, **parquet_encodings(table.column_names))
+    try:  # through a temporary file: a failed or killed write leaves the file that was there, not half a log
+        write_atomically(path, lambda f: pq.write_table(table, f, row_group_size=row_group_size,
+                                                        **parquet_encodings(table.column_names)))
     except (OSError, pa.ArrowException) as error:
         raise McrlInputError(f"{path}: cannot write the episode log ({error_first_line(error)})") from None
     return path
@@ -123,7 +124,7 @@ def episode_table(batch: EpisodeBatch, *, env_id: str | None = None,
     if batch.n_episodes == 0:
         raise McrlInputError("the episode batch is empty; there is nothing to write")
     check_column_names(batch.state_space)
-    decreasing = np.flatnonzero(np.diff(batch.episode_id) <= 0)
+    decreasing = np.flatnonzero(batch.episode_id[1:] <= batch.episode_id[:-1])  # np.diff overflows past 2^63
     if decreasing.size:
         i = int(decreasing[0])
         raise McrlInputError(
@@ -631,6 +632,10 @@ def parsed_metadata(schema: pa.Schema, file: Path) -> dict[str, Any] | None:
                 or not isinstance(env_id, str | None) or not isinstance(env_options, dict | None) \
                 or (observation_dim is not None and _int(observation_dim) < 1):
             raise ValueError("a size, n_actions, observation_dim, env_id or env_options has an impossible value")
+        n_states = 1 if state_space is None else state_space.n
+        if n_states * n_actions > MAX_STATE_ACTION_PAIRS:
+            raise ValueError(f"its {n_states:.3g} states x {n_actions:.3g} actions are more than "
+                             f"{MAX_STATE_ACTION_PAIRS:.3g} state-action pairs, more than tables can hold")
     except (KeyError, TypeError, ValueError) as error:
         raise McrlInputError(f"{file}: malformed 'mcrl' schema metadata ({error_first_line(error)})") from None
     return {"state_space": state_space, "n_actions": n_actions, "env_id": env_id, "env_options": env_options,

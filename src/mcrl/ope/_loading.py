@@ -36,7 +36,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from mcrl._core.errors import McrlInputError
-from mcrl._core.spaces import StateSpace
+from mcrl._core.spaces import MAX_STATE_ACTION_PAIRS, StateSpace
 from mcrl.episodes._batch import EpisodeBatch
 from mcrl.logs._ids import EpisodeIds
 from mcrl.logs._parquet import (
@@ -967,9 +967,23 @@ def settled_layout(source, names: dict[str, str], target, state_space: StateSpac
     if state_space is None or n_actions is None:
         pieces = source.pieces(columns.subset(["episode_id", *observations, "action"]), DEFAULT_CHUNK_ROWS)
         largest = observed_maxima(pieces, columns, [*observations, "action"])
-        state_space = state_space or inferred_state_space(observations, [largest[name] for name in observations])
+        if state_space is None:
+            state_space = inferred_state_space(observations, [largest[name] for name in observations])
+            check_inferred_size(file, state_space, n_actions or largest["action"] + 1)
         n_actions = n_actions or largest["action"] + 1
     return state_space, n_actions, columns, target
+
+
+def check_inferred_size(file: Path, state_space: StateSpace, n_actions: int) -> None:
+    """McrlInputError when the columns taken for a table state's components (every column no other role uses, in
+    logs without metadata) make more state-action pairs than tables hold: a timestamp column among them asked for
+    1.7e12 states and ran out of memory on a 50-episode log."""
+    if state_space.n * n_actions > MAX_STATE_ACTION_PAIRS:
+        sizes = " x ".join(f"{name} {size:,}" for name, size in zip(state_space.names, state_space.sizes, strict=True))
+        raise McrlInputError(
+            f"{file}: the columns no other role uses were taken for the state's components ({sizes} values: "
+            f"{state_space.n:.3g} states), more than tables hold; drop the columns that are not the state, or give "
+            "the environment (--env)")
 
 
 def vector_columns(source, names: Mapping[str, str], file_columns: Sequence[str]) -> tuple[str, ...] | None:
