@@ -811,3 +811,10 @@ def test_usage_errors_speak_plainly(args, message):
 
     status, stdout, stderr = run_mcrl(*args)
     assert status == 2 and stdout == "" and stderr.startswith(message) and stderr.count("\n") == 1, stderr
+
+
+def test_the_program_prints_its_version():
+    from mcrl._core.version import __version__
+
+    done = run_cli("--version")
+    assert (done.returncode, done.stdout, done.stderr) == (0, f"mcrl {__version__}\n", "")

@@ -47,6 +47,21 @@ app = typer.Typer(
     rich_markup_mode=None,
 )
 
+
+def print_version(given: bool) -> None:
+    if given:
+        from mcrl._core.version import __version__
+
+        sys.stdout.write(f"mcrl {__version__}\n")
+        raise typer.Exit()
+
+
+@app.callback()
+def program(version: bool = typer.Option(False, "--version", is_eager=True, callback=print_version,
+                                         help="Print mcrl's version and exit.")) -> None:
+    """The options of ``mcrl`` itself (the program's help is the Typer app's)."""
+
+
 def with_user_prints_on_stderr(name: str, command: Callable) -> Callable:
     """``command`` running inside :func:`user_prints_on_stderr` (after its options are parsed: ``--help`` still
     prints on stdout), ended by :func:`interrupted` on Ctrl-C."""
