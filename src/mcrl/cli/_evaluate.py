@@ -451,7 +451,7 @@ def evaluation_env(logs: Path, env_id: str | None, env_option: list[str] | None,
     read over when there is no env (:func:`policy_spaces`)."""
     if env_id is not None:
         env = make_env(env_id, env_option)
-        recorded = recorded_spaces(logs)
+        recorded = recorded_spaces(logs) if Path(logs).exists() else None  # a missing log is reported when read
         if recorded is not None and recorded.id == env.id and (recorded.options is not None or env_option) \
                 and (recorded.options or {}) != env.options:
             played = ", ".join(f"{key}={json.dumps(value)}" for key, value in (recorded.options or {}).items())
