@@ -160,8 +160,8 @@ def check_not_an_input(output: Path | None, option: str, inputs: dict[str, str |
                        hidden_in_logs: str | None = None) -> None:
     """McrlInputError when the file ``output`` (of ``option``) is one of the command's other files (``{what it is:
     its path or spec}``: its inputs, another output; a policy spec ``FILE.py:FUNCTION`` counts as its file) or lies
-    inside such a folder (a run's record): writing it would destroy that file. A file named ``_...`` or ``.. .``
-    directly in the folder of ``inputs[hidden_in_logs]`` is allowed: the logs' reader skips such names."""
+    inside such a folder (a run's record): writing it would destroy that file. A file whose name starts with ``_``
+    or ``.``, directly in the folder of ``inputs[hidden_in_logs]``, is allowed: the logs' reader skips such names."""
     if output is None:
         return
     written = Path(output).resolve()

@@ -132,13 +132,21 @@ def integrated_autocorrelation_time(x) -> float:
     Args:
         x: float ``[n]`` with ``n >= 2``.
     """
+    return scaled_spread(x)[2]
+
+
+def scaled_spread(x) -> tuple[float, float, float]:
+    """``(gamma_0 / c^2, c, tau)`` of a series of ``n >= 2`` points, from one FFT (``c`` as in
+    :func:`scaled_deviations`, ``tau`` as in :func:`integrated_autocorrelation_time`): what the ESS, the long-run
+    variance and the standard error are made of."""
     x = as_series(x)
     n = len(x)
     if n < 2:
         raise McrlInputError(f"autocorrelation time: needs at least 2 points, got {n}")
-    gamma = scaled_autocovariance(scaled_deviations(x)[0])
+    deviations, scale = scaled_deviations(x)
+    gamma = scaled_autocovariance(deviations)
     if gamma[0] <= 0.0:
-        return 1.0
+        return float(gamma[0]), scale, 1.0
     rho = gamma / gamma[0]
     n_pairs = n // 2
     pairs = rho[0:2 * n_pairs:2] + rho[1:2 * n_pairs:2]
@@ -146,7 +154,7 @@ def integrated_autocorrelation_time(x) -> float:
     positive = pairs[:negative[0]] if len(negative) else pairs
     monotone = np.minimum.accumulate(positive)
     tau = -1.0 + 2.0 * float(monotone.sum())
-    return max(tau, 1.0 / math.log10(n))
+    return float(gamma[0]), scale, max(tau, 1.0 / math.log10(n))
 
 
 def effective_sample_size(x) -> float:
@@ -167,9 +175,8 @@ def long_run_variance(x) -> float:
     Args:
         x: float ``[n]``, ``n >= 2``, in time order.
     """
-    x = as_series(x)
-    tau = integrated_autocorrelation_time(x)
-    return float(autocovariance(x)[0]) * tau
+    gamma0, scale, tau = scaled_spread(x)
+    return gamma0 * scale * scale * tau  # inf where it is beyond float64
 
 
 def monte_carlo_standard_error(x) -> float:
@@ -179,9 +186,8 @@ def monte_carlo_standard_error(x) -> float:
         x: float ``[n]``, ``n >= 2``, in time order.
     """
     x = as_series(x)
-    tau = integrated_autocorrelation_time(x)
-    scaled, scale = scaled_deviations(x)
-    return scale * math.sqrt(float(scaled_autocovariance(scaled)[0]) * tau / len(x))
+    gamma0, scale, tau = scaled_spread(x)
+    return scale * math.sqrt(gamma0 * tau / len(x))
 
 
 def default_batch_count(n: int) -> int:
