@@ -113,14 +113,18 @@ class VarianceReducedPrediction:
         """Student t interval of the start value, ``start_value -/+ t * start_standard_error`` with ``n_units - 1``
         degrees of freedom: the standard error is the spread of that many independent units (episodes, antithetic
         pairs, or QMC's ``R`` scramblings, where ``R = 2`` gives ``t = 12.7``, not 1.96)."""
-        t = float(t_quantile(confidence_level, self.n_units - 1)) if self.n_units > 1 else float("nan")
+        t = self.units_t(confidence_level)
         return self.start_value - t * self.start_standard_error, self.start_value + t * self.start_standard_error
+
+    def units_t(self, confidence_level: float) -> float:
+        """Student t's quantile with ``n_units - 1`` degrees of freedom at ``confidence_level`` (NaN for one unit)."""
+        return float(t_quantile(confidence_level, self.n_units - 1)) if self.n_units > 1 else float("nan")
 
     def state_confidence_interval(self, confidence_level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
         """Student t intervals of the per-state values with ``n_units - 1`` degrees of freedom (a state's standard
         error is clustered over the units that visit it, at most ``n_units``: with QMC's ``R = 2`` a normal
         interval covered 70 % of the states)."""
-        t = float(t_quantile(confidence_level, self.n_units - 1)) if self.n_units > 1 else float("nan")
+        t = self.units_t(confidence_level)
         return self.values - t * self.standard_error, self.values + t * self.standard_error
 
     def to_dict(self) -> dict:
